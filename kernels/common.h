@@ -1,0 +1,21 @@
+/* focalsweep: shared OpenCL definitions.
+ * FS_FP64 (0/1) is set by the host (device.py) from the chosen precision. */
+#ifndef FOCALSWEEP_COMMON_H
+#define FOCALSWEEP_COMMON_H
+
+#if FS_FP64
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+typedef double real_t;
+typedef double2 cplx_t;
+#else
+typedef float real_t;
+typedef float2 cplx_t;
+#endif
+
+inline cplx_t c_mul(cplx_t a, cplx_t b) {
+    return (cplx_t)(a.x * b.x - a.y * b.y, a.x * b.y + a.y * b.x);
+}
+inline cplx_t c_conj(cplx_t a) { return (cplx_t)(a.x, -a.y); }
+inline real_t c_abs2(cplx_t a) { return a.x * a.x + a.y * a.y; }
+
+#endif

@@ -1,0 +1,255 @@
+"""The ``focalsweep`` command line."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.table import Table
+
+from .errors import FocalSweepError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Focal sweep imaging with multi-focal diffractive optics, on OpenCL.",
+)
+console = Console(stderr=False)
+err = Console(stderr=True)
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING - 10 * verbose
+    handler = RichHandler(console=err, show_time=False, show_path=False, markup=False)
+    root = logging.getLogger("focalsweep")
+    root.handlers[:] = [handler]
+    root.setLevel(max(level, logging.DEBUG))
+    root.propagate = False
+
+
+@app.callback()
+def _main(
+    verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output."),
+):
+    _setup_logging(verbose)
+
+
+# --------------------------------------------------------------------------------------------
+DeviceOpt = typer.Option(None, "--device", help="Platform/device name substring (or FOCALSWEEP_DEVICE).")
+PrecisionOpt = typer.Option(None, "--precision", help="float32 (default) or float64.")
+FFTOpt = typer.Option(None, "--fft", help="Force an FFT backend: host, vkfft or reikna (or FOCALSWEEP_FFT).")
+
+
+def _parse_shape(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(t) for t in text.lower().split("x"))
+        return a, b
+    except ValueError:
+        raise FocalSweepError(f"shape {text!r} must look like 1024x1024.") from None
+
+
+@app.command()
+def devices(
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
+    measure: bool = typer.Option(True, "--measure/--no-measure", help="Measure the FFT backends."),
+    fft_shape: str = typer.Option("1024x1024", "--fft-shape", help="Transform size used to choose the backend."),
+    fft: Optional[str] = FFTOpt,
+):
+    """List every OpenCL platform and device, with the FFT backend chosen for each."""
+    from .device import Device, _all_cl_devices
+    from .fft import available_backends, choose_backend, fast_shape
+
+    shape = _parse_shape(fft_shape)
+    rows = []
+    for cl_dev, info in _all_cl_devices():
+        row = info.as_dict()
+        if measure:
+            try:
+                dev = Device(cl_dev)
+                row["fft_backends"] = {k: (v or "available") for k, v in available_backends(dev).items()}
+                choice = choose_backend(dev, shape, dev.complex_dtype, override=fft)
+                row["fft"] = {
+                    "backend": choice.name,
+                    "source": choice.source,
+                    "shape": list(shape),
+                    "dtype": choice.dtype,
+                    "padded_shapes": {k: list(fast_shape(shape, k)) for k in choice.times_ms},
+                    "times_ms": choice.times_ms,
+                }
+            except Exception as exc:  # report and continue with the next device
+                row["fft"] = {"error": f"{type(exc).__name__}: {exc}"}
+        rows.append(row)
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return
+    table = Table(title="OpenCL devices")
+    for col in ("platform", "device", "type", "CU", "memory", "fp64", "FFT backend (measured)"):
+        table.add_column(col)
+    for r in rows:
+        fftd = r.get("fft", {})
+        if "error" in fftd:
+            ftxt = f"[red]{fftd['error']}[/red]"
+        elif fftd:
+            t = fftd.get("times_ms", {})
+            ftxt = fftd["backend"] + (
+                " (" + ", ".join(f"{k} {v:.1f} ms" for k, v in sorted(t.items(), key=lambda kv: kv[1])) + ")"
+                if t else f" ({fftd['source']})"
+            )
+            ftxt += f" @ {fftd['shape'][0]}x{fftd['shape'][1]} {fftd['dtype']}"
+        else:
+            ftxt = "-"
+        table.add_row(
+            f"{r['platform_name']}\n{' '.join(r['platform_version'].split()[:4])}",
+            r["device_name"],
+            r["device_type"],
+            str(r["compute_units"]),
+            f"{r['global_mem_bytes'] / 2**30:.1f} GiB",
+            "yes" if r["fp64"] else "no",
+            ftxt,
+        )
+    console.print(table)
+
+
+# --------------------------------------------------------------------------------------------
+@app.command()
+def plan(
+    focal_length_mm: float = typer.Option(50.0, "--focal-length-mm", help="Nominal focal length f."),
+    near_m: float = typer.Option(1.5, "--near-m", help="Nearest object distance."),
+    far_m: float = typer.Option(9.0, "--far-m", help="Farthest object distance (inf allowed)."),
+    sweep_mm: float = typer.Option(0.5, "--sweep-mm", help="Sensor sweep length s."),
+    foci: Optional[int] = typer.Option(None, "--foci", help="Check this number of foci instead of the minimum."),
+    delta_f_mm: Optional[float] = typer.Option(None, "--delta-f-mm", help="Check this focal span Δf."),
+    as_json: bool = typer.Option(False, "--json", help="Print the plan as JSON."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write Fig. 1 (image vs object distance) as PNG."),
+):
+    """Plan a multi-focal sweep with the thin-lens law (Eq. 1)."""
+    from .optics.thinlens import plan_sweep, plot_plan
+
+    p = plan_sweep(focal_length_mm, near_m, far_m, sweep_mm, foci=foci, delta_f_mm=delta_f_mm)
+    if plot:
+        plot_plan(p, plot)
+    if as_json:
+        print(json.dumps(p.to_json(), indent=2))
+        return
+    _print_plan(p)
+    if plot:
+        console.print(f"Fig. 1 written to {plot}")
+
+
+def _print_plan(p) -> None:
+    t = Table(title=f"Sweep plan (Eq. 1): f = {p.focal_length_mm:g} mm, objects {p.near_m:g}–{p.far_m:g} m, s = {p.sweep_mm:g} mm")
+    t.add_column("quantity")
+    t.add_column("value")
+    t.add_row("image-side range l", f"{p.image_range_mm:.3f} mm ({p.image_far_mm:.3f}–{p.image_near_mm:.3f} mm)")
+    t.add_row("minimum foci N ≥ l/s", f"{p.min_foci}")
+    t.add_row("minimum focal span Δf ≥ (N−1)l/N", f"{p.min_delta_f_mm:.3f} mm")
+    t.add_row("chosen foci / Δf", f"{p.foci} / {p.delta_f_mm:.3f} mm")
+    t.add_row("focal lengths", " / ".join(f"{f:g}" for f in p.focal_lengths_mm) + " mm")
+    t.add_row("sensor sweep", f"{p.sweep_interval_mm[0]:.2f}–{p.sweep_interval_mm[1]:.2f} mm")
+    t.add_row("single focus would sweep", f"{p.single_focus_sweep_mm[0]:.2f}–{p.single_focus_sweep_mm[1]:.2f} mm")
+    for c in p.coverage:
+        far = "∞" if math.isinf(c.far_m) else f"{c.far_m:.2f}"
+        t.add_row(f"  f = {c.focal_length_mm:g} mm in focus for", f"{c.near_m:.2f}–{far} m")
+    console.print(t)
+    for w in p.warnings:
+        console.print(f"[yellow]note:[/yellow] {w}")
+
+
+# --------------------------------------------------------------------------------------------
+@app.command()
+def design(
+    spec: str = typer.Argument(..., help="tri-focal, novem-focal, fresnel, or a design TOML file."),
+    out: Path = typer.Option(Path("designs"), "--out", help="Output folder."),
+    grid: int = typer.Option(1024, "--grid", help="Height-map pixels per side."),
+    supersample: int = typer.Option(4, "--supersample", help="Sub-samples per side for step/edge pixels."),
+):
+    """Design a multi-focal diffractive lens: TOML, height map (NPY, 16-bit TIFF), preview PNG."""
+    from .optics.doe import resolve_design
+    from .optics.export import write_design
+
+    d = resolve_design(spec)
+    t0 = time.perf_counter()
+    paths = write_design(d, out, grid=grid, supersample=supersample)
+    rep = d.fabrication_report()
+    console.print(
+        f"[bold]{d.name}[/bold] [{d.content_hash}]: {len(d.foci)} foci, {d.fusion.scheme}, "
+        f"{d.levels} levels, {2 * d.phase_order}π; finest zone {rep['finest_zone_um']:.2f} µm, "
+        f"finest level {rep['finest_level_um']:.2f} µm, etch depth {rep['max_etch_depth_um']:.2f} µm "
+        f"({time.perf_counter() - t0:.1f} s)"
+    )
+    for kind, p in paths.items():
+        console.print(f"  {kind:5s} {p}")
+
+
+# --------------------------------------------------------------------------------------------
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("focalsweep-demo"), "--out", help="Output folder."),
+    device: Optional[str] = DeviceOpt,
+    precision: Optional[str] = PrecisionOpt,
+    fft: Optional[str] = FFTOpt,
+    grid: int = typer.Option(1024, "--grid", help="Height-map pixels per side for the previews."),
+):
+    """The main job: plan the sweep, design both lenses, write their previews.
+
+    It grows with the pipeline (PSF tables, simulated captures and reconstruction join as
+    those parts land).
+    """
+    from .device import select_device
+    from .fft import choose_backend
+    from .optics.doe import novem_focal, tri_focal
+    from .optics.export import write_design
+    from .optics.thinlens import plan_sweep, plot_plan
+
+    out.mkdir(parents=True, exist_ok=True)
+    stages: list[tuple[str, float]] = []
+    t_all = time.perf_counter()
+
+    t0 = time.perf_counter()
+    dev = select_device(device, precision=precision)
+    choice = choose_backend(dev, (1080, 1440), dev.complex_dtype, override=fft)
+    stages.append(("device + FFT choice", time.perf_counter() - t0))
+    console.print(f"[bold]device[/bold]  {dev.describe()}")
+    console.print(f"[bold]FFT[/bold]     {choice.describe()}")
+
+    t0 = time.perf_counter()
+    p = plan_sweep(50.0, 1.5, 9.0, 0.5)
+    plot_plan(p, out / "fig1-sweep-plan.png")
+    with open(out / "sweep-plan.json", "w") as fh:
+        json.dump(p.to_json(), fh, indent=2)
+    stages.append(("sweep plan (Eq. 1)", time.perf_counter() - t0))
+    _print_plan(p)
+
+    for make in (tri_focal, novem_focal):
+        t0 = time.perf_counter()
+        d = make(focal_lengths_mm=p.focal_lengths_mm)
+        write_design(d, out / "designs", grid=grid)
+        stages.append((f"design {d.name}", time.perf_counter() - t0))
+
+    t = Table(title=f"focalsweep demo → {out}")
+    t.add_column("stage")
+    t.add_column("wall time", justify="right")
+    for name, sec in stages:
+        t.add_row(name, f"{sec:.2f} s")
+    t.add_row("[bold]total[/bold]", f"[bold]{time.perf_counter() - t_all:.2f} s[/bold]")
+    console.print(t)
+    for f in sorted(out.rglob("*.png")):
+        console.print(f"  figure {f}")
+
+
+def main() -> None:
+    try:
+        app()
+    except FocalSweepError as exc:
+        from rich.markup import escape
+
+        err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
+        sys.exit(2)

@@ -1,0 +1,320 @@
+"""OpenCL device choice, precision, and program building.
+
+A :class:`Device` value carries the context, the queue, the precision and a memo of built
+programs. Nothing here keeps mutable module-level state apart from the lazily created default
+returned by :func:`default_device`.
+
+Choosing a device
+    ``select_device(pattern)`` matches ``pattern`` (case-insensitive substring) against
+    ``"<platform name> : <device name>"``; ``FOCALSWEEP_DEVICE`` supplies the pattern when none
+    is given. Without a pattern a GPU is preferred, then a PoCL CPU device, then any CPU device.
+    Devices are never chosen by index alone: two installed PoCLs show two platforms with the
+    same name, so every choice is logged with the platform version and driver version.
+
+Precision
+    ``float32`` by default; ``float64`` needs ``cl_khr_fp64``, else :class:`PrecisionError`.
+    ``FOCALSWEEP_DISABLE_FP64=1`` makes every device report no fp64 support (to test the
+    fp32-only path, or to emulate a GPU without double precision).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import logging
+import os
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import DeviceError, KernelBuildError, PrecisionError
+from .paths import cache_dir, kernel_dir, kernel_path
+
+log = logging.getLogger("focalsweep.device")
+
+PRECISIONS = ("float32", "float64")
+
+
+def _configure_pocl_cache() -> None:
+    # PoCL reads POCL_CACHE_DIR when the ICD initialises, so set it before the first
+    # clGetPlatformIDs. This is the compile cache that counts on PoCL.
+    if "POCL_CACHE_DIR" not in os.environ:
+        path = cache_dir() / "pocl"
+        path.mkdir(parents=True, exist_ok=True)
+        os.environ["POCL_CACHE_DIR"] = str(path)
+
+
+def _cl():
+    _configure_pocl_cache()
+    import pyopencl as cl
+
+    return cl
+
+
+def _fp64_disabled() -> bool:
+    return os.environ.get("FOCALSWEEP_DISABLE_FP64", "").strip().lower() in ("1", "true", "yes")
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What a user needs to identify a device (and what keys per-device caches)."""
+
+    platform_name: str
+    platform_version: str
+    platform_vendor: str
+    device_name: str
+    device_type: str
+    driver_version: str
+    opencl_version: str
+    compute_units: int
+    global_mem_bytes: int
+    max_alloc_bytes: int
+    fp64: bool
+    host_unified_memory: bool
+
+    @property
+    def label(self) -> str:
+        return f"{self.platform_name} : {self.device_name}"
+
+    @property
+    def is_cpu(self) -> bool:
+        return "CPU" in self.device_type
+
+    @property
+    def is_gpu(self) -> bool:
+        return "GPU" in self.device_type
+
+    @property
+    def is_pocl(self) -> bool:
+        return "portable computing language" in self.platform_name.lower() or "pocl" in (
+            self.platform_version.lower()
+        )
+
+    @property
+    def key(self) -> str:
+        """Stable identity (not an index) used to key caches such as the FFT choice."""
+        text = "|".join(
+            [self.platform_name, self.platform_version, self.device_name, self.driver_version]
+        )
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["label"] = self.label
+        d["key"] = self.key
+        return d
+
+    @classmethod
+    def from_cl(cls, dev) -> "DeviceInfo":
+        cl = _cl()
+        plat = dev.platform
+        try:
+            unified = bool(dev.host_unified_memory)
+        except Exception:  # removed in OpenCL 2.0+ on some drivers
+            unified = dev.type & cl.device_type.CPU != 0
+        return cls(
+            platform_name=plat.name.strip(),
+            platform_version=plat.version.strip(),
+            platform_vendor=plat.vendor.strip(),
+            device_name=dev.name.strip(),
+            device_type=cl.device_type.to_string(dev.type),
+            driver_version=dev.driver_version.strip(),
+            opencl_version=dev.version.strip(),
+            compute_units=int(dev.max_compute_units),
+            global_mem_bytes=int(dev.global_mem_size),
+            max_alloc_bytes=int(dev.max_mem_alloc_size),
+            fp64=("cl_khr_fp64" in dev.extensions) and not _fp64_disabled(),
+            host_unified_memory=unified,
+        )
+
+
+def _all_cl_devices() -> list[tuple[Any, DeviceInfo]]:
+    cl = _cl()
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error as exc:  # no ICD at all
+        raise DeviceError(
+            f"no OpenCL platform found ({exc}); install the default CPU driver with "
+            "`pip install pocl-binary-distribution` or a vendor OpenCL driver."
+        ) from exc
+    found = []
+    for plat in platforms:
+        try:
+            devs = plat.get_devices()
+        except cl.Error as exc:
+            log.warning("platform %r lists no devices (%s); skipped", plat.name, exc)
+            continue
+        for dev in devs:
+            found.append((dev, DeviceInfo.from_cl(dev)))
+    if not found:
+        raise DeviceError(
+            "OpenCL platforms exist but none has a device; install "
+            "`pocl-binary-distribution` (CPU) or a vendor driver."
+        )
+    return found
+
+
+def list_devices() -> list[DeviceInfo]:
+    """Every OpenCL device on every platform."""
+    return [info for _, info in _all_cl_devices()]
+
+
+def _rank(info: DeviceInfo) -> int:
+    if info.is_gpu:
+        return 0
+    if info.is_cpu and info.is_pocl:
+        return 1
+    if info.is_cpu:
+        return 2
+    return 3
+
+
+def _pick(pattern: str | None):
+    devices = _all_cl_devices()
+    if pattern:
+        needle = pattern.lower()
+        matches = [(d, i) for d, i in devices if needle in i.label.lower()]
+        if not matches:
+            listing = "\n  ".join(i.label for _, i in devices)
+            raise DeviceError(
+                f"no OpenCL device matches {pattern!r}; the available devices are:\n  {listing}\n"
+                "Pass a substring of one of these names to --device or FOCALSWEEP_DEVICE."
+            )
+    else:
+        matches = devices
+    matches = sorted(matches, key=lambda m: _rank(m[1]))
+    best = matches[0]
+    twins = [i for _, i in matches[1:] if i.label == best[1].label]
+    if twins:
+        log.warning(
+            "%d devices are named %r (several installs of one driver?); using the one with "
+            "platform version %r, driver %r",
+            len(twins) + 1,
+            best[1].label,
+            best[1].platform_version,
+            best[1].driver_version,
+        )
+    return best
+
+
+class Device:
+    """An OpenCL context + in-order queue on one device, at one precision."""
+
+    def __init__(self, cl_device, *, precision: str = "float32", fast_math: bool = False):
+        cl = _cl()
+        if precision not in PRECISIONS:
+            raise PrecisionError(
+                f"precision must be one of {PRECISIONS}, not {precision!r}."
+            )
+        info = DeviceInfo.from_cl(cl_device)
+        if precision == "float64" and not info.fp64:
+            raise PrecisionError(
+                f"device {info.label!r} has no double precision (cl_khr_fp64"
+                + (", disabled by FOCALSWEEP_DISABLE_FP64" if _fp64_disabled() else "")
+                + "); use --precision float32 or choose another device with --device."
+            )
+        self.cl_device = cl_device
+        self.info = info
+        self.precision = precision
+        self.fast_math = bool(fast_math)
+        self.context = cl.Context([cl_device])
+        self.queue = cl.CommandQueue(self.context)
+        self._programs: dict[tuple[str, str], Any] = {}
+        self._kernels: dict[tuple[int, str], Any] = {}
+        log.info("OpenCL device: %s", self.describe())
+
+    # -- dtypes ---------------------------------------------------------------------------
+    @property
+    def real_dtype(self) -> np.dtype:
+        return np.dtype(np.float64 if self.precision == "float64" else np.float32)
+
+    @property
+    def complex_dtype(self) -> np.dtype:
+        return np.dtype(np.complex128 if self.precision == "float64" else np.complex64)
+
+    def describe(self) -> str:
+        i = self.info
+        return (
+            f"{i.device_name} [{i.device_type}] on {i.platform_name} ({i.platform_version}), "
+            f"{i.compute_units} CU, {i.global_mem_bytes / 2**30:.1f} GiB, precision "
+            f"{self.precision}{', fast-relaxed-math' if self.fast_math else ''}"
+        )
+
+    # -- programs -------------------------------------------------------------------------
+    def build_options(self, defines: dict[str, Any] | None = None) -> list[str]:
+        opts = [f"-I{kernel_dir()}"]
+        fp64 = self.precision == "float64"
+        opts.append(f"-DFS_FP64={1 if fp64 else 0}")
+        for name, value in sorted((defines or {}).items()):
+            opts.append(f"-D{name}={value}" if value is not None else f"-D{name}")
+        if self.fast_math:
+            opts.append("-cl-fast-relaxed-math")
+        return opts
+
+    def program(self, filename: str, defines: dict[str, Any] | None = None):
+        """Build (once per options) the program in ``kernels/<filename>``."""
+        cl = _cl()
+        path = kernel_path(filename)
+        source = path.read_text()
+        # Headers are #included, so their text is part of the key too.
+        headers = "".join(p.read_text() for p in sorted(path.parent.glob("*.h")))
+        opts = self.build_options(defines)
+        key = (filename, hashlib.sha256((source + headers + " ".join(opts)).encode()).hexdigest())
+        prg = self._programs.get(key)
+        if prg is not None:
+            return prg
+        prg = cl.Program(self.context, source)
+        try:
+            prg.build(options=opts)
+        except (cl.RuntimeError, cl.LogicError) as exc:
+            try:
+                build_log = prg.get_build_info(self.cl_device, cl.program_build_info.LOG)
+            except Exception:
+                build_log = str(exc)
+            raise KernelBuildError(
+                f"building {filename} for {self.info.label!r} with {' '.join(opts)} failed; "
+                "fix the kernel source (or report it with the log below).",
+                build_log or str(exc),
+            ) from exc
+        self._programs[key] = prg
+        return prg
+
+    def kernel(self, filename: str, name: str, defines: dict[str, Any] | None = None):
+        """A kernel of ``kernels/<filename>``, created once per program (retrieval is costly)."""
+        cl = _cl()
+        prg = self.program(filename, defines)
+        key = (id(prg), name)
+        k = self._kernels.get(key)
+        if k is None:
+            k = self._kernels[key] = cl.Kernel(prg, name)
+        return k
+
+    def __repr__(self) -> str:
+        return f"Device({self.describe()})"
+
+
+def select_device(
+    pattern: str | None = None,
+    *,
+    precision: str | None = None,
+    fast_math: bool = False,
+) -> Device:
+    """Choose a device by name pattern (or ``FOCALSWEEP_DEVICE``), else GPU > PoCL CPU > CPU."""
+    pattern = pattern if pattern is not None else os.environ.get("FOCALSWEEP_DEVICE") or None
+    precision = precision or os.environ.get("FOCALSWEEP_PRECISION") or "float32"
+    dev, _ = _pick(pattern)
+    return Device(dev, precision=precision, fast_math=fast_math)
+
+
+@functools.lru_cache(maxsize=None)
+def _default(pattern: str | None, precision: str) -> Device:
+    return select_device(pattern, precision=precision)
+
+
+def default_device() -> Device:
+    """The lazily created default device (from ``FOCALSWEEP_DEVICE``/``FOCALSWEEP_PRECISION``)."""
+    return _default(
+        os.environ.get("FOCALSWEEP_DEVICE") or None,
+        os.environ.get("FOCALSWEEP_PRECISION") or "float32",
+    )

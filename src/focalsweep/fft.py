@@ -1,0 +1,548 @@
+"""One FFT interface over device arrays, several backends.
+
+All transforms act on the last two axes of a C-contiguous ``pyopencl.array.Array``; leading
+axes are a batch. Conventions follow numpy: the forward transform is unnormalized, the inverse
+divides by ``ny * nx``; ``rfft2`` returns ``nx // 2 + 1`` columns and ``irfft2`` needs the
+output width ``nx`` (an odd width cannot be inferred from the half spectrum).
+
+Backends (see DESIGN.md, "FFT on CPU devices", for the measurements that motivate them):
+
+``host``
+    scipy.fft (pocketfft, every core) on zero-copy mapped buffers. Only for CPU devices,
+    where mapping a buffer costs nothing; by far the fastest there.
+``vkfft``
+    VkFFT through pyvkfft's OpenCL backend, when pyvkfft is installed (``pip install
+    focalsweep[vkfft]``; it compiles at install time).
+``reikna``
+    reikna's FFT: always available, the portable fallback. Fast sizes are powers of two.
+
+:func:`choose_backend` measures the available backends once per (device, shape, dtype), caches
+the result on disk, honours an override (``FOCALSWEEP_FFT`` or the ``--fft`` option) and logs
+what it chose; nothing is silently substituted.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .device import Device, _cl
+from .errors import FFTError
+from .paths import atomic_write, cache_dir
+
+log = logging.getLogger("focalsweep.fft")
+
+BACKENDS = ("host", "vkfft", "reikna")
+
+
+# --------------------------------------------------------------------------------------------
+# fast sizes
+def next_smooth(n: int, primes: tuple[int, ...] = (2, 3, 5)) -> int:
+    """Smallest m >= n whose prime factors are all in *primes*."""
+    if n < 1:
+        raise ValueError(f"FFT size must be >= 1, got {n}")
+    m = n
+    while True:
+        r = m
+        for p in primes:
+            while r % p == 0:
+                r //= p
+        if r == 1:
+            return m
+        m += 1
+
+
+def next_pow2(n: int) -> int:
+    if n < 1:
+        raise ValueError(f"FFT size must be >= 1, got {n}")
+    return 1 << (n - 1).bit_length()
+
+
+def fast_len(n: int, backend: str) -> int:
+    """A fast transform length >= n for *backend* (powers of two for reikna, 5-smooth else)."""
+    if backend == "reikna":
+        return next_pow2(n)
+    if backend in ("host", "vkfft"):
+        return next_smooth(n)
+    raise FFTError(f"unknown FFT backend {backend!r}; choose one of {BACKENDS}.")
+
+
+def fast_shape(shape: tuple[int, int], backend: str) -> tuple[int, int]:
+    return tuple(fast_len(int(n), backend) for n in shape)  # type: ignore[return-value]
+
+
+# --------------------------------------------------------------------------------------------
+def _check(x, ndim_min: int = 2, kind: str = "complex"):
+    cla = _array_mod()
+    if not isinstance(x, cla.Array):
+        raise FFTError(
+            f"FFT input must be a pyopencl.array.Array, got {type(x).__name__}; "
+            "upload numpy data with pyopencl.array.to_device(device.queue, a)."
+        )
+    if x.ndim < ndim_min:
+        raise FFTError(f"FFT input needs at least 2 dimensions, got shape {x.shape}.")
+    if not x.flags.c_contiguous:
+        raise FFTError("FFT input must be C-contiguous; copy it first.")
+    want_complex = kind == "complex"
+    if (x.dtype.kind == "c") != want_complex:
+        raise FFTError(f"expected a {kind} array, got dtype {x.dtype}.")
+
+
+def _array_mod():
+    _cl()
+    import pyopencl.array as cla
+
+    return cla
+
+
+def _real_of(dtype) -> np.dtype:
+    return np.dtype(np.float64 if np.dtype(dtype) in (np.complex128, np.float64) else np.float32)
+
+
+def _complex_of(dtype) -> np.dtype:
+    return np.dtype(np.complex128 if np.dtype(dtype) in (np.complex128, np.float64) else np.complex64)
+
+
+class FFTBackend:
+    """Interface of every backend."""
+
+    name = "?"
+
+    def __init__(self, device: Device):
+        self.device = device
+        self.queue = device.queue
+
+    @staticmethod
+    def unavailable_reason(device: Device) -> str | None:  # pragma: no cover - overridden
+        return None
+
+    # complex <-> complex
+    def fft2(self, x, out=None, *, inverse: bool = False):
+        raise NotImplementedError
+
+    def rfft2(self, x, out=None):
+        raise NotImplementedError
+
+    def irfft2(self, X, nx: int, out=None):
+        raise NotImplementedError
+
+    def fast_len(self, n: int) -> int:
+        return fast_len(n, self.name)
+
+    # helpers
+    def _empty(self, shape, dtype):
+        return _array_mod().empty(self.queue, tuple(shape), np.dtype(dtype))
+
+    def _out(self, out, shape, dtype):
+        if out is None:
+            return self._empty(shape, dtype)
+        if tuple(out.shape) != tuple(shape) or out.dtype != np.dtype(dtype):
+            raise FFTError(
+                f"output array must have shape {tuple(shape)} and dtype {np.dtype(dtype)}, "
+                f"got {out.shape} {out.dtype}."
+            )
+        return out
+
+    def _half_shape(self, shape):
+        return tuple(shape[:-1]) + (shape[-1] // 2 + 1,)
+
+    def _irfft_shape(self, X, nx):
+        if not (X.shape[-1] == nx // 2 + 1):
+            raise FFTError(
+                f"a half spectrum with {X.shape[-1]} columns cannot give width {nx}; "
+                f"expected {nx // 2 + 1} columns (nx // 2 + 1)."
+            )
+        return tuple(X.shape[:-1]) + (nx,)
+
+
+# --------------------------------------------------------------------------------------------
+class HostFFT(FFTBackend):
+    """scipy.fft on the host, through zero-copy mapped buffers (CPU devices only)."""
+
+    name = "host"
+
+    def __init__(self, device: Device):
+        reason = self.unavailable_reason(device)
+        if reason:
+            raise FFTError(reason)
+        super().__init__(device)
+        import scipy.fft
+
+        self._sfft = scipy.fft
+        try:
+            self.workers = len(os.sched_getaffinity(0))
+        except AttributeError:  # pragma: no cover - non-Linux
+            self.workers = os.cpu_count() or 1
+
+    @staticmethod
+    def unavailable_reason(device: Device) -> str | None:
+        if not device.info.is_cpu:
+            return (
+                f"the host FFT backend needs a CPU device sharing host memory; "
+                f"{device.info.label!r} is a {device.info.device_type} device."
+            )
+        return None
+
+    @contextlib.contextmanager
+    def _mapped(self, arr, write: bool, read: bool = True):
+        cl = _cl()
+        flags = 0
+        if read:
+            flags |= cl.map_flags.READ
+        if write:
+            flags |= cl.map_flags.WRITE if read else cl.map_flags.WRITE_INVALIDATE_REGION
+        host, _ = cl.enqueue_map_buffer(
+            self.queue, arr.base_data, flags, arr.offset, arr.shape, arr.dtype, is_blocking=True
+        )
+        try:
+            yield host
+        finally:
+            host.base.release(self.queue)
+
+    def _inplace(self, f, h):
+        # pocketfft transforms a contiguous array of the right dtype in place with
+        # overwrite_x=True (measured: 10.4 ms vs 12.5 ms out of place at 1080x1440 on 2 cores)
+        r = f(h, axes=(-2, -1), workers=self.workers, overwrite_x=True)
+        if not np.shares_memory(r, h):
+            h[...] = r
+
+    def fft2(self, x, out=None, *, inverse: bool = False):
+        _check(x)
+        f = self._sfft.ifft2 if inverse else self._sfft.fft2
+        if out is x:
+            with self._mapped(x, write=True) as h:
+                self._inplace(f, h)
+            return x
+        out_ = self._empty(x.shape, x.dtype) if out is None else self._out(out, x.shape, x.dtype)
+        # copy, then transform in place: cheaper than allocating a fresh result and copying it
+        with self._mapped(x, write=False) as hx, self._mapped(out_, write=True, read=False) as ho:
+            np.copyto(ho, hx)
+            self._inplace(f, ho)
+        return out_
+
+    def rfft2(self, x, out=None):
+        _check(x, kind="real")
+        out_ = self._out(out, self._half_shape(x.shape), _complex_of(x.dtype))
+        with self._mapped(x, write=False) as hx, self._mapped(out_, write=True, read=False) as ho:
+            ho[...] = self._sfft.rfft2(hx, axes=(-2, -1), workers=self.workers)
+        return out_
+
+    def irfft2(self, X, nx: int, out=None):
+        _check(X)
+        shape = self._irfft_shape(X, nx)
+        out_ = self._out(out, shape, _real_of(X.dtype))
+        with self._mapped(X, write=False) as hX, self._mapped(out_, write=True, read=False) as ho:
+            ho[...] = self._sfft.irfft2(hX, s=shape[-2:], axes=(-2, -1), workers=self.workers)
+        return out_
+
+
+# --------------------------------------------------------------------------------------------
+class _ComplexToRealMixin:
+    """Real transforms built from complex ones with the helpers in kernels/fft.cl."""
+
+    def _k(self, dtype, name):
+        precision = "float64" if _real_of(dtype) == np.float64 else "float32"
+        if precision != self.device.precision:
+            raise FFTError(
+                f"array precision {np.dtype(dtype)} differs from the device precision "
+                f"{self.device.precision}; convert the array or create the Device with "
+                f"precision={precision!r}."
+            )
+        return self.device.kernel("fft.cl", name)
+
+    def rfft2(self, x, out=None):
+        _check(x, kind="real")
+        cdt = _complex_of(x.dtype)
+        z = self._empty(x.shape, cdt)
+        self._k(x.dtype, "real_to_complex")(self.queue, (x.size,), None, x.data, z.data)
+        self.fft2(z, z)
+        half = self._half_shape(x.shape)
+        out_ = self._out(out, half, cdt)
+        rows = int(np.prod(x.shape[:-1]))
+        self._k(x.dtype, "crop_half")(
+            self.queue, (half[-1], rows), None, z.data, out_.data,
+            np.int32(x.shape[-1]), np.int32(half[-1]),
+        )
+        return out_
+
+    def irfft2(self, X, nx: int, out=None):
+        _check(X)
+        shape = self._irfft_shape(X, nx)
+        ny = shape[-2]
+        batch = int(np.prod(shape[:-2])) if len(shape) > 2 else 1
+        z = self._empty(shape, X.dtype)
+        self._k(X.dtype, "hermitian_expand")(
+            self.queue, (nx, ny, batch), None, X.data, z.data,
+            np.int32(ny), np.int32(nx), np.int32(X.shape[-1]),
+        )
+        self.fft2(z, z, inverse=True)
+        out_ = self._out(out, shape, _real_of(X.dtype))
+        self._k(X.dtype, "take_real")(self.queue, (z.size,), None, z.data, out_.data)
+        return out_
+
+
+class ReiknaFFT(_ComplexToRealMixin, FFTBackend):
+    """reikna's FFT (portable; powers of two are its fast sizes)."""
+
+    name = "reikna"
+
+    def __init__(self, device: Device):
+        super().__init__(device)
+        from reikna.cluda import ocl_api
+
+        self._thr = ocl_api().Thread(device.queue)
+        self._plans: dict[Any, Any] = {}
+
+    @staticmethod
+    def unavailable_reason(device: Device) -> str | None:
+        try:
+            import reikna.fft  # noqa: F401
+        except Exception as exc:  # pragma: no cover - reikna is a hard dependency
+            return f"reikna is not importable ({exc}); reinstall focalsweep."
+        return None
+
+    def _plan(self, shape, dtype):
+        key = (tuple(shape), np.dtype(dtype).str)
+        plan = self._plans.get(key)
+        if plan is None:
+            from reikna.core import Type
+            from reikna.fft import FFT
+
+            nd = len(shape)
+            plan = FFT(Type(np.dtype(dtype), shape=tuple(shape)), axes=(nd - 2, nd - 1)).compile(self._thr)
+            self._plans[key] = plan
+        return plan
+
+    def fft2(self, x, out=None, *, inverse: bool = False):
+        _check(x)
+        plan = self._plan(x.shape, x.dtype)
+        if out is x:
+            tmp = self._empty(x.shape, x.dtype)
+            plan(tmp, x, inverse=int(bool(inverse)))
+            _cl().enqueue_copy(self.queue, x.data, tmp.data, byte_count=x.nbytes)
+            return x
+        out_ = self._out(out, x.shape, x.dtype)
+        plan(out_, x, inverse=int(bool(inverse)))
+        return out_
+
+
+class VkFFT(FFTBackend):
+    """VkFFT through pyvkfft's OpenCL backend (optional extra)."""
+
+    name = "vkfft"
+
+    def __init__(self, device: Device):
+        reason = self.unavailable_reason(device)
+        if reason:
+            raise FFTError(reason)
+        super().__init__(device)
+        import pyvkfft.opencl as vko
+
+        self._vko = vko
+        self._apps: dict[Any, Any] = {}
+
+    @staticmethod
+    def unavailable_reason(device: Device) -> str | None:
+        try:
+            import pyvkfft.opencl  # noqa: F401
+        except Exception as exc:
+            return (
+                f"pyvkfft is not installed or failed to load ({type(exc).__name__}: {exc}); "
+                "install it with `pip install 'focalsweep[vkfft]'` (needs Debian's "
+                "opencl-headers and ocl-icd-opencl-dev)."
+            )
+        return None
+
+    def _app(self, shape, dtype, r2c: bool, inplace: bool):
+        key = (tuple(shape), np.dtype(dtype).str, r2c, inplace)
+        app = self._apps.get(key)
+        if app is None:
+            app = self._vko.VkFFTApp(
+                tuple(shape), np.dtype(dtype), queue=self.queue, ndim=2, norm=1,
+                r2c=r2c, inplace=inplace,
+            )
+            self._apps[key] = app
+        return app
+
+    def fft2(self, x, out=None, *, inverse: bool = False):
+        _check(x)
+        inplace = out is x
+        out_ = x if inplace else self._out(out, x.shape, x.dtype)
+        app = self._app(x.shape, x.dtype, r2c=False, inplace=inplace)
+        if inverse:
+            app.ifft(x, None if inplace else out_)
+        else:
+            app.fft(x, None if inplace else out_)
+        return out_
+
+    def rfft2(self, x, out=None):
+        _check(x, kind="real")
+        out_ = self._out(out, self._half_shape(x.shape), _complex_of(x.dtype))
+        app = self._app(x.shape, x.dtype, r2c=True, inplace=False)
+        app.fft(x, out_)
+        return out_
+
+    def irfft2(self, X, nx: int, out=None):
+        _check(X)
+        shape = self._irfft_shape(X, nx)
+        out_ = self._out(out, shape, _real_of(X.dtype))
+        app = self._app(shape, _real_of(X.dtype), r2c=True, inplace=False)
+        app.ifft(X.copy(), out_)  # VkFFT may overwrite the input of an out-of-place C2R
+        return out_
+
+
+_CLASSES = {"host": HostFFT, "vkfft": VkFFT, "reikna": ReiknaFFT}
+
+
+def available_backends(device: Device) -> dict[str, str | None]:
+    """Backend name -> None if usable on *device*, else the reason it is not."""
+    return {name: cls.unavailable_reason(device) for name, cls in _CLASSES.items()}
+
+
+def get_backend(device: Device, name: str) -> FFTBackend:
+    """The (per-device memoized) backend *name*; a clear error if it cannot run here."""
+    if name not in _CLASSES:
+        raise FFTError(f"unknown FFT backend {name!r}; choose one of {', '.join(BACKENDS)}.")
+    memo = device.__dict__.setdefault("_fft_backends", {})
+    if name not in memo:
+        reason = _CLASSES[name].unavailable_reason(device)
+        if reason:
+            raise FFTError(f"FFT backend {name!r} cannot run on this device: {reason}")
+        memo[name] = _CLASSES[name](device)
+    return memo[name]
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass
+class FFTChoice:
+    backend: FFTBackend
+    source: str  # "measured", "cache" or "override"
+    times_ms: dict[str, float] = field(default_factory=dict)
+    shape: tuple[int, ...] = ()
+    dtype: str = ""
+    padded: bool = True
+
+    @property
+    def name(self) -> str:
+        return self.backend.name
+
+    def transform_shape(self, shape=None) -> tuple[int, ...]:
+        """The shape to transform: padded to the backend's fast sizes when ``padded``."""
+        shape = tuple(shape or self.shape)
+        if not self.padded:
+            return shape
+        return shape[:-2] + fast_shape(shape[-2:], self.name)
+
+    def describe(self) -> str:
+        what = "x".join(map(str, self.shape)) + f" {self.dtype}" + (" padded to fast sizes" if self.padded else "")
+        if self.times_ms:
+            t = ", ".join(f"{k} {v:.2f} ms" for k, v in sorted(self.times_ms.items(), key=lambda kv: kv[1]))
+            return f"{self.name} ({self.source}; {what}: {t})"
+        return f"{self.name} ({self.source}; {what})"
+
+
+def time_backend(backend: FFTBackend, shape, dtype, *, repeats: int = 5, budget_s: float = 1.0) -> float:
+    """Median milliseconds of one forward transform (warm-up and compile excluded)."""
+    cla = _array_mod()
+    dtype = np.dtype(dtype)
+    shape = tuple(shape)
+    rng = np.random.default_rng(0)
+    if dtype.kind == "c":
+        host = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(dtype)
+        x = cla.to_device(backend.queue, host)
+        out = cla.empty_like(x)
+        run = lambda: backend.fft2(x, out)  # noqa: E731
+    else:
+        x = cla.to_device(backend.queue, rng.standard_normal(shape).astype(dtype))
+        out = backend._empty(backend._half_shape(shape), _complex_of(dtype))
+        run = lambda: backend.rfft2(x, out)  # noqa: E731
+    run()
+    backend.queue.finish()
+    times = []
+    t_start = time.perf_counter()
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        backend.queue.finish()
+        times.append((time.perf_counter() - t0) * 1e3)
+        if time.perf_counter() - t_start > budget_s:
+            break
+    return float(statistics.median(times))
+
+
+def _cache_file():
+    return cache_dir() / "fft-choice.json"
+
+
+def _load_cache() -> dict:
+    try:
+        return json.loads(_cache_file().read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+def _store_cache(key: str, entry: dict) -> None:
+    data = _load_cache()
+    data[key] = entry
+    with atomic_write(_cache_file(), "w") as fh:
+        json.dump(data, fh, indent=1, sort_keys=True)
+
+
+def choose_backend(
+    device: Device,
+    shape: tuple[int, ...],
+    dtype: Any = None,
+    *,
+    override: str | None = None,
+    use_cache: bool = True,
+    pad: bool = True,
+) -> FFTChoice:
+    """Pick the fastest usable backend for (device, shape, dtype); measured once, cached.
+
+    With ``pad`` (the default) each backend is timed at its own fast size >= shape, since
+    callers pad to it (see :meth:`FFTChoice.transform_shape`); ``pad=False`` times the exact
+    shape. ``override`` (or ``FOCALSWEEP_FFT``) forces a backend: an error if it cannot run
+    here, never a silent fallback.
+    """
+    dtype = np.dtype(dtype) if dtype is not None else device.complex_dtype
+    shape = tuple(int(s) for s in shape)
+    override = override or os.environ.get("FOCALSWEEP_FFT") or None
+    if override:
+        choice = FFTChoice(get_backend(device, override), "override", shape=shape, dtype=dtype.name, padded=pad)
+        log.info("FFT backend: %s", choice.describe())
+        return choice
+    usable = [n for n, why in available_backends(device).items() if why is None]
+    key = "|".join(
+        [device.info.key, "x".join(map(str, shape)), dtype.name, "pad" if pad else "exact", ",".join(usable)]
+    )
+    if use_cache:
+        entry = _load_cache().get(key)
+        if entry and entry.get("backend") in usable:
+            choice = FFTChoice(
+                get_backend(device, entry["backend"]), "cache",
+                {k: float(v) for k, v in entry.get("times_ms", {}).items()}, shape, dtype.name, pad,
+            )
+            log.info("FFT backend: %s", choice.describe())
+            return choice
+    times: dict[str, float] = {}
+    for name in usable:
+        tshape = shape[:-2] + fast_shape(shape[-2:], name) if pad else shape
+        try:
+            times[name] = time_backend(get_backend(device, name), tshape, dtype)
+        except Exception as exc:  # a backend that fails is reported, not hidden
+            log.warning("FFT backend %s failed on %s: %s", name, device.info.label, exc)
+    if not times:
+        raise FFTError(f"no FFT backend ran on {device.info.label!r}; see the warnings above.")
+    best = min(times, key=times.get)
+    _store_cache(key, {"backend": best, "times_ms": times, "device": device.info.label})
+    choice = FFTChoice(get_backend(device, best), "measured", times, shape, dtype.name, pad)
+    log.info("FFT backend: %s", choice.describe())
+    return choice

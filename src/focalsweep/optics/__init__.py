@@ -1,0 +1,1 @@
+"""Optics: thin-lens sweep planning (Eq. 1), materials, diffractive lens designs."""

@@ -1,0 +1,470 @@
+"""Multi-focal diffractive lens designs: zones, fusion schemes, quantization, height maps.
+
+A design fuses several Fresnel lenses (:class:`Focus`: a focal length and a design wavelength)
+on one element. A fusion scheme assigns every point of the aperture to one *region*; each region
+carries one focus. Built-in schemes (more can be registered with :func:`register_scheme`):
+
+``rings``
+    ``n_rings`` concentric rings; by default of equal area (edges R*sqrt(k/N)), the paper's
+    tri-focal layout (49.5 / 50 / 50.5 mm at 550 nm).
+``ring-sectors``
+    every ring split into ``n_sectors`` angular sectors; the sector pattern of ring k is rotated
+    by k * ``sector_twist_deg``. The novem-focal design uses it: 3 equal-area rings (the tri-focal
+    focal lengths) times 3 sectors of 120 degrees carrying the 640 / 550 / 460 nm designs, twisted
+    by 60 degrees from ring to ring so that no sector boundary runs straight across the lens. The
+    paper describes the novem-focal lens as an axially asymmetric mixture of three tri-focal
+    designs at those wavelengths and leaves the best fusion open; this is one concrete choice.
+``sectors``
+    angular sectors only.
+
+Phase of focus i (non-paraxial, in waves): psi_i(r) = (sqrt(r^2 + f_i^2) - f_i) / lambda_i. The
+kinoform wraps the lens phase -2 pi psi into [0, 2 pi p) (p = ``phase_order``; the paper's 4 pi
+design has p = 2), quantizes it to ``levels`` equal steps (floor, so level edges coincide with
+zone edges) and turns it into glass height h = phi * lambda_i / (2 pi (n(lambda_i) - 1)).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+import warnings
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..errors import ConfigError, FabricationError
+from .materials import material as _material
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Focus:
+    focal_length_mm: float
+    design_wavelength_nm: float
+
+    def __post_init__(self):
+        if not (self.focal_length_mm > 0 and math.isfinite(self.focal_length_mm)):
+            raise ConfigError(f"focal_length_mm must be positive, got {self.focal_length_mm}.")
+        if not (200 <= self.design_wavelength_nm <= 3000):
+            raise ConfigError(
+                f"design_wavelength_nm must be in 200-3000 nm, got {self.design_wavelength_nm}."
+            )
+
+
+@dataclass(frozen=True)
+class Fusion:
+    scheme: str = "rings"
+    n_rings: int = 1
+    n_sectors: int = 1
+    sector_twist_deg: float = 0.0
+    # normalized outer ring edges (0 < e_1 < ... < e_N = 1); empty means equal area
+    ring_edges: tuple[float, ...] = ()
+    # region index (ring * n_sectors + sector) -> focus index; empty means region i -> focus i
+    assignment: tuple[int, ...] = ()
+
+    def __post_init__(self):
+        # canonical form: tuples, and the default assignment spelled out (region i -> focus i)
+        object.__setattr__(self, "ring_edges", tuple(float(e) for e in self.ring_edges))
+        object.__setattr__(
+            self, "assignment", tuple(int(a) for a in self.assignment) or tuple(range(self.n_regions))
+        )
+
+    @property
+    def n_regions(self) -> int:
+        return self.n_rings * self.n_sectors
+
+    def edges(self) -> np.ndarray:
+        """Normalized outer radii of the rings (equal area unless given)."""
+        if self.ring_edges:
+            return np.asarray(self.ring_edges, dtype=np.float64)
+        k = np.arange(1, self.n_rings + 1)
+        return np.sqrt(k / self.n_rings)
+
+    def focus_of_region(self) -> tuple[int, ...]:
+        return self.assignment
+
+
+# Region functions: (fusion, r_normalized, theta) -> region index array (int).
+SchemeFn = Callable[[Fusion, np.ndarray, np.ndarray], np.ndarray]
+_SCHEMES: dict[str, SchemeFn] = {}
+
+
+def register_scheme(name: str, fn: SchemeFn) -> None:
+    """Add a fusion scheme: ``fn(fusion, rho, theta)`` returns the region index per point."""
+    _SCHEMES[name] = fn
+
+
+def _ring_index(fusion: Fusion, rho: np.ndarray) -> np.ndarray:
+    edges = fusion.edges()
+    return np.minimum(np.searchsorted(edges, rho, side="right"), fusion.n_rings - 1)
+
+
+def _sector_index(n: int, theta: np.ndarray, offset: np.ndarray | float) -> np.ndarray:
+    t = np.mod(theta - offset, 2 * np.pi)
+    return np.minimum((t * (n / (2 * np.pi))).astype(np.int64), n - 1)
+
+
+def _scheme_rings(fusion, rho, theta):
+    return _ring_index(fusion, rho)
+
+
+def _scheme_ring_sectors(fusion, rho, theta):
+    ring = _ring_index(fusion, rho)
+    sector = _sector_index(fusion.n_sectors, theta, np.deg2rad(fusion.sector_twist_deg) * ring)
+    return ring * fusion.n_sectors + sector
+
+
+def _scheme_sectors(fusion, rho, theta):
+    return _sector_index(fusion.n_sectors, theta, 0.0)
+
+
+register_scheme("rings", _scheme_rings)
+register_scheme("ring-sectors", _scheme_ring_sectors)
+register_scheme("sectors", _scheme_sectors)
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LensDesign:
+    """A multi-focal diffractive lens, as a value (TOML in, TOML out, content hash)."""
+
+    name: str
+    foci: tuple[Focus, ...]
+    fusion: Fusion = field(default_factory=Fusion)
+    aperture_diameter_mm: float = 8.0
+    phase_order: int = 2
+    levels: int = 16
+    material: str = "fused_silica"
+    min_feature_um: float = 0.5
+
+    def __post_init__(self):
+        if not self.foci:
+            raise ConfigError("a design needs at least one focus ([[foci]] in the TOML).")
+        if not (self.aperture_diameter_mm > 0):
+            raise ConfigError(f"aperture_diameter_mm must be positive, got {self.aperture_diameter_mm}.")
+        if int(self.phase_order) != self.phase_order or self.phase_order < 1:
+            raise ConfigError(f"phase_order must be an integer >= 1, got {self.phase_order}.")
+        if int(self.levels) != self.levels or self.levels < 2:
+            raise ConfigError(f"levels must be an integer >= 2, got {self.levels}.")
+        if self.fusion.scheme not in _SCHEMES:
+            raise ConfigError(
+                f"unknown fusion scheme {self.fusion.scheme!r}; known: {', '.join(sorted(_SCHEMES))}."
+            )
+        if self.fusion.n_rings < 1 or self.fusion.n_sectors < 1:
+            raise ConfigError("fusion.n_rings and fusion.n_sectors must be >= 1.")
+        if self.fusion.scheme == "rings" and self.fusion.n_sectors != 1:
+            raise ConfigError("the 'rings' scheme has no sectors; use 'ring-sectors' or n_sectors = 1.")
+        if self.fusion.scheme == "sectors" and self.fusion.n_rings != 1:
+            raise ConfigError("the 'sectors' scheme has no rings; use 'ring-sectors' or n_rings = 1.")
+        if self.fusion.ring_edges:
+            e = np.asarray(self.fusion.ring_edges)
+            if len(e) != self.fusion.n_rings or np.any(np.diff(e) <= 0) or e[0] <= 0 or abs(e[-1] - 1) > 1e-12:
+                raise ConfigError(
+                    "fusion.ring_edges must list n_rings increasing normalized radii ending at 1.0."
+                )
+        amap = self.fusion.focus_of_region()
+        if len(amap) != self.fusion.n_regions:
+            raise ConfigError(
+                f"fusion.assignment has {len(amap)} entries but the scheme has "
+                f"{self.fusion.n_regions} regions (n_rings * n_sectors)."
+            )
+        if any(not (0 <= a < len(self.foci)) for a in amap):
+            raise ConfigError(
+                f"fusion.assignment refers to foci outside 0..{len(self.foci) - 1}: {list(amap)}."
+            )
+        _material(self.material)  # unknown material -> ConfigError
+
+    # -- identity ---------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["foci"] = [asdict(f) for f in self.foci]
+        d["fusion"]["ring_edges"] = list(self.fusion.ring_edges)
+        d["fusion"]["assignment"] = list(self.fusion.focus_of_region())
+        return d
+
+    @property
+    def content_hash(self) -> str:
+        """SHA-256 (16 hex digits) of every physical parameter; the name does not count."""
+        d = self.to_dict()
+        d.pop("name")
+        d.pop("min_feature_um")
+        text = json.dumps(d, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    @property
+    def aperture_radius_mm(self) -> float:
+        return self.aperture_diameter_mm / 2
+
+    # -- phase and height -------------------------------------------------------------------
+    def index(self, wavelength_nm):
+        return _material(self.material).index(wavelength_nm)
+
+    def max_height_um(self, focus: Focus) -> float:
+        """Height of a full 2 pi p phase step for *focus* (the etch depth before quantization)."""
+        lam = focus.design_wavelength_nm
+        return self.phase_order * lam / (self.index(lam) - 1.0) / 1000.0
+
+    def zone_radii_mm(self, focus: Focus) -> np.ndarray:
+        """Radii where the wrapped phase jumps (psi = m p waves), inside the aperture."""
+        f = focus.focal_length_mm
+        step = self.phase_order * focus.design_wavelength_nm * 1e-6
+        r_max = self.aperture_radius_mm
+        m_max = int((math.hypot(r_max, f) - f) / step)
+        m = np.arange(1, m_max + 1)
+        return np.sqrt((f + m * step) ** 2 - f**2)
+
+    def region_of(self, x_mm: np.ndarray, y_mm: np.ndarray) -> np.ndarray:
+        """Region index of every point (meaningful inside the aperture)."""
+        rho = np.hypot(x_mm, y_mm) / self.aperture_radius_mm
+        theta = np.arctan2(y_mm, x_mm)
+        return _SCHEMES[self.fusion.scheme](self.fusion, rho, theta)
+
+    def _focus_arrays(self):
+        amap = np.asarray(self.fusion.focus_of_region())
+        f = np.array([fc.focal_length_mm for fc in self.foci])[amap]
+        lam_mm = np.array([fc.design_wavelength_nm for fc in self.foci])[amap] * 1e-6
+        h_full = np.array([self.max_height_um(fc) for fc in self.foci])[amap]
+        return f, lam_mm, h_full
+
+    def level_of(self, x_mm, y_mm):
+        """(region, quantized level 0..L-1, inside-aperture) at each point."""
+        x_mm = np.asarray(x_mm, dtype=np.float64)
+        y_mm = np.asarray(y_mm, dtype=np.float64)
+        region = self.region_of(x_mm, y_mm)
+        f, lam_mm, _ = self._focus_arrays()
+        fr, lr = f[region], lam_mm[region]
+        r2 = x_mm**2 + y_mm**2
+        # psi in waves; sqrt(r^2+f^2)-f written stably as r^2 / (sqrt(r^2+f^2)+f)
+        psi = r2 / (np.sqrt(r2 + fr**2) + fr) / lr
+        frac = np.mod(-psi / self.phase_order, 1.0)  # wrapped phase / (2 pi p) in [0, 1)
+        level = np.minimum((frac * self.levels).astype(np.int64), self.levels - 1)
+        inside = r2 <= self.aperture_radius_mm**2
+        return region, level, inside
+
+    def height_um(self, x_mm, y_mm) -> np.ndarray:
+        """Point-sampled quantized glass height (0 outside the aperture)."""
+        region, level, inside = self.level_of(x_mm, y_mm)
+        _, _, h_full = self._focus_arrays()
+        h = h_full[region] * level / self.levels
+        return np.where(inside, h, 0.0)
+
+    # -- fabrication --------------------------------------------------------------------------
+    def fabrication_report(self) -> dict:
+        """Finest zone and level widths per focus, the etch depth, and what they imply."""
+        rows = []
+        edges = self.fusion.edges() * self.aperture_radius_mm
+        amap = self.fusion.focus_of_region()
+        for i, fc in enumerate(self.foci):
+            regions = [k for k, a in enumerate(amap) if a == i]
+            if not regions:
+                continue
+            r_out = max(edges[k // self.fusion.n_sectors] for k in regions)
+            f = fc.focal_length_mm
+            lam_mm = fc.design_wavelength_nm * 1e-6
+            zone_um = self.phase_order * lam_mm * math.hypot(r_out, f) / r_out * 1e3
+            rows.append(
+                {
+                    "focus": i,
+                    "focal_length_mm": f,
+                    "design_wavelength_nm": fc.design_wavelength_nm,
+                    "outer_radius_mm": float(r_out),
+                    "finest_zone_um": float(zone_um),
+                    "finest_level_um": float(zone_um / self.levels),
+                    "max_height_um": float(self.max_height_um(fc)),
+                }
+            )
+        finest_zone = min(r["finest_zone_um"] for r in rows)
+        finest_level = min(r["finest_level_um"] for r in rows)
+        return {
+            "foci": rows,
+            "finest_zone_um": finest_zone,
+            "finest_level_um": finest_level,
+            "max_etch_depth_um": max(r["max_height_um"] for r in rows) * (self.levels - 1) / self.levels,
+            "min_feature_um": self.min_feature_um,
+        }
+
+    def check_fabrication(self) -> dict:
+        """Raise if zones are below twice the minimum feature; warn if levels are below it."""
+        rep = self.fabrication_report()
+        mf = self.min_feature_um
+        if rep["finest_zone_um"] < 2 * mf:
+            raise FabricationError(
+                f"design {self.name!r}: the finest zone is {rep['finest_zone_um']:.3f} um, below "
+                f"twice the minimum feature {mf} um, so even a binary profile cannot be made; "
+                "use a longer focal length, a smaller aperture or a larger phase_order."
+            )
+        if rep["finest_level_um"] < mf:
+            warnings.warn(
+                f"design {self.name!r}: the finest level is {rep['finest_level_um']:.3f} um, below "
+                f"the minimum feature {mf} um; outer levels will merge (use fewer levels).",
+                stacklevel=2,
+            )
+        return rep
+
+    # -- rendering ----------------------------------------------------------------------------
+    def render_height_map(
+        self, n: int, pitch_um: float | None = None, *, supersample: int = 8, chunk_rows: int = 256
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """Area-averaged height map (um) and aperture coverage on an n x n grid.
+
+        Pixels whose four corners agree on (region, level, inside) are uniform and take the
+        exact level height; every other pixel (a step, a ring or sector edge, the rim) is
+        averaged over ``supersample``^2 sub-samples. If the pitch is coarser than the finest
+        level, every pixel is supersampled. Returns (height_um, coverage, pitch_um).
+        """
+        if n < 1:
+            raise ConfigError(f"grid size must be >= 1, got {n}.")
+        if pitch_um is None:
+            pitch_um = self.aperture_diameter_mm * 1e3 / n
+        if pitch_um <= 0:
+            raise ConfigError(f"pitch_um must be positive, got {pitch_um}.")
+        p = pitch_um * 1e-3
+        all_mixed = p * 1e3 > self.fabrication_report()["finest_level_um"]
+        ss = int(supersample)
+        height = np.empty((n, n), dtype=np.float64)
+        cover = np.empty((n, n), dtype=np.float64)
+        _, _, h_full = self._focus_arrays()
+        corners = (np.arange(n + 1) - n / 2) * p
+        centres = (np.arange(n) - (n - 1) / 2) * p
+        sub = (np.arange(ss) - (ss - 1) / 2) / ss * p
+        for r0 in range(0, n, chunk_rows):
+            r1 = min(n, r0 + chunk_rows)
+            yc, xc = np.meshgrid(corners[r0 : r1 + 1], corners, indexing="ij")
+            reg, lev, ins = self.level_of(xc, yc)
+            key = (reg * self.levels + lev) * 2 + ins
+            same = (key[:-1, :-1] == key[1:, :-1]) & (key[:-1, :-1] == key[:-1, 1:]) & (
+                key[:-1, :-1] == key[1:, 1:]
+            )
+            if all_mixed:
+                same[:] = False
+            y, x = np.meshgrid(centres[r0:r1], centres, indexing="ij")
+            hc = self.height_um(x, y)
+            inc = (x**2 + y**2) <= self.aperture_radius_mm**2
+            h_blk = hc.astype(np.float64)
+            c_blk = inc.astype(np.float64)
+            iy, ix = np.nonzero(~same)
+            if iy.size:
+                sy = y[iy, ix][:, None, None] + sub[None, :, None]
+                sx = x[iy, ix][:, None, None] + sub[None, None, :]
+                hs = self.height_um(np.broadcast_to(sx, (iy.size, ss, ss)), np.broadcast_to(sy, (iy.size, ss, ss)))
+                cs = (sx**2 + sy**2) <= self.aperture_radius_mm**2
+                h_blk[iy, ix] = hs.mean(axis=(1, 2))
+                c_blk[iy, ix] = cs.mean(axis=(1, 2))
+            height[r0:r1] = h_blk
+            cover[r0:r1] = c_blk
+        return height, cover, float(pitch_um)
+
+
+# --------------------------------------------------------------------------------------------
+# TOML
+_TOP_KEYS = {f.name for f in fields(LensDesign)}
+_FUSION_KEYS = {f.name for f in fields(Fusion)}
+_FOCUS_KEYS = {f.name for f in fields(Focus)}
+
+
+def _check_keys(where: str, got: dict, allowed: set[str]) -> None:
+    unknown = set(got) - allowed
+    if unknown:
+        raise ConfigError(
+            f"unknown key(s) {sorted(unknown)} in {where}; allowed: {sorted(allowed)}."
+        )
+
+
+def design_from_dict(d: dict, *, source: str = "design") -> LensDesign:
+    _check_keys(source, d, _TOP_KEYS)
+    try:
+        foci = tuple(Focus(**_checked(f, f"{source} [[foci]]", _FOCUS_KEYS)) for f in d["foci"])
+    except KeyError:
+        raise ConfigError(f"{source} has no [[foci]] table; add at least one focus.") from None
+    except TypeError as exc:
+        raise ConfigError(f"{source}: every [[foci]] entry needs focal_length_mm and design_wavelength_nm ({exc}).") from None
+    fusion_d = dict(d.get("fusion", {}))
+    _check_keys(f"{source} [fusion]", fusion_d, _FUSION_KEYS)
+    for k in ("ring_edges", "assignment"):
+        if k in fusion_d:
+            fusion_d[k] = tuple(fusion_d[k])
+    rest = {k: v for k, v in d.items() if k not in ("foci", "fusion")}
+    if "name" not in rest:
+        raise ConfigError(f"{source} has no name; add name = \"...\".")
+    return LensDesign(foci=foci, fusion=Fusion(**fusion_d), **rest)
+
+
+def _checked(d: dict, where: str, allowed: set[str]) -> dict:
+    _check_keys(where, d, allowed)
+    return d
+
+
+def load_design(path: str | Path) -> LensDesign:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"design file {path} does not exist; pass tri-focal, novem-focal or a TOML path.") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"design file {path} is not valid TOML: {exc}.") from None
+    return design_from_dict(data, source=str(path))
+
+
+def design_to_toml(design: LensDesign) -> str:
+    import tomli_w
+
+    d = design.to_dict()
+    text = tomli_w.dumps(d)
+    return f"# focalsweep lens design; content hash {design.content_hash}\n" + text
+
+
+# --------------------------------------------------------------------------------------------
+# The paper's designs
+def tri_focal(
+    focal_lengths_mm=(49.5, 50.0, 50.5), wavelength_nm: float = 550.0, **kw
+) -> LensDesign:
+    """Three Fresnel lenses at 550 nm fused as three rings of equal area (paper, Sec. 3)."""
+    foci = tuple(Focus(f, wavelength_nm) for f in focal_lengths_mm)
+    return LensDesign(
+        name="tri-focal", foci=foci, fusion=Fusion("rings", n_rings=len(foci)), **kw
+    )
+
+
+def novem_focal(
+    focal_lengths_mm=(49.5, 50.0, 50.5),
+    wavelengths_nm=(640.0, 550.0, 460.0),
+    sector_twist_deg: float = 60.0,
+    **kw,
+) -> LensDesign:
+    """Tri-focal designs at 640 / 550 / 460 nm mixed axially asymmetrically (9 foci).
+
+    Ring k (equal area) carries focal length f_k; its sector s (120 degrees, rotated by
+    k * ``sector_twist_deg``) carries the design wavelength lambda_s.
+    """
+    foci = tuple(Focus(f, lam) for f in focal_lengths_mm for lam in wavelengths_nm)
+    fusion = Fusion(
+        "ring-sectors",
+        n_rings=len(focal_lengths_mm),
+        n_sectors=len(wavelengths_nm),
+        sector_twist_deg=sector_twist_deg,
+    )
+    return LensDesign(name="novem-focal", foci=foci, fusion=fusion, **kw)
+
+
+def single_fresnel(focal_length_mm: float = 50.0, wavelength_nm: float = 550.0, **kw) -> LensDesign:
+    """One Fresnel lens (the paper's single-focus baseline)."""
+    return LensDesign(name="fresnel", foci=(Focus(focal_length_mm, wavelength_nm),), **kw)
+
+
+BUILTIN = {"tri-focal": tri_focal, "novem-focal": novem_focal, "fresnel": single_fresnel}
+
+
+def resolve_design(spec: str) -> LensDesign:
+    """A built-in design name or a TOML path."""
+    if spec in BUILTIN:
+        return BUILTIN[spec]()
+    path = Path(spec)
+    if path.suffix.lower() == ".toml" or path.exists():
+        return load_design(path)
+    raise ConfigError(
+        f"unknown design {spec!r}: use one of {', '.join(BUILTIN)} or the path of a TOML file."
+    )

@@ -1,0 +1,239 @@
+"""Sweep planning with the thin-lens law (the paper's Eq. 1 and Fig. 1).
+
+A scene spanning object distances [near, far] is imaged by a lens of focal length f onto the
+image-side range [v(far), v(near)] of length l, with v(u) = u f / (u - f). One focus alone
+needs the sensor to sweep all of l. With N foci spaced evenly across a focal span Δf, the range
+splits into N sub-ranges of length l/N, one per focus; in the paper's approximation (a change
+of focal length moves the image plane by the same amount, exact to (v/f)^2 ≈ 1.03 here) the
+short sweep s covers them all when
+
+    N >= l / s          and          Δf >= (N - 1) l / N                    (Eq. 1)
+
+and the sensor sweeps s around the middle of the central focus's image range. For f = 50 mm and
+1.5-9 m this gives l = 1.445 mm, N >= 3 and Δf >= 0.963 mm; the paper picks Δf = 1 mm
+(49.5 / 50 / 50.5 mm) and a sweep of 50.75-51.25 mm, against 50.28-51.72 mm for one focus.
+
+:func:`plan_sweep` also reports, exactly (no approximation), which object distances each focus
+brings into focus during the sweep, and any gaps left between them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+from ..errors import ConfigError
+
+
+def image_distance_mm(focal_length_mm: float, object_distance_m: float) -> float:
+    """Thin-lens image distance v for an object at u (``math.inf`` allowed) in front of f."""
+    f = float(focal_length_mm)
+    if f <= 0:
+        raise ConfigError(f"focal length must be positive, got {f} mm.")
+    if math.isinf(object_distance_m):
+        return f
+    u = float(object_distance_m) * 1e3
+    if u <= f:
+        raise ConfigError(
+            f"an object at {object_distance_m} m is at or inside the focal length ({f} mm): "
+            "it forms no real image; use object distances beyond the focal length."
+        )
+    return u * f / (u - f)
+
+
+def object_distance_m(focal_length_mm: float, image_distance_mm_: float) -> float:
+    """Object distance (m) focused at image distance v; ``inf`` when v == f."""
+    f, v = float(focal_length_mm), float(image_distance_mm_)
+    if v < f:
+        raise ConfigError(f"image distance {v} mm is shorter than the focal length {f} mm.")
+    if v == f:
+        return math.inf
+    return v * f / (v - f) / 1e3
+
+
+@dataclass(frozen=True)
+class FocusCoverage:
+    focal_length_mm: float
+    near_m: float  # nearest object distance in focus during the sweep
+    far_m: float  # farthest (inf allowed)
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    focal_length_mm: float
+    near_m: float
+    far_m: float
+    sweep_mm: float
+    image_near_mm: float
+    image_far_mm: float
+    image_range_mm: float
+    min_foci: int
+    min_delta_f_mm: float
+    foci: int
+    delta_f_mm: float
+    focal_lengths_mm: tuple[float, ...]
+    sweep_interval_mm: tuple[float, float]
+    single_focus_sweep_mm: tuple[float, float]
+    coverage: tuple[FocusCoverage, ...]
+    gaps_m: tuple[tuple[float, float], ...]
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def satisfies_eq1(self) -> bool:
+        return self.foci >= self.min_foci and self.delta_f_mm >= self.min_delta_f_mm - 1e-12
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["sweep_mm"] = list(self.sweep_interval_mm)
+        d["sweep_length_mm"] = self.sweep_mm
+        d["focal_lengths_mm"] = list(self.focal_lengths_mm)
+        d["single_focus_sweep_mm"] = list(self.single_focus_sweep_mm)
+        d["gaps_m"] = [list(g) for g in self.gaps_m]
+        d["satisfies_eq1"] = self.satisfies_eq1
+        for c in d["coverage"]:
+            if math.isinf(c["far_m"]):
+                c["far_m"] = "inf"
+        if math.isinf(self.far_m):
+            d["far_m"] = "inf"
+        del d["sweep_interval_mm"]
+        return d
+
+
+def _covered_range(f_mm: float, d1: float, d2: float) -> tuple[float, float] | None:
+    """Object distances (m) whose image through f falls inside the sensor interval [d1, d2]."""
+    if d2 <= f_mm:
+        return None
+    near = object_distance_m(f_mm, d2)
+    far = object_distance_m(f_mm, max(d1, f_mm))
+    return near, far
+
+
+def plan_sweep(
+    focal_length_mm: float,
+    near_m: float,
+    far_m: float,
+    sweep_mm: float,
+    *,
+    foci: int | None = None,
+    delta_f_mm: float | None = None,
+    delta_f_step_mm: float = 0.1,
+) -> SweepPlan:
+    """Plan (or, given ``foci`` and ``delta_f_mm``, check) a multi-focal sweep by Eq. 1.
+
+    Without ``delta_f_mm`` the minimum focal span is rounded up to ``delta_f_step_mm``
+    (0.963 -> 1.0 mm, the paper's choice). Without ``foci`` the minimum count is used.
+    """
+    f = float(focal_length_mm)
+    if not (f > 0 and math.isfinite(f)):
+        raise ConfigError(f"focal length must be a positive number of mm, got {focal_length_mm}.")
+    if not (sweep_mm > 0 and math.isfinite(sweep_mm)):
+        raise ConfigError(f"sweep length must be positive, got {sweep_mm} mm; try --sweep-mm 0.5.")
+    if not near_m > 0 or not far_m > 0:
+        raise ConfigError(f"object distances must be positive, got near={near_m} m, far={far_m} m.")
+    if near_m >= far_m:
+        raise ConfigError(
+            f"the near distance ({near_m} m) must be smaller than the far distance ({far_m} m); "
+            "swap them."
+        )
+    if near_m * 1e3 <= f:
+        raise ConfigError(
+            f"near distance {near_m} m is at or inside the focal length {f} mm: no real image; "
+            "choose a near distance beyond the focal length."
+        )
+    v_near = image_distance_mm(f, near_m)
+    v_far = image_distance_mm(f, far_m)
+    l = v_near - v_far
+    n_min = max(1, math.ceil(l / sweep_mm - 1e-12))
+    n = int(foci) if foci is not None else n_min
+    if n < 1:
+        raise ConfigError(f"the number of foci must be >= 1, got {n}.")
+    df_min = (n - 1) * l / n
+    if delta_f_mm is None:
+        df = math.ceil(df_min / delta_f_step_mm - 1e-9) * delta_f_step_mm if n > 1 else 0.0
+    else:
+        df = float(delta_f_mm)
+        if df < 0:
+            raise ConfigError(f"the focal span Δf must be >= 0, got {df} mm.")
+    if n == 1:
+        fls = (f,)
+    else:
+        fls = tuple(round(f + (i - (n - 1) / 2) * df / (n - 1), 9) for i in range(n))
+    centre = 0.5 * (v_near + v_far)
+    d1, d2 = centre - sweep_mm / 2, centre + sweep_mm / 2
+    cov = []
+    for fi in fls:
+        rng = _covered_range(fi, d1, d2)
+        if rng is not None:
+            cov.append(FocusCoverage(fi, rng[0], rng[1]))
+    # gaps: parts of [near, far] no focus covers
+    gaps = []
+    pos = near_m
+    for c in sorted(cov, key=lambda c: c.near_m):
+        if c.near_m > pos + 1e-12 and pos < far_m:
+            gaps.append((pos, min(c.near_m, far_m)))
+        pos = max(pos, c.far_m)
+    if pos < far_m:
+        gaps.append((pos, far_m))
+    warnings = []
+    if n < n_min:
+        warnings.append(f"{n} foci are fewer than Eq. 1 needs (N >= l/s = {l / sweep_mm:.3f} -> {n_min}).")
+    if n > 1 and df < df_min - 1e-12:
+        warnings.append(f"focal span {df:.3f} mm is below Eq. 1's minimum {df_min:.3f} mm.")
+    if gaps:
+        total = sum((b if math.isfinite(b) else 1e9) - a for a, b in gaps)
+        warnings.append(
+            f"exact thin-lens coverage leaves {len(gaps)} gap(s) totalling {total:.3g} m of object "
+            "distance out of focus during the sweep (Eq. 1 is a first-order rule)."
+        )
+    return SweepPlan(
+        focal_length_mm=f,
+        near_m=float(near_m),
+        far_m=float(far_m),
+        sweep_mm=float(sweep_mm),
+        image_near_mm=v_near,
+        image_far_mm=v_far,
+        image_range_mm=l,
+        min_foci=n_min,
+        min_delta_f_mm=df_min if n > 1 else 0.0,
+        foci=n,
+        delta_f_mm=df,
+        focal_lengths_mm=fls,
+        sweep_interval_mm=(d1, d2),
+        single_focus_sweep_mm=(v_far, v_near),
+        coverage=tuple(cov),
+        gaps_m=tuple(gaps),
+        warnings=tuple(warnings),
+    )
+
+
+def plot_plan(plan: SweepPlan, path) -> None:
+    """Fig. 1: focused image distance against object distance for each focus, sweep band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from ..paths import atomic_write
+
+    far = plan.far_m if math.isfinite(plan.far_m) else 100.0
+    u = np.geomspace(plan.near_m * 0.8, far * 1.5, 400)
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=130)
+    ax.axvspan(plan.near_m, far, color="0.92", label="object range")
+    d1, d2 = plan.sweep_interval_mm
+    ax.axhspan(d1, d2, color="tab:orange", alpha=0.25, label=f"sweep {d1:.2f}–{d2:.2f} mm")
+    s1, s2 = plan.single_focus_sweep_mm
+    ax.axhline(s1, color="k", ls=":", lw=0.8)
+    ax.axhline(s2, color="k", ls=":", lw=0.8, label=f"single focus {s1:.2f}–{s2:.2f} mm")
+    for fi in plan.focal_lengths_mm:
+        v = u * 1e3 * fi / (u * 1e3 - fi)
+        ax.plot(u, v, lw=1.5, label=f"f = {fi:g} mm")
+    ax.set_xscale("log")
+    ax.set_xlabel("object distance u [m]")
+    ax.set_ylabel("focused image distance v [mm]")
+    ax.set_title(f"Sweep plan: f = {plan.focal_length_mm:g} mm, s = {plan.sweep_mm:g} mm")
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png")
+    plt.close(fig)

@@ -1,0 +1,90 @@
+"""Where focalsweep keeps caches and finds its OpenCL sources, and how it writes files.
+
+Kernels live in the repository's top-level ``kernels/`` folder. They are found, in order:
+
+1. ``$FOCALSWEEP_KERNEL_DIR`` (must exist and hold ``*.cl`` files);
+2. ``focalsweep/kernels`` inside the installed package (the wheel force-includes them);
+3. ``<repo>/kernels`` next to ``src/`` (editable installs, where importlib.resources alone fails).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+from .errors import KernelNotFoundError
+
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def cache_dir() -> Path:
+    """Per-user cache folder (``$FOCALSWEEP_CACHE_DIR`` overrides), created on demand."""
+    env = os.environ.get("FOCALSWEEP_CACHE_DIR")
+    if env:
+        path = Path(env).expanduser()
+    else:
+        import platformdirs
+
+        path = Path(platformdirs.user_cache_dir("focalsweep"))
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def kernel_dir() -> Path:
+    """The folder holding the OpenCL sources (see the module docstring for the order)."""
+    candidates: list[tuple[str, Path]] = []
+    env = os.environ.get("FOCALSWEEP_KERNEL_DIR")
+    if env:
+        path = Path(env).expanduser()
+        if not path.is_dir() or not any(path.glob("*.cl")):
+            raise KernelNotFoundError(
+                f"FOCALSWEEP_KERNEL_DIR={env!r} is not a folder with .cl files; "
+                "point it at the repository's kernels/ folder or unset it."
+            )
+        return path
+    candidates.append(("package", _PACKAGE_DIR / "kernels"))
+    candidates.append(("repository", _PACKAGE_DIR.parent.parent / "kernels"))
+    for _, path in candidates:
+        if path.is_dir() and any(path.glob("*.cl")):
+            return path
+    tried = ", ".join(str(p) for _, p in candidates)
+    raise KernelNotFoundError(
+        f"no OpenCL kernel folder found (tried {tried}); reinstall focalsweep or set "
+        "FOCALSWEEP_KERNEL_DIR to the repository's kernels/ folder."
+    )
+
+
+def kernel_path(filename: str) -> Path:
+    path = kernel_dir() / filename
+    if not path.is_file():
+        raise KernelNotFoundError(
+            f"kernel source {filename!r} is missing from {path.parent}; "
+            "the installation is incomplete, reinstall focalsweep."
+        )
+    return path
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "wb"):
+    """Write to a temporary file in the same folder, fsync, then ``os.replace`` onto *path*.
+
+    If the body raises, the temporary file is removed and *path* is left untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.fchmod(fd, 0o666 & ~umask)  # mkstemp creates 0600; give the usual permissions
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise

@@ -1,0 +1,36 @@
+"""Shared fixtures: an isolated cache folder and the default OpenCL device."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+
+# Keep the PoCL compile cache across runs (it is only a cache) but isolate focalsweep's own
+# cache (FFT choices) so tests never read or write the user's.
+if "POCL_CACHE_DIR" not in os.environ:
+    _pocl = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "focalsweep" / "pocl"
+    _pocl.mkdir(parents=True, exist_ok=True)
+    os.environ["POCL_CACHE_DIR"] = str(_pocl)
+os.environ["FOCALSWEEP_CACHE_DIR"] = tempfile.mkdtemp(prefix="focalsweep-test-cache-")
+os.environ.setdefault("MPLBACKEND", "Agg")
+for var in ("FOCALSWEEP_DEVICE", "FOCALSWEEP_FFT", "FOCALSWEEP_PRECISION", "FOCALSWEEP_DISABLE_FP64", "FOCALSWEEP_KERNEL_DIR"):
+    os.environ.pop(var, None)
+
+
+@pytest.fixture(scope="session")
+def device():
+    from focalsweep.device import select_device
+
+    return select_device()
+
+
+@pytest.fixture(scope="session")
+def device64():
+    from focalsweep.device import list_devices, select_device
+
+    if not any(i.fp64 for i in list_devices()):
+        pytest.skip("no OpenCL device with cl_khr_fp64")
+    return select_device(precision="float64")
