@@ -1,0 +1,281 @@
+"""Python API of the solver: numpy in, numpy out.
+
+``deconvolve(image, psf, channel_axis=...)`` runs Eq. 4 (TV, per channel) and then, for colour
+images, Eq. 5 (TV + cross-channel) with the Eq. 4 results as references.
+
+Defaults (``SolverParams``) and how they were chosen: images in [0, 1] with the paper's
+sigma = 0.005 Gaussian noise. With the numpy reference on the synthetic benchmark, mu = alpha ≈ 8000,
+lambda = rho ≈ mu / 30, beta = 1 and gamma ≈ 0.5-1 work well, and PSNR stays within 0.25 dB for
+mu in 4000-12000, so no per-image tuning is needed there. For other noise levels scale mu roughly
+with 1 / sigma^2 relative to that point (the data term's weight is an inverse noise variance).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..device import Device, default_device
+from ..errors import ConfigError
+from ..fft import choose_backend
+from .boundary import pad_image, plan_padding, psf_to_otf
+from .checks import InputError, check_finite, check_positive, check_psf, to_float
+from .engine import ADMMEngine
+
+CHANNEL_NAMES = {"r": 0, "red": 0, "g": 1, "green": 1, "b": 2, "blue": 2}
+
+
+@dataclass(frozen=True)
+class SolverParams:
+    mu: float = 8000.0  # Eq. 4 data weight
+    lam: float | None = None  # Eq. 4 splitting weight; default mu / 30
+    alpha: float | None = None  # Eq. 5 data weight; default mu
+    beta: float = 1.0  # Eq. 5 TV weight
+    gamma: float = 0.75  # Eq. 5 cross-channel weight
+    rho: float | None = None  # Eq. 5 penalty; default alpha / 30
+    iterations_tv: int = 50
+    iterations_cross: int = 50
+    tol: float | None = None  # relative change to stop at (checked every check_every)
+    check_every: int = 10
+    isotropic: bool = True
+    reference: str | int = "all"  # "all", "none", "refresh", or a channel ("g", 1, ...)
+    cross: bool = True
+    boundary: str = "unknown"  # "unknown" (Almeida-Figueiredo) or "mirror" (periodic on mirror pad)
+    rho_v: float | None = None  # unknown-boundary slack penalty; default alpha / 30
+    taper: bool = True
+    clip: bool = True
+
+    def resolved(self) -> "SolverParams":
+        mu = check_positive("mu", self.mu, hint="mu <= 0 divides the DC term by zero; use e.g. 8000 for sigma = 0.005")
+        lam = check_positive("lam", self.lam if self.lam is not None else mu / 30)
+        alpha = check_positive("alpha", self.alpha if self.alpha is not None else mu, hint="alpha <= 0 divides the DC term by zero")
+        rho = check_positive("rho", self.rho if self.rho is not None else alpha / 30)
+        beta = check_positive("beta", self.beta, allow_zero=True)
+        gamma = check_positive("gamma", self.gamma, allow_zero=True)
+        for name in ("iterations_tv", "iterations_cross"):
+            v = getattr(self, name)
+            if int(v) != v or v < 0:
+                raise ConfigError(f"{name} must be an integer >= 0, got {v}.")
+        if self.tol is not None:
+            check_positive("tol", self.tol)
+        if self.boundary not in ("unknown", "mirror"):
+            raise ConfigError(f"boundary must be 'unknown' or 'mirror', got {self.boundary!r}.")
+        if self.rho_v is not None:
+            check_positive("rho_v", self.rho_v)
+        return replace(self, mu=mu, lam=lam, alpha=alpha, rho=rho, beta=beta, gamma=gamma)
+
+
+def reference_table(n_channels: int, reference) -> tuple[np.ndarray, bool]:
+    """(refs (C, M) with -1 for none, refresh?) for a reference mode."""
+    C = n_channels
+    if reference in ("all", "refresh"):
+        refs = [[m for m in range(C) if m != c] for c in range(C)]
+        refresh = reference == "refresh"
+    elif reference in ("none", None):
+        refs = [[] for _ in range(C)]
+        refresh = False
+    else:
+        g = CHANNEL_NAMES.get(str(reference).lower(), reference)
+        try:
+            g = int(g)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"unknown reference {reference!r}; use all, none, refresh or a channel (r, g, b or an index)."
+            ) from None
+        if not 0 <= g < C:
+            raise ConfigError(f"reference channel {reference!r} is outside 0..{C - 1}.")
+        refs = [[g] if c != g else [] for c in range(C)]
+        refresh = False
+    M = max(1, max(len(r) for r in refs))
+    table = np.full((C, M), -1, np.int32)
+    for c, r in enumerate(refs):
+        table[c, : len(r)] = r
+    return table, refresh
+
+
+def _as_channels(image, channel_axis):
+    a, out_dtype = to_float(image)
+    check_finite(a, "image")  # before any reordering: the location is in the caller's layout
+    if channel_axis is None:
+        if a.ndim != 2:
+            raise InputError(
+                f"a {a.ndim}D image needs channel_axis= (e.g. channel_axis=-1 for H x W x 3); "
+                "pass channel_axis=None only for 2D images."
+            )
+        return a[None], out_dtype, lambda x: x[0]
+    if a.ndim != 3:
+        raise InputError(f"with channel_axis set the image must be 3D, got shape {a.shape}.")
+    ax = channel_axis % 3
+    moved = np.moveaxis(a, ax, 0)
+    return moved, out_dtype, lambda x: np.moveaxis(x, 0, ax)
+
+
+def _psfs(psf, C):
+    if isinstance(psf, np.ndarray) and psf.ndim == 2 or (not isinstance(psf, np.ndarray) and np.ndim(psf) == 2):
+        p = check_psf(np.asarray(psf))
+        return [p] * C
+    seq = list(psf) if not isinstance(psf, np.ndarray) else [psf[i] for i in range(psf.shape[0])]
+    if len(seq) != C:
+        raise InputError(f"got {len(seq)} PSFs for {C} channel(s); pass one 2D PSF or one per channel.")
+    return [check_psf(np.asarray(p), f"PSF of channel {i}") for i, p in enumerate(seq)]
+
+
+def _stack_psfs(psfs):
+    h = max(p.shape[0] for p in psfs)
+    w = max(p.shape[1] for p in psfs)
+    out = np.zeros((len(psfs), h, w))
+    for i, p in enumerate(psfs):
+        t, l = (h - p.shape[0]) // 2, (w - p.shape[1]) // 2
+        out[i, t : t + p.shape[0], l : l + p.shape[1]] = p
+    return out
+
+
+def deconvolve(
+    image,
+    psf,
+    *,
+    channel_axis: int | None = None,
+    params: SolverParams | None = None,
+    device: Device | None = None,
+    fft: str | None = None,
+    callback: Callable[[int, dict, float], None] | None = None,
+    **overrides,
+) -> np.ndarray:
+    """Reconstruct an image blurred by *psf* (one 2D PSF, or one per channel).
+
+    Eq. 4 (TV) per channel, then for several channels Eq. 5 with the Eq. 4 results as
+    references (``reference``: "all" — every other channel, the novem-focal case; "g" — green for
+    red and blue, the tri-focal case; "none"; "refresh" — references follow the current estimates).
+    Returns an array of the input's shape; float types are preserved.
+    ``callback(iteration, residuals, elapsed_s)`` is called every ``check_every`` iterations.
+    """
+    p = (params or SolverParams())
+    if overrides:
+        unknown = set(overrides) - set(SolverParams.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"unknown solver option(s) {sorted(unknown)}; see SolverParams.")
+        p = replace(p, **overrides)
+    p = p.resolved()
+    chans, out_dtype, restore = _as_channels(image, channel_axis)
+    C, H, W = chans.shape
+    psfs = _psfs(psf, C)
+    stack = _stack_psfs(psfs)
+    dev = device or default_device()
+    ph, pw = stack.shape[-2:]
+    choice = choose_backend(dev, (C, H + 2 * max(ph, 4), W + 2 * max(pw, 4)), dev.real_dtype, override=fft)
+    plan = plan_padding((H, W), (ph, pw), choice.name)
+    otf = psf_to_otf(stack, plan.padded)
+    b = np.stack([pad_image(chans[c : c + 1], plan, otf[c], taper=p.taper)[0] for c in range(C)])
+    use_cross = p.cross and C > 1 and p.reference not in ("none", None) and p.iterations_cross > 0
+    refs, refresh = reference_table(C, p.reference if use_cross else "none")
+    mask = observed = None
+    if p.boundary == "unknown":
+        mask = np.zeros(plan.padded)
+        (t, l) = plan.offset
+        mask[t : t + H, l : l + W] = 1.0
+        observed = np.zeros((C,) + plan.padded)
+        observed[:, t : t + H, l : l + W] = chans
+    eng = ADMMEngine(dev, choice.backend, b, refs, iso=p.isotropic, mask=mask, observed=observed)
+    t0 = time.perf_counter()
+    eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=False, rho_v=p.rho_v)
+    eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=p.lam, tol=p.tol, check_every=p.check_every,
+            callback=callback, phase="tv", t0=t0)
+    if use_cross:
+        eng.snapshot_reference()
+        eng.configure(otf, alpha=p.alpha, rho=p.rho, use_refs=True, refresh=refresh, rho_v=p.rho_v)
+        eng.run(p.iterations_cross, beta=p.beta, gamma=p.gamma, rho=p.rho, tol=p.tol,
+                check_every=p.check_every, callback=callback, phase="cross", t0=t0)
+    out = plan.crop(eng.result())
+    if not np.isfinite(out).all():
+        raise InputError(
+            "the solve produced non-finite values; this is a bug or an extreme parameter set — "
+            "report it with the parameters. Nothing was written."
+        )
+    if p.clip:
+        out = np.clip(out, 0.0, 1.0)
+    return restore(out).astype(out_dtype, copy=False)
+
+
+def _tile_starts(n: int, tile: int, overlap: int) -> list[int]:
+    if n <= tile:
+        return [0]
+    step = tile - overlap
+    starts = list(range(0, n - tile, step)) + [n - tile]
+    return sorted(set(starts))
+
+
+def _blend_weight(length: int, overlap: int, first: bool, last: bool) -> np.ndarray:
+    w = np.ones(length)
+    if overlap > 0:
+        ramp = 0.5 - 0.5 * np.cos(np.pi * (np.arange(overlap) + 0.5) / overlap)
+        if not first:
+            w[:overlap] = ramp
+        if not last:
+            w[-overlap:] = ramp[::-1]
+    return w
+
+
+def deconvolve_tiled(
+    image,
+    psf,
+    *,
+    channel_axis: int | None = None,
+    tile: int | Sequence[int] = 1024,
+    overlap: int | None = None,
+    progress: Callable[[int, int, dict], None] | None = None,
+    **kwargs,
+) -> np.ndarray:
+    """:func:`deconvolve` over overlapping tiles, blended without seams.
+
+    The overlap defaults to twice the PSF support (at least the support is required): each tile
+    is solved with its own padding, and raised-cosine weights in the overlaps form a partition of
+    unity. Use it for images larger than the device memory.
+    """
+    a = np.asarray(image)
+    if channel_axis is None:
+        H, W = a.shape[-2:]
+    else:
+        ax = channel_axis % a.ndim
+        H, W = [s for i, s in enumerate(a.shape) if i != ax]
+    psf_arr = [np.asarray(p) for p in (psf if np.ndim(psf) == 3 else [psf])]
+    support = max(max(p.shape) for p in psf_arr)
+    ov = 2 * support if overlap is None else int(overlap)
+    if ov < support:
+        raise ConfigError(f"tile overlap {ov} is below the PSF support {support}; use at least {support}.")
+    th, tw = (tile, tile) if np.ndim(tile) == 0 else tuple(tile)
+    if th <= ov or tw <= ov:
+        raise ConfigError(f"tiles ({th}x{tw}) must be larger than the overlap ({ov}).")
+    ys, xs = _tile_starts(H, th, ov), _tile_starts(W, tw, ov)
+    out = None
+    wsum = np.zeros((H, W))
+    total = len(ys) * len(xs)
+    done = 0
+    for iy, y0 in enumerate(ys):
+        for ix, x0 in enumerate(xs):
+            hh, ww = min(th, H - y0), min(tw, W - x0)
+            sl = [slice(None)] * a.ndim
+            if channel_axis is None:
+                sl[-2], sl[-1] = slice(y0, y0 + hh), slice(x0, x0 + ww)
+            else:
+                dims = [i for i in range(a.ndim) if i != ax]
+                sl[dims[0]], sl[dims[1]] = slice(y0, y0 + hh), slice(x0, x0 + ww)
+            res = deconvolve(a[tuple(sl)], psf, channel_axis=channel_axis, **kwargs)
+            wy = _blend_weight(hh, ov if len(ys) > 1 else 0, iy == 0, iy == len(ys) - 1)
+            wx = _blend_weight(ww, ov if len(xs) > 1 else 0, ix == 0, ix == len(xs) - 1)
+            wgt = wy[:, None] * wx[None, :]
+            if out is None:
+                out = np.zeros(a.shape, dtype=np.float64)
+            wb = wgt if channel_axis is None else np.expand_dims(wgt, ax)
+            out[tuple(sl)] += res * wb
+            wsum[y0 : y0 + hh, x0 : x0 + ww] += wgt
+            done += 1
+            if progress:
+                progress(done, total, {"tile": (y0, x0)})
+    norm = wsum if channel_axis is None else np.expand_dims(wsum, ax)
+    out = out / norm
+    dtype = np.asarray(image).dtype
+    return out.astype(dtype if dtype.kind == "f" and dtype.itemsize >= 4 else np.float32)

@@ -1,0 +1,74 @@
+"""Input checks for the solver: every bad input gets a clear error before any work or output."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+
+from ..errors import ConfigError
+
+
+class InputError(ConfigError):
+    """An image or PSF the solver cannot use."""
+
+
+def check_finite(a: np.ndarray, what: str) -> None:
+    """NaN or Inf anywhere: an error with the count and the first location (a single NaN
+    pixel would otherwise spread through the FFT to the whole image)."""
+    bad = ~np.isfinite(a)
+    if bad.any():
+        n = int(bad.sum())
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise InputError(
+            f"{what} has {n} non-finite value(s) (NaN or Inf), the first at index {first}; "
+            "replace them (e.g. inpaint or clip) before reconstructing. Nothing was written."
+        )
+
+
+def check_psf(psf: np.ndarray, what: str = "PSF") -> np.ndarray:
+    """Return a float64 copy normalized to sum 1 (with a warning if it was not)."""
+    psf = np.asarray(psf)
+    if psf.ndim != 2 or psf.size == 0:
+        raise InputError(f"{what} must be a non-empty 2D array, got shape {psf.shape}.")
+    check_finite(psf, what)
+    psf = psf.astype(np.float64)
+    if (psf < 0).any():
+        raise InputError(
+            f"{what} has negative values (min {psf.min():.3g}); a PSF is an intensity: clip "
+            "background-subtracted data at 0 first."
+        )
+    s = psf.sum()
+    if s <= 0:
+        raise InputError(f"{what} is all zero; it blurs nothing into nothing. Check the PSF file.")
+    if abs(s - 1) > 1e-6:
+        warnings.warn(f"{what} sums to {s:.6g}, not 1; normalized to 1.", stacklevel=3)
+        psf = psf / s
+    return psf
+
+
+def check_positive(name: str, value: float, *, allow_zero: bool = False, hint: str = "") -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a number, got {value!r}.") from None
+    ok = math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
+    if not ok:
+        rel = ">= 0" if allow_zero else "> 0"
+        raise ConfigError(f"{name} must be finite and {rel}, got {value}{'; ' + hint if hint else ''}.")
+    return v
+
+
+def to_float(image) -> tuple[np.ndarray, np.dtype]:
+    """(float array, output dtype): floats keep their type (float16 computes in float32);
+    integers are scaled by their maximum into [0, 1] and come back as float32."""
+    a = np.asarray(image)
+    if a.dtype.kind == "f":
+        out = a.dtype if a.dtype.itemsize >= 4 else np.dtype(np.float32)
+        return a, out
+    if a.dtype.kind in "ui":
+        return a.astype(np.float64) / np.iinfo(a.dtype).max, np.dtype(np.float32)
+    if a.dtype.kind == "b":
+        return a.astype(np.float64), np.dtype(np.float32)
+    raise InputError(f"image dtype {a.dtype} is not supported; pass floats in [0, 1] or integers.")

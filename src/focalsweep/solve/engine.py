@@ -1,0 +1,190 @@
+"""The OpenCL ADMM engine (owns kernels/solver.cl).
+
+Scaled-form ADMM for  alpha/2 ||b - K i||^2 + beta ||D i||_1 + gamma sum_m ||D i - D i_m||_1
+with slacks z = D i and w_m = D i - D i_m. With gamma = 0 and no references it is exactly the
+Split Bregman iteration of Eq. 4 (alpha = mu, rho = lambda). Two boundary models:
+
+``mirror``
+    the periodic model on mirror-padded, edge-tapered data. One iteration is
+    ``admm_shrink`` (gradient, both shrinkages, both dual updates and the right-hand field q in
+    one pass over memory, all channels in one launch), ``admm_divergence`` (r = D^T q), rfft2(r),
+    ``admm_fourier`` (I = (alpha conj(K) B + rho R) / (alpha |K|^2 + rho (1+M_c) |D|^2)), irfft2.
+``unknown``
+    unknown boundaries (Almeida & Figueiredo, IEEE TIP 2013): the data term only on the observed
+    pixels, through a slack v = K i that is updated pointwise inside ``admm_shrink``. The pad is
+    then free instead of pretending to be data; it costs one more FFT pair per iteration
+    (rfft2 of v - d_v, irfft2 of K X), and on the synthetic boundary test it raises the border
+    band's PSNR by 2-8 dB and the interior's by 0.2-1 dB.
+
+All state stays on the device for the whole solve; the host only launches (and, with the host
+FFT backend, maps the buffers in place: zero-copy on CPU devices). The relative change is
+reduced on the device every ``check_every`` iterations, the only host round trip.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+import scipy.fft as sfft
+
+from ..device import Device, _cl
+from ..fft import FFTBackend
+from .reference import laplacian_spectrum
+
+Callback = Callable[[int, dict, float], None]
+
+
+class ADMMEngine:
+    def __init__(self, device: Device, fft: FFTBackend, b_pad: np.ndarray, refs: np.ndarray, *, iso: bool = True,
+                 mask: np.ndarray | None = None, observed: np.ndarray | None = None):
+        cl = _cl()
+        import pyopencl.array as cla
+
+        self.device, self.fft, self.queue = device, fft, device.queue
+        self.cla = cla
+        C, H, W = b_pad.shape
+        self.shape = (C, H, W)
+        self.refs_host = np.asarray(refs, dtype=np.int32).reshape(C, -1)
+        self.M = self.refs_host.shape[1]
+        self.iso = bool(iso)
+        rdt, cdt = device.real_dtype, device.complex_dtype
+        self._b = np.asarray(b_pad, dtype=np.float64)
+        self._B = sfft.rfft2(self._b)  # once, float64, host
+        q = self.queue
+        wh = W // 2 + 1
+        self.img = cla.to_device(q, self._b.astype(rdt))
+        self.ref = cla.zeros(q, (C, H, W), rdt)
+        self.u = cla.zeros(q, (C, 2, H, W), rdt)
+        self.v = cla.zeros(q, (C, max(self.M, 1), 2, H, W), rdt)
+        self.qf = cla.zeros(q, (C, 2, H, W), rdt)
+        self.r = cla.zeros(q, (C, H, W), rdt)
+        self.R = cla.zeros(q, (C, H, wh), cdt)
+        self.ktb = cla.zeros(q, (C, H, wh), cdt)
+        self.den = cla.zeros(q, (C, H, wh), rdt)
+        self.refs = cla.to_device(q, np.full((C, max(self.M, 1)), -1, np.int32))
+        self.unknown = mask is not None
+        if self.unknown:
+            self._mask = np.asarray(mask, dtype=np.float64)
+            self._obs = np.asarray(observed, dtype=np.float64) * self._mask
+            self.kx = cla.empty(q, (C, H, W), rdt)
+            self.dv = cla.zeros(q, (C, H, W), rdt)
+            self.wb = cla.zeros(q, (C, H, W), rdt)
+            self.wm = cla.zeros(q, (H, W), rdt)
+            self.s = cla.zeros(q, (C, H, W), rdt)
+            self.S = cla.zeros(q, (C, H, wh), cdt)
+            self.otf = cla.zeros(q, (C, H, wh), cdt)
+            self._kx_valid = False
+        else:  # small placeholders for the unused kernel arguments
+            self.kx = self.dv = self.wb = self.wm = self.s = cla.zeros(q, 1, rdt)
+        self.rho_v = 0.0
+        self._k_shrink = device.kernel("solver.cl", "admm_shrink")
+        self._k_div = device.kernel("solver.cl", "admm_divergence")
+        self._k_fourier = device.kernel("solver.cl", "admm_fourier")
+        self._k_fourier_unk = device.kernel("solver.cl", "admm_fourier_unknown")
+        from pyopencl.reduction import ReductionKernel
+
+        ctype = "double" if rdt == np.float64 else "float"
+        self._k_diff = ReductionKernel(
+            device.context, rdt, neutral="0", reduce_expr="a+b",
+            map_expr="(x[i]-y[i])*(x[i]-y[i])", arguments=f"__global const {ctype} *x, __global const {ctype} *y",
+        )
+        self._k_norm = ReductionKernel(
+            device.context, rdt, neutral="0", reduce_expr="a+b",
+            map_expr="x[i]*x[i]", arguments=f"__global const {ctype} *x",
+        )
+        self._prev = None
+        self._active_M = 0
+        self._refresh = False
+        self.iterations_done = 0
+
+    # ------------------------------------------------------------------------------------------
+    def configure(self, otf: np.ndarray, *, alpha: float, rho: float, use_refs: bool, refresh: bool = False,
+                  ref_images=None, rho_v: float | None = None) -> None:
+        """Set the weights (the Fourier-domain constants are computed on the host in float64)."""
+        C, H, W = self.shape
+        rdt, cdt = self.device.real_dtype, self.device.complex_dtype
+        refs = self.refs_host if use_refs else np.full_like(self.refs_host, -1)
+        mc = (refs >= 0).sum(axis=1)
+        lap = laplacian_spectrum((H, W))
+        if self.unknown:
+            self.rho_v = float(alpha / 30 if rho_v is None else rho_v)
+            den = self.rho_v * np.abs(otf) ** 2 + rho * (1 + mc[:, None, None]) * lap[None]
+            self.otf.set(np.ascontiguousarray(otf.astype(cdt)))
+            self.wb.set(np.ascontiguousarray((alpha * self._obs).astype(rdt)))
+            self.wm.set(np.ascontiguousarray((alpha * self._mask).astype(rdt)))
+            self.dv.fill(0)
+            if not self._kx_valid:  # K x of the starting estimate; later kept by the iteration
+                x = self.img.get().astype(np.float64)
+                self.kx.set(np.ascontiguousarray(sfft.irfft2(otf * sfft.rfft2(x), s=(H, W)).astype(rdt)))
+                self._kx_valid = True
+        else:
+            ktb = alpha * np.conj(otf) * self._B
+            den = alpha * np.abs(otf) ** 2 + rho * (1 + mc[:, None, None]) * lap[None]
+            self.ktb.set(np.ascontiguousarray(ktb.astype(cdt)))
+        self.den.set(np.ascontiguousarray(den.astype(rdt)))
+        self.refs.set(np.ascontiguousarray(np.pad(refs, ((0, 0), (0, max(self.M, 1) - refs.shape[1])), constant_values=-1).astype(np.int32)))
+        self._active_M = self.M if use_refs else 0
+        self._refresh = bool(refresh)
+        if ref_images is not None:
+            self.ref.set(np.ascontiguousarray(np.asarray(ref_images).astype(rdt)))
+        self.u.fill(0)
+        self.v.fill(0)
+
+    def snapshot_reference(self) -> None:
+        """Use the current estimate as the fixed reference images (the Eq. 4 results)."""
+        _cl().enqueue_copy(self.queue, self.ref.data, self.img.data, byte_count=self.img.nbytes)
+
+    # ------------------------------------------------------------------------------------------
+    def step(self, beta: float, gamma: float, rho: float) -> None:
+        C, H, W = self.shape
+        rdt = self.device.real_dtype
+        ref = self.img if self._refresh else self.ref
+        self._k_shrink(
+            self.queue, (W, H, C), None,
+            self.img.data, ref.data, self.u.data, self.v.data, self.qf.data, self.refs.data,
+            np.int32(self._active_M), np.int32(H), np.int32(W),
+            rdt.type(beta / rho), rdt.type(gamma / rho if gamma > 0 else 0.0), np.int32(self.iso),
+            np.int32(self.unknown), self.kx.data, self.dv.data, self.wb.data, self.wm.data, self.s.data,
+            rdt.type(self.rho_v),
+        )
+        self._k_div(self.queue, (W, H, C), None, self.qf.data, self.r.data, np.int32(H), np.int32(W))
+        self.fft.rfft2(self.r, self.R)
+        if self.unknown:
+            self.fft.rfft2(self.s, self.S)
+            self._k_fourier_unk(
+                self.queue, (self.R.size,), None, self.otf.data, self.den.data, self.R.data, self.S.data,
+                rdt.type(rho), rdt.type(self.rho_v),
+            )
+            self.fft.irfft2(self.S, W, self.kx)
+        else:
+            self._k_fourier(self.queue, (self.R.size,), None, self.ktb.data, self.den.data, self.R.data, rdt.type(rho))
+        self.fft.irfft2(self.R, W, self.img)
+        self.iterations_done += 1
+
+    def run(self, iterations: int, *, beta: float, gamma: float, rho: float, tol: float | None = None,
+            check_every: int = 10, callback: Callback | None = None, phase: str = "", t0: float | None = None) -> int:
+        """Run up to *iterations*; stop early when the relative change drops below *tol*."""
+        t0 = time.perf_counter() if t0 is None else t0
+        check_every = max(1, int(check_every))
+        for k in range(1, iterations + 1):
+            checking = (tol is not None or callback is not None) and (k % check_every == 0 or k == iterations)
+            if checking:
+                if self._prev is None:
+                    self._prev = self.cla.empty_like(self.img)
+                _cl().enqueue_copy(self.queue, self._prev.data, self.img.data, byte_count=self.img.nbytes)
+            self.step(beta, gamma, rho)
+            if checking:
+                diff = float(self._k_diff(self.img, self._prev).get())
+                norm = float(self._k_norm(self.img).get())
+                rel = float(np.sqrt(diff / norm)) if norm > 0 else float(np.sqrt(diff))
+                if callback is not None:
+                    callback(k, {"phase": phase, "rel_change": rel}, time.perf_counter() - t0)
+                if tol is not None and rel < tol:
+                    return k
+        self.queue.finish()
+        return iterations
+
+    def result(self) -> np.ndarray:
+        return self.img.get().astype(np.float64)

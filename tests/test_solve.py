@@ -1,0 +1,268 @@
+"""Solver behaviour and the hard cases that must stay numerically stable."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.signal as ss
+from skimage import data
+
+from focalsweep.errors import ConfigError
+from focalsweep.solve import SolverParams, deconvolve, deconvolve_tiled
+from focalsweep.solve.checks import InputError
+
+RNG = np.random.default_rng(11)
+
+
+@pytest.fixture(autouse=True)
+def _host_fft(monkeypatch, device):
+    """The FFT choice is tested in test_fft.py; here it would re-measure every backend for each
+    new image size, so CPU runs use the host backend directly."""
+    if device.info.is_cpu:
+        monkeypatch.setenv("FOCALSWEEP_FFT", "host")
+
+
+def disk(r):
+    y, x = np.mgrid[-r : r + 1, -r : r + 1]
+    p = (x**2 + y**2 <= r * r).astype(float)
+    return p / p.sum()
+
+
+def box(n):
+    return np.full((n, n), 1.0 / n**2)
+
+
+def psnr(a, b):
+    return 10 * np.log10(1.0 / np.mean((np.asarray(a, float) - b) ** 2))
+
+
+def capture(img, psf, sigma=0.005, seed=0):
+    """Realistic capture: linear blur of a larger scene, cropped ('valid'): not periodic."""
+    r = psf.shape[0] // 2
+    rng = np.random.default_rng(seed)
+    if img.ndim == 2:
+        blurred = ss.fftconvolve(img, psf, mode="valid")
+        gt = img[r:-r, r:-r]
+    else:
+        blurred = np.stack([ss.fftconvolve(img[..., c], psf, mode="valid") for c in range(img.shape[-1])], -1)
+        gt = img[r:-r, r:-r]
+    return blurred + sigma * rng.standard_normal(blurred.shape), gt
+
+
+@pytest.fixture(scope="module")
+def gray():
+    return data.camera()[::4, ::4].astype(np.float64) / 255  # 128 x 128
+
+
+@pytest.fixture(scope="module")
+def rgb():
+    return data.astronaut()[::4, ::4].astype(np.float64) / 255  # 128 x 128 x 3
+
+
+# -- it works ---------------------------------------------------------------------------------
+def test_tv_improves_psnr(gray, device):
+    b, gt = capture(gray, disk(3))
+    out = deconvolve(b, disk(3), device=device)
+    assert out.shape == b.shape
+    assert psnr(out, gt) > psnr(np.clip(b, 0, 1), gt) + 3
+
+
+def test_cross_channel_helps_when_channel_psfs_differ(rgb, device):
+    P = [np.pad(p, (((9 - p.shape[0]) // 2,) * 2,) * 2) for p in (disk(4), disk(1), box(7))]
+    caps = [capture(rgb[..., c], P[c], seed=c) for c in range(3)]
+    b = np.stack([c[0] for c in caps], -1)
+    gt = np.stack([c[1] for c in caps], -1)
+    tv = deconvolve(b, P, channel_axis=-1, reference="none", device=device)
+    cross = deconvolve(b, P, channel_axis=-1, reference="all", device=device)
+    green = deconvolve(b, P, channel_axis=-1, reference="g", device=device)
+    assert psnr(cross, gt) > psnr(tv, gt) + 0.2
+    assert psnr(green, gt) > psnr(tv, gt)
+
+
+def test_boundary_band_within_1db_of_interior(device):
+    img = data.grass().astype(np.float64) / 255  # a stationary texture: border and interior alike
+    psf = disk(6)
+    b, gt = capture(img, psf, seed=3)
+    out = deconvolve(b, psf, device=device)
+    band = psf.shape[0]
+    m = np.zeros(gt.shape, bool)
+    m[:band] = m[-band:] = True
+    m[:, :band] = m[:, -band:] = True
+    p_border = 10 * np.log10(1 / np.mean((gt - out)[m] ** 2))
+    p_inner = 10 * np.log10(1 / np.mean((gt - out)[~m] ** 2))
+    assert p_inner - p_border < 1.0, (p_border, p_inner)
+    # and a periodic solve (mirror model without taper) is measurably worse at the border
+    periodic = deconvolve(b, psf, device=device, boundary="mirror", taper=False)
+    assert 10 * np.log10(1 / np.mean((gt - periodic)[m] ** 2)) < p_border - 1
+
+
+def test_channel_axis_and_dtype(rgb, device):
+    b, _ = capture(rgb, disk(2))
+    b32 = b.astype(np.float32)
+    out = deconvolve(b32, disk(2), channel_axis=-1, device=device, iterations_tv=5, iterations_cross=5)
+    assert out.dtype == np.float32 and out.shape == b.shape
+    first = np.moveaxis(b32, -1, 0)
+    out0 = deconvolve(first, disk(2), channel_axis=0, device=device, iterations_tv=5, iterations_cross=5)
+    assert out0.shape == first.shape
+    np.testing.assert_allclose(np.moveaxis(out0, 0, -1), out, atol=1e-6)
+    out64 = deconvolve(b, disk(2), channel_axis=-1, device=device, iterations_tv=5, iterations_cross=5)
+    assert out64.dtype == np.float64
+    u16 = (np.clip(b[..., 0], 0, 1) * 65535).astype(np.uint16)
+    assert deconvolve(u16, disk(2), device=device, iterations_tv=3).dtype == np.float32
+
+
+def test_channel_axis_required_for_3d(rgb, device):
+    with pytest.raises(InputError, match="channel_axis"):
+        deconvolve(rgb, disk(2), device=device)
+
+
+def test_callback_and_tolerance(gray, device):
+    b, _ = capture(gray, disk(2))
+    seen = []
+    deconvolve(b, disk(2), device=device, iterations_tv=200, tol=1e-3, check_every=5,
+               callback=lambda k, res, t: seen.append((k, res["rel_change"], t)))
+    assert seen and seen[-1][1] < 1e-3 and seen[-1][0] < 200
+    assert all(k % 5 == 0 for k, _, _ in seen[:-1])
+    assert all(t2 >= t1 for (_, _, t1), (_, _, t2) in zip(seen, seen[1:]))
+
+
+def test_tiled_matches_untiled(gray, device):
+    """Tiles see their neighbours only through the overlap; the TV solution at a few strong
+    edges moves by a few 1e-2 (measured max 0.026-0.034), the image as a whole by ~1e-3."""
+    b, gt = capture(gray, disk(3))
+    full = deconvolve(b, disk(3), device=device, iterations_tv=30)
+    tiled = deconvolve_tiled(b, disk(3), tile=80, overlap=28, device=device, iterations_tv=30)
+    assert tiled.shape == full.shape
+    assert np.abs(tiled - full).max() < 0.05
+    assert np.abs(tiled - full).mean() < 2.5e-3
+    assert abs(psnr(tiled, gt) - psnr(full, gt)) < 0.1
+
+
+def test_tiled_rejects_small_overlap(gray, device):
+    with pytest.raises(ConfigError, match="PSF support"):
+        deconvolve_tiled(gray, disk(5), tile=64, overlap=5, device=device)
+
+
+def test_float32_matches_float64(gray, device, device64):
+    b, _ = capture(gray[:64, :64], disk(2))
+    o32 = deconvolve(b, disk(2), device=device, iterations_tv=100, clip=False)
+    o64 = deconvolve(b, disk(2), device=device64, iterations_tv=100, clip=False)
+    assert np.abs(o32 - o64).max() < 1e-4
+
+
+# -- hard cases ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("mu", [1e-6, 1e8])
+@pytest.mark.parametrize("boundary", ["unknown", "mirror"])
+def test_otf_with_exact_zeros(gray, device, mu, boundary):
+    psf = box(8)  # its OTF has exact zeros on the padded grid's harmonics
+    b, _ = capture(gray, np.pad(psf, ((0, 1), (0, 1))) / 1.0)
+    out = deconvolve(b, psf, device=device, mu=mu, boundary=boundary, iterations_tv=30, clip=False)
+    assert np.isfinite(out).all()
+    assert np.abs(out).max() < 10
+
+
+@pytest.mark.parametrize("mu", [0.0, -1.0, float("nan"), float("inf")])
+def test_nonpositive_mu_is_a_clear_error(gray, device, mu):
+    with pytest.raises(ConfigError, match="mu"):
+        deconvolve(gray, disk(1), device=device, mu=mu)
+
+
+def test_alpha_zero_is_a_clear_error(rgb, device):
+    with pytest.raises(ConfigError, match="DC term"):
+        deconvolve(rgb, disk(1), channel_axis=-1, device=device, alpha=0.0)
+
+
+@pytest.mark.parametrize("name", ["mu", "alpha", "beta", "gamma"])
+@pytest.mark.parametrize("value", [1e-6, 1e8])
+def test_parameter_extremes_stay_finite(rgb, device, name, value):
+    b, _ = capture(rgb[:48, :48], disk(2))
+    out = deconvolve(b, disk(2), channel_axis=-1, device=device, iterations_tv=20, iterations_cross=20,
+                     clip=False, **{name: value})
+    assert np.isfinite(out).all() and np.abs(out).max() < 10
+
+
+@pytest.mark.parametrize("kind", ["zero", "constant", "saturated", "pixel"])
+def test_degenerate_images(device, kind):
+    if kind == "zero":
+        img = np.zeros((32, 40))
+    elif kind == "constant":
+        img = np.full((32, 40), 0.37)
+    elif kind == "saturated":
+        img = np.clip(RNG.random((32, 40)) * 3, 0, 1)
+    else:
+        img = np.array([[0.6]])
+    out = deconvolve(img, disk(2), device=device, iterations_tv=30, clip=False)
+    assert out.shape == img.shape and np.isfinite(out).all()
+    if kind == "zero":
+        assert np.abs(out).max() < 1e-6
+    if kind in ("constant", "pixel"):
+        np.testing.assert_allclose(out, img, atol=1e-3)
+
+
+@pytest.mark.parametrize("shape", [(1, 57), (57, 1), (1, 1), (31, 47), (30, 47)])
+def test_odd_thin_and_prime_shapes(device, shape):
+    img = RNG.random(shape)
+    out = deconvolve(img, disk(2), device=device, iterations_tv=10)
+    assert out.shape == shape and np.isfinite(out).all()
+
+
+@pytest.mark.slow
+def test_prime_sized_large_image(device):
+    img = RNG.random((1031, 1297)).astype(np.float32)
+    out = deconvolve(img, disk(2), device=device, iterations_tv=3)
+    assert out.shape == (1031, 1297) and out.dtype == np.float32 and np.isfinite(out).all()
+
+
+def test_psf_larger_than_image(device):
+    img = RNG.random((9, 11))
+    out = deconvolve(img, disk(12), device=device, iterations_tv=10)
+    assert out.shape == img.shape and np.isfinite(out).all()
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_nonfinite_input_names_count_and_location(gray, device, bad):
+    img = gray.copy()
+    img[5, 7] = bad
+    img[9, 1] = bad
+    with pytest.raises(InputError) as exc:
+        deconvolve(img, disk(2), device=device)
+    assert "2 non-finite" in str(exc.value) and "(5, 7)" in str(exc.value)
+
+
+def test_psf_checks(gray, device):
+    p = disk(2)
+    with pytest.warns(UserWarning, match="normalized"):
+        deconvolve(gray[:32, :32], p * 3, device=device, iterations_tv=2)
+    with pytest.raises(InputError, match="negative"):
+        deconvolve(gray, p - 0.01, device=device)
+    with pytest.raises(InputError, match="all zero"):
+        deconvolve(gray, np.zeros((5, 5)), device=device)
+    q = p.copy()
+    q[1, 1] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        deconvolve(gray, q, device=device)
+    with pytest.raises(InputError, match="PSFs for 3"):
+        deconvolve(np.zeros((3, 8, 8)), [p, p], channel_axis=0, device=device)
+
+
+def test_unknown_options_and_modes(gray, device):
+    with pytest.raises(ConfigError, match="unknown solver option"):
+        deconvolve(gray, disk(1), device=device, muu=3)
+    with pytest.raises(ConfigError, match="boundary"):
+        deconvolve(gray, disk(1), device=device, boundary="periodic")
+    with pytest.raises(ConfigError, match="reference"):
+        deconvolve(np.zeros((3, 8, 8)), disk(1), channel_axis=0, device=device, reference="x")
+
+
+@pytest.mark.slow
+def test_thousand_iterations_no_drift_or_overflow(device):
+    img = data.camera()[::8, ::8].astype(np.float64) / 255
+    b, gt = capture(img, disk(2))
+    seen = []
+    out = deconvolve(b, disk(2), device=device, iterations_tv=1000, check_every=100, clip=False,
+                     callback=lambda k, res, t: seen.append(res["rel_change"]))
+    assert np.isfinite(out).all() and np.abs(out).max() < 2
+    # the per-iteration change keeps shrinking (measured 5e-4 at 100 to 5e-5 at 1000): no drift
+    assert all(b_ <= a_ * 1.05 for a_, b_ in zip(seen, seen[1:])) and seen[-1] < 1e-4
+    o300 = deconvolve(b, disk(2), device=device, iterations_tv=300, clip=False)
+    assert abs(psnr(np.clip(out, 0, 1), gt) - psnr(np.clip(o300, 0, 1), gt)) < 0.05

@@ -1,0 +1,152 @@
+"""Each kernel of kernels/solver.cl against the numpy float64 reference, and whole solves."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyopencl.array as cla
+import pytest
+
+from focalsweep import fft
+from focalsweep.solve import reference as ref
+from focalsweep.solve.boundary import pad_image, plan_padding, psf_to_otf
+from focalsweep.solve.engine import ADMMEngine
+
+RNG = np.random.default_rng(7)
+
+
+def _disk(r):
+    y, x = np.mgrid[-r : r + 1, -r : r + 1]
+    p = (x**2 + y**2 <= r * r).astype(float)
+    return p / p.sum()
+
+
+def _tol(dev, f64=1e-12, f32=2e-5):
+    return f64 if dev.precision == "float64" else f32
+
+
+@pytest.fixture(params=["float32", "float64"])
+def dev(request, device, device64):
+    return device if request.param == "float32" else device64
+
+
+@pytest.mark.parametrize("iso", [1, 0])
+@pytest.mark.parametrize("unk", [0, 1])
+def test_admm_shrink_kernel(dev, iso, unk):
+    C, M, H, W = 3, 2, 9, 13
+    rdt = dev.real_dtype
+    img, refimg = RNG.standard_normal((2, C, H, W))
+    u = RNG.standard_normal((C, 2, H, W)) * 0.1
+    v = RNG.standard_normal((C, M, 2, H, W)) * 0.1
+    refs = np.array([[1, 2], [0, -1], [-1, -1]], np.int32)
+    kb, kg, rho_v = 0.3, 0.2, 5.0
+    kx, dv, wb = RNG.standard_normal((3, C, H, W))
+    wm = (RNG.random((H, W)) > 0.3) * 7.0
+    u_ref, v_ref, q_ref = ref.shrink_step(img, refimg, u, v, refs, kb, kg, bool(iso))
+    dv_ref, s_ref = ref.data_step(kx, dv, wb, wm, rho_v)
+    q = dev.queue
+    d = {k: cla.to_device(q, np.ascontiguousarray(a).astype(rdt)) for k, a in
+         dict(img=img, ref=refimg, u=u, v=v, kx=kx, dv=dv, wb=wb, wm=wm).items()}
+    qf = cla.empty(q, (C, 2, H, W), rdt)
+    s = cla.zeros(q, (C, H, W), rdt)
+    dev.kernel("solver.cl", "admm_shrink")(
+        q, (W, H, C), None, d["img"].data, d["ref"].data, d["u"].data, d["v"].data, qf.data,
+        cla.to_device(q, refs).data, np.int32(M), np.int32(H), np.int32(W), rdt.type(kb), rdt.type(kg),
+        np.int32(iso), np.int32(unk), d["kx"].data, d["dv"].data, d["wb"].data, d["wm"].data, s.data, rdt.type(rho_v),
+    )
+    tol = _tol(dev)
+    np.testing.assert_allclose(d["u"].get(), u_ref, atol=tol)
+    np.testing.assert_allclose(qf.get(), q_ref, atol=tol)
+    for c, m in [(0, 0), (0, 1), (1, 0)]:
+        np.testing.assert_allclose(d["v"].get()[c, m], v_ref[c, m], atol=tol)
+    if unk:
+        np.testing.assert_allclose(d["dv"].get(), dv_ref, atol=tol)
+        np.testing.assert_allclose(s.get(), s_ref, atol=tol)
+    else:
+        np.testing.assert_array_equal(d["dv"].get(), dv.astype(rdt))
+
+
+def test_divergence_is_adjoint_of_gradient(dev):
+    C, H, W = 2, 7, 10
+    rdt = dev.real_dtype
+    qf = RNG.standard_normal((C, 2, H, W))
+    r = cla.empty(dev.queue, (C, H, W), rdt)
+    dev.kernel("solver.cl", "admm_divergence")(
+        dev.queue, (W, H, C), None, cla.to_device(dev.queue, qf.astype(rdt)).data, r.data, np.int32(H), np.int32(W)
+    )
+    np.testing.assert_allclose(r.get(), ref.grad_adjoint(qf), atol=_tol(dev))
+    # dot test <D x, q> == <x, D^T q> on the reference
+    x = RNG.standard_normal((C, H, W))
+    assert np.vdot(ref.grad(x), qf) == pytest.approx(np.vdot(x, ref.grad_adjoint(qf)), rel=1e-12)
+
+
+def test_fourier_kernels(dev):
+    n = 37
+    rdt, cdt = dev.real_dtype, dev.complex_dtype
+    ktb, R, S, otf = (RNG.standard_normal((4, n)) + 1j * RNG.standard_normal((4, n)))
+    den = RNG.random(n) + 0.5
+    rho, rho_v = 3.0, 2.0
+    q = dev.queue
+    Rd = cla.to_device(q, R.astype(cdt))
+    dev.kernel("solver.cl", "admm_fourier")(q, (n,), None, cla.to_device(q, ktb.astype(cdt)).data,
+                                             cla.to_device(q, den.astype(rdt)).data, Rd.data, rdt.type(rho))
+    np.testing.assert_allclose(Rd.get(), (ktb + rho * R) / den, atol=_tol(dev))
+    Rd, Sd = cla.to_device(q, R.astype(cdt)), cla.to_device(q, S.astype(cdt))
+    dev.kernel("solver.cl", "admm_fourier_unknown")(q, (n,), None, cla.to_device(q, otf.astype(cdt)).data,
+                                                     cla.to_device(q, den.astype(rdt)).data, Rd.data, Sd.data,
+                                                     rdt.type(rho), rdt.type(rho_v))
+    X = (rho_v * np.conj(otf) * S + rho * R) / den
+    np.testing.assert_allclose(Rd.get(), X, atol=_tol(dev))
+    np.testing.assert_allclose(Sd.get(), otf * X, atol=_tol(dev))
+
+
+def _problem(C=3, H=40, W=52, r=3):
+    b = RNG.random((C, H, W))
+    psf = _disk(r)
+    plan = plan_padding((H, W), psf.shape, "host")
+    otf = psf_to_otf(np.stack([psf] * C), plan.padded)
+    bp = np.stack([pad_image(b[c][None], plan, otf[c])[0] for c in range(C)])
+    mask = np.zeros(plan.padded)
+    t, l = plan.offset
+    mask[t : t + H, l : l + W] = 1
+    obs = np.zeros((C,) + plan.padded)
+    obs[:, t : t + H, l : l + W] = b
+    return bp, otf, mask, obs
+
+
+@pytest.mark.parametrize("boundary", ["mirror", "unknown"])
+@pytest.mark.parametrize("reference", ["all", "g", "refresh"])
+def test_whole_solve_matches_reference(dev, boundary, reference):
+    from focalsweep.solve.api import reference_table
+
+    bp, otf, mask, obs = _problem()
+    refs, refresh = reference_table(3, reference)
+    kw = dict(mask=mask, observed=obs, rho_v=300.0) if boundary == "unknown" else {}
+    a, rho = 8000.0, 8000.0 / 30
+    r4 = ref.admm(bp, otf, np.full((3, 1), -1), alpha=a, beta=1, gamma=0, rho=rho, iterations=15, **kw)
+    r5 = ref.admm(bp, otf, refs, alpha=a, beta=1, gamma=0.75, rho=rho, iterations=15, ref_images=r4, init=r4,
+                  refresh=refresh, **kw)
+    eng = ADMMEngine(dev, fft.get_backend(dev, "host"), bp, refs,
+                     mask=mask if boundary == "unknown" else None, observed=obs if boundary == "unknown" else None)
+    eng.configure(otf, alpha=a, rho=rho, use_refs=False, rho_v=300.0)
+    eng.run(15, beta=1, gamma=0, rho=rho)
+    np.testing.assert_allclose(eng.result(), r4, atol=_tol(dev, 1e-11, 3e-5))
+    eng.snapshot_reference()
+    eng.configure(otf, alpha=a, rho=rho, use_refs=True, refresh=refresh, rho_v=300.0)
+    eng.run(15, beta=1, gamma=0.75, rho=rho)
+    np.testing.assert_allclose(eng.result(), r5, atol=_tol(dev, 1e-11, 1e-4))
+
+
+def test_every_fft_backend_gives_the_same_solve(device):
+    bp, otf, mask, obs = _problem(C=2, H=24, W=30)
+    refs = np.array([[1], [0]])
+    outs = {}
+    for name, why in fft.available_backends(device).items():
+        if why:
+            continue
+        eng = ADMMEngine(device, fft.get_backend(device, name), bp, refs, mask=mask, observed=obs)
+        eng.configure(otf, alpha=8000, rho=267, use_refs=True)
+        eng.run(10, beta=1, gamma=0.5, rho=267)
+        outs[name] = eng.result()
+    base = outs.pop("host")
+    for name, o in outs.items():
+        np.testing.assert_allclose(o, base, atol=1e-4, err_msg=name)
