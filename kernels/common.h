@@ -7,9 +7,11 @@
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 typedef double real_t;
 typedef double2 cplx_t;
+typedef double8 real8_t;
 #else
 typedef float real_t;
 typedef float2 cplx_t;
+typedef float8 real8_t;
 #endif
 
 inline cplx_t c_mul(cplx_t a, cplx_t b) {

@@ -5,9 +5,9 @@
  *   img  (C, H, W)        current estimate i_c
  *   ref  (C, H, W)        reference images i_m^d (the Eq. 4 results, or img itself to refresh)
  *   u    (C, 2, H, W)     scaled dual of z = D i (TV term)
- *   v    (C, M, 2, H, W)  scaled duals of w_m = D i_c - D i_m (cross-channel terms)
+ *   v    (C, MS, 2, H, W) scaled duals of w_m = D i_c - D i_m (cross-channel terms)
  *   q    (C, 2, H, W)     (z - u) + sum_m (w_m + D i_m - v_m), the i-update's right-hand field
- *   refs (C, M)           reference channel per (c, m), -1 for none
+ *   refs (C, MS)          reference channels of c (the first NREF of row c are used)
  * Unknown boundaries (Almeida & Figueiredo 2013), when unk != 0:
  *   kx   (C, H, W)        K x from the previous i-update
  *   dv   (C, H, W)        scaled dual of the slack v = K x
@@ -18,75 +18,124 @@
  */
 #include "common.h"
 
-inline void shrink2(real_t tx, real_t ty, real_t kappa, int iso, real_t *zx, real_t *zy) {
-    if (iso) {
-        real_t mag = sqrt(tx * tx + ty * ty);
-        real_t s = mag > kappa ? (real_t)1 - kappa / mag : (real_t)0;
-        *zx = s * tx;
-        *zy = s * ty;
-    } else {
-        *zx = copysign(fmax(fabs(tx) - kappa, (real_t)0), tx);
-        *zy = copysign(fmax(fabs(ty) - kappa, (real_t)0), ty);
-    }
+/* Specialisation (set by the host): NREF references of the channel(s) in this launch, ISO
+ * isotropic TV, UNK unknown boundaries, VEC pixels per work-item (8 when W % 8 == 0, else 1).
+ * Compile-time constants and branch-free bodies let the compiler unroll, and explicit float8
+ * arithmetic vectorises on CPUs: measured on PoCL, runtime flags plus a runtime reference loop
+ * ran 2-3x slower, and the scalar body 2.5x slower than the float8 one (sqrt, division and fmax
+ * kept PoCL's implicit vectoriser from working). The host launches channels with different
+ * reference counts separately (global offset in z). */
+#ifndef NREF
+#define NREF 0
+#endif
+#ifndef ISO
+#define ISO 1
+#endif
+#ifndef UNK
+#define UNK 0
+#endif
+#ifndef VEC
+#define VEC 1
+#endif
+
+#if VEC == 8
+typedef real8_t rv;
+#define LD(ptr, i) vload8(0, (ptr) + (i))
+#define ST(val, ptr, i) vstore8((val), 0, (ptr) + (i))
+/* values at x+1 .. x+8 of the row starting at row, periodic in x */
+inline rv ld_right(__global const real_t *row, int x, int W, rv here) {
+    if (x + 8 < W) return vload8(0, row + x + 1);
+    return (rv)(here.s1234, here.s567, row[0]);
 }
+#elif VEC == 1
+typedef real_t rv;
+#define LD(ptr, i) (ptr)[i]
+#define ST(val, ptr, i) ((ptr)[i] = (val))
+inline rv ld_right(__global const real_t *row, int x, int W, rv here) {
+    return row[x + 1 == W ? 0 : x + 1];
+}
+#else
+#error "VEC must be 1 or 8"
+#endif
+
+/* isotropic shrinkage factor of the 2-vector (tx, ty): max(1 - kappa / |t|, 0) */
+inline rv iso_scale(rv tx, rv ty, real_t kappa) {
+    const rv mag = sqrt(tx * tx + ty * ty);
+    return fmax((rv)(1) - kappa / fmax(mag, (rv)(1e-30)), (rv)(0));
+}
+/* anisotropic (per component) soft threshold */
+inline rv soft(rv t, real_t kappa) { return copysign(fmax(fabs(t) - kappa, (rv)(0)), t); }
 
 /* One fused pass: gradient of img, TV shrinkage + dual update, cross-channel shrinkage toward
  * the reference gradients + dual updates, the field q for the next i-update and, for unknown
  * boundaries, the pointwise data-slack update. kb = beta / rho, kg = gamma / rho.
- * Global size (W, H, C). */
+ * Global size (W / VEC, H, channels in this launch). */
 __kernel void admm_shrink(__global const real_t *img, __global const real_t *ref,
                           __global real_t *u, __global real_t *v, __global real_t *q,
-                          __global const int *refs, const int M, const int H, const int W,
-                          const real_t kb, const real_t kg, const int iso,
-                          const int unk, __global const real_t *kx, __global real_t *dv,
+                          __global const int *refs, const int ms, const int H, const int W,
+                          const real_t kb, const real_t kg,
+                          __global const real_t *kx, __global real_t *dv,
                           __global const real_t *wb, __global const real_t *wm,
                           __global real_t *s, const real_t rho_v) {
-    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    const int x = get_global_id(0) * VEC, y = get_global_id(1), c = get_global_id(2);
     const size_t hw = (size_t)H * W;
-    const size_t p = (size_t)y * W + x;
-    const size_t xp = (size_t)y * W + (x + 1 == W ? 0 : x + 1);
+    const size_t rowp = (size_t)y * W;
+    const size_t p = rowp + x;
     const size_t yp = (size_t)(y + 1 == H ? 0 : y + 1) * W + x;
     __global const real_t *ic = img + (size_t)c * hw;
-    const real_t gx = ic[xp] - ic[p];
-    const real_t gy = ic[yp] - ic[p];
+    const rv i0 = LD(ic, p);
+    const rv gx = ld_right(ic + rowp, x, W, i0) - i0;
+    const rv gy = LD(ic, yp) - i0;
 
     __global real_t *uc = u + (size_t)c * 2 * hw;
-    real_t tx = gx + uc[p], ty = gy + uc[hw + p];
-    real_t zx, zy;
-    shrink2(tx, ty, kb, iso, &zx, &zy);
-    real_t ux = tx - zx, uy = ty - zy;
-    uc[p] = ux;
-    uc[hw + p] = uy;
-    real_t qx = zx - ux, qy = zy - uy;
+    const rv tx = gx + LD(uc, p), ty = gy + LD(uc, hw + p);
+#if ISO
+    const rv sz = iso_scale(tx, ty, kb);
+    const rv zx = sz * tx, zy = sz * ty;
+#else
+    const rv zx = soft(tx, kb), zy = soft(ty, kb);
+#endif
+    const rv ux = tx - zx, uy = ty - zy;
+    ST(ux, uc, p);
+    ST(uy, uc, hw + p);
+    rv qx = zx - ux, qy = zy - uy;
 
-    for (int m = 0; m < M; ++m) {
-        const int r = refs[c * M + m];
-        if (r < 0) continue;
+#if NREF > 0
+    for (int m = 0; m < NREF; ++m) {
+        const int r = refs[c * ms + m];
         __global const real_t *im = ref + (size_t)r * hw;
-        const real_t rx = im[xp] - im[p];
-        const real_t ry = im[yp] - im[p];
-        __global real_t *vc = v + ((size_t)c * M + m) * 2 * hw;
-        real_t sx = gx - rx + vc[p], sy = gy - ry + vc[hw + p];
-        real_t wx, wy;
-        shrink2(sx, sy, kg, iso, &wx, &wy);
-        real_t vx = sx - wx, vy = sy - wy;
-        vc[p] = vx;
-        vc[hw + p] = vy;
+        const rv r0 = LD(im, p);
+        const rv rx = ld_right(im + rowp, x, W, r0) - r0;
+        const rv ry = LD(im, yp) - r0;
+        __global real_t *vc = v + ((size_t)c * ms + m) * 2 * hw;
+        const rv sx = gx - rx + LD(vc, p), sy = gy - ry + LD(vc, hw + p);
+#if ISO
+        const rv sw = iso_scale(sx, sy, kg);
+        const rv wx = sw * sx, wy = sw * sy;
+#else
+        const rv wx = soft(sx, kg), wy = soft(sy, kg);
+#endif
+        const rv vx = sx - wx, vy = sy - wy;
+        ST(vx, vc, p);
+        ST(vy, vc, hw + p);
         qx += wx + rx - vx;
         qy += wy + ry - vy;
     }
+#endif
     __global real_t *qc = q + (size_t)c * 2 * hw;
-    qc[p] = qx;
-    qc[hw + p] = qy;
+    ST(qx, qc, p);
+    ST(qy, qc, hw + p);
 
-    if (unk) {
+#if UNK
+    {
         const size_t cp = (size_t)c * hw + p;
-        const real_t t = kx[cp] + dv[cp];
-        const real_t vv = (wb[cp] + rho_v * t) / (wm[p] + rho_v);
-        const real_t d = t - vv;
-        dv[cp] = d;
-        s[cp] = vv - d;
+        const rv t = LD(kx, cp) + LD(dv, cp);
+        const rv vv = (LD(wb, cp) + rho_v * t) / (LD(wm, p) + rho_v);
+        const rv d = t - vv;
+        ST(d, dv, cp);
+        ST(vv - d, s, cp);
     }
+#endif
 }
 
 /* r = D^T q (the negative divergence, periodic). Global size (W, H, C). */

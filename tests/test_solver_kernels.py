@@ -31,13 +31,14 @@ def dev(request, device, device64):
 
 @pytest.mark.parametrize("iso", [1, 0])
 @pytest.mark.parametrize("unk", [0, 1])
-def test_admm_shrink_kernel(dev, iso, unk):
-    C, M, H, W = 3, 2, 9, 13
+@pytest.mark.parametrize("W, vec", [(13, 1), (24, 8), (8, 8)])
+def test_admm_shrink_kernel(dev, iso, unk, W, vec):
+    C, M, H = 3, 2, 9
     rdt = dev.real_dtype
     img, refimg = RNG.standard_normal((2, C, H, W))
     u = RNG.standard_normal((C, 2, H, W)) * 0.1
     v = RNG.standard_normal((C, M, 2, H, W)) * 0.1
-    refs = np.array([[1, 2], [0, -1], [-1, -1]], np.int32)
+    refs = np.array([[1, 2], [2, 0], [0, 1]], np.int32)
     kb, kg, rho_v = 0.3, 0.2, 5.0
     kx, dv, wb = RNG.standard_normal((3, C, H, W))
     wm = (RNG.random((H, W)) > 0.3) * 7.0
@@ -48,16 +49,15 @@ def test_admm_shrink_kernel(dev, iso, unk):
          dict(img=img, ref=refimg, u=u, v=v, kx=kx, dv=dv, wb=wb, wm=wm).items()}
     qf = cla.empty(q, (C, 2, H, W), rdt)
     s = cla.zeros(q, (C, H, W), rdt)
-    dev.kernel("solver.cl", "admm_shrink")(
-        q, (W, H, C), None, d["img"].data, d["ref"].data, d["u"].data, d["v"].data, qf.data,
+    dev.kernel("solver.cl", "admm_shrink", {"NREF": M, "ISO": iso, "UNK": unk, "VEC": vec})(
+        q, (W // vec, H, C), None, d["img"].data, d["ref"].data, d["u"].data, d["v"].data, qf.data,
         cla.to_device(q, refs).data, np.int32(M), np.int32(H), np.int32(W), rdt.type(kb), rdt.type(kg),
-        np.int32(iso), np.int32(unk), d["kx"].data, d["dv"].data, d["wb"].data, d["wm"].data, s.data, rdt.type(rho_v),
+        d["kx"].data, d["dv"].data, d["wb"].data, d["wm"].data, s.data, rdt.type(rho_v),
     )
     tol = _tol(dev)
     np.testing.assert_allclose(d["u"].get(), u_ref, atol=tol)
     np.testing.assert_allclose(qf.get(), q_ref, atol=tol)
-    for c, m in [(0, 0), (0, 1), (1, 0)]:
-        np.testing.assert_allclose(d["v"].get()[c, m], v_ref[c, m], atol=tol)
+    np.testing.assert_allclose(d["v"].get(), v_ref, atol=tol)
     if unk:
         np.testing.assert_allclose(d["dv"].get(), dv_ref, atol=tol)
         np.testing.assert_allclose(s.get(), s_ref, atol=tol)

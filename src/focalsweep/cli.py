@@ -245,6 +245,41 @@ def demo(
         console.print(f"  figure {f}")
 
 
+# --------------------------------------------------------------------------------------------
+@app.command()
+def reconstruct(
+    captures: list[Path] = typer.Argument(..., help="Capture images (TIFF/PNG/NPY + JSON sidecar) or folders."),
+    psf: Path = typer.Option(..., "--psf", help="PSF table (.h5) or PSF array (.npy/.tif, 2D or C x h x w)."),
+    out: Path = typer.Option(Path("reconstructions"), "--out", help="Output folder."),
+    depth_m: Optional[float] = typer.Option(None, "--depth-m", help="Table depth to use (default: depth-averaged PSF)."),
+    no_cross: bool = typer.Option(False, "--no-cross", help="Eq. 4 (TV) only, no cross-channel step."),
+    reference: str = typer.Option("all", "--reference", help="Cross-channel references: all, g (or r/b/index), refresh, none."),
+    iterations_tv: int = typer.Option(50, "--iterations-tv", help="Eq. 4 iterations."),
+    iterations_cross: int = typer.Option(50, "--iterations-cross", help="Eq. 5 iterations."),
+    mu: float = typer.Option(8000.0, "--mu", help="Data weight (mu = alpha)."),
+    gamma: float = typer.Option(0.75, "--gamma", help="Cross-channel weight."),
+    tol: Optional[float] = typer.Option(None, "--tol", help="Stop when the relative change is below this."),
+    boundary: str = typer.Option("unknown", "--boundary", help="unknown (default) or mirror."),
+    tile: Optional[int] = typer.Option(None, "--tile", help="Tile size in pixels (default: only when memory needs it)."),
+    device: Optional[str] = DeviceOpt,
+    precision: Optional[str] = PrecisionOpt,
+    fft: Optional[str] = FFTOpt,
+):
+    """Reconstruct captures with TV (Eq. 4) and TV + cross-channel (Eq. 5) deconvolution."""
+    from .reconstruct import run_batch
+
+    failures = run_batch(
+        captures, psf_path=psf, out=out, depth_m=depth_m,
+        params=dict(
+            cross=not no_cross, reference=reference, iterations_tv=iterations_tv,
+            iterations_cross=iterations_cross, mu=mu, gamma=gamma, tol=tol, boundary=boundary,
+        ),
+        tile=tile, device_pattern=device, precision=precision, fft=fft, console=console,
+    )
+    if failures:
+        raise typer.Exit(code=2)
+
+
 def main() -> None:
     try:
         app()

@@ -143,6 +143,7 @@ def deconvolve(
     device: Device | None = None,
     fft: str | None = None,
     callback: Callable[[int, dict, float], None] | None = None,
+    info: dict | None = None,
     **overrides,
 ) -> np.ndarray:
     """Reconstruct an image blurred by *psf* (one 2D PSF, or one per channel).
@@ -152,6 +153,7 @@ def deconvolve(
     red and blue, the tri-focal case; "none"; "refresh" — references follow the current estimates).
     Returns an array of the input's shape; float types are preserved.
     ``callback(iteration, residuals, elapsed_s)`` is called every ``check_every`` iterations.
+    A dict passed as ``info`` is filled with what ran (device, FFT backend, padded size, timings).
     """
     p = (params or SolverParams())
     if overrides:
@@ -189,7 +191,15 @@ def deconvolve(
         eng.configure(otf, alpha=p.alpha, rho=p.rho, use_refs=True, refresh=refresh, rho_v=p.rho_v)
         eng.run(p.iterations_cross, beta=p.beta, gamma=p.gamma, rho=p.rho, tol=p.tol,
                 check_every=p.check_every, callback=callback, phase="cross", t0=t0)
+    t_solve = time.perf_counter() - t0
     out = plan.crop(eng.result())
+    if info is not None:
+        info.update(
+            device=dev.describe(), precision=dev.precision, fft=choice.describe(), fft_backend=choice.name,
+            padded_shape=list(plan.padded), channels=C, boundary=p.boundary,
+            reference=p.reference if use_cross else "none", iterations=eng.iterations_done,
+            solve_s=t_solve, params={k: v for k, v in p.__dict__.items()},
+        )
     if not np.isfinite(out).all():
         raise InputError(
             "the solve produced non-finite values; this is a bug or an extreme parameter set — "

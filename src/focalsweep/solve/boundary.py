@@ -36,7 +36,8 @@ def plan_padding(shape, psf_shape, backend: str, *, margin: int | None = None) -
     my = max(ph if margin is None else margin, 4)
     mx = max(pw if margin is None else margin, 4)
     H2 = fast_len(h + 2 * my, backend)
-    W2 = fast_len(w + 2 * mx, backend)
+    # rows a multiple of 8 wide (still a fast size) let the solver's kernels use float8
+    W2 = 8 * fast_len(-(-(w + 2 * mx) // 8), backend)
     return PadPlan((h, w), (H2, W2), ((H2 - h) // 2, (W2 - w) // 2))
 
 

@@ -49,6 +49,7 @@ class ADMMEngine:
         self.refs_host = np.asarray(refs, dtype=np.int32).reshape(C, -1)
         self.M = self.refs_host.shape[1]
         self.iso = bool(iso)
+        self.vec = 8 if W % 8 == 0 else 1  # float8 pixels per work-item where rows allow it
         rdt, cdt = device.real_dtype, device.complex_dtype
         self._b = np.asarray(b_pad, dtype=np.float64)
         self._B = sfft.rfft2(self._b)  # once, float64, host
@@ -79,7 +80,7 @@ class ADMMEngine:
         else:  # small placeholders for the unused kernel arguments
             self.kx = self.dv = self.wb = self.wm = self.s = cla.zeros(q, 1, rdt)
         self.rho_v = 0.0
-        self._k_shrink = device.kernel("solver.cl", "admm_shrink")
+        self._shrink_variants: dict = {}
         self._k_div = device.kernel("solver.cl", "admm_divergence")
         self._k_fourier = device.kernel("solver.cl", "admm_fourier")
         self._k_fourier_unk = device.kernel("solver.cl", "admm_fourier_unknown")
@@ -96,6 +97,7 @@ class ADMMEngine:
         )
         self._prev = None
         self._active_M = 0
+        self._groups = [(0, C, 0)]
         self._refresh = False
         self.iterations_done = 0
 
@@ -124,8 +126,22 @@ class ADMMEngine:
             den = alpha * np.abs(otf) ** 2 + rho * (1 + mc[:, None, None]) * lap[None]
             self.ktb.set(np.ascontiguousarray(ktb.astype(cdt)))
         self.den.set(np.ascontiguousarray(den.astype(rdt)))
-        self.refs.set(np.ascontiguousarray(np.pad(refs, ((0, 0), (0, max(self.M, 1) - refs.shape[1])), constant_values=-1).astype(np.int32)))
-        self._active_M = self.M if use_refs else 0
+        # refs rows are packed (valid entries first); channels with equal counts share a launch
+        packed = np.full((C, max(self.M, 1)), -1, np.int32)
+        counts = []
+        for c in range(C):
+            valid = [int(r) for r in refs[c] if r >= 0]
+            packed[c, : len(valid)] = valid
+            counts.append(len(valid))
+        self.refs.set(packed)
+        self._groups = []  # (first channel, number of channels, reference count)
+        for c, n in enumerate(counts):
+            if self._groups and self._groups[-1][2] == n:
+                first, k, _ = self._groups[-1]
+                self._groups[-1] = (first, k + 1, n)
+            else:
+                self._groups.append((c, 1, n))
+        self._active_M = max(counts) if counts else 0
         self._refresh = bool(refresh)
         if ref_images is not None:
             self.ref.set(np.ascontiguousarray(np.asarray(ref_images).astype(rdt)))
@@ -137,18 +153,28 @@ class ADMMEngine:
         _cl().enqueue_copy(self.queue, self.ref.data, self.img.data, byte_count=self.img.nbytes)
 
     # ------------------------------------------------------------------------------------------
+    def _shrink_kernel(self, nref: int):
+        """admm_shrink specialised at compile time (NREF, ISO, UNK), built once per variant."""
+        key = (nref, self.iso, self.unknown, self.vec)
+        k = self._shrink_variants.get(key)
+        if k is None:
+            defines = {"NREF": nref, "ISO": int(self.iso), "UNK": int(self.unknown), "VEC": self.vec}
+            k = self._shrink_variants[key] = self.device.kernel("solver.cl", "admm_shrink", defines)
+        return k
+
     def step(self, beta: float, gamma: float, rho: float) -> None:
         C, H, W = self.shape
         rdt = self.device.real_dtype
         ref = self.img if self._refresh else self.ref
-        self._k_shrink(
-            self.queue, (W, H, C), None,
-            self.img.data, ref.data, self.u.data, self.v.data, self.qf.data, self.refs.data,
-            np.int32(self._active_M), np.int32(H), np.int32(W),
-            rdt.type(beta / rho), rdt.type(gamma / rho if gamma > 0 else 0.0), np.int32(self.iso),
-            np.int32(self.unknown), self.kx.data, self.dv.data, self.wb.data, self.wm.data, self.s.data,
-            rdt.type(self.rho_v),
-        )
+        ms = np.int32(max(self.M, 1))
+        for first, count, nref in self._groups:
+            self._shrink_kernel(nref)(
+                self.queue, (W // self.vec, H, count), None,
+                self.img.data, ref.data, self.u.data, self.v.data, self.qf.data, self.refs.data, ms,
+                np.int32(H), np.int32(W), rdt.type(beta / rho), rdt.type(gamma / rho if gamma > 0 else 0.0),
+                self.kx.data, self.dv.data, self.wb.data, self.wm.data, self.s.data, rdt.type(self.rho_v),
+                global_offset=(0, 0, first),
+            )
         self._k_div(self.queue, (W, H, C), None, self.qf.data, self.r.data, np.int32(H), np.int32(W))
         self.fft.rfft2(self.r, self.R)
         if self.unknown:
@@ -157,10 +183,10 @@ class ADMMEngine:
                 self.queue, (self.R.size,), None, self.otf.data, self.den.data, self.R.data, self.S.data,
                 rdt.type(rho), rdt.type(self.rho_v),
             )
-            self.fft.irfft2(self.S, W, self.kx)
+            self.fft.irfft2(self.S, W, self.kx, destroy_input=True)
         else:
             self._k_fourier(self.queue, (self.R.size,), None, self.ktb.data, self.den.data, self.R.data, rdt.type(rho))
-        self.fft.irfft2(self.R, W, self.img)
+        self.fft.irfft2(self.R, W, self.img, destroy_input=True)
         self.iterations_done += 1
 
     def run(self, iterations: int, *, beta: float, gamma: float, rho: float, tol: float | None = None,

@@ -1,0 +1,1 @@
+"""PSFs: tables of swept, pixel-integrated PSFs (and, with the PSF engine, their computation)."""
