@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
+
+import numpy as np
 import math
 import sys
 import time
@@ -243,6 +245,89 @@ def demo(
     console.print(t)
     for f in sorted(out.rglob("*.png")):
         console.print(f"  figure {f}")
+
+
+# --------------------------------------------------------------------------------------------
+def resolve_optic(spec: str):
+    from .optics.doe import resolve_design
+    from .psf.optic import DOEOptic, IdealLens
+
+    if spec == "ideal":
+        return IdealLens(50.0, 8.0)
+    return DOEOptic(resolve_design(spec))
+
+
+@app.command()
+def psf(
+    design_spec: str = typer.Argument(..., metavar="DESIGN", help="tri-focal, novem-focal, fresnel, ideal, or a design TOML."),
+    sensor: str = typer.Option("gs3", "--sensor", help="gs3 (6.45 um pixels) or synthetic (5 um)."),
+    depths_m: str = typer.Option("1.5:9:11", "--depths-m", help="NEAR:FAR:COUNT (even in 1/u) or a list (inf allowed)."),
+    sweep_mm: str = typer.Option("50.75:51.25", "--sweep-mm", help="Sensor sweep START:END (or one distance)."),
+    channels: str = typer.Option("rgb", "--channels", help="rgb or mono (green)."),
+    spectrum: str = typer.Option("narrowband", "--spectrum", help="narrowband (10 nm FWHM) or broadband (Bayer-like)."),
+    out: Path = typer.Option(Path("psf.h5"), "--out", help="Output HDF5 table."),
+    accuracy: str = typer.Option("default", "--accuracy", help="fast, default or high."),
+    window_px: int = typer.Option(64, "--window", help="PSF window in sensor pixels."),
+    wavelength_samples: Optional[int] = typer.Option(None, "--wavelength-samples"),
+    sweep_samples: Optional[int] = typer.Option(None, "--sweep-samples"),
+    pupil_n: Optional[int] = typer.Option(None, "--pupil-n"),
+    oversample: Optional[int] = typer.Option(None, "--oversample"),
+    method: Optional[str] = typer.Option(None, "--method", help="auto, radial or 2d."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a Fig. 2-like PNG of cross-sections."),
+    device: Optional[str] = DeviceOpt,
+    precision: Optional[str] = PrecisionOpt,
+):
+    """Compute a table of swept, pixel-integrated PSFs (Eq. 3) per channel and depth."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from .device import select_device
+    from .optics.sensor import SENSORS
+    from .psf.metrics import depth_variation, plot_cross_sections
+    from .psf.propagate import preset
+    from .psf.spectrum import channel_spectra
+    from .psf.table import TableBuilder, parse_depths, parse_sweep, write_table
+
+    if sensor not in SENSORS:
+        raise FocalSweepError(f"unknown sensor {sensor!r}; use {', '.join(SENSORS)}.")
+    optic = resolve_optic(design_spec)
+    settings = preset(accuracy, wavelength_samples=wavelength_samples, sweep_samples=sweep_samples,
+                      pupil_n=pupil_n, oversample=oversample, method=method, precision=precision)
+    chans = {"rgb": "rgb", "mono": "g"}.get(channels)
+    if chans is None:
+        raise FocalSweepError(f"--channels must be rgb or mono, got {channels!r}.")
+    spectra = channel_spectra(chans, spectrum, settings.wavelength_samples)
+    depths = parse_depths(depths_m)
+    sweep = parse_sweep(sweep_mm)
+    dev = select_device(device, precision=settings.precision) if not optic.rotationally_symmetric or settings.method == "2d" else None
+    builder = TableBuilder(optic, spectra=spectra, sweep_mm=sweep, pitch_um=SENSORS[sensor].pixel_pitch_um,
+                           window_px=window_px, settings=settings, device=dev)
+    from .psf.propagate import check_sampling
+
+    for note in check_sampling(optic, settings, spectra[0], depths, sweep, window_px, SENSORS[sensor].pixel_pitch_um, builder.engine.method):
+        console.print(f"[yellow]sampling:[/yellow] {note}")
+    console.print(
+        f"[bold]{optic.name}[/bold] [{optic.content_hash}]: {builder.engine.method} path, {len(spectra)} channel(s) x "
+        f"{len(depths)} depth(s), {settings.wavelength_samples} wavelengths, sweep {sweep[0]:g}-{sweep[1]:g} mm"
+        + (f"; device {dev.describe()}" if dev else "; host (radial path)")
+    )
+    t0 = time.perf_counter()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TimeRemainingColumn(), console=console) as prog:
+        task = prog.add_task("PSF entries", total=len(spectra) * len(depths))
+        table = builder.table(depths, progress=lambda n, tot, info: prog.update(task, completed=n,
+                              description=f"{info['channel']} @ {info['depth_m']:.2f} m ({info['source']})"))
+    write_table(out, table)
+    wall = time.perf_counter() - t0
+    console.print(f"wrote {out}: psf{list(table.psf.shape)} in {wall:.1f} s ({builder.computed} propagated, "
+                  f"{len(spectra) * len(depths) - builder.computed} from the cache)")
+    for c, s in enumerate(spectra):
+        eo = np.asarray(table.attrs["energy_outside"])[c]
+        console.print(f"  {s.channel}: depth variation {depth_variation(table.psf[c]):.3f}, energy outside window "
+                      f"{eo.min():.3%}–{eo.max():.3%}")
+    if plot:
+        plot_cross_sections([(f"{optic.name} {s.channel}", depths, table.psf[c]) for c, s in enumerate(spectra)],
+                            plot, SENSORS[sensor].pixel_pitch_um)
+        console.print(f"figure {plot}")
 
 
 # --------------------------------------------------------------------------------------------

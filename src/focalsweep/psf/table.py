@@ -95,3 +95,115 @@ def load_psf(path: str | Path, depth_m: float | None = None) -> np.ndarray:
     if arr.ndim not in (2, 3):
         raise ConfigError(f"PSF array in {path} must be 2D or (channels, h, w), got shape {arr.shape}.")
     return arr
+
+
+# ------------------------------------------------------------------------------------------------
+# Computing tables: lazily, entry by entry, with a content-addressed entry cache (so an
+# interrupted run resumes with every finished entry, and tables that share entries share work).
+def _entry_key(optic_hash: str, spectrum, depth_m: float, sweep_mm, pitch_um: float, window_px: int, settings) -> str:
+    import hashlib
+
+    from .. import __version__
+
+    d = {
+        "optic": optic_hash, "wl": list(spectrum.wavelengths_nm), "w": list(spectrum.weights), "depth": repr(float(depth_m)),
+        "sweep": [float(s) for s in np.atleast_1d(sweep_mm)], "pitch": pitch_um, "window": window_px,
+        "settings": settings.as_dict(), "version": __version__,
+    }
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:24]
+
+
+class TableBuilder:
+    """Computes (channel, depth) entries on request, reading finished ones from the cache."""
+
+    def __init__(self, optic, *, spectra, sweep_mm, pitch_um: float, window_px: int, settings=None, device=None,
+                 cache: bool = True):
+        from ..paths import cache_dir
+        from .optic import as_optic
+        from .propagate import PSFEngine, PSFSettings
+
+        self.optic = as_optic(optic)
+        self.spectra = list(spectra)
+        self.sweep_mm = sweep_mm
+        self.pitch_um = float(pitch_um)
+        self.window_px = int(window_px)
+        self.settings = settings or PSFSettings()
+        self.engine = PSFEngine(self.optic, settings=self.settings, device=device)
+        self.cache_dir = (cache_dir() / "psf-entries") if cache else None
+        self.computed = 0  # entries propagated by this builder (not read from the cache)
+
+    def entry(self, channel_index: int, depth_m: float):
+        """(psf (M, M), energy_outside, source) for one channel and depth."""
+        spec = self.spectra[channel_index]
+        key = _entry_key(self.optic.content_hash, spec, depth_m, self.sweep_mm, self.pitch_um, self.window_px, self.settings)
+        path = self.cache_dir / f"{key}.npz" if self.cache_dir is not None else None
+        if path is not None and path.is_file():
+            with np.load(path) as z:
+                return z["psf"], float(z["outside"]), "cache"
+        e = self.engine.entry(spec, depth_m, self.sweep_mm, pitch_um=self.pitch_um, window_px=self.window_px)
+        self.computed += 1
+        if path is not None:
+            import io
+
+            buf = io.BytesIO()
+            np.savez(buf, psf=e.psf, outside=e.energy_outside)
+            with atomic_write(path, "wb") as fh:
+                fh.write(buf.getvalue())
+        return e.psf, e.energy_outside, "computed"
+
+    def table(self, depths_m, *, progress=None) -> PSFTable:
+        C, D = len(self.spectra), len(depths_m)
+        psf = np.zeros((C, D, self.window_px, self.window_px))
+        outside = np.zeros((C, D))
+        n = 0
+        for c in range(C):
+            for k, dm in enumerate(depths_m):
+                psf[c, k], outside[c, k], src = self.entry(c, dm)
+                n += 1
+                if progress:
+                    progress(n, C * D, {"channel": self.spectra[c].channel, "depth_m": dm, "source": src})
+        attrs = {
+            "optic": self.optic.name, "optic_hash": self.optic.content_hash, "pitch_um": self.pitch_um,
+            "window_px": self.window_px, "sweep_mm": [float(s) for s in np.atleast_1d(self.sweep_mm)],
+            "method": self.engine.method, "settings": self.settings.as_dict(),
+            "spectra": [{"channel": s.channel, "wavelengths_nm": s.wavelengths_nm, "weights": s.weights} for s in self.spectra],
+            "energy_outside": outside.tolist(),
+        }
+        from .. import __version__
+
+        attrs["code_version"] = __version__
+        return PSFTable(psf, np.asarray(depths_m, dtype=np.float64), "".join(s.channel for s in self.spectra), attrs)
+
+
+def parse_depths(text: str) -> list[float]:
+    """'1.5:9:11' -> 11 depths from 1.5 to 9 m evenly spaced in 1/u (defocus is linear in 1/u);
+    '2,3,inf' -> a list."""
+    try:
+        if ":" in text:
+            a, b, n = text.split(":")
+            a, b, n = float(a), float(b), int(n)
+            if not (0 < a < b) or n < 1:
+                raise ValueError
+            if n == 1:
+                return [a]
+            inv = np.linspace(1 / a, 0.0 if math.isinf(b) else 1 / b, n)
+            return [float(1 / v) if v > 0 else math.inf for v in inv]
+        vals = [math.inf if t.strip() == "inf" else float(t) for t in text.split(",")]
+        if any(v <= 0 for v in vals):
+            raise ValueError
+        return vals
+    except ValueError:
+        raise ConfigError(f"depths {text!r}: use NEAR:FAR:COUNT (e.g. 1.5:9:11) or a list like 2,3,inf (metres, > 0).") from None
+
+
+def parse_sweep(text: str) -> tuple[float, float]:
+    try:
+        if ":" in text:
+            a, b = (float(v) for v in text.split(":"))
+        else:
+            a = b = float(text)
+    except ValueError:
+        raise ConfigError(f"sweep {text!r}: use START:END in mm (e.g. 50.75:51.25) or one distance.") from None
+    if a <= 0 or b < a:
+        raise ConfigError(f"sweep {text!r}: need 0 < START <= END.")
+    return a, b

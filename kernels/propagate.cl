@@ -1,0 +1,70 @@
+/* focalsweep: the 2D path of the PSF engine. Owned by src/focalsweep/psf/propagate.py.
+ *
+ * 1. pupil_average: the area-averaged complex pupil field of one wavelength, from sub-sample
+ *    phases that the host reduced mod 2 pi in float64 (lens + spherical phases), inside the
+ *    circular aperture: t[j, i] = mean over the S x S sub-samples of exp(i phase).
+ * 2. cgemm: C = A B for complex matrices, tiled through local memory (the matrix DFT onto the
+ *    sensor window: T = t Bx, then F = By T).
+ * 3. accumulate_bins: out[i, j] += w * sum of |F|^2 over the OS x OS fine samples of pixel (i, j).
+ */
+#include "common.h"
+
+#ifndef TILE
+#define TILE 16
+#endif
+
+/* phase: (N*S, N*S) row-major, the sub-sample phases in [0, 2 pi); t: (N, N).
+ * Sub-sample (r, c) sits at x = (c + 0.5) * ds - half, y = (r + 0.5) * ds - half. */
+__kernel void pupil_average(__global const float *phase, __global cplx_t *t, const int N, const int S,
+                            const real_t ds, const real_t half_width, const real_t R2) {
+    const int i = get_global_id(0), j = get_global_id(1);
+    const int NS = N * S;
+    real_t re = 0, im = 0;
+    for (int a = 0; a < S; ++a) {
+        const int r = j * S + a;
+        const real_t y = (r + (real_t)0.5) * ds - half_width;
+        for (int b = 0; b < S; ++b) {
+            const int c = i * S + b;
+            const real_t x = (c + (real_t)0.5) * ds - half_width;
+            if (x * x + y * y <= R2) {
+                const real_t ph = (real_t)phase[(size_t)r * NS + c];
+                real_t cs;
+                const real_t sn = sincos(ph, &cs);
+                re += cs;
+                im += sn;
+            }
+        }
+    }
+    const real_t inv = (real_t)1 / (real_t)(S * S);
+    t[(size_t)j * N + i] = (cplx_t)(re * inv, im * inv);
+}
+
+/* C (M x N) = A (M x K) B (K x N), complex, row-major. Global size rounded up to TILE. */
+__kernel void cgemm(__global const cplx_t *A, __global const cplx_t *B, __global cplx_t *C,
+                    const int M, const int N, const int K) {
+    __local cplx_t As[TILE][TILE];
+    __local cplx_t Bs[TILE][TILE];
+    const int col = get_global_id(0), row = get_global_id(1);
+    const int lc = get_local_id(0), lr = get_local_id(1);
+    cplx_t acc = (cplx_t)(0, 0);
+    for (int k0 = 0; k0 < K; k0 += TILE) {
+        const int ka = k0 + lc, kb = k0 + lr;
+        As[lr][lc] = (row < M && ka < K) ? A[(size_t)row * K + ka] : (cplx_t)(0, 0);
+        Bs[lr][lc] = (kb < K && col < N) ? B[(size_t)kb * N + col] : (cplx_t)(0, 0);
+        barrier(CLK_LOCAL_MEM_FENCE);
+        for (int k = 0; k < TILE; ++k) acc += c_mul(As[lr][k], Bs[k][lc]);
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (row < M && col < N) C[(size_t)row * N + col] = acc;
+}
+
+/* F: (M*OS, M*OS) fine field; out: (M, M) pixel energies. */
+__kernel void accumulate_bins(__global const cplx_t *F, __global real_t *out, const int M, const int OS,
+                              const real_t w) {
+    const int i = get_global_id(0), j = get_global_id(1);
+    const int MF = M * OS;
+    real_t acc = 0;
+    for (int a = 0; a < OS; ++a)
+        for (int b = 0; b < OS; ++b) acc += c_abs2(F[(size_t)(j * OS + a) * MF + (i * OS + b)]);
+    out[(size_t)j * M + i] += w * acc;
+}

@@ -1,0 +1,80 @@
+"""PSF metrics: depth invariance, MTF, OTF conditioning; the Fig. 2-like panel."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def depth_variation(psfs: np.ndarray) -> float:
+    """Mean relative L2 deviation of the PSFs of several depths (D, h, w) from their mean.
+    0 for a perfectly depth-invariant PSF (the paper's Fig. 2 claim, as a number)."""
+    p = np.asarray(psfs, dtype=np.float64)
+    p = p / p.sum(axis=(-2, -1), keepdims=True)
+    m = p.mean(axis=0)
+    return float(np.mean(np.linalg.norm((p - m).reshape(len(p), -1), axis=1)) / np.linalg.norm(m))
+
+
+def otf(psf: np.ndarray) -> np.ndarray:
+    p = np.asarray(psf, dtype=np.float64)
+    return np.fft.fft2(np.fft.ifftshift(p / p.sum()))
+
+
+def mtf_radial(psf: np.ndarray, bins: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Radially averaged MTF; frequencies in cycles per pixel (0 .. 0.5)."""
+    h, w = psf.shape
+    m = np.abs(otf(psf))
+    fy, fx = np.meshgrid(np.fft.fftfreq(h), np.fft.fftfreq(w), indexing="ij")
+    fr = np.hypot(fx, fy)
+    bins = bins or min(h, w) // 2
+    edges = np.linspace(0, 0.5, bins + 1)
+    idx = np.digitize(fr.ravel(), edges) - 1
+    ok = (idx >= 0) & (idx < bins)
+    s = np.bincount(idx[ok], m.ravel()[ok], bins)
+    n = np.bincount(idx[ok], minlength=bins)
+    return 0.5 * (edges[1:] + edges[:-1]), s / np.maximum(n, 1)
+
+
+def mtf50(psf: np.ndarray) -> float:
+    """Frequency (cycles/pixel) where the radial MTF first drops below 0.5."""
+    f, m = mtf_radial(psf)
+    below = np.nonzero(m < 0.5)[0]
+    if not below.size:
+        return 0.5
+    i = below[0]
+    if i == 0:
+        return 0.0
+    return float(f[i - 1] + (0.5 - m[i - 1]) * (f[i] - f[i - 1]) / (m[i] - m[i - 1]))
+
+
+def min_otf(psf: np.ndarray, max_freq: float = 0.5) -> float:
+    """Smallest |OTF| up to max_freq cycles/pixel: how well the PSF can be inverted."""
+    h, w = psf.shape
+    fy, fx = np.meshgrid(np.fft.fftfreq(h), np.fft.fftfreq(w), indexing="ij")
+    sel = np.hypot(fx, fy) <= max_freq
+    return float(np.abs(otf(psf))[sel].min())
+
+
+def plot_cross_sections(panels, path, pitch_um: float) -> None:
+    """panels: [(title, depths_m, psfs (D, h, w))]: one subplot of centre-row cross-sections each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..paths import atomic_write
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), dpi=120, squeeze=False)
+    for ax, (title, depths, psfs) in zip(axes[0], panels):
+        h, w = psfs.shape[-2:]
+        x = (np.arange(w) - w // 2) * pitch_um
+        for d, p in zip(depths, psfs):
+            ax.plot(x, p[h // 2] / p.sum(), lw=1, label=f"{d:.2f} m")
+        ax.set_title(f"{title}\ndepth variation {depth_variation(psfs):.3f}", fontsize=8)
+        ax.set_xlabel("x [µm]")
+        ax.set_xlim(x[0] * 0.4, x[-1] * 0.4)
+    axes[0][0].set_ylabel("PSF (centre row, sum-normalized)")
+    axes[0][-1].legend(fontsize=6)
+    fig.tight_layout()
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png")
+    plt.close(fig)

@@ -1,0 +1,81 @@
+"""What the PSF engine propagates through: a lens's phase at any point and wavelength.
+
+``DOEOptic`` wraps a :class:`~focalsweep.optics.doe.LensDesign` (phase from the quantized
+height map with the material's dispersion: phi = 2 pi (n(lambda) - 1) h / lambda). ``IdealLens``
+is a perfect thin lens (phase -k (sqrt(r^2 + f^2) - f), which focuses a point at infinity
+exactly at f). Both have a circular aperture.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..optics.doe import LensDesign
+
+
+@dataclass(frozen=True)
+class IdealLens:
+    focal_length_mm: float = 50.0
+    aperture_diameter_mm: float = 8.0
+    name: str = "ideal"
+
+    @property
+    def aperture_radius_mm(self) -> float:
+        return self.aperture_diameter_mm / 2
+
+    rotationally_symmetric = True
+
+    def phase_rad(self, x_mm, y_mm, wavelength_nm: float):
+        r2 = np.asarray(x_mm) ** 2 + np.asarray(y_mm) ** 2
+        f = self.focal_length_mm
+        k = 2 * math.pi / (wavelength_nm * 1e-6)
+        return -k * r2 / (np.sqrt(r2 + f * f) + f)
+
+    def finest_feature_um(self) -> float:
+        return math.inf
+
+    @property
+    def content_hash(self) -> str:
+        return f"ideal-f{self.focal_length_mm:g}-D{self.aperture_diameter_mm:g}"
+
+
+@dataclass(frozen=True)
+class DOEOptic:
+    design: LensDesign
+
+    @property
+    def name(self) -> str:
+        return self.design.name
+
+    @property
+    def aperture_radius_mm(self) -> float:
+        return self.design.aperture_radius_mm
+
+    @property
+    def rotationally_symmetric(self) -> bool:
+        f = self.design.fusion
+        regions_share = len(set(f.focus_of_region())) == len(f.focus_of_region())
+        return f.scheme == "rings" or (f.n_sectors == 1 and regions_share)
+
+    def height_um(self, x_mm, y_mm):
+        return self.design.height_um(x_mm, y_mm)
+
+    def phase_rad(self, x_mm, y_mm, wavelength_nm: float):
+        n = self.design.index(wavelength_nm)
+        return 2 * math.pi * (n - 1) * self.height_um(x_mm, y_mm) * 1e-3 / (wavelength_nm * 1e-6)
+
+    def finest_feature_um(self) -> float:
+        return self.design.fabrication_report()["finest_level_um"]
+
+    @property
+    def content_hash(self) -> str:
+        return self.design.content_hash
+
+
+def as_optic(obj):
+    if isinstance(obj, LensDesign):
+        return DOEOptic(obj)
+    return obj

@@ -1,0 +1,348 @@
+"""Swept, pixel-integrated PSFs (Eq. 3 of the paper); host scheduling of kernels/propagate.cl.
+
+For one colour channel c and one object distance u:
+
+    P_c(x) = sum_lambda w_lambda sum_d w_d  pixel_integral( |U(x; u, d, lambda)|^2 )
+
+with wavelength samples and weights from the channel's spectrum (psf/spectrum.py) and sensor
+positions d at the midpoints of equal bins over the sweep (the time integral of a
+constant-velocity sweep). U is the scalar Fresnel field with exact spherical pupil phases (see
+psf/radial.py). The foci of a multi-focal lens interfere: the fields of all zones are summed
+before the intensity is taken, and the multi-order behaviour of the quantized 4 pi profile comes
+out of the propagation (the area-averaged transmittance carries every order).
+
+Two paths, chosen per optic:
+
+``radial``
+    rotationally symmetric optics (rings, one Fresnel lens, the ideal lens): a 1D Hankel
+    transform on one fixed frequency grid, one matrix product for all (lambda, d) of an entry.
+``2d``
+    everything else (the novem-focal sectors): the pupil field of each wavelength is synthesised
+    on the device from sub-sample phases reduced mod 2 pi in float64 on the host
+    (``pupil_average``), shared by every depth and sensor position; the residual defocus
+    exp(i pi (1/u + 1/d - 1/d_ref) r^2 / lambda) is separable and folded, in float64, into the
+    matrix-DFT factors, which map the pupil straight onto the sensor window at the sensor pitch
+    times ``oversample`` (no full-field FFT, no resampling); ``accumulate_bins`` squares, bins
+    to pixels and accumulates with the spectral and sweep weights. The two matrix products run
+    through host BLAS on zero-copy mapped buffers on CPU devices and through the tiled ``cgemm``
+    kernel elsewhere (``gemm=`` overrides; the choice is logged).
+
+The output window is ``window_px`` square at the sensor pitch, centred (centre pixel at index
+window_px // 2, the solver's convention), normalized to sum 1; the energy that fell outside the
+window is reported.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from ..errors import ConfigError
+from .optic import as_optic
+from .radial import RadialGrid, hankel_profiles, pixel_integrate_radial
+from .spectrum import ChannelSpectrum
+
+log = logging.getLogger("focalsweep.psf")
+
+
+@dataclass(frozen=True)
+class PSFSettings:
+    pupil_n: int = 1024  # 2D pupil samples per side
+    subsamples: int = 4  # sub-samples per pupil sample side (2D) / per annulus (radial)
+    radial_annuli: int = 2000
+    wavelength_samples: int = 5
+    sweep_factor: float = 2.0  # sweep samples = factor x (sweep in 1/d) / (lambda / a^2), >= 3
+    sweep_samples: int | None = None  # explicit count overrides the factor
+    oversample: int = 3  # fine samples per pixel side
+    precision: str = "float32"
+    method: str = "auto"  # auto | radial | 2d
+    gemm: str = "auto"  # auto | host | opencl
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=3, sweep_factor=1.0, oversample=2),
+    "default": PSFSettings(),
+    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=9, sweep_factor=4.0, oversample=5),
+}
+
+
+def preset(name: str, **overrides) -> PSFSettings:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown accuracy preset {name!r}; use {', '.join(PRESETS)}.")
+    try:
+        return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+    except TypeError as exc:
+        raise ConfigError(f"unknown PSF setting: {exc}") from None
+
+
+def sweep_positions(sweep_mm, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor distances and weights: midpoints of n equal bins of the sweep (or one position)."""
+    d1, d2 = (float(sweep_mm), float(sweep_mm)) if np.ndim(sweep_mm) == 0 else (float(sweep_mm[0]), float(sweep_mm[1]))
+    if d2 < d1:
+        raise ConfigError(f"sweep interval {d1}-{d2} mm is reversed; give start <= end.")
+    if d1 <= 0:
+        raise ConfigError(f"sensor distances must be positive, got {d1} mm.")
+    if d2 == d1 or n <= 1:
+        return np.array([0.5 * (d1 + d2)]), np.array([1.0])
+    edges = np.linspace(d1, d2, n + 1)
+    return 0.5 * (edges[1:] + edges[:-1]), np.full(n, 1.0 / n)
+
+
+def default_sweep_samples(sweep_mm, aperture_radius_mm: float, wavelength_nm: float, factor: float) -> int:
+    """From the depth of focus (about +-2 lambda / a^2 in 1/u + 1/d): factor samples per lambda/a^2."""
+    if np.ndim(sweep_mm) == 0 or sweep_mm[0] == sweep_mm[1]:
+        return 1
+    dP = 1.0 / sweep_mm[0] - 1.0 / sweep_mm[1]
+    lam = wavelength_nm * 1e-6
+    return max(3, int(math.ceil(factor * dP * aperture_radius_mm**2 / lam)) + 1)
+
+
+def check_sampling(optic, settings: PSFSettings, spectrum: ChannelSpectrum, depths_m, sweep_mm,
+                   window_px: int, pitch_um: float, method: str) -> list[str]:
+    """Sampling the engine needs, against what the settings give: errors raise, warnings return."""
+    R = optic.aperture_radius_mm
+    lam_min = min(spectrum.wavelengths_nm) * 1e-6
+    d = np.atleast_1d(sweep_mm).astype(float)
+    d_ref = float(d.mean())
+    u = np.array([np.inf if not math.isfinite(x) else x * 1e3 for x in depths_m])
+    P = np.concatenate([1 / uu + 1 / d for uu in u])
+    dP = np.abs(P - 1 / d_ref).max()
+    notes = []
+    # residual defocus chirp at the rim must be sampled (2D: per pupil sample; radial: per annulus)
+    step = (2 * R / settings.pupil_n) if method == "2d" else (R / settings.radial_annuli)
+    f_loc = R * dP / lam_min  # cycles / mm
+    if f_loc * step > 0.5:
+        raise ConfigError(
+            f"the pupil sampling ({step * 1e3:.2f} um) cannot follow the defocus chirp at the rim "
+            f"({f_loc:.1f} cycles/mm needs <= {0.5 / f_loc * 1e3:.2f} um): raise "
+            f"{'pupil_n' if method == '2d' else 'radial_annuli'} or narrow the depth/sweep range."
+        )
+    if method == "2d":
+        # the window must fit inside one period of the sampled pupil's spectrum
+        x_alias = lam_min * d.min() / (2 * step)
+        half_window = window_px * pitch_um * 1e-3 / 2 * math.sqrt(2)
+        if half_window > x_alias:
+            raise ConfigError(
+                f"the sensor window ({half_window:.3f} mm half-diagonal) exceeds the alias-free field "
+                f"of a {settings.pupil_n}-sample pupil ({x_alias:.3f} mm): raise pupil_n or shrink the window."
+            )
+    sub = step / settings.subsamples * 1e3
+    feat = optic.finest_feature_um()
+    if math.isfinite(feat) and sub > feat:
+        notes.append(
+            f"sub-samples of {sub:.2f} um do not resolve the finest level ({feat:.2f} um); the "
+            "area average is then approximate (raise subsamples; see bench/psf.py for the error)."
+        )
+    # intensity must be sampled finer than its band limit lambda d / (2 R) per fine sample
+    fine = pitch_um * 1e-3 / settings.oversample
+    nyq = lam_min * d.min() / (4 * R)
+    if fine > nyq * 2:
+        notes.append(
+            f"{settings.oversample} samples per {pitch_um} um pixel ({fine * 1e3:.2f} um) undersample the "
+            f"intensity (band limit {nyq * 1e3:.2f} um); pixel integration is approximate (raise oversample)."
+        )
+    return notes
+
+
+@dataclass
+class PSFEntry:
+    psf: np.ndarray  # (M, M), sums to 1
+    energy_outside: float
+    seconds: float
+    method: str
+
+
+class PSFEngine:
+    """Computes PSF entries for one optic; keeps per-wavelength pupils of the 2D path."""
+
+    def __init__(self, optic, *, settings: PSFSettings | None = None, device=None):
+        self.optic = as_optic(optic)
+        self.settings = settings or PSFSettings()
+        method = self.settings.method
+        if method == "auto":
+            method = "radial" if self.optic.rotationally_symmetric else "2d"
+        if method == "radial" and not self.optic.rotationally_symmetric:
+            raise ConfigError(f"{self.optic.name} is not rotationally symmetric: the radial path does not apply; use method='2d'.")
+        if method not in ("radial", "2d"):
+            raise ConfigError(f"method must be auto, radial or 2d, got {method!r}.")
+        self.method = method
+        self._device = device
+        self._pupils: dict = {}
+        self._grid = None
+
+    # ------------------------------------------------------------------------------------------
+    def entry(self, spectrum: ChannelSpectrum, depth_m: float, sweep_mm, *, pitch_um: float, window_px: int) -> PSFEntry:
+        t0 = time.perf_counter()
+        s = self.settings
+        lam_c = float(np.dot(spectrum.wavelengths_nm, spectrum.weights))
+        n_d = s.sweep_samples or default_sweep_samples(sweep_mm, self.optic.aperture_radius_mm, lam_c, s.sweep_factor)
+        ds, wd = sweep_positions(sweep_mm, n_d)
+        u_mm = math.inf if not math.isfinite(depth_m) else depth_m * 1e3
+        if u_mm <= ds.max() and math.isfinite(u_mm):
+            raise ConfigError(f"object distance {depth_m} m is not in front of the lens beyond the sensor distance.")
+        if self.method == "radial":
+            energy, total = self._radial(spectrum, u_mm, ds, wd, pitch_um, window_px)
+        else:
+            energy, total = self._2d(spectrum, u_mm, ds, wd, pitch_um, window_px)
+        s_in = float(energy.sum())
+        outside = max(0.0, 1.0 - s_in / total)
+        if not s_in > 0:
+            raise ConfigError("no energy reached the sensor window; check the sweep and depths.")
+        return PSFEntry(energy / s_in, outside, time.perf_counter() - t0, self.method)
+
+    # -- radial ---------------------------------------------------------------------------------
+    def _radial(self, spectrum, u_mm, ds, wd, pitch_um, window_px):
+        s = self.settings
+        if self._grid is None:
+            self._grid = RadialGrid(self.optic.aperture_radius_mm, s.radial_annuli, 2 * s.subsamples)
+        g = self._grid
+        p = pitch_um * 1e-3
+        rho_max = (window_px / 2 + 1) * p * math.sqrt(2)
+        lam_max = max(spectrum.wavelengths_nm) * 1e-6
+        lam_min = min(spectrum.wavelengths_nm) * 1e-6
+        n_rho = int(math.ceil(rho_max / (p / s.oversample / 4))) + 2
+        q = np.linspace(0.0, rho_max / (lam_min * ds.min()), n_rho)
+        fields, scale, weights = [], [], []
+        for lam_nm, wl in zip(spectrum.wavelengths_nm, spectrum.weights):
+            for d, w in zip(ds, wd):
+                fields.append(g.transmittance(self.optic, lam_nm, u_mm, d))
+                scale.append(lam_nm * 1e-6 * d)
+                weights.append(wl * w)
+        prof = hankel_profiles(g, np.array(fields), q)  # (n, n_rho) |U~(q)|^2
+        rho = np.linspace(0.0, rho_max, n_rho)
+        acc = np.zeros(n_rho)
+        for k in range(len(fields)):
+            lamd = scale[k]
+            # I(rho) = |U~(rho / (lambda d))|^2 / (lambda d)^2
+            acc += weights[k] * np.interp(rho / lamd, q, prof[k], right=0.0) / lamd**2
+        energy = pixel_integrate_radial(rho, acc, window_px, pitch_um, s.oversample)
+        total = float(np.pi * self.optic.aperture_radius_mm**2)  # unit-amplitude illumination
+        return energy, total
+
+    # -- 2D -------------------------------------------------------------------------------------
+    def _dev(self):
+        if self._device is None:
+            from ..device import select_device
+
+            self._device = select_device(precision=self.settings.precision)
+        return self._device
+
+    def _gemm_backend(self) -> str:
+        g = self.settings.gemm
+        if g == "auto":
+            g = "host" if self._dev().info.is_cpu else "opencl"
+            log.info("PSF matrix products: %s (%s device)", g, self._dev().info.device_type)
+        if g not in ("host", "opencl"):
+            raise ConfigError(f"gemm must be auto, host or opencl, got {g!r}.")
+        return g
+
+    def _subsample_fields(self, d_ref):
+        """lambda-independent float64 fields at the sub-samples (computed once per engine)."""
+        key = ("fields", d_ref)
+        if key not in self._pupils:
+            s = self.settings
+            R = self.optic.aperture_radius_mm
+            ns = s.pupil_n * s.subsamples
+            ds_ = 2 * R / ns
+            xs = (np.arange(ns) + 0.5) * ds_ - R
+            X, Y = np.meshgrid(xs, xs)
+            r2 = X * X + Y * Y
+            sphere = r2 / (np.sqrt(r2 + d_ref * d_ref) + d_ref)  # OPD of the sensor-side sphere, mm
+            self._pupils[key] = (X, Y, sphere, ds_)
+        return self._pupils[key]
+
+    def pupil(self, wavelength_nm: float, d_ref: float):
+        """Device array (N, N) of the area-averaged pupil field at the reference sensor distance."""
+        key = ("pupil", wavelength_nm, d_ref)
+        if key in self._pupils:
+            return self._pupils[key]
+        import pyopencl.array as cla
+
+        dev = self._dev()
+        s = self.settings
+        X, Y, sphere, ds_ = self._subsample_fields(d_ref)
+        k = 2 * math.pi / (wavelength_nm * 1e-6)
+        phase = np.mod(self.optic.phase_rad(X, Y, wavelength_nm) + k * sphere, 2 * math.pi).astype(np.float32)
+        ph = cla.to_device(dev.queue, phase)
+        t = cla.empty(dev.queue, (s.pupil_n, s.pupil_n), dev.complex_dtype)
+        R = self.optic.aperture_radius_mm
+        rdt = dev.real_dtype
+        dev.kernel("propagate.cl", "pupil_average")(
+            dev.queue, (s.pupil_n, s.pupil_n), None, ph.data, t.data, np.int32(s.pupil_n), np.int32(s.subsamples),
+            rdt.type(ds_), rdt.type(R), rdt.type(R * R),
+        )
+        self._pupils[key] = t
+        return t
+
+    def _gemm(self, A, B, C):
+        """C = A @ B on device arrays."""
+        if self._gemm_backend() == "host":
+            import pyopencl as cl
+
+            q = self._dev().queue
+            maps = []
+            try:
+                hs = []
+                for arr, flags in ((A, cl.map_flags.READ), (B, cl.map_flags.READ), (C, cl.map_flags.WRITE_INVALIDATE_REGION)):
+                    h, _ = cl.enqueue_map_buffer(q, arr.base_data, flags, arr.offset, arr.shape, arr.dtype, is_blocking=True)
+                    maps.append(h)
+                    hs.append(h)
+                np.matmul(hs[0], hs[1], out=hs[2])
+            finally:
+                for h in maps:
+                    h.base.release(q)
+        else:
+            dev = self._dev()
+            M, K = A.shape
+            N = B.shape[1]
+            T = 16
+            gs = (-(-N // T) * T, -(-M // T) * T)
+            dev.kernel("propagate.cl", "cgemm", {"TILE": T})(dev.queue, gs, (T, T), A.data, B.data, C.data,
+                                                              np.int32(M), np.int32(N), np.int32(K))
+
+    def _2d(self, spectrum, u_mm, ds, wd, pitch_um, window_px):
+        import pyopencl.array as cla
+
+        dev = self._dev()
+        s = self.settings
+        R = self.optic.aperture_radius_mm
+        N = s.pupil_n
+        d_ref = float(np.mean(ds))
+        delta = 2 * R / N
+        xi = (np.arange(N) + 0.5) * delta - R
+        p = pitch_um * 1e-3
+        mf = window_px * s.oversample
+        xf = (np.arange(window_px)[:, None] - window_px // 2) * p + ((np.arange(s.oversample) + 0.5) / s.oversample - 0.5)[None, :] * p
+        xf = xf.ravel()
+        out = cla.zeros(dev.queue, (window_px, window_px), dev.real_dtype)
+        Bx = cla.empty(dev.queue, (N, mf), dev.complex_dtype)
+        ByT = cla.empty(dev.queue, (mf, N), dev.complex_dtype)
+        Tm = cla.empty(dev.queue, (N, mf), dev.complex_dtype)
+        F = cla.empty(dev.queue, (mf, mf), dev.complex_dtype)
+        acc_k = dev.kernel("propagate.cl", "accumulate_bins")
+        total = 0.0
+        for lam_nm, wl in zip(spectrum.wavelengths_nm, spectrum.weights):
+            lam = lam_nm * 1e-6
+            t = self.pupil(lam_nm, d_ref)
+            for d, w in zip(ds, wd):
+                dP = (0.0 if not math.isfinite(u_mm) else 1.0 / u_mm) + 1.0 / d - 1.0 / d_ref
+                # float64 phases, reduced mod 2 pi, then complex64: chirp x DFT factor
+                ph = np.mod(math.pi * dP * xi[:, None] ** 2 / lam - 2 * math.pi * xi[:, None] * xf[None, :] / (lam * d), 2 * math.pi)
+                b = np.exp(1j * ph).astype(dev.complex_dtype)
+                Bx.set(np.ascontiguousarray(b))
+                ByT.set(np.ascontiguousarray(b.T))
+                self._gemm(t, Bx, Tm)  # rows: y samples of the pupil; columns: fine x on the sensor
+                self._gemm(ByT, Tm, F)
+                scale = (delta * delta / (lam * d)) ** 2 * (p / s.oversample) ** 2
+                rdt = dev.real_dtype
+                acc_k(dev.queue, (window_px, window_px), None, F.data, out.data, np.int32(window_px),
+                      np.int32(s.oversample), rdt.type(wl * w * scale))
+        total = float(np.pi * R * R)
+        return out.get().astype(np.float64), total

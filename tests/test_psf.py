@@ -1,0 +1,233 @@
+"""The PSF engine against closed forms: Airy, defocus, efficiency of a quantized kinoform,
+energy; the radial path against the 2D path; kernels against numpy float64."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pyopencl.array as cla
+import pytest
+import scipy.special as sps
+
+from focalsweep.errors import ConfigError
+from focalsweep.optics.doe import single_fresnel, tri_focal
+from focalsweep.optics.materials import refractive_index
+from focalsweep.psf.metrics import depth_variation, min_otf, mtf50
+from focalsweep.psf.optic import DOEOptic, IdealLens
+from focalsweep.psf.propagate import PSFEngine, PSFSettings, check_sampling, sweep_positions
+from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
+
+MONO = ChannelSpectrum("g", (550.0,), (1.0,))
+LAM = 550e-6
+F_NUM = 50.0 / 8.0
+
+
+def airy(r_mm, lam=LAM, d=50.0, a=4.0):
+    v = 2 * np.pi * a * r_mm / (lam * d)
+    return np.where(v > 0, (2 * sps.j1(v) / np.where(v > 0, v, 1)) ** 2, 1.0)
+
+
+@pytest.mark.parametrize("method", ["radial", "2d"])
+def test_in_focus_ideal_lens_is_airy(method, device):
+    pitch = LAM * F_NUM / 8 * 1e3  # lambda F# / 8, in um
+    eng = PSFEngine(IdealLens(50.0, 8.0), settings=PSFSettings(method=method, oversample=1, pupil_n=512, subsamples=2), device=device)
+    e = eng.entry(MONO, math.inf, 50.0, pitch_um=pitch, window_px=129)
+    x = (np.arange(129) - 64) * pitch * 1e-3
+    X, Y = np.meshgrid(x, x)
+    ref = airy(np.hypot(X, Y))
+    assert np.abs(e.psf / e.psf.max() - ref).max() < (1e-3 if method == "radial" else 1e-4)
+    # energy (Parseval): the energy outside the window equals the analytic Airy energy outside it
+    fine = 8
+    xs = (np.arange(129 * fine) - (129 * fine - 1) / 2) * pitch * 1e-3 / fine
+    Xs, Ys = np.meshgrid(xs, xs)
+    integral = airy(np.hypot(Xs, Ys)).sum() * (pitch * 1e-3 / fine) ** 2
+    # unit-amplitude pupil of area A = pi a^2: peak intensity (A / (lambda d))^2, total energy A
+    A = np.pi * 4.0**2
+    airy_outside = 1 - A / (LAM * 50.0) ** 2 * integral
+    assert abs(e.energy_outside - airy_outside) < 1e-3
+
+
+def test_defocus_on_axis_is_sinc_squared():
+    """I(0) of a uniform circular pupil ∝ sinc^2(a^2 psi / (2 lambda)), psi = 1/u + 1/d - 1/f.
+    The closed form is paraxial; the engine keeps the exact spherical phases, so the check runs at
+    f/25 (a = 1 mm), where the r^4 terms are negligible (at f/6.25 they shift it by 0.3 %)."""
+    a = 1.0
+    lens = IdealLens(50.0, 2 * a)
+    eng = PSFEngine(lens, settings=PSFSettings(method="radial", radial_annuli=4000, oversample=1))
+    # tiny pixels so the centre pixel samples the on-axis intensity
+    vals = []
+    psis = np.array([0.0, 0.3, 0.7, 1.0, 1.6]) * 2 * LAM / a**2  # fractions of the first zero
+    for psi in psis:
+        d = 1.0 / (1.0 / 50.0 + psi)
+        e = eng.entry(MONO, math.inf, d, pitch_um=0.05, window_px=3)
+        vals.append(e.psf[1, 1] * (1 - e.energy_outside) * (LAM * d) ** 2)  # undo the 1/(lambda d)^2
+    vals = np.array(vals) / vals[0]
+    pred = np.sinc(a**2 * psis / (2 * LAM)) ** 2
+    np.testing.assert_allclose(vals, pred, atol=1e-3)
+
+
+@dataclass(frozen=True)
+class OrderReference:
+    """A continuous lens carrying the order-m wavefront of the kinoform: m/p x its design phase."""
+
+    f: float
+    lam0: float
+    m: int
+    p: int
+    name = "order-reference"
+    rotationally_symmetric = True
+    aperture_radius_mm = 4.0
+
+    def finest_feature_um(self):
+        return math.inf
+
+    def phase_rad(self, x, y, lam):
+        r2 = x * x + y * y
+        k0 = 2 * math.pi / (self.lam0 * 1e-6)
+        return -self.m / self.p * k0 * r2 / (np.sqrt(r2 + self.f**2) + self.f)
+
+
+def _peak(optic, lam, d, st):
+    e = PSFEngine(optic, settings=st).entry(ChannelSpectrum("g", (lam,), (1.0,)), math.inf, d, pitch_um=0.3, window_px=5)
+    return e.psf[2, 2] * (1 - e.energy_outside)
+
+
+@pytest.mark.parametrize("lam", [460.0, 550.0, 640.0])
+def test_quantized_kinoform_efficiency(lam):
+    """eta_m = sinc^2(m/L) [sin pi(p alpha - m) / (L sin(pi(p alpha - m)/L))]^2 from the propagation:
+    the focal peak of each order against a continuous lens with the same order-m wavefront."""
+    L, p, lam0 = 16, 2, 550.0
+    doe = DOEOptic(single_fresnel(50.0, lam0, levels=L, phase_order=p))
+    st = PSFSettings(method="radial", radial_annuli=8000, subsamples=16, oversample=1)
+    n = lambda w: refractive_index("fused_silica", w)  # noqa: E731
+    alpha = lam0 * (n(lam) - 1) / (lam * (n(lam0) - 1))
+    for m in (1, 2, 3):
+        x = p * alpha - m
+        pred = np.sinc(m / L) ** 2 * ((np.sin(np.pi * x) / (L * np.sin(np.pi * x / L))) ** 2 if abs(x) > 1e-12 else 1.0)
+        fm = 50.0 * p * lam0 / (m * lam)
+        got = _peak(doe, lam, fm, st) / _peak(OrderReference(50.0, lam0, m, p), lam, fm, st)
+        assert got == pytest.approx(pred, abs=0.005), (lam, m)
+    if lam == 550.0:
+        assert pred == pytest.approx(0.0, abs=1e-12)
+        assert np.sinc(p / L) ** 2 == pytest.approx(0.9496, abs=1e-4)
+
+
+def test_radial_path_matches_2d_path(device):
+    optic = DOEOptic(tri_focal())
+    kw = dict(pitch_um=6.45, window_px=32)
+    rad = PSFEngine(optic, settings=PSFSettings(method="radial", oversample=3, sweep_samples=3)).entry(MONO, 2.0, (50.75, 51.25), **kw)
+    two = PSFEngine(optic, settings=PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=3, sweep_samples=3), device=device).entry(MONO, 2.0, (50.75, 51.25), **kw)
+    rel = np.linalg.norm(rad.psf - two.psf) / np.linalg.norm(rad.psf)
+    assert rel < 0.03, rel
+    assert abs(rad.energy_outside - two.energy_outside) < 0.01
+
+
+def test_float32_matches_float64_2d(device, device64):
+    optic = DOEOptic(tri_focal())
+    st = PSFSettings(method="2d", pupil_n=256, subsamples=2, oversample=2, sweep_samples=2)
+    a = PSFEngine(optic, settings=st, device=device).entry(MONO, 3.0, (50.75, 51.25), pitch_um=6.45, window_px=24)
+    b = PSFEngine(optic, settings=st, device=device64).entry(MONO, 3.0, (50.75, 51.25), pitch_um=6.45, window_px=24)
+    assert np.abs(a.psf - b.psf).max() < 1e-4 * b.psf.max() * 10
+
+
+def test_opencl_gemm_matches_host(device):
+    optic = DOEOptic(tri_focal())
+    kw = dict(pitch_um=6.45, window_px=16)
+    base = dict(method="2d", pupil_n=128, subsamples=2, oversample=2, sweep_samples=2)
+    a = PSFEngine(optic, settings=PSFSettings(**base, gemm="host"), device=device).entry(MONO, 3.0, (50.75, 51.25), **kw)
+    b = PSFEngine(optic, settings=PSFSettings(**base, gemm="opencl"), device=device).entry(MONO, 3.0, (50.75, 51.25), **kw)
+    np.testing.assert_allclose(a.psf, b.psf, atol=1e-5 * a.psf.max())
+
+
+# -- kernels against numpy float64 -----------------------------------------------------------
+def test_pupil_average_kernel(device):
+    N, S, R = 6, 3, 1.0
+    ns = N * S
+    rng = np.random.default_rng(0)
+    phase = rng.uniform(0, 2 * np.pi, (ns, ns)).astype(np.float32)
+    ds = 2 * R / ns
+    xs = (np.arange(ns) + 0.5) * ds - R
+    X, Y = np.meshgrid(xs, xs)
+    ref = (np.exp(1j * phase.astype(np.float64)) * (X**2 + Y**2 <= R * R)).reshape(N, S, N, S).mean(axis=(1, 3))
+    t = cla.empty(device.queue, (N, N), np.complex64)
+    device.kernel("propagate.cl", "pupil_average")(device.queue, (N, N), None, cla.to_device(device.queue, phase).data,
+                                                   t.data, np.int32(N), np.int32(S), np.float32(ds), np.float32(R), np.float32(R * R))
+    np.testing.assert_allclose(t.get(), ref, atol=2e-6)
+
+
+@pytest.mark.parametrize("shape", [(5, 7, 3), (33, 17, 40), (16, 16, 16)])
+def test_cgemm_kernel(device, shape):
+    M, N, K = shape
+    rng = np.random.default_rng(1)
+    A = (rng.standard_normal((M, K)) + 1j * rng.standard_normal((M, K)))
+    B = (rng.standard_normal((K, N)) + 1j * rng.standard_normal((K, N)))
+    C = cla.empty(device.queue, (M, N), np.complex64)
+    gs = (-(-N // 16) * 16, -(-M // 16) * 16)
+    device.kernel("propagate.cl", "cgemm", {"TILE": 16})(
+        device.queue, gs, (16, 16), cla.to_device(device.queue, A.astype(np.complex64)).data,
+        cla.to_device(device.queue, B.astype(np.complex64)).data, C.data, np.int32(M), np.int32(N), np.int32(K))
+    np.testing.assert_allclose(C.get(), A @ B, atol=1e-5 * np.sqrt(K) * 4)
+
+
+def test_accumulate_bins_kernel(device):
+    M, OS = 4, 3
+    rng = np.random.default_rng(2)
+    F = rng.standard_normal((M * OS, M * OS)) + 1j * rng.standard_normal((M * OS, M * OS))
+    out = cla.to_device(device.queue, np.ones((M, M), np.float32))
+    device.kernel("propagate.cl", "accumulate_bins")(device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data,
+                                                     out.data, np.int32(M), np.int32(OS), np.float32(0.5))
+    ref = 1 + 0.5 * (np.abs(F) ** 2).reshape(M, OS, M, OS).sum(axis=(1, 3))
+    np.testing.assert_allclose(out.get(), ref, rtol=1e-5)
+
+
+# -- the paper's claims and the settings ------------------------------------------------------
+def test_multifocal_sweep_varies_less_with_depth_than_single_focus():
+    """Fig. 2: over 1.5-9 m the tri-focal lens with a 0.5 mm sweep varies less than one Fresnel
+    lens with the same sweep."""
+    depths = [1.5, 2.2, 3.5, 5.5, 9.0]
+    st = PSFSettings(method="radial", radial_annuli=1500, sweep_samples=7, oversample=2)
+    kw = dict(pitch_um=6.45, window_px=48)
+    out = {}
+    for name, design in (("tri", tri_focal()), ("single", single_fresnel(50.0, 550.0))):
+        eng = PSFEngine(DOEOptic(design), settings=st)
+        out[name] = np.stack([eng.entry(MONO, d, (50.75, 51.25), **kw).psf for d in depths])
+    # measured: 0.53 against 0.95
+    assert depth_variation(out["tri"]) < 0.7 * depth_variation(out["single"])
+    assert 0 < mtf50(out["tri"][2]) <= 0.5 and 0 < min_otf(out["tri"][2], 0.25) < 1
+
+
+def test_sweep_positions_and_errors():
+    d, w = sweep_positions((50.75, 51.25), 5)
+    np.testing.assert_allclose(d, 50.75 + (np.arange(5) + 0.5) * 0.1)
+    assert w.sum() == pytest.approx(1.0)
+    with pytest.raises(ConfigError, match="reversed"):
+        sweep_positions((51.0, 50.0), 3)
+
+
+def test_sampling_check_refuses_coarse_pupils():
+    optic = DOEOptic(tri_focal())
+    with pytest.raises(ConfigError, match="pupil sampling"):
+        check_sampling(optic, PSFSettings(method="2d", pupil_n=16), MONO, [0.2], (50.75, 51.25), 64, 6.45, "2d")
+    notes = check_sampling(optic, PSFSettings(method="2d", pupil_n=512, subsamples=1), MONO, [2.0], (50.75, 51.25), 64, 6.45, "2d")
+    assert any("do not resolve" in n for n in notes)
+
+
+def test_radial_refused_for_sectors():
+    from focalsweep.optics.doe import novem_focal
+
+    with pytest.raises(ConfigError, match="not rotationally symmetric"):
+        PSFEngine(DOEOptic(novem_focal()), settings=PSFSettings(method="radial"))
+
+
+def test_spectra():
+    s = channel_spectra("rgb", "narrowband", 7)
+    assert [c.channel for c in s] == ["r", "g", "b"]
+    for c, centre in zip(s, (640, 550, 460)):
+        assert sum(c.weights) == pytest.approx(1.0)
+        assert np.dot(c.wavelengths_nm, c.weights) == pytest.approx(centre, abs=1e-6)
+    b = channel_spectra("g", "broadband", 31)[0]
+    assert min(b.wavelengths_nm) > 400 and max(b.wavelengths_nm) < 700
+    with pytest.raises(ConfigError):
+        channel_spectra("x")

@@ -1,0 +1,88 @@
+"""PSF tables: lazy, cached by content, resumable; the `focalsweep psf` command."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from focalsweep.cli import app
+from focalsweep.errors import ConfigError
+from focalsweep.optics.doe import tri_focal
+from focalsweep.psf.optic import DOEOptic, IdealLens
+from focalsweep.psf.propagate import PSFSettings
+from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.psf.table import TableBuilder, parse_depths, parse_sweep, read_table, write_table
+
+FAST = PSFSettings(method="radial", radial_annuli=600, subsamples=2, wavelength_samples=2, sweep_samples=3, oversample=2)
+
+
+def _builder(**kw):
+    return TableBuilder(DOEOptic(tri_focal()), spectra=channel_spectra("rgb", "narrowband", 2), sweep_mm=(50.75, 51.25),
+                        pitch_um=6.45, window_px=16, settings=FAST, **kw)
+
+
+def test_entries_are_cached_and_a_run_resumes(tmp_path):
+    depths = [1.5, 3.0, 9.0]
+    b = _builder()
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def interrupt(n, total, info):
+        calls.append(info["source"])
+        if n == 4:
+            raise Stop  # the run dies after 4 of 9 entries
+
+    with pytest.raises(Stop):
+        b.table(depths, progress=interrupt)
+    assert b.computed == 4
+    b2 = _builder()
+    t = b2.table(depths)
+    assert b2.computed == 5  # only the missing entries are propagated
+    b3 = _builder()
+    t3 = b3.table(depths)
+    assert b3.computed == 0
+    np.testing.assert_array_equal(t.psf, t3.psf)
+    np.testing.assert_allclose(t.psf.sum(axis=(-2, -1)), 1.0)
+    write_table(tmp_path / "t.h5", t)
+    back = read_table(tmp_path / "t.h5")
+    assert back.psf.shape == (3, 3, 16, 16) and back.channels == "rgb"
+    np.testing.assert_allclose(back.depth_m, depths)
+
+
+def test_a_different_setting_is_a_different_entry():
+    b = _builder()
+    b.table([2.0])
+    other = TableBuilder(DOEOptic(tri_focal()), spectra=channel_spectra("rgb", "narrowband", 2), sweep_mm=(50.75, 51.25),
+                         pitch_um=6.45, window_px=16, settings=PSFSettings(**{**FAST.as_dict(), "oversample": 3}))
+    other.table([2.0])
+    assert other.computed == 3
+
+
+def test_parse_depths_and_sweep():
+    d = parse_depths("1.5:9:4")
+    assert d[0] == pytest.approx(1.5) and d[-1] == pytest.approx(9.0)
+    np.testing.assert_allclose(np.diff(1 / np.array(d)), np.diff(1 / np.array(d))[0])  # even in 1/u
+    assert parse_depths("2,3,inf") == [2.0, 3.0, math.inf]
+    assert parse_sweep("50.75:51.25") == (50.75, 51.25)
+    for bad in ("9:1.5:3", "a:b:c", "0:1:2", "-1,2"):
+        with pytest.raises(ConfigError):
+            parse_depths(bad)
+    with pytest.raises(ConfigError):
+        parse_sweep("51:50")
+
+
+def test_cli_psf_writes_table_and_plot(tmp_path):
+    runner = CliRunner()
+    res = runner.invoke(app, ["psf", "ideal", "--depths-m", "2,inf", "--sweep-mm", "50.0:50.2", "--channels", "mono",
+                              "--accuracy", "fast", "--window", "16", "--out", str(tmp_path / "i.h5"),
+                              "--plot", str(tmp_path / "i.png")])
+    assert res.exit_code == 0, res.output
+    t = read_table(tmp_path / "i.h5")
+    assert t.psf.shape == (1, 2, 16, 16) and (tmp_path / "i.png").stat().st_size > 5000
+    res = runner.invoke(app, ["psf", "tri-focal", "--sensor", "nope", "--out", str(tmp_path / "x.h5")])
+    assert res.exit_code != 0
