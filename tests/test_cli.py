@@ -69,8 +69,15 @@ def test_devices_json_shows_pocl_and_fft():
     assert f["backend"] in f["times_ms"] and f["shape"] == [64, 64]
 
 
-def test_demo_writes_previews(tmp_path):
-    out = _ok(["demo", "--out", str(tmp_path), "--grid", "128"])
-    assert "FFT" in out and "device" in out
-    for f in ("fig1-sweep-plan.png", "sweep-plan.json", "designs/tri-focal-preview.png", "designs/novem-focal-preview.png"):
+@pytest.mark.slow
+def test_demo_end_to_end_small(tmp_path):
+    """The main job on small captures and the fast preset: every figure and the table."""
+    out = _ok(["demo", "--out", str(tmp_path), "--grid", "96", "--rows", "64", "--accuracy", "fast"])
+    assert "FFT" in out and "device" in out and "TV + cross" in out
+    for f in ("fig1-sweep-plan.png", "sweep-plan.json", "designs/tri-focal-preview.png", "designs/novem-focal-preview.png",
+              "fig5-tri-focal.png", "fig5-novem-focal.png", "fig-psfs.png", "results.md", "results.json"):
         assert (tmp_path / f).is_file(), f
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert len(res) == 6
+    for r in res:  # reconstruction helps on every simulated capture
+        assert r["psnr_tv"] > r["psnr_degraded"] and np.isfinite(r["psnr_cross"])

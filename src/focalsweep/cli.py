@@ -198,53 +198,47 @@ def demo(
     device: Optional[str] = DeviceOpt,
     precision: Optional[str] = PrecisionOpt,
     fft: Optional[str] = FFTOpt,
-    grid: int = typer.Option(1024, "--grid", help="Height-map pixels per side for the previews."),
+    accuracy: str = typer.Option("default", "--accuracy", help="PSF accuracy preset: fast, default or high."),
+    grid: int = typer.Option(512, "--grid", help="Height-map pixels per side for the previews."),
+    rows: int = typer.Option(256, "--rows", help="Image height of the simulated captures."),
 ):
-    """The main job: plan the sweep, design both lenses, write their previews.
-
-    It grows with the pipeline (PSF tables, simulated captures and reconstruction join as
-    those parts land).
-    """
+    """The main job: plan the sweep, design both lenses, compute their swept PSFs, simulate
+    captures of bundled images at 1.5-9 m, reconstruct (TV, TV + cross-channel), write figures."""
+    from .demo import run_demo
     from .device import select_device
     from .fft import choose_backend
-    from .optics.doe import novem_focal, tri_focal
-    from .optics.export import write_design
-    from .optics.thinlens import plan_sweep, plot_plan
 
-    out.mkdir(parents=True, exist_ok=True)
+    if fft:
+        import os
+
+        os.environ["FOCALSWEEP_FFT"] = fft  # the solver reads it; reported below
     stages: list[tuple[str, float]] = []
     t_all = time.perf_counter()
-
     t0 = time.perf_counter()
     dev = select_device(device, precision=precision)
-    choice = choose_backend(dev, (1080, 1440), dev.complex_dtype, override=fft)
+    choice = choose_backend(dev, (3, 256 + 192, 384 + 192), dev.real_dtype, override=fft)
     stages.append(("device + FFT choice", time.perf_counter() - t0))
     console.print(f"[bold]device[/bold]  {dev.describe()}")
     console.print(f"[bold]FFT[/bold]     {choice.describe()}")
+    res = run_demo(out, device=dev, accuracy=accuracy, grid=grid, console=console, stages=stages, rows=rows)
 
-    t0 = time.perf_counter()
-    p = plan_sweep(50.0, 1.5, 9.0, 0.5)
-    plot_plan(p, out / "fig1-sweep-plan.png")
-    with open(out / "sweep-plan.json", "w") as fh:
-        json.dump(p.to_json(), fh, indent=2)
-    stages.append(("sweep plan (Eq. 1)", time.perf_counter() - t0))
-    _print_plan(p)
-
-    for make in (tri_focal, novem_focal):
-        t0 = time.perf_counter()
-        d = make(focal_lengths_mm=p.focal_lengths_mm)
-        write_design(d, out / "designs", grid=grid)
-        stages.append((f"design {d.name}", time.perf_counter() - t0))
-
-    t = Table(title=f"focalsweep demo → {out}")
-    t.add_column("stage")
-    t.add_column("wall time", justify="right")
-    for name, sec in stages:
-        t.add_row(name, f"{sec:.2f} s")
-    t.add_row("[bold]total[/bold]", f"[bold]{time.perf_counter() - t_all:.2f} s[/bold]")
+    t = Table(title="Reconstruction (PSNR dB / SSIM), 0.5 % noise")
+    for col in ("lens", "image", "depth", "degraded", "TV only", "TV + cross"):
+        t.add_column(col)
+    for r in res["results"]:
+        t.add_row(r["lens"], r["image"], f"{r['depth_m']:g} m", f"{r['psnr_degraded']:.2f} / {r['ssim_degraded']:.3f}",
+                  f"{r['psnr_tv']:.2f} / {r['ssim_tv']:.3f}", f"{r['psnr_cross']:.2f} / {r['ssim_cross']:.3f}")
     console.print(t)
+    ts = Table(title=f"focalsweep demo → {out}")
+    ts.add_column("stage")
+    ts.add_column("wall time", justify="right")
+    for name, sec in stages:
+        ts.add_row(name, f"{sec:.2f} s")
+    ts.add_row("[bold]total[/bold]", f"[bold]{time.perf_counter() - t_all:.2f} s[/bold]")
+    console.print(ts)
     for f in sorted(out.rglob("*.png")):
         console.print(f"  figure {f}")
+    console.print(f"  table  {out / 'results.md'}")
 
 
 # --------------------------------------------------------------------------------------------

@@ -28,11 +28,17 @@ class IdealLens:
 
     rotationally_symmetric = True
 
-    def phase_rad(self, x_mm, y_mm, wavelength_nm: float):
+    def lens_base(self, x_mm, y_mm):
+        """The wavelength-independent part of the phase: the sag sqrt(r^2 + f^2) - f, mm."""
         r2 = np.asarray(x_mm) ** 2 + np.asarray(y_mm) ** 2
         f = self.focal_length_mm
-        k = 2 * math.pi / (wavelength_nm * 1e-6)
-        return -k * r2 / (np.sqrt(r2 + f * f) + f)
+        return r2 / (np.sqrt(r2 + f * f) + f)
+
+    def phase_from_base(self, base, wavelength_nm: float):
+        return -2 * math.pi / (wavelength_nm * 1e-6) * base
+
+    def phase_rad(self, x_mm, y_mm, wavelength_nm: float):
+        return self.phase_from_base(self.lens_base(x_mm, y_mm), wavelength_nm)
 
     def finest_feature_um(self) -> float:
         return math.inf
@@ -63,9 +69,16 @@ class DOEOptic:
     def height_um(self, x_mm, y_mm):
         return self.design.height_um(x_mm, y_mm)
 
-    def phase_rad(self, x_mm, y_mm, wavelength_nm: float):
+    def lens_base(self, x_mm, y_mm):
+        """The wavelength-independent part of the phase: the glass height, um."""
+        return self.height_um(x_mm, y_mm)
+
+    def phase_from_base(self, base, wavelength_nm: float):
         n = self.design.index(wavelength_nm)
-        return 2 * math.pi * (n - 1) * self.height_um(x_mm, y_mm) * 1e-3 / (wavelength_nm * 1e-6)
+        return 2 * math.pi * (n - 1) * base * 1e-3 / (wavelength_nm * 1e-6)
+
+    def phase_rad(self, x_mm, y_mm, wavelength_nm: float):
+        return self.phase_from_base(self.lens_base(x_mm, y_mm), wavelength_nm)
 
     def finest_feature_um(self) -> float:
         return self.design.fabrication_report()["finest_level_um"]

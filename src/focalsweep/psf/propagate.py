@@ -255,7 +255,8 @@ class PSFEngine:
             X, Y = np.meshgrid(xs, xs)
             r2 = X * X + Y * Y
             sphere = r2 / (np.sqrt(r2 + d_ref * d_ref) + d_ref)  # OPD of the sensor-side sphere, mm
-            self._pupils[key] = (X, Y, sphere, ds_)
+            base = self.optic.lens_base(X, Y) if hasattr(self.optic, "lens_base") else None
+            self._pupils[key] = (X, Y, sphere, ds_, base)
         return self._pupils[key]
 
     def pupil(self, wavelength_nm: float, d_ref: float):
@@ -267,9 +268,10 @@ class PSFEngine:
 
         dev = self._dev()
         s = self.settings
-        X, Y, sphere, ds_ = self._subsample_fields(d_ref)
+        X, Y, sphere, ds_, base = self._subsample_fields(d_ref)
         k = 2 * math.pi / (wavelength_nm * 1e-6)
-        phase = np.mod(self.optic.phase_rad(X, Y, wavelength_nm) + k * sphere, 2 * math.pi).astype(np.float32)
+        lens = self.optic.phase_from_base(base, wavelength_nm) if base is not None else self.optic.phase_rad(X, Y, wavelength_nm)
+        phase = np.mod(lens + k * sphere, 2 * math.pi).astype(np.float32)
         ph = cla.to_device(dev.queue, phase)
         t = cla.empty(dev.queue, (s.pupil_n, s.pupil_n), dev.complex_dtype)
         R = self.optic.aperture_radius_mm

@@ -35,14 +35,24 @@ class RadialGrid:
         r_sub = edges[:-1, None] + (edges[1:] - edges[:-1])[:, None] * sub[None, :]
         self.r_sub = r_sub
         self.w_sub = r_sub / r_sub.sum(axis=1, keepdims=True)  # area weights within an annulus
+        self._lens_phase: dict = {}  # (optic, wavelength) -> lens phase at the sub-annuli
+        self._j0: dict = {}
 
     def transmittance(self, optic, wavelength_nm: float, u_mm: float, d_mm: float) -> np.ndarray:
         """Area-averaged complex pupil field (lens x both spherical phases) per annulus."""
         lam = wavelength_nm * 1e-6
         k = 2 * math.pi / lam
         r2 = self.r_sub**2
-        phase = np.asarray(optic.phase_rad(self.r_sub, np.zeros_like(self.r_sub), wavelength_nm), dtype=np.float64)
-        phase = phase + k * (r2 / (np.sqrt(r2 + d_mm * d_mm) + d_mm))
+        key = (id(optic), wavelength_nm)
+        lens = self._lens_phase.get(key)
+        if lens is None:  # the same for every depth and sensor position: computed once
+            if hasattr(optic, "lens_base"):
+                base = self._lens_phase.setdefault(("base", id(optic)), optic.lens_base(self.r_sub, np.zeros_like(self.r_sub)))
+                lens = optic.phase_from_base(base, wavelength_nm)
+            else:
+                lens = optic.phase_rad(self.r_sub, np.zeros_like(self.r_sub), wavelength_nm)
+            lens = self._lens_phase[key] = np.asarray(lens, dtype=np.float64)
+        phase = lens + k * (r2 / (np.sqrt(r2 + d_mm * d_mm) + d_mm))
         if math.isfinite(u_mm):
             phase = phase + k * (r2 / (np.sqrt(r2 + u_mm * u_mm) + u_mm))
         phase = np.mod(phase, 2 * math.pi)  # float64 reduction before any float32 use
@@ -51,7 +61,10 @@ class RadialGrid:
 
 def hankel_profiles(grid: RadialGrid, fields: np.ndarray, q: np.ndarray) -> np.ndarray:
     """|sum_i A_i t_i J0(2 pi r_i q_j)|^2 for every row of *fields* (n, annuli): (n, len(q))."""
-    J = sps.j0(2 * np.pi * grid.r_mid[:, None] * q[None, :]) * grid.area[:, None]
+    key = (len(q), float(q[-1]))
+    J = grid._j0.get(key)
+    if J is None:
+        J = grid._j0[key] = sps.j0(2 * np.pi * grid.r_mid[:, None] * q[None, :]) * grid.area[:, None]
     U = fields @ J
     return U.real**2 + U.imag**2
 

@@ -1,0 +1,185 @@
+"""PSF engine benchmark: cost per PSF and per table against a numpy reference of the same
+physics, measured in the same run, and what each accuracy knob costs in time.
+
+    python bench/psf.py [--device PATTERN] [--quick] [--out bench/results]
+
+Reference: the same 2D model in plain numpy float64 (pupil sub-sampled and averaged with numpy,
+matrix DFT with numpy BLAS, intensity and binning), i.e. the code a user would write. Errors in
+the accuracy table are relative L2 distances to the ``high`` preset's PSF of the same entry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import math
+import platform
+import re
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from focalsweep import __version__
+from focalsweep.device import select_device
+from focalsweep.optics.doe import novem_focal, tri_focal
+from focalsweep.psf.optic import DOEOptic
+from focalsweep.psf.propagate import PRESETS, PSFEngine, PSFSettings
+from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
+from focalsweep.psf.table import TableBuilder
+
+SWEEP = (50.75, 51.25)
+
+
+def numpy_psf(optic, lam_nm, u_mm, d_mm, N, S, window, os_, pitch_um):
+    """One (lambda, u, d) PSF, plain numpy float64, the same model as the engine's 2D path."""
+    R = optic.aperture_radius_mm
+    ns = N * S
+    ds = 2 * R / ns
+    xs = (np.arange(ns) + 0.5) * ds - R
+    X, Y = np.meshgrid(xs, xs)
+    r2 = X * X + Y * Y
+    k = 2 * math.pi / (lam_nm * 1e-6)
+    ph = optic.phase_rad(X, Y, lam_nm) + k * (np.sqrt(r2 + d_mm**2) - d_mm)
+    if math.isfinite(u_mm):
+        ph = ph + k * (np.sqrt(r2 + u_mm**2) - u_mm)
+    t = (np.exp(1j * ph) * (r2 <= R * R)).reshape(N, S, N, S).mean(axis=(1, 3))
+    delta = 2 * R / N
+    xi = (np.arange(N) + 0.5) * delta - R
+    p = pitch_um * 1e-3
+    xf = ((np.arange(window)[:, None] - window // 2) * p + ((np.arange(os_) + 0.5) / os_ - 0.5)[None, :] * p).ravel()
+    B = np.exp(-2j * np.pi * xi[:, None] * xf[None, :] / (lam_nm * 1e-6 * d_mm))
+    F = B.T @ t @ B
+    I = np.abs(F) ** 2
+    E = I.reshape(window, os_, window, os_).sum(axis=(1, 3))
+    return E / E.sum()
+
+
+def timed(f, repeat=1):
+    best = math.inf
+    out = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = f()
+        best = min(best, time.perf_counter() - t0)
+    return out, best
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--quick", action="store_true", help="smaller tables (for a smoke run)")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    args = ap.parse_args(argv)
+    dev = select_device(args.device)
+    print(f"device: {dev.describe()}")
+    L = []
+    mono = ChannelSpectrum("g", (550.0,), (1.0,))
+    novem = DOEOptic(novem_focal())
+    tri = DOEOptic(tri_focal())
+
+    # -- one PSF (one wavelength, one sensor position), 2D path vs numpy ------------------------
+    L += ["## One PSF: one wavelength, one sensor position, 64 px window at 6.45 µm", "",
+          "| optic | path | pupil | ours [s] | numpy float64 [s] | ratio | rel. L2 difference |", "|---|---|---|---|---|---|---|"]
+    for N in (512, 1024):
+        st = PSFSettings(method="2d", pupil_n=N, subsamples=4, oversample=3, sweep_samples=1)
+        eng = PSFEngine(novem, settings=st, device=dev)
+        eng.entry(mono, 2000.0 / 1e3, 51.0, pitch_um=6.45, window_px=64)  # pupil synthesis + builds, excluded
+        e, t_ours = timed(lambda: eng.entry(mono, 2.0, 51.0, pitch_um=6.45, window_px=64), 3)
+        ref, t_ref = timed(lambda: numpy_psf(novem, 550.0, 2000.0, 51.0, N, 4, 64, 3, 6.45))
+        _, t_pupil = timed(lambda: PSFEngine(novem, settings=st, device=dev).pupil(550.0, 51.0))
+        rel = np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)
+        L.append(f"| novem-focal | 2d (pupil shared) | {N}² × 4² | {t_ours:.3f} | {t_ref:.3f} | {t_ref / t_ours:.1f}× | {rel:.2e} |")
+        L.append(f"| novem-focal | 2d (incl. pupil synthesis) | {N}² × 4² | {t_ours + t_pupil:.3f} | {t_ref:.3f} | {t_ref / (t_ours + t_pupil):.1f}× | |")
+        print(L[-2], "\n", L[-1])
+    st = PSFSettings(method="radial", oversample=3, sweep_samples=1)
+    eng = PSFEngine(tri, settings=st)
+    eng.entry(mono, 2.0, 51.0, pitch_um=6.45, window_px=64)
+    e, t_rad = timed(lambda: eng.entry(mono, 3.0, 51.0, pitch_um=6.45, window_px=64), 3)
+    ref, t_ref = timed(lambda: numpy_psf(tri, 550.0, 3000.0, 51.0, 1024, 4, 64, 3, 6.45))
+    rel = np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)
+    L.append(f"| tri-focal | radial | 2000 annuli | {t_rad:.3f} | {t_ref:.3f} (2D, 1024²) | {t_ref / t_rad:.0f}× | {rel:.2e} |")
+    print(L[-1])
+
+    # -- tables ----------------------------------------------------------------------------------
+    depths = [1.5, 2.25, 3.0, 4.5, 9.0] if args.quick else list(np.round(1 / np.linspace(1 / 1.5, 1 / 9, 11), 4))
+    L += ["", f"## Tables (3 channels × {len(depths)} depths, 64 px, default preset, entry cache off)", "",
+          "| optic | path | seconds | per entry [s] |", "|---|---|---|---|"]
+    for optic in (tri, novem):
+        sp = channel_spectra("rgb", "narrowband", PRESETS["default"].wavelength_samples)
+        b = TableBuilder(optic, spectra=sp, sweep_mm=SWEEP, pitch_um=6.45, window_px=64, settings=PRESETS["default"],
+                         device=dev, cache=False)
+        _, t = timed(lambda: b.table(depths))
+        L.append(f"| {optic.name} | {b.engine.method} | {t:.1f} | {t / (3 * len(depths)):.2f} |")
+        print(L[-1])
+
+    # -- accuracy against time --------------------------------------------------------------------
+    sp = channel_spectra("g", "narrowband", 9)[0]
+    L += ["", "## What accuracy costs in time (one green entry at 3 m, 0.5 mm sweep, 64 px)", "",
+          "Error: relative L2 distance to the `high` preset's PSF of the same entry (same path).", "",
+          "| optic | setting | seconds | error |", "|---|---|---|---|"]
+    rows = []
+    for optic, knobs in ((tri, {"radial_annuli": (500, 1000, 2000), "subsamples": (1, 2, 4), "wavelength_samples": (1, 3, 5),
+                                "sweep_factor": (0.5, 1.0, 2.0), "oversample": (1, 2, 3)}),
+                         (novem, {"pupil_n": (256, 512, 1024), "subsamples": (1, 2, 4), "wavelength_samples": (1, 3, 5),
+                                  "oversample": (1, 2, 3)})):
+        hi = replace(PRESETS["high"], pupil_n=1024 if args.quick else PRESETS["high"].pupil_n)
+        if optic is novem and args.quick:
+            hi = replace(hi, wavelength_samples=5, sweep_factor=2.0)
+        ref = PSFEngine(optic, settings=hi, device=dev).entry(sp_for(sp, hi), 3.0, SWEEP, pitch_um=6.45, window_px=64).psf
+        trials = [(f"preset {n}", PRESETS[n]) for n in ("fast", "default")]
+        trials += [(f"{k} = {v}", replace(PRESETS["default"], **{k: v})) for k, vals in knobs.items() for v in vals]
+        for label, st in trials:
+            e, t = timed(lambda: PSFEngine(optic, settings=st, device=dev).entry(sp_for(sp, st), 3.0, SWEEP, pitch_um=6.45, window_px=64))
+            err = np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)
+            rows.append((optic.name, label, t, err))
+            L.append(f"| {optic.name} | {label} | {t:.2f} | {err:.2e} |")
+            print(L[-1])
+    plot(rows, args.out)
+    tag = re.sub(r"[^A-Za-z0-9]+", "-", dev.info.device_name).strip("-").lower()[:40]
+    head = [
+        f"# PSF engine — {dev.info.device_name}", "",
+        f"- date {_dt.date.today()}; focalsweep {__version__}; python {platform.python_version()}; numpy {np.__version__}",
+        f"- device: {dev.describe()}",
+        f"- command: `python bench/psf.py {' '.join(argv if argv is not None else sys.argv[1:])}`",
+        "- presets: " + "; ".join(f"{n}: {PRESETS[n].as_dict()}" for n in PRESETS), "",
+    ]
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"psf-{tag}.md"
+    path.write_text("\n".join(head + L + ["", "![error against time](psf-accuracy.png)"]) + "\n")
+    print(f"wrote {path}")
+
+
+def sp_for(spec, st):
+    """The channel spectrum at the settings' number of wavelength samples."""
+    return channel_spectra(spec.channel, "narrowband", st.wavelength_samples)[0]
+
+
+def plot(rows, out: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for name, marker in (("tri-focal", "o"), ("novem-focal", "s")):
+        pts = [(t, e, lab) for n, lab, t, e in rows if n == name]
+        ax.scatter([p[0] for p in pts], [max(p[1], 1e-6) for p in pts], marker=marker, label=name)
+        for t, e, lab in pts:
+            ax.annotate(lab, (t, max(e, 1e-6)), fontsize=5, xytext=(2, 2), textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("seconds per entry")
+    ax.set_ylabel("relative L2 error vs the high preset")
+    ax.set_title("PSF engine: accuracy against time")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "psf-accuracy.png")
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,198 @@
+"""The main job: design -> PSF tables -> simulated captures -> reconstruction -> figures.
+
+Bundled natural images (scikit-image: astronaut, coffee, chelsea, resized to 256 rows) are placed
+at 1.5, 3 and 9 m, blurred by the swept PSFs of the tri-focal and novem-focal lenses (Eq. 2, with
+0.5 % Gaussian noise), and reconstructed with TV only (Eq. 4) and TV + cross-channel (Eq. 5;
+green as the reference for the tri-focal lens, every channel for the novem-focal lens). Only the
+PSF entries of those three depths are computed (and they come from the entry cache on a rerun).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .optics.doe import novem_focal, tri_focal
+from .optics.export import write_design
+from .optics.thinlens import plan_sweep, plot_plan
+from .paths import atomic_write
+from .psf.metrics import depth_variation
+from .psf.optic import DOEOptic
+from .psf.propagate import preset
+from .psf.spectrum import channel_spectra
+from .psf.table import TableBuilder
+from .scene.render import add_gaussian_noise, blur
+from .solve import deconvolve
+
+IMAGES = (("astronaut", 1.5), ("coffee", 3.0), ("chelsea", 9.0))
+PITCH_UM = 6.45
+WINDOW_PX = 96
+SIGMA = 0.005
+
+
+def load_images(rows: int = 256):
+    from skimage import data, transform
+
+    out = []
+    for name, depth in IMAGES:
+        img = getattr(data, name)().astype(np.float64) / 255
+        h, w = img.shape[:2]
+        img = transform.resize(img, (rows, int(round(w * rows / h)), 3), anti_aliasing=True)
+        out.append((name, depth, np.clip(img, 0, 1)))
+    return out
+
+
+def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512, console=None,
+             stages=None, rows: int = 256) -> dict:
+    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+    say = console.print if console is not None else print
+    stages = stages if stages is not None else []
+    out.mkdir(parents=True, exist_ok=True)
+
+    def stage(name, t0):
+        stages.append((name, time.perf_counter() - t0))
+
+    t0 = time.perf_counter()
+    plan = plan_sweep(50.0, 1.5, 9.0, 0.5)
+    plot_plan(plan, out / "fig1-sweep-plan.png")
+    with atomic_write(out / "sweep-plan.json", "w") as fh:
+        json.dump(plan.to_json(), fh, indent=2)
+    stage("sweep plan (Eq. 1)", t0)
+
+    lenses = []
+    for make, ref in ((tri_focal, "g"), (novem_focal, "all")):
+        t0 = time.perf_counter()
+        d = make(focal_lengths_mm=plan.focal_lengths_mm)
+        write_design(d, out / "designs", grid=grid)
+        lenses.append((d, ref))
+        stage(f"design {d.name}", t0)
+
+    depths = sorted({dep for _, dep in IMAGES})
+    settings = preset(accuracy)
+    spectra = channel_spectra("rgb", "narrowband", settings.wavelength_samples)
+    tables = {}
+    for d, _ in lenses:
+        t0 = time.perf_counter()
+        b = TableBuilder(DOEOptic(d), spectra=spectra, sweep_mm=plan.sweep_interval_mm, pitch_um=PITCH_UM,
+                         window_px=WINDOW_PX, settings=settings, device=device)
+        tables[d.name] = b.table(depths)
+        stage(f"PSFs {d.name} ({b.engine.method}, {b.computed} of {3 * len(depths)} propagated)", t0)
+
+    t0 = time.perf_counter()
+    images = load_images(rows)
+    rng = np.random.default_rng(2018)
+    captures = {}
+    for d, _ in lenses:
+        t = tables[d.name]
+        for name, depth, img in images:
+            k = depths.index(depth)
+            captures[(d.name, name)] = np.clip(add_gaussian_noise(blur(img, t.psf[:, k]), SIGMA, rng), 0, 1)
+    stage("simulated captures (Eq. 2)", t0)
+
+    results = []
+    recon = {}
+    for d, ref in lenses:
+        t0 = time.perf_counter()
+        t = tables[d.name]
+        for name, depth, img in images:
+            k = depths.index(depth)
+            psf = t.psf[:, k]
+            cap = captures[(d.name, name)]
+            tv = deconvolve(cap, psf, channel_axis=-1, device=device, reference="none")
+            cross = deconvolve(cap, psf, channel_axis=-1, device=device, reference=ref)
+            recon[(d.name, name)] = (tv, cross)
+            row = {"lens": d.name, "image": name, "depth_m": depth}
+            for label, x in (("degraded", cap), ("tv", tv), ("cross", cross)):
+                row[f"psnr_{label}"] = float(peak_signal_noise_ratio(img, x, data_range=1.0))
+                row[f"ssim_{label}"] = float(structural_similarity(img, x, channel_axis=-1, data_range=1.0))
+            results.append(row)
+        stage(f"reconstruct {d.name} (TV, TV + cross)", t0)
+
+    t0 = time.perf_counter()
+    for d, ref in lenses:
+        _panel(out / f"fig5-{d.name}.png", d.name, ref, images, tables[d.name], depths, captures, recon, results)
+    _psf_figure(out / "fig-psfs.png", tables, depths)
+    _write_table(out / "results.md", results, tables)
+    with atomic_write(out / "results.json", "w") as fh:
+        json.dump(results, fh, indent=2)
+    stage("figures and tables", t0)
+    return {"results": results, "tables": tables}
+
+
+def _panel(path, lens, ref, images, table, depths, captures, recon, results):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(images), 4, figsize=(13, 3.1 * len(images)), dpi=100, squeeze=False)
+    for r, (name, depth, img) in enumerate(images):
+        res = next(x for x in results if x["lens"] == lens and x["image"] == name)
+        psf = table.psf[:, depths.index(depth)]
+        tv, cross = recon[(lens, name)]
+        cols = [(img, f"{name} @ {depth:g} m (ground truth)"), (captures[(lens, name)], f"degraded {res['psnr_degraded']:.2f} dB"),
+                (tv, f"TV only {res['psnr_tv']:.2f} dB"), (cross, f"TV + cross ({ref}) {res['psnr_cross']:.2f} dB")]
+        for c, (x, title) in enumerate(cols):
+            ax = axes[r][c]
+            ax.imshow(np.clip(x, 0, 1))
+            ax.set_title(title, fontsize=8)
+            ax.axis("off")
+        # kernel inset (RGB PSF, gamma for visibility)
+        k = np.moveaxis(psf, 0, -1)
+        k = (k / k.max()) ** 0.5
+        ins = axes[r][0].inset_axes([0.0, 0.0, 0.3, 0.3])
+        ins.imshow(k)
+        ins.axis("off")
+    fig.suptitle(f"{lens}: ground truth with kernel, degraded, TV only, TV + cross-channel (paper Fig. 5)", fontsize=10)
+    fig.tight_layout()
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png")
+    plt.close(fig)
+
+
+def _psf_figure(path, tables, depths):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(tables)
+    fig, axes = plt.subplots(2, len(names) * 1, figsize=(6 * len(names), 7), dpi=100, squeeze=False)
+    for j, n in enumerate(names):
+        t = tables[n]
+        w = t.psf.shape[-1]
+        x = (np.arange(w) - w // 2) * PITCH_UM
+        for c, col in enumerate("rgb"):
+            for k, dep in enumerate(depths):
+                axes[0][j].plot(x, t.psf[c, k, w // 2], color=col, alpha=0.4 + 0.6 * k / max(1, len(depths) - 1), lw=1,
+                                label=f"{col} {dep:g} m")
+        axes[0][j].set_xlim(-60 * PITCH_UM / 2, 60 * PITCH_UM / 2)
+        axes[0][j].set_title(f"{n}: centre rows per channel and depth\n"
+                             + ", ".join(f"{col} var {depth_variation(t.psf[c]):.2f}" for c, col in enumerate("rgb")), fontsize=8)
+        axes[0][j].set_xlabel("x [µm]")
+        axes[0][j].legend(fontsize=5, ncol=3)
+        strip = np.concatenate([np.moveaxis(t.psf[:, k], 0, -1) for k in range(len(depths))], axis=1)
+        axes[1][j].imshow((strip / strip.max()) ** 0.5)
+        axes[1][j].set_title(f"{n}: RGB PSFs at " + " / ".join(f"{d:g}" for d in depths) + " m (sqrt scale)", fontsize=8)
+        axes[1][j].axis("off")
+    fig.tight_layout()
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png")
+    plt.close(fig)
+
+
+def _write_table(path, results, tables):
+    lines = ["| lens | image | depth [m] | degraded PSNR / SSIM | TV only | TV + cross |", "|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(f"| {r['lens']} | {r['image']} | {r['depth_m']:g} | {r['psnr_degraded']:.2f} / {r['ssim_degraded']:.3f} | "
+                     f"{r['psnr_tv']:.2f} / {r['ssim_tv']:.3f} | {r['psnr_cross']:.2f} / {r['ssim_cross']:.3f} |")
+    for lens in tables:
+        rs = [r for r in results if r["lens"] == lens]
+        lines.append(f"| **{lens} mean** | | | {np.mean([r['psnr_degraded'] for r in rs]):.2f} | "
+                     f"{np.mean([r['psnr_tv'] for r in rs]):.2f} | {np.mean([r['psnr_cross'] for r in rs]):.2f} |")
+    with atomic_write(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
