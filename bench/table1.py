@@ -1,0 +1,100 @@
+"""Table 1 of the paper: average PSNR of tri-/novem-focal reconstructions without and with
+cross-channel regularization, on natural RGB images available offline.
+
+    python bench/table1.py [--rows 256] [--accuracy default] [--out bench/results]
+
+Images: scikit-image's bundled natural RGB photographs astronaut, chelsea, coffee and rocket,
+resized to ``--rows`` rows (aspect kept), each placed at 1.5, 3 and 9 m (12 captures per lens),
+0.5 % Gaussian noise (seeded), PSFs from our simulated designs (narrowband, 6.45 µm pixels, the
+Eq. 1 sweep of 50.75-51.25 mm). Columns: tri w/o cross, tri with cross (green as the reference),
+novem w/o cross, novem with cross (every channel a reference). The paper used 100 BSDS500 images,
+which are not available offline, so absolute values are not comparable; the shape is.
+The numpy/scipy reference solver is not re-run here (bench/solve.py compares it at equal
+iterations: identical PSNR to 3 decimals).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import time
+from pathlib import Path
+
+import numpy as np
+from skimage import data, transform
+from skimage.metrics import peak_signal_noise_ratio
+
+from focalsweep import __version__
+from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX
+from focalsweep.device import select_device
+from focalsweep.optics.doe import novem_focal, tri_focal
+from focalsweep.optics.thinlens import plan_sweep
+from focalsweep.psf.optic import DOEOptic
+from focalsweep.psf.propagate import preset
+from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.psf.table import TableBuilder
+from focalsweep.scene.render import add_gaussian_noise, blur
+from focalsweep.solve import deconvolve
+
+PAPER = {"tri w/o cross": 20.392, "tri with cross": 23.299, "novem w/o cross": 23.523, "novem with cross": 24.625}
+IMAGES = ("astronaut", "chelsea", "coffee", "rocket")
+DEPTHS = (1.5, 3.0, 9.0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", type=int, default=256)
+    ap.add_argument("--accuracy", default="default")
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    args = ap.parse_args(argv)
+    dev = select_device(args.device)
+    plan = plan_sweep(50.0, 1.5, 9.0, 0.5)
+    settings = preset(args.accuracy)
+    spectra = channel_spectra("rgb", "narrowband", settings.wavelength_samples)
+    t_start = time.perf_counter()
+    scores = {k: [] for k in PAPER}
+    rng = np.random.default_rng(2018)
+    imgs = []
+    for name in IMAGES:
+        img = getattr(data, name)().astype(np.float64) / 255
+        h, w = img.shape[:2]
+        imgs.append((name, np.clip(transform.resize(img, (args.rows, int(round(w * args.rows / h)), 3), anti_aliasing=True), 0, 1)))
+    for label, design, ref in (("tri", tri_focal(focal_lengths_mm=plan.focal_lengths_mm), "g"),
+                               ("novem", novem_focal(focal_lengths_mm=plan.focal_lengths_mm), "all")):
+        table = TableBuilder(DOEOptic(design), spectra=spectra, sweep_mm=plan.sweep_interval_mm, pitch_um=PITCH_UM,
+                             window_px=WINDOW_PX, settings=settings, device=dev).table(list(DEPTHS))
+        for name, img in imgs:
+            for k, depth in enumerate(DEPTHS):
+                psf = table.psf[:, k]
+                cap = np.clip(add_gaussian_noise(blur(img, psf), SIGMA, rng), 0, 1)
+                tv = deconvolve(cap, psf, channel_axis=-1, device=dev, reference="none")
+                cross = deconvolve(cap, psf, channel_axis=-1, device=dev, reference=ref)
+                scores[f"{label} w/o cross"].append(peak_signal_noise_ratio(img, tv, data_range=1))
+                scores[f"{label} with cross"].append(peak_signal_noise_ratio(img, cross, data_range=1))
+                print(f"{label} {name} @ {depth:g} m: TV {scores[f'{label} w/o cross'][-1]:.2f} dB, "
+                      f"TV + cross {scores[f'{label} with cross'][-1]:.2f} dB", flush=True)
+    wall = time.perf_counter() - t_start
+    means = {k: float(np.mean(v)) for k, v in scores.items()}
+    lines = [
+        "# Table 1: average PSNR [dB], ours beside the paper's", "",
+        f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",
+        f"- images: scikit-image {', '.join(IMAGES)} at {args.rows} rows, each at {', '.join(f'{d:g}' for d in DEPTHS)} m "
+        f"({len(IMAGES) * len(DEPTHS)} captures per lens); σ = {SIGMA}; PSF preset {args.accuracy}, {WINDOW_PX} px window at {PITCH_UM} µm",
+        f"- solver defaults (μ = 8000, γ = 0.75, 50 + 50 iterations, unknown boundaries); wall time {wall:.0f} s",
+        f"- command: `python bench/table1.py {' '.join(argv or [])}`", "",
+        "| | " + " | ".join(PAPER) + " |", "|---|" + "---|" * len(PAPER),
+        "| ours | " + " | ".join(f"{means[k]:.3f}" for k in PAPER) + " |",
+        "| paper (100 BSDS500 images) | " + " | ".join(f"{PAPER[k]:.3f}" for k in PAPER) + " |",
+        "",
+        f"Cross-channel gain: tri {means['tri with cross'] - means['tri w/o cross']:+.2f} dB (paper +2.91), "
+        f"novem {means['novem with cross'] - means['novem w/o cross']:+.2f} dB (paper +1.10); "
+        f"novem over tri without cross {means['novem w/o cross'] - means['tri w/o cross']:+.2f} dB (paper +3.13).",
+    ]
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "table1.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
