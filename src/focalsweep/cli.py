@@ -267,7 +267,7 @@ def psf(
     pupil_n: Optional[int] = typer.Option(None, "--pupil-n"),
     oversample: Optional[int] = typer.Option(None, "--oversample"),
     method: Optional[str] = typer.Option(None, "--method", help="auto, radial or 2d."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a Fig. 2-like PNG of cross-sections."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a Fig. 2-like PNG: Fresnel vs tri-focal at 0.8 / 0.5 mm sweeps, plus this table (green)."),
     device: Optional[str] = DeviceOpt,
     precision: Optional[str] = PrecisionOpt,
 ):
@@ -276,7 +276,7 @@ def psf(
 
     from .device import select_device
     from .optics.sensor import SENSORS
-    from .psf.metrics import depth_variation, plot_cross_sections
+    from .psf.metrics import depth_variation
     from .psf.propagate import preset
     from .psf.spectrum import channel_spectra
     from .psf.table import TableBuilder, parse_depths, parse_sweep, write_table
@@ -319,9 +319,13 @@ def psf(
         console.print(f"  {s.channel}: depth variation {depth_variation(table.psf[c]):.3f}, energy outside window "
                       f"{eo.min():.3%}–{eo.max():.3%}")
     if plot:
-        plot_cross_sections([(f"{optic.name} {s.channel}", depths, table.psf[c]) for c, s in enumerate(spectra)],
-                            plot, SENSORS[sensor].pixel_pitch_um)
-        console.print(f"figure {plot}")
+        from .psf.metrics import fig2_panel
+
+        g = next((c for c, s in enumerate(spectra) if s.channel == "g"), 0)
+        finite = [d for d in depths if np.isfinite(d)] or [2.0]
+        var = fig2_panel(plot, depths_m=finite, pitch_um=SENSORS[sensor].pixel_pitch_um,
+                         extra=(f"{optic.name} ({spectra[g].channel}, this table)", depths, table.psf[g]))
+        console.print(f"figure {plot}: depth variation " + "; ".join(f"{k} {v:.3f}" for k, v in var.items()))
 
 
 # --------------------------------------------------------------------------------------------
