@@ -330,6 +330,43 @@ def psf(
 
 # --------------------------------------------------------------------------------------------
 @app.command()
+def simulate(
+    scene_path: Path = typer.Argument(..., metavar="SCENE", help="Scene TOML (see focalsweep.scene.scene)."),
+    out: Path = typer.Option(Path("captures"), "--out", help="Output folder."),
+    explain: bool = typer.Option(False, "--explain", help="Print the plan of stages (and do nothing else)."),
+    psf_table: Optional[Path] = typer.Option(None, "--psf", help="A PSF table whose entries may be reused."),
+    device: Optional[str] = DeviceOpt,
+):
+    """Simulate a capture of a scene (Eq. 2), running only the stages the scene calls for."""
+    from .io import write_image
+    from .psf.table import read_table
+    from .scene.scene import load_scene, make_plan
+    from .scene.simulate import Simulator
+
+    sc = load_scene(scene_path)
+    table = read_table(psf_table) if psf_table else None
+    sim = Simulator(sc, table=table)
+    if explain:
+        dmap = None
+        if sc.depth_map:
+            dmap = np.load(Path(sc.base_dir) / sc.depth_map)
+        plan = make_plan(sc, dmap, cached=lambda c, d: sim._from_table(c, d) is not None)
+        console.print(plan.explain())
+        return
+    if device:
+        from .device import select_device
+
+        sim.device = select_device(device)
+    t0 = time.perf_counter()
+    img, meta = sim.run()
+    paths = write_image(out / f"{scene_path.stem}.tif", img, meta)
+    console.print(sim.plan.explain())
+    console.print(f"wrote {paths[0]} ({img.dtype}, {img.shape}) in {time.perf_counter() - t0:.1f} s; "
+                  f"{sim.propagated} PSF entries propagated, {sim.random_draws} random numbers drawn")
+
+
+# --------------------------------------------------------------------------------------------
+@app.command()
 def reconstruct(
     captures: list[Path] = typer.Argument(..., help="Capture images (TIFF/PNG/NPY + JSON sidecar) or folders."),
     psf: Path = typer.Option(..., "--psf", help="PSF table (.h5) or PSF array (.npy/.tif, 2D or C x h x w)."),

@@ -86,11 +86,13 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
 
     path = Path(path)
     img = np.asarray(img)
-    if not np.isfinite(img).all():
+    integer = img.dtype.kind in "ui"
+    if not integer and not np.isfinite(img).all():
         raise ConfigError(f"refusing to write {path}: the image has non-finite values.")
     written = []
     buf = _io.BytesIO()
-    tifffile.imwrite(buf, img.astype(np.float32), photometric="rgb" if img.ndim == 3 and img.shape[-1] == 3 else "minisblack")
+    data = img if integer else img.astype(np.float32)  # raw counts stay integers (16-bit TIFF)
+    tifffile.imwrite(buf, data, photometric="rgb" if img.ndim == 3 and img.shape[-1] == 3 else "minisblack")
     with atomic_write(path, "wb") as fh:
         fh.write(buf.getvalue())
     written.append(path)
@@ -99,7 +101,8 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
 
         png = path.with_suffix(".png")
         b = _io.BytesIO()
-        iio.imwrite(b, (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8), extension=".png")
+        shown = img / max(1, int(img.max())) if integer else img
+        iio.imwrite(b, (np.clip(shown, 0, 1) * 255 + 0.5).astype(np.uint8), extension=".png")
         with atomic_write(png, "wb") as fh:
             fh.write(b.getvalue())
         written.append(png)

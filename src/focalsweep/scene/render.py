@@ -28,8 +28,8 @@ def blur(image: np.ndarray, psfs: np.ndarray) -> np.ndarray:
     for c in range(img.shape[-1]):
         k = p[c] / p[c].sum()
         h, w = k.shape
-        # for an even-sized PSF the centre pixel is (h//2, w//2), as in the solver
-        pad = ((h // 2, h - 1 - h // 2), (w // 2, w - 1 - w // 2))
+        # the PSF's centre pixel is (h//2, w//2) for odd and even sizes, as in the solver
+        pad = ((h - 1 - h // 2, h // 2), (w - 1 - w // 2, w // 2))
         ext = np.pad(img[..., c], pad, mode="symmetric")
         out[..., c] = ss.fftconvolve(ext, k, mode="valid")
     return out[..., 0] if mono else out

@@ -1,0 +1,256 @@
+"""Scene descriptions (TOML or Python values) and the plan of what simulating one takes.
+
+```toml
+image = "skimage:astronaut"      # or a file (PNG/TIFF/NPY), RGB or mono, any size
+rows = 256                        # optional resize (aspect kept)
+channels = "rgb"                  # rgb | mono
+lens = "tri-focal"                # built-in design, "ideal", or a design TOML
+spectrum = "narrowband"           # narrowband | broadband
+accuracy = "fast"                 # PSF preset
+window_px = 64
+depth_m = 3.0                     # one distance ...
+# depth_map = "depth.npy"         # ... or a per-pixel map in metres (binned into depth_bins, even in 1/u)
+# depth_bins = 5
+# [[layers]]                      # ... or layers with alpha, composited back to front with occlusion
+# image = "a.png"; alpha = "a_alpha.npy"; depth_m = 1.5
+
+[noise]                           # kind = none | gaussian | poisson
+kind = "gaussian"
+sigma = 0.005                     # gaussian; poisson: full_well_e, read_noise_e
+seed = 0
+
+[sensor]                          # gs3 | synthetic, and overrides
+name = "gs3"
+cfa = "RGGB"                      # omit for an RGB image
+bit_depth = 12                    # omit for a float capture
+black_level = 64
+saturation = 1.0
+
+[sweep]
+start_mm = 50.75
+end_mm = 51.25
+tilt_shift_px = [0.0, 0.0]        # lateral image shift over the sweep (the paper saw about 2 px)
+```
+
+Only what a scene calls for is simulated: :func:`make_plan` lists the stages, and
+``focalsweep simulate SCENE --explain`` prints it.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Noise:
+    kind: str = "none"  # none | gaussian | poisson
+    sigma: float = 0.005
+    full_well_e: float = 10000.0
+    read_noise_e: float = 2.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    name: str = "gs3"
+    pixel_pitch_um: float | None = None  # default from the named sensor
+    cfa: str | None = None
+    bit_depth: int | None = None
+    black_level: int = 0
+    saturation: float = 1.0
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    start_mm: float = 50.75
+    end_mm: float = 51.25
+    samples: int | None = None
+    tilt_shift_px: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Layer:
+    image: str
+    alpha: str | None
+    depth_m: float
+
+
+@dataclass(frozen=True)
+class Scene:
+    image: str = "skimage:astronaut"
+    rows: int | None = None
+    channels: str = "rgb"
+    lens: str = "tri-focal"
+    spectrum: str = "narrowband"
+    accuracy: str = "fast"
+    window_px: int = 64
+    depth_m: float | None = None
+    depth_map: str | None = None
+    depth_bins: int = 5
+    layers: tuple[Layer, ...] = ()
+    noise: Noise = field(default_factory=Noise)
+    sensor: SensorSpec = field(default_factory=SensorSpec)
+    sweep: SweepSpec = field(default_factory=SweepSpec)
+    base_dir: str = "."
+
+    def __post_init__(self):
+        given = sum(x is not None and x != () for x in (self.depth_m, self.depth_map, self.layers or None))
+        if given != 1:
+            raise ConfigError("a scene needs exactly one of depth_m, depth_map or [[layers]].")
+        if self.channels not in ("rgb", "mono"):
+            raise ConfigError(f"channels must be rgb or mono, got {self.channels!r}.")
+        if self.noise.kind not in ("none", "gaussian", "poisson"):
+            raise ConfigError(f"noise.kind must be none, gaussian or poisson, got {self.noise.kind!r}.")
+        if self.depth_m is not None and not self.depth_m > 0:
+            raise ConfigError(f"depth_m must be > 0 (inf allowed), got {self.depth_m}.")
+        if self.sensor.cfa and self.channels != "rgb":
+            raise ConfigError("a CFA mosaic needs channels = \"rgb\".")
+
+
+def _sub(cls, d, where):
+    allowed = {f.name for f in fields(cls)}
+    unknown = set(d) - allowed
+    if unknown:
+        raise ConfigError(f"unknown key(s) {sorted(unknown)} in [{where}]; allowed: {sorted(allowed)}.")
+    return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
+def scene_from_dict(d: dict, base_dir: str = ".") -> Scene:
+    d = dict(d)
+    allowed = {f.name for f in fields(Scene)} - {"base_dir"}
+    unknown = set(d) - allowed
+    if unknown:
+        raise ConfigError(f"unknown scene key(s) {sorted(unknown)}; allowed: {sorted(allowed)}.")
+    kw = {k: v for k, v in d.items() if k not in ("noise", "sensor", "sweep", "layers")}
+    if "depth_m" in kw and kw["depth_m"] == "inf":
+        kw["depth_m"] = math.inf
+    return Scene(
+        **kw,
+        noise=_sub(Noise, d.get("noise", {}), "noise"),
+        sensor=_sub(SensorSpec, d.get("sensor", {}), "sensor"),
+        sweep=_sub(SweepSpec, d.get("sweep", {}), "sweep"),
+        layers=tuple(_sub(Layer, x, "layers") for x in d.get("layers", [])),
+        base_dir=base_dir,
+    )
+
+
+def load_scene(path: str | Path) -> Scene:
+    path = Path(path)
+    try:
+        return scene_from_dict(tomllib.loads(path.read_text()), base_dir=str(path.parent))
+    except FileNotFoundError:
+        raise ConfigError(f"scene file {path} does not exist.") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scene file {path} is not valid TOML: {exc}.") from None
+
+
+def load_image(spec: str, base_dir: str, rows: int | None = None, mono: bool = False) -> np.ndarray:
+    """'skimage:NAME' or a file -> float64 in [0, 1], H x W x 3 (or H x W for mono)."""
+    if spec.startswith("skimage:"):
+        from skimage import data
+
+        name = spec.split(":", 1)[1]
+        if not hasattr(data, name):
+            raise ConfigError(f"scikit-image has no bundled image {name!r}.")
+        img = np.asarray(getattr(data, name)())
+    else:
+        p = Path(spec) if Path(spec).is_absolute() else Path(base_dir) / spec
+        if not p.is_file():
+            raise ConfigError(f"scene image {p} does not exist.")
+        if p.suffix.lower() == ".npy":
+            img = np.load(p)
+        else:
+            import imageio.v3 as iio
+
+            img = iio.imread(p)
+    img = img.astype(np.float64) / (np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0)
+    if img.ndim == 3 and img.shape[-1] == 4:
+        img = img[..., :3]
+    if rows:
+        from skimage import transform
+
+        h, w = img.shape[:2]
+        shape = (rows, int(round(w * rows / h))) + img.shape[2:]
+        img = transform.resize(img, shape, anti_aliasing=True)
+    if mono and img.ndim == 3:
+        img = img @ np.array([0.2126, 0.7152, 0.0722])
+    if not mono and img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=-1)
+    return np.clip(img, 0, 1)
+
+
+@dataclass
+class Plan:
+    stages: list[tuple[str, str]]
+    depths_m: list[float]  # PSF entries needed, per channel
+    channels: str
+    noise: bool
+    mosaic: bool
+    quantize: bool
+    shift: bool
+
+    @property
+    def psf_entries(self) -> list[tuple[str, float]]:
+        return [(c, d) for c in self.channels for d in self.depths_m]
+
+    def explain(self) -> str:
+        return "\n".join(f"{i + 1}. {name}: {detail}" for i, (name, detail) in enumerate(self.stages))
+
+
+def depth_bins(depth_map: np.ndarray, n: int) -> tuple[list[float], np.ndarray]:
+    """Bin a depth map (metres) into n depths evenly spaced in 1/u; returns (depths, labels)."""
+    inv = 1.0 / np.asarray(depth_map, dtype=np.float64)
+    lo, hi = inv.min(), inv.max()
+    if hi - lo < 1e-12 or n == 1:
+        return [float(1 / np.mean(inv))], np.zeros(depth_map.shape, int)
+    centres = np.linspace(lo, hi, n)
+    labels = np.argmin(np.abs(inv[..., None] - centres), axis=-1)
+    used = sorted(set(labels.ravel().tolist()))
+    remap = {k: i for i, k in enumerate(used)}
+    return [float(1 / centres[k]) if centres[k] > 0 else math.inf for k in used], np.vectorize(remap.get)(labels)
+
+
+def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c, d: False) -> Plan:
+    chans = "rgb" if scene.channels == "rgb" else "g"
+    if scene.depth_m is not None:
+        depths = [float(scene.depth_m)]
+        how = f"one distance, {scene.depth_m:g} m"
+    elif scene.layers:
+        depths = sorted({float(l.depth_m) for l in scene.layers}, reverse=True)
+        how = f"{len(scene.layers)} layers, composited back to front with occlusion"
+    else:
+        depths, _ = depth_bins(depth_map, scene.depth_bins)
+        how = f"depth map binned into {len(depths)} depth(s), even in 1/u"
+    todo = [(c, d) for c in chans for d in depths if not cached(c, d)]
+    stages = [("load", f"{scene.image}" + (f" resized to {scene.rows} rows" if scene.rows else "") + f", {scene.channels}"),
+              ("depths", how + ": " + ", ".join(f"{d:g} m" for d in depths))]
+    stages.append(("PSFs", f"{len(chans) * len(depths)} entries ({len(chans)} channel(s) x {len(depths)} depth(s)) of {scene.lens}, "
+                           f"{scene.spectrum}, {scene.accuracy} preset; {len(todo)} to propagate, "
+                           f"{len(chans) * len(depths) - len(todo)} already available"))
+    shift = any(abs(s) > 0 for s in scene.sweep.tilt_shift_px)
+    if shift:
+        stages.append(("sweep shift", f"PSFs smeared along {tuple(scene.sweep.tilt_shift_px)} px (tilted sweep axis)"))
+    stages.append(("blur", "b_c = K_c i_c per channel (Eq. 2), linear convolution"))
+    if scene.noise.kind != "none":
+        n = scene.noise
+        detail = f"Gaussian sigma {n.sigma}" if n.kind == "gaussian" else f"Poisson, full well {n.full_well_e:g} e-, read noise {n.read_noise_e:g} e-"
+        stages.append(("noise", detail + f", seed {n.seed}"))
+    if scene.sensor.saturation < 1.0 or scene.sensor.bit_depth:
+        stages.append(("saturation", f"clip at {scene.sensor.saturation:g}"))
+    if scene.sensor.cfa:
+        stages.append(("mosaic", f"{scene.sensor.cfa} Bayer mosaic"))
+    if scene.sensor.bit_depth:
+        stages.append(("quantize", f"{scene.sensor.bit_depth} bit, black level {scene.sensor.black_level}"))
+    stages.append(("write", "capture: " + ("16-bit TIFF" if scene.sensor.bit_depth else "float32 TIFF") + " + JSON metadata"))
+    return Plan(stages, depths, chans, scene.noise.kind != "none", bool(scene.sensor.cfa), bool(scene.sensor.bit_depth), shift)
+
+
+def with_depth(scene: Scene, depth_m: float) -> Scene:
+    return replace(scene, depth_m=depth_m, depth_map=None, layers=())

@@ -1,0 +1,157 @@
+"""Simulating a capture: carry out exactly the stages of the scene's plan."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+from .render import blur
+from .scene import Scene, depth_bins, load_image, make_plan
+
+
+def _same_depth(a: float, b: float) -> bool:
+    ia = 0.0 if math.isinf(a) else 1.0 / a
+    ib = 0.0 if math.isinf(b) else 1.0 / b
+    return abs(ia - ib) < 1e-9
+
+
+def _smear(psf: np.ndarray, shift_px) -> np.ndarray:
+    """Average of the PSF shifted linearly over the sweep by shift_px = (dy, dx) (bilinear)."""
+    import scipy.ndimage as ndi
+
+    n = max(2, int(math.ceil(max(abs(shift_px[0]), abs(shift_px[1])) * 4)) + 1)
+    acc = np.zeros_like(psf)
+    for t in np.linspace(-0.5, 0.5, n):
+        acc += ndi.shift(psf, (t * shift_px[0], t * shift_px[1]), order=1, mode="constant")
+    return acc / acc.sum()
+
+
+class Simulator:
+    """Runs a scene's plan; counts what it did (for the tests and the --explain output)."""
+
+    def __init__(self, scene: Scene, *, table=None, device=None):
+        self.scene = scene
+        self.table = table  # a PSFTable whose entries may be reused
+        self.device = device
+        self.propagated = 0
+        self.random_draws = 0
+        self._builder = None
+
+    # -- PSFs ---------------------------------------------------------------------------------------
+    def _from_table(self, channel: str, depth: float):
+        t = self.table
+        if t is None or channel not in t.channels:
+            return None
+        for k, d in enumerate(np.atleast_1d(t.depth_m)):
+            if _same_depth(float(d), depth):
+                return t.psf[t.channels.index(channel), k]
+        return None
+
+    def _builder_for(self):
+        if self._builder is None:
+            from ..cli import resolve_optic
+            from ..optics.sensor import SENSORS
+            from ..psf.propagate import preset
+            from ..psf.spectrum import channel_spectra
+            from ..psf.table import TableBuilder
+
+            sc = self.scene
+            pitch = sc.sensor.pixel_pitch_um or SENSORS[sc.sensor.name].pixel_pitch_um
+            settings = preset(sc.accuracy, sweep_samples=sc.sweep.samples)
+            chans = "rgb" if sc.channels == "rgb" else "g"
+            self._spectra = channel_spectra(chans, sc.spectrum, settings.wavelength_samples)
+            self._builder = TableBuilder(resolve_optic(sc.lens), spectra=self._spectra,
+                                         sweep_mm=(sc.sweep.start_mm, sc.sweep.end_mm), pitch_um=pitch,
+                                         window_px=sc.window_px, settings=settings, device=self.device)
+        return self._builder
+
+    def psf(self, channel: str, depth: float) -> np.ndarray:
+        p = self._from_table(channel, depth)
+        if p is None:
+            b = self._builder_for()
+            c = [s.channel for s in self._spectra].index(channel)
+            before = b.computed
+            p, _, _ = b.entry(c, depth)
+            self.propagated += b.computed - before
+        if self.plan.shift:
+            p = _smear(p, self.scene.sweep.tilt_shift_px)
+        return p
+
+    # -- run ------------------------------------------------------------------------------------------
+    def run(self):
+        sc = self.scene
+        mono = sc.channels == "mono"
+        img = load_image(sc.image, sc.base_dir, sc.rows, mono=mono)
+        dmap = None
+        if sc.depth_map:
+            p = Path(sc.base_dir) / sc.depth_map
+            if not p.is_file():
+                raise ConfigError(f"depth map {p} does not exist.")
+            dmap = np.load(p)
+            if dmap.shape != img.shape[:2]:
+                raise ConfigError(f"depth map shape {dmap.shape} differs from the image's {img.shape[:2]}.")
+            if not (np.isfinite(dmap).all() and (dmap > 0).all()):
+                raise ConfigError("the depth map must be finite and > 0 everywhere (metres).")
+        self.plan = make_plan(sc, dmap, cached=lambda c, d: self._from_table(c, d) is not None)
+        chans = self.plan.channels
+        img3 = img[..., None] if mono else img
+
+        def K(depth):
+            return np.stack([self.psf(c, depth) for c in chans])
+
+        if sc.depth_m is not None:
+            out = blur(img3, K(sc.depth_m))
+        else:
+            if sc.layers:
+                layers = []
+                for L in sorted(sc.layers, key=lambda l: -l.depth_m if math.isfinite(l.depth_m) else -math.inf):
+                    li = load_image(L.image, sc.base_dir, sc.rows, mono=mono)
+                    li = li[..., None] if mono else li
+                    a = np.ones(li.shape[:2]) if L.alpha is None else np.load(Path(sc.base_dir) / L.alpha).astype(np.float64)
+                    layers.append((L.depth_m, li, a))
+                layers.sort(key=lambda x: -x[0] if math.isfinite(x[0]) else -math.inf)  # far first
+                layers.sort(key=lambda x: 0 if math.isinf(x[0]) else 1)
+            else:
+                depths, labels = depth_bins(dmap, sc.depth_bins)
+                layers = sorted(((d, img3, (labels == k).astype(float)) for k, d in enumerate(depths)),
+                                key=lambda x: -x[0] if math.isfinite(x[0]) else -math.inf)
+            out = None
+            for depth, li, a in layers:  # back to front: near layers occlude what is behind them
+                k = K(depth)
+                colour = blur(li * a[..., None], k)
+                cover = blur(np.repeat(a[..., None], k.shape[0], axis=-1), k)
+                out = colour if out is None else colour + (1 - cover) * out
+        if self.plan.noise:
+            rng = np.random.default_rng(sc.noise.seed)  # drawn only when the scene asks for noise
+            if sc.noise.kind == "gaussian":
+                out = out + sc.noise.sigma * rng.standard_normal(out.shape)
+            else:
+                fw = sc.noise.full_well_e
+                out = (rng.poisson(np.clip(out, 0, None) * fw) + sc.noise.read_noise_e * rng.standard_normal(out.shape)) / fw
+            self.random_draws += out.size
+        out = np.clip(out, 0, sc.sensor.saturation)
+        meta = {
+            "scene": sc.image, "lens": sc.lens, "depth_m": self.plan.depths_m, "channels": chans,
+            "sweep": {"start_mm": sc.sweep.start_mm, "end_mm": sc.sweep.end_mm, "tilt_shift_px": list(sc.sweep.tilt_shift_px)},
+            "noise": {"kind": sc.noise.kind, "sigma": sc.noise.sigma, "seed": sc.noise.seed},
+            "sensor": {"name": sc.sensor.name, "pixel_pitch_um": sc.sensor.pixel_pitch_um, "saturation": sc.sensor.saturation},
+            "exposure_ms": None, "simulated": True, "plan": [list(s) for s in self.plan.stages],
+        }
+        if self._builder is not None:
+            meta["lens_hash"] = self._builder.optic.content_hash
+        if mono:
+            out = out[..., 0]
+        if self.plan.mosaic:
+            from ..optics.sensor import mosaic
+
+            out = mosaic(out, sc.sensor.cfa)
+            meta["cfa"] = sc.sensor.cfa
+        if self.plan.quantize:
+            white = 2 ** sc.sensor.bit_depth - 1
+            black = sc.sensor.black_level
+            out = np.clip(np.rint(out * (white - black) + black), 0, white).astype(np.uint16)
+            meta.update(black_level=black, white_level=white, bit_depth=sc.sensor.bit_depth)
+        return out, meta

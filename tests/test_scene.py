@@ -1,0 +1,173 @@
+"""Scenes: the plan is held to the work done; Eq. 2 rendering; capture files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from focalsweep.cli import app
+from focalsweep.errors import ConfigError
+from focalsweep.io import read_capture, write_image
+from focalsweep.psf import propagate
+from focalsweep.scene.render import blur
+from focalsweep.scene.scene import Layer, Noise, Scene, SensorSpec, SweepSpec, load_scene, make_plan, scene_from_dict
+from focalsweep.scene.simulate import Simulator, _smear
+
+BASE = dict(image="skimage:astronaut", rows=48, lens="tri-focal", accuracy="fast", window_px=16)
+
+
+def test_constant_depth_mono_needs_one_entry_per_channel():
+    for channels, n in (("mono", 1), ("rgb", 3)):
+        sc = Scene(**BASE, channels=channels, depth_m=2.7)
+        sim = Simulator(sc)
+        img, meta = sim.run()
+        assert len(sim.plan.psf_entries) == n
+        assert sim.propagated <= n  # fewer when entries are already cached (mono's g is rgb's g)
+        assert img.shape == ((48, 48) if channels == "mono" else (48, 48, 3))
+
+
+def test_no_noise_draws_no_random_numbers(monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("a random generator was created for a noiseless scene")
+
+    monkeypatch.setattr(np.random, "default_rng", boom)
+    sim = Simulator(Scene(**BASE, depth_m=3.1))
+    img, _ = sim.run()
+    assert sim.random_draws == 0 and not sim.plan.noise
+    assert all(name != "noise" for name, _ in sim.plan.stages)
+
+
+def test_depths_already_in_the_table_trigger_no_propagation(monkeypatch):
+    from focalsweep.psf.table import PSFTable
+
+    psf = np.zeros((3, 2, 16, 16))
+    psf[:, :, 8, 8] = 1.0
+    table = PSFTable(psf, np.array([1.7, 4.2]), "rgb", {})
+
+    def boom(*a, **k):
+        raise AssertionError("propagated although the table has the entry")
+
+    monkeypatch.setattr(propagate.PSFEngine, "entry", boom)
+    sim = Simulator(Scene(**BASE, depth_m=4.2), table=table)
+    img, _ = sim.run()
+    assert sim.propagated == 0
+    assert "0 to propagate, 3 already available" in sim.plan.explain()
+    # a delta PSF: the capture is the scene itself
+    from focalsweep.scene.scene import load_image
+
+    np.testing.assert_allclose(img, load_image("skimage:astronaut", ".", 48), atol=1e-9)
+
+
+def test_layers_occlude(tmp_path):
+    H = W = 48
+    near = np.zeros((H, W, 3))
+    near[..., 0] = 1.0  # red
+    far = np.zeros((H, W, 3))
+    far[..., 2] = 1.0  # blue
+    alpha = np.zeros((H, W))
+    alpha[:, : W // 2] = 1.0
+    np.save(tmp_path / "near.npy", near)
+    np.save(tmp_path / "far.npy", far)
+    np.save(tmp_path / "alpha.npy", alpha)
+    sc = Scene(image="near.npy", lens="ideal", accuracy="fast", window_px=8, base_dir=str(tmp_path),
+               layers=(Layer("far.npy", None, 9.0), Layer("near.npy", "alpha.npy", 1.5)))
+    sim = Simulator(sc)
+    img, _ = sim.run()
+    assert sim.plan.depths_m == [9.0, 1.5]
+    left, right = img[:, :10], img[:, -10:]
+    assert left[..., 0].mean() > 0.95 and left[..., 2].mean() < 0.05  # the near layer hides the far one
+    assert right[..., 2].mean() > 0.95 and right[..., 0].mean() < 0.05
+
+
+def test_depth_map_is_binned(tmp_path):
+    dm = np.full((48, 48), 9.0)
+    dm[:, :24] = 1.5
+    np.save(tmp_path / "d.npy", dm)
+    sc = Scene(**{**BASE, "lens": "ideal"}, depth_map="d.npy", depth_bins=4, base_dir=str(tmp_path))
+    plan = make_plan(sc, dm)
+    assert sorted(plan.depths_m) == pytest.approx([1.5, 9.0])
+
+
+def test_poisson_noise_statistics():
+    sc = Scene(**{**BASE, "lens": "ideal"}, depth_m=3.0, noise=Noise("poisson", full_well_e=1000.0, read_noise_e=0.0, seed=3))
+    a, _ = Simulator(sc).run()
+    b, _ = Simulator(Scene(**{**BASE, "lens": "ideal"}, depth_m=3.0)).run()
+    diff = a - b
+    assert abs(diff.mean()) < 2e-3
+    # shot noise: variance = signal / full well
+    assert np.var(diff) == pytest.approx(np.mean(b) / 1000.0, rel=0.1)
+
+
+def test_tilt_shift_smears_along_the_shift():
+    p = np.zeros((15, 15))
+    p[7, 7] = 1
+    s = _smear(p, (0.0, 4.0))
+    assert s.sum() == pytest.approx(1.0)
+    assert (s[7] > 0).sum() >= 5 and (s[:, 7] > 0).sum() == 1
+
+
+def test_raw_capture_roundtrip(tmp_path):
+    sc = Scene(**{**BASE, "lens": "ideal"}, depth_m=3.0,
+               sensor=SensorSpec(cfa="RGGB", bit_depth=12, black_level=64))
+    raw, meta = Simulator(sc).run()
+    assert raw.dtype == np.uint16 and raw.ndim == 2 and raw.max() <= 4095 and meta["cfa"] == "RGGB"
+    write_image(tmp_path / "c.tif", raw, meta, preview=False)
+    img, m2 = read_capture(tmp_path / "c.tif")
+    ref, _ = Simulator(Scene(**{**BASE, "lens": "ideal"}, depth_m=3.0)).run()
+    assert img.shape == ref.shape and m2["demosaiced"] == "bilinear"
+    assert np.abs(img - ref).mean() < 0.03  # bilinear demosaicing + 12-bit quantization
+
+
+def test_bad_scenes(tmp_path):
+    with pytest.raises(ConfigError, match="exactly one"):
+        Scene(**BASE)
+    with pytest.raises(ConfigError, match="exactly one"):
+        Scene(**BASE, depth_m=2.0, depth_map="x.npy")
+    with pytest.raises(ConfigError, match="unknown scene key"):
+        scene_from_dict({**BASE, "depth_m": 2.0, "colour": 1})
+    with pytest.raises(ConfigError, match="noise.kind"):
+        Scene(**BASE, depth_m=2.0, noise=Noise("speckle"))
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['sigmaa'\] in \[noise\]"):
+        scene_from_dict({**BASE, "depth_m": 2.0, "noise": {"sigmaa": 1}})
+    (tmp_path / "s.toml").write_text("image = \n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_scene(tmp_path / "s.toml")
+
+
+def test_cli_simulate_explain_and_run(tmp_path):
+    (tmp_path / "s.toml").write_text(
+        'image = "skimage:coffee"\nrows = 40\nlens = "ideal"\naccuracy = "fast"\nwindow_px = 8\ndepth_m = 2.0\n'
+        '[noise]\nkind = "gaussian"\nsigma = 0.005\n'
+    )
+    runner = CliRunner()
+    res = runner.invoke(app, ["simulate", str(tmp_path / "s.toml"), "--explain"])
+    assert res.exit_code == 0 and "noise: Gaussian sigma 0.005" in res.output
+    assert not (tmp_path / "captures").exists()
+    res = runner.invoke(app, ["simulate", str(tmp_path / "s.toml"), "--out", str(tmp_path / "caps")])
+    assert res.exit_code == 0, res.output
+    img, meta = read_capture(tmp_path / "caps" / "s.tif")
+    assert img.shape[0] == 40 and meta["noise"]["kind"] == "gaussian" and meta["simulated"]
+
+
+@pytest.mark.parametrize("n", [5, 6])
+def test_blur_centre_matches_the_solver(n):
+    import scipy.fft as sf
+
+    from focalsweep.solve.boundary import psf_to_otf
+
+    img = np.zeros((12, 12))
+    img[5, 6] = 1.0
+    for pos in [(n // 2, n // 2), (n // 2, n // 2 + 1), (n // 2 - 1, n // 2)]:
+        k = np.zeros((n, n))
+        k[pos] = 1.0
+        via_solver = sf.irfft2(sf.rfft2(img) * psf_to_otf(k, (12, 12)), s=(12, 12))
+        np.testing.assert_allclose(blur(img, k), via_solver, atol=1e-12)
+
+
+def test_blur_keeps_size_and_energy():
+    img = np.random.default_rng(0).random((20, 30, 3))
+    k = np.ones((5, 4)) / 20
+    out = blur(img, k)
+    assert out.shape == img.shape
+    assert out.mean() == pytest.approx(img.mean(), rel=0.05)
