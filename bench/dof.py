@@ -1,0 +1,118 @@
+"""Depth of field against a conventional lens (the paper's Fig. 8).
+
+    python bench/dof.py [--rows 128] [--out bench/results]
+
+An ideal refractive lens of the same focal length (50 mm) at f/6.25 and f/12, focused mid-range
+(at the middle of the range in 1/u, no sweep), against the tri-focal lens with the Eq. 1 sweep
+plus reconstruction (TV + cross-channel, green reference), over 1.5-3.5 m and 1.5-9 m; the
+novem-style lens (the same foci at 640 / 550 / 460 nm in sectors) with the same sweep is added.
+Eq. 1 plans the foci per range (2 foci suffice for 1.5-3.5 m, 3 for 1.5-9 m).
+Sharpness: PSNR of scikit-image's astronaut (a test chart) at 6 depths per range, 0.5 % noise at
+f/6.25; f/12 collects (6.25/12)^2 of the light, so its shot-noise-limited sigma is 12/6.25 times
+larger. The conventional captures are scored as captured (no deconvolution), as in Fig. 8.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+from pathlib import Path
+
+import numpy as np
+from skimage.metrics import peak_signal_noise_ratio
+
+from focalsweep import __version__
+from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX
+from focalsweep.device import select_device
+from focalsweep.optics.doe import novem_focal, tri_focal
+from focalsweep.optics.thinlens import image_distance_mm, plan_sweep
+from focalsweep.psf.optic import DOEOptic, IdealLens
+from focalsweep.psf.propagate import preset
+from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.psf.table import TableBuilder
+from focalsweep.scene.render import add_gaussian_noise, blur
+from focalsweep.scene.scene import load_image
+from focalsweep.solve import deconvolve
+
+RANGES = ((1.5, 3.5), (1.5, 9.0))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", type=int, default=128)
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    args = ap.parse_args(argv)
+    dev = select_device()
+    img = load_image("skimage:astronaut", ".", args.rows)
+    settings = preset("default")
+    spectra = channel_spectra("rgb", "narrowband", settings.wavelength_samples)
+    rng = np.random.default_rng(8)
+    rows = []
+    for near, far in RANGES:
+        depths = list(1 / np.linspace(1 / near, 1 / far, 6))
+        u_focus = 2 / (1 / near + 1 / far)
+        d_focus = image_distance_mm(50.0, u_focus)
+        plan = plan_sweep(50.0, near, far, 0.5)
+        systems = [
+            (f"ideal f/6.25 focused at {u_focus:.2f} m", IdealLens(50.0, 8.0), d_focus, SIGMA, False),
+            (f"ideal f/12 focused at {u_focus:.2f} m", IdealLens(50.0, 50.0 / 12), d_focus, SIGMA * 12 / 6.25, False),
+            (f"{len(plan.focal_lengths_mm)}-focal (ring design at 550 nm), sweep {plan.sweep_interval_mm[0]:.2f}-"
+             f"{plan.sweep_interval_mm[1]:.2f} mm + reconstruction",
+             DOEOptic(tri_focal(focal_lengths_mm=plan.focal_lengths_mm)), plan.sweep_interval_mm, SIGMA, "g"),
+            (f"novem-style ({3 * len(plan.focal_lengths_mm)} foci), same sweep + reconstruction",
+             DOEOptic(novem_focal(focal_lengths_mm=plan.focal_lengths_mm)), plan.sweep_interval_mm, SIGMA, "all"),
+        ]
+        for name, optic, sweep, sigma, recon in systems:
+            t = TableBuilder(optic, spectra=spectra, sweep_mm=sweep, pitch_um=PITCH_UM, window_px=WINDOW_PX,
+                             settings=settings, device=dev).table(depths)
+            scores = []
+            for k, dep in enumerate(depths):
+                cap = np.clip(add_gaussian_noise(blur(img, t.psf[:, k]), sigma, rng), 0, 1)
+                if recon:
+                    cap = deconvolve(cap, t.psf[:, k], channel_axis=-1, device=dev, reference=recon)
+                scores.append(peak_signal_noise_ratio(img, cap, data_range=1))
+            rows.append(((near, far), name, depths, scores))
+            print(f"{near:g}-{far:g} m | {name}: " + ", ".join(f"{d:.2f} m {s:.2f} dB" for d, s in zip(depths, scores)), flush=True)
+    lines = [
+        "# Depth of field: conventional lens vs tri-focal sweep + reconstruction (paper Fig. 8)", "",
+        f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",
+        f"- test chart: scikit-image astronaut at {args.rows} rows; PSNR [dB] per depth; σ = {SIGMA} at f/6.25",
+        f"- command: `python bench/dof.py {' '.join(argv or [])}`", "",
+    ]
+    for rng_ in RANGES:
+        sel = [r for r in rows if r[0] == rng_]
+        lines += [f"## {rng_[0]:g}–{rng_[1]:g} m", "", "| system | " + " | ".join(f"{d:.2f} m" for d in sel[0][2]) + " | min | mean |",
+                  "|---|" + "---|" * (len(sel[0][2]) + 2)]
+        for _, name, _, sc in sel:
+            lines.append(f"| {name} | " + " | ".join(f"{s:.2f}" for s in sc) + f" | {min(sc):.2f} | {np.mean(sc):.2f} |")
+        lines.append("")
+    lines.append("![PSNR against depth](dof.png)")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "dof.md").write_text("\n".join(lines) + "\n")
+    plot(rows, args.out / "dof.png")
+    print("\n".join(lines))
+
+
+def plot(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(RANGES), figsize=(11, 3.8), dpi=120)
+    for ax, rng_ in zip(axes, RANGES):
+        for r, name, depths, sc in rows:
+            if r == rng_:
+                ax.plot(depths, sc, "o-", label=name)
+        ax.set_xscale("log")
+        ax.set_xlabel("object distance [m]")
+        ax.set_ylabel("PSNR [dB]")
+        ax.set_title(f"{rng_[0]:g}–{rng_[1]:g} m")
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
