@@ -36,6 +36,24 @@ from .reference import laplacian_spectrum
 Callback = Callable[[int, dict, float], None]
 
 
+def _reductions(device: Device):
+    """The two reduction kernels of the stopping test, built once per device (building them for
+    every solve cost about 0.3 s on PoCL)."""
+    memo = device.__dict__.setdefault("_admm_reductions", {})
+    key = device.precision
+    if key not in memo:
+        from pyopencl.reduction import ReductionKernel
+
+        rdt = device.real_dtype
+        ctype = "double" if rdt == np.float64 else "float"
+        diff = ReductionKernel(device.context, rdt, neutral="0", reduce_expr="a+b", map_expr="(x[i]-y[i])*(x[i]-y[i])",
+                               arguments=f"__global const {ctype} *x, __global const {ctype} *y")
+        norm = ReductionKernel(device.context, rdt, neutral="0", reduce_expr="a+b", map_expr="x[i]*x[i]",
+                               arguments=f"__global const {ctype} *x")
+        memo[key] = (diff, norm)
+    return memo[key]
+
+
 class ADMMEngine:
     def __init__(self, device: Device, fft: FFTBackend, b_pad: np.ndarray, refs: np.ndarray, *, iso: bool = True,
                  mask: np.ndarray | None = None, observed: np.ndarray | None = None):
@@ -84,17 +102,7 @@ class ADMMEngine:
         self._k_div = device.kernel("solver.cl", "admm_divergence")
         self._k_fourier = device.kernel("solver.cl", "admm_fourier")
         self._k_fourier_unk = device.kernel("solver.cl", "admm_fourier_unknown")
-        from pyopencl.reduction import ReductionKernel
-
-        ctype = "double" if rdt == np.float64 else "float"
-        self._k_diff = ReductionKernel(
-            device.context, rdt, neutral="0", reduce_expr="a+b",
-            map_expr="(x[i]-y[i])*(x[i]-y[i])", arguments=f"__global const {ctype} *x, __global const {ctype} *y",
-        )
-        self._k_norm = ReductionKernel(
-            device.context, rdt, neutral="0", reduce_expr="a+b",
-            map_expr="x[i]*x[i]", arguments=f"__global const {ctype} *x",
-        )
+        self._k_diff, self._k_norm = _reductions(device)
         self._prev = None
         self._active_M = 0
         self._groups = [(0, C, 0)]

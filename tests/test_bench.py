@@ -1,0 +1,105 @@
+"""`focalsweep bench`: the smallest run on PoCL validates against the schema; --compare; a
+failing device is reported and the run goes on."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import jsonschema
+import pytest
+from typer.testing import CliRunner
+
+from focalsweep import benchmark
+from focalsweep.cli import app
+from focalsweep.errors import DeviceError
+
+
+@pytest.mark.slow
+def test_smallest_bench_on_pocl_writes_valid_json(tmp_path):
+    res = CliRunner().invoke(app, ["bench", "--size", "S", "--repeat", "1", "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    (js,) = tmp_path.glob("bench-*.json")
+    data = json.loads(js.read_text())
+    jsonschema.validate(data, benchmark.SCHEMA)
+    (dev,) = data["devices"]
+    assert dev["status"] == "ok", dev["errors"]
+    wl = {c["workload"] for c in dev["cases"]}
+    assert {"fft", "psf", "solve", "pipeline", "solve-accuracy", "psf-accuracy"} <= wl
+    for c in dev["cases"]:
+        if c["workload"] == "fft":
+            assert c["accuracy"]["rel_l2_vs_float64"] < 1e-5
+        if c["workload"] == "solve":
+            assert c["accuracy"]["max_abs_vs_float64"] < 1e-4 and c["ratio_reference_over_ours"] > 0
+    assert (tmp_path / js.name.replace(".json", ".md")).is_file() and (tmp_path / js.name.replace(".json", ".png")).is_file()
+    assert data["environment"]["cpu_model"] and data["environment"]["packages"]["pyopencl"]
+
+
+def _synthetic(median):
+    return {"schema_version": 1, "size": "S", "repeat": 3, "interrupted": False,
+            "environment": {"date": "2026-01-01T00:00:00+00:00", "focalsweep": "0", "python": "3.11", "cpu_model": "x",
+                            "packages": {}},
+            "devices": [{"label": "dev", "status": "ok", "errors": [], "device": {"key": "k1"},
+                         "cases": [{"workload": "solve", "name": "a", "accuracy": {},
+                                    "ours": {"median_s": median[0], "min_s": median[0] * 0.98, "max_s": median[0] * 1.02, "runs": 3}},
+                                   {"workload": "fft", "name": "b", "accuracy": {},
+                                    "ours": {"median_s": median[1], "min_s": median[1] * 0.98, "max_s": median[1] * 1.02, "runs": 3}}]}]}
+
+
+def test_compare_flags_changes_beyond_the_spread(tmp_path):
+    old, new = _synthetic((1.0, 1.0)), _synthetic((0.5, 1.01))
+    for d in (old, new):
+        jsonschema.validate(d, benchmark.SCHEMA)
+    rows = {r["case"]: r for r in benchmark.compare(new, old)}
+    assert rows["a"]["speedup"] == pytest.approx(2.0) and rows["a"]["significant"]
+    assert not rows["b"]["significant"]
+    # through the CLI too (a tiny real run compared with a synthetic file)
+    p = tmp_path / "old.json"
+    p.write_text(json.dumps(old))
+    res = CliRunner().invoke(app, ["bench", "--workload", "pipeline", "--size", "S", "--repeat", "1", "--out", str(tmp_path / "o"),
+                                   "--compare", str(p)])
+    assert res.exit_code == 0, res.output
+    assert "compared with" in res.output
+
+
+def test_failing_device_is_reported_and_skipped(monkeypatch, device):
+    calls = []
+
+    def ok_runner(dev, size, repeat):
+        calls.append(dev.info.label)
+        return [benchmark.Case("fft", "stub-free check", benchmark._stats([0.1]), None, {"x": 0.0})]
+
+    def broken(dev, size, repeat):
+        raise RuntimeError("CL_OUT_OF_RESOURCES (simulated)")
+
+    monkeypatch.setitem(benchmark.RUNNERS, "fft", ok_runner)
+    monkeypatch.setitem(benchmark.RUNNERS, "psf", broken)
+
+    def no_device():
+        raise DeviceError("driver refused to create a context (simulated)")
+
+    res = benchmark.run_bench([("ghost", no_device), ("pocl", lambda: device)], ["fft", "psf"], "S", 1)
+    ghost, pocl = res["devices"]
+    assert ghost["status"] == "failed" and "refused" in ghost["errors"][0]["error"]
+    assert pocl["status"] == "partial" and pocl["errors"][0]["workload"] == "psf"
+    assert calls == [device.info.label] and len(pocl["cases"]) == 1
+    jsonschema.validate(res, benchmark.SCHEMA)
+
+
+def test_interrupt_keeps_what_finished(monkeypatch, device):
+    def first(dev, size, repeat):
+        return [benchmark.Case("fft", "done", benchmark._stats([0.1]), None, {})]
+
+    def interrupted(dev, size, repeat):
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(benchmark.RUNNERS, "fft", first)
+    monkeypatch.setitem(benchmark.RUNNERS, "psf", interrupted)
+    res = benchmark.run_bench([("pocl", lambda: device)], ["fft", "psf", "solve"], "S", 1)
+    assert res["interrupted"] and res["devices"][0]["cases"][0]["name"] == "done"
+    jsonschema.validate(copy.deepcopy(res), benchmark.SCHEMA)
+
+
+def test_bad_arguments():
+    r = CliRunner().invoke(app, ["bench", "--size", "XL"])
+    assert r.exit_code != 0
