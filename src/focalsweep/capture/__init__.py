@@ -1,0 +1,2 @@
+"""Capture layer: Zaber ASCII stage (codec, client, simulator). Sweep capture, cameras and PSF
+calibration are not built yet."""

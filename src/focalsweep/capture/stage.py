@@ -1,0 +1,151 @@
+"""ZaberStage: a Zaber ASCII linear stage over any pyserial URL (port, pty path, socket://, spy://).
+
+Replies are matched to commands by message id, so a late reply after a timeout is never taken as
+the answer to the next command. Read-only queries are retried once after a protocol error;
+motion is never blindly retried. Targets and speeds are checked against the limits read at
+connect before anything moves.
+"""
+
+from __future__ import annotations
+
+import time
+
+from .zaber import (SPEED_FACTOR, Reply, StageError, StageProtocolError, encode_command, parse_reply)
+
+
+class StageTimeout(StageError):
+    pass
+
+
+class StageDisconnected(StageError):
+    pass
+
+
+class StageRejected(StageError):
+    pass
+
+
+class StageRangeError(StageError, ValueError):
+    pass
+
+
+class ZaberStage:
+    def __init__(self, url: str, *, device: int = 1, axis: int = 1, timeout_s: float = 0.5,
+                 microstep_um: float = 0.047625, checksums: bool = False, baudrate: int = 115200):
+        import serial
+
+        self.url, self.device, self.axis = url, device, axis
+        self.timeout_s = timeout_s
+        self.step_mm = microstep_um * 1e-3
+        self.checksums = checksums
+        try:
+            # a short read timeout, polled until each command's own deadline
+            self.port = serial.serial_for_url(url, baudrate=baudrate, timeout=min(timeout_s, 0.05), exclusive=True)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise StageDisconnected(f"cannot open {url}: {exc}; check the port name and that no other program holds it.") from exc
+        self._next_id = 0
+        self._buf = b""
+        try:
+            self.device_id = int(self.query("get device.id").data)
+        except (StageTimeout, StageProtocolError, ValueError) as exc:
+            self.port.close()
+            raise StageError(f"no Zaber device answered on {url} ({exc}); check the port, the baud rate and the cable.") from None
+        self.limit_min_mm = int(self.query("get limit.min").data) * self.step_mm
+        self.limit_max_mm = int(self.query("get limit.max").data) * self.step_mm
+        self.max_speed_mm_s = int(self.query("get maxspeed").data) / SPEED_FACTOR * self.step_mm
+
+    # -- transport --------------------------------------------------------------------------------
+    def _send(self, command: str) -> int:
+        msg_id = self._next_id
+        self._next_id = (self._next_id + 1) % 100
+        try:
+            self.port.write(encode_command(self.device, self.axis, command, msg_id, with_checksum=self.checksums))
+        except OSError as exc:
+            raise StageDisconnected(f"{self.url}: the stage went away while sending {command!r} ({exc}).") from exc
+        return msg_id
+
+    def _read_reply(self, msg_id: int, command: str) -> Reply:
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            if b"\n" not in self._buf:
+                if time.monotonic() >= deadline:
+                    partial, self._buf = self._buf, b""
+                    if partial:
+                        raise StageProtocolError(f"{self.url}: truncated reply to {command!r}", partial)
+                    raise StageTimeout(f"{self.url}: no reply to {command!r} within {self.timeout_s} s; the next command still works.")
+                try:
+                    self._buf += self.port.read_until(b"\n")
+                except OSError as exc:
+                    raise StageDisconnected(f"{self.url}: the stage went away during {command!r} ({exc}).") from exc
+                continue
+            raw, self._buf = self._buf.split(b"\n", 1)
+            rep = parse_reply(raw + b"\n", require_checksum=self.checksums)
+            if rep.kind != "@":
+                continue  # alerts and info lines are not answers
+            if rep.msg_id != msg_id:
+                continue  # a late reply to an earlier command
+            return rep
+
+    def command(self, command: str, *, query: bool = False) -> Reply:
+        tries = 2 if query else 1
+        for k in range(tries):
+            msg_id = self._send(command)
+            try:
+                rep = self._read_reply(msg_id, command)
+                break
+            except StageProtocolError:
+                if k + 1 == tries:
+                    raise
+        if rep.flag == "RJ":
+            raise StageRejected(f"{self.url}: {command!r} rejected ({rep.data}).")
+        return rep
+
+    def query(self, command: str) -> Reply:
+        return self.command(command, query=True)
+
+    # -- physical units -----------------------------------------------------------------------------
+    def status(self) -> Reply:
+        return self.query("")
+
+    @property
+    def homed(self) -> bool:
+        return self.status().warning != "WR"
+
+    def position_mm(self) -> float:
+        return int(self.query("get pos").data) * self.step_mm
+
+    def _check_range(self, x_mm: float) -> None:
+        if not self.limit_min_mm <= x_mm <= self.limit_max_mm:
+            raise StageRangeError(f"target {x_mm:.4f} mm is outside the stage range {self.limit_min_mm:.4f}-{self.limit_max_mm:.4f} mm.")
+
+    def _refuse_busy(self) -> None:
+        if self.status().status == "BUSY":
+            raise StageError(f"{self.url}: the stage is moving; stop it or wait before sending a new motion.")
+
+    def move_abs_mm(self, x_mm: float) -> None:
+        self._check_range(x_mm)
+        self._refuse_busy()
+        self.command(f"move abs {int(round(x_mm / self.step_mm))}")
+
+    def set_speed_mm_s(self, v: float) -> None:
+        if not 0 < v <= self.max_speed_mm_s * 10:
+            raise StageRangeError(f"speed {v} mm/s is outside 0-{self.max_speed_mm_s * 10:.3f} mm/s.")
+        self.command(f"set maxspeed {max(1, int(round(v / self.step_mm * SPEED_FACTOR)))}")
+
+    def home(self) -> None:
+        self.command("home")
+
+    def stop(self) -> None:
+        self.command("stop")
+
+    def wait_idle(self, timeout_s: float = 30.0, poll_s: float = 0.02) -> Reply:
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            r = self.status()
+            if r.status == "IDLE":
+                return r
+            time.sleep(poll_s)
+        raise StageTimeout(f"{self.url}: still moving after {timeout_s} s.")
+
+    def close(self) -> None:
+        self.port.close()
