@@ -29,7 +29,7 @@ def test_smallest_bench_on_pocl_writes_valid_json(tmp_path):
     for c in dev["cases"]:
         if c["workload"] == "fft":
             assert c["accuracy"]["rel_l2_vs_float64"] < 1e-5
-        if c["workload"] == "solve":
+        if c["workload"] == "solve" and c.get("reference"):
             assert c["accuracy"]["max_abs_vs_float64"] < 1e-4 and c["ratio_reference_over_ours"] > 0
     assert (tmp_path / js.name.replace(".json", ".md")).is_file() and (tmp_path / js.name.replace(".json", ".png")).is_file()
     assert data["environment"]["cpu_model"] and data["environment"]["packages"]["pyopencl"]

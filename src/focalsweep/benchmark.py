@@ -142,15 +142,26 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     _, t = _time(table, repeat)
     cases.append(Case("psf", f"tri-focal table 3x3, radial, fast preset, {W} px", t, None, {},
                       {"PSFs_per_s": 9 / t["median_s"]}, None, {"path": "radial (host)"}))
+    fast2d = PSFSettings(**{**PRESETS["fast"].as_dict(), "pupil_n": N, "precision": dev.precision})
+
+    def novem_table():
+        return TableBuilder(novem, spectra=sp, sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=W,
+                            settings=fast2d, device=dev, cache=False).table([1.5, 3.0, 9.0])
+
+    _, t = _time(novem_table, 1 if size == "L" else repeat)
+    cases.append(Case("psf", f"novem-focal table 3x3, 2D, fast preset at pupil {N}^2, {W} px", t, None, {},
+                      {"PSFs_per_s": 9 / t["median_s"]}, None, {"path": "2d (device pupils)"}))
     # accuracy against time: presets on the 2D path, against the high preset
     hi = PSFSettings(method="2d", pupil_n=max(N, 512), subsamples=6, oversample=4, sweep_samples=5, wavelength_samples=5,
                      precision=dev.precision)
     g5 = channel_spectra("g", "narrowband", 5)[0]
     href = PSFEngine(novem, settings=hi, device=dev).entry(g5, 3.0, (50.75, 51.25), pitch_um=6.45, window_px=W).psf
-    for label, s in (("fast", PRESETS["fast"]), ("pupil/2", PSFSettings(method="2d", pupil_n=max(N // 2, 128), subsamples=2,
-                                                                          oversample=2, sweep_samples=3, wavelength_samples=3)),
-                     ("matched", PSFSettings(method="2d", pupil_n=max(N, 512), subsamples=4, oversample=3, sweep_samples=5,
-                                             wavelength_samples=5))):
+    matched = PSFSettings(method="2d", pupil_n=max(N, 512), subsamples=4, oversample=3, sweep_samples=5, wavelength_samples=5)
+    knobs = [("fast", PRESETS["fast"]), ("matched to high but sub-samples 4, oversample 3", matched)]
+    knobs += [(f"matched, {k} = {v}", PSFSettings(**{**matched.as_dict(), k: v}))
+              for k, v in (("pupil_n", max(N // 2, 128)), ("subsamples", 2), ("oversample", 2), ("wavelength_samples", 3),
+                           ("sweep_samples", 3))]
+    for label, s in knobs:
         s = PSFSettings(**{**s.as_dict(), "method": "2d", "precision": dev.precision})
         spec = channel_spectra("g", "narrowband", s.wavelength_samples)[0]
         t0 = time.perf_counter()
@@ -213,7 +224,11 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
     from .reconstruct import bytes_per_pixel
 
     mem = plan.padded[0] * plan.padded[1] * bytes_per_pixel(3, 2, dev.real_dtype.itemsize)
-    cases = [Case("solve", f"RGB {H}x{W}, Eq.4 + Eq.5 {it4}+{it5}, mirror", t, tref,
+    t4 = _time(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=it4, reference="none",
+                                  boundary="mirror", clip=False), repeat)[1]
+    cases = [Case("solve", f"RGB {H}x{W}, Eq.4 only {it4}, mirror", t4, None, {}, {"Mpix_per_s": H * W / t4["median_s"] / 1e6},
+                  None, {"precision": dev.precision})]
+    cases += [Case("solve", f"RGB {H}x{W}, Eq.4 + Eq.5 {it4}+{it5}, mirror", t, tref,
                   {"max_abs_vs_float64": float(np.abs(out - r64).max())},
                   {"Mpix_per_s": H * W / t["median_s"] / 1e6}, int(mem),
                   {"fft_backend": info.get("fft_backend"), "precision": dev.precision})]
@@ -224,6 +239,14 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
         o = deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=k, iterations_cross=k, boundary="mirror", clip=False)
         dt = time.perf_counter() - t0
         cases.append(Case("solve-accuracy", f"{k}+{k} iterations, {dev.precision}", _stats([dt]), None,
+                          {"max_abs_vs_float64_at_full_iterations": float(np.abs(o - long64).max())}, {}, None, {}))
+    for tol in (1e-2, 1e-3):
+        inf: dict = {}
+        t0 = time.perf_counter()
+        o = deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=4 * it4, iterations_cross=4 * it5,
+                       boundary="mirror", clip=False, tol=tol, check_every=5, info=inf)
+        dt = time.perf_counter() - t0
+        cases.append(Case("solve-accuracy", f"tol {tol:g} ({inf['iterations']} iterations), {dev.precision}", _stats([dt]), None,
                           {"max_abs_vs_float64_at_full_iterations": float(np.abs(o - long64).max())}, {}, None, {}))
     if dev.info.fp64 and dev.precision == "float32":
         from .device import Device
