@@ -450,7 +450,8 @@ def _plot(result: dict, path: Path) -> None:
         ax.set_xlabel("seconds")
         ax.set_ylabel(key)
         ax.set_title(wl)
-        ax.legend(fontsize=6)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
     fig.tight_layout()
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png")
