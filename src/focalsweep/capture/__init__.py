@@ -1,2 +1,2 @@
-"""Capture layer: Zaber ASCII stage (codec, client, simulator). Sweep capture, cameras and PSF
-calibration are not built yet."""
+"""Capture layer: Zaber ASCII stage (codec, client, simulator) and sweep-motion planning.
+The sweep runner, cameras, capture store and PSF calibration are not built yet."""
