@@ -70,7 +70,8 @@ class ADMMEngine:
         self.vec = 8 if W % 8 == 0 else 1  # float8 pixels per work-item where rows allow it
         rdt, cdt = device.real_dtype, device.complex_dtype
         self._b = np.asarray(b_pad, dtype=np.float64)
-        self._B = sfft.rfft2(self._b)  # once, float64, host
+        # B = FFT(b), once, float64, host; only the mirror model's alpha conj(K) B needs it
+        self._B = sfft.rfft2(self._b) if mask is None else None
         q = self.queue
         wh = W // 2 + 1
         self.img = cla.to_device(q, self._b.astype(rdt))
