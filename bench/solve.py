@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import scipy.fft as sfft
 import scipy.signal as ss
 
 from focalsweep import __version__
@@ -36,7 +35,7 @@ from focalsweep.fft import choose_backend
 from focalsweep.solve import deconvolve
 from focalsweep.solve import reference as ref
 from focalsweep.solve.api import SolverParams, reference_table
-from focalsweep.solve.boundary import pad_image, plan_padding, psf_to_otf
+from focalsweep.solve.boundary import prepare
 from focalsweep.solve.engine import ADMMEngine
 
 
@@ -64,26 +63,10 @@ def psnr(a, b):
 
 def reference_solve(cap, psfs, p: SolverParams, boundary: str, workers: int, iters=(50, 50), dtype=np.float32):
     """The reference, end to end (padding, Eq. 4, Eq. 5, crop), on the host FFT's padded grid."""
-    chans = np.moveaxis(cap, -1, 0)
-    C, H, W = chans.shape
-    stack = np.stack(psfs)
-    plan = plan_padding((H, W), stack.shape[-2:], "host")
-    otf = psf_to_otf(stack, plan.padded)
-    b = np.stack([pad_image(chans[c : c + 1], plan, otf[c])[0] for c in range(C)])
-    kw = {}
-    if boundary == "unknown":
-        mask = np.zeros(plan.padded)
-        t, l = plan.offset
-        mask[t : t + H, l : l + W] = 1
-        obs = np.zeros((C,) + plan.padded)
-        obs[:, t : t + H, l : l + W] = chans
-        kw = dict(mask=mask, observed=obs)
-    refs, _ = reference_table(C, "all")
-    r4 = ref.admm(b, otf, np.full((C, 1), -1), alpha=p.mu, beta=1, gamma=0, rho=p.lam, iterations=iters[0],
-                  dtype=dtype, workers=workers, **kw)
-    r5 = ref.admm(b, otf, refs, alpha=p.alpha, beta=p.beta, gamma=p.gamma, rho=p.rho, iterations=iters[1],
-                  ref_images=r4, init=r4, dtype=dtype, workers=workers, **kw)
-    return np.moveaxis(np.clip(plan.crop(r5), 0, 1), 0, -1), (b, otf, kw, plan)
+    pp = prepare(np.moveaxis(cap, -1, 0), np.stack(psfs), "host", unknown=boundary == "unknown")
+    out = ref.solve(pp, p, iterations=iters, dtype=dtype, workers=workers)
+    kw = dict(mask=pp.mask, observed=pp.observed) if pp.mask is not None else {}
+    return np.moveaxis(np.clip(out, 0, 1), 0, -1), (pp.b, pp.otf, kw, pp.plan)
 
 
 def per_iteration(dev, backend, b, otf, kw, p, workers, repeat, n=5):

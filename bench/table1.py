@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from skimage import data, transform
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
@@ -34,6 +33,7 @@ from focalsweep.psf.propagate import preset
 from focalsweep.psf.spectrum import channel_spectra
 from focalsweep.psf.table import TableBuilder
 from focalsweep.scene.render import add_gaussian_noise, blur
+from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve
 
 PAPER = {"tri w/o cross": 20.392, "tri with cross": 23.299, "novem w/o cross": 23.523, "novem with cross": 24.625}
@@ -55,11 +55,7 @@ def main(argv=None):
     t_start = time.perf_counter()
     scores = {k: [] for k in PAPER}
     rng = np.random.default_rng(2018)
-    imgs = []
-    for name in IMAGES:
-        img = getattr(data, name)().astype(np.float64) / 255
-        h, w = img.shape[:2]
-        imgs.append((name, np.clip(transform.resize(img, (args.rows, int(round(w * args.rows / h)), 3), anti_aliasing=True), 0, 1)))
+    imgs = [(name, load_image(f"skimage:{name}", ".", args.rows)) for name in IMAGES]
     for label, design, ref in (("tri", tri_focal(focal_lengths_mm=plan.focal_lengths_mm), "g"),
                                ("novem", novem_focal(focal_lengths_mm=plan.focal_lengths_mm), "all")):
         table = TableBuilder(DOEOptic(design), spectra=spectra, sweep_mm=plan.sweep_interval_mm, pitch_um=PITCH_UM,

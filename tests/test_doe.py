@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 import pytest
 
 from focalsweep.errors import ConfigError, FabricationError
 from focalsweep.optics.doe import (
-    Focus,
-    Fusion,
     LensDesign,
     design_from_dict,
     design_to_toml,

@@ -11,7 +11,7 @@ from focalsweep.errors import ConfigError
 from focalsweep.io import read_capture, write_image
 from focalsweep.psf import propagate
 from focalsweep.scene.render import blur
-from focalsweep.scene.scene import Layer, Noise, Scene, SensorSpec, SweepSpec, load_scene, make_plan, scene_from_dict
+from focalsweep.scene.scene import Layer, Noise, Scene, SensorSpec, load_scene, make_plan, scene_from_dict
 from focalsweep.scene.simulate import Simulator, _smear
 
 BASE = dict(image="skimage:astronaut", rows=48, lens="tri-focal", accuracy="fast", window_px=16)

@@ -8,7 +8,7 @@ import scipy.signal as ss
 from skimage import data
 
 from focalsweep.errors import ConfigError
-from focalsweep.solve import SolverParams, deconvolve, deconvolve_tiled
+from focalsweep.solve import deconvolve, deconvolve_tiled
 from focalsweep.solve.checks import InputError
 
 RNG = np.random.default_rng(11)

@@ -8,7 +8,7 @@ import pytest
 
 from focalsweep import fft
 from focalsweep.solve import reference as ref
-from focalsweep.solve.boundary import pad_image, plan_padding, psf_to_otf
+from focalsweep.solve.boundary import prepare
 from focalsweep.solve.engine import ADMMEngine
 
 RNG = np.random.default_rng(7)
@@ -101,16 +101,8 @@ def test_fourier_kernels(dev):
 
 def _problem(C=3, H=40, W=52, r=3):
     b = RNG.random((C, H, W))
-    psf = _disk(r)
-    plan = plan_padding((H, W), psf.shape, "host")
-    otf = psf_to_otf(np.stack([psf] * C), plan.padded)
-    bp = np.stack([pad_image(b[c][None], plan, otf[c])[0] for c in range(C)])
-    mask = np.zeros(plan.padded)
-    t, l = plan.offset
-    mask[t : t + H, l : l + W] = 1
-    obs = np.zeros((C,) + plan.padded)
-    obs[:, t : t + H, l : l + W] = b
-    return bp, otf, mask, obs
+    pp = prepare(b, np.stack([_disk(r)] * C), "host", unknown=True)
+    return pp.b, pp.otf, pp.mask, pp.observed
 
 
 @pytest.mark.parametrize("boundary", ["mirror", "unknown"])

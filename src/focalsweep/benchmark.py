@@ -191,11 +191,10 @@ def _solve_workload(shape):
 
 
 def bench_solve(dev, size: str, repeat: int) -> list[Case]:
-    from .fft import choose_backend
     from .solve import deconvolve
     from .solve import reference as ref
-    from .solve.api import SolverParams, reference_table
-    from .solve.boundary import pad_image, plan_padding, psf_to_otf
+    from .solve.api import SolverParams
+    from .solve.boundary import prepare
 
     cfg = SIZES[size]
     cap, psfs = _solve_workload(cfg["image"])
@@ -205,18 +204,11 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
                                       boundary="mirror", clip=False, info=info), repeat)
     # the reference: same ADMM, numpy float32 (timed) and float64 (the accuracy yardstick)
     p = SolverParams().resolved()
-    chans = np.moveaxis(cap, -1, 0)
-    stack = np.stack(psfs)
-    plan = plan_padding(chans.shape[1:], stack.shape[-2:], info.get("fft_backend", "host"))
-    otf = psf_to_otf(stack, plan.padded)
-    b = np.stack([pad_image(chans[c : c + 1], plan, otf[c])[0] for c in range(3)])
-    refs, _ = reference_table(3, "all")
+    pp = prepare(np.moveaxis(cap, -1, 0), np.stack(psfs), info.get("fft_backend", "host"), unknown=False)
+    plan = pp.plan
 
     def reference(dtype):
-        r4 = ref.admm(b, otf, np.full((3, 1), -1), alpha=p.mu, beta=1, gamma=0, rho=p.lam, iterations=it4, dtype=dtype, workers=2)
-        r5 = ref.admm(b, otf, refs, alpha=p.alpha, beta=p.beta, gamma=p.gamma, rho=p.rho, iterations=it5, ref_images=r4,
-                      init=r4, dtype=dtype, workers=2)
-        return np.moveaxis(plan.crop(r5), 0, -1)
+        return np.moveaxis(ref.solve(pp, p, iterations=(it4, it5), dtype=dtype, workers=2), 0, -1)
 
     _, tref = _time(lambda: reference(np.float32), 1)
     r64 = reference(np.float64)

@@ -220,7 +220,7 @@ def demo(
     stages.append(("device + FFT choice", time.perf_counter() - t0))
     console.print(f"[bold]device[/bold]  {dev.describe()}")
     console.print(f"[bold]FFT[/bold]     {choice.describe()}")
-    res = run_demo(out, device=dev, accuracy=accuracy, grid=grid, console=console, stages=stages, rows=rows)
+    res = run_demo(out, device=dev, accuracy=accuracy, grid=grid, stages=stages, rows=rows)
 
     t = Table(title="Reconstruction (PSNR dB / SSIM), 0.5 % noise")
     for col in ("lens", "image", "depth", "degraded", "TV only", "TV + cross"):
@@ -242,15 +242,6 @@ def demo(
 
 
 # --------------------------------------------------------------------------------------------
-def resolve_optic(spec: str):
-    from .optics.doe import resolve_design
-    from .psf.optic import DOEOptic, IdealLens
-
-    if spec == "ideal":
-        return IdealLens(50.0, 8.0)
-    return DOEOptic(resolve_design(spec))
-
-
 @app.command()
 def psf(
     design_spec: str = typer.Argument(..., metavar="DESIGN", help="tri-focal, novem-focal, fresnel, ideal, or a design TOML."),
@@ -283,6 +274,8 @@ def psf(
 
     if sensor not in SENSORS:
         raise FocalSweepError(f"unknown sensor {sensor!r}; use {', '.join(SENSORS)}.")
+    from .psf.optic import resolve_optic
+
     optic = resolve_optic(design_spec)
     settings = preset(accuracy, wavelength_samples=wavelength_samples, sweep_samples=sweep_samples,
                       pupil_n=pupil_n, oversample=oversample, method=method, precision=precision)

@@ -25,6 +25,7 @@ from .psf.propagate import preset
 from .psf.spectrum import channel_spectra
 from .psf.table import TableBuilder
 from .scene.render import add_gaussian_noise, blur
+from .scene.scene import load_image
 from .solve import deconvolve
 
 IMAGES = (("astronaut", 1.5), ("coffee", 3.0), ("chelsea", 9.0))
@@ -34,22 +35,13 @@ SIGMA = 0.005
 
 
 def load_images(rows: int = 256):
-    from skimage import data, transform
-
-    out = []
-    for name, depth in IMAGES:
-        img = getattr(data, name)().astype(np.float64) / 255
-        h, w = img.shape[:2]
-        img = transform.resize(img, (rows, int(round(w * rows / h)), 3), anti_aliasing=True)
-        out.append((name, depth, np.clip(img, 0, 1)))
-    return out
+    return [(name, depth, load_image(f"skimage:{name}", ".", rows)) for name, depth in IMAGES]
 
 
-def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512, console=None,
+def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
              stages=None, rows: int = 256) -> dict:
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
-    say = console.print if console is not None else print
     stages = stages if stages is not None else []
     out.mkdir(parents=True, exist_ok=True)
 

@@ -19,6 +19,7 @@ Precision
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import logging
@@ -292,6 +293,23 @@ class Device:
 
     def __repr__(self) -> str:
         return f"Device({self.describe()})"
+
+
+@contextlib.contextmanager
+def mapped(queue, arr, *, write: bool, read: bool = True):
+    """A device array as a numpy view for the host (zero-copy on CPU devices), unmapped on exit.
+    ``write`` without ``read`` maps with WRITE_INVALIDATE_REGION: the old contents are not kept."""
+    cl = _cl()
+    flags = 0
+    if read:
+        flags |= cl.map_flags.READ
+    if write:
+        flags |= cl.map_flags.WRITE if read else cl.map_flags.WRITE_INVALIDATE_REGION
+    host, _ = cl.enqueue_map_buffer(queue, arr.base_data, flags, arr.offset, arr.shape, arr.dtype, is_blocking=True)
+    try:
+        yield host
+    finally:
+        host.base.release(queue)
 
 
 def select_device(

@@ -23,7 +23,6 @@ what it chose; nothing is silently substituted.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -34,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from .device import Device, _cl
+from .device import Device, _cl, mapped
 from .errors import FFTError
 from .paths import atomic_write, cache_dir
 
@@ -192,21 +191,8 @@ class HostFFT(FFTBackend):
             )
         return None
 
-    @contextlib.contextmanager
     def _mapped(self, arr, write: bool, read: bool = True):
-        cl = _cl()
-        flags = 0
-        if read:
-            flags |= cl.map_flags.READ
-        if write:
-            flags |= cl.map_flags.WRITE if read else cl.map_flags.WRITE_INVALIDATE_REGION
-        host, _ = cl.enqueue_map_buffer(
-            self.queue, arr.base_data, flags, arr.offset, arr.shape, arr.dtype, is_blocking=True
-        )
-        try:
-            yield host
-        finally:
-            host.base.release(self.queue)
+        return mapped(self.queue, arr, write=write, read=read)
 
     def _inplace(self, f, h):
         # pocketfft transforms a contiguous array of the right dtype in place with

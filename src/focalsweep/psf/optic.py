@@ -92,3 +92,12 @@ def as_optic(obj):
     if isinstance(obj, LensDesign):
         return DOEOptic(obj)
     return obj
+
+
+def resolve_optic(spec: str):
+    """'ideal' (50 mm, 8 mm aperture), a built-in design name, or a design TOML."""
+    if spec == "ideal":
+        return IdealLens(50.0, 8.0)
+    from ..optics.doe import resolve_design
+
+    return DOEOptic(resolve_design(spec))

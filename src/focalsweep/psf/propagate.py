@@ -205,7 +205,6 @@ class PSFEngine:
         g = self._grid
         p = pitch_um * 1e-3
         rho_max = (window_px / 2 + 1) * p * math.sqrt(2)
-        lam_max = max(spectrum.wavelengths_nm) * 1e-6
         lam_min = min(spectrum.wavelengths_nm) * 1e-6
         n_rho = int(math.ceil(rho_max / (p / s.oversample / 4))) + 2
         q = np.linspace(0.0, rho_max / (lam_min * ds.min()), n_rho)
@@ -286,20 +285,11 @@ class PSFEngine:
     def _gemm(self, A, B, C):
         """C = A @ B on device arrays."""
         if self._gemm_backend() == "host":
-            import pyopencl as cl
+            from ..device import mapped
 
             q = self._dev().queue
-            maps = []
-            try:
-                hs = []
-                for arr, flags in ((A, cl.map_flags.READ), (B, cl.map_flags.READ), (C, cl.map_flags.WRITE_INVALIDATE_REGION)):
-                    h, _ = cl.enqueue_map_buffer(q, arr.base_data, flags, arr.offset, arr.shape, arr.dtype, is_blocking=True)
-                    maps.append(h)
-                    hs.append(h)
-                np.matmul(hs[0], hs[1], out=hs[2])
-            finally:
-                for h in maps:
-                    h.base.release(q)
+            with mapped(q, A, write=False) as a, mapped(q, B, write=False) as b, mapped(q, C, write=True, read=False) as c:
+                np.matmul(a, b, out=c)
         else:
             dev = self._dev()
             M, K = A.shape
@@ -329,7 +319,6 @@ class PSFEngine:
         Tm = cla.empty(dev.queue, (N, mf), dev.complex_dtype)
         F = cla.empty(dev.queue, (mf, mf), dev.complex_dtype)
         acc_k = dev.kernel("propagate.cl", "accumulate_bins")
-        total = 0.0
         for lam_nm, wl in zip(spectrum.wavelengths_nm, spectrum.weights):
             lam = lam_nm * 1e-6
             t = self.pupil(lam_nm, d_ref)

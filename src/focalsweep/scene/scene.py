@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -250,7 +250,3 @@ def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c
         stages.append(("quantize", f"{scene.sensor.bit_depth} bit, black level {scene.sensor.black_level}"))
     stages.append(("write", "capture: " + ("16-bit TIFF" if scene.sensor.bit_depth else "float32 TIFF") + " + JSON metadata"))
     return Plan(stages, depths, chans, scene.noise.kind != "none", bool(scene.sensor.cfa), bool(scene.sensor.bit_depth), shift)
-
-
-def with_depth(scene: Scene, depth_m: float) -> Scene:
-    return replace(scene, depth_m=depth_m, depth_map=None, layers=())

@@ -52,8 +52,8 @@ class Simulator:
 
     def _builder_for(self):
         if self._builder is None:
-            from ..cli import resolve_optic
             from ..optics.sensor import SENSORS
+            from ..psf.optic import resolve_optic
             from ..psf.propagate import preset
             from ..psf.spectrum import channel_spectra
             from ..psf.table import TableBuilder
@@ -107,17 +107,15 @@ class Simulator:
         else:
             if sc.layers:
                 layers = []
-                for L in sorted(sc.layers, key=lambda l: -l.depth_m if math.isfinite(l.depth_m) else -math.inf):
+                for L in sc.layers:
                     li = load_image(L.image, sc.base_dir, sc.rows, mono=mono)
                     li = li[..., None] if mono else li
                     a = np.ones(li.shape[:2]) if L.alpha is None else np.load(Path(sc.base_dir) / L.alpha).astype(np.float64)
                     layers.append((L.depth_m, li, a))
-                layers.sort(key=lambda x: -x[0] if math.isfinite(x[0]) else -math.inf)  # far first
-                layers.sort(key=lambda x: 0 if math.isinf(x[0]) else 1)
             else:
                 depths, labels = depth_bins(dmap, sc.depth_bins)
-                layers = sorted(((d, img3, (labels == k).astype(float)) for k, d in enumerate(depths)),
-                                key=lambda x: -x[0] if math.isfinite(x[0]) else -math.inf)
+                layers = [(d, img3, (labels == k).astype(float)) for k, d in enumerate(depths)]
+            layers.sort(key=lambda x: 1.0 / x[0])  # far first (1/inf = 0)
             out = None
             for depth, li, a in layers:  # back to front: near layers occlude what is behind them
                 k = K(depth)

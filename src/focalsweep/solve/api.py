@@ -12,7 +12,6 @@ with 1 / sigma^2 relative to that point (the data term's weight is an inverse no
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, replace
 from typing import Callable, Sequence
@@ -22,7 +21,7 @@ import numpy as np
 from ..device import Device, default_device
 from ..errors import ConfigError
 from ..fft import choose_backend
-from .boundary import pad_image, plan_padding, psf_to_otf
+from .boundary import prepare
 from .checks import InputError, check_finite, check_positive, check_psf, to_float
 from .engine import ADMMEngine
 
@@ -169,19 +168,11 @@ def deconvolve(
     dev = device or default_device()
     ph, pw = stack.shape[-2:]
     choice = choose_backend(dev, (C, H + 2 * max(ph, 4), W + 2 * max(pw, 4)), dev.real_dtype, override=fft)
-    plan = plan_padding((H, W), (ph, pw), choice.name)
-    otf = psf_to_otf(stack, plan.padded)
-    b = np.stack([pad_image(chans[c : c + 1], plan, otf[c], taper=p.taper)[0] for c in range(C)])
+    pp = prepare(chans, stack, choice.name, taper=p.taper, unknown=p.boundary == "unknown")
+    plan, otf = pp.plan, pp.otf
     use_cross = p.cross and C > 1 and p.reference not in ("none", None) and p.iterations_cross > 0
     refs, refresh = reference_table(C, p.reference if use_cross else "none")
-    mask = observed = None
-    if p.boundary == "unknown":
-        mask = np.zeros(plan.padded)
-        (t, l) = plan.offset
-        mask[t : t + H, l : l + W] = 1.0
-        observed = np.zeros((C,) + plan.padded)
-        observed[:, t : t + H, l : l + W] = chans
-    eng = ADMMEngine(dev, choice.backend, b, refs, iso=p.isotropic, mask=mask, observed=observed)
+    eng = ADMMEngine(dev, choice.backend, pp.b, refs, iso=p.isotropic, mask=pp.mask, observed=pp.observed)
     t0 = time.perf_counter()
     eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=False, rho_v=p.rho_v)
     eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=p.lam, tol=p.tol, check_every=p.check_every,

@@ -80,3 +80,28 @@ def pad_image(img, plan: PadPlan, otf=None, *, taper: bool = True):
         wgt = wy[:, None] * wx[None, :]
         out = wgt * out + (1 - wgt) * blurred
     return out
+
+
+@dataclass(frozen=True)
+class Padded:
+    plan: PadPlan
+    otf: np.ndarray  # (C, H2, W2 // 2 + 1)
+    b: np.ndarray  # (C, H2, W2) padded (and tapered) data
+    mask: np.ndarray | None  # (H2, W2) 1 where observed (unknown boundaries), else None
+    observed: np.ndarray | None  # (C, H2, W2) data on the observed pixels, zeros elsewhere
+
+
+def prepare(chans: np.ndarray, psfs: np.ndarray, backend: str, *, taper: bool = True, unknown: bool = True) -> Padded:
+    """Everything a solve needs on the padded grid, for channels-first data (C, H, W) and (C, h, w) PSFs."""
+    C, H, W = chans.shape
+    plan = plan_padding((H, W), psfs.shape[-2:], backend)
+    otf = psf_to_otf(psfs, plan.padded)
+    b = np.stack([pad_image(chans[c : c + 1], plan, otf[c], taper=taper)[0] for c in range(C)])
+    mask = observed = None
+    if unknown:
+        t, l = plan.offset
+        mask = np.zeros(plan.padded)
+        mask[t : t + H, l : l + W] = 1.0
+        observed = np.zeros((C,) + plan.padded)
+        observed[:, t : t + H, l : l + W] = chans
+    return Padded(plan, otf, b, mask, observed)

@@ -57,7 +57,7 @@ def _reductions(device: Device):
 class ADMMEngine:
     def __init__(self, device: Device, fft: FFTBackend, b_pad: np.ndarray, refs: np.ndarray, *, iso: bool = True,
                  mask: np.ndarray | None = None, observed: np.ndarray | None = None):
-        cl = _cl()
+        _cl()  # configures the PoCL cache before pyopencl is imported
         import pyopencl.array as cla
 
         self.device, self.fft, self.queue = device, fft, device.queue

@@ -114,3 +114,20 @@ def admm(b, otf, refs, *, alpha, beta, gamma, rho, iterations, ref_images=None, 
             X = (ktb + rho * sfft.rfft2(r, workers=workers)) / den
         img = sfft.irfft2(X, s=(H, W), workers=workers).astype(dtype)
     return img
+
+
+def solve(pp, params, *, reference: str = "all", iterations=(50, 50), dtype=np.float64, workers=None, crop: bool = True):
+    """Eq. 4 then Eq. 5 in numpy on a prepared problem (solve.boundary.prepare), the same schedule
+    as solve.api.deconvolve: channels first, cropped to the input size unless ``crop=False``."""
+    from .api import reference_table
+
+    C = pp.b.shape[0]
+    kw = dict(mask=pp.mask, observed=pp.observed, rho_v=params.rho_v) if pp.mask is not None else {}
+    r4 = admm(pp.b, pp.otf, np.full((C, 1), -1), alpha=params.mu, beta=1.0, gamma=0.0, rho=params.lam,
+              iterations=iterations[0], dtype=dtype, workers=workers, **kw)
+    out = r4
+    if C > 1 and reference != "none" and iterations[1] > 0:
+        refs, refresh = reference_table(C, reference)
+        out = admm(pp.b, pp.otf, refs, alpha=params.alpha, beta=params.beta, gamma=params.gamma, rho=params.rho,
+                   iterations=iterations[1], ref_images=r4, init=r4, refresh=refresh, dtype=dtype, workers=workers, **kw)
+    return pp.plan.crop(out) if crop else out
