@@ -1,7 +1,12 @@
 """PSF engine benchmark: cost per PSF and per table against a numpy reference of the same
 physics, measured in the same run, and what each accuracy knob costs in time.
 
-    python bench/psf.py [--device PATTERN] [--quick] [--out bench/results]
+    python bench/psf.py [--device PATTERN] [--quick] [--full] [--out bench/results]
+
+``--full`` adds the issue's full novem-focal table (3 channels, broadband 31 wavelengths, 21 sweep
+samples, 11 depths, 256 px at 6.45 um; about 4 minutes on 2 cores) beside the numpy reference of
+the same physics, timed on a sample of its (wavelength, depth, sensor position) PSFs and scaled
+to the table's count (running all 21483 would take hours).
 
 Reference: the same 2D model in plain numpy float64 (pupil sub-sampled and averaged with numpy,
 matrix DFT with numpy BLAS, intensity and binning), i.e. the code a user would write. Errors in
@@ -48,6 +53,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default=None)
     ap.add_argument("--quick", action="store_true", help="smaller tables (for a smoke run)")
+    ap.add_argument("--full", action="store_true", help="also the full-size novem-focal table")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
     dev = select_device(args.device)
@@ -91,6 +97,13 @@ def main(argv=None):
         _, t = timed(lambda: b.table(depths))
         L.append(f"| {optic.name} | {b.engine.method} | {t:.1f} | {t / (3 * len(depths)):.2f} |")
         print(L[-1])
+        if b.last_stats:
+            st = b.last_stats
+            L.append(f"| | ({st['wavelengths']} wavelengths × {st['nodes']} ψ nodes = {st['propagations']} propagations; "
+                     f"{st['pairs_unshared']} without sharing) | | |")
+
+    if args.full:
+        L += full_table(dev)
 
     # -- accuracy against time --------------------------------------------------------------------
     sp = channel_spectra("g", "narrowband", 9)[0]
@@ -107,6 +120,7 @@ def main(argv=None):
             hi = replace(hi, wavelength_samples=5, sweep_factor=2.0)
         ref = PSFEngine(optic, settings=hi, device=dev).entry(sp_for(sp, hi), 3.0, SWEEP, pitch_um=6.45, window_px=64).psf
         trials = [(f"preset {n}", PRESETS[n]) for n in ("fast", "default")]
+        trials += [("share = False (one exact propagation per pair)", replace(PRESETS["default"], share=False))]
         trials += [(f"{k} = {v}", replace(PRESETS["default"], **{k: v})) for k, vals in knobs.items() for v in vals]
         for label, st in trials:
             e, t = timed(lambda: PSFEngine(optic, settings=st, device=dev).entry(sp_for(sp, st), 3.0, SWEEP, pitch_um=6.45, window_px=64))
@@ -127,6 +141,34 @@ def main(argv=None):
     path = args.out / f"psf-{tag}.md"
     path.write_text("\n".join(head + L + ["", "![error against time](psf-accuracy.png)"]) + "\n")
     print(f"wrote {path}")
+
+
+def full_table(dev) -> list[str]:
+    """The issue's full novem-focal table on this device, and the numpy reference's cost for it."""
+    from focalsweep.psf.table import parse_depths
+
+    depths = parse_depths("1.5:9:11")
+    sp = channel_spectra("rgb", "broadband", 31)
+    out = []
+    for os_ in (2, 3):
+        st = PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=os_, sweep_samples=21)
+        b = TableBuilder(DOEOptic(novem_focal()), spectra=sp, sweep_mm=SWEEP, pitch_um=6.45, window_px=256, settings=st,
+                         device=dev, cache=False)
+        _, t = timed(lambda: b.table(depths))
+        s = b.last_stats
+        # numpy float64 reference of the same physics: per (wavelength, depth, sensor position), shared
+        # wavelengths across channels counted once (what a careful numpy user would do)
+        novem = DOEOptic(novem_focal())
+        samples = [(sp[0].wavelengths_nm[i], depths[k], d) for i, k, d in ((3, 0, 50.8), (15, 5, 51.0), (27, 10, 51.2))]
+        t_ref = min(timed(lambda a=a: numpy_psf(novem, a[0], a[1] * 1e3, a[2], 1024, 4, 256, os_, 6.45))[1] for a in samples)
+        n_ref = 31 * 21 * len(depths)
+        out += [f"| full novem-focal, oversample {os_} | {t:.0f} s ({s['propagations']} propagations, "
+                f"{t / s['propagations'] * 1e3:.0f} ms each) | {t_ref:.2f} s × {n_ref} = {t_ref * n_ref / 60:.0f} min "
+                f"(extrapolated) | {t_ref * n_ref / t:.0f}× |"]
+        print(out[-1])
+    return ["", "## The full novem-focal table (3 ch, broadband 31 λ, 21 sweep samples, 11 depths, 256² at 6.45 µm, "
+            "pupil 1024² × 4²)", "", "Target on this CPU: ≤ 5 min.", "",
+            "| table | ours | numpy float64 reference | ratio |", "|---|---|---|---|"] + out
 
 
 def sp_for(spec, st):

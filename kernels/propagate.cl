@@ -6,6 +6,9 @@
  * 2. cgemm: C = A B for complex matrices, tiled through local memory (the matrix DFT onto the
  *    sensor window: T = t Bx, then F = By T).
  * 3. accumulate_bins: out[i, j] += w * sum of |F|^2 over the OS x OS fine samples of pixel (i, j).
+ * 4. chirp_factors / accumulate_scaled: the shared-propagation path (one field per wavelength and
+ *    psi = 1/u + 1/d node): DFT factors at d_ref times a residual chirp, and the binning of the
+ *    fine intensity magnified by d / d_ref (bilinear) into up to three channels at once.
  */
 #include "common.h"
 
@@ -67,4 +70,47 @@ __kernel void accumulate_bins(__global const cplx_t *F, __global real_t *out, co
     for (int a = 0; a < OS; ++a)
         for (int b = 0; b < OS; ++b) acc += c_abs2(F[(size_t)(j * OS + a) * MF + (i * OS + b)]);
     out[(size_t)j * M + i] += w * acc;
+}
+
+/* Bx[k, x] = c[k] D[k, x] and ByT[x, k] = the same (the window is square and centred, so the y
+ * factor is the x factor transposed). D: (N, MF), c: (N,). Global size (MF, N). */
+__kernel void chirp_factors(__global const cplx_t *D, __global const cplx_t *c, __global cplx_t *Bx,
+                            __global cplx_t *ByT, const int N, const int MF) {
+    const int x = get_global_id(0), k = get_global_id(1);
+    const cplx_t v = c_mul(c[k], D[(size_t)k * MF + x]);
+    Bx[(size_t)k * MF + x] = v;
+    ByT[(size_t)x * N + k] = v;
+}
+
+inline real_t abs2_at(__global const cplx_t *F, const int MF, const int r, const int c) {
+    return (r >= 0 && r < MF && c >= 0 && c < MF) ? c_abs2(F[(size_t)r * MF + c]) : (real_t)0;
+}
+
+/* F: (MF, MF) fine field computed at d_ref; fine sample g sits at (g - c0) * p / OS. Pixel (i, j)
+ * of the window at sensor distance d reads |F|^2 at (pos * s + c0) with s = d_ref / d, bilinear,
+ * and adds w_ch * the pixel sum to out[ch * cstride + base + j * M + i] for ch < C (C <= 3). */
+__kernel void accumulate_scaled(__global const cplx_t *F, __global real_t *out, const int M, const int OS,
+                                const int MF, const real_t c0, const real_t s, const int base, const int cstride,
+                                const int C, const real_t w0, const real_t w1, const real_t w2) {
+    const int i = get_global_id(0), j = get_global_id(1);
+    const real_t mid = (real_t)(M / 2) * OS + (real_t)0.5 * OS - (real_t)0.5;  /* fine index of the window centre */
+    real_t acc = 0;
+    for (int a = 0; a < OS; ++a) {
+        const real_t gy = ((real_t)(j * OS + a) - mid) * s + c0;
+        const real_t fy = floor(gy);
+        const real_t ty = gy - fy;
+        const int y0 = (int)fy;
+        for (int b = 0; b < OS; ++b) {
+            const real_t gx = ((real_t)(i * OS + b) - mid) * s + c0;
+            const real_t fx = floor(gx);
+            const real_t tx = gx - fx;
+            const int x0 = (int)fx;
+            acc += (1 - ty) * ((1 - tx) * abs2_at(F, MF, y0, x0) + tx * abs2_at(F, MF, y0, x0 + 1))
+                 + ty * ((1 - tx) * abs2_at(F, MF, y0 + 1, x0) + tx * abs2_at(F, MF, y0 + 1, x0 + 1));
+        }
+    }
+    const size_t o = (size_t)base + (size_t)j * M + i;
+    out[o] += w0 * acc;
+    if (C > 1) out[(size_t)cstride + o] += w1 * acc;
+    if (C > 2) out[2 * (size_t)cstride + o] += w2 * acc;
 }

@@ -16,7 +16,7 @@ from focalsweep.optics.doe import single_fresnel, tri_focal
 from focalsweep.optics.materials import refractive_index
 from focalsweep.psf.metrics import depth_variation, min_otf, mtf50
 from focalsweep.psf.optic import DOEOptic, IdealLens
-from focalsweep.psf.propagate import PSFEngine, PSFSettings, check_sampling, sweep_positions
+from focalsweep.psf.propagate import PSFEngine, PSFSettings, check_sampling, sweep_nodes, sweep_positions
 from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
 
 MONO = ChannelSpectrum("g", (550.0,), (1.0,))
@@ -139,6 +139,100 @@ def test_opencl_gemm_matches_host(device):
     a = PSFEngine(optic, settings=PSFSettings(**base, gemm="host"), device=device).entry(MONO, 3.0, (50.75, 51.25), **kw)
     b = PSFEngine(optic, settings=PSFSettings(**base, gemm="opencl"), device=device).entry(MONO, 3.0, (50.75, 51.25), **kw)
     np.testing.assert_allclose(a.psf, b.psf, atol=1e-5 * a.psf.max())
+
+
+@pytest.mark.parametrize("method", ["radial", "2d"])
+def test_shared_propagation_matches_per_pair(method, device):
+    """Sharing one propagation between (depth, sensor position) pairs of equal 1/u + 1/d (the
+    magnification d / d_ref interpolated, the residual defocus paraxial) against one exact
+    propagation per pair. Measured: 0.23 % (2d) / 0.26 % (radial) at 12 sweep samples, the rest
+    being the two quadratures of the sweep (0.08 % at 48)."""
+    optic = DOEOptic(tri_focal())
+    extra = dict(pupil_n=512, subsamples=4) if method == "2d" else {}
+    kw = dict(pitch_um=6.45, window_px=32)
+    out = {}
+    for share in (False, True):
+        st = PSFSettings(method=method, oversample=3, sweep_samples=12, share=share, **extra)
+        out[share] = PSFEngine(optic, settings=st, device=device).entry(MONO, 2.0, (50.75, 51.25), **kw)
+    rel = np.linalg.norm(out[True].psf - out[False].psf) / np.linalg.norm(out[False].psf)
+    assert rel < 0.005, rel
+    assert abs(out[True].energy_outside - out[False].energy_outside) < 1e-3
+
+
+def test_shared_batch_counts_fewer_propagations(device):
+    """A table over 5 depths: the psi grid needs far fewer propagations than (depth, position) pairs,
+    and broadband channels share their wavelengths."""
+    optic = DOEOptic(tri_focal())
+    st = PSFSettings(method="2d", pupil_n=256, subsamples=2, oversample=2, sweep_samples=6)
+    sp = channel_spectra("rgb", "broadband", 3)
+    psf, outside, stats = PSFEngine(optic, settings=st, device=device).entries(
+        sp, [1.5, 2.0, 3.0, 4.5, 9.0], (50.75, 51.25), pitch_um=6.45, window_px=16)
+    assert stats["wavelengths"] == 3  # not 9
+    assert stats["nodes"] < 5 * 6  # depths x sweep samples
+    assert stats["propagations"] <= stats["pairs_unshared"] / 3
+    np.testing.assert_allclose(psf.sum(axis=(-2, -1)), 1.0)
+    assert psf.shape == (3, 5, 16, 16) and np.all((outside >= 0) & (outside < 1))
+
+
+def test_sweep_nodes_quadrature():
+    """Hat weights times the constant-velocity density d^2: they sum to 1 and the time-averaged
+    sensor position is the middle of the sweep; the grid does not depend on the depth."""
+    for u in (math.inf, 1500.0, 9000.0):
+        j, w, d = sweep_nodes(u, (50.75, 51.25), 10)
+        assert w.sum() == pytest.approx(1.0)
+        assert np.dot(w, d) == pytest.approx(51.0, abs=2e-4)
+        assert np.all(np.diff(j) == 1) and np.all(w > 0)
+    j, w, d = sweep_nodes(math.inf, (50.75, 51.25), 10)
+    assert list(j) == list(range(11)) and d[0] == pytest.approx(51.25) and d[-1] == pytest.approx(50.75)
+
+
+# -- kernels against numpy float64 (the shared path) -------------------------------------------
+def test_chirp_factors_kernel(device):
+    N, MF = 7, 5
+    rng = np.random.default_rng(3)
+    D = rng.standard_normal((N, MF)) + 1j * rng.standard_normal((N, MF))
+    c = np.exp(1j * rng.uniform(0, 2 * np.pi, N))
+    Bx = cla.empty(device.queue, (N, MF), np.complex64)
+    ByT = cla.empty(device.queue, (MF, N), np.complex64)
+    device.kernel("propagate.cl", "chirp_factors")(device.queue, (MF, N), None, cla.to_device(device.queue, D.astype(np.complex64)).data,
+                                                   cla.to_device(device.queue, c.astype(np.complex64)).data, Bx.data, ByT.data,
+                                                   np.int32(N), np.int32(MF))
+    np.testing.assert_allclose(Bx.get(), c[:, None] * D, atol=1e-5)
+    np.testing.assert_allclose(ByT.get(), (c[:, None] * D).T, atol=1e-5)
+
+
+def test_accumulate_scaled_kernel(device):
+    """Bilinear read of |F|^2 at the magnified positions, binned, into three channels."""
+    M, OS, P, C, D = 5, 2, 2, 3, 2
+    MF = M * OS + 2 * P
+    c0 = P + (M // 2) * OS - 0.5 + OS / 2
+    s = 1.004
+    rng = np.random.default_rng(4)
+    F = rng.standard_normal((MF, MF)) + 1j * rng.standard_normal((MF, MF))
+    G = np.abs(F) ** 2
+    w = (0.5, 2.0, 3.0)
+    out = cla.to_device(device.queue, np.ones((C, D, M, M), np.float32))
+    device.kernel("propagate.cl", "accumulate_scaled")(
+        device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out.data, np.int32(M),
+        np.int32(OS), np.int32(MF), np.float32(c0), np.float32(s), np.int32(M * M), np.int32(D * M * M), np.int32(C),
+        *(np.float32(v) for v in w))
+    pos = (np.arange(M * OS) - ((M // 2) * OS + OS / 2 - 0.5)) * s + c0
+    i0 = np.floor(pos).astype(int)
+    t = pos - i0
+    rows = (1 - t)[:, None] * G[i0] + t[:, None] * G[i0 + 1]  # interpolate along y, then x
+    Gi = (1 - t)[None, :] * rows[:, i0] + t[None, :] * rows[:, i0 + 1]
+    binned = Gi.reshape(M, OS, M, OS).sum(axis=(1, 3))
+    got = out.get()
+    for ch in range(C):
+        np.testing.assert_allclose(got[ch, 1], 1 + w[ch] * binned, rtol=2e-5)
+        np.testing.assert_array_equal(got[ch, 0], 1.0)
+    # s = 1 reads the samples themselves
+    out1 = cla.to_device(device.queue, np.zeros((1, 1, M, M), np.float32))
+    device.kernel("propagate.cl", "accumulate_scaled")(
+        device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out1.data, np.int32(M),
+        np.int32(OS), np.int32(MF), np.float32(c0), np.float32(1.0), np.int32(0), np.int32(M * M), np.int32(1),
+        np.float32(1.0), np.float32(0.0), np.float32(0.0))
+    np.testing.assert_allclose(out1.get()[0, 0], G[P:P + M * OS, P:P + M * OS].reshape(M, OS, M, OS).sum(axis=(1, 3)), rtol=2e-5)
 
 
 # -- kernels against numpy float64 -----------------------------------------------------------

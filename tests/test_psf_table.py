@@ -24,25 +24,32 @@ def _builder(**kw):
                         pitch_um=6.45, window_px=16, settings=FAST, **kw)
 
 
-def test_entries_are_cached_and_a_run_resumes(tmp_path):
+def test_entries_are_cached_and_an_interrupted_batch_resumes(tmp_path):
+    """One shared batch per table, checkpointed per wavelength: a run that dies after the first
+    wavelength resumes from the checkpoint, gives the uninterrupted result, and caches every entry."""
     depths = [1.5, 3.0, 9.0]
+    clean = _builder(cache=False).table(depths)
     b = _builder()
-    calls = []
+    b.checkpoint_s = 0.0
+    seen = []
 
     class Stop(Exception):
         pass
 
     def interrupt(n, total, info):
-        calls.append(info["source"])
-        if n == 4:
-            raise Stop  # the run dies after 4 of 9 entries
+        seen.append(info["lambda_nm"])
+        if len(seen) == 2:
+            raise Stop  # the run dies in its second wavelength, after the first was checkpointed
 
     with pytest.raises(Stop):
         b.table(depths, progress=interrupt)
-    assert b.computed == 4
+    assert b.computed == 0
     b2 = _builder()
-    t = b2.table(depths)
-    assert b2.computed == 5  # only the missing entries are propagated
+    again = []
+    t = b2.table(depths, progress=lambda n, tot, info: again.append(info["lambda_nm"]))
+    assert seen[0] not in again and len(again) == 5  # 6 wavelengths (2 per channel), the first one resumed
+    assert b2.computed == 9
+    np.testing.assert_allclose(t.psf, clean.psf, rtol=1e-10, atol=1e-14)
     b3 = _builder()
     t3 = b3.table(depths)
     assert b3.computed == 0
@@ -52,6 +59,14 @@ def test_entries_are_cached_and_a_run_resumes(tmp_path):
     back = read_table(tmp_path / "t.h5")
     assert back.psf.shape == (3, 3, 16, 16) and back.channels == "rgb"
     np.testing.assert_allclose(back.depth_m, depths)
+
+
+def test_an_entry_does_not_depend_on_the_other_depths_of_its_table():
+    """The psi grid is anchored to the sweep, not to the table: an entry computed alone equals the
+    same entry computed in a batch with other depths (so cached entries are interchangeable)."""
+    alone = _builder(cache=False).table([3.0])
+    batch = _builder(cache=False).table([1.5, 3.0, 9.0])
+    np.testing.assert_allclose(alone.psf[:, 0], batch.psf[:, 1], rtol=1e-9, atol=1e-14)
 
 
 def test_a_different_setting_is_a_different_entry():

@@ -258,6 +258,7 @@ def psf(
     pupil_n: Optional[int] = typer.Option(None, "--pupil-n"),
     oversample: Optional[int] = typer.Option(None, "--oversample"),
     method: Optional[str] = typer.Option(None, "--method", help="auto, radial or 2d."),
+    share: Optional[bool] = typer.Option(None, "--share/--no-share", help="Share propagations between (depth, sensor position) pairs of equal 1/u + 1/d (default on; off = one exact propagation per pair)."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write a Fig. 2-like PNG: Fresnel vs tri-focal at 0.8 / 0.5 mm sweeps, plus this table (green)."),
     device: Optional[str] = DeviceOpt,
     precision: Optional[str] = PrecisionOpt,
@@ -278,7 +279,7 @@ def psf(
 
     optic = resolve_optic(design_spec)
     settings = preset(accuracy, wavelength_samples=wavelength_samples, sweep_samples=sweep_samples,
-                      pupil_n=pupil_n, oversample=oversample, method=method, precision=precision)
+                      pupil_n=pupil_n, oversample=oversample, method=method, precision=precision, share=share)
     chans = {"rgb": "rgb", "mono": "g"}.get(channels)
     if chans is None:
         raise FocalSweepError(f"--channels must be rgb or mono, got {channels!r}.")
@@ -301,12 +302,16 @@ def psf(
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=console) as prog:
         task = prog.add_task("PSF entries", total=len(spectra) * len(depths))
-        table = builder.table(depths, progress=lambda n, tot, info: prog.update(task, completed=n,
-                              description=f"{info['channel']} @ {info['depth_m']:.2f} m ({info['source']})"))
+        table = builder.table(depths, progress=lambda n, tot, info: prog.update(
+            task, completed=n, total=tot, description=f"{info['label']} ({info['source']})"))
     write_table(out, table)
     wall = time.perf_counter() - t0
-    console.print(f"wrote {out}: psf{list(table.psf.shape)} in {wall:.1f} s ({builder.computed} propagated, "
+    console.print(f"wrote {out}: psf{list(table.psf.shape)} in {wall:.1f} s ({builder.computed} computed, "
                   f"{len(spectra) * len(depths) - builder.computed} from the cache)")
+    if builder.last_stats:
+        st = builder.last_stats
+        console.print(f"  shared propagations: {st['wavelengths']} wavelengths x {st['nodes']} psi nodes = "
+                      f"{st['propagations']} (unshared: {st['pairs_unshared']})")
     for c, s in enumerate(spectra):
         eo = np.asarray(table.attrs["energy_outside"])[c]
         console.print(f"  {s.channel}: depth variation {depth_variation(table.psf[c]):.3f}, energy outside window "

@@ -27,6 +27,20 @@ Two paths, chosen per optic:
     through host BLAS on zero-copy mapped buffers on CPU devices and through the tiled ``cgemm``
     kernel elsewhere (``gemm=`` overrides; the choice is logged).
 
+Sharing (``share=True``, the default, for a sweep): the field depends on u and d only through
+psi = 1/u + 1/d, up to the magnification d / d_ref of the sensor coordinates. The sweep integral
+of every depth is therefore taken on one global grid of psi nodes (spacing = the sweep in 1/d over
+the number of sweep samples, anchored at 1/d_end, so an entry does not depend on which other depths
+its table holds) with hat-function (trapezoid) weights times the time density of a constant-
+velocity sweep (dt ~ d^2 dpsi). Each (wavelength, node) is propagated once, with the DFT factor at
+d_ref and the residual chirp exp(i pi (psi - 1/d_ref) r^2 / lambda), for every depth and channel
+that uses it; each (depth, node) pair then reads the fine intensity at x d_ref / d by bilinear
+interpolation (``accumulate_scaled``, |d / d_ref - 1| <= 0.5 % for the paper's sweep) on a window
+padded by the largest shift. Broadband spectra share wavelengths across channels too. Errors of the
+approximation (paraxial residual chirp instead of the exact spheres for u and d - d_ref: 0.006
+waves at the rim; the interpolated magnification) are measured against ``share=False`` in
+bench/psf.py. A static sensor (one position) is computed per pair, exactly.
+
 The output window is ``window_px`` square at the sensor pitch, centred (centre pixel at index
 window_px // 2, the solver's convention), normalized to sum 1; the energy that fell outside the
 window is reported.
@@ -61,6 +75,7 @@ class PSFSettings:
     precision: str = "float32"
     method: str = "auto"  # auto | radial | 2d
     gemm: str = "auto"  # auto | host | opencl
+    share: bool = True  # share propagations between (depth, sensor position) pairs with equal 1/u + 1/d
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -102,6 +117,33 @@ def default_sweep_samples(sweep_mm, aperture_radius_mm: float, wavelength_nm: fl
     dP = 1.0 / sweep_mm[0] - 1.0 / sweep_mm[1]
     lam = wavelength_nm * 1e-6
     return max(3, int(math.ceil(factor * dP * aperture_radius_mm**2 / lam)) + 1)
+
+
+def sweep_nodes(u_mm: float, sweep_mm, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sweep integral of one depth on the global psi = 1/u + 1/d grid (see the module notes).
+
+    Returns node indices j (psi_j = 1/d_end + j h, h = (1/d_start - 1/d_end) / n), their weights
+    (hat functions times the constant-velocity time density d^2, summing to 1) and the sensor
+    distance d_j = 1 / (psi_j - 1/u) at which each node is seen from this depth.
+    """
+    d1, d2 = float(sweep_mm[0]), float(sweep_mm[1])
+    inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
+    h = (1.0 / d1 - 1.0 / d2) / n
+    a, b = inv_u + 1.0 / d2, inv_u + 1.0 / d1
+    K = 64 * n
+    psi = a + (np.arange(K) + 0.5) * (b - a) / K
+    rho = 1.0 / (psi - inv_u) ** 2
+    pos = (psi - 1.0 / d2) / h
+    j0 = np.floor(pos).astype(np.int64)
+    f = pos - j0
+    lo = int(j0.min())
+    w = np.bincount(j0 - lo, rho * (1 - f), minlength=int(j0.max()) - lo + 2)
+    w[1:] += np.bincount(j0 - lo, rho * f, minlength=len(w) - 1)[: len(w) - 1]
+    j = np.arange(lo, lo + len(w))
+    keep = w > 0
+    j, w = j[keep], w[keep] / w[keep].sum()
+    d = 1.0 / (1.0 / d2 + j * h - inv_u)
+    return j, w, d
 
 
 def check_sampling(optic, settings: PSFSettings, spectrum: ChannelSpectrum, depths_m, sweep_mm,
@@ -187,6 +229,9 @@ class PSFEngine:
         u_mm = math.inf if not math.isfinite(depth_m) else depth_m * 1e3
         if u_mm <= ds.max() and math.isfinite(u_mm):
             raise ConfigError(f"object distance {depth_m} m is not in front of the lens beyond the sensor distance.")
+        if self.shares(sweep_mm):
+            psf, outside, _ = self.entries([spectrum], [depth_m], sweep_mm, pitch_um=pitch_um, window_px=window_px)
+            return PSFEntry(psf[0, 0], float(outside[0, 0]), time.perf_counter() - t0, self.method)
         if self.method == "radial":
             energy, total = self._radial(spectrum, u_mm, ds, wd, pitch_um, window_px)
         else:
@@ -196,6 +241,151 @@ class PSFEngine:
         if not s_in > 0:
             raise ConfigError("no energy reached the sensor window; check the sweep and depths.")
         return PSFEntry(energy / s_in, outside, time.perf_counter() - t0, self.method)
+
+    # -- shared propagations ----------------------------------------------------------------------
+    def shares(self, sweep_mm) -> bool:
+        """Whether entries over this sweep go through the shared psi grid."""
+        return bool(self.settings.share) and np.ndim(sweep_mm) == 1 and float(sweep_mm[1]) > float(sweep_mm[0]) \
+            and (self.settings.sweep_samples or 2) > 1
+
+    def entries(self, spectra, depths_m, sweep_mm, *, pitch_um: float, window_px: int, progress=None,
+                resume=None, checkpoint=None):
+        """Every (channel, depth) entry at once, each (wavelength, psi node) propagated once.
+
+        Returns (psf (C, D, M, M) normalized per entry, energy outside (C, D), stats). ``progress``
+        gets (done, total, info) per propagation; ``checkpoint(l, acc)`` is called after each
+        wavelength with the accumulated state, which ``resume=(l, acc)`` continues from.
+        """
+        s = self.settings
+        sweep_mm = (float(sweep_mm[0]), float(sweep_mm[1]))
+        if not self.shares(sweep_mm):
+            raise ConfigError("shared propagation needs a sweep (start < end) and share=True.")
+        C, D = len(spectra), len(depths_m)
+        if self.method == "2d" and C > 3:
+            raise ConfigError(f"at most 3 channels per shared 2D batch, got {C}.")
+        lam_c = float(np.mean([np.dot(sp.wavelengths_nm, sp.weights) for sp in spectra]))
+        n_d = s.sweep_samples or default_sweep_samples(sweep_mm, self.optic.aperture_radius_mm, lam_c, s.sweep_factor)
+        u = []
+        for dm in depths_m:
+            u_mm = math.inf if not math.isfinite(dm) else dm * 1e3
+            if math.isfinite(u_mm) and u_mm <= sweep_mm[1]:
+                raise ConfigError(f"object distance {dm} m is not in front of the lens beyond the sensor distance.")
+            u.append(u_mm)
+        nodes: dict[int, list] = {}
+        for k, u_mm in enumerate(u):
+            for j, w, d in zip(*sweep_nodes(u_mm, sweep_mm, n_d)):
+                nodes.setdefault(int(j), []).append((k, float(w), float(d)))
+        # wavelengths: the union over channels, each with its weight per channel
+        lams = sorted({round(float(x), 9) for sp in spectra for x in sp.wavelengths_nm})
+        W = np.zeros((len(lams), C))
+        for c, sp in enumerate(spectra):
+            for x, w in zip(sp.wavelengths_nm, sp.weights):
+                W[lams.index(round(float(x), 9)), c] += w
+        h = (1.0 / sweep_mm[0] - 1.0 / sweep_mm[1]) / n_d
+        d_ref = 0.5 * (sweep_mm[0] + sweep_mm[1])
+        plan = dict(nodes=nodes, lams=lams, W=W, psi=lambda j: 1.0 / sweep_mm[1] + j * h, d_ref=d_ref, C=C, D=D)
+        stats = {"wavelengths": len(lams), "nodes": len(nodes), "propagations": len(lams) * len(nodes),
+                 "pairs_unshared": sum(len(sp.wavelengths_nm) for sp in spectra) * D * n_d}
+        log.info("PSF batch: %d channels x %d depths, %d wavelengths x %d psi nodes = %d propagations "
+                 "(%d without sharing)", C, D, len(lams), len(nodes), stats["propagations"], stats["pairs_unshared"])
+        run = self._radial_shared if self.method == "radial" else self._2d_shared
+        energy, total = run(plan, pitch_um, window_px, progress, resume, checkpoint)
+        sums = energy.sum(axis=(-2, -1))
+        if not np.all(sums > 0):
+            raise ConfigError("no energy reached the sensor window; check the sweep and depths.")
+        outside = np.maximum(0.0, 1.0 - sums / total)
+        return energy / sums[..., None, None], outside, stats
+
+    def _radial_shared(self, plan, pitch_um, window_px, progress, resume, checkpoint):
+        s = self.settings
+        if self._grid is None:
+            self._grid = RadialGrid(self.optic.aperture_radius_mm, s.radial_annuli, 2 * s.subsamples)
+        g, nodes, lams, W, d_ref = self._grid, plan["nodes"], plan["lams"], plan["W"], plan["d_ref"]
+        p = pitch_um * 1e-3
+        rho_max = (window_px / 2 + 1) * p * math.sqrt(2)
+        d_min = min(d for lst in nodes.values() for _, _, d in lst)
+        n_rho = int(math.ceil(rho_max / (p / s.oversample / 4))) + 2
+        q = np.linspace(0.0, rho_max / (min(lams) * 1e-6 * d_min), n_rho)
+        rho = np.linspace(0.0, rho_max, n_rho)
+        js = sorted(nodes)
+        l0, acc = resume if resume is not None else (0, np.zeros((plan["C"], plan["D"], n_rho)))
+        total_work = len(lams) * len(js)
+        for li in range(l0, len(lams)):
+            lam_nm = lams[li]
+            fields = np.array([g.transmittance_defocus(self.optic, lam_nm, d_ref, plan["psi"](j) - 1.0 / d_ref) for j in js])
+            prof = hankel_profiles(g, fields, q)
+            for row, j in enumerate(js):
+                for k, w, d in nodes[j]:
+                    lamd = lam_nm * 1e-6 * d
+                    v = np.interp(rho / lamd, q, prof[row], right=0.0) / lamd**2
+                    acc[:, k] += (W[li] * w)[:, None] * v[None, :]
+            if progress:
+                progress((li + 1) * len(js), total_work, {"lambda_nm": lam_nm, "source": "computed"})
+            if checkpoint:
+                checkpoint(li + 1, acc)
+        energy = np.array([[pixel_integrate_radial(rho, acc[c, k], window_px, pitch_um, s.oversample)
+                            for k in range(plan["D"])] for c in range(plan["C"])])
+        return energy, float(np.pi * self.optic.aperture_radius_mm**2)
+
+    def _2d_shared(self, plan, pitch_um, window_px, progress, resume, checkpoint):
+        import pyopencl.array as cla
+
+        dev = self._dev()
+        s = self.settings
+        R = self.optic.aperture_radius_mm
+        N, OS, M = s.pupil_n, s.oversample, window_px
+        nodes, lams, W, d_ref, C, D = plan["nodes"], plan["lams"], plan["W"], plan["d_ref"], plan["C"], plan["D"]
+        delta = 2 * R / N
+        xi = (np.arange(N) + 0.5) * delta - R
+        p = pitch_um * 1e-3
+        # pad the fine grid by the largest magnification shift (plus one sample for the interpolation)
+        dev_m = max(abs(d_ref / d - 1.0) for lst in nodes.values() for _, _, d in lst)
+        P = int(math.ceil(dev_m * (M * OS / 2 + OS))) + 2
+        MF = M * OS + 2 * P
+        c0 = P + (M // 2) * OS - 0.5 + OS / 2  # fine index of the window centre
+        xf = (np.arange(MF) - c0) * (p / OS)
+        rdt, cdt = dev.real_dtype, dev.complex_dtype
+        out = cla.zeros(dev.queue, (C, D, M, M), rdt)
+        if resume is not None:
+            l0 = resume[0]
+            out.set(np.ascontiguousarray(resume[1], dtype=rdt))
+        else:
+            l0 = 0
+        Dm = cla.empty(dev.queue, (N, MF), cdt)
+        cv = cla.empty(dev.queue, (N,), cdt)
+        Bx = cla.empty(dev.queue, (N, MF), cdt)
+        ByT = cla.empty(dev.queue, (MF, N), cdt)
+        Tm = cla.empty(dev.queue, (N, MF), cdt)
+        F = cla.empty(dev.queue, (MF, MF), cdt)
+        chirp_k = dev.kernel("propagate.cl", "chirp_factors")
+        acc_k = dev.kernel("propagate.cl", "accumulate_scaled")
+        js = sorted(nodes)
+        total_work = len(lams) * len(js)
+        cw = np.zeros(3)
+        for li in range(l0, len(lams)):
+            lam_nm = lams[li]
+            lam = lam_nm * 1e-6
+            t = self.pupil(lam_nm, d_ref)
+            self._pupils.pop(("pupil", lam_nm, d_ref), None)  # used once per batch: do not keep 31 of them
+            # float64 phases reduced mod 2 pi before the float32 kernels see them
+            Dm.set(np.exp(1j * np.mod(-2 * math.pi * xi[:, None] * xf[None, :] / (lam * d_ref), 2 * math.pi)).astype(cdt))
+            for n_done, j in enumerate(js):
+                psi_res = plan["psi"](j) - 1.0 / d_ref
+                cv.set(np.exp(1j * np.mod(math.pi * psi_res * xi**2 / lam, 2 * math.pi)).astype(cdt))
+                chirp_k(dev.queue, (MF, N), None, Dm.data, cv.data, Bx.data, ByT.data, np.int32(N), np.int32(MF))
+                self._gemm(t, Bx, Tm)
+                self._gemm(ByT, Tm, F)
+                for k, w, d in nodes[j]:
+                    scale = (delta * delta / (lam * d)) ** 2 * (p / OS) ** 2
+                    cw[:C] = W[li] * w * scale
+                    acc_k(dev.queue, (M, M), None, F.data, out.data, np.int32(M), np.int32(OS), np.int32(MF),
+                          rdt.type(c0), rdt.type(d_ref / d), np.int32(k * M * M), np.int32(D * M * M), np.int32(C),
+                          rdt.type(cw[0]), rdt.type(cw[1]), rdt.type(cw[2]))
+                if progress:
+                    progress(li * len(js) + n_done + 1, total_work, {"lambda_nm": lam_nm, "source": "computed"})
+            if checkpoint:
+                checkpoint(li + 1, out.get())
+        return out.get().astype(np.float64), float(np.pi * R * R)
 
     # -- radial ---------------------------------------------------------------------------------
     def _radial(self, spectrum, u_mm, ds, wd, pitch_um, window_px):

@@ -38,25 +38,38 @@ class RadialGrid:
         self._lens_phase: dict = {}  # (optic, wavelength) -> lens phase at the sub-annuli
         self._j0: dict = {}
 
-    def transmittance(self, optic, wavelength_nm: float, u_mm: float, d_mm: float) -> np.ndarray:
-        """Area-averaged complex pupil field (lens x both spherical phases) per annulus."""
-        lam = wavelength_nm * 1e-6
-        k = 2 * math.pi / lam
-        r2 = self.r_sub**2
+    def lens_phase(self, optic, wavelength_nm: float) -> np.ndarray:
+        """The lens phase at the sub-annuli: the same for every depth and sensor position."""
         key = (id(optic), wavelength_nm)
         lens = self._lens_phase.get(key)
-        if lens is None:  # the same for every depth and sensor position: computed once
+        if lens is None:
             if hasattr(optic, "lens_base"):
                 base = self._lens_phase.setdefault(("base", id(optic)), optic.lens_base(self.r_sub, np.zeros_like(self.r_sub)))
                 lens = optic.phase_from_base(base, wavelength_nm)
             else:
                 lens = optic.phase_rad(self.r_sub, np.zeros_like(self.r_sub), wavelength_nm)
             lens = self._lens_phase[key] = np.asarray(lens, dtype=np.float64)
-        phase = lens + k * (r2 / (np.sqrt(r2 + d_mm * d_mm) + d_mm))
+        return lens
+
+    def transmittance(self, optic, wavelength_nm: float, u_mm: float, d_mm: float) -> np.ndarray:
+        """Area-averaged complex pupil field (lens x both spherical phases) per annulus."""
+        k = 2 * math.pi / (wavelength_nm * 1e-6)
+        r2 = self.r_sub**2
+        phase = self.lens_phase(optic, wavelength_nm) + k * (r2 / (np.sqrt(r2 + d_mm * d_mm) + d_mm))
         if math.isfinite(u_mm):
             phase = phase + k * (r2 / (np.sqrt(r2 + u_mm * u_mm) + u_mm))
         phase = np.mod(phase, 2 * math.pi)  # float64 reduction before any float32 use
         return (self.w_sub * np.exp(1j * phase)).sum(axis=1)
+
+    def transmittance_defocus(self, optic, wavelength_nm: float, d_ref_mm: float, psi_res: float) -> np.ndarray:
+        """As ``transmittance`` for the shared path: the exact sensor-side sphere at d_ref and the
+        residual defocus psi_res = 1/u + 1/d - 1/d_ref as a paraxial chirp."""
+        lam = wavelength_nm * 1e-6
+        k = 2 * math.pi / lam
+        r2 = self.r_sub**2
+        phase = (self.lens_phase(optic, wavelength_nm) + k * (r2 / (np.sqrt(r2 + d_ref_mm * d_ref_mm) + d_ref_mm))
+                 + math.pi * psi_res * r2 / lam)
+        return (self.w_sub * np.exp(1j * np.mod(phase, 2 * math.pi))).sum(axis=1)
 
 
 def hankel_profiles(grid: RadialGrid, fields: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -131,37 +131,121 @@ class TableBuilder:
         self.engine = PSFEngine(self.optic, settings=self.settings, device=device)
         self.cache_dir = (cache_dir() / "psf-entries") if cache else None
         self.computed = 0  # entries propagated by this builder (not read from the cache)
+        self.checkpoint_s = 20.0  # minimum seconds between batch checkpoints
+        self.last_stats: dict = {}
+
+    def _key(self, c: int, depth_m: float) -> str:
+        return _entry_key(self.optic.content_hash, self.spectra[c], depth_m, self.sweep_mm, self.pitch_um, self.window_px,
+                          self.settings)
+
+    def _cached(self, c: int, depth_m: float):
+        if self.cache_dir is None:
+            return None
+        path = self.cache_dir / f"{self._key(c, depth_m)}.npz"
+        if not path.is_file():
+            return None
+        with np.load(path) as z:
+            return z["psf"], float(z["outside"])
+
+    def _store(self, c: int, depth_m: float, psf: np.ndarray, outside: float) -> None:
+        if self.cache_dir is None:
+            return
+        import io
+
+        buf = io.BytesIO()
+        np.savez(buf, psf=psf, outside=outside)
+        with atomic_write(self.cache_dir / f"{self._key(c, depth_m)}.npz", "wb") as fh:
+            fh.write(buf.getvalue())
 
     def entry(self, channel_index: int, depth_m: float):
         """(psf (M, M), energy_outside, source) for one channel and depth."""
-        spec = self.spectra[channel_index]
-        key = _entry_key(self.optic.content_hash, spec, depth_m, self.sweep_mm, self.pitch_um, self.window_px, self.settings)
-        path = self.cache_dir / f"{key}.npz" if self.cache_dir is not None else None
-        if path is not None and path.is_file():
-            with np.load(path) as z:
-                return z["psf"], float(z["outside"]), "cache"
-        e = self.engine.entry(spec, depth_m, self.sweep_mm, pitch_um=self.pitch_um, window_px=self.window_px)
+        hit = self._cached(channel_index, depth_m)
+        if hit is not None:
+            return hit[0], hit[1], "cache"
+        e = self.engine.entry(self.spectra[channel_index], depth_m, self.sweep_mm, pitch_um=self.pitch_um,
+                              window_px=self.window_px)
         self.computed += 1
-        if path is not None:
+        self._store(channel_index, depth_m, e.psf, e.energy_outside)
+        return e.psf, e.energy_outside, "computed"
+
+    def _batch(self, chans: list[int], depths: list[float], progress) -> tuple[np.ndarray, np.ndarray]:
+        """Missing entries in one shared-propagation run, checkpointed after every wavelength
+        (cache_dir()/psf-batches), so an interrupted run resumes where it stopped."""
+        import hashlib
+        import time
+
+        spectra = [self.spectra[c] for c in chans]
+        ckpt = None
+        resume = None
+        if self.cache_dir is not None:
+            bkey = hashlib.sha256(json.dumps([self._key(c, d) for c in chans for d in depths]).encode()).hexdigest()[:24]
+            ckpt = self.cache_dir.parent / "psf-batches" / f"{bkey}.npz"
+            if ckpt.is_file():
+                try:
+                    with np.load(ckpt) as z:
+                        resume = (int(z["done"]), z["acc"].copy())
+                except (OSError, ValueError, KeyError):
+                    resume = None  # unreadable checkpoint: start over (it is rewritten atomically)
+        last = [time.monotonic()]
+
+        def save(done, acc):
+            if ckpt is None or time.monotonic() - last[0] < self.checkpoint_s:
+                return
             import io
 
             buf = io.BytesIO()
-            np.savez(buf, psf=e.psf, outside=e.energy_outside)
-            with atomic_write(path, "wb") as fh:
+            np.savez(buf, done=done, acc=acc)
+            with atomic_write(ckpt, "wb") as fh:
                 fh.write(buf.getvalue())
-        return e.psf, e.energy_outside, "computed"
+            last[0] = time.monotonic()
+
+        fwd = None
+        if progress:
+            def fwd(n, tot, info):
+                progress(n, tot, {**info, "label": f"{''.join(s.channel for s in spectra)}: {info['lambda_nm']:.0f} nm",
+                                  "channels": [s.channel for s in spectra]})
+        psf, outside, self.last_stats = self.engine.entries(spectra, depths, self.sweep_mm, pitch_um=self.pitch_um,
+                                                             window_px=self.window_px, progress=fwd, resume=resume,
+                                                             checkpoint=save)
+        for ci, c in enumerate(chans):
+            for k, d in enumerate(depths):
+                self._store(c, d, psf[ci, k], float(outside[ci, k]))
+        if ckpt is not None:
+            ckpt.unlink(missing_ok=True)
+        self.computed += len(chans) * len(depths)
+        return psf, outside
 
     def table(self, depths_m, *, progress=None) -> PSFTable:
+        """Every (channel, depth) entry: cached ones read, the rest computed, in one shared batch
+        (per group of up to 3 channels) where the engine shares propagations, else entry by entry."""
         C, D = len(self.spectra), len(depths_m)
         psf = np.zeros((C, D, self.window_px, self.window_px))
         outside = np.zeros((C, D))
-        n = 0
+        missing = []
         for c in range(C):
             for k, dm in enumerate(depths_m):
-                psf[c, k], outside[c, k], src = self.entry(c, dm)
+                hit = self._cached(c, dm)
+                if hit is None:
+                    missing.append((c, k))
+                else:
+                    psf[c, k], outside[c, k] = hit
+        if missing and self.engine.shares(self.sweep_mm):
+            chans = sorted({c for c, _ in missing})
+            ks = sorted({k for _, k in missing})
+            for g in range(0, len(chans), 3):
+                group = chans[g:g + 3]
+                p, o = self._batch(group, [depths_m[k] for k in ks], progress)
+                for ci, c in enumerate(group):
+                    psf[c, ks], outside[c, ks] = p[ci], o[ci]
+        else:
+            n = C * D - len(missing)
+            for c, k in missing:
+                psf[c, k], outside[c, k], src = self.entry(c, depths_m[k])
                 n += 1
                 if progress:
-                    progress(n, C * D, {"channel": self.spectra[c].channel, "depth_m": dm, "source": src})
+                    dm = depths_m[k]
+                    progress(n, C * D, {"channel": self.spectra[c].channel, "depth_m": dm, "source": src,
+                                        "label": f"{self.spectra[c].channel} @ {dm:.2f} m"})
         attrs = {
             "optic": self.optic.name, "optic_hash": self.optic.content_hash, "pitch_um": self.pitch_um,
             "window_px": self.window_px, "sweep_mm": [float(s) for s in np.atleast_1d(self.sweep_mm)],
