@@ -462,6 +462,9 @@ def bench(
 # --------------------------------------------------------------------------------------------
 stage_app = typer.Typer(help="Motorized stage: the Zaber ASCII simulator.", no_args_is_help=True)
 app.add_typer(stage_app, name="stage")
+from .capture.commands import capture_app  # noqa: E402
+
+app.add_typer(capture_app, name="capture")
 
 
 @stage_app.command("simulate")

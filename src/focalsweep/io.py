@@ -30,7 +30,10 @@ def find_captures(inputs) -> list[Path]:
     for item in inputs:
         p = Path(item)
         if p.is_dir():
-            out += sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and not f.name.startswith("."))
+            files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and not f.name.startswith("."))
+            data_stems = {f.stem for f in files if f.suffix.lower() != ".png"}
+            # NAME.png beside NAME.tif / NAME.npy is that capture's 8-bit preview, not a capture
+            out += [f for f in files if not (f.suffix.lower() == ".png" and f.stem in data_stems)]
         elif p.is_file():
             if p.suffix.lower() not in IMAGE_SUFFIXES:
                 raise ConfigError(f"{p} is not an image ({', '.join(IMAGE_SUFFIXES)}).")

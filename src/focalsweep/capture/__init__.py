@@ -1,2 +1,3 @@
-"""Capture layer: Zaber ASCII stage (codec, client, simulator) and sweep-motion planning.
-The sweep runner, cameras, capture store and PSF calibration are not built yet."""
+"""Capture layer: Zaber ASCII stage (codec, client, simulator), sweep-motion planning, the sweep
+runner and its log, cameras (simulated, Aravis, files), the atomic capture store and PSF
+calibration from point-source captures."""

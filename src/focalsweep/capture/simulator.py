@@ -5,7 +5,14 @@ Motion: every move is planned from the current position and velocity (so a new c
 a running one smoothly), with the maxspeed and accel settings; positions are reported in whole
 microsteps; moves outside the limits are rejected (BADDATA); WR is set until ``home``; a stall can
 be injected mid-move (FS, the stage stops). Faults for tests: drop, delay, garble or truncate the
-next replies, stray alert lines, unplug (close the pty), refuse to start.
+next replies, stray alert lines, unplug (close the pty), refuse to start, and a timed event during
+the n-th motion command (``mid_move``: a stall, an unexpected limit (WL) or an unplug).
+
+Position trigger (the subset of Zaber's ``trigger`` commands a sweep uses):
+``trigger 1 when 1 pos >= N`` (or ``<=``), ``trigger 1 action a io do 1 toggle`` (any action is
+accepted and recorded), ``trigger 1 enable [COUNT]``, ``trigger 1 disable``. When the armed
+condition becomes true the edge is recorded at the exact clock time the motion crossed N (found
+on the motion model, not at the serving loop's polling instant) in ``trigger_edges``.
 """
 
 from __future__ import annotations
@@ -95,6 +102,9 @@ class Faults:
     stray_alerts: int = 0  # alert lines to send before the next replies
     stall_at_s: float | None = None  # clock time at which a running move stalls (FS)
     refuse_start: bool = False
+    # (n, seconds, kind): `seconds` after the n-th motion command (1-based), kind = "stall" (FS),
+    # "limit" (an unexpected limit switch, WL) or "unplug" (the pty closes)
+    mid_move: tuple[int, float, str] | None = None
 
 
 @dataclass
@@ -112,7 +122,7 @@ class StageModel:
         self.phases: list[Phase] = []
         self._rest = float(self.position0)
         self.stalled = False
-        self.limit_hit = False
+        self.limit_hit = False  # an unexpected limit switch stopped the stage (WL)
 
     # native -> physical
     def vmax(self) -> float:
@@ -187,6 +197,10 @@ class StageModel:
         x, _ = self.state()
         self._rest, self.phases, self.stalled = x, [], True
 
+    def hit_limit(self):
+        x, _ = self.state()
+        self._rest, self.phases, self.limit_hit = x, [], True
+
     def home(self):
         self.homed = True
         self.move_abs(self.limit_min)
@@ -203,12 +217,18 @@ class ZaberSimulator:
         self.faults = faults or Faults()
         self.device_id = device_id
         self.trigger_edges: list[tuple[float, int]] = []  # (clock time, position) when a trigger fired
-        self.trigger_at: int | None = None
+        self.trigger = {"when": None, "action": None, "count": 0}  # trigger 1
+        self._trigger_checked = None
+        self.moves = 0  # motion commands received
+        self.pending: tuple[float, str] | None = None  # (clock time, kind) of a scheduled mid-move fault
+        self.unplug_requested = False
 
     def warning(self) -> str:
         m = self.model
         if m.stalled:
             return "FS"
+        if m.limit_hit:
+            return "WL"
         if not m.homed:
             return "WR"
         return "--"
@@ -217,11 +237,27 @@ class ZaberSimulator:
         status = "BUSY" if self.model.busy() else "IDLE"
         return format_reply(self.device, axis, msg_id, flag, status, self.warning(), data, with_checksum=self.checksums)
 
-    def handle(self, raw: bytes) -> list[bytes]:
+    def tick(self) -> None:
+        """Apply scheduled faults and fire the trigger (called before each command and by the
+        serving loop between commands)."""
         f, m = self.faults, self.model
         if f.stall_at_s is not None and m.clock() >= f.stall_at_s and m.busy():
             m.stall()
             f.stall_at_s = None
+        if self.pending is not None and m.clock() >= self.pending[0]:
+            kind = self.pending[1]
+            self.pending = None
+            if kind == "stall":
+                m.stall()
+            elif kind == "limit":
+                m.hit_limit()
+            else:
+                self.unplug_requested = True
+        self.poll_trigger()
+
+    def handle(self, raw: bytes) -> list[bytes]:
+        f, m = self.faults, self.model
+        self.tick()
         try:
             device, axis, msg_id, cmd, _ = parse_command(raw)
         except (ValueError, UnicodeDecodeError):
@@ -270,11 +306,13 @@ class ZaberSimulator:
                     target = v if w[1] == "abs" else m.position_steps() + v
                     if not m.limit_min <= target <= m.limit_max:
                         return R("RJ", "BADDATA")
+                    self._motion()
                     m.move_abs(target)
                     return R("OK")
                 if w[1] == "vel":
                     if abs(v) > m.maxspeed:
                         return R("RJ", "BADDATA")
+                    self._motion()
                     m.move_vel(v)
                     return R("OK")
             if w == ["stop"]:
@@ -284,19 +322,97 @@ class ZaberSimulator:
                 m.estop()
                 return R("OK")
             if w == ["home"]:
+                self._motion()
                 m.home()
+                m.stalled = m.limit_hit = False
                 return R("OK")
-            if w[0] == "trigger" and len(w) == 2:  # simplified position trigger: record when pos passes N
-                self.trigger_at = int(w[1])
+            if w[0] == "warnings" and w[1:] == ["clear"]:
+                m.stalled = m.limit_hit = False
                 return R("OK")
+            if w[0] == "trigger" and len(w) >= 3 and w[1] == "1":
+                return R(*self._trigger(w[2:]))
         except ValueError:
             return R("RJ", "BADDATA")
         return R("RJ", "BADCOMMAND")
 
+    def _motion(self):
+        self.moves += 1
+        mm = self.faults.mid_move
+        if mm is not None and mm[0] == self.moves:
+            self.pending = (self.model.clock() + float(mm[1]), mm[2])
+
+    def _trigger(self, w):
+        tr = self.trigger
+        if w[0] == "when" and len(w) == 5 and w[1] == "1" and w[2] == "pos" and w[3] in (">=", "<="):
+            tr["when"] = (w[3], int(w[4]))
+        elif w[0] == "action" and len(w) >= 2:
+            tr["action"] = " ".join(w[1:])
+        elif w[0] == "enable" and len(w) <= 2:
+            if tr["when"] is None:
+                return "RJ", "BADDATA"
+            tr["count"] = int(w[1]) if len(w) == 2 else -1
+            self._trigger_checked = None
+        elif w == ["disable"]:
+            tr["count"] = 0
+        else:
+            return "RJ", "BADCOMMAND"
+        return "OK", "0"
+
+    def _cond(self, x: float) -> bool:
+        op, n = self.trigger["when"]
+        return x >= n if op == ">=" else x <= n
+
     def poll_trigger(self):
-        if self.trigger_at is not None and self.model.position_steps() >= self.trigger_at:
-            self.trigger_edges.append((self.model.clock(), self.model.position_steps()))
-            self.trigger_at = None
+        tr, m = self.trigger, self.model
+        if not tr["count"]:
+            return
+        t = m.clock()
+        x = m.state(t)[0]
+        t_prev = self._trigger_checked
+        self._trigger_checked = t
+        if not self._cond(x):
+            return
+        t_edge = t
+        if t_prev is not None and not self._cond(m.state(t_prev)[0]):
+            lo, hi = t_prev, t  # the crossing lies between the two checks: find it on the motion
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (lo, mid) if self._cond(m.state(mid)[0]) else (mid, hi)
+            t_edge = hi
+        self.trigger_edges.append((t_edge, int(round(m.state(t_edge)[0]))))
+        tr["count"] -= 1 if tr["count"] > 0 else 0
+
+
+def serve_lines(sim: "ZaberSimulator", selectable, recv, send, stop: threading.Event, on_unplug) -> None:
+    """The serving loop shared by the pty and TCP servers: command lines in, replies out."""
+    import select
+
+    buf = b""
+    while not stop.is_set():
+        try:
+            r, _, _ = select.select([selectable], [], [], 0.005)
+            sim.tick()
+            if sim.unplug_requested:
+                on_unplug()
+                return
+            if not r:
+                continue
+            chunk = recv()
+        except (OSError, ValueError):
+            return
+        if not chunk:
+            return
+        buf += chunk
+        while b"\n" in buf:
+            line, buf = buf.split(b"\n", 1)
+            out = sim.handle(line + b"\n")
+            if sim.faults.delay_s:
+                time.sleep(sim.faults.delay_s)
+            for o in out:
+                try:
+                    send(o)
+                except OSError:
+                    return
 
 
 class PtyServer:
@@ -307,38 +423,14 @@ class PtyServer:
             raise RuntimeError("simulator refused to start (fault knob refuse_start)")
         self.sim = sim
         self.master, self.slave = os.openpty()
+        self._fd_lock = threading.Lock()
         tty.setraw(self.slave)  # else early writes echo back as commands
         self.path = os.ttyname(self.slave)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, daemon=True)
+        m = self.master
+        self._thread = threading.Thread(target=serve_lines, daemon=True, args=(
+            sim, m, lambda: os.read(m, 4096), lambda b: os.write(m, b), self._stop, self._close_fds))
         self._thread.start()
-
-    def _loop(self):
-        buf = b""
-        while not self._stop.is_set():
-            try:
-                import select
-
-                r, _, _ = select.select([self.master], [], [], 0.02)
-                self.sim.poll_trigger()
-                if not r:
-                    continue
-                chunk = os.read(self.master, 4096)
-            except OSError:
-                return
-            if not chunk:
-                return
-            buf += chunk
-            while b"\n" in buf:
-                line, buf = buf.split(b"\n", 1)
-                out = self.sim.handle(line + b"\n")
-                if self.sim.faults.delay_s:
-                    time.sleep(self.sim.faults.delay_s)
-                for o in out:
-                    try:
-                        os.write(self.master, o)
-                    except OSError:
-                        return
 
     def unplug(self):
         """Close the pty under the client's feet."""
@@ -347,10 +439,68 @@ class PtyServer:
         # pty, and a thread still selecting on them would answer for the wrong device
         if threading.current_thread() is not self._thread:
             self._thread.join(2.0)
-        for fd in (self.master, self.slave):
+        self._close_fds()
+
+    def _close_fds(self):
+        with self._fd_lock:
+            fds, self.master, self.slave = (self.master, self.slave), -1, -1
+        for fd in fds:
+            if fd < 0:
+                continue  # already closed (its number may belong to another file by now)
             try:
                 os.close(fd)
             except OSError:
                 pass
 
     close = unplug
+
+
+class TcpServer:
+    """Serves a simulator on 127.0.0.1 (``url`` = socket://127.0.0.1:PORT), one client at a time."""
+
+    def __init__(self, sim: ZaberSimulator):
+        import socket
+
+        if sim.faults.refuse_start:
+            raise RuntimeError("simulator refused to start (fault knob refuse_start)")
+        self.sim = sim
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(1)
+        self.sock.settimeout(0.05)
+        self.url = f"socket://127.0.0.1:{self.sock.getsockname()[1]}"
+        self._stop = threading.Event()
+        self._conn = None
+        self._thread = threading.Thread(target=self._accept, daemon=True)
+        self._thread.start()
+
+    def _accept(self):
+        import socket
+
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            self._conn = conn
+            serve_lines(self.sim, conn, lambda: conn.recv(4096), conn.sendall, self._stop, self._drop)
+            self._drop()
+
+    def _drop(self):
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except OSError:
+                pass
+            self._conn = None
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2.0)
+        self._drop()
+        self.sock.close()
+
+    unplug = close

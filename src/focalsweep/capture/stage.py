@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 
-from .zaber import (SPEED_FACTOR, Reply, StageError, StageProtocolError, encode_command, parse_reply)
+from .zaber import (ACCEL_FACTOR, SPEED_FACTOR, Reply, StageError, StageProtocolError, encode_command, parse_reply)
 
 
 class StageTimeout(StageError):
@@ -26,6 +26,10 @@ class StageRejected(StageError):
 
 
 class StageRangeError(StageError, ValueError):
+    pass
+
+
+class StageNotHomed(StageError):
     pass
 
 
@@ -131,6 +135,35 @@ class ZaberStage:
         if not 0 < v <= self.max_speed_mm_s * 10:
             raise StageRangeError(f"speed {v} mm/s is outside 0-{self.max_speed_mm_s * 10:.3f} mm/s.")
         self.command(f"set maxspeed {max(1, int(round(v / self.step_mm * SPEED_FACTOR)))}")
+
+    def set_accel_mm_s2(self, a: float) -> float:
+        """Sets accel and decel; returns the acceleration the stage really gets (native units are integers)."""
+        native = int(round(a / self.step_mm * ACCEL_FACTOR))
+        if not 1 <= native <= 32767:
+            raise StageRangeError(f"acceleration {a} mm/s^2 is outside {1 / ACCEL_FACTOR * self.step_mm:.3f}-"
+                                  f"{32767 / ACCEL_FACTOR * self.step_mm:.1f} mm/s^2.")
+        self.command(f"set accel {native}")
+        return native / ACCEL_FACTOR * self.step_mm
+
+    def accel_mm_s2(self) -> float:
+        return int(self.query("get accel").data) / ACCEL_FACTOR * self.step_mm
+
+    def steps(self, x_mm: float) -> int:
+        return int(round(x_mm / self.step_mm))
+
+    def supports_trigger(self) -> bool:
+        """Whether the device takes position-trigger commands (probed with a harmless disable)."""
+        try:
+            self.command("trigger 1 disable")
+            return True
+        except StageRejected:
+            return False
+
+    def arm_position_trigger(self, x_mm: float, rising: bool = True) -> None:
+        """Trigger 1 fires once (digital output 1 toggles) when the position passes x_mm."""
+        self.command(f"trigger 1 when 1 pos {'>=' if rising else '<='} {self.steps(x_mm)}")
+        self.command("trigger 1 action a io do 1 toggle")
+        self.command("trigger 1 enable 1")
 
     def home(self) -> None:
         self.command("home")

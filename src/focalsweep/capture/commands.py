@@ -1,0 +1,219 @@
+"""``focalsweep capture sweep`` and ``focalsweep capture psf``: the bench side of the command line.
+
+``--stage sim`` serves an in-process simulated stage on a pty (homed, with a position trigger the
+simulated camera follows); any other value is a pyserial URL (a port, a pty path, socket://,
+spy://...). ``--camera``: ``sim[:SCENE]`` (a point source by default), ``aravis:NAME``,
+``files:DIR``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+from ..errors import ConfigError
+
+capture_app = typer.Typer(help="Sweep captures and PSF calibration on a stage and a camera.", no_args_is_help=True)
+console = Console()
+
+
+class Rig:
+    """The stage and camera a command uses (and the simulator it may serve)."""
+
+    def __init__(self, stage: str, camera: str, *, lens: str, depth_m: float, sensor_mm: float, tilt_deg: float,
+                 start_mm: float | None, timeout_s: float, checksums: bool, scene_rows: int, window_px: int, seed: int):
+        from .stage import ZaberStage
+
+        self.server = None
+        self.sim = None
+        if stage == "sim":
+            from .simulator import PtyServer, StageModel, ZaberSimulator
+
+            self.sim = ZaberSimulator(StageModel(homed=True), checksums=checksums)
+            self.server = PtyServer(self.sim)
+            stage = self.server.path
+        self.stage = ZaberStage(stage, timeout_s=timeout_s, checksums=checksums)
+        self.start_mm = start_mm if start_mm is not None else self.stage.position_mm()
+        self.depth_m = depth_m
+        kw = {}
+        if camera.split(":", 1)[0] == "sim":
+            from ..psf.optic import resolve_optic
+
+            kw = dict(optic=resolve_optic(lens), depth_m=depth_m, sensor_mm_at_start=sensor_mm, stage_mm_at_start=self.start_mm,
+                      tilt_deg=tilt_deg, edges=(lambda: self.sim.trigger_edges) if self.sim else None,
+                      scene_rows=scene_rows, window_px=window_px, seed=seed)
+        from .camera import open_camera
+
+        self.camera = open_camera(camera, **kw)
+
+    def close(self):
+        self.camera.close()
+        self.stage.close()
+        if self.server:
+            self.server.close()
+
+
+StageOpt = typer.Option(..., "--stage", help="Stage port / pyserial URL, or 'sim' for an in-process simulated stage.")
+CameraOpt = typer.Option("sim", "--camera", help="sim[:SCENE] (point source by default), aravis:NAME or files:DIR.")
+
+
+def _run_frames(rig, *, out: Path, sweep_mm, exposure_ms, frames, gating, jitter_ms, home, prefix, extra, append=False):
+    from .runner import SweepSettings, home_if_needed, run_sweep
+    from .store import CaptureStore
+
+    home_if_needed(rig.stage, home)
+    store = CaptureStore(out, append=append, run_info={
+        "stage": rig.stage.url, "device_id": rig.stage.device_id, "camera": rig.camera.describe(), "kind": prefix})
+    settings = SweepSettings(sweep_mm=sweep_mm, exposure_ms=exposure_ms, start_mm=rig.start_mm, gating=gating,
+                             jitter_bound_ms=jitter_ms)
+    entries = []
+    try:
+        for k in range(frames):
+            e = run_sweep(rig.stage, rig.camera, settings, store, name=store.next_name(prefix), extra_meta=extra)
+            entries.append(e)
+            m = json.loads((out / e["manifest"]).read_text())
+            log = m["sweep_log"]
+            a = log.get("achieved", {})
+            jit = log.get("software_jitter_ms")
+            console.print(
+                f"{e['name']}: {'[green]valid[/green]' if e['valid'] else '[red]invalid[/red] ' + '; '.join(e['reasons'])} — "
+                f"gating {log['gating']}, {len(log['polls'])} polls, speed {a.get('speed_mm_s') or float('nan'):.4f} mm/s "
+                f"({(a.get('speed_error') or 0):+.2%}), non-uniformity {(a.get('nonuniformity') or 0):.2%}"
+                + (f", software jitter {jit:+.2f} ms" if jit is not None else ""))
+    except BaseException as exc:
+        if store.run["status"] == "running":
+            store.finish("aborted", f"{type(exc).__name__}: {exc}")
+        raise
+    store.finish("complete")
+    return store, entries
+
+
+@capture_app.command("sweep")
+def sweep(
+    stage: str = StageOpt,
+    camera: str = CameraOpt,
+    sweep_mm: float = typer.Option(0.5, "--sweep-mm", help="Sensor travel during the exposure."),
+    exposure_ms: float = typer.Option(500.0, "--exposure-ms"),
+    out: Path = typer.Option(..., "--out", help="New folder for the frames and manifests."),
+    frames: int = typer.Option(1, "--frames", help="Sweeps to capture."),
+    start_mm: Optional[float] = typer.Option(None, "--start-mm", help="Stage position where the exposure opens (default: the current one)."),
+    gating: str = typer.Option("auto", "--gating", help="auto, trigger (the stage's position trigger) or software."),
+    jitter_ms: float = typer.Option(5.0, "--jitter-bound-ms", help="Software gating: largest accepted trigger jitter."),
+    home: bool = typer.Option(False, "--home", help="Home the stage first if it is not homed."),
+    lens: str = typer.Option("tri-focal", "--lens", help="Simulated camera: the lens design."),
+    depth_m: float = typer.Option(2.0, "--depth-m", help="Simulated camera: the scene (or point source) distance."),
+    sensor_mm: float = typer.Option(50.75, "--sensor-mm", help="Simulated camera: sensor distance at the sweep start."),
+    tilt_deg: float = typer.Option(0.0, "--tilt-deg", help="Simulated camera: stage axis tilt against the optical axis."),
+    scene_rows: int = typer.Option(96, "--scene-rows", help="Simulated camera: scene rows."),
+    timeout_s: float = typer.Option(0.5, "--timeout-s", help="Stage reply timeout."),
+    checksums: bool = typer.Option(False, "--checksums", help="Use Zaber checksums."),
+):
+    """Swept exposures: constant speed inside the exposure, logged, stored atomically with a manifest."""
+    rig = Rig(stage, camera, lens=lens, depth_m=depth_m, sensor_mm=sensor_mm, tilt_deg=tilt_deg, start_mm=start_mm,
+              timeout_s=timeout_s, checksums=checksums, scene_rows=scene_rows, window_px=32, seed=0)
+    try:
+        console.print(f"stage {rig.stage.url} (device id {rig.stage.device_id}, range {rig.stage.limit_min_mm:.3f}-"
+                      f"{rig.stage.limit_max_mm:.3f} mm); camera {rig.camera.name}")
+        store, entries = _run_frames(rig, out=out, sweep_mm=sweep_mm, exposure_ms=exposure_ms, frames=frames, gating=gating,
+                                     jitter_ms=jitter_ms, home=home, prefix="sweep", extra={"depth_m": depth_m})
+    finally:
+        rig.close()
+    console.print(f"wrote {len(entries)} frame(s) and {store.path}")
+
+
+@capture_app.command("psf")
+def psf(
+    out: Path = typer.Option(..., "--out", help="Output PSF table (.h5), the format of `focalsweep psf`."),
+    from_dirs: list[Path] = typer.Option([], "--from", help="Folders of point-source captures (one per depth; repeatable)."),
+    depth_m: list[float] = typer.Option([], "--depth-m", help="Point-source distance per --from folder (or for a new capture)."),
+    dark: Optional[Path] = typer.Option(None, "--dark", help="Folder of dark frames (source off) for background and hot pixels."),
+    dark_frames: int = typer.Option(2, "--dark-frames", help="Capture now with a simulated camera: dark frames to take (source off)."),
+    window_px: int = typer.Option(64, "--window", help="PSF window in pixels."),
+    stage: Optional[str] = typer.Option(None, "--stage", help="Capture now: stage port / URL or 'sim'."),
+    camera: str = CameraOpt,
+    frames: int = typer.Option(3, "--frames", help="Capture now: sweeps to average."),
+    sweep_mm: float = typer.Option(0.5, "--sweep-mm"),
+    exposure_ms: float = typer.Option(500.0, "--exposure-ms"),
+    captures: Optional[Path] = typer.Option(None, "--captures", help="Capture now: folder for the frames (default: next to --out)."),
+    home: bool = typer.Option(False, "--home"),
+    lens: str = typer.Option("tri-focal", "--lens", help="Simulated camera: the lens design."),
+    sensor_mm: float = typer.Option(50.75, "--sensor-mm"),
+    start_mm: Optional[float] = typer.Option(None, "--start-mm"),
+    gating: str = typer.Option("auto", "--gating"),
+):
+    """A measured PSF table from a white point source: background, hot pixels, centroid, crop, normalize."""
+    from ..psf.table import write_table
+    from .calibrate import measure_psf, table_from_measurements
+    from .store import read_run
+
+    if out.suffix.lower() not in (".h5", ".hdf5"):
+        raise ConfigError(f"--out {out}: a PSF table is an HDF5 file (.h5).")
+    dirs = list(from_dirs)
+    if stage:
+        if len(depth_m) != 1:
+            raise ConfigError("capturing a PSF needs exactly one --depth-m (the point source distance).")
+        cap = captures or out.with_name(out.stem + "-frames")
+        rig = Rig(stage, camera if camera != "sim" else "sim:point", lens=lens, depth_m=depth_m[0], sensor_mm=sensor_mm,
+                  tilt_deg=0.0, start_mm=start_mm, timeout_s=0.5, checksums=False, scene_rows=96, window_px=window_px, seed=0)
+        try:
+            _run_frames(rig, out=cap, sweep_mm=sweep_mm, exposure_ms=exposure_ms, frames=frames, gating=gating, jitter_ms=5.0,
+                        home=home, prefix="psf", extra={"depth_m": depth_m[0], "point_source": True})
+            if dark is None and hasattr(rig.camera, "light") and dark_frames > 0:
+                rig.camera.light = False  # the simulated source off: dark frames with the same sweep
+                dark = cap / "dark"
+                _run_frames(rig, out=dark, sweep_mm=sweep_mm, exposure_ms=exposure_ms, frames=dark_frames, gating=gating,
+                            jitter_ms=5.0, home=home, prefix="dark", extra={"depth_m": depth_m[0], "point_source": False})
+            elif dark is None:
+                console.print("[yellow]note:[/yellow] no --dark frames: background from the frame border, hot pixels "
+                              "as isolated outliers (dark frames with the source off are more reliable).")
+        finally:
+            rig.close()
+        dirs = [cap]
+    if not dirs:
+        raise ConfigError("give --from FOLDER (point-source captures) or --stage/--camera to capture them now.")
+    if len(depth_m) != len(dirs):
+        raise ConfigError(f"{len(dirs)} capture folder(s) but {len(depth_m)} --depth-m value(s); give one depth per folder.")
+    darks = _frames(dark) if dark else None
+    psfs, infos, srcs, channels = [], [], [], None
+    for d, z in zip(dirs, depth_m):
+        fr = _frames(d)
+        p, info = measure_psf(fr, darks, window_px=window_px)
+        ch = "rgb" if info["cfa"] else "g"
+        if channels not in (None, ch):
+            raise ConfigError("the capture folders mix colour and mono frames.")
+        channels = ch
+        psfs.append(p)
+        infos.append(info)
+        srcs.append(str(d))
+        try:
+            run = read_run(d)
+            info["run_status"] = run.get("status")
+        except ConfigError:
+            pass
+        console.print(f"{d} @ {z:g} m: {info['frames']} frame(s), background {info['background']}, {info['hot_pixels']} hot "
+                      f"pixel(s), centroid ({info['centroid_px'][0]:.2f}, {info['centroid_px'][1]:.2f}), peak SNR "
+                      f"{info['peak_snr']:.0f}" + (f" [yellow]{info['warning']}[/yellow]" if "warning" in info else ""))
+    table = table_from_measurements(psfs, list(depth_m), infos, channels, srcs)
+    write_table(out, table)
+    console.print(f"wrote {out}: psf{list(table.psf.shape)} (measured)")
+
+
+def _frames(folder: Path):
+    """Valid frames of a capture folder (its manifest says which), or every image in a plain folder."""
+    from .camera import FileCamera, read_frame_file
+
+    folder = Path(folder)
+    mf = folder / "manifest.json"
+    if mf.is_file():
+        run = json.loads(mf.read_text())
+        out = [read_frame_file(folder / e["image"]) for e in run.get("frames", []) if e.get("valid") and e.get("image")]
+        if not out:
+            raise ConfigError(f"{folder}: the run manifest lists no valid frames (status {run.get('status')!r}).")
+        return out
+    cam = FileCamera(folder)
+    return [read_frame_file(f) for f in cam.files]
+

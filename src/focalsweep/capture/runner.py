@@ -1,0 +1,237 @@
+"""The sweep runner: one exposure while the stage sweeps the sensor at constant speed.
+
+1. Refuse a stage that is not homed or is moving; plan the motion (capture/sweep.py) against the
+   stage's range and speed, with the acceleration the stage really has.
+2. Move to the approach position, arm the camera. Gating: the stage's position trigger fires at
+   the sweep start (``trigger``: the camera's exposure starts on the edge), or ``software``: the
+   host sends the camera a software trigger at the planned opening time; the measured jitter (the
+   trigger time against the time the logged trajectory passed the start position) is logged and a
+   frame beyond ``jitter_bound_ms`` is marked invalid. ``auto`` takes the trigger where both the
+   stage and the camera support it.
+3. Start the constant-velocity move and poll the position until the stage is idle, logging per
+   poll the host monotonic time (the midpoint of the query's round trip) and round trip, the
+   position (native and mm), status and warning flags.
+4. Stall (FS), unexpected limit (WL) or any other fault flag mid-sweep: stop the stage, abort,
+   mark the frame invalid, save the log. The stage unplugged: StageDisconnected after the frame
+   (if any) and the partial log are saved. The run manifest says "aborted" in both cases.
+5. Fetch the frame; from the log inside the exposure window: achieved speed (least squares), its
+   error against the commanded speed, non-uniformity (RMS of the speed over 8 sub-windows, over
+   the mean) and the distance travelled; checked against bounds; stored with the frame.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from .stage import StageDisconnected, StageError, StageNotHomed
+from .sweep import plan_sweep_motion
+
+# warning flags that end a sweep (WR is refused before it starts)
+FAULT_FLAGS = {"FS": "stall (FS)", "WL": "unexpected limit (WL)", "FD": "driver disabled (FD)", "FQ": "encoder error (FQ)",
+               "WV": "voltage out of range (WV)", "WT": "over temperature (WT)", "FT": "critical temperature (FT)"}
+
+
+@dataclass
+class SweepSettings:
+    sweep_mm: float = 0.5
+    exposure_ms: float = 500.0
+    start_mm: float | None = None  # stage position where the exposure opens (default: the current one)
+    accel_mm_s2: float | None = None  # default: the stage's current acceleration
+    gating: str = "auto"  # auto | trigger | software
+    jitter_bound_ms: float = 5.0
+    speed_tolerance: float = 0.02  # |achieved / commanded - 1|
+    nonuniformity_bound: float = 0.05
+    approach_speed_mm_s: float | None = None  # default: the stage's maximum speed
+    poll_s: float = 0.002
+    margin_mm: float = 0.02
+    idle_timeout_s: float = 30.0
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class SweepAborted(StageError):
+    def __init__(self, message: str, entry: dict | None = None):
+        super().__init__(message)
+        self.entry = entry
+
+
+def analyse_window(polls: list[dict], t_open: float, t_close: float, v_cmd: float, sweep_mm: float) -> dict:
+    """Achieved speed and its uniformity inside the exposure window, from the position log."""
+    t = np.array([p["t"] for p in polls])
+    x = np.array([p["pos_mm"] for p in polls])
+    inside = (t >= t_open) & (t <= t_close)
+    out = {"polls_in_window": int(inside.sum())}
+    if inside.sum() < 4:
+        out.update(speed_mm_s=None, speed_error=None, nonuniformity=None, travel_mm=None)
+        return out
+    ti, xi = t[inside], x[inside]
+    v = float(np.polyfit(ti - ti[0], xi, 1)[0])
+    edges = np.linspace(t_open, t_close, 9)
+    seg = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        m = (t >= a) & (t <= b)
+        if m.sum() >= 2:
+            seg.append(np.polyfit(t[m] - t[m][0], x[m], 1)[0])
+    travel = float(np.interp(t_close, t, x) - np.interp(t_open, t, x))
+    out.update(speed_mm_s=v, speed_error=v / v_cmd - 1 if v_cmd else None,
+               nonuniformity=float(np.std(seg) / abs(v)) if len(seg) >= 3 and v else None,
+               travel_mm=travel, travel_error=travel / sweep_mm - 1,
+               poll_interval_ms=float(np.median(np.diff(ti)) * 1e3))
+    return out
+
+
+def time_at_position(polls: list[dict], x_mm: float) -> float | None:
+    """When the logged trajectory first passed x_mm (linear between polls), or None."""
+    for a, b in zip(polls[:-1], polls[1:]):
+        if (a["pos_mm"] - x_mm) * (b["pos_mm"] - x_mm) <= 0 and b["pos_mm"] != a["pos_mm"]:
+            f = (x_mm - a["pos_mm"]) / (b["pos_mm"] - a["pos_mm"])
+            return a["t"] + f * (b["t"] - a["t"])
+    return None
+
+
+def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None = None, extra_meta: dict | None = None,
+              on_poll=None) -> dict:
+    """One swept exposure; returns the store entry (``valid``, ``reasons``, names of the files)."""
+    s = settings
+    name = name or store.next_name()
+    st = stage.status()
+    if st.warning == "WR":
+        raise StageNotHomed(f"{stage.url}: refusing to sweep, the stage is not homed (WR); home it first "
+                            "(`focalsweep capture sweep --home`).")
+    if st.status == "BUSY":
+        raise StageError(f"{stage.url}: the stage is moving; wait or stop it before a sweep.")
+    accel = s.accel_mm_s2 or stage.accel_mm_s2()
+    if s.accel_mm_s2:
+        accel = stage.set_accel_mm_s2(s.accel_mm_s2)
+    start = s.start_mm if s.start_mm is not None else stage.position_mm()
+    plan = plan_sweep_motion(start, s.sweep_mm, s.exposure_ms, accel, limits_mm=(stage.limit_min_mm, stage.limit_max_mm),
+                             max_speed_mm_s=stage.max_speed_mm_s * 10, margin_mm=s.margin_mm)
+    gating = s.gating
+    if gating not in ("auto", "trigger", "software"):
+        raise ConfigError(f"gating must be auto, trigger or software, got {gating!r}.")
+    if gating in ("auto", "trigger"):
+        ok = camera.hardware_trigger and stage.supports_trigger()
+        if gating == "trigger" and not ok:
+            raise ConfigError("position-trigger gating needs a stage with triggers and a hardware-triggered camera; "
+                              "use --gating software.")
+        gating = "trigger" if ok else "software"
+    # approach at full speed, then the sweep speed
+    stage.set_speed_mm_s(s.approach_speed_mm_s or stage.max_speed_mm_s)
+    stage.move_abs_mm(plan.approach_mm)
+    stage.wait_idle(s.idle_timeout_s)
+    cam_info = camera.configure(s.exposure_ms, "hardware" if gating == "trigger" else "software")
+    if gating == "trigger":
+        stage.arm_position_trigger(plan.start_mm)
+    stage.set_speed_mm_s(plan.velocity_mm_s)
+    polls: list[dict] = []
+    record = {"plan": plan.as_dict(), "gating": gating, "polls": polls, "commanded": {
+        "velocity_mm_s": plan.velocity_mm_s, "accel_mm_s2": accel, "window_mm": [plan.start_mm, plan.end_mm],
+        "exposure_ms": s.exposure_ms}}
+    reasons: list[str] = []
+    aborted = None
+    disconnected = None
+    t_move = time.monotonic()
+    stage.move_abs_mm(plan.overrun_mm)
+    t_open_planned = t_move + plan.window_times_s()[0]
+    record["t_move_command"] = t_move
+    t_trigger = None
+    deadline = t_move + plan.window_times_s()[1] + s.idle_timeout_s
+    try:
+        while True:
+            now = time.monotonic()
+            if gating == "software" and t_trigger is None and now >= t_open_planned - 1e-4:
+                t_trigger = camera.trigger()
+            ta = time.monotonic()
+            rep = stage.query("get pos")
+            tb = time.monotonic()
+            p = {"t": 0.5 * (ta + tb), "rtt_ms": (tb - ta) * 1e3, "pos": int(rep.data), "pos_mm": int(rep.data) * stage.step_mm,
+                 "status": rep.status, "warning": rep.warning}
+            polls.append(p)
+            if on_poll:
+                on_poll(p)
+            if rep.warning in FAULT_FLAGS:
+                aborted = f"{FAULT_FLAGS[rep.warning]} at {p['pos_mm']:.4f} mm during the sweep"
+                try:
+                    stage.command("stop")
+                except StageError:
+                    pass
+                break
+            if rep.status == "IDLE" and now > t_open_planned + s.exposure_ms / 1e3:
+                break
+            if tb > deadline:
+                aborted = f"the sweep did not end within {s.idle_timeout_s} s of the planned window"
+                break
+            if gating == "software" and t_trigger is None:
+                # sleep to the opening time rather than past it
+                wait = min(s.poll_s, t_open_planned - time.monotonic())
+            else:
+                wait = s.poll_s
+            if wait > 0:
+                time.sleep(wait)
+    except StageDisconnected as exc:
+        disconnected = exc
+        aborted = f"stage disconnected mid-sweep: {exc}"
+    record["t_software_trigger"] = t_trigger
+    frame = None
+    try:
+        frame = camera.fetch(record, timeout_s=1.0 if aborted else max(5.0, 2 * s.exposure_ms / 1e3))
+    except Exception as exc:  # noqa: BLE001 - a lost frame is recorded as such; the log is kept
+        reasons.append(f"no frame: {exc}")
+    t_at_start = time_at_position(polls, plan.start_mm)
+    if gating == "software":
+        t_open = t_trigger
+        if t_trigger is not None and t_at_start is not None:
+            jitter = (t_trigger - t_at_start) * 1e3
+            record["software_jitter_ms"] = jitter
+            if abs(jitter) > s.jitter_bound_ms:
+                reasons.append(f"software trigger jitter {jitter:+.2f} ms exceeds the bound of {s.jitter_bound_ms} ms")
+    else:
+        t_open = frame.meta.get("exposure_start_s") if frame is not None else None
+        if t_open is None and frame is not None:
+            t_open = t_at_start  # a real camera's edge is not on the host clock: the log's crossing time
+        if t_open is not None and t_at_start is not None:
+            record["trigger_vs_log_ms"] = (t_open - t_at_start) * 1e3
+    if t_open is not None:
+        record["window_host_s"] = [t_open, t_open + s.exposure_ms / 1e3]
+        ana = analyse_window(polls, t_open, t_open + s.exposure_ms / 1e3, plan.velocity_mm_s, s.sweep_mm)
+        record["achieved"] = ana
+        if ana["speed_error"] is None:
+            reasons.append(f"only {ana['polls_in_window']} position polls inside the exposure window")
+        else:
+            if abs(ana["speed_error"]) > s.speed_tolerance:
+                reasons.append(f"achieved speed {ana['speed_mm_s']:.4f} mm/s is {ana['speed_error']:+.1%} off the commanded "
+                               f"{plan.velocity_mm_s:.4f} mm/s")
+            if ana["nonuniformity"] is not None and ana["nonuniformity"] > s.nonuniformity_bound:
+                reasons.append(f"speed non-uniformity {ana['nonuniformity']:.1%} exceeds {s.nonuniformity_bound:.0%}")
+    elif not reasons:
+        reasons.append("the exposure start is unknown")
+    if aborted:
+        reasons.insert(0, aborted)
+    meta = {**(frame.meta if frame is not None else {}), "camera_settings": cam_info, "sweep_settings": s.as_dict(),
+            "sweep_log": record, **(extra_meta or {})}
+    if aborted:
+        meta["aborted"] = True
+    entry = store.add(name, frame.image if frame is not None else None, meta, valid=not reasons, reasons=reasons)
+    if disconnected is not None:
+        store.finish("aborted", aborted)
+        raise StageDisconnected(f"{disconnected} (frame {'saved' if frame is not None else 'lost'}, partial log of "
+                                f"{len(polls)} polls saved in {store.folder / entry['manifest']})") from disconnected
+    if aborted:
+        store.finish("aborted", aborted)
+        raise SweepAborted(f"sweep aborted: {aborted}; frame marked invalid, log saved in {store.folder / entry['manifest']}",
+                           entry)
+    return entry
+
+
+def home_if_needed(stage, home: bool, timeout_s: float = 60.0) -> None:
+    if stage.homed:
+        return
+    if not home:
+        raise StageNotHomed(f"{stage.url}: the stage is not homed (WR); pass --home to home it first.")
+    stage.home()
+    stage.wait_idle(timeout_s)

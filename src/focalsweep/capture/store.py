@@ -1,0 +1,89 @@
+"""The capture store: a folder of frames, each an image plus its JSON manifest, and a run manifest.
+
+Every file is written atomically (a temporary file ``.NAME.*.tmp`` in the same folder, fsync,
+``os.replace``), the frame's manifest after its image and the run's ``manifest.json`` after both,
+so a crash between writes leaves complete files or files named as temporary, never a truncated
+final file; a frame whose manifest is missing was never completed. An aborted sweep keeps the
+frames it captured and its partial log, and the run manifest says "aborted" and why.
+
+Frame manifests are the capture sidecars ``focalsweep reconstruct`` reads (``cfa``,
+``black_level``, ``white_level``...) plus ``valid``, ``reasons`` and the sweep log.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..paths import atomic_write
+
+
+class CaptureStore:
+    def __init__(self, folder: str | Path, *, run_info: dict | None = None, append: bool = False):
+        self.folder = Path(folder)
+        self.path = self.folder / "manifest.json"
+        if self.path.exists() and not append:
+            raise ConfigError(f"{self.folder} already holds a capture run ({self.path.name}); choose a new --out "
+                              "folder (nothing there was changed).")
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if append and self.path.exists():
+            self.run = json.loads(self.path.read_text())
+            self.run["status"] = "running"
+        else:
+            self.run = {"status": "running", "started": _now(), "frames": [], **(run_info or {})}
+        self._write_run()
+
+    def _write_run(self) -> None:
+        with atomic_write(self.path, "w") as fh:
+            json.dump(self.run, fh, indent=2, default=_json_default)
+
+    def next_name(self, prefix: str = "sweep") -> str:
+        return f"{prefix}_{len(self.run['frames']):04d}"
+
+    def add(self, name: str, image: np.ndarray | None, meta: dict, *, valid: bool, reasons: list[str]) -> dict:
+        """Image (if any) first, then its manifest, then the run manifest."""
+        from ..io import sidecar, write_image
+
+        entry = {"name": name, "valid": bool(valid), "reasons": list(reasons), "image": None}
+        meta = {**meta, "valid": bool(valid), "reasons": list(reasons), "written": _now()}
+        if image is not None:
+            path = self.folder / f"{name}.tif"
+            write_image(path, image, json.loads(json.dumps(meta, default=_json_default)), preview=True)
+            entry["image"] = path.name
+        else:
+            with atomic_write(sidecar(self.folder / f"{name}.tif"), "w") as fh:
+                json.dump(meta, fh, indent=2, default=_json_default)
+        entry["manifest"] = f"{name}.json"
+        self.run["frames"].append(entry)
+        self._write_run()
+        return entry
+
+    def finish(self, status: str, reason: str | None = None) -> None:
+        self.run["status"] = status
+        self.run["ended"] = _now()
+        if reason:
+            self.run["reason"] = reason
+        self._write_run()
+
+
+def read_run(folder: str | Path) -> dict:
+    path = Path(folder) / "manifest.json"
+    if not path.is_file():
+        raise ConfigError(f"{folder} has no manifest.json: it is not a capture run folder.")
+    return json.loads(path.read_text())
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

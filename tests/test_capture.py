@@ -1,0 +1,378 @@
+"""Sweep capture end to end over a real pty link: runner, log, cameras, atomic store, faults,
+PSF calibration into a table that `focalsweep reconstruct` accepts."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from focalsweep.capture.camera import (CameraError, FileCamera, SimulatedCamera, cfa_of_pixel_format, read_frame_file)
+from focalsweep.capture.runner import SweepAborted, SweepSettings, analyse_window, run_sweep
+from focalsweep.capture.simulator import Faults, PtyServer, StageModel, TcpServer, ZaberSimulator
+from focalsweep.capture.stage import StageDisconnected, StageNotHomed, ZaberStage
+from focalsweep.capture.store import CaptureStore, read_run
+from focalsweep.errors import ConfigError
+from focalsweep.optics.doe import tri_focal
+from focalsweep.psf.optic import DOEOptic
+
+START = 10.0
+
+
+def rig(faults=None, homed=True, checksums=False):
+    sim = ZaberSimulator(StageModel(homed=homed), faults=faults or Faults(), checksums=checksums)
+    srv = PtyServer(sim)
+    return sim, srv, ZaberStage(srv.path, timeout_s=0.5, checksums=checksums)
+
+
+def sim_camera(sim=None, scene="point", optic=None, **kw):
+    kw.setdefault("window_px", 16)
+    return SimulatedCamera(scene, optic=optic or DOEOptic(tri_focal()), depth_m=2.0, sensor_mm_at_start=50.75, stage_mm_at_start=START,
+                           edges=(lambda: sim.trigger_edges) if sim is not None else None, **kw)
+
+
+def manifest(store, entry):
+    return json.loads((store.folder / entry["manifest"]).read_text())
+
+
+# -- end to end -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("gating", ["trigger", "software"])
+def test_sweep_end_to_end_against_the_simulator(tmp_path, gating):
+    sim, srv, st = rig()
+    try:
+        cam = sim_camera(sim if gating == "trigger" else None)
+        store = CaptureStore(tmp_path / "run")
+        e = run_sweep(st, cam, SweepSettings(start_mm=START, gating=gating), store)
+    finally:
+        st.close()
+        srv.close()
+    assert e["valid"], e["reasons"]
+    m = manifest(store, e)
+    log = m["sweep_log"]
+    assert log["gating"] == gating
+    p = log["polls"][10]
+    assert set(p) >= {"t", "rtt_ms", "pos", "pos_mm", "status", "warning"}
+    assert log["commanded"]["velocity_mm_s"] == pytest.approx(1.0)  # 0.5 mm in 500 ms
+    a = log["achieved"]
+    assert abs(a["speed_error"]) < 0.01 and a["nonuniformity"] < 0.03 and abs(a["travel_error"]) < 0.02
+    assert m["frame_id"] == 1 and "timestamp_s" in m and m["cfa"] == "RGGB"
+    if gating == "software":
+        assert abs(log["software_jitter_ms"]) < 5.0
+    else:
+        assert abs(log["trigger_vs_log_ms"]) < 5.0  # the trigger edge agrees with the logged trajectory
+        assert len(sim.trigger_edges) == 1 and sim.trigger_edges[0][1] == pytest.approx(START / st.step_mm, abs=2)
+    # the camera followed the logged trajectory: sensor 50.75 -> 51.25 mm during the exposure
+    d = m["sensor_mm_sampled"]
+    assert d[0] == pytest.approx(50.75 + 0.5 / 18, abs=0.01) and d[-1] == pytest.approx(51.25 - 0.5 / 18, abs=0.01)
+    img, meta = read_frame_file(store.folder / e["image"])
+    assert img.dtype == np.uint16 and img.shape == (96, 128)
+    assert read_run(store.folder)["status"] == "running" and read_run(store.folder)["frames"][0]["valid"]
+    store.finish("complete")
+    assert read_run(store.folder)["status"] == "complete"
+
+
+def test_software_jitter_is_bounded(tmp_path):
+    sim, srv, st = rig()
+    try:
+        store = CaptureStore(tmp_path / "run")
+        e = run_sweep(st, sim_camera(), SweepSettings(start_mm=START, gating="software", jitter_bound_ms=1e-4), store)
+    finally:
+        st.close()
+        srv.close()
+    assert not e["valid"] and any("jitter" in r for r in e["reasons"])
+    assert manifest(store, e)["valid"] is False
+
+
+def test_tilted_axis_shifts_the_image_laterally(tmp_path):
+    """tan(5 deg) x the mean travel (0.25 mm) / 6.45 um = 3.4 px along x (an ideal lens, whose
+    compact PSF stays inside the window)."""
+    from focalsweep.psf.optic import IdealLens
+
+    def centroid_x(tilt):
+        sim, srv, st = rig()
+        try:
+            store = CaptureStore(tmp_path / f"t{tilt}")
+            e = run_sweep(st, sim_camera(sim, optic=IdealLens(50.0, 8.0), tilt_deg=tilt, read_noise=0.0,
+                                              hot_pixels=0, window_px=48),
+                          SweepSettings(start_mm=START), store)
+        finally:
+            st.close()
+            srv.close()
+        img = read_frame_file(store.folder / e["image"])[0].astype(float) - 64
+        img = np.clip(img, 0, None)
+        return (img * np.arange(img.shape[1])).sum() / img.sum()
+
+    shift = centroid_x(5.0) - centroid_x(0.0)
+    assert shift == pytest.approx(math.tan(math.radians(5.0)) * 0.25 / 6.45e-3, abs=0.5)
+
+
+def test_checksums_and_socket_and_spy_transports(tmp_path):
+    sim = ZaberSimulator(StageModel(homed=True), checksums=True)
+    srv = TcpServer(sim)
+    try:
+        st = ZaberStage(srv.url, timeout_s=0.5, checksums=True)
+        e = run_sweep(st, sim_camera(), SweepSettings(start_mm=START, gating="software"), CaptureStore(tmp_path / "sock"))
+        st.close()
+    finally:
+        srv.close()
+    assert e["valid"], e["reasons"]
+    srv2 = PtyServer(ZaberSimulator(StageModel(homed=True)))
+    try:
+        log = tmp_path / "traffic.txt"
+        st = ZaberStage(f"spy://{srv2.path}?file={log}", timeout_s=0.5)
+        st.position_mm()
+        st.close()
+    finally:
+        srv2.close()
+    assert "get pos" in log.read_text()
+
+
+# -- refusals and faults mid-sweep (over the pty) -------------------------------------------------------
+def test_not_homed_refuses_to_sweep_and_nothing_moves(tmp_path):
+    sim, srv, st = rig(homed=False)
+    try:
+        x0 = st.position_mm()
+        with pytest.raises(StageNotHomed, match="not homed"):
+            run_sweep(st, sim_camera(), SweepSettings(start_mm=START), CaptureStore(tmp_path / "run"))
+        assert st.position_mm() == x0
+    finally:
+        st.close()
+        srv.close()
+    assert read_run(tmp_path / "run")["frames"] == []
+
+
+@pytest.mark.parametrize("kind,flag", [("stall", "FS"), ("limit", "WL")])
+def test_stall_or_limit_mid_sweep_aborts_marks_invalid_and_saves_the_log(tmp_path, kind, flag):
+    # motion command 1 is the approach, 2 the sweep: the fault strikes 0.2 s into the sweep
+    sim, srv, st = rig(Faults(mid_move=(2, 0.2, kind)))
+    store = CaptureStore(tmp_path / "run")
+    try:
+        with pytest.raises(SweepAborted, match=flag) as exc:
+            run_sweep(st, sim_camera(sim), SweepSettings(start_mm=START), store)
+    finally:
+        st.close()
+        srv.close()
+    entry = exc.value.entry
+    m = manifest(store, entry)
+    assert m["valid"] is False and m["aborted"] and flag in m["reasons"][0]
+    polls = m["sweep_log"]["polls"]
+    assert polls[-1]["warning"] == flag and len(polls) > 10
+    run = read_run(store.folder)
+    assert run["status"] == "aborted" and flag in run["reason"]
+
+
+def test_unplug_mid_sweep_saves_frame_and_partial_log(tmp_path):
+    sim, srv, st = rig(Faults(mid_move=(2, 0.25, "unplug")))
+    store = CaptureStore(tmp_path / "run")
+    try:
+        with pytest.raises(StageDisconnected, match="partial log"):
+            run_sweep(st, sim_camera(sim), SweepSettings(start_mm=START), store)
+    finally:
+        st.close()
+        srv.close()
+    run = read_run(store.folder)
+    assert run["status"] == "aborted" and "disconnected" in run["reason"]
+    e = run["frames"][0]
+    m = json.loads((store.folder / e["manifest"]).read_text())
+    assert not e["valid"] and m["aborted"]
+    assert 10 < len(m["sweep_log"]["polls"])  # the polls up to the unplug
+    assert e["image"] and (store.folder / e["image"]).is_file()  # the exposure had started: its frame is kept
+
+
+def test_existing_run_folder_is_refused_and_left_alone(tmp_path):
+    store = CaptureStore(tmp_path / "run")
+    before = (tmp_path / "run" / "manifest.json").read_bytes()
+    with pytest.raises(ConfigError, match="already holds a capture run"):
+        CaptureStore(tmp_path / "run")
+    assert (tmp_path / "run" / "manifest.json").read_bytes() == before
+    del store
+
+
+CRASH = textwrap.dedent("""
+    import os, sys
+    import numpy as np
+    from focalsweep.capture.store import CaptureStore
+    store = CaptureStore(sys.argv[1])
+    real = os.replace
+    target = sys.argv[2]
+    def dying_replace(src, dst):
+        if str(dst).endswith(target):
+            os._exit(3)  # the process dies between writing the temporary file and renaming it
+        real(src, dst)
+    os.replace = dying_replace
+    store.add("frame_0000", np.full((8, 8), 7, np.uint16), {"cfa": "RGGB"}, valid=True, reasons=[])
+""")
+
+
+@pytest.mark.parametrize("dies_at", ["frame_0000.tif", "frame_0000.json", "manifest.json"])
+def test_a_crash_between_writes_leaves_only_complete_or_temporary_files(tmp_path, dies_at):
+    folder = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-c", CRASH, str(folder), dies_at], capture_output=True, text=True)
+    assert r.returncode == 3, r.stderr
+    for f in folder.iterdir():
+        if f.name.endswith(".tmp"):
+            assert f.name.startswith(".")  # named as temporary
+            continue
+        if f.suffix == ".json":
+            json.loads(f.read_text())  # complete
+        if f.suffix == ".tif":
+            img, _ = read_frame_file(f)
+            assert img.shape == (8, 8) and (img == 7).all()
+    names = {f.name for f in folder.iterdir() if not f.name.endswith(".tmp")}
+    assert dies_at != "frame_0000.tif" or "frame_0000.tif" not in names
+    assert "frame_0000.json" not in names or {"frame_0000.tif", "frame_0000.png"} <= names  # manifest after image
+    assert json.loads((folder / "manifest.json").read_text())["frames"] == []  # the frame never completed
+
+
+# -- cameras ------------------------------------------------------------------------------------------------
+def test_genicam_bayer_names_and_a_red_frame_stays_red():
+    from focalsweep.optics.sensor import demosaic_bilinear, mosaic
+
+    assert [cfa_of_pixel_format(f) for f in ("BayerRG8", "BayerBG16", "BayerGR8", "BayerGB12", "Mono8")] == \
+        ["RGGB", "BGGR", "GRBG", "GBRG", None]
+    red = np.zeros((8, 8, 3))
+    red[..., 0] = 1.0
+    raw = mosaic(red, cfa_of_pixel_format("BayerRG8"))
+    assert raw[0, 0] == 1.0 and raw[1, 1] == 0.0  # R at the first pixel, as GenICam defines BayerRG
+    rgb = demosaic_bilinear(raw, "RGGB")
+    assert rgb[..., 0].mean() > 0.9 and rgb[..., 2].mean() < 0.1
+
+
+def test_files_camera_raw_with_sidecar_and_bad_files(tmp_path):
+    d = tmp_path / "frames"
+    d.mkdir()
+    a = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    a.tofile(d / "a.raw")
+    (d / "a.json").write_text(json.dumps({"width": 4, "height": 3, "dtype": "uint16", "cfa": "RGGB"}))
+    np.save(d / "b.npy", a + 1)
+    cam = FileCamera(d)
+    cam.configure(500, "software")
+    f1, f2 = cam.fetch({}), cam.fetch({})
+    np.testing.assert_array_equal(f1.image, a)
+    assert f1.meta["cfa"] == "RGGB"
+    np.testing.assert_array_equal(f2.image, a + 1)
+    with pytest.raises(CameraError, match="all 2 frames"):
+        cam.fetch({})
+    (d / "a.json").write_text(json.dumps({"width": 5, "height": 3, "dtype": "uint16"}))
+    with pytest.raises(CameraError, match="truncated"):
+        read_frame_file(d / "a.raw")
+    with pytest.raises(CameraError, match="not a folder"):
+        FileCamera(tmp_path / "nope")
+
+
+def _aravis_or_skip():
+    from focalsweep.capture.camera import list_aravis
+
+    try:
+        return list_aravis()
+    except CameraError as exc:
+        if os.environ.get("CI"):
+            raise  # .ci/run installs Aravis: it must be there
+        pytest.skip(str(exc))
+
+
+def test_sweep_with_the_aravis_fake_camera(tmp_path):
+    from focalsweep.capture.camera import AravisCamera
+
+    names = _aravis_or_skip()
+    assert any("Fake" in n for n in names), names
+    sim, srv, st = rig()
+    cam = AravisCamera("Fake_1", "BayerRG8")
+    try:
+        store = CaptureStore(tmp_path / "run")
+        e = run_sweep(st, cam, SweepSettings(start_mm=START, gating="software"), store)
+    finally:
+        cam.close()
+        st.close()
+        srv.close()
+    m = manifest(store, e)
+    assert e["image"] and m["camera"] == "aravis:Fake_1"
+    assert m["pixel_format"] == "BayerRG8" and m["cfa"] == "RGGB"  # read back from the camera
+    img, meta = read_frame_file(store.folder / e["image"])
+    assert img.dtype == np.uint8 and img.shape == (m["height"], m["width"])
+    assert m["exposure_ms"] == pytest.approx(500.0, rel=0.01)
+    assert m["trigger"] == "software" and m["width"] > 0
+    assert abs(m["sweep_log"]["achieved"]["speed_error"]) < 0.02
+
+
+# -- analysis ------------------------------------------------------------------------------------------------
+def test_window_analysis_on_a_synthetic_log():
+    t = np.linspace(0, 1, 201)
+    x = 5 + 0.5 * t + 0.002 * np.sin(2 * np.pi * 8 * t)
+    polls = [{"t": a, "pos_mm": b} for a, b in zip(t, x)]
+    a = analyse_window(polls, 0.1, 0.9, 0.5, 0.4)
+    assert a["speed_mm_s"] == pytest.approx(0.5, rel=0.02) and 0.01 < a["nonuniformity"] < 0.2
+    assert analyse_window(polls[:3], 0.1, 0.9, 0.5, 0.4)["speed_mm_s"] is None
+
+
+# -- PSF calibration ------------------------------------------------------------------------------------------------
+def test_capture_psf_makes_a_table_that_reconstruct_accepts(tmp_path):
+    from typer.testing import CliRunner
+
+    from focalsweep.cli import app
+    from focalsweep.psf.table import read_table
+
+    run = CliRunner()
+    r = run.invoke(app, ["capture", "psf", "--stage", "sim", "--camera", "sim", "--depth-m", "2", "--frames", "2",
+                         "--window", "24", "--out", str(tmp_path / "psf.h5")])
+    assert r.exit_code == 0, r.output
+    t = read_table(tmp_path / "psf.h5")
+    assert t.psf.shape == (3, 1, 24, 24) and t.attrs["source"] == "measured"
+    np.testing.assert_allclose(t.psf.sum(axis=(-2, -1)), 1.0)
+    cal = json.loads(t.attrs["calibration"])[0]
+    assert cal["hot_pixels"] == 5 and cal["background"] == "dark frames"
+    r = run.invoke(app, ["capture", "sweep", "--stage", "sim", "--camera", "sim:skimage:astronaut", "--scene-rows", "48",
+                         "--out", str(tmp_path / "caps")])
+    assert r.exit_code == 0, r.output
+    r = run.invoke(app, ["reconstruct", str(tmp_path / "caps"), "--psf", str(tmp_path / "psf.h5"), "--out", str(tmp_path / "rec"),
+                         "--iterations-tv", "3", "--iterations-cross", "2"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "rec" / "sweep_0000-recon.tif").is_file()
+    assert "sweep_0000.png" not in r.output  # the capture's preview is not taken for a capture
+
+
+def test_measured_psf_matches_the_rendered_one_and_bad_frames_are_refused():
+    from focalsweep.capture.calibrate import measure_psf
+
+    cam = sim_camera(window_px=16, read_noise=1.0)
+    cam.configure(500, "software")
+    polls = [{"t": 0.0, "pos_mm": START}, {"t": 1.0, "pos_mm": START + 1.0}]
+    frames = []
+    for _ in range(3):
+        cam._trig = 0.25
+        f = cam.fetch({"polls": polls})
+        frames.append((f.image, f.meta))
+    cam.light = False
+    darks = []
+    for _ in range(2):
+        cam._trig = 0.25
+        f = cam.fetch({"polls": polls})
+        darks.append((f.image, f.meta))
+    psf, info = measure_psf(frames, darks, window_px=16)
+    # reference: the camera's own noiseless PSF, through the same mosaic and bilinear demosaicing
+    # (which a sharp PSF does not survive unchanged, in the calibration as in every capture)
+    from focalsweep.optics.sensor import demosaic_bilinear, mosaic
+
+    truth = sum(cam._psf(d) for d in frames[0][1]["sensor_mm_sampled"])
+    H, W = cam.shape
+    full = np.zeros((H, W, 3))
+    full[H // 2 - 8:H // 2 + 8, W // 2 - 8:W // 2 + 8] = np.moveaxis(truth, 0, -1)
+    ref = np.moveaxis(demosaic_bilinear(mosaic(full, "RGGB"), "RGGB")[H // 2 - 8:H // 2 + 8, W // 2 - 8:W // 2 + 8], -1, 0)
+    ref = ref / ref.sum(axis=(-2, -1), keepdims=True)
+    rel = np.linalg.norm(psf - ref) / np.linalg.norm(ref)
+    assert rel < 0.1, rel  # noise, and the sub-pixel re-centring on the measured centroid
+    assert np.hypot(info["centroid_px"][0] - H // 2, info["centroid_px"][1] - W // 2) < 0.5
+    assert info["hot_pixels"] == 5
+    with pytest.raises(ConfigError, match="no point source above the noise|only"):
+        measure_psf(darks, None, window_px=16)
+    sat = [(np.where(i > 1000, 4095, i).astype(np.uint16), m) for i, m in frames]
+    with pytest.raises(ConfigError, match="saturates"):
+        measure_psf(sat, darks, window_px=16)
+    with pytest.raises(ConfigError, match="differ in size"):
+        measure_psf(frames, [(np.zeros((4, 4), np.uint16), {})], window_px=16)
