@@ -54,10 +54,21 @@ def main(argv=None):
     ap.add_argument("--device", default=None)
     ap.add_argument("--quick", action="store_true", help="smaller tables (for a smoke run)")
     ap.add_argument("--full", action="store_true", help="also the full-size novem-focal table")
+    ap.add_argument("--full-only", action="store_true", help="only the full-size table (written to psf-full-*.md)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
     dev = select_device(args.device)
     print(f"device: {dev.describe()}")
+    tag = re.sub(r"[^A-Za-z0-9]+", "-", dev.info.device_name).strip("-").lower()[:40]
+    if args.full_only:
+        L = full_table(dev)
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / f"psf-full-{tag}.md"
+        path.write_text("\n".join([f"# PSF engine, full table — {dev.info.device_name}", "",
+                                    f"- date {_dt.date.today()}; focalsweep {__version__}; numpy {np.__version__}",
+                                    f"- device: {dev.describe()}", "- command: `python bench/psf.py --full-only`"] + L) + "\n")
+        print(f"wrote {path}")
+        return
     L = []
     mono = ChannelSpectrum("g", (550.0,), (1.0,))
     novem = DOEOptic(novem_focal())
@@ -129,7 +140,6 @@ def main(argv=None):
             L.append(f"| {optic.name} | {label} | {t:.2f} | {err:.2e} |")
             print(L[-1])
     plot(rows, args.out)
-    tag = re.sub(r"[^A-Za-z0-9]+", "-", dev.info.device_name).strip("-").lower()[:40]
     head = [
         f"# PSF engine — {dev.info.device_name}", "",
         f"- date {_dt.date.today()}; focalsweep {__version__}; python {platform.python_version()}; numpy {np.__version__}",
@@ -150,8 +160,8 @@ def full_table(dev) -> list[str]:
     depths = parse_depths("1.5:9:11")
     sp = channel_spectra("rgb", "broadband", 31)
     out = []
-    for os_ in (2, 3):
-        st = PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=os_, sweep_samples=21)
+    for os_, how in ((2, "auto"), (3, "auto"), (3, "mft")):
+        st = PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=os_, sweep_samples=21, transform=how)
         b = TableBuilder(DOEOptic(novem_focal()), spectra=sp, sweep_mm=SWEEP, pitch_um=6.45, window_px=256, settings=st,
                          device=dev, cache=False)
         _, t = timed(lambda: b.table(depths))
@@ -162,7 +172,8 @@ def full_table(dev) -> list[str]:
         samples = [(sp[0].wavelengths_nm[i], depths[k], d) for i, k, d in ((3, 0, 50.8), (15, 5, 51.0), (27, 10, 51.2))]
         t_ref = min(timed(lambda a=a: numpy_psf(novem, a[0], a[1] * 1e3, a[2], 1024, 4, 256, os_, 6.45))[1] for a in samples)
         n_ref = 31 * 21 * len(depths)
-        out += [f"| full novem-focal, oversample {os_} | {t:.0f} s ({s['propagations']} propagations, "
+        used = sorted(set(b.engine.transforms_used.values()))
+        out += [f"| full novem-focal, oversample {os_}, transform {how} → {'/'.join(used)} | {t:.0f} s ({s['propagations']} propagations, "
                 f"{t / s['propagations'] * 1e3:.0f} ms each) | {t_ref:.2f} s × {n_ref} = {t_ref * n_ref / 60:.0f} min "
                 f"(extrapolated) | {t_ref * n_ref / t:.0f}× |"]
         print(out[-1])

@@ -9,6 +9,8 @@
  * 4. chirp_factors / accumulate_scaled: the shared-propagation path (one field per wavelength and
  *    psi = 1/u + 1/d node): DFT factors at d_ref times a residual chirp, and the binning of the
  *    fine intensity magnified by d / d_ref (bilinear) into up to three channels at once.
+ * 5. chirp_pad: the same node through a zero-padded FFT instead (large windows), read back by
+ *    accumulate_scaled with WRAP = 1 and the FFT's pitch.
  */
 #include "common.h"
 
@@ -82,8 +84,29 @@ __kernel void chirp_factors(__global const cplx_t *D, __global const cplx_t *c, 
     ByT[(size_t)x * N + k] = v;
 }
 
-inline real_t abs2_at(__global const cplx_t *F, const int MF, const int r, const int c) {
+#ifndef WRAP
+#define WRAP 0
+#endif
+
+/* WRAP = 0: F is a window (zero outside); WRAP = 1: F is a whole FFT (periodic, x = 0 at index 0). */
+inline real_t abs2_at(__global const cplx_t *F, const int MF, int r, int c) {
+#if WRAP
+    r = ((r % MF) + MF) % MF;
+    c = ((c % MF) + MF) % MF;
+    return c_abs2(F[(size_t)r * MF + c]);
+#else
     return (r >= 0 && r < MF && c >= 0 && c < MF) ? c_abs2(F[(size_t)r * MF + c]) : (real_t)0;
+#endif
+}
+
+/* The FFT path: P (NF x NF) = the pupil t (N x N) times the separable residual chirp c[i] c[j],
+ * zero-padded. Global size (NF, NF). */
+__kernel void chirp_pad(__global const cplx_t *t, __global const cplx_t *c, __global cplx_t *P, const int N,
+                        const int NF) {
+    const int i = get_global_id(0), j = get_global_id(1);
+    cplx_t v = (cplx_t)(0, 0);
+    if (i < N && j < N) v = c_mul(t[(size_t)j * N + i], c_mul(c[i], c[j]));
+    P[(size_t)j * NF + i] = v;
 }
 
 /* F: (MF, MF) fine field computed at d_ref; fine sample g sits at (g - c0) * p / OS. Pixel (i, j)

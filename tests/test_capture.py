@@ -17,6 +17,7 @@ from focalsweep.capture.camera import (CameraError, FileCamera, SimulatedCamera,
 from focalsweep.capture.runner import SweepAborted, SweepSettings, analyse_window, run_sweep
 from focalsweep.capture.simulator import Faults, PtyServer, StageModel, TcpServer, ZaberSimulator
 from focalsweep.capture.stage import StageDisconnected, StageNotHomed, ZaberStage
+from focalsweep.capture.zaber import StageError
 from focalsweep.capture.store import CaptureStore, read_run
 from focalsweep.errors import ConfigError
 from focalsweep.optics.doe import tri_focal
@@ -165,6 +166,20 @@ def test_stall_or_limit_mid_sweep_aborts_marks_invalid_and_saves_the_log(tmp_pat
     assert polls[-1]["warning"] == flag and len(polls) > 10
     run = read_run(store.folder)
     assert run["status"] == "aborted" and flag in run["reason"]
+    # the flag stays until cleared: the next sweep is refused before anything moves
+    sim2, srv2, st2 = rig(Faults(mid_move=(2, 0.2, kind)))
+    try:
+        with pytest.raises(SweepAborted):
+            run_sweep(st2, sim_camera(sim2), SweepSettings(start_mm=START), CaptureStore(tmp_path / "run2"))
+        x = st2.position_mm()
+        with pytest.raises(StageError, match="clear it"):
+            run_sweep(st2, sim_camera(sim2), SweepSettings(start_mm=START), CaptureStore(tmp_path / "run3"))
+        assert st2.position_mm() == x
+        st2.command("warnings clear")
+        assert st2.status().warning == "--"
+    finally:
+        st2.close()
+        srv2.close()
 
 
 def test_unplug_mid_sweep_saves_frame_and_partial_log(tmp_path):
@@ -376,3 +391,31 @@ def test_measured_psf_matches_the_rendered_one_and_bad_frames_are_refused():
         measure_psf(sat, darks, window_px=16)
     with pytest.raises(ConfigError, match="differ in size"):
         measure_psf(frames, [(np.zeros((4, 4), np.uint16), {})], window_px=16)
+
+
+def test_capture_cli_bad_input_is_refused_clearly(tmp_path):
+    import subprocess as sp
+
+    def run(*args):
+        r = sp.run([sys.executable, "-m", "focalsweep", "capture", *args], capture_output=True, text=True, timeout=120)
+        r.stderr = " ".join(r.stderr.split())  # rich wraps long lines
+        return r
+
+    r = run("sweep", "--stage", str(tmp_path / "no-such-port"), "--out", str(tmp_path / "a"))
+    assert r.returncode == 2 and "cannot open" in r.stderr and "port name" in r.stderr
+    r = run("sweep", "--stage", "sim", "--exposure-ms", "1", "--out", str(tmp_path / "b"))
+    assert r.returncode == 2 and "lengthen the exposure" in r.stderr
+    # a folder of frames made elsewhere, swept on the simulated stage: the file is the frame
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    np.save(frames / "f0.npy", np.full((6, 8), 100, np.uint16))
+    r = run("sweep", "--stage", "sim", "--camera", f"files:{frames}", "--out", str(tmp_path / "c"), "--jitter-bound-ms", "50")
+    assert r.returncode == 0, r.stderr
+    run_ = read_run(tmp_path / "c")
+    assert run_["status"] == "complete" and run_["frames"][0]["valid"]
+    img, meta = read_frame_file(tmp_path / "c" / run_["frames"][0]["image"])
+    assert (img == 100).all() and meta["sweep_log"]["gating"] == "software"
+    before = sorted(p.name for p in (tmp_path / "c").iterdir())
+    r = run("sweep", "--stage", "sim", "--camera", f"files:{frames}", "--out", str(tmp_path / "c"))
+    assert r.returncode == 2 and "already holds a capture run" in r.stderr
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == before

@@ -159,6 +159,26 @@ def test_shared_propagation_matches_per_pair(method, device):
     assert abs(out[True].energy_outside - out[False].energy_outside) < 1e-3
 
 
+def test_fft_transform_matches_matrix_dft(device):
+    """The zero-padded FFT path (read back at the FFT's pitch, bilinear) against the matrix DFT onto
+    the window, for the same shared propagations; and the cost model picks the matrix DFT for a
+    small window and the FFT for a large one."""
+    from focalsweep.optics.doe import novem_focal
+
+    optic = DOEOptic(novem_focal())
+    out = {}
+    for how in ("mft", "fft"):
+        st = PSFSettings(method="2d", pupil_n=512, subsamples=2, oversample=3, sweep_samples=6, transform=how)
+        eng = PSFEngine(optic, settings=st, device=device)
+        out[how], _, _ = eng.entries([MONO], [2.0, 6.0], (50.75, 51.25), pitch_um=6.45, window_px=40)
+        assert set(eng.transforms_used.values()) == {how}
+    rel = np.linalg.norm(out["fft"] - out["mft"]) / np.linalg.norm(out["mft"])
+    assert rel < 0.02, rel
+    eng = PSFEngine(optic, settings=PSFSettings(method="2d"), device=device)
+    assert eng.transform_for(550.0, 51.0, 6.45, 32)[0] == "mft"
+    assert eng.transform_for(550.0, 51.0, 6.45, 256)[0] == "fft"
+
+
 def test_shared_batch_counts_fewer_propagations(device):
     """A table over 5 depths: the psi grid needs far fewer propagations than (depth, position) pairs,
     and broadband channels share their wavelengths."""

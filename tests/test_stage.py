@@ -158,6 +158,21 @@ def test_garbled_and_truncated_replies(server):
     st.close()
 
 
+def test_bad_checksum_over_the_link():
+    srv = PtyServer(ZaberSimulator(StageModel(homed=True), checksums=True))
+    try:
+        st = ZaberStage(srv.path, timeout_s=0.5, checksums=True)
+        srv.sim.faults.bad_checksum = 1
+        assert st.position_mm() > 0  # retried once
+        srv.sim.faults.bad_checksum = 2
+        with pytest.raises(StageProtocolError, match="checksum") as exc:
+            st.position_mm()
+        assert b":" in exc.value.raw  # the raw bytes are quoted
+        st.close()
+    finally:
+        srv.close()
+
+
 def test_stray_alerts_are_skipped(server):
     st = ZaberStage(server.path, timeout_s=0.5)
     server.sim.faults.stray_alerts = 3
@@ -200,6 +215,33 @@ def test_unplug_is_a_disconnect():
     with pytest.raises((StageDisconnected, StageTimeout)):
         st.position_mm()
     st.close()
+
+
+def test_an_independent_client_works_against_the_simulator():
+    """Zaber's own Motion Library (its protocol stack, not ours) talks to the simulator unchanged."""
+    import os
+
+    try:
+        from zaber_motion import BadDataException
+        from zaber_motion.ascii import Connection
+    except ImportError as exc:
+        if os.environ.get("CI"):
+            raise
+        pytest.skip(f"zaber-motion is not installed ({exc})")
+    srv = PtyServer(ZaberSimulator(StageModel(homed=True)))
+    try:
+        with Connection.open_serial_port(srv.path) as c:
+            r = c.generic_command("get pos", device=1, axis=1)
+            assert (r.reply_flag, r.status, r.warning_flag, r.data) == ("OK", "IDLE", "--", "200000")
+            assert c.generic_command("move abs 210000", device=1, axis=1).status == "BUSY"
+            t_end = time.monotonic() + 5
+            while c.generic_command("", device=1, axis=1).status == "BUSY" and time.monotonic() < t_end:
+                time.sleep(0.02)
+            assert c.generic_command("get pos", device=1, axis=1).data == "210000"
+            with pytest.raises(BadDataException):
+                c.generic_command("move abs 99999999", device=1, axis=1)
+    finally:
+        srv.close()
 
 
 def test_cli_stage_simulate_serves_a_pty():

@@ -258,6 +258,7 @@ def psf(
     pupil_n: Optional[int] = typer.Option(None, "--pupil-n"),
     oversample: Optional[int] = typer.Option(None, "--oversample"),
     method: Optional[str] = typer.Option(None, "--method", help="auto, radial or 2d."),
+    transform: Optional[str] = typer.Option(None, "--transform", help="2D path: auto (by cost), mft (matrix DFT) or fft (zero-padded FFT)."),
     share: Optional[bool] = typer.Option(None, "--share/--no-share", help="Share propagations between (depth, sensor position) pairs of equal 1/u + 1/d (default on; off = one exact propagation per pair)."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write a Fig. 2-like PNG: Fresnel vs tri-focal at 0.8 / 0.5 mm sweeps, plus this table (green)."),
     device: Optional[str] = DeviceOpt,
@@ -279,7 +280,7 @@ def psf(
 
     optic = resolve_optic(design_spec)
     settings = preset(accuracy, wavelength_samples=wavelength_samples, sweep_samples=sweep_samples,
-                      pupil_n=pupil_n, oversample=oversample, method=method, precision=precision, share=share)
+                      pupil_n=pupil_n, oversample=oversample, method=method, precision=precision, share=share, transform=transform)
     chans = {"rgb": "rgb", "mono": "g"}.get(channels)
     if chans is None:
         raise FocalSweepError(f"--channels must be rgb or mono, got {channels!r}.")

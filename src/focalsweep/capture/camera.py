@@ -55,7 +55,8 @@ class Frame:
 
 class Camera:
     name = "camera"
-    hardware_trigger = False  # can it start an exposure on the stage's position trigger?
+    hardware_trigger = False  # can it start an exposure on an external trigger line?
+    trigger_wired = False  # is that line known to be wired to the stage's trigger output? (gating auto uses it)
 
     def configure(self, exposure_ms: float, trigger: str) -> dict:
         raise NotImplementedError
@@ -102,7 +103,7 @@ class SimulatedCamera(Camera):
         self.full_well, self.read_noise, self.black, self.bits = full_well, read_noise, int(black_level), int(bits)
         self.samples = int(samples)
         self.edges = edges
-        self.hardware_trigger = edges is not None
+        self.hardware_trigger = self.trigger_wired = edges is not None
         self.rng = np.random.default_rng(seed)
         self.point_level = float(point_level)
         self.light = True  # False: the source / scene is off (dark frames)
@@ -248,12 +249,13 @@ class AravisCamera(Camera):
         self.name = f"aravis:{name}"
         self.stream = None
         self.mode = None
-        self.hardware_trigger = True
+        self.hardware_trigger = True  # Line0; whether it is wired to the stage is the user's to say (--gating trigger)
         self._sent = None
 
     def configure(self, exposure_ms: float, trigger: str) -> dict:
         cam = self.cam
-        cam.stop_acquisition() if self.stream is not None else None
+        if self.stream is not None:
+            cam.stop_acquisition()
         if self.pixel_format:
             avail = list(cam.dup_available_pixel_formats_as_strings())
             if self.pixel_format not in avail:
@@ -267,10 +269,14 @@ class AravisCamera(Camera):
         else:
             raise ConfigError(f"trigger must be software or hardware, got {trigger!r}.")
         self.mode = trigger
-        self.stream = cam.create_stream(None, None)
-        payload = cam.get_payload()
-        for _ in range(4):
-            self.stream.push_buffer(self.A.Buffer.new_allocate(payload))
+        if self.stream is None:
+            self.stream = cam.create_stream(None, None)
+            payload = cam.get_payload()
+            for _ in range(4):
+                self.stream.push_buffer(self.A.Buffer.new_allocate(payload))
+        else:  # frames left from an earlier exposure are not this one's
+            while (b := self.stream.try_pop_buffer()) is not None:
+                self.stream.push_buffer(b)
         cam.start_acquisition()
         return self.describe()
 

@@ -6,8 +6,10 @@
    the sweep start (``trigger``: the camera's exposure starts on the edge), or ``software``: the
    host sends the camera a software trigger at the planned opening time; the measured jitter (the
    trigger time against the time the logged trajectory passed the start position) is logged and a
-   frame beyond ``jitter_bound_ms`` is marked invalid. ``auto`` takes the trigger where both the
-   stage and the camera support it.
+   frame beyond ``jitter_bound_ms`` is marked invalid. The software trigger is timed from the
+   midpoint of the move command's round trip, and no poll is started that would end after the
+   opening. ``auto`` takes the trigger where the camera's trigger input is known to be wired to
+   the stage (the simulated pair); for a real camera say ``trigger`` when the cable is there.
 3. Start the constant-velocity move and poll the position until the stage is idle, logging per
    poll the host monotonic time (the midpoint of the query's round trip) and round trip, the
    position (native and mm), status and warning flags.
@@ -105,6 +107,9 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
                             "(`focalsweep capture sweep --home`).")
     if st.status == "BUSY":
         raise StageError(f"{stage.url}: the stage is moving; wait or stop it before a sweep.")
+    if st.warning in FAULT_FLAGS:
+        raise StageError(f"{stage.url}: the stage reports {FAULT_FLAGS[st.warning]}; check the mechanics, then clear it "
+                         "(`warnings clear`) before a sweep.")
     accel = s.accel_mm_s2 or stage.accel_mm_s2()
     if s.accel_mm_s2:
         accel = stage.set_accel_mm_s2(s.accel_mm_s2)
@@ -114,12 +119,11 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
     gating = s.gating
     if gating not in ("auto", "trigger", "software"):
         raise ConfigError(f"gating must be auto, trigger or software, got {gating!r}.")
-    if gating in ("auto", "trigger"):
-        ok = camera.hardware_trigger and stage.supports_trigger()
-        if gating == "trigger" and not ok:
-            raise ConfigError("position-trigger gating needs a stage with triggers and a hardware-triggered camera; "
-                              "use --gating software.")
-        gating = "trigger" if ok else "software"
+    if gating == "auto":  # the trigger only where the camera's line is known to be wired to the stage
+        gating = "trigger" if camera.trigger_wired and stage.supports_trigger() else "software"
+    elif gating == "trigger" and not (camera.hardware_trigger and stage.supports_trigger()):
+        raise ConfigError("position-trigger gating needs a stage with triggers and a camera with a trigger input; "
+                          "use --gating software.")
     # approach at full speed, then the sweep speed
     stage.set_speed_mm_s(s.approach_speed_mm_s or stage.max_speed_mm_s)
     stage.move_abs_mm(plan.approach_mm)
@@ -135,16 +139,24 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
     reasons: list[str] = []
     aborted = None
     disconnected = None
-    t_move = time.monotonic()
-    stage.move_abs_mm(plan.overrun_mm)
+    stage._check_range(plan.overrun_mm)
+    stage._refuse_busy()
+    ta = time.monotonic()
+    stage.command(f"move abs {stage.steps(plan.overrun_mm)}")
+    t_move = 0.5 * (ta + time.monotonic())  # the motion starts when the command arrives: half the round trip
     t_open_planned = t_move + plan.window_times_s()[0]
     record["t_move_command"] = t_move
     t_trigger = None
     deadline = t_move + plan.window_times_s()[1] + s.idle_timeout_s
     try:
+        rtt = 0.0  # the longest recent query round trip
         while True:
             now = time.monotonic()
-            if gating == "software" and t_trigger is None and now >= t_open_planned - 1e-4:
+            if gating == "software" and t_trigger is None and now + 1.5 * rtt >= t_open_planned:
+                # the next poll would return after the opening: wait for it here instead
+                wait = t_open_planned - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)  # (sleep, not spin: a spinning thread holds the GIL for 5 ms slices)
                 t_trigger = camera.trigger()
             ta = time.monotonic()
             rep = stage.query("get pos")
@@ -152,6 +164,7 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
             p = {"t": 0.5 * (ta + tb), "rtt_ms": (tb - ta) * 1e3, "pos": int(rep.data), "pos_mm": int(rep.data) * stage.step_mm,
                  "status": rep.status, "warning": rep.warning}
             polls.append(p)
+            rtt = max(0.8 * rtt, tb - ta)
             if on_poll:
                 on_poll(p)
             if rep.warning in FAULT_FLAGS:

@@ -99,6 +99,7 @@ class Faults:
     delay_s: float = 0.0  # added to every reply
     garble: int = 0
     truncate: int = 0
+    bad_checksum: int = 0  # replies whose checksum is wrong (with checksums on)
     stray_alerts: int = 0  # alert lines to send before the next replies
     stall_at_s: float | None = None  # clock time at which a running move stalls (FS)
     refuse_start: bool = False
@@ -162,13 +163,14 @@ class StageModel:
     def position_steps(self) -> int:
         return int(round(self.state()[0]))
 
-    def _start(self, phases):
+    def _start(self, phases, clear: bool = True):
         t = self.clock()
         self.busy(t)
         x, _ = self.state(t)
         self._rest = x
         self.phases = phases
-        self.stalled = False
+        if clear:  # a new motion clears the stall flag; stop does not
+            self.stalled = False
 
     def move_abs(self, target: float):
         t = self.clock()
@@ -184,10 +186,10 @@ class StageModel:
         t = self.clock()
         x, v = self.state(t)
         if abs(v) < 1e-12:
-            self._start([])
+            self._start([], clear=False)
             return
         stop_at = x + math.copysign(v * v / (2 * self.amax()), v)
-        self._start(plan_move(t, x, v, stop_at, self.vmax(), self.amax()))
+        self._start(plan_move(t, x, v, stop_at, self.vmax(), self.amax()), clear=False)
 
     def estop(self):
         x, _ = self.state()
@@ -276,6 +278,10 @@ class ZaberSimulator:
         if f.garble and lines:
             f.garble -= 1
             lines[-1] = b"@0\xff1 OK ##" + lines[-1][9:]
+        if f.bad_checksum and lines and b":" in lines[-1]:
+            f.bad_checksum -= 1
+            body, cs = lines[-1].rstrip(b"\r\n").rsplit(b":", 1)
+            lines[-1] = body + b":" + (b"%02X" % ((int(cs, 16) + 1) & 0xFF)) + b"\r\n"
         if f.truncate and lines:
             f.truncate -= 1
             lines[-1] = lines[-1][: len(lines[-1]) // 2] + b"\r\n"

@@ -41,6 +41,15 @@ approximation (paraxial residual chirp instead of the exact spheres for u and d 
 waves at the rim; the interpolated magnification) are measured against ``share=False`` in
 bench/psf.py. A static sensor (one position) is computed per pair, exactly.
 
+The transform onto the window is chosen per wavelength by estimated cost (``transform=auto``):
+the matrix DFT (cost ~ N^2 M + M^2 N for an N^2 pupil and M fine samples per side) for small
+windows, or a zero-padded FFT of the chirped pupil (``chirp_pad``; NF^2 log NF, with NF set so
+the output pitch is at most both p / oversample and the intensity's Nyquist spacing
+lambda d / 4R) whose intensity ``accumulate_scaled`` reads back bilinearly at the fine positions
+(WRAP = 1). Measured on the novem-focal lens: the two agree to 0.7-1.4 % at oversample 3; at 256 px
+windows the FFT is about 2-3x cheaper (tests/test_psf.py, bench/psf.py). On CPU devices the
+matrix DFT runs in host BLAS (factors in host memory, pupil and result through zero-copy maps).
+
 The output window is ``window_px`` square at the sensor pitch, centred (centre pixel at index
 window_px // 2, the solver's convention), normalized to sum 1; the energy that fell outside the
 window is reported.
@@ -76,6 +85,7 @@ class PSFSettings:
     method: str = "auto"  # auto | radial | 2d
     gemm: str = "auto"  # auto | host | opencl
     share: bool = True  # share propagations between (depth, sensor position) pairs with equal 1/u + 1/d
+    transform: str = "auto"  # shared 2D path: mft (matrix DFT onto the window) | fft (zero-padded FFT) | auto (by cost)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -327,6 +337,38 @@ class PSFEngine:
                             for k in range(plan["D"])] for c in range(plan["C"])])
         return energy, float(np.pi * self.optic.aperture_radius_mm**2)
 
+    # flop rates of the two transforms, measured on the 2-core development machine inside a table
+    # run (numpy BLAS complex64 1024^2 x 1024 x 518 in about 45 ms: ~50 GFLOP/s; pocketfft 1024^2
+    # complex64 in 13.6 ms: ~7.7 GFLOP/s at 5 N log2 N); only their ratio matters for the choice
+    RATE_GEMM, RATE_FFT = 50e9, 7.7e9
+
+    def fft_size(self, lam_nm: float, d_ref: float, pitch_um: float) -> int:
+        """FFT length whose output pitch q = lambda d / (N delta) is at most the fine pitch p / OS and
+        the intensity's Nyquist spacing lambda d / (4 R), so the bilinear read-back at the fine
+        positions interpolates a well-sampled intensity (measured: 0.7 % from the matrix DFT;
+        sampling only at p / OS with OS = 2 gave 9.5 %)."""
+        from ..fft import fast_len
+
+        s = self.settings
+        R = self.optic.aperture_radius_mm
+        delta = 2 * R / s.pupil_n
+        lamd = lam_nm * 1e-6 * d_ref
+        q = min(pitch_um * 1e-3 / s.oversample, lamd / (4 * R))
+        return fast_len(max(s.pupil_n, int(math.ceil(lamd / (delta * q)))), "host")
+
+    def transform_for(self, lam_nm: float, d_ref: float, pitch_um: float, window_px: int) -> tuple[str, dict]:
+        """mft or fft for one wavelength, by estimated time (or as the settings say)."""
+        s = self.settings
+        N, MF = s.pupil_n, window_px * s.oversample
+        NF = self.fft_size(lam_nm, d_ref, pitch_um)
+        est = {"mft": 8.0 * (N * N * MF + MF * MF * N) / self.RATE_GEMM,
+               "fft": 5.0 * NF * NF * math.log2(NF * NF) / self.RATE_FFT + 4.0 * NF * NF * 8 / 10e9}
+        if s.transform in ("mft", "fft"):
+            return s.transform, est
+        if s.transform != "auto":
+            raise ConfigError(f"transform must be auto, mft or fft, got {s.transform!r}.")
+        return min(est, key=est.get), est
+
     def _2d_shared(self, plan, pitch_um, window_px, progress, resume, checkpoint):
         import pyopencl.array as cla
 
@@ -357,30 +399,69 @@ class PSFEngine:
         ByT = cla.empty(dev.queue, (MF, N), cdt)
         Tm = cla.empty(dev.queue, (N, MF), cdt)
         F = cla.empty(dev.queue, (MF, MF), cdt)
+        from ..device import mapped
+
+        host = self._gemm_backend() == "host"
         chirp_k = dev.kernel("propagate.cl", "chirp_factors")
         acc_k = dev.kernel("propagate.cl", "accumulate_scaled")
+        acc_wrap = dev.kernel("propagate.cl", "accumulate_scaled", {"WRAP": 1})
+        pad_k = dev.kernel("propagate.cl", "chirp_pad")
         js = sorted(nodes)
         total_work = len(lams) * len(js)
         cw = np.zeros(3)
+        fft_bufs: dict = {}
+        self.transforms_used = {}
         for li in range(l0, len(lams)):
             lam_nm = lams[li]
             lam = lam_nm * 1e-6
             t = self.pupil(lam_nm, d_ref)
             self._pupils.pop(("pupil", lam_nm, d_ref), None)  # used once per batch: do not keep 31 of them
-            # float64 phases reduced mod 2 pi before the float32 kernels see them
-            Dm.set(np.exp(1j * np.mod(-2 * math.pi * xi[:, None] * xf[None, :] / (lam * d_ref), 2 * math.pi)).astype(cdt))
+            how, est = self.transform_for(lam_nm, d_ref, pitch_um, M)
+            self.transforms_used[lam_nm] = how
+            log.debug("%.1f nm: %s (estimated mft %.1f ms, fft %.1f ms)", lam_nm, how, est["mft"] * 1e3, est["fft"] * 1e3)
+            if how == "mft":
+                # float64 phases reduced mod 2 pi before the float32 kernels see them
+                Dh = np.exp(1j * np.mod(-2 * math.pi * xi[:, None] * xf[None, :] / (lam * d_ref), 2 * math.pi)).astype(cdt)
+                if not host:
+                    Dm.set(Dh)
+                Fbuf, Fn, g0, s0 = F, MF, c0, 1.0
+                acc = acc_k
+            else:
+                from ..fft import choose_backend
+
+                NF = self.fft_size(lam_nm, d_ref, pitch_um)
+                if NF not in fft_bufs:
+                    fft_bufs[NF] = (cla.empty(dev.queue, (NF, NF), cdt),
+                                    choose_backend(dev, (NF, NF), cdt, pad=False).backend)
+                Fbuf, fft = fft_bufs[NF]
+                # FFT sample k sits at x = k lambda d_ref / (NF delta) (wrapped); read at the fine
+                # positions x = (g - c0) p / OS
+                Fn, g0, s0 = NF, 0.0, (p / OS) / (lam * d_ref / (NF * delta))
+                acc = acc_wrap
             for n_done, j in enumerate(js):
                 psi_res = plan["psi"](j) - 1.0 / d_ref
-                cv.set(np.exp(1j * np.mod(math.pi * psi_res * xi**2 / lam, 2 * math.pi)).astype(cdt))
-                chirp_k(dev.queue, (MF, N), None, Dm.data, cv.data, Bx.data, ByT.data, np.int32(N), np.int32(MF))
-                self._gemm(t, Bx, Tm)
-                self._gemm(ByT, Tm, F)
+                c_host = np.exp(1j * np.mod(math.pi * psi_res * xi**2 / lam, 2 * math.pi)).astype(cdt)
+                if not (host and how == "mft"):
+                    cv.set(c_host)
+                if how == "mft" and host:
+                    # CPU device: the factors and both products in host memory (BLAS), the pupil and
+                    # the result through zero-copy maps; the y factor is the x factor transposed
+                    bx = Dh * c_host[:, None]
+                    with mapped(dev.queue, t, write=False) as th, mapped(dev.queue, F, write=True, read=False) as fh:
+                        np.matmul(bx.T, th @ bx, out=fh)
+                elif how == "mft":
+                    chirp_k(dev.queue, (MF, N), None, Dm.data, cv.data, Bx.data, ByT.data, np.int32(N), np.int32(MF))
+                    self._gemm(t, Bx, Tm)
+                    self._gemm(ByT, Tm, F)
+                else:
+                    pad_k(dev.queue, (Fn, Fn), None, t.data, cv.data, Fbuf.data, np.int32(N), np.int32(Fn))
+                    fft.fft2(Fbuf, out=Fbuf)
                 for k, w, d in nodes[j]:
                     scale = (delta * delta / (lam * d)) ** 2 * (p / OS) ** 2
                     cw[:C] = W[li] * w * scale
-                    acc_k(dev.queue, (M, M), None, F.data, out.data, np.int32(M), np.int32(OS), np.int32(MF),
-                          rdt.type(c0), rdt.type(d_ref / d), np.int32(k * M * M), np.int32(D * M * M), np.int32(C),
-                          rdt.type(cw[0]), rdt.type(cw[1]), rdt.type(cw[2]))
+                    acc(dev.queue, (M, M), None, Fbuf.data, out.data, np.int32(M), np.int32(OS), np.int32(Fn),
+                        rdt.type(g0), rdt.type(s0 * d_ref / d), np.int32(k * M * M), np.int32(D * M * M), np.int32(C),
+                        rdt.type(cw[0]), rdt.type(cw[1]), rdt.type(cw[2]))
                 if progress:
                     progress(li * len(js) + n_done + 1, total_work, {"lambda_nm": lam_nm, "source": "computed"})
             if checkpoint:
