@@ -78,9 +78,8 @@ def one(mode, tmp):
     try:
         cam = NullCamera(lambda: sim.trigger_edges) if mode == "trigger" else (PollCamera() if mode == "poll" else NullCamera())
         # the truth: the simulator's trigger armed at the start position in every mode
-        arm = mode != "trigger"
         s = SweepSettings(start_mm=START, gating="trigger" if mode == "trigger" else "software", jitter_bound_ms=1e9)
-        if arm:
+        if mode != "trigger":
             sim.handle(f"/1 1 trigger 1 when 1 pos >= {st.steps(START)}\n".encode())
             sim.handle(b"/1 1 trigger 1 enable 1\n")
         folder = tmp / f"{mode}-{time.monotonic_ns()}"

@@ -15,7 +15,6 @@ import argparse
 import datetime as _dt
 import os
 import platform
-import re
 import statistics
 import sys
 import time
@@ -65,7 +64,7 @@ def main(argv=None):
         rows.append(row)
         print(f"{shape[0]}x{shape[1]}: scipy {ref:.2f} ms | " + " | ".join(
             f"{n} {row[n]:.2f} ms ({row[n] / ref:.2f}x scipy)" for n in backends))
-    tag = re.sub(r"[^A-Za-z0-9]+", "-", dev.info.device_name).strip("-").lower()[:40]
+    tag = dev.info.file_tag
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"fft-{tag}.md"
     lines = [

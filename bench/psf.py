@@ -19,7 +19,6 @@ import argparse
 import datetime as _dt
 import math
 import platform
-import re
 import sys
 import time
 from dataclasses import replace
@@ -59,7 +58,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     dev = select_device(args.device)
     print(f"device: {dev.describe()}")
-    tag = re.sub(r"[^A-Za-z0-9]+", "-", dev.info.device_name).strip("-").lower()[:40]
+    tag = dev.info.file_tag
     if args.full_only:
         L = full_table(dev)
         args.out.mkdir(parents=True, exist_ok=True)

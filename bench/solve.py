@@ -20,7 +20,6 @@ import argparse
 import datetime as _dt
 import os
 import platform
-import re
 import statistics
 import sys
 import time
@@ -169,7 +168,7 @@ def main(argv=None):
 
 
 def write_report(args, dev, shape, full, iters, sweep, argv):
-    tag = re.sub(r"[^A-Za-z0-9]+", "-", dev.info.device_name).strip("-").lower()[:40]
+    tag = dev.info.file_tag
     args.out.mkdir(parents=True, exist_ok=True)
     md = args.out / f"solve-{tag}.md"
     L = [

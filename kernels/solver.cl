@@ -66,6 +66,18 @@ inline rv iso_scale(rv tx, rv ty, real_t kappa) {
 /* anisotropic (per component) soft threshold */
 inline rv soft(rv t, real_t kappa) { return copysign(fmax(fabs(t) - kappa, (rv)(0)), t); }
 
+/* the shrinkage of a gradient pair: isotropic (ISO) or per component */
+inline void shrink2(rv tx, rv ty, real_t kappa, rv *zx, rv *zy) {
+#if ISO
+    const rv sc = iso_scale(tx, ty, kappa);
+    *zx = sc * tx;
+    *zy = sc * ty;
+#else
+    *zx = soft(tx, kappa);
+    *zy = soft(ty, kappa);
+#endif
+}
+
 /* One fused pass: gradient of img, TV shrinkage + dual update, cross-channel shrinkage toward
  * the reference gradients + dual updates, the field q for the next i-update and, for unknown
  * boundaries, the pointwise data-slack update. kb = beta / rho, kg = gamma / rho.
@@ -89,12 +101,8 @@ __kernel void admm_shrink(__global const real_t *img, __global const real_t *ref
 
     __global real_t *uc = u + (size_t)c * 2 * hw;
     const rv tx = gx + LD(uc, p), ty = gy + LD(uc, hw + p);
-#if ISO
-    const rv sz = iso_scale(tx, ty, kb);
-    const rv zx = sz * tx, zy = sz * ty;
-#else
-    const rv zx = soft(tx, kb), zy = soft(ty, kb);
-#endif
+    rv zx, zy;
+    shrink2(tx, ty, kb, &zx, &zy);
     const rv ux = tx - zx, uy = ty - zy;
     ST(ux, uc, p);
     ST(uy, uc, hw + p);
@@ -109,12 +117,8 @@ __kernel void admm_shrink(__global const real_t *img, __global const real_t *ref
         const rv ry = LD(im, yp) - r0;
         __global real_t *vc = v + ((size_t)c * ms + m) * 2 * hw;
         const rv sx = gx - rx + LD(vc, p), sy = gy - ry + LD(vc, hw + p);
-#if ISO
-        const rv sw = iso_scale(sx, sy, kg);
-        const rv wx = sw * sx, wy = sw * sy;
-#else
-        const rv wx = soft(sx, kg), wy = soft(sy, kg);
-#endif
+        rv wx, wy;
+        shrink2(sx, sy, kg, &wx, &wy);
         const rv vx = sx - wx, vy = sy - wy;
         ST(vx, vc, p);
         ST(vy, vc, hw + p);

@@ -221,6 +221,41 @@ def test_chirp_factors_kernel(device):
     np.testing.assert_allclose(ByT.get(), (c[:, None] * D).T, atol=1e-5)
 
 
+def test_chirp_pad_kernel(device):
+    """P = t c[i] c[j] on the N x N block, zero elsewhere of NF x NF (the old contents overwritten)."""
+    N, NF = 5, 8
+    rng = np.random.default_rng(5)
+    t = rng.standard_normal((N, N)) + 1j * rng.standard_normal((N, N))
+    c = np.exp(1j * rng.uniform(0, 2 * np.pi, N))
+    P = cla.to_device(device.queue, np.full((NF, NF), 3 + 3j, np.complex64))
+    device.kernel("propagate.cl", "chirp_pad")(device.queue, (NF, NF), None, cla.to_device(device.queue, t.astype(np.complex64)).data,
+                                               cla.to_device(device.queue, c.astype(np.complex64)).data, P.data, np.int32(N), np.int32(NF))
+    ref = np.zeros((NF, NF), complex)
+    ref[:N, :N] = t * c[None, :] * c[:, None]
+    np.testing.assert_allclose(P.get(), ref, atol=1e-5)
+
+
+def test_accumulate_scaled_wrap_kernel(device):
+    """WRAP = 1: F is a whole periodic FFT with x = 0 at index 0; negative positions wrap around."""
+    M, OS, NF = 4, 2, 16
+    s = 0.9
+    rng = np.random.default_rng(6)
+    F = rng.standard_normal((NF, NF)) + 1j * rng.standard_normal((NF, NF))
+    G = np.abs(F) ** 2
+    out = cla.to_device(device.queue, np.zeros((1, 1, M, M), np.float32))
+    device.kernel("propagate.cl", "accumulate_scaled", {"WRAP": 1})(
+        device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out.data, np.int32(M),
+        np.int32(OS), np.int32(NF), np.float32(0.0), np.float32(s), np.int32(0), np.int32(M * M), np.int32(1),
+        np.float32(2.0), np.float32(0.0), np.float32(0.0))
+    pos = (np.arange(M * OS) - ((M // 2) * OS + OS / 2 - 0.5)) * s
+    i0 = np.floor(pos).astype(int)
+    t = pos - i0
+    a, b = i0 % NF, (i0 + 1) % NF
+    rows = (1 - t)[:, None] * G[a] + t[:, None] * G[b]
+    Gi = (1 - t)[None, :] * rows[:, a] + t[None, :] * rows[:, b]
+    np.testing.assert_allclose(out.get()[0, 0], 2.0 * Gi.reshape(M, OS, M, OS).sum(axis=(1, 3)), rtol=2e-5)
+
+
 def test_accumulate_scaled_kernel(device):
     """Bilinear read of |F|^2 at the magnified positions, binned, into three channels."""
     M, OS, P, C, D = 5, 2, 2, 3, 2

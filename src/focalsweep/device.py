@@ -79,6 +79,13 @@ class DeviceInfo:
         return f"{self.platform_name} : {self.device_name}"
 
     @property
+    def file_tag(self) -> str:
+        """The device name as a short file-name part (bench/results/*-TAG.md)."""
+        import re
+
+        return re.sub(r"[^A-Za-z0-9]+", "-", self.device_name).strip("-").lower()[:40]
+
+    @property
     def is_cpu(self) -> bool:
         return "CPU" in self.device_type
 

@@ -178,7 +178,7 @@ class SimulatedCamera(Camera):
         travel = (xq - self.x0) * self.direction
         p_mm = self.pitch_um * 1e-3
         acc = None
-        for dx, tr in zip(xq, travel):
+        for tr in travel:
             k = self._psf(self.d0 + tr)
             shift = math.tan(self.tilt) * tr / p_mm  # lateral image shift, pixels (along x)
             if shift:

@@ -61,12 +61,12 @@ StageOpt = typer.Option(..., "--stage", help="Stage port / pyserial URL, or 'sim
 CameraOpt = typer.Option("sim", "--camera", help="sim[:SCENE] (point source by default), aravis:NAME or files:DIR.")
 
 
-def _run_frames(rig, *, out: Path, sweep_mm, exposure_ms, frames, gating, jitter_ms, home, prefix, extra, append=False):
+def _run_frames(rig, *, out: Path, sweep_mm, exposure_ms, frames, gating, jitter_ms, home, prefix, extra):
     from .runner import SweepSettings, home_if_needed, run_sweep
     from .store import CaptureStore
 
     home_if_needed(rig.stage, home)
-    store = CaptureStore(out, append=append, run_info={
+    store = CaptureStore(out, run_info={
         "stage": rig.stage.url, "device_id": rig.stage.device_id, "camera": rig.camera.describe(), "kind": prefix})
     settings = SweepSettings(sweep_mm=sweep_mm, exposure_ms=exposure_ms, start_mm=rig.start_mm, gating=gating,
                              jitter_bound_ms=jitter_ms)

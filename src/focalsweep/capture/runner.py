@@ -139,11 +139,7 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
     reasons: list[str] = []
     aborted = None
     disconnected = None
-    stage._check_range(plan.overrun_mm)
-    stage._refuse_busy()
-    ta = time.monotonic()
-    stage.command(f"move abs {stage.steps(plan.overrun_mm)}")
-    t_move = 0.5 * (ta + time.monotonic())  # the motion starts when the command arrives: half the round trip
+    t_move = stage.move_abs_mm(plan.overrun_mm)
     t_open_planned = t_move + plan.window_times_s()[0]
     record["t_move_command"] = t_move
     t_trigger = None

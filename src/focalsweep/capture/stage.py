@@ -126,10 +126,14 @@ class ZaberStage:
         if self.status().status == "BUSY":
             raise StageError(f"{self.url}: the stage is moving; stop it or wait before sending a new motion.")
 
-    def move_abs_mm(self, x_mm: float) -> None:
+    def move_abs_mm(self, x_mm: float) -> float:
+        """Checks range and busy state, then moves; returns the host monotonic time the motion
+        started (the midpoint of the move command's round trip: it starts when the command arrives)."""
         self._check_range(x_mm)
         self._refuse_busy()
-        self.command(f"move abs {int(round(x_mm / self.step_mm))}")
+        ta = time.monotonic()
+        self.command(f"move abs {self.steps(x_mm)}")
+        return 0.5 * (ta + time.monotonic())
 
     def set_speed_mm_s(self, v: float) -> None:
         if not 0 < v <= self.max_speed_mm_s * 10:

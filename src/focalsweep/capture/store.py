@@ -23,18 +23,14 @@ from ..paths import atomic_write
 
 
 class CaptureStore:
-    def __init__(self, folder: str | Path, *, run_info: dict | None = None, append: bool = False):
+    def __init__(self, folder: str | Path, *, run_info: dict | None = None):
         self.folder = Path(folder)
         self.path = self.folder / "manifest.json"
-        if self.path.exists() and not append:
+        if self.path.exists():
             raise ConfigError(f"{self.folder} already holds a capture run ({self.path.name}); choose a new --out "
                               "folder (nothing there was changed).")
         self.folder.mkdir(parents=True, exist_ok=True)
-        if append and self.path.exists():
-            self.run = json.loads(self.path.read_text())
-            self.run["status"] = "running"
-        else:
-            self.run = {"status": "running", "started": _now(), "frames": [], **(run_info or {})}
+        self.run = {"status": "running", "started": _now(), "frames": [], **(run_info or {})}
         self._write_run()
 
     def _write_run(self) -> None:

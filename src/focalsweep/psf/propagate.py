@@ -47,7 +47,8 @@ windows, or a zero-padded FFT of the chirped pupil (``chirp_pad``; NF^2 log NF, 
 the output pitch is at most both p / oversample and the intensity's Nyquist spacing
 lambda d / 4R) whose intensity ``accumulate_scaled`` reads back bilinearly at the fine positions
 (WRAP = 1). Measured on the novem-focal lens: the two agree to 0.7-1.4 % at oversample 3; at 256 px
-windows the FFT is about 2-3x cheaper (tests/test_psf.py, bench/psf.py). On CPU devices the
+windows the FFT was 1.3-1.6x faster in the same process (full table: 374 s against 601 s;
+tests/test_psf.py, bench/psf.py --full-only). On CPU devices the
 matrix DFT runs in host BLAS (factors in host memory, pupil and result through zero-copy maps).
 
 The output window is ``window_px`` square at the sensor pitch, centred (centre pixel at index
@@ -232,6 +233,9 @@ class PSFEngine:
     # ------------------------------------------------------------------------------------------
     def entry(self, spectrum: ChannelSpectrum, depth_m: float, sweep_mm, *, pitch_um: float, window_px: int) -> PSFEntry:
         t0 = time.perf_counter()
+        if self.shares(sweep_mm):
+            psf, outside, _ = self.entries([spectrum], [depth_m], sweep_mm, pitch_um=pitch_um, window_px=window_px)
+            return PSFEntry(psf[0, 0], float(outside[0, 0]), time.perf_counter() - t0, self.method)
         s = self.settings
         lam_c = float(np.dot(spectrum.wavelengths_nm, spectrum.weights))
         n_d = s.sweep_samples or default_sweep_samples(sweep_mm, self.optic.aperture_radius_mm, lam_c, s.sweep_factor)
@@ -239,9 +243,6 @@ class PSFEngine:
         u_mm = math.inf if not math.isfinite(depth_m) else depth_m * 1e3
         if u_mm <= ds.max() and math.isfinite(u_mm):
             raise ConfigError(f"object distance {depth_m} m is not in front of the lens beyond the sensor distance.")
-        if self.shares(sweep_mm):
-            psf, outside, _ = self.entries([spectrum], [depth_m], sweep_mm, pitch_um=pitch_um, window_px=window_px)
-            return PSFEntry(psf[0, 0], float(outside[0, 0]), time.perf_counter() - t0, self.method)
         if self.method == "radial":
             energy, total = self._radial(spectrum, u_mm, ds, wd, pitch_um, window_px)
         else:
@@ -393,15 +394,14 @@ class PSFEngine:
             out.set(np.ascontiguousarray(resume[1], dtype=rdt))
         else:
             l0 = 0
-        Dm = cla.empty(dev.queue, (N, MF), cdt)
-        cv = cla.empty(dev.queue, (N,), cdt)
-        Bx = cla.empty(dev.queue, (N, MF), cdt)
-        ByT = cla.empty(dev.queue, (MF, N), cdt)
-        Tm = cla.empty(dev.queue, (N, MF), cdt)
-        F = cla.empty(dev.queue, (MF, MF), cdt)
         from ..device import mapped
 
         host = self._gemm_backend() == "host"
+        cv = cla.empty(dev.queue, (N,), cdt)
+        F = cla.empty(dev.queue, (MF, MF), cdt)
+        if not host:  # the device-side matrix DFT's factors and intermediate (host BLAS needs none)
+            Dm, Bx, Tm = (cla.empty(dev.queue, (N, MF), cdt) for _ in range(3))
+            ByT = cla.empty(dev.queue, (MF, N), cdt)
         chirp_k = dev.kernel("propagate.cl", "chirp_factors")
         acc_k = dev.kernel("propagate.cl", "accumulate_scaled")
         acc_wrap = dev.kernel("propagate.cl", "accumulate_scaled", {"WRAP": 1})

@@ -148,14 +148,8 @@ class TableBuilder:
             return z["psf"], float(z["outside"])
 
     def _store(self, c: int, depth_m: float, psf: np.ndarray, outside: float) -> None:
-        if self.cache_dir is None:
-            return
-        import io
-
-        buf = io.BytesIO()
-        np.savez(buf, psf=psf, outside=outside)
-        with atomic_write(self.cache_dir / f"{self._key(c, depth_m)}.npz", "wb") as fh:
-            fh.write(buf.getvalue())
+        if self.cache_dir is not None:
+            _write_npz(self.cache_dir / f"{self._key(c, depth_m)}.npz", psf=psf, outside=outside)
 
     def entry(self, channel_index: int, depth_m: float):
         """(psf (M, M), energy_outside, source) for one channel and depth."""
@@ -191,12 +185,7 @@ class TableBuilder:
         def save(done, acc):
             if ckpt is None or time.monotonic() - last[0] < self.checkpoint_s:
                 return
-            import io
-
-            buf = io.BytesIO()
-            np.savez(buf, done=done, acc=acc)
-            with atomic_write(ckpt, "wb") as fh:
-                fh.write(buf.getvalue())
+            _write_npz(ckpt, done=done, acc=acc)
             last[0] = time.monotonic()
 
         fwd = None
@@ -212,7 +201,6 @@ class TableBuilder:
                 self._store(c, d, psf[ci, k], float(outside[ci, k]))
         if ckpt is not None:
             ckpt.unlink(missing_ok=True)
-        self.computed += len(chans) * len(depths)
         return psf, outside
 
     def table(self, depths_m, *, progress=None) -> PSFTable:
@@ -235,6 +223,7 @@ class TableBuilder:
             for g in range(0, len(chans), 3):
                 group = chans[g:g + 3]
                 p, o = self._batch(group, [depths_m[k] for k in ks], progress)
+                self.computed += sum(1 for c, _ in missing if c in group)  # (the batch's rectangle may redo a cached one)
                 for ci, c in enumerate(group):
                     psf[c, ks], outside[c, ks] = p[ci], o[ci]
         else:
@@ -257,6 +246,15 @@ class TableBuilder:
 
         attrs["code_version"] = __version__
         return PSFTable(psf, np.asarray(depths_m, dtype=np.float64), "".join(s.channel for s in self.spectra), attrs)
+
+
+def _write_npz(path: Path, **arrays) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    with atomic_write(path, "wb") as fh:
+        fh.write(buf.getvalue())
 
 
 def parse_depths(text: str) -> list[float]:
