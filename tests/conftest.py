@@ -34,3 +34,50 @@ def device64():
     if not any(i.fp64 for i in list_devices()):
         pytest.skip("no OpenCL device with cl_khr_fp64")
     return select_device(precision="float64")
+
+
+class CliResult:
+    """A command's outcome as `focalsweep` (cli.main) would end it: exit code and all it said."""
+
+    def __init__(self, res):
+        from focalsweep.errors import FocalSweepError
+
+        self.exception = res.exception
+        self.output = res.output
+        self.code = res.exit_code
+        self.traceback = False
+        if res.exception is not None and not isinstance(res.exception, SystemExit):
+            if isinstance(res.exception, FocalSweepError):
+                self.code = 2
+                self.output += f"\nerror: {res.exception}"
+            else:
+                self.code = 1
+                self.traceback = True
+                self.output += f"\n{type(res.exception).__name__}: {res.exception}"
+
+    @property
+    def flat(self) -> str:
+        """The output with rich's line wrapping undone (long paths are wrapped at 80 columns)."""
+        return self.output.replace("\n", "")
+
+    @property
+    def clear_error(self) -> bool:
+        return self.code in (2, 3) and not self.traceback
+
+    def __repr__(self):
+        return f"<exit {self.code}: {self.output[-800:]!r}>"
+
+
+@pytest.fixture
+def cli():
+    """Run the command line in-process: cli(["reconstruct", ...]) -> CliResult."""
+    from typer.testing import CliRunner
+
+    from focalsweep.cli import app
+
+    runner = CliRunner()
+
+    def run(args, **kw):
+        return CliResult(runner.invoke(app, [str(a) for a in args], **kw))
+
+    return run

@@ -133,7 +133,7 @@ def test_cli_reconstruct_bad_file_writes_nothing_and_fails(tmp_path, scene):
     (out / "bad-recon.tif").write_bytes(b"old result")
     res = runner.invoke(app, ["reconstruct", str(cap / "bad.npy"), str(cap / "one.tif"), "--psf", str(table),
                               "--out", str(out), "--no-cross", "--iterations-tv", "5"])
-    assert res.exit_code == 2
+    assert res.exit_code == 3  # some captures of the batch failed
     assert "non-finite" in res.output and "(2, 3, 0)" in res.output
     assert (out / "bad-recon.tif").read_bytes() == b"old result"  # not truncated, not replaced
     assert not (out / "bad-recon.json").exists()

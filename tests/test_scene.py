@@ -126,7 +126,7 @@ def test_bad_scenes(tmp_path):
         Scene(**BASE, depth_m=2.0, depth_map="x.npy")
     with pytest.raises(ConfigError, match="unknown scene key"):
         scene_from_dict({**BASE, "depth_m": 2.0, "colour": 1})
-    with pytest.raises(ConfigError, match="noise.kind"):
+    with pytest.raises(ConfigError, match=r"\[noise\]: kind"):
         Scene(**BASE, depth_m=2.0, noise=Noise("speckle"))
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['sigmaa'\] in \[noise\]"):
         scene_from_dict({**BASE, "depth_m": 2.0, "noise": {"sigmaa": 1}})

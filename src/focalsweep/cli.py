@@ -19,6 +19,8 @@ from rich.table import Table
 
 from .errors import FocalSweepError
 
+EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_SOME_FAILED = 0, 1, 2, 3
+
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
@@ -177,6 +179,9 @@ def design(
     from .optics.doe import resolve_design
     from .optics.export import write_design
 
+    from .paths import check_output_dir
+
+    check_output_dir(out)
     d = resolve_design(spec)
     t0 = time.perf_counter()
     paths = write_design(d, out, grid=grid, supersample=supersample)
@@ -212,6 +217,9 @@ def demo(
         import os
 
         os.environ["FOCALSWEEP_FFT"] = fft  # the solver reads it; reported below
+    from .paths import check_output_dir
+
+    check_output_dir(out)
     stages: list[tuple[str, float]] = []
     t_all = time.perf_counter()
     t0 = time.perf_counter()
@@ -274,6 +282,9 @@ def psf(
     from .psf.spectrum import channel_spectra
     from .psf.table import TableBuilder, parse_depths, parse_sweep, write_table
 
+    from .paths import check_output_file
+
+    check_output_file(out)
     if sensor not in SENSORS:
         raise FocalSweepError(f"unknown sensor {sensor!r}; use {', '.join(SENSORS)}.")
     from .psf.optic import resolve_optic
@@ -342,6 +353,10 @@ def simulate(
     from .scene.scene import load_scene, make_plan
     from .scene.simulate import Simulator
 
+    from .paths import check_output_dir
+
+    if not explain:
+        check_output_dir(out)
     sc = load_scene(scene_path)
     table = read_table(psf_table) if psf_table else None
     sim = Simulator(sc, table=table)
@@ -380,11 +395,16 @@ def reconstruct(
     tol: Optional[float] = typer.Option(None, "--tol", help="Stop when the relative change is below this."),
     boundary: str = typer.Option("unknown", "--boundary", help="unknown (default) or mirror."),
     tile: Optional[int] = typer.Option(None, "--tile", help="Tile size in pixels (default: only when memory needs it)."),
+    accept_mismatch: bool = typer.Option(False, "--accept-mismatch", help="Reconstruct even when a capture's sidecar "
+                                         "records another lens, pixel pitch or channels than the PSF table (warns)."),
     device: Optional[str] = DeviceOpt,
     precision: Optional[str] = PrecisionOpt,
     fft: Optional[str] = FFTOpt,
 ):
-    """Reconstruct captures with TV (Eq. 4) and TV + cross-channel (Eq. 5) deconvolution."""
+    """Reconstruct captures with TV (Eq. 4) and TV + cross-channel (Eq. 5) deconvolution.
+
+    Exit code 0: every capture reconstructed; 2: bad input or usage (nothing computed); 3: some
+    captures failed (each reported; the others were written)."""
     from .reconstruct import run_batch
 
     failures = run_batch(
@@ -393,10 +413,10 @@ def reconstruct(
             cross=not no_cross, reference=reference, iterations_tv=iterations_tv,
             iterations_cross=iterations_cross, mu=mu, gamma=gamma, tol=tol, boundary=boundary,
         ),
-        tile=tile, device_pattern=device, precision=precision, fft=fft, console=console,
+        tile=tile, device_pattern=device, precision=precision, fft=fft, console=console, accept_mismatch=accept_mismatch,
     )
     if failures:
-        raise typer.Exit(code=2)
+        raise typer.Exit(code=EXIT_SOME_FAILED)
 
 
 # --------------------------------------------------------------------------------------------
@@ -414,6 +434,9 @@ def bench(
     from .benchmark import SIZES, WORKLOADS, compare, run_bench, write_report
     from .device import Device, _all_cl_devices, select_device
 
+    from .paths import check_output_dir
+
+    check_output_dir(out)
     if size not in SIZES:
         raise FocalSweepError(f"--size must be one of {', '.join(SIZES)}, got {size!r}.")
     wls = list(WORKLOADS) if workload == "all" else [workload]
@@ -490,10 +513,19 @@ def stage_simulate(
 
 
 def main() -> None:
-    try:
-        app()
-    except FocalSweepError as exc:
-        from rich.markup import escape
+    """Exit codes: 0 success, 2 bad input or usage, 3 a batch where some items failed, 1 an
+    internal error (a bug: the message says to report it)."""
+    from rich.markup import escape
 
+    try:
+        app()  # click's own usage errors exit 2 and Ctrl-C exits 1 ("Aborted!") inside
+    except FocalSweepError as exc:
         err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
-        sys.exit(2)
+        sys.exit(EXIT_BAD_INPUT)
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: a bug, said as one
+        import traceback
+
+        err.print(traceback.format_exc(), markup=False, highlight=False)
+        err.print(f"[red]internal error[/red] ({escape(type(exc).__name__)}: {escape(str(exc))}): this is a bug in "
+                  "focalsweep; please report it with the command and the traceback above.", highlight=False)
+        sys.exit(EXIT_INTERNAL)

@@ -2,14 +2,21 @@
 
 An image is ``NAME.tif`` (16-bit for raw mosaics, float32 otherwise; PNG and NPY are read too)
 and ``NAME.json`` holds its metadata: ``cfa`` (a Bayer pattern for raw mosaics), ``black_level``
-and ``white_level`` (raw counts), ``sensor``, ``sweep``, ``lens_hash``, ``exposure_ms``,
-``noise``... Writes are atomic (temporary file, fsync, rename), the JSON last.
+and ``white_level`` (raw counts; ``bit_depth`` gives the white level 2^bits - 1 when
+``white_level`` is absent), ``sensor``, ``sweep``, ``lens_hash``, ``exposure_ms``, ``noise``...
+Writes are atomic (temporary file, fsync, rename), the JSON last.
+
+Reading keeps the file's bit depth (16-bit PNGs included), refuses what cannot be a capture
+(complex or object arrays, empty or truncated files, a sidecar that is not a JSON object, a black
+level at or above the white level) with a ConfigError naming the file, and notes in
+``meta["input_warnings"]`` what it had to assume (float values far outside [0, 1]).
 """
 
 from __future__ import annotations
 
 import io as _io
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -17,23 +24,55 @@ import numpy as np
 from .errors import ConfigError
 from .paths import atomic_write
 
+log = logging.getLogger("focalsweep.io")
+
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".npy")
+RECON_SUFFIX = "-recon"  # reconstructions are written as NAME-recon.tif; never read back as captures
 
 
 def sidecar(path: Path) -> Path:
     return path.with_suffix(".json")
 
 
+def read_sidecar(path: str | Path) -> dict:
+    """The JSON object beside an image ({} when there is none); ConfigError for anything else."""
+    sc = sidecar(Path(path))
+    if not sc.is_file():
+        return {}
+    try:
+        meta = json.loads(sc.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{sc} is not valid JSON ({exc}); fix or remove the sidecar.") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read {sc} ({exc}).") from None
+    if not isinstance(meta, dict):
+        raise ConfigError(f"{sc} holds a JSON {type(meta).__name__}, not an object of metadata; "
+                          "write it as {\"key\": value, ...}.")
+    return meta
+
+
+def is_reconstruction(path: Path) -> bool:
+    """An output of `focalsweep reconstruct` (by its sidecar, or the name it gets)."""
+    if not path.stem.endswith(RECON_SUFFIX):
+        return False
+    try:
+        meta = read_sidecar(path)
+    except ConfigError:
+        return True
+    return meta.get("kind") == "reconstruction" or ("source" in meta and "psf" in meta) or not meta
+
+
 def find_captures(inputs) -> list[Path]:
-    """Files and folders -> the image files to process (sorted within each folder)."""
+    """Files and folders -> the image files to process (sorted within each folder). Inside a
+    folder, 8-bit previews (NAME.png beside NAME.tif / NAME.npy) and reconstructions are skipped."""
     out: list[Path] = []
     for item in inputs:
         p = Path(item)
         if p.is_dir():
-            files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and not f.name.startswith("."))
+            files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and not f.name.startswith(".")
+                           and f.is_file())
             data_stems = {f.stem for f in files if f.suffix.lower() != ".png"}
-            # NAME.png beside NAME.tif / NAME.npy is that capture's 8-bit preview, not a capture
-            out += [f for f in files if not (f.suffix.lower() == ".png" and f.stem in data_stems)]
+            out += [f for f in files if not (f.suffix.lower() == ".png" and f.stem in data_stems) and not is_reconstruction(f)]
         elif p.is_file():
             if p.suffix.lower() not in IMAGE_SUFFIXES:
                 raise ConfigError(f"{p} is not an image ({', '.join(IMAGE_SUFFIXES)}).")
@@ -42,36 +81,107 @@ def find_captures(inputs) -> list[Path]:
             raise ConfigError(f"{p} does not exist; pass capture files or folders.")
     if not out:
         raise ConfigError("no capture images found in the given paths.")
-    return out
+    seen: set[Path] = set()
+    unique = []
+    for f in out:  # the same file named twice (or through a folder and by name) is one capture
+        r = f.resolve()
+        if r not in seen:
+            seen.add(r)
+            unique.append(f)
+    return unique
+
+
+def _png_bit_depth(path: Path) -> int:
+    with open(path, "rb") as fh:
+        head = fh.read(26)
+    if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ConfigError(f"{path} is not a PNG file (bad signature); re-export it.")
+    return head[24]
+
+
+def _read_png16(path: Path) -> np.ndarray:
+    import png  # pypng: Pillow reads 16-bit RGB PNGs as 8-bit
+
+    w, h, rows, info = png.Reader(filename=str(path)).asDirect()
+    planes = info["planes"]
+    a = np.vstack([np.asarray(r, dtype=np.uint16) for r in rows])
+    return a.reshape(h, w, planes) if planes > 1 else a.reshape(h, w)
+
+
+def read_image_array(path: str | Path) -> np.ndarray:
+    """The pixel array of an image file as stored (bit depth kept); ConfigError if unreadable."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if not path.is_file():
+        raise ConfigError(f"{path} does not exist.")
+    if path.stat().st_size == 0:
+        raise ConfigError(f"{path} is empty (0 bytes); the capture was not written completely.")
+    try:
+        if suffix == ".npy":
+            raw = np.load(path, allow_pickle=False)
+        elif suffix in (".tif", ".tiff"):
+            import tifffile
+
+            raw = tifffile.imread(path)
+        elif suffix == ".png" and _png_bit_depth(path) == 16:
+            raw = _read_png16(path)
+        else:
+            import imageio.v3 as iio
+
+            raw = iio.imread(path)
+    except ConfigError:
+        raise
+    except MemoryError:
+        raise ConfigError(f"{path}: its header asks for more memory than this machine has; the file is corrupt.") from None
+    except Exception as exc:  # every reader has its own exceptions for a corrupt file
+        raise ConfigError(f"{path} is not a readable {suffix[1:].upper()} image ({type(exc).__name__}: {exc}); "
+                          "it may be truncated or of another format.") from None
+    raw = np.asarray(raw)
+    if raw.dtype.kind == "c":
+        raise ConfigError(f"{path} holds complex values ({raw.dtype}); a capture is an intensity: save its real "
+                          "(or absolute) part.")
+    if raw.dtype.kind not in "uifb":
+        raise ConfigError(f"{path} holds {raw.dtype} data, not pixel values; save a numeric array.")
+    if raw.size == 0 or raw.ndim < 2:
+        raise ConfigError(f"{path} holds an array of shape {raw.shape}; a capture is H x W or H x W x C.")
+    return raw
+
+
+def _channels_last(a: np.ndarray, path: Path) -> np.ndarray:
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim == 3 and a.shape[0] in (3, 4) and a.shape[-1] not in (3, 4):
+        a = np.moveaxis(a, 0, -1)  # planar (C x H x W) storage, e.g. a planar TIFF
+    if a.ndim == 3 and a.shape[-1] not in (3, 4):
+        raise ConfigError(f"{path} has shape {a.shape}; a colour capture is H x W x 3 (or 3 x H x W).")
+    if a.ndim > 3:
+        raise ConfigError(f"{path} has {a.ndim} dimensions {a.shape}; a capture is H x W or H x W x 3 (one frame).")
+    return a
 
 
 def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
     """(image as float64 in [0, 1], H x W or H x W x C; metadata). Raw mosaics are demosaiced."""
     path = Path(path)
-    meta = {}
-    if sidecar(path).is_file():
-        try:
-            meta = json.loads(sidecar(path).read_text())
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"{sidecar(path)} is not valid JSON ({exc}).") from None
-    suffix = path.suffix.lower()
-    if suffix == ".npy":
-        raw = np.load(path)
-    elif suffix in (".tif", ".tiff"):
-        import tifffile
-
-        raw = tifffile.imread(path)
-    else:
-        import imageio.v3 as iio
-
-        raw = iio.imread(path)
-    raw = np.asarray(raw)
+    meta = read_sidecar(path)
+    raw = _channels_last(read_image_array(path), path)
+    notes: list[str] = []
     if raw.dtype.kind in "ui":
-        white = float(meta.get("white_level", np.iinfo(raw.dtype).max))
-        black = float(meta.get("black_level", 0.0))
+        white, black = _levels(meta, raw.dtype, path)
         img = (raw.astype(np.float64) - black) / (white - black)
+        if raw.max() > white:
+            notes.append(f"{int((raw > white).sum())} pixel(s) above the white level {white:g}")
     else:
         img = raw.astype(np.float64)
+        if not np.isfinite(img).all():
+            pass  # the solver's check names the count and the first location
+        else:
+            lo, hi = float(img.min()), float(img.max())
+            outside = float(((img < -0.05) | (img > 1.05)).mean())
+            if hi > 1.5 or lo < -0.5 or outside > 0.01:
+                notes.append(f"float values span [{lo:.3g}, {hi:.3g}] ({outside:.1%} of the pixels outside [0, 1]); "
+                             "float captures are taken as already scaled to [0, 1] (no rescaling was applied, and the "
+                             "result is clipped to [0, 1]): divide by the white level first, or store integer counts "
+                             "with white_level in the sidecar")
     cfa = meta.get("cfa")
     if cfa and img.ndim == 2:
         from .optics.sensor import demosaic_bilinear
@@ -80,7 +190,36 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
         meta = {**meta, "demosaiced": "bilinear"}
     if img.ndim == 3 and img.shape[-1] == 4:  # RGBA PNG
         img = img[..., :3]
+    if notes:
+        for n in notes:
+            log.warning("%s: %s", path, n)
+        meta = {**meta, "input_warnings": notes}
     return img, meta
+
+
+def _levels(meta: dict, dtype, path: Path) -> tuple[float, float]:
+    def number(key, default):
+        v = meta.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise ConfigError(f"{sidecar(path)}: {key} must be a finite number, got {v!r}.")
+        return float(v)
+
+    top = float(np.iinfo(dtype).max)
+    if "white_level" not in meta and "bit_depth" in meta:
+        bits = number("bit_depth", None)
+        if int(bits) != bits or not 1 <= bits <= np.iinfo(dtype).bits:
+            raise ConfigError(f"{sidecar(path)}: bit_depth {meta['bit_depth']!r} does not fit {dtype} data "
+                              f"(1-{np.iinfo(dtype).bits}).")
+        white = 2.0 ** bits - 1
+    else:
+        white = number("white_level", top)
+    black = number("black_level", 0.0)
+    if not black < white:
+        raise ConfigError(f"{sidecar(path)}: black_level {black:g} is not below white_level {white:g}; every "
+                          "pixel would be black. Fix the levels in the sidecar.")
+    if black < 0:
+        raise ConfigError(f"{sidecar(path)}: black_level {black:g} is negative; raw counts start at 0.")
+    return white, black
 
 
 def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool = True) -> list[Path]:
@@ -96,20 +235,24 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
     buf = _io.BytesIO()
     data = img if integer else img.astype(np.float32)  # raw counts stay integers (16-bit TIFF)
     tifffile.imwrite(buf, data, photometric="rgb" if img.ndim == 3 and img.shape[-1] == 3 else "minisblack")
-    with atomic_write(path, "wb") as fh:
-        fh.write(buf.getvalue())
-    written.append(path)
+    meta_text = json.dumps(meta, indent=2, default=str)  # before any file is replaced
+    png_bytes = None
     if preview:
         import imageio.v3 as iio
 
-        png = path.with_suffix(".png")
         b = _io.BytesIO()
         shown = img / max(1, int(img.max())) if integer else img
         iio.imwrite(b, (np.clip(shown, 0, 1) * 255 + 0.5).astype(np.uint8), extension=".png")
+        png_bytes = b.getvalue()
+    with atomic_write(path, "wb") as fh:
+        fh.write(buf.getvalue())
+    written.append(path)
+    if png_bytes is not None:
+        png = path.with_suffix(".png")
         with atomic_write(png, "wb") as fh:
-            fh.write(b.getvalue())
+            fh.write(png_bytes)
         written.append(png)
     with atomic_write(sidecar(path), "w") as fh:
-        json.dump(meta, fh, indent=2, default=str)
+        fh.write(meta_text)
     written.append(sidecar(path))
     return written

@@ -88,3 +88,45 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _nearest_existing(path: Path) -> Path:
+    anc = path
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    return anc
+
+
+def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
+    """Before any work: *path* is, or can become, a folder this process can write into."""
+    from .errors import ConfigError
+
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{what} {p} is a file, not a folder; give a folder (nothing was written).")
+    anc = _nearest_existing(p)
+    if not anc.is_dir():
+        raise ConfigError(f"{what} {p} cannot be created: {anc} is a file, not a folder (nothing was written).")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise ConfigError(f"{what} {p}: {anc} is not writable by this user; choose a writable folder "
+                          "(nothing was written).")
+    return p
+
+
+def check_output_file(path: str | os.PathLike, what: str = "--out") -> Path:
+    """Before any work: *path* can be written as a file (it may exist: it is replaced atomically)."""
+    from .errors import ConfigError
+
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{what} {p} is a folder; give a file name (nothing was written).")
+    check_output_dir(p.parent, what=f"{what} {p}: its folder")
+    return p
+
+
+def safe_name(name: str) -> str:
+    """A file name made of *name* (letters, digits, '.', '_', '-'), never a path."""
+    import re
+
+    s = re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).lstrip(".")
+    return s[:120] or "unnamed"

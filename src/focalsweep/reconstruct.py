@@ -1,16 +1,26 @@
-"""Batch reconstruction: files in, files out, reading ahead and writing behind the solver."""
+"""Batch reconstruction: files in, files out, reading ahead and writing behind the solver.
+
+Before any solve: the captures are listed (reconstructions found in a folder are never taken as
+inputs), the PSF is read, the output folder is checked to be writable and every output name is
+fixed and unique (two inputs never write one file). Per capture, any failure — an unreadable file,
+a capture that does not match the table, a solver error — is reported with its reason and the
+batch goes on; nothing is written for that capture.
+"""
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import time
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 from .device import select_device
-from .errors import FocalSweepError
-from .io import find_captures, read_capture, write_image
+from .errors import ConfigError, FocalSweepError
+from .io import RECON_SUFFIX, read_capture, write_image
+from .io import find_captures
+from .paths import check_output_dir
 from .psf.table import load_psf
 from .solve.api import SolverParams, deconvolve, deconvolve_tiled
 
@@ -33,19 +43,87 @@ def auto_tile(shape, channels: int, dev, psf_support: int) -> int | None:
     return max(side, 4 * psf_support)
 
 
+def output_names(files: list[Path]) -> list[str]:
+    """One unique output file name per input: NAME-recon.tif, disambiguated where stems collide
+    (by the input's suffix, then its folder, then a counter)."""
+    names = [f"{p.stem}{RECON_SUFFIX}" for p in files]
+    groups: dict[str, list[int]] = defaultdict(list)
+    for i, n in enumerate(names):
+        groups[n].append(i)
+    for idx in groups.values():
+        if len(idx) < 2:
+            continue
+        for i in idx:
+            p = files[i]
+            names[i] = f"{p.stem}-{p.suffix.lstrip('.').lower()}{RECON_SUFFIX}"
+        if len({names[i] for i in idx}) < len(idx):
+            for i in idx:
+                p = files[i]
+                names[i] = f"{p.resolve().parent.name}_{p.stem}-{p.suffix.lstrip('.').lower()}{RECON_SUFFIX}"
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        k = seen.get(n, 0)
+        seen[n] = k + 1
+        out.append(f"{n}.tif" if k == 0 else f"{n}-{k}.tif")
+    return out
+
+
+def _capture_pitch_um(meta: dict) -> float | None:
+    from .optics.sensor import SENSORS
+
+    s = meta.get("sensor")
+    if isinstance(s, dict):
+        if isinstance(s.get("pixel_pitch_um"), (int, float)):
+            return float(s["pixel_pitch_um"])
+        s = s.get("name")
+    if isinstance(meta.get("pixel_pitch_um"), (int, float)):
+        return float(meta["pixel_pitch_um"])
+    if isinstance(s, str) and s in SENSORS:
+        return SENSORS[s].pixel_pitch_um
+    return None
+
+
+def check_match(path: Path, meta: dict, psf_info: dict, n_channels: int) -> list[str]:
+    """What the capture's sidecar records against what the PSF table says of itself: each
+    disagreement, naming both values (empty when they agree or one side does not say)."""
+    issues = []
+    lens, table_lens = meta.get("lens_hash"), psf_info.get("optic_hash")
+    if isinstance(lens, str) and isinstance(table_lens, str) and lens != table_lens:
+        issues.append(f"the capture was made with lens {meta.get('lens', '?')} [{lens}] but the PSF table is of "
+                      f"{psf_info.get('optic', '?')} [{table_lens}]")
+    pitch, table_pitch = _capture_pitch_um(meta), psf_info.get("pitch_um")
+    if pitch is not None and isinstance(table_pitch, (int, float)) and abs(pitch - table_pitch) > 1e-6 * table_pitch:
+        issues.append(f"the capture's sensor has {pitch:g} um pixels but the PSF table was computed for {table_pitch:g} um")
+    ch = psf_info.get("channels")
+    cap_ch = meta.get("channels")
+    if isinstance(cap_ch, str) and isinstance(ch, str) and n_channels == len(cap_ch) and sorted(cap_ch) != sorted(ch):
+        issues.append(f"the capture holds channels {cap_ch!r} but the PSF table {ch!r}")
+    return issues
+
+
 def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, device_pattern=None,
-              precision=None, fft=None, console=None) -> list[tuple[Path, str]]:
+              precision=None, fft=None, console=None, accept_mismatch: bool = False) -> list[tuple[Path, str]]:
     """Reconstruct every capture; returns [(path, error)] for those that failed (nothing written)."""
+    from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+    out = check_output_dir(out)
     files = find_captures(inputs)
-    psf = load_psf(psf_path, depth_m)
+    psf_info: dict = {}
+    psf = load_psf(psf_path, depth_m, info=psf_info)
     p = SolverParams(**params).resolved()
+    names = output_names(files)
+    inputs_resolved = {f.resolve() for f in files}
+    for n in names:
+        if (out / n).resolve() in inputs_resolved:
+            raise ConfigError(f"the output {out / n} would replace an input; choose another --out (nothing was written).")
     dev = select_device(device_pattern, precision=precision)
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if console is not None:
         console.print(f"[bold]device[/bold]  {dev.describe()}")
+        for w in psf_info.get("warnings", []):
+            console.print(f"[yellow]warning:[/yellow] {escape(w)}")
     failures: list[tuple[Path, str]] = []
     total_iters = p.iterations_tv + (p.iterations_cross if p.cross else 0)
     reader = cf.ThreadPoolExecutor(1, thread_name_prefix="read")
@@ -56,6 +134,21 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         TimeRemainingColumn(), console=console, transient=False, disable=console is None,
     )
+
+    def fail(path, msg, advance=True):
+        failures.append((path, msg))
+        progress.console.print(f"[red]error[/red] {escape(str(path))}: {escape(msg)}", highlight=False)
+        if advance:
+            progress.advance(t_images)
+
+    def finish_write(fut):
+        try:
+            fut.result()
+            return None
+        except Exception as exc:  # noqa: BLE001 - a failed write is that capture's failure, not the batch's
+            return f"writing the result failed ({type(exc).__name__}: {exc})"
+
+    written = 0
     with progress:
         t_images = progress.add_task("images", total=len(files))
         t_iter = progress.add_task("iterations", total=total_iters)
@@ -63,30 +156,40 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
         for i, path in enumerate(files):
             try:
                 img, meta = nxt.result()
+                error = None
             except FocalSweepError as exc:
-                img, meta = None, str(exc)
+                img, meta, error = None, None, str(exc)
+            except Exception as exc:  # noqa: BLE001 - any unreadable file is that file's failure
+                img, meta, error = None, None, f"unreadable ({type(exc).__name__}: {exc})"
             if i + 1 < len(files):
                 nxt = reader.submit(read_capture, files[i + 1])
-            if img is None:
-                failures.append((path, meta))
-                progress.console.print(f"[red]error[/red] {path}: {meta}")
-                progress.advance(t_images)
+            if error is not None:
+                fail(path, error)
                 continue
+            for w in meta.get("input_warnings", []):
+                progress.console.print(f"[yellow]warning[/yellow] {escape(str(path))}: {escape(w)}", highlight=False)
             progress.update(t_iter, completed=0, description=f"{path.name}")
             offset = {"tv": 0, "cross": p.iterations_tv}
             info: dict = {}
             cb = lambda k, res, t: progress.update(t_iter, completed=offset[res["phase"]] + k)  # noqa: E731
             try:
+                n_ch = img.shape[2] if img.ndim == 3 else 1
+                mismatch = check_match(path, meta, psf_info, n_ch)
+                if mismatch and not accept_mismatch:
+                    raise ConfigError("; ".join(mismatch) + ". Use the matching PSF table, or pass --accept-mismatch "
+                                      "to reconstruct anyway.")
+                for m in mismatch:
+                    progress.console.print(f"[yellow]warning[/yellow] {escape(str(path))}: {escape(m)} (accepted)")
                 chan_axis = -1 if img.ndim == 3 else None
                 pimg = psf
                 if img.ndim == 2 and np.ndim(psf) == 3:
                     if psf.shape[0] != 1:
-                        raise FocalSweepError(
+                        raise ConfigError(
                             f"{path} is a mono image but the PSF has {psf.shape[0]} channels; pass a mono PSF."
                         )
                     pimg = psf[0]
                 support = int(max(np.shape(pimg)[-2:]))
-                tsize = tile or auto_tile(img.shape[:2], img.shape[2] if img.ndim == 3 else 1, dev, support)
+                tsize = tile or auto_tile(img.shape[:2], n_ch, dev, support)
                 t0 = time.perf_counter()
                 kw = dict(channel_axis=chan_axis, params=p, device=dev, fft=fft, callback=cb, check_every=5)
                 if tsize:
@@ -96,24 +199,34 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
                     res = deconvolve(img, pimg, info=info, **kw)
                 wall = time.perf_counter() - t0
             except FocalSweepError as exc:
-                failures.append((path, str(exc)))
-                progress.console.print(f"[red]error[/red] {path}: {exc}")
-                progress.advance(t_images)
+                fail(path, str(exc))
                 continue
             if not announced and console is not None and "fft" in info:
                 progress.console.print(f"[bold]FFT[/bold]     {info['fft']}")
                 announced = True
             meta_out = {
-                "source": str(path), "source_metadata": meta, "psf": str(psf_path), "depth_m": depth_m,
-                "wall_s": wall, **info,
+                "kind": "reconstruction", "source": str(path), "source_metadata": meta, "psf": str(psf_path),
+                "depth_m": depth_m, "psf_depth_m": psf_info.get("psf_depth_m"), "wall_s": wall, **info,
             }
             if pending_write is not None:
-                pending_write.result()  # at most one image waiting to be written: bounded memory
-            pending_write = writer.submit(write_image, out / f"{path.stem}-recon.tif", res, meta_out)
-            progress.console.print(f"{path.name}: {wall:.2f} s → {out / (path.stem + '-recon.tif')}")
+                err = finish_write(pending_write[0])  # at most one image waiting to be written: bounded memory
+                if err:
+                    fail(pending_write[1], err, advance=False)
+                else:
+                    written += 1
+            target = out / names[i]
+            pending_write = (writer.submit(write_image, target, res, meta_out), path)
+            progress.console.print(f"{escape(path.name)}: {wall:.2f} s → {escape(str(target))}", highlight=False)
             progress.advance(t_images)
         if pending_write is not None:
-            pending_write.result()
+            err = finish_write(pending_write[0])
+            if err:
+                fail(pending_write[1], err, advance=False)
+            else:
+                written += 1
     reader.shutdown()
     writer.shutdown()
+    if console is not None:
+        console.print(f"{written} of {len(files)} capture(s) reconstructed into {escape(str(out))}"
+                      + (f"; [red]{len(failures)} failed[/red]" if failures else ""), highlight=False)
     return failures

@@ -361,29 +361,25 @@ class FileCamera(Camera):
 
 
 def read_frame_file(path: Path) -> tuple[np.ndarray, dict]:
-    side = path.with_suffix(".json")
-    meta = {}
-    if side.is_file():
-        try:
-            meta = json.loads(side.read_text())
-        except json.JSONDecodeError as exc:
-            raise CameraError(f"{side} is not valid JSON ({exc}).") from None
-    suffix = path.suffix.lower()
-    if suffix == ".raw":
-        try:
-            w, h, dt = int(meta["width"]), int(meta["height"]), np.dtype(meta.get("dtype", "uint16"))
-        except (KeyError, TypeError, ValueError):
-            raise CameraError(f"{path}: a raw frame needs {side.name} with width, height and dtype.") from None
-        data = np.fromfile(path, dtype=dt)
-        if data.size != w * h:
-            raise CameraError(f"{path}: {data.size} values, but {side.name} says {w} x {h}; the file is truncated or the size wrong.")
-        img = data.reshape(h, w)
-    elif suffix == ".npy":
-        img = np.load(path)
-    else:
-        import tifffile
+    """Raw counts and sidecar of one frame file (the capture reader of io.py, plus headerless .raw)."""
+    from ..io import read_image_array, read_sidecar
 
-        img = tifffile.imread(path)
+    side = path.with_suffix(".json")
+    try:
+        meta = read_sidecar(path)
+        if path.suffix.lower() == ".raw":
+            try:
+                w, h, dt = int(meta["width"]), int(meta["height"]), np.dtype(meta.get("dtype", "uint16"))
+            except (KeyError, TypeError, ValueError):
+                raise CameraError(f"{path}: a raw frame needs {side.name} with width, height and dtype.") from None
+            data = np.fromfile(path, dtype=dt)
+            if data.size != w * h:
+                raise CameraError(f"{path}: {data.size} values, but {side.name} says {w} x {h}; the file is truncated or the size wrong.")
+            img = data.reshape(h, w)
+        else:
+            img = read_image_array(path)
+    except ConfigError as exc:
+        raise CameraError(str(exc)) from None
     return np.asarray(img), {**meta, "source_file": str(path)}
 
 

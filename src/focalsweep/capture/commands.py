@@ -113,6 +113,12 @@ def sweep(
     checksums: bool = typer.Option(False, "--checksums", help="Use Zaber checksums."),
 ):
     """Swept exposures: constant speed inside the exposure, logged, stored atomically with a manifest."""
+    from ..paths import check_output_dir
+
+    check_output_dir(out)
+    if (out / "manifest.json").exists():
+        raise ConfigError(f"{out} already holds a capture run (manifest.json); choose a new --out folder "
+                          "(nothing there was changed).")
     rig = Rig(stage, camera, lens=lens, depth_m=depth_m, sensor_mm=sensor_mm, tilt_deg=tilt_deg, start_mm=start_mm,
               timeout_s=timeout_s, checksums=checksums, scene_rows=scene_rows, window_px=32, seed=0)
     try:
@@ -150,8 +156,11 @@ def psf(
     from .calibrate import measure_psf, table_from_measurements
     from .store import read_run
 
+    from ..paths import check_output_file
+
     if out.suffix.lower() not in (".h5", ".hdf5"):
         raise ConfigError(f"--out {out}: a PSF table is an HDF5 file (.h5).")
+    check_output_file(out)
     dirs = list(from_dirs)
     if stage:
         if len(depth_m) != 1:

@@ -37,6 +37,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import ConfigError, FabricationError
+from ..validate import array_of_tables, number, table, text
 from .materials import material as _material
 
 
@@ -47,6 +48,8 @@ class Focus:
     design_wavelength_nm: float
 
     def __post_init__(self):
+        number("[[foci]]", "focal_length_mm", self.focal_length_mm)
+        number("[[foci]]", "design_wavelength_nm", self.design_wavelength_nm)
         if not (self.focal_length_mm > 0 and math.isfinite(self.focal_length_mm)):
             raise ConfigError(f"focal_length_mm must be positive, got {self.focal_length_mm}.")
         if not (200 <= self.design_wavelength_nm <= 3000):
@@ -67,10 +70,18 @@ class Fusion:
     assignment: tuple[int, ...] = ()
 
     def __post_init__(self):
+        w = "[fusion]"
+        text(w, "scheme", self.scheme)
+        number(w, "n_rings", self.n_rings, lo=1, hi=1000, integer=True)
+        number(w, "n_sectors", self.n_sectors, lo=1, hi=1000, integer=True)
+        number(w, "sector_twist_deg", self.sector_twist_deg)
+        if not isinstance(self.ring_edges, (tuple, list)) or not isinstance(self.assignment, (tuple, list)):
+            raise ConfigError(f"{w}: ring_edges and assignment must be lists of numbers.")
         # canonical form: tuples, and the default assignment spelled out (region i -> focus i)
-        object.__setattr__(self, "ring_edges", tuple(float(e) for e in self.ring_edges))
+        object.__setattr__(self, "ring_edges", tuple(float(number(w, "ring_edges", e)) for e in self.ring_edges))
         object.__setattr__(
-            self, "assignment", tuple(int(a) for a in self.assignment) or tuple(range(self.n_regions))
+            self, "assignment", tuple(number(w, "assignment", a, integer=True) for a in self.assignment)
+            or tuple(range(self.n_regions))
         )
 
     @property
@@ -142,10 +153,19 @@ class LensDesign:
     min_feature_um: float = 0.5
 
     def __post_init__(self):
+        w = "design"
+        text(w, "name", self.name)
+        if not self.name.strip():
+            raise ConfigError("design: name must not be empty.")
         if not self.foci:
             raise ConfigError("a design needs at least one focus ([[foci]] in the TOML).")
-        if not (self.aperture_diameter_mm > 0):
-            raise ConfigError(f"aperture_diameter_mm must be positive, got {self.aperture_diameter_mm}.")
+        if not isinstance(self.fusion, Fusion) or not all(isinstance(f, Focus) for f in self.foci):
+            raise ConfigError("design: fusion must be a Fusion and foci Focus values (or write them as TOML tables).")
+        number(w, "aperture_diameter_mm", self.aperture_diameter_mm, lo=0, lo_open=True, hi=1000)
+        number(w, "phase_order", self.phase_order, lo=1, hi=64, integer=True)
+        number(w, "levels", self.levels, lo=2, hi=4096, integer=True)
+        number(w, "min_feature_um", self.min_feature_um, lo=0, lo_open=True, hi=1e4)
+        text(w, "material", self.material)
         if int(self.phase_order) != self.phase_order or self.phase_order < 1:
             raise ConfigError(f"phase_order must be an integer >= 1, got {self.phase_order}.")
         if int(self.levels) != self.levels or self.levels < 2:
@@ -375,14 +395,18 @@ def _check_keys(where: str, got: dict, allowed: set[str]) -> None:
 
 
 def design_from_dict(d: dict, *, source: str = "design") -> LensDesign:
+    table(source, "design", d)
     _check_keys(source, d, _TOP_KEYS)
+    if "foci" not in d:
+        raise ConfigError(f"{source} has no [[foci]] table; add at least one focus.")
+    array_of_tables(source, "foci", d["foci"])
     try:
         foci = tuple(Focus(**_checked(f, f"{source} [[foci]]", _FOCUS_KEYS)) for f in d["foci"])
     except KeyError:
         raise ConfigError(f"{source} has no [[foci]] table; add at least one focus.") from None
     except TypeError as exc:
         raise ConfigError(f"{source}: every [[foci]] entry needs focal_length_mm and design_wavelength_nm ({exc}).") from None
-    fusion_d = dict(d.get("fusion", {}))
+    fusion_d = dict(table(source, "fusion", d.get("fusion", {})))
     _check_keys(f"{source} [fusion]", fusion_d, _FUSION_KEYS)
     for k in ("ring_edges", "assignment"):
         if k in fusion_d:
@@ -404,8 +428,10 @@ def load_design(path: str | Path) -> LensDesign:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"design file {path} does not exist; pass tri-focal, novem-focal or a TOML path.") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"design file {path} is not valid TOML: {exc}.") from None
+    except IsADirectoryError:
+        raise ConfigError(f"design file {path} is a folder; pass a design TOML file.") from None
     return design_from_dict(data, source=str(path))
 
 

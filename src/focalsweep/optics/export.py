@@ -15,11 +15,19 @@ def write_design(
     design: LensDesign, out_dir: str | Path, *, grid: int = 1024, supersample: int = 4
 ) -> dict[str, Path]:
     """Render and write every file of *design* into *out_dir*; returns {kind: path}."""
+    from ..errors import ConfigError
+    from ..paths import safe_name
+    from ..validate import number
+
+    number("design", "--grid", grid, lo=2, hi=65536, integer=True)
+    number("design", "--supersample", supersample, lo=1, hi=64, integer=True)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     report = design.check_fabrication()
     height, cover, pitch_um = design.render_height_map(grid, supersample=supersample)
-    stem = design.name
+    if not np.isfinite(height).all():
+        raise ConfigError(f"design {design.name!r}: the height map has non-finite values; nothing was written.")
+    out.mkdir(parents=True, exist_ok=True)
+    stem = safe_name(design.name)  # a name is never a path: "../x" stays inside out_dir
     paths = {
         "toml": out / f"{stem}.toml",
         "npy": out / f"{stem}-height.npy",

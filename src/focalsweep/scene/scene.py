@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from ..validate import array_of_tables, number, table, text
 
 
 @dataclass(frozen=True)
@@ -101,20 +102,63 @@ class Scene:
     base_dir: str = "."
 
     def __post_init__(self):
+        w = "scene"
         given = sum(x is not None and x != () for x in (self.depth_m, self.depth_map, self.layers or None))
         if given != 1:
             raise ConfigError("a scene needs exactly one of depth_m, depth_map or [[layers]].")
-        if self.channels not in ("rgb", "mono"):
-            raise ConfigError(f"channels must be rgb or mono, got {self.channels!r}.")
-        if self.noise.kind not in ("none", "gaussian", "poisson"):
-            raise ConfigError(f"noise.kind must be none, gaussian or poisson, got {self.noise.kind!r}.")
-        if self.depth_m is not None and not self.depth_m > 0:
-            raise ConfigError(f"depth_m must be > 0 (inf allowed), got {self.depth_m}.")
+        text(w, "image", self.image)
+        text(w, "lens", self.lens)
+        text(w, "channels", self.channels, choices=("rgb", "mono"))
+        text(w, "spectrum", self.spectrum, choices=("narrowband", "broadband"))
+        from ..psf.propagate import PRESETS
+
+        text(w, "accuracy", self.accuracy, choices=tuple(PRESETS))
+        number(w, "rows", self.rows, lo=1, hi=20000, integer=True, allow_none=True)
+        number(w, "window_px", self.window_px, lo=1, hi=4096, integer=True)
+        number(w, "depth_m", self.depth_m, lo=0, lo_open=True, allow_inf=True, allow_none=True)
+        text(w, "depth_map", self.depth_map, allow_none=True)
+        number(w, "depth_bins", self.depth_bins, lo=1, hi=256, integer=True)
+        n, s, sw = self.noise, self.sensor, self.sweep
+        text("[noise]", "kind", n.kind, choices=("none", "gaussian", "poisson"))
+        number("[noise]", "sigma", n.sigma, lo=0)
+        number("[noise]", "full_well_e", n.full_well_e, lo=0, lo_open=True)
+        number("[noise]", "read_noise_e", n.read_noise_e, lo=0)
+        number("[noise]", "seed", n.seed, lo=0, integer=True)
+        from ..optics.sensor import SENSORS
+
+        text("[sensor]", "name", s.name, choices=tuple(SENSORS))
+        number("[sensor]", "pixel_pitch_um", s.pixel_pitch_um, lo=0, lo_open=True, hi=1000, allow_none=True)
+        text("[sensor]", "cfa", s.cfa, choices=("RGGB", "BGGR", "GRBG", "GBRG"), allow_none=True)
+        bits = number("[sensor]", "bit_depth", s.bit_depth, lo=1, hi=16, integer=True, allow_none=True)
+        black = number("[sensor]", "black_level", s.black_level, lo=0, integer=True)
+        if bits is not None and black >= 2**bits - 1:
+            raise ConfigError(f"[sensor]: black_level {black} must be below the white level {2**bits - 1} of "
+                              f"{bits}-bit counts.")
+        number("[sensor]", "saturation", s.saturation, lo=0, lo_open=True)
+        a = number("[sweep]", "start_mm", sw.start_mm, lo=0, lo_open=True)
+        b = number("[sweep]", "end_mm", sw.end_mm, lo=0, lo_open=True)
+        if b < a:
+            raise ConfigError(f"[sweep]: end_mm {b} is before start_mm {a}; give start_mm <= end_mm.")
+        number("[sweep]", "samples", sw.samples, lo=1, hi=10000, integer=True, allow_none=True)
+        tilt = sw.tilt_shift_px
+        if not isinstance(tilt, (tuple, list)) or len(tilt) != 2:
+            raise ConfigError(f"[sweep]: tilt_shift_px must be two numbers [dy, dx], got {tilt!r}.")
+        limit = self.window_px / 2
+        for k, v in zip("yx", tilt):
+            v = number("[sweep]", f"tilt_shift_px ({k})", v)
+            if abs(v) > limit:
+                raise ConfigError(f"[sweep]: a tilt shift of {v:g} px smears the PSF beyond its {self.window_px} px "
+                                  f"window (at most {limit:g} px); raise window_px or check the tilt.")
+        for i, L in enumerate(self.layers):
+            text(f"[[layers]] {i + 1}", "image", L.image)
+            text(f"[[layers]] {i + 1}", "alpha", L.alpha, allow_none=True)
+            number(f"[[layers]] {i + 1}", "depth_m", L.depth_m, lo=0, lo_open=True, allow_inf=True)
         if self.sensor.cfa and self.channels != "rgb":
             raise ConfigError("a CFA mosaic needs channels = \"rgb\".")
 
 
 def _sub(cls, d, where):
+    d = table("scene", where, d)
     allowed = {f.name for f in fields(cls)}
     unknown = set(d) - allowed
     if unknown:
@@ -129,16 +173,26 @@ def scene_from_dict(d: dict, base_dir: str = ".") -> Scene:
     if unknown:
         raise ConfigError(f"unknown scene key(s) {sorted(unknown)}; allowed: {sorted(allowed)}.")
     kw = {k: v for k, v in d.items() if k not in ("noise", "sensor", "sweep", "layers")}
-    if "depth_m" in kw and kw["depth_m"] == "inf":
-        kw["depth_m"] = math.inf
+    if "depth_m" in kw:
+        kw["depth_m"] = number("scene", "depth_m", kw["depth_m"], lo=0, lo_open=True, allow_inf=True)
+    for k in ("layers",):
+        if k in d:
+            array_of_tables("scene", k, d[k])
     return Scene(
         **kw,
         noise=_sub(Noise, d.get("noise", {}), "noise"),
         sensor=_sub(SensorSpec, d.get("sensor", {}), "sensor"),
         sweep=_sub(SweepSpec, d.get("sweep", {}), "sweep"),
-        layers=tuple(_sub(Layer, x, "layers") for x in d.get("layers", [])),
+        layers=tuple(_sub(Layer, _layer_depth(x), "layers") for x in d.get("layers", [])),
         base_dir=base_dir,
     )
+
+
+def _layer_depth(x: dict) -> dict:
+    x = dict(table("scene", "layers", x))
+    if "depth_m" in x:
+        x["depth_m"] = number("[[layers]]", "depth_m", x["depth_m"], lo=0, lo_open=True, allow_inf=True)
+    return x
 
 
 def load_scene(path: str | Path) -> Scene:
@@ -147,8 +201,10 @@ def load_scene(path: str | Path) -> Scene:
         return scene_from_dict(tomllib.loads(path.read_text()), base_dir=str(path.parent))
     except FileNotFoundError:
         raise ConfigError(f"scene file {path} does not exist.") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"scene file {path} is not valid TOML: {exc}.") from None
+    except IsADirectoryError:
+        raise ConfigError(f"scene file {path} is a folder; pass a scene TOML file.") from None
 
 
 def load_image(spec: str, base_dir: str, rows: int | None = None, mono: bool = False) -> np.ndarray:
@@ -164,12 +220,11 @@ def load_image(spec: str, base_dir: str, rows: int | None = None, mono: bool = F
         p = Path(spec) if Path(spec).is_absolute() else Path(base_dir) / spec
         if not p.is_file():
             raise ConfigError(f"scene image {p} does not exist.")
-        if p.suffix.lower() == ".npy":
-            img = np.load(p)
-        else:
-            import imageio.v3 as iio
+        from ..io import read_image_array
 
-            img = iio.imread(p)
+        img = read_image_array(p)
+        if img.ndim == 3 and img.shape[-1] not in (3, 4):
+            raise ConfigError(f"scene image {p} has shape {img.shape}; use H x W or H x W x 3.")
     img = img.astype(np.float64) / (np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0)
     if img.ndim == 3 and img.shape[-1] == 4:
         img = img[..., :3]

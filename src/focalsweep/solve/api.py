@@ -98,6 +98,8 @@ def reference_table(n_channels: int, reference) -> tuple[np.ndarray, bool]:
 
 def _as_channels(image, channel_axis):
     a, out_dtype = to_float(image)
+    if a.size == 0 or min(a.shape, default=0) == 0:
+        raise InputError(f"the image is empty (shape {a.shape}); pass an image with at least one pixel.")
     check_finite(a, "image")  # before any reordering: the location is in the caller's layout
     if channel_axis is None:
         if a.ndim != 2:
@@ -114,21 +116,35 @@ def _as_channels(image, channel_axis):
 
 
 def _psfs(psf, C):
-    if isinstance(psf, np.ndarray) and psf.ndim == 2 or (not isinstance(psf, np.ndarray) and np.ndim(psf) == 2):
-        p = check_psf(np.asarray(psf))
-        return [p] * C
-    seq = list(psf) if not isinstance(psf, np.ndarray) else [psf[i] for i in range(psf.shape[0])]
+    """One 2D PSF for every channel, or a sequence (or (C, h, w) array) of per-channel PSFs of any sizes."""
+    if isinstance(psf, np.ndarray):
+        if psf.ndim == 2:
+            return [check_psf(psf)] * C
+        seq = [psf[i] for i in range(psf.shape[0])] if psf.ndim == 3 else None
+    elif isinstance(psf, (list, tuple)):
+        if psf and all(np.ndim(v) == 0 for v in psf):
+            raise InputError("a PSF given as a flat list of numbers is not 2D; pass a 2D array or one 2D array per channel.")
+        seq = list(psf)
+        if seq and all(isinstance(v, (list, tuple)) and all(np.ndim(x) == 0 for x in v) for v in seq):
+            return [check_psf(np.asarray(seq, dtype=np.float64))] * C  # a nested list: one 2D PSF
+    else:
+        seq = None
+    if seq is None:
+        raise InputError(f"psf must be a 2D array or one 2D array per channel, got {type(psf).__name__} "
+                         f"of shape {np.shape(psf) if isinstance(psf, np.ndarray) else '?'}.")
     if len(seq) != C:
         raise InputError(f"got {len(seq)} PSFs for {C} channel(s); pass one 2D PSF or one per channel.")
     return [check_psf(np.asarray(p), f"PSF of channel {i}") for i, p in enumerate(seq)]
 
 
 def _stack_psfs(psfs):
+    """(C, h, w) with every PSF's centre pixel (index shape // 2, the solver's convention) at (h // 2, w // 2);
+    h // 2 + ceil(p / 2) <= h for every p <= h, so each PSF fits."""
     h = max(p.shape[0] for p in psfs)
     w = max(p.shape[1] for p in psfs)
     out = np.zeros((len(psfs), h, w))
     for i, p in enumerate(psfs):
-        t, l = (h - p.shape[0]) // 2, (w - p.shape[1]) // 2
+        t, l = h // 2 - p.shape[0] // 2, w // 2 - p.shape[1] // 2
         out[i, t : t + p.shape[0], l : l + p.shape[1]] = p
     return out
 
@@ -248,8 +264,11 @@ def deconvolve_tiled(
     if ov < support:
         raise ConfigError(f"tile overlap {ov} is below the PSF support {support}; use at least {support}.")
     th, tw = (tile, tile) if np.ndim(tile) == 0 else tuple(tile)
-    if th <= ov or tw <= ov:
-        raise ConfigError(f"tiles ({th}x{tw}) must be larger than the overlap ({ov}).")
+    if min(th, tw) < 2 * ov and (H > th or W > tw):
+        # each tile must add at least an overlap's width of new pixels, or the tile count explodes
+        # (tile 65 over a 64 px overlap: a 1 px step, thousands of solves)
+        raise ConfigError(f"tile size {min(th, tw)} px steps only {min(th, tw) - ov} px past the {ov} px overlap "
+                          f"(twice the PSF support {support}); use a tile of at least {2 * ov} px.")
     ys, xs = _tile_starts(H, th, ov), _tile_starts(W, tw, ov)
     out = None
     wsum = np.zeros((H, W))

@@ -1,0 +1,56 @@
+"""Checks for values that come from users (TOML files, sidecars, Python calls): each returns the
+value in its canonical type or raises ConfigError saying where, what was given and what is allowed."""
+
+from __future__ import annotations
+
+import math
+from numbers import Real
+
+from .errors import ConfigError
+
+
+def number(where: str, name: str, value, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+           integer: bool = False, allow_inf: bool = False, allow_none: bool = False):
+    """A real number (bools and strings refused) within [lo, hi] (or (lo, hi] with lo_open)."""
+    if value is None and allow_none:
+        return None
+    if allow_inf and isinstance(value, str) and value.strip().lower() in ("inf", "infinity"):
+        value = math.inf
+    if isinstance(value, bool) or not isinstance(value, Real):
+        kind = "a whole number" if integer else "a number"
+        raise ConfigError(f"{where}: {name} must be {kind}, got {value!r} ({type(value).__name__}).")
+    v = float(value)
+    if math.isnan(v) or (math.isinf(v) and not allow_inf):
+        raise ConfigError(f"{where}: {name} must be finite, got {value!r}.")
+    if integer:
+        if math.isinf(v) or v != int(v):
+            raise ConfigError(f"{where}: {name} must be a whole number, got {value!r}.")
+        v = int(v)
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise ConfigError(f"{where}: {name} must be {'>' if lo_open else '>='} {lo:g}, got {value!r}.")
+    if hi is not None and v > hi:
+        raise ConfigError(f"{where}: {name} must be <= {hi:g}, got {value!r}.")
+    return v
+
+
+def text(where: str, name: str, value, *, choices=None, allow_none: bool = False):
+    if value is None and allow_none:
+        return None
+    if not isinstance(value, str):
+        raise ConfigError(f"{where}: {name} must be a string, got {value!r} ({type(value).__name__}).")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{where}: {name} must be one of {', '.join(map(str, choices))}, got {value!r}.")
+    return value
+
+
+def table(where: str, name: str, value) -> dict:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: [{name}] must be a table (key = value lines under [{name}]), got {value!r}.")
+    return value
+
+
+def array_of_tables(where: str, name: str, value) -> list:
+    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+        raise ConfigError(f"{where}: {name} must be an array of tables, written as [[{name}]] blocks "
+                          f"(one per entry), got {type(value).__name__}.")
+    return value

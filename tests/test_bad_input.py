@@ -1,0 +1,301 @@
+"""Bad input and faults (issue: nothing lost, nothing silently wrong). Each test names the defect
+it keeps fixed; each failed before its fix."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import tifffile
+
+from focalsweep.errors import ConfigError
+from focalsweep.io import read_capture, write_image
+from focalsweep.psf.table import PSFTable, load_psf, parse_depths, parse_sweep, read_table, write_table
+
+R = ["reconstruct", "--iterations-tv", "3", "--iterations-cross", "2"]
+
+
+def gauss(r, n=9):
+    y, x = np.mgrid[: n, : n] - n // 2
+    p = np.exp(-(x**2 + y**2) / (2 * r * r))
+    return p / p.sum()
+
+
+@pytest.fixture
+def table(tmp_path):
+    """A 3-channel table at 1.5, 3, 9 m with distinguishable entries, recording lens and pitch."""
+    psf = np.stack([np.stack([gauss(0.8 + 0.3 * k + 0.1 * c) for k in range(3)]) for c in range(3)])
+    path = tmp_path / "t.h5"
+    write_table(path, PSFTable(psf, np.array([1.5, 3.0, 9.0]), "rgb", {"optic": "tri-focal", "optic_hash": "aaaa",
+                                                                        "pitch_um": 6.45}))
+    return path
+
+
+@pytest.fixture
+def good(tmp_path):
+    rng = np.random.default_rng(0)
+    img = rng.random((24, 20, 3)) * 0.8 + 0.1
+    path = tmp_path / "caps" / "good.tif"
+    write_image(path, img, {"sensor": "gs3", "lens_hash": "aaaa"}, preview=False)
+    return path
+
+
+# -- defect 1: one unreadable capture kills the batch -----------------------------------------------
+def bad_files(folder, good):
+    folder.mkdir(parents=True, exist_ok=True)
+    data = good.read_bytes()
+    (folder / "a_truncated.tif").write_bytes(data[: len(data) // 2])
+    (folder / "b_empty.tif").write_bytes(b"")
+    (folder / "c_text.tif").write_text("not an image\n")
+    np.save(folder / "d_object.npy", np.array([{"a": 1}, None], dtype=object), allow_pickle=True)
+    write_image(folder / "e_listsidecar.tif", np.full((8, 8, 3), 0.5), {}, preview=False)
+    (folder / "e_listsidecar.json").write_text("[1, 2]")
+    np.save(folder / "f_complex.npy", np.ones((8, 8), complex))
+    return sorted(p.name for p in folder.iterdir() if p.suffix in (".tif", ".npy"))
+
+
+def test_d1_every_unreadable_capture_is_reported_and_the_batch_goes_on(tmp_path, table, good, cli):
+    names = bad_files(tmp_path / "caps", good)
+    res = cli(R + [tmp_path / "caps", "--psf", table, "--out", tmp_path / "o"])
+    assert res.code == 3 and not res.traceback, res
+    for n in names:
+        if n != "good.tif":
+            assert n in res.flat, n
+    assert (tmp_path / "o" / "good-recon.tif").is_file()  # sorted last: the bad ones did not stop it
+    assert "1 of 7 capture(s) reconstructed" in res.flat and "6 failed" in res.flat
+
+
+# -- defect 2: outputs overwrite each other; outputs taken as inputs ------------------------------
+def test_d2_outputs_get_unique_names_and_are_never_inputs(tmp_path, table, good, cli):
+    img, _ = read_capture(good)
+    for sub in ("x", "y"):
+        write_image(tmp_path / sub / "shot.tif", img * (0.5 if sub == "x" else 1.0), {}, preview=False)
+    np.save(tmp_path / "x" / "shot.npy", img)
+    res = cli(R + [tmp_path / "x" / "shot.tif", tmp_path / "y" / "shot.tif", tmp_path / "x" / "shot.npy",
+                   "--psf", table, "--out", tmp_path / "o"])
+    assert res.code == 0, res
+    outs = sorted(p.name for p in (tmp_path / "o").glob("*.tif"))
+    assert len(outs) == 3, outs
+    srcs = {json.loads(p.with_suffix(".json").read_text())["source"] for p in (tmp_path / "o").glob("*.tif")}
+    assert len(srcs) == 3
+    # --out equal to the input folder: a rerun does not reconstruct the earlier results
+    for _ in range(2):
+        res = cli(R + [tmp_path / "y", "--psf", table, "--out", tmp_path / "y"])
+        assert res.code == 0, res
+    assert sorted(p.name for p in (tmp_path / "y").glob("*.tif")) == ["shot-recon.tif", "shot.tif"]
+
+
+# -- defect 5: wrong PSF depth picked silently --------------------------------------------------------
+@pytest.mark.parametrize("bad", ["nan", "-2", "0"])
+def test_d5_bad_depths_are_refused(tmp_path, table, good, cli, bad):
+    res = cli(R + [good, "--psf", table, "--out", tmp_path / "o", "--depth-m", bad])
+    assert res.code == 2 and not res.traceback and "depth" in res.flat, res
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def test_d5_depth_lists_and_table_axes_are_checked(tmp_path, table):
+    with pytest.raises(ConfigError):
+        parse_depths("nan,2")
+    with pytest.raises(ConfigError):
+        parse_depths("2,2")
+    with pytest.raises(ConfigError, match="depth"):
+        PSFTable(np.ones((1, 2, 3, 3)), np.array([1.0, 2.0, 3.0]), "g")
+    with pytest.raises(ConfigError, match="depth"):
+        PSFTable(np.ones((1, 2, 3, 3)), np.array([np.nan, 2.0]), "g")
+    import h5py
+
+    with h5py.File(table, "r+") as f:  # a table edited by another tool: 3 slices, 2 depths
+        del f["depth_m"]
+        f["depth_m"] = np.array([1.5, 3.0])
+    with pytest.raises(ConfigError, match="depth"):
+        read_table(table)
+    info: dict = {}
+    t = PSFTable(np.random.default_rng(0).random((1, 3, 3, 3)), np.array([1.5, 3.0, 9.0]), "g")
+    t.entry(100.0, info=info)  # far beyond 9 m, still nearer 9 m than half a step: no warning
+    assert info["psf_depth_m"] == 9.0 and "warnings" not in info
+    t.entry(0.5, info=info)  # much nearer than the nearest entry: used, but said
+    assert info["psf_depth_m"] == 1.5 and "outside the table" in info["warnings"][0]
+
+
+# -- defect 6: table metadata never checked -----------------------------------------------------------
+def test_d6_channel_order_is_honoured(tmp_path):
+    psf = np.stack([gauss(0.7), gauss(1.5), gauss(3.0)])[:, None]
+    write_table(tmp_path / "bgr.h5", PSFTable(psf[::-1], np.array([2.0]), "bgr"))
+    write_table(tmp_path / "rgb.h5", PSFTable(psf, np.array([2.0]), "rgb"))
+    np.testing.assert_allclose(load_psf(tmp_path / "bgr.h5"), load_psf(tmp_path / "rgb.h5"))
+    with pytest.raises(ConfigError, match="channels"):
+        PSFTable(psf, np.array([2.0]), "rgx")
+
+
+def test_d6_lens_and_sensor_mismatch_is_an_error_unless_accepted(tmp_path, table, good, cli):
+    img, _ = read_capture(good)
+    write_image(tmp_path / "c" / "fres.tif", img, {"lens": "fresnel", "lens_hash": "bbbb", "sensor": "synthetic"},
+                preview=False)
+    res = cli(R + [tmp_path / "c" / "fres.tif", "--psf", table, "--out", tmp_path / "o"])
+    assert res.code == 3 and "bbbb" in res.flat and "aaaa" in res.flat and "6.45" in res.flat and "5 um" in res.flat, res
+    assert not (tmp_path / "o" / "fres-recon.tif").exists()
+    res = cli(R + [tmp_path / "c" / "fres.tif", "--psf", table, "--out", tmp_path / "o", "--accept-mismatch"])
+    assert res.code == 0 and "accepted" in res.flat, res
+    assert (tmp_path / "o" / "fres-recon.tif").is_file()
+
+
+# -- defect 7: --tile just above the overlap hangs ------------------------------------------------------
+def test_d7_tiny_tile_step_is_refused_naming_the_minimum(tmp_path, table, cli):
+    img = np.random.default_rng(1).random((160, 160))
+    np.save(tmp_path / "big.npy", img)
+    psf = tmp_path / "p.npy"
+    np.save(psf, gauss(3, 32))
+    res = cli(R + [tmp_path / "big.npy", "--psf", psf, "--out", tmp_path / "o", "--tile", "65", "--no-cross"])
+    assert res.code == 3 and "128" in res.flat and "tile" in res.flat, res
+
+
+# -- defect 8: capture values not validated ----------------------------------------------------------------
+def test_d8_values_far_outside_unit_range_are_said(tmp_path):
+    tifffile.imwrite(tmp_path / "x50.tif", (np.random.default_rng(0).random((8, 8)) * 50).astype(np.float32))
+    _, meta = read_capture(tmp_path / "x50.tif")
+    assert "[0, 1]" in meta["input_warnings"][0]
+    np.save(tmp_path / "neg.npy", np.full((8, 8), -0.5))
+    _, meta = read_capture(tmp_path / "neg.npy")
+    assert meta["input_warnings"]
+    np.save(tmp_path / "fine.npy", np.random.default_rng(0).random((8, 8)) * 0.98 + 0.01)
+    assert "input_warnings" not in read_capture(tmp_path / "fine.npy")[1]
+
+
+def test_d8_sixteen_bit_png_keeps_its_depth(tmp_path):
+    import png
+
+    a = (np.arange(6 * 5 * 3).reshape(6, 5, 3) * 700 + 5).astype(np.uint16)
+    png.from_array(a.reshape(6, -1), "RGB;16").save(str(tmp_path / "c16.png"))
+    img, _ = read_capture(tmp_path / "c16.png")
+    np.testing.assert_allclose(img, a / 65535.0)
+
+
+def test_d8_complex_and_object_arrays_are_refused(tmp_path):
+    np.save(tmp_path / "c.npy", np.ones((4, 4), complex))
+    with pytest.raises(ConfigError, match="complex"):
+        read_capture(tmp_path / "c.npy")
+    np.save(tmp_path / "o.npy", np.array([None, 1], dtype=object), allow_pickle=True)
+    with pytest.raises(ConfigError, match="o.npy"):
+        read_capture(tmp_path / "o.npy")
+
+
+# -- defect 10: output-location errors come after the work -------------------------------------------------
+def test_d10_unwritable_outputs_are_refused_before_any_work(tmp_path, table, good, cli, monkeypatch):
+    (tmp_path / "afile").write_text("x")
+    for out, what in [(tmp_path / "afile", "is a file"), (tmp_path / "afile" / "sub", "is a file")]:
+        res = cli(R + [good, "--psf", table, "--out", out])
+        assert res.code == 2 and what in res.flat and not res.traceback, res
+    res = cli(["psf", "tri-focal", "--accuracy", "fast", "--depths-m", "2", "--window", "8", "--out", tmp_path])
+    assert res.code == 2 and "folder" in res.flat, res
+    import os
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, m, **k: False if str(p) == str(ro) and m & os.W_OK else real(p, m, **k))
+    res = cli(R + [good, "--psf", table, "--out", ro])
+    assert res.code == 2 and "not writable" in res.flat, res.output
+    assert "→" not in res.flat and "device" not in res.flat  # nothing was computed
+
+
+# -- defect 15: errors that blamed the wrong cause ---------------------------------------------------------
+def test_d15_black_equal_white_and_planar_tiffs(tmp_path):
+    tifffile.imwrite(tmp_path / "r.tif", np.full((8, 8), 100, np.uint16))
+    (tmp_path / "r.json").write_text(json.dumps({"black_level": 4095, "white_level": 4095}))
+    with pytest.raises(ConfigError, match="black_level"):
+        read_capture(tmp_path / "r.tif")
+    rgb = np.random.default_rng(0).random((3, 16, 48)).astype(np.float32)
+    tifffile.imwrite(tmp_path / "planar.tif", rgb)
+    img, _ = read_capture(tmp_path / "planar.tif")
+    assert img.shape == (16, 48, 3)
+    np.testing.assert_allclose(img[..., 2], rgb[2])
+
+
+def test_d12_sweep_ranges_refuse_nan(tmp_path):
+    for text in ("nan:nan", "inf:inf", "51:nan", "nan"):
+        with pytest.raises(ConfigError):
+            parse_sweep(text)
+    assert parse_depths("2,3,inf")[-1] == math.inf
+
+
+# -- defect 9 and 12: scene values not validated --------------------------------------------------------------
+SCENE_OK = {"image": "skimage:camera", "rows": 32, "channels": "mono", "lens": "ideal", "accuracy": "fast",
+            "window_px": 16, "depth_m": 2.0}
+
+
+@pytest.mark.parametrize("patch,where", [
+    ({"sensor": {"bit_depth": 40}}, "bit_depth"),
+    ({"sensor": {"bit_depth": 0}}, "bit_depth"),
+    ({"sensor": {"bit_depth": 8, "black_level": 300}}, "black_level"),
+    ({"sensor": {"saturation": 0}}, "saturation"),
+    ({"noise": {"kind": "gaussian", "sigma": -0.1}}, "sigma"),
+    ({"noise": {"kind": "poisson", "full_well_e": 0}}, "full_well_e"),
+    ({"noise": {"kind": "poisson", "full_well_e": -100}}, "full_well_e"),
+    ({"rows": 0}, "rows"),
+    ({"rows": -5}, "rows"),
+    ({"depth_m": "two"}, "depth_m"),
+    ({"depth_m": float("nan")}, "depth_m"),
+    ({"sweep": {"tilt_shift_px": [1e6, 0.0]}}, "tilt"),
+    ({"sweep": {"start_mm": 51.0, "end_mm": 50.0}}, "end_mm"),
+    ({"window_px": 0}, "window_px"),
+    ({"noise": "gaussian"}, "[noise]"),
+    ({"accuracy": "hihg"}, "accuracy"),
+])
+def test_d9_scene_values_are_validated(patch, where):
+    from focalsweep.scene.scene import scene_from_dict
+
+    d = {**SCENE_OK}
+    for k, v in patch.items():
+        d[k] = v
+    with pytest.raises(ConfigError, match=where.replace("[", r"\[").replace("]", r"\]")):
+        scene_from_dict(d)
+
+
+def test_d9_scene_cli_refuses_before_writing(tmp_path, cli):
+    (tmp_path / "s.toml").write_text('image = "skimage:camera"\nrows = 32\nchannels = "mono"\nlens = "ideal"\n'
+                                     'depth_m = 2.0\nwindow_px = 16\naccuracy = "fast"\n[sensor]\nbit_depth = 40\n')
+    res = cli(["simulate", tmp_path / "s.toml", "--out", tmp_path / "o"])
+    assert res.code == 2 and "bit_depth" in res.flat and not res.traceback, res
+    assert not (tmp_path / "o").exists()
+
+
+# -- defect 11: design inputs ----------------------------------------------------------------------------
+def test_d11_design_inputs_and_names_that_are_paths(tmp_path, cli):
+    res = cli(["design", "tri-focal", "--grid", "32", "--supersample", "0", "--out", tmp_path / "d"])
+    assert res.code == 2 and "supersample" in res.flat, res
+    assert not (tmp_path / "d").exists()
+    from focalsweep.optics.doe import design_from_dict
+
+    base = {"name": "x", "foci": [{"focal_length_mm": 50.0, "design_wavelength_nm": 550.0}]}
+    for patch, what in [({"aperture_diameter_mm": math.inf}, "aperture"), ({"min_feature_um": -1}, "min_feature"),
+                        ({"levels": "16"}, "levels"), ({"phase_order": 2.5}, "phase_order"),
+                        ({"foci": {"focal_length_mm": 50.0, "design_wavelength_nm": 550.0}}, r"\[\[foci\]\]"),
+                        ({"foci": [{"focal_length_mm": "50", "design_wavelength_nm": 550.0}]}, "focal_length_mm"),
+                        ({"fusion": {"n_rings": "3"}}, "n_rings"), ({"name": 5}, "name")]:
+        with pytest.raises(ConfigError, match=what):
+            design_from_dict({**base, **patch})
+    (tmp_path / "esc.toml").write_text('name = "../escaped"\n[[foci]]\nfocal_length_mm = 50.0\n'
+                                       'design_wavelength_nm = 550.0\n')
+    res = cli(["design", tmp_path / "esc.toml", "--grid", "32", "--out", tmp_path / "d"])
+    assert res.code == 0, res
+    assert not (tmp_path / "escaped.toml").exists() and not list(tmp_path.glob("escaped*"))
+    assert (tmp_path / "d" / "_escaped.toml").is_file()
+
+
+# -- defect 13: API edge cases ---------------------------------------------------------------------------------
+def test_d13_ragged_psf_lists_and_the_stack_centre(device):
+    from focalsweep.solve.api import _stack_psfs, deconvolve
+
+    d3, d6 = np.zeros((3, 3)), np.zeros((6, 6))
+    d3[1, 1] = 1
+    d6[3, 3] = 1
+    st = _stack_psfs([d6, d3])
+    assert np.unravel_index(np.argmax(st[1]), st[1].shape) == (3, 3)  # centre pixel at index h // 2
+    img = np.random.default_rng(0).random((20, 24, 3))
+    out = deconvolve(img, [d6, d3, d6], channel_axis=-1, device=device, iterations_tv=5, iterations_cross=0)
+    for c in range(3):  # a delta PSF of any size shifts nothing
+        assert np.abs(out[..., c] - img[..., c]).mean() < 0.05, c
+    with pytest.raises(ConfigError, match="empty|shape"):
+        deconvolve(np.zeros((0, 5)), d3, device=device)
