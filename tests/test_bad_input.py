@@ -299,3 +299,174 @@ def test_d13_ragged_psf_lists_and_the_stack_centre(device):
         assert np.abs(out[..., c] - img[..., c]).mean() < 0.05, c
     with pytest.raises(ConfigError, match="empty|shape"):
         deconvolve(np.zeros((0, 5)), d3, device=device)
+
+
+# -- defects 3 and 4: the stage on every exit path of a sweep (over the real pty simulator) -------------------------
+def _rig(faults=None, timeout_s=0.3):
+    from focalsweep.capture.simulator import Faults, PtyServer, StageModel, ZaberSimulator
+    from focalsweep.capture.stage import ZaberStage
+
+    sim = ZaberSimulator(StageModel(homed=True), faults=faults or Faults())
+    srv = PtyServer(sim)
+    return sim, srv, ZaberStage(srv.path, timeout_s=timeout_s)
+
+
+def _camera():
+    from focalsweep.capture.camera import SimulatedCamera
+    from focalsweep.optics.doe import tri_focal
+    from focalsweep.psf.optic import DOEOptic
+
+    return SimulatedCamera("point", optic=DOEOptic(tri_focal()), depth_m=2.0, sensor_mm_at_start=50.75,
+                           stage_mm_at_start=10.0, window_px=16)
+
+
+def test_d4_stage_settings_are_restored_after_a_sweep(tmp_path):
+    from focalsweep.capture.runner import SweepSettings, run_sweep
+    from focalsweep.capture.store import CaptureStore
+
+    sim, srv, st = _rig()
+    try:
+        before = (sim.model.maxspeed, sim.model.accel)
+        run_sweep(st, _camera(), SweepSettings(start_mm=10.0, exposure_ms=400, accel_mm_s2=20.0, gating="software"),
+                  CaptureStore(tmp_path / "a"))
+        assert (sim.model.maxspeed, sim.model.accel) == before
+        # a slow sweep, then a fast one with a new client: the fast one still has the stage's full speed
+        run_sweep(st, _camera(), SweepSettings(start_mm=10.0, exposure_ms=1000, gating="software"),
+                  CaptureStore(tmp_path / "b"))
+        assert (sim.model.maxspeed, sim.model.accel) == before
+    finally:
+        st.close()
+        srv.close()
+
+
+def test_d3_a_frozen_stage_mid_sweep_is_retried_then_aborted_with_the_log_kept(tmp_path):
+    from focalsweep.capture.runner import SweepAborted, SweepSettings, run_sweep
+    from focalsweep.capture.simulator import Faults
+    from focalsweep.capture.store import CaptureStore, read_run
+
+    # a short freeze (one lost reply): retried, the sweep completes
+    sim, srv, st = _rig(Faults(mid_move=(2, 0.2, "freeze"), freeze_s=0.35))
+    try:
+        e = run_sweep(st, _camera(), SweepSettings(start_mm=10.0, gating="software"), CaptureStore(tmp_path / "short"))
+        m = json.loads((tmp_path / "short" / e["manifest"]).read_text())
+        assert m["sweep_log"]["poll_timeouts"] == 1 and not m.get("aborted")
+    finally:
+        st.close()
+        srv.close()
+    # kill -STOP for 1.5 s: two timeouts in a row abort; the frame, the log and the manifest are kept; once the
+    # controller answers again the stage is stopped and its settings put back
+    sim, srv, st = _rig(Faults(mid_move=(2, 0.2, "freeze"), freeze_s=1.5))
+    store = CaptureStore(tmp_path / "long")
+    try:
+        before = (sim.model.maxspeed, sim.model.accel)
+        with pytest.raises(SweepAborted, match="stopped answering"):
+            run_sweep(st, _camera(), SweepSettings(start_mm=10.0, gating="software"), store)
+        assert not sim.model.busy() and (sim.model.maxspeed, sim.model.accel) == before
+        assert any(c.endswith("stop") for c in sim.log)
+    finally:
+        st.close()
+        srv.close()
+    run = read_run(tmp_path / "long")
+    assert run["status"] == "aborted" and "stopped answering" in run["reason"]
+    m = json.loads((tmp_path / "long" / run["frames"][0]["manifest"]).read_text())
+    assert m["aborted"] and not m["valid"] and len(m["sweep_log"]["polls"]) > 5
+
+
+def test_d3_ctrl_c_mid_sweep_stops_the_stage_and_keeps_the_log(tmp_path):
+    from focalsweep.capture.runner import SweepSettings, run_sweep
+    from focalsweep.capture.store import CaptureStore, read_run
+
+    sim, srv, st = _rig()
+    n = {"polls": 0}
+
+    def on_poll(p):
+        n["polls"] += 1
+        if n["polls"] == 40:
+            raise KeyboardInterrupt
+
+    try:
+        before = (sim.model.maxspeed, sim.model.accel)
+        with pytest.raises(KeyboardInterrupt):
+            run_sweep(st, _camera(), SweepSettings(start_mm=10.0, gating="software"), CaptureStore(tmp_path / "r"),
+                      on_poll=on_poll)
+        assert not sim.model.busy() and (sim.model.maxspeed, sim.model.accel) == before
+        x = st.position_mm()
+        assert x < 10.0 + 0.5  # stopped inside the sweep, not at the overrun target
+    finally:
+        st.close()
+        srv.close()
+    run = read_run(tmp_path / "r")
+    assert run["status"] == "aborted" and "Ctrl-C" in run["reason"] and "was stopped" in run["reason"]
+    m = json.loads((tmp_path / "r" / run["frames"][0]["manifest"]).read_text())
+    assert m["aborted"] and len(m["sweep_log"]["polls"]) == 40
+
+
+# -- defect 14: cache entries unchecked -----------------------------------------------------------------------
+def test_d14_damaged_or_edited_cache_entries_are_recomputed(tmp_path, monkeypatch, caplog):
+    from focalsweep.psf.optic import resolve_optic
+    from focalsweep.psf.propagate import preset
+    from focalsweep.psf.spectrum import channel_spectra
+    from focalsweep.psf.table import TableBuilder
+
+    monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "cache"))
+    settings = preset("fast", share=False)
+
+    def build():
+        b = TableBuilder(resolve_optic("ideal"), spectra=channel_spectra("g", "narrowband", 1), sweep_mm=(50.9, 51.1),
+                         pitch_um=6.45, window_px=8, settings=settings)
+        return b, b.table([2.0, 4.0])
+
+    b0, t0 = build()
+    assert b0.computed == 2
+    files = sorted((tmp_path / "cache" / "psf-entries").glob("*.npz"))
+    assert len(files) == 2
+    data = files[0].read_bytes()
+    files[0].write_bytes(data[: len(data) // 3])  # truncated
+    with np.load(files[1]) as z:  # edited: a value changed, the stored checksum left as it was
+        arrays = dict(z)
+    arrays["psf"] = arrays["psf"] * 1.01
+    np.savez(files[1], **arrays)
+    b1, t1 = build()
+    assert b1.computed == 2 and len(b1.damaged) == 2
+    assert any(files[0].name in r.message for r in caplog.records)
+    np.testing.assert_allclose(t1.psf, t0.psf)
+    b2, _ = build()
+    assert b2.computed == 0 and not b2.damaged  # the rewritten entries are good again
+
+
+def test_d14_cache_key_follows_the_engine_code(monkeypatch):
+    from focalsweep.psf import table as tb
+
+    tb.engine_identity.cache_clear()
+    a = tb.engine_identity()
+    monkeypatch.setattr(tb, "ENGINE_VERSION", tb.ENGINE_VERSION + 1)
+    tb.engine_identity.cache_clear()
+    assert tb.engine_identity() != a
+    monkeypatch.undo()
+    tb.engine_identity.cache_clear()
+    assert tb.engine_identity() == a
+
+
+# -- defects 12 and 15: capture psf, bench --compare, calibration frames -------------------------------------------
+def test_d12_capture_psf_window_and_depth_are_checked_first(tmp_path, cli):
+    frames = tmp_path / "f"
+    frames.mkdir()
+    tifffile.imwrite(frames / "a.tif", np.full((40, 50), 100, np.uint16))
+    for args, what in [(["--window", "200", "--depth-m", "2"], "does not fit"), (["--window", "16", "--depth-m", "-2"], "> 0"),
+                       (["--window", "16", "--depth-m", "nan"], "> 0")]:
+        res = cli(["capture", "psf", "--from", frames, "--out", tmp_path / "t.h5"] + args)
+        assert res.code == 2 and what in res.flat and not res.traceback, res
+        assert not (tmp_path / "t.h5").exists()
+
+
+def test_d15_nan_frames_and_foreign_bench_json(tmp_path, cli):
+    from focalsweep.capture.calibrate import measure_psf
+
+    f = np.full((40, 50), 100.0)
+    f[3, 4] = np.nan
+    with pytest.raises(ConfigError, match="non-finite"):
+        measure_psf([(f, {"source_file": "x.tif"})], window_px=16)
+    (tmp_path / "o.json").write_text(json.dumps({"results": [1, 2]}))
+    res = cli(["bench", "--compare", tmp_path / "o.json", "--out", tmp_path / "b"])
+    assert res.code == 2 and "not a focalsweep bench result" in res.flat, res
+    assert not (tmp_path / "b").exists()  # refused before benchmarking

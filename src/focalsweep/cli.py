@@ -448,8 +448,13 @@ def bench(
     if compare_with:
         try:
             old = json.loads(Path(compare_with).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise FocalSweepError(f"cannot read {compare_with} as a bench JSON ({exc}).") from None
+        from .benchmark import SCHEMA_VERSION
+
+        if not isinstance(old, dict) or old.get("schema_version") != SCHEMA_VERSION or not isinstance(old.get("devices"), list):
+            raise FocalSweepError(f"{compare_with} is not a focalsweep bench result (schema_version {SCHEMA_VERSION} with a "
+                                  "devices list); pass a JSON written by `focalsweep bench`.")
     if all_devices:
         devs = [(i.label, (lambda d=d: Device(d))) for d, i in _all_cl_devices()]
     elif device:
@@ -477,7 +482,10 @@ def bench(
         ct = Table(title=f"compared with {compare_with}")
         for col in ("device", "case", "old [s]", "new [s]", "speed-up", ""):
             ct.add_column(col)
-        for r in compare(result, old):
+        rows_cmp = compare(result, old)
+        if not rows_cmp:
+            console.print(f"[yellow]note:[/yellow] {compare_with} has no (device, workload, case) in common with this run.")
+        for r in rows_cmp:
             ct.add_row(r["device"], f"{r['workload']}: {r['case']}", f"{r['old_s']:.4f}", f"{r['new_s']:.4f}",
                        f"{r['speedup']:.2f}x", "[bold]changed[/bold]" if r["significant"] else "within spread")
         console.print(ct)

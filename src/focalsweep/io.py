@@ -198,11 +198,10 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
 
 
 def _levels(meta: dict, dtype, path: Path) -> tuple[float, float]:
+    from .validate import number as checked
+
     def number(key, default):
-        v = meta.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-            raise ConfigError(f"{sidecar(path)}: {key} must be a finite number, got {v!r}.")
-        return float(v)
+        return float(checked(str(sidecar(path)), key, meta.get(key, default)))
 
     top = float(np.iinfo(dtype).max)
     if "white_level" not in meta and "bit_depth" in meta:

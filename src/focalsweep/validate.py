@@ -19,7 +19,10 @@ def number(where: str, name: str, value, *, lo: float | None = None, hi: float |
     if isinstance(value, bool) or not isinstance(value, Real):
         kind = "a whole number" if integer else "a number"
         raise ConfigError(f"{where}: {name} must be {kind}, got {value!r} ({type(value).__name__}).")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:
+        raise ConfigError(f"{where}: {name} is out of range, got {value!r}.") from None
     if math.isnan(v) or (math.isinf(v) and not allow_inf):
         raise ConfigError(f"{where}: {name} must be finite, got {value!r}.")
     if integer:

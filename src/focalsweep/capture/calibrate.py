@@ -81,6 +81,23 @@ def measure_psf(frames, darks=None, *, window_px: int = 64, min_snr: float = 20.
     meta0 = frames[0][1]
     cfa = meta0.get("cfa")
     shape = np.shape(frames[0][0])
+    from ..validate import number
+
+    for img, m in frames + list(darks or []):
+        where = str(m.get("source_file", "a frame"))
+        number(where, "black_level", m.get("black_level", 0), lo=0)
+        number(where, "white_level", m.get("white_level"), lo=0, lo_open=True, allow_none=True)
+        if m.get("cfa") not in (None, "RGGB", "BGGR", "GRBG", "GBRG"):
+            raise ConfigError(f"{where}: cfa {m.get('cfa')!r} is not a Bayer pattern (RGGB, BGGR, GRBG or GBRG).")
+        a = np.asarray(img)
+        if a.dtype.kind not in "uif" or a.ndim != 2:
+            raise ConfigError(f"{m.get('source_file', 'a frame')}: a raw frame is a 2D array of counts, got "
+                              f"{a.dtype} of shape {a.shape}.")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise ConfigError(f"{m.get('source_file', 'a frame')} has {int((~np.isfinite(a)).sum())} non-finite "
+                              "pixel(s) (NaN or Inf); a camera frame holds finite counts: recapture it or leave it out.")
+    if not (isinstance(window_px, (int, np.integer)) and 4 <= window_px <= min(shape)):
+        raise ConfigError(f"--window {window_px} does not fit the {shape[0]} x {shape[1]} frames; use 4-{min(shape)} px.")
     for img, m in frames:
         if np.shape(img) != shape or m.get("cfa") != cfa:
             raise ConfigError("the point-source frames differ in size or CFA pattern; calibrate them separately.")

@@ -158,9 +158,14 @@ def psf(
 
     from ..paths import check_output_file
 
+    from ..psf.table import check_depth
+
     if out.suffix.lower() not in (".h5", ".hdf5"):
         raise ConfigError(f"--out {out}: a PSF table is an HDF5 file (.h5).")
     check_output_file(out)
+    depth_m = [check_depth(z, "--depth-m") for z in depth_m]
+    if len(set(depth_m)) != len(depth_m):
+        raise ConfigError(f"--depth-m lists a distance twice ({depth_m}); give one distance per --from folder.")
     dirs = list(from_dirs)
     if stage:
         if len(depth_m) != 1:

@@ -29,7 +29,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..errors import ConfigError
-from .stage import StageDisconnected, StageError, StageNotHomed
+from .stage import StageDisconnected, StageError, StageNotHomed, StageTimeout
+from .zaber import SPEED_FACTOR
 from .sweep import plan_sweep_motion
 
 # warning flags that end a sweep (WR is refused before it starts)
@@ -96,9 +97,53 @@ def time_at_position(polls: list[dict], x_mm: float) -> float | None:
     return None
 
 
+def stage_settings(stage) -> dict[str, int]:
+    """The stage settings a sweep changes, in native units, to put back afterwards."""
+    return {k: int(stage.query(f"get {k}").data) for k in ("maxspeed", "accel")}
+
+
+def cleanup_stage(stage, saved: dict[str, int] | None, *, stop: bool, deadline_s: float = 3.0) -> list[str]:
+    """Best effort on every exit path of a sweep: ``stop`` (when the motion may still run), then the
+    saved settings back. A command that times out (a controller that stopped answering for a while)
+    is tried again until the deadline; returns what could not be done."""
+    todo = (["stop"] if stop else []) + [f"set {k} {v}" for k, v in (saved or {}).items()]
+    t_end = time.monotonic() + deadline_s
+    failed = []
+    for cmd in todo:
+        while True:
+            try:
+                stage.command(cmd)
+                break
+            except StageDisconnected as exc:
+                failed.append(f"{cmd}: {exc}")
+                return failed + [c for c in todo[todo.index(cmd) + 1:]]
+            except StageError as exc:  # timeout, garbled reply, rejected while moving
+                if time.monotonic() >= t_end:
+                    failed.append(f"{cmd}: {exc}")
+                    break
+                time.sleep(0.05)
+    if saved and "maxspeed" in saved and not any(f.startswith("set maxspeed") for f in failed):
+        stage.max_speed_mm_s = saved["maxspeed"] / SPEED_FACTOR * stage.step_mm
+    return failed
+
+
 def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None = None, extra_meta: dict | None = None,
               on_poll=None) -> dict:
-    """One swept exposure; returns the store entry (``valid``, ``reasons``, names of the files)."""
+    """One swept exposure; returns the store entry (``valid``, ``reasons``, names of the files).
+
+    On every exit path — done, aborted, timed out, Ctrl-C, an error — the stage is stopped if it may
+    still move and its speed and acceleration are put back as they were before the sweep."""
+    saved = stage_settings(stage)
+    state = {"moving": False, "cleaned": False}
+    try:
+        return _run_sweep(stage, camera, settings, store, name=name, extra_meta=extra_meta, on_poll=on_poll,
+                          saved=saved, state=state)
+    finally:
+        if not state["cleaned"]:
+            cleanup_stage(stage, saved, stop=state["moving"])
+
+
+def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, saved, state) -> dict:
     s = settings
     name = name or store.next_name()
     st = stage.status()
@@ -125,9 +170,11 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
         raise ConfigError("position-trigger gating needs a stage with triggers and a camera with a trigger input; "
                           "use --gating software.")
     # approach at full speed, then the sweep speed
-    stage.set_speed_mm_s(s.approach_speed_mm_s or stage.max_speed_mm_s)
+    stage.set_speed_mm_s(s.approach_speed_mm_s or saved["maxspeed"] / SPEED_FACTOR * stage.step_mm)
+    state["moving"] = True
     stage.move_abs_mm(plan.approach_mm)
     stage.wait_idle(s.idle_timeout_s)
+    state["moving"] = False
     cam_info = camera.configure(s.exposure_ms, "hardware" if gating == "trigger" else "software")
     if gating == "trigger":
         stage.arm_position_trigger(plan.start_mm)
@@ -139,6 +186,9 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
     reasons: list[str] = []
     aborted = None
     disconnected = None
+    interrupted = None
+    timeouts = 0
+    state["moving"] = True
     t_move = stage.move_abs_mm(plan.overrun_mm)
     t_open_planned = t_move + plan.window_times_s()[0]
     record["t_move_command"] = t_move
@@ -155,7 +205,16 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
                     time.sleep(wait)  # (sleep, not spin: a spinning thread holds the GIL for 5 ms slices)
                 t_trigger = camera.trigger()
             ta = time.monotonic()
-            rep = stage.query("get pos")
+            try:
+                rep = stage.query("get pos")
+            except StageTimeout as exc:
+                timeouts += 1
+                record["poll_timeouts"] = timeouts
+                if timeouts >= 2:  # one lost reply is retried; two in a row: the stage stopped answering
+                    aborted = f"the stage stopped answering during the sweep ({exc})"
+                    break
+                continue
+            timeouts = 0
             tb = time.monotonic()
             p = {"t": 0.5 * (ta + tb), "rtt_ms": (tb - ta) * 1e3, "pos": int(rep.data), "pos_mm": int(rep.data) * stage.step_mm,
                  "status": rep.status, "warning": rep.warning}
@@ -165,10 +224,6 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
                 on_poll(p)
             if rep.warning in FAULT_FLAGS:
                 aborted = f"{FAULT_FLAGS[rep.warning]} at {p['pos_mm']:.4f} mm during the sweep"
-                try:
-                    stage.command("stop")
-                except StageError:
-                    pass
                 break
             if rep.status == "IDLE" and now > t_open_planned + s.exposure_ms / 1e3:
                 break
@@ -185,6 +240,17 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
     except StageDisconnected as exc:
         disconnected = exc
         aborted = f"stage disconnected mid-sweep: {exc}"
+    except KeyboardInterrupt as exc:
+        interrupted = exc
+        aborted = "interrupted (Ctrl-C) during the sweep"
+    if aborted and disconnected is None:
+        try:  # stop first, before anything is saved: the stage must not run on
+            stage.command("stop")
+            state["moving"] = False
+        except StageError:
+            pass  # tried again, with the settings, once the log is saved
+    elif not aborted:
+        state["moving"] = False
     record["t_software_trigger"] = t_trigger
     frame = None
     try:
@@ -226,6 +292,15 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
     if aborted:
         meta["aborted"] = True
     entry = store.add(name, frame.image if frame is not None else None, meta, valid=not reasons, reasons=reasons)
+    failed = cleanup_stage(stage, saved, stop=state["moving"] and disconnected is None) if disconnected is None else \
+        ["stage disconnected: speed and acceleration not restored"]
+    state["cleaned"] = True
+    if failed:
+        store.run.setdefault("stage_cleanup_failed", []).extend(failed)
+    if interrupted is not None:
+        store.finish("aborted", aborted + f"; the stage was {'not ' if failed else ''}stopped and its settings "
+                     f"{'not ' if failed else ''}restored")
+        raise interrupted
     if disconnected is not None:
         store.finish("aborted", aborted)
         raise StageDisconnected(f"{disconnected} (frame {'saved' if frame is not None else 'lost'}, partial log of "

@@ -104,8 +104,10 @@ class Faults:
     stall_at_s: float | None = None  # clock time at which a running move stalls (FS)
     refuse_start: bool = False
     # (n, seconds, kind): `seconds` after the n-th motion command (1-based), kind = "stall" (FS),
-    # "limit" (an unexpected limit switch, WL) or "unplug" (the pty closes)
+    # "limit" (an unexpected limit switch, WL), "unplug" (the pty closes) or "freeze" (the controller
+    # stops answering for freeze_s, like a process under kill -STOP: commands queue, motion goes on)
     mid_move: tuple[int, float, str] | None = None
+    freeze_s: float = 1.0
 
 
 @dataclass
@@ -224,6 +226,8 @@ class ZaberSimulator:
         self.moves = 0  # motion commands received
         self.pending: tuple[float, str] | None = None  # (clock time, kind) of a scheduled mid-move fault
         self.unplug_requested = False
+        self.frozen_until: float | None = None  # clock time a "freeze" fault ends
+        self.log: list[str] = []  # commands received (for the tests)
 
     def warning(self) -> str:
         m = self.model
@@ -253,13 +257,21 @@ class ZaberSimulator:
                 m.stall()
             elif kind == "limit":
                 m.hit_limit()
+            elif kind == "freeze":
+                self.frozen_until = m.clock() + f.freeze_s
             else:
                 self.unplug_requested = True
         self.poll_trigger()
 
+    def frozen(self) -> bool:
+        if self.frozen_until is not None and self.model.clock() >= self.frozen_until:
+            self.frozen_until = None
+        return self.frozen_until is not None
+
     def handle(self, raw: bytes) -> list[bytes]:
         f, m = self.faults, self.model
         self.tick()
+        self.log.append(raw.decode("ascii", "replace").strip())
         try:
             device, axis, msg_id, cmd, _ = parse_command(raw)
         except (ValueError, UnicodeDecodeError):
@@ -396,6 +408,10 @@ def serve_lines(sim: "ZaberSimulator", selectable, recv, send, stop: threading.E
     buf = b""
     while not stop.is_set():
         try:
+            sim.tick()
+            if sim.frozen():  # a stopped controller: nothing is read or answered, commands queue up
+                time.sleep(0.005)
+                continue
             r, _, _ = select.select([selectable], [], [], 0.005)
             sim.tick()
             if sim.unplug_requested:

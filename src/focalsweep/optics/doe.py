@@ -410,6 +410,8 @@ def design_from_dict(d: dict, *, source: str = "design") -> LensDesign:
     _check_keys(f"{source} [fusion]", fusion_d, _FUSION_KEYS)
     for k in ("ring_edges", "assignment"):
         if k in fusion_d:
+            if not isinstance(fusion_d[k], (list, tuple)):
+                raise ConfigError(f"{source} [fusion]: {k} must be a list of numbers, got {fusion_d[k]!r}.")
             fusion_d[k] = tuple(fusion_d[k])
     rest = {k: v for k, v in d.items() if k not in ("foci", "fusion")}
     if "name" not in rest:

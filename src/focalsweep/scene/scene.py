@@ -223,7 +223,7 @@ def load_image(spec: str, base_dir: str, rows: int | None = None, mono: bool = F
         from ..io import read_image_array
 
         img = read_image_array(p)
-        if img.ndim == 3 and img.shape[-1] not in (3, 4):
+        if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[-1] not in (3, 4)):
             raise ConfigError(f"scene image {p} has shape {img.shape}; use H x W or H x W x 3.")
     img = img.astype(np.float64) / (np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0)
     if img.ndim == 3 and img.shape[-1] == 4:

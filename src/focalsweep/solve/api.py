@@ -55,17 +55,24 @@ class SolverParams:
         rho = check_positive("rho", self.rho if self.rho is not None else alpha / 30)
         beta = check_positive("beta", self.beta, allow_zero=True)
         gamma = check_positive("gamma", self.gamma, allow_zero=True)
-        for name in ("iterations_tv", "iterations_cross"):
-            v = getattr(self, name)
-            if int(v) != v or v < 0:
-                raise ConfigError(f"{name} must be an integer >= 0, got {v}.")
+        from ..validate import number
+
+        its = {name: number("solver", name, getattr(self, name), lo=0, hi=10**6, integer=True)
+               for name in ("iterations_tv", "iterations_cross")}
+        check_every = number("solver", "check_every", self.check_every, lo=1, hi=10**6, integer=True)
         if self.tol is not None:
             check_positive("tol", self.tol)
-        if self.boundary not in ("unknown", "mirror"):
+        if not isinstance(self.boundary, str) or self.boundary not in ("unknown", "mirror"):
             raise ConfigError(f"boundary must be 'unknown' or 'mirror', got {self.boundary!r}.")
         if self.rho_v is not None:
             check_positive("rho_v", self.rho_v)
-        return replace(self, mu=mu, lam=lam, alpha=alpha, rho=rho, beta=beta, gamma=gamma)
+        for name in ("isotropic", "cross", "taper", "clip"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ConfigError(f"{name} must be True or False, got {getattr(self, name)!r}.")
+        ref = self.reference
+        if isinstance(ref, bool) or not isinstance(ref, (str, int, np.integer, type(None))):
+            raise ConfigError(f"reference must be all, none, refresh or a channel (r, g, b or an index), got {ref!r}.")
+        return replace(self, mu=mu, lam=lam, alpha=alpha, rho=rho, beta=beta, gamma=gamma, check_every=check_every, **its)
 
 
 def reference_table(n_channels: int, reference) -> tuple[np.ndarray, bool]:

@@ -49,6 +49,8 @@ def check_psf(psf: np.ndarray, what: str = "PSF") -> np.ndarray:
 
 
 def check_positive(name: str, value: float, *, allow_zero: bool = False, hint: str = "") -> float:
+    if isinstance(value, (bool, str, bytes)):
+        raise ConfigError(f"{name} must be a number, got {value!r}.")
     try:
         v = float(value)
     except (TypeError, ValueError):
