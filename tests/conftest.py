@@ -77,7 +77,15 @@ def cli():
 
     runner = CliRunner()
 
-    def run(args, **kw):
-        return CliResult(runner.invoke(app, [str(a) for a in args], **kw))
+    def run(args, expect=None, **kw):
+        res = CliResult(runner.invoke(app, [str(a) for a in args], **kw))
+        log = os.environ.get("FOCALSWEEP_CLI_LOG")  # one JSON line per case, for the bad-input tally
+        if log:
+            import json
+
+            with open(log, "a") as fh:
+                fh.write(json.dumps({"args": [str(a) for a in args][:2], "code": res.code, "traceback": res.traceback,
+                                     "expect": expect}) + "\n")
+        return res
 
     return run

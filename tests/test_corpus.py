@@ -5,6 +5,7 @@ result (exit 0) — never a traceback, never a file of ours replaced or truncate
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -139,7 +140,12 @@ def base(tmp_path_factory):
 R = ["reconstruct", "--iterations-tv", "1", "--iterations-cross", "1"]
 
 
+TALLY = bool(os.environ.get("FOCALSWEEP_CLI_LOG"))  # tally mode: run every case, log it, assert nothing
+
+
 def _check(res, expected, batch=False):
+    if TALLY:
+        return
     assert not res.traceback, res
     if expected == OK:
         assert res.code == 0, res
@@ -155,19 +161,19 @@ def test_bad_images_through_every_reader(tmp_path, base, cli, name):
     make(f)
     good_before = (base / "good" / "good.tif").read_bytes()
     # as a capture to reconstruct (a batch item)
-    _check(cli(R + [f, "--psf", base / "good.h5", "--out", tmp_path / "o"]), expected, batch=True)
+    _check(cli(R + [f, "--psf", base / "good.h5", "--out", tmp_path / "o"], expect=expected), expected, batch=True)
     # as a PSF array
     if suffix in (".npy", ".tif"):
         res = cli(R + [base / "good" / "good.tif", "--psf", f, "--out", tmp_path / "o2"])
-        assert not res.traceback and res.code in (0, 2, 3), res
+        assert TALLY or (not res.traceback and res.code in (0, 2, 3)), res
     # as a point-source frame folder for capture psf
-    res = cli(["capture", "psf", "--from", f.parent, "--depth-m", "2", "--window", "8", "--out", tmp_path / "m.h5"])
-    assert not res.traceback and res.code == 2, res
+    res = cli(["capture", "psf", "--from", f.parent, "--depth-m", "2", "--window", "8", "--out", tmp_path / "m.h5"], expect=ERR)
+    assert TALLY or (not res.traceback and res.code == 2), res
     # as a scene image
     sc = tmp_path / "s.toml"
     sc.write_text(f'image = "{f}"\nrows = 8\nchannels = "mono"\nlens = "ideal"\naccuracy = "fast"\nwindow_px = 8\ndepth_m = 2.0\n')
     res = cli(["simulate", sc, "--out", tmp_path / "sim"])
-    assert not res.traceback and res.code in (0, 2), res
+    assert TALLY or (not res.traceback and res.code in (0, 2)), res
     assert (base / "good" / "good.tif").read_bytes() == good_before
 
 
@@ -175,8 +181,8 @@ def test_bad_images_through_every_reader(tmp_path, base, cli, name):
 def test_bad_tables_through_every_reader(tmp_path, base, cli, name):
     f = tmp_path / f"{name}.h5"
     TABLES[name](f, base / "good.h5")
-    _check(cli(R + [base / "good" / "good.tif", "--psf", f, "--out", tmp_path / "o"]), ERR)
-    _check(cli(["simulate", base / "scene.toml", "--psf", f, "--out", tmp_path / "sim"]), ERR)
+    _check(cli(R + [base / "good" / "good.tif", "--psf", f, "--out", tmp_path / "o"], expect=ERR), ERR)
+    _check(cli(["simulate", base / "scene.toml", "--psf", f, "--out", tmp_path / "sim"], expect=ERR), ERR)
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
 
 
@@ -190,9 +196,9 @@ def test_bad_sidecars_through_every_reader(tmp_path, base, cli, name):
     tifffile.imwrite(raw, np.full((40, 40), 100, np.uint16))
     for side in (cap.with_suffix(".json"), raw.with_suffix(".json")):
         side.write_bytes(text if isinstance(text, bytes) else text.encode())
-    _check(cli(R + [cap, "--psf", base / "good.h5", "--out", tmp_path / "o", "--no-cross"]), ERR, batch=True)
-    _check(cli(["capture", "psf", "--from", raw.parent, "--depth-m", "2", "--window", "8", "--out", tmp_path / "m.h5"]), ERR)
-    _check(cli(["bench", "--compare", cap.with_suffix(".json"), "--out", tmp_path / "b"]), ERR)
+    _check(cli(R + [cap, "--psf", base / "good.h5", "--out", tmp_path / "o", "--no-cross"], expect=ERR), ERR, batch=True)
+    _check(cli(["capture", "psf", "--from", raw.parent, "--depth-m", "2", "--window", "8", "--out", tmp_path / "m.h5"], expect=ERR), ERR)
+    _check(cli(["bench", "--compare", cap.with_suffix(".json"), "--out", tmp_path / "b"], expect=ERR), ERR)
 
 
 @pytest.mark.parametrize("name", sorted(TOMLS))
@@ -200,15 +206,15 @@ def test_bad_toml_through_every_reader(tmp_path, cli, name):
     text = TOMLS[name]
     f = tmp_path / f"{name}.toml"
     f.write_bytes(text if isinstance(text, bytes) else text.encode())
-    _check(cli(["design", f, "--grid", "16", "--out", tmp_path / "d"]), ERR)
-    _check(cli(["psf", f, "--accuracy", "fast", "--depths-m", "2", "--window", "8", "--out", tmp_path / "t.h5"]), ERR)
-    _check(cli(["simulate", f, "--out", tmp_path / "s"]), ERR)
+    _check(cli(["design", f, "--grid", "16", "--out", tmp_path / "d"], expect=ERR), ERR)
+    _check(cli(["psf", f, "--accuracy", "fast", "--depths-m", "2", "--window", "8", "--out", tmp_path / "t.h5"], expect=ERR), ERR)
+    _check(cli(["simulate", f, "--out", tmp_path / "s"], expect=ERR), ERR)
     assert not (tmp_path / "t.h5").exists()
 
 
 def test_a_folder_named_like_a_file(tmp_path, cli):
     (tmp_path / "x.toml").mkdir()
-    _check(cli(["design", tmp_path / "x.toml", "--out", tmp_path / "d"]), ERR)
-    _check(cli(["simulate", tmp_path / "x.toml", "--out", tmp_path / "s"]), ERR)
+    _check(cli(["design", tmp_path / "x.toml", "--out", tmp_path / "d"], expect=ERR), ERR)
+    _check(cli(["simulate", tmp_path / "x.toml", "--out", tmp_path / "s"], expect=ERR), ERR)
     (tmp_path / "t.h5").mkdir()
-    _check(cli(R + [tmp_path, "--psf", tmp_path / "t.h5", "--out", tmp_path / "o"]), ERR)
+    _check(cli(R + [tmp_path, "--psf", tmp_path / "t.h5", "--out", tmp_path / "o"], expect=ERR), ERR)
