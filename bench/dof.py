@@ -27,7 +27,7 @@ from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import image_distance_mm, plan_sweep
 from focalsweep.psf.optic import DOEOptic, IdealLens
-from focalsweep.psf.propagate import preset
+from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
 from focalsweep.psf.table import TableBuilder
 from focalsweep.scene.render import add_gaussian_noise, blur

@@ -30,7 +30,8 @@ from focalsweep import __version__
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.psf.optic import DOEOptic
-from focalsweep.psf.propagate import PRESETS, PSFEngine, PSFSettings
+from focalsweep.psf.engine import PSFEngine
+from focalsweep.psf.settings import PRESETS, PSFSettings
 from focalsweep.psf.reference import numpy_psf
 from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
 from focalsweep.psf.table import TableBuilder

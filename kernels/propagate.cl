@@ -1,15 +1,15 @@
-/* focalsweep: the 2D path of the PSF engine. Owned by src/focalsweep/psf/propagate.py.
+/* focalsweep: the 2D path of the PSF engine. Owned by src/focalsweep/psf/propagate.py (the engine that
+ * walks the nodes is psf/engine.py).
  *
  * 1. pupil_average: the area-averaged complex pupil field of one wavelength, from sub-sample
  *    phases that the host reduced mod 2 pi in float64 (lens + spherical phases), inside the
  *    circular aperture: t[j, i] = mean over the S x S sub-samples of exp(i phase).
  * 2. cgemm: C = A B for complex matrices, tiled through local memory (the matrix DFT onto the
  *    sensor window: T = t Bx, then F = By T).
- * 3. accumulate_bins: out[i, j] += w * sum of |F|^2 over the OS x OS fine samples of pixel (i, j).
- * 4. chirp_factors / accumulate_scaled: the shared-propagation path (one field per wavelength and
+ * 3. chirp_factors / accumulate_scaled: the shared-propagation path (one field per wavelength and
  *    psi = 1/u + 1/d node): DFT factors at d_ref times a residual chirp, and the binning of the
- *    fine intensity magnified by d / d_ref (bilinear) into up to three channels at once.
- * 5. chirp_pad: the same node through a zero-padded FFT instead (large windows), read back by
+ *    fine intensity magnified by d / d_ref (bilinear) into every channel at once (a weights buffer).
+ * 4. chirp_pad: the same node through a zero-padded FFT instead (large windows), read back by
  *    accumulate_scaled with WRAP = 1 and the FFT's pitch.
  */
 #include "common.h"
@@ -63,17 +63,6 @@ __kernel void cgemm(__global const cplx_t *A, __global const cplx_t *B, __global
     if (row < M && col < N) C[(size_t)row * N + col] = acc;
 }
 
-/* F: (M*OS, M*OS) fine field; out: (M, M) pixel energies. */
-__kernel void accumulate_bins(__global const cplx_t *F, __global real_t *out, const int M, const int OS,
-                              const real_t w) {
-    const int i = get_global_id(0), j = get_global_id(1);
-    const int MF = M * OS;
-    real_t acc = 0;
-    for (int a = 0; a < OS; ++a)
-        for (int b = 0; b < OS; ++b) acc += c_abs2(F[(size_t)(j * OS + a) * MF + (i * OS + b)]);
-    out[(size_t)j * M + i] += w * acc;
-}
-
 /* Bx[k, x] = c[k] D[k, x] and ByT[x, k] = the same (the window is square and centred, so the y
  * factor is the x factor transposed). D: (N, MF), c: (N,). Global size (MF, N). */
 __kernel void chirp_factors(__global const cplx_t *D, __global const cplx_t *c, __global cplx_t *Bx,
@@ -111,10 +100,10 @@ __kernel void chirp_pad(__global const cplx_t *t, __global const cplx_t *c, __gl
 
 /* F: (MF, MF) fine field computed at d_ref; fine sample g sits at (g - c0) * p / OS. Pixel (i, j)
  * of the window at sensor distance d reads |F|^2 at (pos * s + c0) with s = d_ref / d, bilinear,
- * and adds w_ch * the pixel sum to out[ch * cstride + base + j * M + i] for ch < C (C <= 3). */
+ * and adds w[woff + ch] * the pixel sum to out[ch * cstride + base + j * M + i] for every ch < C. */
 __kernel void accumulate_scaled(__global const cplx_t *F, __global real_t *out, const int M, const int OS,
                                 const int MF, const real_t c0, const real_t s, const int base, const int cstride,
-                                const int C, const real_t w0, const real_t w1, const real_t w2) {
+                                const int C, __global const real_t *w, const int woff) {
     const int i = get_global_id(0), j = get_global_id(1);
     const real_t mid = (real_t)(M / 2) * OS + (real_t)0.5 * OS - (real_t)0.5;  /* fine index of the window centre */
     real_t acc = 0;
@@ -133,7 +122,5 @@ __kernel void accumulate_scaled(__global const cplx_t *F, __global real_t *out, 
         }
     }
     const size_t o = (size_t)base + (size_t)j * M + i;
-    out[o] += w0 * acc;
-    if (C > 1) out[(size_t)cstride + o] += w1 * acc;
-    if (C > 2) out[2 * (size_t)cstride + o] += w2 * acc;
+    for (int ch = 0; ch < C; ++ch) out[(size_t)ch * cstride + o] += w[woff + ch] * acc;
 }

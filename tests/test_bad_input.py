@@ -404,7 +404,7 @@ def test_d3_ctrl_c_mid_sweep_stops_the_stage_and_keeps_the_log(tmp_path):
 # -- defect 14: cache entries unchecked -----------------------------------------------------------------------
 def test_d14_damaged_or_edited_cache_entries_are_recomputed(tmp_path, monkeypatch, caplog):
     from focalsweep.psf.optic import resolve_optic
-    from focalsweep.psf.propagate import preset
+    from focalsweep.psf.settings import preset
     from focalsweep.psf.spectrum import channel_spectra
     from focalsweep.psf.table import TableBuilder
 

@@ -16,7 +16,10 @@ from focalsweep.optics.doe import single_fresnel, tri_focal
 from focalsweep.optics.materials import refractive_index
 from focalsweep.psf.metrics import depth_variation, min_otf, mtf50
 from focalsweep.psf.optic import DOEOptic, IdealLens
-from focalsweep.psf.propagate import PSFEngine, PSFSettings, check_sampling, sweep_nodes, sweep_positions
+from focalsweep.psf.engine import PSFEngine
+from focalsweep.psf.quadrature import sweep_nodes, sweep_positions
+from focalsweep.psf.sampling import check_sampling
+from focalsweep.psf.settings import PSFSettings
 from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
 
 MONO = ChannelSpectrum("g", (550.0,), (1.0,))
@@ -174,9 +177,11 @@ def test_fft_transform_matches_matrix_dft(device):
         assert set(eng.transforms_used.values()) == {how}
     rel = np.linalg.norm(out["fft"] - out["mft"]) / np.linalg.norm(out["mft"])
     assert rel < 0.02, rel
-    eng = PSFEngine(optic, settings=PSFSettings(method="2d"), device=device)
-    assert eng.transform_for(550.0, 51.0, 6.45, 32)[0] == "mft"
-    assert eng.transform_for(550.0, 51.0, 6.45, 256)[0] == "fft"
+    from focalsweep.psf.propagate import choose_transform
+
+    st = PSFSettings(method="2d")
+    assert choose_transform(st, optic.aperture_radius_mm, 550.0, 51.0, 6.45, 32)[0] == "mft"
+    assert choose_transform(st, optic.aperture_radius_mm, 550.0, 51.0, 6.45, 256)[0] == "fft"
 
 
 def test_shared_batch_counts_fewer_propagations(device):
@@ -246,7 +251,7 @@ def test_accumulate_scaled_wrap_kernel(device):
     device.kernel("propagate.cl", "accumulate_scaled", {"WRAP": 1})(
         device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out.data, np.int32(M),
         np.int32(OS), np.int32(NF), np.float32(0.0), np.float32(s), np.int32(0), np.int32(M * M), np.int32(1),
-        np.float32(2.0), np.float32(0.0), np.float32(0.0))
+        cla.to_device(device.queue, np.array([2.0], np.float32)).data, np.int32(0))
     pos = (np.arange(M * OS) - ((M // 2) * OS + OS / 2 - 0.5)) * s
     i0 = np.floor(pos).astype(int)
     t = pos - i0
@@ -257,20 +262,22 @@ def test_accumulate_scaled_wrap_kernel(device):
 
 
 def test_accumulate_scaled_kernel(device):
-    """Bilinear read of |F|^2 at the magnified positions, binned, into three channels."""
-    M, OS, P, C, D = 5, 2, 2, 3, 2
+    """Bilinear read of |F|^2 at the magnified positions, binned, into five channels at once (the
+    weights from a buffer at an offset)."""
+    M, OS, P, C, D = 5, 2, 2, 5, 2
     MF = M * OS + 2 * P
     c0 = P + (M // 2) * OS - 0.5 + OS / 2
     s = 1.004
     rng = np.random.default_rng(4)
     F = rng.standard_normal((MF, MF)) + 1j * rng.standard_normal((MF, MF))
     G = np.abs(F) ** 2
-    w = (0.5, 2.0, 3.0)
+    w = (0.5, 2.0, 3.0, 0.25, 7.0)
+    wbuf = cla.to_device(device.queue, np.array((9.0,) * C + w, np.float32))  # read 1 of 2: offset C
     out = cla.to_device(device.queue, np.ones((C, D, M, M), np.float32))
     device.kernel("propagate.cl", "accumulate_scaled")(
         device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out.data, np.int32(M),
         np.int32(OS), np.int32(MF), np.float32(c0), np.float32(s), np.int32(M * M), np.int32(D * M * M), np.int32(C),
-        *(np.float32(v) for v in w))
+        wbuf.data, np.int32(C))
     pos = (np.arange(M * OS) - ((M // 2) * OS + OS / 2 - 0.5)) * s + c0
     i0 = np.floor(pos).astype(int)
     t = pos - i0
@@ -286,7 +293,7 @@ def test_accumulate_scaled_kernel(device):
     device.kernel("propagate.cl", "accumulate_scaled")(
         device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out1.data, np.int32(M),
         np.int32(OS), np.int32(MF), np.float32(c0), np.float32(1.0), np.int32(0), np.int32(M * M), np.int32(1),
-        np.float32(1.0), np.float32(0.0), np.float32(0.0))
+        cla.to_device(device.queue, np.ones(1, np.float32)).data, np.int32(0))
     np.testing.assert_allclose(out1.get()[0, 0], G[P:P + M * OS, P:P + M * OS].reshape(M, OS, M, OS).sum(axis=(1, 3)), rtol=2e-5)
 
 
@@ -318,17 +325,6 @@ def test_cgemm_kernel(device, shape):
         device.queue, gs, (16, 16), cla.to_device(device.queue, A.astype(np.complex64)).data,
         cla.to_device(device.queue, B.astype(np.complex64)).data, C.data, np.int32(M), np.int32(N), np.int32(K))
     np.testing.assert_allclose(C.get(), A @ B, atol=1e-5 * np.sqrt(K) * 4)
-
-
-def test_accumulate_bins_kernel(device):
-    M, OS = 4, 3
-    rng = np.random.default_rng(2)
-    F = rng.standard_normal((M * OS, M * OS)) + 1j * rng.standard_normal((M * OS, M * OS))
-    out = cla.to_device(device.queue, np.ones((M, M), np.float32))
-    device.kernel("propagate.cl", "accumulate_bins")(device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data,
-                                                     out.data, np.int32(M), np.int32(OS), np.float32(0.5))
-    ref = 1 + 0.5 * (np.abs(F) ** 2).reshape(M, OS, M, OS).sum(axis=(1, 3))
-    np.testing.assert_allclose(out.get(), ref, rtol=1e-5)
 
 
 # -- the paper's claims and the settings ------------------------------------------------------

@@ -12,7 +12,7 @@ from focalsweep.cli import app
 from focalsweep.errors import ConfigError
 from focalsweep.optics.doe import tri_focal
 from focalsweep.psf.optic import DOEOptic
-from focalsweep.psf.propagate import PSFSettings
+from focalsweep.psf.settings import PSFSettings
 from focalsweep.psf.spectrum import channel_spectra
 from focalsweep.psf.table import TableBuilder, parse_depths, parse_sweep, read_table, write_table
 

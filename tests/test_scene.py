@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 from focalsweep.cli import app
 from focalsweep.errors import ConfigError
 from focalsweep.io import read_capture, write_image
-from focalsweep.psf import propagate
+from focalsweep.psf import engine as psf_engine
 from focalsweep.scene.render import blur
 from focalsweep.scene.scene import Layer, Noise, Scene, SensorSpec, load_scene, make_plan, scene_from_dict
 from focalsweep.scene.simulate import Simulator, _smear
@@ -48,7 +48,7 @@ def test_depths_already_in_the_table_trigger_no_propagation(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("propagated although the table has the entry")
 
-    monkeypatch.setattr(propagate.PSFEngine, "entry", boom)
+    monkeypatch.setattr(psf_engine.PSFEngine, "entry", boom)
     sim = Simulator(Scene(**BASE, depth_m=4.2), table=table)
     img, _ = sim.run()
     assert sim.propagated == 0

@@ -115,7 +115,8 @@ def bench_fft(dev, size: str, repeat: int) -> list[Case]:
 def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     from .optics.doe import novem_focal, tri_focal
     from .psf.optic import DOEOptic
-    from .psf.propagate import PRESETS, PSFEngine, PSFSettings
+    from .psf.engine import PSFEngine
+    from .psf.settings import PRESETS, PSFSettings
     from .psf.reference import numpy_psf
     from .psf.spectrum import ChannelSpectrum, channel_spectra
     from .psf.table import TableBuilder
@@ -256,7 +257,7 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
 def bench_pipeline(dev, size: str, repeat: int) -> list[Case]:
     from .optics.doe import tri_focal
     from .psf.optic import DOEOptic
-    from .psf.propagate import PRESETS
+    from .psf.settings import PRESETS
     from .psf.spectrum import channel_spectra
     from .psf.table import TableBuilder
     from .scene.render import add_gaussian_noise, blur

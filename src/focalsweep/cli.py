@@ -278,7 +278,7 @@ def psf(
     from .device import select_device
     from .optics.sensor import SENSORS
     from .psf.metrics import depth_variation
-    from .psf.propagate import preset
+    from .psf.settings import preset
     from .psf.spectrum import channel_spectra
     from .psf.table import TableBuilder, parse_depths, parse_sweep, write_table
 
@@ -301,7 +301,7 @@ def psf(
     dev = select_device(device, precision=settings.precision) if not optic.rotationally_symmetric or settings.method == "2d" else None
     builder = TableBuilder(optic, spectra=spectra, sweep_mm=sweep, pitch_um=SENSORS[sensor].pixel_pitch_um,
                            window_px=window_px, settings=settings, device=dev)
-    from .psf.propagate import check_sampling
+    from .psf.sampling import check_sampling
 
     for note in check_sampling(optic, settings, spectra[0], depths, sweep, window_px, SENSORS[sensor].pixel_pitch_um, builder.engine.method):
         console.print(f"[yellow]sampling:[/yellow] {note}")

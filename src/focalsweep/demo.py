@@ -21,7 +21,7 @@ from .optics.thinlens import plan_sweep, plot_plan
 from .paths import atomic_write
 from .psf.metrics import depth_variation
 from .psf.optic import DOEOptic
-from .psf.propagate import preset
+from .psf.settings import preset
 from .psf.spectrum import channel_spectra
 from .psf.table import TableBuilder
 from .scene.render import add_gaussian_noise, blur

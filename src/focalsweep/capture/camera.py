@@ -110,7 +110,8 @@ class SimulatedCamera(Camera):
         self.shape = (96, 128) if isinstance(scene, str) else tuple(np.shape(scene)[:2])
         hp = np.random.default_rng(seed + 1)
         self.hot = (hp.integers(0, self.shape[0], hot_pixels), hp.integers(0, self.shape[1], hot_pixels))
-        from ..psf.propagate import PSFEngine, preset
+        from ..psf.engine import PSFEngine
+        from ..psf.settings import preset
 
         self.engine = PSFEngine(self.optic, settings=settings or preset("fast", sweep_samples=1))
         from ..psf.spectrum import channel_spectra

@@ -87,7 +87,8 @@ def fig2_panel(path, *, depths_m, pitch_um: float, window_px: int = 48, extra=No
     Returns {title: depth variation}."""
     from ..optics.doe import single_fresnel, tri_focal
     from .optic import DOEOptic
-    from .propagate import PSFEngine, PSFSettings
+    from .engine import PSFEngine
+    from .settings import PSFSettings
     from .spectrum import channel_spectra
 
     g = channel_spectra("g", "narrowband", 3)[0]

@@ -229,7 +229,8 @@ class TableBuilder:
                  cache: bool = True):
         from ..paths import cache_dir
         from .optic import as_optic
-        from .propagate import PSFEngine, PSFSettings
+        from .engine import PSFEngine
+        from .settings import PSFSettings
 
         self.optic = as_optic(optic)
         self.spectra = list(spectra)
@@ -338,7 +339,7 @@ class TableBuilder:
 
     def table(self, depths_m, *, progress=None) -> PSFTable:
         """Every (channel, depth) entry: cached ones read, the rest computed, in one shared batch
-        (per group of up to 3 channels) where the engine shares propagations, else entry by entry."""
+        where the engine shares propagations, else entry by entry."""
         depths_m = [check_depth(d, "a table depth") for d in depths_m]
         if len(set(depths_m)) != len(depths_m) or not depths_m:
             raise ConfigError(f"table depths {depths_m} must be distinct and at least one.")
@@ -356,12 +357,10 @@ class TableBuilder:
         if missing and self.engine.shares(self.sweep_mm):
             chans = sorted({c for c, _ in missing})
             ks = sorted({k for _, k in missing})
-            for g in range(0, len(chans), 3):
-                group = chans[g:g + 3]
-                p, o = self._batch(group, [depths_m[k] for k in ks], progress)
-                self.computed += sum(1 for c, _ in missing if c in group)  # (the batch's rectangle may redo a cached one)
-                for ci, c in enumerate(group):
-                    psf[c, ks], outside[c, ks] = p[ci], o[ci]
+            p, o = self._batch(chans, [depths_m[k] for k in ks], progress)  # every channel in one batch
+            self.computed += len(missing)  # (the batch's rectangle may redo a cached one)
+            for ci, c in enumerate(chans):
+                psf[c, ks], outside[c, ks] = p[ci], o[ci]
         else:
             n = C * D - len(missing)
             for c, k in missing:

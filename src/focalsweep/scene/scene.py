@@ -110,7 +110,7 @@ class Scene:
         text(w, "lens", self.lens)
         text(w, "channels", self.channels, choices=("rgb", "mono"))
         text(w, "spectrum", self.spectrum, choices=("narrowband", "broadband"))
-        from ..psf.propagate import PRESETS
+        from ..psf.settings import PRESETS
 
         text(w, "accuracy", self.accuracy, choices=tuple(PRESETS))
         number(w, "rows", self.rows, lo=1, hi=20000, integer=True, allow_none=True)

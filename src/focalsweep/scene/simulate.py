@@ -54,7 +54,7 @@ class Simulator:
         if self._builder is None:
             from ..optics.sensor import SENSORS
             from ..psf.optic import resolve_optic
-            from ..psf.propagate import preset
+            from ..psf.settings import preset
             from ..psf.spectrum import channel_spectra
             from ..psf.table import TableBuilder
 

@@ -1,0 +1,248 @@
+"""Swept, pixel-integrated PSFs (Eq. 3 of the paper): a thin engine that walks a grid of nodes.
+
+For one colour channel c and one object distance u:
+
+    P_c(x) = sum_lambda w_lambda sum_d w_d  pixel_integral( |U(x; u, d, lambda)|^2 )
+
+with wavelength samples and weights from the channel's spectrum (psf/spectrum.py) and the sweep
+integral over sensor positions d (psf/quadrature.py: one node per pair, or nodes shared by every
+pair of equal psi = 1/u + 1/d). U is the scalar Fresnel field with exact spherical pupil phases.
+The foci of a multi-focal lens interfere: the fields of all zones are summed before the intensity
+is taken, and the multi-order behaviour of the quantized profile comes out of the propagation.
+
+Two paths, chosen per optic, each one loop over (wavelength, node):
+
+``radial``
+    rotationally symmetric optics (rings, one Fresnel lens, the ideal lens): a 1D Hankel
+    transform on one fixed frequency grid (psf/radial.py), all nodes of a wavelength in one matrix
+    product; per-pair nodes use the exact spheres of u and d, shared ones the sphere at d_ref and
+    the residual defocus as a paraxial chirp.
+``2d``
+    everything else (the novem-focal sectors): the pupil of each wavelength (psf/propagate.py,
+    ``Pupils``) times the node's residual chirp, onto the window by a matrix DFT or a zero-padded
+    FFT (chosen per wavelength by cost on shared grids; the matrix DFT per pair unless
+    ``transform="fft"``), binned into pixels with the magnification d_dft / d into every channel.
+
+Sharing (``share=True``, the default, for a sweep) propagates each (wavelength, psi node) once for
+all depths and channels that use it; its error against one exact propagation per pair (the
+paraxial residual chirp instead of the exact spheres; the interpolated magnification, at most
+0.5 % for the paper's sweep) is measured in bench/psf.py and tests/test_psf.py. A static sensor (one
+position) is computed per pair, exactly.
+
+The output window is ``window_px`` square at the sensor pitch, centred (centre pixel at index
+window_px // 2, the solver's convention), normalized to sum 1; the energy that fell outside the
+window is reported.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from .optic import as_optic
+from .quadrature import Quadrature, per_pair_grid, shared_grid
+from .radial import RadialGrid, hankel_profiles, pixel_integrate_radial
+from .settings import PSFSettings
+from .spectrum import ChannelSpectrum
+
+log = logging.getLogger("focalsweep.psf")
+
+
+@dataclass
+class PSFEntry:
+    psf: np.ndarray  # (M, M), sums to 1
+    energy_outside: float
+    seconds: float
+    method: str
+
+
+class PSFEngine:
+    """Computes PSF entries for one optic; keeps the pupils of the per-pair 2D path across entries."""
+
+    def __init__(self, optic, *, settings: PSFSettings | None = None, device=None):
+        self.optic = as_optic(optic)
+        self.settings = settings or PSFSettings()
+        method = self.settings.method
+        if method == "auto":
+            method = "radial" if self.optic.rotationally_symmetric else "2d"
+        if method == "radial" and not self.optic.rotationally_symmetric:
+            raise ConfigError(f"{self.optic.name} is not rotationally symmetric: the radial path does not apply; use method='2d'.")
+        if method not in ("radial", "2d"):
+            raise ConfigError(f"method must be auto, radial or 2d, got {method!r}.")
+        self.method = method
+        self._device = device
+        self._pupils = None  # propagate.Pupils, on first 2D use
+        self._pupil_cache: dict = {}  # (wavelength, d_ref) -> device pupil, per-pair entries only
+        self._gemm = None
+        self._radial_grid = None
+        self.transforms_used: dict[float, str] = {}  # wavelength -> transform of the last 2D walk
+
+    # -- public -----------------------------------------------------------------------------------
+    def shares(self, sweep_mm) -> bool:
+        """Whether entries over this sweep go through the shared psi grid."""
+        return bool(self.settings.share) and np.ndim(sweep_mm) == 1 and float(sweep_mm[1]) > float(sweep_mm[0]) \
+            and (self.settings.sweep_samples or 2) > 1
+
+    def entry(self, spectrum: ChannelSpectrum, depth_m: float, sweep_mm, *, pitch_um: float, window_px: int) -> PSFEntry:
+        """One (channel, depth) entry: through the shared grid where it applies, else per pair."""
+        t0 = time.perf_counter()
+        if self.shares(sweep_mm):
+            psf, outside, _ = self.entries([spectrum], [depth_m], sweep_mm, pitch_um=pitch_um, window_px=window_px)
+        else:
+            q = per_pair_grid([spectrum], [depth_m], sweep_mm, self.settings, self.optic.aperture_radius_mm)
+            psf, outside = self._walk(q, pitch_um, window_px)
+        return PSFEntry(psf[0, 0], float(outside[0, 0]), time.perf_counter() - t0, self.method)
+
+    def entries(self, spectra, depths_m, sweep_mm, *, pitch_um: float, window_px: int, progress=None,
+                resume=None, checkpoint=None):
+        """Every (channel, depth) entry at once, each (wavelength, psi node) propagated once.
+
+        Returns (psf (C, D, M, M) normalized per entry, energy outside (C, D), stats). ``progress``
+        gets (done, total, info) per propagation; ``checkpoint(l, acc)`` is called after each
+        wavelength with the accumulated state, which ``resume=(l, acc)`` continues from.
+        """
+        if not self.shares(sweep_mm):
+            raise ConfigError("shared propagation needs a sweep (start < end) and share=True.")
+        q = shared_grid(spectra, depths_m, sweep_mm, self.settings, self.optic.aperture_radius_mm)
+        st = q.stats
+        log.info("PSF batch: %d channels x %d depths, %d wavelengths x %d psi nodes = %d propagations "
+                 "(%d without sharing)", q.channels, q.depths, st["wavelengths"], st["nodes"], st["propagations"],
+                 st["pairs_unshared"])
+        psf, outside = self._walk(q, pitch_um, window_px, progress, resume, checkpoint)
+        return psf, outside, dict(st)
+
+    def pupil(self, wavelength_nm: float, d_ref: float):
+        """Device array (N, N) of the area-averaged 2D pupil field, kept for later entries."""
+        key = (wavelength_nm, d_ref)
+        if key not in self._pupil_cache:
+            self._pupil_cache[key] = self._pupil_source().pupil(wavelength_nm, d_ref)
+        return self._pupil_cache[key]
+
+    # -- the walk ---------------------------------------------------------------------------------
+    def _walk(self, q: Quadrature, pitch_um, window_px, progress=None, resume=None, checkpoint=None):
+        walk = self._walk_radial if self.method == "radial" else self._walk_2d
+        energy, total = walk(q, pitch_um, window_px, progress, resume, checkpoint)
+        sums = energy.sum(axis=(-2, -1))
+        if not np.all(sums > 0):
+            raise ConfigError("no energy reached the sensor window; check the sweep and depths.")
+        outside = np.maximum(0.0, 1.0 - sums / total)
+        return energy / sums[..., None, None], outside
+
+    def _walk_radial(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint):
+        s = self.settings
+        if self._radial_grid is None:
+            self._radial_grid = RadialGrid(self.optic.aperture_radius_mm, s.radial_annuli, 2 * s.subsamples)
+        g = self._radial_grid
+        p = pitch_um * 1e-3
+        rho_max = (window_px / 2 + 1) * p * math.sqrt(2)
+        d_min = min(r.d_mm for node in q.nodes for r in node.reads)
+        n_rho = int(math.ceil(rho_max / (p / s.oversample / 4))) + 2
+        qgrid = np.linspace(0.0, rho_max / (min(q.wavelengths_nm) * 1e-6 * d_min), n_rho)
+        rho = np.linspace(0.0, rho_max, n_rho)
+        l0, acc = resume if resume is not None else (0, np.zeros((q.channels, q.depths, n_rho)))
+        n_nodes = len(q.nodes)
+        for li in range(l0, len(q.wavelengths_nm)):
+            lam_nm = q.wavelengths_nm[li]
+            fields = np.array([g.transmittance(self.optic, lam_nm, n.u_mm, n.d_dft_mm) if n.u_mm is not None
+                               else g.transmittance_defocus(self.optic, lam_nm, q.d_ref_mm, n.psi - 1.0 / q.d_ref_mm)
+                               for n in q.nodes])
+            prof = hankel_profiles(g, fields, qgrid)
+            for row, node in enumerate(q.nodes):
+                for r in node.reads:
+                    lamd = lam_nm * 1e-6 * r.d_mm
+                    # I(rho) = |U~(rho / (lambda d))|^2 / (lambda d)^2
+                    v = np.interp(rho / lamd, qgrid, prof[row], right=0.0) / lamd**2
+                    acc[:, r.k] += (q.weights[li] * r.w)[:, None] * v[None, :]
+            if progress:
+                progress((li + 1) * n_nodes, len(q.wavelengths_nm) * n_nodes, {"lambda_nm": lam_nm, "source": "computed"})
+            if checkpoint:
+                checkpoint(li + 1, acc)
+        energy = np.array([[pixel_integrate_radial(rho, acc[c, k], window_px, pitch_um, s.oversample)
+                            for k in range(q.depths)] for c in range(q.channels)])
+        return energy, float(np.pi * self.optic.aperture_radius_mm**2)  # unit-amplitude illumination
+
+    def _walk_2d(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint):
+        import pyopencl.array as cla
+
+        from .propagate import Accumulator, MatrixDFT, PaddedFFT, chirp, choose_transform
+
+        dev = self._dev()
+        s = self.settings
+        R = self.optic.aperture_radius_mm
+        N, OS, M = s.pupil_n, s.oversample, window_px
+        delta = 2 * R / N
+        xi = (np.arange(N) + 0.5) * delta - R
+        p = pitch_um * 1e-3
+        # pad the fine grid by the largest magnification shift (plus one sample for the interpolation)
+        dev_m = max(abs(node.d_dft_mm / r.d_mm - 1.0) for node in q.nodes for r in node.reads)
+        P = int(math.ceil(dev_m * (M * OS / 2 + OS))) + 2
+        MF = M * OS + 2 * P
+        c0 = P + (M // 2) * OS - 0.5 + OS / 2  # fine index of the window centre
+        xf = (np.arange(MF) - c0) * (p / OS)
+        rdt, cdt = dev.real_dtype, dev.complex_dtype
+        out = cla.zeros(dev.queue, (q.channels, q.depths, M, M), rdt)
+        l0 = 0
+        if resume is not None:
+            l0 = resume[0]
+            out.set(np.ascontiguousarray(resume[1], dtype=rdt))
+        mft = MatrixDFT(dev, xi, xf, c0, self._gemm_provider())
+        fft = None
+        acc = Accumulator(dev, out, M, OS, q.depths)
+        reads = q.reads
+        n_nodes = len(q.nodes)
+        self.transforms_used = {}
+        for li in range(l0, len(q.wavelengths_nm)):
+            lam_nm = q.wavelengths_nm[li]
+            lam = lam_nm * 1e-6
+            if q.shared:  # used once per batch: not kept (a broadband table has 31 of them)
+                t = self._pupil_source().pupil(lam_nm, q.d_ref_mm)
+                how, est = choose_transform(s, R, lam_nm, q.d_ref_mm, pitch_um, M)
+                log.debug("%.1f nm: %s (estimated mft %.1f ms, fft %.1f ms)", lam_nm, how, est["mft"] * 1e3, est["fft"] * 1e3)
+            else:
+                t = self.pupil(lam_nm, q.d_ref_mm)
+                how = "fft" if s.transform == "fft" else "mft"
+            self.transforms_used[lam_nm] = how
+            if how == "fft" and fft is None:
+                fft = PaddedFFT(dev, s, R, pitch_um)
+            tr = fft if how == "fft" else mft
+            acc.set_weights(np.array([q.weights[li] * r.w * (delta * delta / (lam * r.d_mm)) ** 2 * (p / OS) ** 2
+                                      for _, r in reads]))
+            ri = 0
+            for n, node in enumerate(q.nodes):
+                c_host = chirp(xi, node.psi - 1.0 / q.d_ref_mm, lam_nm, cdt)
+                F, Fn, g0, step = tr.field(t, c_host, lam_nm, node.d_dft_mm)
+                for r in node.reads:
+                    acc.add(F, Fn, g0, step * node.d_dft_mm / r.d_mm, tr.wrap, r.k, ri)
+                    ri += 1
+                if progress:
+                    progress(li * n_nodes + n + 1, len(q.wavelengths_nm) * n_nodes, {"lambda_nm": lam_nm, "source": "computed"})
+            if checkpoint:
+                checkpoint(li + 1, out.get())
+        return out.get().astype(np.float64), float(np.pi * R * R)
+
+    # -- resources --------------------------------------------------------------------------------
+    def _dev(self):
+        if self._device is None:
+            from ..device import select_device
+
+            self._device = select_device(precision=self.settings.precision)
+        return self._device
+
+    def _pupil_source(self):
+        if self._pupils is None:
+            from .propagate import Pupils
+
+            self._pupils = Pupils(self.optic, self.settings, self._dev())
+        return self._pupils
+
+    def _gemm_provider(self):
+        if self._gemm is None:
+            from .propagate import Gemm
+
+            self._gemm = Gemm(self._dev(), self.settings.gemm)
+        return self._gemm

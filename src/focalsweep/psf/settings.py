@@ -1,0 +1,43 @@
+"""PSF accuracy settings and their presets (every knob has a measured error-versus-time row in
+bench/results/psf-*.md)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+from ..errors import ConfigError
+
+
+@dataclass(frozen=True)
+class PSFSettings:
+    pupil_n: int = 1024  # 2D pupil samples per side
+    subsamples: int = 4  # sub-samples per pupil sample side (2D) / per annulus (radial)
+    radial_annuli: int = 2000
+    wavelength_samples: int = 5
+    sweep_factor: float = 2.0  # sweep samples = factor x (sweep in 1/d) / (lambda / a^2), >= 3
+    sweep_samples: int | None = None  # explicit count overrides the factor
+    oversample: int = 3  # fine samples per pixel side
+    precision: str = "float32"
+    method: str = "auto"  # auto | radial | 2d
+    gemm: str = "auto"  # auto | host | opencl
+    share: bool = True  # share propagations between (depth, sensor position) pairs with equal 1/u + 1/d
+    transform: str = "auto"  # shared 2D path: mft (matrix DFT onto the window) | fft (zero-padded FFT) | auto (by cost)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=3, sweep_factor=1.0, oversample=2),
+    "default": PSFSettings(),
+    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=9, sweep_factor=4.0, oversample=5),
+}
+
+
+def preset(name: str, **overrides) -> PSFSettings:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown accuracy preset {name!r}; use {', '.join(PRESETS)}.")
+    try:
+        return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+    except TypeError as exc:
+        raise ConfigError(f"unknown PSF setting: {exc}") from None
