@@ -115,7 +115,7 @@ def main(argv=None):
         sw = res["software"]
         dev = np.array([r[0] - r[1] for r in sw if r[1] is not None])
     ratio = np.median(np.abs([r[0] for r in res["poll"]])) / max(np.median(np.abs([r[0] for r in res["software"]])), 1e-6)
-    L = [f"# Sweep capture timing on the stage simulator (pty, real time)", "",
+    L = ["# Sweep capture timing on the stage simulator (pty, real time)", "",
          f"- date {_dt.date.today()}; focalsweep {__version__}; python {platform.python_version()}; {platform.machine()}",
          f"- command: `python bench/capture.py {' '.join(argv if argv is not None else sys.argv[1:])}`; "
          f"{args.sweeps} sweeps of 0.5 mm in 500 ms per mode", "",

@@ -29,7 +29,7 @@ from focalsweep.optics.thinlens import image_distance_mm, plan_sweep
 from focalsweep.psf.optic import DOEOptic, IdealLens
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.psf.table import TableBuilder
+from focalsweep.psf.builder import TableBuilder
 from focalsweep.scene.render import add_gaussian_noise, blur
 from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve

@@ -34,7 +34,7 @@ from focalsweep.psf.engine import PSFEngine
 from focalsweep.psf.settings import PRESETS, PSFSettings
 from focalsweep.psf.reference import numpy_psf
 from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
-from focalsweep.psf.table import TableBuilder
+from focalsweep.psf.builder import TableBuilder
 
 SWEEP = (50.75, 51.25)
 
@@ -155,7 +155,7 @@ def main(argv=None):
 
 def full_table(dev) -> list[str]:
     """The issue's full novem-focal table on this device, and the numpy reference's cost for it."""
-    from focalsweep.psf.table import parse_depths
+    from focalsweep.psf.ranges import parse_depths
 
     depths = parse_depths("1.5:9:11")
     sp = channel_spectra("rgb", "broadband", 31)

@@ -14,6 +14,17 @@ typedef float2 cplx_t;
 typedef float8 real8_t;
 #endif
 
+/* sn = sin(x), cs = cos(x). sincos is 1.65x faster than cos + sin on PoCL (same on Intel); the host
+ * sets FS_SINCOS=0 on Oclgrind, whose uninitialized-value check cannot follow sincos's pointer. */
+#ifndef FS_SINCOS
+#define FS_SINCOS 1
+#endif
+#if FS_SINCOS
+#define FS_SINCOS_OF(x, sn, cs) ((sn) = sincos((x), &(cs)))
+#else
+#define FS_SINCOS_OF(x, sn, cs) ((sn) = sin(x), (cs) = cos(x))
+#endif
+
 inline cplx_t c_mul(cplx_t a, cplx_t b) {
     return (cplx_t)(a.x * b.x - a.y * b.y, a.x * b.y + a.y * b.x);
 }

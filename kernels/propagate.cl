@@ -24,7 +24,9 @@ __kernel void pupil_average(__global const float *phase, __global cplx_t *t, con
                             const real_t ds, const real_t half_width, const real_t R2) {
     const int i = get_global_id(0), j = get_global_id(1);
     const int NS = N * S;
-    real_t re = 0, im = 0;
+    /* one float2 accumulator, not two scalars joined at the end: Oclgrind's uninitialized-value
+     * check reports every store of a vector literal built from scalars (a false positive) */
+    cplx_t acc = (cplx_t)(0, 0);
     for (int a = 0; a < S; ++a) {
         const int r = j * S + a;
         const real_t y = (r + (real_t)0.5) * ds - half_width;
@@ -33,15 +35,13 @@ __kernel void pupil_average(__global const float *phase, __global cplx_t *t, con
             const real_t x = (c + (real_t)0.5) * ds - half_width;
             if (x * x + y * y <= R2) {
                 const real_t ph = (real_t)phase[(size_t)r * NS + c];
-                real_t cs;
-                const real_t sn = sincos(ph, &cs);
-                re += cs;
-                im += sn;
+                real_t cs, sn;
+                FS_SINCOS_OF(ph, sn, cs);
+                acc += (cplx_t)(cs, sn);
             }
         }
     }
-    const real_t inv = (real_t)1 / (real_t)(S * S);
-    t[(size_t)j * N + i] = (cplx_t)(re * inv, im * inv);
+    t[(size_t)j * N + i] = acc * ((real_t)1 / (real_t)(S * S));
 }
 
 /* C (M x N) = A (M x K) B (K x N), complex, row-major. Global size rounded up to TILE. */

@@ -16,7 +16,10 @@ if "POCL_CACHE_DIR" not in os.environ:
     os.environ["POCL_CACHE_DIR"] = str(_pocl)
 os.environ["FOCALSWEEP_CACHE_DIR"] = tempfile.mkdtemp(prefix="focalsweep-test-cache-")
 os.environ.setdefault("MPLBACKEND", "Agg")
-for var in ("FOCALSWEEP_DEVICE", "FOCALSWEEP_FFT", "FOCALSWEEP_PRECISION", "FOCALSWEEP_DISABLE_FP64", "FOCALSWEEP_KERNEL_DIR"):
+# FOCALSWEEP_DEVICE is honoured (it picks the device of the `device` fixtures and of every solve and
+# PSF that takes the default), so the kernel and end-to-end tests can run on each implementation:
+#   FOCALSWEEP_DEVICE=Oclgrind python -m pytest tests/test_psf.py
+for var in ("FOCALSWEEP_FFT", "FOCALSWEEP_PRECISION", "FOCALSWEEP_DISABLE_FP64", "FOCALSWEEP_KERNEL_DIR"):
     os.environ.pop(var, None)
 
 
@@ -29,10 +32,11 @@ def device():
 
 @pytest.fixture(scope="session")
 def device64():
-    from focalsweep.device import list_devices, select_device
+    from focalsweep.device import select_device
 
-    if not any(i.fp64 for i in list_devices()):
-        pytest.skip("no OpenCL device with cl_khr_fp64")
+    dev = select_device()
+    if not dev.info.fp64:
+        pytest.skip(f"{dev.info.label} has no cl_khr_fp64")
     return select_device(precision="float64")
 
 

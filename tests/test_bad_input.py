@@ -12,7 +12,8 @@ import tifffile
 
 from focalsweep.errors import ConfigError
 from focalsweep.io import read_capture, write_image
-from focalsweep.psf.table import PSFTable, load_psf, parse_depths, parse_sweep, read_table, write_table
+from focalsweep.psf.ranges import parse_depths, parse_sweep
+from focalsweep.psf.table import PSFTable, load_psf, read_table, write_table
 
 R = ["reconstruct", "--iterations-tv", "3", "--iterations-cross", "2"]
 
@@ -406,7 +407,7 @@ def test_d14_damaged_or_edited_cache_entries_are_recomputed(tmp_path, monkeypatc
     from focalsweep.psf.optic import resolve_optic
     from focalsweep.psf.settings import preset
     from focalsweep.psf.spectrum import channel_spectra
-    from focalsweep.psf.table import TableBuilder
+    from focalsweep.psf.builder import TableBuilder
 
     monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "cache"))
     settings = preset("fast", share=False)
@@ -435,7 +436,7 @@ def test_d14_damaged_or_edited_cache_entries_are_recomputed(tmp_path, monkeypatc
 
 
 def test_d14_cache_key_follows_the_engine_code(monkeypatch):
-    from focalsweep.psf import table as tb
+    from focalsweep.psf import builder as tb
 
     tb.engine_identity.cache_clear()
     a = tb.engine_identity()

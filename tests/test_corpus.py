@@ -4,7 +4,6 @@ result (exit 0) — never a traceback, never a file of ours replaced or truncate
 
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np

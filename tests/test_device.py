@@ -35,6 +35,19 @@ def test_preference_gpu_then_pocl_cpu_then_cpu():
     assert [r.device_name for r in ranked] == ["gpu", "pthread", "cpu"]
 
 
+def test_a_simulator_is_never_the_default(monkeypatch):
+    """Oclgrind calls itself ACCELERATOR | CPU | GPU; installed beside PoCL it must not be chosen
+    unless asked for by name (it once became the default and ran the whole suite in simulation)."""
+    sim = _info("Oclgrind Simulator", "ACCELERATOR | ALL | CPU | DEFAULT | GPU", platform="Oclgrind", version="OpenCL 1.2")
+    pocl = _info("pthread", "CPU")
+    monkeypatch.setattr(devmod, "_all_cl_devices", lambda: [("sim", sim), ("pocl", pocl)])
+    assert devmod._pick(None)[1].device_name == "pthread"
+    assert devmod._pick("oclgrind")[1].device_name == "Oclgrind Simulator"
+    monkeypatch.setattr(devmod, "_all_cl_devices", lambda: [("sim", sim)])
+    with pytest.raises(DeviceError, match="only a simulator"):
+        devmod._pick(None)
+
+
 def test_key_is_identity_not_index():
     a = _info("pthread", "CPU", version="OpenCL 3.0 PoCL 3.0")
     b = _info("pthread", "CPU", version="OpenCL 3.0 PoCL 5.0")

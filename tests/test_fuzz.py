@@ -10,7 +10,6 @@ import math
 import os
 
 import numpy as np
-import pytest
 import tifffile
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -100,7 +99,7 @@ range_text = st.text(alphabet="0123456789.:,-+eEinfa ", max_size=16)
 @FUZZ
 @given(text=st.one_of(range_text, st.sampled_from(["1.5:9:11", "2,3,inf", "nan,2", "1:inf:3", "0:1:2", "1:2:0", "inf"])))
 def test_parse_depths(text):
-    from focalsweep.psf.table import parse_depths
+    from focalsweep.psf.ranges import parse_depths
 
     d = expect_clear(parse_depths, text)
     if d is not None:
@@ -110,7 +109,7 @@ def test_parse_depths(text):
 @FUZZ
 @given(text=st.one_of(range_text, st.sampled_from(["50.75:51.25", "51", "nan:nan", "1:0", "inf:inf", "0:1"])))
 def test_parse_sweep(text):
-    from focalsweep.psf.table import parse_sweep
+    from focalsweep.psf.ranges import parse_sweep
 
     r = expect_clear(parse_sweep, text)
     if r is not None:

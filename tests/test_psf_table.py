@@ -14,7 +14,9 @@ from focalsweep.optics.doe import tri_focal
 from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.settings import PSFSettings
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.psf.table import TableBuilder, parse_depths, parse_sweep, read_table, write_table
+from focalsweep.psf.builder import TableBuilder
+from focalsweep.psf.ranges import parse_depths, parse_sweep
+from focalsweep.psf.table import read_table, write_table
 
 FAST = PSFSettings(method="radial", radial_annuli=600, subsamples=2, wavelength_samples=2, sweep_samples=3, oversample=2)
 

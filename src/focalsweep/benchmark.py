@@ -119,7 +119,7 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     from .psf.settings import PRESETS, PSFSettings
     from .psf.reference import numpy_psf
     from .psf.spectrum import ChannelSpectrum, channel_spectra
-    from .psf.table import TableBuilder
+    from .psf.builder import TableBuilder
 
     cfg = SIZES[size]
     N, W = cfg["pupil"], cfg["window"]
@@ -259,7 +259,7 @@ def bench_pipeline(dev, size: str, repeat: int) -> list[Case]:
     from .psf.optic import DOEOptic
     from .psf.settings import PRESETS
     from .psf.spectrum import channel_spectra
-    from .psf.table import TableBuilder
+    from .psf.builder import TableBuilder
     from .scene.render import add_gaussian_noise, blur
     from .scene.scene import load_image
     from .solve import deconvolve

@@ -280,7 +280,9 @@ def psf(
     from .psf.metrics import depth_variation
     from .psf.settings import preset
     from .psf.spectrum import channel_spectra
-    from .psf.table import TableBuilder, parse_depths, parse_sweep, write_table
+    from .psf.builder import TableBuilder
+    from .psf.ranges import parse_depths, parse_sweep
+    from .psf.table import write_table
 
     from .paths import check_output_file
 

@@ -23,7 +23,7 @@ from .psf.metrics import depth_variation
 from .psf.optic import DOEOptic
 from .psf.settings import preset
 from .psf.spectrum import channel_spectra
-from .psf.table import TableBuilder
+from .psf.builder import TableBuilder
 from .scene.render import add_gaussian_noise, blur
 from .scene.scene import load_image
 from .solve import deconvolve

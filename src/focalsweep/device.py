@@ -94,6 +94,12 @@ class DeviceInfo:
         return "GPU" in self.device_type
 
     @property
+    def is_simulator(self) -> bool:
+        """Oclgrind: a device simulator for checking kernels, which calls itself every device type
+        (GPU included) and runs orders of magnitude slower; chosen only by name."""
+        return "oclgrind" in self.platform_name.lower()
+
+    @property
     def is_pocl(self) -> bool:
         return "portable computing language" in self.platform_name.lower() or "pocl" in (
             self.platform_version.lower()
@@ -169,6 +175,8 @@ def list_devices() -> list[DeviceInfo]:
 
 
 def _rank(info: DeviceInfo) -> int:
+    if info.is_simulator:
+        return 9
     if info.is_gpu:
         return 0
     if info.is_cpu and info.is_pocl:
@@ -190,7 +198,12 @@ def _pick(pattern: str | None):
                 "Pass a substring of one of these names to --device or FOCALSWEEP_DEVICE."
             )
     else:
-        matches = devices
+        matches = [m for m in devices if not m[1].is_simulator]
+        if not matches:
+            raise DeviceError(
+                "only a simulator (Oclgrind) is installed as an OpenCL device; it is used only when asked for by "
+                "name (--device Oclgrind). Install a real runtime: pip install pocl-binary-distribution."
+            )
     matches = sorted(matches, key=lambda m: _rank(m[1]))
     best = matches[0]
     twins = [i for _, i in matches[1:] if i.label == best[1].label]
@@ -254,6 +267,9 @@ class Device:
         opts = [f"-I{kernel_dir()}"]
         fp64 = self.precision == "float64"
         opts.append(f"-DFS_FP64={1 if fp64 else 0}")
+        # Oclgrind's uninitialized-value check cannot follow sincos's private output pointer (it
+        # stops with "Work item needed to access private memory"): cos and sin there instead
+        opts.append(f"-DFS_SINCOS={0 if 'oclgrind' in self.info.platform_name.lower() else 1}")
         for name, value in sorted((defines or {}).items()):
             opts.append(f"-D{name}={value}" if value is not None else f"-D{name}")
         if self.fast_math:

@@ -20,7 +20,6 @@ format, CFA, trigger mode, exposure, read back, never assumed) and ``close()``.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field

@@ -269,7 +269,7 @@ class ZaberSimulator:
         return self.frozen_until is not None
 
     def handle(self, raw: bytes) -> list[bytes]:
-        f, m = self.faults, self.model
+        f = self.faults
         self.tick()
         self.log.append(raw.decode("ascii", "replace").strip())
         try:

@@ -185,11 +185,10 @@ class PSFEngine:
         c0 = P + (M // 2) * OS - 0.5 + OS / 2  # fine index of the window centre
         xf = (np.arange(MF) - c0) * (p / OS)
         rdt, cdt = dev.real_dtype, dev.complex_dtype
-        out = cla.zeros(dev.queue, (q.channels, q.depths, M, M), rdt)
-        l0 = 0
-        if resume is not None:
-            l0 = resume[0]
-            out.set(np.ascontiguousarray(resume[1], dtype=rdt))
+        # uploaded rather than cla.zeros (a fill): Oclgrind's uninitialized-value check does not
+        # count clEnqueueFillBuffer as initialization
+        l0, start = (resume[0], resume[1]) if resume is not None else (0, np.zeros((q.channels, q.depths, M, M)))
+        out = cla.to_device(dev.queue, np.ascontiguousarray(start, dtype=rdt))
         mft = MatrixDFT(dev, xi, xf, c0, self._gemm_provider())
         fft = None
         acc = Accumulator(dev, out, M, OS, q.depths)

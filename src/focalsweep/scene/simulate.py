@@ -56,7 +56,7 @@ class Simulator:
             from ..psf.optic import resolve_optic
             from ..psf.settings import preset
             from ..psf.spectrum import channel_spectra
-            from ..psf.table import TableBuilder
+            from ..psf.builder import TableBuilder
 
             sc = self.scene
             pitch = sc.sensor.pixel_pitch_um or SENSORS[sc.sensor.name].pixel_pitch_um

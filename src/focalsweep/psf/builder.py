@@ -1,0 +1,229 @@
+"""Computing PSF tables: lazily, entry by entry, with a content-addressed entry cache (so an
+interrupted run resumes with every finished entry, and tables that share entries share work).
+Entries carry a checksum and are keyed on a hash of the PSF code (``engine_identity``)."""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..paths import atomic_write
+from .table import PSFTable, check_depth
+
+log = logging.getLogger("focalsweep.psf")
+
+
+@functools.lru_cache(maxsize=1)
+def engine_identity() -> str:
+    """Hash of the code a PSF entry depends on (psf/ and optics/ sources, propagate.cl, common.h),
+    so that entries cached by another engine are never served after a change."""
+    import hashlib
+
+    from ..paths import kernel_dir
+
+    pkg = Path(__file__).resolve().parent.parent
+    files = sorted((pkg / "psf").glob("*.py")) + sorted((pkg / "optics").glob("*.py"))
+    files += [kernel_dir() / "propagate.cl", kernel_dir() / "common.h"]
+    h = hashlib.sha256(f"engine-{ENGINE_VERSION}".encode())
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+ENGINE_VERSION = 2  # raise when the meaning of a cached entry changes
+
+
+def _entry_key(optic_hash: str, spectrum, depth_m: float, sweep_mm, pitch_um: float, window_px: int, settings) -> str:
+    import hashlib
+
+    d = {
+        "optic": optic_hash, "wl": list(spectrum.wavelengths_nm), "w": list(spectrum.weights), "depth": repr(float(depth_m)),
+        "sweep": [float(s) for s in np.atleast_1d(sweep_mm)], "pitch": pitch_um, "window": window_px,
+        "settings": settings.as_dict(), "engine": engine_identity(),
+    }
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:24]
+
+
+def _entry_checksum(psf: np.ndarray, outside: float) -> str:
+    import hashlib
+
+    h = hashlib.sha256(np.ascontiguousarray(psf, dtype=np.float64).tobytes())
+    h.update(repr(float(outside)).encode())
+    return h.hexdigest()
+
+
+class TableBuilder:
+    """Computes (channel, depth) entries on request, reading finished ones from the cache."""
+
+    def __init__(self, optic, *, spectra, sweep_mm, pitch_um: float, window_px: int, settings=None, device=None,
+                 cache: bool = True):
+        from ..paths import cache_dir
+        from .optic import as_optic
+        from .engine import PSFEngine
+        from .settings import PSFSettings
+
+        self.optic = as_optic(optic)
+        self.spectra = list(spectra)
+        sw = np.atleast_1d(np.asarray(sweep_mm, dtype=np.float64))
+        if sw.size not in (1, 2) or not np.isfinite(sw).all() or (sw <= 0).any() or (sw.size == 2 and sw[1] < sw[0]):
+            raise ConfigError(f"sensor positions {sweep_mm!r} must be one distance or START <= END, finite and > 0 mm.")
+        self.sweep_mm = sweep_mm
+        if isinstance(window_px, bool) or int(window_px) != window_px or not 1 <= int(window_px) <= 8192:
+            raise ConfigError(f"the PSF window must be a whole number of pixels in 1-8192, got {window_px!r}.")
+        if not (isinstance(pitch_um, (int, float, np.floating)) and math.isfinite(pitch_um) and pitch_um > 0):
+            raise ConfigError(f"the pixel pitch must be finite and > 0 um, got {pitch_um!r}.")
+        self.pitch_um = float(pitch_um)
+        self.window_px = int(window_px)
+        self.settings = settings or PSFSettings()
+        self.engine = PSFEngine(self.optic, settings=self.settings, device=device)
+        self.cache_dir = (cache_dir() / "psf-entries") if cache else None
+        self.computed = 0  # entries propagated by this builder (not read from the cache)
+        self.checkpoint_s = 20.0  # minimum seconds between batch checkpoints
+        self.last_stats: dict = {}
+        self.damaged: list[str] = []  # cache files found damaged and recomputed
+
+    def _key(self, c: int, depth_m: float) -> str:
+        return _entry_key(self.optic.content_hash, self.spectra[c], depth_m, self.sweep_mm, self.pitch_um, self.window_px,
+                          self.settings)
+
+    def _cached(self, c: int, depth_m: float):
+        """A cached entry, verified against its checksum; a damaged or edited one is removed (with a
+        warning naming the file) and recomputed."""
+        if self.cache_dir is None:
+            return None
+        path = self.cache_dir / f"{self._key(c, depth_m)}.npz"
+        if not path.is_file():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                psf, outside, stored = z["psf"], float(z["outside"]), str(z["sha256"])
+            ok = stored == _entry_checksum(psf, outside) and psf.shape == (self.window_px, self.window_px)
+            why = "its checksum does not match its content"
+        except Exception as exc:  # noqa: BLE001 - truncated zip, missing member, bad header: all mean "damaged"
+            ok, why = False, f"it is unreadable ({type(exc).__name__}: {exc})"
+        if not ok:
+            log.warning("cached PSF entry %s is damaged (%s); it is removed and recomputed.", path, why)
+            self.damaged.append(str(path))
+            path.unlink(missing_ok=True)
+            return None
+        return psf, outside
+
+    def _store(self, c: int, depth_m: float, psf: np.ndarray, outside: float) -> None:
+        if self.cache_dir is not None:
+            psf = np.asarray(psf, dtype=np.float64)
+            _write_npz(self.cache_dir / f"{self._key(c, depth_m)}.npz", psf=psf, outside=outside,
+                       sha256=_entry_checksum(psf, outside))
+
+    def entry(self, channel_index: int, depth_m: float):
+        """(psf (M, M), energy_outside, source) for one channel and depth."""
+        depth_m = check_depth(depth_m)
+        hit = self._cached(channel_index, depth_m)
+        if hit is not None:
+            return hit[0], hit[1], "cache"
+        e = self.engine.entry(self.spectra[channel_index], depth_m, self.sweep_mm, pitch_um=self.pitch_um,
+                              window_px=self.window_px)
+        self.computed += 1
+        self._store(channel_index, depth_m, e.psf, e.energy_outside)
+        return e.psf, e.energy_outside, "computed"
+
+    def _batch(self, chans: list[int], depths: list[float], progress) -> tuple[np.ndarray, np.ndarray]:
+        """Missing entries in one shared-propagation run, checkpointed after every wavelength
+        (cache_dir()/psf-batches), so an interrupted run resumes where it stopped."""
+        import hashlib
+        import time
+
+        spectra = [self.spectra[c] for c in chans]
+        ckpt = None
+        resume = None
+        if self.cache_dir is not None:
+            bkey = hashlib.sha256(json.dumps([self._key(c, d) for c in chans for d in depths]).encode()).hexdigest()[:24]
+            ckpt = self.cache_dir.parent / "psf-batches" / f"{bkey}.npz"
+            if ckpt.is_file():
+                try:
+                    with np.load(ckpt) as z:
+                        resume = (int(z["done"]), z["acc"].copy())
+                except (OSError, ValueError, KeyError):
+                    resume = None  # unreadable checkpoint: start over (it is rewritten atomically)
+        last = [time.monotonic()]
+
+        def save(done, acc):
+            if ckpt is None or time.monotonic() - last[0] < self.checkpoint_s:
+                return
+            _write_npz(ckpt, done=done, acc=acc)
+            last[0] = time.monotonic()
+
+        fwd = None
+        if progress:
+            def fwd(n, tot, info):
+                progress(n, tot, {**info, "label": f"{''.join(s.channel for s in spectra)}: {info['lambda_nm']:.0f} nm",
+                                  "channels": [s.channel for s in spectra]})
+        psf, outside, self.last_stats = self.engine.entries(spectra, depths, self.sweep_mm, pitch_um=self.pitch_um,
+                                                             window_px=self.window_px, progress=fwd, resume=resume,
+                                                             checkpoint=save)
+        for ci, c in enumerate(chans):
+            for k, d in enumerate(depths):
+                self._store(c, d, psf[ci, k], float(outside[ci, k]))
+        if ckpt is not None:
+            ckpt.unlink(missing_ok=True)
+        return psf, outside
+
+    def table(self, depths_m, *, progress=None) -> PSFTable:
+        """Every (channel, depth) entry: cached ones read, the rest computed, in one shared batch
+        where the engine shares propagations, else entry by entry."""
+        depths_m = [check_depth(d, "a table depth") for d in depths_m]
+        if len(set(depths_m)) != len(depths_m) or not depths_m:
+            raise ConfigError(f"table depths {depths_m} must be distinct and at least one.")
+        C, D = len(self.spectra), len(depths_m)
+        psf = np.zeros((C, D, self.window_px, self.window_px))
+        outside = np.zeros((C, D))
+        missing = []
+        for c in range(C):
+            for k, dm in enumerate(depths_m):
+                hit = self._cached(c, dm)
+                if hit is None:
+                    missing.append((c, k))
+                else:
+                    psf[c, k], outside[c, k] = hit
+        if missing and self.engine.shares(self.sweep_mm):
+            chans = sorted({c for c, _ in missing})
+            ks = sorted({k for _, k in missing})
+            p, o = self._batch(chans, [depths_m[k] for k in ks], progress)  # every channel in one batch
+            self.computed += len(missing)  # (the batch's rectangle may redo a cached one)
+            for ci, c in enumerate(chans):
+                psf[c, ks], outside[c, ks] = p[ci], o[ci]
+        else:
+            n = C * D - len(missing)
+            for c, k in missing:
+                psf[c, k], outside[c, k], src = self.entry(c, depths_m[k])
+                n += 1
+                if progress:
+                    dm = depths_m[k]
+                    progress(n, C * D, {"channel": self.spectra[c].channel, "depth_m": dm, "source": src,
+                                        "label": f"{self.spectra[c].channel} @ {dm:.2f} m"})
+        attrs = {
+            "optic": self.optic.name, "optic_hash": self.optic.content_hash, "pitch_um": self.pitch_um,
+            "window_px": self.window_px, "sweep_mm": [float(s) for s in np.atleast_1d(self.sweep_mm)],
+            "method": self.engine.method, "settings": self.settings.as_dict(),
+            "spectra": [{"channel": s.channel, "wavelengths_nm": s.wavelengths_nm, "weights": s.weights} for s in self.spectra],
+            "energy_outside": outside.tolist(),
+        }
+        from .. import __version__
+
+        attrs["code_version"] = __version__
+        return PSFTable(psf, np.asarray(depths_m, dtype=np.float64), "".join(s.channel for s in self.spectra), attrs)
+
+
+def _write_npz(path: Path, **arrays) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    with atomic_write(path, "wb") as fh:
+        fh.write(buf.getvalue())
