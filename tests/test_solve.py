@@ -266,3 +266,26 @@ def test_thousand_iterations_no_drift_or_overflow(device):
     assert all(b_ <= a_ * 1.05 for a_, b_ in zip(seen, seen[1:])) and seen[-1] < 1e-4
     o300 = deconvolve(b, disk(2), device=device, iterations_tv=300, clip=False)
     assert abs(psnr(np.clip(out, 0, 1), gt) - psnr(np.clip(o300, 0, 1), gt)) < 0.05
+
+
+def test_operators_adjoint_and_laplacian_spectrum():
+    """D^T is the adjoint of D (dot test, as pylops does), and the spectrum of D^T D used by every
+    Fourier-domain update equals the FFT of the 5-point stencil it stands for (not the same
+    function on both sides of the end-to-end comparison)."""
+    import scipy.fft as sfft
+
+    from focalsweep.solve.operators import grad, grad_adjoint, laplacian_spectrum
+
+    rng = np.random.default_rng(5)
+    for H, W in [(7, 10), (16, 16), (9, 5)]:
+        x = rng.standard_normal((H, W))
+        q = rng.standard_normal((2, H, W))
+        assert abs(np.vdot(grad(x), q) - np.vdot(x, grad_adjoint(q))) < 1e-12 * np.abs(x).sum() * np.abs(q).sum()
+        stencil = np.zeros((H, W))
+        stencil[0, 0] = 4
+        stencil[0, 1] = stencil[0, -1] = stencil[1, 0] = stencil[-1, 0] = -1
+        np.testing.assert_allclose(laplacian_spectrum((H, W)), sfft.rfft2(stencil).real, atol=1e-12)
+        np.testing.assert_allclose(np.abs(sfft.rfft2(stencil).imag), 0, atol=1e-12)
+        # and D^T D x through the spectrum equals the operators applied in space
+        np.testing.assert_allclose(sfft.irfft2(sfft.rfft2(x) * laplacian_spectrum((H, W)), s=(H, W)),
+                                   grad_adjoint(grad(x)), atol=1e-10)

@@ -31,7 +31,7 @@ import scipy.fft as sfft
 
 from ..device import Device, _cl
 from ..fft import FFTBackend
-from .reference import laplacian_spectrum
+from .operators import laplacian_spectrum
 
 Callback = Callable[[int, dict, float], None]
 

@@ -9,16 +9,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft as sfft
 
-
-def grad(x):
-    """Forward differences with periodic wrap: (..., H, W) -> (..., 2, H, W)."""
-    return np.stack([np.roll(x, -1, axis=-1) - x, np.roll(x, -1, axis=-2) - x], axis=-3)
-
-
-def grad_adjoint(q):
-    """D^T q for q of shape (..., 2, H, W)."""
-    qx, qy = q[..., 0, :, :], q[..., 1, :, :]
-    return (np.roll(qx, 1, axis=-1) - qx) + (np.roll(qy, 1, axis=-2) - qy)
+from .operators import grad, grad_adjoint, laplacian_spectrum
 
 
 def shrink(t, kappa, iso=True):
@@ -29,14 +20,6 @@ def shrink(t, kappa, iso=True):
             s = np.where(mag > kappa, 1 - kappa / np.where(mag > 0, mag, 1), 0)
         return s * t
     return np.sign(t) * np.maximum(np.abs(t) - kappa, 0)
-
-
-def laplacian_spectrum(shape, dtype=np.float64):
-    """|D^_x|^2 + |D^_y|^2 on the rfft half grid of (H, W)."""
-    H, W = shape
-    ky = 2 - 2 * np.cos(2 * np.pi * np.arange(H) / H)
-    kx = 2 - 2 * np.cos(2 * np.pi * np.arange(W // 2 + 1) / W)
-    return (ky[:, None] + kx[None, :]).astype(dtype)
 
 
 def shrink_step(img, ref, u, v, refs, kb, kg, iso=True):
@@ -119,7 +102,7 @@ def admm(b, otf, refs, *, alpha, beta, gamma, rho, iterations, ref_images=None, 
 def solve(pp, params, *, reference: str = "all", iterations=(50, 50), dtype=np.float64, workers=None, crop: bool = True):
     """Eq. 4 then Eq. 5 in numpy on a prepared problem (solve.boundary.prepare), the same schedule
     as solve.api.deconvolve: channels first, cropped to the input size unless ``crop=False``."""
-    from .api import reference_table
+    from .params import reference_table
 
     C = pp.b.shape[0]
     kw = dict(mask=pp.mask, observed=pp.observed, rho_v=params.rho_v) if pp.mask is not None else {}
