@@ -4,7 +4,11 @@
 #define FOCALSWEEP_COMMON_H
 
 #if FS_FP64
+#if defined(cl_khr_fp64)
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#elif !defined(__opencl_c_fp64)
+#error "FS_FP64=1 on a device without double precision (cl_khr_fp64): choose precision float32"
+#endif
 typedef double real_t;
 typedef double2 cplx_t;
 typedef double8 real8_t;

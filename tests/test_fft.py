@@ -162,12 +162,12 @@ def test_override_and_env(device, monkeypatch):
 
 def test_unavailable_override_is_an_error_not_a_fallback(device, monkeypatch):
     monkeypatch.setattr(fft.HostFFT, "unavailable_reason", staticmethod(lambda d: "pretend GPU"))
-    device.__dict__.pop("_fft_backends", None)
+    device.memo.pop("fft_backends", None)
     try:
         with pytest.raises(FFTError, match="pretend GPU"):
             fft.choose_backend(device, (32, 32), override="host")
     finally:
-        device.__dict__.pop("_fft_backends", None)
+        device.memo.pop("fft_backends", None)
 
 
 def test_transform_shape_pads_to_fast_size(device):

@@ -213,10 +213,6 @@ def demo(
     from .device import select_device
     from .fft import choose_backend
 
-    if fft:
-        import os
-
-        os.environ["FOCALSWEEP_FFT"] = fft  # the solver reads it; reported below
     from .paths import check_output_dir
 
     check_output_dir(out)
@@ -228,7 +224,7 @@ def demo(
     stages.append(("device + FFT choice", time.perf_counter() - t0))
     console.print(f"[bold]device[/bold]  {dev.describe()}")
     console.print(f"[bold]FFT[/bold]     {choice.describe()}")
-    res = run_demo(out, device=dev, accuracy=accuracy, grid=grid, stages=stages, rows=rows)
+    res = run_demo(out, device=dev, accuracy=accuracy, grid=grid, stages=stages, rows=rows, fft=fft)
 
     t = Table(title="Reconstruction (PSNR dB / SSIM), 0.5 % noise")
     for col in ("lens", "image", "depth", "degraded", "TV only", "TV + cross"):

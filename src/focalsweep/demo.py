@@ -39,7 +39,8 @@ def load_images(rows: int = 256):
 
 
 def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
-             stages=None, rows: int = 256) -> dict:
+             stages=None, rows: int = 256, fft: str | None = None) -> dict:
+    """The whole pipeline (see cli.demo); ``fft`` forces the solver's FFT backend (None: measured)."""
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
     stages = stages if stages is not None else []
@@ -94,8 +95,8 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
             k = depths.index(depth)
             psf = t.psf[:, k]
             cap = captures[(d.name, name)]
-            tv = deconvolve(cap, psf, channel_axis=-1, device=device, reference="none")
-            cross = deconvolve(cap, psf, channel_axis=-1, device=device, reference=ref)
+            tv = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, reference="none")
+            cross = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, reference=ref)
             recon[(d.name, name)] = (tv, cross)
             row = {"lens": d.name, "image": name, "depth_m": depth}
             for label, x in (("degraded", cap), ("tv", tv), ("cross", cross)):

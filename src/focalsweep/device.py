@@ -242,6 +242,9 @@ class Device:
         self.context = cl.Context([cl_device])
         self.queue = cl.CommandQueue(self.context)
         self._programs: dict[tuple[str, str], Any] = {}
+        # what other modules build once per device (FFT backends, reduction kernels), by owner:
+        # declared here so no module writes into another's object
+        self.memo: dict[str, dict] = {}
         self._kernels: dict[tuple[int, str], Any] = {}
         log.info("OpenCL device: %s", self.describe())
 

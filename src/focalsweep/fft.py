@@ -5,7 +5,7 @@ axes are a batch. Conventions follow numpy: the forward transform is unnormalize
 divides by ``ny * nx``; ``rfft2`` returns ``nx // 2 + 1`` columns and ``irfft2`` needs the
 output width ``nx`` (an odd width cannot be inferred from the half spectrum).
 
-Backends (see DESIGN.md, "FFT on CPU devices", for the measurements that motivate them):
+Backends (measured in bench/fft.py, results in bench/results/fft-*.md):
 
 ``host``
     scipy.fft (pocketfft, every core) on zero-copy mapped buffers. Only for CPU devices,
@@ -403,7 +403,7 @@ def get_backend(device: Device, name: str) -> FFTBackend:
     """The (per-device memoized) backend *name*; a clear error if it cannot run here."""
     if name not in _CLASSES:
         raise FFTError(f"unknown FFT backend {name!r}; choose one of {', '.join(BACKENDS)}.")
-    memo = device.__dict__.setdefault("_fft_backends", {})
+    memo = device.memo.setdefault("fft_backends", {})
     if name not in memo:
         reason = _CLASSES[name].unavailable_reason(device)
         if reason:

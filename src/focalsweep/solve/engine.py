@@ -39,7 +39,7 @@ Callback = Callable[[int, dict, float], None]
 def _reductions(device: Device):
     """The two reduction kernels of the stopping test, built once per device (building them for
     every solve cost about 0.3 s on PoCL)."""
-    memo = device.__dict__.setdefault("_admm_reductions", {})
+    memo = device.memo.setdefault("admm_reductions", {})
     key = device.precision
     if key not in memo:
         from pyopencl.reduction import ReductionKernel
