@@ -100,6 +100,11 @@ def test_interrupt_keeps_what_finished(monkeypatch, device):
     jsonschema.validate(copy.deepcopy(res), benchmark.SCHEMA)
 
 
-def test_bad_arguments():
-    r = CliRunner().invoke(app, ["bench", "--size", "XL"])
-    assert r.exit_code != 0
+def test_bad_arguments(tmp_path):
+    from focalsweep.errors import FocalSweepError
+
+    for args, what in [(["--size", "XL"], "--size must be one of S, M, L"), (["--workload", "gpu"], "--workload must be one of"),
+                       (["--repeat", "0"], "--repeat must be >= 1")]:
+        r = CliRunner().invoke(app, ["bench", *args, "--out", str(tmp_path / "b")])
+        assert isinstance(r.exception, FocalSweepError) and what in str(r.exception), (args, r.exception)
+        assert not (tmp_path / "b").exists()

@@ -136,5 +136,16 @@ def test_missing_kernel_file(device):
         device.program("nope.cl")
 
 
-def test_pocl_cache_dir_is_set(device):
-    assert os.environ.get("POCL_CACHE_DIR")
+def test_pocl_cache_dir_is_set_before_the_icd_loads(tmp_path):
+    """device.py sets POCL_CACHE_DIR (under focalsweep's cache) when the user did not, before
+    pyopencl first loads the ICDs (conftest sets it for the suite, so this runs a fresh process)."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "POCL_CACHE_DIR"}
+    env["FOCALSWEEP_CACHE_DIR"] = str(tmp_path / "fscache")
+    code = ("import os; from focalsweep.device import list_devices; list_devices(); "
+            "print(os.environ.get('POCL_CACHE_DIR', ''))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().startswith(str(tmp_path / "fscache")), out.stdout

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import subprocess
 import sys
 import zipfile
@@ -16,8 +18,19 @@ REPO = Path(__file__).resolve().parents[1]
 KERNEL_FILES = sorted(p.name for p in (REPO / "kernels").iterdir() if p.suffix in (".cl", ".h"))
 
 
-def test_repository_has_kernels():
-    assert "fft.cl" in KERNEL_FILES and "common.h" in KERNEL_FILES
+def test_each_kernel_file_has_one_owning_module():
+    """Every kernels/*.cl is built by exactly one Python module (the project's rule), and every
+    kernel file a module builds exists."""
+    src = REPO / "src" / "focalsweep"
+    owners: dict[str, list[str]] = {}
+    for f in src.rglob("*.py"):
+        for name in set(re.findall(r'kernel\(\s*"([A-Za-z0-9_]+\.cl)"', f.read_text())):
+            owners.setdefault(name, []).append(str(f.relative_to(src)))
+    cl_files = [k for k in KERNEL_FILES if k.endswith(".cl")]
+    assert "common.h" in KERNEL_FILES and cl_files
+    assert sorted(owners) == cl_files, (owners, cl_files)
+    for name, mods in owners.items():
+        assert len(mods) == 1, f"{name} is built by {mods}: one module owns each .cl file"
 
 
 def test_kernel_dir_found_from_checkout():

@@ -376,3 +376,26 @@ def test_spectra():
     assert min(b.wavelengths_nm) > 400 and max(b.wavelengths_nm) < 700
     with pytest.raises(ConfigError):
         channel_spectra("x")
+
+
+@pytest.mark.parametrize("lens", ["novem-focal", "tri-focal"])
+def test_2d_engine_matches_the_numpy_float64_model(device, lens):
+    """One static (lambda, u, d) entry of the 2D path against psf/reference.py's plain numpy
+    float64 model (exact spheres inside the sub-sample average, matrix DFT, bins). At u = inf the
+    models are the same (float32 against float64). For a finite u the engine applies the object-side
+    defocus as a chirp at the pupil samples, after the sub-sample average: measured 1.5e-2 / 5e-3
+    (novem / tri) at N = 128 and 7.6e-4 / 3.5e-4 at N = 512, falling as about 1/N^2."""
+    from focalsweep.psf.optic import resolve_optic
+    from focalsweep.psf.reference import numpy_psf
+
+    optic = resolve_optic(lens)
+
+    def rel(N, u_mm):
+        st = PSFSettings(method="2d", pupil_n=N, subsamples=2, oversample=2, sweep_samples=1)
+        e = PSFEngine(optic, settings=st, device=device).entry(MONO, u_mm / 1e3, 51.0, pitch_um=6.45, window_px=16)
+        ref = numpy_psf(optic, 550.0, u_mm, 51.0, N, 2, 16, 2, 6.45)
+        return np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)
+
+    assert rel(128, math.inf) < 1e-5
+    coarse, fine = rel(128, 2000.0), rel(512, 2000.0)
+    assert fine < 1e-3 and fine < coarse / 8, (coarse, fine)

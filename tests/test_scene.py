@@ -17,13 +17,14 @@ from focalsweep.scene.simulate import Simulator, _smear
 BASE = dict(image="skimage:astronaut", rows=48, lens="tri-focal", accuracy="fast", window_px=16)
 
 
-def test_constant_depth_mono_needs_one_entry_per_channel():
+def test_constant_depth_mono_needs_one_entry_per_channel(tmp_path, monkeypatch):
     for channels, n in (("mono", 1), ("rgb", 3)):
+        monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / channels))  # its own cache: nothing cached
         sc = Scene(**BASE, channels=channels, depth_m=2.7)
         sim = Simulator(sc)
         img, meta = sim.run()
         assert len(sim.plan.psf_entries) == n
-        assert sim.propagated <= n  # fewer when entries are already cached (mono's g is rgb's g)
+        assert sim.propagated == n
         assert img.shape == ((48, 48) if channels == "mono" else (48, 48, 3))
 
 

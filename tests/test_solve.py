@@ -199,24 +199,45 @@ def test_degenerate_images(device, kind):
         np.testing.assert_allclose(out, img, atol=1e-3)
 
 
+def _numpy_solve(img, psf, iterations, fft_backend="host"):
+    """The float64 numpy reference of the same solve (boundary 'unknown', Eq. 4 only)."""
+    from focalsweep.solve.boundary import prepare
+    from focalsweep.solve.params import SolverParams
+    from focalsweep.solve.reference import solve
+
+    pp = prepare(np.asarray(img, np.float64)[None], psf[None], fft_backend, unknown=True)
+    return np.clip(solve(pp, SolverParams().resolved(), reference="none", iterations=(iterations, 0))[0], 0, 1)
+
+
+def _agree(out, img, psf, iterations, info):
+    ref = _numpy_solve(img, psf, iterations, info["fft_backend"])
+    assert np.abs(out - ref).max() < 2e-3, np.abs(out - ref).max()
+
+
 @pytest.mark.parametrize("shape", [(1, 57), (57, 1), (1, 1), (31, 47), (30, 47)])
 def test_odd_thin_and_prime_shapes(device, shape):
     img = RNG.random(shape)
-    out = deconvolve(img, disk(2), device=device, iterations_tv=10)
-    assert out.shape == shape and np.isfinite(out).all()
+    info: dict = {}
+    out = deconvolve(img, disk(2), device=device, iterations_tv=10, info=info)
+    assert out.shape == shape
+    _agree(out, img, disk(2), 10, info)
 
 
 @pytest.mark.slow
 def test_prime_sized_large_image(device):
     img = RNG.random((1031, 1297)).astype(np.float32)
-    out = deconvolve(img, disk(2), device=device, iterations_tv=3)
-    assert out.shape == (1031, 1297) and out.dtype == np.float32 and np.isfinite(out).all()
+    info: dict = {}
+    out = deconvolve(img, disk(2), device=device, iterations_tv=3, info=info)
+    assert out.shape == (1031, 1297) and out.dtype == np.float32
+    _agree(out, img, disk(2), 3, info)
 
 
 def test_psf_larger_than_image(device):
     img = RNG.random((9, 11))
-    out = deconvolve(img, disk(12), device=device, iterations_tv=10)
-    assert out.shape == img.shape and np.isfinite(out).all()
+    info: dict = {}
+    out = deconvolve(img, disk(12), device=device, iterations_tv=10, info=info)
+    assert out.shape == img.shape
+    _agree(out, img, disk(12), 10, info)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])

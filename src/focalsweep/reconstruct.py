@@ -25,21 +25,23 @@ from .psf.table import load_psf
 from .solve.api import SolverParams, deconvolve, deconvolve_tiled
 
 
-def bytes_per_pixel(channels: int, refs: int, itemsize: int) -> int:
-    """Device memory of the solver per padded pixel (see solve/engine.py's buffers)."""
-    real = 3 + 4 + 2 * max(refs, 1) + 5  # img, ref, r, u(2), q(2), v(2M), kx, dv, wb, s, den/2...
-    cplx = 2 + 2 + 2  # R, S, otf/ktb half spectra (about half a complex per pixel each)
-    return channels * (real + cplx) * itemsize
+def bytes_per_pixel(channels: int, refs: int, itemsize: int) -> float:
+    """Device memory of the solver per padded pixel, as the engine allocates it (unknown boundary,
+    the default and the larger model), measured on a 64 x 64 grid."""
+    from .solve.engine import ADMMEngine
+
+    return ADMMEngine.device_bytes(channels, 64, 64, refs, True, itemsize) / (64 * 64)
 
 
 def auto_tile(shape, channels: int, dev, psf_support: int) -> int | None:
     """A tile size when the whole image would not fit in half the device memory, else None."""
     H, W = shape
-    need = (H + 2 * psf_support) * (W + 2 * psf_support) * bytes_per_pixel(channels, channels - 1, dev.real_dtype.itemsize)
+    per_px = bytes_per_pixel(channels, channels - 1, dev.real_dtype.itemsize)
+    need = (H + 2 * psf_support) * (W + 2 * psf_support) * per_px
     budget = min(dev.info.global_mem_bytes // 2, dev.info.max_alloc_bytes * 4)
     if need <= budget:
         return None
-    side = int(np.sqrt(budget / bytes_per_pixel(channels, channels - 1, dev.real_dtype.itemsize))) - 2 * psf_support
+    side = int(np.sqrt(budget / per_px)) - 2 * psf_support
     return max(side, 4 * psf_support)
 
 

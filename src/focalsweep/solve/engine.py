@@ -55,6 +55,25 @@ def _reductions(device: Device):
 
 
 class ADMMEngine:
+    @staticmethod
+    def buffer_shapes(C: int, H: int, W: int, M: int, unknown: bool) -> dict[str, tuple[tuple, str]]:
+        """Every device buffer of a solve on a (C, H, W) padded grid with M references per channel:
+        name -> (shape, "real" | "complex"). The engine allocates exactly these."""
+        wh = W // 2 + 1
+        out = {"img": ((C, H, W), "real"), "ref": ((C, H, W), "real"), "u": ((C, 2, H, W), "real"),
+               "v": ((C, max(M, 1), 2, H, W), "real"), "qf": ((C, 2, H, W), "real"), "r": ((C, H, W), "real"),
+               "R": ((C, H, wh), "complex"), "ktb": ((C, H, wh), "complex"), "den": ((C, H, wh), "real")}
+        if unknown:
+            out.update(kx=((C, H, W), "real"), dv=((C, H, W), "real"), wb=((C, H, W), "real"), wm=((H, W), "real"),
+                       s=((C, H, W), "real"), S=((C, H, wh), "complex"), otf=((C, H, wh), "complex"))
+        return out
+
+    @classmethod
+    def device_bytes(cls, C: int, H: int, W: int, M: int, unknown: bool, itemsize: int) -> int:
+        """Device memory of those buffers (itemsize of the real type; complex is twice that)."""
+        return sum(int(np.prod(shape)) * itemsize * (2 if kind == "complex" else 1)
+                   for shape, kind in cls.buffer_shapes(C, H, W, M, unknown).values())
+
     def __init__(self, device: Device, fft: FFTBackend, b_pad: np.ndarray, refs: np.ndarray, *, iso: bool = True,
                  mask: np.ndarray | None = None, observed: np.ndarray | None = None):
         _cl()  # configures the PoCL cache before pyopencl is imported
@@ -73,28 +92,16 @@ class ADMMEngine:
         # B = FFT(b), once, float64, host; only the mirror model's alpha conj(K) B needs it
         self._B = sfft.rfft2(self._b) if mask is None else None
         q = self.queue
-        wh = W // 2 + 1
+        shapes = self.buffer_shapes(C, H, W, self.M, mask is not None)
+        for name, (shape, kind) in shapes.items():
+            if name != "img":
+                setattr(self, name, cla.zeros(q, shape, rdt if kind == "real" else cdt))
         self.img = cla.to_device(q, self._b.astype(rdt))
-        self.ref = cla.zeros(q, (C, H, W), rdt)
-        self.u = cla.zeros(q, (C, 2, H, W), rdt)
-        self.v = cla.zeros(q, (C, max(self.M, 1), 2, H, W), rdt)
-        self.qf = cla.zeros(q, (C, 2, H, W), rdt)
-        self.r = cla.zeros(q, (C, H, W), rdt)
-        self.R = cla.zeros(q, (C, H, wh), cdt)
-        self.ktb = cla.zeros(q, (C, H, wh), cdt)
-        self.den = cla.zeros(q, (C, H, wh), rdt)
         self.refs = cla.to_device(q, np.full((C, max(self.M, 1)), -1, np.int32))
         self.unknown = mask is not None
         if self.unknown:
             self._mask = np.asarray(mask, dtype=np.float64)
             self._obs = np.asarray(observed, dtype=np.float64) * self._mask
-            self.kx = cla.empty(q, (C, H, W), rdt)
-            self.dv = cla.zeros(q, (C, H, W), rdt)
-            self.wb = cla.zeros(q, (C, H, W), rdt)
-            self.wm = cla.zeros(q, (H, W), rdt)
-            self.s = cla.zeros(q, (C, H, W), rdt)
-            self.S = cla.zeros(q, (C, H, wh), cdt)
-            self.otf = cla.zeros(q, (C, H, wh), cdt)
             self._kx_valid = False
         else:  # small placeholders for the unused kernel arguments
             self.kx = self.dv = self.wb = self.wm = self.s = cla.zeros(q, 1, rdt)
