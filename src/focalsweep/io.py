@@ -172,9 +172,7 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
             notes.append(f"{int((raw > white).sum())} pixel(s) above the white level {white:g}")
     else:
         img = raw.astype(np.float64)
-        if not np.isfinite(img).all():
-            pass  # the solver's check names the count and the first location
-        else:
+        if np.isfinite(img).all():  # (non-finite values: the solver's check names the count and location)
             lo, hi = float(img.min()), float(img.max())
             outside = float(((img < -0.05) | (img > 1.05)).mean())
             if hi > 1.5 or lo < -0.5 or outside > 0.01:

@@ -18,8 +18,7 @@ import numpy as np
 
 from .device import select_device
 from .errors import ConfigError, FocalSweepError
-from .io import RECON_SUFFIX, read_capture, write_image
-from .io import find_captures
+from .io import RECON_SUFFIX, find_captures, read_capture, write_image
 from .paths import check_output_dir
 from .psf.table import load_psf
 from .solve.api import SolverParams, deconvolve, deconvolve_tiled
