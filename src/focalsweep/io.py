@@ -138,12 +138,12 @@ def read_image_array(path: str | Path) -> np.ndarray:
                           "it may be truncated or of another format.") from None
     raw = np.asarray(raw)
     if raw.dtype.kind == "c":
-        raise ConfigError(f"{path} holds complex values ({raw.dtype}); a capture is an intensity: save its real "
+        raise ConfigError(f"{path} holds complex values ({raw.dtype}); an image is an intensity: save its real "
                           "(or absolute) part.")
     if raw.dtype.kind not in "uifb":
         raise ConfigError(f"{path} holds {raw.dtype} data, not pixel values; save a numeric array.")
     if raw.size == 0 or raw.ndim < 2:
-        raise ConfigError(f"{path} holds an array of shape {raw.shape}; a capture is H x W or H x W x C.")
+        raise ConfigError(f"{path} holds an array of shape {raw.shape}; an image is H x W or H x W x C (a PSF array: H x W or C x H x W).")
     return raw
 
 
