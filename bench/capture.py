@@ -32,6 +32,7 @@ from focalsweep.capture.runner import SweepSettings, run_sweep
 from focalsweep.capture.simulator import PtyServer, StageModel, ZaberSimulator
 from focalsweep.capture.stage import ZaberStage
 from focalsweep.capture.store import CaptureStore
+from focalsweep.paths import write_text_atomic
 
 START = 10.0
 
@@ -128,7 +129,7 @@ def main(argv=None):
          f"The jitter the runner logs for software gating (from its position log) differs from the true error by "
          f"median {np.median(np.abs(dev)):.3f} ms, max {np.abs(dev).max():.3f} ms."]
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "capture.md").write_text("\n".join(L) + "\n")
+    write_text_atomic(args.out / "capture.md", "\n".join(L) + "\n")
     print("\n".join(L[-3:]))
     print(f"wrote {args.out / 'capture.md'}")
 

@@ -26,10 +26,11 @@ from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import image_distance_mm, plan_sweep
+from focalsweep.paths import save_figure, write_text_atomic
+from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic, IdealLens
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.psf.builder import TableBuilder
 from focalsweep.scene.render import add_gaussian_noise, blur
 from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve
@@ -66,7 +67,7 @@ def main(argv=None):
             t = TableBuilder(optic, spectra=spectra, sweep_mm=sweep, pitch_um=PITCH_UM, window_px=WINDOW_PX,
                              settings=settings, device=dev).table(depths)
             scores = []
-            for k, dep in enumerate(depths):
+            for k in range(len(depths)):
                 cap = np.clip(add_gaussian_noise(blur(img, t.psf[:, k]), sigma, rng), 0, 1)
                 if recon:
                     cap = deconvolve(cap, t.psf[:, k], channel_axis=-1, device=dev, reference=recon)
@@ -88,7 +89,7 @@ def main(argv=None):
         lines.append("")
     lines.append("![PSNR against depth](dof.png)")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "dof.md").write_text("\n".join(lines) + "\n")
+    write_text_atomic(args.out / "dof.md", "\n".join(lines) + "\n")
     plot(rows, args.out / "dof.png")
     print("\n".join(lines))
 
@@ -110,7 +111,7 @@ def plot(rows, path):
         ax.set_title(f"{rng_[0]:g}–{rng_[1]:g} m")
         ax.legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 

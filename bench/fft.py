@@ -15,9 +15,7 @@ import argparse
 import datetime as _dt
 import os
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +24,8 @@ import scipy.fft
 
 from focalsweep import __version__, fft
 from focalsweep.device import select_device
+from focalsweep.paths import write_text_atomic
+from focalsweep.timing import measure
 
 SIZES = [(1024, 1024), (1024, 1536), (1036, 1384), (1080, 1440), (2048, 2048)]
 
@@ -33,13 +33,8 @@ SIZES = [(1024, 1024), (1024, 1536), (1036, 1384), (1080, 1440), (2048, 2048)]
 def time_scipy(shape, repeat, workers):
     rng = np.random.default_rng(0)
     x = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(np.complex64)
-    scipy.fft.fft2(x, workers=workers)
-    t = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        scipy.fft.fft2(x, workers=workers)
-        t.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(t), (max(t) - min(t))
+    st = measure(lambda: scipy.fft.fft2(x, workers=workers), repeat)[1]
+    return st["median_s"] * 1e3, (st["max_s"] - st["min_s"]) * 1e3
 
 
 def main(argv=None):
@@ -70,7 +65,8 @@ def main(argv=None):
     lines = [
         f"# FFT backends vs scipy.fft — {dev.info.device_name}",
         "",
-        f"- date: {_dt.date.today()}; focalsweep {__version__}; python {platform.python_version()}; numpy {np.__version__}; scipy {scipy.__version__}",
+        f"- date: {_dt.date.today()}; focalsweep {__version__}; python {platform.python_version()}; "
+        f"numpy {np.__version__}; scipy {scipy.__version__}",
         f"- device: {dev.describe()}",
         f"- reference: scipy.fft.fft2 on host memory, complex64, {workers} workers; {args.repeat} repeats, median",
         f"- command: `python bench/fft.py {' '.join(argv if argv is not None else sys.argv[1:])}`",
@@ -91,7 +87,7 @@ def main(argv=None):
         "device-side FFT costs on this device. Non-smooth sizes (1036 = 4·7·37) are why callers",
         "pad to `fft.fast_shape` (1080×1440 for the host and VkFFT, powers of two for reikna).",
     ]
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")
     print(f"wrote {path}")
 
 

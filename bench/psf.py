@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import math
 import platform
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -29,24 +27,16 @@ import numpy as np
 from focalsweep import __version__
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
-from focalsweep.psf.optic import DOEOptic
-from focalsweep.psf.engine import PSFEngine
-from focalsweep.psf.settings import PRESETS, PSFSettings
-from focalsweep.psf.reference import numpy_psf
-from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
+from focalsweep.paths import save_figure, write_text_atomic
 from focalsweep.psf.builder import TableBuilder
+from focalsweep.psf.engine import PSFEngine
+from focalsweep.psf.optic import DOEOptic
+from focalsweep.psf.reference import numpy_psf
+from focalsweep.psf.settings import PRESETS, PSFSettings
+from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
+from focalsweep.timing import timed
 
 SWEEP = (50.75, 51.25)
-
-
-def timed(f, repeat=1):
-    best = math.inf
-    out = None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = f()
-        best = min(best, time.perf_counter() - t0)
-    return out, best
 
 
 def main(argv=None):
@@ -64,7 +54,7 @@ def main(argv=None):
         L = full_table(dev)
         args.out.mkdir(parents=True, exist_ok=True)
         path = args.out / f"psf-full-{tag}.md"
-        path.write_text("\n".join([f"# PSF engine, full table — {dev.info.device_name}", "",
+        write_text_atomic(path, "\n".join([f"# PSF engine, full table — {dev.info.device_name}", "",
                                     f"- date {_dt.date.today()}; focalsweep {__version__}; numpy {np.__version__}",
                                     f"- device: {dev.describe()}", "- command: `python bench/psf.py --full-only`"] + L) + "\n")
         print(f"wrote {path}")
@@ -86,7 +76,8 @@ def main(argv=None):
         _, t_pupil = timed(lambda: PSFEngine(novem, settings=st, device=dev).pupil(550.0, 51.0))
         rel = np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)
         L.append(f"| novem-focal | 2d (pupil shared) | {N}² × 4² | {t_ours:.3f} | {t_ref:.3f} | {t_ref / t_ours:.1f}× | {rel:.2e} |")
-        L.append(f"| novem-focal | 2d (incl. pupil synthesis) | {N}² × 4² | {t_ours + t_pupil:.3f} | {t_ref:.3f} | {t_ref / (t_ours + t_pupil):.1f}× | |")
+        L.append(f"| novem-focal | 2d (incl. pupil synthesis) | {N}² × 4² | {t_ours + t_pupil:.3f} | {t_ref:.3f} | "
+                 f"{t_ref / (t_ours + t_pupil):.1f}× | |")
         print(L[-2], "\n", L[-1])
     st = PSFSettings(method="radial", oversample=3, sweep_samples=1)
     eng = PSFEngine(tri, settings=st)
@@ -149,7 +140,7 @@ def main(argv=None):
     ]
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"psf-{tag}.md"
-    path.write_text("\n".join(head + L + ["", "![error against time](psf-accuracy.png)"]) + "\n")
+    write_text_atomic(path, "\n".join(head + L + ["", "![error against time](psf-accuracy.png)"]) + "\n")
     print(f"wrote {path}")
 
 
@@ -207,7 +198,7 @@ def plot(rows, out: Path):
     ax.legend(fontsize=7)
     fig.tight_layout()
     out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "psf-accuracy.png")
+    save_figure(fig, out / "psf-accuracy.png")
     plt.close(fig)
 
 

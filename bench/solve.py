@@ -20,40 +20,26 @@ import argparse
 import datetime as _dt
 import os
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
-import scipy.signal as ss
 
 from focalsweep import __version__
 from focalsweep.device import select_device
 from focalsweep.fft import choose_backend
+from focalsweep.paths import save_figure, write_text_atomic
 from focalsweep.solve import deconvolve
 from focalsweep.solve import reference as ref
 from focalsweep.solve.api import SolverParams, reference_table
 from focalsweep.solve.boundary import prepare
 from focalsweep.solve.engine import ADMMEngine
-
-
-def disk(r):
-    y, x = np.mgrid[-r : r + 1, -r : r + 1]
-    p = (x**2 + y**2 <= r * r).astype(float)
-    return p / p.sum()
+from focalsweep.timing import interleaved, measure, timed
+from focalsweep.workloads import SOLVE_RADII, solve_workload
 
 
 def workload(shape, seed=0):
-    from skimage import data, transform
-
-    H, W = shape
-    psfs = [np.pad(disk(r), 5 - r) for r in (3, 4, 5)]
-    scene = transform.resize(data.astronaut().astype(np.float64) / 255, (H + 10, W + 10, 3), anti_aliasing=True)
-    cap = np.stack([ss.fftconvolve(scene[..., c], psfs[c], mode="valid") for c in range(3)], -1)
-    rng = np.random.default_rng(seed)
-    cap = cap + 0.005 * rng.standard_normal(cap.shape)
-    return cap, scene[5:-5, 5:-5], psfs
+    return solve_workload(shape, seed=seed)
 
 
 def psnr(a, b):
@@ -77,17 +63,13 @@ def per_iteration(dev, backend, b, otf, kw, p, workers, repeat, n=5):
     for phase, use_refs, gamma in (("eq4", False, 0.0), ("eq5", True, p.gamma)):
         eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=use_refs)
         eng.run(1, beta=1, gamma=gamma, rho=p.lam)  # warm-up (kernel build)
-        ours, theirs = [], []
         r = refs if use_refs else np.full((C, 1), -1)
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            ref.admm(b, otf, r, alpha=p.mu, beta=1, gamma=gamma, rho=p.lam, iterations=n, dtype=np.float32,
-                     workers=workers, ref_images=b, **kw)
-            theirs.append((time.perf_counter() - t0) / n)
-            t0 = time.perf_counter()
-            eng.run(n, beta=1, gamma=gamma, rho=p.lam)
-            ours.append((time.perf_counter() - t0) / n)
-        out[phase] = (statistics.median(ours), statistics.median(theirs))
+        t = interleaved({
+            "theirs": lambda r=r, gamma=gamma: ref.admm(b, otf, r, alpha=p.mu, beta=1, gamma=gamma, rho=p.lam, iterations=n,
+                                                       dtype=np.float32, workers=workers, ref_images=b, **kw),
+            "ours": lambda gamma=gamma: eng.run(n, beta=1, gamma=gamma, rho=p.lam),
+        }, repeat, warmup=False)
+        out[phase] = (t["ours"]["median_s"] / n, t["theirs"]["median_s"] / n)
     # split of one Eq. 5 iteration: FFTs alone vs the whole step
     eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=True)
     nx = b.shape[-1]
@@ -100,13 +82,8 @@ def per_iteration(dev, backend, b, otf, kw, p, workers, repeat, n=5):
         eng.fft.irfft2(eng.R, nx, eng.img, destroy_input=True)
         eng.queue.finish()
 
-    t_fft = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            ffts()
-        t_fft.append((time.perf_counter() - t0) / n)
-    out["fft_share"] = statistics.median(t_fft)
+    t_fft = measure(lambda: [ffts() for _ in range(n)], repeat, warmup=False)[1]["median_s"] / n
+    out["fft_share"] = t_fft
     return out
 
 
@@ -127,15 +104,11 @@ def main(argv=None):
     lines_iter, lines_full, sweep = [], [], []
     for boundary in ("mirror", "unknown"):
         # whole solve, 50 + 50, end to end
-        t0 = time.perf_counter()
-        ref_img, (b, otf, kw, plan) = reference_solve(cap, psfs, p, boundary, workers)
-        t_ref = time.perf_counter() - t0
+        (ref_img, (b, otf, kw, plan)), t_ref = timed(lambda: reference_solve(cap, psfs, p, boundary, workers))
         deconvolve(cap[:64, :64], psfs, channel_axis=-1, device=dev, boundary=boundary,
                    iterations_tv=1, iterations_cross=1)  # warm-up: kernel builds, FFT choice
         info = {}
-        t0 = time.perf_counter()
-        ours = deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary, info=info)
-        t_ours = time.perf_counter() - t0
+        ours, t_ours = timed(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary, info=info))
         p_ref, p_ours = psnr(ref_img, gt), psnr(ours, gt)
         lines_full.append((boundary, t_ours, t_ref, p_ours, p_ref, info["fft"], plan.padded))
         print(f"[{boundary}] 50+50 RGB {H}x{W}: ours {t_ours:.2f} s ({p_ours:.3f} dB), reference {t_ref:.2f} s "
@@ -150,20 +123,19 @@ def main(argv=None):
         if args.no_sweep:
             continue
         for it in (10, 25, 50, 100, 200):
-            t0 = time.perf_counter()
-            o = deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary, iterations_tv=it, iterations_cross=it)
-            sweep.append((boundary, "float32", f"{it}+{it}", None, time.perf_counter() - t0, psnr(o, gt)))
+            o, t = timed(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary, iterations_tv=it,
+                                            iterations_cross=it))
+            sweep.append((boundary, "float32", f"{it}+{it}", None, t, psnr(o, gt)))
         for tol in (1e-2, 3e-3, 1e-3):
-            t0 = time.perf_counter()
-            o = deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary, iterations_tv=200,
-                           iterations_cross=200, tol=tol, info=(inf := {}))
-            sweep.append((boundary, "float32", f"tol {tol:g} ({inf['iterations']} it)", tol, time.perf_counter() - t0, psnr(o, gt)))
+            inf = {}
+            o, t = timed(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary, iterations_tv=200,
+                                            iterations_cross=200, tol=tol, info=inf))
+            sweep.append((boundary, "float32", f"tol {tol:g} ({inf['iterations']} it)", tol, t, psnr(o, gt)))
     if not args.no_sweep and dev.info.fp64:
         d64 = select_device(args.device, precision="float64")
         deconvolve(cap[:64, :64], psfs, channel_axis=-1, device=d64, iterations_tv=1, iterations_cross=1)
-        t0 = time.perf_counter()
-        o = deconvolve(cap, psfs, channel_axis=-1, device=d64)
-        sweep.append(("unknown", "float64", "50+50", None, time.perf_counter() - t0, psnr(o, gt)))
+        o, t = timed(lambda: deconvolve(cap, psfs, channel_axis=-1, device=d64))
+        sweep.append(("unknown", "float64", "50+50", None, t, psnr(o, gt)))
     write_report(args, dev, (H, W), lines_full, lines_iter, sweep, argv)
 
 
@@ -176,7 +148,8 @@ def write_report(args, dev, shape, full, iters, sweep, argv):
         "",
         f"- date {_dt.date.today()}; focalsweep {__version__}; python {platform.python_version()}; numpy {np.__version__}",
         f"- device: {dev.describe()}",
-        f"- workload: astronaut resized to {shape[0]}×{shape[1]} RGB, disk PSFs r = 3/4/5 px, valid-mode blur, σ = 0.005; mu 8000, gamma 0.75",
+        f"- workload: astronaut resized to {shape[0]}×{shape[1]} RGB, disk PSFs r = {'/'.join(map(str, SOLVE_RADII))} px, valid-mode blur, "
+        "σ = 0.005 (focalsweep.workloads, as `focalsweep bench`); mu 8000, gamma 0.75",
         "- reference: focalsweep.solve.reference, float32, scipy.fft with 2 workers, same padded grid",
         f"- command: `python bench/solve.py {' '.join(argv if argv is not None else sys.argv[1:])}`",
         "",
@@ -201,7 +174,7 @@ def write_report(args, dev, shape, full, iters, sweep, argv):
             L.append(f"| {b} | {prec} | {it} | {t:.2f} | {ps:.3f} |")
         plot(sweep, args.out / f"solve-{tag}.png")
         L += ["", f"![PSNR against seconds](solve-{tag}.png)"]
-    md.write_text("\n".join(L) + "\n")
+    write_text_atomic(md, "\n".join(L) + "\n")
     print(f"wrote {md}")
 
 
@@ -227,7 +200,7 @@ def plot(sweep, path):
     ax.set_title("Solver: accuracy against time")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 

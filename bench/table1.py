@@ -28,10 +28,11 @@ from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import plan_sweep
+from focalsweep.paths import write_text_atomic
+from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.psf.builder import TableBuilder
 from focalsweep.scene.render import add_gaussian_noise, blur
 from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve
@@ -88,7 +89,7 @@ def main(argv=None):
         f"novem over tri without cross {means['novem w/o cross'] - means['tri w/o cross']:+.2f} dB (paper +3.13).",
     ]
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "table1.md").write_text("\n".join(lines) + "\n")
+    write_text_atomic(args.out / "table1.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

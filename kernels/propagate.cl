@@ -20,7 +20,7 @@
 
 /* phase: (N*S, N*S) row-major, the sub-sample phases in [0, 2 pi); t: (N, N).
  * Sub-sample (r, c) sits at x = (c + 0.5) * ds - half, y = (r + 0.5) * ds - half. */
-__kernel void pupil_average(__global const float *phase, __global cplx_t *t, const int N, const int S,
+__kernel void pupil_average(__global const real_t *phase, __global cplx_t *t, const int N, const int S,
                             const real_t ds, const real_t half_width, const real_t R2) {
     const int i = get_global_id(0), j = get_global_id(1);
     const int NS = N * S;

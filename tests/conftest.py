@@ -93,3 +93,43 @@ def cli():
         return res
 
     return run
+
+
+@pytest.fixture
+def stage_rig():
+    """A factory: ``stage_rig(faults=None, homed=True, checksums=False, timeout_s=0.5)`` ->
+    (simulator, stage) with the stage client connected over a pty to the Zaber simulator; every
+    stage and server it opened is closed at teardown, whatever the test did."""
+    from focalsweep.capture.simulator import Faults, PtyServer, StageModel, ZaberSimulator
+    from focalsweep.capture.stage import ZaberStage
+
+    opened = []
+
+    def make(faults=None, homed=True, checksums=False, timeout_s=0.5):
+        sim = ZaberSimulator(StageModel(homed=homed), faults=faults or Faults(), checksums=checksums)
+        srv = PtyServer(sim)
+        opened.append(srv)
+        st = ZaberStage(srv.path, timeout_s=timeout_s, checksums=checksums)
+        opened.append(st)
+        return sim, st
+
+    yield make
+    for x in reversed(opened):
+        x.close()
+
+
+@pytest.fixture
+def sim_camera():
+    """A factory for the simulated camera the capture tests use: a point source (or ``scene``)
+    through the tri-focal lens at 2 m, sensor 50.75 mm behind the lens at stage position 10 mm,
+    hardware-triggered by ``sim``'s position trigger when a simulator is given."""
+    from focalsweep.optics.doe import tri_focal
+    from focalsweep.psf.optic import DOEOptic
+    from focalsweep.scene.camera import SimulatedCamera
+
+    def make(sim=None, scene="point", optic=None, **kw):
+        kw.setdefault("window_px", 16)
+        return SimulatedCamera(scene, optic=optic or DOEOptic(tri_focal()), depth_m=2.0, sensor_mm_at_start=50.75,
+                               stage_mm_at_start=10.0, edges=(lambda: sim.trigger_edges) if sim is not None else None, **kw)
+
+    return make

@@ -303,81 +303,51 @@ def test_d13_ragged_psf_lists_and_the_stack_centre(device):
 
 
 # -- defects 3 and 4: the stage on every exit path of a sweep (over the real pty simulator) -------------------------
-def _rig(faults=None, timeout_s=0.3):
-    from focalsweep.capture.simulator import Faults, PtyServer, StageModel, ZaberSimulator
-    from focalsweep.capture.stage import ZaberStage
-
-    sim = ZaberSimulator(StageModel(homed=True), faults=faults or Faults())
-    srv = PtyServer(sim)
-    return sim, srv, ZaberStage(srv.path, timeout_s=timeout_s)
-
-
-def _camera():
-    from focalsweep.capture.camera import SimulatedCamera
-    from focalsweep.optics.doe import tri_focal
-    from focalsweep.psf.optic import DOEOptic
-
-    return SimulatedCamera("point", optic=DOEOptic(tri_focal()), depth_m=2.0, sensor_mm_at_start=50.75,
-                           stage_mm_at_start=10.0, window_px=16)
-
-
-def test_d4_stage_settings_are_restored_after_a_sweep(tmp_path):
+def test_d4_stage_settings_are_restored_after_a_sweep(tmp_path, stage_rig, sim_camera):
     from focalsweep.capture.runner import SweepSettings, run_sweep
     from focalsweep.capture.store import CaptureStore
 
-    sim, srv, st = _rig()
-    try:
-        before = (sim.model.maxspeed, sim.model.accel)
-        run_sweep(st, _camera(), SweepSettings(start_mm=10.0, exposure_ms=400, accel_mm_s2=20.0, gating="software"),
-                  CaptureStore(tmp_path / "a"))
-        assert (sim.model.maxspeed, sim.model.accel) == before
-        # a slow sweep, then a fast one with a new client: the fast one still has the stage's full speed
-        run_sweep(st, _camera(), SweepSettings(start_mm=10.0, exposure_ms=1000, gating="software"),
-                  CaptureStore(tmp_path / "b"))
-        assert (sim.model.maxspeed, sim.model.accel) == before
-    finally:
-        st.close()
-        srv.close()
+    sim, st = stage_rig(timeout_s=0.3)
+    before = (sim.model.maxspeed, sim.model.accel)
+    run_sweep(st, sim_camera(), SweepSettings(start_mm=10.0, exposure_ms=400, accel_mm_s2=20.0, gating="software"),
+              CaptureStore(tmp_path / "a"))
+    assert (sim.model.maxspeed, sim.model.accel) == before
+    # a slow sweep, then a fast one with a new client: the fast one still has the stage's full speed
+    run_sweep(st, sim_camera(), SweepSettings(start_mm=10.0, exposure_ms=1000, gating="software"),
+              CaptureStore(tmp_path / "b"))
+    assert (sim.model.maxspeed, sim.model.accel) == before
 
 
-def test_d3_a_frozen_stage_mid_sweep_is_retried_then_aborted_with_the_log_kept(tmp_path):
+def test_d3_a_frozen_stage_mid_sweep_is_retried_then_aborted_with_the_log_kept(tmp_path, stage_rig, sim_camera):
     from focalsweep.capture.runner import SweepAborted, SweepSettings, run_sweep
     from focalsweep.capture.simulator import Faults
     from focalsweep.capture.store import CaptureStore, read_run
 
     # a short freeze (one lost reply): retried, the sweep completes
-    sim, srv, st = _rig(Faults(mid_move=(2, 0.2, "freeze"), freeze_s=0.35))
-    try:
-        e = run_sweep(st, _camera(), SweepSettings(start_mm=10.0, gating="software"), CaptureStore(tmp_path / "short"))
-        m = json.loads((tmp_path / "short" / e["manifest"]).read_text())
-        assert m["sweep_log"]["poll_timeouts"] == 1 and not m.get("aborted")
-    finally:
-        st.close()
-        srv.close()
+    sim, st = stage_rig(Faults(mid_move=(2, 0.2, "freeze"), freeze_s=0.35), timeout_s=0.3)
+    e = run_sweep(st, sim_camera(), SweepSettings(start_mm=10.0, gating="software"), CaptureStore(tmp_path / "short"))
+    m = json.loads((tmp_path / "short" / e["manifest"]).read_text())
+    assert m["sweep_log"]["poll_timeouts"] == 1 and not m.get("aborted")
     # kill -STOP for 1.5 s: two timeouts in a row abort; the frame, the log and the manifest are kept; once the
     # controller answers again the stage is stopped and its settings put back
-    sim, srv, st = _rig(Faults(mid_move=(2, 0.2, "freeze"), freeze_s=1.5))
+    sim, st = stage_rig(Faults(mid_move=(2, 0.2, "freeze"), freeze_s=1.5), timeout_s=0.3)
     store = CaptureStore(tmp_path / "long")
-    try:
-        before = (sim.model.maxspeed, sim.model.accel)
-        with pytest.raises(SweepAborted, match="stopped answering"):
-            run_sweep(st, _camera(), SweepSettings(start_mm=10.0, gating="software"), store)
-        assert not sim.model.busy() and (sim.model.maxspeed, sim.model.accel) == before
-        assert any(c.endswith("stop") for c in sim.log)
-    finally:
-        st.close()
-        srv.close()
+    before = (sim.model.maxspeed, sim.model.accel)
+    with pytest.raises(SweepAborted, match="stopped answering"):
+        run_sweep(st, sim_camera(), SweepSettings(start_mm=10.0, gating="software"), store)
+    assert not sim.model.busy() and (sim.model.maxspeed, sim.model.accel) == before
+    assert any(c.endswith("stop") for c in sim.log)
     run = read_run(tmp_path / "long")
     assert run["status"] == "aborted" and "stopped answering" in run["reason"]
     m = json.loads((tmp_path / "long" / run["frames"][0]["manifest"]).read_text())
     assert m["aborted"] and not m["valid"] and len(m["sweep_log"]["polls"]) > 5
 
 
-def test_d3_ctrl_c_mid_sweep_stops_the_stage_and_keeps_the_log(tmp_path):
+def test_d3_ctrl_c_mid_sweep_stops_the_stage_and_keeps_the_log(tmp_path, stage_rig, sim_camera):
     from focalsweep.capture.runner import SweepSettings, run_sweep
     from focalsweep.capture.store import CaptureStore, read_run
 
-    sim, srv, st = _rig()
+    sim, st = stage_rig(timeout_s=0.3)
     n = {"polls": 0}
 
     def on_poll(p):
@@ -385,17 +355,13 @@ def test_d3_ctrl_c_mid_sweep_stops_the_stage_and_keeps_the_log(tmp_path):
         if n["polls"] == 40:
             raise KeyboardInterrupt
 
-    try:
-        before = (sim.model.maxspeed, sim.model.accel)
-        with pytest.raises(KeyboardInterrupt):
-            run_sweep(st, _camera(), SweepSettings(start_mm=10.0, gating="software"), CaptureStore(tmp_path / "r"),
-                      on_poll=on_poll)
-        assert not sim.model.busy() and (sim.model.maxspeed, sim.model.accel) == before
-        x = st.position_mm()
-        assert x < 10.0 + 0.5  # stopped inside the sweep, not at the overrun target
-    finally:
-        st.close()
-        srv.close()
+    before = (sim.model.maxspeed, sim.model.accel)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(st, sim_camera(), SweepSettings(start_mm=10.0, gating="software"), CaptureStore(tmp_path / "r"),
+                  on_poll=on_poll)
+    assert not sim.model.busy() and (sim.model.maxspeed, sim.model.accel) == before
+    x = st.position_mm()
+    assert x < 10.0 + 0.5  # stopped inside the sweep, not at the overrun target
     run = read_run(tmp_path / "r")
     assert run["status"] == "aborted" and "Ctrl-C" in run["reason"] and "was stopped" in run["reason"]
     m = json.loads((tmp_path / "r" / run["frames"][0]["manifest"]).read_text())
@@ -404,10 +370,10 @@ def test_d3_ctrl_c_mid_sweep_stops_the_stage_and_keeps_the_log(tmp_path):
 
 # -- defect 14: cache entries unchecked -----------------------------------------------------------------------
 def test_d14_damaged_or_edited_cache_entries_are_recomputed(tmp_path, monkeypatch, caplog):
+    from focalsweep.psf.builder import TableBuilder
     from focalsweep.psf.optic import resolve_optic
     from focalsweep.psf.settings import preset
     from focalsweep.psf.spectrum import channel_spectra
-    from focalsweep.psf.builder import TableBuilder
 
     monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "cache"))
     settings = preset("fast", share=False)

@@ -13,6 +13,9 @@ from typer.testing import CliRunner
 from focalsweep import benchmark
 from focalsweep.cli import app
 from focalsweep.errors import DeviceError
+from focalsweep.timing import interleaved, measure
+from focalsweep.timing import stats as timing_stats
+from focalsweep.workloads import SOLVE_RADII, solve_workload
 
 
 @pytest.mark.slow
@@ -67,7 +70,7 @@ def test_failing_device_is_reported_and_skipped(monkeypatch, device):
 
     def ok_runner(dev, size, repeat):
         calls.append(dev.info.label)
-        return [benchmark.Case("fft", "stub-free check", benchmark._stats([0.1]), None, {"x": 0.0})]
+        return [benchmark.Case("fft", "stub-free check", timing_stats([0.1]), None, {"x": 0.0})]
 
     def broken(dev, size, repeat):
         raise RuntimeError("CL_OUT_OF_RESOURCES (simulated)")
@@ -88,7 +91,7 @@ def test_failing_device_is_reported_and_skipped(monkeypatch, device):
 
 def test_interrupt_keeps_what_finished(monkeypatch, device):
     def first(dev, size, repeat):
-        return [benchmark.Case("fft", "done", benchmark._stats([0.1]), None, {})]
+        return [benchmark.Case("fft", "done", timing_stats([0.1]), None, {})]
 
     def interrupted(dev, size, repeat):
         raise KeyboardInterrupt
@@ -108,3 +111,32 @@ def test_bad_arguments(tmp_path):
         r = CliRunner().invoke(app, ["bench", *args, "--out", str(tmp_path / "b")])
         assert isinstance(r.exception, FocalSweepError) and what in str(r.exception), (args, r.exception)
         assert not (tmp_path / "b").exists()
+
+
+def test_one_timing_helper_warms_up_and_reports_median_and_spread():
+    calls = []
+    out, st = measure(lambda: calls.append(1) or len(calls), 4)
+    assert len(calls) == 5 and out == 5  # one warm-up, four timed
+    assert st["runs"] == 4 and st["min_s"] <= st["median_s"] <= st["max_s"]
+    s = timing_stats([1.0, 3.0, 2.0])
+    assert s["median_s"] == 2.0 and s["spread"] == pytest.approx(1.0)
+    order = []
+    t = interleaved({"a": lambda: order.append("a"), "b": lambda: order.append("b")}, 2)
+    assert order == ["a", "b", "a", "b", "a", "b"] and set(t) == {"a", "b"}
+    assert measure(lambda: None, 100, warmup=False, budget_s=0.0)[1]["runs"] == 1
+
+
+def test_bench_and_focalsweep_bench_share_one_solve_workload():
+    cap, truth, psfs = solve_workload((24, 32))
+    assert cap.shape == truth.shape == (24, 32, 3) and len(psfs) == len(SOLVE_RADII) == 3
+    for p, r in zip(psfs, SOLVE_RADII):
+        assert p.shape == (2 * max(SOLVE_RADII) + 1,) * 2 and p.sum() == pytest.approx(1.0)
+        assert (p > 0).sum() == sum(1 for y in range(-r, r + 1) for x in range(-r, r + 1) if x * x + y * y <= r * r)
+    import importlib.util
+    import pathlib
+
+    spec = importlib.util.spec_from_file_location("bench_solve", pathlib.Path(__file__).parents[1] / "bench" / "solve.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    np_cap = mod.workload((24, 32))[0]
+    assert (np_cap == cap).all()

@@ -13,29 +13,15 @@ import textwrap
 import numpy as np
 import pytest
 
-from focalsweep.capture.camera import (CameraError, FileCamera, SimulatedCamera, cfa_of_pixel_format, read_frame_file)
+from focalsweep.capture.camera import CameraError, FileCamera, cfa_of_pixel_format, read_frame_file
 from focalsweep.capture.runner import SweepAborted, SweepSettings, analyse_window, run_sweep
 from focalsweep.capture.simulator import Faults, PtyServer, StageModel, TcpServer, ZaberSimulator
 from focalsweep.capture.stage import StageDisconnected, StageNotHomed, ZaberStage
-from focalsweep.capture.zaber import StageError
 from focalsweep.capture.store import CaptureStore, read_run
+from focalsweep.capture.zaber import StageError
 from focalsweep.errors import ConfigError
-from focalsweep.optics.doe import tri_focal
-from focalsweep.psf.optic import DOEOptic
 
 START = 10.0
-
-
-def rig(faults=None, homed=True, checksums=False):
-    sim = ZaberSimulator(StageModel(homed=homed), faults=faults or Faults(), checksums=checksums)
-    srv = PtyServer(sim)
-    return sim, srv, ZaberStage(srv.path, timeout_s=0.5, checksums=checksums)
-
-
-def sim_camera(sim=None, scene="point", optic=None, **kw):
-    kw.setdefault("window_px", 16)
-    return SimulatedCamera(scene, optic=optic or DOEOptic(tri_focal()), depth_m=2.0, sensor_mm_at_start=50.75, stage_mm_at_start=START,
-                           edges=(lambda: sim.trigger_edges) if sim is not None else None, **kw)
 
 
 def manifest(store, entry):
@@ -44,15 +30,11 @@ def manifest(store, entry):
 
 # -- end to end -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("gating", ["trigger", "software"])
-def test_sweep_end_to_end_against_the_simulator(tmp_path, gating):
-    sim, srv, st = rig()
-    try:
-        cam = sim_camera(sim if gating == "trigger" else None)
-        store = CaptureStore(tmp_path / "run")
-        e = run_sweep(st, cam, SweepSettings(start_mm=START, gating=gating), store)
-    finally:
-        st.close()
-        srv.close()
+def test_sweep_end_to_end_against_the_simulator(tmp_path, gating, stage_rig, sim_camera):
+    sim, st = stage_rig()
+    cam = sim_camera(sim if gating == "trigger" else None)
+    store = CaptureStore(tmp_path / "run")
+    e = run_sweep(st, cam, SweepSettings(start_mm=START, gating=gating), store)
     assert e["valid"], e["reasons"]
     m = manifest(store, e)
     log = m["sweep_log"]
@@ -78,33 +60,25 @@ def test_sweep_end_to_end_against_the_simulator(tmp_path, gating):
     assert read_run(store.folder)["status"] == "complete"
 
 
-def test_software_jitter_is_bounded(tmp_path):
-    sim, srv, st = rig()
-    try:
-        store = CaptureStore(tmp_path / "run")
-        e = run_sweep(st, sim_camera(), SweepSettings(start_mm=START, gating="software", jitter_bound_ms=1e-4), store)
-    finally:
-        st.close()
-        srv.close()
+def test_software_jitter_is_bounded(tmp_path, stage_rig, sim_camera):
+    sim, st = stage_rig()
+    store = CaptureStore(tmp_path / "run")
+    e = run_sweep(st, sim_camera(), SweepSettings(start_mm=START, gating="software", jitter_bound_ms=1e-4), store)
     assert not e["valid"] and any("jitter" in r for r in e["reasons"])
     assert manifest(store, e)["valid"] is False
 
 
-def test_tilted_axis_shifts_the_image_laterally(tmp_path):
+def test_tilted_axis_shifts_the_image_laterally(tmp_path, stage_rig, sim_camera):
     """tan(5 deg) x the mean travel (0.25 mm) / 6.45 um = 3.4 px along x (an ideal lens, whose
     compact PSF stays inside the window)."""
     from focalsweep.psf.optic import IdealLens
 
     def centroid_x(tilt):
-        sim, srv, st = rig()
-        try:
-            store = CaptureStore(tmp_path / f"t{tilt}")
-            e = run_sweep(st, sim_camera(sim, optic=IdealLens(50.0, 8.0), tilt_deg=tilt, read_noise=0.0,
-                                              hot_pixels=0, window_px=48),
-                          SweepSettings(start_mm=START), store)
-        finally:
-            st.close()
-            srv.close()
+        sim, st = stage_rig()
+        store = CaptureStore(tmp_path / f"t{tilt}")
+        e = run_sweep(st, sim_camera(sim, optic=IdealLens(50.0, 8.0), tilt_deg=tilt, read_noise=0.0,
+                                          hot_pixels=0, window_px=48),
+                      SweepSettings(start_mm=START), store)
         img = read_frame_file(store.folder / e["image"])[0].astype(float) - 64
         img = np.clip(img, 0, None)
         return (img * np.arange(img.shape[1])).sum() / img.sum()
@@ -113,7 +87,7 @@ def test_tilted_axis_shifts_the_image_laterally(tmp_path):
     assert shift == pytest.approx(math.tan(math.radians(5.0)) * 0.25 / 6.45e-3, abs=0.5)
 
 
-def test_checksums_and_socket_and_spy_transports(tmp_path):
+def test_checksums_and_socket_and_spy_transports(tmp_path, sim_camera):
     sim = ZaberSimulator(StageModel(homed=True), checksums=True)
     srv = TcpServer(sim)
     try:
@@ -135,30 +109,22 @@ def test_checksums_and_socket_and_spy_transports(tmp_path):
 
 
 # -- refusals and faults mid-sweep (over the pty) -------------------------------------------------------
-def test_not_homed_refuses_to_sweep_and_nothing_moves(tmp_path):
-    sim, srv, st = rig(homed=False)
-    try:
-        x0 = st.position_mm()
-        with pytest.raises(StageNotHomed, match="not homed"):
-            run_sweep(st, sim_camera(), SweepSettings(start_mm=START), CaptureStore(tmp_path / "run"))
-        assert st.position_mm() == x0
-    finally:
-        st.close()
-        srv.close()
+def test_not_homed_refuses_to_sweep_and_nothing_moves(tmp_path, stage_rig, sim_camera):
+    sim, st = stage_rig(homed=False)
+    x0 = st.position_mm()
+    with pytest.raises(StageNotHomed, match="not homed"):
+        run_sweep(st, sim_camera(), SweepSettings(start_mm=START), CaptureStore(tmp_path / "run"))
+    assert st.position_mm() == x0
     assert read_run(tmp_path / "run")["frames"] == []
 
 
 @pytest.mark.parametrize("kind,flag", [("stall", "FS"), ("limit", "WL")])
-def test_stall_or_limit_mid_sweep_aborts_marks_invalid_and_saves_the_log(tmp_path, kind, flag):
+def test_stall_or_limit_mid_sweep_aborts_marks_invalid_and_saves_the_log(tmp_path, kind, flag, stage_rig, sim_camera):
     # motion command 1 is the approach, 2 the sweep: the fault strikes 0.2 s into the sweep
-    sim, srv, st = rig(Faults(mid_move=(2, 0.2, kind)))
+    sim, st = stage_rig(Faults(mid_move=(2, 0.2, kind)))
     store = CaptureStore(tmp_path / "run")
-    try:
-        with pytest.raises(SweepAborted, match=flag) as exc:
-            run_sweep(st, sim_camera(sim), SweepSettings(start_mm=START), store)
-    finally:
-        st.close()
-        srv.close()
+    with pytest.raises(SweepAborted, match=flag) as exc:
+        run_sweep(st, sim_camera(sim), SweepSettings(start_mm=START), store)
     entry = exc.value.entry
     m = manifest(store, entry)
     assert m["valid"] is False and m["aborted"] and flag in m["reasons"][0]
@@ -167,30 +133,22 @@ def test_stall_or_limit_mid_sweep_aborts_marks_invalid_and_saves_the_log(tmp_pat
     run = read_run(store.folder)
     assert run["status"] == "aborted" and flag in run["reason"]
     # the flag stays until cleared: the next sweep is refused before anything moves
-    sim2, srv2, st2 = rig(Faults(mid_move=(2, 0.2, kind)))
-    try:
-        with pytest.raises(SweepAborted):
-            run_sweep(st2, sim_camera(sim2), SweepSettings(start_mm=START), CaptureStore(tmp_path / "run2"))
-        x = st2.position_mm()
-        with pytest.raises(StageError, match="clear it"):
-            run_sweep(st2, sim_camera(sim2), SweepSettings(start_mm=START), CaptureStore(tmp_path / "run3"))
-        assert st2.position_mm() == x
-        st2.command("warnings clear")
-        assert st2.status().warning == "--"
-    finally:
-        st2.close()
-        srv2.close()
+    sim2, st2 = stage_rig(Faults(mid_move=(2, 0.2, kind)))
+    with pytest.raises(SweepAborted):
+        run_sweep(st2, sim_camera(sim2), SweepSettings(start_mm=START), CaptureStore(tmp_path / "run2"))
+    x = st2.position_mm()
+    with pytest.raises(StageError, match="clear it"):
+        run_sweep(st2, sim_camera(sim2), SweepSettings(start_mm=START), CaptureStore(tmp_path / "run3"))
+    assert st2.position_mm() == x
+    st2.command("warnings clear")
+    assert st2.status().warning == "--"
 
 
-def test_unplug_mid_sweep_saves_frame_and_partial_log(tmp_path):
-    sim, srv, st = rig(Faults(mid_move=(2, 0.25, "unplug")))
+def test_unplug_mid_sweep_saves_frame_and_partial_log(tmp_path, stage_rig, sim_camera):
+    sim, st = stage_rig(Faults(mid_move=(2, 0.25, "unplug")))
     store = CaptureStore(tmp_path / "run")
-    try:
-        with pytest.raises(StageDisconnected, match="partial log"):
-            run_sweep(st, sim_camera(sim), SweepSettings(start_mm=START), store)
-    finally:
-        st.close()
-        srv.close()
+    with pytest.raises(StageDisconnected, match="partial log"):
+        run_sweep(st, sim_camera(sim), SweepSettings(start_mm=START), store)
     run = read_run(store.folder)
     assert run["status"] == "aborted" and "disconnected" in run["reason"]
     e = run["frames"][0]
@@ -292,20 +250,16 @@ def _aravis_or_skip():
         pytest.skip(str(exc))
 
 
-def test_sweep_with_the_aravis_fake_camera(tmp_path):
+def test_sweep_with_the_aravis_fake_camera(tmp_path, stage_rig):
     from focalsweep.capture.camera import AravisCamera
 
     names = _aravis_or_skip()
     assert any("Fake" in n for n in names), names
-    sim, srv, st = rig()
+    sim, st = stage_rig()
     cam = AravisCamera("Fake_1", "BayerRG8")
-    try:
-        store = CaptureStore(tmp_path / "run")
-        e = run_sweep(st, cam, SweepSettings(start_mm=START, gating="software"), store)
-    finally:
-        cam.close()
-        st.close()
-        srv.close()
+    store = CaptureStore(tmp_path / "run")
+    e = run_sweep(st, cam, SweepSettings(start_mm=START, gating="software"), store)
+    cam.close()
     m = manifest(store, e)
     assert e["image"] and m["camera"] == "aravis:Fake_1"
     assert m["pixel_format"] == "BayerRG8" and m["cfa"] == "RGGB"  # read back from the camera
@@ -352,7 +306,7 @@ def test_capture_psf_makes_a_table_that_reconstruct_accepts(tmp_path):
     assert "sweep_0000.png" not in r.output  # the capture's preview is not taken for a capture
 
 
-def test_measured_psf_matches_the_rendered_one_and_bad_frames_are_refused():
+def test_measured_psf_matches_the_rendered_one_and_bad_frames_are_refused(sim_camera):
     from focalsweep.capture.calibrate import measure_psf
 
     cam = sim_camera(window_px=16, read_noise=1.0)

@@ -89,7 +89,8 @@ def test_novem_focal_is_axially_asymmetric():
     assert {f.focal_length_mm for f in d.foci} == {49.5, 50.0, 50.5}
     # same radius, different angle -> different focus
     r = 1.0
-    regions = {int(d.region_of(np.array([r * math.cos(a)]), np.array([r * math.sin(a)]))[0]) for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)}
+    angles = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    regions = {int(d.region_of(np.array([r * math.cos(a)]), np.array([r * math.sin(a)]))[0]) for a in angles}
     assert len(regions) == 3
     # the sector pattern twists from ring to ring
     a = np.deg2rad(10)

@@ -140,7 +140,9 @@ def test_read_capture_sidecars(tmp_path_factory, side, dtype):
 
 # -- PSF table files ------------------------------------------------------------------------------------------
 @FUZZ
-@given(C=st.integers(1, 3), D=st.integers(1, 3), n=st.integers(1, 5), channels=st.one_of(st.sampled_from(["rgb", "bgr", "g", "rg", "rgx", ""]), st.text(alphabet=st.characters(min_codepoint=1), max_size=4)),
+@given(C=st.integers(1, 3), D=st.integers(1, 3), n=st.integers(1, 5),
+       channels=st.one_of(st.sampled_from(["rgb", "bgr", "g", "rg", "rgx", ""]),
+                          st.text(alphabet=st.characters(min_codepoint=1), max_size=4)),
        depths=st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=0, max_size=4),
        fill=st.sampled_from(["ok", "nan", "neg", "zero"]), depth=st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True)))
 def test_psf_table_files(tmp_path_factory, C, D, n, channels, depths, fill, depth):

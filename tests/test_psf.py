@@ -14,9 +14,9 @@ import scipy.special as sps
 from focalsweep.errors import ConfigError
 from focalsweep.optics.doe import single_fresnel, tri_focal
 from focalsweep.optics.materials import refractive_index
+from focalsweep.psf.engine import PSFEngine
 from focalsweep.psf.metrics import depth_variation, min_otf, mtf50
 from focalsweep.psf.optic import DOEOptic, IdealLens
-from focalsweep.psf.engine import PSFEngine
 from focalsweep.psf.quadrature import sweep_nodes, sweep_positions
 from focalsweep.psf.sampling import check_sampling
 from focalsweep.psf.settings import PSFSettings
@@ -121,7 +121,8 @@ def test_radial_path_matches_2d_path(device):
     optic = DOEOptic(tri_focal())
     kw = dict(pitch_um=6.45, window_px=32)
     rad = PSFEngine(optic, settings=PSFSettings(method="radial", oversample=3, sweep_samples=3)).entry(MONO, 2.0, (50.75, 51.25), **kw)
-    two = PSFEngine(optic, settings=PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=3, sweep_samples=3), device=device).entry(MONO, 2.0, (50.75, 51.25), **kw)
+    two = PSFEngine(optic, settings=PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=3, sweep_samples=3),
+                    device=device).entry(MONO, 2.0, (50.75, 51.25), **kw)
     rel = np.linalg.norm(rad.psf - two.psf) / np.linalg.norm(rad.psf)
     assert rel < 0.03, rel
     assert abs(rad.energy_outside - two.energy_outside) < 0.01

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -11,12 +12,12 @@ from typer.testing import CliRunner
 from focalsweep.cli import app
 from focalsweep.errors import ConfigError
 from focalsweep.optics.doe import tri_focal
+from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic
+from focalsweep.psf.ranges import parse_depths, parse_sweep
 from focalsweep.psf.settings import PSFSettings
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.psf.builder import TableBuilder
-from focalsweep.psf.ranges import parse_depths, parse_sweep
-from focalsweep.psf.table import read_table, write_table
+from focalsweep.psf.table import PSFTable, load_psf, read_table, write_table
 
 FAST = PSFSettings(method="radial", radial_annuli=600, subsamples=2, wavelength_samples=2, sweep_samples=3, oversample=2)
 
@@ -103,3 +104,26 @@ def test_cli_psf_writes_table_and_plot(tmp_path):
     assert t.psf.shape == (1, 2, 16, 16) and (tmp_path / "i.png").stat().st_size > 5000
     res = runner.invoke(app, ["psf", "tri-focal", "--sensor", "nope", "--out", str(tmp_path / "x.h5")])
     assert res.exit_code != 0
+
+
+def test_psf_table_roundtrip_and_nearest_depth(tmp_path):
+    p = np.random.default_rng(0).random((3, 3, 5, 5))
+    write_table(tmp_path / "t.h5", PSFTable(p, np.array([1.5, 3.0, np.inf]), "rgb", {"k": 1, "d": {"a": 2}}))
+    t = read_table(tmp_path / "t.h5")
+    np.testing.assert_allclose(t.psf, p.astype(np.float32), rtol=1e-6)
+    assert t.channels == "rgb" and t.attrs["k"] == 1 and json.loads(t.attrs["d"]) == {"a": 2}
+    e = t.entry(2.5)  # nearest in dioptres: 1/2.5 = 0.4 is nearer 1/3 than 1/1.5
+    np.testing.assert_allclose(e, p[:, 1] / p[:, 1].sum(axis=(-2, -1), keepdims=True), rtol=1e-6)
+    np.testing.assert_allclose(t.entry(100.0), t.entry(np.inf))
+    np.testing.assert_allclose(load_psf(tmp_path / "t.h5").sum(axis=(-2, -1)), 1.0)
+
+
+def test_bad_psf_files(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_psf(tmp_path / "nope.h5")
+    (tmp_path / "x.h5").write_text("not hdf5")
+    with pytest.raises(ConfigError, match="HDF5"):
+        load_psf(tmp_path / "x.h5")
+    with pytest.raises(ConfigError, match="use an HDF5"):
+        (tmp_path / "p.txt").write_text("1")
+        load_psf(tmp_path / "p.txt")

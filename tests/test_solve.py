@@ -10,6 +10,7 @@ from skimage import data
 from focalsweep.errors import ConfigError
 from focalsweep.solve import deconvolve, deconvolve_tiled
 from focalsweep.solve.checks import InputError
+from focalsweep.workloads import disk
 
 RNG = np.random.default_rng(11)
 
@@ -20,12 +21,6 @@ def _host_fft(monkeypatch, device):
     new image size, so CPU runs use the host backend directly."""
     if device.info.is_cpu:
         monkeypatch.setenv("FOCALSWEEP_FFT", "host")
-
-
-def disk(r):
-    y, x = np.mgrid[-r : r + 1, -r : r + 1]
-    p = (x**2 + y**2 <= r * r).astype(float)
-    return p / p.sum()
 
 
 def box(n):

@@ -24,16 +24,15 @@ import json
 import math
 import os
 import platform
-import statistics
 import subprocess
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from . import __version__
+from .timing import measure
+from .workloads import solve_workload
 
 SIZES = {
     "S": {"fft": [(256, 256)], "pupil": 256, "window": 32, "image": (128, 160), "iters": (10, 10)},
@@ -42,20 +41,6 @@ SIZES = {
 }
 WORKLOADS = ("fft", "psf", "solve", "pipeline")
 SCHEMA_VERSION = 1
-
-
-def _stats(times: list[float]) -> dict:
-    return {"median_s": float(statistics.median(times)), "min_s": float(min(times)), "max_s": float(max(times)), "runs": len(times)}
-
-
-def _time(f: Callable, repeat: int) -> tuple[object, dict]:
-    f()  # warm-up: kernel builds, FFT plans, caches
-    out, times = None, []
-    for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
-        out = f()
-        times.append(time.perf_counter() - t0)
-    return out, _stats(times)
 
 
 @dataclass
@@ -90,7 +75,7 @@ def bench_fft(dev, size: str, repeat: int) -> list[Case]:
         rng = np.random.default_rng(0)
         x = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(np.complex64)
         ref64 = np.fft.fft2(x.astype(np.complex128))
-        _, tref = _time(lambda: sfft.fft2(x, workers=workers), repeat)
+        _, tref = measure(lambda: sfft.fft2(x, workers=workers), repeat)
         for name, why in fft.available_backends(dev).items():
             if why:
                 continue
@@ -102,7 +87,7 @@ def bench_fft(dev, size: str, repeat: int) -> list[Case]:
                 b.fft2(xd, yd)
                 dev.queue.finish()
 
-            _, t = _time(run, repeat)
+            _, t = measure(run, repeat)
             y = yd.get()
             err = float(np.linalg.norm(y - ref64) / np.linalg.norm(ref64))
             n = int(np.prod(shape))
@@ -114,12 +99,12 @@ def bench_fft(dev, size: str, repeat: int) -> list[Case]:
 
 def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     from .optics.doe import novem_focal, tri_focal
-    from .psf.optic import DOEOptic
-    from .psf.engine import PSFEngine
-    from .psf.settings import PRESETS, PSFSettings
-    from .psf.reference import numpy_psf
-    from .psf.spectrum import ChannelSpectrum, channel_spectra
     from .psf.builder import TableBuilder
+    from .psf.engine import PSFEngine
+    from .psf.optic import DOEOptic
+    from .psf.reference import numpy_psf
+    from .psf.settings import PRESETS, PSFSettings
+    from .psf.spectrum import ChannelSpectrum, channel_spectra
 
     cfg = SIZES[size]
     N, W = cfg["pupil"], cfg["window"]
@@ -127,8 +112,8 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     novem = DOEOptic(novem_focal())
     st = PSFSettings(method="2d", pupil_n=N, subsamples=4, oversample=3, sweep_samples=1, precision=dev.precision)
     eng = PSFEngine(novem, settings=st, device=dev)
-    e, t = _time(lambda: eng.entry(mono, 2.0, 51.0, pitch_um=6.45, window_px=W), repeat)
-    ref, tref = _time(lambda: numpy_psf(novem, 550.0, 2000.0, 51.0, N, 4, W, 3, 6.45), 1)
+    e, t = measure(lambda: eng.entry(mono, 2.0, 51.0, pitch_um=6.45, window_px=W), repeat)
+    ref, tref = measure(lambda: numpy_psf(novem, 550.0, 2000.0, 51.0, N, 4, W, 3, 6.45), 1)
     err = float(np.linalg.norm(e.psf - ref) / np.linalg.norm(ref))
     mem = N * N * 8 + 2 * N * W * 3 * 8 * 2 + (W * 3) ** 2 * 8
     cases = [Case("psf", f"novem-focal one PSF, 2D, pupil {N}^2, {W} px", t, tref, {"rel_l2_vs_numpy_float64": err},
@@ -140,7 +125,7 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
         return TableBuilder(tri, spectra=sp, sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=W,
                             settings=PRESETS["fast"], cache=False).table([1.5, 3.0, 9.0])
 
-    _, t = _time(table, repeat)
+    _, t = measure(table, repeat)
     cases.append(Case("psf", f"tri-focal table 3x3, radial, fast preset, {W} px", t, None, {},
                       {"PSFs_per_s": 9 / t["median_s"]}, None, {"path": "radial (host)"}))
     fast2d = PSFSettings(**{**PRESETS["fast"].as_dict(), "pupil_n": N, "precision": dev.precision})
@@ -149,7 +134,7 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
         return TableBuilder(novem, spectra=sp, sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=W,
                             settings=fast2d, device=dev, cache=False).table([1.5, 3.0, 9.0])
 
-    _, t = _time(novem_table, 1 if size == "L" else repeat)
+    _, t = measure(novem_table, 1 if size == "L" else repeat)
     cases.append(Case("psf", f"novem-focal table 3x3, 2D, fast preset at pupil {N}^2, {W} px", t, None, {},
                       {"PSFs_per_s": 9 / t["median_s"]}, None, {"path": "2d (device pupils)"}))
     # accuracy against time: presets on the 2D path, against the high preset
@@ -165,30 +150,12 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     for label, s in knobs:
         s = PSFSettings(**{**s.as_dict(), "method": "2d", "precision": dev.precision})
         spec = channel_spectra("g", "narrowband", s.wavelength_samples)[0]
-        t0 = time.perf_counter()
-        p = PSFEngine(novem, settings=s, device=dev).entry(spec, 3.0, (50.75, 51.25), pitch_um=6.45, window_px=W).psf
-        dt = time.perf_counter() - t0
-        cases.append(Case("psf-accuracy", f"novem entry, {label}", _stats([dt]), None,
+        p, t1 = measure(lambda: PSFEngine(novem, settings=s, device=dev).entry(spec, 3.0, (50.75, 51.25), pitch_um=6.45,
+                                                                               window_px=W).psf, 1, warmup=False)
+        cases.append(Case("psf-accuracy", f"novem entry, {label}", t1, None,
                           {"rel_l2_vs_high": float(np.linalg.norm(p - href) / np.linalg.norm(href))}, {}, None,
                           {"settings": s.as_dict()}))
     return cases
-
-
-def _solve_workload(shape):
-    import scipy.signal as ss
-    from skimage import data, transform
-
-    H, W = shape
-    r = (2, 3, 4)
-    psfs = []
-    for rr in r:
-        y, x = np.mgrid[-4:5, -4:5]
-        p = (x**2 + y**2 <= rr * rr).astype(float)
-        psfs.append(p / p.sum())
-    scene = transform.resize(data.astronaut().astype(np.float64) / 255, (H + 8, W + 8, 3), anti_aliasing=True)
-    cap = np.stack([ss.fftconvolve(scene[..., c], psfs[c], mode="valid") for c in range(3)], -1)
-    cap = cap + 0.005 * np.random.default_rng(0).standard_normal(cap.shape)
-    return cap, psfs
 
 
 def bench_solve(dev, size: str, repeat: int) -> list[Case]:
@@ -198,10 +165,10 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
     from .solve.boundary import prepare
 
     cfg = SIZES[size]
-    cap, psfs = _solve_workload(cfg["image"])
+    cap, _, psfs = solve_workload(cfg["image"])
     it4, it5 = cfg["iters"]
     info: dict = {}
-    out, t = _time(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=it4, iterations_cross=it5,
+    out, t = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=it4, iterations_cross=it5,
                                       boundary="mirror", clip=False, info=info), repeat)
     # the reference: same ADMM, numpy float32 (timed) and float64 (the accuracy yardstick)
     p = SolverParams().resolved()
@@ -211,13 +178,13 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
     def reference(dtype):
         return np.moveaxis(ref.solve(pp, p, iterations=(it4, it5), dtype=dtype, workers=2), 0, -1)
 
-    _, tref = _time(lambda: reference(np.float32), 1)
+    _, tref = measure(lambda: reference(np.float32), 1)
     r64 = reference(np.float64)
     H, W = cfg["image"]
     from .reconstruct import bytes_per_pixel
 
     mem = plan.padded[0] * plan.padded[1] * bytes_per_pixel(3, 2, dev.real_dtype.itemsize)
-    t4 = _time(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=it4, reference="none",
+    t4 = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=it4, reference="none",
                                   boundary="mirror", clip=False), repeat)[1]
     cases = [Case("solve", f"RGB {H}x{W}, Eq.4 only {it4}, mirror", t4, None, {}, {"Mpix_per_s": H * W / t4["median_s"] / 1e6},
                   None, {"precision": dev.precision})]
@@ -228,38 +195,34 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
     # accuracy against time: iterations (and float64 where the device has it)
     long64 = r64
     for k in (2, 5, max(it4, 10)):
-        t0 = time.perf_counter()
-        o = deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=k, iterations_cross=k, boundary="mirror", clip=False)
-        dt = time.perf_counter() - t0
-        cases.append(Case("solve-accuracy", f"{k}+{k} iterations, {dev.precision}", _stats([dt]), None,
+        o, t1 = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=k, iterations_cross=k,
+                                           boundary="mirror", clip=False), 1, warmup=False)
+        cases.append(Case("solve-accuracy", f"{k}+{k} iterations, {dev.precision}", t1, None,
                           {"max_abs_vs_float64_at_full_iterations": float(np.abs(o - long64).max())}, {}, None, {}))
     for tol in (1e-2, 1e-3):
         inf: dict = {}
-        t0 = time.perf_counter()
-        o = deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=4 * it4, iterations_cross=4 * it5,
-                       boundary="mirror", clip=False, tol=tol, check_every=5, info=inf)
-        dt = time.perf_counter() - t0
-        cases.append(Case("solve-accuracy", f"tol {tol:g} ({inf['iterations']} iterations), {dev.precision}", _stats([dt]), None,
+        o, t1 = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=4 * it4, iterations_cross=4 * it5,
+                       boundary="mirror", clip=False, tol=tol, check_every=5, info=inf), 1, warmup=False)
+        cases.append(Case("solve-accuracy", f"tol {tol:g} ({inf['iterations']} iterations), {dev.precision}", t1, None,
                           {"max_abs_vs_float64_at_full_iterations": float(np.abs(o - long64).max())}, {}, None, {}))
     if dev.info.fp64 and dev.precision == "float32":
         from .device import Device
 
         d64 = Device(dev.cl_device, precision="float64")
         deconvolve(cap[:32, :32], psfs, channel_axis=-1, device=d64, iterations_tv=1, iterations_cross=1)
-        t0 = time.perf_counter()
-        o = deconvolve(cap, psfs, channel_axis=-1, device=d64, iterations_tv=it4, iterations_cross=it5, boundary="mirror", clip=False)
-        dt = time.perf_counter() - t0
-        cases.append(Case("solve-accuracy", f"{it4}+{it5} iterations, float64", _stats([dt]), None,
+        o, t1 = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=d64, iterations_tv=it4, iterations_cross=it5,
+                                           boundary="mirror", clip=False), 1, warmup=False)
+        cases.append(Case("solve-accuracy", f"{it4}+{it5} iterations, float64", t1, None,
                           {"max_abs_vs_float64_at_full_iterations": float(np.abs(o - long64).max())}, {}, None, {}))
     return cases
 
 
 def bench_pipeline(dev, size: str, repeat: int) -> list[Case]:
     from .optics.doe import tri_focal
+    from .psf.builder import TableBuilder
     from .psf.optic import DOEOptic
     from .psf.settings import PRESETS
     from .psf.spectrum import channel_spectra
-    from .psf.builder import TableBuilder
     from .scene.render import add_gaussian_noise, blur
     from .scene.scene import load_image
     from .solve import deconvolve
@@ -275,7 +238,7 @@ def bench_pipeline(dev, size: str, repeat: int) -> list[Case]:
         out = deconvolve(cap, t.psf[:, 0], channel_axis=-1, device=dev, reference="g", iterations_tv=20, iterations_cross=20)
         return float(10 * np.log10(1 / np.mean((out - img) ** 2)))
 
-    psnr, t = _time(run, repeat)
+    psnr, t = measure(run, repeat)
     return [Case("pipeline", f"design -> table -> capture -> reconstruction, {rows} rows", t, None, {"psnr_db": psnr},
                  {}, None, {})]
 
@@ -302,11 +265,12 @@ def environment() -> dict:
     except OSError:
         pass
     try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent, timeout=5).stdout.strip() or None
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent,
+                             timeout=5).stdout.strip() or None
     except Exception:
         rev = None
     return {
-        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "focalsweep": __version__, "git_revision": rev,
+        "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"), "focalsweep": __version__, "git_revision": rev,
         "python": platform.python_version(), "platform": platform.platform(), "cpu_model": cpu, "cpu_count": os.cpu_count(),
         "packages": {p: ver(p) for p in ("numpy", "scipy", "pyopencl", "pocl-binary-distribution", "reikna", "pyvkfft", "scikit-image")},
     }
@@ -402,7 +366,8 @@ def write_report(result: dict, out: Path) -> dict[str, Path]:
              "; **interrupted: partial results**" if result["interrupted"] else ""), ""]
     for d in result["devices"]:
         dv = d.get("device", {})
-        L += [f"## {d['label']} — {d['status']}", "", f"{dv.get('platform_version', '')}; driver {dv.get('driver_version', '')}; precision {d.get('precision', '')}", ""]
+        L += [f"## {d['label']} — {d['status']}", "",
+              f"{dv.get('platform_version', '')}; driver {dv.get('driver_version', '')}; precision {d.get('precision', '')}", ""]
         for e in d["errors"]:
             L.append(f"- **{e['workload']} failed**: {e['error']}")
         L += ["", "| workload | case | ours [s] | reference [s] | ratio | accuracy | throughput |", "|---|---|---|---|---|---|---|"]
@@ -412,7 +377,8 @@ def write_report(result: dict, out: Path) -> dict[str, Path]:
             acc = ", ".join(f"{k} {v:.2e}" for k, v in c["accuracy"].items())
             thr = ", ".join(f"{k} {v:.3g}" for k, v in c["throughput"].items())
             L.append(f"| {c['workload']} | {c['name']} | {o['median_s']:.4f} ({o['min_s']:.4f}–{o['max_s']:.4f}) | "
-                     f"{r['median_s']:.4f} |" if r else f"| {c['workload']} | {c['name']} | {o['median_s']:.4f} ({o['min_s']:.4f}–{o['max_s']:.4f}) | – |")
+                     f"{r['median_s']:.4f} |" if r else f"| {c['workload']} | {c['name']} | {o['median_s']:.4f} "
+                     f"({o['min_s']:.4f}–{o['max_s']:.4f}) | – |")
             L[-1] += (f" {c['ratio_reference_over_ours']:.2f}× |" if r else " – |") + f" {acc} | {thr} |"
         L.append("")
     L.append(f"![accuracy against time]({paths['png'].name})")
@@ -433,7 +399,8 @@ def _plot(result: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
     for ax, wl, key in ((axes[0], "solve-accuracy", "max_abs_vs_float64_at_full_iterations"), (axes[1], "psf-accuracy", "rel_l2_vs_high")):
         for d in result["devices"]:
-            pts = [(c["ours"]["median_s"], c["accuracy"][key], c["name"]) for c in d["cases"] if c["workload"] == wl and key in c["accuracy"]]
+            pts = [(c["ours"]["median_s"], c["accuracy"][key], c["name"])
+                   for c in d["cases"] if c["workload"] == wl and key in c["accuracy"]]
             if pts:
                 ax.plot([p[0] for p in pts], [max(p[1], 1e-9) for p in pts], "o", label=d["label"])
                 for x, y, n in pts:

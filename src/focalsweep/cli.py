@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 import logging
-
-import numpy as np
 import math
 import sys
 import time
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.logging import RichHandler
@@ -178,7 +177,6 @@ def design(
     """Design a multi-focal diffractive lens: TOML, height map (NPY, 16-bit TIFF), preview PNG."""
     from .optics.doe import resolve_design
     from .optics.export import write_design
-
     from .paths import check_output_dir
 
     check_output_dir(out)
@@ -212,7 +210,6 @@ def demo(
     from .demo import run_demo
     from .device import select_device
     from .fft import choose_backend
-
     from .paths import check_output_dir
 
     check_output_dir(out)
@@ -262,9 +259,14 @@ def psf(
     pupil_n: Optional[int] = typer.Option(None, "--pupil-n"),
     oversample: Optional[int] = typer.Option(None, "--oversample"),
     method: Optional[str] = typer.Option(None, "--method", help="auto, radial or 2d."),
-    transform: Optional[str] = typer.Option(None, "--transform", help="2D path: auto (by cost), mft (matrix DFT) or fft (zero-padded FFT)."),
-    share: Optional[bool] = typer.Option(None, "--share/--no-share", help="Share propagations between (depth, sensor position) pairs of equal 1/u + 1/d (default on; off = one exact propagation per pair)."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a Fig. 2-like PNG: Fresnel vs tri-focal at 0.8 / 0.5 mm sweeps, plus this table (green)."),
+    transform: Optional[str] = typer.Option(None, "--transform",
+                                            help="2D path: auto (by cost), mft (matrix DFT) or fft (zero-padded FFT)."),
+    share: Optional[bool] = typer.Option(None, "--share/--no-share",
+                                         help="Share propagations between (depth, sensor position) pairs of equal 1/u + 1/d "
+                                              "(default on; off = one exact propagation per pair)."),
+    plot: Optional[Path] = typer.Option(None, "--plot",
+                                        help="Write a Fig. 2-like PNG: Fresnel vs tri-focal at 0.8 / 0.5 mm sweeps, "
+                                             "plus this table (green)."),
     device: Optional[str] = DeviceOpt,
     precision: Optional[str] = PrecisionOpt,
 ):
@@ -273,14 +275,13 @@ def psf(
 
     from .device import select_device
     from .optics.sensor import SENSORS
+    from .paths import check_output_file
+    from .psf.builder import TableBuilder
     from .psf.metrics import depth_variation
+    from .psf.ranges import parse_depths, parse_sweep
     from .psf.settings import preset
     from .psf.spectrum import channel_spectra
-    from .psf.builder import TableBuilder
-    from .psf.ranges import parse_depths, parse_sweep
     from .psf.table import write_table
-
-    from .paths import check_output_file
 
     check_output_file(out)
     if sensor not in SENSORS:
@@ -301,7 +302,8 @@ def psf(
                            window_px=window_px, settings=settings, device=dev)
     from .psf.sampling import check_sampling
 
-    for note in check_sampling(optic, settings, spectra[0], depths, sweep, window_px, SENSORS[sensor].pixel_pitch_um, builder.engine.method):
+    for note in check_sampling(optic, settings, spectra[0], depths, sweep, window_px, SENSORS[sensor].pixel_pitch_um,
+                               builder.engine.method):
         console.print(f"[yellow]sampling:[/yellow] {note}")
     console.print(
         f"[bold]{optic.name}[/bold] [{optic.content_hash}]: {builder.engine.method} path, {len(spectra)} channel(s) x "
@@ -327,12 +329,16 @@ def psf(
         console.print(f"  {s.channel}: depth variation {depth_variation(table.psf[c]):.3f}, energy outside window "
                       f"{eo.min():.3%}–{eo.max():.3%}")
     if plot:
-        from .psf.metrics import fig2_panel
+        from .psf.fig2 import fig2_panels
+        from .psf.metrics import plot_cross_sections
 
         g = next((c for c, s in enumerate(spectra) if s.channel == "g"), 0)
         finite = [d for d in depths if np.isfinite(d)] or [2.0]
-        var = fig2_panel(plot, depths_m=finite, pitch_um=SENSORS[sensor].pixel_pitch_um,
-                         extra=(f"{optic.name} ({spectra[g].channel}, this table)", depths, table.psf[g]))
+        pitch = SENSORS[sensor].pixel_pitch_um
+        panels = [*fig2_panels(depths_m=finite, pitch_um=pitch),
+                  (f"{optic.name} ({spectra[g].channel}, this table)", depths, table.psf[g])]
+        plot_cross_sections(panels, plot, pitch)
+        var = {t: depth_variation(p) for t, _, p in panels}
         console.print(f"figure {plot}: depth variation " + "; ".join(f"{k} {v:.3f}" for k, v in var.items()))
 
 
@@ -347,11 +353,10 @@ def simulate(
 ):
     """Simulate a capture of a scene (Eq. 2), running only the stages the scene calls for."""
     from .io import write_image
+    from .paths import check_output_dir
     from .psf.table import read_table
     from .scene.scene import load_scene, make_plan
     from .scene.simulate import Simulator
-
-    from .paths import check_output_dir
 
     if not explain:
         check_output_dir(out)
@@ -431,7 +436,6 @@ def bench(
     """The same workloads on every OpenCL device, side by side, with what accuracy costs in time."""
     from .benchmark import SIZES, WORKLOADS, compare, run_bench, write_report
     from .device import Device, _all_cl_devices, select_device
-
     from .paths import check_output_dir
 
     check_output_dir(out)

@@ -19,11 +19,11 @@ from .optics.doe import novem_focal, tri_focal
 from .optics.export import write_design
 from .optics.thinlens import plan_sweep, plot_plan
 from .paths import atomic_write
+from .psf.builder import TableBuilder
 from .psf.metrics import depth_variation
 from .psf.optic import DOEOptic
 from .psf.settings import preset
 from .psf.spectrum import channel_spectra
-from .psf.builder import TableBuilder
 from .scene.render import add_gaussian_noise, blur
 from .scene.scene import load_image
 from .solve import deconvolve

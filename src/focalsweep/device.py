@@ -120,7 +120,7 @@ class DeviceInfo:
         return d
 
     @classmethod
-    def from_cl(cls, dev) -> "DeviceInfo":
+    def from_cl(cls, dev) -> DeviceInfo:
         cl = _cl()
         plat = dev.platform
         try:
@@ -351,7 +351,7 @@ def select_device(
     return Device(dev, precision=precision, fast_math=fast_math)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _default(pattern: str | None, precision: str) -> Device:
     return select_device(pattern, precision=precision)
 

@@ -26,8 +26,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import statistics
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,6 +34,7 @@ import numpy as np
 from .device import Device, _cl, mapped
 from .errors import FFTError
 from .paths import atomic_write, cache_dir
+from .timing import timed
 
 log = logging.getLogger("focalsweep.fft")
 
@@ -456,18 +455,12 @@ def time_backend(backend: FFTBackend, shape, dtype, *, repeats: int = 5, budget_
         x = cla.to_device(backend.queue, rng.standard_normal(shape).astype(dtype))
         out = backend._empty(backend._half_shape(shape), _complex_of(dtype))
         run = lambda: backend.rfft2(x, out)  # noqa: E731
-    run()
-    backend.queue.finish()
-    times = []
-    t_start = time.perf_counter()
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+
+    def once():
         run()
         backend.queue.finish()
-        times.append((time.perf_counter() - t0) * 1e3)
-        if time.perf_counter() - t_start > budget_s:
-            break
-    return float(statistics.median(times))
+
+    return timed(once, repeats, warmup=True, budget_s=budget_s)[1] * 1e3
 
 
 def _cache_file():

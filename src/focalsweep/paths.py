@@ -130,3 +130,18 @@ def safe_name(name: str) -> str:
 
     s = re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).lstrip(".")
     return s[:120] or "unnamed"
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """``path.write_text(text)``, atomically: a reader sees the old file or the new, never half."""
+    with atomic_write(path, "w") as fh:
+        fh.write(text)
+    return Path(path)
+
+
+def save_figure(fig, path: str | os.PathLike, **kw) -> Path:
+    """``fig.savefig(path)``, atomically (the format from the suffix)."""
+    path = Path(path)
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format=path.suffix.lstrip(".") or "png", **kw)
+    return path

@@ -103,6 +103,76 @@ def check_match(path: Path, meta: dict, psf_info: dict, n_channels: int) -> list
     return issues
 
 
+def _result_of_read(fut: cf.Future):
+    """(image, metadata, None) or (None, None, the reason the file could not be read)."""
+    try:
+        img, meta = fut.result()
+        return img, meta, None
+    except FocalSweepError as exc:
+        return None, None, str(exc)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is that file's failure
+        return None, None, f"unreadable ({type(exc).__name__}: {exc})"
+
+
+def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev, tile, fft, callback,
+                     accept_mismatch: bool, warn) -> tuple[np.ndarray, dict, float]:
+    """One capture through the solver: (result, solver info, wall seconds); raises ConfigError
+    when the capture and the PSF table do not match (unless accepted, then ``warn`` is told)."""
+    n_ch = img.shape[2] if img.ndim == 3 else 1
+    mismatch = check_match(path, meta, psf_info, n_ch)
+    if mismatch and not accept_mismatch:
+        raise ConfigError("; ".join(mismatch) + ". Use the matching PSF table, or pass --accept-mismatch "
+                          "to reconstruct anyway.")
+    for m in mismatch:
+        warn(f"{m} (accepted)")
+    pimg = psf
+    if img.ndim == 2 and np.ndim(psf) == 3:
+        if psf.shape[0] != 1:
+            raise ConfigError(f"{path} is a mono image but the PSF has {psf.shape[0]} channels; pass a mono PSF.")
+        pimg = psf[0]
+    support = int(max(np.shape(pimg)[-2:]))
+    tsize = tile or auto_tile(img.shape[:2], n_ch, dev, support)
+    info: dict = {}
+    t0 = time.perf_counter()
+    kw = dict(channel_axis=-1 if img.ndim == 3 else None, params=p, device=dev, fft=fft, callback=callback, check_every=5)
+    if tsize:
+        res = deconvolve_tiled(img, pimg, tile=tsize, **kw)
+        info["tiled"] = tsize
+    else:
+        res = deconvolve(img, pimg, info=info, **kw)
+    return res, info, time.perf_counter() - t0
+
+
+class _Writer:
+    """Writes results on a background thread, at most one waiting (bounded memory); a failed
+    write is that capture's failure, reported through ``fail``."""
+
+    def __init__(self, fail):
+        self.pool = cf.ThreadPoolExecutor(1, thread_name_prefix="write")
+        self.pending: tuple[cf.Future, Path] | None = None
+        self.fail = fail
+        self.written = 0
+
+    def submit(self, target: Path, res, meta: dict, source: Path) -> None:
+        self.drain()
+        self.pending = (self.pool.submit(write_image, target, res, meta), source)
+
+    def drain(self) -> None:
+        if self.pending is None:
+            return
+        fut, source = self.pending
+        self.pending = None
+        try:
+            fut.result()
+            self.written += 1
+        except Exception as exc:  # noqa: BLE001 - a failed write is that capture's failure, not the batch's
+            self.fail(source, f"writing the result failed ({type(exc).__name__}: {exc})", advance=False)
+
+    def close(self) -> None:
+        self.drain()
+        self.pool.shutdown()
+
+
 def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, device_pattern=None,
               precision=None, fft=None, console=None, accept_mismatch: bool = False) -> list[tuple[Path, str]]:
     """Reconstruct every capture; returns [(path, error)] for those that failed (nothing written)."""
@@ -128,8 +198,6 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
     failures: list[tuple[Path, str]] = []
     total_iters = p.iterations_tv + (p.iterations_cross if p.cross else 0)
     reader = cf.ThreadPoolExecutor(1, thread_name_prefix="read")
-    writer = cf.ThreadPoolExecutor(1, thread_name_prefix="write")
-    pending_write: cf.Future | None = None
     announced = False
     progress = Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -142,63 +210,30 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
         if advance:
             progress.advance(t_images)
 
-    def finish_write(fut):
-        try:
-            fut.result()
-            return None
-        except Exception as exc:  # noqa: BLE001 - a failed write is that capture's failure, not the batch's
-            return f"writing the result failed ({type(exc).__name__}: {exc})"
-
-    written = 0
+    writer = _Writer(fail)
+    offset = {"tv": 0, "cross": p.iterations_tv}  # the iterations bar runs over both phases
     with progress:
         t_images = progress.add_task("images", total=len(files))
         t_iter = progress.add_task("iterations", total=total_iters)
         nxt = reader.submit(read_capture, files[0])  # read ahead: upload/compute/download overlap
         for i, path in enumerate(files):
-            try:
-                img, meta = nxt.result()
-                error = None
-            except FocalSweepError as exc:
-                img, meta, error = None, None, str(exc)
-            except Exception as exc:  # noqa: BLE001 - any unreadable file is that file's failure
-                img, meta, error = None, None, f"unreadable ({type(exc).__name__}: {exc})"
+            img, meta, error = _result_of_read(nxt)
             if i + 1 < len(files):
                 nxt = reader.submit(read_capture, files[i + 1])
             if error is not None:
                 fail(path, error)
                 continue
+
+            def warn(msg, path=path):
+                progress.console.print(f"[yellow]warning[/yellow] {escape(str(path))}: {escape(msg)}", highlight=False)
+
             for w in meta.get("input_warnings", []):
-                progress.console.print(f"[yellow]warning[/yellow] {escape(str(path))}: {escape(w)}", highlight=False)
+                warn(w)
             progress.update(t_iter, completed=0, description=f"{path.name}")
-            offset = {"tv": 0, "cross": p.iterations_tv}
-            info: dict = {}
             cb = lambda k, res, t: progress.update(t_iter, completed=offset[res["phase"]] + k)  # noqa: E731
             try:
-                n_ch = img.shape[2] if img.ndim == 3 else 1
-                mismatch = check_match(path, meta, psf_info, n_ch)
-                if mismatch and not accept_mismatch:
-                    raise ConfigError("; ".join(mismatch) + ". Use the matching PSF table, or pass --accept-mismatch "
-                                      "to reconstruct anyway.")
-                for m in mismatch:
-                    progress.console.print(f"[yellow]warning[/yellow] {escape(str(path))}: {escape(m)} (accepted)")
-                chan_axis = -1 if img.ndim == 3 else None
-                pimg = psf
-                if img.ndim == 2 and np.ndim(psf) == 3:
-                    if psf.shape[0] != 1:
-                        raise ConfigError(
-                            f"{path} is a mono image but the PSF has {psf.shape[0]} channels; pass a mono PSF."
-                        )
-                    pimg = psf[0]
-                support = int(max(np.shape(pimg)[-2:]))
-                tsize = tile or auto_tile(img.shape[:2], n_ch, dev, support)
-                t0 = time.perf_counter()
-                kw = dict(channel_axis=chan_axis, params=p, device=dev, fft=fft, callback=cb, check_every=5)
-                if tsize:
-                    res = deconvolve_tiled(img, pimg, tile=tsize, **kw)
-                    info["tiled"] = tsize
-                else:
-                    res = deconvolve(img, pimg, info=info, **kw)
-                wall = time.perf_counter() - t0
+                res, info, wall = _reconstruct_one(path, img, meta, psf, psf_info, p=p, dev=dev, tile=tile, fft=fft,
+                                                   callback=cb, accept_mismatch=accept_mismatch, warn=warn)
             except FocalSweepError as exc:
                 fail(path, str(exc))
                 continue
@@ -209,25 +244,13 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
                 "kind": "reconstruction", "source": str(path), "source_metadata": meta, "psf": str(psf_path),
                 "depth_m": depth_m, "psf_depth_m": psf_info.get("psf_depth_m"), "wall_s": wall, **info,
             }
-            if pending_write is not None:
-                err = finish_write(pending_write[0])  # at most one image waiting to be written: bounded memory
-                if err:
-                    fail(pending_write[1], err, advance=False)
-                else:
-                    written += 1
             target = out / names[i]
-            pending_write = (writer.submit(write_image, target, res, meta_out), path)
+            writer.submit(target, res, meta_out, path)
             progress.console.print(f"{escape(path.name)}: {wall:.2f} s → {escape(str(target))}", highlight=False)
             progress.advance(t_images)
-        if pending_write is not None:
-            err = finish_write(pending_write[0])
-            if err:
-                fail(pending_write[1], err, advance=False)
-            else:
-                written += 1
+        writer.close()
     reader.shutdown()
-    writer.shutdown()
     if console is not None:
-        console.print(f"{written} of {len(files)} capture(s) reconstructed into {escape(str(out))}"
+        console.print(f"{writer.written} of {len(files)} capture(s) reconstructed into {escape(str(out))}"
                       + (f"; [red]{len(failures)} failed[/red]" if failures else ""), highlight=False)
     return failures

@@ -6,21 +6,18 @@ position trigger), ``trigger()`` (a software trigger; returns the host time it w
 exposure: window, trajectory), ``describe()`` (what the camera reports of itself: model, pixel
 format, CFA, trigger mode, exposure, read back, never assumed) and ``close()``.
 
-- ``SimulatedCamera`` renders a scene through the optics along the logged trajectory of the
-  sensor: the PSF at each sampled sensor distance, shifted laterally when the stage axis is
-  tilted, weighted by the time spent there; then the Bayer mosaic, shot and read noise, hot
-  pixels, 12-bit counts.
+- ``SimulatedCamera`` (in ``scene/camera.py``, beside the scene simulator whose sensor model it
+  shares) renders a scene through the optics along the logged trajectory of the sensor.
 - ``AravisCamera``: GenICam cameras (USB3 Vision, GigE Vision: the paper's GS3) through Aravis
   (PyGObject); tests use Aravis's fake camera ``Fake_1``.
 - ``FileCamera``: captures made elsewhere: TIFF / NPY, or raw + JSON sidecar (width, height,
   dtype), one per trigger, in name order.
 
-``open_camera(spec)`` parses ``sim[:SCENE]``, ``aravis:NAME`` and ``files:DIR``.
+``capture.commands.open_camera(spec)`` parses ``sim[:SCENE]``, ``aravis:NAME`` and ``files:DIR``.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,142 +68,6 @@ class Camera:
 
     def close(self) -> None:
         pass
-
-
-# ------------------------------------------------------------------------------------------------
-class SimulatedCamera(Camera):
-    """Renders ``scene`` (H x W x 3 in [0, 1], or "point") at ``depth_m`` through ``optic``.
-
-    The sensor sits ``sensor_mm_at_start`` behind the lens when the stage is at ``stage_mm_at_start``
-    and moves with the stage (``direction`` +1 / -1). ``tilt_deg``: angle between the stage axis and
-    the optical axis; the image then shifts laterally by tan(tilt) x the travel. ``edges``: a
-    callable returning the position trigger's (clock time, position) edges (the simulator's), which
-    makes the camera hardware-triggered.
-    """
-
-    name = "sim"
-
-    def __init__(self, scene, *, optic, depth_m: float, sensor_mm_at_start: float, stage_mm_at_start: float,
-                 direction: int = 1, tilt_deg: float = 0.0, pitch_um: float = 6.45, cfa: str | None = "RGGB",
-                 window_px: int = 32, full_well: float = 4000.0, read_noise: float = 2.0, black_level: int = 64,
-                 bits: int = 12, hot_pixels: int = 5, samples: int = 9, edges=None, seed: int = 0, settings=None,
-                 point_level: float = 0.8):
-        from ..psf.optic import as_optic
-
-        self.optic = as_optic(optic)
-        self.scene = scene
-        self.depth_m = float(depth_m)
-        self.d0, self.x0, self.direction = float(sensor_mm_at_start), float(stage_mm_at_start), int(direction)
-        self.tilt = math.radians(tilt_deg)
-        self.pitch_um, self.cfa, self.window_px = float(pitch_um), cfa, int(window_px)
-        self.full_well, self.read_noise, self.black, self.bits = full_well, read_noise, int(black_level), int(bits)
-        self.samples = int(samples)
-        self.edges = edges
-        self.hardware_trigger = self.trigger_wired = edges is not None
-        self.rng = np.random.default_rng(seed)
-        self.point_level = float(point_level)
-        self.light = True  # False: the source / scene is off (dark frames)
-        self.shape = (96, 128) if isinstance(scene, str) else tuple(np.shape(scene)[:2])
-        hp = np.random.default_rng(seed + 1)
-        self.hot = (hp.integers(0, self.shape[0], hot_pixels), hp.integers(0, self.shape[1], hot_pixels))
-        from ..psf.engine import PSFEngine
-        from ..psf.settings import preset
-
-        self.engine = PSFEngine(self.optic, settings=settings or preset("fast", sweep_samples=1))
-        from ..psf.spectrum import channel_spectra
-
-        self.spectra = channel_spectra("rgb" if cfa else "g", "narrowband", self.engine.settings.wavelength_samples)
-        self._psf_cache: dict = {}
-        self.exposure_ms = None
-        self.mode = None
-        self._trig: float | None = None
-        self.frame_id = 0
-
-    def configure(self, exposure_ms: float, trigger: str) -> dict:
-        if trigger == "hardware" and not self.hardware_trigger:
-            raise CameraError("the simulated camera has no trigger line here; use software triggering.")
-        self.exposure_ms, self.mode = float(exposure_ms), trigger
-        self._n_edges = len(self.edges()) if self.edges else 0
-        return self.describe()
-
-    def describe(self) -> dict:
-        return {"camera": "sim", "model": "focalsweep simulated camera", "pixel_format": "BayerRG16" if self.cfa else "Mono16",
-                "cfa": self.cfa, "trigger": self.mode, "exposure_ms": self.exposure_ms, "bits": self.bits,
-                "black_level": self.black, "width": self.shape[1], "height": self.shape[0], "tilt_deg": math.degrees(self.tilt),
-                "lens": self.optic.name, "depth_m": self.depth_m, "light": self.light}
-
-    def trigger(self) -> float:
-        self._trig = time.monotonic()
-        return self._trig
-
-    def _psf(self, d_mm: float) -> np.ndarray:
-        key = round(d_mm, 5)
-        if key not in self._psf_cache:
-            self._psf_cache[key] = np.stack([
-                self.engine.entry(sp, self.depth_m, d_mm, pitch_um=self.pitch_um, window_px=self.window_px).psf
-                for sp in self.spectra])
-        return self._psf_cache[key]
-
-    def exposure_start(self, timeout_s: float) -> float:
-        if self.mode == "hardware":
-            t_end = time.monotonic() + timeout_s
-            while time.monotonic() < t_end:
-                e = self.edges()
-                if len(e) > self._n_edges:
-                    return float(e[self._n_edges][0])
-                time.sleep(0.002)
-            raise CameraError(f"no trigger edge within {timeout_s} s: the stage never reached the trigger position.")
-        if self._trig is None:
-            raise CameraError("fetch before trigger: the camera was never triggered.")
-        return self._trig
-
-    def fetch(self, record: dict, timeout_s: float = 5.0) -> Frame:
-        import scipy.ndimage as ndi
-
-        from ..optics.sensor import mosaic
-        from ..scene.render import blur
-
-        t0 = self.exposure_start(timeout_s)
-        T = self.exposure_ms / 1e3
-        polls = record.get("polls") or []
-        ts = np.array([p["t"] for p in polls])
-        xs = np.array([p["pos_mm"] for p in polls])
-        if len(ts) < 2:
-            raise CameraError("the simulated camera needs the logged trajectory (at least two position polls).")
-        tq = t0 + (np.arange(self.samples) + 0.5) / self.samples * T
-        xq = np.interp(tq, ts, xs)  # the stage position during the exposure, from the log
-        travel = (xq - self.x0) * self.direction
-        p_mm = self.pitch_um * 1e-3
-        acc = None
-        for tr in travel:
-            k = self._psf(self.d0 + tr)
-            shift = math.tan(self.tilt) * tr / p_mm  # lateral image shift, pixels (along x)
-            if shift:
-                k = np.stack([ndi.shift(c, (0.0, shift), order=1, mode="constant") for c in k])
-            acc = k if acc is None else acc + k
-        psf = acc / acc.sum(axis=(-2, -1), keepdims=True)
-        H, W = self.shape
-        if not self.light:
-            img = np.zeros((H, W, psf.shape[0]))
-        elif isinstance(self.scene, str):  # a point source: the PSF itself, centred
-            img = np.zeros((H, W, psf.shape[0]))
-            h, w = psf.shape[-2:]
-            y0, x0 = H // 2 - h // 2, W // 2 - w // 2
-            img[y0:y0 + h, x0:x0 + w] = np.moveaxis(psf, 0, -1) / psf.max() * self.point_level
-        else:
-            scene = np.asarray(self.scene, dtype=np.float64)
-            img = blur(scene if self.cfa else scene.mean(axis=-1), psf if self.cfa else psf[1 if len(psf) > 1 else 0])
-        raw = mosaic(img, self.cfa) if self.cfa else (img if img.ndim == 2 else img[..., 0])
-        electrons = self.rng.poisson(np.clip(raw, 0, None) * self.full_well) + self.read_noise * self.rng.standard_normal(raw.shape)
-        top = 2**self.bits - 1
-        counts = electrons / self.full_well * (top - self.black) + self.black
-        counts[self.hot] = top  # hot pixels: fixed sites, saturated
-        counts = np.clip(np.round(counts), 0, top).astype(np.uint16)
-        self.frame_id += 1
-        self._trig = None
-        meta = {**self.describe(), "frame_id": self.frame_id, "timestamp_s": t0, "white_level": top,
-                "exposure_start_s": t0, "sensor_mm_sampled": [float(self.d0 + t) for t in travel]}
-        return Frame(counts, meta)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -381,26 +242,3 @@ def read_frame_file(path: Path) -> tuple[np.ndarray, dict]:
     except ConfigError as exc:
         raise CameraError(str(exc)) from None
     return np.asarray(img), {**meta, "source_file": str(path)}
-
-
-# ------------------------------------------------------------------------------------------------
-def open_camera(spec: str, **sim_kw) -> Camera:
-    """``sim`` / ``sim:point`` / ``sim:skimage:NAME`` / ``sim:IMAGE``, ``aravis:NAME[@PIXELFORMAT]``, ``files:DIR``."""
-    kind, _, arg = spec.partition(":")
-    if kind == "sim":
-        scene = arg or "point"
-        if scene != "point":
-            from ..scene.scene import load_image
-
-            scene = load_image(scene, ".", rows=sim_kw.pop("scene_rows", 96))
-        else:
-            sim_kw.pop("scene_rows", None)
-        return SimulatedCamera(scene, **sim_kw)
-    if kind == "aravis":
-        if not arg:
-            raise ConfigError("aravis:NAME needs the camera's name (e.g. aravis:Fake_1; `arv-tool-0.8` lists them).")
-        name, _, fmt = arg.partition("@")
-        return AravisCamera(name, fmt or None)
-    if kind == "files":
-        return FileCamera(arg)
-    raise ConfigError(f"unknown camera {spec!r}; use sim[:SCENE], aravis:NAME or files:DIR.")

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import typer
 from rich.console import Console
 
 from ..errors import ConfigError
+
+if TYPE_CHECKING:
+    from .camera import Camera
 
 capture_app = typer.Typer(help="Sweep captures and PSF calibration on a stage and a camera.", no_args_is_help=True)
 console = Console()
@@ -46,8 +49,6 @@ class Rig:
             kw = dict(optic=resolve_optic(lens), depth_m=depth_m, sensor_mm_at_start=sensor_mm, stage_mm_at_start=self.start_mm,
                       tilt_deg=tilt_deg, edges=(lambda: self.sim.trigger_edges) if self.sim else None,
                       scene_rows=scene_rows, window_px=window_px, seed=seed)
-        from .camera import open_camera
-
         self.camera = open_camera(camera, **kw)
 
     def close(self):
@@ -55,6 +56,34 @@ class Rig:
         self.stage.close()
         if self.server:
             self.server.close()
+
+
+def open_camera(spec: str, **sim_kw) -> Camera:
+    """``sim`` / ``sim:point`` / ``sim:skimage:NAME`` / ``sim:IMAGE``, ``aravis:NAME[@PIXELFORMAT]``, ``files:DIR``."""
+    kind, _, arg = spec.partition(":")
+    if kind == "sim":
+        scene = arg or "point"
+        if scene != "point":
+            from ..scene.scene import load_image
+
+            scene = load_image(scene, ".", rows=sim_kw.pop("scene_rows", 96))
+        else:
+            sim_kw.pop("scene_rows", None)
+        from ..scene.camera import SimulatedCamera
+
+        return SimulatedCamera(scene, **sim_kw)
+    if kind == "aravis":
+        if not arg:
+            raise ConfigError("aravis:NAME needs the camera's name (e.g. aravis:Fake_1; `arv-tool-0.8` lists them).")
+        name, _, fmt = arg.partition("@")
+        from .camera import AravisCamera
+
+        return AravisCamera(name, fmt or None)
+    if kind == "files":
+        from .camera import FileCamera
+
+        return FileCamera(arg)
+    raise ConfigError(f"unknown camera {spec!r}; use sim[:SCENE], aravis:NAME or files:DIR.")
 
 
 StageOpt = typer.Option(..., "--stage", help="Stage port / pyserial URL, or 'sim' for an in-process simulated stage.")
@@ -72,7 +101,7 @@ def _run_frames(rig, *, out: Path, sweep_mm, exposure_ms, frames, gating, jitter
                              jitter_bound_ms=jitter_ms)
     entries = []
     try:
-        for k in range(frames):
+        for _ in range(frames):
             e = run_sweep(rig.stage, rig.camera, settings, store, name=store.next_name(prefix), extra_meta=extra)
             entries.append(e)
             m = json.loads((out / e["manifest"]).read_text())
@@ -100,7 +129,8 @@ def sweep(
     exposure_ms: float = typer.Option(500.0, "--exposure-ms"),
     out: Path = typer.Option(..., "--out", help="New folder for the frames and manifests."),
     frames: int = typer.Option(1, "--frames", help="Sweeps to capture."),
-    start_mm: Optional[float] = typer.Option(None, "--start-mm", help="Stage position where the exposure opens (default: the current one)."),
+    start_mm: Optional[float] = typer.Option(None, "--start-mm",
+                                             help="Stage position where the exposure opens (default: the current one)."),
     gating: str = typer.Option("auto", "--gating", help="auto, trigger (the stage's position trigger) or software."),
     jitter_ms: float = typer.Option(5.0, "--jitter-bound-ms", help="Software gating: largest accepted trigger jitter."),
     home: bool = typer.Option(False, "--home", help="Home the stage first if it is not homed."),
@@ -152,13 +182,10 @@ def psf(
     gating: str = typer.Option("auto", "--gating"),
 ):
     """A measured PSF table from a white point source: background, hot pixels, centroid, crop, normalize."""
-    from ..psf.table import write_table
+    from ..paths import check_output_file
+    from ..psf.table import check_depth, write_table
     from .calibrate import measure_psf, table_from_measurements
     from .store import read_run
-
-    from ..paths import check_output_file
-
-    from ..psf.table import check_depth
 
     if out.suffix.lower() not in (".h5", ".hdf5"):
         raise ConfigError(f"--out {out}: a PSF table is an HDF5 file (.h5).")

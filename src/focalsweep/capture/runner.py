@@ -30,8 +30,8 @@ import numpy as np
 
 from ..errors import ConfigError
 from .stage import StageDisconnected, StageError, StageNotHomed, StageTimeout
-from .zaber import SPEED_FACTOR
 from .sweep import plan_sweep_motion
+from .zaber import SPEED_FACTOR
 
 # warning flags that end a sweep (WR is refused before it starts)
 FAULT_FLAGS = {"FS": "stall (FS)", "WL": "unexpected limit (WL)", "FD": "driver disabled (FD)", "FQ": "encoder error (FQ)",
@@ -143,9 +143,7 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
             cleanup_stage(stage, saved, stop=state["moving"])
 
 
-def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, saved, state) -> dict:
-    s = settings
-    name = name or store.next_name()
+def _refuse_unless_ready(stage) -> None:
     st = stage.status()
     if st.warning == "WR":
         raise StageNotHomed(f"{stage.url}: refusing to sweep, the stage is not homed (WR); home it first "
@@ -155,55 +153,46 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
     if st.warning in FAULT_FLAGS:
         raise StageError(f"{stage.url}: the stage reports {FAULT_FLAGS[st.warning]}; check the mechanics, then clear it "
                          "(`warnings clear`) before a sweep.")
-    accel = s.accel_mm_s2 or stage.accel_mm_s2()
-    if s.accel_mm_s2:
-        accel = stage.set_accel_mm_s2(s.accel_mm_s2)
-    start = s.start_mm if s.start_mm is not None else stage.position_mm()
-    plan = plan_sweep_motion(start, s.sweep_mm, s.exposure_ms, accel, limits_mm=(stage.limit_min_mm, stage.limit_max_mm),
-                             max_speed_mm_s=stage.max_speed_mm_s * 10, margin_mm=s.margin_mm)
-    gating = s.gating
-    if gating not in ("auto", "trigger", "software"):
-        raise ConfigError(f"gating must be auto, trigger or software, got {gating!r}.")
-    if gating == "auto":  # the trigger only where the camera's line is known to be wired to the stage
-        gating = "trigger" if camera.trigger_wired and stage.supports_trigger() else "software"
-    elif gating == "trigger" and not (camera.hardware_trigger and stage.supports_trigger()):
+
+
+def _gating(requested: str, camera, stage) -> str:
+    if requested not in ("auto", "trigger", "software"):
+        raise ConfigError(f"gating must be auto, trigger or software, got {requested!r}.")
+    if requested == "auto":  # the trigger only where the camera's line is known to be wired to the stage
+        return "trigger" if camera.trigger_wired and stage.supports_trigger() else "software"
+    if requested == "trigger" and not (camera.hardware_trigger and stage.supports_trigger()):
         raise ConfigError("position-trigger gating needs a stage with triggers and a camera with a trigger input; "
                           "use --gating software.")
-    # approach at full speed, then the sweep speed
-    stage.set_speed_mm_s(s.approach_speed_mm_s or saved["maxspeed"] / SPEED_FACTOR * stage.step_mm)
-    state["moving"] = True
-    stage.move_abs_mm(plan.approach_mm)
-    stage.wait_idle(s.idle_timeout_s)
-    state["moving"] = False
-    cam_info = camera.configure(s.exposure_ms, "hardware" if gating == "trigger" else "software")
-    if gating == "trigger":
-        stage.arm_position_trigger(plan.start_mm)
-    stage.set_speed_mm_s(plan.velocity_mm_s)
-    polls: list[dict] = []
-    record = {"plan": plan.as_dict(), "gating": gating, "polls": polls, "commanded": {
-        "velocity_mm_s": plan.velocity_mm_s, "accel_mm_s2": accel, "window_mm": [plan.start_mm, plan.end_mm],
-        "exposure_ms": s.exposure_ms}}
-    reasons: list[str] = []
-    aborted = None
-    disconnected = None
-    interrupted = None
+    return requested
+
+
+@dataclass
+class _Outcome:
+    """How the polling loop of one sweep ended."""
+
+    t_trigger: float | None = None  # host time of the software trigger
+    aborted: str | None = None  # why the sweep stopped early
+    disconnected: StageDisconnected | None = None
+    interrupted: KeyboardInterrupt | None = None
+    n_polls: int = 0
+
+
+def _poll(stage, camera, s, gating: str, t_open_planned: float, deadline: float, record: dict, on_poll) -> _Outcome:
+    """Polls the position through the sweep (and sends the software trigger on time) into
+    ``record["polls"]``, until the stage is idle after the window, a fault, or a deadline."""
+    out = _Outcome()
+    polls = record["polls"]
     timeouts = 0
-    state["moving"] = True
-    t_move = stage.move_abs_mm(plan.overrun_mm)
-    t_open_planned = t_move + plan.window_times_s()[0]
-    record["t_move_command"] = t_move
-    t_trigger = None
-    deadline = t_move + plan.window_times_s()[1] + s.idle_timeout_s
     try:
         rtt = 0.0  # the longest recent query round trip
         while True:
             now = time.monotonic()
-            if gating == "software" and t_trigger is None and now + 1.5 * rtt >= t_open_planned:
+            if gating == "software" and out.t_trigger is None and now + 1.5 * rtt >= t_open_planned:
                 # the next poll would return after the opening: wait for it here instead
                 wait = t_open_planned - time.monotonic()
                 if wait > 0:
                     time.sleep(wait)  # (sleep, not spin: a spinning thread holds the GIL for 5 ms slices)
-                t_trigger = camera.trigger()
+                out.t_trigger = camera.trigger()
             ta = time.monotonic()
             try:
                 rep = stage.query("get pos")
@@ -211,7 +200,7 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
                 timeouts += 1
                 record["poll_timeouts"] = timeouts
                 if timeouts >= 2:  # one lost reply is retried; two in a row: the stage stopped answering
-                    aborted = f"the stage stopped answering during the sweep ({exc})"
+                    out.aborted = f"the stage stopped answering during the sweep ({exc})"
                     break
                 continue
             timeouts = 0
@@ -223,14 +212,14 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
             if on_poll:
                 on_poll(p)
             if rep.warning in FAULT_FLAGS:
-                aborted = f"{FAULT_FLAGS[rep.warning]} at {p['pos_mm']:.4f} mm during the sweep"
+                out.aborted = f"{FAULT_FLAGS[rep.warning]} at {p['pos_mm']:.4f} mm during the sweep"
                 break
             if rep.status == "IDLE" and now > t_open_planned + s.exposure_ms / 1e3:
                 break
             if tb > deadline:
-                aborted = f"the sweep did not end within {s.idle_timeout_s} s of the planned window"
+                out.aborted = f"the sweep did not end within {s.idle_timeout_s} s of the planned window"
                 break
-            if gating == "software" and t_trigger is None:
+            if gating == "software" and out.t_trigger is None:
                 # sleep to the opening time rather than past it
                 wait = min(s.poll_s, t_open_planned - time.monotonic())
             else:
@@ -238,25 +227,19 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
             if wait > 0:
                 time.sleep(wait)
     except StageDisconnected as exc:
-        disconnected = exc
-        aborted = f"stage disconnected mid-sweep: {exc}"
+        out.disconnected = exc
+        out.aborted = f"stage disconnected mid-sweep: {exc}"
     except KeyboardInterrupt as exc:
-        interrupted = exc
-        aborted = "interrupted (Ctrl-C) during the sweep"
-    if aborted and disconnected is None:
-        try:  # stop first, before anything is saved: the stage must not run on
-            stage.command("stop")
-            state["moving"] = False
-        except StageError:
-            pass  # tried again, with the settings, once the log is saved
-    elif not aborted:
-        state["moving"] = False
-    record["t_software_trigger"] = t_trigger
-    frame = None
-    try:
-        frame = camera.fetch(record, timeout_s=1.0 if aborted else max(5.0, 2 * s.exposure_ms / 1e3))
-    except Exception as exc:  # noqa: BLE001 - a lost frame is recorded as such; the log is kept
-        reasons.append(f"no frame: {exc}")
+        out.interrupted = exc
+        out.aborted = "interrupted (Ctrl-C) during the sweep"
+    out.n_polls = len(polls)
+    return out
+
+
+def _judge(record: dict, plan, s, gating: str, t_trigger, frame, reasons: list[str]) -> None:
+    """The exposure window on the host clock, the achieved motion inside it, and every reason
+    the frame is not a valid sweep (appended to ``reasons``)."""
+    polls = record["polls"]
     t_at_start = time_at_position(polls, plan.start_mm)
     if gating == "software":
         t_open = t_trigger
@@ -271,20 +254,71 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
             t_open = t_at_start  # a real camera's edge is not on the host clock: the log's crossing time
         if t_open is not None and t_at_start is not None:
             record["trigger_vs_log_ms"] = (t_open - t_at_start) * 1e3
-    if t_open is not None:
-        record["window_host_s"] = [t_open, t_open + s.exposure_ms / 1e3]
-        ana = analyse_window(polls, t_open, t_open + s.exposure_ms / 1e3, plan.velocity_mm_s, s.sweep_mm)
-        record["achieved"] = ana
-        if ana["speed_error"] is None:
-            reasons.append(f"only {ana['polls_in_window']} position polls inside the exposure window")
-        else:
-            if abs(ana["speed_error"]) > s.speed_tolerance:
-                reasons.append(f"achieved speed {ana['speed_mm_s']:.4f} mm/s is {ana['speed_error']:+.1%} off the commanded "
-                               f"{plan.velocity_mm_s:.4f} mm/s")
-            if ana["nonuniformity"] is not None and ana["nonuniformity"] > s.nonuniformity_bound:
-                reasons.append(f"speed non-uniformity {ana['nonuniformity']:.1%} exceeds {s.nonuniformity_bound:.0%}")
-    elif not reasons:
-        reasons.append("the exposure start is unknown")
+    if t_open is None:
+        if not reasons:
+            reasons.append("the exposure start is unknown")
+        return
+    record["window_host_s"] = [t_open, t_open + s.exposure_ms / 1e3]
+    ana = analyse_window(polls, t_open, t_open + s.exposure_ms / 1e3, plan.velocity_mm_s, s.sweep_mm)
+    record["achieved"] = ana
+    if ana["speed_error"] is None:
+        reasons.append(f"only {ana['polls_in_window']} position polls inside the exposure window")
+        return
+    if abs(ana["speed_error"]) > s.speed_tolerance:
+        reasons.append(f"achieved speed {ana['speed_mm_s']:.4f} mm/s is {ana['speed_error']:+.1%} off the commanded "
+                       f"{plan.velocity_mm_s:.4f} mm/s")
+    if ana["nonuniformity"] is not None and ana["nonuniformity"] > s.nonuniformity_bound:
+        reasons.append(f"speed non-uniformity {ana['nonuniformity']:.1%} exceeds {s.nonuniformity_bound:.0%}")
+
+
+def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, saved, state) -> dict:
+    s = settings
+    name = name or store.next_name()
+    _refuse_unless_ready(stage)
+    accel = s.accel_mm_s2 or stage.accel_mm_s2()
+    if s.accel_mm_s2:
+        accel = stage.set_accel_mm_s2(s.accel_mm_s2)
+    start = s.start_mm if s.start_mm is not None else stage.position_mm()
+    plan = plan_sweep_motion(start, s.sweep_mm, s.exposure_ms, accel, limits_mm=(stage.limit_min_mm, stage.limit_max_mm),
+                             max_speed_mm_s=stage.max_speed_mm_s * 10, margin_mm=s.margin_mm)
+    gating = _gating(s.gating, camera, stage)
+    # approach at full speed, then the sweep speed
+    stage.set_speed_mm_s(s.approach_speed_mm_s or saved["maxspeed"] / SPEED_FACTOR * stage.step_mm)
+    state["moving"] = True
+    stage.move_abs_mm(plan.approach_mm)
+    stage.wait_idle(s.idle_timeout_s)
+    state["moving"] = False
+    cam_info = camera.configure(s.exposure_ms, "hardware" if gating == "trigger" else "software")
+    if gating == "trigger":
+        stage.arm_position_trigger(plan.start_mm)
+    stage.set_speed_mm_s(plan.velocity_mm_s)
+    polls: list[dict] = []
+    record = {"plan": plan.as_dict(), "gating": gating, "polls": polls, "commanded": {
+        "velocity_mm_s": plan.velocity_mm_s, "accel_mm_s2": accel, "window_mm": [plan.start_mm, plan.end_mm],
+        "exposure_ms": s.exposure_ms}}
+    state["moving"] = True
+    t_move = stage.move_abs_mm(plan.overrun_mm)
+    t_open_planned = t_move + plan.window_times_s()[0]
+    record["t_move_command"] = t_move
+    deadline = t_move + plan.window_times_s()[1] + s.idle_timeout_s
+    out = _poll(stage, camera, s, gating, t_open_planned, deadline, record, on_poll)
+    aborted, disconnected = out.aborted, out.disconnected
+    if aborted and disconnected is None:
+        try:  # stop first, before anything is saved: the stage must not run on
+            stage.command("stop")
+            state["moving"] = False
+        except StageError:
+            pass  # tried again, with the settings, once the log is saved
+    elif not aborted:
+        state["moving"] = False
+    record["t_software_trigger"] = out.t_trigger
+    reasons: list[str] = []
+    frame = None
+    try:
+        frame = camera.fetch(record, timeout_s=1.0 if aborted else max(5.0, 2 * s.exposure_ms / 1e3))
+    except Exception as exc:  # noqa: BLE001 - a lost frame is recorded as such; the log is kept
+        reasons.append(f"no frame: {exc}")
+    _judge(record, plan, s, gating, out.t_trigger, frame, reasons)
     if aborted:
         reasons.insert(0, aborted)
     meta = {**(frame.meta if frame is not None else {}), "camera_settings": cam_info, "sweep_settings": s.as_dict(),
@@ -292,19 +326,26 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
     if aborted:
         meta["aborted"] = True
     entry = store.add(name, frame.image if frame is not None else None, meta, valid=not reasons, reasons=reasons)
+    return _close_sweep(stage, store, entry, out, frame, saved, state)
+
+
+def _close_sweep(stage, store, entry: dict, out: _Outcome, frame, saved: dict, state: dict) -> dict:
+    """With the frame and log saved: stop the stage and restore its settings, then end the run
+    as the sweep ended (Ctrl-C re-raised, a disconnect or abort raised with where the log is)."""
+    aborted, disconnected = out.aborted, out.disconnected
     failed = cleanup_stage(stage, saved, stop=state["moving"] and disconnected is None) if disconnected is None else \
         ["stage disconnected: speed and acceleration not restored"]
     state["cleaned"] = True
     if failed:
         store.run.setdefault("stage_cleanup_failed", []).extend(failed)
-    if interrupted is not None:
+    if out.interrupted is not None:
         store.finish("aborted", aborted + f"; the stage was {'not ' if failed else ''}stopped and its settings "
                      f"{'not ' if failed else ''}restored")
-        raise interrupted
+        raise out.interrupted
     if disconnected is not None:
         store.finish("aborted", aborted)
         raise StageDisconnected(f"{disconnected} (frame {'saved' if frame is not None else 'lost'}, partial log of "
-                                f"{len(polls)} polls saved in {store.folder / entry['manifest']})") from disconnected
+                                f"{out.n_polls} polls saved in {store.folder / entry['manifest']})") from disconnected
     if aborted:
         store.finish("aborted", aborted)
         raise SweepAborted(f"sweep aborted: {aborted}; frame marked invalid, log saved in {store.folder / entry['manifest']}",

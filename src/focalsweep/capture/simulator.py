@@ -24,7 +24,7 @@ import time
 import tty
 from dataclasses import dataclass, field
 
-from .zaber import SPEED_FACTOR, ACCEL_FACTOR, format_alert, format_reply, parse_command
+from .zaber import ACCEL_FACTOR, SPEED_FACTOR, format_alert, format_reply, parse_command
 
 
 class VirtualClock:
@@ -401,7 +401,7 @@ class ZaberSimulator:
         tr["count"] -= 1 if tr["count"] > 0 else 0
 
 
-def serve_lines(sim: "ZaberSimulator", selectable, recv, send, stop: threading.Event, on_unplug) -> None:
+def serve_lines(sim: ZaberSimulator, selectable, recv, send, stop: threading.Event, on_unplug) -> None:
     """The serving loop shared by the pty and TCP servers: command lines in, replies out."""
     import select
 
@@ -498,17 +498,16 @@ class TcpServer:
         self._thread.start()
 
     def _accept(self):
-        import socket
 
         while not self._stop.is_set():
             try:
                 conn, _ = self.sock.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
             self._conn = conn
-            serve_lines(self.sim, conn, lambda: conn.recv(4096), conn.sendall, self._stop, self._drop)
+            serve_lines(self.sim, conn, lambda conn=conn: conn.recv(4096), conn.sendall, self._stop, self._drop)
             self._drop()
 
     def _drop(self):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 
-from .zaber import (ACCEL_FACTOR, SPEED_FACTOR, Reply, StageError, StageProtocolError, encode_command, parse_reply)
+from .zaber import ACCEL_FACTOR, SPEED_FACTOR, Reply, StageError, StageProtocolError, encode_command, parse_reply
 
 
 class StageTimeout(StageError):

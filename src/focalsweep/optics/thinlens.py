@@ -142,12 +142,12 @@ def plan_sweep(
         )
     v_near = image_distance_mm(f, near_m)
     v_far = image_distance_mm(f, far_m)
-    l = v_near - v_far
-    n_min = max(1, math.ceil(l / sweep_mm - 1e-12))
+    span = v_near - v_far
+    n_min = max(1, math.ceil(span / sweep_mm - 1e-12))
     n = int(foci) if foci is not None else n_min
     if n < 1:
         raise ConfigError(f"the number of foci must be >= 1, got {n}.")
-    df_min = (n - 1) * l / n
+    df_min = (n - 1) * span / n
     if delta_f_mm is None:
         df = math.ceil(df_min / delta_f_step_mm - 1e-9) * delta_f_step_mm if n > 1 else 0.0
     else:
@@ -176,7 +176,7 @@ def plan_sweep(
         gaps.append((pos, far_m))
     warnings = []
     if n < n_min:
-        warnings.append(f"{n} foci are fewer than Eq. 1 needs (N >= l/s = {l / sweep_mm:.3f} -> {n_min}).")
+        warnings.append(f"{n} foci are fewer than Eq. 1 needs (N >= span/s = {span / sweep_mm:.3f} -> {n_min}).")
     if n > 1 and df < df_min - 1e-12:
         warnings.append(f"focal span {df:.3f} mm is below Eq. 1's minimum {df_min:.3f} mm.")
     if gaps:
@@ -192,7 +192,7 @@ def plan_sweep(
         sweep_mm=float(sweep_mm),
         image_near_mm=v_near,
         image_far_mm=v_far,
-        image_range_mm=l,
+        image_range_mm=span,
         min_foci=n_min,
         min_delta_f_mm=df_min if n > 1 else 0.0,
         foci=n,

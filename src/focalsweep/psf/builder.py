@@ -65,8 +65,8 @@ class TableBuilder:
     def __init__(self, optic, *, spectra, sweep_mm, pitch_um: float, window_px: int, settings=None, device=None,
                  cache: bool = True):
         from ..paths import cache_dir
-        from .optic import as_optic
         from .engine import PSFEngine
+        from .optic import as_optic
         from .settings import PSFSettings
 
         self.optic = as_optic(optic)

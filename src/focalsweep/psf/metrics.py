@@ -78,29 +78,3 @@ def plot_cross_sections(panels, path, pitch_um: float) -> None:
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png")
     plt.close(fig)
-
-
-def fig2_panel(path, *, depths_m, pitch_um: float, window_px: int = 48, extra=None, centre_mm: float = 51.0) -> dict:
-    """The paper's Fig. 2 claim as a figure: green-channel cross-sections per depth for one
-    Fresnel lens and the tri-focal lens, each with a 0.8 mm and a 0.5 mm sweep around
-    *centre_mm*; ``extra`` = (title, depths, psfs) appends a column (e.g. the table just computed).
-    Returns {title: depth variation}."""
-    from ..optics.doe import single_fresnel, tri_focal
-    from .optic import DOEOptic
-    from .engine import PSFEngine
-    from .settings import PSFSettings
-    from .spectrum import channel_spectra
-
-    g = channel_spectra("g", "narrowband", 3)[0]
-    st = PSFSettings(method="radial", radial_annuli=1500, oversample=2)
-    panels = []
-    for name, design in (("Fresnel lens", single_fresnel(50.0, 550.0)), ("tri-focal", tri_focal())):
-        eng = PSFEngine(DOEOptic(design), settings=st)
-        for sweep in (0.8, 0.5):
-            s = (centre_mm - sweep / 2, centre_mm + sweep / 2)
-            psfs = np.stack([eng.entry(g, d, s, pitch_um=pitch_um, window_px=window_px).psf for d in depths_m])
-            panels.append((f"{name}, {sweep} mm sweep", list(depths_m), psfs))
-    if extra is not None:
-        panels.append(extra)
-    plot_cross_sections(panels, path, pitch_um)
-    return {t: depth_variation(p) for t, _, p in panels}

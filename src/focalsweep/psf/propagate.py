@@ -104,7 +104,7 @@ class Pupils:
         X, Y, sphere, ds_, base = self._subsamples(d_ref)
         k = 2 * math.pi / (wavelength_nm * 1e-6)
         lens = self.optic.phase_from_base(base, wavelength_nm) if base is not None else self.optic.phase_rad(X, Y, wavelength_nm)
-        phase = np.mod(lens + k * sphere, 2 * math.pi).astype(np.float32)
+        phase = np.mod(lens + k * sphere, 2 * math.pi).astype(dev.real_dtype)  # reduced in float64, sent at the precision
         ph = cla.to_device(dev.queue, phase)
         t = cla.empty(dev.queue, (s.pupil_n, s.pupil_n), dev.complex_dtype)
         R = self.optic.aperture_radius_mm

@@ -26,6 +26,6 @@ def numpy_psf(optic, lam_nm, u_mm, d_mm, N, S, window, os_, pitch_um):
     xf = ((np.arange(window)[:, None] - window // 2) * p + ((np.arange(os_) + 0.5) / os_ - 0.5)[None, :] * p).ravel()
     B = np.exp(-2j * np.pi * xi[:, None] * xf[None, :] / (lam_nm * 1e-6 * d_mm))
     F = B.T @ t @ B
-    I = np.abs(F) ** 2
-    E = I.reshape(window, os_, window, os_).sum(axis=(1, 3))
+    intensity = np.abs(F) ** 2
+    E = intensity.reshape(window, os_, window, os_).sum(axis=(1, 3))
     return E / E.sum()

@@ -278,7 +278,7 @@ def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c
         depths = [float(scene.depth_m)]
         how = f"one distance, {scene.depth_m:g} m"
     elif scene.layers:
-        depths = sorted({float(l.depth_m) for l in scene.layers}, reverse=True)
+        depths = sorted({float(layer.depth_m) for layer in scene.layers}, reverse=True)
         how = f"{len(scene.layers)} layers, composited back to front with occlusion"
     else:
         depths, _ = depth_bins(depth_map, scene.depth_bins)
@@ -295,7 +295,10 @@ def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c
     stages.append(("blur", "b_c = K_c i_c per channel (Eq. 2), linear convolution"))
     if scene.noise.kind != "none":
         n = scene.noise
-        detail = f"Gaussian sigma {n.sigma}" if n.kind == "gaussian" else f"Poisson, full well {n.full_well_e:g} e-, read noise {n.read_noise_e:g} e-"
+        if n.kind == "gaussian":
+            detail = f"Gaussian sigma {n.sigma}"
+        else:
+            detail = f"Poisson, full well {n.full_well_e:g} e-, read noise {n.read_noise_e:g} e-"
         stages.append(("noise", detail + f", seed {n.seed}"))
     if scene.sensor.saturation < 1.0 or scene.sensor.bit_depth:
         stages.append(("saturation", f"clip at {scene.sensor.saturation:g}"))

@@ -10,6 +10,7 @@ import numpy as np
 from ..errors import ConfigError
 from .render import blur
 from .scene import Scene, depth_bins, load_image, make_plan
+from .sensor_noise import gaussian_noise, shot_and_read_noise, to_counts
 
 
 def _same_depth(a: float, b: float) -> bool:
@@ -53,10 +54,10 @@ class Simulator:
     def _builder_for(self):
         if self._builder is None:
             from ..optics.sensor import SENSORS
+            from ..psf.builder import TableBuilder
             from ..psf.optic import resolve_optic
             from ..psf.settings import preset
             from ..psf.spectrum import channel_spectra
-            from ..psf.builder import TableBuilder
 
             sc = self.scene
             pitch = sc.sensor.pixel_pitch_um or SENSORS[sc.sensor.name].pixel_pitch_um
@@ -125,10 +126,9 @@ class Simulator:
         if self.plan.noise:
             rng = np.random.default_rng(sc.noise.seed)  # drawn only when the scene asks for noise
             if sc.noise.kind == "gaussian":
-                out = out + sc.noise.sigma * rng.standard_normal(out.shape)
+                out = gaussian_noise(out, sc.noise.sigma, rng)
             else:
-                fw = sc.noise.full_well_e
-                out = (rng.poisson(np.clip(out, 0, None) * fw) + sc.noise.read_noise_e * rng.standard_normal(out.shape)) / fw
+                out = shot_and_read_noise(out, sc.noise.full_well_e, sc.noise.read_noise_e, rng)
             self.random_draws += out.size
         out = np.clip(out, 0, sc.sensor.saturation)
         meta = {
@@ -148,8 +148,7 @@ class Simulator:
             out = mosaic(out, sc.sensor.cfa)
             meta["cfa"] = sc.sensor.cfa
         if self.plan.quantize:
-            white = 2 ** sc.sensor.bit_depth - 1
             black = sc.sensor.black_level
-            out = np.clip(np.rint(out * (white - black) + black), 0, white).astype(np.uint16)
-            meta.update(black_level=black, white_level=white, bit_depth=sc.sensor.bit_depth)
+            out = to_counts(out, sc.sensor.bit_depth, black)
+            meta.update(black_level=black, white_level=2 ** sc.sensor.bit_depth - 1, bit_depth=sc.sensor.bit_depth)
         return out, meta

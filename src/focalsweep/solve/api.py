@@ -13,8 +13,8 @@ with 1 / sigma^2 relative to that point (the data term's weight is an inverse no
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import replace
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -23,8 +23,9 @@ from ..errors import ConfigError
 from ..fft import choose_backend
 from .boundary import prepare
 from .checks import InputError, check_finite, check_psf, to_float
-from .params import CHANNEL_NAMES, SolverParams, reference_table  # noqa: F401 - the public names live here too
 from .engine import ADMMEngine
+from .params import CHANNEL_NAMES, SolverParams, reference_table  # noqa: F401 - the public names live here too
+
 
 def _as_channels(image, channel_axis):
     a, out_dtype = to_float(image)
@@ -74,8 +75,8 @@ def _stack_psfs(psfs):
     w = max(p.shape[1] for p in psfs)
     out = np.zeros((len(psfs), h, w))
     for i, p in enumerate(psfs):
-        t, l = h // 2 - p.shape[0] // 2, w // 2 - p.shape[1] // 2
-        out[i, t : t + p.shape[0], l : l + p.shape[1]] = p
+        t, left = h // 2 - p.shape[0] // 2, w // 2 - p.shape[1] // 2
+        out[i, t : t + p.shape[0], left : left + p.shape[1]] = p
     return out
 
 

@@ -25,8 +25,8 @@ class PadPlan:
     offset: tuple[int, int]  # top, left
 
     def crop(self, x):
-        (h, w), (t, l) = self.shape, self.offset
-        return x[..., t : t + h, l : l + w]
+        (h, w), (t, left) = self.shape, self.offset
+        return x[..., t : t + h, left : left + w]
 
 
 def plan_padding(shape, psf_shape, backend: str, *, margin: int | None = None) -> PadPlan:
@@ -70,13 +70,13 @@ def _ramp(n_total, start, length):
 def pad_image(img, plan: PadPlan, otf=None, *, taper: bool = True):
     """Mirror-pad (C, H, W) to the plan's grid; with an OTF and ``taper``, edge-taper the pad."""
     img = np.asarray(img, dtype=np.float64)
-    (h, w), (H2, W2), (t, l) = plan.shape, plan.padded, plan.offset
-    pad = ((0, 0), (t, H2 - h - t), (l, W2 - w - l))
+    (h, w), (H2, W2), (t, left) = plan.shape, plan.padded, plan.offset
+    pad = ((0, 0), (t, H2 - h - t), (left, W2 - w - left))
     out = np.pad(img, pad, mode="symmetric")
     if taper and otf is not None:
         blurred = sfft.irfft2(sfft.rfft2(out) * otf, s=(H2, W2))
         wy = _ramp(H2, t, h)
-        wx = _ramp(W2, l, w)
+        wx = _ramp(W2, left, w)
         wgt = wy[:, None] * wx[None, :]
         out = wgt * out + (1 - wgt) * blurred
     return out
@@ -99,9 +99,9 @@ def prepare(chans: np.ndarray, psfs: np.ndarray, backend: str, *, taper: bool = 
     b = np.stack([pad_image(chans[c : c + 1], plan, otf[c], taper=taper)[0] for c in range(C)])
     mask = observed = None
     if unknown:
-        t, l = plan.offset
+        t, left = plan.offset
         mask = np.zeros(plan.padded)
-        mask[t : t + H, l : l + W] = 1.0
+        mask[t : t + H, left : left + W] = 1.0
         observed = np.zeros((C,) + plan.padded)
-        observed[:, t : t + H, l : l + W] = chans
+        observed[:, t : t + H, left : left + W] = chans
     return Padded(plan, otf, b, mask, observed)

@@ -24,7 +24,7 @@ reduced on the device every ``check_every`` iterations, the only host round trip
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import scipy.fft as sfft

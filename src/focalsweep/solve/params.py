@@ -33,7 +33,7 @@ class SolverParams:
     taper: bool = True
     clip: bool = True
 
-    def resolved(self) -> "SolverParams":
+    def resolved(self) -> SolverParams:
         mu = check_positive("mu", self.mu, hint="mu <= 0 divides the DC term by zero; use e.g. 8000 for sigma = 0.005")
         lam = check_positive("lam", self.lam if self.lam is not None else mu / 30)
         alpha = check_positive("alpha", self.alpha if self.alpha is not None else mu, hint="alpha <= 0 divides the DC term by zero")

@@ -1,0 +1,34 @@
+"""Fixed workloads shared by ``focalsweep bench``, the scripts in bench/ and the tests, so their
+numbers describe the same work."""
+
+from __future__ import annotations
+
+import numpy as np
+
+SOLVE_RADII = (3, 4, 5)  # disk PSF radii per channel (px): stand-ins for the channel PSFs
+SOLVE_NOISE = 0.005
+
+
+def disk(r: int, size: int | None = None) -> np.ndarray:
+    """A normalized disk of radius ``r`` px, on a (2 r + 1)² grid or, with ``size``, centred on a
+    ``size``² grid (odd, >= 2 r + 1)."""
+    n = r if size is None else size // 2
+    y, x = np.mgrid[-n : n + 1, -n : n + 1]
+    p = (x**2 + y**2 <= r * r).astype(float)
+    return p / p.sum()
+
+
+def solve_workload(shape, radii=SOLVE_RADII, sigma: float = SOLVE_NOISE, seed: int = 0):
+    """scikit-image's astronaut resized to ``shape`` (H, W) RGB, blurred per channel by disks of
+    ``radii`` as a 'valid' linear convolution of a larger scene (so the capture is not periodic),
+    plus Gaussian noise ``sigma``. Returns (capture H x W x 3, truth H x W x 3, [psf per channel])."""
+    import scipy.signal as ss
+    from skimage import data, transform
+
+    H, W = shape
+    m = max(radii)
+    psfs = [disk(r, 2 * m + 1) for r in radii]
+    scene = transform.resize(data.astronaut().astype(np.float64) / 255, (H + 2 * m, W + 2 * m, 3), anti_aliasing=True)
+    cap = np.stack([ss.fftconvolve(scene[..., c], psfs[c], mode="valid") for c in range(3)], -1)
+    cap = cap + sigma * np.random.default_rng(seed).standard_normal(cap.shape)
+    return cap, scene[m:-m, m:-m], psfs
