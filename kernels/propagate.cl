@@ -7,8 +7,9 @@
  * 2. cgemm: C = A B for complex matrices, tiled through local memory (the matrix DFT onto the
  *    sensor window: T = t Bx, then F = By T).
  * 3. chirp_factors / accumulate_scaled: the shared-propagation path (one field per wavelength and
- *    psi = 1/u + 1/d node): DFT factors at d_ref times a residual chirp, and the binning of the
- *    fine intensity magnified by d / d_ref (bilinear) into every channel at once (a weights buffer).
+ *    psi = 1/u + 1/d node): DFT factors at d_ref times a residual chirp, and the pixel integral
+ *    of the intensity (a Gauss-Legendre rule per pixel; the field is computed at its nodes, read
+ *    magnified by d_ref / d, bilinear between nodes) into every channel at once (a weights buffer).
  * 4. chirp_pad: the same node through a zero-padded FFT instead (large windows), read back by
  *    accumulate_scaled with WRAP = 1 and the FFT's pitch.
  */
@@ -77,7 +78,37 @@ __kernel void chirp_factors(__global const cplx_t *D, __global const cplx_t *c, 
 #define WRAP 0
 #endif
 
-/* WRAP = 0: F is a window (zero outside); WRAP = 1: F is a whole FFT (periodic, x = 0 at index 0). */
+/* Where a read at u (pixels from the window centre, already magnified) falls on F's axis: the
+ * index of the sample below it (the one above is the next) and the fraction t between them.
+ * WRAP = 0: F is the matrix DFT's grid: the OS nodes of every pixel of the window padded by PAD
+ *           pixels on each side, at (pixel + node / 2), in order.
+ * WRAP = 1: F is a whole FFT: uniform, x = 0 at index 0, u in FFT samples (periodic). */
+inline int locate(const real_t u, const int M, const int OS, const int PAD, __global const real_t *node, real_t *t) {
+#if WRAP
+    const real_t f = floor(u);
+    *t = u - f;
+    return (int)f;
+#else
+    const real_t fJ = floor(u + (real_t)0.5);
+    const real_t v = 2 * (u - fJ); /* in [-1, 1) within pixel J */
+    const int J = (int)fJ + M / 2 + PAD;
+    int k = 0;
+    while (k < OS && node[k] <= v) ++k;
+    real_t lo, hi;
+    int n;
+    if (k == 0) {
+        n = J * OS - 1; lo = node[OS - 1] - 2; hi = node[0];
+    } else if (k == OS) {
+        n = J * OS + OS - 1; lo = node[OS - 1]; hi = node[0] + 2;
+    } else {
+        n = J * OS + k - 1; lo = node[k - 1]; hi = node[k];
+    }
+    *t = (v - lo) / (hi - lo);
+    return n;
+#endif
+}
+
+/* |F|^2 at (r, c): zero outside the window grid; periodic for the FFT. */
 inline real_t abs2_at(__global const cplx_t *F, const int MF, int r, int c) {
 #if WRAP
     r = ((r % MF) + MF) % MF;
@@ -98,28 +129,27 @@ __kernel void chirp_pad(__global const cplx_t *t, __global const cplx_t *c, __gl
     P[(size_t)j * NF + i] = v;
 }
 
-/* F: (MF, MF) fine field computed at d_ref; fine sample g sits at (g - c0) * p / OS. Pixel (i, j)
- * of the window at sensor distance d reads |F|^2 at (pos * s + c0) with s = d_ref / d, bilinear,
- * and adds w[woff + ch] * the pixel sum to out[ch * cstride + base + j * M + i] for every ch < C. */
+/* The pixel integral of |F|^2 by a Gauss-Legendre rule: node holds the OS nodes g of a pixel in
+ * [-1, 1], then their weights scaled to sum OS (omega). Pixel (i, j) of the window at sensor
+ * distance d sums omega_a omega_b |F|^2 read (bilinear, see locate) at u = ((i - M/2) + g_b / 2,
+ * (j - M/2) + g_a / 2) * s, s the magnification (x FFT samples per pixel for WRAP = 1), and adds
+ * w[woff + ch] times that sum to out[ch * cstride + base + j * M + i] for every ch < C. */
 __kernel void accumulate_scaled(__global const cplx_t *F, __global real_t *out, const int M, const int OS,
-                                const int MF, const real_t c0, const real_t s, const int base, const int cstride,
-                                const int C, __global const real_t *w, const int woff) {
+                                const int MF, const int PAD, const real_t s, const int base, const int cstride,
+                                const int C, __global const real_t *w, const int woff, __global const real_t *node) {
     const int i = get_global_id(0), j = get_global_id(1);
-    const real_t mid = (real_t)(M / 2) * OS + (real_t)0.5 * OS - (real_t)0.5;  /* fine index of the window centre */
     real_t acc = 0;
     for (int a = 0; a < OS; ++a) {
-        const real_t gy = ((real_t)(j * OS + a) - mid) * s + c0;
-        const real_t fy = floor(gy);
-        const real_t ty = gy - fy;
-        const int y0 = (int)fy;
+        real_t ty;
+        const int y0 = locate(((real_t)(j - M / 2) + (real_t)0.5 * node[a]) * s, M, OS, PAD, node, &ty);
+        real_t row = 0;
         for (int b = 0; b < OS; ++b) {
-            const real_t gx = ((real_t)(i * OS + b) - mid) * s + c0;
-            const real_t fx = floor(gx);
-            const real_t tx = gx - fx;
-            const int x0 = (int)fx;
-            acc += (1 - ty) * ((1 - tx) * abs2_at(F, MF, y0, x0) + tx * abs2_at(F, MF, y0, x0 + 1))
-                 + ty * ((1 - tx) * abs2_at(F, MF, y0 + 1, x0) + tx * abs2_at(F, MF, y0 + 1, x0 + 1));
+            real_t tx;
+            const int x0 = locate(((real_t)(i - M / 2) + (real_t)0.5 * node[b]) * s, M, OS, PAD, node, &tx);
+            row += node[OS + b] * ((1 - ty) * ((1 - tx) * abs2_at(F, MF, y0, x0) + tx * abs2_at(F, MF, y0, x0 + 1))
+                                   + ty * ((1 - tx) * abs2_at(F, MF, y0 + 1, x0) + tx * abs2_at(F, MF, y0 + 1, x0 + 1)));
         }
+        acc += node[OS + a] * row;
     }
     const size_t o = (size_t)base + (size_t)j * M + i;
     for (int ch = 0; ch < C; ++ch) out[(size_t)ch * cstride + o] += w[woff + ch] * acc;

@@ -334,7 +334,11 @@ def test_measured_psf_matches_the_rendered_one_and_bad_frames_are_refused(sim_ca
     full[H // 2 - 8:H // 2 + 8, W // 2 - 8:W // 2 + 8] = np.moveaxis(truth, 0, -1)
     ref = np.moveaxis(demosaic_bilinear(mosaic(full, "RGGB"), "RGGB")[H // 2 - 8:H // 2 + 8, W // 2 - 8:W // 2 + 8], -1, 0)
     ref = ref / ref.sum(axis=(-2, -1), keepdims=True)
-    rel = np.linalg.norm(psf - ref) / np.linalg.norm(ref)
+    # green: 87 % of the light in the 16 px window; red and blue keep under 1 % of theirs there (the
+    # tri-focal lens spreads them far wider: the camera renders that honestly), so their windows
+    # hold little more than noise and only green is compared
+    assert truth[1].sum() > 50 * max(truth[0].sum(), truth[2].sum())
+    rel = np.linalg.norm(psf[1] - ref[1]) / np.linalg.norm(ref[1])
     assert rel < 0.1, rel  # noise, and the sub-pixel re-centring on the measured centroid
     assert np.hypot(info["centroid_px"][0] - H // 2, info["centroid_px"][1] - W // 2) < 0.5
     assert info["hot_pixels"] == 5

@@ -32,24 +32,61 @@ def airy(r_mm, lam=LAM, d=50.0, a=4.0):
     return np.where(v > 0, (2 * sps.j1(v) / np.where(v > 0, v, 1)) ** 2, 1.0)
 
 
+def airy_pixels(pitch_um, offsets, lam=LAM, d=50.0, a=4.0, n=24):
+    """Fractions of the Airy pattern's energy in the pixels at integer offsets (iy, ix) from the
+    centre: direct integration of the closed form, an n-point Gauss-Legendre rule per side."""
+    k = 2 * np.pi * a / (lam * d)
+    g, w = np.polynomial.legendre.leggauss(n)
+    p = pitch_um * 1e-3
+    out = np.empty(offsets.shape[:-1])
+    for idx in np.ndindex(out.shape):
+        iy, ix = offsets[idx]
+        Y, X = np.meshgrid((iy + g / 2) * p, (ix + g / 2) * p, indexing="ij")
+        out[idx] = (airy(np.hypot(X, Y), lam, d, a) * np.outer(w, w)).sum() * (p / 2) ** 2 * k**2 / (4 * np.pi)
+    return out  # the Airy pattern's total energy is 4 pi / k^2
+
+
+def airy_outside_square(pitch_um, window, lam=LAM, d=50.0, a=4.0):
+    """Energy of the Airy pattern outside a window_px^2 window (centre pixel at window // 2)."""
+    from focalsweep.psf.radial import pixel_integrate_radial
+
+    k = 2 * np.pi * a / (lam * d)
+    rho = np.linspace(0, (window + 2) * pitch_um * 1e-3, 100001)
+    inten = airy(rho, lam, d, a) * k**2 / (4 * np.pi)
+    return 1 - pixel_integrate_radial(rho, inten, window, pitch_um, 12).sum()
+
+
 @pytest.mark.parametrize("method", ["radial", "2d"])
 def test_in_focus_ideal_lens_is_airy(method, device):
+    """Fine pixels (lambda F# / 8): every pixel against the closed form integrated over it."""
     pitch = LAM * F_NUM / 8 * 1e3  # lambda F# / 8, in um
-    eng = PSFEngine(IdealLens(50.0, 8.0), settings=PSFSettings(method=method, oversample=1, pupil_n=512, subsamples=2), device=device)
+    eng = PSFEngine(IdealLens(50.0, 8.0), settings=PSFSettings(method=method, pupil_n=512, subsamples=2), device=device)
     e = eng.entry(MONO, math.inf, 50.0, pitch_um=pitch, window_px=129)
-    x = (np.arange(129) - 64) * pitch * 1e-3
-    X, Y = np.meshgrid(x, x)
-    ref = airy(np.hypot(X, Y))
-    assert np.abs(e.psf / e.psf.max() - ref).max() < (1e-3 if method == "radial" else 1e-4)
+    off = np.stack(np.meshgrid(np.arange(-20, 21), np.arange(-20, 21), indexing="ij"), -1)
+    ref = airy_pixels(pitch, off, n=6)
+    got = e.psf[64 - 20:64 + 21, 64 - 20:64 + 21] * (1 - e.energy_outside)
+    assert np.abs(got - ref).max() < 1e-3 * ref.max()
     # energy (Parseval): the energy outside the window equals the analytic Airy energy outside it
-    fine = 8
-    xs = (np.arange(129 * fine) - (129 * fine - 1) / 2) * pitch * 1e-3 / fine
-    Xs, Ys = np.meshgrid(xs, xs)
-    integral = airy(np.hypot(Xs, Ys)).sum() * (pitch * 1e-3 / fine) ** 2
-    # unit-amplitude pupil of area A = pi a^2: peak intensity (A / (lambda d))^2, total energy A
-    A = np.pi * 4.0**2
-    airy_outside = 1 - A / (LAM * 50.0) ** 2 * integral
-    assert abs(e.energy_outside - airy_outside) < 1e-3
+    assert abs(e.energy_outside - airy_outside_square(pitch, 129)) < 1e-3
+
+
+@pytest.mark.parametrize("method", ["radial", "2d"])
+def test_pixel_integrated_airy_at_the_default_preset(method, device):
+    """The issue's case: an in-focus f/6.25 lens at 550 nm on 6.45 um pixels, default preset. The
+    central pixel and its 3 x 3 neighbourhood within 0.3 % of the Airy pattern integrated over each
+    pixel (the 3 x 3 midpoint rule this replaced was 2.0 % / 2.7 % high at the centre and 21 % off at
+    the sides); the window's energy plus the energy reported outside it equals 1 within 1e-3."""
+    from focalsweep.psf.settings import preset
+
+    W = 96
+    eng = PSFEngine(IdealLens(50.0, 8.0), settings=preset("default", method=method), device=device)
+    e = eng.entry(MONO, math.inf, 50.0, pitch_um=6.45, window_px=W)
+    off = np.stack(np.meshgrid(np.arange(-1, 2), np.arange(-1, 2), indexing="ij"), -1)
+    ref = airy_pixels(6.45, off)
+    got = e.psf[W // 2 - 1:W // 2 + 2, W // 2 - 1:W // 2 + 2] * (1 - e.energy_outside)
+    np.testing.assert_allclose(got, ref, rtol=3e-3)
+    assert abs(e.energy_outside - airy_outside_square(6.45, W)) < 1e-3
+    assert abs(e.psf.sum() * (1 - e.energy_outside) + e.energy_outside - 1) < 1e-12  # normalized to the window
 
 
 def test_defocus_on_axis_is_sinc_squared():
@@ -121,7 +158,7 @@ def test_radial_path_matches_2d_path(device):
     optic = DOEOptic(tri_focal())
     kw = dict(pitch_um=6.45, window_px=32)
     rad = PSFEngine(optic, settings=PSFSettings(method="radial", oversample=3, sweep_samples=3)).entry(MONO, 2.0, (50.75, 51.25), **kw)
-    two = PSFEngine(optic, settings=PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=3, sweep_samples=3),
+    two = PSFEngine(optic, settings=PSFSettings(method="2d", pupil_n=1024, subsamples=4, allow_coarse=True, oversample=3, sweep_samples=3),
                     device=device).entry(MONO, 2.0, (50.75, 51.25), **kw)
     rel = np.linalg.norm(rad.psf - two.psf) / np.linalg.norm(rad.psf)
     assert rel < 0.03, rel
@@ -130,7 +167,7 @@ def test_radial_path_matches_2d_path(device):
 
 def test_float32_matches_float64_2d(device, device64):
     optic = DOEOptic(tri_focal())
-    st = PSFSettings(method="2d", pupil_n=256, subsamples=2, oversample=2, sweep_samples=2)
+    st = PSFSettings(method="2d", pupil_n=256, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=2)
     a = PSFEngine(optic, settings=st, device=device).entry(MONO, 3.0, (50.75, 51.25), pitch_um=6.45, window_px=24)
     b = PSFEngine(optic, settings=st, device=device64).entry(MONO, 3.0, (50.75, 51.25), pitch_um=6.45, window_px=24)
     assert np.abs(a.psf - b.psf).max() < 1e-4 * b.psf.max() * 10
@@ -139,7 +176,7 @@ def test_float32_matches_float64_2d(device, device64):
 def test_opencl_gemm_matches_host(device):
     optic = DOEOptic(tri_focal())
     kw = dict(pitch_um=6.45, window_px=16)
-    base = dict(method="2d", pupil_n=128, subsamples=2, oversample=2, sweep_samples=2)
+    base = dict(method="2d", pupil_n=128, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=2)
     a = PSFEngine(optic, settings=PSFSettings(**base, gemm="host"), device=device).entry(MONO, 3.0, (50.75, 51.25), **kw)
     b = PSFEngine(optic, settings=PSFSettings(**base, gemm="opencl"), device=device).entry(MONO, 3.0, (50.75, 51.25), **kw)
     np.testing.assert_allclose(a.psf, b.psf, atol=1e-5 * a.psf.max())
@@ -156,7 +193,7 @@ def test_shared_propagation_matches_per_pair(method, device):
     kw = dict(pitch_um=6.45, window_px=32)
     out = {}
     for share in (False, True):
-        st = PSFSettings(method=method, oversample=3, sweep_samples=12, share=share, **extra)
+        st = PSFSettings(method=method, sweep_samples=12, share=share, **extra)
         out[share] = PSFEngine(optic, settings=st, device=device).entry(MONO, 2.0, (50.75, 51.25), **kw)
     rel = np.linalg.norm(out[True].psf - out[False].psf) / np.linalg.norm(out[False].psf)
     assert rel < 0.005, rel
@@ -172,7 +209,7 @@ def test_fft_transform_matches_matrix_dft(device):
     optic = DOEOptic(novem_focal())
     out = {}
     for how in ("mft", "fft"):
-        st = PSFSettings(method="2d", pupil_n=512, subsamples=2, oversample=3, sweep_samples=6, transform=how)
+        st = PSFSettings(method="2d", pupil_n=512, subsamples=2, allow_coarse=True, oversample=3, sweep_samples=6, transform=how)
         eng = PSFEngine(optic, settings=st, device=device)
         out[how], _, _ = eng.entries([MONO], [2.0, 6.0], (50.75, 51.25), pitch_um=6.45, window_px=40)
         assert set(eng.transforms_used.values()) == {how}
@@ -181,15 +218,15 @@ def test_fft_transform_matches_matrix_dft(device):
     from focalsweep.psf.propagate import choose_transform
 
     st = PSFSettings(method="2d")
-    assert choose_transform(st, optic.aperture_radius_mm, 550.0, 51.0, 6.45, 32)[0] == "mft"
-    assert choose_transform(st, optic.aperture_radius_mm, 550.0, 51.0, 6.45, 256)[0] == "fft"
+    assert choose_transform(st, optic.aperture_radius_mm, 550.0, 51.0, 6.45, 32, 3)[0] == "mft"
+    assert choose_transform(st, optic.aperture_radius_mm, 550.0, 51.0, 6.45, 256, 3)[0] == "fft"
 
 
 def test_shared_batch_counts_fewer_propagations(device):
     """A table over 5 depths: the psi grid needs far fewer propagations than (depth, position) pairs,
     and broadband channels share their wavelengths."""
     optic = DOEOptic(tri_focal())
-    st = PSFSettings(method="2d", pupil_n=256, subsamples=2, oversample=2, sweep_samples=6)
+    st = PSFSettings(method="2d", pupil_n=256, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=6)
     sp = channel_spectra("rgb", "broadband", 3)
     psf, outside, stats = PSFEngine(optic, settings=st, device=device).entries(
         sp, [1.5, 2.0, 3.0, 4.5, 9.0], (50.75, 51.25), pitch_um=6.45, window_px=16)
@@ -241,61 +278,79 @@ def test_chirp_pad_kernel(device):
     np.testing.assert_allclose(P.get(), ref, atol=1e-5)
 
 
+def _locate_gl(u, M, OS, pad, g):
+    """numpy twin of propagate.cl's locate (WRAP = 0): the node below u on the padded GL grid."""
+    fJ = np.floor(u + 0.5)
+    v = 2 * (u - fJ)
+    J = fJ.astype(int) + M // 2 + pad
+    k = (g[None, :] <= v[:, None]).sum(axis=1)
+    lo_pos = np.where(k == 0, g[-1] - 2, g[np.maximum(k - 1, 0)])
+    hi_pos = np.where(k == OS, g[0] + 2, g[np.minimum(k, OS - 1)])
+    n = J * OS + k - 1
+    return n, (v - lo_pos) / (hi_pos - lo_pos)
+
+
+def _reads(G, n, t, wrap):
+    MF = G.shape[0]
+    a, b = (n % MF, (n + 1) % MF) if wrap else (n, n + 1)
+    if not wrap:
+        Gp = np.pad(G, 1)  # zero outside the grid
+        a, b, G = a + 1, b + 1, Gp
+    rows = (1 - t)[:, None] * G[a] + t[:, None] * G[b]
+    return (1 - t)[None, :] * rows[:, a] + t[None, :] * rows[:, b]
+
+
+def _accumulate(device, F, M, OS, Fn, pad, s, wrap, C=1, D=1, k=0, w=(1.0,), woff=0, start=0.0):
+    from focalsweep.psf.propagate import pixel_nodes
+
+    g, om = pixel_nodes(OS)
+    out = cla.to_device(device.queue, np.full((C, D, M, M), start, np.float32))
+    wbuf = cla.to_device(device.queue, np.array(w, np.float32))
+    nodes = cla.to_device(device.queue, np.concatenate([g, om]).astype(np.float32))
+    device.kernel("propagate.cl", "accumulate_scaled", {"WRAP": int(wrap)})(
+        device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out.data, np.int32(M),
+        np.int32(OS), np.int32(Fn), np.int32(pad), np.float32(s), np.int32(k * M * M), np.int32(D * M * M), np.int32(C),
+        wbuf.data, np.int32(woff), nodes.data)
+    u = ((np.arange(M)[:, None] - M // 2) + 0.5 * g[None, :]).ravel() * s  # read positions, pixels (x s)
+    return out.get(), u, om
+
+
 def test_accumulate_scaled_wrap_kernel(device):
-    """WRAP = 1: F is a whole periodic FFT with x = 0 at index 0; negative positions wrap around."""
-    M, OS, NF = 4, 2, 16
-    s = 0.9
+    """WRAP = 1: F is a whole periodic FFT with x = 0 at index 0 (s = FFT samples per pixel);
+    negative positions wrap around; each pixel sums its Gauss-Legendre reads times the weights."""
+    M, OS, NF, s = 4, 3, 16, 1.8
     rng = np.random.default_rng(6)
     F = rng.standard_normal((NF, NF)) + 1j * rng.standard_normal((NF, NF))
-    G = np.abs(F) ** 2
-    out = cla.to_device(device.queue, np.zeros((1, 1, M, M), np.float32))
-    device.kernel("propagate.cl", "accumulate_scaled", {"WRAP": 1})(
-        device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out.data, np.int32(M),
-        np.int32(OS), np.int32(NF), np.float32(0.0), np.float32(s), np.int32(0), np.int32(M * M), np.int32(1),
-        cla.to_device(device.queue, np.array([2.0], np.float32)).data, np.int32(0))
-    pos = (np.arange(M * OS) - ((M // 2) * OS + OS / 2 - 0.5)) * s
-    i0 = np.floor(pos).astype(int)
-    t = pos - i0
-    a, b = i0 % NF, (i0 + 1) % NF
-    rows = (1 - t)[:, None] * G[a] + t[:, None] * G[b]
-    Gi = (1 - t)[None, :] * rows[:, a] + t[None, :] * rows[:, b]
-    np.testing.assert_allclose(out.get()[0, 0], 2.0 * Gi.reshape(M, OS, M, OS).sum(axis=(1, 3)), rtol=2e-5)
+    got, u, om = _accumulate(device, F, M, OS, NF, 0, s, True, w=(2.0,))
+    n = np.floor(u).astype(int)
+    Gi = _reads(np.abs(F) ** 2, n, u - n, True)
+    ref = np.einsum("iajb,a,b->ij", Gi.reshape(M, OS, M, OS), om, om)
+    np.testing.assert_allclose(got[0, 0], 2.0 * ref, rtol=2e-5)
 
 
 def test_accumulate_scaled_kernel(device):
-    """Bilinear read of |F|^2 at the magnified positions, binned, into five channels at once (the
-    weights from a buffer at an offset)."""
-    M, OS, P, C, D = 5, 2, 2, 5, 2
-    MF = M * OS + 2 * P
-    c0 = P + (M // 2) * OS - 0.5 + OS / 2
-    s = 1.004
+    """WRAP = 0: the field at the Gauss-Legendre nodes of the padded window; a read at s = 1 is the
+    rule itself (the nodes' own samples), a magnified read interpolates between neighbouring nodes
+    (across pixel borders too); five channels at once, weights from a buffer at an offset."""
+    from focalsweep.psf.propagate import pixel_nodes
+
+    M, OS, pad, C, D = 5, 3, 2, 5, 2
+    MF = (M + 2 * pad) * OS
     rng = np.random.default_rng(4)
     F = rng.standard_normal((MF, MF)) + 1j * rng.standard_normal((MF, MF))
     G = np.abs(F) ** 2
+    g, om = pixel_nodes(OS)
     w = (0.5, 2.0, 3.0, 0.25, 7.0)
-    wbuf = cla.to_device(device.queue, np.array((9.0,) * C + w, np.float32))  # read 1 of 2: offset C
-    out = cla.to_device(device.queue, np.ones((C, D, M, M), np.float32))
-    device.kernel("propagate.cl", "accumulate_scaled")(
-        device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out.data, np.int32(M),
-        np.int32(OS), np.int32(MF), np.float32(c0), np.float32(s), np.int32(M * M), np.int32(D * M * M), np.int32(C),
-        wbuf.data, np.int32(C))
-    pos = (np.arange(M * OS) - ((M // 2) * OS + OS / 2 - 0.5)) * s + c0
-    i0 = np.floor(pos).astype(int)
-    t = pos - i0
-    rows = (1 - t)[:, None] * G[i0] + t[:, None] * G[i0 + 1]  # interpolate along y, then x
-    Gi = (1 - t)[None, :] * rows[:, i0] + t[None, :] * rows[:, i0 + 1]
-    binned = Gi.reshape(M, OS, M, OS).sum(axis=(1, 3))
-    got = out.get()
-    for ch in range(C):
-        np.testing.assert_allclose(got[ch, 1], 1 + w[ch] * binned, rtol=2e-5)
-        np.testing.assert_array_equal(got[ch, 0], 1.0)
-    # s = 1 reads the samples themselves
-    out1 = cla.to_device(device.queue, np.zeros((1, 1, M, M), np.float32))
-    device.kernel("propagate.cl", "accumulate_scaled")(
-        device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out1.data, np.int32(M),
-        np.int32(OS), np.int32(MF), np.float32(c0), np.float32(1.0), np.int32(0), np.int32(M * M), np.int32(1),
-        cla.to_device(device.queue, np.ones(1, np.float32)).data, np.int32(0))
-    np.testing.assert_allclose(out1.get()[0, 0], G[P:P + M * OS, P:P + M * OS].reshape(M, OS, M, OS).sum(axis=(1, 3)), rtol=2e-5)
+    for s in (1.004, 0.93):
+        got, u, _ = _accumulate(device, F, M, OS, MF, pad, s, False, C=C, D=D, k=1, w=(9.0,) * C + w, woff=C, start=1.0)
+        n, t = _locate_gl(u, M, OS, pad, g)
+        ref = np.einsum("iajb,a,b->ij", _reads(G, n, t, False).reshape(M, OS, M, OS), om, om)
+        for ch in range(C):
+            np.testing.assert_allclose(got[ch, 1], 1 + w[ch] * ref, rtol=2e-5)
+            np.testing.assert_array_equal(got[ch, 0], 1.0)
+    got, _, _ = _accumulate(device, F, M, OS, MF, pad, 1.0, False)
+    inner = G[pad * OS:(pad + M) * OS, pad * OS:(pad + M) * OS].reshape(M, OS, M, OS)
+    np.testing.assert_allclose(got[0, 0], np.einsum("iajb,a,b->ij", inner, om, om), rtol=2e-5)
 
 
 # -- kernels against numpy float64 -----------------------------------------------------------
@@ -392,7 +447,7 @@ def test_2d_engine_matches_the_numpy_float64_model(device, lens):
     optic = resolve_optic(lens)
 
     def rel(N, u_mm):
-        st = PSFSettings(method="2d", pupil_n=N, subsamples=2, oversample=2, sweep_samples=1)
+        st = PSFSettings(method="2d", pupil_n=N, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=1)
         e = PSFEngine(optic, settings=st, device=device).entry(MONO, u_mm / 1e3, 51.0, pitch_um=6.45, window_px=16)
         ref = numpy_psf(optic, 550.0, u_mm, 51.0, N, 2, 16, 2, 6.45)
         return np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)

@@ -127,3 +127,34 @@ def test_bad_psf_files(tmp_path):
     with pytest.raises(ConfigError, match="use an HDF5"):
         (tmp_path / "p.txt").write_text("1")
         load_psf(tmp_path / "p.txt")
+
+
+def test_a_table_that_drops_light_says_so_at_creation_and_at_use(tmp_path, caplog):
+    """The tri-focal lens sends most of its red and blue light outside a 16 px window: the table
+    records the energy outside (and the part no window holds) per entry, warns when it is made,
+    keeps the warning in the file, and load_psf repeats it to its caller."""
+    sp = channel_spectra("rgb", "narrowband", 2)
+    b = TableBuilder(DOEOptic(tri_focal()), spectra=sp, sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=16,
+                     settings=FAST, cache=False)
+    with caplog.at_level("WARNING", logger="focalsweep.psf"):
+        t = b.table([2.0, 5.0])
+    outside, lost = np.asarray(t.attrs["energy_outside"]), np.asarray(t.attrs["energy_lost"])
+    assert outside.shape == lost.shape == (3, 2) and (lost >= 0).all() and (lost <= outside).all()
+    assert outside[0].min() > 0.5 and outside[1].max() < outside[0].min()  # green is the tri-focal's design channel
+    warned = t.attrs["energy_warnings"]
+    assert [w.split(":")[0] for w in warned] == ["channel r", "channel g", "channel b"] and "16 px window" in warned[0]
+    assert any("channel r" in r.message for r in caplog.records)
+    write_table(tmp_path / "t.h5", t)
+    info: dict = {}
+    load_psf(tmp_path / "t.h5", 2.0, info=info)
+    assert sum("channel r" in w for w in info["warnings"]) == 1
+
+
+def test_an_ideal_lens_loses_no_light_to_orders():
+    """No diffraction orders: what misses a generous window is the Airy halo only, none 'lost'."""
+    from focalsweep.psf.engine import PSFEngine
+    from focalsweep.psf.optic import IdealLens
+
+    e = PSFEngine(IdealLens(50.0, 8.0), settings=FAST).entry(channel_spectra("g", "narrowband", 2)[0], math.inf, 50.0,
+                                                              pitch_um=6.45, window_px=64)
+    assert e.energy_lost < 1e-3 and 0 < e.energy_outside < 0.01

@@ -71,7 +71,7 @@ def test_layers_occlude(tmp_path):
     np.save(tmp_path / "near.npy", near)
     np.save(tmp_path / "far.npy", far)
     np.save(tmp_path / "alpha.npy", alpha)
-    sc = Scene(image="near.npy", lens="ideal", accuracy="fast", window_px=8, base_dir=str(tmp_path),
+    sc = Scene(image="near.npy", lens="ideal", accuracy="fast", window_px=32, base_dir=str(tmp_path),
                layers=(Layer("far.npy", None, 9.0), Layer("near.npy", "alpha.npy", 1.5)))
     sim = Simulator(sc)
     img, _ = sim.run()
@@ -104,7 +104,7 @@ def test_tilt_shift_smears_along_the_shift():
     p = np.zeros((15, 15))
     p[7, 7] = 1
     s = _smear(p, (0.0, 4.0))
-    assert s.sum() == pytest.approx(1.0)
+    assert s.sum() == pytest.approx(1.0)  # nothing reached the window's edge: no light lost
     assert (s[7] > 0).sum() >= 5 and (s[:, 7] > 0).sum() == 1
 
 
@@ -172,3 +172,38 @@ def test_blur_keeps_size_and_energy():
     out = blur(img, k)
     assert out.shape == img.shape
     assert out.mean() == pytest.approx(img.mean(), rel=0.05)
+
+
+def test_the_render_keeps_the_light_the_optics_delivers():
+    """Energy: the blurred scene's sum is the scene's sum times the kernel's energy (1 - energy
+    outside), for a scene dark at its borders; nothing wraps around (a point beside the left
+    border leaves the right border dark)."""
+    from focalsweep.scene.render import absolute_kernels
+
+    rng = np.random.default_rng(5)
+    img = np.zeros((64, 80, 3))
+    img[20:40, 30:50] = rng.random((20, 20, 3))
+    psf = rng.random((3, 15, 15))
+    outside = np.array([0.1, 0.2, 0.05])
+    k = absolute_kernels(psf, outside)
+    np.testing.assert_allclose(k.sum(axis=(-2, -1)), 1 - outside)
+    out = blur(img, k, normalize=False)
+    np.testing.assert_allclose(out.sum(axis=(0, 1)), img.sum(axis=(0, 1)) * (1 - outside), rtol=1e-10)
+    pt = np.zeros((32, 40))
+    pt[16, 1] = 1.0
+    spread = blur(pt, np.ones((7, 7)) / 49)
+    assert np.abs(spread[:, -10:]).max() < 1e-15 and spread.sum() > 0.5  # FFT round-off only
+
+
+def test_a_capture_is_as_bright_as_the_table_says():
+    """The simulator renders with the table's PSF times 1 - energy_outside: a delta PSF whose
+    table says 25 % of the light misses the window gives 0.75 x the scene, and says so."""
+    from focalsweep.psf.table import PSFTable
+    from focalsweep.scene.scene import load_image
+
+    psf = np.zeros((3, 1, 16, 16))
+    psf[:, :, 8, 8] = 1.0
+    table = PSFTable(psf, np.array([4.2]), "rgb", {"energy_outside": [[0.25]] * 3, "energy_lost": [[0.05]] * 3})
+    img, meta = Simulator(Scene(**BASE, depth_m=4.2), table=table).run()
+    np.testing.assert_allclose(img, 0.75 * load_image("skimage:astronaut", ".", 48), atol=1e-9)
+    assert meta["energy"][0]["outside_window"] == 0.25 and "render window misses up to 20.0%" in meta["warnings"][0]

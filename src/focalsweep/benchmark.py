@@ -102,6 +102,7 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     from .psf.builder import TableBuilder
     from .psf.engine import PSFEngine
     from .psf.optic import DOEOptic
+    from .psf.quadrature import per_pair_grid
     from .psf.reference import numpy_psf
     from .psf.settings import PRESETS, PSFSettings
     from .psf.spectrum import ChannelSpectrum, channel_spectra
@@ -110,12 +111,13 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     N, W = cfg["pupil"], cfg["window"]
     mono = ChannelSpectrum("g", (550.0,), (1.0,))
     novem = DOEOptic(novem_focal())
-    st = PSFSettings(method="2d", pupil_n=N, subsamples=4, oversample=3, sweep_samples=1, precision=dev.precision)
+    st = PSFSettings(method="2d", pupil_n=N, subsamples=4, sweep_samples=1, precision=dev.precision)
     eng = PSFEngine(novem, settings=st, device=dev)
     e, t = measure(lambda: eng.entry(mono, 2.0, 51.0, pitch_um=6.45, window_px=W), repeat)
-    ref, tref = measure(lambda: numpy_psf(novem, 550.0, 2000.0, 51.0, N, 4, W, 3, 6.45), 1)
+    nodes = eng.nodes_per_pixel(per_pair_grid([mono], [2.0], 51.0, st, novem.aperture_radius_mm), 6.45)
+    ref, tref = measure(lambda: numpy_psf(novem, 550.0, 2000.0, 51.0, N, 4, W, nodes, 6.45), 1)
     err = float(np.linalg.norm(e.psf - ref) / np.linalg.norm(ref))
-    mem = N * N * 8 + 2 * N * W * 3 * 8 * 2 + (W * 3) ** 2 * 8
+    mem = N * N * 8 + 2 * N * W * nodes * 8 * 2 + (W * nodes) ** 2 * 8
     cases = [Case("psf", f"novem-focal one PSF, 2D, pupil {N}^2, {W} px", t, tref, {"rel_l2_vs_numpy_float64": err},
                   {"PSFs_per_s": 1 / t["median_s"]}, mem, {"precision": dev.precision})]
     tri = DOEOptic(tri_focal())
@@ -138,17 +140,17 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     cases.append(Case("psf", f"novem-focal table 3x3, 2D, fast preset at pupil {N}^2, {W} px", t, None, {},
                       {"PSFs_per_s": 9 / t["median_s"]}, None, {"path": "2d (device pupils)"}))
     # accuracy against time: presets on the 2D path, against the high preset
-    hi = PSFSettings(method="2d", pupil_n=max(N, 512), subsamples=6, oversample=4, sweep_samples=5, wavelength_samples=5,
+    hi = PSFSettings(method="2d", pupil_n=max(N, 512), subsamples=6, sweep_samples=5, wavelength_samples=5, tolerance=3e-4,
                      precision=dev.precision)
     g5 = channel_spectra("g", "narrowband", 5)[0]
     href = PSFEngine(novem, settings=hi, device=dev).entry(g5, 3.0, (50.75, 51.25), pitch_um=6.45, window_px=W).psf
-    matched = PSFSettings(method="2d", pupil_n=max(N, 512), subsamples=4, oversample=3, sweep_samples=5, wavelength_samples=5)
-    knobs = [("fast", PRESETS["fast"]), ("matched to high but sub-samples 4, oversample 3", matched)]
+    matched = PSFSettings(method="2d", pupil_n=max(N, 512), subsamples=4, sweep_samples=5, wavelength_samples=5)
+    knobs = [("fast", PRESETS["fast"]), ("matched to high but sub-samples 4, default tolerance", matched)]
     knobs += [(f"matched, {k} = {v}", PSFSettings(**{**matched.as_dict(), k: v}))
               for k, v in (("pupil_n", max(N // 2, 128)), ("subsamples", 2), ("oversample", 2), ("wavelength_samples", 3),
                            ("sweep_samples", 3))]
     for label, s in knobs:
-        s = PSFSettings(**{**s.as_dict(), "method": "2d", "precision": dev.precision})
+        s = PSFSettings(**{**s.as_dict(), "method": "2d", "precision": dev.precision, "allow_coarse": True})
         spec = channel_spectra("g", "narrowband", s.wavelength_samples)[0]
         p, t1 = measure(lambda: PSFEngine(novem, settings=s, device=dev).entry(spec, 3.0, (50.75, 51.25), pitch_um=6.45,
                                                                                window_px=W).psf, 1, warmup=False)

@@ -302,7 +302,7 @@ def psf(
                            window_px=window_px, settings=settings, device=dev)
     from .psf.sampling import check_sampling
 
-    for note in check_sampling(optic, settings, spectra[0], depths, sweep, window_px, SENSORS[sensor].pixel_pitch_um,
+    for note in check_sampling(optic, settings, spectra, depths, sweep, window_px, SENSORS[sensor].pixel_pitch_um,
                                builder.engine.method):
         console.print(f"[yellow]sampling:[/yellow] {note}")
     console.print(
@@ -378,6 +378,8 @@ def simulate(
     img, meta = sim.run()
     paths = write_image(out / f"{scene_path.stem}.tif", img, meta)
     console.print(sim.plan.explain())
+    for w in meta.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {w}")
     console.print(f"wrote {paths[0]} ({img.dtype}, {img.shape}) in {time.perf_counter() - t0:.1f} s; "
                   f"{sim.propagated} PSF entries propagated, {sim.random_draws} random numbers drawn")
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..paths import atomic_write
-from .table import PSFTable, check_depth
+from .table import PSFTable, check_depth, energy_warnings
 
 log = logging.getLogger("focalsweep.psf")
 
@@ -51,11 +51,12 @@ def _entry_key(optic_hash: str, spectrum, depth_m: float, sweep_mm, pitch_um: fl
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:24]
 
 
-def _entry_checksum(psf: np.ndarray, outside: float) -> str:
+def _entry_checksum(psf: np.ndarray, outside: float, lost: float) -> str:
     import hashlib
 
     h = hashlib.sha256(np.ascontiguousarray(psf, dtype=np.float64).tobytes())
     h.update(repr(float(outside)).encode())
+    h.update(repr(float(lost)).encode())
     return h.hexdigest()
 
 
@@ -88,6 +89,7 @@ class TableBuilder:
         self.checkpoint_s = 20.0  # minimum seconds between batch checkpoints
         self.last_stats: dict = {}
         self.damaged: list[str] = []  # cache files found damaged and recomputed
+        self.energy: dict = {}  # (channel index, depth) -> (energy outside the window, energy no window holds)
 
     def _key(self, c: int, depth_m: float) -> str:
         return _entry_key(self.optic.content_hash, self.spectra[c], depth_m, self.sweep_mm, self.pitch_um, self.window_px,
@@ -103,8 +105,8 @@ class TableBuilder:
             return None
         try:
             with np.load(path, allow_pickle=False) as z:
-                psf, outside, stored = z["psf"], float(z["outside"]), str(z["sha256"])
-            ok = stored == _entry_checksum(psf, outside) and psf.shape == (self.window_px, self.window_px)
+                psf, outside, lost, stored = z["psf"], float(z["outside"]), float(z["lost"]), str(z["sha256"])
+            ok = stored == _entry_checksum(psf, outside, lost) and psf.shape == (self.window_px, self.window_px)
             why = "its checksum does not match its content"
         except Exception as exc:  # noqa: BLE001 - truncated zip, missing member, bad header: all mean "damaged"
             ok, why = False, f"it is unreadable ({type(exc).__name__}: {exc})"
@@ -113,24 +115,27 @@ class TableBuilder:
             self.damaged.append(str(path))
             path.unlink(missing_ok=True)
             return None
-        return psf, outside
+        return psf, outside, lost
 
-    def _store(self, c: int, depth_m: float, psf: np.ndarray, outside: float) -> None:
+    def _store(self, c: int, depth_m: float, psf: np.ndarray, outside: float, lost: float) -> None:
         if self.cache_dir is not None:
             psf = np.asarray(psf, dtype=np.float64)
-            _write_npz(self.cache_dir / f"{self._key(c, depth_m)}.npz", psf=psf, outside=outside,
-                       sha256=_entry_checksum(psf, outside))
+            _write_npz(self.cache_dir / f"{self._key(c, depth_m)}.npz", psf=psf, outside=outside, lost=lost,
+                       sha256=_entry_checksum(psf, outside, lost))
 
     def entry(self, channel_index: int, depth_m: float):
-        """(psf (M, M), energy_outside, source) for one channel and depth."""
+        """(psf (M, M), energy_outside, source) for one channel and depth (``energy`` keeps the
+        energy figures of every entry made: {(channel, depth): (outside, lost)})."""
         depth_m = check_depth(depth_m)
         hit = self._cached(channel_index, depth_m)
         if hit is not None:
+            self.energy[(channel_index, depth_m)] = hit[1:]
             return hit[0], hit[1], "cache"
         e = self.engine.entry(self.spectra[channel_index], depth_m, self.sweep_mm, pitch_um=self.pitch_um,
                               window_px=self.window_px)
         self.computed += 1
-        self._store(channel_index, depth_m, e.psf, e.energy_outside)
+        self._store(channel_index, depth_m, e.psf, e.energy_outside, e.energy_lost)
+        self.energy[(channel_index, depth_m)] = (e.energy_outside, e.energy_lost)
         return e.psf, e.energy_outside, "computed"
 
     def _batch(self, chans: list[int], depths: list[float], progress) -> tuple[np.ndarray, np.ndarray]:
@@ -164,12 +169,14 @@ class TableBuilder:
             def fwd(n, tot, info):
                 progress(n, tot, {**info, "label": f"{''.join(s.channel for s in spectra)}: {info['lambda_nm']:.0f} nm",
                                   "channels": [s.channel for s in spectra]})
-        psf, outside, self.last_stats = self.engine.entries(spectra, depths, self.sweep_mm, pitch_um=self.pitch_um,
-                                                             window_px=self.window_px, progress=fwd, resume=resume,
-                                                             checkpoint=save)
+        psf, outside, stats = self.engine.entries(spectra, depths, self.sweep_mm, pitch_um=self.pitch_um,
+                                                   window_px=self.window_px, progress=fwd, resume=resume, checkpoint=save)
+        lost = stats.pop("energy_lost")
+        self.last_stats = stats
         for ci, c in enumerate(chans):
             for k, d in enumerate(depths):
-                self._store(c, d, psf[ci, k], float(outside[ci, k]))
+                self._store(c, d, psf[ci, k], float(outside[ci, k]), float(lost[ci, k]))
+                self.energy[(c, d)] = (float(outside[ci, k]), float(lost[ci, k]))
         if ckpt is not None:
             ckpt.unlink(missing_ok=True)
         return psf, outside
@@ -183,6 +190,7 @@ class TableBuilder:
         C, D = len(self.spectra), len(depths_m)
         psf = np.zeros((C, D, self.window_px, self.window_px))
         outside = np.zeros((C, D))
+        lost = np.zeros((C, D))
         missing = []
         for c in range(C):
             for k, dm in enumerate(depths_m):
@@ -190,7 +198,7 @@ class TableBuilder:
                 if hit is None:
                     missing.append((c, k))
                 else:
-                    psf[c, k], outside[c, k] = hit
+                    psf[c, k], outside[c, k], lost[c, k] = hit
         if missing and self.engine.shares(self.sweep_mm):
             chans = sorted({c for c, _ in missing})
             ks = sorted({k for _, k in missing})
@@ -198,10 +206,12 @@ class TableBuilder:
             self.computed += len(missing)  # (the batch's rectangle may redo a cached one)
             for ci, c in enumerate(chans):
                 psf[c, ks], outside[c, ks] = p[ci], o[ci]
+                lost[c, ks] = [self.energy[(c, depths_m[k])][1] for k in ks]
         else:
             n = C * D - len(missing)
             for c, k in missing:
                 psf[c, k], outside[c, k], src = self.entry(c, depths_m[k])
+                lost[c, k] = self.energy[(c, depths_m[k])][1]
                 n += 1
                 if progress:
                     dm = depths_m[k]
@@ -213,7 +223,11 @@ class TableBuilder:
             "method": self.engine.method, "settings": self.settings.as_dict(),
             "spectra": [{"channel": s.channel, "wavelengths_nm": s.wavelengths_nm, "weights": s.weights} for s in self.spectra],
             "energy_outside": outside.tolist(),
+            "energy_lost": lost.tolist(),
         }
+        attrs["energy_warnings"] = energy_warnings(attrs["spectra"], outside, lost, self.window_px)
+        for w in attrs["energy_warnings"]:
+            log.warning("PSF table: %s", w)
         from .. import __version__
 
         attrs["code_version"] = __version__

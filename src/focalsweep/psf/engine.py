@@ -30,8 +30,13 @@ paraxial residual chirp instead of the exact spheres; the interpolated magnifica
 position) is computed per pair, exactly.
 
 The output window is ``window_px`` square at the sensor pitch, centred (centre pixel at index
-window_px // 2, the solver's convention), normalized to sum 1; the energy that fell outside the
-window is reported.
+window_px // 2, the solver's convention), normalized to sum 1. Each pixel is the intensity
+integrated over its area: exactly in radius on the radial path (radial.pixel_integrate_radial),
+by a Gauss-Legendre rule whose node count meets the settings' tolerance on the 2D path
+(psf/sampling.py has the error model). The energy is accounted for as fractions of the light
+entering the aperture: ``energy_outside`` misses the window, and ``energy_lost``, part of it,
+reaches no window at all (Parseval on the sampled, area-averaged pupil: far diffraction orders
+and what the averaging removes); the window's sum plus energy_outside is 1.
 """
 
 from __future__ import annotations
@@ -56,9 +61,10 @@ log = logging.getLogger("focalsweep.psf")
 @dataclass
 class PSFEntry:
     psf: np.ndarray  # (M, M), sums to 1
-    energy_outside: float
+    energy_outside: float  # fraction of the light entering the aperture that misses the window
     seconds: float
     method: str
+    energy_lost: float = 0.0  # the part of energy_outside no window holds (far orders, sub-sample averaging)
 
 
 class PSFEngine:
@@ -81,6 +87,7 @@ class PSFEngine:
         self._gemm = None
         self._radial_grid = None
         self.transforms_used: dict[float, str] = {}  # wavelength -> transform of the last 2D walk
+        self.notes: list[str] = []  # sampling warnings so far
 
     # -- public -----------------------------------------------------------------------------------
     def shares(self, sweep_mm) -> bool:
@@ -92,29 +99,52 @@ class PSFEngine:
         """One (channel, depth) entry: through the shared grid where it applies, else per pair."""
         t0 = time.perf_counter()
         if self.shares(sweep_mm):
-            psf, outside, _ = self.entries([spectrum], [depth_m], sweep_mm, pitch_um=pitch_um, window_px=window_px)
+            psf, outside, st = self.entries([spectrum], [depth_m], sweep_mm, pitch_um=pitch_um, window_px=window_px)
+            lost = st["energy_lost"]
         else:
+            self.check([spectrum], [depth_m], sweep_mm, pitch_um, window_px)
             q = per_pair_grid([spectrum], [depth_m], sweep_mm, self.settings, self.optic.aperture_radius_mm)
-            psf, outside = self._walk(q, pitch_um, window_px)
-        return PSFEntry(psf[0, 0], float(outside[0, 0]), time.perf_counter() - t0, self.method)
+            psf, outside, lost = self._walk(q, pitch_um, window_px)
+        return PSFEntry(psf[0, 0], float(outside[0, 0]), time.perf_counter() - t0, self.method, float(lost[0, 0]))
 
     def entries(self, spectra, depths_m, sweep_mm, *, pitch_um: float, window_px: int, progress=None,
                 resume=None, checkpoint=None):
         """Every (channel, depth) entry at once, each (wavelength, psi node) propagated once.
 
-        Returns (psf (C, D, M, M) normalized per entry, energy outside (C, D), stats). ``progress``
+        Returns (psf (C, D, M, M) normalized per entry, energy outside (C, D), stats, with
+        ``energy_lost`` (C, D): the part of the energy outside that no window holds). ``progress``
         gets (done, total, info) per propagation; ``checkpoint(l, acc)`` is called after each
         wavelength with the accumulated state, which ``resume=(l, acc)`` continues from.
         """
         if not self.shares(sweep_mm):
             raise ConfigError("shared propagation needs a sweep (start < end) and share=True.")
+        self.check(spectra, depths_m, sweep_mm, pitch_um, window_px)
         q = shared_grid(spectra, depths_m, sweep_mm, self.settings, self.optic.aperture_radius_mm)
         st = q.stats
         log.info("PSF batch: %d channels x %d depths, %d wavelengths x %d psi nodes = %d propagations "
                  "(%d without sharing)", q.channels, q.depths, st["wavelengths"], st["nodes"], st["propagations"],
                  st["pairs_unshared"])
-        psf, outside = self._walk(q, pitch_um, window_px, progress, resume, checkpoint)
-        return psf, outside, dict(st)
+        psf, outside, lost = self._walk(q, pitch_um, window_px, progress, resume, checkpoint)
+        return psf, outside, {**st, "energy_lost": lost}
+
+    def check(self, spectra, depths_m, sweep_mm, pitch_um: float, window_px: int) -> list[str]:
+        """The sampling checks of psf/sampling.py for these entries (every channel): raises
+        ConfigError naming the setting to change; warnings are logged once and kept in ``notes``."""
+        from .sampling import check_sampling
+
+        new = check_sampling(self.optic, self.settings, spectra, depths_m, sweep_mm, window_px, pitch_um, self.method)
+        for n in new:
+            if n not in self.notes:
+                log.warning("PSF sampling: %s", n)
+                self.notes.append(n)
+        return new
+
+    def nodes_per_pixel(self, q: Quadrature, pitch_um: float) -> int:
+        """Gauss-Legendre nodes per pixel side: the setting, or the fewest meeting the tolerance."""
+        from .sampling import pixel_nodes
+
+        d_min = min(r.d_mm for node in q.nodes for r in node.reads)
+        return pixel_nodes(self.settings, self.optic.aperture_radius_mm, min(q.wavelengths_nm), d_min, pitch_um)
 
     def pupil(self, wavelength_nm: float, d_ref: float):
         """Device array (N, N) of the area-averaged 2D pupil field, kept for later entries."""
@@ -125,15 +155,20 @@ class PSFEngine:
 
     # -- the walk ---------------------------------------------------------------------------------
     def _walk(self, q: Quadrature, pitch_um, window_px, progress=None, resume=None, checkpoint=None):
+        """(psf normalized per entry, energy outside the window, energy no window holds), the last two
+        as fractions of the light entering the aperture (unit-amplitude illumination)."""
         walk = self._walk_radial if self.method == "radial" else self._walk_2d
-        energy, total = walk(q, pitch_um, window_px, progress, resume, checkpoint)
+        energy, representable, total = walk(q, pitch_um, window_px, progress, resume, checkpoint)
         sums = energy.sum(axis=(-2, -1))
         if not np.all(sums > 0):
             raise ConfigError("no energy reached the sensor window; check the sweep and depths.")
         outside = np.maximum(0.0, 1.0 - sums / total)
-        return energy / sums[..., None, None], outside
+        lost = np.clip(1.0 - representable / total, 0.0, outside)
+        return energy / sums[..., None, None], outside, lost
 
     def _walk_radial(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint):
+        from scipy.interpolate import CubicSpline
+
         s = self.settings
         if self._radial_grid is None:
             self._radial_grid = RadialGrid(self.optic.aperture_radius_mm, s.radial_annuli, 2 * s.subsamples)
@@ -141,10 +176,14 @@ class PSFEngine:
         p = pitch_um * 1e-3
         rho_max = (window_px / 2 + 1) * p * math.sqrt(2)
         d_min = min(r.d_mm for node in q.nodes for r in node.reads)
-        n_rho = int(math.ceil(rho_max / (p / s.oversample / 4))) + 2
+        # the profile at a third of the intensity's Nyquist spacing (at most p / 12), read by a cubic
+        # spline; each pixel then integrated exactly in radius (radial.pixel_integrate_radial)
+        nyquist = min(q.wavelengths_nm) * 1e-6 * d_min / (4 * self.optic.aperture_radius_mm)
+        n_rho = int(math.ceil(rho_max / min(p / 12, nyquist / 3))) + 2
         qgrid = np.linspace(0.0, rho_max / (min(q.wavelengths_nm) * 1e-6 * d_min), n_rho)
         rho = np.linspace(0.0, rho_max, n_rho)
-        l0, acc = resume if resume is not None else (0, np.zeros((q.channels, q.depths, n_rho)))
+        l0, acc = resume if resume is not None else (0, np.zeros((q.channels, q.depths, n_rho + 1)))
+        prof_acc, rep = acc[..., :n_rho], acc[..., n_rho]  # the last column: the representable energy
         n_nodes = len(q.nodes)
         for li in range(l0, len(q.wavelengths_nm)):
             lam_nm = q.wavelengths_nm[li]
@@ -152,44 +191,54 @@ class PSFEngine:
                                else g.transmittance_defocus(self.optic, lam_nm, q.d_ref_mm, n.psi - 1.0 / q.d_ref_mm)
                                for n in q.nodes])
             prof = hankel_profiles(g, fields, qgrid)
+            kept = (np.abs(fields) ** 2) @ g.area  # Parseval: the energy each node's pupil sends anywhere
             for row, node in enumerate(q.nodes):
+                # a cubic spline between the q samples (linear interpolation put 0.5 % too much light
+                # into an Airy core read between them)
+                spline = CubicSpline(qgrid, prof[row], extrapolate=False)
                 for r in node.reads:
+                    rep[:, r.k] += q.weights[li] * r.w * kept[row]
                     lamd = lam_nm * 1e-6 * r.d_mm
                     # I(rho) = |U~(rho / (lambda d))|^2 / (lambda d)^2
-                    v = np.interp(rho / lamd, qgrid, prof[row], right=0.0) / lamd**2
-                    acc[:, r.k] += (q.weights[li] * r.w)[:, None] * v[None, :]
+                    v = np.nan_to_num(spline(rho / lamd), nan=0.0) / lamd**2
+                    prof_acc[:, r.k] += (q.weights[li] * r.w)[:, None] * v[None, :]
             if progress:
                 progress((li + 1) * n_nodes, len(q.wavelengths_nm) * n_nodes, {"lambda_nm": lam_nm, "source": "computed"})
             if checkpoint:
                 checkpoint(li + 1, acc)
-        energy = np.array([[pixel_integrate_radial(rho, acc[c, k], window_px, pitch_um, s.oversample)
+        nodes = max(4, self.nodes_per_pixel(q, pitch_um))  # per piece of a pixel's radius range (<= p / 2 wide)
+        energy = np.array([[pixel_integrate_radial(rho, prof_acc[c, k], window_px, pitch_um, nodes)
                             for k in range(q.depths)] for c in range(q.channels)])
-        return energy, float(np.pi * self.optic.aperture_radius_mm**2)  # unit-amplitude illumination
+        return energy, rep.copy(), float(np.pi * self.optic.aperture_radius_mm**2)  # unit-amplitude illumination
 
     def _walk_2d(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint):
         import pyopencl.array as cla
 
-        from .propagate import Accumulator, MatrixDFT, PaddedFFT, chirp, choose_transform
+        from ..device import mapped
+        from .propagate import Accumulator, MatrixDFT, PaddedFFT, chirp, choose_transform, pixel_nodes
 
         dev = self._dev()
         s = self.settings
         R = self.optic.aperture_radius_mm
-        N, OS, M = s.pupil_n, s.oversample, window_px
+        N, OS, M = s.pupil_n, self.nodes_per_pixel(q, pitch_um), window_px
         delta = 2 * R / N
         xi = (np.arange(N) + 0.5) * delta - R
         p = pitch_um * 1e-3
-        # pad the fine grid by the largest magnification shift (plus one sample for the interpolation)
+        # the field at the Gauss-Legendre nodes of every pixel, the window padded by the largest
+        # magnification shift (plus one pixel for the interpolation between nodes)
         dev_m = max(abs(node.d_dft_mm / r.d_mm - 1.0) for node in q.nodes for r in node.reads)
-        P = int(math.ceil(dev_m * (M * OS / 2 + OS))) + 2
-        MF = M * OS + 2 * P
-        c0 = P + (M // 2) * OS - 0.5 + OS / 2  # fine index of the window centre
-        xf = (np.arange(MF) - c0) * (p / OS)
+        pad = int(math.ceil(dev_m * (M / 2 + 1))) + 1
+        g, _ = pixel_nodes(OS)
+        xf = (((np.arange(M + 2 * pad) - pad - M // 2)[:, None] + 0.5 * g[None, :]) * p).ravel()
         rdt, cdt = dev.real_dtype, dev.complex_dtype
         # uploaded rather than cla.zeros (a fill): Oclgrind's uninitialized-value check does not
         # count clEnqueueFillBuffer as initialization
-        l0, start = (resume[0], resume[1]) if resume is not None else (0, np.zeros((q.channels, q.depths, M, M)))
-        out = cla.to_device(dev.queue, np.ascontiguousarray(start, dtype=rdt))
-        mft = MatrixDFT(dev, xi, xf, c0, self._gemm_provider())
+        # the walk's state: the table (C, D, M, M) and, in one more column, the representable energy
+        C, D = q.channels, q.depths
+        l0, state = (resume[0], resume[1]) if resume is not None else (0, np.zeros((C, D, M * M + 1)))
+        out = cla.to_device(dev.queue, np.ascontiguousarray(state[..., :-1].reshape(C, D, M, M), dtype=rdt))
+        rep = state[..., -1].copy()
+        mft = MatrixDFT(dev, xi, xf, pad, self._gemm_provider())
         fft = None
         acc = Accumulator(dev, out, M, OS, q.depths)
         reads = q.reads
@@ -200,29 +249,33 @@ class PSFEngine:
             lam = lam_nm * 1e-6
             if q.shared:  # used once per batch: not kept (a broadband table has 31 of them)
                 t = self._pupil_source().pupil(lam_nm, q.d_ref_mm)
-                how, est = choose_transform(s, R, lam_nm, q.d_ref_mm, pitch_um, M)
+                how, est = choose_transform(s, R, lam_nm, q.d_ref_mm, pitch_um, M, OS)
                 log.debug("%.1f nm: %s (estimated mft %.1f ms, fft %.1f ms)", lam_nm, how, est["mft"] * 1e3, est["fft"] * 1e3)
             else:
                 t = self.pupil(lam_nm, q.d_ref_mm)
                 how = "fft" if s.transform == "fft" else "mft"
             self.transforms_used[lam_nm] = how
+            with mapped(dev.queue, t, write=False) as th:  # Parseval: what this pupil sends anywhere
+                kept = float(np.vdot(th, th).real) * delta * delta
+            for _, r in reads:
+                rep[:, r.k] += q.weights[li] * r.w * kept
             if how == "fft" and fft is None:
-                fft = PaddedFFT(dev, s, R, pitch_um)
+                fft = PaddedFFT(dev, s, R, pitch_um, OS)
             tr = fft if how == "fft" else mft
             acc.set_weights(np.array([q.weights[li] * r.w * (delta * delta / (lam * r.d_mm)) ** 2 * (p / OS) ** 2
                                       for _, r in reads]))
             ri = 0
             for n, node in enumerate(q.nodes):
                 c_host = chirp(xi, node.psi - 1.0 / q.d_ref_mm, lam_nm, cdt)
-                F, Fn, g0, step = tr.field(t, c_host, lam_nm, node.d_dft_mm)
+                F, Fn, pad_px, per_px = tr.field(t, c_host, lam_nm, node.d_dft_mm)
                 for r in node.reads:
-                    acc.add(F, Fn, g0, step * node.d_dft_mm / r.d_mm, tr.wrap, r.k, ri)
+                    acc.add(F, Fn, pad_px, per_px * node.d_dft_mm / r.d_mm, tr.wrap, r.k, ri)
                     ri += 1
                 if progress:
                     progress(li * n_nodes + n + 1, len(q.wavelengths_nm) * n_nodes, {"lambda_nm": lam_nm, "source": "computed"})
             if checkpoint:
-                checkpoint(li + 1, out.get())
-        return out.get().astype(np.float64), float(np.pi * R * R)
+                checkpoint(li + 1, np.concatenate([out.get().reshape(C, D, M * M), rep[..., None]], axis=-1))
+        return out.get().astype(np.float64), rep, float(np.pi * R * R)
 
     # -- resources --------------------------------------------------------------------------------
     def _dev(self):

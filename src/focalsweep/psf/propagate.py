@@ -22,9 +22,11 @@ exp(i pi (psi - 1/d_ref) xi^2 / lambda), phases reduced mod 2 pi in float64):
 ``choose_transform`` picks one per wavelength by an estimated cost (the rates below were measured
 on the 2-core development machine; only their ratio matters).
 
-``Accumulator``: ``accumulate_scaled`` reads |F|^2 at the pixel's fine samples magnified by
-d_dft / d (bilinear), sums them per pixel and adds them, times one weight per channel (a weights
-buffer, any number of channels), to the table.
+``Accumulator``: ``accumulate_scaled`` integrates |F|^2 over each pixel by a Gauss-Legendre rule
+of ``oversample`` nodes per side (``pixel_nodes``; the matrix DFT computes the field at exactly
+those nodes, so a read at magnification 1 is the rule itself; magnified reads interpolate
+bilinearly between nodes), and adds the result, times one weight per channel (a weights buffer,
+any number of channels), to the table.
 """
 
 from __future__ import annotations
@@ -47,20 +49,21 @@ log = logging.getLogger("focalsweep.psf")
 RATE_GEMM, RATE_FFT = 50e9, 7.7e9
 
 
-def fft_size(settings, aperture_radius_mm: float, lam_nm: float, d_mm: float, pitch_um: float) -> int:
-    """FFT length whose output pitch lambda d / (N delta) is at most the fine pitch p / OS and the
-    intensity's Nyquist spacing lambda d / (4 R) (sampling only at p / OS with OS = 2 gave 9.5 %)."""
+def fft_size(settings, aperture_radius_mm: float, lam_nm: float, d_mm: float, pitch_um: float, nodes: int) -> int:
+    """FFT length whose output pitch lambda d / (N delta) is at most p / nodes (the pixel rule's
+    mean node spacing) and the intensity's Nyquist spacing lambda d / (4 R) (sampling only at
+    p / OS with OS = 2 gave 9.5 %)."""
     R = aperture_radius_mm
     delta = 2 * R / settings.pupil_n
     lamd = lam_nm * 1e-6 * d_mm
-    q = min(pitch_um * 1e-3 / settings.oversample, lamd / (4 * R))
+    q = min(pitch_um * 1e-3 / nodes, lamd / (4 * R))
     return fast_len(max(settings.pupil_n, int(math.ceil(lamd / (delta * q)))), "host")
 
 
-def choose_transform(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, window_px) -> tuple[str, dict]:
+def choose_transform(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, window_px, nodes: int) -> tuple[str, dict]:
     """mft or fft for one wavelength, by estimated time (or as the settings say)."""
-    N, MF = settings.pupil_n, window_px * settings.oversample
-    NF = fft_size(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um)
+    N, MF = settings.pupil_n, window_px * nodes
+    NF = fft_size(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, nodes)
     est = {"mft": 8.0 * (N * N * MF + MF * MF * N) / RATE_GEMM,
            "fft": 5.0 * NF * NF * math.log2(NF * NF) / RATE_FFT + 4.0 * NF * NF * 8 / 10e9}
     if settings.transform in ("mft", "fft"):
@@ -68,6 +71,13 @@ def choose_transform(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, windo
     if settings.transform != "auto":
         raise ConfigError(f"transform must be auto, mft or fft, got {settings.transform!r}.")
     return min(est, key=est.get), est
+
+
+def pixel_nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Gauss-Legendre rule of a pixel: n nodes in [-1, 1] (x p / 2 from the pixel centre) and
+    weights scaled to sum n (so a pixel's sum times (p / n)^2 is its integral)."""
+    g, w = np.polynomial.legendre.leggauss(int(n))
+    return g, w * (n / 2.0)
 
 
 def chirp(xi: np.ndarray, psi_res: float, lam_nm: float, dtype) -> np.ndarray:
@@ -148,8 +158,8 @@ class MatrixDFT:
     name = "mft"
     wrap = False
 
-    def __init__(self, dev, xi: np.ndarray, xf: np.ndarray, c0: float, gemm: Gemm):
-        self.dev, self.xi, self.xf, self.c0, self.gemm = dev, xi, xf, c0, gemm
+    def __init__(self, dev, xi: np.ndarray, xf: np.ndarray, pad_px: int, gemm: Gemm):
+        self.dev, self.xi, self.xf, self.pad_px, self.gemm = dev, xi, xf, int(pad_px), gemm
         N, MF = len(xi), len(xf)
         cdt = dev.complex_dtype
         self.F = cla.empty(dev.queue, (MF, MF), cdt)
@@ -172,7 +182,7 @@ class MatrixDFT:
         return self._Dh
 
     def field(self, t, c_host: np.ndarray, lam_nm: float, d_mm: float):
-        """(F, its side, fine index of x = 0, fine samples per fine sample of the window)."""
+        """(F, its side, its padding in pixels, the scale of a read: 1 = the window's own nodes)."""
         Dh = self._factor(lam_nm, d_mm)
         dev, N, MF = self.dev, len(self.xi), len(self.xf)
         if self.gemm.kind == "host":
@@ -187,7 +197,7 @@ class MatrixDFT:
                                                         self.ByT.data, np.int32(N), np.int32(MF))
             self.gemm(t, self.Bx, self.Tm)
             self.gemm(self.ByT, self.Tm, self.F)
-        return self.F, MF, self.c0, 1.0
+        return self.F, MF, self.pad_px, 1.0
 
 
 class PaddedFFT:
@@ -196,15 +206,15 @@ class PaddedFFT:
     name = "fft"
     wrap = True
 
-    def __init__(self, dev, settings, aperture_radius_mm: float, pitch_um: float):
-        self.dev, self.settings, self.R, self.pitch_um = dev, settings, aperture_radius_mm, pitch_um
+    def __init__(self, dev, settings, aperture_radius_mm: float, pitch_um: float, nodes: int):
+        self.dev, self.settings, self.R, self.pitch_um, self.nodes = dev, settings, aperture_radius_mm, pitch_um, nodes
         self.cv = cla.empty(dev.queue, (settings.pupil_n,), dev.complex_dtype)
         self._bufs: dict = {}
 
     def field(self, t, c_host: np.ndarray, lam_nm: float, d_mm: float):
         dev, s = self.dev, self.settings
         N = s.pupil_n
-        NF = fft_size(s, self.R, lam_nm, d_mm, self.pitch_um)
+        NF = fft_size(s, self.R, lam_nm, d_mm, self.pitch_um, self.nodes)
         if NF not in self._bufs:
             self._bufs[NF] = (cla.empty(dev.queue, (NF, NF), dev.complex_dtype),
                               choose_backend(dev, (NF, NF), dev.complex_dtype, pad=False).backend)
@@ -213,20 +223,22 @@ class PaddedFFT:
         dev.kernel("propagate.cl", "chirp_pad")(dev.queue, (NF, NF), None, t.data, self.cv.data, buf.data, np.int32(N),
                                                 np.int32(NF))
         fft.fft2(buf, out=buf)
-        # FFT sample k sits at x = k lambda d / (NF delta) (wrapped); the fine window samples at p / OS
+        # FFT sample k sits at x = k lambda d / (NF delta) (wrapped): FFT samples per pixel
         delta = 2 * self.R / N
-        step = (self.pitch_um * 1e-3 / s.oversample) / (lam_nm * 1e-6 * d_mm / (NF * delta))
-        return buf, NF, 0.0, step
+        per_pixel = (self.pitch_um * 1e-3) / (lam_nm * 1e-6 * d_mm / (NF * delta))
+        return buf, NF, 0, per_pixel
 
 
 class Accumulator:
-    """out[ch, k] += w[ch] * pixel sums of |F|^2 read at magnification s (bilinear), every channel
-    in one launch; the weights of all the reads of one wavelength go to the device at once."""
+    """out[ch, k] += w[ch] * pixel integrals of |F|^2 read at magnification s, every channel in
+    one launch; the weights of all the reads of one wavelength go to the device at once."""
 
     def __init__(self, dev, out, M: int, OS: int, depths: int):
         self.dev, self.out, self.M, self.OS, self.D = dev, out, M, OS, depths
         self.k_window = dev.kernel("propagate.cl", "accumulate_scaled")
         self.k_wrap = dev.kernel("propagate.cl", "accumulate_scaled", {"WRAP": 1})
+        g, om = pixel_nodes(OS)
+        self.nodes = cla.to_device(dev.queue, np.concatenate([g, om]).astype(dev.real_dtype))
         self.w = None
 
     def set_weights(self, w: np.ndarray) -> None:
@@ -237,10 +249,10 @@ class Accumulator:
         else:
             self.w.set(w)
 
-    def add(self, F, Fn: int, g0: float, s: float, wrap: bool, k: int, read_index: int) -> None:
+    def add(self, F, Fn: int, pad_px: int, s: float, wrap: bool, k: int, read_index: int) -> None:
         M, OS, C = self.M, self.OS, self.out.shape[0]
         rdt = self.dev.real_dtype
         kern = self.k_wrap if wrap else self.k_window
-        kern(self.dev.queue, (M, M), None, F.data, self.out.data, np.int32(M), np.int32(OS), np.int32(Fn), rdt.type(g0),
+        kern(self.dev.queue, (M, M), None, F.data, self.out.data, np.int32(M), np.int32(OS), np.int32(Fn), np.int32(pad_px),
              rdt.type(s), np.int32(k * M * M), np.int32(self.D * M * M), np.int32(C), self.w.data,
-             np.int32(read_index * C))
+             np.int32(read_index * C), self.nodes.data)

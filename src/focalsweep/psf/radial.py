@@ -82,16 +82,56 @@ def hankel_profiles(grid: RadialGrid, fields: np.ndarray, q: np.ndarray) -> np.n
     return U.real**2 + U.imag**2
 
 
+def _arc_in_quadrant(X: np.ndarray, Y: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Angle (radians) of the circle of radius rho inside [0, X] x [0, Y], X, Y >= 0."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lo = np.arccos(np.clip(X / rho, 0.0, 1.0))
+        hi = np.arcsin(np.clip(Y / rho, 0.0, 1.0))
+    return np.maximum(hi - lo, 0.0)
+
+
+def _arc_in_rect(x0, x1, y0, y1, rho):
+    """Angle of the circle of radius rho inside [x0, x1] x [y0, y1] (any signs), by inclusion-
+    exclusion over the corners of the signed quadrant function."""
+
+    def F(X, Y):
+        return np.sign(X) * np.sign(Y) * _arc_in_quadrant(np.abs(X), np.abs(Y), rho)
+
+    return F(x1, y1) - F(x0, y1) - F(x1, y0) + F(x0, y0)
+
+
 def pixel_integrate_radial(rho_mm: np.ndarray, intensity: np.ndarray, window_px: int, pitch_um: float,
-                           oversample: int) -> np.ndarray:
-    """Integrate a radial intensity profile over the pixels of a window_px^2 sensor window
-    (centre pixel at index window_px // 2), with oversample^2 points per pixel."""
+                           nodes: int = 6) -> np.ndarray:
+    """The integral of a radial intensity profile I(rho) (a cubic spline through the samples, 0
+    beyond the last) over every pixel of a window_px^2 window (centre pixel at window_px // 2).
+
+    Exact up to quadrature: a pixel's integral is the 1D integral of I(rho) rho A(rho), where
+    A(rho) is the angle of the circle of radius rho inside the pixel (closed form); the radius
+    range of the pixel is split where A has kinks (the distances of its edges and corners), and
+    each piece, smooth, takes a Gauss-Legendre rule of ``nodes`` points. One octant is computed;
+    the others follow by symmetry.
+    """
+    from scipy.interpolate import CubicSpline
+
     p = pitch_um * 1e-3
-    idx = (np.arange(window_px) - window_px // 2) * p
-    off = ((np.arange(oversample) + 0.5) / oversample - 0.5) * p
-    xs = (idx[:, None] + off[None, :]).ravel()
-    X, Y = np.meshgrid(xs, xs, indexing="ij")
-    r = np.hypot(X, Y)
-    vals = np.interp(r, rho_mm, intensity, right=0.0)
-    vals = vals.reshape(window_px, oversample, window_px, oversample).mean(axis=(1, 3))
-    return vals * p * p  # energy per pixel
+    c = window_px // 2
+    amax = max(c, window_px - 1 - c)
+    a, b = np.nonzero(np.tril(np.ones((amax + 1, amax + 1), dtype=bool)))  # 0 <= b <= a
+    x0, x1, y0, y1 = (a - 0.5) * p, (a + 0.5) * p, (b - 0.5) * p, (b + 0.5) * p
+    r_lo = np.hypot(np.maximum(x0, 0.0), np.maximum(y0, 0.0))
+    r_hi = np.hypot(x1, y1)
+    kinks = np.stack([r_lo, np.abs(x0), x1, np.abs(y0), y1, np.hypot(x0, y0), np.hypot(x0, y1), np.hypot(x1, y0), r_hi], 1)
+    kinks = np.sort(np.clip(kinks, r_lo[:, None], r_hi[:, None]), axis=1)
+    g, gw = np.polynomial.legendre.leggauss(int(nodes))
+    lo, hi = kinks[:, :-1, None], kinks[:, 1:, None]  # (pixels, pieces, 1)
+    rho = 0.5 * (lo + hi) + 0.5 * (hi - lo) * g
+    w = 0.5 * (hi - lo) * gw
+    spline = CubicSpline(rho_mm, intensity, extrapolate=False)
+    vals = np.nan_to_num(spline(rho), nan=0.0)  # nan beyond the profile: no light there
+    ang = _arc_in_rect(x0[:, None, None], x1[:, None, None], y0[:, None, None], y1[:, None, None], rho)
+    e = (w * vals * rho * ang).sum(axis=(1, 2))
+    octant = np.zeros((amax + 1, amax + 1))
+    octant[a, b] = e
+    octant[b, a] = e
+    offs = np.abs(np.arange(window_px) - c)
+    return octant[np.ix_(offs, offs)]  # energy per pixel

@@ -23,9 +23,10 @@ def numpy_psf(optic, lam_nm, u_mm, d_mm, N, S, window, os_, pitch_um):
     delta = 2 * R / N
     xi = (np.arange(N) + 0.5) * delta - R
     p = pitch_um * 1e-3
-    xf = ((np.arange(window)[:, None] - window // 2) * p + ((np.arange(os_) + 0.5) / os_ - 0.5)[None, :] * p).ravel()
+    g, w = np.polynomial.legendre.leggauss(os_)  # the pixel integral by a Gauss-Legendre rule
+    xf = (((np.arange(window) - window // 2)[:, None] + 0.5 * g[None, :]) * p).ravel()
     B = np.exp(-2j * np.pi * xi[:, None] * xf[None, :] / (lam_nm * 1e-6 * d_mm))
     F = B.T @ t @ B
     intensity = np.abs(F) ** 2
-    E = intensity.reshape(window, os_, window, os_).sum(axis=(1, 3))
+    E = np.einsum("iajb,a,b->ij", intensity.reshape(window, os_, window, os_), w, w)
     return E / E.sum()

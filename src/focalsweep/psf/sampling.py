@@ -1,4 +1,12 @@
-"""The sampling a PSF computation needs, against what its settings give: errors refuse, notes warn."""
+"""The sampling a PSF computation needs, against what its settings give: errors refuse, notes warn.
+
+Pixel integration. The intensity on the sensor is band-limited: its spectrum (the pupil's
+autocorrelation) ends at 2 R / (lambda d) cycles per mm, c = 2 R p / (lambda d) cycles per pixel.
+A pixel's integral is taken by a Gauss-Legendre rule of n nodes per side; the error model is the
+rule's relative error on the worst tone in the band, exp(i 2 pi c x) over one pixel, which bounds
+the measured error on an in-focus Airy pattern (at c = 1.88: n = 5 predicts 1.0e-2, measured
+3.1e-3 at the worst pixel; n = 6 predicts 7.4e-4, measured 1.5e-4).
+"""
 
 from __future__ import annotations
 
@@ -11,11 +19,43 @@ from .settings import PSFSettings
 from .spectrum import ChannelSpectrum
 
 
-def check_sampling(optic, settings: PSFSettings, spectrum: ChannelSpectrum, depths_m, sweep_mm,
+def cycles_per_pixel(aperture_radius_mm: float, lam_nm: float, d_mm: float, pitch_um: float) -> float:
+    """The intensity's band limit, in cycles per pixel."""
+    return 2 * aperture_radius_mm * pitch_um * 1e-3 / (lam_nm * 1e-6 * d_mm)
+
+
+def pixel_rule_error(n: int, cycles: float) -> float:
+    """Predicted relative error of an n-node Gauss-Legendre pixel integral (the worst tone)."""
+    g, w = np.polynomial.legendre.leggauss(int(n))
+    om = math.pi * cycles
+    return abs(float((w * np.cos(om * g)).sum()) - 2 * float(np.sinc(om / math.pi))) / 2
+
+
+def pixel_nodes_needed(cycles: float, tolerance: float, n_max: int = 24) -> int:
+    """The fewest Gauss-Legendre nodes per pixel side whose predicted error meets ``tolerance``."""
+    for n in range(2, n_max + 1):
+        if pixel_rule_error(n, cycles) <= tolerance:
+            return n
+    return n_max
+
+
+def pixel_nodes(settings: PSFSettings, aperture_radius_mm: float, lam_min_nm: float, d_min_mm: float, pitch_um: float) -> int:
+    """``settings.oversample`` when set, else the fewest nodes that meet ``settings.tolerance``."""
+    if settings.oversample:
+        return int(settings.oversample)
+    return pixel_nodes_needed(cycles_per_pixel(aperture_radius_mm, lam_min_nm, d_min_mm, pitch_um), settings.tolerance)
+
+
+def check_sampling(optic, settings: PSFSettings, spectra, depths_m, sweep_mm,
                    window_px: int, pitch_um: float, method: str) -> list[str]:
-    """Sampling the engine needs, against what the settings give: errors raise, warnings return."""
+    """Sampling the engine needs, against what the settings give, for every channel of
+    ``spectra`` (one ChannelSpectrum or several; each check is strictest at the shortest
+    wavelength of them all): errors raise ConfigError naming the setting, warnings return."""
+    if isinstance(spectra, ChannelSpectrum):
+        spectra = [spectra]
     R = optic.aperture_radius_mm
-    lam_min = min(spectrum.wavelengths_nm) * 1e-6
+    lam_min_nm = min(min(s.wavelengths_nm) for s in spectra)
+    lam_min = lam_min_nm * 1e-6
     d = np.atleast_1d(sweep_mm).astype(float)
     d_ref = float(d.mean())
     u = np.array([np.inf if not math.isfinite(x) else x * 1e3 for x in depths_m])
@@ -47,12 +87,17 @@ def check_sampling(optic, settings: PSFSettings, spectrum: ChannelSpectrum, dept
             f"sub-samples of {sub:.2f} um do not resolve the finest level ({feat:.2f} um); the "
             "area average is then approximate (raise subsamples; see bench/psf.py for the error)."
         )
-    # intensity must be sampled finer than its band limit lambda d / (2 R) per fine sample
-    fine = pitch_um * 1e-3 / settings.oversample
-    nyq = lam_min * d.min() / (4 * R)
-    if fine > nyq * 2:
-        notes.append(
-            f"{settings.oversample} samples per {pitch_um} um pixel ({fine * 1e3:.2f} um) undersample the "
-            f"intensity (band limit {nyq * 1e3:.2f} um); pixel integration is approximate (raise oversample)."
-        )
+    # pixel integration (2D: a Gauss-Legendre rule per pixel; the radial path integrates each
+    # pixel exactly, radius by radius): the error model against the tolerance
+    c = cycles_per_pixel(R, lam_min_nm, d.min(), pitch_um)
+    n = pixel_nodes(settings, R, lam_min_nm, d.min(), pitch_um)
+    err = pixel_rule_error(n, c)
+    if method == "2d" and err > settings.tolerance:
+        need = pixel_nodes_needed(c, settings.tolerance)
+        msg = (f"oversample = {n} pixel-integration nodes per side predict a {err:.1e} error per pixel "
+               f"({c:.2f} cycles per pixel at {lam_min_nm:g} nm), above the tolerance "
+               f"{settings.tolerance:g}: set oversample >= {need} (or 0, automatic)")
+        if not settings.allow_coarse:
+            raise ConfigError(msg + ", or allow_coarse=True to accept it.")
+        notes.append(msg + ".")
     return notes

@@ -16,21 +16,23 @@ class PSFSettings:
     wavelength_samples: int = 5
     sweep_factor: float = 2.0  # sweep samples = factor x (sweep in 1/d) / (lambda / a^2), >= 3
     sweep_samples: int | None = None  # explicit count overrides the factor
-    oversample: int = 3  # fine samples per pixel side
+    oversample: int = 0  # pixel-integration nodes per pixel side (Gauss-Legendre); 0 = the fewest that meet `tolerance`
     precision: str = "float32"
     method: str = "auto"  # auto | radial | 2d
     gemm: str = "auto"  # auto | host | opencl
     share: bool = True  # share propagations between (depth, sensor position) pairs with equal 1/u + 1/d
     transform: str = "auto"  # shared 2D path: mft (matrix DFT onto the window) | fft (zero-padded FFT) | auto (by cost)
+    tolerance: float = 3e-3  # what each error model of psf/sampling.py may predict (relative), per pixel
+    allow_coarse: bool = False  # True: a setting whose predicted error exceeds `tolerance` warns instead of failing
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
 PRESETS = {
-    "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=3, sweep_factor=1.0, oversample=2),
+    "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=3, sweep_factor=1.0, tolerance=3e-2),
     "default": PSFSettings(),
-    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=9, sweep_factor=4.0, oversample=5),
+    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=9, sweep_factor=4.0, tolerance=3e-4),
 }
 
 

@@ -40,6 +40,40 @@ def _inverse(d: np.ndarray) -> np.ndarray:
     return np.where(np.isinf(d), 0.0, 1.0 / np.where(np.isinf(d), 1.0, d))
 
 
+DROP_WARN = 0.01  # a table that drops more than this fraction of a channel's light says so
+
+
+def energy_warnings(spectra, outside, lost, window_px: int | None = None) -> list[str]:
+    """One line per channel whose window misses more than DROP_WARN of the light entering the
+    aperture: how much falls outside the window (a halo a larger window holds) and how much no
+    window holds (far diffraction orders, sub-sample averaging)."""
+    out = []
+    outside, lost = np.atleast_2d(np.asarray(outside, float)), np.atleast_2d(np.asarray(lost, float))
+    for c, sp in enumerate(spectra):
+        name = sp["channel"] if isinstance(sp, dict) else getattr(sp, "channel", str(sp))
+        o, lo = outside[c], lost[c]
+        if o.max() <= DROP_WARN:
+            continue
+        halo = o - lo
+        win = f"the {window_px} px window" if window_px else "the window"
+        out.append(f"channel {name}: {o.min():.1%}–{o.max():.1%} of the light misses {win} "
+                   f"({halo.min():.1%}–{halo.max():.1%} falls outside it, {lo.min():.1%}–{lo.max():.1%} reaches no window); "
+                   "captures simulated with it are sharper than the optics allows: render with a larger window "
+                   "(scene [psf] render_window_px, or psf --window-px) and deconvolve with this one knowingly")
+    return out
+
+
+def table_energy_warnings(table) -> list[str]:
+    """The energy warnings a table was written with (an attribute; JSON once read back)."""
+    w = table.attrs.get("energy_warnings") or []
+    if isinstance(w, str):
+        try:
+            w = json.loads(w)
+        except ValueError:
+            w = [w]
+    return [str(x) for x in w]
+
+
 @dataclass
 class PSFTable:
     psf: np.ndarray  # (C, D, h, w)
@@ -162,6 +196,10 @@ def load_psf(path: str | Path, depth_m: float | None = None, *, info: dict | Non
     if suffix in (".h5", ".hdf5"):
         t = read_table(path)
         e = t.entry(depth_m, info=info)
+        for msg in table_energy_warnings(t):  # said at creation, said again at use
+            log.warning("%s: %s", path, msg)
+            if info is not None:
+                info.setdefault("warnings", []).append(f"{path.name}: {msg}")
         if info is not None:
             info.update(channels="".join(sorted(t.channels, key=CHANNEL_LETTERS.index)) if len(t.channels) == 3 else t.channels,
                         stored_channels=t.channels, optic_hash=t.attrs.get("optic_hash"), optic=t.attrs.get("optic"),

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..capture.camera import Camera, CameraError, Frame
 from ..optics.sensor import mosaic
-from .render import blur
+from .render import absolute_kernels, blur
 from .sensor_noise import shot_and_read_noise, to_counts
 
 
@@ -86,11 +86,12 @@ class SimulatedCamera(Camera):
         return self._trig
 
     def _psf(self, d_mm: float) -> np.ndarray:
+        """The kernels at one sensor distance, in fractions of the light entering the aperture."""
         key = round(d_mm, 5)
         if key not in self._psf_cache:
-            self._psf_cache[key] = np.stack([
-                self.engine.entry(sp, self.depth_m, d_mm, pitch_um=self.pitch_um, window_px=self.window_px).psf
-                for sp in self.spectra])
+            es = [self.engine.entry(sp, self.depth_m, d_mm, pitch_um=self.pitch_um, window_px=self.window_px)
+                  for sp in self.spectra]
+            self._psf_cache[key] = absolute_kernels(np.stack([e.psf for e in es]), [e.energy_outside for e in es])
         return self._psf_cache[key]
 
     def exposure_start(self, timeout_s: float) -> float:
@@ -127,7 +128,7 @@ class SimulatedCamera(Camera):
             if shift:
                 k = np.stack([ndi.shift(c, (0.0, shift), order=1, mode="constant") for c in k])
             acc = k if acc is None else acc + k
-        psf = acc / acc.sum(axis=(-2, -1), keepdims=True)
+        psf = acc / len(travel)  # the time average over the exposure (equal time per sample)
         H, W = self.shape
         if not self.light:
             img = np.zeros((H, W, psf.shape[0]))
@@ -138,7 +139,8 @@ class SimulatedCamera(Camera):
             img[y0:y0 + h, x0:x0 + w] = np.moveaxis(psf, 0, -1) / psf.max() * self.point_level
         else:
             scene = np.asarray(self.scene, dtype=np.float64)
-            img = blur(scene if self.cfa else scene.mean(axis=-1), psf if self.cfa else psf[1 if len(psf) > 1 else 0])
+            img = blur(scene if self.cfa else scene.mean(axis=-1), psf if self.cfa else psf[1 if len(psf) > 1 else 0],
+                       normalize=False)
         raw = mosaic(img, self.cfa) if self.cfa else (img if img.ndim == 2 else img[..., 0])
         counts = to_counts(shot_and_read_noise(raw, self.full_well, self.read_noise, self.rng), self.bits, self.black, hot=self.hot)
         top = 2**self.bits - 1

@@ -1,8 +1,16 @@
 """Rendering captures: b_c = K_c i_c + n (Eq. 2), only the stages a capture needs.
 
-The scene is blurred as a linear (not circular) convolution: it is mirror-extended by the PSF
-half-size and the 'valid' part is kept, so the capture has the scene's size and, like a real
-one, is not periodic. Noise is drawn only when asked for.
+The scene is blurred as a linear (not circular) convolution by FFT: it is mirror-extended by the
+PSF half-size (the scene goes on beyond the field of view) and the 'valid' part is kept, so the
+capture has the scene's size and, like a real one, is not periodic; nothing wraps around.
+
+Energy. A kernel is the light of a point that reaches each pixel, as a fraction of the light that
+entered the aperture (``absolute_kernels``: a table's normalized PSF times 1 - energy_outside):
+what misses the kernel's window, or reaches no window at all (far diffraction orders), is
+missing from the capture too, so a render is as bright as the optics makes it; the sum of a
+blurred image equals the sum of the scene times the kernel's sum (away from the borders). With
+``normalize=True`` each kernel is scaled to sum 1 instead (what a deconvolution assumes).
+Noise is drawn only when asked for.
 """
 
 from __future__ import annotations
@@ -13,8 +21,18 @@ import scipy.signal as ss
 from ..errors import ConfigError
 
 
-def blur(image: np.ndarray, psfs: np.ndarray) -> np.ndarray:
-    """H x W x C image, (C, h, w) PSFs (or one 2D PSF) -> H x W x C blurred image."""
+def absolute_kernels(psf: np.ndarray, energy_outside) -> np.ndarray:
+    """(C, h, w) PSFs normalized per channel, and each channel's energy outside the window ->
+    kernels in fractions of the light entering the aperture (they sum to 1 - energy_outside)."""
+    p = np.asarray(psf, dtype=np.float64)
+    s = p.sum(axis=(-2, -1), keepdims=True)
+    keep = 1.0 - np.asarray(energy_outside, dtype=np.float64).reshape(-1, 1, 1)
+    return p / np.where(s > 0, s, 1) * keep
+
+
+def blur(image: np.ndarray, psfs: np.ndarray, *, normalize: bool = True) -> np.ndarray:
+    """H x W x C image, (C, h, w) PSFs (or one 2D PSF) -> H x W x C blurred image; the kernels as
+    given (``normalize=False``: e.g. ``absolute_kernels``) or each scaled to sum 1."""
     img = np.asarray(image, dtype=np.float64)
     mono = img.ndim == 2
     if mono:
@@ -26,7 +44,7 @@ def blur(image: np.ndarray, psfs: np.ndarray) -> np.ndarray:
         raise ConfigError(f"{p.shape[0]} PSFs for {img.shape[-1]} image channels.")
     out = np.empty_like(img)
     for c in range(img.shape[-1]):
-        k = p[c] / p[c].sum()
+        k = p[c] / p[c].sum() if normalize else p[c]
         h, w = k.shape
         # the PSF's centre pixel is (h//2, w//2) for odd and even sizes, as in the solver
         pad = ((h - 1 - h // 2, h // 2), (w - 1 - w // 2, w // 2))

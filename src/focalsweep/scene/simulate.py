@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from .render import blur
+from .render import absolute_kernels, blur
 from .scene import Scene, depth_bins, load_image, make_plan
 from .sensor_noise import gaussian_noise, shot_and_read_noise, to_counts
 
@@ -20,14 +20,28 @@ def _same_depth(a: float, b: float) -> bool:
 
 
 def _smear(psf: np.ndarray, shift_px) -> np.ndarray:
-    """Average of the PSF shifted linearly over the sweep by shift_px = (dy, dx) (bilinear)."""
+    """Average of the PSF shifted linearly over the sweep by shift_px = (dy, dx) (bilinear); the
+    light shifted out of the window is lost, as it is from the window of the render."""
     import scipy.ndimage as ndi
 
     n = max(2, int(math.ceil(max(abs(shift_px[0]), abs(shift_px[1])) * 4)) + 1)
     acc = np.zeros_like(psf)
     for t in np.linspace(-0.5, 0.5, n):
         acc += ndi.shift(psf, (t * shift_px[0], t * shift_px[1]), order=1, mode="constant")
-    return acc / acc.sum()
+    return acc / n
+
+
+def _attr_at(table, key: str, c: int, k: int) -> float:
+    """table.attrs[key][c][k] (a list, or JSON once read back from a file); 0 when absent."""
+    import json
+
+    v = table.attrs.get(key)
+    if isinstance(v, str):
+        v = json.loads(v)
+    try:
+        return float(np.asarray(v, dtype=float)[c, k])
+    except (TypeError, IndexError, ValueError):
+        return 0.0
 
 
 class Simulator:
@@ -40,15 +54,18 @@ class Simulator:
         self.propagated = 0
         self.random_draws = 0
         self._builder = None
+        self.energy: dict = {}  # (channel, depth) -> (energy outside the render window, energy no window holds)
 
     # -- PSFs ---------------------------------------------------------------------------------------
     def _from_table(self, channel: str, depth: float):
+        """(normalized PSF, energy outside, energy lost) of a table entry, or None."""
         t = self.table
         if t is None or channel not in t.channels:
             return None
+        c = t.channels.index(channel)
         for k, d in enumerate(np.atleast_1d(t.depth_m)):
             if _same_depth(float(d), depth):
-                return t.psf[t.channels.index(channel), k]
+                return t.psf[c, k], _attr_at(t, "energy_outside", c, k), _attr_at(t, "energy_lost", c, k)
         return None
 
     def _builder_for(self):
@@ -70,13 +87,20 @@ class Simulator:
         return self._builder
 
     def psf(self, channel: str, depth: float) -> np.ndarray:
-        p = self._from_table(channel, depth)
-        if p is None:
+        """The render kernel: the light of a point reaching each pixel of the window, as a fraction
+        of the light entering the aperture (what misses the window is missing from the capture)."""
+        hit = self._from_table(channel, depth)
+        if hit is None:
             b = self._builder_for()
             c = [s.channel for s in self._spectra].index(channel)
             before = b.computed
-            p, _, _ = b.entry(c, depth)
+            p, outside, _ = b.entry(c, depth)
+            lost = b.energy[(c, float(depth))][1]
             self.propagated += b.computed - before
+        else:
+            p, outside, lost = hit
+        self.energy[(channel, float(depth))] = (outside, lost)
+        p = absolute_kernels(p[None], [outside])[0]
         if self.plan.shift:
             p = _smear(p, self.scene.sweep.tilt_shift_px)
         return p
@@ -104,7 +128,7 @@ class Simulator:
             return np.stack([self.psf(c, depth) for c in chans])
 
         if sc.depth_m is not None:
-            out = blur(img3, K(sc.depth_m))
+            out = blur(img3, K(sc.depth_m), normalize=False)
         else:
             if sc.layers:
                 layers = []
@@ -120,7 +144,8 @@ class Simulator:
             out = None
             for depth, li, a in layers:  # back to front: near layers occlude what is behind them
                 k = K(depth)
-                colour = blur(li * a[..., None], k)
+                colour = blur(li * a[..., None], k, normalize=False)
+                # occlusion: the share of the light behind that this layer blocks (its normalized blur)
                 cover = blur(np.repeat(a[..., None], k.shape[0], axis=-1), k)
                 out = colour if out is None else colour + (1 - cover) * out
         if self.plan.noise:
@@ -140,6 +165,14 @@ class Simulator:
         }
         if self._builder is not None:
             meta["lens_hash"] = self._builder.optic.content_hash
+        meta["energy"] = [{"channel": c, "depth_m": d, "outside_window": o, "no_window": lo}
+                          for (c, d), (o, lo) in sorted(self.energy.items())]
+        halo = [(c, d, o - lo) for (c, d), (o, lo) in self.energy.items() if o - lo > 0.01]
+        if halo:
+            worst = max(halo, key=lambda x: x[2])
+            meta["warnings"] = [f"the {sc.window_px} px render window misses up to {worst[2]:.1%} of the light that reaches "
+                                f"the sensor (channel {worst[0]} at {worst[1]:g} m): the capture is darker and sharper than "
+                                "the optics makes it; raise window_px"]
         if mono:
             out = out[..., 0]
         if self.plan.mosaic:
