@@ -10,6 +10,11 @@ Eq. 1 plans the foci per range (2 foci suffice for 1.5-3.5 m, 3 for 1.5-9 m).
 Sharpness: PSNR of scikit-image's astronaut (a test chart) at 6 depths per range, 0.5 % noise at
 f/6.25; f/12 collects (6.25/12)^2 of the light, so its shot-noise-limited sigma is 12/6.25 times
 larger. The conventional captures are scored as captured (no deconvolution), as in Fig. 8.
+
+Honest simulation (as the demo): every capture is rendered with the light that reaches the
+sensor (demo.render_tables: the 96 px core in a wide window; what reaches no window is
+missing), noise added, a flat-field gain applied; the reconstructions use the 96 px core.
+``--windowed-render`` renders with the normalized 96 px kernel instead (the old setting).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX
+from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX, render_kernels, render_tables
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import image_distance_mm, plan_sweep
@@ -31,7 +36,7 @@ from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic, IdealLens
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.scene.render import add_gaussian_noise, blur
+from focalsweep.scene.render import add_gaussian_noise, blur, flat_fielded_capture
 from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve
 
@@ -42,6 +47,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=128)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    ap.add_argument("--windowed-render", action="store_true", help="render with the normalized 96 px kernel (the old setting)")
     args = ap.parse_args(argv)
     dev = select_device()
     img = load_image("skimage:astronaut", ".", args.rows)
@@ -66,9 +72,13 @@ def main(argv=None):
         for name, optic, sweep, sigma, recon in systems:
             t = TableBuilder(optic, spectra=spectra, sweep_mm=sweep, pitch_um=PITCH_UM, window_px=WINDOW_PX,
                              settings=settings, device=dev).table(depths)
+            wide = None if args.windowed_render else render_tables(optic, depths, sweep, settings, dev)[0]
             scores = []
             for k in range(len(depths)):
-                cap = np.clip(add_gaussian_noise(blur(img, t.psf[:, k]), sigma, rng), 0, 1)
+                if wide is None:
+                    cap = np.clip(add_gaussian_noise(blur(img, t.psf[:, k]), sigma, rng), 0, 1)
+                else:
+                    cap = flat_fielded_capture(img, render_kernels(t, wide, k), sigma, rng)
                 if recon:
                     cap = deconvolve(cap, t.psf[:, k], channel_axis=-1, device=dev, reference=recon)
                 scores.append(peak_signal_noise_ratio(img, cap, data_range=1))
@@ -78,6 +88,8 @@ def main(argv=None):
         "# Depth of field: conventional lens vs tri-focal sweep + reconstruction (paper Fig. 8)", "",
         f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",
         f"- test chart: scikit-image astronaut at {args.rows} rows; PSNR [dB] per depth; σ = {SIGMA} at f/6.25",
+        "- captures rendered with " + ("the normalized 96 px kernel (optimistic)" if args.windowed_render else
+                                       "the light reaching the sensor (96 px core in a wide window, flat-field gain)"),
         f"- command: `python bench/dof.py {' '.join(argv or [])}`", "",
     ]
     for rng_ in RANGES:
@@ -89,8 +101,10 @@ def main(argv=None):
         lines.append("")
     lines.append("![PSNR against depth](dof.png)")
     args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "dof.md", "\n".join(lines) + "\n")
-    plot(rows, args.out / "dof.png")
+    stem = "dof-windowed-render" if args.windowed_render else "dof"
+    lines[-1] = f"![PSNR against depth]({stem}.png)"
+    write_text_atomic(args.out / f"{stem}.md", "\n".join(lines) + "\n")
+    plot(rows, args.out / f"{stem}.png")
     print("\n".join(lines))
 
 

@@ -9,6 +9,13 @@ resized to ``--rows`` rows (aspect kept), each placed at 1.5, 3 and 9 m (12 capt
 Eq. 1 sweep of 50.75-51.25 mm). Columns: tri w/o cross, tri with cross (green as the reference),
 novem w/o cross, novem with cross (every channel a reference). The paper used 100 BSDS500 images,
 which are not available offline, so absolute values are not comparable; the shape is.
+
+Honest simulation (as the demo): the captures are rendered with the light that reaches the
+sensor (demo.render_tables: the 96 px core inside a 512 px (tri-focal) / 256 px (novem-focal)
+window; what no window holds is missing), noise added, a flat-field gain applied. Rows: the
+reconstruction with the 96 px core a user would have, and (``--wide``) with the render's whole
+kernel, normalized. ``--windowed-render`` reproduces the old, optimistic setting (rendered with
+the normalized 96 px kernel) for comparison.
 The numpy/scipy reference solver is not re-run here (bench/solve.py compares it at equal
 iterations: identical PSNR to 3 decimals).
 """
@@ -24,7 +31,7 @@ import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX
+from focalsweep.demo import PITCH_UM, RENDER_WINDOW_PX, SIGMA, WINDOW_PX, render_kernels, render_tables
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import plan_sweep
@@ -33,7 +40,7 @@ from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.scene.render import add_gaussian_noise, blur
+from focalsweep.scene.render import add_gaussian_noise, blur, flat_fielded_capture
 from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve
 
@@ -48,6 +55,8 @@ def main(argv=None):
     ap.add_argument("--accuracy", default="default")
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    ap.add_argument("--wide", action="store_true", help="also reconstruct with the render's whole kernel")
+    ap.add_argument("--windowed-render", action="store_true", help="render with the normalized 96 px kernel (the old setting)")
     args = ap.parse_args(argv)
     dev = select_device(args.device)
     plan = plan_sweep(50.0, 1.5, 9.0, 0.5)
@@ -55,33 +64,49 @@ def main(argv=None):
     spectra = channel_spectra("rgb", "narrowband", settings.wavelength_samples)
     t_start = time.perf_counter()
     scores = {k: [] for k in PAPER}
+    wide_scores = {k: [] for k in PAPER}
     rng = np.random.default_rng(2018)
     imgs = [(name, load_image(f"skimage:{name}", ".", args.rows)) for name in IMAGES]
     for label, design, ref in (("tri", tri_focal(focal_lengths_mm=plan.focal_lengths_mm), "g"),
                                ("novem", novem_focal(focal_lengths_mm=plan.focal_lengths_mm), "all")):
-        table = TableBuilder(DOEOptic(design), spectra=spectra, sweep_mm=plan.sweep_interval_mm, pitch_um=PITCH_UM,
+        optic = DOEOptic(design)
+        table = TableBuilder(optic, spectra=spectra, sweep_mm=plan.sweep_interval_mm, pitch_um=PITCH_UM,
                              window_px=WINDOW_PX, settings=settings, device=dev).table(list(DEPTHS))
+        wide = None if args.windowed_render else render_tables(optic, list(DEPTHS), plan.sweep_interval_mm, settings, dev)[0]
         for name, img in imgs:
             for k, depth in enumerate(DEPTHS):
                 psf = table.psf[:, k]
-                cap = np.clip(add_gaussian_noise(blur(img, psf), SIGMA, rng), 0, 1)
-                tv = deconvolve(cap, psf, channel_axis=-1, device=dev, reference="none")
-                cross = deconvolve(cap, psf, channel_axis=-1, device=dev, reference=ref)
-                scores[f"{label} w/o cross"].append(peak_signal_noise_ratio(img, tv, data_range=1))
-                scores[f"{label} with cross"].append(peak_signal_noise_ratio(img, cross, data_range=1))
-                print(f"{label} {name} @ {depth:g} m: TV {scores[f'{label} w/o cross'][-1]:.2f} dB, "
-                      f"TV + cross {scores[f'{label} with cross'][-1]:.2f} dB", flush=True)
+                if wide is None:
+                    cap = np.clip(add_gaussian_noise(blur(img, psf), SIGMA, rng), 0, 1)
+                else:
+                    kern = render_kernels(table, wide, k)
+                    cap = flat_fielded_capture(img, kern, SIGMA, rng)
+                whole = [(kern / kern.sum(axis=(-2, -1), keepdims=True), wide_scores)] if args.wide and wide is not None else []
+                for kernel, sc in [(psf, scores)] + whole:
+                    tv = deconvolve(cap, kernel, channel_axis=-1, device=dev, reference="none")
+                    cross = deconvolve(cap, kernel, channel_axis=-1, device=dev, reference=ref)
+                    sc[f"{label} w/o cross"].append(peak_signal_noise_ratio(img, tv, data_range=1))
+                    sc[f"{label} with cross"].append(peak_signal_noise_ratio(img, cross, data_range=1))
+                    print(f"{label} {name} @ {depth:g} m, {kernel.shape[-1]} px kernel: TV {sc[f'{label} w/o cross'][-1]:.2f} dB, "
+                          f"TV + cross {sc[f'{label} with cross'][-1]:.2f} dB", flush=True)
     wall = time.perf_counter() - t_start
     means = {k: float(np.mean(v)) for k, v in scores.items()}
+    wmeans = {k: float(np.mean(v)) for k, v in wide_scores.items() if v}
+    render = ("normalized 96 px kernel (optimistic: the light outside it is put inside)" if args.windowed_render else
+              f"the light reaching the sensor: 96 px core in a {RENDER_WINDOW_PX['radial']} px (tri) / "
+              f"{RENDER_WINDOW_PX['2d']} px (novem) window, flat-field gain")
     lines = [
         "# Table 1: average PSNR [dB], ours beside the paper's", "",
         f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",
         f"- images: scikit-image {', '.join(IMAGES)} at {args.rows} rows, each at {', '.join(f'{d:g}' for d in DEPTHS)} m "
         f"({len(IMAGES) * len(DEPTHS)} captures per lens); σ = {SIGMA}; PSF preset {args.accuracy}, {WINDOW_PX} px window at {PITCH_UM} µm",
+        f"- captures rendered with {render}",
         f"- solver defaults (μ = 8000, γ = 0.75, 50 + 50 iterations, unknown boundaries); wall time {wall:.0f} s",
         f"- command: `python bench/table1.py {' '.join(argv or [])}`", "",
         "| | " + " | ".join(PAPER) + " |", "|---|" + "---|" * len(PAPER),
-        "| ours | " + " | ".join(f"{means[k]:.3f}" for k in PAPER) + " |",
+        f"| ours, deconvolved with the {WINDOW_PX} px kernel | " + " | ".join(f"{means[k]:.3f}" for k in PAPER) + " |",
+    ] + ([f"| ours, deconvolved with the render's whole kernel | {' | '.join(f'{wmeans[k]:.3f}' for k in PAPER)} |"]
+         if wmeans else []) + [
         "| paper (100 BSDS500 images) | " + " | ".join(f"{PAPER[k]:.3f}" for k in PAPER) + " |",
         "",
         f"Cross-channel gain: tri {means['tri with cross'] - means['tri w/o cross']:+.2f} dB (paper +2.91), "
@@ -89,7 +114,8 @@ def main(argv=None):
         f"novem over tri without cross {means['novem w/o cross'] - means['tri w/o cross']:+.2f} dB (paper +3.13).",
     ]
     args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "table1.md", "\n".join(lines) + "\n")
+    name = "table1-windowed-render.md" if args.windowed_render else "table1.md"
+    write_text_atomic(args.out / name, "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -217,9 +217,12 @@ def test_fft_transform_matches_matrix_dft(device):
     assert rel < 0.02, rel
     from focalsweep.psf.propagate import choose_transform
 
-    st = PSFSettings(method="2d")
+    st = PSFSettings(method="2d", tolerance=3e-2)  # the fast preset's tolerance admits the FFT path
     assert choose_transform(st, optic.aperture_radius_mm, 550.0, 51.0, 6.45, 32, 3)[0] == "mft"
     assert choose_transform(st, optic.aperture_radius_mm, 550.0, 51.0, 6.45, 256, 3)[0] == "fft"
+    # the default's does not: "auto" keeps the matrix DFT, whatever it costs (issue: auto picked a
+    # transform 7 % off the exact propagation on a 21-position sweep)
+    assert choose_transform(PSFSettings(method="2d"), optic.aperture_radius_mm, 550.0, 51.0, 6.45, 256, 6)[0] == "mft"
 
 
 def test_shared_batch_counts_fewer_propagations(device):
@@ -455,3 +458,25 @@ def test_2d_engine_matches_the_numpy_float64_model(device, lens):
     assert rel(128, math.inf) < 1e-5
     coarse, fine = rel(128, 2000.0), rel(512, 2000.0)
     assert fine < 1e-3 and fine < coarse / 8, (coarse, fine)
+
+
+def test_defocused_blur_against_the_geometric_disk():
+    """The transverse mapping is paraxial (a Fresnel kernel with the exact spherical phases): a
+    ray through the aperture at r lands at d r (1/sqrt(r^2+f^2) - 1/sqrt(r^2+d^2)) rather than at
+    the geometric r (d/f - 1). The documented bound, measured here on an f/6.25 ideal lens at
+    d = 51.25 mm (14 waves of defocus): the blur is 1.7 % (mean radius) / 1.8 % (radius holding
+    90 % of the light) smaller than the geometric disk; this test keeps it within 2.5 %, smaller."""
+    f, D, d = 50.0, 8.0, 51.25
+    W, pitch = 256, 1.0
+    e = PSFEngine(IdealLens(f, D), settings=PSFSettings(method="radial", radial_annuli=4000)).entry(
+        MONO, math.inf, d, pitch_um=pitch, window_px=W)
+    y, x = np.indices(e.psf.shape) - W // 2
+    r = np.hypot(x, y) * pitch * 1e-3
+    order = np.argsort(r.ravel())
+    ee = np.cumsum(e.psf.ravel()[order]) * (1 - e.energy_outside)
+    r90 = np.interp(0.9, ee, r.ravel()[order])
+    geo90 = math.sqrt(0.9) * D / 2 * (d / f - 1)
+    mean_r = (e.psf * r).sum()
+    geo_mean = (2 / 3) * D / 2 * (d / f - 1)  # a uniform disk's mean radius
+    for got, geo in ((r90, geo90), (mean_r, geo_mean)):
+        assert -0.025 < got / geo - 1 < 0, (got, geo)

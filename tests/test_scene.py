@@ -207,3 +207,16 @@ def test_a_capture_is_as_bright_as_the_table_says():
     img, meta = Simulator(Scene(**BASE, depth_m=4.2), table=table).run()
     np.testing.assert_allclose(img, 0.75 * load_image("skimage:astronaut", ".", 48), atol=1e-9)
     assert meta["energy"][0]["outside_window"] == 0.25 and "render window misses up to 20.0%" in meta["warnings"][0]
+
+
+def test_two_scale_kernels_keep_the_core_and_the_halo():
+    from focalsweep.scene.render import absolute_kernels, two_scale_kernels
+
+    rng = np.random.default_rng(7)
+    core, wide = rng.random((3, 8, 8)), rng.random((3, 20, 20))
+    k = two_scale_kernels(core, [0.5, 0.4, 0.3], wide, [0.1, 0.2, 0.05])
+    a_core, a_wide = absolute_kernels(core, [0.5, 0.4, 0.3]), absolute_kernels(wide, [0.1, 0.2, 0.05])
+    np.testing.assert_array_equal(k[:, 6:14, 6:14], a_core)  # centre pixel 10 = 6 + 8 // 2
+    np.testing.assert_array_equal(k[:, :6], a_wide[:, :6])
+    with pytest.raises(ConfigError, match="must hold the core"):
+        two_scale_kernels(wide, [0.1] * 3, core, [0.1] * 3)

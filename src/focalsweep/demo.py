@@ -5,6 +5,12 @@ at 1.5, 3 and 9 m, blurred by the swept PSFs of the tri-focal and novem-focal le
 0.5 % Gaussian noise), and reconstructed with TV only (Eq. 4) and TV + cross-channel (Eq. 5;
 green as the reference for the tri-focal lens, every channel for the novem-focal lens). Only the
 PSF entries of those three depths are computed (and they come from the entry cache on a rerun).
+
+What the optics did and what a user deconvolves with are separate: the captures are rendered
+with the light that reaches the sensor (``render_tables``: the accurate 96 px core inside a wide
+window holding the halo, both as fractions of the light entering the aperture; the rest reaches
+no window), noise is added, and a flat-field gain restores each channel's brightness; the solver
+gets the 96 px core a user would have, normalized.
 """
 
 from __future__ import annotations
@@ -24,14 +30,39 @@ from .psf.metrics import depth_variation
 from .psf.optic import DOEOptic
 from .psf.settings import preset
 from .psf.spectrum import channel_spectra
-from .scene.render import add_gaussian_noise, blur
+from .scene.render import flat_fielded_capture, two_scale_kernels
 from .scene.scene import load_image
 from .solve import deconvolve
 
 IMAGES = (("astronaut", 1.5), ("coffee", 3.0), ("chelsea", 9.0))
 PITCH_UM = 6.45
-WINDOW_PX = 96
+WINDOW_PX = 96  # the kernel a user deconvolves with
 SIGMA = 0.005
+# the render's wide window: radial optics 512 px at the core's preset (cheap); 2D optics 256 px (the
+# widest window a 1024-sample pupil holds alias-free) at the fast preset, whose FFT path it admits
+RENDER_WINDOW_PX = {"radial": 512, "2d": 256}
+
+
+def render_tables(optic, depths, sweep_mm, settings, device):
+    """The wide table the captures are rendered with (its core region is replaced by the accurate
+    core table's, render.two_scale_kernels)."""
+    radial = optic.rotationally_symmetric and settings.method != "2d"
+    st = settings if radial else preset("fast", pupil_n=1024, precision=settings.precision)
+    spectra = channel_spectra("rgb", "narrowband", st.wavelength_samples)
+    b = TableBuilder(optic, spectra=spectra, sweep_mm=sweep_mm, pitch_um=PITCH_UM,
+                     window_px=RENDER_WINDOW_PX["radial" if radial else "2d"], settings=st, device=device)
+    return b.table(depths), b
+
+
+def render_kernels(core, wide, k: int) -> np.ndarray:
+    """The absolute render kernels of depth index k from a core and a wide table."""
+    import json
+
+    def attr(t, key):
+        v = t.attrs[key]
+        return np.asarray(json.loads(v) if isinstance(v, str) else v, dtype=float)[:, k]
+
+    return two_scale_kernels(core.psf[:, k], attr(core, "energy_outside"), wide.psf[:, k], attr(wide, "energy_outside"))
 
 
 def load_images(rows: int = 256):
@@ -67,13 +98,16 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
     depths = sorted({dep for _, dep in IMAGES})
     settings = preset(accuracy)
     spectra = channel_spectra("rgb", "narrowband", settings.wavelength_samples)
-    tables = {}
+    tables, wide = {}, {}
     for d, _ in lenses:
         t0 = time.perf_counter()
         b = TableBuilder(DOEOptic(d), spectra=spectra, sweep_mm=plan.sweep_interval_mm, pitch_um=PITCH_UM,
                          window_px=WINDOW_PX, settings=settings, device=device)
         tables[d.name] = b.table(depths)
         stage(f"PSFs {d.name} ({b.engine.method}, {b.computed} of {3 * len(depths)} propagated)", t0)
+        t0 = time.perf_counter()
+        wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sweep_interval_mm, settings, device)
+        stage(f"render PSFs {d.name} ({wb.window_px} px, {wb.engine.method}, {wb.computed} of {3 * len(depths)} propagated)", t0)
 
     t0 = time.perf_counter()
     images = load_images(rows)
@@ -83,7 +117,7 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
         t = tables[d.name]
         for name, depth, img in images:
             k = depths.index(depth)
-            captures[(d.name, name)] = np.clip(add_gaussian_noise(blur(img, t.psf[:, k]), SIGMA, rng), 0, 1)
+            captures[(d.name, name)] = flat_fielded_capture(img, render_kernels(t, wide[d.name], k), SIGMA, rng)
     stage("simulated captures (Eq. 2)", t0)
 
     results = []
@@ -109,7 +143,7 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
     for d, ref in lenses:
         _panel(out / f"fig5-{d.name}.png", d.name, ref, images, tables[d.name], depths, captures, recon, results)
     _psf_figure(out / "fig-psfs.png", tables, depths)
-    _write_table(out / "results.md", results, tables)
+    _write_table(out / "results.md", results, tables, wide)
     with atomic_write(out / "results.json", "w") as fh:
         json.dump(results, fh, indent=2)
     stage("figures and tables", t0)
@@ -178,7 +212,7 @@ def _psf_figure(path, tables, depths):
     plt.close(fig)
 
 
-def _write_table(path, results, tables):
+def _write_table(path, results, tables, wide):
     lines = ["| lens | image | depth [m] | degraded PSNR / SSIM | TV only | TV + cross |", "|---|---|---|---|---|---|"]
     for r in results:
         lines.append(f"| {r['lens']} | {r['image']} | {r['depth_m']:g} | {r['psnr_degraded']:.2f} / {r['ssim_degraded']:.3f} | "
@@ -187,5 +221,19 @@ def _write_table(path, results, tables):
         rs = [r for r in results if r["lens"] == lens]
         lines.append(f"| **{lens} mean** | | | {np.mean([r['psnr_degraded'] for r in rs]):.2f} | "
                      f"{np.mean([r['psnr_tv'] for r in rs]):.2f} | {np.mean([r['psnr_cross'] for r in rs]):.2f} |")
+    lines += ["", "Energy (fractions of the light entering the aperture, min-max over the depths): "
+              "in the 96 px kernel the solver gets / in the render's wide window / reaching no window."]
+    for lens in tables:
+        for c, col in enumerate("rgb"):
+            core = 1 - np.asarray(_attr(tables[lens], "energy_outside"))[c]
+            wid = 1 - np.asarray(_attr(wide[lens], "energy_outside"))[c]
+            lost = np.asarray(_attr(wide[lens], "energy_lost"))[c]
+            lines.append(f"- {lens} {col}: {core.min():.1%}–{core.max():.1%} / {wid.min():.1%}–{wid.max():.1%} "
+                         f"({wide[lens].psf.shape[-1]} px) / {lost.min():.1%}–{lost.max():.1%}")
     with atomic_write(path, "w") as fh:
         fh.write("\n".join(lines) + "\n")
+
+
+def _attr(table, key):
+    v = table.attrs[key]
+    return json.loads(v) if isinstance(v, str) else v

@@ -7,6 +7,10 @@ For one colour channel c and one object distance u:
 with wavelength samples and weights from the channel's spectrum (psf/spectrum.py) and the sweep
 integral over sensor positions d (psf/quadrature.py: one node per pair, or nodes shared by every
 pair of equal psi = 1/u + 1/d). U is the scalar Fresnel field with exact spherical pupil phases.
+The transverse mapping is paraxial (the Fresnel kernel): a ray through the aperture at r lands at
+d r (1/sqrt(r^2+f^2) - 1/sqrt(r^2+d^2)) instead of the geometric r (d/f - 1); measured bound: an
+f/6.25 ideal lens 1.25 mm behind focus blurs 1.7 % (mean radius) / 1.8 % (90 % energy radius)
+less than the geometric disk (tests/test_psf.py::test_defocused_blur_against_the_geometric_disk).
 The foci of a multi-focal lens interfere: the fields of all zones are summed before the intensity
 is taken, and the multi-order behaviour of the quantized profile comes out of the propagation.
 

@@ -20,7 +20,9 @@ exp(i pi (psi - 1/d_ref) xi^2 / lambda), phases reduced mod 2 pi in float64):
     the intensity is read back bilinearly (measured 0.7-1.4 % from the matrix DFT at oversample 3).
 
 ``choose_transform`` picks one per wavelength by an estimated cost (the rates below were measured
-on the 2-core development machine; only their ratio matters).
+on the 2-core development machine; only their ratio matters), among the transforms that meet the
+settings' tolerance (the FFT path's bilinear read is 2.1 % off the matrix DFT: only the fast
+preset admits it).
 
 ``Accumulator``: ``accumulate_scaled`` integrates |F|^2 over each pixel by a Gauss-Legendre rule
 of ``oversample`` nodes per side (``pixel_nodes``; the matrix DFT computes the field at exactly
@@ -49,27 +51,37 @@ log = logging.getLogger("focalsweep.psf")
 RATE_GEMM, RATE_FFT = 50e9, 7.7e9
 
 
-def fft_size(settings, aperture_radius_mm: float, lam_nm: float, d_mm: float, pitch_um: float, nodes: int) -> int:
-    """FFT length whose output pitch lambda d / (N delta) is at most p / nodes (the pixel rule's
-    mean node spacing) and the intensity's Nyquist spacing lambda d / (4 R) (sampling only at
-    p / OS with OS = 2 gave 9.5 %)."""
+FFT_SAMPLES_PER_PIXEL = 3  # at least; the pixel rule's nodes are read from this grid bilinearly
+# the FFT path's error against the matrix DFT at those samples, measured (novem-focal, 550 nm, 40 and
+# 128 px windows, pupil 512, automatic pixel nodes): 2.1 % relative L2. "auto" takes the FFT only
+# where the settings' tolerance admits that.
+FFT_PATH_ERROR = 2.2e-2
+
+
+def fft_size(settings, aperture_radius_mm: float, lam_nm: float, d_mm: float, pitch_um: float) -> int:
+    """FFT length whose output pitch lambda d / (N delta) is at most p / 3 and the intensity's
+    Nyquist spacing lambda d / (4 R) (sampling only at p / 2 gave 9.5 %). A finer grid for more
+    pixel-rule nodes would cost the square of it; the FFT path's error against the matrix DFT is
+    measured in tests/test_psf.py and bench/psf.py."""
     R = aperture_radius_mm
     delta = 2 * R / settings.pupil_n
     lamd = lam_nm * 1e-6 * d_mm
-    q = min(pitch_um * 1e-3 / nodes, lamd / (4 * R))
+    q = min(pitch_um * 1e-3 / FFT_SAMPLES_PER_PIXEL, lamd / (4 * R))
     return fast_len(max(settings.pupil_n, int(math.ceil(lamd / (delta * q)))), "host")
 
 
 def choose_transform(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, window_px, nodes: int) -> tuple[str, dict]:
     """mft or fft for one wavelength, by estimated time (or as the settings say)."""
     N, MF = settings.pupil_n, window_px * nodes
-    NF = fft_size(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, nodes)
+    NF = fft_size(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um)
     est = {"mft": 8.0 * (N * N * MF + MF * MF * N) / RATE_GEMM,
            "fft": 5.0 * NF * NF * math.log2(NF * NF) / RATE_FFT + 4.0 * NF * NF * 8 / 10e9}
     if settings.transform in ("mft", "fft"):
         return settings.transform, est
     if settings.transform != "auto":
         raise ConfigError(f"transform must be auto, mft or fft, got {settings.transform!r}.")
+    if settings.tolerance < FFT_PATH_ERROR:  # accuracy first: the FFT path misses this tolerance
+        return "mft", est
     return min(est, key=est.get), est
 
 
@@ -214,7 +226,7 @@ class PaddedFFT:
     def field(self, t, c_host: np.ndarray, lam_nm: float, d_mm: float):
         dev, s = self.dev, self.settings
         N = s.pupil_n
-        NF = fft_size(s, self.R, lam_nm, d_mm, self.pitch_um, self.nodes)
+        NF = fft_size(s, self.R, lam_nm, d_mm, self.pitch_um)
         if NF not in self._bufs:
             self._bufs[NF] = (cla.empty(dev.queue, (NF, NF), dev.complex_dtype),
                               choose_backend(dev, (NF, NF), dev.complex_dtype, pad=False).backend)

@@ -56,10 +56,13 @@ def energy_warnings(spectra, outside, lost, window_px: int | None = None) -> lis
             continue
         halo = o - lo
         win = f"the {window_px} px window" if window_px else "the window"
-        out.append(f"channel {name}: {o.min():.1%}–{o.max():.1%} of the light misses {win} "
-                   f"({halo.min():.1%}–{halo.max():.1%} falls outside it, {lo.min():.1%}–{lo.max():.1%} reaches no window); "
-                   "captures simulated with it are sharper than the optics allows: render with a larger window "
-                   "(scene [psf] render_window_px, or psf --window-px) and deconvolve with this one knowingly")
+        msg = (f"channel {name}: {o.min():.1%}–{o.max():.1%} of the light misses {win} "
+               f"({halo.min():.1%}–{halo.max():.1%} falls outside it, {lo.min():.1%}–{lo.max():.1%} reaches no window: "
+               "far diffraction orders)")
+        if halo.max() > DROP_WARN:
+            msg += ("; a capture rendered with it alone is sharper than the optics makes it: render with a wider "
+                    "window (a scene's window_px, psf --window-px) and deconvolve with this one knowingly")
+        out.append(msg)
     return out
 
 

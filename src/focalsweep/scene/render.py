@@ -30,6 +30,21 @@ def absolute_kernels(psf: np.ndarray, energy_outside) -> np.ndarray:
     return p / np.where(s > 0, s, 1) * keep
 
 
+def two_scale_kernels(core: np.ndarray, core_outside, wide: np.ndarray, wide_outside) -> np.ndarray:
+    """Render kernels from two tables of one optic: a wide window (the halo; it may be computed at
+    a coarser accuracy) whose central region is replaced by the accurate core window, both in
+    fractions of the light entering the aperture (``absolute_kernels``). (C, M, M) core and
+    (C, W, W) wide, W >= M, centre pixels at M // 2 and W // 2."""
+    c = absolute_kernels(core, core_outside)
+    w = absolute_kernels(wide, wide_outside).copy()
+    M, W = c.shape[-1], w.shape[-1]
+    if W < M or c.shape[0] != w.shape[0]:
+        raise ConfigError(f"the wide window ({w.shape}) must hold the core ({c.shape}), channel for channel.")
+    o = W // 2 - M // 2
+    w[..., o:o + M, o:o + M] = c
+    return w
+
+
 def blur(image: np.ndarray, psfs: np.ndarray, *, normalize: bool = True) -> np.ndarray:
     """H x W x C image, (C, h, w) PSFs (or one 2D PSF) -> H x W x C blurred image; the kernels as
     given (``normalize=False``: e.g. ``absolute_kernels``) or each scaled to sum 1."""
@@ -59,3 +74,14 @@ def add_gaussian_noise(image: np.ndarray, sigma: float, rng: np.random.Generator
     if sigma == 0:
         return np.asarray(image, dtype=np.float64)
     return image + sigma * rng.standard_normal(np.shape(image))
+
+
+def flat_fielded_capture(image: np.ndarray, kernels: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """A capture rendered with absolute kernels (the light each pixel gets), Gaussian sensor noise
+    of ``sigma`` (of full scale), clipped as a sensor clips, then the per-channel gain a flat-field
+    calibration applies (1 / each kernel's energy), clipped to [0, 1]: the light the optics loses
+    costs signal-to-noise, not brightness."""
+    k = np.asarray(kernels, dtype=np.float64)
+    gain = 1.0 / k.sum(axis=(-2, -1))
+    raw = np.clip(add_gaussian_noise(blur(image, k, normalize=False), sigma, rng), 0, 1)
+    return np.clip(raw * gain, 0, 1)
