@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -90,7 +91,7 @@ def main(argv=None):
         f"- test chart: scikit-image astronaut at {args.rows} rows; PSNR [dB] per depth; σ = {SIGMA} at f/6.25",
         "- captures rendered with " + ("the normalized 96 px kernel (optimistic)" if args.windowed_render else
                                        "the light reaching the sensor (96 px core in a wide window, flat-field gain)"),
-        f"- command: `python bench/dof.py {' '.join(argv or [])}`", "",
+        f"- command: `python bench/dof.py {' '.join(sys.argv[1:] if argv is None else argv)}`", "",
     ]
     for rng_ in RANGES:
         sel = [r for r in rows if r[0] == rng_]

@@ -31,6 +31,7 @@ from focalsweep.paths import save_figure, write_text_atomic
 from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.engine import PSFEngine
 from focalsweep.psf.optic import DOEOptic
+from focalsweep.psf.quadrature import per_pair_grid
 from focalsweep.psf.reference import numpy_psf
 from focalsweep.psf.settings import PRESETS, PSFSettings
 from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
@@ -68,11 +69,12 @@ def main(argv=None):
     L += ["## One PSF: one wavelength, one sensor position, 64 px window at 6.45 µm", "",
           "| optic | path | pupil | ours [s] | numpy float64 [s] | ratio | rel. L2 difference |", "|---|---|---|---|---|---|---|"]
     for N in (512, 1024):
-        st = PSFSettings(method="2d", pupil_n=N, subsamples=4, oversample=3, sweep_samples=1)
+        st = PSFSettings(method="2d", pupil_n=N, subsamples=4, sweep_samples=1)  # pixel nodes: automatic
         eng = PSFEngine(novem, settings=st, device=dev)
         eng.entry(mono, 2000.0 / 1e3, 51.0, pitch_um=6.45, window_px=64)  # pupil synthesis + builds, excluded
         e, t_ours = timed(lambda: eng.entry(mono, 2.0, 51.0, pitch_um=6.45, window_px=64), 3)
-        ref, t_ref = timed(lambda: numpy_psf(novem, 550.0, 2000.0, 51.0, N, 4, 64, 3, 6.45))
+        nodes = eng.nodes_per_pixel(per_pair_grid([mono], [2.0], 51.0, st, novem.aperture_radius_mm), 6.45)
+        ref, t_ref = timed(lambda: numpy_psf(novem, 550.0, 2000.0, 51.0, N, 4, 64, nodes, 6.45))
         _, t_pupil = timed(lambda: PSFEngine(novem, settings=st, device=dev).pupil(550.0, 51.0))
         rel = np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)
         L.append(f"| novem-focal | 2d (pupil shared) | {N}² × 4² | {t_ours:.3f} | {t_ref:.3f} | {t_ref / t_ours:.1f}× | {rel:.2e} |")
@@ -83,7 +85,7 @@ def main(argv=None):
     eng = PSFEngine(tri, settings=st)
     eng.entry(mono, 2.0, 51.0, pitch_um=6.45, window_px=64)
     e, t_rad = timed(lambda: eng.entry(mono, 3.0, 51.0, pitch_um=6.45, window_px=64), 3)
-    ref, t_ref = timed(lambda: numpy_psf(tri, 550.0, 3000.0, 51.0, 1024, 4, 64, 3, 6.45))
+    ref, t_ref = timed(lambda: numpy_psf(tri, 550.0, 3000.0, 51.0, 1024, 4, 64, 6, 6.45))
     rel = np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)
     L.append(f"| tri-focal | radial | 2000 annuli | {t_rad:.3f} | {t_ref:.3f} (2D, 1024²) | {t_ref / t_rad:.0f}× | {rel:.2e} |")
     print(L[-1])
@@ -113,17 +115,18 @@ def main(argv=None):
           "Error: relative L2 distance to the `high` preset's PSF of the same entry (same path).", "",
           "| optic | setting | seconds | error |", "|---|---|---|---|"]
     rows = []
-    for optic, knobs in ((tri, {"radial_annuli": (500, 1000, 2000), "subsamples": (1, 2, 4), "wavelength_samples": (1, 3, 5),
-                                "sweep_factor": (0.5, 1.0, 2.0), "oversample": (1, 2, 3)}),
+    for optic, knobs in ((tri, {"radial_annuli": (500, 1000, 2000), "subsamples": (1, 2, 4),
+                                "wavelength_samples": (1, 3, 5, 9, 15), "sweep_factor": (0.5, 1.0, 2.0)}),
                          (novem, {"pupil_n": (256, 512, 1024), "subsamples": (1, 2, 4), "wavelength_samples": (1, 3, 5),
-                                  "oversample": (1, 2, 3)})):
+                                  "oversample": (2, 3, 4, 6), "tolerance": (3e-2, 3e-3, 3e-4)})):
         hi = replace(PRESETS["high"], pupil_n=1024 if args.quick else PRESETS["high"].pupil_n)
         if optic is novem and args.quick:
             hi = replace(hi, wavelength_samples=5, sweep_factor=2.0)
         ref = PSFEngine(optic, settings=hi, device=dev).entry(sp_for(sp, hi), 3.0, SWEEP, pitch_um=6.45, window_px=64).psf
         trials = [(f"preset {n}", PRESETS[n]) for n in ("fast", "default")]
         trials += [("share = False (one exact propagation per pair)", replace(PRESETS["default"], share=False))]
-        trials += [(f"{k} = {v}", replace(PRESETS["default"], **{k: v})) for k, vals in knobs.items() for v in vals]
+        # allow_coarse: these rows measure what a coarse knob costs in accuracy, so none is refused
+        trials += [(f"{k} = {v}", replace(PRESETS["default"], allow_coarse=True, **{k: v})) for k, vals in knobs.items() for v in vals]
         for label, st in trials:
             e, t = timed(lambda: PSFEngine(optic, settings=st, device=dev).entry(sp_for(sp, st), 3.0, SWEEP, pitch_um=6.45, window_px=64))
             err = np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)

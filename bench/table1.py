@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import sys
 import time
 from pathlib import Path
 
@@ -102,7 +103,7 @@ def main(argv=None):
         f"({len(IMAGES) * len(DEPTHS)} captures per lens); σ = {SIGMA}; PSF preset {args.accuracy}, {WINDOW_PX} px window at {PITCH_UM} µm",
         f"- captures rendered with {render}",
         f"- solver defaults (μ = 8000, γ = 0.75, 50 + 50 iterations, unknown boundaries); wall time {wall:.0f} s",
-        f"- command: `python bench/table1.py {' '.join(argv or [])}`", "",
+        f"- command: `python bench/table1.py {' '.join(sys.argv[1:] if argv is None else argv)}`", "",
         "| | " + " | ".join(PAPER) + " |", "|---|" + "---|" * len(PAPER),
         f"| ours, deconvolved with the {WINDOW_PX} px kernel | " + " | ".join(f"{means[k]:.3f}" for k in PAPER) + " |",
     ] + ([f"| ours, deconvolved with the render's whole kernel | {' | '.join(f'{wmeans[k]:.3f}' for k in PAPER)} |"]

@@ -7,7 +7,9 @@ channels = "rgb"                  # rgb | mono
 lens = "tri-focal"                # built-in design, "ideal", or a design TOML
 spectrum = "narrowband"           # narrowband | broadband
 accuracy = "fast"                 # PSF preset
-window_px = 64
+window_px = 64                    # the render's kernel window (what the optics did): wide enough to hold
+                                  # the light (the capture warns when it misses > 1 %); what a user
+                                  # deconvolves with is a separate table (focalsweep psf)
 depth_m = 3.0                     # one distance ...
 # depth_map = "depth.npy"         # ... or a per-pixel map in metres (binned into depth_bins, even in 1/u)
 # depth_bins = 5

@@ -1,9 +1,10 @@
 """Boundaries: real captures are not periodic.
 
 The solver works on a padded grid: symmetric (mirror) padding of at least the PSF support on
-every side, grown to a fast FFT size for the chosen backend; then an edge taper blends the pad
-toward its own blur by the PSF, so the wrap-around seam of the periodic FFT model is smooth and
-consistent with the forward model (Matlab's ``edgetaper`` idea). The result is cropped back to
+every side (half the support with unknown boundaries, all that model needs), grown to a fast FFT
+size for the chosen backend; then an edge taper blends the pad toward its own blur by the PSF, so
+the wrap-around seam of the periodic FFT model is smooth and consistent with the forward model
+(Matlab's ``edgetaper`` idea). The result is cropped back to
 the input's size. Measured with the numpy reference: solving at the exact size with periodic
 boundaries drops full-frame PSNR from 30.9 to 23.8 dB.
 """
@@ -94,7 +95,11 @@ class Padded:
 def prepare(chans: np.ndarray, psfs: np.ndarray, backend: str, *, taper: bool = True, unknown: bool = True) -> Padded:
     """Everything a solve needs on the padded grid, for channels-first data (C, H, W) and (C, h, w) PSFs."""
     C, H, W = chans.shape
-    plan = plan_padding((H, W), psfs.shape[-2:], backend)
+    # the unknown-boundary model needs half the support per side: an observed pixel then sees only
+    # latent pixels inside the grid, so the periodic model is exactly the linear one there; the
+    # mirror model keeps the whole support, room for its taper
+    margin = max(psfs.shape[-2:]) // 2 + 1 if unknown else None
+    plan = plan_padding((H, W), psfs.shape[-2:], backend, margin=margin)
     otf = psf_to_otf(psfs, plan.padded)
     b = np.stack([pad_image(chans[c : c + 1], plan, otf[c], taper=taper)[0] for c in range(C)])
     mask = observed = None
