@@ -137,10 +137,14 @@ def _peak(optic, lam, d, st):
 @pytest.mark.parametrize("lam", [460.0, 550.0, 640.0])
 def test_quantized_kinoform_efficiency(lam):
     """eta_m = sinc^2(m/L) [sin pi(p alpha - m) / (L sin(pi(p alpha - m)/L))]^2 from the propagation:
-    the focal peak of each order against a continuous lens with the same order-m wavefront."""
+    the focal peak of each order against a continuous lens with the same order-m wavefront, at the
+    default preset: within 0.005 (measured: 0.0017 at worst; relative, the weak orders are the
+    least exact: 640 nm order 3, eta = 0.035, is 4.3 % low, 2 % with 4x finer annuli)."""
+    from focalsweep.psf.settings import preset
+
     L, p, lam0 = 16, 2, 550.0
     doe = DOEOptic(single_fresnel(50.0, lam0, levels=L, phase_order=p))
-    st = PSFSettings(method="radial", radial_annuli=8000, subsamples=16, oversample=1)
+    st = preset("default", method="radial")
     n = lambda w: refractive_index("fused_silica", w)  # noqa: E731
     alpha = lam0 * (n(lam) - 1) / (lam * (n(lam0) - 1))
     for m in (1, 2, 3):
