@@ -143,12 +143,14 @@ class PSFEngine:
                 self.notes.append(n)
         return new
 
-    def nodes_per_pixel(self, q: Quadrature, pitch_um: float) -> int:
-        """Gauss-Legendre nodes per pixel side: the setting, or the fewest meeting the tolerance."""
+    def nodes_per_pixel(self, q: Quadrature, pitch_um: float, lam_nm: float | None = None) -> int:
+        """Gauss-Legendre nodes per pixel side: the setting, or the fewest meeting the tolerance at
+        ``lam_nm`` (the intensity's band narrows as lambda grows), by default the shortest."""
         from .sampling import pixel_nodes
 
         d_min = min(r.d_mm for node in q.nodes for r in node.reads)
-        return pixel_nodes(self.settings, self.optic.aperture_radius_mm, min(q.wavelengths_nm), d_min, pitch_um)
+        lam = min(q.wavelengths_nm) if lam_nm is None else lam_nm
+        return pixel_nodes(self.settings, self.optic.aperture_radius_mm, lam, d_min, pitch_um)
 
     def pupil(self, wavelength_nm: float, d_ref: float):
         """Device array (N, N) of the area-averaged 2D pupil field, kept for later entries."""
@@ -224,7 +226,7 @@ class PSFEngine:
         dev = self._dev()
         s = self.settings
         R = self.optic.aperture_radius_mm
-        N, OS, M = s.pupil_n, self.nodes_per_pixel(q, pitch_um), window_px
+        N, M = s.pupil_n, window_px
         delta = 2 * R / N
         xi = (np.arange(N) + 0.5) * delta - R
         p = pitch_um * 1e-3
@@ -232,8 +234,6 @@ class PSFEngine:
         # magnification shift (plus one pixel for the interpolation between nodes)
         dev_m = max(abs(node.d_dft_mm / r.d_mm - 1.0) for node in q.nodes for r in node.reads)
         pad = int(math.ceil(dev_m * (M / 2 + 1))) + 1
-        g, _ = pixel_nodes(OS)
-        xf = (((np.arange(M + 2 * pad) - pad - M // 2)[:, None] + 0.5 * g[None, :]) * p).ravel()
         rdt, cdt = dev.real_dtype, dev.complex_dtype
         # uploaded rather than cla.zeros (a fill): Oclgrind's uninitialized-value check does not
         # count clEnqueueFillBuffer as initialization
@@ -242,15 +242,24 @@ class PSFEngine:
         l0, state = (resume[0], resume[1]) if resume is not None else (0, np.zeros((C, D, M * M + 1)))
         out = cla.to_device(dev.queue, np.ascontiguousarray(state[..., :-1].reshape(C, D, M, M), dtype=rdt))
         rep = state[..., -1].copy()
-        mft = MatrixDFT(dev, xi, xf, pad, self._gemm_provider())
-        fft = None
-        acc = Accumulator(dev, out, M, OS, q.depths)
+        per_count: dict = {}  # pixel nodes -> (matrix DFT onto them, accumulator, padded FFT or None)
+
+        def transforms(n: int):
+            if n not in per_count:
+                g, _ = pixel_nodes(n)
+                xf = (((np.arange(M + 2 * pad) - pad - M // 2)[:, None] + 0.5 * g[None, :]) * p).ravel()
+                per_count[n] = [MatrixDFT(dev, xi, xf, pad, self._gemm_provider()), Accumulator(dev, out, M, n, q.depths), None]
+            return per_count[n]
+
         reads = q.reads
         n_nodes = len(q.nodes)
         self.transforms_used = {}
         for li in range(l0, len(q.wavelengths_nm)):
             lam_nm = q.wavelengths_nm[li]
             lam = lam_nm * 1e-6
+            OS = self.nodes_per_pixel(q, pitch_um, lam_nm)  # fewer nodes at longer wavelengths
+            tf = transforms(OS)
+            mft, acc = tf[0], tf[1]
             if q.shared:  # used once per batch: not kept (a broadband table has 31 of them)
                 t = self._pupil_source().pupil(lam_nm, q.d_ref_mm)
                 how, est = choose_transform(s, R, lam_nm, q.d_ref_mm, pitch_um, M, OS)
@@ -263,9 +272,9 @@ class PSFEngine:
                 kept = float(np.vdot(th, th).real) * delta * delta
             for _, r in reads:
                 rep[:, r.k] += q.weights[li] * r.w * kept
-            if how == "fft" and fft is None:
-                fft = PaddedFFT(dev, s, R, pitch_um, OS)
-            tr = fft if how == "fft" else mft
+            if how == "fft" and tf[2] is None:
+                tf[2] = PaddedFFT(dev, s, R, pitch_um, OS)
+            tr = tf[2] if how == "fft" else mft
             acc.set_weights(np.array([q.weights[li] * r.w * (delta * delta / (lam * r.d_mm)) ** 2 * (p / OS) ** 2
                                       for _, r in reads]))
             ri = 0
