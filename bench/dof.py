@@ -28,7 +28,7 @@ import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX, render_kernels, render_tables
+from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX, render_tables
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import image_distance_mm, plan_sweep
@@ -37,6 +37,7 @@ from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic, IdealLens
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.scene.kernels import render_kernels
 from focalsweep.scene.render import add_gaussian_noise, blur, flat_fielded_capture
 from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve

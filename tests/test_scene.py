@@ -220,3 +220,31 @@ def test_two_scale_kernels_keep_the_core_and_the_halo():
     np.testing.assert_array_equal(k[:, :6], a_wide[:, :6])
     with pytest.raises(ConfigError, match="must hold the core"):
         two_scale_kernels(wide, [0.1] * 3, core, [0.1] * 3)
+
+
+def test_a_halo_window_brings_back_the_light_a_small_window_misses():
+    """window_px = 16 misses most of a defocused ideal lens's light; halo_window_px = 64 renders
+    the same 16 px core inside a 64 px window that holds it, and the capture is brighter by what
+    the wide window adds (the scene is uniform, so its mean is the kernel's energy)."""
+    img_flat = np.full((40, 40, 3), 0.5)
+    base = dict(image="flat.npy", lens="ideal", accuracy="fast", depth_m=1.5, channels="rgb")
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        np.save(Path(d) / "flat.npy", img_flat)
+        small = Simulator(Scene(**base, window_px=16, base_dir=d))
+        a, ma = small.run()
+        wide = Simulator(Scene(**base, window_px=16, halo_window_px=64, base_dir=d))
+        b, mb = wide.run()
+    def kept(meta):  # the light in the render kernel per channel, in r, g, b order
+        e = {x["channel"]: 1 - x["outside_window"] for x in meta["energy"]}
+        return np.array([e[c] for c in "rgb"])
+
+    e_small, e_wide = kept(ma), kept(mb)
+    assert (e_wide > e_small + 0.1).all() and (e_wide > 0.99).all()
+    np.testing.assert_allclose(a[15:25, 15:25].mean(axis=(0, 1)), 0.5 * e_small, rtol=1e-5)
+    np.testing.assert_allclose(b[15:25, 15:25].mean(axis=(0, 1)), 0.5 * e_wide, rtol=1e-5)  # FFT round-off
+    assert "warnings" in ma and "warnings" not in mb
+    with pytest.raises(ConfigError, match="halo_window_px"):
+        Scene(**base, window_px=16, halo_window_px=8)

@@ -30,7 +30,8 @@ from .psf.metrics import depth_variation
 from .psf.optic import DOEOptic
 from .psf.settings import preset
 from .psf.spectrum import channel_spectra
-from .scene.render import flat_fielded_capture, two_scale_kernels
+from .scene.kernels import render_kernels, table_attr, wide_builder
+from .scene.render import flat_fielded_capture
 from .scene.scene import load_image
 from .solve import deconvolve
 
@@ -44,25 +45,12 @@ RENDER_WINDOW_PX = {"radial": 512, "2d": 256}
 
 
 def render_tables(optic, depths, sweep_mm, settings, device):
-    """The wide table the captures are rendered with (its core region is replaced by the accurate
-    core table's, render.two_scale_kernels)."""
+    """The wide table the captures are rendered with (its centre is replaced by the accurate core
+    table's, scene.kernels.render_kernels) and its builder."""
     radial = optic.rotationally_symmetric and settings.method != "2d"
-    st = settings if radial else preset("fast", pupil_n=1024, precision=settings.precision)
-    spectra = channel_spectra("rgb", "narrowband", st.wavelength_samples)
-    b = TableBuilder(optic, spectra=spectra, sweep_mm=sweep_mm, pitch_um=PITCH_UM,
-                     window_px=RENDER_WINDOW_PX["radial" if radial else "2d"], settings=st, device=device)
+    b = wide_builder(optic, channels="rgb", spectrum="narrowband", sweep_mm=sweep_mm, pitch_um=PITCH_UM,
+                     window_px=RENDER_WINDOW_PX["radial" if radial else "2d"], settings=settings, device=device)
     return b.table(depths), b
-
-
-def render_kernels(core, wide, k: int) -> np.ndarray:
-    """The absolute render kernels of depth index k from a core and a wide table."""
-    import json
-
-    def attr(t, key):
-        v = t.attrs[key]
-        return np.asarray(json.loads(v) if isinstance(v, str) else v, dtype=float)[:, k]
-
-    return two_scale_kernels(core.psf[:, k], attr(core, "energy_outside"), wide.psf[:, k], attr(wide, "energy_outside"))
 
 
 def load_images(rows: int = 256):
@@ -225,15 +213,10 @@ def _write_table(path, results, tables, wide):
               "in the 96 px kernel the solver gets / in the render's wide window / reaching no window."]
     for lens in tables:
         for c, col in enumerate("rgb"):
-            core = 1 - np.asarray(_attr(tables[lens], "energy_outside"))[c]
-            wid = 1 - np.asarray(_attr(wide[lens], "energy_outside"))[c]
-            lost = np.asarray(_attr(wide[lens], "energy_lost"))[c]
+            core = 1 - table_attr(tables[lens], "energy_outside")[c]
+            wid = 1 - table_attr(wide[lens], "energy_outside")[c]
+            lost = table_attr(wide[lens], "energy_lost")[c]
             lines.append(f"- {lens} {col}: {core.min():.1%}–{core.max():.1%} / {wid.min():.1%}–{wid.max():.1%} "
                          f"({wide[lens].psf.shape[-1]} px) / {lost.min():.1%}–{lost.max():.1%}")
     with atomic_write(path, "w") as fh:
         fh.write("\n".join(lines) + "\n")
-
-
-def _attr(table, key):
-    v = table.attrs[key]
-    return json.loads(v) if isinstance(v, str) else v

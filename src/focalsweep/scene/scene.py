@@ -10,6 +10,8 @@ accuracy = "fast"                 # PSF preset
 window_px = 64                    # the render's kernel window (what the optics did): wide enough to hold
                                   # the light (the capture warns when it misses > 1 %); what a user
                                   # deconvolves with is a separate table (focalsweep psf)
+# halo_window_px = 512            # optional: render with window_px's kernel inside a wide window that
+                                  # holds the halo (2D lenses: computed at the fast preset, FFT path)
 depth_m = 3.0                     # one distance ...
 # depth_map = "depth.npy"         # ... or a per-pixel map in metres (binned into depth_bins, even in 1/u)
 # depth_bins = 5
@@ -94,6 +96,7 @@ class Scene:
     spectrum: str = "narrowband"
     accuracy: str = "fast"
     window_px: int = 64
+    halo_window_px: int | None = None  # a wide window holding the halo around window_px (scene.kernels)
     depth_m: float | None = None
     depth_map: str | None = None
     depth_bins: int = 5
@@ -117,6 +120,7 @@ class Scene:
         text(w, "accuracy", self.accuracy, choices=tuple(PRESETS))
         number(w, "rows", self.rows, lo=1, hi=20000, integer=True, allow_none=True)
         number(w, "window_px", self.window_px, lo=1, hi=4096, integer=True)
+        number(w, "halo_window_px", self.halo_window_px, lo=self.window_px, hi=4096, integer=True, allow_none=True)
         number(w, "depth_m", self.depth_m, lo=0, lo_open=True, allow_inf=True, allow_none=True)
         text(w, "depth_map", self.depth_map, allow_none=True)
         number(w, "depth_bins", self.depth_bins, lo=1, hi=256, integer=True)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from .render import absolute_kernels, blur
+from .render import absolute_kernels, blur, two_scale_kernels
 from .scene import Scene, depth_bins, load_image, make_plan
 from .sensor_noise import gaussian_noise, shot_and_read_noise, to_counts
 
@@ -54,6 +54,7 @@ class Simulator:
         self.propagated = 0
         self.random_draws = 0
         self._builder = None
+        self._wide = None  # the halo's builder (halo_window_px)
         self.energy: dict = {}  # (channel, depth) -> (energy outside the render window, energy no window holds)
 
     # -- PSFs ---------------------------------------------------------------------------------------
@@ -68,7 +69,7 @@ class Simulator:
                 return t.psf[c, k], _attr_at(t, "energy_outside", c, k), _attr_at(t, "energy_lost", c, k)
         return None
 
-    def _builder_for(self):
+    def _builder_for(self):  # the core window's (window_px)
         if self._builder is None:
             from ..optics.sensor import SENSORS
             from ..psf.builder import TableBuilder
@@ -86,21 +87,37 @@ class Simulator:
                                          window_px=sc.window_px, settings=settings, device=self.device)
         return self._builder
 
+    def _entry(self, builder, channel: str, depth: float):
+        c = [s.channel for s in builder.spectra].index(channel)
+        before = builder.computed
+        p, outside, _ = builder.entry(c, depth)
+        self.propagated += builder.computed - before
+        return p, outside, builder.energy[(c, float(depth))][1]
+
+    def _wide_for(self):
+        if self._wide is None:
+            from .kernels import wide_builder
+
+            core = self._builder_for()
+            sc = self.scene
+            self._wide = wide_builder(core.optic, channels="rgb" if sc.channels == "rgb" else "g", spectrum=sc.spectrum,
+                                      sweep_mm=core.sweep_mm, pitch_um=core.pitch_um, window_px=sc.halo_window_px,
+                                      settings=core.settings, device=self.device)
+        return self._wide
+
     def psf(self, channel: str, depth: float) -> np.ndarray:
         """The render kernel: the light of a point reaching each pixel of the window, as a fraction
-        of the light entering the aperture (what misses the window is missing from the capture)."""
+        of the light entering the aperture (what misses the window is missing from the capture);
+        with ``halo_window_px``, the core inside a wide window that holds the halo."""
         hit = self._from_table(channel, depth)
-        if hit is None:
-            b = self._builder_for()
-            c = [s.channel for s in self._spectra].index(channel)
-            before = b.computed
-            p, outside, _ = b.entry(c, depth)
-            lost = b.energy[(c, float(depth))][1]
-            self.propagated += b.computed - before
+        p, outside, lost = hit if hit is not None else self._entry(self._builder_for(), channel, depth)
+        if self.scene.halo_window_px and self.scene.halo_window_px > p.shape[-1]:
+            wp, wout, lost = self._entry(self._wide_for(), channel, depth)
+            p = two_scale_kernels(p[None], [outside], wp[None], [wout])[0]
+            outside = wout
         else:
-            p, outside, lost = hit
+            p = absolute_kernels(p[None], [outside])[0]
         self.energy[(channel, float(depth))] = (outside, lost)
-        p = absolute_kernels(p[None], [outside])[0]
         if self.plan.shift:
             p = _smear(p, self.scene.sweep.tilt_shift_px)
         return p
@@ -170,7 +187,8 @@ class Simulator:
         halo = [(c, d, o - lo) for (c, d), (o, lo) in self.energy.items() if o - lo > 0.01]
         if halo:
             worst = max(halo, key=lambda x: x[2])
-            meta["warnings"] = [f"the {sc.window_px} px render window misses up to {worst[2]:.1%} of the light that reaches "
+            win = sc.halo_window_px or sc.window_px
+            meta["warnings"] = [f"the {win} px render window misses up to {worst[2]:.1%} of the light that reaches "
                                 f"the sensor (channel {worst[0]} at {worst[1]:g} m): the capture is darker and sharper than "
                                 "the optics makes it; raise window_px"]
         if mono:
