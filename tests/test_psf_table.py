@@ -158,3 +158,47 @@ def test_an_ideal_lens_loses_no_light_to_orders():
     e = PSFEngine(IdealLens(50.0, 8.0), settings=FAST).entry(channel_spectra("g", "narrowband", 2)[0], math.inf, 50.0,
                                                               pitch_um=6.45, window_px=64)
     assert e.energy_lost < 1e-3 and 0 < e.energy_outside < 0.01
+
+
+def test_a_cropped_table_is_the_table_of_the_smaller_window():
+    """Pixels are integrals over each pixel, so the centred crop of a 48 px table equals the 24 px
+    table itself, energy outside included (to 1e-4 relative L2: the profile's radius grid follows
+    the window);
+    window_holding finds the smallest window that holds a target of the light reaching any window."""
+    from focalsweep.psf.window import crop, window_holding
+
+    sp = channel_spectra("rgb", "narrowband", 2)
+    mk = lambda w: TableBuilder(DOEOptic(tri_focal()), spectra=sp, sweep_mm=(50.75, 51.25), pitch_um=6.45,  # noqa: E731
+                                window_px=w, settings=FAST, cache=False).table([2.0, 6.0])
+    wide, small = mk(48), mk(24)
+    c = crop(wide, 24)
+    rel = np.linalg.norm(c.psf - small.psf, axis=(-2, -1)) / np.linalg.norm(small.psf, axis=(-2, -1))
+    assert rel.max() < 1e-4, rel
+    np.testing.assert_allclose(c.attrs["energy_outside"], small.attrs["energy_outside"], atol=1e-6)
+    assert c.attrs["window_px"] == 24 and [w.split(":")[0] for w in c.attrs["energy_warnings"]] == ["channel r", "channel g", "channel b"]
+    w, frac = window_holding(wide, 0.03)  # the red light spreads far: 48 px hold under 5 % of it
+    reach = 1 - np.asarray(wide.attrs["energy_lost"])
+    held = lambda t: (1 - np.asarray(t.attrs["energy_outside"])) / reach  # noqa: E731
+    assert w < 48 and frac >= 0.03 and held(crop(wide, w)).min() >= 0.03 and held(crop(wide, w - 1)).min() < 0.03
+    assert window_holding(wide, 1.0) == (48, pytest.approx(held(wide).min()))
+    with pytest.raises(ConfigError, match="must fit"):
+        crop(wide, 64)
+
+
+def test_cli_psf_window_auto(tmp_path):
+    """--window auto: the table comes out at the smallest window holding the target, or at
+    --max-window with a warning naming what it holds."""
+    out = tmp_path / "i.h5"
+    res = CliRunner().invoke(app, ["psf", "ideal", "--depths-m", "2,5", "--sweep-mm", "50.75:51.25", "--accuracy", "fast",
+                                   "--window", "auto", "--max-window", "64", "--energy-target", "0.99", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    t = read_table(out)
+    w = t.psf.shape[-1]
+    assert w < 64 and "window auto" in res.output and f"{w} px hold" in res.output
+    held = (1 - np.asarray(json.loads(t.attrs["energy_outside"]))) / (1 - np.asarray(json.loads(t.attrs["energy_lost"])))
+    assert held.min() >= 0.99
+    res = CliRunner().invoke(app, ["psf", "tri-focal", "--depths-m", "2", "--accuracy", "fast", "--window", "auto",
+                                   "--max-window", "32", "--out", str(tmp_path / "t.h5")])
+    assert res.exit_code == 0 and "raise --max-window" in res.output, res.output
+    res = CliRunner().invoke(app, ["psf", "ideal", "--window", "big", "--out", str(tmp_path / "x.h5")])
+    assert res.exit_code != 0 and "--window must be" in str(res.exception)

@@ -253,7 +253,11 @@ def psf(
     spectrum: str = typer.Option("narrowband", "--spectrum", help="narrowband (10 nm FWHM) or broadband (Bayer-like)."),
     out: Path = typer.Option(Path("psf.h5"), "--out", help="Output HDF5 table."),
     accuracy: str = typer.Option("default", "--accuracy", help="fast, default or high."),
-    window_px: int = typer.Option(64, "--window", help="PSF window in sensor pixels."),
+    window: str = typer.Option("64", "--window", help="PSF window in sensor pixels, or auto: the smallest that holds "
+                                                      "--energy-target of the light reaching any window (computed at "
+                                                      "--max-window, then cropped)."),
+    max_window: int = typer.Option(512, "--max-window", help="With --window auto: the widest window considered."),
+    energy_target: float = typer.Option(0.995, "--energy-target", help="With --window auto: the share of the light to hold."),
     wavelength_samples: Optional[int] = typer.Option(None, "--wavelength-samples"),
     sweep_samples: Optional[int] = typer.Option(None, "--sweep-samples"),
     pupil_n: Optional[int] = typer.Option(None, "--pupil-n"),
@@ -286,6 +290,13 @@ def psf(
     check_output_file(out)
     if sensor not in SENSORS:
         raise FocalSweepError(f"unknown sensor {sensor!r}; use {', '.join(SENSORS)}.")
+    auto = window.strip().lower() == "auto"
+    try:
+        window_px = int(max_window if auto else window)
+    except ValueError:
+        raise FocalSweepError(f"--window must be a whole number of pixels or auto, got {window!r}.") from None
+    if not 1 <= window_px <= 4096:
+        raise FocalSweepError(f"the window must be 1-4096 px, got {window_px}.")
     from .psf.optic import resolve_optic
 
     optic = resolve_optic(design_spec)
@@ -316,6 +327,16 @@ def psf(
         task = prog.add_task("PSF entries", total=len(spectra) * len(depths))
         table = builder.table(depths, progress=lambda n, tot, info: prog.update(
             task, completed=n, total=tot, description=f"{info['label']} ({info['source']})"))
+    if auto:
+        from .psf.window import crop, window_holding
+
+        w, frac = window_holding(table, energy_target)
+        if frac < energy_target:
+            console.print(f"[yellow]warning:[/yellow] even {w} px hold only {frac:.2%} of the light that reaches any window "
+                          f"(target {energy_target:.2%}): raise --max-window (a 2D optic may need a larger --pupil-n).")
+        else:
+            console.print(f"window auto: {w} px hold {frac:.2%} of the light that reaches any window (computed at {window_px} px)")
+        table = crop(table, w)
     write_table(out, table)
     wall = time.perf_counter() - t0
     console.print(f"wrote {out}: psf{list(table.psf.shape)} in {wall:.1f} s ({builder.computed} computed, "
