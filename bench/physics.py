@@ -98,8 +98,8 @@ def main(argv=None):
             t0 = time.perf_counter()
             tab = b.table([1.5, 3.0, 9.0])
             t = time.perf_counter() - t0
-            held = 1 - np.asarray(tab.attrs["energy_outside"])
-            lost = np.asarray(tab.attrs["energy_lost"])
+            held = 1 - tab.energy()
+            lost = tab.energy("energy_lost")
             cells = [f"{held[c].min():.1%}–{held[c].max():.1%}" for c in range(3)]
             L.append(f"| {optic.name} | {W} px | " + " | ".join(cells) + " | "
                      + " / ".join(f"{lost[c].max():.1%}" for c in range(3)) + f" | {t:.1f} |")

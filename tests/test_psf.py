@@ -308,9 +308,9 @@ def _reads(G, n, t, wrap):
 
 
 def _accumulate(device, F, M, OS, Fn, pad, s, wrap, C=1, D=1, k=0, w=(1.0,), woff=0, start=0.0):
-    from focalsweep.psf.propagate import pixel_nodes
+    from focalsweep.psf.propagate import pixel_rule
 
-    g, om = pixel_nodes(OS)
+    g, om = pixel_rule(OS)
     out = cla.to_device(device.queue, np.full((C, D, M, M), start, np.float32))
     wbuf = cla.to_device(device.queue, np.array(w, np.float32))
     nodes = cla.to_device(device.queue, np.concatenate([g, om]).astype(np.float32))
@@ -339,14 +339,14 @@ def test_accumulate_scaled_kernel(device):
     """WRAP = 0: the field at the Gauss-Legendre nodes of the padded window; a read at s = 1 is the
     rule itself (the nodes' own samples), a magnified read interpolates between neighbouring nodes
     (across pixel borders too); five channels at once, weights from a buffer at an offset."""
-    from focalsweep.psf.propagate import pixel_nodes
+    from focalsweep.psf.propagate import pixel_rule
 
     M, OS, pad, C, D = 5, 3, 2, 5, 2
     MF = (M + 2 * pad) * OS
     rng = np.random.default_rng(4)
     F = rng.standard_normal((MF, MF)) + 1j * rng.standard_normal((MF, MF))
     G = np.abs(F) ** 2
-    g, om = pixel_nodes(OS)
+    g, om = pixel_rule(OS)
     w = (0.5, 2.0, 3.0, 0.25, 7.0)
     for s in (1.004, 0.93):
         got, u, _ = _accumulate(device, F, M, OS, MF, pad, s, False, C=C, D=D, k=1, w=(9.0,) * C + w, woff=C, start=1.0)

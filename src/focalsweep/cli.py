@@ -311,11 +311,7 @@ def psf(
     dev = select_device(device, precision=settings.precision) if not optic.rotationally_symmetric or settings.method == "2d" else None
     builder = TableBuilder(optic, spectra=spectra, sweep_mm=sweep, pitch_um=SENSORS[sensor].pixel_pitch_um,
                            window_px=window_px, settings=settings, device=dev)
-    from .psf.sampling import check_sampling
-
-    for note in check_sampling(optic, settings, spectra, depths, sweep, window_px, SENSORS[sensor].pixel_pitch_um,
-                               builder.engine.method):
-        console.print(f"[yellow]sampling:[/yellow] {note}")
+    # the sampling checks run in the engine itself (refusals before any propagation, warnings logged)
     console.print(
         f"[bold]{optic.name}[/bold] [{optic.content_hash}]: {builder.engine.method} path, {len(spectra)} channel(s) x "
         f"{len(depths)} depth(s), {settings.wavelength_samples} wavelengths, sweep {sweep[0]:g}-{sweep[1]:g} mm"
@@ -346,7 +342,7 @@ def psf(
         console.print(f"  shared propagations: {st['wavelengths']} wavelengths x {st['nodes']} psi nodes = "
                       f"{st['propagations']} (unshared: {st['pairs_unshared']})")
     for c, s in enumerate(spectra):
-        eo = np.asarray(table.attrs["energy_outside"])[c]
+        eo = table.energy()[c]
         console.print(f"  {s.channel}: depth variation {depth_variation(table.psf[c]):.3f}, energy outside window "
                       f"{eo.min():.3%}–{eo.max():.3%}")
     if plot:

@@ -30,7 +30,7 @@ from .psf.metrics import depth_variation
 from .psf.optic import DOEOptic
 from .psf.settings import preset
 from .psf.spectrum import channel_spectra
-from .scene.kernels import render_kernels, table_attr, wide_builder
+from .scene.kernels import radial_path, render_kernels, wide_builder
 from .scene.render import flat_fielded_capture
 from .scene.scene import load_image
 from .solve import deconvolve
@@ -47,9 +47,9 @@ RENDER_WINDOW_PX = {"radial": 512, "2d": 256}
 def render_tables(optic, depths, sweep_mm, settings, device):
     """The wide table the captures are rendered with (its centre is replaced by the accurate core
     table's, scene.kernels.render_kernels) and its builder."""
-    radial = optic.rotationally_symmetric and settings.method != "2d"
     b = wide_builder(optic, channels="rgb", spectrum="narrowband", sweep_mm=sweep_mm, pitch_um=PITCH_UM,
-                     window_px=RENDER_WINDOW_PX["radial" if radial else "2d"], settings=settings, device=device)
+                     window_px=RENDER_WINDOW_PX["radial" if radial_path(optic, settings) else "2d"], settings=settings,
+                     device=device)
     return b.table(depths), b
 
 
@@ -213,9 +213,9 @@ def _write_table(path, results, tables, wide):
               "in the 96 px kernel the solver gets / in the render's wide window / reaching no window."]
     for lens in tables:
         for c, col in enumerate("rgb"):
-            core = 1 - table_attr(tables[lens], "energy_outside")[c]
-            wid = 1 - table_attr(wide[lens], "energy_outside")[c]
-            lost = table_attr(wide[lens], "energy_lost")[c]
+            core = 1 - tables[lens].energy()[c]
+            wid = 1 - wide[lens].energy()[c]
+            lost = wide[lens].energy("energy_lost")[c]
             lines.append(f"- {lens} {col}: {core.min():.1%}–{core.max():.1%} / {wid.min():.1%}–{wid.max():.1%} "
                          f"({wide[lens].psf.shape[-1]} px) / {lost.min():.1%}–{lost.max():.1%}")
     with atomic_write(path, "w") as fh:

@@ -89,7 +89,6 @@ class TableBuilder:
         self.checkpoint_s = 20.0  # minimum seconds between batch checkpoints
         self.last_stats: dict = {}
         self.damaged: list[str] = []  # cache files found damaged and recomputed
-        self.energy: dict = {}  # (channel index, depth) -> (energy outside the window, energy no window holds)
 
     def _key(self, c: int, depth_m: float) -> str:
         return _entry_key(self.optic.content_hash, self.spectra[c], depth_m, self.sweep_mm, self.pitch_um, self.window_px,
@@ -124,21 +123,18 @@ class TableBuilder:
                        sha256=_entry_checksum(psf, outside, lost))
 
     def entry(self, channel_index: int, depth_m: float):
-        """(psf (M, M), energy_outside, source) for one channel and depth (``energy`` keeps the
-        energy figures of every entry made: {(channel, depth): (outside, lost)})."""
+        """(psf (M, M), energy_outside, energy_lost, source) for one channel and depth."""
         depth_m = check_depth(depth_m)
         hit = self._cached(channel_index, depth_m)
         if hit is not None:
-            self.energy[(channel_index, depth_m)] = hit[1:]
-            return hit[0], hit[1], "cache"
+            return (*hit, "cache")
         e = self.engine.entry(self.spectra[channel_index], depth_m, self.sweep_mm, pitch_um=self.pitch_um,
                               window_px=self.window_px)
         self.computed += 1
         self._store(channel_index, depth_m, e.psf, e.energy_outside, e.energy_lost)
-        self.energy[(channel_index, depth_m)] = (e.energy_outside, e.energy_lost)
-        return e.psf, e.energy_outside, "computed"
+        return e.psf, e.energy_outside, e.energy_lost, "computed"
 
-    def _batch(self, chans: list[int], depths: list[float], progress) -> tuple[np.ndarray, np.ndarray]:
+    def _batch(self, chans: list[int], depths: list[float], progress) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Missing entries in one shared-propagation run, checkpointed after every wavelength
         (cache_dir()/psf-batches), so an interrupted run resumes where it stopped."""
         import hashlib
@@ -176,10 +172,9 @@ class TableBuilder:
         for ci, c in enumerate(chans):
             for k, d in enumerate(depths):
                 self._store(c, d, psf[ci, k], float(outside[ci, k]), float(lost[ci, k]))
-                self.energy[(c, d)] = (float(outside[ci, k]), float(lost[ci, k]))
         if ckpt is not None:
             ckpt.unlink(missing_ok=True)
-        return psf, outside
+        return psf, outside, lost
 
     def table(self, depths_m, *, progress=None) -> PSFTable:
         """Every (channel, depth) entry: cached ones read, the rest computed, in one shared batch
@@ -202,16 +197,14 @@ class TableBuilder:
         if missing and self.engine.shares(self.sweep_mm):
             chans = sorted({c for c, _ in missing})
             ks = sorted({k for _, k in missing})
-            p, o = self._batch(chans, [depths_m[k] for k in ks], progress)  # every channel in one batch
+            p, o, lo = self._batch(chans, [depths_m[k] for k in ks], progress)  # every channel in one batch
             self.computed += len(missing)  # (the batch's rectangle may redo a cached one)
             for ci, c in enumerate(chans):
-                psf[c, ks], outside[c, ks] = p[ci], o[ci]
-                lost[c, ks] = [self.energy[(c, depths_m[k])][1] for k in ks]
+                psf[c, ks], outside[c, ks], lost[c, ks] = p[ci], o[ci], lo[ci]
         else:
             n = C * D - len(missing)
             for c, k in missing:
-                psf[c, k], outside[c, k], src = self.entry(c, depths_m[k])
-                lost[c, k] = self.energy[(c, depths_m[k])][1]
+                psf[c, k], outside[c, k], lost[c, k], src = self.entry(c, depths_m[k])
                 n += 1
                 if progress:
                     dm = depths_m[k]

@@ -221,7 +221,7 @@ class PSFEngine:
         import pyopencl.array as cla
 
         from ..device import mapped
-        from .propagate import Accumulator, MatrixDFT, PaddedFFT, chirp, choose_transform, pixel_nodes
+        from .propagate import Accumulator, MatrixDFT, PaddedFFT, chirp, choose_transform, pixel_rule
 
         dev = self._dev()
         s = self.settings
@@ -235,9 +235,9 @@ class PSFEngine:
         dev_m = max(abs(node.d_dft_mm / r.d_mm - 1.0) for node in q.nodes for r in node.reads)
         pad = int(math.ceil(dev_m * (M / 2 + 1))) + 1
         rdt, cdt = dev.real_dtype, dev.complex_dtype
+        # the walk's state: the table (C, D, M, M) and, in one more column, the representable energy;
         # uploaded rather than cla.zeros (a fill): Oclgrind's uninitialized-value check does not
         # count clEnqueueFillBuffer as initialization
-        # the walk's state: the table (C, D, M, M) and, in one more column, the representable energy
         C, D = q.channels, q.depths
         l0, state = (resume[0], resume[1]) if resume is not None else (0, np.zeros((C, D, M * M + 1)))
         out = cla.to_device(dev.queue, np.ascontiguousarray(state[..., :-1].reshape(C, D, M, M), dtype=rdt))
@@ -246,7 +246,7 @@ class PSFEngine:
 
         def transforms(n: int):
             if n not in per_count:
-                g, _ = pixel_nodes(n)
+                g, _ = pixel_rule(n)
                 xf = (((np.arange(M + 2 * pad) - pad - M // 2)[:, None] + 0.5 * g[None, :]) * p).ravel()
                 per_count[n] = [MatrixDFT(dev, xi, xf, pad, self._gemm_provider()), Accumulator(dev, out, M, n, q.depths), None]
             return per_count[n]
@@ -273,7 +273,7 @@ class PSFEngine:
             for _, r in reads:
                 rep[:, r.k] += q.weights[li] * r.w * kept
             if how == "fft" and tf[2] is None:
-                tf[2] = PaddedFFT(dev, s, R, pitch_um, OS)
+                tf[2] = PaddedFFT(dev, s, R, pitch_um)
             tr = tf[2] if how == "fft" else mft
             acc.set_weights(np.array([q.weights[li] * r.w * (delta * delta / (lam * r.d_mm)) ** 2 * (p / OS) ** 2
                                       for _, r in reads]))

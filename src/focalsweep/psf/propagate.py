@@ -25,7 +25,7 @@ settings' tolerance (the FFT path's bilinear read is 2.1 % off the matrix DFT: o
 preset admits it).
 
 ``Accumulator``: ``accumulate_scaled`` integrates |F|^2 over each pixel by a Gauss-Legendre rule
-of ``oversample`` nodes per side (``pixel_nodes``; the matrix DFT computes the field at exactly
+of ``oversample`` nodes per side (``pixel_rule``; the matrix DFT computes the field at exactly
 those nodes, so a read at magnification 1 is the rule itself; magnified reads interpolate
 bilinearly between nodes), and adds the result, times one weight per channel (a weights buffer,
 any number of channels), to the table.
@@ -85,7 +85,7 @@ def choose_transform(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, windo
     return min(est, key=est.get), est
 
 
-def pixel_nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
+def pixel_rule(n: int) -> tuple[np.ndarray, np.ndarray]:
     """The Gauss-Legendre rule of a pixel: n nodes in [-1, 1] (x p / 2 from the pixel centre) and
     weights scaled to sum n (so a pixel's sum times (p / n)^2 is its integral)."""
     g, w = np.polynomial.legendre.leggauss(int(n))
@@ -218,8 +218,8 @@ class PaddedFFT:
     name = "fft"
     wrap = True
 
-    def __init__(self, dev, settings, aperture_radius_mm: float, pitch_um: float, nodes: int):
-        self.dev, self.settings, self.R, self.pitch_um, self.nodes = dev, settings, aperture_radius_mm, pitch_um, nodes
+    def __init__(self, dev, settings, aperture_radius_mm: float, pitch_um: float):
+        self.dev, self.settings, self.R, self.pitch_um = dev, settings, aperture_radius_mm, pitch_um
         self.cv = cla.empty(dev.queue, (settings.pupil_n,), dev.complex_dtype)
         self._bufs: dict = {}
 
@@ -249,7 +249,7 @@ class Accumulator:
         self.dev, self.out, self.M, self.OS, self.D = dev, out, M, OS, depths
         self.k_window = dev.kernel("propagate.cl", "accumulate_scaled")
         self.k_wrap = dev.kernel("propagate.cl", "accumulate_scaled", {"WRAP": 1})
-        g, om = pixel_nodes(OS)
+        g, om = pixel_rule(OS)
         self.nodes = cla.to_device(dev.queue, np.concatenate([g, om]).astype(dev.real_dtype))
         self.w = None
 

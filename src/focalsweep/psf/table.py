@@ -61,20 +61,9 @@ def energy_warnings(spectra, outside, lost, window_px: int | None = None) -> lis
                "far diffraction orders)")
         if halo.max() > DROP_WARN:
             msg += ("; a capture rendered with it alone is sharper than the optics makes it: render with a wider "
-                    "window (a scene's window_px, psf --window-px) and deconvolve with this one knowingly")
+                    "window (a scene's halo_window_px, psf --window) and deconvolve with this one knowingly")
         out.append(msg)
     return out
-
-
-def table_energy_warnings(table) -> list[str]:
-    """The energy warnings a table was written with (an attribute; JSON once read back)."""
-    w = table.attrs.get("energy_warnings") or []
-    if isinstance(w, str):
-        try:
-            w = json.loads(w)
-        except ValueError:
-            w = [w]
-    return [str(x) for x in w]
 
 
 @dataclass
@@ -99,6 +88,21 @@ class PSFTable:
             raise ConfigError(f"table channels {ch!r} do not describe {psf.shape[0]} channel(s): use distinct letters "
                               f"of {CHANNEL_LETTERS!r}, one per channel (e.g. 'rgb' or 'g').")
         self.depth_m = depth
+
+    def attr(self, key: str, default=None):
+        """An attribute as a Python value: lists and dicts come back from JSON once read from a file."""
+        v = self.attrs.get(key, default)
+        if isinstance(v, str) and v[:1] in "[{":
+            try:
+                return json.loads(v)
+            except ValueError:
+                return v
+        return v
+
+    def energy(self, key: str = "energy_outside") -> np.ndarray:
+        """(C, D) energy_outside or energy_lost (zeros for a table that does not record it)."""
+        v = self.attr(key)
+        return np.zeros(self.psf.shape[:2]) if v is None else np.asarray(v, dtype=float).reshape(self.psf.shape[:2])
 
     def nearest(self, depth_m: float) -> int:
         """Index of the tabulated depth nearest in dioptres (the natural metric of defocus)."""
@@ -199,7 +203,8 @@ def load_psf(path: str | Path, depth_m: float | None = None, *, info: dict | Non
     if suffix in (".h5", ".hdf5"):
         t = read_table(path)
         e = t.entry(depth_m, info=info)
-        for msg in table_energy_warnings(t):  # said at creation, said again at use
+        w = t.attr("energy_warnings") or []
+        for msg in [w] if isinstance(w, str) else w:  # said at creation, said again at use
             log.warning("%s: %s", path, msg)
             if info is not None:
                 info.setdefault("warnings", []).append(f"{path.name}: {msg}")

@@ -9,27 +9,26 @@ light that reaches any window (1 - energy_lost) for every channel and depth; ``f
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
 from ..errors import ConfigError
 from .table import PSFTable, energy_warnings
 
 
-def _attr(table: PSFTable, key: str) -> np.ndarray:
-    v = table.attrs.get(key)
-    if v is None:
-        raise ConfigError(f"the table has no {key!r} attribute: make it with focalsweep 0.1 or later (focalsweep psf).")
-    return np.asarray(json.loads(v) if isinstance(v, str) else v, dtype=float)
-
-
-def _held(table: PSFTable, window_px: int) -> np.ndarray:
-    """(C, D) light in the centred window_px crop, as a fraction of the light entering the aperture."""
+def _held_all(table: PSFTable) -> np.ndarray:
+    """(W, C, D): the light in every centred crop w = 1..W, as a fraction of the light entering the
+    aperture, from one summed-area table (each crop's sum in four reads)."""
+    if table.attr("energy_outside") is None:
+        raise ConfigError("the table does not record energy_outside: make it with `focalsweep psf`.")
     W = table.psf.shape[-1]
-    o = W // 2 - window_px // 2
-    keep = 1.0 - _attr(table, "energy_outside")
-    return table.psf[..., o:o + window_px, o:o + window_px].sum(axis=(-2, -1)) / table.psf.sum(axis=(-2, -1)) * keep
+    p = table.psf / table.psf.sum(axis=(-2, -1), keepdims=True)
+    S = np.zeros(p.shape[:2] + (W + 1, W + 1))
+    S[..., 1:, 1:] = p.cumsum(axis=-2).cumsum(axis=-1)
+    w = np.arange(1, W + 1)
+    o = W // 2 - w // 2
+    e = o + w
+    crops = S[..., e, e] - S[..., o, e] - S[..., e, o] + S[..., o, o]  # (C, D, W)
+    return np.moveaxis(crops, -1, 0) * (1.0 - table.energy())
 
 
 def crop(table: PSFTable, window_px: int) -> PSFTable:
@@ -39,14 +38,11 @@ def crop(table: PSFTable, window_px: int) -> PSFTable:
         raise ConfigError(f"a crop to {window_px} px must fit the table's {W} px window.")
     o = W // 2 - window_px // 2
     p = table.psf[..., o:o + window_px, o:o + window_px]
-    held = _held(table, window_px)
-    psf = p / p.sum(axis=(-2, -1), keepdims=True)
-    outside = 1.0 - held
+    outside = 1.0 - _held_all(table)[window_px - 1]
     attrs = {**table.attrs, "window_px": int(window_px), "energy_outside": outside.tolist(), "cropped_from_px": int(W)}
-    spectra = attrs.get("spectra")
-    spectra = json.loads(spectra) if isinstance(spectra, str) else (spectra or [{"channel": c} for c in table.channels])
-    attrs["energy_warnings"] = energy_warnings(spectra, outside, _attr(table, "energy_lost"), int(window_px))
-    return PSFTable(psf, table.depth_m, table.channels, attrs)
+    spectra = table.attr("spectra") or [{"channel": c} for c in table.channels]
+    attrs["energy_warnings"] = energy_warnings(spectra, outside, table.energy("energy_lost"), int(window_px))
+    return PSFTable(p / p.sum(axis=(-2, -1), keepdims=True), table.depth_m, table.channels, attrs)
 
 
 def window_holding(table: PSFTable, target: float = 0.995) -> tuple[int, float]:
@@ -54,10 +50,7 @@ def window_holding(table: PSFTable, target: float = 0.995) -> tuple[int, float]:
     channel and depth, or the table's own if none does; the worst fraction that window holds)."""
     if not 0 < target <= 1:
         raise ConfigError(f"the energy target must be in (0, 1], got {target}.")
-    W = table.psf.shape[-1]
-    reachable = 1.0 - _attr(table, "energy_lost")
-    for w in range(1, W + 1):
-        frac = float((_held(table, w) / reachable).min())
-        if frac >= target:
-            return w, frac
-    return W, float((_held(table, W) / reachable).min())
+    frac = (_held_all(table) / (1.0 - table.energy("energy_lost"))).min(axis=(1, 2))  # worst entry per window
+    ok = np.nonzero(frac >= target)[0]
+    i = int(ok[0]) if ok.size else len(frac) - 1
+    return i + 1, float(frac[i])

@@ -11,8 +11,6 @@ affordable (its 2.1 % error lands in the halo only).
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
 from ..psf.builder import TableBuilder
@@ -21,9 +19,14 @@ from ..psf.spectrum import channel_spectra
 from .render import two_scale_kernels
 
 
+def radial_path(optic, settings: PSFSettings) -> bool:
+    """Whether the engine takes the radial path for this optic and these settings."""
+    return optic.rotationally_symmetric and settings.method != "2d"
+
+
 def wide_settings(optic, settings: PSFSettings) -> PSFSettings:
     """The settings of a wide (halo) table for this optic, given the core's."""
-    if optic.rotationally_symmetric and settings.method != "2d":
+    if radial_path(optic, settings):
         return settings
     return preset("fast", pupil_n=max(1024, settings.pupil_n), precision=settings.precision)
 
@@ -36,13 +39,6 @@ def wide_builder(optic, *, channels: str, spectrum: str, sweep_mm, pitch_um: flo
                         pitch_um=pitch_um, window_px=window_px, settings=st, device=device)
 
 
-def table_attr(table, key: str) -> np.ndarray:
-    """A per-(channel, depth) attribute of a table (a list, or JSON once read back from a file)."""
-    v = table.attrs[key]
-    return np.asarray(json.loads(v) if isinstance(v, str) else v, dtype=float)
-
-
 def render_kernels(core, wide, k: int) -> np.ndarray:
     """The absolute render kernels of depth index k from a core and a wide table of one optic."""
-    return two_scale_kernels(core.psf[:, k], table_attr(core, "energy_outside")[:, k], wide.psf[:, k],
-                             table_attr(wide, "energy_outside")[:, k])
+    return two_scale_kernels(core.psf[:, k], core.energy()[:, k], wide.psf[:, k], wide.energy()[:, k])

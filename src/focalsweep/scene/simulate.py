@@ -31,19 +31,6 @@ def _smear(psf: np.ndarray, shift_px) -> np.ndarray:
     return acc / n
 
 
-def _attr_at(table, key: str, c: int, k: int) -> float:
-    """table.attrs[key][c][k] (a list, or JSON once read back from a file); 0 when absent."""
-    import json
-
-    v = table.attrs.get(key)
-    if isinstance(v, str):
-        v = json.loads(v)
-    try:
-        return float(np.asarray(v, dtype=float)[c, k])
-    except (TypeError, IndexError, ValueError):
-        return 0.0
-
-
 class Simulator:
     """Runs a scene's plan; counts what it did (for the tests and the --explain output)."""
 
@@ -66,7 +53,7 @@ class Simulator:
         c = t.channels.index(channel)
         for k, d in enumerate(np.atleast_1d(t.depth_m)):
             if _same_depth(float(d), depth):
-                return t.psf[c, k], _attr_at(t, "energy_outside", c, k), _attr_at(t, "energy_lost", c, k)
+                return t.psf[c, k], float(t.energy()[c, k]), float(t.energy("energy_lost")[c, k])
         return None
 
     def _builder_for(self):  # the core window's (window_px)
@@ -90,9 +77,9 @@ class Simulator:
     def _entry(self, builder, channel: str, depth: float):
         c = [s.channel for s in builder.spectra].index(channel)
         before = builder.computed
-        p, outside, _ = builder.entry(c, depth)
+        p, outside, lost, _ = builder.entry(c, depth)
         self.propagated += builder.computed - before
-        return p, outside, builder.energy[(c, float(depth))][1]
+        return p, outside, lost
 
     def _wide_for(self):
         if self._wide is None:
