@@ -101,7 +101,7 @@ class Simulator:
         if self.scene.halo_window_px and self.scene.halo_window_px > p.shape[-1]:
             wp, wout, lost = self._entry(self._wide_for(), channel, depth)
             p = two_scale_kernels(p[None], [outside], wp[None], [wout])[0]
-            outside = wout
+            outside = 1.0 - float(p.sum())  # the kernel rendered: the wide halo around the accurate core
         else:
             p = absolute_kernels(p[None], [outside])[0]
         self.energy[(channel, float(depth))] = (outside, lost)
