@@ -116,8 +116,9 @@ def main(argv=None):
           "| optic | setting | seconds | error |", "|---|---|---|---|"]
     rows = []
     for optic, knobs in ((tri, {"radial_annuli": (500, 1000, 2000), "subsamples": (1, 2, 4),
-                                "wavelength_samples": (1, 3, 5, 9, 15), "sweep_factor": (0.5, 1.0, 2.0)}),
+                                "wavelength_samples": (1, 3, 5, 9), "fold_spectrum": (False,), "sweep_factor": (0.5, 1.0, 2.0)}),
                          (novem, {"pupil_n": (256, 512, 1024), "subsamples": (1, 2, 4), "wavelength_samples": (1, 3, 5),
+                                  "fold_spectrum": (False,),
                                   "oversample": (2, 3, 4, 6), "tolerance": (3e-2, 3e-3, 3e-4)})):
         hi = replace(PRESETS["high"], pupil_n=1024 if args.quick else PRESETS["high"].pupil_n)
         if optic is novem and args.quick:
@@ -125,6 +126,8 @@ def main(argv=None):
         ref = PSFEngine(optic, settings=hi, device=dev).entry(sp_for(sp, hi), 3.0, SWEEP, pitch_um=6.45, window_px=64).psf
         trials = [(f"preset {n}", PRESETS[n]) for n in ("fast", "default")]
         trials += [("share = False (one exact propagation per pair)", replace(PRESETS["default"], share=False))]
+        trials += [("the default before 2026-12-18 (5 lines, unfolded)", replace(PRESETS["default"], fold_spectrum=False,
+                                                                                  wavelength_samples=5))]
         # allow_coarse: these rows measure what a coarse knob costs in accuracy, so none is refused
         trials += [(f"{k} = {v}", replace(PRESETS["default"], allow_coarse=True, **{k: v})) for k, vals in knobs.items() for v in vals]
         for label, st in trials:

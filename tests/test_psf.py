@@ -4,7 +4,7 @@ energy; the radial path against the 2D path; kernels against numpy float64."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pyopencl.array as cla
@@ -231,14 +231,15 @@ def test_fft_transform_matches_matrix_dft(device):
 
 def test_shared_batch_counts_fewer_propagations(device):
     """A table over 5 depths: the psi grid needs far fewer propagations than (depth, position) pairs,
-    and broadband channels share their wavelengths."""
+    and broadband channels share their wavelengths (lines: unfolded, so the counts are the sweep's)."""
     optic = DOEOptic(tri_focal())
-    st = PSFSettings(method="2d", pupil_n=256, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=6)
+    st = PSFSettings(method="2d", pupil_n=256, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=6,
+                     fold_spectrum=False)
     sp = channel_spectra("rgb", "broadband", 3)
     psf, outside, stats = PSFEngine(optic, settings=st, device=device).entries(
         sp, [1.5, 2.0, 3.0, 4.5, 9.0], (50.75, 51.25), pitch_um=6.45, window_px=16)
     assert stats["wavelengths"] == 3  # not 9
-    assert stats["nodes"] < 5 * 6  # depths x sweep samples
+    assert stats["nodes"] / stats["wavelengths"] < 5 * 6  # psi nodes per wavelength < depths x sweep samples
     assert stats["propagations"] <= stats["pairs_unshared"] / 3
     np.testing.assert_allclose(psf.sum(axis=(-2, -1)), 1.0)
     assert psf.shape == (3, 5, 16, 16) and np.all((outside >= 0) & (outside < 1))
@@ -439,6 +440,59 @@ def test_spectra():
     assert min(b.wavelengths_nm) > 400 and max(b.wavelengths_nm) < 700
     with pytest.raises(ConfigError):
         channel_spectra("x")
+
+
+def test_spectra_carry_their_fine_density():
+    """The fine grid holds the same density: weights sum to 1, its mean is the channel centre, every
+    fine sample lies in the support, and bare samples are lines (no fine grid)."""
+    for c, centre in zip(channel_spectra("rgb", "narrowband", 3), (640, 550, 460)):
+        assert c.continuous and sum(c.fine_weights) == pytest.approx(1.0)
+        assert np.dot(c.fine_nm, c.fine_weights) == pytest.approx(centre, abs=1e-6)
+        assert min(c.fine_nm) > centre - 15 and max(c.fine_nm) < centre + 15
+        assert np.diff(c.fine_nm).max() <= 0.1 + 1e-9
+    assert not MONO.continuous
+
+
+def _swept(optic, spectrum, depths, settings, device, window):
+    psf, out, st = PSFEngine(optic, settings=settings, device=device).entries(
+        [spectrum], depths, (50.75, 51.25), pitch_um=6.45, window_px=window)
+    return psf[0] * (1 - out[0])[:, None, None], st
+
+
+@pytest.mark.parametrize("lens, method, window, ch", [("tri-focal", "radial", 96, "g"), ("tri-focal", "radial", 96, "b"),
+                                                      ("novem-focal", "2d", 32, "g")])
+def test_folded_spectrum_matches_a_dense_line_spectrum(device, lens, method, window, ch):
+    """Folding each bin's fine spectrum into the psi grid (a diffractive lens's wavelength is a
+    defocus) against a brute-force spectrum of 61 lines 0.5 nm apart, each propagated: 3 folded
+    bins within 0.3 % relative L2 (measured 0.02-0.1 % on the tri-focal lens at 1.5-9 m, radial;
+    0.05-0.15 % on the novem-focal lens, 2D), while 5 unfolded lines (the previous default) are more
+    than 1 % off (measured 1.0-6.5 % tri-focal, 6-16 % novem-focal): a line puts its bin's whole
+    chromatic focal shift in one place."""
+    from focalsweep.psf.optic import resolve_optic
+
+    optic = resolve_optic(lens)
+    base = PSFSettings(method=method, pupil_n=256, subsamples=2, allow_coarse=True, oversample=3)
+    ref, _ = _swept(optic, channel_spectra(ch, "narrowband", 61)[0], [9.0], replace(base, fold_spectrum=False), device, window)
+    folded, st = _swept(optic, channel_spectra(ch, "narrowband", 3)[0], [9.0], base, device, window)
+    lines, _ = _swept(optic, channel_spectra(ch, "narrowband", 5)[0], [9.0], replace(base, fold_spectrum=False), device, window)
+    err = np.linalg.norm(folded - ref) / np.linalg.norm(ref)
+    old = np.linalg.norm(lines - ref) / np.linalg.norm(ref)
+    assert st["folded"] and st["wavelengths"] == 3
+    assert err < 3e-3 and old > 1e-2, (err, old)
+
+
+def test_equivalent_psi_is_the_same_pupil_phase():
+    """A diffractive lens at (psi, lambda) and at (psi lambda_i / lambda, lambda_i) has the same
+    paraxial pupil phase pi r^2 (psi - P(lambda)) / lambda with P = lambda / (lambda_0 f); an
+    achromatic lens keeps its power."""
+    doe, ideal = DOEOptic(single_fresnel()), IdealLens(50.0, 8.0)
+    psi, lam, lam_i, lam0, f = 1 / 51.0 + 1 / 3000.0, 556.0, 550.0, 550.0, 50.0
+
+    def phase(p, P, lm):
+        return (p - P) / lm
+
+    assert phase(doe.equivalent_psi(psi, lam, lam_i), lam_i / (lam0 * f), lam_i) == pytest.approx(phase(psi, lam / (lam0 * f), lam))
+    assert phase(ideal.equivalent_psi(psi, lam, lam_i), 1 / f, lam_i) == pytest.approx(phase(psi, 1 / f, lam))
 
 
 @pytest.mark.parametrize("lens", ["novem-focal", "tri-focal"])

@@ -268,6 +268,9 @@ def psf(
     share: Optional[bool] = typer.Option(None, "--share/--no-share",
                                          help="Share propagations between (depth, sensor position) pairs of equal 1/u + 1/d "
                                               "(default on; off = one exact propagation per pair)."),
+    fold_spectrum: Optional[bool] = typer.Option(None, "--fold-spectrum/--no-fold-spectrum",
+                                                 help="Shared path: integrate each channel's fine spectrum through its "
+                                                      "chromatic focal shift (default on; off = the wavelength samples as lines)."),
     plot: Optional[Path] = typer.Option(None, "--plot",
                                         help="Write a Fig. 2-like PNG: Fresnel vs tri-focal at 0.8 / 0.5 mm sweeps, "
                                              "plus this table (green)."),
@@ -301,7 +304,8 @@ def psf(
 
     optic = resolve_optic(design_spec)
     settings = preset(accuracy, wavelength_samples=wavelength_samples, sweep_samples=sweep_samples,
-                      pupil_n=pupil_n, oversample=oversample, method=method, precision=precision, share=share, transform=transform)
+                      pupil_n=pupil_n, oversample=oversample, method=method, precision=precision, share=share, transform=transform,
+                      fold_spectrum=fold_spectrum)
     chans = {"rgb": "rgb", "mono": "g"}.get(channels)
     if chans is None:
         raise FocalSweepError(f"--channels must be rgb or mono, got {channels!r}.")

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..paths import atomic_write
+from .quadrature import folds
 from .table import PSFTable, check_depth, energy_warnings
 
 log = logging.getLogger("focalsweep.psf")
@@ -45,6 +46,7 @@ def _entry_key(optic_hash: str, spectrum, depth_m: float, sweep_mm, pitch_um: fl
 
     d = {
         "optic": optic_hash, "wl": list(spectrum.wavelengths_nm), "w": list(spectrum.weights), "depth": repr(float(depth_m)),
+        "fine": hashlib.sha256(np.asarray([spectrum.fine_nm, spectrum.fine_weights], dtype=np.float64).tobytes()).hexdigest(),
         "sweep": [float(s) for s in np.atleast_1d(sweep_mm)], "pitch": pitch_um, "window": window_px,
         "settings": settings.as_dict(), "engine": engine_identity(),
     }
@@ -214,7 +216,10 @@ class TableBuilder:
             "optic": self.optic.name, "optic_hash": self.optic.content_hash, "pitch_um": self.pitch_um,
             "window_px": self.window_px, "sweep_mm": [float(s) for s in np.atleast_1d(self.sweep_mm)],
             "method": self.engine.method, "settings": self.settings.as_dict(),
-            "spectra": [{"channel": s.channel, "wavelengths_nm": s.wavelengths_nm, "weights": s.weights} for s in self.spectra],
+            "spectra": [{"channel": s.channel, "wavelengths_nm": s.wavelengths_nm, "weights": s.weights,
+                         "fine_nm": [min(s.fine_nm), max(s.fine_nm), len(s.fine_nm)] if s.continuous else []}
+                        for s in self.spectra],
+            "spectrum_folded": bool(self.engine.shares(self.sweep_mm) and folds(self.spectra, self.settings, self.optic)),
             "energy_outside": outside.tolist(),
             "energy_lost": lost.tolist(),
         }

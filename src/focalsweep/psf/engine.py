@@ -27,6 +27,10 @@ Two paths, chosen per optic, each one loop over (wavelength, node):
     FFT (chosen per wavelength by cost on shared grids; the matrix DFT per pair unless
     ``transform="fft"``), binned into pixels with the magnification d_dft / d into every channel.
 
+Folding (``fold_spectrum``, the default, on the shared grid): each channel is propagated at a few
+bin wavelengths and its fine spectrum is read through them at the equivalent psi (a diffractive
+lens's wavelength is a defocus; psf/quadrature.py), each read at its own scale lambda d.
+
 Sharing (``share=True``, the default, for a sweep) propagates each (wavelength, psi node) once for
 all depths and channels that use it; its error against one exact propagation per pair (the
 paraxial residual chirp instead of the exact spheres; the interpolated magnification, at most
@@ -55,7 +59,7 @@ import numpy as np
 from ..errors import ConfigError
 from .optic import as_optic
 from .quadrature import Quadrature, per_pair_grid, shared_grid
-from .radial import RadialGrid, hankel_profiles, pixel_integrate_radial
+from .radial import RadialGrid, hankel_profiles, pixel_integrate_radial, pixel_integrate_rings
 from .settings import PSFSettings
 from .spectrum import ChannelSpectrum
 
@@ -123,7 +127,7 @@ class PSFEngine:
         if not self.shares(sweep_mm):
             raise ConfigError("shared propagation needs a sweep (start < end) and share=True.")
         self.check(spectra, depths_m, sweep_mm, pitch_um, window_px)
-        q = shared_grid(spectra, depths_m, sweep_mm, self.settings, self.optic.aperture_radius_mm)
+        q = shared_grid(spectra, depths_m, sweep_mm, self.settings, self.optic)
         st = q.stats
         log.info("PSF batch: %d channels x %d depths, %d wavelengths x %d psi nodes = %d propagations "
                  "(%d without sharing)", q.channels, q.depths, st["wavelengths"], st["nodes"], st["propagations"],
@@ -143,14 +147,15 @@ class PSFEngine:
                 self.notes.append(n)
         return new
 
-    def nodes_per_pixel(self, q: Quadrature, pitch_um: float, lam_nm: float | None = None) -> int:
-        """Gauss-Legendre nodes per pixel side: the setting, or the fewest meeting the tolerance at
-        ``lam_nm`` (the intensity's band narrows as lambda grows), by default the shortest."""
+    def nodes_per_pixel(self, q: Quadrature, pitch_um: float, li: int | None = None) -> int:
+        """Gauss-Legendre nodes per pixel side: the setting, or the fewest meeting the tolerance for
+        the reads of wavelength ``li`` (the intensity's band narrows as lambda d grows), by default
+        for every read."""
         from .sampling import pixel_nodes
 
-        d_min = min(r.d_mm for node in q.nodes for r in node.reads)
-        lam = min(q.wavelengths_nm) if lam_nm is None else lam_nm
-        return pixel_nodes(self.settings, self.optic.aperture_radius_mm, lam, d_min, pitch_um)
+        reads = q.all_reads() if li is None else [r for node in q.nodes[li] for r in node.reads]
+        scale = min(r.scale_mm2 for r in reads)
+        return pixel_nodes(self.settings, self.optic.aperture_radius_mm, scale * 1e6, 1.0, pitch_um)
 
     def pupil(self, wavelength_nm: float, d_ref: float):
         """Device array (N, N) of the area-averaged 2D pupil field, kept for later entries."""
@@ -181,39 +186,40 @@ class PSFEngine:
         g = self._radial_grid
         p = pitch_um * 1e-3
         rho_max = (window_px / 2 + 1) * p * math.sqrt(2)
-        d_min = min(r.d_mm for node in q.nodes for r in node.reads)
+        scale_min = min(r.scale_mm2 for r in q.all_reads())  # the smallest lambda d read
         # the profile at a third of the intensity's Nyquist spacing (at most p / 12), read by a cubic
         # spline; each pixel then integrated exactly in radius (radial.pixel_integrate_radial)
-        nyquist = min(q.wavelengths_nm) * 1e-6 * d_min / (4 * self.optic.aperture_radius_mm)
+        nyquist = scale_min / (4 * self.optic.aperture_radius_mm)
         n_rho = int(math.ceil(rho_max / min(p / 12, nyquist / 3))) + 2
-        qgrid = np.linspace(0.0, rho_max / (min(q.wavelengths_nm) * 1e-6 * d_min), n_rho)
+        qgrid = np.linspace(0.0, rho_max / scale_min, n_rho)
         rho = np.linspace(0.0, rho_max, n_rho)
         l0, acc = resume if resume is not None else (0, np.zeros((q.channels, q.depths, n_rho + 1)))
         prof_acc, rep = acc[..., :n_rho], acc[..., n_rho]  # the last column: the representable energy
-        n_nodes = len(q.nodes)
+        total, done = q.n_nodes, sum(len(n) for n in q.nodes[:l0])
         for li in range(l0, len(q.wavelengths_nm)):
-            lam_nm = q.wavelengths_nm[li]
+            lam_nm, nodes = q.wavelengths_nm[li], q.nodes[li]
             fields = np.array([g.transmittance(self.optic, lam_nm, n.u_mm, n.d_dft_mm) if n.u_mm is not None
                                else g.transmittance_defocus(self.optic, lam_nm, q.d_ref_mm, n.psi - 1.0 / q.d_ref_mm)
-                               for n in q.nodes])
+                               for n in nodes])
             prof = hankel_profiles(g, fields, qgrid)
             kept = (np.abs(fields) ** 2) @ g.area  # Parseval: the energy each node's pupil sends anywhere
-            for row, node in enumerate(q.nodes):
+            for row, node in enumerate(nodes):
                 # a cubic spline between the q samples (linear interpolation put 0.5 % too much light
                 # into an Airy core read between them)
                 spline = CubicSpline(qgrid, prof[row], extrapolate=False)
                 for r in node.reads:
-                    rep[:, r.k] += q.weights[li] * r.w * kept[row]
-                    lamd = lam_nm * 1e-6 * r.d_mm
+                    rep[:, r.k] += r.w * kept[row]
                     # I(rho) = |U~(rho / (lambda d))|^2 / (lambda d)^2
-                    v = np.nan_to_num(spline(rho / lamd), nan=0.0) / lamd**2
-                    prof_acc[:, r.k] += (q.weights[li] * r.w)[:, None] * v[None, :]
+                    v = np.nan_to_num(spline(rho / r.scale_mm2), nan=0.0)
+                    prof_acc[:, r.k] += r.wi[:, None] * v[None, :]
+            done += len(nodes)
             if progress:
-                progress((li + 1) * n_nodes, len(q.wavelengths_nm) * n_nodes, {"lambda_nm": lam_nm, "source": "computed"})
+                progress(done, total, {"lambda_nm": lam_nm, "source": "computed"})
             if checkpoint:
                 checkpoint(li + 1, acc)
-        nodes = max(4, self.nodes_per_pixel(q, pitch_um))  # per piece of a pixel's radius range (<= p / 2 wide)
-        energy = np.array([[pixel_integrate_radial(rho, prof_acc[c, k], window_px, pitch_um, nodes)
+        # pixels holding more than 3 of the finest fringes (a coarse halo): thin rings of exact energy
+        integrate = pixel_integrate_rings if p > 6 * nyquist else pixel_integrate_radial
+        energy = np.array([[integrate(rho, prof_acc[c, k], window_px, pitch_um)
                             for k in range(q.depths)] for c in range(q.channels)])
         return energy, rep.copy(), float(np.pi * self.optic.aperture_radius_mm**2)  # unit-amplitude illumination
 
@@ -232,7 +238,8 @@ class PSFEngine:
         p = pitch_um * 1e-3
         # the field at the Gauss-Legendre nodes of every pixel, the window padded by the largest
         # magnification shift (plus one pixel for the interpolation between nodes)
-        dev_m = max(abs(node.d_dft_mm / r.d_mm - 1.0) for node in q.nodes for r in node.reads)
+        dev_m = max(abs(lam * 1e-6 * node.d_dft_mm / r.scale_mm2 - 1.0)
+                    for lam, nodes in zip(q.wavelengths_nm, q.nodes) for node in nodes for r in node.reads)
         pad = int(math.ceil(dev_m * (M / 2 + 1))) + 1
         rdt, cdt = dev.real_dtype, dev.complex_dtype
         # the walk's state: the table (C, D, M, M) and, in one more column, the representable energy;
@@ -251,13 +258,12 @@ class PSFEngine:
                 per_count[n] = [MatrixDFT(dev, xi, xf, pad, self._gemm_provider()), Accumulator(dev, out, M, n, q.depths), None]
             return per_count[n]
 
-        reads = q.reads
-        n_nodes = len(q.nodes)
+        total, done = q.n_nodes, sum(len(n) for n in q.nodes[:l0])
         self.transforms_used = {}
         for li in range(l0, len(q.wavelengths_nm)):
-            lam_nm = q.wavelengths_nm[li]
+            lam_nm, nodes, reads = q.wavelengths_nm[li], q.nodes[li], q.reads(li)
             lam = lam_nm * 1e-6
-            OS = self.nodes_per_pixel(q, pitch_um, lam_nm)  # fewer nodes at longer wavelengths
+            OS = self.nodes_per_pixel(q, pitch_um, li)  # fewer nodes at longer wavelengths
             tf = transforms(OS)
             mft, acc = tf[0], tf[1]
             if q.shared:  # used once per batch: not kept (a broadband table has 31 of them)
@@ -271,21 +277,22 @@ class PSFEngine:
             with mapped(dev.queue, t, write=False) as th:  # Parseval: what this pupil sends anywhere
                 kept = float(np.vdot(th, th).real) * delta * delta
             for _, r in reads:
-                rep[:, r.k] += q.weights[li] * r.w * kept
+                rep[:, r.k] += r.w * kept
             if how == "fft" and tf[2] is None:
                 tf[2] = PaddedFFT(dev, s, R, pitch_um)
             tr = tf[2] if how == "fft" else mft
-            acc.set_weights(np.array([q.weights[li] * r.w * (delta * delta / (lam * r.d_mm)) ** 2 * (p / OS) ** 2
-                                      for _, r in reads]))
+            acc.set_weights(np.array([r.wi * delta**4 * (p / OS) ** 2 for _, r in reads]))
             ri = 0
-            for n, node in enumerate(q.nodes):
+            for node in nodes:
                 c_host = chirp(xi, node.psi - 1.0 / q.d_ref_mm, lam_nm, cdt)
                 F, Fn, pad_px, per_px = tr.field(t, c_host, lam_nm, node.d_dft_mm)
                 for r in node.reads:
-                    acc.add(F, Fn, pad_px, per_px * node.d_dft_mm / r.d_mm, tr.wrap, r.k, ri)
+                    # the field was taken at lambda d_dft; this read sees it at its own lambda d
+                    acc.add(F, Fn, pad_px, per_px * lam * node.d_dft_mm / r.scale_mm2, tr.wrap, r.k, ri)
                     ri += 1
+                done += 1
                 if progress:
-                    progress(li * n_nodes + n + 1, len(q.wavelengths_nm) * n_nodes, {"lambda_nm": lam_nm, "source": "computed"})
+                    progress(done, total, {"lambda_nm": lam_nm, "source": "computed"})
             if checkpoint:
                 checkpoint(li + 1, np.concatenate([out.get().reshape(C, D, M * M), rep[..., None]], axis=-1))
         return out.get().astype(np.float64), rep, float(np.pi * R * R)

@@ -4,6 +4,13 @@
 height map with the material's dispersion: phi = 2 pi (n(lambda) - 1) h / lambda). ``IdealLens``
 is a perfect thin lens (phase -k (sqrt(r^2 + f^2) - f), which focuses a point at infinity
 exactly at f). Both have a circular aperture.
+
+``equivalent_psi(psi, lam_nm, at_nm)``: the psi = 1/u + 1/d at wavelength ``at_nm`` whose paraxial
+pupil phase pi r^2 (psi - P(lambda)) / lambda equals that of ``psi`` at ``lam_nm`` (P: the optic's
+power). A diffractive lens's power grows with lambda (every order of every zone), so psi scales
+with the wavelength; an achromatic lens keeps P. The shared PSF path uses it to integrate a
+channel's spectrum while propagating at a few wavelengths (psf/quadrature.py): what is left is the
+change of the zone efficiencies across a bin.
 """
 
 from __future__ import annotations
@@ -42,6 +49,10 @@ class IdealLens:
 
     def finest_feature_um(self) -> float:
         return math.inf
+
+    def equivalent_psi(self, psi, lam_nm, at_nm):
+        P = 1.0 / self.focal_length_mm
+        return P + (psi - P) * (np.asarray(at_nm) / np.asarray(lam_nm))
 
     @property
     def content_hash(self) -> str:
@@ -82,6 +93,9 @@ class DOEOptic:
 
     def finest_feature_um(self) -> float:
         return self.design.fabrication_report()["finest_level_um"]
+
+    def equivalent_psi(self, psi, lam_nm, at_nm):
+        return psi * (np.asarray(at_nm) / np.asarray(lam_nm))
 
     @property
     def content_hash(self) -> str:

@@ -1,6 +1,5 @@
-"""The integrals of Eq. 3 as a frozen list of nodes: wavelengths (each with a weight per channel)
-times propagation nodes (each a value of psi = 1/u + 1/d, read by one or more (depth, sensor
-position) pairs).
+"""The integrals of Eq. 3 as a frozen list of nodes: per propagated wavelength, propagation nodes
+(each a value of psi = 1/u + 1/d), each read by one or more depths with a weight per channel.
 
 Two grids, one walk (psf/engine.py):
 
@@ -10,6 +9,15 @@ Two grids, one walk (psf/engine.py):
     its table holds), hat-function weights times the constant-velocity time density d^2. A node is
     propagated once at d_ref (the sweep's middle) and read by every pair that uses it, at its
     magnification d / d_ref.
+
+    Folded (``fold_spectrum``, spectra with fine samples, an optic with ``equivalent_psi``): the
+    spectral integral runs over the fine samples too. A diffractive lens's wavelength acts on the
+    pupil phase as a defocus (psi at lambda equals psi lambda_i / lambda at lambda_i), so each fine
+    sample's sweep is mapped to the equivalent psi at the propagated wavelength of its bin and read
+    there at its own scale lambda d. The nodes then cover the sweep widened by the bin's chromatic
+    focal shift, and only the zone efficiencies' change across a bin is approximated. Equal bins of
+    lines (the unfolded grid) put a line's whole focal shift in one place: 5 lines over a 10 nm FWHM
+    channel were 2-7 % off a converged spectrum on the tri-focal lens.
 ``per_pair_grid``
     one node per (depth, sensor position) pair at the midpoints of equal sweep bins, propagated at
     the pair's own sensor distance (no magnification; on the radial path with the exact spheres of
@@ -75,17 +83,23 @@ def sweep_nodes(u_mm: float, sweep_mm, n: int) -> tuple[np.ndarray, np.ndarray, 
     return j, w, d
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Read:
-    """One (depth, sensor position) pair reading a node: depth index, sweep weight, sensor distance."""
+    """One depth reading a node: its weight per channel (spectral x sweep; a depth's reads sum to 1
+    per channel), the same over (lambda d)^2 (1/mm^4, the intensity's scale), the sensor scale
+    lambda d (mm^2: the window's x reads the field at x / (lambda d)) and the mean sensor distance.
+    A folded read stands for many (wavelength, sensor position) pairs: their weights summed, their
+    scale averaged (it varies by d / u times the bin's relative width, below 2e-4)."""
     k: int
-    w: float
+    w: np.ndarray
+    wi: np.ndarray
+    scale_mm2: float
     d_mm: float
 
 
 @dataclass(frozen=True)
 class Node:
-    psi: float  # 1/u + 1/d, 1/mm
+    psi: float  # 1/u + 1/d, 1/mm (at the node's wavelength)
     d_dft_mm: float  # the sensor distance the transform onto the window is taken at
     reads: tuple[Read, ...]
     u_mm: float | None = None  # per-pair nodes: the object distance (the radial path's exact sphere)
@@ -93,19 +107,30 @@ class Node:
 
 @dataclass(frozen=True, eq=False)
 class Quadrature:
-    wavelengths_nm: tuple[float, ...]
-    weights: np.ndarray  # (wavelengths, channels): spectral weight of each wavelength per channel
-    nodes: tuple[Node, ...]
+    wavelengths_nm: tuple[float, ...]  # the wavelengths propagated
+    nodes: tuple[tuple[Node, ...], ...]  # per wavelength
     d_ref_mm: float  # where the pupils' sensor-side sphere is taken
     channels: int
     depths: int
     shared: bool
+    folded: bool = False  # the spectrum's fine samples folded into the psi grid
     stats: dict = field(default_factory=dict)
 
+    def reads(self, li: int) -> list[tuple[int, Read]]:
+        """(node index, read) of wavelength li in walk order."""
+        return [(n, r) for n, node in enumerate(self.nodes[li]) for r in node.reads]
+
+    def all_reads(self):
+        return [r for nodes in self.nodes for node in nodes for r in node.reads]
+
     @property
-    def reads(self) -> list[tuple[int, Read]]:
-        """(node index, read) in walk order."""
-        return [(n, r) for n, node in enumerate(self.nodes) for r in node.reads]
+    def n_nodes(self) -> int:
+        return sum(len(n) for n in self.nodes)
+
+
+def _read(k: int, w: np.ndarray, lam_nm: float, d_mm: float) -> Read:
+    lamd = lam_nm * 1e-6 * d_mm
+    return Read(k, w, w / lamd**2, lamd, d_mm)
 
 
 def object_distances_mm(depths_m, sweep_end_mm: float) -> list[float]:
@@ -134,33 +159,107 @@ def _sweep_count(spectra, sweep_mm, settings, aperture_radius_mm) -> int:
     return settings.sweep_samples or default_sweep_samples(sweep_mm, aperture_radius_mm, lam_c, settings.sweep_factor)
 
 
-def shared_grid(spectra, depths_m, sweep_mm, settings, aperture_radius_mm: float) -> Quadrature:
+def folds(spectra, settings, optic) -> bool:
+    """Whether the shared grid folds these spectra's fine samples into psi (psf/optic.py)."""
+    return bool(getattr(settings, "fold_spectrum", False)) and all(sp.continuous for sp in spectra) \
+        and hasattr(optic, "equivalent_psi")
+
+
+def fine_weights(spectra, lams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The union of the channels' fine samples, each one's weight per channel, and the index of the
+    propagated wavelength (of ``lams``) nearest to it: the bin it is folded into."""
+    fl = np.unique(np.round(np.concatenate([np.asarray(sp.fine_nm) for sp in spectra]), 9))
+    Wf = np.zeros((len(fl), len(spectra)))
+    for c, sp in enumerate(spectra):
+        Wf[np.searchsorted(fl, np.round(np.asarray(sp.fine_nm), 9)), c] += sp.fine_weights
+    owner = np.abs(fl[:, None] - np.asarray(lams)[None, :]).argmin(axis=1)
+    return fl, Wf, owner
+
+
+def _fold(optic, u_mm, sweep_mm, n_d, lam_i, fl, wf, psi0, h):
+    """One depth's reads of one propagated wavelength: every fine sample (weights wf (F, C)) and
+    sweep sub-sample mapped to its equivalent psi at lam_i and spread on the psi grid by hat
+    functions. Returns node indices j and per node: weights (C,), weights / (lambda d)^2, mean
+    lambda d and mean d (weighted by the channels' summed weights)."""
+    d1, d2 = float(sweep_mm[0]), float(sweep_mm[1])
+    inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
+    K = 64 * n_d
+    psi = inv_u + 1.0 / d2 + (np.arange(K) + 0.5) * (1.0 / d1 - 1.0 / d2) / K
+    d = 1.0 / (psi - inv_u)
+    rho = d * d / (d * d).sum()  # constant sensor velocity: time density d^2 in psi
+    psi_eq = optic.equivalent_psi(psi[None, :], fl[:, None], lam_i)  # (F, K)
+    pos = (psi_eq - psi0) / h
+    j0 = np.floor(pos).astype(np.int64)
+    f = pos - j0
+    lo = int(j0.min())
+    n = int(j0.max()) - lo + 2
+    idx = np.concatenate([(j0 - lo).ravel(), (j0 - lo + 1).ravel()])
+    hat = np.concatenate([(1 - f).ravel(), f.ravel()])
+    base = np.tile((rho[None, :] * np.ones((len(fl), 1))).ravel(), 2) * hat
+    lamd = np.tile((fl[:, None] * 1e-6 * d[None, :]).ravel(), 2)
+    dd = np.tile(np.broadcast_to(d[None, :], (len(fl), K)).ravel(), 2)
+    C = wf.shape[1]
+    A = np.zeros((n, C))
+    B = np.zeros((n, C))
+    for c in range(C):
+        wc = base * np.tile(np.repeat(wf[:, c], K), 2)
+        A[:, c] = np.bincount(idx, wc, minlength=n)
+        B[:, c] = np.bincount(idx, wc / lamd**2, minlength=n)
+    tot = base * np.tile(np.repeat(wf.sum(axis=1), K), 2)
+    T = np.bincount(idx, tot, minlength=n)
+    keep = T > 0
+    S = np.bincount(idx, tot * lamd, minlength=n)[keep] / T[keep]
+    Dm = np.bincount(idx, tot * dd, minlength=n)[keep] / T[keep]
+    return np.arange(lo, lo + n)[keep], A[keep], B[keep], S, Dm
+
+
+def shared_grid(spectra, depths_m, sweep_mm, settings, optic) -> Quadrature:
+    R = optic.aperture_radius_mm
     sweep_mm = (float(sweep_mm[0]), float(sweep_mm[1]))
-    n_d = _sweep_count(spectra, sweep_mm, settings, aperture_radius_mm)
+    n_d = _sweep_count(spectra, sweep_mm, settings, R)
     u = object_distances_mm(depths_m, sweep_mm[1])
-    reads: dict[int, list[Read]] = {}
-    for k, u_mm in enumerate(u):
-        for j, w, d in zip(*sweep_nodes(u_mm, sweep_mm, n_d)):
-            reads.setdefault(int(j), []).append(Read(k, float(w), float(d)))
     lams, W = wavelength_weights(spectra)
     h = (1.0 / sweep_mm[0] - 1.0 / sweep_mm[1]) / n_d
+    psi0 = 1.0 / sweep_mm[1]
     d_ref = 0.5 * (sweep_mm[0] + sweep_mm[1])
-    nodes = tuple(Node(1.0 / sweep_mm[1] + j * h, d_ref, tuple(reads[j])) for j in sorted(reads))
-    stats = {"wavelengths": len(lams), "nodes": len(nodes), "propagations": len(lams) * len(nodes),
+    folded = folds(spectra, settings, optic)
+    if folded:
+        fl, Wf, owner = fine_weights(spectra, lams)
+    per_lambda = []
+    for li, lam in enumerate(lams):
+        reads: dict[int, list[Read]] = {}
+        for k, u_mm in enumerate(u):
+            if folded:
+                sel = owner == li
+                if not sel.any():
+                    continue
+                for j, a, b, sc, dm in zip(*_fold(optic, u_mm, sweep_mm, n_d, lam, fl[sel], Wf[sel], psi0, h)):
+                    reads.setdefault(int(j), []).append(Read(k, a, b, float(sc), float(dm)))
+            else:
+                for j, w, d in zip(*sweep_nodes(u_mm, sweep_mm, n_d)):
+                    reads.setdefault(int(j), []).append(_read(k, W[li] * w, lam, float(d)))
+        per_lambda.append(tuple(Node(psi0 + j * h, d_ref, tuple(reads[j])) for j in sorted(reads)))
+    n_nodes = sum(len(n) for n in per_lambda)
+    stats = {"wavelengths": len(lams), "nodes": n_nodes, "propagations": n_nodes, "folded": folded,
              "pairs_unshared": sum(len(sp.wavelengths_nm) for sp in spectra) * len(u) * n_d}
-    return Quadrature(lams, W, nodes, d_ref, len(spectra), len(u), True, stats)
+    return Quadrature(lams, tuple(per_lambda), d_ref, len(spectra), len(u), True, folded, stats)
 
 
 def per_pair_grid(spectra, depths_m, sweep_mm, settings, aperture_radius_mm: float) -> Quadrature:
+    """One node per (depth, sensor position) pair; the spectrum as lines at its samples."""
     n_d = _sweep_count(spectra, sweep_mm, settings, aperture_radius_mm)
     ds, wd = sweep_positions(sweep_mm, n_d)
     u = object_distances_mm(depths_m, float(ds.max()))
-    nodes = []
-    for k, u_mm in enumerate(u):
-        inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
-        for d, w in zip(ds, wd):
-            nodes.append(Node(inv_u + 1.0 / float(d), float(d), (Read(k, float(w), float(d)),), u_mm))
     lams, W = wavelength_weights(spectra)
-    stats = {"wavelengths": len(lams), "nodes": len(nodes), "propagations": len(lams) * len(nodes),
-             "pairs_unshared": len(lams) * len(nodes)}
-    return Quadrature(lams, W, tuple(nodes), float(np.mean(ds)), len(spectra), len(u), False, stats)
+    per_lambda = []
+    for li, lam in enumerate(lams):
+        nodes = []
+        for k, u_mm in enumerate(u):
+            inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
+            for d, w in zip(ds, wd):
+                nodes.append(Node(inv_u + 1.0 / float(d), float(d), (_read(k, W[li] * w, lam, float(d)),), u_mm))
+        per_lambda.append(tuple(nodes))
+    n_nodes = sum(len(n) for n in per_lambda)
+    stats = {"wavelengths": len(lams), "nodes": n_nodes, "propagations": n_nodes, "folded": False,
+             "pairs_unshared": n_nodes}
+    return Quadrature(lams, tuple(per_lambda), float(np.mean(ds)), len(spectra), len(u), False, False, stats)

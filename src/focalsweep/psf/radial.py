@@ -10,9 +10,10 @@ propagation with the exact spherical pupil phase:
 Discretisation: the aperture is split into annuli of equal width; in each, the complex
 transmittance (lens phase and both spherical phases, reduced mod 2 pi in float64) is averaged over
 ``subsamples`` sub-annuli weighted by area, so an unresolved 16-level profile still contributes
-its true mean (the diffraction efficiency) rather than a point sample. The J0 kernel is evaluated
-on one fixed grid of q for every (lambda, u, d), so all of them go through a single matrix
-product; each result is placed at rho = q lambda d.
+its true mean (the diffraction efficiency) rather than a point sample. Each annulus is then a ring
+of constant field, transformed exactly (``annulus_kernel``), on one fixed grid of q for every
+(lambda, u, d), so all of them go through a single matrix product; each result is placed at
+rho = q lambda d.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ class RadialGrid:
         self.R = float(radius_mm)
         self.n = int(n_annuli)
         self.s = int(subsamples)
-        edges = np.linspace(0.0, self.R, self.n + 1)
+        edges = self.edges = np.linspace(0.0, self.R, self.n + 1)
         self.area = np.pi * (edges[1:] ** 2 - edges[:-1] ** 2)
         self.r_mid = np.sqrt(0.5 * (edges[1:] ** 2 + edges[:-1] ** 2))  # area centroid radius
         sub = np.linspace(0, 1, 2 * self.s + 1)[1::2]  # sub-annulus midpoints
@@ -72,14 +73,39 @@ class RadialGrid:
         return (self.w_sub * np.exp(1j * np.mod(phase, 2 * math.pi))).sum(axis=1)
 
 
+def annulus_kernel(edges: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(annuli, len(q)): the Hankel transform of each annulus [r_a, r_b] of constant field,
+    (r_b J1(2 pi r_b q) - r_a J1(2 pi r_a q)) / q (pi (r_b^2 - r_a^2) at q = 0). Exact for the
+    piecewise-constant field the annulus averages make, so Parseval holds at every window size
+    (point rings at the annuli's centroids, A_i J0(2 pi r_i q), repeat at q = n / R and put up to
+    2.5 times too much light near half of that)."""
+    q = np.asarray(q, dtype=np.float64)
+    qs = np.where(q > 0, q, 1.0)
+    E = edges[:, None] * sps.j1(2 * np.pi * edges[:, None] * qs[None, :]) / qs[None, :]
+    K = E[1:] - E[:-1]
+    K[:, q == 0] = (np.pi * (edges[1:] ** 2 - edges[:-1] ** 2))[:, None]
+    return K
+
+
 def hankel_profiles(grid: RadialGrid, fields: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """|sum_i A_i t_i J0(2 pi r_i q_j)|^2 for every row of *fields* (n, annuli): (n, len(q))."""
+    """|sum_i t_i K_i(q_j)|^2 for every row of *fields* (n, annuli): (n, len(q)), K the exact
+    transform of each annulus (``annulus_kernel``)."""
     key = (len(q), float(q[-1]))
     J = grid._j0.get(key)
+    if J is None and grid.n * len(q) > KERNEL_CACHE_MAX:  # a wide window: the kernel in slices, not kept
+        out = np.empty((fields.shape[0], len(q)))
+        step = max(1, KERNEL_CACHE_MAX // (4 * grid.n))
+        for a in range(0, len(q), step):
+            U = fields @ annulus_kernel(grid.edges, q[a:a + step])
+            out[:, a:a + step] = U.real**2 + U.imag**2
+        return out
     if J is None:
-        J = grid._j0[key] = sps.j0(2 * np.pi * grid.r_mid[:, None] * q[None, :]) * grid.area[:, None]
+        J = grid._j0[key] = annulus_kernel(grid.edges, q)
     U = fields @ J
     return U.real**2 + U.imag**2
+
+
+KERNEL_CACHE_MAX = 30_000_000  # kernel entries kept between wavelengths (240 MB)
 
 
 def _arc_in_quadrant(X: np.ndarray, Y: np.ndarray, rho: np.ndarray) -> np.ndarray:
@@ -101,18 +127,45 @@ def _arc_in_rect(x0, x1, y0, y1, rho):
 
 
 def pixel_integrate_radial(rho_mm: np.ndarray, intensity: np.ndarray, window_px: int, pitch_um: float,
-                           nodes: int = 6) -> np.ndarray:
+                           nodes: int = 4) -> np.ndarray:
     """The integral of a radial intensity profile I(rho) (a cubic spline through the samples, 0
     beyond the last) over every pixel of a window_px^2 window (centre pixel at window_px // 2).
 
     Exact up to quadrature: a pixel's integral is the 1D integral of I(rho) rho A(rho), where
     A(rho) is the angle of the circle of radius rho inside the pixel (closed form); the radius
-    range of the pixel is split where A has kinks (the distances of its edges and corners), and
-    each piece, smooth, takes a Gauss-Legendre rule of ``nodes`` points. One octant is computed;
-    the others follow by symmetry.
+    range of the pixel is split where A has kinks (the distances of its edges and corners), each
+    piece into sub-pieces no longer than two of the profile's sample spacings (so a pixel much
+    larger than the intensity's finest fringe, a coarse halo's, integrates every fringe), and each
+    sub-piece, smooth, takes a Gauss-Legendre rule of ``nodes`` points. One octant is computed; the
+    others follow by symmetry.
     """
     from scipy.interpolate import CubicSpline
 
+    a, b, amax, c, (x0, x1, y0, y1), kinks = _octant_pixels(window_px, pitch_um)
+    spacing = float(np.max(np.diff(rho_mm)))
+    m = max(1, int(math.ceil(float(np.diff(kinks, axis=1).max()) / (2 * spacing))))  # sub-pieces per piece
+    g, gw = np.polynomial.legendre.leggauss(int(nodes))
+    u = (np.arange(m)[:, None] + 0.5 * (1 + g)[None, :]).ravel() / m  # positions in a piece, (m * nodes,)
+    uw = np.tile(gw, m) / (2 * m)
+    spline = CubicSpline(rho_mm, intensity, extrapolate=False)
+    e = np.empty(len(a))
+    step = max(1, 4_000_000 // (8 * m * int(nodes)))  # pixels per slice: bounded memory for a wide halo
+    for s0 in range(0, len(a), step):
+        sl = slice(s0, s0 + step)
+        lo, hi = kinks[sl, :-1, None], kinks[sl, 1:, None]  # (pixels, pieces, 1)
+        rho = lo + (hi - lo) * u
+        w = (hi - lo) * uw
+        vals = np.nan_to_num(spline(rho), nan=0.0)  # nan beyond the profile: no light there
+        ang = _arc_in_rect(x0[sl, None, None], x1[sl, None, None], y0[sl, None, None], y1[sl, None, None], rho)
+        e[sl] = (w * vals * rho * ang).sum(axis=(1, 2))
+    octant = np.zeros((amax + 1, amax + 1))
+    octant[a, b] = e
+    octant[b, a] = e
+    offs = np.abs(np.arange(window_px) - c)
+    return octant[np.ix_(offs, offs)]  # energy per pixel
+
+
+def _octant_pixels(window_px: int, pitch_um: float):
     p = pitch_um * 1e-3
     c = window_px // 2
     amax = max(c, window_px - 1 - c)
@@ -122,16 +175,35 @@ def pixel_integrate_radial(rho_mm: np.ndarray, intensity: np.ndarray, window_px:
     r_hi = np.hypot(x1, y1)
     kinks = np.stack([r_lo, np.abs(x0), x1, np.abs(y0), y1, np.hypot(x0, y0), np.hypot(x0, y1), np.hypot(x1, y0), r_hi], 1)
     kinks = np.sort(np.clip(kinks, r_lo[:, None], r_hi[:, None]), axis=1)
-    g, gw = np.polynomial.legendre.leggauss(int(nodes))
-    lo, hi = kinks[:, :-1, None], kinks[:, 1:, None]  # (pixels, pieces, 1)
-    rho = 0.5 * (lo + hi) + 0.5 * (hi - lo) * g
-    w = 0.5 * (hi - lo) * gw
-    spline = CubicSpline(rho_mm, intensity, extrapolate=False)
-    vals = np.nan_to_num(spline(rho), nan=0.0)  # nan beyond the profile: no light there
-    ang = _arc_in_rect(x0[:, None, None], x1[:, None, None], y0[:, None, None], y1[:, None, None], rho)
-    e = (w * vals * rho * ang).sum(axis=(1, 2))
+    return a, b, amax, c, (x0, x1, y0, y1), kinks
+
+
+def pixel_integrate_rings(rho_mm: np.ndarray, intensity: np.ndarray, window_px: int, pitch_um: float,
+                          rings_per_pixel: int = 12) -> np.ndarray:
+    """As ``pixel_integrate_radial`` for pixels much wider than the intensity's finest fringe (a
+    coarse halo): the energy of thin rings, exact from the spline's antiderivative whatever the
+    fringes inside them, shared among the pixels by the angle each pixel holds at the ring's
+    middle radius (rings about pitch / rings_per_pixel wide, split at the angle's kinks). Its
+    error does not grow with the fringes per pixel, which the Gauss-Legendre rule must resolve."""
+    from scipy.interpolate import CubicSpline
+
+    a, b, amax, c, (x0, x1, y0, y1), kinks = _octant_pixels(window_px, pitch_um)
+    E = CubicSpline(rho_mm, 2 * np.pi * intensity * rho_mm).antiderivative()
+    r_end = float(rho_mm[-1])
+    m = max(1, int(math.ceil(float(np.diff(kinks, axis=1).max()) * rings_per_pixel / (pitch_um * 1e-3))))
+    t = 0.5 * (1 - np.cos(np.pi * np.arange(m + 1) / m))  # rings crowd at the kinks, where the angle goes as a square root
+    e = np.empty(len(a))
+    step = max(1, 4_000_000 // (8 * m))
+    for s0 in range(0, len(a), step):
+        sl = slice(s0, s0 + step)
+        lo, hi = kinks[sl, :-1, None], kinks[sl, 1:, None]
+        edges = lo + (hi - lo) * t  # (pixels, pieces, m + 1)
+        dE = np.diff(E(np.minimum(edges, r_end)), axis=-1)
+        mid = 0.5 * (edges[..., 1:] + edges[..., :-1])
+        ang = _arc_in_rect(x0[sl, None, None], x1[sl, None, None], y0[sl, None, None], y1[sl, None, None], mid)
+        e[sl] = (dE * ang).sum(axis=(1, 2)) / (2 * np.pi)
     octant = np.zeros((amax + 1, amax + 1))
     octant[a, b] = e
     octant[b, a] = e
     offs = np.abs(np.arange(window_px) - c)
-    return octant[np.ix_(offs, offs)]  # energy per pixel
+    return octant[np.ix_(offs, offs)]

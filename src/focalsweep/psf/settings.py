@@ -13,7 +13,8 @@ class PSFSettings:
     pupil_n: int = 1024  # 2D pupil samples per side
     subsamples: int = 4  # sub-samples per pupil sample side (2D) / per annulus (radial)
     radial_annuli: int = 2000
-    wavelength_samples: int = 5
+    wavelength_samples: int = 3  # propagated wavelengths per channel (bins of its spectrum)
+    fold_spectrum: bool = True  # shared path: integrate each bin's fine spectrum through its chromatic focal shift
     sweep_factor: float = 2.0  # sweep samples = factor x (sweep in 1/d) / (lambda / a^2), >= 3
     sweep_samples: int | None = None  # explicit count overrides the factor
     oversample: int = 0  # pixel-integration nodes per pixel side (Gauss-Legendre); 0 = the fewest that meet `tolerance`
@@ -30,9 +31,9 @@ class PSFSettings:
 
 
 PRESETS = {
-    "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=3, sweep_factor=1.0, tolerance=3e-2),
+    "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=1, sweep_factor=1.0, tolerance=3e-2),
     "default": PSFSettings(),
-    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=9, sweep_factor=4.0, tolerance=3e-4),
+    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=5, sweep_factor=4.0, tolerance=3e-4),
 }
 
 
