@@ -12,7 +12,8 @@ f/6.25; f/12 collects (6.25/12)^2 of the light, so its shot-noise-limited sigma 
 larger. The conventional captures are scored as captured (no deconvolution), as in Fig. 8.
 
 Honest simulation (as the demo): every capture is rendered with the light that reaches the
-sensor (demo.render_tables: the 96 px core in a wide window; what reaches no window is
+sensor (demo.render_tables: the 96 px core in a halo (coarse, out to the sensor's diagonal, for
+radial lenses; a 256 px window for 2D ones); what lands beyond or reaches no window is
 missing), noise added, a flat-field gain applied; the reconstructions use the 96 px core.
 ``--windowed-render`` renders with the normalized 96 px kernel instead (the old setting).
 """
@@ -28,7 +29,7 @@ import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX, render_tables
+from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX, render_description, render_tables
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import image_distance_mm, plan_sweep
@@ -91,7 +92,7 @@ def main(argv=None):
         f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",
         f"- test chart: scikit-image astronaut at {args.rows} rows; PSNR [dB] per depth; σ = {SIGMA} at f/6.25",
         "- captures rendered with " + ("the normalized 96 px kernel (optimistic)" if args.windowed_render else
-                                       "the light reaching the sensor (96 px core in a wide window, flat-field gain)"),
+                                       render_description()),
         f"- command: `python bench/dof.py {' '.join(sys.argv[1:] if argv is None else argv)}`", "",
     ]
     for rng_ in RANGES:

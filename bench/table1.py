@@ -11,10 +11,11 @@ novem w/o cross, novem with cross (every channel a reference). The paper used 10
 which are not available offline, so absolute values are not comparable; the shape is.
 
 Honest simulation (as the demo): the captures are rendered with the light that reaches the
-sensor (demo.render_tables: the 96 px core inside a 512 px (tri-focal) / 256 px (novem-focal)
-window; what no window holds is missing), noise added, a flat-field gain applied. Rows: the
-reconstruction with the 96 px core a user would have, and (``--wide``) with the render's whole
-kernel, normalized. ``--windowed-render`` reproduces the old, optimistic setting (rendered with
+sensor (demo.render_tables: the 96 px core inside a halo out to the sensor's diagonal at 5 x 5
+pixels (tri-focal) / a 256 px window (novem-focal); what lands beyond or reaches no window is
+missing), noise added, a flat-field gain applied. Rows: the reconstruction with the 96 px core a
+user would have, and (``--wide``) with the render's kernel at the sensor pitch out to
+WHOLE_PX (512 px; the whole of the novem-focal one), normalized. ``--windowed-render`` reproduces the old, optimistic setting (rendered with
 the normalized 96 px kernel) for comparison.
 The numpy/scipy reference solver is not re-run here (bench/solve.py compares it at equal
 iterations: identical PSNR to 3 decimals).
@@ -32,7 +33,7 @@ import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.demo import PITCH_UM, RENDER_WINDOW_PX, SIGMA, WINDOW_PX, render_tables
+from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX, render_description, render_tables
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import plan_sweep
@@ -42,13 +43,23 @@ from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
 from focalsweep.scene.kernels import render_kernels
-from focalsweep.scene.render import add_gaussian_noise, blur, flat_fielded_capture
+from focalsweep.scene.render import CoarseHaloKernels, add_gaussian_noise, blur, flat_fielded_capture
 from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve
 
 PAPER = {"tri w/o cross": 20.392, "tri with cross": 23.299, "novem w/o cross": 23.523, "novem with cross": 24.625}
 IMAGES = ("astronaut", "chelsea", "coffee", "rocket")
 DEPTHS = (1.5, 3.0, 9.0)
+
+
+WHOLE_PX = 512  # the widest kernel --wide deconvolves with (a 256-row solve with it: about 9 s)
+
+
+def whole_kernel(kern) -> np.ndarray:
+    """The render kernel at the sensor pitch (a coarse halo spread over its blocks), at most
+    WHOLE_PX wide, normalized: the largest kernel a solver is given here."""
+    k = kern.fine(WHOLE_PX) if isinstance(kern, CoarseHaloKernels) else np.asarray(kern)
+    return k / k.sum(axis=(-2, -1), keepdims=True)
 
 
 def main(argv=None):
@@ -83,7 +94,7 @@ def main(argv=None):
                 else:
                     kern = render_kernels(table, wide, k)
                     cap = flat_fielded_capture(img, kern, SIGMA, rng)
-                whole = [(kern / kern.sum(axis=(-2, -1), keepdims=True), wide_scores)] if args.wide and wide is not None else []
+                whole = [(whole_kernel(kern), wide_scores)] if args.wide and wide is not None else []
                 for kernel, sc in [(psf, scores)] + whole:
                     tv = deconvolve(cap, kernel, channel_axis=-1, device=dev, reference="none")
                     cross = deconvolve(cap, kernel, channel_axis=-1, device=dev, reference=ref)
@@ -95,8 +106,7 @@ def main(argv=None):
     means = {k: float(np.mean(v)) for k, v in scores.items()}
     wmeans = {k: float(np.mean(v)) for k, v in wide_scores.items() if v}
     render = ("normalized 96 px kernel (optimistic: the light outside it is put inside)" if args.windowed_render else
-              f"the light reaching the sensor: 96 px core in a {RENDER_WINDOW_PX['radial']} px (tri) / "
-              f"{RENDER_WINDOW_PX['2d']} px (novem) window, flat-field gain")
+              render_description())
     lines = [
         "# Table 1: average PSNR [dB], ours beside the paper's", "",
         f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",

@@ -248,3 +248,95 @@ def test_a_halo_window_brings_back_the_light_a_small_window_misses():
     assert "warnings" in ma and "warnings" not in mb
     with pytest.raises(ConfigError, match="halo_window_px"):
         Scene(**base, window_px=16, halo_window_px=8)
+
+
+def _bin(k, f):
+    """(C, n f, n f) -> (C, n, n): the sum of each f x f block."""
+    C, n = k.shape[0], k.shape[-1] // f
+    return k.reshape(C, n, f, n, f).sum(axis=(2, 4))
+
+
+def _radial_kernel(n, f, sigma_core, r_ring):
+    """A fine (1, n f, n f) kernel, centre pixel at the centre of the middle block: a sharp core
+    and a wide ring, summing to 0.9 (light missing, as a table's)."""
+    N = n * f
+    y, x = np.mgrid[:N, :N] - N // 2
+    r = np.hypot(x, y)
+    k = np.exp(-0.5 * (r / sigma_core) ** 2) + 0.02 * np.exp(-0.5 * ((r - r_ring) / 6.0) ** 2)
+    return (0.9 * k / k.sum())[None]
+
+
+def test_coarse_halo_kernels_keep_the_light():
+    """A fine kernel split into its 15 px core and the same kernel binned 5 x 5 as the halo: the
+    halo's light inside the core window is removed by the share of each block the window covers,
+    so the two scales hold the fine kernel's light (to the partial blocks' uniform-share
+    assumption), and ``fine()`` gives it back at the sensor pitch."""
+    from focalsweep.scene.render import coarse_halo_kernels
+
+    f, n, M = 5, 41, 15
+    K = _radial_kernel(n, f, 1.5, 60.0)
+    c0 = K.shape[-1] // 2
+    core = K[:, c0 - M // 2:c0 + M - M // 2, c0 - M // 2:c0 + M - M // 2]
+    halo = _bin(K, f)
+    two = coarse_halo_kernels(core, [1 - core.sum()], halo, [1 - halo.sum()], f)
+    assert abs(two.energy()[0] - K.sum()) < 2e-4 * K.sum()
+    fine = two.fine()
+    assert fine.shape == K.shape and abs(fine.sum() - two.energy()[0]) < 1e-12
+    np.testing.assert_allclose(fine[:, c0 - M // 2:c0 + M - M // 2, c0 - M // 2:c0 + M - M // 2], core,
+                               rtol=0, atol=1e-15)  # blocks inside the core window hold the core alone
+    with pytest.raises(ConfigError, match="odd"):
+        coarse_halo_kernels(core, [0.1], halo, [0.1], 4)
+
+
+def test_coarse_halo_blur_conserves_light_and_matches_the_fine_blur():
+    """The two-scale blur (the core at the sensor pitch, the halo on the image binned 5 x 5): a
+    point's light is the kernel's energy, nothing wraps, and a scene that varies slowly against a
+    block comes out as the fine blur with ``fine()`` does (within 1 % of its range)."""
+    from focalsweep.scene.render import blur, coarse_halo_kernels
+
+    f, n, M = 5, 21, 15
+    K = _radial_kernel(n, f, 1.5, 30.0)
+    c0 = K.shape[-1] // 2
+    core = K[:, c0 - M // 2:c0 + M - M // 2, c0 - M // 2:c0 + M - M // 2]
+    two = coarse_halo_kernels(core, [1 - core.sum()], _bin(K, f), [1 - _bin(K, f).sum()], f)
+    img = np.zeros((300, 300))
+    img[150, 150] = 1.0
+    out = blur(img, two, normalize=False)
+    assert abs(out.sum() - two.energy()[0]) < 1e-9 and np.abs(out[:20]).max() < 1e-15 and np.abs(out[:, :20]).max() < 1e-15
+    yy, xx = np.mgrid[:200, :200]
+    smooth = 0.5 + 0.3 * np.sin(xx / 23.0) * np.cos(yy / 31.0)
+    a, b = blur(smooth, two, normalize=False), blur(smooth, two.fine()[0], normalize=False)
+    assert np.abs(a - b).max() < 0.01 * (b.max() - b.min())
+
+
+def test_tri_focal_halo_carries_the_light_to_the_sensor_diagonal(device):
+    """The tri-focal lens's red and blue light (designed at 550 nm only) spreads far beyond any
+    kernel a solver takes: its 96 px core misses more than 60 % of it. The render kernel (core
+    plus the coarse halo out to the gs3 sensor's diagonal, scene.kernels.halo_builder) holds all
+    the light a point sends onto the sensor: 99.9 % of the light that reaches any window in green,
+    98.5 % or more in red and blue (measured 98.6-98.8 %), whose weak orders (|c_m|^2 falls as
+    1 / m^2) land beyond the diagonal, reaching the sensor from no point of the field of view; and
+    its energy plus what misses the halo's window is the light entering the aperture."""
+    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.sensor import SENSORS
+    from focalsweep.psf.builder import TableBuilder
+    from focalsweep.psf.optic import DOEOptic
+    from focalsweep.psf.settings import preset
+    from focalsweep.psf.spectrum import channel_spectra
+    from focalsweep.scene.kernels import halo_builder, render_kernels
+
+    optic, st, sweep = DOEOptic(tri_focal()), preset("fast"), (50.75, 51.25)
+    core = TableBuilder(optic, spectra=channel_spectra("rgb", "narrowband", st.wavelength_samples), sweep_mm=sweep,
+                        pitch_um=6.45, window_px=96, settings=st, device=device, cache=False).table([3.0])
+    hb = halo_builder(optic, channels="rgb", spectrum="narrowband", sweep_mm=sweep, pitch_um=6.45,
+                      radius_mm=SENSORS["gs3"].diagonal_mm, settings=st, device=device)
+    hb.cache_dir = None
+    halo = hb.table([3.0])
+    assert (halo.psf.shape[-1] // 2) * hb.pitch_um * 1e-3 >= SENSORS["gs3"].diagonal_mm
+    k = render_kernels(core, halo, 0)
+    held = k.energy()
+    representable = 1 - halo.energy("energy_lost")[:, 0]
+    assert (core.energy()[[0, 2], 0] > 0.6).all()  # the core misses most of the red and blue light
+    np.testing.assert_allclose(held, 1 - halo.energy()[:, 0], atol=2e-3)  # the core replaces the halo's centre
+    frac = held / representable
+    assert frac[1] > 0.995 and (frac[[0, 2]] > 0.985).all(), frac

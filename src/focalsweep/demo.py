@@ -7,9 +7,10 @@ green as the reference for the tri-focal lens, every channel for the novem-focal
 PSF entries of those three depths are computed (and they come from the entry cache on a rerun).
 
 What the optics did and what a user deconvolves with are separate: the captures are rendered
-with the light that reaches the sensor (``render_tables``: the accurate 96 px core inside a wide
-window holding the halo, both as fractions of the light entering the aperture; the rest reaches
-no window), noise is added, and a flat-field gain restores each channel's brightness; the solver
+with the light that reaches the sensor (``render_tables``: the accurate 96 px core inside a halo,
+for the radial tri-focal lens coarsely sampled out to the sensor's diagonal, for the novem-focal
+lens a 256 px window; both as fractions of the light entering the aperture; the rest lands beyond
+or reaches no window), noise is added, and a flat-field gain restores each channel's brightness; the solver
 gets the 96 px core a user would have, normalized.
 """
 
@@ -23,6 +24,7 @@ import numpy as np
 
 from .optics.doe import novem_focal, tri_focal
 from .optics.export import write_design
+from .optics.sensor import SENSORS
 from .optics.thinlens import plan_sweep, plot_plan
 from .paths import atomic_write
 from .psf.builder import TableBuilder
@@ -30,7 +32,7 @@ from .psf.metrics import depth_variation
 from .psf.optic import DOEOptic
 from .psf.settings import preset
 from .psf.spectrum import channel_spectra
-from .scene.kernels import radial_path, render_kernels, wide_builder
+from .scene.kernels import HALO_FACTOR, halo_builder, radial_path, render_kernels, wide_builder
 from .scene.render import flat_fielded_capture
 from .scene.scene import load_image
 from .solve import deconvolve
@@ -39,18 +41,30 @@ IMAGES = (("astronaut", 1.5), ("coffee", 3.0), ("chelsea", 9.0))
 PITCH_UM = 6.45
 WINDOW_PX = 96  # the kernel a user deconvolves with
 SIGMA = 0.005
-# the render's wide window: radial optics 512 px at the core's preset (cheap); 2D optics 256 px (the
-# widest window a 1024-sample pupil holds alias-free) at the fast preset, whose FFT path it admits
-RENDER_WINDOW_PX = {"radial": 512, "2d": 256}
+# the render's halo: radial optics out to the sensor's diagonal at 5 x 5 pixels (scene.kernels.halo_builder,
+# at the fast preset: the halo's shape within 3 %); 2D optics a 256 px window (the widest a 1024-sample
+# pupil holds alias-free) at the fast preset, whose FFT path it admits
+RENDER_WINDOW_PX = {"2d": 256}
+SENSOR = "gs3"
 
 
 def render_tables(optic, depths, sweep_mm, settings, device):
-    """The wide table the captures are rendered with (its centre is replaced by the accurate core
-    table's, scene.kernels.render_kernels) and its builder."""
-    b = wide_builder(optic, channels="rgb", spectrum="narrowband", sweep_mm=sweep_mm, pitch_um=PITCH_UM,
-                     window_px=RENDER_WINDOW_PX["radial" if radial_path(optic, settings) else "2d"], settings=settings,
-                     device=device)
+    """The table the captures' halo is rendered with (the accurate core table replaces its centre,
+    scene.kernels.render_kernels) and its builder."""
+    if radial_path(optic, settings):
+        b = halo_builder(optic, channels="rgb", spectrum="narrowband", sweep_mm=sweep_mm, pitch_um=PITCH_UM,
+                         radius_mm=SENSORS[SENSOR].diagonal_mm, settings=preset("fast", precision=settings.precision),
+                         device=device)
+    else:
+        b = wide_builder(optic, channels="rgb", spectrum="narrowband", sweep_mm=sweep_mm, pitch_um=PITCH_UM,
+                         window_px=RENDER_WINDOW_PX["2d"], settings=settings, device=device)
     return b.table(depths), b
+
+
+def render_description() -> str:
+    return (f"the light reaching the sensor: the {WINDOW_PX} px core, radial lenses inside a halo of "
+            f"{HALO_FACTOR} x {HALO_FACTOR} px out to the {SENSOR} sensor's diagonal ({SENSORS[SENSOR].diagonal_mm:.1f} mm), "
+            f"2D lenses inside a {RENDER_WINDOW_PX['2d']} px window; flat-field gain")
 
 
 def load_images(rows: int = 256):
@@ -95,7 +109,8 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
         stage(f"PSFs {d.name} ({b.engine.method}, {b.computed} of {3 * len(depths)} propagated)", t0)
         t0 = time.perf_counter()
         wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sweep_interval_mm, settings, device)
-        stage(f"render PSFs {d.name} ({wb.window_px} px, {wb.engine.method}, {wb.computed} of {3 * len(depths)} propagated)", t0)
+        stage(f"render PSFs {d.name} ({wb.window_px} px at {wb.pitch_um:g} um, {wb.engine.method}, "
+              f"{wb.computed} of {3 * len(depths)} propagated)", t0)
 
     t0 = time.perf_counter()
     images = load_images(rows)

@@ -22,6 +22,11 @@ class Sensor:
     cfa: str | None = "RGGB"
     bit_depth: int = 12
 
+    @property
+    def diagonal_mm(self) -> float:
+        """Corner to corner: light a point sends farther reaches the sensor from no point of the field of view."""
+        return float(np.hypot(self.width_px, self.height_px) * self.pixel_pitch_um * 1e-3)
+
 
 SENSORS = {
     # PointGrey GS3-14S5C: the paper's camera

@@ -15,8 +15,11 @@ Noise is drawn only when asked for.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.signal as ss
+from scipy.ndimage import uniform_filter
 
 from ..errors import ConfigError
 
@@ -45,9 +48,95 @@ def two_scale_kernels(core: np.ndarray, core_outside, wide: np.ndarray, wide_out
     return w
 
 
-def blur(image: np.ndarray, psfs: np.ndarray, *, normalize: bool = True) -> np.ndarray:
+@dataclass(frozen=True, eq=False)
+class CoarseHaloKernels:
+    """Render kernels at two samplings: the core (C, M, M) at the sensor pitch and the halo
+    (C, H, H) at ``factor`` times it (odd, so a halo pixel is centred on the core's centre pixel),
+    the halo's light inside the core's window removed (by the share of each halo pixel the window
+    covers). Both in fractions of the light entering the aperture. A blur convolves the core at the
+    sensor pitch and the halo on the image binned by ``factor`` (its mean per block), each halo
+    pixel's light spread over the block it covers and smoothed by a box of one block (linear
+    between block centres): the sum is kept; the halo is blurred by about ``factor`` pixels."""
+    core: np.ndarray
+    halo: np.ndarray
+    factor: int
+
+    def energy(self) -> np.ndarray:
+        return self.core.sum(axis=(-2, -1)) + self.halo.sum(axis=(-2, -1))
+
+    def fine(self, window_px: int | None = None) -> np.ndarray:
+        """The kernels at the sensor pitch (each halo pixel spread over its block), cropped to
+        ``window_px`` (default: the halo's whole extent)."""
+        f, M, H = self.factor, self.core.shape[-1], self.halo.shape[-1]
+        up = np.repeat(np.repeat(self.halo, f, axis=-2), f, axis=-1) / (f * f)
+        cu = (H // 2) * f + f // 2  # the fine centre pixel of the upsampled halo
+        o = cu - M // 2
+        up[..., o:o + M, o:o + M] += self.core
+        if window_px is not None:
+            lo = cu - window_px // 2
+            if lo < 0:
+                raise ConfigError(f"a {window_px} px crop exceeds the halo's {up.shape[-1]} px.")
+            up = up[..., lo:lo + window_px, lo:lo + window_px]
+        return up
+
+
+def coarse_halo_kernels(core: np.ndarray, core_outside, halo: np.ndarray, halo_outside, factor: int) -> CoarseHaloKernels:
+    """``CoarseHaloKernels`` from two tables of one optic: a core at the sensor pitch and a halo
+    table at ``factor`` (odd) times it, each as its normalized PSFs and energy outside."""
+    f = int(factor)
+    if f < 1 or f % 2 == 0:
+        raise ConfigError(f"the halo's sampling factor must be an odd whole number, got {factor!r}.")
+    c = absolute_kernels(core, core_outside)
+    h = absolute_kernels(halo, halo_outside).copy()
+    M, H = c.shape[-1], h.shape[-1]
+    if H * f < M or c.shape[0] != h.shape[0]:
+        raise ConfigError(f"the halo ({h.shape} at {f}x the pitch) must hold the core ({c.shape}), channel for channel.")
+    # the share of each halo pixel that the core window covers, by axis: halo pixel i covers fine
+    # offsets (i - H // 2) f - f // 2 ... + f // 2 from the centre; the core covers -M // 2 ... M - 1 - M // 2
+    off = (np.arange(H) - H // 2) * f
+    lo, hi = off - f // 2, off + f // 2
+    cov = (np.clip(np.minimum(hi, M - 1 - M // 2) - np.maximum(lo, -(M // 2)) + 1, 0, f)) / f
+    h *= 1.0 - np.outer(cov, cov)
+    return CoarseHaloKernels(c, h, f)
+
+
+def kernel_energy(kernels) -> np.ndarray:
+    """Each channel's kernel sum (the light it renders), for arrays and ``CoarseHaloKernels``."""
+    if isinstance(kernels, CoarseHaloKernels):
+        return kernels.energy()
+    return np.asarray(kernels, dtype=np.float64).sum(axis=(-2, -1))
+
+
+def _blur_coarse(img: np.ndarray, k: CoarseHaloKernels) -> np.ndarray:
+    out = blur(img, k.core, normalize=False)
+    f = k.factor
+    h, w = img.shape[:2]
+    # bin the image in f x f blocks aligned so that block (i, j) holds the fine pixels
+    # i f .. i f + f - 1; the image is mirror-extended to whole blocks
+    hb, wb = -(-h // f), -(-w // f)
+    ext = np.pad(img, ((0, hb * f - h), (0, wb * f - w), (0, 0)), mode="symmetric")
+    binned = ext.reshape(hb, f, wb, f, -1).mean(axis=(1, 3))
+    halo = blur(binned, k.halo, normalize=False)  # mirror-extended by the halo, 'valid': no wrap
+    # each block's light spread over it, then a box of one block: linear between block centres
+    # instead of steps (a blur of the halo by f pixels; the sum is kept)
+    up = np.repeat(np.repeat(halo, f, axis=0), f, axis=1)
+    out += uniform_filter(up, size=(f, f, 1), mode="mirror")[:h, :w]
+    return out
+
+
+def blur(image: np.ndarray, psfs, *, normalize: bool = True) -> np.ndarray:
     """H x W x C image, (C, h, w) PSFs (or one 2D PSF) -> H x W x C blurred image; the kernels as
-    given (``normalize=False``: e.g. ``absolute_kernels``) or each scaled to sum 1."""
+    given (``normalize=False``: e.g. ``absolute_kernels``, or ``CoarseHaloKernels``) or each
+    scaled to sum 1."""
+    if isinstance(psfs, CoarseHaloKernels):
+        img = np.asarray(image, dtype=np.float64)
+        mono = img.ndim == 2
+        img = img[..., None] if mono else img
+        if normalize:
+            e = psfs.energy()[:, None, None]
+            psfs = CoarseHaloKernels(psfs.core / e, psfs.halo / e, psfs.factor)
+        out = _blur_coarse(img, psfs)
+        return out[..., 0] if mono else out
     img = np.asarray(image, dtype=np.float64)
     mono = img.ndim == 2
     if mono:
@@ -81,7 +170,7 @@ def flat_fielded_capture(image: np.ndarray, kernels: np.ndarray, sigma: float, r
     of ``sigma`` (of full scale), clipped as a sensor clips, then the per-channel gain a flat-field
     calibration applies (1 / each kernel's energy), clipped to [0, 1]: the light the optics loses
     costs signal-to-noise, not brightness."""
-    k = np.asarray(kernels, dtype=np.float64)
-    gain = 1.0 / k.sum(axis=(-2, -1))
+    k = kernels if isinstance(kernels, CoarseHaloKernels) else np.asarray(kernels, dtype=np.float64)
+    gain = 1.0 / kernel_energy(k)
     raw = np.clip(add_gaussian_noise(blur(image, k, normalize=False), sigma, rng), 0, 1)
     return np.clip(raw * gain, 0, 1)
