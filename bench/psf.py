@@ -103,8 +103,8 @@ def main(argv=None):
         print(L[-1])
         if b.last_stats:
             st = b.last_stats
-            L.append(f"| | ({st['wavelengths']} wavelengths × {st['nodes']} ψ nodes = {st['propagations']} propagations; "
-                     f"{st['pairs_unshared']} without sharing) | | |")
+            L.append(f"| | ({st['propagations']} propagations over {st['wavelengths']} wavelengths, spectrum "
+                     f"{'folded' if st.get('folded') else 'as lines'}; {st['pairs_unshared']} per pair with the spectrum as lines) | | |")
 
     if args.full:
         L += full_table(dev)
@@ -125,7 +125,8 @@ def main(argv=None):
             hi = replace(hi, wavelength_samples=5, sweep_factor=2.0)
         ref = PSFEngine(optic, settings=hi, device=dev).entry(sp_for(sp, hi), 3.0, SWEEP, pitch_um=6.45, window_px=64).psf
         trials = [(f"preset {n}", PRESETS[n]) for n in ("fast", "default")]
-        trials += [("share = False (one exact propagation per pair)", replace(PRESETS["default"], share=False))]
+        trials += [("share = False (one exact propagation per pair; the spectrum as its 3 samples' lines)",
+                    replace(PRESETS["default"], share=False))]
         trials += [("the default before 2026-12-18 (5 lines, unfolded)", replace(PRESETS["default"], fold_spectrum=False,
                                                                                   wavelength_samples=5))]
         # allow_coarse: these rows measure what a coarse knob costs in accuracy, so none is refused

@@ -5,7 +5,11 @@
 /* x real (rows, nx) -> z complex (rows, nx), imaginary part zero. */
 __kernel void real_to_complex(__global const real_t *x, __global cplx_t *z) {
     size_t i = get_global_id(0);
-    z[i] = (cplx_t)(x[i], (real_t)0);
+    /* two scalar stores: Oclgrind's uninitialized-value check took the vector (x[i], 0), built
+     * from an undefined vector, for uninitialized */
+    __global real_t *zr = (__global real_t *)z;
+    zr[2 * i] = x[i];
+    zr[2 * i + 1] = (real_t)0;
 }
 
 /* Full spectrum z (rows, nx) -> half spectrum h (rows, nh), nh = nx/2 + 1. */

@@ -45,7 +45,9 @@ typedef real8_t rv;
 /* values at x+1 .. x+8 of the row starting at row, periodic in x */
 inline rv ld_right(__global const real_t *row, int x, int W, rv here) {
     if (x + 8 < W) return vload8(0, row + x + 1);
-    return (rv)(here.s1234, here.s567, row[0]);
+    /* one component at a time: Oclgrind's uninitialized-value check crashed on a vector built
+     * from multi-component swizzles (here.s1234, here.s567) */
+    return (rv)(here.s1, here.s2, here.s3, here.s4, here.s5, here.s6, here.s7, row[0]);
 }
 #elif VEC == 1
 typedef real_t rv;
@@ -176,3 +178,12 @@ __kernel void admm_fourier_unknown(__global const cplx_t *otf, __global const re
     R[i] = x;
     S[i] = c_mul(k, x);
 }
+
+/* x[i] = 0: a kernel rather than clEnqueueFillBuffer, whose writes Oclgrind's uninitialized-value
+ * check does not count (it then reported every dual update as using uninitialized memory).
+ * Global size (n,). */
+__kernel void set_zero(__global real_t *x) { x[get_global_id(0)] = (real_t)0; }
+
+/* y[i] = x[i]: a kernel rather than clEnqueueCopyBuffer, for the same reason as set_zero (Oclgrind
+ * does not carry the copied values' initialization through a buffer copy). Global size (n,). */
+__kernel void copy_real(__global const real_t *x, __global real_t *y) { y[get_global_id(0)] = x[get_global_id(0)]; }

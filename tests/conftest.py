@@ -19,25 +19,99 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # FOCALSWEEP_DEVICE is honoured (it picks the device of the `device` fixtures and of every solve and
 # PSF that takes the default), so the kernel and end-to-end tests can run on each implementation:
 #   FOCALSWEEP_DEVICE=Oclgrind python -m pytest tests/test_psf.py
-for var in ("FOCALSWEEP_FFT", "FOCALSWEEP_PRECISION", "FOCALSWEEP_DISABLE_FP64", "FOCALSWEEP_KERNEL_DIR"):
+# FOCALSWEEP_DISABLE_FP64=1 is honoured too (the fp32-only run: every kernel test in float32).
+for var in ("FOCALSWEEP_FFT", "FOCALSWEEP_PRECISION", "FOCALSWEEP_KERNEL_DIR"):
     os.environ.pop(var, None)
 
 
+def pytest_addoption(parser):
+    parser.addoption("--devices", default="default",
+                     help="OpenCL devices the `device` fixtures run on: default (FOCALSWEEP_DEVICE, else the default "
+                          "device), all (every real device), or PATTERN[,PATTERN...] (names as --device takes them)")
+
+
+def _device_labels(config) -> list[str | None]:
+    spec = config.getoption("--devices")
+    if spec in (None, "", "default"):
+        return [None]
+    from focalsweep.device import list_devices, select_device
+
+    if spec == "all":
+        return [i.label for i in list_devices() if not i.is_simulator]
+    return [select_device(p.strip()).info.label for p in spec.split(",") if p.strip()]
+
+
+def pytest_generate_tests(metafunc):
+    if "device_label" in metafunc.fixturenames:
+        labels = _device_labels(metafunc.config)
+        metafunc.parametrize("device_label", labels, scope="session", ids=[_short(x) for x in labels])
+
+
+def _short(label):
+    if label is None:
+        return "default"
+    import re
+
+    return re.sub(r"[^A-Za-z0-9]+", "-", label.split(" : ")[0]).strip("-").lower()[:24]
+
+
 @pytest.fixture(scope="session")
-def device():
+def device(device_label):
     from focalsweep.device import select_device
 
-    return select_device()
+    return select_device(device_label)
 
 
 @pytest.fixture(scope="session")
-def device64():
+def device64(device_label):
     from focalsweep.device import select_device
 
-    dev = select_device()
+    dev = select_device(device_label)
     if not dev.info.fp64:
         pytest.skip(f"{dev.info.label} has no cl_khr_fp64")
-    return select_device(precision="float64")
+    return select_device(device_label, precision="float64")
+
+
+# Oclgrind writes what it finds (invalid reads and writes, data races, uninitialized values, API
+# errors) to the process's stderr and carries on: on Oclgrind every test reads its captured stderr
+# and fails on a report. (pyopencl probes clGetDeviceInfo for parameters OpenCL 1.2 lacks: that
+# CL_INVALID_VALUE from the API check is not a kernel's fault.)
+OCLGRIND_REPORTS = ("Invalid read", "Invalid write", "data race", "Uninitialized value", "Uninitialized address",
+                    "Controlflow depends on uninitialized", "FATAL ERROR", "Work-item finished without", "barrier divergence")
+# The uninitialized-value check takes a vector built from scalars with a constant, (float2)(x, 0),
+# for uninitialized (tests/test_device.py::test_oclgrind_false_positive_on_a_vector_of_scalars shows it
+# on a one-line kernel). focalsweep's kernels avoid the pattern and are held to no report at all; the
+# FFT libraries' generated kernels (reikna's kernel_fft, VkFFT_main) build their complex values so, and
+# their uninitialized-value reports are not counted (their invalid accesses and races are).
+OCLGRIND_FALSE_POSITIVES = {(report, kernel) for report in ("Uninitialized value written", "Controlflow depends on uninitialized")
+                            for kernel in ("kernel_fft", "VkFFT_main")}
+
+
+def oclgrind_findings(err: str) -> list[str]:
+    """Oclgrind's reports in a process's stderr, one line each (its first and its kernel), less
+    the known false positives."""
+    out, lines = [], err.splitlines()
+    for n, line in enumerate(lines):
+        if not any(k.lower() in line.lower() for k in OCLGRIND_REPORTS):
+            continue
+        kernel = next((x.split("Kernel:", 1)[1].strip() for x in lines[n + 1:n + 4] if "Kernel:" in x), "")
+        if any(line.strip().startswith(r) and kernel == k for r, k in OCLGRIND_FALSE_POSITIVES):
+            continue
+        out.append(f"{line.strip()} (kernel {kernel or '?'})")
+    return out
+
+
+@pytest.fixture(autouse=True)
+def _oclgrind_reports(request):
+    if "oclgrind" not in os.environ.get("FOCALSWEEP_DEVICE", "").lower() \
+            and "oclgrind" not in str(request.config.getoption("--devices")).lower():
+        yield
+        return
+    capfd = request.getfixturevalue("capfd")
+    yield
+    found = oclgrind_findings(capfd.readouterr().err)
+    if found:
+        pytest.fail("Oclgrind reported:\n" + "\n".join(found[:20]), pytrace=False)
 
 
 class CliResult:

@@ -63,7 +63,12 @@ def test_design_writes_files(tmp_path):
 
 
 def test_devices_json_shows_pocl_and_fft():
-    rows = json.loads(_ok(["devices", "--json", "--fft-shape", "64x64"]))
+    res = runner.invoke(app, ["devices", "--json", "--fft-shape", "64x64"])
+    assert res.exit_code == 0, (res.output, res.exception)
+    out = json.loads(res.stdout)  # a first-use measurement of the default says so on stderr
+    rows = out["devices"]
+    assert sum(r["default"] for r in rows) == 1 and out["default"]["label"] in [r["label"] for r in rows]
+    assert "reason" in out["vendors"]
     pocl = [r for r in rows if "Portable Computing Language" in r["platform_name"]]
     assert pocl
     f = pocl[0]["fft"]

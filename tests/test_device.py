@@ -55,8 +55,7 @@ def test_key_is_identity_not_index():
 
 
 def test_select_by_substring_case_insensitive(device):
-    name = device.info.device_name[:6].upper()
-    d = select_device(name)
+    d = select_device(device.info.label.upper())
     assert d.info.label == device.info.label
 
 
@@ -66,7 +65,7 @@ def test_select_by_platform_substring():
 
 
 def test_env_pattern(monkeypatch, device):
-    monkeypatch.setenv("FOCALSWEEP_DEVICE", device.info.device_name[:5])
+    monkeypatch.setenv("FOCALSWEEP_DEVICE", device.info.label)
     assert select_device().info.label == device.info.label
 
 
@@ -109,7 +108,7 @@ def test_float64_device(device64):
 
 def test_fast_math_only_on_request(device):
     assert "-cl-fast-relaxed-math" not in device.build_options()
-    d = select_device(device.info.device_name, fast_math=True)
+    d = select_device(device.info.label, fast_math=True)
     assert "-cl-fast-relaxed-math" in d.build_options()
 
 
@@ -149,3 +148,120 @@ def test_pocl_cache_dir_is_set_before_the_icd_loads(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().startswith(str(tmp_path / "fscache")), out.stdout
+
+
+def _fakes():
+    pocl = _info("pthread-Intel(R) Xeon(R) Processor", "CPU")
+    intel = DeviceInfo("Intel(R) OpenCL", "OpenCL 3.0 LINUX", "Intel(R) Corporation", "Intel(R) Xeon(R) Processor", "CPU",
+                       "2026", "OpenCL 3.0", 2, 2**30, 2**28, True, True)
+    sim = _info("Oclgrind Simulator", "ACCELERATOR | ALL | CPU | DEFAULT | GPU", platform="Oclgrind", version="OpenCL 1.2")
+    return [("pocl", pocl), ("intel", intel), ("sim", sim)]
+
+
+def test_runtime_names_match_the_platform_and_ambiguity_is_an_error(monkeypatch):
+    """'intel' once chose PoCL (its device is named pthread-Intel(R) Xeon(R)) and 'pocl' matched
+    nothing: a runtime's name matches the platform; a pattern that matches two devices is an
+    error that lists them, never a silent choice."""
+    monkeypatch.setattr(devmod, "_all_cl_devices", _fakes)
+    assert devmod._pick("intel")[1].platform_name == "Intel(R) OpenCL"
+    assert devmod._pick("POCL")[1].is_pocl
+    assert devmod._pick("oclgrind")[1].is_simulator
+    assert devmod._pick("pthread")[1].is_pocl
+    for pattern in ("xeon", "cpu"):
+        with pytest.raises(DeviceError) as exc:
+            devmod._pick(pattern)
+        assert "matches 2 OpenCL devices" in str(exc.value) and "Intel(R) OpenCL" in str(exc.value) \
+            and "Portable Computing Language" in str(exc.value)
+    with pytest.raises(DeviceError, match="nvidia"):
+        devmod._pick("gpu")  # the simulator calls itself a GPU but is no candidate
+
+
+def test_default_is_the_device_measured_fastest_and_cached(monkeypatch, tmp_path):
+    """Without a pattern, several real devices: each runs the choice workload, the fastest is the
+    default (not a fixed preference for PoCL), recorded per set of devices; devices that cannot
+    run it are no candidates; unmeasured, the preference is used and said so."""
+    from focalsweep import device_choice
+
+    monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(devmod, "_all_cl_devices", _fakes)
+    assert devmod._pick(None)[1].is_pocl  # not measured yet: the preference
+    assert "not measured" in devmod.last_choice()["measured"]["source"]
+    calls = []
+
+    def fake(cl_dev):
+        calls.append(cl_dev)
+        return {"pocl": 1.1, "intel": 0.8}[cl_dev]
+
+    chosen, rec = device_choice.fastest(devmod.candidates_for_default(), measure=fake)
+    assert chosen[1].platform_name == "Intel(R) OpenCL" and sorted(calls) == ["intel", "pocl"]  # never the simulator
+    assert rec["source"] == "measured" and rec["seconds"]["Intel(R) OpenCL : Intel(R) Xeon(R) Processor"] == 0.8
+    assert devmod._pick(None)[1].platform_name == "Intel(R) OpenCL"
+    assert devmod.last_choice()["measured"]["source"] == "cached"
+    assert device_choice.fastest(devmod.candidates_for_default(), measure=fake)[1]["source"] == "cached" and len(calls) == 2
+
+    def broken(cl_dev):
+        if cl_dev == "intel":
+            raise RuntimeError("no such kernel")
+        return 2.0
+
+    (tmp_path / "device-choice.json").unlink()
+    assert device_choice.fastest(devmod.candidates_for_default(), measure=broken)[0][1].is_pocl
+
+
+def test_vendors_folder_lists_this_environments_runtimes(tmp_path, monkeypatch):
+    """icd.assemble_vendors: the system's ICD files and Intel's runtime at its real path (its own
+    ICD file names a placeholder), OCL_ICD_VENDORS pointed at the folder; a user's own
+    OCL_ICD_VENDORS is left as it is and said so."""
+    from focalsweep import icd
+
+    prefix, system = tmp_path / "env", tmp_path / "etc-vendors"
+    (prefix / "lib").mkdir(parents=True)
+    (prefix / "lib" / "libintelocl.so").write_bytes(b"")
+    (prefix / "etc" / "OpenCL" / "vendors").mkdir(parents=True)
+    (prefix / "etc" / "OpenCL" / "vendors" / "intel-cpu.icd").write_text("/opt/anaconda1anaconda2anaconda3/lib/libintelocl.so\n")
+    system.mkdir()
+    (system / "nvidia.icd").write_text("libnvidia-opencl.so.1\n")
+    monkeypatch.delenv("OCL_ICD_VENDORS", raising=False)
+    monkeypatch.setattr(icd, "_state", {})
+    st = icd.assemble_vendors(tmp_path / "cache", prefix=prefix, system=system)
+    folder = tmp_path / "cache" / "opencl-vendors"
+    assert st["managed"] and os.environ["OCL_ICD_VENDORS"] == str(folder)
+    assert sorted(p.name for p in folder.glob("*.icd")) == ["focalsweep-intel-cpu.icd", "nvidia.icd"]
+    assert (folder / "focalsweep-intel-cpu.icd").read_text().strip() == str(prefix / "lib" / "libintelocl.so")
+    monkeypatch.setattr(icd, "_state", {})
+    monkeypatch.setenv("OCL_ICD_VENDORS", "/mine")
+    st = icd.assemble_vendors(tmp_path / "cache2", prefix=prefix, system=system)
+    assert not st["managed"] and "set by the user" in st["reason"] and os.environ["OCL_ICD_VENDORS"] == "/mine"
+    assert not (tmp_path / "cache2").exists()
+
+
+def test_oclgrind_false_positive_on_a_vector_of_scalars():
+    """Why conftest.OCLGRIND_FALSE_POSITIVES exists: with its uninitialized-value check on,
+    Oclgrind reports every store of (float2)(a[i], 0) as uninitialized although a was uploaded
+    (focalsweep's kernels store scalars instead; reikna's FFT kernel has the pattern), while the
+    same value stored as two scalars is clean. Run in a child process: the check is set at start."""
+    import subprocess
+    import sys
+
+    if not any(i.is_simulator for i in list_devices()):
+        pytest.skip("Oclgrind is not installed (pip install 'focalsweep[oclgrind]')")
+    code = """
+import numpy as np, pyopencl as cl, pyopencl.array as cla
+from focalsweep.device import select_device
+d = select_device("oclgrind")
+src = '''__kernel void vec(__global const float *a, __global float *b) {
+    ((__global float2 *)b)[get_global_id(0)] = (float2)(a[get_global_id(0)], 0.0f); }
+__kernel void two(__global const float *a, __global float *b) {
+    b[2 * get_global_id(0)] = a[get_global_id(0)]; b[2 * get_global_id(0) + 1] = 0.0f; }'''
+prg = cl.Program(d.context, src).build()
+a = cla.to_device(d.queue, np.arange(4, dtype=np.float32)); b = cla.empty(d.queue, 8, np.float32)
+import sys
+for name in ("two", "vec"):
+    getattr(prg, name)(d.queue, (4,), None, a.data, b.data); d.queue.finish()
+    print("==", name, file=sys.stderr, flush=True)
+"""
+    env = {**os.environ, "OCLGRIND_UNINITIALIZED": "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    two, vec = out.stderr.split("== two")[0], out.stderr.split("== two")[1].split("== vec")[0]
+    assert "Uninitialized" not in two and vec.count("Uninitialized value written") == 4

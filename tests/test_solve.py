@@ -305,3 +305,38 @@ def test_operators_adjoint_and_laplacian_spectrum():
         # and D^T D x through the spectrum equals the operators applied in space
         np.testing.assert_allclose(sfft.irfft2(sfft.rfft2(x) * laplacian_spectrum((H, W)), s=(H, W)),
                                    grad_adjoint(grad(x)), atol=1e-10)
+
+
+def test_device_resident_paths_give_the_host_paths_results(device, monkeypatch):
+    """FOCALSWEEP_DEVICE_RESIDENT=1: a CPU device runs what a GPU runs (FFT on the device, the
+    cgemm kernel, copies instead of maps). A full solve and a 2D PSF entry agree with the host
+    path's to the kernels' float32 tolerance."""
+    from focalsweep.device import select_device
+    from focalsweep.psf.engine import PSFEngine
+    from focalsweep.psf.optic import resolve_optic
+    from focalsweep.psf.settings import PSFSettings
+    from focalsweep.psf.spectrum import ChannelSpectrum
+    from focalsweep.workloads import solve_workload
+
+    cap, _, psfs = solve_workload((40, 48))
+    mono = ChannelSpectrum("g", (550.0,), (1.0,))
+    st = PSFSettings(method="2d", pupil_n=128, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=1)
+
+    def run(dev):
+        x = deconvolve(cap, psfs, channel_axis=-1, device=dev, reference="all", iterations_tv=6, iterations_cross=6)
+        e = PSFEngine(resolve_optic("novem-focal"), settings=st, device=dev).entry(mono, 2.0, 51.0, pitch_um=6.45,
+                                                                                  window_px=16)
+        return x, e.psf
+
+    x0, p0 = run(device)
+    monkeypatch.delenv("FOCALSWEEP_FFT", raising=False)  # this module's fixture forces the host FFT
+    monkeypatch.setenv("FOCALSWEEP_DEVICE_RESIDENT", "1")
+    dev = select_device(device.info.label)
+    assert dev.resident and "device-resident" in dev.describe()
+    from focalsweep import fft
+    from focalsweep.psf.propagate import Gemm
+
+    assert fft.available_backends(dev)["host"] is not None and Gemm(dev, "auto").kind == "opencl"
+    x1, p1 = run(dev)
+    assert np.abs(x1 - x0).max() < 2e-4
+    assert np.linalg.norm(p1 - p0) / np.linalg.norm(p0) < 1e-4

@@ -25,8 +25,10 @@ def _tol(dev, f64=1e-12, f32=2e-5):
 
 
 @pytest.fixture(params=["float32", "float64"])
-def dev(request, device, device64):
-    return device if request.param == "float32" else device64
+def dev(request, device):
+    """Each kernel at both precisions; float64 only where the device has it (an fp32-only device,
+    or FOCALSWEEP_DISABLE_FP64=1, still runs every float32 case)."""
+    return device if request.param == "float32" else request.getfixturevalue("device64")
 
 
 @pytest.mark.parametrize("iso", [1, 0])

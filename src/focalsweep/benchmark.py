@@ -383,11 +383,43 @@ def write_report(result: dict, out: Path) -> dict[str, Path]:
                      f"({o['min_s']:.4f}–{o['max_s']:.4f}) | – |")
             L[-1] += (f" {c['ratio_reference_over_ours']:.2f}× |" if r else " – |") + f" {acc} | {thr} |"
         L.append("")
+    L += side_by_side(result)
     L.append(f"![accuracy against time]({paths['png'].name})")
     with atomic_write(paths["md"], "w") as fh:
         fh.write("\n".join(L) + "\n")
     _plot(result, paths["png"])
     return paths
+
+
+def side_by_side(result: dict) -> list[str]:
+    """Markdown: every case's median on every device in one table, the fastest marked, and one
+    'fastest device' line per workload (by the sum of its cases' medians on devices that ran all)."""
+    devs = [d for d in result["devices"] if d["cases"]]
+    if len(devs) < 2:
+        return []
+    cases = []
+    for d in devs:
+        for c in d["cases"]:
+            if (c["workload"], c["name"]) not in cases:
+                cases.append((c["workload"], c["name"]))
+    t = {(d["label"], c["workload"], c["name"]): c["ours"]["median_s"] for d in devs for c in d["cases"]}
+    L = ["## Devices side by side (median seconds; fastest in bold)", "",
+         "| workload | case | " + " | ".join(d["label"] for d in devs) + " |", "|---|---|" + "---|" * len(devs)]
+    for wl, name in cases:
+        vals = [t.get((d["label"], wl, name)) for d in devs]
+        best = min(v for v in vals if v is not None)
+        L.append(f"| {wl} | {name} | " + " | ".join("–" if v is None else (f"**{v:.4f}**" if v == best else f"{v:.4f}")
+                                               for v in vals) + " |")
+    L.append("")
+    for wl in dict.fromkeys(w for w, _ in cases):
+        names = [n for w, n in cases if w == wl]
+        tot = {d["label"]: sum(t[(d["label"], wl, n)] for n in names) for d in devs
+               if all((d["label"], wl, n) in t for n in names)}
+        if len(tot) >= 2:
+            order = sorted(tot, key=tot.get)
+            L.append(f"- fastest device for {wl}: **{order[0]}** ({tot[order[0]]:.3f} s over its {len(names)} cases; "
+                     f"next {order[1]} {tot[order[1]] / tot[order[0]]:.2f}x slower)")
+    return L + [""]
 
 
 def _plot(result: dict, path: Path) -> None:

@@ -46,7 +46,26 @@ def _main(
 
 
 # --------------------------------------------------------------------------------------------
-DeviceOpt = typer.Option(None, "--device", help="Platform/device name substring (or FOCALSWEEP_DEVICE).")
+DeviceOpt = typer.Option(None, "--device", help="A runtime's name (pocl, intel, oclgrind, nvidia, amd), gpu/cpu, or a "
+                                               "platform/device name substring (or FOCALSWEEP_DEVICE).")
+
+
+def _measure_default(pattern) -> None:
+    """With no device asked for: measure which real device is fastest, once per machine (where
+    several are present and none is recorded; workloads.measure_default), and say so."""
+    import os
+
+    if pattern or os.environ.get("FOCALSWEEP_DEVICE"):
+        return
+    from .device import candidates_for_default
+    from .device_choice import cached
+    from .workloads import measure_default
+
+    cands = candidates_for_default()
+    if len(cands) > 1 and cached(cands) is None:
+        with err.status(f"measuring which of {len(cands)} OpenCL devices is fastest (once per machine)"):
+            rec = measure_default()
+        err.print("default device measured: " + ", ".join(f"{k} {v:.3f} s" for k, v in rec["seconds"].items()))
 PrecisionOpt = typer.Option(None, "--precision", help="float32 (default) or float64.")
 FFTOpt = typer.Option(None, "--fft", help="Force an FFT backend: host, vkfft or reikna (or FOCALSWEEP_FFT).")
 
@@ -66,14 +85,23 @@ def devices(
     fft_shape: str = typer.Option("1024x1024", "--fft-shape", help="Transform size used to choose the backend."),
     fft: Optional[str] = FFTOpt,
 ):
-    """List every OpenCL platform and device, with the FFT backend chosen for each."""
-    from .device import Device, _all_cl_devices
+    """List every OpenCL platform and device (every runtime the ICD loader sees, focalsweep/icd.py),
+    the default device and how it was chosen, and the FFT backend chosen for each."""
+    from .device import Device, _all_cl_devices, last_choice, select_device
     from .fft import available_backends, choose_backend, fast_shape
+    from .icd import vendors_state
 
     shape = _parse_shape(fft_shape)
     rows = []
+    try:
+        _measure_default(None)
+        default = select_device().info.label
+        chosen = last_choice()
+    except FocalSweepError as exc:
+        default, chosen = None, {"error": str(exc)}
     for cl_dev, info in _all_cl_devices():
         row = info.as_dict()
+        row["default"] = info.label == default
         if measure:
             try:
                 dev = Device(cl_dev)
@@ -90,9 +118,15 @@ def devices(
             except Exception as exc:  # report and continue with the next device
                 row["fft"] = {"error": f"{type(exc).__name__}: {exc}"}
         rows.append(row)
+    vendors = vendors_state()
     if as_json:
-        print(json.dumps(rows, indent=2))
+        print(json.dumps({"vendors": vendors, "default": {**chosen, "label": default}, "devices": rows}, indent=2))
         return
+    console.print(f"ICD vendors: {vendors.get('folder')} ({vendors.get('reason')})")
+    how = chosen.get("measured")
+    console.print(f"default device: {default}" + (f" (fastest on a short solve, {how['source']}: " + ", ".join(
+        f"{k} {v:.3f} s" for k, v in how.get("seconds", {}).items()) + ")" if how else
+        (" (the only real device)" if default and not chosen.get("pattern") else "")))
     table = Table(title="OpenCL devices")
     for col in ("platform", "device", "type", "CU", "memory", "fp64", "FFT backend (measured)"):
         table.add_column(col)
@@ -111,7 +145,7 @@ def devices(
             ftxt = "-"
         table.add_row(
             f"{r['platform_name']}\n{' '.join(r['platform_version'].split()[:4])}",
-            r["device_name"],
+            r["device_name"] + (" (default)" if r["default"] else ""),
             r["device_type"],
             str(r["compute_units"]),
             f"{r['global_mem_bytes'] / 2**30:.1f} GiB",
@@ -216,6 +250,7 @@ def demo(
     stages: list[tuple[str, float]] = []
     t_all = time.perf_counter()
     t0 = time.perf_counter()
+    _measure_default(device)
     dev = select_device(device, precision=precision)
     choice = choose_backend(dev, (3, 256 + 192, 384 + 192), dev.real_dtype, override=fft)
     stages.append(("device + FFT choice", time.perf_counter() - t0))
@@ -312,7 +347,10 @@ def psf(
     spectra = channel_spectra(chans, spectrum, settings.wavelength_samples)
     depths = parse_depths(depths_m)
     sweep = parse_sweep(sweep_mm)
-    dev = select_device(device, precision=settings.precision) if not optic.rotationally_symmetric or settings.method == "2d" else None
+    needs_device = not optic.rotationally_symmetric or settings.method == "2d"
+    if needs_device:
+        _measure_default(device)
+    dev = select_device(device, precision=settings.precision) if needs_device else None
     builder = TableBuilder(optic, spectra=spectra, sweep_mm=sweep, pitch_um=SENSORS[sensor].pixel_pitch_um,
                            window_px=window_px, settings=settings, device=dev)
     # the sampling checks run in the engine itself (refusals before any propagation, warnings logged)
@@ -394,6 +432,7 @@ def simulate(
     if device:
         from .device import select_device
 
+        _measure_default(device)
         sim.device = select_device(device)
     t0 = time.perf_counter()
     img, meta = sim.run()
@@ -433,6 +472,7 @@ def reconstruct(
     captures failed (each reported; the others were written)."""
     from .reconstruct import run_batch
 
+    _measure_default(device)
     failures = run_batch(
         captures, psf_path=psf, out=out, depth_m=depth_m,
         params=dict(
@@ -449,7 +489,8 @@ def reconstruct(
 @app.command()
 def bench(
     device: Optional[list[str]] = typer.Option(None, "--device", help="Device pattern (repeatable)."),
-    all_devices: bool = typer.Option(False, "--all-devices", help="Every OpenCL device."),
+    all_devices: bool = typer.Option(False, "--all-devices", help="Every real OpenCL device (simulators: --simulators)."),
+    simulators: bool = typer.Option(False, "--simulators", help="With --all-devices: time Oclgrind too (very slow)."),
     workload: str = typer.Option("all", "--workload", help="fft, psf, solve, pipeline or all."),
     size: str = typer.Option("S", "--size", help="S, M or L (fixed, documented inputs)."),
     repeat: int = typer.Option(3, "--repeat", help="Timed repeats per case (after a warm-up)."),
@@ -481,10 +522,11 @@ def bench(
             raise FocalSweepError(f"{compare_with} is not a focalsweep bench result (schema_version {SCHEMA_VERSION} with a "
                                   "devices list); pass a JSON written by `focalsweep bench`.")
     if all_devices:
-        devs = [(i.label, (lambda d=d: Device(d))) for d, i in _all_cl_devices()]
+        devs = [(i.label, (lambda d=d: Device(d))) for d, i in _all_cl_devices() if simulators or not i.is_simulator]
     elif device:
         devs = [(p, (lambda p=p: select_device(p))) for p in device]
     else:
+        _measure_default(None)
         devs = [("default", lambda: select_device())]
     with console.status("benchmark") as status:
         result = run_bench(devs, wls, size, repeat, progress=lambda lab, w: status.update(f"{lab}: {w}"))

@@ -5,11 +5,24 @@ programs. Nothing here keeps mutable module-level state apart from the lazily cr
 returned by :func:`default_device`.
 
 Choosing a device
-    ``select_device(pattern)`` matches ``pattern`` (case-insensitive substring) against
-    ``"<platform name> : <device name>"``; ``FOCALSWEEP_DEVICE`` supplies the pattern when none
-    is given. Without a pattern a GPU is preferred, then a PoCL CPU device, then any CPU device.
-    Devices are never chosen by index alone: two installed PoCLs show two platforms with the
-    same name, so every choice is logged with the platform version and driver version.
+    ``select_device(pattern)``: a runtime's usual name (``pocl``, ``intel``, ``oclgrind``,
+    ``nvidia``, ``amd``) or a device type (``gpu``, ``cpu``; simulators excluded) matches the
+    platform or type (``ALIASES``); any other pattern is a case-insensitive substring of
+    ``"<platform name> : <device name>"``. A pattern that matches more than one device is an
+    error listing them. ``FOCALSWEEP_DEVICE`` supplies the pattern when none is given. Without a
+    pattern the default is the real device measured fastest on a short solve (device_choice.py
+    keeps the record per set of devices; workloads.measure_default measures, which the command line
+    does on first use; unmeasured, the preference GPU > PoCL > CPU, with a warning; a simulator
+    never). Devices are never chosen by index alone: two installed PoCLs show two platforms with
+    the same name, so every choice is logged with the platform version and driver version.
+    Before the first platform query the runtimes of this environment are made visible to the ICD
+    loader (icd.py).
+
+Device-resident mode
+    ``FOCALSWEEP_DEVICE_RESIDENT=1`` (read when a Device is made, and by ``mapped``) makes a CPU device run
+    the code paths a GPU takes: FFTs on the device (reikna, VkFFT; the host backend is excluded),
+    the PSF engine's matrix products in the ``cgemm`` kernel, and ``mapped`` copies buffers to and
+    from the host instead of mapping them; so those paths are tested without a GPU.
 
 Precision
     ``float32`` by default; ``float64`` needs ``cl_khr_fp64``, else :class:`PrecisionError`.
@@ -48,9 +61,16 @@ def _configure_pocl_cache() -> None:
 
 def _cl():
     _configure_pocl_cache()
+    from .icd import assemble_vendors
+
+    assemble_vendors()
     import pyopencl as cl
 
     return cl
+
+
+def _resident_env() -> bool:
+    return os.environ.get("FOCALSWEEP_DEVICE_RESIDENT", "").strip().lower() in ("1", "true", "yes")
 
 
 def _fp64_disabled() -> bool:
@@ -175,6 +195,7 @@ def list_devices() -> list[DeviceInfo]:
 
 
 def _rank(info: DeviceInfo) -> int:
+    """Tie-breaker between devices of one name, and the order candidates are listed in."""
     if info.is_simulator:
         return 9
     if info.is_gpu:
@@ -186,24 +207,72 @@ def _rank(info: DeviceInfo) -> int:
     return 3
 
 
+def _is_intel_runtime(i: DeviceInfo) -> bool:
+    return not i.is_pocl and ("intel(r) opencl" in i.platform_name.lower() or i.platform_vendor.lower().startswith("intel"))
+
+
+# a runtime's usual name or a device type -> which devices it means (matched before substrings)
+ALIASES = {
+    "pocl": lambda i: i.is_pocl,
+    "intel": _is_intel_runtime,
+    "oclgrind": lambda i: i.is_simulator,
+    "nvidia": lambda i: "nvidia" in i.platform_name.lower() or "nvidia" in i.platform_vendor.lower(),
+    "amd": lambda i: "amd" in i.platform_name.lower() or "advanced micro devices" in i.platform_vendor.lower(),
+    "gpu": lambda i: i.is_gpu and not i.is_simulator,
+    "cpu": lambda i: i.is_cpu and not i.is_simulator,
+}
+
+
+def _listing(devices) -> str:
+    return "\n  ".join(i.label for _, i in devices)
+
+
+def _matches(pattern: str, devices):
+    needle = pattern.strip().lower()
+    if needle in ALIASES:
+        return [m for m in devices if ALIASES[needle](m[1])]
+    return [m for m in devices if needle in m[1].label.lower()]
+
+
 def _pick(pattern: str | None):
     devices = _all_cl_devices()
     if pattern:
-        needle = pattern.lower()
-        matches = [(d, i) for d, i in devices if needle in i.label.lower()]
+        matches = _matches(pattern, devices)
         if not matches:
-            listing = "\n  ".join(i.label for _, i in devices)
             raise DeviceError(
-                f"no OpenCL device matches {pattern!r}; the available devices are:\n  {listing}\n"
-                "Pass a substring of one of these names to --device or FOCALSWEEP_DEVICE."
+                f"no OpenCL device matches {pattern!r}; the available devices are:\n  {_listing(devices)}\n"
+                f"Pass a name ({', '.join(ALIASES)}) or a substring of one of these to --device or FOCALSWEEP_DEVICE."
             )
+        if len({i.label for _, i in matches}) > 1:
+            raise DeviceError(
+                f"{pattern!r} matches {len(matches)} OpenCL devices:\n  {_listing(matches)}\n"
+                "Give more of one name (or a runtime's name: pocl, intel, oclgrind, nvidia, amd) to --device or "
+                "FOCALSWEEP_DEVICE."
+            )
+        record = None
     else:
         matches = [m for m in devices if not m[1].is_simulator]
         if not matches:
             raise DeviceError(
                 "only a simulator (Oclgrind) is installed as an OpenCL device; it is used only when asked for by "
-                "name (--device Oclgrind). Install a real runtime: pip install pocl-binary-distribution."
+                "name (--device oclgrind). Install a real runtime: pip install pocl-binary-distribution."
             )
+        record = None
+        cands = _distinct(matches)
+        if len(cands) > 1:
+            from .device_choice import cached
+
+            hit = cached(cands)
+            if hit is not None:
+                chosen, record = hit
+                log.info("default OpenCL device: %s, measured fastest on the choice workload (%s)", chosen[1].label,
+                         ", ".join(f"{k} {v:.3f} s" for k, v in record.get("seconds", {}).items()))
+                matches = [m for m in matches if m[1].label == chosen[1].label]
+            else:
+                record = {"source": "preference (not measured yet)"}
+                log.warning("%d OpenCL devices and no measurement of which is fastest yet: using %s by preference "
+                            "(GPU > PoCL > other CPU); `focalsweep devices` measures it (or pass --device)",
+                            len(cands), sorted(matches, key=lambda m: _rank(m[1]))[0][1].label)
     matches = sorted(matches, key=lambda m: _rank(m[1]))
     best = matches[0]
     twins = [i for _, i in matches[1:] if i.label == best[1].label]
@@ -216,7 +285,30 @@ def _pick(pattern: str | None):
             best[1].platform_version,
             best[1].driver_version,
         )
+    _last_choice.clear()
+    _last_choice.update({"pattern": pattern, "label": best[1].label, "measured": record})
     return best
+
+
+_last_choice: dict = {}
+
+
+def _distinct(matches):
+    """One (cl_device, info) per label, the best-ranked of twins, in rank order."""
+    distinct: dict = {}
+    for m in sorted(matches, key=lambda m: _rank(m[1])):
+        distinct.setdefault(m[1].label, m)
+    return list(distinct.values())
+
+
+def candidates_for_default():
+    """The devices a default is chosen among: every real (non-simulator) device, one per name."""
+    return _distinct([m for m in _all_cl_devices() if not m[1].is_simulator])
+
+
+def last_choice() -> dict:
+    """How the last ``select_device`` chose: its pattern, the device, and the measurement if any."""
+    return dict(_last_choice)
 
 
 class Device:
@@ -239,9 +331,11 @@ class Device:
         self.info = info
         self.precision = precision
         self.fast_math = bool(fast_math)
+        self.resident = _resident_env()  # read once per device; mapped() reads the same variable
         self.context = cl.Context([cl_device])
         self.queue = cl.CommandQueue(self.context)
-        self._programs: dict[tuple[str, str], Any] = {}
+        self._programs: dict[tuple[str, str], Any] = {}  # (file, hash of sources and options) -> program
+        self._by_name: dict[tuple, Any] = {}  # (file, kernel folder, defines) -> program
         # what other modules build once per device (FFT backends, reduction kernels), by owner:
         # declared here so no module writes into another's object
         self.memo: dict[str, dict] = {}
@@ -263,6 +357,7 @@ class Device:
             f"{i.device_name} [{i.device_type}] on {i.platform_name} ({i.platform_version}), "
             f"{i.compute_units} CU, {i.global_mem_bytes / 2**30:.1f} GiB, precision "
             f"{self.precision}{', fast-relaxed-math' if self.fast_math else ''}"
+            f"{', device-resident (GPU code paths)' if self.resident else ''}"
         )
 
     # -- programs -------------------------------------------------------------------------
@@ -280,7 +375,17 @@ class Device:
         return opts
 
     def program(self, filename: str, defines: dict[str, Any] | None = None):
-        """Build (once per options) the program in ``kernels/<filename>``."""
+        """Build (once per options) the program in ``kernels/<filename>``. The sources are read and
+        hashed once per (file, FOCALSWEEP_KERNEL_DIR, defines): a later call is one dictionary lookup."""
+        fast_key = (filename, os.environ.get("FOCALSWEEP_KERNEL_DIR"), tuple(sorted((defines or {}).items())))
+        prg = self._by_name.get(fast_key)
+        if prg is not None:
+            return prg
+        prg = self._program(filename, defines)
+        self._by_name[fast_key] = prg
+        return prg
+
+    def _program(self, filename: str, defines: dict[str, Any] | None):
         cl = _cl()
         path = kernel_path(filename)
         source = path.read_text()
@@ -324,8 +429,18 @@ class Device:
 @contextlib.contextmanager
 def mapped(queue, arr, *, write: bool, read: bool = True):
     """A device array as a numpy view for the host (zero-copy on CPU devices), unmapped on exit.
-    ``write`` without ``read`` maps with WRITE_INVALIDATE_REGION: the old contents are not kept."""
+    ``write`` without ``read`` maps with WRITE_INVALIDATE_REGION: the old contents are not kept.
+    In device-resident mode (FOCALSWEEP_DEVICE_RESIDENT=1) the buffer is copied to a host array and,
+    when written, back: what a discrete GPU needs."""
     cl = _cl()
+    if _resident_env():
+        host = np.empty(arr.shape, arr.dtype)
+        if read:
+            cl.enqueue_copy(queue, host, arr.base_data, src_offset=arr.offset, is_blocking=True)
+        yield host
+        if write:
+            cl.enqueue_copy(queue, arr.base_data, host, dst_offset=arr.offset, is_blocking=True)
+        return
     flags = 0
     if read:
         flags |= cl.map_flags.READ
@@ -344,7 +459,7 @@ def select_device(
     precision: str | None = None,
     fast_math: bool = False,
 ) -> Device:
-    """Choose a device by name pattern (or ``FOCALSWEEP_DEVICE``), else GPU > PoCL CPU > CPU."""
+    """Choose a device by name or pattern (or ``FOCALSWEEP_DEVICE``), else the one measured fastest."""
     pattern = pattern if pattern is not None else os.environ.get("FOCALSWEEP_DEVICE") or None
     precision = precision or os.environ.get("FOCALSWEEP_PRECISION") or "float32"
     dev, _ = _pick(pattern)

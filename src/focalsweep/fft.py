@@ -188,6 +188,8 @@ class HostFFT(FFTBackend):
                 f"the host FFT backend needs a CPU device sharing host memory; "
                 f"{device.info.label!r} is a {device.info.device_type} device."
             )
+        if getattr(device, "resident", False):
+            return "device-resident mode (FOCALSWEEP_DEVICE_RESIDENT=1): the FFT runs on the device, as on a GPU"
         return None
 
     def _mapped(self, arr, write: bool, read: bool = True):

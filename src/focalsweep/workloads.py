@@ -32,3 +32,39 @@ def solve_workload(shape, radii=SOLVE_RADII, sigma: float = SOLVE_NOISE, seed: i
     cap = np.stack([ss.fftconvolve(scene[..., c], psfs[c], mode="valid") for c in range(3)], -1)
     cap = cap + sigma * np.random.default_rng(seed).standard_normal(cap.shape)
     return cap, scene[m:-m, m:-m], psfs
+
+
+CHOICE_SHAPE, CHOICE_ITERATIONS = (320, 384), 20  # the default device's measurement (device_choice.py)
+
+
+def time_choice_solve(cl_device) -> float:
+    """Seconds of the device-choice solve on one OpenCL device (the better of two runs after the
+    kernel builds): a 384 x 320 RGB TV + cross-channel solve, 20 + 20 iterations."""
+    import time
+
+    from .device import Device
+    from .solve import deconvolve
+
+    dev = Device(cl_device)
+    cap, _, psfs = solve_workload(CHOICE_SHAPE)
+    deconvolve(cap[:64, :64], [p for p in psfs], channel_axis=-1, device=dev, reference="all", iterations_tv=2,
+               iterations_cross=2)  # kernel builds and FFT choice
+    best = float("inf")
+    for _ in range(2):
+        t0 = time.perf_counter()
+        deconvolve(cap, psfs, channel_axis=-1, device=dev, reference="all", iterations_tv=CHOICE_ITERATIONS,
+                   iterations_cross=CHOICE_ITERATIONS)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def measure_default():
+    """Measure the default device where several real devices are present and none is recorded
+    (device_choice.py); returns the record, or None where there is nothing to measure."""
+    from .device import candidates_for_default
+    from .device_choice import fastest
+
+    cands = candidates_for_default()
+    if len(cands) < 2:
+        return None
+    return fastest(cands, measure=time_choice_solve)[1]

@@ -143,7 +143,7 @@ class Gemm:
 
     def __init__(self, dev, kind: str):
         if kind == "auto":
-            kind = "host" if dev.info.is_cpu else "opencl"
+            kind = "host" if dev.info.is_cpu and not getattr(dev, "resident", False) else "opencl"
         if kind not in ("host", "opencl"):
             raise ConfigError(f"gemm must be auto, host or opencl, got {kind!r}.")
         self.dev, self.kind = dev, kind

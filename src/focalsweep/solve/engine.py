@@ -93,9 +93,11 @@ class ADMMEngine:
         self._B = sfft.rfft2(self._b) if mask is None else None
         q = self.queue
         shapes = self.buffer_shapes(C, H, W, self.M, mask is not None)
+        self._k_zero = device.kernel("solver.cl", "set_zero")
+        self._k_copy = device.kernel("solver.cl", "copy_real")
         for name, (shape, kind) in shapes.items():
             if name != "img":
-                setattr(self, name, cla.zeros(q, shape, rdt if kind == "real" else cdt))
+                setattr(self, name, self._zeroed(cla.empty(q, shape, rdt if kind == "real" else cdt)))
         self.img = cla.to_device(q, self._b.astype(rdt))
         self.refs = cla.to_device(q, np.full((C, max(self.M, 1)), -1, np.int32))
         self.unknown = mask is not None
@@ -104,7 +106,7 @@ class ADMMEngine:
             self._obs = np.asarray(observed, dtype=np.float64) * self._mask
             self._kx_valid = False
         else:  # small placeholders for the unused kernel arguments
-            self.kx = self.dv = self.wb = self.wm = self.s = cla.zeros(q, 1, rdt)
+            self.kx = self.dv = self.wb = self.wm = self.s = self._zeroed(cla.empty(q, 1, rdt))
         self.rho_v = 0.0
         self._shrink_variants: dict = {}
         self._k_div = device.kernel("solver.cl", "admm_divergence")
@@ -132,7 +134,7 @@ class ADMMEngine:
             self.otf.set(np.ascontiguousarray(otf.astype(cdt)))
             self.wb.set(np.ascontiguousarray((alpha * self._obs).astype(rdt)))
             self.wm.set(np.ascontiguousarray((alpha * self._mask).astype(rdt)))
-            self.dv.fill(0)
+            self._zeroed(self.dv)
             if not self._kx_valid:  # K x of the starting estimate; later kept by the iteration
                 x = self.img.get().astype(np.float64)
                 self.kx.set(np.ascontiguousarray(sfft.irfft2(otf * sfft.rfft2(x), s=(H, W)).astype(rdt)))
@@ -161,12 +163,24 @@ class ADMMEngine:
         self._refresh = bool(refresh)
         if ref_images is not None:
             self.ref.set(np.ascontiguousarray(np.asarray(ref_images).astype(rdt)))
-        self.u.fill(0)
-        self.v.fill(0)
+        self._zeroed(self.u)
+        self._zeroed(self.v)
+
+    def _copy(self, src, dst) -> None:
+        """dst[:] = src (same size) by the copy_real kernel (see kernels/solver.cl)."""
+        n = src.nbytes // self.device.real_dtype.itemsize
+        self._k_copy(self.queue, (n,), None, src.data, dst.data)
+
+    def _zeroed(self, arr):
+        """arr set to 0 by the set_zero kernel (not a fill: see kernels/solver.cl); returns arr."""
+        n = arr.nbytes // self.device.real_dtype.itemsize
+        if n:
+            self._k_zero(self.queue, (n,), None, arr.data)
+        return arr
 
     def snapshot_reference(self) -> None:
         """Use the current estimate as the fixed reference images (the Eq. 4 results)."""
-        _cl().enqueue_copy(self.queue, self.ref.data, self.img.data, byte_count=self.img.nbytes)
+        self._copy(self.img, self.ref)
 
     # ------------------------------------------------------------------------------------------
     def _shrink_kernel(self, nref: int):
@@ -215,7 +229,7 @@ class ADMMEngine:
             if checking:
                 if self._prev is None:
                     self._prev = self.cla.empty_like(self.img)
-                _cl().enqueue_copy(self.queue, self._prev.data, self.img.data, byte_count=self.img.nbytes)
+                self._copy(self.img, self._prev)
             self.step(beta, gamma, rho)
             if checking:
                 diff = float(self._k_diff(self.img, self._prev).get())
