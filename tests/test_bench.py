@@ -140,3 +140,15 @@ def test_bench_and_focalsweep_bench_share_one_solve_workload():
     spec.loader.exec_module(mod)
     np_cap = mod.workload((24, 32))[0]
     assert (np_cap == cap).all()
+
+
+def test_devices_side_by_side_names_the_fastest_per_workload():
+    """Two devices: every case on one row with the fastest in bold, and a 'fastest device' line
+    per workload by the sum of its cases (a device missing a case is not ranked for it)."""
+    a, b = _synthetic((1.0, 0.2)), _synthetic((0.5, 0.4))
+    b["devices"][0]["label"] = "other"
+    res = {**a, "devices": a["devices"] + b["devices"]}
+    text = "\n".join(benchmark.side_by_side(res))
+    assert "| solve | a | 1.0000 | **0.5000** |" in text and "| fft | b | **0.2000** | 0.4000 |" in text
+    assert "fastest device for solve: **other**" in text and "fastest device for fft: **dev**" in text
+    assert benchmark.side_by_side(a) == []
