@@ -378,16 +378,22 @@ def test_pupil_average_kernel(device):
 
 
 @pytest.mark.parametrize("shape", [(5, 7, 3), (33, 17, 40), (16, 16, 16)])
-def test_cgemm_kernel(device, shape):
+@pytest.mark.parametrize("cap", [None, "256", "128", "64"])
+def test_cgemm_kernel(device, shape, cap, monkeypatch):
+    """The tiled complex GEMM against numpy, at the tile the work-group limit allows (uncapped,
+    and capped at 256 / 128 / 64 work-items: tiles 16, 8, 8)."""
+    from focalsweep.psf.propagate import Gemm
+
+    if cap:
+        monkeypatch.setenv("FOCALSWEEP_MAX_WORK_GROUP", cap)
     M, N, K = shape
     rng = np.random.default_rng(1)
     A = (rng.standard_normal((M, K)) + 1j * rng.standard_normal((M, K)))
     B = (rng.standard_normal((K, N)) + 1j * rng.standard_normal((K, N)))
     C = cla.empty(device.queue, (M, N), np.complex64)
-    gs = (-(-N // 16) * 16, -(-M // 16) * 16)
-    device.kernel("propagate.cl", "cgemm", {"TILE": 16})(
-        device.queue, gs, (16, 16), cla.to_device(device.queue, A.astype(np.complex64)).data,
-        cla.to_device(device.queue, B.astype(np.complex64)).data, C.data, np.int32(M), np.int32(N), np.int32(K))
+    g = Gemm(device, "opencl")
+    assert g.tile ** 2 <= int(cap or 1 << 30) and (cap is None or g.tile == (16 if cap == "256" else 8))
+    g(cla.to_device(device.queue, A.astype(np.complex64)), cla.to_device(device.queue, B.astype(np.complex64)), C)
     np.testing.assert_allclose(C.get(), A @ B, atol=1e-5 * np.sqrt(K) * 4)
 
 

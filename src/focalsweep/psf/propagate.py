@@ -138,6 +138,35 @@ class Pupils:
         return t
 
 
+def max_work_group(dev, kernel=None) -> int:
+    """The work-group size a launch may use: the device's limit, the kernel's (when given) and the
+    cap FOCALSWEEP_MAX_WORK_GROUP (a knob for testing smaller devices: 64, 128, 256)."""
+    import os
+
+    cl = __import__("pyopencl")
+    limit = int(dev.cl_device.max_work_group_size)
+    if kernel is not None:
+        limit = min(limit, int(kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, dev.cl_device)))
+    cap = os.environ.get("FOCALSWEEP_MAX_WORK_GROUP", "").strip()
+    if cap:
+        if not cap.isdigit() or int(cap) < 1:
+            raise ConfigError(f"FOCALSWEEP_MAX_WORK_GROUP must be a whole number of work-items, got {cap!r}.")
+        limit = min(limit, int(cap))
+    return limit
+
+
+def gemm_tile(dev) -> int:
+    """The cgemm tile side: the largest of 16, 8, 4 whose square fits the work-group limit (the
+    kernel's own limit at that tile, and the local memory of two complex tiles)."""
+    for t in (16, 8, 4):
+        k = dev.kernel("propagate.cl", "cgemm", {"TILE": t})
+        fits_mem = 2 * t * t * dev.complex_dtype.itemsize <= int(dev.cl_device.local_mem_size)
+        if t * t <= max_work_group(dev, k) and fits_mem:
+            return t
+    raise ConfigError(f"{dev.info.label} allows fewer than 16 work-items per group: the cgemm kernel cannot run there; "
+                      "use gemm='host'.")
+
+
 class Gemm:
     """C = A @ B on device arrays: host BLAS on zero-copy maps, or the tiled cgemm kernel."""
 
@@ -147,7 +176,9 @@ class Gemm:
         if kind not in ("host", "opencl"):
             raise ConfigError(f"gemm must be auto, host or opencl, got {kind!r}.")
         self.dev, self.kind = dev, kind
-        log.info("PSF matrix products: %s (%s device)", kind, dev.info.device_type)
+        self.tile = gemm_tile(dev) if kind == "opencl" else 0
+        log.info("PSF matrix products: %s (%s device%s)", kind, dev.info.device_type,
+                 f", {self.tile}x{self.tile} work-groups" if self.tile else "")
 
     def __call__(self, A, B, C):
         dev = self.dev
@@ -158,7 +189,7 @@ class Gemm:
             return
         M, K = A.shape
         N = B.shape[1]
-        T = 16
+        T = self.tile
         gs = (-(-N // T) * T, -(-M // T) * T)
         dev.kernel("propagate.cl", "cgemm", {"TILE": T})(dev.queue, gs, (T, T), A.data, B.data, C.data,
                                                           np.int32(M), np.int32(N), np.int32(K))
