@@ -72,6 +72,7 @@ def test_devices_json_shows_pocl_and_fft():
     pocl = [r for r in rows if "Portable Computing Language" in r["platform_name"]]
     assert pocl
     f = pocl[0]["fft"]
+    assert pocl[0]["psf_transform_rates"]["gemm"] > 0 and pocl[0]["psf_transform_rates"]["fft"] > 0
     assert f["backend"] in f["times_ms"] and f["shape"] == [64, 64]
 
 

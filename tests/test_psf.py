@@ -544,3 +544,26 @@ def test_defocused_blur_against_the_geometric_disk():
     geo_mean = (2 / 3) * D / 2 * (d / f - 1)  # a uniform disk's mean radius
     for got, geo in ((r90, geo90), (mean_r, geo_mean)):
         assert -0.025 < got / geo - 1 < 0, (got, geo)
+
+
+def test_transform_rates_are_measured_on_the_device_and_cached(device, monkeypatch, tmp_path):
+    """The transform choice weighs rates measured on the device it runs on (one 512 x 512 x 256
+    complex product and one 512^2 FFT), cached per device; the same rates give the same choice."""
+    from focalsweep.psf.propagate import Gemm, choose_transform, device_rates
+
+    monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path))
+    g = Gemm(device, "auto")
+    r = device_rates(device, g)
+    assert r["gemm"] > 1e8 and r["fft"] > 1e8 and r["fft_backend"]
+    assert (tmp_path / "psf-rates.json").is_file()
+    from focalsweep import fft as fftmod
+
+    def no_timing(*a, **k):
+        raise AssertionError("timed again")
+
+    monkeypatch.setattr(fftmod, "time_backend", no_timing)  # a second call reads the cache
+    assert device_rates(device, g) == r
+    st = PSFSettings(method="2d", pupil_n=512, transform="auto", tolerance=3e-2)
+    slow_gemm = {"gemm": 1e6, "fft": 1e12}
+    assert choose_transform(st, 4.0, 550.0, 51.0, 6.45, 32, 3, slow_gemm)[0] == "fft"
+    assert choose_transform(st, 4.0, 550.0, 51.0, 6.45, 256, 3, {"gemm": 1e15, "fft": 1e6})[0] == "mft"

@@ -115,6 +115,10 @@ def devices(
                     "padded_shapes": {k: list(fast_shape(shape, k)) for k in choice.times_ms},
                     "times_ms": choice.times_ms,
                 }
+                from .psf.propagate import Gemm, device_rates
+
+                g = Gemm(dev, "auto")
+                row["psf_transform_rates"] = {**device_rates(dev, g), "gemm_kind": g.kind, "gemm_tile": g.tile}
             except Exception as exc:  # report and continue with the next device
                 row["fft"] = {"error": f"{type(exc).__name__}: {exc}"}
         rows.append(row)

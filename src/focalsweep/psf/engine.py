@@ -227,7 +227,7 @@ class PSFEngine:
         import pyopencl.array as cla
 
         from ..device import mapped
-        from .propagate import Accumulator, MatrixDFT, PaddedFFT, chirp, choose_transform, pixel_rule
+        from .propagate import FFT_PATH_ERROR, Accumulator, MatrixDFT, PaddedFFT, chirp, choose_transform, device_rates, pixel_rule
 
         dev = self._dev()
         s = self.settings
@@ -268,7 +268,9 @@ class PSFEngine:
             mft, acc = tf[0], tf[1]
             if q.shared:  # used once per batch: not kept (a broadband table has 31 of them)
                 t = self._pupil_source().pupil(lam_nm, q.d_ref_mm)
-                how, est = choose_transform(s, R, lam_nm, q.d_ref_mm, pitch_um, M, OS)
+                rates = device_rates(dev, self._gemm_provider()) if s.transform == "auto" and s.tolerance >= FFT_PATH_ERROR \
+                    else None  # (below that tolerance only the matrix DFT qualifies: nothing to weigh)
+                how, est = choose_transform(s, R, lam_nm, q.d_ref_mm, pitch_um, M, OS, rates)
                 log.debug("%.1f nm: %s (estimated mft %.1f ms, fft %.1f ms)", lam_nm, how, est["mft"] * 1e3, est["fft"] * 1e3)
             else:
                 t = self.pupil(lam_nm, q.d_ref_mm)

@@ -19,8 +19,9 @@ exp(i pi (psi - 1/d_ref) xi^2 / lambda), phases reduced mod 2 pi in float64):
     pitch is at most both p / oversample and the intensity's Nyquist spacing lambda d / 4R, and
     the intensity is read back bilinearly (measured 0.7-1.4 % from the matrix DFT at oversample 3).
 
-``choose_transform`` picks one per wavelength by an estimated cost (the rates below were measured
-on the 2-core development machine; only their ratio matters), among the transforms that meet the
+``choose_transform`` picks one per wavelength by an estimated cost (the matrix-product and FFT
+rates measured on the device it runs on, ``device_rates``, cached per device; the constants below,
+from the 2-core development machine, only where none is given), among the transforms that meet the
 settings' tolerance (the FFT path's bilinear read is 2.1 % off the matrix DFT: only the fast
 preset admits it).
 
@@ -70,12 +71,15 @@ def fft_size(settings, aperture_radius_mm: float, lam_nm: float, d_mm: float, pi
     return fast_len(max(settings.pupil_n, int(math.ceil(lamd / (delta * q)))), "host")
 
 
-def choose_transform(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, window_px, nodes: int) -> tuple[str, dict]:
-    """mft or fft for one wavelength, by estimated time (or as the settings say)."""
+def choose_transform(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, window_px, nodes: int,
+                     rates: dict | None = None) -> tuple[str, dict]:
+    """mft or fft for one wavelength, by estimated time (or as the settings say); ``rates``
+    {"gemm", "fft"} in flop/s, measured on the device (``device_rates``), else the constants."""
     N, MF = settings.pupil_n, window_px * nodes
     NF = fft_size(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um)
-    est = {"mft": 8.0 * (N * N * MF + MF * MF * N) / RATE_GEMM,
-           "fft": 5.0 * NF * NF * math.log2(NF * NF) / RATE_FFT + 4.0 * NF * NF * 8 / 10e9}
+    r_gemm, r_fft = (rates or {}).get("gemm", RATE_GEMM), (rates or {}).get("fft", RATE_FFT)
+    est = {"mft": 8.0 * (N * N * MF + MF * MF * N) / r_gemm,
+           "fft": 5.0 * NF * NF * math.log2(NF * NF) / r_fft + 4.0 * NF * NF * 8 / 10e9}
     if settings.transform in ("mft", "fft"):
         return settings.transform, est
     if settings.transform != "auto":
@@ -83,6 +87,53 @@ def choose_transform(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, windo
     if settings.tolerance < FFT_PATH_ERROR:  # accuracy first: the FFT path misses this tolerance
         return "mft", est
     return min(est, key=est.get), est
+
+
+RATE_PROBE = {"gemm": (512, 512, 256), "fft": 512}  # (M, K, N) complex product; N x N complex FFT
+
+
+def device_rates(dev, gemm) -> dict:
+    """The matrix-product and FFT rates (flop/s) of this device, measured once on a complex64
+    (512 x 512) @ (512 x 256) product through ``gemm`` and a 512^2 FFT through the backend chosen
+    for it, cached per device and product kind (``psf-rates.json``), so the transform choice
+    follows the device it runs on rather than the machine the constants came from."""
+    import json
+
+    from ..fft import time_backend
+    from ..paths import cache_dir, write_text_atomic
+    from ..timing import timed
+
+    path = cache_dir() / "psf-rates.json"
+    key = f"{dev.info.key}|{gemm.kind}|{dev.precision}"
+    try:
+        cache = json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, ValueError):
+        cache = {}
+    if key in cache:
+        return cache[key]
+    M, K, N = RATE_PROBE["gemm"]
+    rng = np.random.default_rng(0)
+    A = cla.to_device(dev.queue, (rng.standard_normal((M, K)) + 1j * rng.standard_normal((M, K))).astype(dev.complex_dtype))
+    B = cla.to_device(dev.queue, (rng.standard_normal((K, N)) + 1j * rng.standard_normal((K, N))).astype(dev.complex_dtype))
+    C = cla.empty(dev.queue, (M, N), dev.complex_dtype)
+
+    def product():
+        gemm(A, B, C)
+        dev.queue.finish()
+
+    _, t_gemm = timed(product, 3, warmup=True)
+    n = RATE_PROBE["fft"]
+    backend = choose_backend(dev, (n, n), dev.complex_dtype, pad=False).backend
+    t_fft = time_backend(backend, (n, n), dev.complex_dtype) * 1e-3
+    rates = {"gemm": 8.0 * M * N * K / t_gemm, "fft": 5.0 * n * n * math.log2(n * n) / t_fft, "fft_backend": backend.name}
+    cache[key] = rates
+    try:
+        write_text_atomic(path, json.dumps(cache, indent=1))
+    except OSError as exc:
+        log.warning("could not cache the PSF transform rates in %s (%s)", path, exc)
+    log.info("PSF transform rates on %s: matrix products %.1f GFLOP/s (%s), FFT %.1f GFLOP/s (%s)", dev.info.label,
+             rates["gemm"] / 1e9, gemm.kind, rates["fft"] / 1e9, backend.name)
+    return rates
 
 
 def pixel_rule(n: int) -> tuple[np.ndarray, np.ndarray]:
