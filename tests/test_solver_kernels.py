@@ -144,3 +144,15 @@ def test_every_fft_backend_gives_the_same_solve(device):
     base = outs.pop("host")
     for name, o in outs.items():
         np.testing.assert_allclose(o, base, atol=1e-4, err_msg=name)
+
+
+def test_set_zero_and_copy_real_kernels(dev):
+    """The buffer kernels the engine zeroes and copies with (instead of a fill or buffer copy,
+    which Oclgrind does not count as initialization): exact at both precisions."""
+    rdt = dev.real_dtype
+    x = cla.to_device(dev.queue, RNG.standard_normal(37).astype(rdt))
+    y = cla.to_device(dev.queue, RNG.standard_normal(37).astype(rdt))
+    dev.kernel("solver.cl", "copy_real")(dev.queue, (37,), None, x.data, y.data)
+    np.testing.assert_array_equal(y.get(), x.get())
+    dev.kernel("solver.cl", "set_zero")(dev.queue, (37,), None, x.data)
+    np.testing.assert_array_equal(x.get(), np.zeros(37, rdt))

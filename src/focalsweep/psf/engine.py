@@ -129,9 +129,9 @@ class PSFEngine:
         self.check(spectra, depths_m, sweep_mm, pitch_um, window_px)
         q = shared_grid(spectra, depths_m, sweep_mm, self.settings, self.optic)
         st = q.stats
-        log.info("PSF batch: %d channels x %d depths, %d wavelengths x %d psi nodes = %d propagations "
-                 "(%d without sharing)", q.channels, q.depths, st["wavelengths"], st["nodes"], st["propagations"],
-                 st["pairs_unshared"])
+        log.info("PSF batch: %d channels x %d depths, %d propagations over %d wavelengths (spectrum %s; "
+                 "%d per pair with the spectrum as lines)", q.channels, q.depths, st["propagations"], st["wavelengths"],
+                 "folded" if st["folded"] else "as lines", st["pairs_unshared"])
         psf, outside, lost = self._walk(q, pitch_um, window_px, progress, resume, checkpoint)
         return psf, outside, {**st, "energy_lost": lost}
 
@@ -155,6 +155,7 @@ class PSFEngine:
 
         reads = q.all_reads() if li is None else [r for node in q.nodes[li] for r in node.reads]
         scale = min(r.scale_mm2 for r in reads)
+        # pixel_nodes reads lambda and d only as their product: lambda d in mm^2 as "nm" at d = 1 mm
         return pixel_nodes(self.settings, self.optic.aperture_radius_mm, scale * 1e6, 1.0, pitch_um)
 
     def pupil(self, wavelength_nm: float, d_ref: float):
@@ -260,6 +261,10 @@ class PSFEngine:
 
         total, done = q.n_nodes, sum(len(n) for n in q.nodes[:l0])
         self.transforms_used = {}
+        # the device's product and FFT rates, where the transform is chosen by cost (below the FFT
+        # path's error only the matrix DFT qualifies: nothing to weigh)
+        rates = device_rates(dev, self._gemm_provider()) if q.shared and s.transform == "auto" \
+            and s.tolerance >= FFT_PATH_ERROR else None
         for li in range(l0, len(q.wavelengths_nm)):
             lam_nm, nodes, reads = q.wavelengths_nm[li], q.nodes[li], q.reads(li)
             lam = lam_nm * 1e-6
@@ -268,8 +273,6 @@ class PSFEngine:
             mft, acc = tf[0], tf[1]
             if q.shared:  # used once per batch: not kept (a broadband table has 31 of them)
                 t = self._pupil_source().pupil(lam_nm, q.d_ref_mm)
-                rates = device_rates(dev, self._gemm_provider()) if s.transform == "auto" and s.tolerance >= FFT_PATH_ERROR \
-                    else None  # (below that tolerance only the matrix DFT qualifies: nothing to weigh)
                 how, est = choose_transform(s, R, lam_nm, q.d_ref_mm, pitch_um, M, OS, rates)
                 log.debug("%.1f nm: %s (estimated mft %.1f ms, fft %.1f ms)", lam_nm, how, est["mft"] * 1e3, est["fft"] * 1e3)
             else:

@@ -86,15 +86,14 @@ def sweep_nodes(u_mm: float, sweep_mm, n: int) -> tuple[np.ndarray, np.ndarray, 
 @dataclass(frozen=True, eq=False)
 class Read:
     """One depth reading a node: its weight per channel (spectral x sweep; a depth's reads sum to 1
-    per channel), the same over (lambda d)^2 (1/mm^4, the intensity's scale), the sensor scale
-    lambda d (mm^2: the window's x reads the field at x / (lambda d)) and the mean sensor distance.
+    per channel), the same over (lambda d)^2 (1/mm^4, the intensity's scale) and the sensor scale
+    lambda d (mm^2: the window's x reads the field at x / (lambda d)).
     A folded read stands for many (wavelength, sensor position) pairs: their weights summed, their
     scale averaged (it varies by d / u times the bin's relative width, below 2e-4)."""
     k: int
     w: np.ndarray
     wi: np.ndarray
     scale_mm2: float
-    d_mm: float
 
 
 @dataclass(frozen=True)
@@ -113,8 +112,7 @@ class Quadrature:
     channels: int
     depths: int
     shared: bool
-    folded: bool = False  # the spectrum's fine samples folded into the psi grid
-    stats: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)  # counts, and "folded": the spectrum folded into the psi grid
 
     def reads(self, li: int) -> list[tuple[int, Read]]:
         """(node index, read) of wavelength li in walk order."""
@@ -130,7 +128,7 @@ class Quadrature:
 
 def _read(k: int, w: np.ndarray, lam_nm: float, d_mm: float) -> Read:
     lamd = lam_nm * 1e-6 * d_mm
-    return Read(k, w, w / lamd**2, lamd, d_mm)
+    return Read(k, w, w / lamd**2, lamd)
 
 
 def object_distances_mm(depths_m, sweep_end_mm: float) -> list[float]:
@@ -161,7 +159,7 @@ def _sweep_count(spectra, sweep_mm, settings, aperture_radius_mm) -> int:
 
 def folds(spectra, settings, optic) -> bool:
     """Whether the shared grid folds these spectra's fine samples into psi (psf/optic.py)."""
-    return bool(getattr(settings, "fold_spectrum", False)) and all(sp.continuous for sp in spectra) \
+    return bool(settings.fold_spectrum) and all(sp.continuous for sp in spectra) \
         and hasattr(optic, "equivalent_psi")
 
 
@@ -179,8 +177,8 @@ def fine_weights(spectra, lams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _fold(optic, u_mm, sweep_mm, n_d, lam_i, fl, wf, psi0, h):
     """One depth's reads of one propagated wavelength: every fine sample (weights wf (F, C)) and
     sweep sub-sample mapped to its equivalent psi at lam_i and spread on the psi grid by hat
-    functions. Returns node indices j and per node: weights (C,), weights / (lambda d)^2, mean
-    lambda d and mean d (weighted by the channels' summed weights)."""
+    functions. Returns node indices j and per node: weights (C,), weights / (lambda d)^2 and the
+    mean lambda d (weighted by the channels' summed weights)."""
     d1, d2 = float(sweep_mm[0]), float(sweep_mm[1])
     inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
     K = 64 * n_d
@@ -197,7 +195,6 @@ def _fold(optic, u_mm, sweep_mm, n_d, lam_i, fl, wf, psi0, h):
     hat = np.concatenate([(1 - f).ravel(), f.ravel()])
     base = np.tile((rho[None, :] * np.ones((len(fl), 1))).ravel(), 2) * hat
     lamd = np.tile((fl[:, None] * 1e-6 * d[None, :]).ravel(), 2)
-    dd = np.tile(np.broadcast_to(d[None, :], (len(fl), K)).ravel(), 2)
     C = wf.shape[1]
     A = np.zeros((n, C))
     B = np.zeros((n, C))
@@ -209,8 +206,7 @@ def _fold(optic, u_mm, sweep_mm, n_d, lam_i, fl, wf, psi0, h):
     T = np.bincount(idx, tot, minlength=n)
     keep = T > 0
     S = np.bincount(idx, tot * lamd, minlength=n)[keep] / T[keep]
-    Dm = np.bincount(idx, tot * dd, minlength=n)[keep] / T[keep]
-    return np.arange(lo, lo + n)[keep], A[keep], B[keep], S, Dm
+    return np.arange(lo, lo + n)[keep], A[keep], B[keep], S
 
 
 def shared_grid(spectra, depths_m, sweep_mm, settings, optic) -> Quadrature:
@@ -233,8 +229,8 @@ def shared_grid(spectra, depths_m, sweep_mm, settings, optic) -> Quadrature:
                 sel = owner == li
                 if not sel.any():
                     continue
-                for j, a, b, sc, dm in zip(*_fold(optic, u_mm, sweep_mm, n_d, lam, fl[sel], Wf[sel], psi0, h)):
-                    reads.setdefault(int(j), []).append(Read(k, a, b, float(sc), float(dm)))
+                for j, a, b, sc in zip(*_fold(optic, u_mm, sweep_mm, n_d, lam, fl[sel], Wf[sel], psi0, h)):
+                    reads.setdefault(int(j), []).append(Read(k, a, b, float(sc)))
             else:
                 for j, w, d in zip(*sweep_nodes(u_mm, sweep_mm, n_d)):
                     reads.setdefault(int(j), []).append(_read(k, W[li] * w, lam, float(d)))
@@ -242,7 +238,7 @@ def shared_grid(spectra, depths_m, sweep_mm, settings, optic) -> Quadrature:
     n_nodes = sum(len(n) for n in per_lambda)
     stats = {"wavelengths": len(lams), "nodes": n_nodes, "propagations": n_nodes, "folded": folded,
              "pairs_unshared": sum(len(sp.wavelengths_nm) for sp in spectra) * len(u) * n_d}
-    return Quadrature(lams, tuple(per_lambda), d_ref, len(spectra), len(u), True, folded, stats)
+    return Quadrature(lams, tuple(per_lambda), d_ref, len(spectra), len(u), True, stats)
 
 
 def per_pair_grid(spectra, depths_m, sweep_mm, settings, aperture_radius_mm: float) -> Quadrature:
@@ -262,4 +258,4 @@ def per_pair_grid(spectra, depths_m, sweep_mm, settings, aperture_radius_mm: flo
     n_nodes = sum(len(n) for n in per_lambda)
     stats = {"wavelengths": len(lams), "nodes": n_nodes, "propagations": n_nodes, "folded": False,
              "pairs_unshared": n_nodes}
-    return Quadrature(lams, tuple(per_lambda), float(np.mean(ds)), len(spectra), len(u), False, False, stats)
+    return Quadrature(lams, tuple(per_lambda), float(np.mean(ds)), len(spectra), len(u), False, stats)

@@ -37,7 +37,7 @@ class RadialGrid:
         self.r_sub = r_sub
         self.w_sub = r_sub / r_sub.sum(axis=1, keepdims=True)  # area weights within an annulus
         self._lens_phase: dict = {}  # (optic, wavelength) -> lens phase at the sub-annuli
-        self._j0: dict = {}
+        self._kernels: dict = {}  # (len(q), q max) -> annulus_kernel, kept between wavelengths
 
     def lens_phase(self, optic, wavelength_nm: float) -> np.ndarray:
         """The lens phase at the sub-annuli: the same for every depth and sensor position."""
@@ -91,7 +91,7 @@ def hankel_profiles(grid: RadialGrid, fields: np.ndarray, q: np.ndarray) -> np.n
     """|sum_i t_i K_i(q_j)|^2 for every row of *fields* (n, annuli): (n, len(q)), K the exact
     transform of each annulus (``annulus_kernel``)."""
     key = (len(q), float(q[-1]))
-    J = grid._j0.get(key)
+    J = grid._kernels.get(key)
     if J is None and grid.n * len(q) > KERNEL_CACHE_MAX:  # a wide window: the kernel in slices, not kept
         out = np.empty((fields.shape[0], len(q)))
         step = max(1, KERNEL_CACHE_MAX // (4 * grid.n))
@@ -100,7 +100,7 @@ def hankel_profiles(grid: RadialGrid, fields: np.ndarray, q: np.ndarray) -> np.n
             out[:, a:a + step] = U.real**2 + U.imag**2
         return out
     if J is None:
-        J = grid._j0[key] = annulus_kernel(grid.edges, q)
+        J = grid._kernels[key] = annulus_kernel(grid.edges, q)
     U = fields @ J
     return U.real**2 + U.imag**2
 

@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from ..errors import ConfigError
+from .quadrature import fine_weights, folds, wavelength_weights
 from .settings import PSFSettings
 from .spectrum import ChannelSpectrum
 
@@ -54,18 +55,20 @@ def check_sampling(optic, settings: PSFSettings, spectra, depths_m, sweep_mm,
     if isinstance(spectra, ChannelSpectrum):
         spectra = [spectra]
     R = optic.aperture_radius_mm
-    folded = getattr(settings, "fold_spectrum", False) and hasattr(optic, "equivalent_psi") and all(s.continuous for s in spectra)
+    d = np.atleast_1d(sweep_mm).astype(float)
+    # the engine folds the spectrum only on the shared grid of a sweep (psf/quadrature.py)
+    folded = settings.share and d.size == 2 and d[1] > d[0] and folds(spectra, settings, optic)
     lam_min_nm = min(min(s.fine_nm if folded else s.wavelengths_nm) for s in spectra)  # folded reads: every fine sample
     lam_min = lam_min_nm * 1e-6
-    d = np.atleast_1d(sweep_mm).astype(float)
     d_ref = float(d.mean())
     u = np.array([np.inf if not math.isfinite(x) else x * 1e3 for x in depths_m])
     P = np.concatenate([1 / uu + 1 / d for uu in u])
     if folded:
         # the folded grid reaches the equivalent psi of every fine sample at its bin's wavelength
-        ratios = [np.asarray(s.wavelengths_nm)[np.abs(np.subtract.outer(s.fine_nm, s.wavelengths_nm)).argmin(1)]
-                  / np.asarray(s.fine_nm) for s in spectra]
-        P = np.concatenate([optic.equivalent_psi(P, 1.0, r) for r in (min(r.min() for r in ratios), max(r.max() for r in ratios))])
+        lams, _ = wavelength_weights(spectra)
+        fl, _, owner = fine_weights(spectra, lams)
+        ratio = np.asarray(lams)[owner] / fl
+        P = np.concatenate([optic.equivalent_psi(P, 1.0, r) for r in (ratio.min(), ratio.max())])
     dP = np.abs(P - 1 / d_ref).max()
     notes = []
     # residual defocus chirp at the rim must be sampled (2D: per pupil sample; radial: per annulus)
