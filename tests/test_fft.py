@@ -34,8 +34,21 @@ def backend(request, device):
     return fft.get_backend(device, request.param)
 
 
+def _vkfft_refuses(backend, device, shape) -> bool:
+    """VkFFT on a CPU runtime refuses lengths with a prime factor above 13 (31 here): it was wrong
+    about every other run there. True (and the refusal checked) where it applies."""
+    if backend.name != "vkfft" or not device.info.is_cpu or all(fft._largest_prime(n) <= 13 for n in shape[-2:]):
+        return False
+    x = cla.zeros(device.queue, shape, np.complex64)
+    with pytest.raises(FFTError, match="prime factor above 13"):
+        backend.fft2(x)
+    return True
+
+
 @pytest.mark.parametrize("shape", SHAPES)
 def test_c2c_against_numpy(backend, device, shape):
+    if _vkfft_refuses(backend, device, shape):
+        return
     rng = np.random.default_rng(1)
     x = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)).astype(np.complex64)
     xd = cla.to_device(device.queue, x)
@@ -49,6 +62,8 @@ def test_c2c_against_numpy(backend, device, shape):
 
 @pytest.mark.parametrize("shape", SHAPES)
 def test_r2c_c2r_against_numpy(backend, device, shape):
+    if _vkfft_refuses(backend, device, shape):
+        return
     rng = np.random.default_rng(2)
     x = rng.standard_normal(shape).astype(np.float32)
     xd = cla.to_device(device.queue, x)

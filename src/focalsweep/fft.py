@@ -358,6 +358,12 @@ class VkFFT(FFTBackend):
         key = (tuple(shape), np.dtype(dtype).str, r2c, inplace)
         app = self._apps.get(key)
         if app is None:
+            big = [n for n in shape[-2:] if _largest_prime(int(n)) > VKFFT_CPU_MAX_PRIME]
+            if big and self.device.info.is_cpu:
+                raise FFTError(
+                    f"VkFFT on a CPU OpenCL runtime gave wrong results about every other run for lengths with a prime "
+                    f"factor above {VKFFT_CPU_MAX_PRIME} (measured: 31, on PoCL and Intel's runtime); {tuple(shape)} has "
+                    f"{big}: pad to fft.fast_shape(shape, 'vkfft') (the solver and the PSF engine do) or use the host backend.")
             app = self._vko.VkFFTApp(
                 tuple(shape), np.dtype(dtype), queue=self.queue, ndim=2, norm=1,
                 r2c=r2c, inplace=inplace,
@@ -390,6 +396,18 @@ class VkFFT(FFTBackend):
         app = self._app(shape, _real_of(X.dtype), r2c=True, inplace=False)
         app.ifft(X if destroy_input else X.copy(), out_)  # VkFFT may overwrite a C2R input
         return out_
+
+
+VKFFT_CPU_MAX_PRIME = 13  # VkFFT's own radix kernels; above, its Rader/Bluestein path
+
+
+def _largest_prime(n: int) -> int:
+    p, big = 2, 1
+    while p * p <= n:
+        while n % p == 0:
+            big, n = p, n // p
+        p += 1
+    return max(big, n)
 
 
 _CLASSES = {"host": HostFFT, "vkfft": VkFFT, "reikna": ReiknaFFT}
