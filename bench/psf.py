@@ -1,7 +1,13 @@
 """PSF engine benchmark: cost per PSF and per table against a numpy reference of the same
 physics, measured in the same run, and what each accuracy knob costs in time.
 
-    python bench/psf.py [--device PATTERN] [--quick] [--full] [--out bench/results]
+    python bench/psf.py [--device PATTERN] [--quick] [--full] [--peers] [--out bench/results]
+
+``--peers`` (``--peers-only``: only that) runs the four workloads of the 2D path against hcipy
+(``pip install hcipy``, the ``bench`` extra) and a numpy complex64 matrix DFT in the same run: an
+ideal f/6.25 50 mm lens, pupil N^2 point-sampled, onto a window at 6.45 um with 3 Gauss-Legendre
+nodes per pixel side (every contender computes the field at the same nodes and sums the same
+weights, so all agree to float32 rounding), pupil synthesis included, medians of interleaved runs.
 
 ``--full`` adds the issue's full novem-focal table (3 channels, broadband 31 wavelengths, 21 sweep
 samples, 11 depths, 256 px at 6.45 um; about 4 minutes on 2 cores) beside the numpy reference of
@@ -46,21 +52,26 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smaller tables (for a smoke run)")
     ap.add_argument("--full", action="store_true", help="also the full-size novem-focal table")
     ap.add_argument("--full-only", action="store_true", help="only the full-size table (written to psf-full-*.md)")
+    ap.add_argument("--peers", action="store_true", help="also the 2D path against hcipy and a numpy MFT")
+    ap.add_argument("--peers-only", action="store_true", help="only that (written to psf-peers-*.md)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
     dev = select_device(args.device)
     print(f"device: {dev.describe()}")
     tag = dev.info.file_tag
-    if args.full_only:
-        L = full_table(dev)
-        args.out.mkdir(parents=True, exist_ok=True)
-        path = args.out / f"psf-full-{tag}.md"
-        write_text_atomic(path, "\n".join([f"# PSF engine, full table — {dev.info.device_name}", "",
-                                    f"- date {_dt.date.today()}; focalsweep {__version__}; numpy {np.__version__}",
-                                    f"- device: {dev.describe()}", "- command: `python bench/psf.py --full-only`"] + L) + "\n")
-        print(f"wrote {path}")
-        return
-    L = []
+    for flag, section, name, title in ((args.full_only, full_table, "full", "full table"),
+                                       (args.peers_only, peers, "peers", "against its peers")):
+        if flag:  # one section alone, in its own file
+            L = section(dev)
+            args.out.mkdir(parents=True, exist_ok=True)
+            path = args.out / f"psf-{name}-{tag}.md"
+            write_text_atomic(path, "\n".join([f"# PSF engine, {title} — {dev.info.device_name}", "",
+                                                f"- date {_dt.date.today()}; focalsweep {__version__}; numpy {np.__version__}",
+                                                f"- device: {dev.describe()}", f"- command: `python bench/psf.py --{name}-only`"] + L)
+                              + "\n")
+            print(f"wrote {path}")
+            return
+    L = peers(dev) if args.peers else []
     mono = ChannelSpectrum("g", (550.0,), (1.0,))
     novem = DOEOptic(novem_focal())
     tri = DOEOptic(tri_focal())
@@ -178,6 +189,96 @@ def full_table(dev) -> list[str]:
     return ["", "## The full novem-focal table (3 ch, broadband 31 λ, 21 sweep samples, 11 depths, 256² at 6.45 µm, "
             "pupil 1024² × 4²)", "", "Target on this CPU: ≤ 5 min.", "",
             "| table | ours | numpy float64 reference | ratio |", "|---|---|---|---|"] + out
+
+
+PEER_WORKLOADS = (  # (label, wavelengths nm, pupil N, window px, sweep positions)
+    ("1 λ, 1024² pupil → 256²", (550.0,), 1024, 256, 1),
+    ("1 λ, 4096² pupil → 256²", (550.0,), 4096, 256, 1),
+    ("9 λ (500–600 nm), 1024² → 256²", tuple(np.linspace(500.0, 600.0, 9)), 1024, 256, 1),
+    ("21 sweep positions, 1024² → 128²", (550.0,), 1024, 128, 21),
+)
+
+
+def peer_psf(kind, lens, lams, N, M, ds, wd, u_mm, d_ref, OS=3, pitch_um=6.45):
+    """The same physics as the engine's 2D path with hcipy or numpy: the pupil point-sampled (lens
+    + the sensor sphere at d_ref, reduced mod 2 pi in float64), the residual defocus chirp, the
+    matrix DFT onto the Gauss-Legendre nodes of every pixel (complex64), the weighted node sum."""
+    import math
+
+    from focalsweep.psf.propagate import chirp, pixel_rule
+
+    R = lens.aperture_radius_mm
+    xi = (np.arange(N) + 0.5) * (2 * R / N) - R
+    X, Y = np.meshgrid(xi, xi)
+    r2 = X * X + Y * Y
+    sphere = r2 / (np.sqrt(r2 + d_ref**2) + d_ref)
+    base = lens.lens_base(X, Y)
+    g, om = pixel_rule(OS)
+    xf = (((np.arange(M) - M // 2)[:, None] + 0.5 * g[None, :]) * pitch_um * 1e-3).ravel()
+    out = np.zeros((M, M))
+    for lam in lams:
+        k = 2 * math.pi / (lam * 1e-6)
+        t = np.where(r2 <= R * R, np.exp(1j * np.mod(lens.phase_from_base(base, lam) + k * sphere, 2 * math.pi)), 0)
+        t = t.astype(np.complex64)
+        for d, w in zip(ds, wd):
+            c = chirp(xi, 1 / u_mm + 1 / d - 1 / d_ref, lam, np.complex64)
+            if kind == "numpy":
+                B = (np.exp(-1j * np.mod(2 * math.pi * np.outer(xi, xf) / (lam * 1e-6 * d), 2 * math.pi)) * c[:, None])
+                B = B.astype(np.complex64)
+                F = B.T @ (t @ B)
+            else:
+                import hcipy
+
+                gi = hcipy.CartesianGrid(hcipy.SeparatedCoords([xi, xi]))
+                uo = 2 * math.pi * xf / (lam * 1e-6 * d)
+                go = hcipy.CartesianGrid(hcipy.SeparatedCoords([uo, uo]))
+                mft = hcipy.MatrixFourierTransform(gi, go)
+                F = np.asarray(mft.forward(hcipy.Field((t * np.outer(c, c)).ravel(), gi))).reshape(len(xf), len(xf))
+            inten = (F.real**2 + F.imag**2).reshape(M, OS, M, OS)
+            out += w / len(lams) / (lam * 1e-6 * d) ** 2 * np.einsum("iajb,a,b->ij", inten, om, om)
+    return out / out.sum()
+
+
+def peers(dev) -> list[str]:
+    """The 2D path against hcipy and a numpy complex64 MFT on the issue's four workloads."""
+    from focalsweep.psf.optic import IdealLens
+    from focalsweep.psf.quadrature import sweep_positions
+    from focalsweep.timing import interleaved
+
+    try:
+        import hcipy  # noqa: F401
+    except ImportError:
+        return ["", "## Against the peers", "", "hcipy is not installed (`pip install hcipy`): section skipped."]
+    lens = IdealLens(50.0, 8.0)
+    U, sweep = 3000.0, (50.75, 51.25)
+    out = ["", "## The 2D path against its peers (ideal f/6.25 lens, 3 Gauss-Legendre nodes per pixel side, pupil synthesis "
+           "included; medians of interleaved runs)", "",
+           "| workload | ours, pupil 1² | ours, pupil 4² sub-samples | ours 4² / 1² | numpy complex64 MFT | hcipy MFT | "
+           "best peer / ours | rel. L2 ours–numpy | rel. L2 hcipy–numpy |", "|---|---|---|---|---|---|---|---|---|"]
+    for label, lams, N, M, n_d in PEER_WORKLOADS:
+        ds, wd = sweep_positions(sweep, n_d) if n_d > 1 else (np.array([51.0]), np.array([1.0]))
+        sp = ChannelSpectrum("g", lams, tuple([1.0 / len(lams)] * len(lams)))
+
+        def ours(S):
+            st = PSFSettings(method="2d", pupil_n=N, subsamples=S, oversample=3, allow_coarse=True, sweep_samples=n_d,
+                             wavelength_samples=len(lams), fold_spectrum=False)
+            # a new engine per call: its pupil and factors are built inside the timing, as the peers' are
+            return lambda: PSFEngine(lens, settings=st, device=dev).entry(sp, U / 1e3, sweep if n_d > 1 else 51.0, pitch_um=6.45,
+                                                                          window_px=M).psf
+
+        d_ref = float(np.mean(ds))
+        runs = {"ours1": ours(1), "ours4": ours(4),
+                "numpy": lambda: peer_psf("numpy", lens, lams, N, M, ds, wd, U, d_ref),
+                "hcipy": lambda: peer_psf("hcipy", lens, lams, N, M, ds, wd, U, d_ref)}
+        res = {k: f() for k, f in runs.items()}
+        st = interleaved(runs, 1 if N > 2048 else 3, warmup=False)
+        t = {k: v["median_s"] for k, v in st.items()}
+        rel = lambda a, b: float(np.linalg.norm(res[a] - res[b]) / np.linalg.norm(res[b]))  # noqa: E731
+        best = min(t["numpy"], t["hcipy"])
+        out.append(f"| {label} | {t['ours1']:.3f} s | {t['ours4']:.3f} s | {t['ours4'] / t['ours1']:.2f}× | {t['numpy']:.3f} s | "
+                   f"{t['hcipy']:.3f} s | {best / t['ours1']:.2f}× | {rel('ours1', 'numpy'):.1e} | {rel('hcipy', 'numpy'):.1e} |")
+        print(out[-1], flush=True)
+    return out
 
 
 def sp_for(spec, st):

@@ -1,5 +1,5 @@
 /* focalsweep: shared OpenCL definitions.
- * FS_FP64 (0/1) is set by the host (device.py) from the chosen precision. */
+ * FS_FP64 (0/1) is set by the host (device.py) from the chosen precision, FS_HAS_FP64 from the device. */
 #ifndef FOCALSWEEP_COMMON_H
 #define FOCALSWEEP_COMMON_H
 
@@ -16,6 +16,18 @@ typedef double8 real8_t;
 typedef float real_t;
 typedef float2 cplx_t;
 typedef float8 real8_t;
+#endif
+
+/* exact_t: the widest real the device has (FS_HAS_FP64, set by the host from the device), for the
+ * few decisions a float32 kernel must take as the float64 host does (which side of a sector edge
+ * a pupil sub-sample lies on) */
+#if FS_FP64 || FS_HAS_FP64
+#if defined(cl_khr_fp64) && !FS_FP64
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#endif
+typedef double exact_t;
+#else
+typedef float exact_t;
 #endif
 
 /* sn = sin(x), cs = cos(x). sincos is 1.65x faster than cos + sin on PoCL (same on Intel); the host

@@ -4,12 +4,17 @@
  * 1. pupil_average: the area-averaged complex pupil field of one wavelength, from sub-sample
  *    phases that the host reduced mod 2 pi in float64 (lens + spherical phases), inside the
  *    circular aperture: t[j, i] = mean over the S x S sub-samples of exp(i phase).
+ *    pupil_synth: the same average with the phases computed per sub-sample on the device (the
+ *    built-in optics: an ideal lens, DOEs of rings and sectors), from a separable paraxial part the
+ *    host reduced in float64 and small remainders.
  * 2. cgemm: C = A B for complex matrices, tiled through local memory (the matrix DFT onto the
  *    sensor window: T = t Bx, then F = By T).
  * 3. chirp_factors / accumulate_scaled: the shared-propagation path (one field per wavelength and
  *    psi = 1/u + 1/d node): DFT factors at d_ref times a residual chirp, and the pixel integral
  *    of the intensity (a Gauss-Legendre rule per pixel; the field is computed at its nodes, read
  *    magnified by d_ref / d, bilinear between nodes) into every channel at once (a weights buffer).
+ *    spread: the gridding pass that decimates the chirped pupil to the band the window sees (twice,
+ *    once per axis), so the matrix DFT runs on a coarse grid.
  * 4. chirp_pad: the same node through a zero-padded FFT instead (large windows), read back by
  *    accumulate_scaled with WRAP = 1 and the FFT's pitch.
  */
@@ -45,6 +50,139 @@ __kernel void pupil_average(__global const real_t *phase, __global cplx_t *t, co
     t[(size_t)j * N + i] = acc * ((real_t)1 / (real_t)(S * S));
 }
 
+/* pupil_synth: the same area average, the sub-sample phases computed here (no host arrays of
+ * N S x N S). The phase of sub-sample (r, c) is q[c] + q[r] + w(r^2) + the DOE level's phase:
+ * eq = exp(i q) (N S,): the separable paraxial part pi x^2 (1/d - P) / lambda, its phase reduced mod
+ *    2 pi in float64 by the host (P: an ideal lens's power, 0 for a DOE);
+ * w: the non-paraxial remainder of the sensor sphere at d and of an ideal lens of focal length fi
+ *    (fi = 0: none), k r^4 (1 / (2 fi (s_f + fi)^2) - 1 / (2 d (s_d + d)^2)), s = sqrt(r^2 + f^2)
+ *    (no cancellation); smooth (at most a few rad over the aperture, 0.02 rad over a sample), so it
+ *    is taken at the sample's centre and its change over the sample to second order;
+ * elev[g L + l] = exp(i a h_full(g) l / L): the phase of level l of region g (the host: float64).
+ * Sub-sample (r, c) sits at (mx, my) h, mx = 2 c + 1 - N S, h = half the sub-sample pitch, so r^2 =
+ * m2 h^2 with the integer m2 = mx^2 + my^2 exact: every edge (the rim, ring edges, DOE level edges)
+ * is an integer threshold on m2 that the host computed in float64, so a sub-sample's side of an edge
+ * is decided exactly, as on the host (float32 r^2 misplaced about 1e-4 of them).
+ * DOE (n_rings > 0): the ring from ring_thr (the outer edges of rings 0..n_rings-2), the sector from
+ * atan2 rotated by twist per ring (per sample where its four corners agree for every ring, else per
+ * sub-sample), region g = ring * n_sectors + sector; zone[4 g ..] = (offset of its focus's level-edge
+ * thresholds in thr, their count, focal length mm, L / (p lambda_i) per mm). The number n of level
+ * edges reached (m2 >= thr[j]) is estimated from psi L / p and corrected on the thresholds, then
+ * followed along the row of sub-samples; the level is L - 1 - n mod L (floor(frac(-psi / p) L), as
+ * LensDesign.level_of). par: h, k, d, fi (reals); ipar: NS^2 (the rim), L; par_twist: the twist (exact_t). */
+#define PS_MAX_RINGS 8
+
+inline real_t ps_remainder(const real_t r2, const real_t k, const real_t d, const real_t fi, real_t *slope) {
+    /* w(r2) and dw/dr2 */
+    const real_t sd = sqrt(r2 + d * d), ad = sd + d;
+    real_t w = -k * r2 * r2 / (2 * d * ad * ad);
+    real_t g = -k * r2 * (2 * ad - r2 / sd) / (2 * d * ad * ad * ad);
+    if (fi > 0) {
+        const real_t sf = sqrt(r2 + fi * fi), af = sf + fi;
+        w += k * r2 * r2 / (2 * fi * af * af);
+        g += k * r2 * (2 * af - r2 / sf) / (2 * fi * af * af * af);
+    }
+    *slope = g;
+    return w;
+}
+
+inline int ps_sector(const exact_t th0, const int ring, const exact_t twist, const int n_sectors) {
+    /* th0 = atan2(y, x), in the widest precision the device has (a sub-sample on an edge, e.g. the
+     * diagonal of a 45 degree twist, then falls on the side the float64 host puts it) */
+    const exact_t two_pi = (exact_t)6.283185307179586;
+    exact_t th = th0 - twist * ring;
+    th -= two_pi * floor(th / two_pi);
+    return min((int)(th * n_sectors / two_pi), n_sectors - 1);
+}
+
+inline int ps_levels_reached(const int m2, const real_t r2, __global const real_t *zone, __global const int *thr, const int g) {
+    const int off = (int)zone[4 * g], cnt = (int)zone[4 * g + 1];
+    const real_t f = zone[4 * g + 2];
+    int n = clamp((int)floor(r2 / (sqrt(r2 + f * f) + f) * zone[4 * g + 3]), 0, cnt);
+    while (n > 0 && m2 < thr[off + n - 1]) --n;
+    while (n < cnt && m2 >= thr[off + n]) ++n;
+    return n;
+}
+
+__kernel void pupil_synth(__global cplx_t *t, __global const cplx_t *eq, __global const real_t *par,
+                          __global const int *ipar, __global const int *ring_thr, __global const real_t *zone,
+                          __global const cplx_t *elev, __global const int *thr, __global const exact_t *par_twist,
+                          const int N, const int S, const int n_rings, const int n_sectors) {
+    const int i = get_global_id(0), j = get_global_id(1);
+    const real_t h = par[0], k = par[1], d = par[2], fi = par[3];
+    const int rim = ipar[0], L = ipar[1];
+    const int NS = N * S;
+    const exact_t twistx = par_twist[0];
+    /* the sample's centre and the remainder there */
+    const int mxc = S * (2 * i + 1) - NS, myc = S * (2 * j + 1) - NS;
+    const int m2c = mxc * mxc + myc * myc;
+    const real_t h2 = h * h, r2c = (real_t)m2c * h2, dr = (real_t)(4 * S * S) * h2;
+    real_t slope, s_lo = 0, s_hi = 0;
+    const real_t wc = ps_remainder(r2c, k, d, fi, &slope);
+    if (S > 1) {  /* one sub-sample sits at the centre: no change to follow */
+        ps_remainder(r2c + dr, k, d, fi, &s_hi);
+        ps_remainder(fmax(r2c - dr, (real_t)0), k, d, fi, &s_lo);
+    }
+    const real_t curv = (s_hi - s_lo) / (r2c + dr - fmax(r2c - dr, (real_t)0));  /* d2w / dr2^2 */
+    /* the sector of every ring, where the sample's four corners agree on it */
+    int sec[PS_MAX_RINGS];
+    for (int e = 0; e < PS_MAX_RINGS; ++e) sec[e] = 0;
+    int uniform = 1;
+    if (n_rings > 0 && n_sectors > 1) {
+        uniform = n_rings <= PS_MAX_RINGS && S > 1;  /* one sub-sample: its own atan2 is cheaper */
+        if (uniform) {
+            const exact_t t0 = atan2((exact_t)(myc - S), (exact_t)(mxc - S)), t1 = atan2((exact_t)(myc - S), (exact_t)(mxc + S));
+            const exact_t t2 = atan2((exact_t)(myc + S), (exact_t)(mxc - S)), t3 = atan2((exact_t)(myc + S), (exact_t)(mxc + S));
+            for (int e = 0; e < n_rings && uniform; ++e) {
+                const int s0 = ps_sector(t0, e, twistx, n_sectors);
+                sec[e] = s0;
+                uniform = s0 == ps_sector(t1, e, twistx, n_sectors) && s0 == ps_sector(t2, e, twistx, n_sectors)
+                       && s0 == ps_sector(t3, e, twistx, n_sectors);
+            }
+        }
+    }
+    cplx_t acc = (cplx_t)(0, 0);
+    for (int aa = 0; aa < S; ++aa) {
+        const int r = j * S + aa;
+        const int my = 2 * r + 1 - NS;
+        const cplx_t er = eq[r];
+        cplx_t row = (cplx_t)(0, 0);
+        int g_prev = -1, n = 0;
+        for (int b = 0; b < S; ++b) {
+            const int c = i * S + b;
+            const int mx = 2 * c + 1 - NS;
+            const int m2 = mx * mx + my * my;
+            if (m2 <= rim) {
+                const real_t dr2 = (real_t)(m2 - m2c) * h2;
+                const real_t e = dr2 * (slope + (real_t)0.5 * curv * dr2); /* the remainder's change, |e| < 0.05 */
+                cplx_t v = c_mul(eq[c], (cplx_t)(1 - e * e / 2, e - e * e * e / 6));
+                if (n_rings > 0) {
+                    int ring = 0;
+                    for (int q = 0; q < n_rings - 1; ++q) ring += m2 >= ring_thr[q];
+                    const int sector = n_sectors == 1 ? 0 : uniform ? sec[ring]
+                                     : ps_sector(atan2((exact_t)my, (exact_t)mx), ring, twistx, n_sectors);
+                    const int g = ring * n_sectors + sector;
+                    const real_t r2 = (real_t)m2 * h2;
+                    if (g != g_prev) {
+                        n = ps_levels_reached(m2, r2, zone, thr, g);
+                        g_prev = g;
+                    } else {
+                        const int off = (int)zone[4 * g], cnt = (int)zone[4 * g + 1];
+                        while (n > 0 && m2 < thr[off + n - 1]) --n;
+                        while (n < cnt && m2 >= thr[off + n]) ++n;
+                    }
+                    v = c_mul(v, elev[g * L + (L - 1 - n % L)]);
+                }
+                row += v;
+            }
+        }
+        acc += c_mul(row, er);
+    }
+    real_t cs, sn;
+    FS_SINCOS_OF(wc, sn, cs);
+    t[(size_t)j * N + i] = c_mul(acc, (cplx_t)(cs, sn)) * ((real_t)1 / (real_t)(S * S));
+}
+
 /* C (M x N) = A (M x K) B (K x N), complex, row-major. Global size rounded up to TILE. */
 __kernel void cgemm(__global const cplx_t *A, __global const cplx_t *B, __global cplx_t *C,
                     const int M, const int N, const int K) {
@@ -72,6 +210,24 @@ __kernel void chirp_factors(__global const cplx_t *D, __global const cplx_t *c, 
     const cplx_t v = c_mul(c[k], D[(size_t)k * MF + x]);
     Bx[(size_t)k * MF + x] = v;
     ByT[(size_t)x * N + k] = v;
+}
+
+/* spread: one pass of the gridding that decimates the chirped pupil onto a coarse grid (the matrix
+ * DFT then runs on it; GriddedDFT in propagate.py): out[m, r] = sum_tau W[m T + tau] c[s_m + tau]
+ * in[r, s_m + tau] for coarse m < Mc and rows r < Rn of in (Rn x Nin, row-major); W are the
+ * kernel's weights at the fine samples in coarse m's support, starting at s_m = start[m] (zero
+ * past the fine grid). Applied to the pupil (rows: fine y) and then to its result (rows: coarse x),
+ * it gives the coarse (y, x) grid. Global size (Mc, Rn). */
+__kernel void spread(__global const cplx_t *in, __global const cplx_t *c, __global const real_t *W,
+                     __global const int *start, __global cplx_t *out, const int Nin, const int Rn, const int T) {
+    const int m = get_global_id(0), r = get_global_id(1);
+    const int s0 = start[m];
+    cplx_t acc = (cplx_t)(0, 0);
+    for (int tau = 0; tau < T; ++tau) {
+        const int j = s0 + tau;
+        acc += W[(size_t)m * T + tau] * c_mul(c[j], in[(size_t)r * Nin + j]);
+    }
+    out[(size_t)m * Rn + r] = acc;
 }
 
 #ifndef WRAP

@@ -12,7 +12,7 @@ import pytest
 import scipy.special as sps
 
 from focalsweep.errors import ConfigError
-from focalsweep.optics.doe import single_fresnel, tri_focal
+from focalsweep.optics.doe import novem_focal, single_fresnel, tri_focal
 from focalsweep.optics.materials import refractive_index
 from focalsweep.psf.engine import PSFEngine
 from focalsweep.psf.metrics import depth_variation, min_otf, mtf50
@@ -196,12 +196,60 @@ def test_shared_propagation_matches_per_pair(method, device):
     extra = dict(pupil_n=512, subsamples=4) if method == "2d" else {}
     kw = dict(pitch_um=6.45, window_px=32)
     out = {}
-    for share in (False, True):
+    for share in (False, "always"):
         st = PSFSettings(method=method, sweep_samples=12, share=share, **extra)
         out[share] = PSFEngine(optic, settings=st, device=device).entry(MONO, 2.0, (50.75, 51.25), **kw)
-    rel = np.linalg.norm(out[True].psf - out[False].psf) / np.linalg.norm(out[False].psf)
+    rel = np.linalg.norm(out["always"].psf - out[False].psf) / np.linalg.norm(out[False].psf)
     assert rel < 0.005, rel
-    assert abs(out[True].energy_outside - out[False].energy_outside) < 1e-3
+    assert abs(out["always"].energy_outside - out[False].energy_outside) < 1e-3
+
+
+def test_sharing_declined_where_it_saves_little(device):
+    """One depth, one line: the psi grid has about as many nodes as sensor positions, so the engine
+    computes per pair (exact in d) unless told share="always"; a table over several depths shares."""
+    optic = DOEOptic(tri_focal())
+    st = PSFSettings(method="2d", pupil_n=128, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=6)
+    _, _, one = PSFEngine(optic, settings=st, device=device).entries([MONO], [2.0], (50.75, 51.25), pitch_um=6.45, window_px=16)
+    assert one.get("shared_declined") and one["propagations"] == one["pairs_unshared"] == 6
+    _, _, forced = PSFEngine(optic, settings=replace(st, share="always"), device=device).entries(
+        [MONO], [2.0], (50.75, 51.25), pitch_um=6.45, window_px=16)
+    assert not forced.get("shared_declined") and forced["propagations"] > 6
+    _, _, many = PSFEngine(optic, settings=st, device=device).entries([MONO], [2.0, 2.2, 2.5, 3.0, 3.5], (50.75, 51.25),
+                                                                      pitch_um=6.45, window_px=16)
+    assert not many.get("shared_declined") and many["propagations"] < 0.8 * many["pairs_unshared"]
+
+
+@pytest.mark.parametrize("optic,share,window", [(IdealLens(50.0, 8.0), True, 64), (DOEOptic(tri_focal()), "always", 24),
+                                                (DOEOptic(novem_focal()), "always", 40)], ids=["ideal", "tri-shared", "novem-shared"])
+def test_gridded_matrix_dft_matches_the_direct_one(device, optic, share, window):
+    """The pupil decimated to the window's band (ES kernel, deapodized) and the matrix DFT on the
+    coarse grid, against the matrix DFT on the full pupil: the same PSF to 1e-5 (the gridding's
+    error target; measured 1e-7 - 5e-7), per pair and on the shared grid (chirp and magnified reads)."""
+    out = {}
+    for grid in (False, True):
+        st = PSFSettings(method="2d", pupil_n=512, subsamples=1, allow_coarse=True, oversample=3, sweep_samples=5,
+                         share=share, grid=grid)
+        out[grid], _, _ = PSFEngine(optic, settings=st, device=device).entries([MONO], [2.0, 5.0], (50.75, 51.25),
+                                                                             pitch_um=6.45, window_px=window)
+    rel = np.linalg.norm(out[True] - out[False]) / np.linalg.norm(out[False])
+    assert rel < 1e-5, rel
+
+
+def test_spread_kernel(device):
+    """One gridding pass against numpy float64: out[m, r] = sum_tau W[m, tau] c[s_m + tau] in[r, s_m + tau]."""
+    rng = np.random.default_rng(3)
+    Rn, Nin, Mc, T = 7, 23, 9, 5
+    a = (rng.standard_normal((Rn, Nin)) + 1j * rng.standard_normal((Rn, Nin))).astype(np.complex64)
+    c = np.exp(1j * rng.uniform(0, 2 * np.pi, Nin)).astype(np.complex64)
+    W = rng.standard_normal((Mc, T)).astype(np.float32)
+    s0 = rng.integers(0, Nin - T + 1, Mc).astype(np.int32)
+    out = cla.empty(device.queue, (Mc, Rn), np.complex64)
+    device.kernel("propagate.cl", "spread")(device.queue, (Mc, Rn), None, cla.to_device(device.queue, a).data,
+                                            cla.to_device(device.queue, c).data, cla.to_device(device.queue, W).data,
+                                            cla.to_device(device.queue, s0).data, out.data, np.int32(Nin), np.int32(Rn), np.int32(T))
+    j = s0[:, None] + np.arange(T)[None, :]
+    ref = np.einsum("mt,mt,rmt->mr", W.astype(np.float64), c.astype(np.complex128)[j], a.astype(np.complex128)[:, j])
+    np.testing.assert_allclose(out.get(), ref, rtol=1e-5, atol=1e-5)
 
 
 def test_fft_transform_matches_matrix_dft(device):
@@ -213,7 +261,8 @@ def test_fft_transform_matches_matrix_dft(device):
     optic = DOEOptic(novem_focal())
     out = {}
     for how in ("mft", "fft"):
-        st = PSFSettings(method="2d", pupil_n=512, subsamples=2, allow_coarse=True, oversample=3, sweep_samples=6, transform=how)
+        st = PSFSettings(method="2d", pupil_n=512, subsamples=2, allow_coarse=True, oversample=3, sweep_samples=6, transform=how,
+                         share="always")
         eng = PSFEngine(optic, settings=st, device=device)
         out[how], _, _ = eng.entries([MONO], [2.0, 6.0], (50.75, 51.25), pitch_um=6.45, window_px=40)
         assert set(eng.transforms_used.values()) == {how}
@@ -375,6 +424,56 @@ def test_pupil_average_kernel(device):
     device.kernel("propagate.cl", "pupil_average")(device.queue, (N, N), None, cla.to_device(device.queue, phase).data,
                                                    t.data, np.int32(N), np.int32(S), np.float32(ds), np.float32(R), np.float32(R * R))
     np.testing.assert_allclose(t.get(), ref, atol=2e-6)
+
+
+def _numpy_pupil(optic, lam_nm, d_mm, N, S):
+    """The area-averaged pupil in float64 numpy from the optic's own phase, sub-sample by sub-sample."""
+    R = optic.aperture_radius_mm
+    ns = N * S
+    xs = (np.arange(ns) + 0.5) * (2 * R / ns) - R
+    X, Y = np.meshgrid(xs, xs)
+    r2 = X * X + Y * Y
+    ph = optic.phase_rad(X, Y, lam_nm) + 2 * np.pi / (lam_nm * 1e-6) * r2 / (np.sqrt(r2 + d_mm**2) + d_mm)
+    return (np.exp(1j * ph) * (r2 <= R * R)).reshape(N, S, N, S).mean(axis=(1, 3))
+
+
+@pytest.mark.parametrize("optic", [IdealLens(50.0, 8.0), DOEOptic(tri_focal()), DOEOptic(novem_focal()),
+                                   DOEOptic(novem_focal(sector_twist_deg=45.0, levels=8, phase_order=1))],
+                         ids=["ideal", "tri-focal", "novem-focal", "novem-twist45-8levels"])
+@pytest.mark.parametrize("N,S", [(64, 3), (128, 4), (256, 1)])
+def test_pupil_synth_kernel(device, optic, N, S):
+    """The device synthesis of the built-in optics (every level, ring and sector edge decided on
+    integer radii; the non-paraxial remainder to second order per sample) against the float64
+    numpy average of the optic's phase: below 1e-5 of the field (float32), the rim and every
+    edge included."""
+    from focalsweep.psf.propagate import Pupils
+
+    pupils = Pupils(optic, PSFSettings(method="2d", pupil_n=N, subsamples=S), device)
+    assert pupils.layout is not None
+    keep = np.ones((N, N), bool)
+    if not device.info.fp64 and getattr(optic, "design", None) and optic.design.fusion.sector_twist_deg % 90 == 45:
+        # without double precision, a sub-sample exactly on a 45-degree sector edge (the diagonals)
+        # may fall on the other side than the float64 host puts it: those samples are not compared
+        keep[np.eye(N, dtype=bool) | np.eye(N, dtype=bool)[::-1]] = False
+    for lam in (460.0, 551.3):
+        got = pupils.pupil(lam, 50.9).get()[keep]
+        ref = _numpy_pupil(optic, lam, 50.9, N, S)[keep]
+        assert np.linalg.norm(got - ref) / np.linalg.norm(ref) < 1e-5
+        assert np.abs(got - ref).max() < 2e-5
+
+
+def test_pupils_of_a_registered_scheme_come_from_host_phases(device):
+    """A fusion scheme registered from Python is unknown to the kernel: its pupils are averaged from
+    phases computed on the host, and agree with the same numpy average."""
+    from focalsweep.optics.doe import Focus, Fusion, LensDesign, register_scheme
+    from focalsweep.psf.propagate import Pupils
+
+    register_scheme("halves-test", lambda fusion, rho, theta: (theta > 0).astype(np.int64))
+    design = LensDesign("halves", (Focus(49.5, 550.0), Focus(50.5, 550.0)), Fusion("halves-test", n_rings=1, n_sectors=2))
+    pupils = Pupils(DOEOptic(design), PSFSettings(method="2d", pupil_n=64, subsamples=2), device)
+    assert pupils.layout is None
+    got = pupils.pupil(550.0, 51.0).get()
+    np.testing.assert_allclose(got, _numpy_pupil(DOEOptic(design), 550.0, 51.0, 64, 2), atol=2e-5)
 
 
 @pytest.mark.parametrize("shape", [(5, 7, 3), (33, 17, 40), (16, 16, 16)])

@@ -365,6 +365,9 @@ class Device:
         opts = [f"-I{kernel_dir()}"]
         fp64 = self.precision == "float64"
         opts.append(f"-DFS_FP64={1 if fp64 else 0}")
+        # double precision available (for the few exact decisions of float32 kernels, e.g. which side
+        # of a sector edge a pupil sub-sample lies on)
+        opts.append(f"-DFS_HAS_FP64={1 if self.info.fp64 else 0}")
         # Oclgrind's uninitialized-value check cannot follow sincos's private output pointer (it
         # stops with "Work item needed to access private memory"): cos and sin there instead
         opts.append(f"-DFS_SINCOS={0 if 'oclgrind' in self.info.platform_name.lower() else 1}")

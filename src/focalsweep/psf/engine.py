@@ -65,6 +65,10 @@ from .spectrum import ChannelSpectrum
 
 log = logging.getLogger("focalsweep.psf")
 
+# a sweep's entries share propagations only where that saves more than a fifth of them (else the
+# per-pair grid: as fast, and exact in the sensor positions)
+SHARE_PAYS = 0.8
+
 
 @dataclass
 class PSFEntry:
@@ -129,6 +133,13 @@ class PSFEngine:
         self.check(spectra, depths_m, sweep_mm, pitch_um, window_px)
         q = shared_grid(spectra, depths_m, sweep_mm, self.settings, self.optic)
         st = q.stats
+        if self.settings.share != "always" and not st["folded"] and st["propagations"] > SHARE_PAYS * st["pairs_unshared"]:
+            # sharing would save under a fifth of the propagations (one depth, few channels): one exact
+            # propagation per pair costs about as much and has none of the shared grid's error
+            log.info("PSF batch: the shared grid needs %d propagations for %d pairs: computed per pair instead",
+                     st["propagations"], st["pairs_unshared"])
+            q = per_pair_grid(spectra, depths_m, sweep_mm, self.settings, self.optic.aperture_radius_mm)
+            st = {**q.stats, "shared_declined": True}
         log.info("PSF batch: %d channels x %d depths, %d propagations over %d wavelengths (spectrum %s; "
                  "%d per pair with the spectrum as lines)", q.channels, q.depths, st["propagations"], st["wavelengths"],
                  "folded" if st["folded"] else "as lines", st["pairs_unshared"])
@@ -228,7 +239,17 @@ class PSFEngine:
         import pyopencl.array as cla
 
         from ..device import mapped
-        from .propagate import FFT_PATH_ERROR, Accumulator, MatrixDFT, PaddedFFT, chirp, choose_transform, device_rates, pixel_rule
+        from .propagate import (
+            FFT_PATH_ERROR,
+            Accumulator,
+            GriddedDFT,
+            MatrixDFT,
+            PaddedFFT,
+            chirp,
+            choose_transform,
+            device_rates,
+            pixel_rule,
+        )
 
         dev = self._dev()
         s = self.settings
@@ -252,11 +273,20 @@ class PSFEngine:
         rep = state[..., -1].copy()
         per_count: dict = {}  # pixel nodes -> (matrix DFT onto them, accumulator, padded FFT or None)
 
+        lamd_min = min(lam * 1e-6 * node.d_dft_mm for lam, nodes in zip(q.wavelengths_nm, q.nodes) for node in nodes)
+        grid_tol = min(s.tolerance / 30, 1e-5)  # the gridding's share of the error: small against the rest
+
         def transforms(n: int):
             if n not in per_count:
                 g, _ = pixel_rule(n)
                 xf = (((np.arange(M + 2 * pad) - pad - M // 2)[:, None] + 0.5 * g[None, :]) * p).ravel()
-                per_count[n] = [MatrixDFT(dev, xi, xf, pad, self._gemm_provider()), Accumulator(dev, out, M, n, q.depths), None]
+                if s.grid and GriddedDFT.worth_it(N, len(xf), lamd_min, float(np.abs(xf).max()), delta, grid_tol):
+                    mft = GriddedDFT(dev, xi, xf, pad, self._gemm_provider(), lamd_min, grid_tol)
+                    log.info("2D transforms: the pupil gridded from %d to %d samples per side (ES kernel of %d), then "
+                             "the matrix DFT onto %d nodes", N, mft.Mc, mft.w, len(xf))
+                else:
+                    mft = MatrixDFT(dev, xi, xf, pad, self._gemm_provider())
+                per_count[n] = [mft, Accumulator(dev, out, M, n, q.depths), None]
             return per_count[n]
 
         total, done = q.n_nodes, sum(len(n) for n in q.nodes[:l0])

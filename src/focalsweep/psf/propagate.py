@@ -149,12 +149,75 @@ def chirp(xi: np.ndarray, psi_res: float, lam_nm: float, dtype) -> np.ndarray:
     return np.exp(1j * np.mod(math.pi * psi_res * xi**2 / lam, 2 * math.pi)).astype(dtype)
 
 
+BUILTIN_SCHEMES = ("rings", "ring-sectors", "sectors")
+
+
+def synth_layout(optic) -> dict | None:
+    """What ``pupil_synth`` needs of an optic: its paraxial power P, an ideal lens's focal length fi,
+    and for a DOE of rings and sectors the region table and every ring and level edge as r^2
+    (mm^2, float64; turned into integer thresholds per sub-sample grid by ``synth_tables``). None
+    where the phase is only known to Python (a registered fusion scheme, another optic): those
+    pupils are averaged from host phases."""
+    from .optic import DOEOptic, IdealLens
+
+    if isinstance(optic, IdealLens):
+        return {"P": 1.0 / optic.focal_length_mm, "fi": optic.focal_length_mm, "n_rings": 0, "n_sectors": 1, "twist": 0.0}
+    if not isinstance(optic, DOEOptic) or optic.design.fusion.scheme not in BUILTIN_SCHEMES:
+        return None
+    des = optic.design
+    fu = des.fusion
+    R = des.aperture_radius_mm
+    rings = fu.n_rings if fu.scheme != "sectors" else 1
+    edges2 = (fu.edges()[:-1] * R) ** 2 if fu.scheme != "sectors" else np.zeros(0)
+    amap = fu.focus_of_region()
+    L, p = int(des.levels), int(des.phase_order)
+    level_edges2 = []  # per focus: r^2 where psi L / p crosses 1, 2, ... (psi = (sqrt(r^2 + f^2) - f) / lambda_i)
+    for fc in des.foci:
+        f, lam = fc.focal_length_mm, fc.design_wavelength_nm * 1e-6
+        jmax = int(math.floor((math.hypot(R, f) - f) / lam * L / p)) + 1
+        s_ = np.arange(1, jmax + 1) * (p * lam / L)
+        level_edges2.append(s_ * (2 * f + s_))
+    regions = [(amap[g], des.foci[amap[g]].focal_length_mm, L / (p * des.foci[amap[g]].design_wavelength_nm * 1e-6),
+                des.max_height_um(des.foci[amap[g]])) for g in range(fu.n_regions)]
+    return {"P": 0.0, "fi": 0.0, "n_rings": rings, "n_sectors": fu.n_sectors if fu.scheme != "rings" else 1,
+            "twist": math.radians(fu.sector_twist_deg) if fu.scheme == "ring-sectors" else 0.0,
+            "edges2": edges2, "level_edges2": level_edges2, "regions": regions, "L": L}
+
+
+def synth_tables(layout: dict, R: float, ns: int) -> dict:
+    """The integer m2 = (r / h)^2 thresholds of one sub-sample grid (ns per side, h = R / ns):
+    an edge at r^2 = e is reached by the sub-samples with m2 >= ceil(e / h^2)."""
+    h2 = (R / ns) ** 2
+    if ns > 32768:
+        raise ConfigError(f"pupil_n x subsamples = {ns} exceeds 32768 per side (the device's integer radii).")
+    out = {"rim": ns * ns, "ring_thr": np.ones(1, np.int32), "zone": np.zeros(4), "thr": np.zeros(1, np.int32)}
+    if not layout["n_rings"]:
+        return out
+    if len(layout["edges2"]):
+        out["ring_thr"] = np.ceil(np.asarray(layout["edges2"]) / h2).astype(np.int32)
+    offs, thr = [], []
+    o = 0
+    for e in layout["level_edges2"]:
+        offs.append((o, len(e)))
+        thr.append(np.ceil(e / h2).astype(np.int64))
+        o += len(e)
+    out["thr"] = np.minimum(np.concatenate(thr), 2**31 - 1).astype(np.int32)
+    out["zone"] = np.array([[offs[fi][0], offs[fi][1], f, scale] for fi, f, scale, _ in layout["regions"]]).ravel()
+    return out
+
+
 class Pupils:
-    """Area-averaged 2D pupil fields of one optic, one per (wavelength, d_ref)."""
+    """Area-averaged 2D pupil fields of one optic, one per (wavelength, d_ref): synthesized on the
+    device sub-sample by sub-sample for the built-in optics (``pupil_synth``), else averaged from
+    sub-sample phases computed on the host (``pupil_average``)."""
 
     def __init__(self, optic, settings, dev):
         self.optic, self.settings, self.dev = optic, settings, dev
         self._geometry: dict = {}
+        self.layout = synth_layout(optic)
+        if self.layout is None:
+            log.info("2D pupils of %s from host phases (a fusion scheme the device kernel does not know)",
+                     getattr(optic, "name", type(optic).__name__))
 
     def _subsamples(self, d_ref):
         """lambda-independent float64 geometry at the sub-samples (once per d_ref)."""
@@ -173,6 +236,8 @@ class Pupils:
 
     def pupil(self, wavelength_nm: float, d_ref: float):
         """Device array (N, N) of the area-averaged pupil field at the reference sensor distance."""
+        if self.layout is not None:
+            return self._synth(wavelength_nm, d_ref)
         dev, s = self.dev, self.settings
         X, Y, sphere, ds_, base = self._subsamples(d_ref)
         k = 2 * math.pi / (wavelength_nm * 1e-6)
@@ -186,6 +251,37 @@ class Pupils:
             dev.queue, (s.pupil_n, s.pupil_n), None, ph.data, t.data, np.int32(s.pupil_n), np.int32(s.subsamples),
             rdt.type(ds_), rdt.type(R), rdt.type(R * R),
         )
+        return t
+
+    def _synth(self, wavelength_nm: float, d_ref: float):
+        dev, s, L = self.dev, self.settings, self.layout
+        rdt, cdt = dev.real_dtype, dev.complex_dtype
+        R = self.optic.aperture_radius_mm
+        ns = s.pupil_n * s.subsamples
+        h = R / ns
+        lam = wavelength_nm * 1e-6
+        xs = (2 * np.arange(ns) + 1 - ns) * h
+        eq = np.exp(1j * np.mod(math.pi * xs * xs * (1.0 / d_ref - L["P"]) / lam, 2 * math.pi))  # float64, then sent
+        par = np.array([h, 2 * math.pi / lam, d_ref, L["fi"]])
+        levels = int(L.get("L", 1))
+        if L["n_rings"]:  # every level's phase per region at this wavelength
+            a = float(self.optic.phase_from_base(1.0, wavelength_nm))  # rad per um of glass
+            hf = np.array([r[3] for r in L["regions"]])
+            elev = np.exp(1j * np.mod(a * hf[:, None] * np.arange(levels)[None, :] / levels, 2 * math.pi)).ravel()
+        else:
+            elev = np.ones(1)
+        if ns not in self._geometry:  # the grid's integer thresholds, uploaded once
+            tb = synth_tables(L, R, ns)
+            self._geometry[ns] = [cla.to_device(dev.queue, np.asarray(v, dtype)) for v, dtype in (
+                (np.array([tb["rim"], levels]), np.int32), (tb["ring_thr"], np.int32), (tb["zone"], rdt), (tb["thr"], np.int32),
+                (np.array([L["twist"]]), np.float64 if dev.info.fp64 else np.float32))]
+        ipar, ring_thr, zone, thr, twist = self._geometry[ns]
+        t = cla.empty(dev.queue, (s.pupil_n, s.pupil_n), cdt)
+        dev.kernel("propagate.cl", "pupil_synth")(
+            dev.queue, (s.pupil_n, s.pupil_n), None, t.data, cla.to_device(dev.queue, eq.astype(cdt)).data,
+            cla.to_device(dev.queue, par.astype(rdt)).data, ipar.data, ring_thr.data, zone.data,
+            cla.to_device(dev.queue, elev.astype(cdt)).data, thr.data, twist.data,
+            np.int32(s.pupil_n), np.int32(s.subsamples), np.int32(L["n_rings"]), np.int32(L["n_sectors"]))
         return t
 
 
@@ -290,6 +386,131 @@ class MatrixDFT:
             dev.kernel("propagate.cl", "chirp_factors")(dev.queue, (MF, N), None, self.Dm.data, self.cv.data, self.Bx.data,
                                                         self.ByT.data, np.int32(N), np.int32(MF))
             self.gemm(t, self.Bx, self.Tm)
+            self.gemm(self.ByT, self.Tm, self.F)
+        return self.F, MF, self.pad_px, 1.0
+
+
+def es_kernel(w: int, sigma: float):
+    """The "exponential of semicircle" gridding kernel phi(z) = exp(beta (sqrt(1 - (2 z / w)^2) - 1)),
+    |z| <= w / 2 coarse samples (Barnett et al., FINUFFT), with beta for the upsampling sigma; and
+    its Fourier transform Phi(nu) = int phi(z) exp(-2 pi i nu z) dz by Gauss-Legendre in z = w/2 sin t
+    (smooth there)."""
+    beta = 0.97 * math.pi * w * (1 - 0.5 / sigma)
+
+    def phi(z):
+        u = np.clip(1 - (2 * np.asarray(z) / w) ** 2, 0, None)
+        return np.where(np.abs(z) <= w / 2, np.exp(beta * (np.sqrt(u) - 1)), 0.0)
+
+    g, gw = np.polynomial.legendre.leggauss(64)
+    th = g * math.pi / 2
+    z, dz = w / 2 * np.sin(th), w / 2 * np.cos(th) * (math.pi / 2) * gw
+
+    def Phi(nu):
+        nu = np.asarray(nu, dtype=np.float64)
+        return (np.exp(beta * (np.cos(th) - 1)) * dz * np.cos(2 * math.pi * nu[..., None] * z)).sum(-1)
+
+    return phi, Phi
+
+
+def gridding_width(tolerance: float, sigma: float) -> int:
+    """Kernel width (coarse samples) for a relative field error ``tolerance`` at upsampling sigma:
+    the ES kernel's error is about exp(-pi w sqrt(1 - 1/sigma)) (FINUFFT); measured in
+    tests/test_psf.py and bench/psf.py."""
+    return int(min(16, max(4, math.ceil(math.log(1 / tolerance) / (math.pi * math.sqrt(1 - 1 / sigma))) + 1)))
+
+
+_GRID_FACTORS: dict = {}  # (coarse size, width, sigma, dtype, window grid) -> coarse DFT factor / Phi
+
+
+class GriddedDFT:
+    """The matrix DFT on a coarse grid: the chirped pupil decimated to the band the window sees.
+
+    The window reads the chirped pupil's transform only at |f| <= f_max = max|x| / (lambda d). The
+    pupil is spread onto a grid of pitch delta' = 1 / (2 sigma f_max) (``spread``, per axis, an ES
+    kernel of w coarse samples), transformed there and divided by the kernel's transform Phi(f delta')
+    (deapodization): the aliases the coarse grid folds in are damped by the kernel to about
+    exp(-pi w sqrt(1 - 1/sigma)) of the field. In coarse units the factor exp(-2 pi i xi' x / (lambda d))
+    = exp(-2 pi i (m - m0) x / (2 sigma x_max)) and Phi do not depend on lambda d: one factor per
+    window grid; only the spreading weights follow lambda d. Cost ~ w N (N + Mc) for the spreading and
+    Mc^2 MF + MF^2 Mc for the products, against N^2 MF + MF^2 N direct."""
+
+    name = "mft"
+    wrap = False
+
+    def __init__(self, dev, xi: np.ndarray, xf: np.ndarray, pad_px: int, gemm: Gemm, lamd_min_mm2: float,
+                 tolerance: float, sigma: float = 1.25):
+        self.dev, self.xi, self.xf, self.pad_px, self.gemm = dev, xi, xf, int(pad_px), gemm
+        self.sigma, self.w = float(sigma), gridding_width(tolerance, sigma)
+        self.xmax = float(np.abs(xf).max())
+        N, MF = len(xi), len(xf)
+        self.delta = float(xi[1] - xi[0])
+        R = 0.5 * N * self.delta
+        # coarse samples covering the aperture plus the kernel's half-width at the smallest pitch
+        d_min = lamd_min_mm2 / (2 * self.sigma * self.xmax)
+        self.Mc = int(2 * math.ceil(R / d_min + self.w / 2 + 1))
+        self.m0 = self.Mc // 2
+        self.phi, Phi = es_kernel(self.w, self.sigma)
+        cdt = dev.complex_dtype
+        key = (self.Mc, self.w, self.sigma, cdt.str, hash(xf.tobytes()))
+        if key not in _GRID_FACTORS:  # one factor per window grid, kept across engines (a table's entries)
+            u = xf / (2 * self.sigma * self.xmax)  # f delta' in cycles per coarse sample
+            D = np.exp(-2j * math.pi * np.mod(np.outer(np.arange(self.Mc) - self.m0, u), 1.0)) / Phi(u)[None, :]
+            while len(_GRID_FACTORS) >= 4:
+                _GRID_FACTORS.pop(next(iter(_GRID_FACTORS)))
+            _GRID_FACTORS[key] = D.astype(cdt)
+        self.Dh = _GRID_FACTORS[key]
+        self.F = cla.empty(dev.queue, (MF, MF), cdt)
+        self.u1 = cla.empty(dev.queue, (self.Mc, N), cdt)
+        self.u2 = cla.empty(dev.queue, (self.Mc, self.Mc), cdt)
+        if gemm.kind != "host":
+            self.Bx = cla.to_device(dev.queue, self.Dh)
+            self.ByT = cla.to_device(dev.queue, np.ascontiguousarray(self.Dh.T))
+            self.Tm = cla.empty(dev.queue, (self.Mc, MF), cdt)
+        self._taps_key, self._taps = None, None
+
+    @staticmethod
+    def worth_it(N: int, MF: int, lamd_min_mm2: float, xmax_mm: float, delta_mm: float, tolerance: float,
+                 sigma: float = 1.25) -> bool:
+        """Whether gridding saves work against the direct product (by the flop counts above)."""
+        w = gridding_width(tolerance, sigma)
+        Mc = 2 * math.ceil(0.5 * N * delta_mm * 2 * sigma * xmax_mm / lamd_min_mm2 + w / 2 + 1)
+        direct = N * N * MF + MF * MF * N
+        gridded = Mc * Mc * MF + MF * MF * Mc + w * N * (N + Mc)
+        return gridded < 0.8 * direct
+
+    def _weights(self, lamd: float):
+        """Spreading weights and starts for this lambda d (cached for the last one)."""
+        if self._taps_key != lamd:
+            dp = lamd / (2 * self.sigma * self.xmax)  # coarse pitch, mm
+            N = len(self.xi)
+            T = int(math.ceil(self.w * dp / self.delta)) + 2
+            T = min(T, N)
+            xc = (np.arange(self.Mc) - self.m0) * dp
+            # fine samples j with |xc - xi_j| < w dp / 2: from ceil((xc - w dp/2 - xi_0) / delta)
+            s0 = np.ceil((xc - 0.5 * self.w * dp - self.xi[0]) / self.delta).astype(np.int64)
+            s0 = np.clip(s0, 0, N - T)
+            j = s0[:, None] + np.arange(T)[None, :]
+            W = self.phi((xc[:, None] - self.xi[j]) / dp)
+            rdt = self.dev.real_dtype
+            self._taps = (cla.to_device(self.dev.queue, W.astype(rdt)), cla.to_device(self.dev.queue, s0.astype(np.int32)), T)
+            self._taps_key = lamd
+        return self._taps
+
+    def field(self, t, c_host: np.ndarray, lam_nm: float, d_mm: float):
+        dev, N, MF, Mc = self.dev, len(self.xi), len(self.xf), self.Mc
+        W, s0, T = self._weights(lam_nm * 1e-6 * d_mm)
+        # a new buffer from the host array (Oclgrind's uninitialized-value check does not count a
+        # write into an existing buffer, Array.set, as initialization)
+        cv = cla.to_device(dev.queue, np.ascontiguousarray(c_host, dtype=dev.complex_dtype))
+        k = dev.kernel("propagate.cl", "spread")
+        k(dev.queue, (Mc, N), None, t.data, cv.data, W.data, s0.data, self.u1.data, np.int32(N), np.int32(N), np.int32(T))
+        k(dev.queue, (Mc, Mc), None, self.u1.data, cv.data, W.data, s0.data, self.u2.data, np.int32(N), np.int32(Mc),
+          np.int32(T))
+        if self.gemm.kind == "host":
+            with mapped(dev.queue, self.u2, write=False) as uh, mapped(dev.queue, self.F, write=True, read=False) as fh:
+                np.matmul(self.Dh.T, uh @ self.Dh, out=fh)
+        else:
+            self.gemm(self.u2, self.Bx, self.Tm)
             self.gemm(self.ByT, self.Tm, self.F)
         return self.F, MF, self.pad_px, 1.0
 

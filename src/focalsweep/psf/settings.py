@@ -21,7 +21,10 @@ class PSFSettings:
     precision: str = "float32"
     method: str = "auto"  # auto | radial | 2d
     gemm: str = "auto"  # auto | host | opencl
-    share: bool = True  # share propagations between (depth, sensor position) pairs with equal 1/u + 1/d
+    # share propagations between (depth, sensor position) pairs with equal 1/u + 1/d: True where that
+    # saves over a fifth of them (or the spectrum is folded), "always", or False
+    share: bool | str = True
+    grid: bool = True  # 2D matrix DFT: decimate the chirped pupil to the band the window sees first, where that saves work
     transform: str = "auto"  # shared 2D path: mft (matrix DFT onto the window) | fft (zero-padded FFT) | auto (by cost)
     tolerance: float = 3e-3  # what each error model of psf/sampling.py may predict (relative), per pixel
     allow_coarse: bool = False  # True: a setting whose predicted error exceeds `tolerance` warns instead of failing
