@@ -95,13 +95,19 @@ inline int ps_sector(const exact_t th0, const int ring, const exact_t twist, con
     return min((int)(th * n_sectors / two_pi), n_sectors - 1);
 }
 
-inline int ps_levels_reached(const int m2, const real_t r2, __global const real_t *zone, __global const int *thr, const int g) {
+inline int ps_follow(const int m2, int n, __global const real_t *zone, __global const int *thr, const int g) {
+    /* n corrected to the number of region g's level edges that m2 reaches */
     const int off = (int)zone[4 * g], cnt = (int)zone[4 * g + 1];
-    const real_t f = zone[4 * g + 2];
-    int n = clamp((int)floor(r2 / (sqrt(r2 + f * f) + f) * zone[4 * g + 3]), 0, cnt);
     while (n > 0 && m2 < thr[off + n - 1]) --n;
     while (n < cnt && m2 >= thr[off + n]) ++n;
     return n;
+}
+
+inline int ps_levels_reached(const int m2, const real_t r2, __global const real_t *zone, __global const int *thr, const int g) {
+    /* from the estimate psi L / p */
+    const real_t f = zone[4 * g + 2];
+    const int n = clamp((int)floor(r2 / (sqrt(r2 + f * f) + f) * zone[4 * g + 3]), 0, (int)zone[4 * g + 1]);
+    return ps_follow(m2, n, zone, thr, g);
 }
 
 __kernel void pupil_synth(__global cplx_t *t, __global const cplx_t *eq, __global const real_t *par,
@@ -162,15 +168,8 @@ __kernel void pupil_synth(__global cplx_t *t, __global const cplx_t *eq, __globa
                     const int sector = n_sectors == 1 ? 0 : uniform ? sec[ring]
                                      : ps_sector(atan2((exact_t)my, (exact_t)mx), ring, twistx, n_sectors);
                     const int g = ring * n_sectors + sector;
-                    const real_t r2 = (real_t)m2 * h2;
-                    if (g != g_prev) {
-                        n = ps_levels_reached(m2, r2, zone, thr, g);
-                        g_prev = g;
-                    } else {
-                        const int off = (int)zone[4 * g], cnt = (int)zone[4 * g + 1];
-                        while (n > 0 && m2 < thr[off + n - 1]) --n;
-                        while (n < cnt && m2 >= thr[off + n]) ++n;
-                    }
+                    n = g != g_prev ? ps_levels_reached(m2, (real_t)m2 * h2, zone, thr, g) : ps_follow(m2, n, zone, thr, g);
+                    g_prev = g;
                     v = c_mul(v, elev[g * L + (L - 1 - n % L)]);
                 }
                 row += v;

@@ -229,8 +229,9 @@ def test_gridded_matrix_dft_matches_the_direct_one(device, optic, share, window)
     for grid in (False, True):
         st = PSFSettings(method="2d", pupil_n=512, subsamples=1, allow_coarse=True, oversample=3, sweep_samples=5,
                          share=share, grid=grid)
-        out[grid], _, _ = PSFEngine(optic, settings=st, device=device).entries([MONO], [2.0, 5.0], (50.75, 51.25),
-                                                                             pitch_um=6.45, window_px=window)
+        eng = PSFEngine(optic, settings=st, device=device)
+        out[grid], _, _ = eng.entries([MONO], [2.0, 5.0], (50.75, 51.25), pitch_um=6.45, window_px=window)
+        assert bool(eng.gridded) == grid and all(mc < 512 for mc in eng.gridded.values())  # the gridded path ran
     rel = np.linalg.norm(out[True] - out[False]) / np.linalg.norm(out[False])
     assert rel < 1e-5, rel
 

@@ -99,6 +99,7 @@ class PSFEngine:
         self._gemm = None
         self._radial_grid = None
         self.transforms_used: dict[float, str] = {}  # wavelength -> transform of the last 2D walk
+        self.gridded: dict[int, int] = {}  # pixel nodes -> coarse samples per side, where the last 2D walk gridded
         self.notes: list[str] = []  # sampling warnings so far
 
     # -- public -----------------------------------------------------------------------------------
@@ -282,6 +283,7 @@ class PSFEngine:
                 xf = (((np.arange(M + 2 * pad) - pad - M // 2)[:, None] + 0.5 * g[None, :]) * p).ravel()
                 if s.grid and GriddedDFT.worth_it(N, len(xf), lamd_min, float(np.abs(xf).max()), delta, grid_tol):
                     mft = GriddedDFT(dev, xi, xf, pad, self._gemm_provider(), lamd_min, grid_tol)
+                    self.gridded[n] = mft.Mc
                     log.info("2D transforms: the pupil gridded from %d to %d samples per side (ES kernel of %d), then "
                              "the matrix DFT onto %d nodes", N, mft.Mc, mft.w, len(xf))
                 else:
@@ -291,6 +293,7 @@ class PSFEngine:
 
         total, done = q.n_nodes, sum(len(n) for n in q.nodes[:l0])
         self.transforms_used = {}
+        self.gridded = {}
         # the device's product and FFT rates, where the transform is chosen by cost (below the FFT
         # path's error only the matrix DFT qualifies: nothing to weigh)
         rates = device_rates(dev, self._gemm_provider()) if q.shared and s.transform == "auto" \

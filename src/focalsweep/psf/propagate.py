@@ -213,7 +213,8 @@ class Pupils:
 
     def __init__(self, optic, settings, dev):
         self.optic, self.settings, self.dev = optic, settings, dev
-        self._geometry: dict = {}
+        self._geometry: dict = {}  # host path: d_ref -> sub-sample geometry
+        self._tables: dict = {}  # device path: sub-samples per side -> uploaded integer thresholds
         self.layout = synth_layout(optic)
         if self.layout is None:
             log.info("2D pupils of %s from host phases (a fusion scheme the device kernel does not know)",
@@ -270,12 +271,12 @@ class Pupils:
             elev = np.exp(1j * np.mod(a * hf[:, None] * np.arange(levels)[None, :] / levels, 2 * math.pi)).ravel()
         else:
             elev = np.ones(1)
-        if ns not in self._geometry:  # the grid's integer thresholds, uploaded once
+        if ns not in self._tables:  # the grid's integer thresholds, uploaded once
             tb = synth_tables(L, R, ns)
-            self._geometry[ns] = [cla.to_device(dev.queue, np.asarray(v, dtype)) for v, dtype in (
+            self._tables[ns] = [cla.to_device(dev.queue, np.asarray(v, dtype)) for v, dtype in (
                 (np.array([tb["rim"], levels]), np.int32), (tb["ring_thr"], np.int32), (tb["zone"], rdt), (tb["thr"], np.int32),
                 (np.array([L["twist"]]), np.float64 if dev.info.fp64 else np.float32))]
-        ipar, ring_thr, zone, thr, twist = self._geometry[ns]
+        ipar, ring_thr, zone, thr, twist = self._tables[ns]
         t = cla.empty(dev.queue, (s.pupil_n, s.pupil_n), cdt)
         dev.kernel("propagate.cl", "pupil_synth")(
             dev.queue, (s.pupil_n, s.pupil_n), None, t.data, cla.to_device(dev.queue, eq.astype(cdt)).data,
@@ -444,10 +445,7 @@ class GriddedDFT:
         self.xmax = float(np.abs(xf).max())
         N, MF = len(xi), len(xf)
         self.delta = float(xi[1] - xi[0])
-        R = 0.5 * N * self.delta
-        # coarse samples covering the aperture plus the kernel's half-width at the smallest pitch
-        d_min = lamd_min_mm2 / (2 * self.sigma * self.xmax)
-        self.Mc = int(2 * math.ceil(R / d_min + self.w / 2 + 1))
+        self.Mc = self.coarse_size(N, self.delta, self.xmax, lamd_min_mm2, self.w, self.sigma)
         self.m0 = self.Mc // 2
         self.phi, Phi = es_kernel(self.w, self.sigma)
         cdt = dev.complex_dtype
@@ -469,11 +467,17 @@ class GriddedDFT:
         self._taps_key, self._taps = None, None
 
     @staticmethod
+    def coarse_size(N: int, delta_mm: float, xmax_mm: float, lamd_min_mm2: float, w: int, sigma: float) -> int:
+        """Coarse samples per side: the aperture plus the kernel's half-width, at the smallest pitch
+        (the smallest lambda d of the walk)."""
+        return int(2 * math.ceil(0.5 * N * delta_mm * 2 * sigma * xmax_mm / lamd_min_mm2 + w / 2 + 1))
+
+    @staticmethod
     def worth_it(N: int, MF: int, lamd_min_mm2: float, xmax_mm: float, delta_mm: float, tolerance: float,
                  sigma: float = 1.25) -> bool:
         """Whether gridding saves work against the direct product (by the flop counts above)."""
         w = gridding_width(tolerance, sigma)
-        Mc = 2 * math.ceil(0.5 * N * delta_mm * 2 * sigma * xmax_mm / lamd_min_mm2 + w / 2 + 1)
+        Mc = GriddedDFT.coarse_size(N, delta_mm, xmax_mm, lamd_min_mm2, w, sigma)
         direct = N * N * MF + MF * MF * N
         gridded = Mc * Mc * MF + MF * MF * Mc + w * N * (N + Mc)
         return gridded < 0.8 * direct
