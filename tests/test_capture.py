@@ -183,7 +183,7 @@ CRASH = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("dies_at", ["frame_0000.tif", "frame_0000.json", "manifest.json"])
+@pytest.mark.parametrize("dies_at", ["frame_0000.tif", "frame_0000.json"])
 def test_a_crash_between_writes_leaves_only_complete_or_temporary_files(tmp_path, dies_at):
     folder = tmp_path / "run"
     r = subprocess.run([sys.executable, "-c", CRASH, str(folder), dies_at], capture_output=True, text=True)
@@ -200,7 +200,23 @@ def test_a_crash_between_writes_leaves_only_complete_or_temporary_files(tmp_path
     names = {f.name for f in folder.iterdir() if not f.name.endswith(".tmp")}
     assert dies_at != "frame_0000.tif" or "frame_0000.tif" not in names
     assert "frame_0000.json" not in names or {"frame_0000.tif", "frame_0000.png"} <= names  # manifest after image
-    assert json.loads((folder / "manifest.json").read_text())["frames"] == []  # the frame never completed
+    assert read_run(folder)["frames"] == []  # the frame never completed
+
+
+def test_frames_are_appended_and_a_torn_last_line_is_not_a_frame(tmp_path):
+    """frames.jsonl grows by one line per frame (the manifest is not rewritten per frame); a line
+    cut off by a crash mid-append is skipped and counted, the frames before it stay."""
+    store = CaptureStore(tmp_path / "run")
+    manifest_before = (tmp_path / "run" / "manifest.json").read_bytes()
+    for k in range(3):
+        store.add(store.next_name("f"), np.full((4, 4), k, np.uint16), {"cfa": "RGGB"}, valid=True, reasons=[])
+    assert (tmp_path / "run" / "manifest.json").read_bytes() == manifest_before
+    log = tmp_path / "run" / "frames.jsonl"
+    assert len(log.read_text().splitlines()) == 3
+    with open(log, "a") as fh:
+        fh.write('{"name": "f_0003", "val')  # the process died here
+    run = read_run(tmp_path / "run")
+    assert [e["name"] for e in run["frames"]] == ["f_0000", "f_0001", "f_0002"] and run["torn_lines"] == 1
 
 
 # -- cameras ------------------------------------------------------------------------------------------------

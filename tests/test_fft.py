@@ -159,7 +159,10 @@ def test_fast_sizes():
 def test_choice_is_measured_then_cached(device):
     c1 = fft.choose_backend(device, (64, 96), np.complex64)
     assert c1.source == "measured" and c1.name in c1.times_ms
-    assert set(c1.times_ms) == set(_backends(device))
+    # every usable backend is timed or named as not timed (reikna on a CPU device beside the host FFT)
+    assert set(c1.times_ms) | set(c1.skipped) == set(_backends(device)) and not set(c1.times_ms) & set(c1.skipped)
+    if device.info.is_cpu and "host" in _backends(device):
+        assert "reikna" in c1.skipped and "reikna not timed" in c1.describe()
     assert c1.name == min(c1.times_ms, key=c1.times_ms.get)
     c2 = fft.choose_backend(device, (64, 96), np.complex64)
     assert c2.source == "cache" and c2.name == c1.name

@@ -8,7 +8,7 @@ import scipy.signal as ss
 from skimage import data
 
 from focalsweep.errors import ConfigError
-from focalsweep.solve import deconvolve, deconvolve_tiled
+from focalsweep.solve import Solver, deconvolve, deconvolve_tiled
 from focalsweep.solve.checks import InputError
 from focalsweep.workloads import disk
 
@@ -119,6 +119,44 @@ def test_callback_and_tolerance(gray, device):
     assert seen and seen[-1][1] < 1e-3 and seen[-1][0] < 200
     assert all(k % 5 == 0 for k, _, _ in seen[:-1])
     assert all(t2 >= t1 for (_, _, t1), (_, _, t2) in zip(seen, seen[1:]))
+
+
+@pytest.mark.parametrize("boundary", ["unknown", "mirror"])
+def test_warm_solver_gives_each_image_its_cold_solve(rgb, device, boundary):
+    """One Solver over several images (buffers, OTF and denominators kept) gives each image what a
+    fresh deconvolve gives it: nothing of one image leaks into the next."""
+    caps = [capture(np.roll(rgb, 17 * k, axis=1), disk(2), seed=k)[0][:60, :72] for k in range(3)]
+    kw = dict(channel_axis=-1, device=device, iterations_tv=8, iterations_cross=6, boundary=boundary)
+    sol = Solver(disk(2), caps[0].shape, **kw)
+    warm = [sol(c) for c in caps[::-1]][::-1]
+    for c, w in zip(caps, warm):
+        np.testing.assert_allclose(w, deconvolve(c, disk(2), **kw), atol=1e-6)
+    assert sol.images == 3
+    with pytest.raises(InputError, match="one Solver per image shape"):
+        sol(caps[0][:50])
+
+
+def test_progress_counts_iterations_without_reductions(rgb, device, monkeypatch):
+    """The progress hook sees every iteration of both phases; with no tol and no callback the
+    stopping test's reductions never run (they cost a host round trip each)."""
+    from focalsweep.solve import engine
+
+    calls = []
+    real = engine._reductions
+
+    def counting(dev):
+        diff, norm = real(dev)
+        return (lambda *a, **k: calls.append(1) or diff(*a, **k)), norm
+
+    monkeypatch.setattr(engine, "_reductions", counting)
+    b, _ = capture(rgb, disk(2))
+    seen = []
+    deconvolve(b[:40, :48], disk(2), channel_axis=-1, device=device, iterations_tv=7, iterations_cross=5,
+               progress=seen.append)
+    assert seen == list(range(1, 13)) and not calls
+    deconvolve(b[:40, :48], disk(2), channel_axis=-1, device=device, iterations_tv=7, iterations_cross=5,
+               tol=1e-9, check_every=5)
+    assert len(calls) == 3  # iterations 5 and 7 (the last) of the first phase, 5 (the last) of the second
 
 
 def test_tiled_matches_untiled(gray, device):

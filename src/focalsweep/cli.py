@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -466,6 +467,12 @@ def reconstruct(
     tile: Optional[int] = typer.Option(None, "--tile", help="Tile size in pixels (default: only when memory needs it)."),
     accept_mismatch: bool = typer.Option(False, "--accept-mismatch", help="Reconstruct even when a capture's sidecar "
                                          "records another lens, pixel pitch or channels than the PSF table (warns)."),
+    resume: bool = typer.Option(False, "--resume", help="Skip captures whose output and sidecar record the same input, "
+                                "PSF table and parameters (by SHA-256)."),
+    log: Optional[Path] = typer.Option(None, "--log", help="Run log, one JSON line per capture, appended "
+                                       "(default OUT/reconstruct-log.jsonl)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run on a dask cluster: local[:N] (N worker "
+                                            "processes here) or tcp://HOST:PORT; one OpenCL device per worker."),
     device: Optional[str] = DeviceOpt,
     precision: Optional[str] = PrecisionOpt,
     fft: Optional[str] = FFTOpt,
@@ -476,15 +483,31 @@ def reconstruct(
     captures failed (each reported; the others were written)."""
     from .reconstruct import run_batch
 
-    _measure_default(device)
-    failures = run_batch(
-        captures, psf_path=psf, out=out, depth_m=depth_m,
-        params=dict(
-            cross=not no_cross, reference=reference, iterations_tv=iterations_tv,
-            iterations_cross=iterations_cross, mu=mu, gamma=gamma, tol=tol, boundary=boundary,
-        ),
-        tile=tile, device_pattern=device, precision=precision, fft=fft, console=console, accept_mismatch=accept_mismatch,
-    )
+    client = None
+    if scheduler is not None:
+        from .cluster import client_for, reconstruct_batch
+
+        client = client_for(scheduler)
+        run = functools.partial(reconstruct_batch, client=client)
+    else:
+        _measure_default(device)
+        run = run_batch
+    try:
+        failures = run(
+            captures, psf_path=psf, out=out, depth_m=depth_m,
+            params=dict(
+                cross=not no_cross, reference=reference, iterations_tv=iterations_tv,
+                iterations_cross=iterations_cross, mu=mu, gamma=gamma, tol=tol, boundary=boundary,
+            ),
+            tile=tile, device_pattern=device, precision=precision, fft=fft, console=console,
+            accept_mismatch=accept_mismatch, resume=resume, log_path=log,
+        )
+    finally:
+        if client is not None:
+            cluster = getattr(client, "cluster", None)
+            client.close()
+            if cluster is not None:
+                cluster.close()
     if failures:
         raise typer.Exit(code=EXIT_SOME_FAILED)
 

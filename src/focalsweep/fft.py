@@ -440,6 +440,7 @@ class FFTChoice:
     shape: tuple[int, ...] = ()
     dtype: str = ""
     padded: bool = True
+    skipped: dict[str, str] = field(default_factory=dict)  # backend -> why it was not timed
 
     @property
     def name(self) -> str:
@@ -456,7 +457,9 @@ class FFTChoice:
         what = "x".join(map(str, self.shape)) + f" {self.dtype}" + (" padded to fast sizes" if self.padded else "")
         if self.times_ms:
             t = ", ".join(f"{k} {v:.2f} ms" for k, v in sorted(self.times_ms.items(), key=lambda kv: kv[1]))
-            return f"{self.name} ({self.source}; {what}: {t})"
+            what += f": {t}"
+        if self.skipped:
+            what += "; " + ", ".join(f"{k} not timed ({v})" for k, v in sorted(self.skipped.items()))
         return f"{self.name} ({self.source}; {what})"
 
 
@@ -538,6 +541,12 @@ def choose_backend(
             log.info("FFT backend: %s", choice.describe())
             return choice
     times: dict[str, float] = {}
+    skipped = {}
+    if device.info.is_cpu and "host" in usable and "reikna" in usable:
+        # measured on PoCL and Intel's CPU runtime: reikna 45-180x slower than the host FFT at
+        # every solver shape, and timing it cost 2.9 s at a 1024^2 power-of-two padding
+        skipped["reikna"] = "a CPU device, where the host FFT shares its memory"
+        usable = [n for n in usable if n != "reikna"]
     for name in usable:
         tshape = shape[:-2] + fast_shape(shape[-2:], name) if pad else shape
         try:
@@ -548,6 +557,6 @@ def choose_backend(
         raise FFTError(f"no FFT backend ran on {device.info.label!r}; see the warnings above.")
     best = min(times, key=times.get)
     _store_cache(key, {"backend": best, "times_ms": times, "device": device.info.label})
-    choice = FFTChoice(get_backend(device, best), "measured", times, shape, dtype.name, pad)
+    choice = FFTChoice(get_backend(device, best), "measured", times, shape, dtype.name, pad, skipped)
     log.info("FFT backend: %s", choice.describe())
     return choice

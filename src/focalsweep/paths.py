@@ -97,6 +97,18 @@ def _nearest_existing(path: Path) -> Path:
     return anc
 
 
+def remove_temporaries(path: str | os.PathLike) -> int:
+    """Remove the temporary files :func:`atomic_write` left for *path* when a process died
+    mid-write (``.NAME.*.tmp`` beside it); call only once *path* is known complete. Returns how many."""
+    path = Path(path)
+    n = 0
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+            n += 1
+    return n
+
+
 def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
     """Before any work: *path* is, or can become, a folder this process can write into."""
     from .errors import ConfigError

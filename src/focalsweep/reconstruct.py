@@ -5,23 +5,34 @@ inputs), the PSF is read, the output folder is checked to be writable and every 
 fixed and unique (two inputs never write one file). Per capture, any failure — an unreadable file,
 a capture that does not match the table, a solver error — is reported with its reason and the
 batch goes on; nothing is written for that capture.
+
+One warm solver per image shape serves the whole batch (:class:`Solvers`). Every capture gets a
+line in the run log (``reconstruct-log.jsonl`` in the output folder, append-only: input, output,
+the SHA-256 of the input file, of the PSF file and of the parameters, device, seconds, status,
+error), and its output sidecar records the same three hashes, so ``resume`` skips exactly the
+captures whose output was made from the same input, PSF and parameters. With a dask client
+(:func:`focalsweep.cluster.reconstruct_batch`) the captures run as tasks on the cluster's workers.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import hashlib
+import json
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .device import select_device
 from .errors import ConfigError, FocalSweepError
-from .io import RECON_SUFFIX, find_captures, read_capture, write_image
+from .io import RECON_SUFFIX, find_captures, read_capture, read_sidecar, sidecar, write_image
+from .jsonl import append_record
 from .paths import check_output_dir
 from .psf.table import load_psf
-from .solve.api import SolverParams, deconvolve, deconvolve_tiled
+from .solve.api import Solver, SolverParams, deconvolve_tiled
 
 
 def bytes_per_pixel(channels: int, refs: int, itemsize: int) -> float:
@@ -103,19 +114,28 @@ def check_match(path: Path, meta: dict, psf_info: dict, n_channels: int) -> list
     return issues
 
 
-def _result_of_read(fut: cf.Future):
-    """(image, metadata, None) or (None, None, the reason the file could not be read)."""
-    try:
-        img, meta = fut.result()
-        return img, meta, None
-    except FocalSweepError as exc:
-        return None, None, str(exc)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is that file's failure
-        return None, None, f"unreadable ({type(exc).__name__}: {exc})"
+class Solvers:
+    """The warm solvers of a batch, one per (image shape, PSF): built on the first capture of
+    a shape, reused by every later one (kernels, buffers, OTF, denominators and FFT plan once)."""
+
+    def __init__(self, params, device, fft):
+        self.params, self.device, self.fft = params, device, fft
+        self._by_key: dict = {}
+
+    def get(self, shape, psf, channel_axis):
+        a = np.ascontiguousarray(psf, dtype=np.float64)
+        key = (tuple(shape), a.shape, hashlib.sha1(a.tobytes()).hexdigest(), channel_axis)
+        sol = self._by_key.get(key)
+        if sol is None:
+            if len(self._by_key) >= 4:  # a batch of mixed shapes keeps at most four engines alive
+                self._by_key.pop(next(iter(self._by_key)))
+            sol = self._by_key[key] = Solver(psf, shape, channel_axis=channel_axis, params=self.params,
+                                             device=self.device, fft=self.fft)
+        return sol
 
 
-def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev, tile, fft, callback,
-                     accept_mismatch: bool, warn) -> tuple[np.ndarray, dict, float]:
+def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev, tile, fft, progress,
+                     accept_mismatch: bool, warn, solvers: Solvers | None = None) -> tuple[np.ndarray, dict, float]:
     """One capture through the solver: (result, solver info, wall seconds); raises ConfigError
     when the capture and the PSF table do not match (unless accepted, then ``warn`` is told)."""
     n_ch = img.shape[2] if img.ndim == 3 else 1
@@ -134,51 +154,105 @@ def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev
     tsize = tile or auto_tile(img.shape[:2], n_ch, dev, support)
     info: dict = {}
     t0 = time.perf_counter()
-    kw = dict(channel_axis=-1 if img.ndim == 3 else None, params=p, device=dev, fft=fft, callback=callback, check_every=5)
+    axis = -1 if img.ndim == 3 else None
     if tsize:
-        res = deconvolve_tiled(img, pimg, tile=tsize, **kw)
+        res = deconvolve_tiled(img, pimg, tile=tsize, channel_axis=axis, params=p, device=dev, fft=fft)
         info["tiled"] = tsize
     else:
-        res = deconvolve(img, pimg, info=info, **kw)
+        solvers = solvers or Solvers(p, dev, fft)
+        res = solvers.get(img.shape, pimg, axis)(img, info=info, progress=progress)
     return res, info, time.perf_counter() - t0
 
 
 class _Writer:
-    """Writes results on a background thread, at most one waiting (bounded memory); a failed
-    write is that capture's failure, reported through ``fail``."""
+    """Writes results on a background thread, at most one waiting (bounded memory). After a write
+    ``done(key)`` is called; a failed write is that capture's failure, ``fail(key, message)``."""
 
-    def __init__(self, fail):
+    def __init__(self, done, fail):
         self.pool = cf.ThreadPoolExecutor(1, thread_name_prefix="write")
-        self.pending: tuple[cf.Future, Path] | None = None
-        self.fail = fail
+        self.pending: tuple[cf.Future, object] | None = None
+        self.done, self.fail = done, fail
         self.written = 0
 
-    def submit(self, target: Path, res, meta: dict, source: Path) -> None:
+    def submit(self, target: Path, res, meta: dict, key) -> None:
         self.drain()
-        self.pending = (self.pool.submit(write_image, target, res, meta), source)
+        self.pending = (self.pool.submit(write_image, target, res, meta), key)
 
     def drain(self) -> None:
         if self.pending is None:
             return
-        fut, source = self.pending
+        fut, key = self.pending
         self.pending = None
         try:
             fut.result()
-            self.written += 1
         except Exception as exc:  # noqa: BLE001 - a failed write is that capture's failure, not the batch's
-            self.fail(source, f"writing the result failed ({type(exc).__name__}: {exc})", advance=False)
+            self.fail(key, f"writing the result failed ({type(exc).__name__}: {exc})")
+            return
+        self.written += 1
+        self.done(key)
 
     def close(self) -> None:
         self.drain()
         self.pool.shutdown()
 
 
-def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, device_pattern=None,
-              precision=None, fft=None, console=None, accept_mismatch: bool = False) -> list[tuple[Path, str]]:
-    """Reconstruct every capture; returns [(path, error)] for those that failed (nothing written)."""
-    from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+LOG_NAME = "reconstruct-log.jsonl"
 
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def params_sha256(p: SolverParams, depth_m, tile, accept_mismatch: bool) -> str:
+    """The hash of everything besides the input and the PSF that changes an output."""
+    text = json.dumps({"params": p.__dict__, "depth_m": depth_m, "tile": tile, "accept_mismatch": accept_mismatch},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@dataclass
+class BatchPlan:
+    """Everything fixed before the first solve: the captures, their outputs, the PSF, the hashes."""
+
+    files: list[Path]
+    targets: list[Path]
+    psf_path: Path
+    psf: np.ndarray
+    psf_info: dict
+    params: SolverParams
+    depth_m: float | None
+    tile: int | None
+    accept_mismatch: bool
+    psf_sha256: str
+    params_sha256: str
+    log_path: Path
+    out: Path
+
+    def hashes(self, input_sha256: str) -> dict:
+        return {"input_sha256": input_sha256, "psf_sha256": self.psf_sha256, "params_sha256": self.params_sha256}
+
+    def done_before(self, target: Path, input_sha256: str) -> bool:
+        """The output and its sidecar exist and record this input, PSF and parameters."""
+        if not target.is_file() or not sidecar(target).is_file():
+            return False
+        try:
+            meta = read_sidecar(target)
+        except FocalSweepError:
+            return False
+        return all(meta.get(k) == v for k, v in self.hashes(input_sha256).items())
+
+    def record(self, i: int, status: str, **kw) -> dict:
+        return {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "input": str(self.files[i]), "output": str(self.targets[i]),
+                "psf_sha256": self.psf_sha256, "params_sha256": self.params_sha256, "status": status, **kw}
+
+
+def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, accept_mismatch: bool = False,
+               log_path: Path | None = None) -> BatchPlan:
+    """Check and fix everything a batch needs before any solve (see the module docstring)."""
     out = check_output_dir(out)
     files = find_captures(inputs)
     psf_info: dict = {}
@@ -189,39 +263,124 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
     for n in names:
         if (out / n).resolve() in inputs_resolved:
             raise ConfigError(f"the output {out / n} would replace an input; choose another --out (nothing was written).")
+    log_path = Path(log_path) if log_path is not None else out / LOG_NAME
+    if log_path.exists() and not log_path.is_file():
+        raise ConfigError(f"the run log {log_path} is not a file; pass --log FILE (nothing was written).")
+    return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch,
+                     file_sha256(psf_path), params_sha256(p, depth_m, tile, accept_mismatch), log_path, out)
+
+
+def _read_job(path: Path, target: Path, plan: BatchPlan, resume: bool):
+    """On the reader thread: ("skip", sha) when resuming over a finished output, else the read."""
+    sha = file_sha256(path)
+    if resume and plan.done_before(target, sha):
+        return "skip", sha, None, None
+    img, meta = read_capture(path)
+    return "read", sha, img, meta
+
+
+def _output_meta(plan: BatchPlan, path: Path, meta: dict, info: dict, wall: float, sha: str) -> dict:
+    return {"kind": "reconstruction", "source": str(path), "source_metadata": meta, "psf": str(plan.psf_path),
+            "depth_m": plan.depth_m, "psf_depth_m": plan.psf_info.get("psf_depth_m"), "wall_s": wall, **info,
+            **plan.hashes(sha)}
+
+
+def reconstruct_capture(plan: BatchPlan, i: int, *, dev, solvers: Solvers, fft=None, resume: bool = False,
+                        warn=None) -> dict:
+    """Read, solve and write capture *i* in this process (a dask worker's task); returns its log
+    record. Failures are the record's ``error``, never an exception."""
+    path, target = plan.files[i], plan.targets[i]
+    t0 = time.perf_counter()
+    try:
+        kind, sha, img, meta = _read_job(path, target, plan, resume)
+    except FocalSweepError as exc:
+        return plan.record(i, "failed", error=str(exc), device=dev.describe(), seconds=time.perf_counter() - t0)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is that file's failure
+        return plan.record(i, "failed", error=f"unreadable ({type(exc).__name__}: {exc})", device=dev.describe(),
+                           seconds=time.perf_counter() - t0)
+    if kind == "skip":
+        return plan.record(i, "skipped", input_sha256=sha, reason="resume: output made from the same input, PSF "
+                           "and parameters", device=dev.describe(), seconds=time.perf_counter() - t0)
+    try:
+        res, info, wall = _reconstruct_one(path, img, meta, plan.psf, plan.psf_info, p=plan.params, dev=dev,
+                                           tile=plan.tile, fft=fft, progress=None, accept_mismatch=plan.accept_mismatch,
+                                           warn=warn or (lambda m: None), solvers=solvers)
+        write_image(target, res, _output_meta(plan, path, meta, info, wall, sha))
+    except FocalSweepError as exc:
+        return plan.record(i, "failed", input_sha256=sha, error=str(exc), device=dev.describe(),
+                           seconds=time.perf_counter() - t0)
+    except Exception as exc:  # noqa: BLE001 - a failed write is that capture's failure
+        return plan.record(i, "failed", input_sha256=sha, error=f"{type(exc).__name__}: {exc}", device=dev.describe(),
+                           seconds=time.perf_counter() - t0)
+    return plan.record(i, "ok", input_sha256=sha, device=dev.describe(), seconds=time.perf_counter() - t0,
+                       solve_s=wall, fft=info.get("fft_backend"))
+
+
+def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, device_pattern=None,
+              precision=None, fft=None, console=None, accept_mismatch: bool = False, resume: bool = False,
+              log_path: Path | None = None) -> list[tuple[Path, str]]:
+    """Reconstruct every capture in this process; returns [(path, error)] for those that failed
+    (nothing written). ``resume`` skips captures already reconstructed from the same input, PSF and
+    parameters. On a dask cluster: :func:`focalsweep.cluster.reconstruct_batch`."""
+    from rich.markup import escape
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    plan = plan_batch(inputs, psf_path=psf_path, out=out, depth_m=depth_m, params=params, tile=tile,
+                      accept_mismatch=accept_mismatch, log_path=log_path)
+    files, p = plan.files, plan.params
     dev = select_device(device_pattern, precision=precision)
-    out.mkdir(parents=True, exist_ok=True)
+    plan.out.mkdir(parents=True, exist_ok=True)
     if console is not None:
         console.print(f"[bold]device[/bold]  {dev.describe()}")
-        for w in psf_info.get("warnings", []):
+        for w in plan.psf_info.get("warnings", []):
             console.print(f"[yellow]warning:[/yellow] {escape(w)}")
+        console.print(f"[bold]log[/bold]     {escape(str(plan.log_path))}", highlight=False)
     failures: list[tuple[Path, str]] = []
     total_iters = p.iterations_tv + (p.iterations_cross if p.cross else 0)
     reader = cf.ThreadPoolExecutor(1, thread_name_prefix="read")
     announced = False
+    skipped = 0
     progress = Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         TimeRemainingColumn(), console=console, transient=False, disable=console is None,
     )
 
-    def fail(path, msg, advance=True):
-        failures.append((path, msg))
-        progress.console.print(f"[red]error[/red] {escape(str(path))}: {escape(msg)}", highlight=False)
+    def fail(i, msg, advance=True, **kw):
+        failures.append((files[i], msg))
+        append_record(plan.log_path, plan.record(i, "failed", error=msg, device=dev.describe(), **kw))
+        progress.console.print(f"[red]error[/red] {escape(str(files[i]))}: {escape(msg)}", highlight=False)
         if advance:
             progress.advance(t_images)
 
-    writer = _Writer(fail)
-    offset = {"tv": 0, "cross": p.iterations_tv}  # the iterations bar runs over both phases
+    def written(key):
+        append_record(plan.log_path, key[1])  # the log line follows the finished write
+
+    writer = _Writer(written, lambda key, msg: fail(key[0], msg, advance=False, input_sha256=key[1].get("input_sha256")))
+    solvers = Solvers(p, dev, fft)
     with progress:
         t_images = progress.add_task("images", total=len(files))
         t_iter = progress.add_task("iterations", total=total_iters)
-        nxt = reader.submit(read_capture, files[0])  # read ahead: upload/compute/download overlap
+        nxt = reader.submit(_read_job, files[0], plan.targets[0], plan, resume)  # read ahead
         for i, path in enumerate(files):
-            img, meta, error = _result_of_read(nxt)
+            t_start = time.perf_counter()
+            try:
+                kind, sha, img, meta = nxt.result()
+                error = None
+            except FocalSweepError as exc:
+                kind, sha, error = None, None, str(exc)
+            except Exception as exc:  # noqa: BLE001 - any unreadable file is that file's failure
+                kind, sha, error = None, None, f"unreadable ({type(exc).__name__}: {exc})"
             if i + 1 < len(files):
-                nxt = reader.submit(read_capture, files[i + 1])
+                nxt = reader.submit(_read_job, files[i + 1], plan.targets[i + 1], plan, resume)
             if error is not None:
-                fail(path, error)
+                fail(i, error)
+                continue
+            if kind == "skip":
+                skipped += 1
+                append_record(plan.log_path, plan.record(i, "skipped", input_sha256=sha, device=dev.describe(),
+                                                         reason="resume: output made from the same input, PSF and "
+                                                                "parameters", seconds=0.0))
+                progress.advance(t_images)
                 continue
 
             def warn(msg, path=path):
@@ -230,27 +389,26 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
             for w in meta.get("input_warnings", []):
                 warn(w)
             progress.update(t_iter, completed=0, description=f"{path.name}")
-            cb = lambda k, res, t: progress.update(t_iter, completed=offset[res["phase"]] + k)  # noqa: E731
+            cb = lambda k: progress.update(t_iter, completed=k)  # noqa: E731
             try:
-                res, info, wall = _reconstruct_one(path, img, meta, psf, psf_info, p=p, dev=dev, tile=tile, fft=fft,
-                                                   callback=cb, accept_mismatch=accept_mismatch, warn=warn)
+                res, info, wall = _reconstruct_one(path, img, meta, plan.psf, plan.psf_info, p=p, dev=dev, tile=tile,
+                                                   fft=fft, progress=cb, accept_mismatch=accept_mismatch, warn=warn,
+                                                   solvers=solvers)
             except FocalSweepError as exc:
-                fail(path, str(exc))
+                fail(i, str(exc), input_sha256=sha)
                 continue
             if not announced and console is not None and "fft" in info:
                 progress.console.print(f"[bold]FFT[/bold]     {info['fft']}")
                 announced = True
-            meta_out = {
-                "kind": "reconstruction", "source": str(path), "source_metadata": meta, "psf": str(psf_path),
-                "depth_m": depth_m, "psf_depth_m": psf_info.get("psf_depth_m"), "wall_s": wall, **info,
-            }
-            target = out / names[i]
-            writer.submit(target, res, meta_out, path)
-            progress.console.print(f"{escape(path.name)}: {wall:.2f} s → {escape(str(target))}", highlight=False)
+            record = plan.record(i, "ok", input_sha256=sha, device=dev.describe(), solve_s=wall,
+                                 seconds=time.perf_counter() - t_start, fft=info.get("fft_backend"))
+            writer.submit(plan.targets[i], res, _output_meta(plan, path, meta, info, wall, sha), (i, record))
+            progress.console.print(f"{escape(path.name)}: {wall:.2f} s → {escape(str(plan.targets[i]))}", highlight=False)
             progress.advance(t_images)
         writer.close()
     reader.shutdown()
     if console is not None:
-        console.print(f"{writer.written} of {len(files)} capture(s) reconstructed into {escape(str(out))}"
+        console.print(f"{writer.written} of {len(files)} capture(s) reconstructed into {escape(str(plan.out))}"
+                      + (f", {skipped} already done (resume)" if skipped else "")
                       + (f"; [red]{len(failures)} failed[/red]" if failures else ""), highlight=False)
     return failures

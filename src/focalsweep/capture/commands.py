@@ -250,7 +250,9 @@ def _frames(folder: Path):
     folder = Path(folder)
     mf = folder / "manifest.json"
     if mf.is_file():
-        run = json.loads(mf.read_text())
+        from .store import read_run
+
+        run = read_run(folder)
         out = [read_frame_file(folder / e["image"]) for e in run.get("frames", []) if e.get("valid") and e.get("image")]
         if not out:
             raise ConfigError(f"{folder}: the run manifest lists no valid frames (status {run.get('status')!r}).")

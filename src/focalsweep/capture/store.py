@@ -1,10 +1,13 @@
 """The capture store: a folder of frames, each an image plus its JSON manifest, and a run manifest.
 
 Every file is written atomically (a temporary file ``.NAME.*.tmp`` in the same folder, fsync,
-``os.replace``), the frame's manifest after its image and the run's ``manifest.json`` after both,
-so a crash between writes leaves complete files or files named as temporary, never a truncated
-final file; a frame whose manifest is missing was never completed. An aborted sweep keeps the
-frames it captured and its partial log, and the run manifest says "aborted" and why.
+``os.replace``), the frame's manifest after its image; the frame is then appended as one line to
+``frames.jsonl`` (append-only, so a long run does not rewrite a growing file per frame), and the
+run's ``manifest.json`` (status, settings) is written at the start and the end. A crash between
+writes leaves complete files or files named as temporary, never a truncated final file; a frame
+not in ``frames.jsonl`` was never completed. An aborted sweep keeps the frames it captured and its
+partial log, and the run manifest says "aborted" and why. :func:`read_run` gives the run with
+its frames.
 
 Frame manifests are the capture sidecars ``focalsweep reconstruct`` reads (``cfa``,
 ``black_level``, ``white_level``...) plus ``valid``, ``reasons`` and the sweep log.
@@ -19,7 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from ..jsonl import append_record, read_records
+from ..jsonl import json_default as _json_default
 from ..paths import atomic_write
+
+FRAMES = "frames.jsonl"
 
 
 class CaptureStore:
@@ -30,7 +37,8 @@ class CaptureStore:
             raise ConfigError(f"{self.folder} already holds a capture run ({self.path.name}); choose a new --out "
                               "folder (nothing there was changed).")
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.run = {"status": "running", "started": _now(), "frames": [], **(run_info or {})}
+        self.run = {"status": "running", "started": _now(), "frames_log": FRAMES, **(run_info or {})}
+        self.frames: list[dict] = []
         self._write_run()
 
     def _write_run(self) -> None:
@@ -38,7 +46,7 @@ class CaptureStore:
             json.dump(self.run, fh, indent=2, default=_json_default)
 
     def next_name(self, prefix: str = "sweep") -> str:
-        return f"{prefix}_{len(self.run['frames']):04d}"
+        return f"{prefix}_{len(self.frames):04d}"
 
     def add(self, name: str, image: np.ndarray | None, meta: dict, *, valid: bool, reasons: list[str]) -> dict:
         """Image (if any) first, then its manifest, then the run manifest."""
@@ -54,8 +62,8 @@ class CaptureStore:
             with atomic_write(sidecar(self.folder / f"{name}.tif"), "w") as fh:
                 json.dump(meta, fh, indent=2, default=_json_default)
         entry["manifest"] = f"{name}.json"
-        self.run["frames"].append(entry)
-        self._write_run()
+        append_record(self.folder / FRAMES, entry)
+        self.frames.append(entry)
         return entry
 
     def finish(self, status: str, reason: str | None = None) -> None:
@@ -67,19 +75,19 @@ class CaptureStore:
 
 
 def read_run(folder: str | Path) -> dict:
+    """The run manifest with ``frames``: the completed frames in order (from ``frames.jsonl``; runs
+    written before it keep their list in the manifest). A line cut off by a crash is not a frame;
+    ``torn_lines`` counts such lines."""
     path = Path(folder) / "manifest.json"
     if not path.is_file():
         raise ConfigError(f"{folder} has no manifest.json: it is not a capture run folder.")
-    return json.loads(path.read_text())
+    run = json.loads(path.read_text())
+    if "frames_log" in run:
+        run["frames"], torn = read_records(Path(folder) / run["frames_log"])
+        if torn:
+            run["torn_lines"] = torn
+    return run
 
 
 def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)

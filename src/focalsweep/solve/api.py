@@ -21,7 +21,7 @@ import numpy as np
 from ..device import Device, default_device
 from ..errors import ConfigError
 from ..fft import choose_backend
-from .boundary import prepare
+from .boundary import grid_for
 from .checks import InputError, check_finite, check_psf, to_float
 from .engine import ADMMEngine
 from .params import CHANNEL_NAMES, SolverParams, reference_table  # noqa: F401 - the public names live here too
@@ -80,6 +80,107 @@ def _stack_psfs(psfs):
     return out
 
 
+def _resolve(params: SolverParams | None, overrides: dict) -> SolverParams:
+    p = params or SolverParams()
+    if overrides:
+        unknown = set(overrides) - set(SolverParams.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"unknown solver option(s) {sorted(unknown)}; see SolverParams.")
+        p = replace(p, **overrides)
+    return p.resolved()
+
+
+class Solver:
+    """A warm solver: one engine for every image of one shape, PSF set and parameter set.
+
+    Built once: the FFT backend choice, the padding plan, the OTF, the taper weights, the kernels,
+    every device buffer and the Fourier-domain denominators. Per image only the padding, the
+    upload, the iterations and the download remain, so a batch pays the fixed costs once::
+
+        solver = Solver(psfs, (512, 600, 3), channel_axis=-1)
+        for img in images:
+            out = solver(img)
+
+    ``deconvolve`` is ``Solver(...)(image)`` for a single image.
+    """
+
+    def __init__(self, psf, shape, *, channel_axis: int | None = None, params: SolverParams | None = None,
+                 device: Device | None = None, fft: str | None = None, **overrides):
+        self.params = p = _resolve(params, overrides)
+        self.shape, self.channel_axis = tuple(int(s) for s in shape), channel_axis
+        if channel_axis is None:
+            if len(self.shape) != 2:
+                raise InputError(f"a {len(self.shape)}D image needs channel_axis= (e.g. channel_axis=-1 for "
+                                 "H x W x 3); pass channel_axis=None only for 2D images.")
+            C, H, W = (1,) + self.shape
+        else:
+            if len(self.shape) != 3:
+                raise InputError(f"with channel_axis set the image must be 3D, got shape {self.shape}.")
+            ax = channel_axis % 3
+            C = self.shape[ax]
+            H, W = [n for i, n in enumerate(self.shape) if i != ax]
+        if min(C, H, W) == 0:
+            raise InputError(f"the image is empty (shape {self.shape}); pass an image with at least one pixel.")
+        stack = _stack_psfs(_psfs(psf, C))
+        self.device = dev = device or default_device()
+        ph, pw = stack.shape[-2:]
+        self.choice = choose_backend(dev, (C, H + 2 * max(ph, 4), W + 2 * max(pw, 4)), dev.real_dtype, override=fft)
+        self.grid = grid_for((H, W), stack, self.choice.name, taper=p.taper, unknown=p.boundary == "unknown")
+        self.use_cross = p.cross and C > 1 and p.reference not in ("none", None) and p.iterations_cross > 0
+        refs, self._refresh = reference_table(C, p.reference if self.use_cross else "none")
+        b0 = np.zeros((C,) + self.grid.plan.padded)
+        self.engine = ADMMEngine(dev, self.choice.backend, b0, refs, iso=p.isotropic, mask=self.grid.mask,
+                                 observed=None if self.grid.mask is None else b0)
+        self.images = 0
+
+    @property
+    def iterations(self) -> int:
+        """Iterations per image (both phases)."""
+        p = self.params
+        return p.iterations_tv + (p.iterations_cross if self.use_cross else 0)
+
+    def __call__(self, image, *, callback: Callable[[int, dict, float], None] | None = None,
+                 progress: Callable[[int], None] | None = None, info: dict | None = None) -> np.ndarray:
+        """Reconstruct one image of this solver's shape (see :func:`deconvolve` for the arguments;
+        ``progress(k)`` is told the iterations done so far, both phases counted)."""
+        if np.shape(image) != self.shape:
+            raise InputError(f"this solver was built for images of shape {self.shape}, got {np.shape(image)}; "
+                             "build one Solver per image shape.")
+        p, eng, otf = self.params, self.engine, self.grid.otf
+        chans, out_dtype, restore = _as_channels(image, self.channel_axis)
+        b, observed = self.grid.pad(chans)
+        eng.load(b, observed)
+        t0 = time.perf_counter()
+        eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=False, rho_v=p.rho_v)
+        eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=p.lam, tol=p.tol, check_every=p.check_every,
+                callback=callback, phase="tv", t0=t0, progress=progress)
+        if self.use_cross:
+            eng.snapshot_reference()
+            eng.configure(otf, alpha=p.alpha, rho=p.rho, use_refs=True, refresh=self._refresh, rho_v=p.rho_v)
+            done = eng.iterations_done
+            eng.run(p.iterations_cross, beta=p.beta, gamma=p.gamma, rho=p.rho, tol=p.tol,
+                    check_every=p.check_every, callback=callback, phase="cross", t0=t0,
+                    progress=None if progress is None else (lambda k: progress(done + k)))
+        t_solve = time.perf_counter() - t0
+        out = self.grid.plan.crop(eng.result())
+        self.images += 1
+        if info is not None:
+            info.update(
+                device=self.device.describe(), precision=self.device.precision, fft=self.choice.describe(),
+                fft_backend=self.choice.name, padded_shape=list(self.grid.plan.padded), channels=chans.shape[0],
+                boundary=p.boundary, reference=p.reference if self.use_cross else "none",
+                iterations=eng.iterations_done, solve_s=t_solve, params={k: v for k, v in p.__dict__.items()},
+            )
+        if not np.isfinite(out).all():
+            raise InputError(
+                "the solve produced non-finite values; this is a bug or an extreme parameter set — "
+                "report it with the parameters. Nothing was written."
+            )
+        if p.clip:
+            out = np.clip(out, 0.0, 1.0)
+        return restore(out).astype(out_dtype, copy=False)
+
+
 def deconvolve(
     image,
     psf,
@@ -90,6 +191,7 @@ def deconvolve(
     fft: str | None = None,
     callback: Callable[[int, dict, float], None] | None = None,
     info: dict | None = None,
+    progress: Callable[[int], None] | None = None,
     **overrides,
 ) -> np.ndarray:
     """Reconstruct an image blurred by *psf* (one 2D PSF, or one per channel).
@@ -98,54 +200,15 @@ def deconvolve(
     references (``reference``: "all" — every other channel, the novem-focal case; "g" — green for
     red and blue, the tri-focal case; "none"; "refresh" — references follow the current estimates).
     Returns an array of the input's shape; float types are preserved.
-    ``callback(iteration, residuals, elapsed_s)`` is called every ``check_every`` iterations.
-    A dict passed as ``info`` is filled with what ran (device, FFT backend, padded size, timings).
+    ``callback(iteration, residuals, elapsed_s)`` is called every ``check_every`` iterations (the
+    relative change costs two reductions, so it is computed only with a callback or ``tol``);
+    ``progress(k)`` every iteration, for free. A dict passed as ``info`` is filled with what ran
+    (device, FFT backend, padded size, timings). For many images of one shape use :class:`Solver`.
     """
-    p = (params or SolverParams())
-    if overrides:
-        unknown = set(overrides) - set(SolverParams.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(f"unknown solver option(s) {sorted(unknown)}; see SolverParams.")
-        p = replace(p, **overrides)
-    p = p.resolved()
-    chans, out_dtype, restore = _as_channels(image, channel_axis)
-    C, H, W = chans.shape
-    psfs = _psfs(psf, C)
-    stack = _stack_psfs(psfs)
-    dev = device or default_device()
-    ph, pw = stack.shape[-2:]
-    choice = choose_backend(dev, (C, H + 2 * max(ph, 4), W + 2 * max(pw, 4)), dev.real_dtype, override=fft)
-    pp = prepare(chans, stack, choice.name, taper=p.taper, unknown=p.boundary == "unknown")
-    plan, otf = pp.plan, pp.otf
-    use_cross = p.cross and C > 1 and p.reference not in ("none", None) and p.iterations_cross > 0
-    refs, refresh = reference_table(C, p.reference if use_cross else "none")
-    eng = ADMMEngine(dev, choice.backend, pp.b, refs, iso=p.isotropic, mask=pp.mask, observed=pp.observed)
-    t0 = time.perf_counter()
-    eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=False, rho_v=p.rho_v)
-    eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=p.lam, tol=p.tol, check_every=p.check_every,
-            callback=callback, phase="tv", t0=t0)
-    if use_cross:
-        eng.snapshot_reference()
-        eng.configure(otf, alpha=p.alpha, rho=p.rho, use_refs=True, refresh=refresh, rho_v=p.rho_v)
-        eng.run(p.iterations_cross, beta=p.beta, gamma=p.gamma, rho=p.rho, tol=p.tol,
-                check_every=p.check_every, callback=callback, phase="cross", t0=t0)
-    t_solve = time.perf_counter() - t0
-    out = plan.crop(eng.result())
-    if info is not None:
-        info.update(
-            device=dev.describe(), precision=dev.precision, fft=choice.describe(), fft_backend=choice.name,
-            padded_shape=list(plan.padded), channels=C, boundary=p.boundary,
-            reference=p.reference if use_cross else "none", iterations=eng.iterations_done,
-            solve_s=t_solve, params={k: v for k, v in p.__dict__.items()},
-        )
-    if not np.isfinite(out).all():
-        raise InputError(
-            "the solve produced non-finite values; this is a bug or an extreme parameter set — "
-            "report it with the parameters. Nothing was written."
-        )
-    if p.clip:
-        out = np.clip(out, 0.0, 1.0)
-    return restore(out).astype(out_dtype, copy=False)
+    p = _resolve(params, overrides)
+    chans, _, _ = _as_channels(image, channel_axis)  # checks the image before any device work
+    return Solver(psf, np.shape(image), channel_axis=channel_axis, params=p, device=device, fft=fft)(
+        image, callback=callback, progress=progress, info=info)
 
 
 def _tile_starts(n: int, tile: int, overlap: int) -> list[int]:
@@ -201,6 +264,10 @@ def deconvolve_tiled(
         raise ConfigError(f"tile size {min(th, tw)} px steps only {min(th, tw) - ov} px past the {ov} px overlap "
                           f"(twice the PSF support {support}); use a tile of at least {2 * ov} px.")
     ys, xs = _tile_starts(H, th, ov), _tile_starts(W, tw, ov)
+    per_call = {k: kwargs.pop(k) for k in ("callback", "progress", "info") if k in kwargs}
+    p = _resolve(kwargs.pop("params", None), {k: kwargs.pop(k) for k in list(kwargs)
+                                              if k not in ("device", "fft")})
+    solvers: dict = {}  # one warm solver per tile shape (most tiles share one)
     out = None
     wsum = np.zeros((H, W))
     total = len(ys) * len(xs)
@@ -214,7 +281,11 @@ def deconvolve_tiled(
             else:
                 dims = [i for i in range(a.ndim) if i != ax]
                 sl[dims[0]], sl[dims[1]] = slice(y0, y0 + hh), slice(x0, x0 + ww)
-            res = deconvolve(a[tuple(sl)], psf, channel_axis=channel_axis, **kwargs)
+            piece = a[tuple(sl)]
+            sol = solvers.get(piece.shape)
+            if sol is None:
+                sol = solvers[piece.shape] = Solver(psf, piece.shape, channel_axis=channel_axis, params=p, **kwargs)
+            res = sol(piece, **per_call)
             wy = _blend_weight(hh, ov if len(ys) > 1 else 0, iy == 0, iy == len(ys) - 1)
             wx = _blend_weight(ww, ov if len(xs) > 1 else 0, ix == 0, ix == len(xs) - 1)
             wgt = wy[:, None] * wx[None, :]

@@ -68,17 +68,22 @@ def _ramp(n_total, start, length):
     return w
 
 
-def pad_image(img, plan: PadPlan, otf=None, *, taper: bool = True):
-    """Mirror-pad (C, H, W) to the plan's grid; with an OTF and ``taper``, edge-taper the pad."""
+def taper_weights(plan: PadPlan) -> np.ndarray:
+    """(H2, W2): 1 on the image, raised-cosine down to 0 across the pad (periodic)."""
+    (h, w), (H2, W2), (t, left) = plan.shape, plan.padded, plan.offset
+    return _ramp(H2, t, h)[:, None] * _ramp(W2, left, w)[None, :]
+
+
+def pad_image(img, plan: PadPlan, otf=None, *, taper: bool = True, weights: np.ndarray | None = None):
+    """Mirror-pad (C, H, W) to the plan's grid; with an OTF (one per channel, or one for all) and
+    ``taper``, edge-taper the pad toward its own blur (``weights``: :func:`taper_weights`, if known)."""
     img = np.asarray(img, dtype=np.float64)
     (h, w), (H2, W2), (t, left) = plan.shape, plan.padded, plan.offset
     pad = ((0, 0), (t, H2 - h - t), (left, W2 - w - left))
     out = np.pad(img, pad, mode="symmetric")
     if taper and otf is not None:
-        blurred = sfft.irfft2(sfft.rfft2(out) * otf, s=(H2, W2))
-        wy = _ramp(H2, t, h)
-        wx = _ramp(W2, left, w)
-        wgt = wy[:, None] * wx[None, :]
+        blurred = sfft.irfft2(sfft.rfft2(out, workers=-1) * otf, s=(H2, W2), workers=-1)
+        wgt = taper_weights(plan) if weights is None else weights
         out = wgt * out + (1 - wgt) * blurred
     return out
 
@@ -92,21 +97,44 @@ class Padded:
     observed: np.ndarray | None  # (C, H2, W2) data on the observed pixels, zeros elsewhere
 
 
-def prepare(chans: np.ndarray, psfs: np.ndarray, backend: str, *, taper: bool = True, unknown: bool = True) -> Padded:
-    """Everything a solve needs on the padded grid, for channels-first data (C, H, W) and (C, h, w) PSFs."""
-    C, H, W = chans.shape
+@dataclass(frozen=True)
+class Grid:
+    """What every image of one (H, W) shape and PSF set shares: the padding plan, the OTF, the
+    taper weights and the observed-pixel mask. :meth:`pad` is the per-image part."""
+
+    plan: PadPlan
+    otf: np.ndarray  # (C, H2, W2 // 2 + 1)
+    weights: np.ndarray | None  # taper weights, None without taper
+    mask: np.ndarray | None  # unknown boundaries: (H2, W2), 1 where observed
+
+    def pad(self, chans: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(b, observed) for channels-first data (C, H, W) of the plan's shape."""
+        b = pad_image(chans, self.plan, self.otf, taper=self.weights is not None, weights=self.weights)
+        observed = None
+        if self.mask is not None:
+            (H, W), (t, left) = self.plan.shape, self.plan.offset
+            observed = np.zeros((chans.shape[0],) + self.plan.padded)
+            observed[:, t : t + H, left : left + W] = chans
+        return b, observed
+
+
+def grid_for(shape, psfs: np.ndarray, backend: str, *, taper: bool = True, unknown: bool = True) -> Grid:
+    """The :class:`Grid` of (H, W) images and (C, h, w) PSFs for *backend*'s fast sizes."""
     # the unknown-boundary model needs half the support per side: an observed pixel then sees only
     # latent pixels inside the grid, so the periodic model is exactly the linear one there; the
     # mirror model keeps the whole support, room for its taper
     margin = max(psfs.shape[-2:]) // 2 + 1 if unknown else None
-    plan = plan_padding((H, W), psfs.shape[-2:], backend, margin=margin)
-    otf = psf_to_otf(psfs, plan.padded)
-    b = np.stack([pad_image(chans[c : c + 1], plan, otf[c], taper=taper)[0] for c in range(C)])
-    mask = observed = None
+    plan = plan_padding(shape, psfs.shape[-2:], backend, margin=margin)
+    mask = None
     if unknown:
-        t, left = plan.offset
+        (H, W), (t, left) = plan.shape, plan.offset
         mask = np.zeros(plan.padded)
         mask[t : t + H, left : left + W] = 1.0
-        observed = np.zeros((C,) + plan.padded)
-        observed[:, t : t + H, left : left + W] = chans
-    return Padded(plan, otf, b, mask, observed)
+    return Grid(plan, psf_to_otf(psfs, plan.padded), taper_weights(plan) if taper else None, mask)
+
+
+def prepare(chans: np.ndarray, psfs: np.ndarray, backend: str, *, taper: bool = True, unknown: bool = True) -> Padded:
+    """Everything a solve needs on the padded grid, for channels-first data (C, H, W) and (C, h, w) PSFs."""
+    g = grid_for(chans.shape[-2:], psfs, backend, taper=taper, unknown=unknown)
+    b, observed = g.pad(chans)
+    return Padded(g.plan, g.otf, b, g.mask, observed)

@@ -88,25 +88,23 @@ class ADMMEngine:
         self.iso = bool(iso)
         self.vec = 8 if W % 8 == 0 else 1  # float8 pixels per work-item where rows allow it
         rdt, cdt = device.real_dtype, device.complex_dtype
-        self._b = np.asarray(b_pad, dtype=np.float64)
-        # B = FFT(b), once, float64, host; only the mirror model's alpha conj(K) B needs it
-        self._B = sfft.rfft2(self._b) if mask is None else None
         q = self.queue
-        shapes = self.buffer_shapes(C, H, W, self.M, mask is not None)
+        unknown = mask is not None
+        shapes = self.buffer_shapes(C, H, W, self.M, unknown)
         self._k_zero = device.kernel("solver.cl", "set_zero")
         self._k_copy = device.kernel("solver.cl", "copy_real")
         for name, (shape, kind) in shapes.items():
-            if name != "img":
+            if name not in ("den", "wm"):  # per-phase constants: see _constant
                 setattr(self, name, self._zeroed(cla.empty(q, shape, rdt if kind == "real" else cdt)))
-        self.img = cla.to_device(q, self._b.astype(rdt))
         self.refs = cla.to_device(q, np.full((C, max(self.M, 1)), -1, np.int32))
-        self.unknown = mask is not None
+        self.unknown = unknown
         if self.unknown:
             self._mask = np.asarray(mask, dtype=np.float64)
-            self._obs = np.asarray(observed, dtype=np.float64) * self._mask
-            self._kx_valid = False
         else:  # small placeholders for the unused kernel arguments
             self.kx = self.dv = self.wb = self.wm = self.s = self._zeroed(cla.empty(q, 1, rdt))
+        self._const: dict = {}  # (kind, weights) -> device buffer, for the OTF in _otf_host
+        self._otf_host = None
+        self.load(b_pad, observed)
         self.rho_v = 0.0
         self._shrink_variants: dict = {}
         self._k_div = device.kernel("solver.cl", "admm_divergence")
@@ -117,33 +115,71 @@ class ADMMEngine:
         self._active_M = 0
         self._groups = [(0, C, 0)]
         self._refresh = False
-        self.iterations_done = 0
 
     # ------------------------------------------------------------------------------------------
+    def load(self, b_pad: np.ndarray, observed: np.ndarray | None = None) -> None:
+        """A new image on the same grid: the padded data (and, with unknown boundaries, the observed
+        pixels), the starting estimate; the Fourier-domain constants of :meth:`configure` stay on
+        the device. Call :meth:`configure` before the next :meth:`run`."""
+        C, H, W = self.shape
+        if tuple(np.shape(b_pad)) != self.shape:
+            raise ValueError(f"this engine solves {self.shape} grids, got {np.shape(b_pad)}")
+        rdt = self.device.real_dtype
+        self._b = np.asarray(b_pad, dtype=np.float64)
+        # B = FFT(b), float64, host; only the mirror model's alpha conj(K) B needs it
+        self._B = sfft.rfft2(self._b, workers=-1) if not self.unknown else None
+        self.img.set(np.ascontiguousarray(self._b.astype(rdt)))
+        if self.unknown:
+            self._obs = np.asarray(observed, dtype=np.float64) * self._mask
+            self._kx_valid = False
+        self._ktb_for = None  # the alpha the mirror model's ktb holds
+        self.iterations_done = 0
+
+    def _constant(self, key, make):
+        """A device buffer computed once per OTF (``make()`` on the host, float64) and kept."""
+        buf = self._const.get(key)
+        if buf is None:
+            host = make()
+            dt = self.device.complex_dtype if np.iscomplexobj(host) else self.device.real_dtype
+            buf = self._const[key] = self.cla.to_device(self.queue, np.ascontiguousarray(host.astype(dt)))
+        return buf
+
     def configure(self, otf: np.ndarray, *, alpha: float, rho: float, use_refs: bool, refresh: bool = False,
                   ref_images=None, rho_v: float | None = None) -> None:
-        """Set the weights (the Fourier-domain constants are computed on the host in float64)."""
+        """Set the weights. The Fourier-domain denominators (and, with unknown boundaries, the OTF
+        and the observed-pixel weights) are computed once per OTF in float64 on the host and kept
+        on the device, so a batch of images on one engine computes them once."""
         C, H, W = self.shape
         rdt, cdt = self.device.real_dtype, self.device.complex_dtype
         refs = self.refs_host if use_refs else np.full_like(self.refs_host, -1)
         mc = (refs >= 0).sum(axis=1)
-        lap = laplacian_spectrum((H, W))
+        if otf is not self._otf_host:
+            self._const.clear()
+            self._otf_host, self._ktb_for = otf, None
+            if self.unknown:
+                self.otf.set(np.ascontiguousarray(otf.astype(cdt)))
+        mc_key = tuple(int(m) for m in mc)
+
+        def den(weight):
+            lap = laplacian_spectrum((H, W))
+            return weight * np.abs(otf) ** 2 + rho * (1 + mc[:, None, None]) * lap[None]
+
         if self.unknown:
             self.rho_v = float(alpha / 30 if rho_v is None else rho_v)
-            den = self.rho_v * np.abs(otf) ** 2 + rho * (1 + mc[:, None, None]) * lap[None]
-            self.otf.set(np.ascontiguousarray(otf.astype(cdt)))
+            self.den = self._constant(("den", self.rho_v, rho, mc_key), lambda: den(self.rho_v))
+            self.wm = self._constant(("wm", alpha), lambda: alpha * self._mask)
             self.wb.set(np.ascontiguousarray((alpha * self._obs).astype(rdt)))
-            self.wm.set(np.ascontiguousarray((alpha * self._mask).astype(rdt)))
             self._zeroed(self.dv)
             if not self._kx_valid:  # K x of the starting estimate; later kept by the iteration
                 x = self.img.get().astype(np.float64)
-                self.kx.set(np.ascontiguousarray(sfft.irfft2(otf * sfft.rfft2(x), s=(H, W)).astype(rdt)))
+                self.kx.set(np.ascontiguousarray(sfft.irfft2(otf * sfft.rfft2(x, workers=-1), s=(H, W),
+                                                             workers=-1).astype(rdt)))
                 self._kx_valid = True
         else:
-            ktb = alpha * np.conj(otf) * self._B
-            den = alpha * np.abs(otf) ** 2 + rho * (1 + mc[:, None, None]) * lap[None]
-            self.ktb.set(np.ascontiguousarray(ktb.astype(cdt)))
-        self.den.set(np.ascontiguousarray(den.astype(rdt)))
+            if self._ktb_for != alpha:
+                self.ktb.set(np.ascontiguousarray((alpha * np.conj(otf) * self._B).astype(cdt)))
+                self._ktb_for = alpha
+            self.den = self._constant(("den", alpha, rho, mc_key), lambda: den(alpha))
         # refs rows are packed (valid entries first); channels with equal counts share a launch
         packed = np.full((C, max(self.M, 1)), -1, np.int32)
         counts = []
@@ -220,8 +256,13 @@ class ADMMEngine:
         self.iterations_done += 1
 
     def run(self, iterations: int, *, beta: float, gamma: float, rho: float, tol: float | None = None,
-            check_every: int = 10, callback: Callback | None = None, phase: str = "", t0: float | None = None) -> int:
-        """Run up to *iterations*; stop early when the relative change drops below *tol*."""
+            check_every: int = 10, callback: Callback | None = None, phase: str = "", t0: float | None = None,
+            progress: Callable[[int], None] | None = None) -> int:
+        """Run up to *iterations*; stop early when the relative change drops below *tol*.
+
+        The relative change (two reductions and a host round trip) is computed every
+        *check_every* iterations only where *tol* or *callback* asks for it; *progress(k)* is
+        told every iteration enqueued and costs nothing on the device."""
         t0 = time.perf_counter() if t0 is None else t0
         check_every = max(1, int(check_every))
         for k in range(1, iterations + 1):
@@ -231,6 +272,8 @@ class ADMMEngine:
                     self._prev = self.cla.empty_like(self.img)
                 self._copy(self.img, self._prev)
             self.step(beta, gamma, rho)
+            if progress is not None:
+                progress(k)
             if checking:
                 diff = float(self._k_diff(self.img, self._prev).get())
                 norm = float(self._k_norm(self.img).get())

@@ -1,0 +1,192 @@
+"""Batch reconstruction: a plain loop, the warm-engine batch and a dask LocalCluster, against numpy.
+
+    python bench/batch.py [--device PATTERN] [--size 600x512] [--captures 12] [--reference-images 3]
+                          [--no-dask] [--out bench/results]
+
+Workload: ``--captures`` captures of scikit-image's astronaut at ``--size`` (H x W, RGB), each with
+its own noise, blurred by three 21 x 21 disk PSFs (r = 6 / 8 / 10 px); defaults (50 + 50 iterations,
+unknown boundaries). Measured in the same run, per image:
+
+- numpy: focalsweep.solve.reference (the same algorithm in numpy + scipy.fft, float32, 2 workers),
+  prepare + solve per image (it has no state to keep, so ``--reference-images`` of them are timed);
+- plain loop: ``deconvolve`` per image in one process (a fresh engine per image, kernels cached);
+- warm batch: one ``Solver`` for every image (what ``focalsweep reconstruct`` now does);
+- the FFT floor: only the transforms of those iterations (scipy.fft, 2 workers, fresh outputs);
+- through files: ``run_batch`` in one process, and on a LocalCluster of 1 and 2 worker processes
+  (read, solve, write, log), so Dask's overhead is the 1-worker row against the one-process row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from focalsweep import __version__
+from focalsweep.device import select_device
+from focalsweep.io import write_image
+from focalsweep.paths import write_text_atomic
+from focalsweep.solve import Solver, deconvolve
+from focalsweep.solve import reference as ref
+from focalsweep.solve.api import SolverParams
+from focalsweep.solve.boundary import prepare
+from focalsweep.workloads import disk, solve_workload
+
+RADII = (6, 8, 10)
+
+
+def captures(shape, n):
+    out = []
+    for k in range(n):
+        cap, gt, _ = solve_workload(shape, radii=RADII, seed=k)
+        out.append(cap)
+    return out, gt
+
+
+def psnr(a, b):
+    return 10 * np.log10(1 / np.mean((np.clip(a, 0, 1) - b) ** 2))
+
+
+def per_image(f, items):
+    ts, last = [], None
+    for x in items:
+        t0 = time.perf_counter()
+        last = f(x)
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), float(np.sum(ts)), last
+
+
+def fft_floor(padded, iterations, unknown, workers):
+    import scipy.fft as sfft
+
+    x = np.random.default_rng(0).random((3,) + tuple(padded)).astype(np.float32)
+    X = sfft.rfft2(x)
+    pairs = 2 if unknown else 1
+
+    def one():
+        for _ in range(pairs):
+            sfft.rfft2(x, workers=workers)
+            sfft.irfft2(X, s=x.shape[-2:], workers=workers)
+
+    one()
+    t0 = time.perf_counter()
+    for _ in range(20):
+        one()
+    return (time.perf_counter() - t0) / 20 * iterations
+
+
+def through_files(caps, psfs, dev, tmp: Path, dask: bool):
+    """Seconds per image of run_batch over files: one process, then LocalClusters of 1 and 2 workers."""
+    from focalsweep.cluster import reconstruct_batch
+    from focalsweep.psf.table import PSFTable, write_table
+    from focalsweep.reconstruct import run_batch
+
+    src = tmp / "caps"
+    for k, c in enumerate(caps):
+        write_image(src / f"c{k:03d}.tif", c, {"sensor": "synthetic"}, preview=False)
+    table = tmp / "psf.h5"
+    write_table(table, PSFTable(np.stack([np.stack([p, p]) for p in psfs]), np.array([1.5, np.inf]), "rgb",
+                                {"design": "bench"}))
+    kw = dict(psf_path=table, params={}, device_pattern=dev.info.label)
+    rows = {}
+    run_batch([src], out=tmp / "warmup", **{**kw, "params": {"iterations_tv": 1, "iterations_cross": 1}})
+    t0 = time.perf_counter()
+    run_batch([src], out=tmp / "one", **kw)
+    rows["one process (run_batch)"] = (time.perf_counter() - t0) / len(caps)
+    if dask:
+        import distributed
+
+        for n in (1, 2):
+            with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, resources={"opencl": 1},
+                                          dashboard_address=None, silence_logs=40) as lc, distributed.Client(lc) as cl:
+                reconstruct_batch([src], out=tmp / f"warm{n}", client=cl,  # every worker builds its kernels and engine
+                          **{**kw, "params": {"iterations_tv": 1, "iterations_cross": 1}})
+                t0 = time.perf_counter()
+                reconstruct_batch([src], out=tmp / f"dask{n}", client=cl, **kw)
+                rows[f"LocalCluster, {n} worker(s)"] = (time.perf_counter() - t0) / len(caps)
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--size", default="600x512")
+    ap.add_argument("--captures", type=int, default=12)
+    ap.add_argument("--reference-images", type=int, default=3)
+    ap.add_argument("--no-dask", action="store_true")
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    args = ap.parse_args(argv)
+    H, W = (int(v) for v in args.size.split("x"))
+    workers = min(2, len(os.sched_getaffinity(0)))
+    dev = select_device(args.device)
+    print(f"device: {dev.describe()}")
+    caps, gt = captures((H, W), args.captures)
+    psfs = [disk(r, 21) for r in RADII]
+    p = SolverParams().resolved()
+    kw = dict(channel_axis=-1, device=dev)
+    info: dict = {}
+    deconvolve(caps[0], psfs, info=info, iterations_tv=1, iterations_cross=1, **kw)  # kernels, FFT choice
+    print(f"FFT: {info['fft']}; padded {info['padded_shape']}")
+
+    def numpy_solve(c):
+        pp = prepare(np.moveaxis(c, -1, 0), np.stack(psfs), "host", unknown=True)
+        return np.moveaxis(ref.solve(pp, p, dtype=np.float32, workers=workers), 0, -1)
+
+    t_np, _, r_np = per_image(numpy_solve, caps[: args.reference_images])
+    print(f"numpy: {t_np:.2f} s/image")
+    t_loop, _, _ = per_image(lambda c: deconvolve(c, psfs, **kw), caps[: max(2, args.captures // 3)])
+    print(f"plain loop: {t_loop:.2f} s/image")
+    sol = Solver(psfs, caps[0].shape, **kw)
+    t_build = time.perf_counter()
+    sol(caps[0])
+    t_first = time.perf_counter() - t_build
+    t_warm, t_sum, r_warm = per_image(sol, caps)
+    print(f"warm batch: {t_warm:.2f} s/image (first image {t_first:.2f} s with the engine build)")
+    floor = fft_floor(info["padded_shape"], sol.iterations, True, workers)
+    print(f"FFT floor: {floor:.2f} s/image")
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = through_files(caps, psfs, dev, Path(tmp), dask=not args.no_dask)
+    for k, v in rows.items():
+        print(f"{k}: {v:.2f} s/image")
+    write_report(args, argv, dev, (H, W), info, t_np, t_loop, t_warm, t_first, floor, rows,
+                 psnr(r_np, gt), psnr(r_warm, gt))
+
+
+def write_report(args, argv, dev, shape, info, t_np, t_loop, t_warm, t_first, floor, rows, p_np, p_ours):
+    tag = dev.info.file_tag
+    args.out.mkdir(parents=True, exist_ok=True)
+    md = args.out / f"batch-{shape[0]}x{shape[1]}-{tag}.md"
+    L = [f"# Batch reconstruction, {shape[0]}×{shape[1]} RGB — {dev.info.device_name}", "",
+         f"- date {_dt.date.today()}; focalsweep {__version__}; python {platform.python_version()}; "
+         f"numpy {np.__version__}; {len(os.sched_getaffinity(0))} cores",
+         f"- device: {dev.describe()}", f"- FFT: {info['fft']}; padded grid {info['padded_shape']}",
+         f"- workload: {args.captures} captures (astronaut, own noise each), 21×21 disk PSFs r = 6/8/10 px, "
+         "defaults: 50 + 50 iterations, unknown boundaries",
+         f"- command: `python bench/batch.py {' '.join(argv if argv is not None else sys.argv[1:])}`", "",
+         "| per image | seconds | numpy reference / this |", "|---|---|---|",
+         f"| numpy/scipy.fft reference (float32, 2 workers; {args.reference_images} images) | {t_np:.2f} | 1.00× |",
+         f"| plain loop of `deconvolve` | {t_loop:.2f} | {t_np / t_loop:.2f}× |",
+         f"| warm batch (`Solver`, {args.captures} images) | {t_warm:.2f} | {t_np / t_warm:.2f}× |",
+         f"| FFT floor (only the transforms of those iterations) | {floor:.2f} | {t_np / floor:.2f}× |"]
+    for k, v in rows.items():
+        L.append(f"| through files: {k} | {v:.2f} | {t_np / v:.2f}× |")
+    L += ["", f"First image of the warm batch, with the engine build: {t_first:.2f} s. "
+          f"PSNR: ours {p_ours:.3f} dB, numpy {p_np:.3f} dB (the last image, against the ground truth)."]
+    if "LocalCluster, 1 worker(s)" in rows:
+        one = rows["one process (run_batch)"]
+        L.append(f"Dask's overhead at equal worker count (1 worker against one process, both through files): "
+                 f"{(rows['LocalCluster, 1 worker(s)'] / one - 1) * 100:+.1f} %.")
+    write_text_atomic(md, "\n".join(L) + "\n")
+    print(f"wrote {md}")
+
+
+if __name__ == "__main__":
+    main()

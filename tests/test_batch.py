@@ -1,0 +1,173 @@
+"""Batch reconstruction at scale: the run log, --resume, and a dask cluster of device workers
+(results identical to one process, a worker killed mid-batch, an unreadable capture)."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import pytest
+import scipy.signal as ss
+from skimage import data
+
+from focalsweep.cluster import reconstruct_batch
+from focalsweep.errors import ConfigError
+from focalsweep.io import read_capture, write_image
+from focalsweep.jsonl import read_records
+from focalsweep.psf.table import PSFTable, write_table
+from focalsweep.reconstruct import LOG_NAME, run_batch
+from focalsweep.workloads import disk
+
+PARAMS = dict(iterations_tv=6, iterations_cross=4)
+
+
+@pytest.fixture
+def batch(tmp_path):
+    """Six small RGB captures (one of them unreadable on request) and a PSF table."""
+    img = data.astronaut()[::8, ::8].astype(np.float64) / 255  # 64 x 64
+    psf = disk(2)
+    cap = tmp_path / "caps"
+    for k in range(6):
+        b = np.stack([ss.fftconvolve(np.roll(img[..., c], 9 * k, axis=1), psf, mode="same") for c in range(3)], -1)
+        write_image(cap / f"c{k}.tif", b, {"sensor": "synthetic"}, preview=False)
+    table = tmp_path / "psf.h5"
+    write_table(table, PSFTable(np.stack([np.stack([psf, psf])] * 3), np.array([1.5, np.inf]), "rgb", {"design": "t"}))
+    return cap, table
+
+
+def _log(out):
+    recs, torn = read_records(out / LOG_NAME)
+    assert torn == 0
+    return recs
+
+
+def _statuses(recs):
+    """Status per capture, in input order (lines are appended as captures finish)."""
+    by = {os.path.basename(r["input"]): r["status"] for r in recs}
+    return [by[k] for k in sorted(by, key=lambda n: int(n[1:-4]))]
+
+
+def test_run_log_and_resume_compute_only_what_is_missing(tmp_path, batch, device):
+    cap, table = batch
+    out = tmp_path / "out"
+    kw = dict(psf_path=table, out=out, params=PARAMS, device_pattern=device.info.label)
+    assert run_batch([cap], **kw) == []
+    recs = _log(out)
+    assert [r["status"] for r in recs] == ["ok"] * 6 and {r["device"] for r in recs} == {device.describe()}
+    assert all(r["seconds"] > 0 and len(r["input_sha256"]) == 64 for r in recs)
+    _, meta = read_capture(out / "c3-recon.tif")
+    assert meta["input_sha256"] == recs[3]["input_sha256"] and meta["psf_sha256"] == recs[3]["psf_sha256"]
+    # an interrupted run: one output and one sidecar missing
+    (out / "c1-recon.tif").unlink()
+    (out / "c4-recon.json").unlink()
+    before = (out / "c0-recon.tif").stat().st_mtime_ns
+    assert run_batch([cap], resume=True, **kw) == []
+    new = _log(out)[6:]
+    assert len(new) == 6 and _statuses(new) == ["skipped", "ok", "skipped", "skipped", "ok", "skipped"]
+    assert (out / "c0-recon.tif").stat().st_mtime_ns == before  # not recomputed, not rewritten
+    # other parameters, or a changed input: recomputed
+    write_image(cap / "c2.tif", read_capture(cap / "c2.tif")[0][::-1].copy(), {"sensor": "synthetic"}, preview=False)
+    assert run_batch([cap], resume=True, **kw) == []
+    assert _statuses(_log(out)[12:]) == ["skipped", "skipped", "ok", "skipped", "skipped", "skipped"]
+    assert run_batch([cap], resume=True, **{**kw, "params": {**PARAMS, "mu": 4000.0}}) == []
+    assert [r["status"] for r in _log(out)[18:]] == ["ok"] * 6
+
+
+def test_unreadable_capture_is_logged_and_the_rest_written(tmp_path, batch, device):
+    cap, table = batch
+    (cap / "c2.tif").write_bytes(b"II*\x00 not a tiff")
+    out = tmp_path / "out"
+    failures = run_batch([cap], psf_path=table, out=out, params=PARAMS, device_pattern=device.info.label)
+    assert [f.name for f, _ in failures] == ["c2.tif"]
+    recs = _log(out)
+    assert _statuses(recs) == ["ok", "ok", "failed", "ok", "ok", "ok"]
+    assert "unreadable" in next(r["error"] for r in recs if r["status"] == "failed")
+    assert sorted(p.name for p in out.glob("*.tif")) == [f"c{k}-recon.tif" for k in (0, 1, 3, 4, 5)]
+
+
+# -- the cluster -------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, resources={"opencl": 1},
+                                  dashboard_address=None, silence_logs=40) as lc, distributed.Client(lc) as client:
+        yield client
+
+
+def _worker_env(device):
+    """The workers inherit this environment; they must pick the test's device, by its pattern."""
+    return device.info.label
+
+
+def test_cluster_matches_one_process_and_logs_each_capture_once(tmp_path, batch, cluster, device):
+    cap, table = batch
+    (cap / "c5.tif").write_bytes(b"broken")
+    one, two = tmp_path / "one", tmp_path / "two"
+    kw = dict(psf_path=table, params=PARAMS, device_pattern=_worker_env(device))
+    f1 = run_batch([cap], out=one, **kw)
+    f2 = reconstruct_batch([cap], out=two, client=cluster, **kw)
+    assert [f.name for f, _ in f1] == [f.name for f, _ in f2] == ["c5.tif"]
+    for k in range(5):
+        a, _ = read_capture(one / f"c{k}-recon.tif")
+        b, meta = read_capture(two / f"c{k}-recon.tif")
+        np.testing.assert_allclose(b, a, atol=1e-6)
+        assert meta["input_sha256"]
+    recs = _log(two)
+    assert sorted(r["input"] for r in recs) == sorted(str(cap / f"c{k}.tif") for k in range(6))
+    assert {r["status"] for r in recs if not r["input"].endswith("c5.tif")} == {"ok"}
+    assert len({r["worker"] for r in recs}) == 2  # both workers took captures
+
+
+def test_a_worker_killed_mid_batch_its_captures_rerun_elsewhere(tmp_path, batch, cluster, device):
+    import distributed
+
+    cap, table = batch
+    for k in range(6, 12):  # twelve captures, each a few tenths of a second
+        write_image(cap / f"c{k}.tif", read_capture(cap / f"c{k - 6}.tif")[0][:, ::-1].copy(), {}, preview=False)
+    out = tmp_path / "out"
+    pids = cluster.run(os.getpid)
+    killed = {}
+    real = distributed.as_completed
+
+    def killing(futures, *a, **k):  # the first capture back: kill a worker that still has work
+        for n, fut in enumerate(real(futures, *a, **k)):
+            if n == 0:
+                victim = next(addr for addr in pids if addr != fut.result().get("worker")) if len(pids) > 1 else None
+                if victim:
+                    killed["pid"] = pids[victim]
+                    os.kill(pids[victim], signal.SIGKILL)
+            yield fut
+
+    distributed.as_completed = killing
+    try:
+        failures = reconstruct_batch([cap], psf_path=table, out=out, params={**PARAMS, "iterations_tv": 30},
+                                     device_pattern=_worker_env(device), client=cluster)
+    finally:
+        distributed.as_completed = real
+    assert killed and failures == []
+    recs = _log(out)
+    assert sorted(r["input"] for r in recs) == sorted(str(cap / f"c{k}.tif") for k in range(12))  # once each
+    assert {r["status"] for r in recs} == {"ok"}
+    for k in range(12):
+        img, meta = read_capture(out / f"c{k}-recon.tif")
+        assert img.shape == (64, 64, 3) and np.isfinite(img).all() and meta["input_sha256"]
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_cli_scheduler_local_and_bad_scheduler(tmp_path, batch, device):
+    from typer.testing import CliRunner
+
+    from focalsweep.cli import app
+
+    cap, table = batch
+    runner = CliRunner()
+    base = ["reconstruct", str(cap / "c0.tif"), str(cap / "c1.tif"), "--psf", str(table), "--iterations-tv", "3",
+            "--iterations-cross", "2", "--device", device.info.label]
+    res = runner.invoke(app, base + ["--out", str(tmp_path / "o"), "--scheduler", "local:1"])
+    assert res.exit_code == 0, res.output
+    assert "cluster" in res.output and "1 device worker" in res.output and "dashboard" in res.output
+    assert (tmp_path / "o" / "c1-recon.tif").is_file() and len(_log(tmp_path / "o")) == 2
+    res = runner.invoke(app, base + ["--out", str(tmp_path / "o2"), "--scheduler", "lokal:2"])
+    assert isinstance(res.exception, ConfigError) and "tcp://HOST:PORT" in str(res.exception)  # main() exits 2
+    assert not (tmp_path / "o2").exists()
