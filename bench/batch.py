@@ -11,7 +11,7 @@ unknown boundaries). Measured in the same run, per image:
   prepare + solve per image (it has no state to keep, so ``--reference-images`` of them are timed);
 - plain loop: ``deconvolve`` per image in one process (a fresh engine per image, kernels cached);
 - warm batch: one ``Solver`` for every image (what ``focalsweep reconstruct`` now does);
-- the FFT floor: only the transforms of those iterations (scipy.fft, 2 workers, fresh outputs);
+- the FFT floor: only the transforms of those iterations, on the engine's buffers with its backend;
 - through files: ``run_batch`` in one process, and on a LocalCluster of 1 and 2 worker processes
   (read, solve, write, log), so Dask's overhead is the 1-worker row against the one-process row.
 """
@@ -63,22 +63,13 @@ def per_image(f, items):
     return float(np.median(ts)), float(np.sum(ts)), last
 
 
-def fft_floor(padded, iterations, unknown, workers):
-    import scipy.fft as sfft
-
-    x = np.random.default_rng(0).random((3,) + tuple(padded)).astype(np.float32)
-    X = sfft.rfft2(x)
-    pairs = 2 if unknown else 1
-
-    def one():
-        for _ in range(pairs):
-            sfft.rfft2(x, workers=workers)
-            sfft.irfft2(X, s=x.shape[-2:], workers=workers)
-
-    one()
+def fft_floor(sol, iterations):
+    """Seconds of only the transforms of *iterations* iterations, on the warm engine's own buffers
+    with its FFT backend (what the solve cannot go below)."""
+    sol.engine.transforms_only()
     t0 = time.perf_counter()
     for _ in range(20):
-        one()
+        sol.engine.transforms_only()
     return (time.perf_counter() - t0) / 20 * iterations
 
 
@@ -149,7 +140,7 @@ def main(argv=None):
     t_first = time.perf_counter() - t_build
     t_warm, t_sum, r_warm = per_image(sol, caps)
     print(f"warm batch: {t_warm:.2f} s/image (first image {t_first:.2f} s with the engine build)")
-    floor = fft_floor(info["padded_shape"], sol.iterations, True, workers)
+    floor = fft_floor(sol, sol.iterations)
     print(f"FFT floor: {floor:.2f} s/image")
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -175,7 +166,8 @@ def write_report(args, argv, dev, shape, info, t_np, t_loop, t_warm, t_first, fl
          f"| numpy/scipy.fft reference (float32, 2 workers; {args.reference_images} images) | {t_np:.2f} | 1.00× |",
          f"| plain loop of `deconvolve` | {t_loop:.2f} | {t_np / t_loop:.2f}× |",
          f"| warm batch (`Solver`, {args.captures} images) | {t_warm:.2f} | {t_np / t_warm:.2f}× |",
-         f"| FFT floor (only the transforms of those iterations) | {floor:.2f} | {t_np / floor:.2f}× |"]
+         f"| FFT floor (only the transforms of those iterations, same buffers and backend) | {floor:.2f} | "
+         f"{t_np / floor:.2f}× |"]
     for k, v in rows.items():
         L.append(f"| through files: {k} | {v:.2f} | {t_np / v:.2f}× |")
     L += ["", f"First image of the warm batch, with the engine build: {t_first:.2f} s. "

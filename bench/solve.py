@@ -72,17 +72,7 @@ def per_iteration(dev, backend, b, otf, kw, p, workers, repeat, n=5):
         out[phase] = (t["ours"]["median_s"] / n, t["theirs"]["median_s"] / n)
     # split of one Eq. 5 iteration: FFTs alone vs the whole step
     eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=True)
-    nx = b.shape[-1]
-
-    def ffts():
-        eng.fft.rfft2(eng.r, eng.R)
-        if eng.unknown:
-            eng.fft.rfft2(eng.s, eng.S)
-            eng.fft.irfft2(eng.S, nx, eng.kx, destroy_input=True)
-        eng.fft.irfft2(eng.R, nx, eng.img, destroy_input=True)
-        eng.queue.finish()
-
-    t_fft = measure(lambda: [ffts() for _ in range(n)], repeat, warmup=False)[1]["median_s"] / n
+    t_fft = measure(lambda: [eng.transforms_only() for _ in range(n)], repeat, warmup=False)[1]["median_s"] / n
     out["fft_share"] = t_fft
     return out
 

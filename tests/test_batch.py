@@ -171,3 +171,56 @@ def test_cli_scheduler_local_and_bad_scheduler(tmp_path, batch, device):
     res = runner.invoke(app, base + ["--out", str(tmp_path / "o2"), "--scheduler", "lokal:2"])
     assert isinstance(res.exception, ConfigError) and "tcp://HOST:PORT" in str(res.exception)  # main() exits 2
     assert not (tmp_path / "o2").exists()
+
+
+@pytest.mark.parametrize("method", ["radial", "2d"])
+def test_psf_table_on_the_cluster_equals_one_process(cluster, method):
+    """The shared batch's wavelengths as groups on two workers, summed in group order: the same
+    table as one process (1e-6), the same energy bookkeeping, every group run."""
+    from focalsweep.cluster import psf_batch_on
+    from focalsweep.optics.doe import novem_focal, tri_focal
+    from focalsweep.psf.builder import TableBuilder
+    from focalsweep.psf.optic import DOEOptic
+    from focalsweep.psf.settings import PSFSettings
+    from focalsweep.psf.spectrum import channel_spectra
+
+    if method == "radial":
+        optic, st = DOEOptic(tri_focal()), PSFSettings(method="radial", radial_annuli=600, subsamples=2,
+                                                       wavelength_samples=3, sweep_samples=3, oversample=2)
+    else:
+        optic, st = DOEOptic(novem_focal()), PSFSettings(method="2d", pupil_n=256, subsamples=2, allow_coarse=True,
+                                                         oversample=2, sweep_samples=2, wavelength_samples=3)
+
+    def builder():
+        return TableBuilder(optic, spectra=channel_spectra("rgb", "narrowband", st.wavelength_samples),
+                            sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=16, settings=st, cache=False)
+
+    depths = [1.5, 3.0, 9.0]
+    one = builder().table(depths)
+    b = builder()
+    seen = []
+    two = b.table(depths, batch=psf_batch_on(b, cluster, groups=4), progress=lambda n, t, info: seen.append(info))
+    np.testing.assert_allclose(two.psf, one.psf, atol=1e-6 * one.psf.max())
+    np.testing.assert_allclose(two.energy(), one.energy(), atol=1e-9)
+    assert b.last_stats["cluster_groups"] == min(4, b.last_stats["wavelengths"])
+    assert len(seen) == b.last_stats["cluster_groups"] and {i["source"] for i in seen} == {"cluster"}
+
+
+def test_cli_psf_scheduler_local(tmp_path, monkeypatch):
+    """`focalsweep psf --scheduler local:1` writes the table one process writes (entry cache off by
+    a fresh cache folder, so the cluster computes it)."""
+    from typer.testing import CliRunner
+
+    from focalsweep.cli import app
+    from focalsweep.psf.table import read_table
+
+    runner = CliRunner()
+    args = ["psf", "tri-focal", "--depths-m", "2,5", "--channels", "mono", "--accuracy", "fast", "--window", "16"]
+    monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "c1"))
+    res = runner.invoke(app, args + ["--out", str(tmp_path / "one.h5")])
+    assert res.exit_code == 0, res.output
+    monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "c2"))
+    res = runner.invoke(app, args + ["--out", str(tmp_path / "two.h5"), "--scheduler", "local:1"])
+    assert res.exit_code == 0, res.output
+    assert "cluster" in res.output and "(cluster)" in res.output
+    np.testing.assert_allclose(read_table(tmp_path / "two.h5").psf, read_table(tmp_path / "one.h5").psf, atol=1e-7)

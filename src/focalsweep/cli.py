@@ -314,6 +314,8 @@ def psf(
     plot: Optional[Path] = typer.Option(None, "--plot",
                                         help="Write a Fig. 2-like PNG: Fresnel vs tri-focal at 0.8 / 0.5 mm sweeps, "
                                              "plus this table (green)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Compute the shared batch's wavelength groups on a "
+                                            "dask cluster: local[:N] or tcp://HOST:PORT (one OpenCL device per worker)."),
     device: Optional[str] = DeviceOpt,
     precision: Optional[str] = PrecisionOpt,
 ):
@@ -365,11 +367,26 @@ def psf(
         + (f"; device {dev.describe()}" if dev else "; host (radial path)")
     )
     t0 = time.perf_counter()
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TimeRemainingColumn(), console=console) as prog:
-        task = prog.add_task("PSF entries", total=len(spectra) * len(depths))
-        table = builder.table(depths, progress=lambda n, tot, info: prog.update(
-            task, completed=n, total=tot, description=f"{info['label']} ({info['source']})"))
+    client = batch = None
+    if scheduler is not None:
+        from .cluster import client_for, device_workers, psf_batch_on
+
+        if not builder.engine.shares(sweep):
+            raise FocalSweepError("--scheduler distributes the shared batch's wavelengths; this table has no shared "
+                                  "batch (a single sensor distance, or --no-share): run it without --scheduler.")
+        client = client_for(scheduler)
+        batch = psf_batch_on(builder, client)
+        console.print(f"[bold]cluster[/bold] {client.scheduler.address}: {len(device_workers(client))} device worker(s); "
+                      f"dashboard {client.dashboard_link}", highlight=False)
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      TimeRemainingColumn(), console=console) as prog:
+            task = prog.add_task("PSF entries", total=len(spectra) * len(depths))
+            table = builder.table(depths, batch=batch, progress=lambda n, tot, info: prog.update(
+                task, completed=n, total=tot, description=f"{info['label']} ({info['source']})"))
+    finally:
+        if client is not None:
+            _close_client(client)
     if auto:
         from .psf.window import crop, window_holding
 
@@ -449,6 +466,14 @@ def simulate(
                   f"{sim.propagated} PSF entries propagated, {sim.random_draws} random numbers drawn")
 
 
+def _close_client(client) -> None:
+    """Close a dask client and, for --scheduler local[:N], the cluster it started."""
+    cluster = getattr(client, "cluster", None)
+    client.close()
+    if cluster is not None:
+        cluster.close()
+
+
 # --------------------------------------------------------------------------------------------
 @app.command()
 def reconstruct(
@@ -504,10 +529,7 @@ def reconstruct(
         )
     finally:
         if client is not None:
-            cluster = getattr(client, "cluster", None)
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            _close_client(client)
     if failures:
         raise typer.Exit(code=EXIT_SOME_FAILED)
 

@@ -5,15 +5,17 @@ by ``FOCALSWEEP_DEVICE`` in its own environment (a pattern, as ``--device``), so
 one host, or many hosts, each run their own engine::
 
     dask scheduler                                    # on one machine: tcp://HOST:8786
-    FOCALSWEEP_DEVICE="NVIDIA:0" dask worker tcp://HOST:8786 --nthreads 1 --resources opencl=1
-    FOCALSWEEP_DEVICE="NVIDIA:1" dask worker tcp://HOST:8786 --nthreads 1 --resources opencl=1
+    FOCALSWEEP_DEVICE="NVIDIA:0" dask worker tcp://HOST:8786 --nthreads 2 --resources opencl=1
+    FOCALSWEEP_DEVICE="NVIDIA:1" dask worker tcp://HOST:8786 --nthreads 2 --resources opencl=1
     focalsweep reconstruct captures/ --psf table.h5 --out recon/ --scheduler tcp://HOST:8786 --resume
 
-A task is one capture: the worker reads it, solves it on its warm engine (kept across tasks, one
-per image shape, as in a single process) and writes the output atomically (image, preview, then
-the sidecar), so a task re-run after its worker died rewrites the same complete files. The client
+A capture is three tasks: read (and hash) it, solve it on the worker's warm engine (kept across
+tasks, one per image shape, as in a single process; the only task that takes the ``opencl``
+resource, so a worker with two threads reads and writes other captures meanwhile) and write the
+output atomically (image, preview, then the sidecar), so a task re-run after its worker died
+rewrites the same complete files. The client
 appends one run-log line per capture as results arrive, so the log has one line per capture
-whichever worker ran it. ``--scheduler local:N`` starts a LocalCluster of N worker processes here.
+whichever worker ran it. ``--scheduler local:N`` starts a LocalCluster of N worker processes (two threads each) here.
 The dashboard (its address is printed) shows the tasks' progress.
 """
 
@@ -23,7 +25,7 @@ import os
 from pathlib import Path
 
 from .errors import ConfigError
-from .reconstruct import Solvers, plan_batch, reconstruct_capture
+from .reconstruct import Solvers, plan_batch, stage_read, stage_solve, stage_write
 
 RESOURCE = "opencl"
 _STATE: dict = {}  # per worker process: its device and warm solvers
@@ -38,14 +40,14 @@ def _import_distributed():
 
 
 def client_for(scheduler: str):
-    """A dask Client for ``local``, ``local:N`` (a LocalCluster of N one-thread worker processes,
-    each offering one OpenCL device) or ``tcp://HOST:PORT`` (a running scheduler)."""
+    """A dask Client for ``local``, ``local:N`` (a LocalCluster of N worker processes of two
+    threads, each offering one OpenCL device) or ``tcp://HOST:PORT`` (a running scheduler)."""
     distributed = _import_distributed()
     if scheduler == "local" or scheduler.startswith("local:"):
         n = scheduler.partition(":")[2] or "2"
         if not n.isdigit() or int(n) < 1:
             raise ConfigError(f"--scheduler {scheduler!r}: use local, local:N (N >= 1 workers) or tcp://HOST:PORT.")
-        cluster = distributed.LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True,
+        cluster = distributed.LocalCluster(n_workers=int(n), threads_per_worker=2, processes=True,
                                            resources={RESOURCE: 1}, dashboard_address=":0")
         return distributed.Client(cluster)
     if "://" not in scheduler:
@@ -80,10 +82,7 @@ def _worker_solvers(plan, device_pattern, precision, fft):
     return _STATE["device"], solvers[skey]
 
 
-def capture_task(plan, i: int, device_pattern=None, precision=None, fft=None, resume: bool = False) -> dict:
-    """One capture on this worker (see :func:`focalsweep.reconstruct.reconstruct_capture`)."""
-    dev, solvers = _worker_solvers(plan, device_pattern, precision, fft)
-    rec = reconstruct_capture(plan, i, dev=dev, solvers=solvers, fft=fft, resume=resume)
+def _tag(rec: dict) -> dict:
     try:
         from distributed import get_worker
 
@@ -92,6 +91,22 @@ def capture_task(plan, i: int, device_pattern=None, precision=None, fft=None, re
         pass
     rec["pid"] = os.getpid()
     return rec
+
+
+def read_task(plan, i: int, resume: bool = False) -> dict:
+    """Read (and hash) capture *i*; needs no device, so it overlaps another capture's solve."""
+    return _tag(stage_read(plan, i, resume))
+
+
+def solve_task(plan, i: int, read: dict, device_pattern=None, precision=None, fft=None) -> dict:
+    """Solve capture *i* on this worker's device, on its warm engine (the ``opencl`` resource)."""
+    dev, solvers = _worker_solvers(plan, device_pattern, precision, fft)
+    return _tag(stage_solve(plan, i, read, dev=dev, solvers=solvers, fft=fft))
+
+
+def write_task(plan, i: int, solved: dict) -> dict:
+    """Write capture *i*'s output atomically; returns its run-log record."""
+    return _tag(stage_write(plan, i, solved))
 
 
 def run_on_cluster(plan, client, *, device_pattern=None, precision=None, fft=None, resume: bool = False,
@@ -117,9 +132,13 @@ def run_on_cluster(plan, client, *, device_pattern=None, precision=None, fft=Non
                       f"dashboard {client.dashboard_link}", highlight=False)
         console.print(f"[bold]log[/bold]     {escape(str(plan.log_path))}", highlight=False)
     shared = client.scatter(plan, broadcast=True, hash=False)
-    futures = {client.submit(capture_task, shared, i, device_pattern, precision, fft, resume, pure=False,
-                             resources={RESOURCE: 1}, key=f"focalsweep-capture-{i}-{plan.params_sha256[:8]}"): i
-               for i in range(len(plan.files))}
+    tag = f"{plan.params_sha256[:8]}-{os.getpid()}-{id(plan):x}"
+    futures = {}
+    for i in range(len(plan.files)):  # read -> solve (one per device) -> write: I/O overlaps the solves
+        r = client.submit(read_task, shared, i, resume, key=f"focalsweep-read-{i}-{tag}")
+        s = client.submit(solve_task, shared, i, r, device_pattern, precision, fft, resources={RESOURCE: 1},
+                          key=f"focalsweep-solve-{i}-{tag}")
+        futures[client.submit(write_task, shared, i, s, key=f"focalsweep-write-{i}-{tag}")] = i
     failures, seen_devices = [], set()
     progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                         TimeRemainingColumn(), console=console, disable=console is None)
@@ -161,3 +180,73 @@ def reconstruct_batch(inputs, *, psf_path, out: Path, client, depth_m=None, para
                       accept_mismatch=accept_mismatch, log_path=log_path)
     return run_on_cluster(plan, client, device_pattern=device_pattern, precision=precision, fft=fft, resume=resume,
                           console=console)
+
+
+# -- PSF tables ---------------------------------------------------------------------------------------
+def _worker_engine(spec):
+    """This worker's PSF engine for a table spec (kept across its tasks)."""
+    from .device import select_device
+    from .psf.engine import PSFEngine
+
+    optic, spectra, sweep_mm, pitch_um, window_px, settings, depths = spec
+    key = ("psf", optic.content_hash, repr(settings), os.environ.get("FOCALSWEEP_DEVICE"))
+    if _STATE.get("psf_key") != key:
+        needs_device = not optic.rotationally_symmetric or settings.method == "2d"
+        dev = select_device(os.environ.get("FOCALSWEEP_DEVICE"), precision=settings.precision) if needs_device else None
+        _STATE["psf_key"], _STATE["psf_engine"] = key, PSFEngine(optic, settings=settings, device=dev)
+    return _STATE["psf_engine"]
+
+
+def psf_group_task(spec, start: int, stop: int):
+    """The partial sums of wavelengths start..stop-1 of a table's shared batch, on this worker."""
+    optic, spectra, sweep_mm, pitch_um, window_px, settings, depths = spec
+    eng = _worker_engine(spec)
+    q = eng.batch_quadrature(spectra, depths, sweep_mm, pitch_um, window_px)
+    energy, rep, total = eng.partial(q, pitch_um, window_px, start, stop)
+    return energy, rep, total, _tag({})
+
+
+def psf_batch_on(builder, client, groups: int | None = None):
+    """A ``batch`` for :meth:`TableBuilder.table`: the shared batch's wavelengths split into
+    contiguous groups, one task each on *client*'s workers (each group's propagations are
+    independent), the partial sums added in group order, so the table equals the one-process one
+    to float rounding (the order of the sums differs)."""
+    import numpy as np
+
+    distributed = _import_distributed()
+    workers = device_workers(client)
+    if not workers:
+        raise ConfigError(f"no worker of the cluster at {client.scheduler.address} offers an OpenCL device; start "
+                          f"workers with --resources {RESOURCE}=1 (nothing was computed).")
+
+    def run(chans, depths, progress):
+        spectra = [builder.spectra[c] for c in chans]
+        q = builder.engine.batch_quadrature(spectra, depths, builder.sweep_mm, builder.pitch_um, builder.window_px)
+        L = len(q.wavelengths_nm)
+        n = max(1, min(L, groups or 2 * len(workers)))
+        bounds = sorted({int(round(b)) for b in np.linspace(0, L, n + 1)})
+        spans = list(zip(bounds[:-1], bounds[1:]))
+        spec = client.scatter((builder.optic, spectra, builder.sweep_mm, builder.pitch_um, builder.window_px,
+                               builder.settings, list(depths)), broadcast=True, hash=False)
+        tag = f"{os.getpid()}-{id(q):x}"
+        futs = [client.submit(psf_group_task, spec, a, b, resources={RESOURCE: 1}, key=f"focalsweep-psf-{a}-{b}-{tag}")
+                for a, b in spans]
+        parts: dict = {}
+        done_nodes = 0
+        for fut in distributed.as_completed(futs):
+            k = futs.index(fut)
+            parts[k] = fut.result()
+            a, b = spans[k]
+            done_nodes += sum(len(nodes) for nodes in q.nodes[a:b])
+            if progress:
+                progress(done_nodes, q.n_nodes, {"lambda_nm": q.wavelengths_nm[b - 1], "source": "cluster",
+                                                 "label": f"wavelengths {a + 1}-{b} of {L} on {parts[k][3].get('worker')}",
+                                                 "channels": [s.channel for s in spectra]})
+        energy = sum(parts[k][0] for k in range(len(spans)))  # in group order: the same sums whoever ran them
+        rep = sum(parts[k][1] for k in range(len(spans)))
+        psf, outside, lost = builder.engine.finish(energy, rep, parts[0][2])
+        builder.last_stats = {**q.stats, "cluster_groups": len(spans), "cluster_workers": len(workers)}
+        builder.store_batch(chans, depths, psf, outside, lost)
+        return psf, outside, lost
+
+    return run

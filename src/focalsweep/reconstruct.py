@@ -165,31 +165,27 @@ def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev
 
 
 class _Writer:
-    """Writes results on a background thread, at most one waiting (bounded memory). After a write
-    ``done(key)`` is called; a failed write is that capture's failure, ``fail(key, message)``."""
+    """Runs ``stage_write`` on a background thread, at most one waiting (bounded memory), and
+    hands each capture's record to ``done(i, record)`` once its output is written (or failed)."""
 
-    def __init__(self, done, fail):
+    def __init__(self, plan, done):
         self.pool = cf.ThreadPoolExecutor(1, thread_name_prefix="write")
-        self.pending: tuple[cf.Future, object] | None = None
-        self.done, self.fail = done, fail
+        self.pending: tuple[cf.Future, int] | None = None
+        self.plan, self.done = plan, done
         self.written = 0
 
-    def submit(self, target: Path, res, meta: dict, key) -> None:
+    def submit(self, i: int, solved: dict) -> None:
         self.drain()
-        self.pending = (self.pool.submit(write_image, target, res, meta), key)
+        self.pending = (self.pool.submit(stage_write, self.plan, i, solved), i)
 
     def drain(self) -> None:
         if self.pending is None:
             return
-        fut, key = self.pending
+        fut, i = self.pending
         self.pending = None
-        try:
-            fut.result()
-        except Exception as exc:  # noqa: BLE001 - a failed write is that capture's failure, not the batch's
-            self.fail(key, f"writing the result failed ({type(exc).__name__}: {exc})")
-            return
-        self.written += 1
-        self.done(key)
+        record = fut.result()  # stage_write turns every failure into the record
+        self.written += record["status"] == "ok"
+        self.done(i, record)
 
     def close(self) -> None:
         self.drain()
@@ -285,50 +281,72 @@ def _output_meta(plan: BatchPlan, path: Path, meta: dict, info: dict, wall: floa
             **plan.hashes(sha)}
 
 
-def reconstruct_capture(plan: BatchPlan, i: int, *, dev, solvers: Solvers, fft=None, resume: bool = False,
-                        warn=None) -> dict:
-    """Read, solve and write capture *i* in this process (a dask worker's task); returns its log
-    record. Failures are the record's ``error``, never an exception."""
+def stage_read(plan: BatchPlan, i: int, resume: bool = False) -> dict:
+    """Stage 1 of a capture (no device): {"image", "meta", "sha"}, or a finished log record
+    ({"status": "skipped" | "failed", ...}) when there is nothing to solve."""
     path, target = plan.files[i], plan.targets[i]
     t0 = time.perf_counter()
     try:
         kind, sha, img, meta = _read_job(path, target, plan, resume)
     except FocalSweepError as exc:
-        return plan.record(i, "failed", error=str(exc), device=dev.describe(), seconds=time.perf_counter() - t0)
+        return plan.record(i, "failed", error=str(exc), seconds=time.perf_counter() - t0)
     except Exception as exc:  # noqa: BLE001 - any unreadable file is that file's failure
-        return plan.record(i, "failed", error=f"unreadable ({type(exc).__name__}: {exc})", device=dev.describe(),
-                           seconds=time.perf_counter() - t0)
+        return plan.record(i, "failed", error=f"unreadable ({type(exc).__name__}: {exc})", seconds=time.perf_counter() - t0)
     if kind == "skip":
         return plan.record(i, "skipped", input_sha256=sha, reason="resume: output made from the same input, PSF "
-                           "and parameters", device=dev.describe(), seconds=time.perf_counter() - t0)
+                           "and parameters", seconds=time.perf_counter() - t0)
+    return {"image": img, "meta": meta, "sha": sha, "read_s": time.perf_counter() - t0}
+
+
+def stage_solve(plan: BatchPlan, i: int, read: dict, *, dev, solvers: Solvers, fft=None, warn=None,
+                progress=None) -> dict:
+    """Stage 2 (the device): adds "result", "info" and "wall" to a read, or a failed record."""
+    if "status" in read:
+        return read
     try:
-        res, info, wall = _reconstruct_one(path, img, meta, plan.psf, plan.psf_info, p=plan.params, dev=dev,
-                                           tile=plan.tile, fft=fft, progress=None, accept_mismatch=plan.accept_mismatch,
-                                           warn=warn or (lambda m: None), solvers=solvers)
-        write_image(target, res, _output_meta(plan, path, meta, info, wall, sha))
+        res, info, wall = _reconstruct_one(plan.files[i], read["image"], read["meta"], plan.psf, plan.psf_info,
+                                           p=plan.params, dev=dev, tile=plan.tile, fft=fft, progress=progress,
+                                           accept_mismatch=plan.accept_mismatch, warn=warn or (lambda m: None),
+                                           solvers=solvers)
     except FocalSweepError as exc:
-        return plan.record(i, "failed", input_sha256=sha, error=str(exc), device=dev.describe(),
-                           seconds=time.perf_counter() - t0)
+        return plan.record(i, "failed", input_sha256=read["sha"], error=str(exc), device=dev.describe())
+    return {"result": res, "info": info, "wall": wall, "meta": read["meta"], "sha": read["sha"],
+            "read_s": read["read_s"], "device": dev.describe()}
+
+
+def stage_write(plan: BatchPlan, i: int, solved: dict) -> dict:
+    """Stage 3 (no device): the output written atomically; returns the capture's log record."""
+    if "status" in solved:
+        return solved
+    t0 = time.perf_counter()
+    try:
+        write_image(plan.targets[i], solved["result"],
+                    _output_meta(plan, plan.files[i], solved["meta"], solved["info"], solved["wall"], solved["sha"]))
     except Exception as exc:  # noqa: BLE001 - a failed write is that capture's failure
-        return plan.record(i, "failed", input_sha256=sha, error=f"{type(exc).__name__}: {exc}", device=dev.describe(),
-                           seconds=time.perf_counter() - t0)
-    return plan.record(i, "ok", input_sha256=sha, device=dev.describe(), seconds=time.perf_counter() - t0,
-                       solve_s=wall, fft=info.get("fft_backend"))
+        return plan.record(i, "failed", input_sha256=solved["sha"], device=solved["device"],
+                           error=f"writing the result failed ({type(exc).__name__}: {exc})")
+    return plan.record(i, "ok", input_sha256=solved["sha"], device=solved["device"], solve_s=solved["wall"],
+                       seconds=solved["read_s"] + solved["wall"] + time.perf_counter() - t0,
+                       fft=solved["info"].get("fft_backend"))
 
 
 def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, device_pattern=None,
               precision=None, fft=None, console=None, accept_mismatch: bool = False, resume: bool = False,
-              log_path: Path | None = None) -> list[tuple[Path, str]]:
+              log_path: Path | None = None, solvers: Solvers | None = None) -> list[tuple[Path, str]]:
     """Reconstruct every capture in this process; returns [(path, error)] for those that failed
     (nothing written). ``resume`` skips captures already reconstructed from the same input, PSF and
-    parameters. On a dask cluster: :func:`focalsweep.cluster.reconstruct_batch`."""
+    parameters. ``solvers`` (a :class:`Solvers` of the same parameters) keeps the warm engines
+    across calls; its device is used. On a dask cluster: :func:`focalsweep.cluster.reconstruct_batch`."""
     from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     plan = plan_batch(inputs, psf_path=psf_path, out=out, depth_m=depth_m, params=params, tile=tile,
                       accept_mismatch=accept_mismatch, log_path=log_path)
     files, p = plan.files, plan.params
-    dev = select_device(device_pattern, precision=precision)
+    if solvers is not None and solvers.params != p:
+        raise ConfigError("the warm solvers passed were built for other solver parameters; pass solvers=None "
+                          "or Solvers(params, device, fft) for these.")
+    dev = solvers.device if solvers is not None else select_device(device_pattern, precision=precision)
     plan.out.mkdir(parents=True, exist_ok=True)
     if console is not None:
         console.print(f"[bold]device[/bold]  {dev.describe()}")
@@ -345,66 +363,47 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
         TimeRemainingColumn(), console=console, transient=False, disable=console is None,
     )
 
-    def fail(i, msg, advance=True, **kw):
-        failures.append((files[i], msg))
-        append_record(plan.log_path, plan.record(i, "failed", error=msg, device=dev.describe(), **kw))
-        progress.console.print(f"[red]error[/red] {escape(str(files[i]))}: {escape(msg)}", highlight=False)
-        if advance:
-            progress.advance(t_images)
+    def finished(i, rec):  # every capture's one log line, after its output is written (or it failed)
+        rec.setdefault("device", dev.describe())
+        append_record(plan.log_path, rec)
+        if rec["status"] == "failed":
+            failures.append((files[i], rec["error"]))
+            progress.console.print(f"[red]error[/red] {escape(str(files[i]))}: {escape(rec['error'])}", highlight=False)
 
-    def written(key):
-        append_record(plan.log_path, key[1])  # the log line follows the finished write
-
-    writer = _Writer(written, lambda key, msg: fail(key[0], msg, advance=False, input_sha256=key[1].get("input_sha256")))
-    solvers = Solvers(p, dev, fft)
+    writer = _Writer(plan, finished)
+    solvers = solvers or Solvers(p, dev, fft)
     with progress:
         t_images = progress.add_task("images", total=len(files))
         t_iter = progress.add_task("iterations", total=total_iters)
-        nxt = reader.submit(_read_job, files[0], plan.targets[0], plan, resume)  # read ahead
+        nxt = reader.submit(stage_read, plan, 0, resume)  # read ahead: reading overlaps the solve
         for i, path in enumerate(files):
-            t_start = time.perf_counter()
-            try:
-                kind, sha, img, meta = nxt.result()
-                error = None
-            except FocalSweepError as exc:
-                kind, sha, error = None, None, str(exc)
-            except Exception as exc:  # noqa: BLE001 - any unreadable file is that file's failure
-                kind, sha, error = None, None, f"unreadable ({type(exc).__name__}: {exc})"
+            read = nxt.result()
             if i + 1 < len(files):
-                nxt = reader.submit(_read_job, files[i + 1], plan.targets[i + 1], plan, resume)
-            if error is not None:
-                fail(i, error)
-                continue
-            if kind == "skip":
-                skipped += 1
-                append_record(plan.log_path, plan.record(i, "skipped", input_sha256=sha, device=dev.describe(),
-                                                         reason="resume: output made from the same input, PSF and "
-                                                                "parameters", seconds=0.0))
+                nxt = reader.submit(stage_read, plan, i + 1, resume)
+            if "status" in read:  # unreadable, or already done (resume)
+                skipped += read["status"] == "skipped"
+                finished(i, read)
                 progress.advance(t_images)
                 continue
 
             def warn(msg, path=path):
                 progress.console.print(f"[yellow]warning[/yellow] {escape(str(path))}: {escape(msg)}", highlight=False)
 
-            for w in meta.get("input_warnings", []):
+            for w in read["meta"].get("input_warnings", []):
                 warn(w)
             progress.update(t_iter, completed=0, description=f"{path.name}")
-            cb = lambda k: progress.update(t_iter, completed=k)  # noqa: E731
-            try:
-                res, info, wall = _reconstruct_one(path, img, meta, plan.psf, plan.psf_info, p=p, dev=dev, tile=tile,
-                                                   fft=fft, progress=cb, accept_mismatch=accept_mismatch, warn=warn,
-                                                   solvers=solvers)
-            except FocalSweepError as exc:
-                fail(i, str(exc), input_sha256=sha)
-                continue
-            if not announced and console is not None and "fft" in info:
-                progress.console.print(f"[bold]FFT[/bold]     {info['fft']}")
-                announced = True
-            record = plan.record(i, "ok", input_sha256=sha, device=dev.describe(), solve_s=wall,
-                                 seconds=time.perf_counter() - t_start, fft=info.get("fft_backend"))
-            writer.submit(plan.targets[i], res, _output_meta(plan, path, meta, info, wall, sha), (i, record))
-            progress.console.print(f"{escape(path.name)}: {wall:.2f} s → {escape(str(plan.targets[i]))}", highlight=False)
+            solved = stage_solve(plan, i, read, dev=dev, solvers=solvers, fft=fft, warn=warn,
+                                 progress=lambda k: progress.update(t_iter, completed=k))
             progress.advance(t_images)
+            if "status" in solved:
+                finished(i, solved)
+                continue
+            if not announced and console is not None and "fft" in solved["info"]:
+                progress.console.print(f"[bold]FFT[/bold]     {solved['info']['fft']}")
+                announced = True
+            writer.submit(i, solved)  # writing overlaps the next solve
+            progress.console.print(f"{escape(path.name)}: {solved['wall']:.2f} s → {escape(str(plan.targets[i]))}",
+                                   highlight=False)
         writer.close()
     reader.shutdown()
     if console is not None:

@@ -171,16 +171,21 @@ class TableBuilder:
                                                    window_px=self.window_px, progress=fwd, resume=resume, checkpoint=save)
         lost = stats.pop("energy_lost")
         self.last_stats = stats
-        for ci, c in enumerate(chans):
-            for k, d in enumerate(depths):
-                self._store(c, d, psf[ci, k], float(outside[ci, k]), float(lost[ci, k]))
+        self.store_batch(chans, depths, psf, outside, lost)
         if ckpt is not None:
             ckpt.unlink(missing_ok=True)
         return psf, outside, lost
 
-    def table(self, depths_m, *, progress=None) -> PSFTable:
+    def store_batch(self, chans: list[int], depths: list[float], psf, outside, lost) -> None:
+        """Cache every entry of a batch (channels *chans* x *depths*)."""
+        for ci, c in enumerate(chans):
+            for k, d in enumerate(depths):
+                self._store(c, d, psf[ci, k], float(outside[ci, k]), float(lost[ci, k]))
+
+    def table(self, depths_m, *, progress=None, batch=None) -> PSFTable:
         """Every (channel, depth) entry: cached ones read, the rest computed, in one shared batch
-        where the engine shares propagations, else entry by entry."""
+        where the engine shares propagations, else entry by entry. ``batch(chans, depths, progress)``
+        computes the shared batch instead of this process (focalsweep.cluster.psf_batch_on)."""
         depths_m = [check_depth(d, "a table depth") for d in depths_m]
         if len(set(depths_m)) != len(depths_m) or not depths_m:
             raise ConfigError(f"table depths {depths_m} must be distinct and at least one.")
@@ -199,7 +204,7 @@ class TableBuilder:
         if missing and self.engine.shares(self.sweep_mm):
             chans = sorted({c for c, _ in missing})
             ks = sorted({k for _, k in missing})
-            p, o, lo = self._batch(chans, [depths_m[k] for k in ks], progress)  # every channel in one batch
+            p, o, lo = (batch or self._batch)(chans, [depths_m[k] for k in ks], progress)  # every channel in one batch
             self.computed += len(missing)  # (the batch's rectangle may redo a cached one)
             for ci, c in enumerate(chans):
                 psf[c, ks], outside[c, ks], lost[c, ks] = p[ci], o[ci], lo[ci]

@@ -49,6 +49,7 @@ and what the averaging removes); the window's sum plus energy_outside is 1.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -129,6 +130,14 @@ class PSFEngine:
         gets (done, total, info) per propagation; ``checkpoint(l, acc)`` is called after each
         wavelength with the accumulated state, which ``resume=(l, acc)`` continues from.
         """
+        q = self.batch_quadrature(spectra, depths_m, sweep_mm, pitch_um, window_px)
+        psf, outside, lost = self._walk(q, pitch_um, window_px, progress, resume, checkpoint)
+        return psf, outside, {**q.stats, "energy_lost": lost}
+
+    def batch_quadrature(self, spectra, depths_m, sweep_mm, pitch_um: float, window_px: int):
+        r"""The nodes :meth:`entries` walks (the shared grid, or one per pair where sharing saves
+        little); ``q.stats`` says which. Its wavelengths are independent: :meth:`partial` walks a
+        range of them, and the sum of every range's partials, :meth:`finish`\ ed, is the table."""
         if not self.shares(sweep_mm):
             raise ConfigError("shared propagation needs a sweep (start < end) and share=True.")
         self.check(spectra, depths_m, sweep_mm, pitch_um, window_px)
@@ -140,12 +149,29 @@ class PSFEngine:
             log.info("PSF batch: the shared grid needs %d propagations for %d pairs: computed per pair instead",
                      st["propagations"], st["pairs_unshared"])
             q = per_pair_grid(spectra, depths_m, sweep_mm, self.settings, self.optic.aperture_radius_mm)
-            st = {**q.stats, "shared_declined": True}
+            q = dataclasses.replace(q, stats={**q.stats, "shared_declined": True})
+        st = q.stats
         log.info("PSF batch: %d channels x %d depths, %d propagations over %d wavelengths (spectrum %s; "
                  "%d per pair with the spectrum as lines)", q.channels, q.depths, st["propagations"], st["wavelengths"],
                  "folded" if st["folded"] else "as lines", st["pairs_unshared"])
-        psf, outside, lost = self._walk(q, pitch_um, window_px, progress, resume, checkpoint)
-        return psf, outside, {**st, "energy_lost": lost}
+        return q
+
+    def partial(self, q, pitch_um: float, window_px: int, start: int, stop: int, progress=None):
+        """(energy (C, D, M, M), representable energy (C, D), total) of wavelengths start..stop-1 of
+        *q* alone: summed over every range, in order, and passed to :meth:`finish`, the table."""
+        if self.method == "radial":
+            return self._walk_radial(q, pitch_um, window_px, progress, ("zero", start), None, stop=stop)
+        zero = np.zeros((q.channels, q.depths, window_px * window_px + 1))
+        return self._walk_2d(q, pitch_um, window_px, progress, (start, zero), None, stop=stop)
+
+    def finish(self, energy, representable, total):
+        """(psf normalized per entry, energy outside the window, energy no window holds)."""
+        sums = energy.sum(axis=(-2, -1))
+        if not np.all(sums > 0):
+            raise ConfigError("no energy reached the sensor window; check the sweep and depths.")
+        outside = np.maximum(0.0, 1.0 - sums / total)
+        lost = np.clip(1.0 - representable / total, 0.0, outside)
+        return energy / sums[..., None, None], outside, lost
 
     def check(self, spectra, depths_m, sweep_mm, pitch_um: float, window_px: int) -> list[str]:
         """The sampling checks of psf/sampling.py for these entries (every channel): raises
@@ -182,15 +208,9 @@ class PSFEngine:
         """(psf normalized per entry, energy outside the window, energy no window holds), the last two
         as fractions of the light entering the aperture (unit-amplitude illumination)."""
         walk = self._walk_radial if self.method == "radial" else self._walk_2d
-        energy, representable, total = walk(q, pitch_um, window_px, progress, resume, checkpoint)
-        sums = energy.sum(axis=(-2, -1))
-        if not np.all(sums > 0):
-            raise ConfigError("no energy reached the sensor window; check the sweep and depths.")
-        outside = np.maximum(0.0, 1.0 - sums / total)
-        lost = np.clip(1.0 - representable / total, 0.0, outside)
-        return energy / sums[..., None, None], outside, lost
+        return self.finish(*walk(q, pitch_um, window_px, progress, resume, checkpoint))
 
-    def _walk_radial(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint):
+    def _walk_radial(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint, stop=None):
         from scipy.interpolate import CubicSpline
 
         s = self.settings
@@ -206,10 +226,12 @@ class PSFEngine:
         n_rho = int(math.ceil(rho_max / min(p / 12, nyquist / 3))) + 2
         qgrid = np.linspace(0.0, rho_max / scale_min, n_rho)
         rho = np.linspace(0.0, rho_max, n_rho)
+        if resume is not None and resume[0] == "zero":  # a partial walk (PSFEngine.partial) from wavelength resume[1]
+            resume = (resume[1], np.zeros((q.channels, q.depths, n_rho + 1)))
         l0, acc = resume if resume is not None else (0, np.zeros((q.channels, q.depths, n_rho + 1)))
         prof_acc, rep = acc[..., :n_rho], acc[..., n_rho]  # the last column: the representable energy
         total, done = q.n_nodes, sum(len(n) for n in q.nodes[:l0])
-        for li in range(l0, len(q.wavelengths_nm)):
+        for li in range(l0, len(q.wavelengths_nm) if stop is None else stop):
             lam_nm, nodes = q.wavelengths_nm[li], q.nodes[li]
             fields = np.array([g.transmittance(self.optic, lam_nm, n.u_mm, n.d_dft_mm) if n.u_mm is not None
                                else g.transmittance_defocus(self.optic, lam_nm, q.d_ref_mm, n.psi - 1.0 / q.d_ref_mm)
@@ -236,7 +258,7 @@ class PSFEngine:
                             for k in range(q.depths)] for c in range(q.channels)])
         return energy, rep.copy(), float(np.pi * self.optic.aperture_radius_mm**2)  # unit-amplitude illumination
 
-    def _walk_2d(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint):
+    def _walk_2d(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint, stop=None):
         import pyopencl.array as cla
 
         from ..device import mapped
@@ -298,7 +320,7 @@ class PSFEngine:
         # path's error only the matrix DFT qualifies: nothing to weigh)
         rates = device_rates(dev, self._gemm_provider()) if q.shared and s.transform == "auto" \
             and s.tolerance >= FFT_PATH_ERROR else None
-        for li in range(l0, len(q.wavelengths_nm)):
+        for li in range(l0, len(q.wavelengths_nm) if stop is None else stop):
             lam_nm, nodes, reads = q.wavelengths_nm[li], q.nodes[li], q.reads(li)
             lam = lam_nm * 1e-6
             OS = self.nodes_per_pixel(q, pitch_um, li)  # fewer nodes at longer wavelengths

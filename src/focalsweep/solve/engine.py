@@ -255,6 +255,17 @@ class ADMMEngine:
         self.fft.irfft2(self.R, W, self.img, destroy_input=True)
         self.iterations_done += 1
 
+    def transforms_only(self) -> None:
+        """The FFTs of one :meth:`step` alone, on the same buffers (for measuring the floor an
+        iteration cannot go below; the buffers' contents are spent)."""
+        W = self.shape[-1]
+        self.fft.rfft2(self.r, self.R)
+        if self.unknown:
+            self.fft.rfft2(self.s, self.S)
+            self.fft.irfft2(self.S, W, self.kx, destroy_input=True)
+        self.fft.irfft2(self.R, W, self.img, destroy_input=True)
+        self.queue.finish()
+
     def run(self, iterations: int, *, beta: float, gamma: float, rho: float, tol: float | None = None,
             check_every: int = 10, callback: Callback | None = None, phase: str = "", t0: float | None = None,
             progress: Callable[[int], None] | None = None) -> int:
