@@ -67,17 +67,24 @@ def fft_floor(sol, iterations):
     """Seconds of only the transforms of *iterations* iterations, on the warm engine's own buffers
     with its FFT backend (what the solve cannot go below)."""
     sol.engine.transforms_only()
-    t0 = time.perf_counter()
-    for _ in range(20):
+    ts = []
+    for _ in range(40):
+        t0 = time.perf_counter()
         sol.engine.transforms_only()
-    return (time.perf_counter() - t0) / 20 * iterations
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)) * iterations
 
 
-def through_files(caps, psfs, dev, tmp: Path, dask: bool):
-    """Seconds per image of run_batch over files: one process, then LocalClusters of 1 and 2 workers."""
+def through_files(caps, psfs, dev, tmp: Path, dask: bool, rounds: int = 2):
+    """Seconds per image of run_batch over files: one process, and LocalClusters of 1 and 2
+    workers (two threads each), all warm, interleaved over *rounds* rounds (medians)."""
+    import contextlib
+
     from focalsweep.cluster import reconstruct_batch
+    from focalsweep.jsonl import read_records
     from focalsweep.psf.table import PSFTable, write_table
-    from focalsweep.reconstruct import run_batch
+    from focalsweep.reconstruct import LOG_NAME, Solvers, run_batch
+    from focalsweep.solve.api import SolverParams
 
     src = tmp / "caps"
     for k, c in enumerate(caps):
@@ -86,23 +93,29 @@ def through_files(caps, psfs, dev, tmp: Path, dask: bool):
     write_table(table, PSFTable(np.stack([np.stack([p, p]) for p in psfs]), np.array([1.5, np.inf]), "rgb",
                                 {"design": "bench"}))
     kw = dict(psf_path=table, params={}, device_pattern=dev.info.label)
-    rows = {}
-    run_batch([src], out=tmp / "warmup", **{**kw, "params": {"iterations_tv": 1, "iterations_cross": 1}})
-    t0 = time.perf_counter()
-    run_batch([src], out=tmp / "one", **kw)
-    rows["one process (run_batch)"] = (time.perf_counter() - t0) / len(caps)
-    if dask:
-        import distributed
+    solvers = Solvers(SolverParams().resolved(), dev, None)  # warm across calls, as every worker is
+    runs = {"one process (run_batch)": lambda out: run_batch([src], out=out, solvers=solvers, **kw)}
+    with contextlib.ExitStack() as stack:
+        if dask:
+            import distributed
 
-        for n in (1, 2):
-            with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, resources={"opencl": 1},
-                                          dashboard_address=None, silence_logs=40) as lc, distributed.Client(lc) as cl:
-                reconstruct_batch([src], out=tmp / f"warm{n}", client=cl,  # every worker builds its kernels and engine
-                          **{**kw, "params": {"iterations_tv": 1, "iterations_cross": 1}})
+            for n in (1, 2):
+                lc = stack.enter_context(distributed.LocalCluster(
+                    n_workers=n, threads_per_worker=2, processes=True, resources={"opencl": 1},
+                    dashboard_address=None, silence_logs=40))
+                cl = stack.enter_context(distributed.Client(lc))
+                runs[f"LocalCluster, {n} worker(s)"] = lambda out, cl=cl: reconstruct_batch([src], out=out, client=cl, **kw)
+        times: dict = {k: [] for k in runs}
+        solve: dict = {k: [] for k in runs}
+        for r in range(rounds + 1):  # round 0 warms every contender (kernels, engines on every worker)
+            for k, f in runs.items():
+                out = tmp / f"{r}-{abs(hash(k))}"
                 t0 = time.perf_counter()
-                reconstruct_batch([src], out=tmp / f"dask{n}", client=cl, **kw)
-                rows[f"LocalCluster, {n} worker(s)"] = (time.perf_counter() - t0) / len(caps)
-    return rows
+                f(out)
+                if r:
+                    times[k].append((time.perf_counter() - t0) / len(caps))
+                    solve[k] += [rec["solve_s"] for rec in read_records(out / LOG_NAME)[0] if "solve_s" in rec]
+    return {k: (float(np.median(v)), float(np.mean(solve[k]))) for k, v in times.items()}
 
 
 def main(argv=None):
@@ -130,28 +143,37 @@ def main(argv=None):
         pp = prepare(np.moveaxis(c, -1, 0), np.stack(psfs), "host", unknown=True)
         return np.moveaxis(ref.solve(pp, p, dtype=np.float32, workers=workers), 0, -1)
 
-    t_np, _, r_np = per_image(numpy_solve, caps[: args.reference_images])
-    print(f"numpy: {t_np:.2f} s/image")
-    t_loop, _, _ = per_image(lambda c: deconvolve(c, psfs, **kw), caps[: max(2, args.captures // 3)])
-    print(f"plain loop: {t_loop:.2f} s/image")
     sol = Solver(psfs, caps[0].shape, **kw)
     t_build = time.perf_counter()
     sol(caps[0])
     t_first = time.perf_counter() - t_build
+    # interleaved image by image (numpy, plain loop, warm), so a slower minute slows all three alike
+    ts = {"numpy": [], "loop": [], "warm": []}
+    for c in caps[: args.reference_images]:
+        for name, f in (("numpy", numpy_solve), ("loop", lambda c: deconvolve(c, psfs, **kw)), ("warm", sol)):
+            t0 = time.perf_counter()
+            out = f(c)
+            ts[name].append(time.perf_counter() - t0)
+            if name == "numpy":
+                r_np = out
+    t_np, t_loop = float(np.median(ts["numpy"])), float(np.median(ts["loop"]))
+    t_warm_i = float(np.median(ts["warm"]))
+    print(f"interleaved over {args.reference_images} images: numpy {t_np:.2f} s, plain loop {t_loop:.2f} s, "
+          f"warm {t_warm_i:.2f} s per image")
     t_warm, t_sum, r_warm = per_image(sol, caps)
-    print(f"warm batch: {t_warm:.2f} s/image (first image {t_first:.2f} s with the engine build)")
+    print(f"warm batch of {len(caps)}: {t_warm:.2f} s/image (first image {t_first:.2f} s with the engine build)")
     floor = fft_floor(sol, sol.iterations)
     print(f"FFT floor: {floor:.2f} s/image")
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         rows = through_files(caps, psfs, dev, Path(tmp), dask=not args.no_dask)
-    for k, v in rows.items():
-        print(f"{k}: {v:.2f} s/image")
-    write_report(args, argv, dev, (H, W), info, t_np, t_loop, t_warm, t_first, floor, rows,
+    for k, (v, sv) in rows.items():
+        print(f"{k}: {v:.2f} s/image (the solve alone {sv:.2f} s)")
+    write_report(args, argv, dev, (H, W), info, t_np, t_loop, t_warm_i, t_warm, t_first, floor, rows,
                  psnr(r_np, gt), psnr(r_warm, gt))
 
 
-def write_report(args, argv, dev, shape, info, t_np, t_loop, t_warm, t_first, floor, rows, p_np, p_ours):
+def write_report(args, argv, dev, shape, info, t_np, t_loop, t_warm_i, t_warm, t_first, floor, rows, p_np, p_ours):
     tag = dev.info.file_tag
     args.out.mkdir(parents=True, exist_ok=True)
     md = args.out / f"batch-{shape[0]}x{shape[1]}-{tag}.md"
@@ -162,20 +184,23 @@ def write_report(args, argv, dev, shape, info, t_np, t_loop, t_warm, t_first, fl
          f"- workload: {args.captures} captures (astronaut, own noise each), 21×21 disk PSFs r = 6/8/10 px, "
          "defaults: 50 + 50 iterations, unknown boundaries",
          f"- command: `python bench/batch.py {' '.join(argv if argv is not None else sys.argv[1:])}`", "",
+         f"The first three rows are interleaved image by image over {args.reference_images} images (medians).", "",
          "| per image | seconds | numpy reference / this |", "|---|---|---|",
-         f"| numpy/scipy.fft reference (float32, 2 workers; {args.reference_images} images) | {t_np:.2f} | 1.00× |",
+         f"| numpy/scipy.fft reference (float32, 2 workers) | {t_np:.2f} | 1.00× |",
          f"| plain loop of `deconvolve` | {t_loop:.2f} | {t_np / t_loop:.2f}× |",
-         f"| warm batch (`Solver`, {args.captures} images) | {t_warm:.2f} | {t_np / t_warm:.2f}× |",
+         f"| warm `Solver` | {t_warm_i:.2f} | {t_np / t_warm_i:.2f}× |",
+         f"| warm batch, all {args.captures} images (not interleaved) | {t_warm:.2f} | {t_np / t_warm:.2f}× |",
          f"| FFT floor (only the transforms of those iterations, same buffers and backend) | {floor:.2f} | "
          f"{t_np / floor:.2f}× |"]
-    for k, v in rows.items():
-        L.append(f"| through files: {k} | {v:.2f} | {t_np / v:.2f}× |")
+    for k, (v, sv) in rows.items():
+        L.append(f"| through files: {k} (the solve alone, from the run log: {sv:.2f} s) | {v:.2f} | {t_np / v:.2f}× |")
     L += ["", f"First image of the warm batch, with the engine build: {t_first:.2f} s. "
           f"PSNR: ours {p_ours:.3f} dB, numpy {p_np:.3f} dB (the last image, against the ground truth)."]
     if "LocalCluster, 1 worker(s)" in rows:
-        one = rows["one process (run_batch)"]
-        L.append(f"Dask's overhead at equal worker count (1 worker against one process, both through files): "
-                 f"{(rows['LocalCluster, 1 worker(s)'] / one - 1) * 100:+.1f} %.")
+        (one, one_s), (d1, d1_s) = rows["one process (run_batch)"], rows["LocalCluster, 1 worker(s)"]
+        L.append(f"Dask's overhead at equal worker count (1 worker against one process, both through files, interleaved): "
+                 f"{(d1 / one - 1) * 100:+.1f} % per image, of which the solve itself inside the worker "
+                 f"{(d1_s / one_s - 1) * 100:+.1f} %.")
     write_text_atomic(md, "\n".join(L) + "\n")
     print(f"wrote {md}")
 

@@ -117,6 +117,12 @@ def test_cluster_matches_one_process_and_logs_each_capture_once(tmp_path, batch,
     assert sorted(r["input"] for r in recs) == sorted(str(cap / f"c{k}.tif") for k in range(6))
     assert {r["status"] for r in recs if not r["input"].endswith("c5.tif")} == {"ok"}
     assert len({r["worker"] for r in recs}) == 2  # both workers took captures
+    # dask's nanny sets MALLOC_TRIM_THRESHOLD_ (every FFT temporary a fresh mmap, ~20 % slower):
+    # each worker that solved turned glibc's large-allocation reuse back on
+    malloc = cluster.run(lambda: __import__("focalsweep.cluster", fromlist=["_STATE"])._STATE.get("malloc"))
+    envs = cluster.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+    for addr, what in malloc.items():
+        assert what == "unchanged" if not envs[addr] else what.startswith("mmap threshold 64 MiB")
 
 
 def test_a_worker_killed_mid_batch_its_captures_rerun_elsewhere(tmp_path, batch, cluster, device):

@@ -64,14 +64,43 @@ def device_workers(client) -> dict[str, float]:
     return {a: w.get("resources", {}).get(RESOURCE, 0) for a, w in workers.items() if w.get("resources", {}).get(RESOURCE)}
 
 
+def _large_allocations_reused() -> str:
+    """Undo, in this worker, what dask's nanny's MALLOC_TRIM_THRESHOLD_=65536 does to us: a fixed
+    trim threshold turns off glibc's adaptive mmap threshold, so every host FFT's 4-30 MB
+    temporary is a fresh mmap and page faults again. Measured on a 600x512 RGB solve (PoCL, 2
+    cores, 4 alternating processes each): median 1.46 s, 1.76 s with the variable, 1.50 s with it
+    and this. Returns what was done (for the log), once per process."""
+    if "malloc" in _STATE:
+        return _STATE["malloc"]
+    what = "unchanged"
+    if os.environ.get("MALLOC_TRIM_THRESHOLD_"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL("libc.so.6")
+            M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+            if libc.mallopt(M_MMAP_THRESHOLD, 64 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 128 << 20):
+                what = "mmap threshold 64 MiB, trim threshold 128 MiB (MALLOC_TRIM_THRESHOLD_ was set)"
+        except (OSError, AttributeError):
+            what = "MALLOC_TRIM_THRESHOLD_ is set and mallopt is not available: host FFT temporaries page-fault"
+    import logging
+
+    logging.getLogger("focalsweep.cluster").info("worker %d malloc: %s", os.getpid(), what)
+    _STATE["malloc"] = what
+    return what
+
+
 def _worker_solvers(plan, device_pattern, precision, fft):
     """This worker's device and the warm solvers for *plan*'s PSF and parameters (kept across tasks)."""
     from .device import select_device
+
+    malloc = _large_allocations_reused()
 
     pattern = device_pattern or os.environ.get("FOCALSWEEP_DEVICE")
     key = (pattern, precision)
     if _STATE.get("device_key") != key:
         _STATE.clear()
+        _STATE["malloc"] = malloc
         _STATE["device_key"], _STATE["device"] = key, select_device(pattern, precision=precision)
     skey = (plan.psf_sha256, plan.params_sha256, fft)
     solvers = _STATE.setdefault("solvers", {})
@@ -189,6 +218,7 @@ def _worker_engine(spec):
     from .psf.engine import PSFEngine
 
     optic, spectra, sweep_mm, pitch_um, window_px, settings, depths = spec
+    _large_allocations_reused()
     key = ("psf", optic.content_hash, repr(settings), os.environ.get("FOCALSWEEP_DEVICE"))
     if _STATE.get("psf_key") != key:
         needs_device = not optic.rotationally_symmetric or settings.method == "2d"
