@@ -125,12 +125,16 @@ def main(argv=None):
     ap.add_argument("--captures", type=int, default=12)
     ap.add_argument("--reference-images", type=int, default=3)
     ap.add_argument("--no-dask", action="store_true")
+    ap.add_argument("--psf-only", action="store_true", help="only the PSF table: one process against a 2-worker "
+                                                            "LocalCluster (written to batch-psf-*.md)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
     H, W = (int(v) for v in args.size.split("x"))
     workers = min(2, len(os.sched_getaffinity(0)))
     dev = select_device(args.device)
     print(f"device: {dev.describe()}")
+    if args.psf_only:
+        return psf_table(args, argv, dev)
     caps, gt = captures((H, W), args.captures)
     psfs = [disk(r, 21) for r in RADII]
     p = SolverParams().resolved()
@@ -203,6 +207,56 @@ def write_report(args, argv, dev, shape, info, t_np, t_loop, t_warm_i, t_warm, t
                  f"{(d1_s / one_s - 1) * 100:+.1f} %.")
     write_text_atomic(md, "\n".join(L) + "\n")
     print(f"wrote {md}")
+
+
+def psf_table(args, argv, dev):
+    """A novem-focal 2D table (3 channels x 5 depths, 64 px, the default preset) computed in one
+    process and as wavelength groups on LocalClusters of 1 and 2 workers, entry cache off, warm."""
+    import distributed
+
+    from focalsweep.cluster import psf_batch_on
+    from focalsweep.optics.doe import novem_focal
+    from focalsweep.psf.builder import TableBuilder
+    from focalsweep.psf.optic import DOEOptic
+    from focalsweep.psf.settings import preset
+    from focalsweep.psf.spectrum import channel_spectra
+
+    st = preset("default")
+    depths = [1.5, 2.25, 3.0, 5.0, 9.0]
+
+    def builder():
+        return TableBuilder(DOEOptic(novem_focal()), spectra=channel_spectra("rgb", "narrowband", st.wavelength_samples),
+                            sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=64, settings=st, device=dev, cache=False)
+
+    b = builder()
+    b.table(depths)  # warm: kernels, FFT and GEMM choices
+    t0 = time.perf_counter()
+    one = b.table(depths)
+    rows = {"one process": time.perf_counter() - t0}
+    err = {}
+    for n in (1, 2):
+        with distributed.LocalCluster(n_workers=n, threads_per_worker=2, processes=True, resources={"opencl": 1},
+                                      dashboard_address=None, silence_logs=40) as lc, distributed.Client(lc) as cl:
+            bc = builder()
+            bc.table(depths, batch=psf_batch_on(bc, cl))  # warm every worker
+            t0 = time.perf_counter()
+            two = bc.table(depths, batch=psf_batch_on(bc, cl))
+            rows[f"LocalCluster, {n} worker(s), {bc.last_stats['cluster_groups']} groups"] = time.perf_counter() - t0
+            err[n] = float(np.abs(two.psf - one.psf).max() / one.psf.max())
+    L = [f"# PSF table through a dask LocalCluster — {dev.info.device_name}", "",
+         f"- date {_dt.date.today()}; device {dev.describe()}; {len(os.sched_getaffinity(0))} cores",
+         f"- novem-focal, 2D path, 3 channels × {len(depths)} depths, 64 px, default preset, entry cache off, warm",
+         f"- command: `python bench/batch.py {' '.join(argv if argv is not None else sys.argv[1:])}`", "",
+         "| how | seconds | one process / this |", "|---|---|---|"]
+    base = rows["one process"]
+    for k, v in rows.items():
+        L.append(f"| {k} | {v:.2f} | {base / v:.2f}× |")
+    L += ["", "Largest difference from the one-process table (relative to its peak): "
+          + ", ".join(f"{n} worker(s) {e:.1e}" for n, e in err.items()) + " (the groups' sums are added in group order)."]
+    md = args.out / f"batch-psf-{dev.info.file_tag}.md"
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(md, "\n".join(L) + "\n")
+    print("\n".join(L))
 
 
 if __name__ == "__main__":
