@@ -153,7 +153,7 @@ def run_on_cluster(plan, client, *, device_pattern=None, precision=None, fft=Non
     workers = device_workers(client)
     if not workers:
         raise ConfigError(f"no worker of the cluster at {client.scheduler.address} offers an OpenCL device; start "
-                          f"workers with `dask worker ADDRESS --nthreads 1 --resources {RESOURCE}=1` (nothing was "
+                          f"workers with `dask worker ADDRESS --nthreads 2 --resources {RESOURCE}=1` (nothing was "
                           "computed).")
     plan.out.mkdir(parents=True, exist_ok=True)
     if console is not None:
