@@ -135,7 +135,7 @@ class Solvers:
 
 
 def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev, tile, fft, progress,
-                     accept_mismatch: bool, warn, solvers: Solvers | None = None) -> tuple[np.ndarray, dict, float]:
+                     accept_mismatch: bool, warn, solvers: Solvers) -> tuple[np.ndarray, dict, float]:
     """One capture through the solver: (result, solver info, wall seconds); raises ConfigError
     when the capture and the PSF table do not match (unless accepted, then ``warn`` is told)."""
     n_ch = img.shape[2] if img.ndim == 3 else 1
@@ -159,7 +159,6 @@ def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev
         res = deconvolve_tiled(img, pimg, tile=tsize, channel_axis=axis, params=p, device=dev, fft=fft)
         info["tiled"] = tsize
     else:
-        solvers = solvers or Solvers(p, dev, fft)
         res = solvers.get(img.shape, pimg, axis)(img, info=info, progress=progress)
     return res, info, time.perf_counter() - t0
 

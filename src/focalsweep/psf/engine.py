@@ -159,10 +159,8 @@ class PSFEngine:
     def partial(self, q, pitch_um: float, window_px: int, start: int, stop: int, progress=None):
         """(energy (C, D, M, M), representable energy (C, D), total) of wavelengths start..stop-1 of
         *q* alone: summed over every range, in order, and passed to :meth:`finish`, the table."""
-        if self.method == "radial":
-            return self._walk_radial(q, pitch_um, window_px, progress, ("zero", start), None, stop=stop)
-        zero = np.zeros((q.channels, q.depths, window_px * window_px + 1))
-        return self._walk_2d(q, pitch_um, window_px, progress, (start, zero), None, stop=stop)
+        walk = self._walk_radial if self.method == "radial" else self._walk_2d
+        return walk(q, pitch_um, window_px, progress, None, None, start=start, stop=stop)
 
     def finish(self, energy, representable, total):
         """(psf normalized per entry, energy outside the window, energy no window holds)."""
@@ -210,7 +208,7 @@ class PSFEngine:
         walk = self._walk_radial if self.method == "radial" else self._walk_2d
         return self.finish(*walk(q, pitch_um, window_px, progress, resume, checkpoint))
 
-    def _walk_radial(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint, stop=None):
+    def _walk_radial(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint, start=0, stop=None):
         from scipy.interpolate import CubicSpline
 
         s = self.settings
@@ -226,9 +224,7 @@ class PSFEngine:
         n_rho = int(math.ceil(rho_max / min(p / 12, nyquist / 3))) + 2
         qgrid = np.linspace(0.0, rho_max / scale_min, n_rho)
         rho = np.linspace(0.0, rho_max, n_rho)
-        if resume is not None and resume[0] == "zero":  # a partial walk (PSFEngine.partial) from wavelength resume[1]
-            resume = (resume[1], np.zeros((q.channels, q.depths, n_rho + 1)))
-        l0, acc = resume if resume is not None else (0, np.zeros((q.channels, q.depths, n_rho + 1)))
+        l0, acc = resume if resume is not None else (start, np.zeros((q.channels, q.depths, n_rho + 1)))
         prof_acc, rep = acc[..., :n_rho], acc[..., n_rho]  # the last column: the representable energy
         total, done = q.n_nodes, sum(len(n) for n in q.nodes[:l0])
         for li in range(l0, len(q.wavelengths_nm) if stop is None else stop):
@@ -258,7 +254,7 @@ class PSFEngine:
                             for k in range(q.depths)] for c in range(q.channels)])
         return energy, rep.copy(), float(np.pi * self.optic.aperture_radius_mm**2)  # unit-amplitude illumination
 
-    def _walk_2d(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint, stop=None):
+    def _walk_2d(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint, start=0, stop=None):
         import pyopencl.array as cla
 
         from ..device import mapped
@@ -291,7 +287,7 @@ class PSFEngine:
         # uploaded rather than cla.zeros (a fill): Oclgrind's uninitialized-value check does not
         # count clEnqueueFillBuffer as initialization
         C, D = q.channels, q.depths
-        l0, state = (resume[0], resume[1]) if resume is not None else (0, np.zeros((C, D, M * M + 1)))
+        l0, state = (resume[0], resume[1]) if resume is not None else (start, np.zeros((C, D, M * M + 1)))
         out = cla.to_device(dev.queue, np.ascontiguousarray(state[..., :-1].reshape(C, D, M, M), dtype=rdt))
         rep = state[..., -1].copy()
         per_count: dict = {}  # pixel nodes -> (matrix DFT onto them, accumulator, padded FFT or None)

@@ -171,7 +171,7 @@ class ADMMEngine:
             self.wb.set(np.ascontiguousarray((alpha * self._obs).astype(rdt)))
             self._zeroed(self.dv)
             if not self._kx_valid:  # K x of the starting estimate; later kept by the iteration
-                x = self.img.get().astype(np.float64)
+                x = self._b.astype(rdt).astype(np.float64)  # the uploaded estimate, without a download
                 self.kx.set(np.ascontiguousarray(sfft.irfft2(otf * sfft.rfft2(x, workers=-1), s=(H, W),
                                                              workers=-1).astype(rdt)))
                 self._kx_valid = True
