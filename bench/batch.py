@@ -226,7 +226,7 @@ def psf_table(args, argv, dev):
 
     def builder():
         return TableBuilder(DOEOptic(novem_focal()), spectra=channel_spectra("rgb", "narrowband", st.wavelength_samples),
-                            sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=64, settings=st, device=dev, cache=False)
+                            sensor_range_mm=(50.75, 51.25), pitch_um=6.45, window_px=64, settings=st, device=dev, cache=False)
 
     b = builder()
     b.table(depths)  # warm: kernels, FFT and GEMM choices

@@ -66,14 +66,14 @@ def main(argv=None):
         systems = [
             (f"ideal f/6.25 focused at {u_focus:.2f} m", IdealLens(50.0, 8.0), d_focus, SIGMA, False),
             (f"ideal f/12 focused at {u_focus:.2f} m", IdealLens(50.0, 50.0 / 12), d_focus, SIGMA * 12 / 6.25, False),
-            (f"{len(plan.focal_lengths_mm)}-focal (ring design at 550 nm), sweep {plan.sweep_interval_mm[0]:.2f}-"
-             f"{plan.sweep_interval_mm[1]:.2f} mm + reconstruction",
-             DOEOptic(tri_focal(focal_lengths_mm=plan.focal_lengths_mm)), plan.sweep_interval_mm, SIGMA, "g"),
+            (f"{len(plan.focal_lengths_mm)}-focal (ring design at 550 nm), sweep {plan.sensor_range_mm[0]:.2f}-"
+             f"{plan.sensor_range_mm[1]:.2f} mm + reconstruction",
+             DOEOptic(tri_focal(focal_lengths_mm=plan.focal_lengths_mm)), plan.sensor_range_mm, SIGMA, "g"),
             (f"novem-style ({3 * len(plan.focal_lengths_mm)} foci), same sweep + reconstruction",
-             DOEOptic(novem_focal(focal_lengths_mm=plan.focal_lengths_mm)), plan.sweep_interval_mm, SIGMA, "all"),
+             DOEOptic(novem_focal(focal_lengths_mm=plan.focal_lengths_mm)), plan.sensor_range_mm, SIGMA, "all"),
         ]
         for name, optic, sweep, sigma, recon in systems:
-            t = TableBuilder(optic, spectra=spectra, sweep_mm=sweep, pitch_um=PITCH_UM, window_px=WINDOW_PX,
+            t = TableBuilder(optic, spectra=spectra, sensor_range_mm=sweep, pitch_um=PITCH_UM, window_px=WINDOW_PX,
                              settings=settings, device=dev).table(depths)
             wide = None if args.windowed_render else render_tables(optic, depths, sweep, settings, dev)[0]
             scores = []

@@ -94,7 +94,7 @@ def main(argv=None):
     sp = channel_spectra("rgb", "narrowband", st.wavelength_samples)
     for optic, windows in ((DOEOptic(tri_focal()), (96, 256, 512)), (DOEOptic(novem_focal()), (96,))):
         for W in windows:
-            b = TableBuilder(optic, spectra=sp, sweep_mm=SWEEP, pitch_um=PITCH, window_px=W, settings=st, device=dev, cache=False)
+            b = TableBuilder(optic, spectra=sp, sensor_range_mm=SWEEP, pitch_um=PITCH, window_px=W, settings=st, device=dev, cache=False)
             t0 = time.perf_counter()
             tab = b.table([1.5, 3.0, 9.0])
             t = time.perf_counter() - t0

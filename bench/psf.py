@@ -107,7 +107,7 @@ def main(argv=None):
           "| optic | path | seconds | per entry [s] |", "|---|---|---|---|"]
     for optic in (tri, novem):
         sp = channel_spectra("rgb", "narrowband", PRESETS["default"].wavelength_samples)
-        b = TableBuilder(optic, spectra=sp, sweep_mm=SWEEP, pitch_um=6.45, window_px=64, settings=PRESETS["default"],
+        b = TableBuilder(optic, spectra=sp, sensor_range_mm=SWEEP, pitch_um=6.45, window_px=64, settings=PRESETS["default"],
                          device=dev, cache=False)
         _, t = timed(lambda: b.table(depths))
         L.append(f"| {optic.name} | {b.engine.method} | {t:.1f} | {t / (3 * len(depths)):.2f} |")
@@ -171,7 +171,7 @@ def full_table(dev) -> list[str]:
     out = []
     for os_, how in ((2, "auto"), (3, "auto"), (3, "mft")):
         st = PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=os_, sweep_samples=21, transform=how)
-        b = TableBuilder(DOEOptic(novem_focal()), spectra=sp, sweep_mm=SWEEP, pitch_um=6.45, window_px=256, settings=st,
+        b = TableBuilder(DOEOptic(novem_focal()), spectra=sp, sensor_range_mm=SWEEP, pitch_um=6.45, window_px=256, settings=st,
                          device=dev, cache=False)
         _, t = timed(lambda: b.table(depths))
         s = b.last_stats

@@ -61,17 +61,17 @@ def per_iteration(dev, backend, b, otf, kw, p, workers, repeat, n=5):
     eng = ADMMEngine(dev, backend, b, refs, mask=kw.get("mask"), observed=kw.get("observed"))
     out = {}
     for phase, use_refs, gamma in (("eq4", False, 0.0), ("eq5", True, p.gamma)):
-        eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=use_refs)
-        eng.run(1, beta=1, gamma=gamma, rho=p.lam)  # warm-up (kernel build)
+        eng.configure(otf, alpha=p.mu, rho=p.rho_tv, use_refs=use_refs)
+        eng.run(1, beta=1, gamma=gamma, rho=p.rho_tv)  # warm-up (kernel build)
         r = refs if use_refs else np.full((C, 1), -1)
         t = interleaved({
-            "theirs": lambda r=r, gamma=gamma: ref.admm(b, otf, r, alpha=p.mu, beta=1, gamma=gamma, rho=p.lam, iterations=n,
+            "theirs": lambda r=r, gamma=gamma: ref.admm(b, otf, r, alpha=p.mu, beta=1, gamma=gamma, rho=p.rho_tv, iterations=n,
                                                        dtype=np.float32, workers=workers, ref_images=b, **kw),
-            "ours": lambda gamma=gamma: eng.run(n, beta=1, gamma=gamma, rho=p.lam),
+            "ours": lambda gamma=gamma: eng.run(n, beta=1, gamma=gamma, rho=p.rho_tv),
         }, repeat, warmup=False)
         out[phase] = (t["ours"]["median_s"] / n, t["theirs"]["median_s"] / n)
     # split of one Eq. 5 iteration: FFTs alone vs the whole step
-    eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=True)
+    eng.configure(otf, alpha=p.mu, rho=p.rho_tv, use_refs=True)
     t_fft = measure(lambda: [eng.transforms_only() for _ in range(n)], repeat, warmup=False)[1]["median_s"] / n
     out["fft_share"] = t_fft
     return out

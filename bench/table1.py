@@ -83,9 +83,9 @@ def main(argv=None):
     for label, design, ref in (("tri", tri_focal(focal_lengths_mm=plan.focal_lengths_mm), "g"),
                                ("novem", novem_focal(focal_lengths_mm=plan.focal_lengths_mm), "all")):
         optic = DOEOptic(design)
-        table = TableBuilder(optic, spectra=spectra, sweep_mm=plan.sweep_interval_mm, pitch_um=PITCH_UM,
+        table = TableBuilder(optic, spectra=spectra, sensor_range_mm=plan.sensor_range_mm, pitch_um=PITCH_UM,
                              window_px=WINDOW_PX, settings=settings, device=dev).table(list(DEPTHS))
-        wide = None if args.windowed_render else render_tables(optic, list(DEPTHS), plan.sweep_interval_mm, settings, dev)[0]
+        wide = None if args.windowed_render else render_tables(optic, list(DEPTHS), plan.sensor_range_mm, settings, dev)[0]
         for name, img in imgs:
             for k, depth in enumerate(DEPTHS):
                 psf = table.psf[:, k]

@@ -379,7 +379,7 @@ def test_d14_damaged_or_edited_cache_entries_are_recomputed(tmp_path, monkeypatc
     settings = preset("fast", share=False)
 
     def build():
-        b = TableBuilder(resolve_optic("ideal"), spectra=channel_spectra("g", "narrowband", 1), sweep_mm=(50.9, 51.1),
+        b = TableBuilder(resolve_optic("ideal"), spectra=channel_spectra("g", "narrowband", 1), sensor_range_mm=(50.9, 51.1),
                          pitch_um=6.45, window_px=8, settings=settings)
         return b, b.table([2.0, 4.0])
 

@@ -199,7 +199,7 @@ def test_psf_table_on_the_cluster_equals_one_process(cluster, method):
 
     def builder():
         return TableBuilder(optic, spectra=channel_spectra("rgb", "narrowband", st.wavelength_samples),
-                            sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=16, settings=st, cache=False)
+                            sensor_range_mm=(50.75, 51.25), pitch_um=6.45, window_px=16, settings=st, cache=False)
 
     depths = [1.5, 3.0, 9.0]
     one = builder().table(depths)

@@ -23,12 +23,12 @@ def _ok(args):
 
 
 def test_plan_json_reproduces_paper(tmp_path):
-    out = _ok(["plan", "--focal-length-mm", "50", "--near-m", "1.5", "--far-m", "9", "--sweep-mm", "0.5", "--json", "--plot",
+    out = _ok(["plan", "--focal-length-mm", "50", "--near-m", "1.5", "--far-m", "9", "--sweep-length-mm", "0.5", "--json", "--plot",
                str(tmp_path / "fig1.png")])
     d = json.loads(out)
     assert d["min_foci"] == 3 and abs(d["min_delta_f_mm"] - 0.96) < 0.005
     assert d["focal_lengths_mm"] == pytest.approx([49.5, 50.0, 50.5])
-    assert d["sweep_mm"] == pytest.approx([50.75, 51.25], abs=0.005)
+    assert d["sensor_range_mm"] == pytest.approx([50.75, 51.25], abs=0.005)
     assert (tmp_path / "fig1.png").stat().st_size > 10_000
 
 

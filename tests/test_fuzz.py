@@ -163,7 +163,7 @@ def test_psf_table_files(tmp_path_factory, C, D, n, channels, depths, fill, dept
 
 
 # -- solver parameters ------------------------------------------------------------------------------------------
-PARAMS = {k: scalars for k in ("mu", "lam", "alpha", "beta", "gamma", "rho", "iterations_tv", "iterations_cross", "tol",
+PARAMS = {k: scalars for k in ("mu", "rho_tv", "alpha", "beta", "gamma", "rho", "iterations_tv", "iterations_cross", "tol",
                                "check_every", "isotropic", "reference", "cross", "boundary", "rho_v", "taper", "clip")}
 
 
@@ -174,5 +174,5 @@ def test_solver_params(kw):
 
     p = expect_clear(lambda: SolverParams(**kw).resolved())
     if p is not None:
-        assert all(math.isfinite(getattr(p, k)) and getattr(p, k) > 0 for k in ("mu", "lam", "alpha", "rho"))
+        assert all(math.isfinite(getattr(p, k)) and getattr(p, k) > 0 for k in ("mu", "rho_tv", "alpha", "rho"))
         expect_clear(reference_table, 3, p.reference)

@@ -23,7 +23,7 @@ FAST = PSFSettings(method="radial", radial_annuli=600, subsamples=2, wavelength_
 
 
 def _builder(**kw):
-    return TableBuilder(DOEOptic(tri_focal()), spectra=channel_spectra("rgb", "narrowband", 2), sweep_mm=(50.75, 51.25),
+    return TableBuilder(DOEOptic(tri_focal()), spectra=channel_spectra("rgb", "narrowband", 2), sensor_range_mm=(50.75, 51.25),
                         pitch_um=6.45, window_px=16, settings=FAST, **kw)
 
 
@@ -75,7 +75,7 @@ def test_an_entry_does_not_depend_on_the_other_depths_of_its_table():
 def test_a_different_setting_is_a_different_entry():
     b = _builder()
     b.table([2.0])
-    other = TableBuilder(DOEOptic(tri_focal()), spectra=channel_spectra("rgb", "narrowband", 2), sweep_mm=(50.75, 51.25),
+    other = TableBuilder(DOEOptic(tri_focal()), spectra=channel_spectra("rgb", "narrowband", 2), sensor_range_mm=(50.75, 51.25),
                          pitch_um=6.45, window_px=16, settings=PSFSettings(**{**FAST.as_dict(), "oversample": 3}))
     other.table([2.0])
     assert other.computed == 3
@@ -96,7 +96,7 @@ def test_parse_depths_and_sweep():
 
 def test_cli_psf_writes_table_and_plot(tmp_path):
     runner = CliRunner()
-    res = runner.invoke(app, ["psf", "ideal", "--depths-m", "2,inf", "--sweep-mm", "50.0:50.2", "--channels", "mono",
+    res = runner.invoke(app, ["psf", "ideal", "--depths-m", "2,inf", "--sensor-range-mm", "50.0:50.2", "--channels", "mono",
                               "--accuracy", "fast", "--window", "16", "--out", str(tmp_path / "i.h5"),
                               "--plot", str(tmp_path / "i.png")])
     assert res.exit_code == 0, res.output
@@ -134,7 +134,7 @@ def test_a_table_that_drops_light_says_so_at_creation_and_at_use(tmp_path, caplo
     records the energy outside (and the part no window holds) per entry, warns when it is made,
     keeps the warning in the file, and load_psf repeats it to its caller."""
     sp = channel_spectra("rgb", "narrowband", 2)
-    b = TableBuilder(DOEOptic(tri_focal()), spectra=sp, sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=16,
+    b = TableBuilder(DOEOptic(tri_focal()), spectra=sp, sensor_range_mm=(50.75, 51.25), pitch_um=6.45, window_px=16,
                      settings=FAST, cache=False)
     with caplog.at_level("WARNING", logger="focalsweep.psf"):
         t = b.table([2.0, 5.0])
@@ -168,7 +168,7 @@ def test_a_cropped_table_is_the_table_of_the_smaller_window():
     from focalsweep.psf.window import crop, window_holding
 
     sp = channel_spectra("rgb", "narrowband", 2)
-    mk = lambda w: TableBuilder(DOEOptic(tri_focal()), spectra=sp, sweep_mm=(50.75, 51.25), pitch_um=6.45,  # noqa: E731
+    mk = lambda w: TableBuilder(DOEOptic(tri_focal()), spectra=sp, sensor_range_mm=(50.75, 51.25), pitch_um=6.45,  # noqa: E731
                                 window_px=w, settings=FAST, cache=False).table([2.0, 6.0])
     wide, small = mk(48), mk(24)
     c = crop(wide, 24)
@@ -189,7 +189,7 @@ def test_cli_psf_window_auto(tmp_path):
     """--window auto: the table comes out at the smallest window holding the target, or at
     --max-window with a warning naming what it holds."""
     out = tmp_path / "i.h5"
-    res = CliRunner().invoke(app, ["psf", "ideal", "--depths-m", "2,5", "--sweep-mm", "50.75:51.25", "--accuracy", "fast",
+    res = CliRunner().invoke(app, ["psf", "ideal", "--depths-m", "2,5", "--sensor-range-mm", "50.75:51.25", "--accuracy", "fast",
                                    "--window", "auto", "--max-window", "64", "--energy-target", "0.99", "--out", str(out)])
     assert res.exit_code == 0, res.output
     t = read_table(out)

@@ -326,9 +326,9 @@ def test_tri_focal_halo_carries_the_light_to_the_sensor_diagonal(device):
     from focalsweep.scene.kernels import halo_builder, render_kernels
 
     optic, st, sweep = DOEOptic(tri_focal()), preset("fast"), (50.75, 51.25)
-    core = TableBuilder(optic, spectra=channel_spectra("rgb", "narrowband", st.wavelength_samples), sweep_mm=sweep,
+    core = TableBuilder(optic, spectra=channel_spectra("rgb", "narrowband", st.wavelength_samples), sensor_range_mm=sweep,
                         pitch_um=6.45, window_px=96, settings=st, device=device, cache=False).table([3.0])
-    hb = halo_builder(optic, channels="rgb", spectrum="narrowband", sweep_mm=sweep, pitch_um=6.45,
+    hb = halo_builder(optic, channels="rgb", spectrum="narrowband", sensor_range_mm=sweep, pitch_um=6.45,
                       radius_mm=SENSORS["gs3"].diagonal_mm, settings=st, device=device)
     hb.cache_dir = None
     halo = hb.table([3.0])

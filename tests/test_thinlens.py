@@ -27,8 +27,8 @@ def test_paper_numbers():
     assert p.min_delta_f_mm == pytest.approx(0.96, abs=0.005)
     assert p.delta_f_mm == pytest.approx(1.0)
     assert p.focal_lengths_mm == pytest.approx((49.5, 50.0, 50.5))
-    assert p.sweep_interval_mm == pytest.approx((50.75, 51.25), abs=0.005)
-    assert p.single_focus_sweep_mm == pytest.approx((50.3, 51.7), abs=0.03)
+    assert p.sensor_range_mm == pytest.approx((50.75, 51.25), abs=0.005)
+    assert p.single_focus_sensor_range_mm == pytest.approx((50.3, 51.7), abs=0.03)
     assert p.satisfies_eq1
 
 
@@ -48,7 +48,7 @@ def test_single_focus_needs_full_range():
 
 def test_exact_coverage_is_consistent():
     p = plan_sweep(50.0, 1.5, 9.0, 0.5)
-    d1, d2 = p.sweep_interval_mm
+    d1, d2 = p.sensor_range_mm
     for c in p.coverage:
         assert image_distance_mm(c.focal_length_mm, c.near_m) == pytest.approx(d2)
         assert image_distance_mm(c.focal_length_mm, c.far_m) == pytest.approx(d1)
@@ -83,6 +83,6 @@ def test_bad_input(args, match):
 
 def test_json_keys():
     d = plan_sweep(50.0, 1.5, 9.0, 0.5).to_json()
-    for k in ("image_range_mm", "min_delta_f_mm", "min_foci", "focal_lengths_mm", "sweep_mm"):
+    for k in ("image_range_mm", "min_delta_f_mm", "min_foci", "focal_lengths_mm", "sweep_length_mm", "sensor_range_mm"):
         assert k in d
-    assert isinstance(d["focal_lengths_mm"], list) and len(d["sweep_mm"]) == 2
+    assert isinstance(d["focal_lengths_mm"], list) and len(d["sensor_range_mm"]) == 2

@@ -124,7 +124,7 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     sp = channel_spectra("rgb", "narrowband", PRESETS["fast"].wavelength_samples)
 
     def table():
-        return TableBuilder(tri, spectra=sp, sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=W,
+        return TableBuilder(tri, spectra=sp, sensor_range_mm=(50.75, 51.25), pitch_um=6.45, window_px=W,
                             settings=PRESETS["fast"], cache=False).table([1.5, 3.0, 9.0])
 
     _, t = measure(table, repeat)
@@ -133,7 +133,7 @@ def bench_psf(dev, size: str, repeat: int) -> list[Case]:
     fast2d = PSFSettings(**{**PRESETS["fast"].as_dict(), "pupil_n": N, "precision": dev.precision})
 
     def novem_table():
-        return TableBuilder(novem, spectra=sp, sweep_mm=(50.75, 51.25), pitch_um=6.45, window_px=W,
+        return TableBuilder(novem, spectra=sp, sensor_range_mm=(50.75, 51.25), pitch_um=6.45, window_px=W,
                             settings=fast2d, device=dev, cache=False).table([1.5, 3.0, 9.0])
 
     _, t = measure(novem_table, 1 if size == "L" else repeat)
@@ -233,7 +233,7 @@ def bench_pipeline(dev, size: str, repeat: int) -> list[Case]:
 
     def run():
         d = tri_focal()
-        t = TableBuilder(DOEOptic(d), spectra=channel_spectra("rgb", "narrowband", 3), sweep_mm=(50.75, 51.25),
+        t = TableBuilder(DOEOptic(d), spectra=channel_spectra("rgb", "narrowband", 3), sensor_range_mm=(50.75, 51.25),
                          pitch_um=6.45, window_px=32, settings=PRESETS["fast"], cache=False).table([2.0])
         img = load_image("skimage:astronaut", ".", rows)
         cap = np.clip(add_gaussian_noise(blur(img, t.psf[:, 0]), 0.005, np.random.default_rng(0)), 0, 1)

@@ -18,6 +18,7 @@ from rich.logging import RichHandler
 from rich.table import Table
 
 from .errors import FocalSweepError
+from .renames import old_option
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_SOME_FAILED = 0, 1, 2, 3
 
@@ -166,7 +167,8 @@ def plan(
     focal_length_mm: float = typer.Option(50.0, "--focal-length-mm", help="Nominal focal length f."),
     near_m: float = typer.Option(1.5, "--near-m", help="Nearest object distance."),
     far_m: float = typer.Option(9.0, "--far-m", help="Farthest object distance (inf allowed)."),
-    sweep_mm: float = typer.Option(0.5, "--sweep-mm", help="Sensor sweep length s."),
+    sweep_length_mm: float = typer.Option(0.5, "--sweep-length-mm", help="Sensor travel during the exposure, s of Eq. 1 (mm)."),
+    _old: Optional[str] = old_option("--sweep-mm", "--sweep-length-mm", "the sensor's travel during the exposure, mm"),
     foci: Optional[int] = typer.Option(None, "--foci", help="Check this number of foci instead of the minimum."),
     delta_f_mm: Optional[float] = typer.Option(None, "--delta-f-mm", help="Check this focal span Δf."),
     as_json: bool = typer.Option(False, "--json", help="Print the plan as JSON."),
@@ -175,7 +177,7 @@ def plan(
     """Plan a multi-focal sweep with the thin-lens law (Eq. 1)."""
     from .optics.thinlens import plan_sweep, plot_plan
 
-    p = plan_sweep(focal_length_mm, near_m, far_m, sweep_mm, foci=foci, delta_f_mm=delta_f_mm)
+    p = plan_sweep(focal_length_mm, near_m, far_m, sweep_length_mm, foci=foci, delta_f_mm=delta_f_mm)
     if plot:
         plot_plan(p, plot)
     if as_json:
@@ -187,7 +189,7 @@ def plan(
 
 
 def _print_plan(p) -> None:
-    t = Table(title=f"Sweep plan (Eq. 1): f = {p.focal_length_mm:g} mm, objects {p.near_m:g}–{p.far_m:g} m, s = {p.sweep_mm:g} mm")
+    t = Table(title=f"Sweep plan (Eq. 1): f = {p.focal_length_mm:g} mm, objects {p.near_m:g}–{p.far_m:g} m, s = {p.sweep_length_mm:g} mm")
     t.add_column("quantity")
     t.add_column("value")
     t.add_row("image-side range l", f"{p.image_range_mm:.3f} mm ({p.image_far_mm:.3f}–{p.image_near_mm:.3f} mm)")
@@ -195,8 +197,8 @@ def _print_plan(p) -> None:
     t.add_row("minimum focal span Δf ≥ (N−1)l/N", f"{p.min_delta_f_mm:.3f} mm")
     t.add_row("chosen foci / Δf", f"{p.foci} / {p.delta_f_mm:.3f} mm")
     t.add_row("focal lengths", " / ".join(f"{f:g}" for f in p.focal_lengths_mm) + " mm")
-    t.add_row("sensor sweep", f"{p.sweep_interval_mm[0]:.2f}–{p.sweep_interval_mm[1]:.2f} mm")
-    t.add_row("single focus would sweep", f"{p.single_focus_sweep_mm[0]:.2f}–{p.single_focus_sweep_mm[1]:.2f} mm")
+    t.add_row("sensor sweep", f"{p.sensor_range_mm[0]:.2f}–{p.sensor_range_mm[1]:.2f} mm")
+    t.add_row("single focus would sweep", f"{p.single_focus_sensor_range_mm[0]:.2f}–{p.single_focus_sensor_range_mm[1]:.2f} mm")
     for c in p.coverage:
         far = "∞" if math.isinf(c.far_m) else f"{c.far_m:.2f}"
         t.add_row(f"  f = {c.focal_length_mm:g} mm in focus for", f"{c.near_m:.2f}–{far} m")
@@ -288,7 +290,12 @@ def psf(
     design_spec: str = typer.Argument(..., metavar="DESIGN", help="tri-focal, novem-focal, fresnel, ideal, or a design TOML."),
     sensor: str = typer.Option("gs3", "--sensor", help="gs3 (6.45 um pixels) or synthetic (5 um)."),
     depths_m: str = typer.Option("1.5:9:11", "--depths-m", help="NEAR:FAR:COUNT (even in 1/u) or a list (inf allowed)."),
-    sweep_mm: str = typer.Option("50.75:51.25", "--sweep-mm", help="Sensor sweep START:END (or one distance)."),
+    sensor_range_mm: str = typer.Option("50.75:51.25", "--sensor-range-mm",
+                                        help="Sensor distances behind the lens during the sweep, START:END in mm (or one "
+                                             "distance: a static sensor); `plan` prints them as 'sensor sweep'."),
+    _old: Optional[str] = old_option("--sweep-mm", "--sensor-range-mm START:END",
+                                     "the sensor's distances behind the lens, e.g. 50.75:51.25; the travel length of "
+                                     "plan and capture is --sweep-length-mm"),
     channels: str = typer.Option("rgb", "--channels", help="rgb or mono (green)."),
     spectrum: str = typer.Option("narrowband", "--spectrum", help="narrowband (10 nm FWHM) or broadband (Bayer-like)."),
     out: Path = typer.Option(Path("psf.h5"), "--out", help="Output HDF5 table."),
@@ -353,12 +360,12 @@ def psf(
         raise FocalSweepError(f"--channels must be rgb or mono, got {channels!r}.")
     spectra = channel_spectra(chans, spectrum, settings.wavelength_samples)
     depths = parse_depths(depths_m)
-    sweep = parse_sweep(sweep_mm)
+    sweep = parse_sweep(sensor_range_mm)
     needs_device = not optic.rotationally_symmetric or settings.method == "2d"
     if needs_device:
         _measure_default(device)
     dev = select_device(device, precision=settings.precision) if needs_device else None
-    builder = TableBuilder(optic, spectra=spectra, sweep_mm=sweep, pitch_um=SENSORS[sensor].pixel_pitch_um,
+    builder = TableBuilder(optic, spectra=spectra, sensor_range_mm=sweep, pitch_um=SENSORS[sensor].pixel_pitch_um,
                            window_px=window_px, settings=settings, device=dev)
     # the sampling checks run in the engine itself (refusals before any propagation, warnings logged)
     console.print(

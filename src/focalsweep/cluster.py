@@ -217,7 +217,7 @@ def _worker_engine(spec):
     from .device import select_device
     from .psf.engine import PSFEngine
 
-    optic, spectra, sweep_mm, pitch_um, window_px, settings, depths = spec
+    optic, spectra, sensor_range_mm, pitch_um, window_px, settings, depths = spec
     _large_allocations_reused()
     key = ("psf", optic.content_hash, repr(settings), os.environ.get("FOCALSWEEP_DEVICE"))
     if _STATE.get("psf_key") != key:
@@ -229,9 +229,9 @@ def _worker_engine(spec):
 
 def psf_group_task(spec, start: int, stop: int):
     """The partial sums of wavelengths start..stop-1 of a table's shared batch, on this worker."""
-    optic, spectra, sweep_mm, pitch_um, window_px, settings, depths = spec
+    optic, spectra, sensor_range_mm, pitch_um, window_px, settings, depths = spec
     eng = _worker_engine(spec)
-    q = eng.batch_quadrature(spectra, depths, sweep_mm, pitch_um, window_px)
+    q = eng.batch_quadrature(spectra, depths, sensor_range_mm, pitch_um, window_px)
     energy, rep, total = eng.partial(q, pitch_um, window_px, start, stop)
     return energy, rep, total, _tag({})
 
@@ -251,12 +251,12 @@ def psf_batch_on(builder, client, groups: int | None = None):
 
     def run(chans, depths, progress):
         spectra = [builder.spectra[c] for c in chans]
-        q = builder.engine.batch_quadrature(spectra, depths, builder.sweep_mm, builder.pitch_um, builder.window_px)
+        q = builder.engine.batch_quadrature(spectra, depths, builder.sensor_range_mm, builder.pitch_um, builder.window_px)
         L = len(q.wavelengths_nm)
         n = max(1, min(L, groups or 2 * len(workers)))
         bounds = sorted({int(round(b)) for b in np.linspace(0, L, n + 1)})
         spans = list(zip(bounds[:-1], bounds[1:]))
-        spec = client.scatter((builder.optic, spectra, builder.sweep_mm, builder.pitch_um, builder.window_px,
+        spec = client.scatter((builder.optic, spectra, builder.sensor_range_mm, builder.pitch_um, builder.window_px,
                                builder.settings, list(depths)), broadcast=True, hash=False)
         tag = f"{os.getpid()}-{id(q):x}"
         futs = [client.submit(psf_group_task, spec, a, b, resources={RESOURCE: 1}, key=f"focalsweep-psf-{a}-{b}-{tag}")

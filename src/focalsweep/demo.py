@@ -48,15 +48,15 @@ RENDER_WINDOW_PX = {"2d": 256}
 SENSOR = "gs3"
 
 
-def render_tables(optic, depths, sweep_mm, settings, device):
+def render_tables(optic, depths, sensor_range_mm, settings, device):
     """The table the captures' halo is rendered with (the accurate core table replaces its centre,
     scene.kernels.render_kernels) and its builder."""
     if radial_path(optic, settings):
-        b = halo_builder(optic, channels="rgb", spectrum="narrowband", sweep_mm=sweep_mm, pitch_um=PITCH_UM,
+        b = halo_builder(optic, channels="rgb", spectrum="narrowband", sensor_range_mm=sensor_range_mm, pitch_um=PITCH_UM,
                          radius_mm=SENSORS[SENSOR].diagonal_mm, settings=preset("fast", precision=settings.precision),
                          device=device)
     else:
-        b = wide_builder(optic, channels="rgb", spectrum="narrowband", sweep_mm=sweep_mm, pitch_um=PITCH_UM,
+        b = wide_builder(optic, channels="rgb", spectrum="narrowband", sensor_range_mm=sensor_range_mm, pitch_um=PITCH_UM,
                          window_px=RENDER_WINDOW_PX["2d"], settings=settings, device=device)
     return b.table(depths), b
 
@@ -103,12 +103,12 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
     tables, wide = {}, {}
     for d, _ in lenses:
         t0 = time.perf_counter()
-        b = TableBuilder(DOEOptic(d), spectra=spectra, sweep_mm=plan.sweep_interval_mm, pitch_um=PITCH_UM,
+        b = TableBuilder(DOEOptic(d), spectra=spectra, sensor_range_mm=plan.sensor_range_mm, pitch_um=PITCH_UM,
                          window_px=WINDOW_PX, settings=settings, device=device)
         tables[d.name] = b.table(depths)
         stage(f"PSFs {d.name} ({b.engine.method}, {b.computed} of {3 * len(depths)} propagated)", t0)
         t0 = time.perf_counter()
-        wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sweep_interval_mm, settings, device)
+        wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sensor_range_mm, settings, device)
         stage(f"render PSFs {d.name} ({wb.window_px} px at {wb.pitch_um:g} um, {wb.engine.method}, "
               f"{wb.computed} of {3 * len(depths)} propagated)", t0)
 

@@ -16,6 +16,7 @@ import typer
 from rich.console import Console
 
 from ..errors import ConfigError
+from ..renames import old_option
 
 if TYPE_CHECKING:
     from .camera import Camera
@@ -87,17 +88,18 @@ def open_camera(spec: str, **sim_kw) -> Camera:
 
 
 StageOpt = typer.Option(..., "--stage", help="Stage port / pyserial URL, or 'sim' for an in-process simulated stage.")
+OldSweepOpt = old_option("--sweep-mm", "--sweep-length-mm", "the sensor's travel during the exposure, mm")
 CameraOpt = typer.Option("sim", "--camera", help="sim[:SCENE] (point source by default), aravis:NAME or files:DIR.")
 
 
-def _run_frames(rig, *, out: Path, sweep_mm, exposure_ms, frames, gating, jitter_ms, home, prefix, extra):
+def _run_frames(rig, *, out: Path, sweep_length_mm, exposure_ms, frames, gating, jitter_ms, home, prefix, extra):
     from .runner import SweepSettings, home_if_needed, run_sweep
     from .store import CaptureStore
 
     home_if_needed(rig.stage, home)
     store = CaptureStore(out, run_info={
         "stage": rig.stage.url, "device_id": rig.stage.device_id, "camera": rig.camera.describe(), "kind": prefix})
-    settings = SweepSettings(sweep_mm=sweep_mm, exposure_ms=exposure_ms, start_mm=rig.start_mm, gating=gating,
+    settings = SweepSettings(sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, start_mm=rig.start_mm, gating=gating,
                              jitter_bound_ms=jitter_ms)
     entries = []
     try:
@@ -125,7 +127,8 @@ def _run_frames(rig, *, out: Path, sweep_mm, exposure_ms, frames, gating, jitter
 def sweep(
     stage: str = StageOpt,
     camera: str = CameraOpt,
-    sweep_mm: float = typer.Option(0.5, "--sweep-mm", help="Sensor travel during the exposure."),
+    sweep_length_mm: float = typer.Option(0.5, "--sweep-length-mm", help="Sensor travel during the exposure (mm)."),
+    _old: Optional[str] = OldSweepOpt,
     exposure_ms: float = typer.Option(500.0, "--exposure-ms"),
     out: Path = typer.Option(..., "--out", help="New folder for the frames and manifests."),
     frames: int = typer.Option(1, "--frames", help="Sweeps to capture."),
@@ -154,7 +157,7 @@ def sweep(
     try:
         console.print(f"stage {rig.stage.url} (device id {rig.stage.device_id}, range {rig.stage.limit_min_mm:.3f}-"
                       f"{rig.stage.limit_max_mm:.3f} mm); camera {rig.camera.name}")
-        store, entries = _run_frames(rig, out=out, sweep_mm=sweep_mm, exposure_ms=exposure_ms, frames=frames, gating=gating,
+        store, entries = _run_frames(rig, out=out, sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, frames=frames, gating=gating,
                                      jitter_ms=jitter_ms, home=home, prefix="sweep", extra={"depth_m": depth_m})
     finally:
         rig.close()
@@ -172,7 +175,8 @@ def psf(
     stage: Optional[str] = typer.Option(None, "--stage", help="Capture now: stage port / URL or 'sim'."),
     camera: str = CameraOpt,
     frames: int = typer.Option(3, "--frames", help="Capture now: sweeps to average."),
-    sweep_mm: float = typer.Option(0.5, "--sweep-mm"),
+    sweep_length_mm: float = typer.Option(0.5, "--sweep-length-mm", help="Capture now: sensor travel during the exposure (mm)."),
+    _old: Optional[str] = OldSweepOpt,
     exposure_ms: float = typer.Option(500.0, "--exposure-ms"),
     captures: Optional[Path] = typer.Option(None, "--captures", help="Capture now: folder for the frames (default: next to --out)."),
     home: bool = typer.Option(False, "--home"),
@@ -201,12 +205,12 @@ def psf(
         rig = Rig(stage, camera if camera != "sim" else "sim:point", lens=lens, depth_m=depth_m[0], sensor_mm=sensor_mm,
                   tilt_deg=0.0, start_mm=start_mm, timeout_s=0.5, checksums=False, scene_rows=96, window_px=window_px, seed=0)
         try:
-            _run_frames(rig, out=cap, sweep_mm=sweep_mm, exposure_ms=exposure_ms, frames=frames, gating=gating, jitter_ms=5.0,
+            _run_frames(rig, out=cap, sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, frames=frames, gating=gating, jitter_ms=5.0,
                         home=home, prefix="psf", extra={"depth_m": depth_m[0], "point_source": True})
             if dark is None and hasattr(rig.camera, "light") and dark_frames > 0:
                 rig.camera.light = False  # the simulated source off: dark frames with the same sweep
                 dark = cap / "dark"
-                _run_frames(rig, out=dark, sweep_mm=sweep_mm, exposure_ms=exposure_ms, frames=dark_frames, gating=gating,
+                _run_frames(rig, out=dark, sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, frames=dark_frames, gating=gating,
                             jitter_ms=5.0, home=home, prefix="dark", extra={"depth_m": depth_m[0], "point_source": False})
             elif dark is None:
                 console.print("[yellow]note:[/yellow] no --dark frames: background from the frame border, hot pixels "

@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..errors import ConfigError
+from ..renames import SWEEP_LENGTH, renamed
 from .stage import StageDisconnected, StageError, StageNotHomed, StageTimeout
 from .sweep import plan_sweep_motion
 from .zaber import SPEED_FACTOR
@@ -40,7 +41,7 @@ FAULT_FLAGS = {"FS": "stall (FS)", "WL": "unexpected limit (WL)", "FD": "driver 
 
 @dataclass
 class SweepSettings:
-    sweep_mm: float = 0.5
+    sweep_length_mm: float = 0.5
     exposure_ms: float = 500.0
     start_mm: float | None = None  # stage position where the exposure opens (default: the current one)
     accel_mm_s2: float | None = None  # default: the stage's current acceleration
@@ -57,13 +58,16 @@ class SweepSettings:
         return asdict(self)
 
 
+SweepSettings.__init__ = renamed(sweep_mm=SWEEP_LENGTH)(SweepSettings.__init__)  # type: ignore[method-assign]
+
+
 class SweepAborted(StageError):
     def __init__(self, message: str, entry: dict | None = None):
         super().__init__(message)
         self.entry = entry
 
 
-def analyse_window(polls: list[dict], t_open: float, t_close: float, v_cmd: float, sweep_mm: float) -> dict:
+def analyse_window(polls: list[dict], t_open: float, t_close: float, v_cmd: float, sweep_length_mm: float) -> dict:
     """Achieved speed and its uniformity inside the exposure window, from the position log."""
     t = np.array([p["t"] for p in polls])
     x = np.array([p["pos_mm"] for p in polls])
@@ -83,7 +87,7 @@ def analyse_window(polls: list[dict], t_open: float, t_close: float, v_cmd: floa
     travel = float(np.interp(t_close, t, x) - np.interp(t_open, t, x))
     out.update(speed_mm_s=v, speed_error=v / v_cmd - 1 if v_cmd else None,
                nonuniformity=float(np.std(seg) / abs(v)) if len(seg) >= 3 and v else None,
-               travel_mm=travel, travel_error=travel / sweep_mm - 1,
+               travel_mm=travel, travel_error=travel / sweep_length_mm - 1,
                poll_interval_ms=float(np.median(np.diff(ti)) * 1e3))
     return out
 
@@ -259,7 +263,7 @@ def _judge(record: dict, plan, s, gating: str, t_trigger, frame, reasons: list[s
             reasons.append("the exposure start is unknown")
         return
     record["window_host_s"] = [t_open, t_open + s.exposure_ms / 1e3]
-    ana = analyse_window(polls, t_open, t_open + s.exposure_ms / 1e3, plan.velocity_mm_s, s.sweep_mm)
+    ana = analyse_window(polls, t_open, t_open + s.exposure_ms / 1e3, plan.velocity_mm_s, s.sweep_length_mm)
     record["achieved"] = ana
     if ana["speed_error"] is None:
         reasons.append(f"only {ana['polls_in_window']} position polls inside the exposure window")
@@ -279,7 +283,7 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
     if s.accel_mm_s2:
         accel = stage.set_accel_mm_s2(s.accel_mm_s2)
     start = s.start_mm if s.start_mm is not None else stage.position_mm()
-    plan = plan_sweep_motion(start, s.sweep_mm, s.exposure_ms, accel, limits_mm=(stage.limit_min_mm, stage.limit_max_mm),
+    plan = plan_sweep_motion(start, s.sweep_length_mm, s.exposure_ms, accel, limits_mm=(stage.limit_min_mm, stage.limit_max_mm),
                              max_speed_mm_s=stage.max_speed_mm_s * 10, margin_mm=s.margin_mm)
     gating = _gating(s.gating, camera, stage)
     # approach at full speed, then the sweep speed

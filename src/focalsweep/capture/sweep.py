@@ -14,7 +14,7 @@ from ..errors import ConfigError
 
 
 @dataclass(frozen=True)
-class SweepPlan:
+class StageMotion:
     start_mm: float  # sensor position when the exposure opens
     end_mm: float  # ... and closes
     exposure_s: float
@@ -41,23 +41,23 @@ class SweepPlan:
         return d
 
 
-def plan_sweep_motion(start_mm: float, sweep_mm: float, exposure_ms: float, accel_mm_s2: float, *,
-                      limits_mm: tuple[float, float], max_speed_mm_s: float, margin_mm: float = 0.02) -> SweepPlan:
-    if not sweep_mm > 0:
-        raise ConfigError(f"the sweep must be > 0 mm, got {sweep_mm}.")
+def plan_sweep_motion(start_mm: float, sweep_length_mm: float, exposure_ms: float, accel_mm_s2: float, *,
+                      limits_mm: tuple[float, float], max_speed_mm_s: float, margin_mm: float = 0.02) -> StageMotion:
+    if not sweep_length_mm > 0:
+        raise ConfigError(f"the sweep must be > 0 mm, got {sweep_length_mm}.")
     if not exposure_ms > 0:
         raise ConfigError(f"the exposure must be > 0 ms, got {exposure_ms}.")
     if not accel_mm_s2 > 0:
         raise ConfigError(f"the acceleration must be > 0 mm/s^2, got {accel_mm_s2}.")
     T = exposure_ms / 1e3
-    v = sweep_mm / T
+    v = sweep_length_mm / T
     if v > max_speed_mm_s:
         raise ConfigError(
-            f"sweeping {sweep_mm} mm in {exposure_ms} ms needs {v:.3f} mm/s, above the stage's {max_speed_mm_s:.3f} mm/s; "
+            f"sweeping {sweep_length_mm} mm in {exposure_ms} ms needs {v:.3f} mm/s, above the stage's {max_speed_mm_s:.3f} mm/s; "
             "lengthen the exposure or shorten the sweep."
         )
     pre = v * v / (2 * accel_mm_s2) + margin_mm
-    end = start_mm + sweep_mm
+    end = start_mm + sweep_length_mm
     approach, overrun = start_mm - pre, end + pre
     lo, hi = limits_mm
     if approach < lo or overrun > hi:
@@ -65,4 +65,4 @@ def plan_sweep_motion(start_mm: float, sweep_mm: float, exposure_ms: float, acce
             f"the sweep needs {approach:.4f}-{overrun:.4f} mm (with {pre:.4f} mm of pre-travel each side), "
             f"outside the stage range {lo:.4f}-{hi:.4f} mm; move the start or raise the acceleration."
         )
-    return SweepPlan(start_mm, end, T, v, accel_mm_s2, pre, approach, overrun)
+    return StageMotion(start_mm, end, T, v, accel_mm_s2, pre, approach, overrun)

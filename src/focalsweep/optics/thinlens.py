@@ -23,6 +23,7 @@ import math
 from dataclasses import asdict, dataclass, field
 
 from ..errors import ConfigError
+from ..renames import SWEEP_LENGTH, renamed
 
 
 def image_distance_mm(focal_length_mm: float, object_distance_m: float) -> float:
@@ -63,7 +64,7 @@ class SweepPlan:
     focal_length_mm: float
     near_m: float
     far_m: float
-    sweep_mm: float
+    sweep_length_mm: float
     image_near_mm: float
     image_far_mm: float
     image_range_mm: float
@@ -72,8 +73,8 @@ class SweepPlan:
     foci: int
     delta_f_mm: float
     focal_lengths_mm: tuple[float, ...]
-    sweep_interval_mm: tuple[float, float]
-    single_focus_sweep_mm: tuple[float, float]
+    sensor_range_mm: tuple[float, float]
+    single_focus_sensor_range_mm: tuple[float, float]
     coverage: tuple[FocusCoverage, ...]
     gaps_m: tuple[tuple[float, float], ...]
     warnings: tuple[str, ...] = field(default=())
@@ -84,10 +85,9 @@ class SweepPlan:
 
     def to_json(self) -> dict:
         d = asdict(self)
-        d["sweep_mm"] = list(self.sweep_interval_mm)
-        d["sweep_length_mm"] = self.sweep_mm
+        d["sensor_range_mm"] = list(self.sensor_range_mm)
         d["focal_lengths_mm"] = list(self.focal_lengths_mm)
-        d["single_focus_sweep_mm"] = list(self.single_focus_sweep_mm)
+        d["single_focus_sensor_range_mm"] = list(self.single_focus_sensor_range_mm)
         d["gaps_m"] = [list(g) for g in self.gaps_m]
         d["satisfies_eq1"] = self.satisfies_eq1
         for c in d["coverage"]:
@@ -95,7 +95,6 @@ class SweepPlan:
                 c["far_m"] = "inf"
         if math.isinf(self.far_m):
             d["far_m"] = "inf"
-        del d["sweep_interval_mm"]
         return d
 
 
@@ -108,11 +107,12 @@ def _covered_range(f_mm: float, d1: float, d2: float) -> tuple[float, float] | N
     return near, far
 
 
+@renamed(sweep_mm=SWEEP_LENGTH)
 def plan_sweep(
     focal_length_mm: float,
     near_m: float,
     far_m: float,
-    sweep_mm: float,
+    sweep_length_mm: float,
     *,
     foci: int | None = None,
     delta_f_mm: float | None = None,
@@ -126,8 +126,8 @@ def plan_sweep(
     f = float(focal_length_mm)
     if not (f > 0 and math.isfinite(f)):
         raise ConfigError(f"focal length must be a positive number of mm, got {focal_length_mm}.")
-    if not (sweep_mm > 0 and math.isfinite(sweep_mm)):
-        raise ConfigError(f"sweep length must be positive, got {sweep_mm} mm; try --sweep-mm 0.5.")
+    if not (sweep_length_mm > 0 and math.isfinite(sweep_length_mm)):
+        raise ConfigError(f"sweep length must be positive, got {sweep_length_mm} mm; try --sweep-length-mm 0.5.")
     if not near_m > 0 or not far_m > 0:
         raise ConfigError(f"object distances must be positive, got near={near_m} m, far={far_m} m.")
     if near_m >= far_m:
@@ -143,7 +143,7 @@ def plan_sweep(
     v_near = image_distance_mm(f, near_m)
     v_far = image_distance_mm(f, far_m)
     span = v_near - v_far
-    n_min = max(1, math.ceil(span / sweep_mm - 1e-12))
+    n_min = max(1, math.ceil(span / sweep_length_mm - 1e-12))
     n = int(foci) if foci is not None else n_min
     if n < 1:
         raise ConfigError(f"the number of foci must be >= 1, got {n}.")
@@ -159,7 +159,7 @@ def plan_sweep(
     else:
         fls = tuple(round(f + (i - (n - 1) / 2) * df / (n - 1), 9) for i in range(n))
     centre = 0.5 * (v_near + v_far)
-    d1, d2 = centre - sweep_mm / 2, centre + sweep_mm / 2
+    d1, d2 = centre - sweep_length_mm / 2, centre + sweep_length_mm / 2
     cov = []
     for fi in fls:
         rng = _covered_range(fi, d1, d2)
@@ -176,7 +176,7 @@ def plan_sweep(
         gaps.append((pos, far_m))
     warnings = []
     if n < n_min:
-        warnings.append(f"{n} foci are fewer than Eq. 1 needs (N >= span/s = {span / sweep_mm:.3f} -> {n_min}).")
+        warnings.append(f"{n} foci are fewer than Eq. 1 needs (N >= span/s = {span / sweep_length_mm:.3f} -> {n_min}).")
     if n > 1 and df < df_min - 1e-12:
         warnings.append(f"focal span {df:.3f} mm is below Eq. 1's minimum {df_min:.3f} mm.")
     if gaps:
@@ -189,7 +189,7 @@ def plan_sweep(
         focal_length_mm=f,
         near_m=float(near_m),
         far_m=float(far_m),
-        sweep_mm=float(sweep_mm),
+        sweep_length_mm=float(sweep_length_mm),
         image_near_mm=v_near,
         image_far_mm=v_far,
         image_range_mm=span,
@@ -198,8 +198,8 @@ def plan_sweep(
         foci=n,
         delta_f_mm=df,
         focal_lengths_mm=fls,
-        sweep_interval_mm=(d1, d2),
-        single_focus_sweep_mm=(v_far, v_near),
+        sensor_range_mm=(d1, d2),
+        single_focus_sensor_range_mm=(v_far, v_near),
         coverage=tuple(cov),
         gaps_m=tuple(gaps),
         warnings=tuple(warnings),
@@ -220,9 +220,9 @@ def plot_plan(plan: SweepPlan, path) -> None:
     u = np.geomspace(plan.near_m * 0.8, far * 1.5, 400)
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=130)
     ax.axvspan(plan.near_m, far, color="0.92", label="object range")
-    d1, d2 = plan.sweep_interval_mm
+    d1, d2 = plan.sensor_range_mm
     ax.axhspan(d1, d2, color="tab:orange", alpha=0.25, label=f"sweep {d1:.2f}–{d2:.2f} mm")
-    s1, s2 = plan.single_focus_sweep_mm
+    s1, s2 = plan.single_focus_sensor_range_mm
     ax.axhline(s1, color="k", ls=":", lw=0.8)
     ax.axhline(s2, color="k", ls=":", lw=0.8, label=f"single focus {s1:.2f}–{s2:.2f} mm")
     for fi in plan.focal_lengths_mm:
@@ -231,7 +231,7 @@ def plot_plan(plan: SweepPlan, path) -> None:
     ax.set_xscale("log")
     ax.set_xlabel("object distance u [m]")
     ax.set_ylabel("focused image distance v [mm]")
-    ax.set_title(f"Sweep plan: f = {plan.focal_length_mm:g} mm, s = {plan.sweep_mm:g} mm")
+    ax.set_title(f"Sweep plan: f = {plan.focal_length_mm:g} mm, s = {plan.sweep_length_mm:g} mm")
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     with atomic_write(path, "wb") as fh:

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..paths import atomic_write
+from ..renames import SENSOR_RANGE, renamed
 from .quadrature import folds
 from .table import PSFTable, check_depth, energy_warnings
 
@@ -41,13 +42,13 @@ def engine_identity() -> str:
 ENGINE_VERSION = 2  # raise when the meaning of a cached entry changes
 
 
-def _entry_key(optic_hash: str, spectrum, depth_m: float, sweep_mm, pitch_um: float, window_px: int, settings) -> str:
+def _entry_key(optic_hash: str, spectrum, depth_m: float, sensor_range_mm, pitch_um: float, window_px: int, settings) -> str:
     import hashlib
 
     d = {
         "optic": optic_hash, "wl": list(spectrum.wavelengths_nm), "w": list(spectrum.weights), "depth": repr(float(depth_m)),
         "fine": hashlib.sha256(np.asarray([spectrum.fine_nm, spectrum.fine_weights], dtype=np.float64).tobytes()).hexdigest(),
-        "sweep": [float(s) for s in np.atleast_1d(sweep_mm)], "pitch": pitch_um, "window": window_px,
+        "sweep": [float(s) for s in np.atleast_1d(sensor_range_mm)], "pitch": pitch_um, "window": window_px,
         "settings": settings.as_dict(), "engine": engine_identity(),
     }
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:24]
@@ -62,10 +63,47 @@ def _entry_checksum(psf: np.ndarray, outside: float, lost: float) -> str:
     return h.hexdigest()
 
 
+def in_focus_range_mm(optic, spectra, depths_m) -> tuple[float, float]:
+    """The sensor distances (mm) at which some depth of *depths_m* is in focus through some focus
+    of *optic* at some wavelength of *spectra* (thin-lens law 1/v = 1/f - 1/u)."""
+    inv_u = [0.0 if math.isinf(d) else 1e-3 / d for d in depths_m]  # 1/mm
+    v = []
+    for s in spectra:
+        for lam in (min(s.wavelengths_nm), max(s.wavelengths_nm)):
+            for f in optic.focal_lengths_mm(lam):
+                v += [1.0 / (1.0 / f - iu) for iu in inv_u if 1.0 / f > iu]
+    if not v:
+        raise ConfigError(f"no depth of {list(depths_m)} m is farther than a focal length of {optic.name}: nothing "
+                          "can be imaged; give depths beyond the focal length.")
+    return min(v), max(v)
+
+
+FOCUS_MARGIN = 0.10  # sensor positions this share of the focal length beyond focus are defocus studies, not mistakes
+
+
+def check_sensor_images(optic, spectra, sensor_range_mm, depths_m) -> None:
+    """Refuse sensor positions from which no depth of the table is within FOCUS_MARGIN x f of
+    focus (e.g. 0.5 mm behind a 50 mm lens: a travel length passed as a position), saying which
+    sensor range would image them."""
+    lo, hi = in_focus_range_mm(optic, spectra, depths_m)
+    d = np.atleast_1d(np.asarray(sensor_range_mm, dtype=np.float64))
+    f_min = min(min(optic.focal_lengths_mm(lam)) for s in spectra for lam in s.wavelengths_nm)
+    margin = FOCUS_MARGIN * f_min
+    if d.max() < lo - margin or d.min() > hi + margin:
+        given = f"{d[0]:g}" if d.size == 1 or d[0] == d[-1] else f"{d[0]:g}:{d[-1]:g}"
+        raise ConfigError(
+            f"a sensor at {given} mm behind {optic.name} images none of the table's depths "
+            f"({', '.join('inf' if math.isinf(x) else f'{x:g}' for x in depths_m)} m): they come to focus at "
+            f"{lo:.2f}-{hi:.2f} mm. Give sensor distances in that range (e.g. --sensor-range-mm {lo:.2f}:{hi:.2f}, or "
+            "the 'sensor sweep' that `focalsweep plan` prints); a sweep's travel length is not a position. "
+            "Nothing was computed.")
+
+
 class TableBuilder:
     """Computes (channel, depth) entries on request, reading finished ones from the cache."""
 
-    def __init__(self, optic, *, spectra, sweep_mm, pitch_um: float, window_px: int, settings=None, device=None,
+    @renamed(sweep_mm=SENSOR_RANGE)
+    def __init__(self, optic, *, spectra, sensor_range_mm, pitch_um: float, window_px: int, settings=None, device=None,
                  cache: bool = True):
         from ..paths import cache_dir
         from .engine import PSFEngine
@@ -74,10 +112,10 @@ class TableBuilder:
 
         self.optic = as_optic(optic)
         self.spectra = list(spectra)
-        sw = np.atleast_1d(np.asarray(sweep_mm, dtype=np.float64))
+        sw = np.atleast_1d(np.asarray(sensor_range_mm, dtype=np.float64))
         if sw.size not in (1, 2) or not np.isfinite(sw).all() or (sw <= 0).any() or (sw.size == 2 and sw[1] < sw[0]):
-            raise ConfigError(f"sensor positions {sweep_mm!r} must be one distance or START <= END, finite and > 0 mm.")
-        self.sweep_mm = sweep_mm
+            raise ConfigError(f"sensor positions {sensor_range_mm!r} must be one distance or START <= END, finite and > 0 mm.")
+        self.sensor_range_mm = sensor_range_mm
         if isinstance(window_px, bool) or int(window_px) != window_px or not 1 <= int(window_px) <= 8192:
             raise ConfigError(f"the PSF window must be a whole number of pixels in 1-8192, got {window_px!r}.")
         if not (isinstance(pitch_um, (int, float, np.floating)) and math.isfinite(pitch_um) and pitch_um > 0):
@@ -93,7 +131,7 @@ class TableBuilder:
         self.damaged: list[str] = []  # cache files found damaged and recomputed
 
     def _key(self, c: int, depth_m: float) -> str:
-        return _entry_key(self.optic.content_hash, self.spectra[c], depth_m, self.sweep_mm, self.pitch_um, self.window_px,
+        return _entry_key(self.optic.content_hash, self.spectra[c], depth_m, self.sensor_range_mm, self.pitch_um, self.window_px,
                           self.settings)
 
     def _cached(self, c: int, depth_m: float):
@@ -130,7 +168,7 @@ class TableBuilder:
         hit = self._cached(channel_index, depth_m)
         if hit is not None:
             return (*hit, "cache")
-        e = self.engine.entry(self.spectra[channel_index], depth_m, self.sweep_mm, pitch_um=self.pitch_um,
+        e = self.engine.entry(self.spectra[channel_index], depth_m, self.sensor_range_mm, pitch_um=self.pitch_um,
                               window_px=self.window_px)
         self.computed += 1
         self._store(channel_index, depth_m, e.psf, e.energy_outside, e.energy_lost)
@@ -167,7 +205,7 @@ class TableBuilder:
             def fwd(n, tot, info):
                 progress(n, tot, {**info, "label": f"{''.join(s.channel for s in spectra)}: {info['lambda_nm']:.0f} nm",
                                   "channels": [s.channel for s in spectra]})
-        psf, outside, stats = self.engine.entries(spectra, depths, self.sweep_mm, pitch_um=self.pitch_um,
+        psf, outside, stats = self.engine.entries(spectra, depths, self.sensor_range_mm, pitch_um=self.pitch_um,
                                                    window_px=self.window_px, progress=fwd, resume=resume, checkpoint=save)
         lost = stats.pop("energy_lost")
         self.last_stats = stats
@@ -189,6 +227,7 @@ class TableBuilder:
         depths_m = [check_depth(d, "a table depth") for d in depths_m]
         if len(set(depths_m)) != len(depths_m) or not depths_m:
             raise ConfigError(f"table depths {depths_m} must be distinct and at least one.")
+        check_sensor_images(self.optic, self.spectra, self.sensor_range_mm, depths_m)
         C, D = len(self.spectra), len(depths_m)
         psf = np.zeros((C, D, self.window_px, self.window_px))
         outside = np.zeros((C, D))
@@ -201,7 +240,7 @@ class TableBuilder:
                     missing.append((c, k))
                 else:
                     psf[c, k], outside[c, k], lost[c, k] = hit
-        if missing and self.engine.shares(self.sweep_mm):
+        if missing and self.engine.shares(self.sensor_range_mm):
             chans = sorted({c for c, _ in missing})
             ks = sorted({k for _, k in missing})
             p, o, lo = (batch or self._batch)(chans, [depths_m[k] for k in ks], progress)  # every channel in one batch
@@ -219,12 +258,12 @@ class TableBuilder:
                                         "label": f"{self.spectra[c].channel} @ {dm:.2f} m"})
         attrs = {
             "optic": self.optic.name, "optic_hash": self.optic.content_hash, "pitch_um": self.pitch_um,
-            "window_px": self.window_px, "sweep_mm": [float(s) for s in np.atleast_1d(self.sweep_mm)],
+            "window_px": self.window_px, "sensor_range_mm": [float(s) for s in np.atleast_1d(self.sensor_range_mm)],
             "method": self.engine.method, "settings": self.settings.as_dict(),
             "spectra": [{"channel": s.channel, "wavelengths_nm": s.wavelengths_nm, "weights": s.weights,
                          "fine_nm": [min(s.fine_nm), max(s.fine_nm), len(s.fine_nm)] if s.continuous else []}
                         for s in self.spectra],
-            "spectrum_folded": bool(self.engine.shares(self.sweep_mm) and folds(self.spectra, self.settings, self.optic)),
+            "spectrum_folded": bool(self.engine.shares(self.sensor_range_mm) and folds(self.spectra, self.settings, self.optic)),
             "energy_outside": outside.tolist(),
             "energy_lost": lost.tolist(),
         }

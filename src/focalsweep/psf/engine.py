@@ -104,24 +104,24 @@ class PSFEngine:
         self.notes: list[str] = []  # sampling warnings so far
 
     # -- public -----------------------------------------------------------------------------------
-    def shares(self, sweep_mm) -> bool:
+    def shares(self, sensor_range_mm) -> bool:
         """Whether entries over this sweep go through the shared psi grid."""
-        return bool(self.settings.share) and np.ndim(sweep_mm) == 1 and float(sweep_mm[1]) > float(sweep_mm[0]) \
+        return bool(self.settings.share) and np.ndim(sensor_range_mm) == 1 and float(sensor_range_mm[1]) > float(sensor_range_mm[0]) \
             and (self.settings.sweep_samples or 2) > 1
 
-    def entry(self, spectrum: ChannelSpectrum, depth_m: float, sweep_mm, *, pitch_um: float, window_px: int) -> PSFEntry:
+    def entry(self, spectrum: ChannelSpectrum, depth_m: float, sensor_range_mm, *, pitch_um: float, window_px: int) -> PSFEntry:
         """One (channel, depth) entry: through the shared grid where it applies, else per pair."""
         t0 = time.perf_counter()
-        if self.shares(sweep_mm):
-            psf, outside, st = self.entries([spectrum], [depth_m], sweep_mm, pitch_um=pitch_um, window_px=window_px)
+        if self.shares(sensor_range_mm):
+            psf, outside, st = self.entries([spectrum], [depth_m], sensor_range_mm, pitch_um=pitch_um, window_px=window_px)
             lost = st["energy_lost"]
         else:
-            self.check([spectrum], [depth_m], sweep_mm, pitch_um, window_px)
-            q = per_pair_grid([spectrum], [depth_m], sweep_mm, self.settings, self.optic.aperture_radius_mm)
+            self.check([spectrum], [depth_m], sensor_range_mm, pitch_um, window_px)
+            q = per_pair_grid([spectrum], [depth_m], sensor_range_mm, self.settings, self.optic.aperture_radius_mm)
             psf, outside, lost = self._walk(q, pitch_um, window_px)
         return PSFEntry(psf[0, 0], float(outside[0, 0]), time.perf_counter() - t0, self.method, float(lost[0, 0]))
 
-    def entries(self, spectra, depths_m, sweep_mm, *, pitch_um: float, window_px: int, progress=None,
+    def entries(self, spectra, depths_m, sensor_range_mm, *, pitch_um: float, window_px: int, progress=None,
                 resume=None, checkpoint=None):
         """Every (channel, depth) entry at once, each (wavelength, psi node) propagated once.
 
@@ -130,25 +130,25 @@ class PSFEngine:
         gets (done, total, info) per propagation; ``checkpoint(l, acc)`` is called after each
         wavelength with the accumulated state, which ``resume=(l, acc)`` continues from.
         """
-        q = self.batch_quadrature(spectra, depths_m, sweep_mm, pitch_um, window_px)
+        q = self.batch_quadrature(spectra, depths_m, sensor_range_mm, pitch_um, window_px)
         psf, outside, lost = self._walk(q, pitch_um, window_px, progress, resume, checkpoint)
         return psf, outside, {**q.stats, "energy_lost": lost}
 
-    def batch_quadrature(self, spectra, depths_m, sweep_mm, pitch_um: float, window_px: int):
+    def batch_quadrature(self, spectra, depths_m, sensor_range_mm, pitch_um: float, window_px: int):
         r"""The nodes :meth:`entries` walks (the shared grid, or one per pair where sharing saves
         little); ``q.stats`` says which. Its wavelengths are independent: :meth:`partial` walks a
         range of them, and the sum of every range's partials, :meth:`finish`\ ed, is the table."""
-        if not self.shares(sweep_mm):
+        if not self.shares(sensor_range_mm):
             raise ConfigError("shared propagation needs a sweep (start < end) and share=True.")
-        self.check(spectra, depths_m, sweep_mm, pitch_um, window_px)
-        q = shared_grid(spectra, depths_m, sweep_mm, self.settings, self.optic)
+        self.check(spectra, depths_m, sensor_range_mm, pitch_um, window_px)
+        q = shared_grid(spectra, depths_m, sensor_range_mm, self.settings, self.optic)
         st = q.stats
         if self.settings.share != "always" and not st["folded"] and st["propagations"] > SHARE_PAYS * st["pairs_unshared"]:
             # sharing would save under a fifth of the propagations (one depth, few channels): one exact
             # propagation per pair costs about as much and has none of the shared grid's error
             log.info("PSF batch: the shared grid needs %d propagations for %d pairs: computed per pair instead",
                      st["propagations"], st["pairs_unshared"])
-            q = per_pair_grid(spectra, depths_m, sweep_mm, self.settings, self.optic.aperture_radius_mm)
+            q = per_pair_grid(spectra, depths_m, sensor_range_mm, self.settings, self.optic.aperture_radius_mm)
             q = dataclasses.replace(q, stats={**q.stats, "shared_declined": True})
         st = q.stats
         log.info("PSF batch: %d channels x %d depths, %d propagations over %d wavelengths (spectrum %s; "
@@ -171,12 +171,12 @@ class PSFEngine:
         lost = np.clip(1.0 - representable / total, 0.0, outside)
         return energy / sums[..., None, None], outside, lost
 
-    def check(self, spectra, depths_m, sweep_mm, pitch_um: float, window_px: int) -> list[str]:
+    def check(self, spectra, depths_m, sensor_range_mm, pitch_um: float, window_px: int) -> list[str]:
         """The sampling checks of psf/sampling.py for these entries (every channel): raises
         ConfigError naming the setting to change; warnings are logged once and kept in ``notes``."""
         from .sampling import check_sampling
 
-        new = check_sampling(self.optic, self.settings, spectra, depths_m, sweep_mm, window_px, pitch_um, self.method)
+        new = check_sampling(self.optic, self.settings, spectra, depths_m, sensor_range_mm, window_px, pitch_um, self.method)
         for n in new:
             if n not in self.notes:
                 log.warning("PSF sampling: %s", n)

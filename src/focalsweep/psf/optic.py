@@ -50,6 +50,10 @@ class IdealLens:
     def finest_feature_um(self) -> float:
         return math.inf
 
+    def focal_lengths_mm(self, wavelength_nm: float) -> list[float]:
+        """The focal length at a wavelength (an achromatic thin lens: the same at every one)."""
+        return [self.focal_length_mm]
+
     def equivalent_psi(self, psi, lam_nm, at_nm):
         P = 1.0 / self.focal_length_mm
         return P + (psi - P) * (np.asarray(at_nm) / np.asarray(lam_nm))
@@ -93,6 +97,11 @@ class DOEOptic:
 
     def finest_feature_um(self) -> float:
         return self.design.fabrication_report()["finest_level_um"]
+
+    def focal_lengths_mm(self, wavelength_nm: float) -> list[float]:
+        """Each focus's first-order focal length at a wavelength: f0 lambda0 / lambda (a diffractive
+        lens's power grows with the wavelength)."""
+        return [fc.focal_length_mm * fc.design_wavelength_nm / float(wavelength_nm) for fc in self.design.foci]
 
     def equivalent_psi(self, psi, lam_nm, at_nm):
         return psi * (np.asarray(at_nm) / np.asarray(lam_nm))

@@ -34,11 +34,12 @@ import numpy as np
 from ..errors import ConfigError
 
 
-def sweep_positions(sweep_mm, n: int) -> tuple[np.ndarray, np.ndarray]:
+def sweep_positions(sensor_range_mm, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Sensor distances and weights: midpoints of n equal bins of the sweep (or one position)."""
-    d1, d2 = (float(sweep_mm), float(sweep_mm)) if np.ndim(sweep_mm) == 0 else (float(sweep_mm[0]), float(sweep_mm[1]))
+    r = np.atleast_1d(np.asarray(sensor_range_mm, dtype=np.float64))
+    d1, d2 = float(r[0]), float(r[-1])
     if d2 < d1:
-        raise ConfigError(f"sweep interval {d1}-{d2} mm is reversed; give start <= end.")
+        raise ConfigError(f"sensor range {d1}-{d2} mm is reversed; give start <= end.")
     if d1 <= 0:
         raise ConfigError(f"sensor distances must be positive, got {d1} mm.")
     if d2 == d1 or n <= 1:
@@ -47,23 +48,23 @@ def sweep_positions(sweep_mm, n: int) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (edges[1:] + edges[:-1]), np.full(n, 1.0 / n)
 
 
-def default_sweep_samples(sweep_mm, aperture_radius_mm: float, wavelength_nm: float, factor: float) -> int:
+def default_sweep_samples(sensor_range_mm, aperture_radius_mm: float, wavelength_nm: float, factor: float) -> int:
     """From the depth of focus (about +-2 lambda / a^2 in 1/u + 1/d): factor samples per lambda/a^2."""
-    if np.ndim(sweep_mm) == 0 or sweep_mm[0] == sweep_mm[1]:
+    if np.ndim(sensor_range_mm) == 0 or sensor_range_mm[0] == sensor_range_mm[1]:
         return 1
-    dP = 1.0 / sweep_mm[0] - 1.0 / sweep_mm[1]
+    dP = 1.0 / sensor_range_mm[0] - 1.0 / sensor_range_mm[1]
     lam = wavelength_nm * 1e-6
     return max(3, int(math.ceil(factor * dP * aperture_radius_mm**2 / lam)) + 1)
 
 
-def sweep_nodes(u_mm: float, sweep_mm, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sweep_nodes(u_mm: float, sensor_range_mm, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The sweep integral of one depth on the global psi = 1/u + 1/d grid (see the module notes).
 
     Returns node indices j (psi_j = 1/d_end + j h, h = (1/d_start - 1/d_end) / n), their weights
     (hat functions times the constant-velocity time density d^2, summing to 1) and the sensor
     distance d_j = 1 / (psi_j - 1/u) at which each node is seen from this depth.
     """
-    d1, d2 = float(sweep_mm[0]), float(sweep_mm[1])
+    d1, d2 = float(sensor_range_mm[0]), float(sensor_range_mm[1])
     inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
     h = (1.0 / d1 - 1.0 / d2) / n
     a, b = inv_u + 1.0 / d2, inv_u + 1.0 / d1
@@ -152,9 +153,9 @@ def wavelength_weights(spectra) -> tuple[tuple[float, ...], np.ndarray]:
     return tuple(lams), W
 
 
-def _sweep_count(spectra, sweep_mm, settings, aperture_radius_mm) -> int:
+def _sweep_count(spectra, sensor_range_mm, settings, aperture_radius_mm) -> int:
     lam_c = float(np.mean([np.dot(sp.wavelengths_nm, sp.weights) for sp in spectra]))
-    return settings.sweep_samples or default_sweep_samples(sweep_mm, aperture_radius_mm, lam_c, settings.sweep_factor)
+    return settings.sweep_samples or default_sweep_samples(sensor_range_mm, aperture_radius_mm, lam_c, settings.sweep_factor)
 
 
 def folds(spectra, settings, optic) -> bool:
@@ -174,12 +175,12 @@ def fine_weights(spectra, lams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return fl, Wf, owner
 
 
-def _fold(optic, u_mm, sweep_mm, n_d, lam_i, fl, wf, psi0, h):
+def _fold(optic, u_mm, sensor_range_mm, n_d, lam_i, fl, wf, psi0, h):
     """One depth's reads of one propagated wavelength: every fine sample (weights wf (F, C)) and
     sweep sub-sample mapped to its equivalent psi at lam_i and spread on the psi grid by hat
     functions. Returns node indices j and per node: weights (C,), weights / (lambda d)^2 and the
     mean lambda d (weighted by the channels' summed weights)."""
-    d1, d2 = float(sweep_mm[0]), float(sweep_mm[1])
+    d1, d2 = float(sensor_range_mm[0]), float(sensor_range_mm[1])
     inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
     K = 64 * n_d
     psi = inv_u + 1.0 / d2 + (np.arange(K) + 0.5) * (1.0 / d1 - 1.0 / d2) / K
@@ -209,15 +210,15 @@ def _fold(optic, u_mm, sweep_mm, n_d, lam_i, fl, wf, psi0, h):
     return np.arange(lo, lo + n)[keep], A[keep], B[keep], S
 
 
-def shared_grid(spectra, depths_m, sweep_mm, settings, optic) -> Quadrature:
+def shared_grid(spectra, depths_m, sensor_range_mm, settings, optic) -> Quadrature:
     R = optic.aperture_radius_mm
-    sweep_mm = (float(sweep_mm[0]), float(sweep_mm[1]))
-    n_d = _sweep_count(spectra, sweep_mm, settings, R)
-    u = object_distances_mm(depths_m, sweep_mm[1])
+    sensor_range_mm = (float(sensor_range_mm[0]), float(sensor_range_mm[1]))
+    n_d = _sweep_count(spectra, sensor_range_mm, settings, R)
+    u = object_distances_mm(depths_m, sensor_range_mm[1])
     lams, W = wavelength_weights(spectra)
-    h = (1.0 / sweep_mm[0] - 1.0 / sweep_mm[1]) / n_d
-    psi0 = 1.0 / sweep_mm[1]
-    d_ref = 0.5 * (sweep_mm[0] + sweep_mm[1])
+    h = (1.0 / sensor_range_mm[0] - 1.0 / sensor_range_mm[1]) / n_d
+    psi0 = 1.0 / sensor_range_mm[1]
+    d_ref = 0.5 * (sensor_range_mm[0] + sensor_range_mm[1])
     folded = folds(spectra, settings, optic)
     if folded:
         fl, Wf, owner = fine_weights(spectra, lams)
@@ -229,10 +230,10 @@ def shared_grid(spectra, depths_m, sweep_mm, settings, optic) -> Quadrature:
                 sel = owner == li
                 if not sel.any():
                     continue
-                for j, a, b, sc in zip(*_fold(optic, u_mm, sweep_mm, n_d, lam, fl[sel], Wf[sel], psi0, h)):
+                for j, a, b, sc in zip(*_fold(optic, u_mm, sensor_range_mm, n_d, lam, fl[sel], Wf[sel], psi0, h)):
                     reads.setdefault(int(j), []).append(Read(k, a, b, float(sc)))
             else:
-                for j, w, d in zip(*sweep_nodes(u_mm, sweep_mm, n_d)):
+                for j, w, d in zip(*sweep_nodes(u_mm, sensor_range_mm, n_d)):
                     reads.setdefault(int(j), []).append(_read(k, W[li] * w, lam, float(d)))
         per_lambda.append(tuple(Node(psi0 + j * h, d_ref, tuple(reads[j])) for j in sorted(reads)))
     n_nodes = sum(len(n) for n in per_lambda)
@@ -241,10 +242,10 @@ def shared_grid(spectra, depths_m, sweep_mm, settings, optic) -> Quadrature:
     return Quadrature(lams, tuple(per_lambda), d_ref, len(spectra), len(u), True, stats)
 
 
-def per_pair_grid(spectra, depths_m, sweep_mm, settings, aperture_radius_mm: float) -> Quadrature:
+def per_pair_grid(spectra, depths_m, sensor_range_mm, settings, aperture_radius_mm: float) -> Quadrature:
     """One node per (depth, sensor position) pair; the spectrum as lines at its samples."""
-    n_d = _sweep_count(spectra, sweep_mm, settings, aperture_radius_mm)
-    ds, wd = sweep_positions(sweep_mm, n_d)
+    n_d = _sweep_count(spectra, sensor_range_mm, settings, aperture_radius_mm)
+    ds, wd = sweep_positions(sensor_range_mm, n_d)
     u = object_distances_mm(depths_m, float(ds.max()))
     lams, W = wavelength_weights(spectra)
     per_lambda = []

@@ -47,7 +47,7 @@ def pixel_nodes(settings: PSFSettings, aperture_radius_mm: float, lam_min_nm: fl
     return pixel_nodes_needed(cycles_per_pixel(aperture_radius_mm, lam_min_nm, d_min_mm, pitch_um), settings.tolerance)
 
 
-def check_sampling(optic, settings: PSFSettings, spectra, depths_m, sweep_mm,
+def check_sampling(optic, settings: PSFSettings, spectra, depths_m, sensor_range_mm,
                    window_px: int, pitch_um: float, method: str) -> list[str]:
     """Sampling the engine needs, against what the settings give, for every channel of
     ``spectra`` (one ChannelSpectrum or several; each check is strictest at the shortest
@@ -55,7 +55,7 @@ def check_sampling(optic, settings: PSFSettings, spectra, depths_m, sweep_mm,
     if isinstance(spectra, ChannelSpectrum):
         spectra = [spectra]
     R = optic.aperture_radius_mm
-    d = np.atleast_1d(sweep_mm).astype(float)
+    d = np.atleast_1d(sensor_range_mm).astype(float)
     # the engine folds the spectrum only on the shared grid of a sweep (psf/quadrature.py)
     folded = settings.share and d.size == 2 and d[1] > d[0] and folds(spectra, settings, optic)
     lam_min_nm = min(min(s.fine_nm if folded else s.wavelengths_nm) for s in spectra)  # folded reads: every fine sample

@@ -38,18 +38,18 @@ def wide_settings(optic, settings: PSFSettings) -> PSFSettings:
     return preset("fast", pupil_n=max(1024, settings.pupil_n), precision=settings.precision)
 
 
-def wide_builder(optic, *, channels: str, spectrum: str, sweep_mm, pitch_um: float, window_px: int,
+def wide_builder(optic, *, channels: str, spectrum: str, sensor_range_mm, pitch_um: float, window_px: int,
                  settings: PSFSettings, device=None) -> TableBuilder:
     """A TableBuilder for the wide window of ``optic`` (``wide_settings``)."""
     st = wide_settings(optic, settings)
-    return TableBuilder(optic, spectra=channel_spectra(channels, spectrum, st.wavelength_samples), sweep_mm=sweep_mm,
+    return TableBuilder(optic, spectra=channel_spectra(channels, spectrum, st.wavelength_samples), sensor_range_mm=sensor_range_mm,
                         pitch_um=pitch_um, window_px=window_px, settings=st, device=device)
 
 
 HALO_FACTOR = 5  # a coarse halo pixel is 5 x 5 sensor pixels
 
 
-def halo_builder(optic, *, channels: str, spectrum: str, sweep_mm, pitch_um: float, radius_mm: float,
+def halo_builder(optic, *, channels: str, spectrum: str, sensor_range_mm, pitch_um: float, radius_mm: float,
                  settings: PSFSettings, device=None, factor: int = HALO_FACTOR) -> TableBuilder:
     """A TableBuilder of the coarse halo of a radial optic: pixels ``factor`` (odd) times the
     sensor pitch, a square window of half-width ``radius_mm``: the sensor's diagonal, so that it
@@ -62,7 +62,7 @@ def halo_builder(optic, *, channels: str, spectrum: str, sweep_mm, pitch_um: flo
     if not (radius_mm > 0):
         raise ConfigError(f"the halo radius must be > 0 mm (the sensor's diagonal), got {radius_mm!r}.")
     n = int(np.ceil(radius_mm / (factor * pitch_um * 1e-3)))
-    return TableBuilder(optic, spectra=channel_spectra(channels, spectrum, settings.wavelength_samples), sweep_mm=sweep_mm,
+    return TableBuilder(optic, spectra=channel_spectra(channels, spectrum, settings.wavelength_samples), sensor_range_mm=sensor_range_mm,
                         pitch_um=factor * pitch_um, window_px=2 * n + 1, settings=settings, device=device)
 
 

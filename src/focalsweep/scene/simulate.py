@@ -70,7 +70,7 @@ class Simulator:
             chans = "rgb" if sc.channels == "rgb" else "g"
             self._spectra = channel_spectra(chans, sc.spectrum, settings.wavelength_samples)
             self._builder = TableBuilder(resolve_optic(sc.lens), spectra=self._spectra,
-                                         sweep_mm=(sc.sweep.start_mm, sc.sweep.end_mm), pitch_um=pitch,
+                                         sensor_range_mm=(sc.sweep.start_mm, sc.sweep.end_mm), pitch_um=pitch,
                                          window_px=sc.window_px, settings=settings, device=self.device)
         return self._builder
 
@@ -88,7 +88,7 @@ class Simulator:
             core = self._builder_for()
             sc = self.scene
             self._wide = wide_builder(core.optic, channels="rgb" if sc.channels == "rgb" else "g", spectrum=sc.spectrum,
-                                      sweep_mm=core.sweep_mm, pitch_um=core.pitch_um, window_px=sc.halo_window_px,
+                                      sensor_range_mm=core.sensor_range_mm, pitch_um=core.pitch_um, window_px=sc.halo_window_px,
                                       settings=core.settings, device=self.device)
         return self._wide
 

@@ -151,8 +151,8 @@ class Solver:
         b, observed = self.grid.pad(chans)
         eng.load(b, observed)
         t0 = time.perf_counter()
-        eng.configure(otf, alpha=p.mu, rho=p.lam, use_refs=False, rho_v=p.rho_v)
-        eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=p.lam, tol=p.tol, check_every=p.check_every,
+        eng.configure(otf, alpha=p.mu, rho=p.rho_tv, use_refs=False, rho_v=p.rho_v)
+        eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=p.rho_tv, tol=p.tol, check_every=p.check_every,
                 callback=callback, phase="tv", t0=t0, progress=progress)
         if self.use_cross:
             eng.snapshot_reference()

@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import ConfigError
+from ..renames import renamed
 from .checks import check_positive
 
 CHANNEL_NAMES = {"r": 0, "red": 0, "g": 1, "green": 1, "b": 2, "blue": 2}
@@ -16,7 +17,7 @@ CHANNEL_NAMES = {"r": 0, "red": 0, "g": 1, "green": 1, "b": 2, "blue": 2}
 @dataclass(frozen=True)
 class SolverParams:
     mu: float = 8000.0  # Eq. 4 data weight
-    lam: float | None = None  # Eq. 4 splitting weight; default mu / 30
+    rho_tv: float | None = None  # Eq. 4 (TV only) splitting weight; default mu / 30 (formerly lam)
     alpha: float | None = None  # Eq. 5 data weight; default mu
     beta: float = 1.0  # Eq. 5 TV weight
     gamma: float = 0.75  # Eq. 5 cross-channel weight
@@ -35,7 +36,7 @@ class SolverParams:
 
     def resolved(self) -> SolverParams:
         mu = check_positive("mu", self.mu, hint="mu <= 0 divides the DC term by zero; use e.g. 8000 for sigma = 0.005")
-        lam = check_positive("lam", self.lam if self.lam is not None else mu / 30)
+        rho_tv = check_positive("rho_tv", self.rho_tv if self.rho_tv is not None else mu / 30)
         alpha = check_positive("alpha", self.alpha if self.alpha is not None else mu, hint="alpha <= 0 divides the DC term by zero")
         rho = check_positive("rho", self.rho if self.rho is not None else alpha / 30)
         beta = check_positive("beta", self.beta, allow_zero=True)
@@ -57,7 +58,10 @@ class SolverParams:
         ref = self.reference
         if isinstance(ref, bool) or not isinstance(ref, (str, int, np.integer, type(None))):
             raise ConfigError(f"reference must be all, none, refresh or a channel (r, g, b or an index), got {ref!r}.")
-        return replace(self, mu=mu, lam=lam, alpha=alpha, rho=rho, beta=beta, gamma=gamma, check_every=check_every, **its)
+        return replace(self, mu=mu, rho_tv=rho_tv, alpha=alpha, rho=rho, beta=beta, gamma=gamma, check_every=check_every, **its)
+
+
+SolverParams.__init__ = renamed(lam="rho_tv (the Eq. 4 splitting weight)")(SolverParams.__init__)  # type: ignore[method-assign]
 
 
 def reference_table(n_channels: int, reference) -> tuple[np.ndarray, bool]:

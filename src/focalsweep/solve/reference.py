@@ -106,7 +106,7 @@ def solve(pp, params, *, reference: str = "all", iterations=(50, 50), dtype=np.f
 
     C = pp.b.shape[0]
     kw = dict(mask=pp.mask, observed=pp.observed, rho_v=params.rho_v) if pp.mask is not None else {}
-    r4 = admm(pp.b, pp.otf, np.full((C, 1), -1), alpha=params.mu, beta=1.0, gamma=0.0, rho=params.lam,
+    r4 = admm(pp.b, pp.otf, np.full((C, 1), -1), alpha=params.mu, beta=1.0, gamma=0.0, rho=params.rho_tv,
               iterations=iterations[0], dtype=dtype, workers=workers, **kw)
     out = r4
     if C > 1 and reference != "none" and iterations[1] > 0:

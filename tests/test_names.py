@@ -1,0 +1,76 @@
+"""One name per concept: the sweep's travel length and the sensor's positions are two quantities
+with two names everywhere, an old spelling is refused with the new one in the message (never
+reinterpreted), and sensor positions that image none of a table's depths are refused."""
+
+from __future__ import annotations
+
+import pytest
+
+from focalsweep.errors import ConfigError
+from focalsweep.psf.builder import TableBuilder, in_focus_range_mm
+from focalsweep.psf.optic import resolve_optic
+from focalsweep.psf.spectrum import channel_spectra
+
+
+@pytest.mark.parametrize("args, new", [
+    (["plan", "--sweep-mm", "0.5"], "--sweep-length-mm"),
+    (["psf", "ideal", "--sweep-mm", "0.5"], "--sensor-range-mm"),
+    (["capture", "sweep", "--stage", "sim", "--out", "x", "--sweep-mm", "0.5"], "--sweep-length-mm"),
+    (["capture", "psf", "--out", "x.h5", "--sweep-mm", "0.5"], "--sweep-length-mm"),
+])
+def test_old_cli_spelling_is_refused_with_the_new_one(tmp_path, cli, args, new):
+    res = cli([a if a not in ("x", "x.h5") else str(tmp_path / a) for a in args])
+    assert res.clear_error and new in res.flat and "--sweep-mm was renamed" in res.flat, res
+    assert not any(tmp_path.iterdir())  # nothing was written
+
+
+def test_old_python_keywords_are_refused_with_the_new_one():
+    from focalsweep.capture.runner import SweepSettings
+    from focalsweep.optics.thinlens import plan_sweep
+    from focalsweep.solve.params import SolverParams
+
+    sp = channel_spectra("g", "narrowband", 1)
+    with pytest.raises(ConfigError, match="now sensor_range_mm"):
+        TableBuilder(resolve_optic("ideal"), spectra=sp, sweep_mm=(50.0, 50.2), pitch_um=6.45, window_px=8, cache=False)
+    with pytest.raises(ConfigError, match="now sweep_length_mm"):
+        plan_sweep(50.0, 1.5, 9.0, sweep_mm=0.5)
+    with pytest.raises(ConfigError, match="now sweep_length_mm"):
+        SweepSettings(sweep_mm=0.5)
+    with pytest.raises(ConfigError, match="now rho_tv"):
+        SolverParams(lam=200.0)
+    # the new names work, and a plan's sensor range is what a table takes
+    p = plan_sweep(50.0, 1.5, 9.0, sweep_length_mm=0.5)
+    assert p.sweep_length_mm == 0.5 and p.sensor_range_mm[1] - p.sensor_range_mm[0] == pytest.approx(0.5)
+    assert SolverParams(rho_tv=100.0).resolved().rho_tv == 100.0
+    assert SolverParams(mu=3000.0).resolved().rho_tv == pytest.approx(100.0)  # default mu / 30
+
+
+def test_sensor_positions_that_image_no_depth_are_refused_saying_which_would(cli, tmp_path):
+    # psf --sensor-range-mm 0.5 (a travel length copied from plan): a sensor 0.5 mm behind the lens
+    out = tmp_path / "t.h5"
+    res = cli(["psf", "ideal", "--depths-m", "1.5:9:3", "--sensor-range-mm", "0.5", "--channels", "mono",
+               "--accuracy", "fast", "--window", "8", "--out", out])
+    assert res.clear_error and "images none of the table's depths" in res.flat, res
+    assert "50.28-51.72 mm" in res.flat and "travel length is not a position" in res.flat, res
+    assert not out.exists()
+    # the thin-lens law: 1/v = 1/f - 1/u at the nearest and farthest depth
+    lo, hi = in_focus_range_mm(resolve_optic("ideal"), channel_spectra("g", "narrowband", 1), [1.5, 9.0])
+    assert lo == pytest.approx(1 / (1 / 50 - 1 / 9000)) and hi == pytest.approx(1 / (1 / 50 - 1 / 1500))
+
+
+def test_defocus_studies_within_a_tenth_of_f_are_allowed():
+    # a static sensor 2 mm behind focus (defocus study) is allowed; 10 mm is not
+    sp = channel_spectra("g", "narrowband", 1)
+    b = TableBuilder(resolve_optic("ideal"), spectra=sp, sensor_range_mm=52.0, pitch_um=6.45, window_px=8, cache=False)
+    from focalsweep.psf.builder import check_sensor_images
+
+    check_sensor_images(b.optic, b.spectra, 52.0, [float("inf")])
+    with pytest.raises(ConfigError, match="come to focus at 50.00-50.00 mm"):
+        check_sensor_images(b.optic, b.spectra, 60.0, [float("inf")])
+    # a diffractive lens focuses blue farther: its in-focus range spans the channel's wavelengths
+    from focalsweep.optics.doe import tri_focal
+
+    doe = resolve_optic("tri-focal")
+    assert [f.focal_length_mm for f in tri_focal().foci] == pytest.approx(doe.focal_lengths_mm(550.0), rel=0.02)
+    lo, hi = in_focus_range_mm(doe, channel_spectra("rgb", "narrowband", 1), [2.0])
+    assert hi - lo > 5.0  # chromatic focal shift of a DOE (f lambda = const) across red to blue
