@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import tifffile
 
+from focalsweep.capture.store import read_frame_manifest
 from focalsweep.errors import ConfigError
 from focalsweep.io import read_capture, write_image
 from focalsweep.psf.ranges import parse_depths, parse_sweep
@@ -108,8 +109,8 @@ def test_d5_depth_lists_and_table_axes_are_checked(tmp_path, table):
     import h5py
 
     with h5py.File(table, "r+") as f:  # a table edited by another tool: 3 slices, 2 depths
-        del f["depth_m"]
-        f["depth_m"] = np.array([1.5, 3.0])
+        del f["depth"]
+        f["depth"] = np.array([1.5, 3.0])
     with pytest.raises(ConfigError, match="depth"):
         read_table(table)
     info: dict = {}
@@ -339,7 +340,7 @@ def test_d3_a_frozen_stage_mid_sweep_is_retried_then_aborted_with_the_log_kept(t
     assert any(c.endswith("stop") for c in sim.log)
     run = read_run(tmp_path / "long")
     assert run["status"] == "aborted" and "stopped answering" in run["reason"]
-    m = json.loads((tmp_path / "long" / run["frames"][0]["manifest"]).read_text())
+    m = read_frame_manifest(tmp_path / "long" / run["frames"][0]["manifest"])
     assert m["aborted"] and not m["valid"] and len(m["sweep_log"]["polls"]) > 5
 
 
@@ -364,7 +365,7 @@ def test_d3_ctrl_c_mid_sweep_stops_the_stage_and_keeps_the_log(tmp_path, stage_r
     assert x < 10.0 + 0.5  # stopped inside the sweep, not at the overrun target
     run = read_run(tmp_path / "r")
     assert run["status"] == "aborted" and "Ctrl-C" in run["reason"] and "was stopped" in run["reason"]
-    m = json.loads((tmp_path / "r" / run["frames"][0]["manifest"]).read_text())
+    m = read_frame_manifest(tmp_path / "r" / run["frames"][0]["manifest"])
     assert m["aborted"] and len(m["sweep_log"]["polls"]) == 40
 
 

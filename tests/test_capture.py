@@ -25,7 +25,9 @@ START = 10.0
 
 
 def manifest(store, entry):
-    return json.loads((store.folder / entry["manifest"]).read_text())
+    from focalsweep.capture.store import read_frame_manifest
+
+    return read_frame_manifest(store.folder / entry["manifest"])
 
 
 # -- end to end -------------------------------------------------------------------------------------
@@ -152,7 +154,7 @@ def test_unplug_mid_sweep_saves_frame_and_partial_log(tmp_path, stage_rig, sim_c
     run = read_run(store.folder)
     assert run["status"] == "aborted" and "disconnected" in run["reason"]
     e = run["frames"][0]
-    m = json.loads((store.folder / e["manifest"]).read_text())
+    m = manifest(store, e)
     assert not e["valid"] and m["aborted"]
     assert 10 < len(m["sweep_log"]["polls"])  # the polls up to the unplug
     assert e["image"] and (store.folder / e["image"]).is_file()  # the exposure had started: its frame is kept
@@ -309,8 +311,9 @@ def test_capture_psf_makes_a_table_that_reconstruct_accepts(tmp_path):
     assert r.exit_code == 0, r.output
     t = read_table(tmp_path / "psf.h5")
     assert t.psf.shape == (3, 1, 24, 24) and t.attrs["source"] == "measured"
+    assert t.attrs["pitch_um"] == 6.45  # the pitch the (simulated) camera records, on the table's axes
     np.testing.assert_allclose(t.psf.sum(axis=(-2, -1)), 1.0)
-    cal = json.loads(t.attrs["calibration"])[0]
+    cal = t.attrs["calibration"][0]
     assert cal["hot_pixels"] == 5 and cal["background"] == "dark frames"
     r = run.invoke(app, ["capture", "sweep", "--stage", "sim", "--camera", "sim:skimage:astronaut", "--scene-rows", "48",
                          "--out", str(tmp_path / "caps")])
@@ -393,3 +396,19 @@ def test_capture_cli_bad_input_is_refused_clearly(tmp_path):
     r = run("sweep", "--stage", "sim", "--camera", f"files:{frames}", "--out", str(tmp_path / "c"))
     assert r.returncode == 2 and "already holds a capture run" in r.stderr
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == before
+
+
+def test_the_poll_log_is_its_own_csv_and_the_manifest_stays_small(tmp_path, stage_rig, sim_camera):
+    import csv
+
+    sim, st = stage_rig()
+    store = CaptureStore(tmp_path / "run")
+    e = run_sweep(st, sim_camera(sim), SweepSettings(start_mm=START, gating="trigger"), store)
+    side = store.folder / e["manifest"]
+    raw = json.loads(side.read_text())
+    assert "polls" not in raw["sweep_log"] and raw["sweep_log"]["polls_file"] == "sweep_0000.polls.csv"
+    with open(store.folder / "sweep_0000.polls.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == raw["sweep_log"]["polls_count"] > 50 and {"t", "pos_mm", "rtt_ms"} <= set(rows[0])
+    assert side.stat().st_size < 8000  # was ~41 KB with the polls inline
+    assert manifest(store, e)["sweep_log"]["polls"][3]["pos_mm"] == pytest.approx(float(rows[3]["pos_mm"]))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
@@ -111,7 +110,7 @@ def test_psf_table_roundtrip_and_nearest_depth(tmp_path):
     write_table(tmp_path / "t.h5", PSFTable(p, np.array([1.5, 3.0, np.inf]), "rgb", {"k": 1, "d": {"a": 2}}))
     t = read_table(tmp_path / "t.h5")
     np.testing.assert_allclose(t.psf, p.astype(np.float32), rtol=1e-6)
-    assert t.channels == "rgb" and t.attrs["k"] == 1 and json.loads(t.attrs["d"]) == {"a": 2}
+    assert t.channels == "rgb" and t.attrs["k"] == 1 and t.attrs["d"] == {"a": 2}
     e = t.entry(2.5)  # nearest in dioptres: 1/2.5 = 0.4 is nearer 1/3 than 1/1.5
     np.testing.assert_allclose(e, p[:, 1] / p[:, 1].sum(axis=(-2, -1), keepdims=True), rtol=1e-6)
     np.testing.assert_allclose(t.entry(100.0), t.entry(np.inf))
@@ -195,10 +194,53 @@ def test_cli_psf_window_auto(tmp_path):
     t = read_table(out)
     w = t.psf.shape[-1]
     assert w < 64 and "window auto" in res.output and f"{w} px hold" in res.output
-    held = (1 - np.asarray(json.loads(t.attrs["energy_outside"]))) / (1 - np.asarray(json.loads(t.attrs["energy_lost"])))
+    held = (1 - np.asarray(t.attrs["energy_outside"])) / (1 - np.asarray(t.attrs["energy_lost"]))
     assert held.min() >= 0.99
     res = CliRunner().invoke(app, ["psf", "tri-focal", "--depths-m", "2", "--accuracy", "fast", "--window", "auto",
                                    "--max-window", "32", "--out", str(tmp_path / "t.h5")])
     assert res.exit_code == 0 and "raise --max-window" in res.output, res.output
     res = CliRunner().invoke(app, ["psf", "ideal", "--window", "big", "--out", str(tmp_path / "x.h5")])
     assert res.exit_code != 0 and "--window must be" in str(res.exception)
+
+
+def test_tables_are_self_describing_netcdf(tmp_path):
+    """xarray (h5netcdf) sees named dimensions with the right coordinates and units; the file
+    carries its format version, content hash, design TOML, sensor, spectra and PSF settings."""
+    xr = pytest.importorskip("xarray")
+    pytest.importorskip("h5netcdf")
+    from focalsweep.optics.doe import resolve_design
+    from focalsweep.psf.table import FORMAT_VERSION, content_sha256
+
+    out = tmp_path / "t.h5"
+    res = CliRunner().invoke(app, ["psf", "tri-focal", "--depths-m", "2,inf", "--sensor-range-mm", "50.75:51.25",
+                                   "--accuracy", "fast", "--window", "9", "--channels", "rgb", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    t = read_table(out)
+    with xr.open_dataset(out, engine="h5netcdf") as ds:
+        da = ds["psf"]
+        assert da.dims == ("channel", "depth", "y", "x") and da.shape == (3, 2, 9, 9)
+        assert list(ds["channel"].values) == list(t.channels) == ["r", "g", "b"]
+        np.testing.assert_array_equal(ds["depth"].values, [2.0, np.inf])
+        assert ds["depth"].attrs["units"] == "m" and ds["x"].attrs["units"] == "um"
+        np.testing.assert_allclose(ds["x"].values, (np.arange(9) - 4) * 6.45)
+        np.testing.assert_allclose(ds["y"].values, ds["x"].values)
+        np.testing.assert_allclose(da.sel(channel="g", depth=np.inf).values, t.psf[1, 1], rtol=1e-6)
+        assert ds.attrs["format_version"] == FORMAT_VERSION == 2
+        assert ds.attrs["content_sha256"] == content_sha256(t)
+    # read_table decodes its own attributes: provenance as Python values, the design loadable again
+    assert t.attrs["sensor"] == "gs3" and t.attrs["pitch_um"] == 6.45 and t.attrs["sensor_range_mm"] == [50.75, 51.25]
+    assert t.attrs["settings"]["method"] and [s["channel"] for s in t.attrs["spectra"]] == ["r", "g", "b"]
+    assert t.attrs["code_version"] and t.attrs["created"][:2] == "20"
+    assert resolve_design(str(out)).content_hash == t.attrs["optic_hash"]
+
+
+def test_a_table_edited_elsewhere_is_read_with_a_warning(tmp_path, caplog):
+    import h5py
+
+    write_table(tmp_path / "t.h5", PSFTable(np.ones((1, 1, 3, 3)), np.array([2.0]), "g", {"pitch_um": 5.0}))
+    read_table(tmp_path / "t.h5")
+    assert "no longer matches" not in caplog.text
+    with h5py.File(tmp_path / "t.h5", "r+") as f:
+        f["psf"][0, 0, 1, 1] = 2.0
+    read_table(tmp_path / "t.h5")
+    assert "no longer matches the hash" in caplog.text

@@ -194,7 +194,7 @@ def test_wrong_device_on_the_port():
     master, slave = os.openpty()
     tty.setraw(slave)
     try:
-        with pytest.raises(StageError, match="no Zaber device answered on"):
+        with pytest.raises(StageError, match=r"no Zaber device 1 \(axis 1\) answered on"):
             ZaberStage(os.ttyname(slave), timeout_s=0.2)
     finally:
         os.close(master)
@@ -258,3 +258,55 @@ def test_cli_stage_simulate_serves_a_pty():
     finally:
         proc.terminate()
         proc.wait(5)
+
+
+# -- identity and microstep size, read from the device ------------------------------------------------------------
+def test_the_microstep_comes_from_the_device_resolution_not_a_constant():
+    """The simulator answers device.id and resolution; the stage's microstep is the known model's
+    full step over that resolution, so a stage set to 128 microsteps reports the same millimetres."""
+    from focalsweep.capture.simulator import SIMULATOR_DEVICE_ID
+
+    for res in (64, 128):
+        srv = PtyServer(ZaberSimulator(StageModel(homed=True, resolution=res, position0=200000.0 * res / 64)))
+        try:
+            st = ZaberStage(srv.path, timeout_s=1.0)
+            assert st.identity["device_id"] == SIMULATOR_DEVICE_ID and st.identity["resolution"] == res
+            assert st.identity["peripheral_id"] is None  # integrated: the simulator rejects get peripheral.id
+            assert st.step_mm * 1e3 == pytest.approx(3.048 / res)
+            assert st.position_mm() == pytest.approx(200000 * 3.048e-3 / 64)  # the same place, in mm, either way
+            assert "resolution" in st.microstep_source
+            st.close()
+        finally:
+            srv.close()
+
+
+def test_an_unknown_stage_model_is_refused_with_what_it_reported_and_works_when_told(tmp_path, cli):
+    srv = PtyServer(ZaberSimulator(StageModel(homed=True, resolution=32), device_id=12345, peripheral_id=70))
+    try:
+        with pytest.raises(StageError, match=r"device.id 12345, peripheral.id 70, resolution 32.*--microstep-um"):
+            ZaberStage(srv.path, timeout_s=1.0)
+        st = ZaberStage(srv.path, timeout_s=1.0, microstep_um=0.1)
+        assert st.step_mm == pytest.approx(1e-4) and st.identity["microstep_source"] == "given"
+        st.close()
+        res = cli(["capture", "sweep", "--stage", srv.path, "--out", tmp_path / "run"])
+        assert res.clear_error and "device.id 12345" in res.flat and "Nothing was moved" in res.flat, res
+    finally:
+        srv.close()
+
+
+def test_device_and_axis_numbers_are_options(tmp_path, cli):
+    srv = PtyServer(ZaberSimulator(StageModel(homed=True), device=3))
+    try:
+        with pytest.raises(StageError, match="no Zaber device 1 .*device and axis numbers"):
+            ZaberStage(srv.path, timeout_s=0.3)
+        st = ZaberStage(srv.path, device=3, timeout_s=1.0)
+        assert st.identity["device"] == 3 and st.position_mm() > 0
+        st.close()
+    finally:
+        srv.close()
+    res = cli(["capture", "sweep", "--stage", "sim", "--stage-device", "3", "--out", tmp_path / "run", "--exposure-ms", "200"])
+    assert res.code == 0, res
+    import json
+
+    m = json.loads((tmp_path / "run" / "sweep_0000.json").read_text())
+    assert m["stage_identity"]["device"] == 3 and m["stage_identity"]["microstep_um"] == pytest.approx(3.048 / 64)

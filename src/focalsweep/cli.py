@@ -404,6 +404,7 @@ def psf(
         else:
             console.print(f"window auto: {w} px hold {frac:.2%} of the light that reaches any window (computed at {window_px} px)")
         table = crop(table, w)
+    table.attrs["sensor"] = sensor
     write_table(out, table)
     wall = time.perf_counter() - t0
     console.print(f"wrote {out}: psf{list(table.psf.shape)} in {wall:.1f} s ({builder.computed} computed, "

@@ -219,8 +219,33 @@ def _levels(meta: dict, dtype, path: Path) -> tuple[float, float]:
     return white, black
 
 
+CFA_CODES = {"R": 0, "G": 1, "B": 2}  # TIFF/EP CFAPattern colour codes
+
+
+def raw_tiff_tags(meta: dict) -> dict:
+    """tifffile.imwrite keywords that say in the TIFF itself what a raw frame's sidecar says:
+    the CFA (TIFF/EP CFARepeatPatternDim 33421 + CFAPattern 33422), the black and white levels
+    (DNG BlackLevel 50714, WhiteLevel 50717) and the pixel pitch (X/YResolution in pixels per cm,
+    which Fiji and napari's readers show as the pixel size)."""
+    tags, kw = [], {}
+    cfa = meta.get("cfa")
+    if isinstance(cfa, str) and len(cfa) == 4 and set(cfa) <= set(CFA_CODES):
+        tags += [(33421, "H", 2, (2, 2), True), (33422, "B", 4, tuple(CFA_CODES[c] for c in cfa), True)]
+    for code, key in ((50714, "black_level"), (50717, "white_level")):
+        v = meta.get(key)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0:
+            tags.append((code, "I", 1, int(round(v)), True))
+    pitch = meta.get("pixel_pitch_um")
+    if isinstance(pitch, (int, float)) and not isinstance(pitch, bool) and pitch > 0:
+        kw.update(resolution=(1e4 / pitch, 1e4 / pitch), resolutionunit="CENTIMETER")
+    if tags:
+        kw["extratags"] = tags
+    return kw
+
+
 def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool = True) -> list[Path]:
-    """float32 TIFF + optional 8-bit PNG preview + JSON sidecar (last). Refuses non-finite data."""
+    """float32 TIFF (raw counts: integer TIFF with the CFA, levels and pitch as tags,
+    raw_tiff_tags) + optional 8-bit PNG preview + JSON sidecar (last). Refuses non-finite data."""
     import tifffile
 
     path = Path(path)
@@ -231,7 +256,8 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
     written = []
     buf = _io.BytesIO()
     data = img if integer else img.astype(np.float32)  # raw counts stay integers (16-bit TIFF)
-    tifffile.imwrite(buf, data, photometric="rgb" if img.ndim == 3 and img.shape[-1] == 3 else "minisblack")
+    tifffile.imwrite(buf, data, photometric="rgb" if img.ndim == 3 and img.shape[-1] == 3 else "minisblack",
+                     **(raw_tiff_tags(meta) if integer and img.ndim == 2 else {}))
     meta_text = json.dumps(meta, indent=2, default=str)  # before any file is replaced
     png_bytes = None
     if preview:

@@ -166,7 +166,8 @@ def measure_psf(frames, darks=None, *, window_px: int = 64, min_snr: float = 20.
     return out / sums[:, None, None], info
 
 
-def table_from_measurements(psfs: list[np.ndarray], depths_m: list[float], infos: list[dict], channels: str, sources):
+def table_from_measurements(psfs: list[np.ndarray], depths_m: list[float], infos: list[dict], channels: str, sources,
+                            pitch_um: float | None = None):
     from .. import __version__
     from ..psf.table import PSFTable
 
@@ -175,4 +176,6 @@ def table_from_measurements(psfs: list[np.ndarray], depths_m: list[float], infos
     attrs = {"source": "measured", "code_version": __version__, "calibration": [infos[i] for i in order],
              "frames": [sources[i] for i in order], "window_px": int(psf.shape[-1]),
              "energy_outside": [[0.0] * len(depths_m) for _ in range(psf.shape[0])]}
+    if pitch_um:
+        attrs["pitch_um"] = float(pitch_um)
     return PSFTable(psf, np.asarray([depths_m[i] for i in order], dtype=np.float64), channels, attrs)

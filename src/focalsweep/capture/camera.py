@@ -25,14 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, FocalSweepError
-
-# GenICam pixel formats name the 2x2 pattern from the first pixel: BayerRG8 is R G / G B. (OpenCV
-# names the same data "BayerBG": its codes count from the second row and column, hence the classic
-# red/blue swap when BayerRG8 frames go through cv2.COLOR_BayerRG2RGB.)
-GENICAM_CFA = {"BayerRG": "RGGB", "BayerBG": "BGGR", "BayerGR": "GRBG", "BayerGB": "GBRG"}
+from .pfnc import GENICAM_CFA, decode, pixel_format
 
 
 def cfa_of_pixel_format(fmt: str) -> str | None:
+    """The CFA pattern a GenICam pixel format names (pfnc.py), None for mono."""
     for prefix, pattern in GENICAM_CFA.items():
         if fmt.startswith(prefix):
             return pattern
@@ -122,6 +119,10 @@ class AravisCamera(Camera):
             if self.pixel_format not in avail:
                 raise CameraError(f"{self.name} has no pixel format {self.pixel_format!r}; it offers {', '.join(avail)}.")
             cam.set_pixel_format_from_string(self.pixel_format)
+        try:  # a format that cannot be decoded is refused before any exposure
+            pixel_format(cam.get_pixel_format_as_string())
+        except ConfigError as exc:
+            raise CameraError(f"{self.name}: {exc}") from None
         cam.set_exposure_time(float(exposure_ms) * 1e3)
         if trigger == "software":
             cam.set_trigger("Software")
@@ -150,6 +151,17 @@ class AravisCamera(Camera):
                 "exposure_ms": cam.get_exposure_time() / 1e3, "trigger": self.mode, "width": w, "height": h,
                 "offset": [x, y], "trigger_source": cam.get_trigger_source() if self.mode else None}
 
+    def _black_level(self) -> tuple[float, str]:
+        """The camera's BlackLevel (SFNC: in counts of the current format) where it has one, else 0
+        (and the metadata says it was assumed)."""
+        cam = self.cam
+        try:
+            if cam.is_feature_available("BlackLevel"):
+                return float(cam.get_float("BlackLevel")), "camera BlackLevel"
+        except Exception:  # noqa: BLE001 - GLib.Error: a feature that exists but cannot be read
+            pass
+        return 0.0, "assumed 0 (the camera has no readable BlackLevel)"
+
     def trigger(self) -> float:
         self._sent = time.monotonic()
         self.cam.software_trigger()
@@ -163,13 +175,16 @@ class AravisCamera(Camera):
             if buf.get_status() != self.A.BufferStatus.SUCCESS:
                 raise CameraError(f"{self.name}: frame incomplete ({buf.get_status().value_nick}).")
             fmt = self.cam.get_pixel_format_as_string()
-            data = bytes(buf.get_data())
             w, h = buf.get_image_width(), buf.get_image_height()
-            dtype = np.uint16 if ("16" in fmt or "12" in fmt or "10" in fmt) else np.uint8
-            img = np.frombuffer(data, dtype=dtype)[: w * h].reshape(h, w).copy()
-            bits = 8 if dtype is np.uint8 else 16
+            try:
+                pf = pixel_format(fmt)
+                img = decode(bytes(buf.get_data()), w, h, pf)
+            except ConfigError as exc:
+                raise CameraError(f"{self.name}: {exc}") from None
+            black, black_source = self._black_level()
             meta = {**self.describe(), "frame_id": int(buf.get_frame_id()), "timestamp_camera_ns": int(buf.get_timestamp()),
-                    "timestamp_system_ns": int(buf.get_system_timestamp()), "white_level": 2**bits - 1, "black_level": 0,
+                    "timestamp_system_ns": int(buf.get_system_timestamp()), "bits": pf.bits, "packing": pf.packing,
+                    "white_level": pf.white_level, "black_level": black, "black_level_source": black_source,
                     "software_trigger_s": self._sent}
         finally:
             self.stream.push_buffer(buf)

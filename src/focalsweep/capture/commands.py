@@ -9,6 +9,7 @@ spy://...). ``--camera``: ``sim[:SCENE]`` (a point source by default), ``aravis:
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
 
@@ -29,7 +30,8 @@ class Rig:
     """The stage and camera a command uses (and the simulator it may serve)."""
 
     def __init__(self, stage: str, camera: str, *, lens: str, depth_m: float, sensor_mm: float, tilt_deg: float,
-                 start_mm: float | None, timeout_s: float, checksums: bool, scene_rows: int, window_px: int, seed: int):
+                 start_mm: float | None, timeout_s: float, checksums: bool, scene_rows: int, window_px: int, seed: int,
+                 stage_address: tuple[int, int] = (1, 1), microstep_um: float | None = None):
         from .stage import ZaberStage
 
         self.server = None
@@ -37,14 +39,20 @@ class Rig:
         if stage == "sim":
             from .simulator import PtyServer, StageModel, ZaberSimulator
 
-            self.sim = ZaberSimulator(StageModel(homed=True), checksums=checksums)
+            self.sim = ZaberSimulator(StageModel(homed=True), checksums=checksums, device=stage_address[0])
             self.server = PtyServer(self.sim)
             stage = self.server.path
-        self.stage = ZaberStage(stage, timeout_s=timeout_s, checksums=checksums)
+        try:
+            self.stage = ZaberStage(stage, device=stage_address[0], axis=stage_address[1], timeout_s=timeout_s,
+                                    checksums=checksums, microstep_um=microstep_um)
+        except BaseException:
+            if self.server:
+                self.server.close()
+            raise
         self.start_mm = start_mm if start_mm is not None else self.stage.position_mm()
         self.depth_m = depth_m
         kw = {}
-        if camera.split(":", 1)[0] == "sim":
+        if camera.split(":", 1)[0].partition("@")[0] == "sim":
             from ..psf.optic import resolve_optic
 
             kw = dict(optic=resolve_optic(lens), depth_m=depth_m, sensor_mm_at_start=sensor_mm, stage_mm_at_start=self.start_mm,
@@ -60,9 +68,14 @@ class Rig:
 
 
 def open_camera(spec: str, **sim_kw) -> Camera:
-    """``sim`` / ``sim:point`` / ``sim:skimage:NAME`` / ``sim:IMAGE``, ``aravis:NAME[@PIXELFORMAT]``, ``files:DIR``."""
+    """``sim[:point|:skimage:NAME|:IMAGE][@PIXELFORMAT]``, ``aravis:NAME[@PIXELFORMAT]``, ``files:DIR``
+    (pixel formats: capture/pfnc.py)."""
     kind, _, arg = spec.partition(":")
-    if kind == "sim":
+    if kind.startswith("sim") and kind.partition("@")[0] == "sim":
+        kind, _, fmt = kind.partition("@")
+        arg, _, fmt2 = arg.partition("@")
+        if fmt or fmt2:
+            sim_kw["pixel_format"] = fmt or fmt2
         scene = arg or "point"
         if scene != "point":
             from ..scene.scene import load_image
@@ -88,6 +101,10 @@ def open_camera(spec: str, **sim_kw) -> Camera:
 
 
 StageOpt = typer.Option(..., "--stage", help="Stage port / pyserial URL, or 'sim' for an in-process simulated stage.")
+StageDeviceOpt = typer.Option(1, "--stage-device", min=1, max=99, help="The stage's device number in the Zaber chain.")
+StageAxisOpt = typer.Option(1, "--stage-axis", min=1, max=9, help="The stage's axis on that device.")
+MicrostepOpt = typer.Option(None, "--microstep-um", help="The stage's microstep size in um at the resolution it reports "
+                            "(default: from its device.id / peripheral.id and resolution, for the models focalsweep knows).")
 OldSweepOpt = old_option("--sweep-mm", "--sweep-length-mm", "the sensor's travel during the exposure, mm")
 CameraOpt = typer.Option("sim", "--camera", help="sim[:SCENE] (point source by default), aravis:NAME or files:DIR.")
 
@@ -98,7 +115,8 @@ def _run_frames(rig, *, out: Path, sweep_length_mm, exposure_ms, frames, gating,
 
     home_if_needed(rig.stage, home)
     store = CaptureStore(out, run_info={
-        "stage": rig.stage.url, "device_id": rig.stage.device_id, "camera": rig.camera.describe(), "kind": prefix})
+        "stage": rig.stage.url, "device_id": rig.stage.device_id, "stage_identity": rig.stage.identity,
+        "camera": rig.camera.describe(), "kind": prefix})
     settings = SweepSettings(sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, start_mm=rig.start_mm, gating=gating,
                              jitter_bound_ms=jitter_ms)
     entries = []
@@ -112,7 +130,7 @@ def _run_frames(rig, *, out: Path, sweep_length_mm, exposure_ms, frames, gating,
             jit = log.get("software_jitter_ms")
             console.print(
                 f"{e['name']}: {'[green]valid[/green]' if e['valid'] else '[red]invalid[/red] ' + '; '.join(e['reasons'])} — "
-                f"gating {log['gating']}, {len(log['polls'])} polls, speed {a.get('speed_mm_s') or float('nan'):.4f} mm/s "
+                f"gating {log['gating']}, {log.get('polls_count', 0)} polls, speed {a.get('speed_mm_s') or float('nan'):.4f} mm/s "
                 f"({(a.get('speed_error') or 0):+.2%}), non-uniformity {(a.get('nonuniformity') or 0):.2%}"
                 + (f", software jitter {jit:+.2f} ms" if jit is not None else ""))
     except BaseException as exc:
@@ -144,6 +162,9 @@ def sweep(
     scene_rows: int = typer.Option(96, "--scene-rows", help="Simulated camera: scene rows."),
     timeout_s: float = typer.Option(0.5, "--timeout-s", help="Stage reply timeout."),
     checksums: bool = typer.Option(False, "--checksums", help="Use Zaber checksums."),
+    stage_device: int = StageDeviceOpt,
+    stage_axis: int = StageAxisOpt,
+    microstep_um: Optional[float] = MicrostepOpt,
 ):
     """Swept exposures: constant speed inside the exposure, logged, stored atomically with a manifest."""
     from ..paths import check_output_dir
@@ -153,9 +174,11 @@ def sweep(
         raise ConfigError(f"{out} already holds a capture run (manifest.json); choose a new --out folder "
                           "(nothing there was changed).")
     rig = Rig(stage, camera, lens=lens, depth_m=depth_m, sensor_mm=sensor_mm, tilt_deg=tilt_deg, start_mm=start_mm,
-              timeout_s=timeout_s, checksums=checksums, scene_rows=scene_rows, window_px=32, seed=0)
+              timeout_s=timeout_s, checksums=checksums, scene_rows=scene_rows, window_px=32, seed=0,
+              stage_address=(stage_device, stage_axis), microstep_um=microstep_um)
     try:
-        console.print(f"stage {rig.stage.url} (device id {rig.stage.device_id}, range {rig.stage.limit_min_mm:.3f}-"
+        console.print(f"stage {rig.stage.url} ({rig.stage.model}, device.id {rig.stage.device_id}, microstep "
+                      f"{rig.stage.step_mm * 1e3:g} um from {rig.stage.microstep_source}, range {rig.stage.limit_min_mm:.3f}-"
                       f"{rig.stage.limit_max_mm:.3f} mm); camera {rig.camera.name}")
         store, entries = _run_frames(rig, out=out, sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, frames=frames, gating=gating,
                                      jitter_ms=jitter_ms, home=home, prefix="sweep", extra={"depth_m": depth_m})
@@ -172,6 +195,8 @@ def psf(
     dark: Optional[Path] = typer.Option(None, "--dark", help="Folder of dark frames (source off) for background and hot pixels."),
     dark_frames: int = typer.Option(2, "--dark-frames", help="Capture now with a simulated camera: dark frames to take (source off)."),
     window_px: int = typer.Option(64, "--window", help="PSF window in pixels."),
+    pitch_um: Optional[float] = typer.Option(None, "--pitch-um", help="The camera's pixel pitch in um (default: what the "
+                                             "frames record, e.g. the simulated camera's; the table's x / y axes use it)."),
     stage: Optional[str] = typer.Option(None, "--stage", help="Capture now: stage port / URL or 'sim'."),
     camera: str = CameraOpt,
     frames: int = typer.Option(3, "--frames", help="Capture now: sweeps to average."),
@@ -183,7 +208,10 @@ def psf(
     lens: str = typer.Option("tri-focal", "--lens", help="Simulated camera: the lens design."),
     sensor_mm: float = typer.Option(50.75, "--sensor-mm"),
     start_mm: Optional[float] = typer.Option(None, "--start-mm"),
-    gating: str = typer.Option("auto", "--gating"),
+    gating: str = typer.Option("auto", "--gating", help="Capture now: auto, trigger or software (as capture sweep)."),
+    stage_device: int = StageDeviceOpt,
+    stage_axis: int = StageAxisOpt,
+    microstep_um: Optional[float] = MicrostepOpt,
 ):
     """A measured PSF table from a white point source: background, hot pixels, centroid, crop, normalize."""
     from ..paths import check_output_file
@@ -203,7 +231,8 @@ def psf(
             raise ConfigError("capturing a PSF needs exactly one --depth-m (the point source distance).")
         cap = captures or out.with_name(out.stem + "-frames")
         rig = Rig(stage, camera if camera != "sim" else "sim:point", lens=lens, depth_m=depth_m[0], sensor_mm=sensor_mm,
-                  tilt_deg=0.0, start_mm=start_mm, timeout_s=0.5, checksums=False, scene_rows=96, window_px=window_px, seed=0)
+                  tilt_deg=0.0, start_mm=start_mm, timeout_s=0.5, checksums=False, scene_rows=96, window_px=window_px, seed=0,
+                  stage_address=(stage_device, stage_axis), microstep_um=microstep_um)
         try:
             _run_frames(rig, out=cap, sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, frames=frames, gating=gating, jitter_ms=5.0,
                         home=home, prefix="psf", extra={"depth_m": depth_m[0], "point_source": True})
@@ -223,9 +252,10 @@ def psf(
     if len(depth_m) != len(dirs):
         raise ConfigError(f"{len(dirs)} capture folder(s) but {len(depth_m)} --depth-m value(s); give one depth per folder.")
     darks = _frames(dark) if dark else None
-    psfs, infos, srcs, channels = [], [], [], None
+    psfs, infos, srcs, channels, pitches = [], [], [], None, set()
     for d, z in zip(dirs, depth_m):
         fr = _frames(d)
+        pitches |= {float(m["pixel_pitch_um"]) for _, m in fr if m.get("pixel_pitch_um")}
         p, info = measure_psf(fr, darks, window_px=window_px)
         ch = "rgb" if info["cfa"] else "g"
         if channels not in (None, ch):
@@ -242,7 +272,15 @@ def psf(
         console.print(f"{d} @ {z:g} m: {info['frames']} frame(s), background {info['background']}, {info['hot_pixels']} hot "
                       f"pixel(s), centroid ({info['centroid_px'][0]:.2f}, {info['centroid_px'][1]:.2f}), peak SNR "
                       f"{info['peak_snr']:.0f}" + (f" [yellow]{info['warning']}[/yellow]" if "warning" in info else ""))
-    table = table_from_measurements(psfs, list(depth_m), infos, channels, srcs)
+    if pitch_um is None and len(pitches) > 1:
+        raise ConfigError(f"the frames record different pixel pitches ({sorted(pitches)} um); give --pitch-um.")
+    pitch = pitch_um if pitch_um is not None else (pitches.pop() if pitches else None)
+    if pitch is not None and not (math.isfinite(pitch) and pitch > 0):
+        raise ConfigError(f"--pitch-um must be finite and > 0, got {pitch}.")
+    if pitch is None:
+        console.print("[yellow]note:[/yellow] the frames record no pixel pitch: the table's x / y axes are in pixels; "
+                      "pass --pitch-um to record it.")
+    table = table_from_measurements(psfs, list(depth_m), infos, channels, srcs, pitch_um=pitch)
     write_table(out, table)
     console.print(f"wrote {out}: psf{list(table.psf.shape)} (measured)")
 

@@ -326,7 +326,7 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
     if aborted:
         reasons.insert(0, aborted)
     meta = {**(frame.meta if frame is not None else {}), "camera_settings": cam_info, "sweep_settings": s.as_dict(),
-            "sweep_log": record, **(extra_meta or {})}
+            "stage_identity": getattr(stage, "identity", None), "sweep_log": record, **(extra_meta or {})}
     if aborted:
         meta["aborted"] = True
     entry = store.add(name, frame.image if frame is not None else None, meta, valid=not reasons, reasons=reasons)

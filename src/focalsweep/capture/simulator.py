@@ -110,10 +110,14 @@ class Faults:
     freeze_s: float = 1.0
 
 
+SIMULATOR_DEVICE_ID = 99001  # the simulator's own device.id (not a Zaber product's); capture/stage.py knows its steps
+
+
 @dataclass
 class StageModel:
     clock: object = field(default_factory=lambda: time.monotonic)
-    microstep_um: float = 0.047625
+    full_step_um: float = 3.048  # a 0.6096 mm lead screw at 200 steps per turn
+    resolution: int = 64  # microsteps per full step (the `resolution` setting)
     limit_min: int = 0
     limit_max: int = 524288  # ~25 mm
     maxspeed: int = 153600  # native: microsteps/s x 1.6384
@@ -214,12 +218,13 @@ class ZaberSimulator:
     """The protocol: one command line in, reply lines out (with faults applied)."""
 
     def __init__(self, model: StageModel | None = None, *, device: int = 1, checksums: bool = False,
-                 faults: Faults | None = None, device_id: int = 50081):
+                 faults: Faults | None = None, device_id: int = SIMULATOR_DEVICE_ID, peripheral_id: int | None = None):
         self.model = model or StageModel()
         self.device = device
         self.checksums = checksums
         self.faults = faults or Faults()
         self.device_id = device_id
+        self.peripheral_id = peripheral_id  # None: an integrated device (get peripheral.id is rejected)
         self.trigger_edges: list[tuple[float, int]] = []  # (clock time, position) when a trigger fired
         self.trigger = {"when": None, "action": None, "count": 0}  # trigger 1
         self._trigger_checked = None
@@ -307,7 +312,8 @@ class ZaberSimulator:
                 return R("OK")
             if w[0] == "get" and len(w) == 2:
                 val = {"pos": m.position_steps(), "limit.min": m.limit_min, "limit.max": m.limit_max,
-                       "maxspeed": m.maxspeed, "accel": m.accel, "device.id": self.device_id}.get(w[1])
+                       "maxspeed": m.maxspeed, "accel": m.accel, "device.id": self.device_id, "resolution": m.resolution,
+                       "peripheral.id": self.peripheral_id}.get(w[1])
                 return R("RJ", "BADCOMMAND") if val is None else R("OK", str(val))
             if w[0] == "set" and len(w) == 3:
                 v = int(w[2])

@@ -33,14 +33,27 @@ class StageNotHomed(StageError):
     pass
 
 
+# Full-step sizes (um) of the stage models focalsweep knows, keyed on (device.id, peripheral.id) as
+# the device reports them (peripheral.id None for an integrated device, which rejects the query).
+# The microstep is the full step over the `resolution` setting read from the device. A model not
+# listed is refused with what it reported: give its microstep size (the product's data sheet:
+# "microstep size (default resolution)", at the resolution it reports) as microstep_um.
+KNOWN_STAGES: dict[tuple[int, int | None], tuple[str, float]] = {
+    (99001, None): ("focalsweep's Zaber simulator (0.6096 mm lead screw, 200 steps per turn)", 3.048),
+}
+
+
 class ZaberStage:
     def __init__(self, url: str, *, device: int = 1, axis: int = 1, timeout_s: float = 0.5,
-                 microstep_um: float = 0.047625, checksums: bool = False, baudrate: int = 115200):
+                 microstep_um: float | None = None, checksums: bool = False, baudrate: int = 115200):
         import serial
 
+        if not (isinstance(device, int) and 1 <= device <= 99 and isinstance(axis, int) and 1 <= axis <= 9):
+            raise StageError(f"the stage's device number must be 1-99 and its axis 1-9, got {device!r}, {axis!r}.")
+        if microstep_um is not None and not (isinstance(microstep_um, (int, float)) and 0 < microstep_um < 1e3):
+            raise StageError(f"the microstep size must be a positive length in um, got {microstep_um!r}.")
         self.url, self.device, self.axis = url, device, axis
         self.timeout_s = timeout_s
-        self.step_mm = microstep_um * 1e-3
         self.checksums = checksums
         try:
             # a short read timeout, polled until each command's own deadline
@@ -53,10 +66,44 @@ class ZaberStage:
             self.device_id = int(self.query("get device.id").data)
         except (StageTimeout, StageProtocolError, ValueError) as exc:
             self.port.close()
-            raise StageError(f"no Zaber device answered on {url} ({exc}); check the port, the baud rate and the cable.") from None
+            raise StageError(f"no Zaber device {device} (axis {axis}) answered on {url} ({exc}); check the port, the baud "
+                             "rate, the cable and the device and axis numbers.") from None
+        try:
+            self._identify(microstep_um)
+        except StageError:
+            self.port.close()
+            raise
         self.limit_min_mm = int(self.query("get limit.min").data) * self.step_mm
         self.limit_max_mm = int(self.query("get limit.max").data) * self.step_mm
         self.max_speed_mm_s = int(self.query("get maxspeed").data) / SPEED_FACTOR * self.step_mm
+
+    def _identify(self, microstep_um: float | None) -> None:
+        """Read the stage's identity and microstep resolution; the microstep size from the model
+        table (or as given), never a constant."""
+        try:
+            self.peripheral_id: int | None = int(self.query("get peripheral.id").data)
+        except StageRejected:
+            self.peripheral_id = None  # an integrated device
+        try:
+            self.resolution: int | None = int(self.query("get resolution").data)
+        except StageRejected:
+            self.resolution = None
+        found = (f"device.id {self.device_id}, peripheral.id {self.peripheral_id if self.peripheral_id is not None else '-'}, "
+                 f"resolution {self.resolution if self.resolution is not None else '-'}")
+        model = KNOWN_STAGES.get((self.device_id, self.peripheral_id))
+        if microstep_um is not None:
+            self.model, self.microstep_source = (model[0] if model else "unlisted"), "given"
+        elif model is None or not self.resolution:
+            raise StageError(f"{self.url}: a stage model whose step size focalsweep does not know ({found}); give its "
+                             "microstep size in um at that resolution (--microstep-um; the data sheet's 'microstep size') "
+                             "or add it to capture/stage.py KNOWN_STAGES. Nothing was moved.")
+        else:
+            self.model, microstep_um = model[0], model[1] / self.resolution
+            self.microstep_source = f"{model[1]:g} um full step / resolution {self.resolution}"
+        self.step_mm = float(microstep_um) * 1e-3
+        self.identity = {"device": self.device, "axis": self.axis, "device_id": self.device_id, "peripheral_id": self.peripheral_id,
+                         "resolution": self.resolution, "model": self.model, "microstep_um": float(microstep_um),
+                         "microstep_source": self.microstep_source}
 
     # -- transport --------------------------------------------------------------------------------
     def _send(self, command: str) -> int:

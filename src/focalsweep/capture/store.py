@@ -10,7 +10,10 @@ partial log, and the run manifest says "aborted" and why. :func:`read_run` gives
 its frames.
 
 Frame manifests are the capture sidecars ``focalsweep reconstruct`` reads (``cfa``,
-``black_level``, ``white_level``...) plus ``valid``, ``reasons`` and the sweep log.
+``black_level``, ``white_level``...) plus ``valid``, ``reasons`` and the sweep log's summary
+(plan, commanded and achieved motion); the per-poll log (hundreds of rows a sweep) is its own
+file, ``NAME.polls.csv`` (time s, position, round trip...; any CSV reader), named in the
+manifest as ``sweep_log.polls_file``. :func:`read_frame_manifest` gives a manifest with its polls.
 """
 
 from __future__ import annotations
@@ -54,6 +57,13 @@ class CaptureStore:
 
         entry = {"name": name, "valid": bool(valid), "reasons": list(reasons), "image": None}
         meta = {**meta, "valid": bool(valid), "reasons": list(reasons), "written": _now()}
+        log = meta.get("sweep_log")
+        if isinstance(log, dict) and isinstance(log.get("polls"), list):  # the per-poll log in its own file, first
+            polls_file = f"{name}{POLLS_SUFFIX}"
+            _write_polls(self.folder / polls_file, log["polls"])
+            meta["sweep_log"] = {**{k: v for k, v in log.items() if k != "polls"}, "polls_file": polls_file,
+                                 "polls_count": len(log["polls"])}
+            entry["polls"] = polls_file
         if image is not None:
             path = self.folder / f"{name}.tif"
             write_image(path, image, json.loads(json.dumps(meta, default=_json_default)), preview=True)
@@ -72,6 +82,53 @@ class CaptureStore:
         if reason:
             self.run["reason"] = reason
         self._write_run()
+
+
+POLLS_SUFFIX = ".polls.csv"
+
+
+def _write_polls(path: Path, polls: list[dict]) -> None:
+    import csv
+    import io
+
+    cols: list[str] = []
+    for p in polls:
+        cols += [k for k in p if k not in cols]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    w.writeheader()
+    w.writerows({k: ("" if p.get(k) is None else p.get(k)) for k in cols} for p in polls)
+    with atomic_write(path, "w") as fh:
+        fh.write(buf.getvalue())
+
+
+def _cell(text: str):
+    if text == "":
+        return None
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def read_polls(path: str | Path) -> list[dict]:
+    """The per-poll sweep log of one frame (``NAME.polls.csv``) as dicts of numbers."""
+    import csv
+
+    with open(path, newline="") as fh:
+        return [{k: _cell(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def read_frame_manifest(path: str | Path) -> dict:
+    """A frame's manifest (``NAME.json``) with ``sweep_log.polls`` read back from its polls file."""
+    path = Path(path)
+    m = json.loads(path.read_text())
+    log = m.get("sweep_log")
+    if isinstance(log, dict) and log.get("polls_file") and "polls" not in log:
+        log["polls"] = read_polls(path.parent / log["polls_file"])
+    return m
 
 
 def read_run(folder: str | Path) -> dict:

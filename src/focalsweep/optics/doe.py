@@ -487,10 +487,18 @@ BUILTIN = {"tri-focal": tri_focal, "novem-focal": novem_focal, "fresnel": single
 
 
 def resolve_design(spec: str) -> LensDesign:
-    """A built-in design name or a TOML path."""
+    """A built-in design name, a TOML path, or a PSF table (.h5) that records its design."""
     if spec in BUILTIN:
         return BUILTIN[spec]()
     path = Path(spec)
+    if path.suffix.lower() in (".h5", ".hdf5"):
+        from ..psf.table import read_table
+
+        text = read_table(path).attrs.get("design_toml")
+        if not text:
+            raise ConfigError(f"the PSF table {path} records no lens design (an ideal lens, a measured table, or "
+                              "written before format 2); pass the design's TOML file.")
+        return design_from_dict(tomllib.loads(text), source=f"{path} (design_toml)")
     if path.suffix.lower() == ".toml" or path.exists():
         return load_design(path)
     raise ConfigError(

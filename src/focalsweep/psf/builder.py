@@ -273,7 +273,18 @@ class TableBuilder:
         from .. import __version__
 
         attrs["code_version"] = __version__
+        attrs.update(optic_provenance(self.optic))
         return PSFTable(psf, np.asarray(depths_m, dtype=np.float64), "".join(s.channel for s in self.spectra), attrs)
+
+
+def optic_provenance(optic) -> dict:
+    """What a table records of its optic: the design as TOML (loadable by every command) for a
+    diffractive lens, the focal length and aperture for the ideal one."""
+    if hasattr(optic, "design"):
+        from ..optics.doe import design_to_toml
+
+        return {"design_toml": design_to_toml(optic.design)}
+    return {"optic_params": {k: getattr(optic, k) for k in ("focal_length_mm", "aperture_diameter_mm")}}
 
 
 def _write_npz(path: Path, **arrays) -> None:

@@ -1,7 +1,7 @@
 """PSF tables on disk: HDF5 with psf[channel, depth, y, x], chunked per (channel, depth).
 
-Coordinates: ``depth_m`` (object distances, inf allowed) and the ``channels`` attribute
-(e.g. "rgb"); every other parameter is stored as attributes (provenance). Computing tables is
+The file is netCDF-4 compatible (write_table): dimension scales ``channel``, ``depth`` (m, inf
+allowed), ``y``, ``x`` (um), ``units`` attributes, and the provenance as global attributes. Computing tables is
 psf/builder.py; the command line's range strings are psf/ranges.py.
 """
 
@@ -137,22 +137,105 @@ class PSFTable:
         return p / np.where(s > 0, s, 1)
 
 
+FORMAT = "focalsweep PSF table"
+FORMAT_VERSION = 2  # 1: psf + depth_m, provenance as attributes; 2: netCDF-4 dimension scales and units
+DIMS = ("channel", "depth", "y", "x")
+
+
+def pixel_axis_um(n: int, pitch_um: float) -> np.ndarray:
+    """Pixel centres (um) of an n-pixel axis, 0 at the centre pixel (index n // 2, the engine's)."""
+    return (np.arange(n) - n // 2) * float(pitch_um)
+
+
+def content_sha256(table: PSFTable) -> str:
+    """SHA-256 of what the table holds (the PSFs as stored, float32 little-endian; depths; channels)."""
+    import hashlib
+
+    h = hashlib.sha256(f"{FORMAT} v{FORMAT_VERSION}".encode())
+    h.update(np.ascontiguousarray(table.psf, dtype="<f4").tobytes())
+    h.update(np.ascontiguousarray(table.depth_m, dtype="<f8").tobytes())
+    h.update(table.channels.encode())
+    return h.hexdigest()
+
+
+def _attr_value(v):
+    """An HDF5 attribute netCDF readers accept: numbers and strings as they are, bools and
+    containers as JSON (an HDF5 bool is an enum type, which netCDF does not read)."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, str, np.integer, np.floating)):
+        return json.dumps(v, default=_json_default)
+    return v
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON serializable")
+
+
 def write_table(path: str | Path, table: PSFTable) -> None:
+    """Write a table as HDF5 that netCDF-4 readers understand (xarray ``engine="h5netcdf"``,
+    ncdump): ``psf(channel, depth, y, x)`` with dimension scales ``channel`` (letters), ``depth``
+    (m, inf allowed), ``y`` and ``x`` (um from the centre pixel; pixels where the pitch is unknown),
+    ``units`` on every variable, and as global attributes the format and its version, the table's
+    content hash, the creation time and the provenance the table carries (design TOML, sensor,
+    spectra, PSF settings, code version)."""
+    import time
+
     import h5py
 
     C, D, h, w = table.psf.shape
+    pitch = table.attrs.get("pitch_um")
     path = Path(path)
-    with atomic_write(path, "wb") as fh:
+    with atomic_write(path, "w+b") as fh:  # read as well: attaching dimension scales reads back
         with h5py.File(fh, "w") as f:
             ds = f.create_dataset("psf", data=table.psf.astype(np.float32), chunks=(1, 1, h, w))
-            ds.attrs["axes"] = "channel, depth, y, x"
-            f.create_dataset("depth_m", data=np.asarray(table.depth_m, dtype=np.float64))
+            ds.attrs["units"] = "1"
+            ds.attrs["long_name"] = "swept, pixel-integrated PSF: share of the light entering the aperture, per pixel"
+            ds.attrs["axes"] = ", ".join(DIMS)
+            ch = f.create_dataset("channel", data=np.array(list(table.channels), dtype=object), dtype=h5py.string_dtype())
+            ch.attrs["long_name"] = "colour channel (r, g, b)"
+            dp = f.create_dataset("depth", data=np.asarray(table.depth_m, dtype=np.float64))
+            dp.attrs.update(units="m", long_name="object distance (inf: at infinity)")
+            for name, n in (("y", h), ("x", w)):
+                if pitch:
+                    v = f.create_dataset(name, data=pixel_axis_um(n, float(pitch)))
+                    v.attrs.update(units="um", long_name=f"sensor {name} from the centre pixel")
+                else:
+                    v = f.create_dataset(name, data=(np.arange(n) - n // 2).astype(np.float64))
+                    v.attrs.update(units="pixel", long_name=f"sensor {name} from the centre pixel (pitch unknown)")
+            for i, name in enumerate(DIMS):
+                f[name].make_scale(name)
+                ds.dims[i].attach_scale(f[name])
+            f.attrs["format"] = FORMAT
+            f.attrs["format_version"] = FORMAT_VERSION
+            f.attrs["content_sha256"] = content_sha256(table)
+            f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
             f.attrs["channels"] = table.channels
             for k, v in table.attrs.items():
-                f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v)
+                if k not in ("format", "format_version", "content_sha256", "created", "channels"):
+                    f.attrs[k] = _attr_value(v)
+
+
+def _decoded(v):
+    """An attribute as written by write_table: JSON strings back to Python values."""
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, str) and (v[:1] in "[{" or v in ("true", "false", "null")):
+        try:
+            return json.loads(v)
+        except ValueError:
+            return v
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
 
 
 def read_table(path: str | Path) -> PSFTable:
+    """A table written by :func:`write_table` (format 2, or format 1 without the dimension
+    scales), its attributes decoded (lists and dicts, not JSON text). A table whose content no
+    longer matches its recorded hash (edited by another tool) is read with a warning."""
     import h5py
 
     path = Path(path)
@@ -167,21 +250,27 @@ def read_table(path: str | Path) -> PSFTable:
                 raise ConfigError(f"{path}: psf must be 4D (channel, depth, y, x), got shape {psf.shape}.")
             if psf.dtype.kind not in "fiu":
                 raise ConfigError(f"{path}: psf holds {psf.dtype} values, not intensities.")
-            depth = f["depth_m"][...] if "depth_m" in f else np.full(psf.shape[1], np.nan)
-            attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+            key = "depth" if isinstance(f.get("depth"), h5py.Dataset) else "depth_m"
+            depth = f[key][...] if key in f else np.full(psf.shape[1], np.nan)
+            attrs = {k: _decoded(v) for k, v in f.attrs.items()}
     except ConfigError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as exc:
         raise ConfigError(f"{path} is not a readable HDF5 file ({exc}).") from None
     channels = str(attrs.pop("channels", "rgb"[: psf.shape[0]]))
+    stored = psf
     psf = psf.astype(np.float64)
     if not np.isfinite(psf).all() or (psf < 0).any():
         raise ConfigError(f"{path}: the PSFs hold non-finite or negative values; recompute the table.")
     try:
         depth = np.asarray(depth, dtype=np.float64).reshape(-1)
-        return PSFTable(psf, depth, channels, attrs)
+        table = PSFTable(psf, depth, channels, attrs)
     except (ConfigError, ValueError, TypeError) as exc:
         raise ConfigError(f"{path}: {exc}") from None
+    recorded = attrs.get("content_sha256")
+    if recorded and stored.dtype == np.float32 and content_sha256(table) != recorded:
+        log.warning("%s: its content no longer matches the hash it was written with (edited by another tool?)", path)
+    return table
 
 
 def rgb_order(psf: np.ndarray, channels: str) -> np.ndarray:

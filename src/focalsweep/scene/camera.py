@@ -34,8 +34,8 @@ class SimulatedCamera(Camera):
 
     def __init__(self, scene, *, optic, depth_m: float, sensor_mm_at_start: float, stage_mm_at_start: float,
                  direction: int = 1, tilt_deg: float = 0.0, pitch_um: float = 6.45, cfa: str | None = "RGGB",
-                 window_px: int = 32, full_well: float = 4000.0, read_noise: float = 2.0, black_level: int = 64,
-                 bits: int = 12, hot_pixels: int = 5, samples: int = 9, edges=None, seed: int = 0, settings=None,
+                 window_px: int = 32, full_well: float = 4000.0, read_noise: float = 2.0, black_level: int | None = None,
+                 pixel_format: str | None = None, hot_pixels: int = 5, samples: int = 9, edges=None, seed: int = 0, settings=None,
                  point_level: float = 0.8):
         from ..psf.optic import as_optic
 
@@ -44,8 +44,16 @@ class SimulatedCamera(Camera):
         self.depth_m = float(depth_m)
         self.d0, self.x0, self.direction = float(sensor_mm_at_start), float(stage_mm_at_start), int(direction)
         self.tilt = math.radians(tilt_deg)
+        from ..capture.pfnc import pixel_format as pfnc_format
+
+        # frames leave the camera as the bytes of a GenICam pixel format and are decoded as a real
+        # camera's are (capture/pfnc.py); the format names the CFA and the bit depth
+        self.pf = pfnc_format(pixel_format or ("BayerRG12" if cfa else "Mono12"))
+        cfa = self.pf.cfa
         self.pitch_um, self.cfa, self.window_px = float(pitch_um), cfa, int(window_px)
-        self.full_well, self.read_noise, self.black, self.bits = full_well, read_noise, int(black_level), int(bits)
+        self.bits = self.pf.bits
+        black = round(64 * self.pf.white_level / 4095) if black_level is None else int(black_level)  # 64 of 12 bits
+        self.full_well, self.read_noise, self.black = full_well, read_noise, black
         self.samples = int(samples)
         self.edges = edges
         self.hardware_trigger = self.trigger_wired = edges is not None
@@ -76,9 +84,10 @@ class SimulatedCamera(Camera):
         return self.describe()
 
     def describe(self) -> dict:
-        return {"camera": "sim", "model": "focalsweep simulated camera", "pixel_format": "BayerRG16" if self.cfa else "Mono16",
+        return {"camera": "sim", "model": "focalsweep simulated camera", "pixel_format": self.pf.name,
                 "cfa": self.cfa, "trigger": self.mode, "exposure_ms": self.exposure_ms, "bits": self.bits,
-                "black_level": self.black, "width": self.shape[1], "height": self.shape[0], "tilt_deg": math.degrees(self.tilt),
+                "black_level": self.black, "pixel_pitch_um": self.pitch_um,
+                "width": self.shape[1], "height": self.shape[0], "tilt_deg": math.degrees(self.tilt),
                 "lens": self.optic.name, "depth_m": self.depth_m, "light": self.light}
 
     def trigger(self) -> float:
@@ -143,9 +152,13 @@ class SimulatedCamera(Camera):
                        normalize=False)
         raw = mosaic(img, self.cfa) if self.cfa else (img if img.ndim == 2 else img[..., 0])
         counts = to_counts(shot_and_read_noise(raw, self.full_well, self.read_noise, self.rng), self.bits, self.black, hot=self.hot)
-        top = 2**self.bits - 1
+        from ..capture.pfnc import decode, encode
+
+        counts = decode(encode(counts, self.pf), W, H, self.pf)  # the camera's bytes, decoded as a real camera's
+        top = self.pf.white_level
         self.frame_id += 1
         self._trig = None
         meta = {**self.describe(), "frame_id": self.frame_id, "timestamp_s": t0, "white_level": top,
+                "packing": self.pf.packing, "black_level_source": "camera",
                 "exposure_start_s": t0, "sensor_mm_sampled": [float(self.d0 + t) for t in travel]}
         return Frame(counts, meta)
