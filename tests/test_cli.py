@@ -88,3 +88,90 @@ def test_demo_end_to_end_small(tmp_path):
     assert len(res) == 6
     for r in res:  # reconstruction helps on every simulated capture
         assert r["psnr_tv"] > r["psnr_degraded"] and np.isfinite(r["psnr_cross"])
+
+
+# -- the command line people expect -------------------------------------------------------------
+def _commands():
+    import typer as _typer
+
+    def walk(c, path):
+        subs = getattr(c, "commands", None)
+        if subs:
+            for n, sub in subs.items():
+                yield from walk(sub, [*path, n])
+        else:
+            yield path, c
+
+    yield from walk(_typer.main.get_command(app), [])
+
+
+def test_every_option_and_argument_has_help():
+    missing = [f"{' '.join(path)} {p.opts}" for path, c in _commands() for p in c.params
+               if not getattr(p, "hidden", False) and p.name != "help" and not getattr(p, "help", None)]
+    assert not missing, missing
+
+
+def test_choices_are_enums_that_match_the_library(cli):
+    from focalsweep import choices
+    from focalsweep.fft import BACKENDS
+    from focalsweep.optics.sensor import SENSORS
+    from focalsweep.psf.settings import PRESETS
+
+    assert [c.value for c in choices.FFTName] == list(BACKENDS)
+    assert [c.value for c in choices.Accuracy] == list(PRESETS)
+    assert [c.value for c in choices.Sensor] == list(SENSORS)
+    for args in (["devices", "--fft", "nosuch"], ["psf", "ideal", "--accuracy", "hihg"], ["psf", "ideal", "--method", "3d"],
+                 ["reconstruct", "x.tif", "--psf", "p.h5", "--boundary", "periodic"],
+                 ["capture", "sweep", "--stage", "sim", "--out", "o", "--gating", "hw"]):
+        res = cli(args)
+        assert res.code == 2 and "is not one of" in res.output, (args, res)
+
+
+def test_version_verbosity_anywhere_and_markup_kept(tmp_path, cli):
+    from focalsweep import __version__
+
+    res = cli(["--version"])
+    assert res.code == 0 and res.output.strip() == f"focalsweep {__version__}"
+    res = cli(["plan", "--json", "-v"])  # -v after the subcommand
+    assert res.code == 0 and json.loads(res.output)["min_foci"] == 3
+    assert cli(["plan", "-q", "--json"]).code == 0
+    from focalsweep.optics.doe import tri_focal
+
+    res = cli(["design", "tri-focal", "--out", tmp_path, "--grid", "64"])
+    assert res.code == 0 and f"[{tri_focal().content_hash}]" in res.flat  # the hash is not eaten as rich markup
+
+
+def test_capture_sweep_with_every_frame_invalid_does_not_exit_0(tmp_path, cli):
+    res = cli(["capture", "sweep", "--stage", "sim", "--out", tmp_path / "r", "--gating", "software",
+               "--jitter-bound-ms", "0.00001", "--exposure-ms", "200"])
+    assert res.code == 3 and "1 invalid" in res.flat, res
+    assert (tmp_path / "r" / "sweep_0000.tif").is_file()  # the frame is kept, marked invalid
+
+
+def test_json_summaries_on_the_commands_that_do_work(tmp_path, cli):
+    """--json: one JSON object on stdout (progress and notes go to stderr)."""
+    from typer.testing import CliRunner
+
+    run = CliRunner()  # stdout and stderr apart
+
+    def js(args):
+        res = run.invoke(app, [str(a) for a in args])
+        assert res.exit_code in (0, 3), (args, res.output, res.exception)
+        return json.loads(res.stdout), res
+
+    d, _ = js(["psf", "ideal", "--depths-m", "2,inf", "--sensor-range-mm", "50.0:50.2", "--channels", "mono",
+               "--accuracy", "fast", "--window", "9", "--out", tmp_path / "t.h5", "--json"])
+    assert d["out"] == str(tmp_path / "t.h5") and d["shape"] == [1, 2, 9, 9] and d["depths_m"] == [2.0, "inf"]
+    assert d["method"] == "radial" and d["device"] is None and len(d["content_sha256"]) == 64
+    d, _ = js(["capture", "sweep", "--stage", "sim", "--camera", "sim:point@Mono12", "--out", tmp_path / "cap",
+               "--exposure-ms", "200", "--json"])
+    assert d["invalid"] == 0 and d["frames"][0]["valid"] and d["stage"]["device_id"] == 99001
+    assert d["camera"]["pixel_format"] == "Mono12"
+    d, _ = js(["reconstruct", tmp_path / "cap", "--psf", tmp_path / "t.h5", "--out", tmp_path / "rec",
+               "--iterations-tv", "2", "--iterations-cross", "0", "--json"])
+    assert d["counts"] == {"ok": 1, "failed": 0, "skipped": 0} and d["captures"][0]["status"] == "ok"
+    scene = tmp_path / "s.toml"
+    scene.write_text('image = "skimage:camera"\nrows = 32\nchannels = "mono"\nlens = "ideal"\ndepth_m = 2.0\nwindow_px = 9\n'
+                     '[sweep]\nstart_mm = 50.0\nend_mm = 50.2\n')
+    d, _ = js(["simulate", scene, "--out", tmp_path / "sim", "--psf", tmp_path / "t.h5", "--json"])
+    assert d["shape"][0] == 32 and d["propagated"] == 0 and "blur" in [s[0] for s in d["stages"]]

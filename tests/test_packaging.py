@@ -128,3 +128,19 @@ def test_lint_is_clean():
     root = Path(__file__).resolve().parents[1]
     r = subprocess.run([ruff, "check", "--no-cache", "src", "tests", "bench"], cwd=root, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_license_citation_and_python_requirement():
+    """A LICENSE and a CITATION.cff (the paper and this software) ship; requires-python matches
+    the code (tomllib and datetime.UTC are 3.11+)."""
+    import tomllib
+
+    yaml = pytest.importorskip("yaml")
+    meta = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    assert meta["requires-python"] == ">=3.11" and "LICENSE" in meta["license-files"]
+    assert (REPO / "LICENSE").read_text().startswith("MIT License")
+    cff = yaml.safe_load((REPO / "CITATION.cff").read_text())
+    assert cff["cff-version"] == "1.2.0" and cff["version"] == meta["version"]
+    paper = cff["preferred-citation"]
+    assert paper["title"] == "Focal Sweep Imaging with Multi-focal Diffractive Optics" and paper["year"] == 2018
+    assert [a["family-names"] for a in paper["authors"]] == ["Peng", "Dun", "Sun", "Heide", "Heidrich"]

@@ -13,16 +13,34 @@ from typing import Optional
 
 import numpy as np
 import typer
+import typer.core
 from rich.console import Console
 from rich.logging import RichHandler
+from rich.markup import escape
 from rich.table import Table
 
+from .choices import Accuracy, Boundary, Channels, FFTName, Precision, PSFMethod, Sensor, Spectrum, Transform
 from .errors import FocalSweepError
 from .renames import old_option
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_SOME_FAILED = 0, 1, 2, 3
 
+VERBOSITY_FLAGS = ("-v", "-vv", "-vvv", "--verbose", "-q", "--quiet")
+
+
+class _Group(typer.core.TyperGroup):
+    """The top-level command group: -v / -q are accepted anywhere (``focalsweep psf ... -v``), as
+    users type them; they are moved before the subcommand, where the callback reads them."""
+
+    def parse_args(self, ctx, args):
+        end = args.index("--") if "--" in args else len(args)
+        flags = [a for a in args[:end] if a in VERBOSITY_FLAGS]
+        rest = [a for a in args[:end] if a not in VERBOSITY_FLAGS] + args[end:]
+        return super().parse_args(ctx, flags + rest)
+
+
 app = typer.Typer(
+    cls=_Group,
     add_completion=False,
     no_args_is_help=True,
     help="Focal sweep imaging with multi-focal diffractive optics, on OpenCL.",
@@ -31,8 +49,8 @@ console = Console(stderr=False)
 err = Console(stderr=True)
 
 
-def _setup_logging(verbose: int) -> None:
-    level = logging.WARNING - 10 * verbose
+def _setup_logging(verbose: int, quiet: bool = False) -> None:
+    level = logging.ERROR if quiet else logging.WARNING - 10 * verbose
     handler = RichHandler(console=err, show_time=False, show_path=False, markup=False)
     root = logging.getLogger("focalsweep")
     root.handlers[:] = [handler]
@@ -40,11 +58,21 @@ def _setup_logging(verbose: int) -> None:
     root.propagate = False
 
 
+def _version(value: bool) -> None:
+    if value:
+        from . import __version__
+
+        print(f"focalsweep {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
 def _main(
-    verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output."),
+    verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output (-vv: debug); anywhere on the line."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only errors in the log output; anywhere on the line."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
 ):
-    _setup_logging(verbose)
+    _setup_logging(verbose, quiet)
 
 
 # --------------------------------------------------------------------------------------------
@@ -85,7 +113,7 @@ def devices(
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
     measure: bool = typer.Option(True, "--measure/--no-measure", help="Measure the FFT backends."),
     fft_shape: str = typer.Option("1024x1024", "--fft-shape", help="Transform size used to choose the backend."),
-    fft: Optional[str] = FFTOpt,
+    fft: Optional[FFTName] = FFTOpt,
 ):
     """List every OpenCL platform and device (every runtime the ICD loader sees, focalsweep/icd.py),
     the default device and how it was chosen, and the FFT backend chosen for each."""
@@ -223,10 +251,12 @@ def design(
     check_output_dir(out)
     d = resolve_design(spec)
     t0 = time.perf_counter()
-    paths = write_design(d, out, grid=grid, supersample=supersample)
+    with err.status(f"design {escape(d.name)}: height map {grid} x {grid} ({supersample}² sub-samples at steps), "
+                    "TIFF, preview"):
+        paths = write_design(d, out, grid=grid, supersample=supersample)
     rep = d.fabrication_report()
     console.print(
-        f"[bold]{d.name}[/bold] [{d.content_hash}]: {len(d.foci)} foci, {d.fusion.scheme}, "
+        f"[bold]{escape(d.name)}[/bold] {escape(f'[{d.content_hash}]')}: {len(d.foci)} foci, {d.fusion.scheme}, "
         f"{d.levels} levels, {2 * d.phase_order}π; finest zone {rep['finest_zone_um']:.2f} µm, "
         f"finest level {rep['finest_level_um']:.2f} µm, etch depth {rep['max_etch_depth_um']:.2f} µm "
         f"({time.perf_counter() - t0:.1f} s)"
@@ -240,9 +270,9 @@ def design(
 def demo(
     out: Path = typer.Option(Path("focalsweep-demo"), "--out", help="Output folder."),
     device: Optional[str] = DeviceOpt,
-    precision: Optional[str] = PrecisionOpt,
-    fft: Optional[str] = FFTOpt,
-    accuracy: str = typer.Option("default", "--accuracy", help="PSF accuracy preset: fast, default or high."),
+    precision: Optional[Precision] = PrecisionOpt,
+    fft: Optional[FFTName] = FFTOpt,
+    accuracy: Accuracy = typer.Option("default", "--accuracy", help="PSF accuracy preset: fast, default or high."),
     grid: int = typer.Option(512, "--grid", help="Height-map pixels per side for the previews."),
     rows: int = typer.Option(256, "--rows", help="Image height of the simulated captures."),
 ):
@@ -263,7 +293,10 @@ def demo(
     stages.append(("device + FFT choice", time.perf_counter() - t0))
     console.print(f"[bold]device[/bold]  {dev.describe()}")
     console.print(f"[bold]FFT[/bold]     {choice.describe()}")
-    res = run_demo(out, device=dev, accuracy=accuracy, grid=grid, stages=stages, rows=rows, fft=fft)
+    with err.status("demo") as status:
+        res = run_demo(out, device=dev, accuracy=accuracy, grid=grid, stages=stages, rows=rows, fft=fft,
+                       progress=lambda text: status.update(f"demo: {escape(text)}"),
+                       on_stage=lambda name, sec: err.print(f"  done: {escape(name)} ({sec:.1f} s)", highlight=False))
 
     t = Table(title="Reconstruction (PSNR dB / SSIM), 0.5 % noise")
     for col in ("lens", "image", "depth", "degraded", "TV only", "TV + cross"):
@@ -288,7 +321,7 @@ def demo(
 @app.command()
 def psf(
     design_spec: str = typer.Argument(..., metavar="DESIGN", help="tri-focal, novem-focal, fresnel, ideal, or a design TOML."),
-    sensor: str = typer.Option("gs3", "--sensor", help="gs3 (6.45 um pixels) or synthetic (5 um)."),
+    sensor: Sensor = typer.Option("gs3", "--sensor", help="gs3 (6.45 um pixels) or synthetic (5 um)."),
     depths_m: str = typer.Option("1.5:9:11", "--depths-m", help="NEAR:FAR:COUNT (even in 1/u) or a list (inf allowed)."),
     sensor_range_mm: str = typer.Option("50.75:51.25", "--sensor-range-mm",
                                         help="Sensor distances behind the lens during the sweep, START:END in mm (or one "
@@ -296,21 +329,28 @@ def psf(
     _old: Optional[str] = old_option("--sweep-mm", "--sensor-range-mm START:END",
                                      "the sensor's distances behind the lens, e.g. 50.75:51.25; the travel length of "
                                      "plan and capture is --sweep-length-mm"),
-    channels: str = typer.Option("rgb", "--channels", help="rgb or mono (green)."),
-    spectrum: str = typer.Option("narrowband", "--spectrum", help="narrowband (10 nm FWHM) or broadband (Bayer-like)."),
+    channels: Channels = typer.Option("rgb", "--channels", help="rgb or mono (green)."),
+    spectrum: Spectrum = typer.Option("narrowband", "--spectrum", help="narrowband (10 nm FWHM) or broadband (Bayer-like)."),
     out: Path = typer.Option(Path("psf.h5"), "--out", help="Output HDF5 table."),
-    accuracy: str = typer.Option("default", "--accuracy", help="fast, default or high."),
+    accuracy: Accuracy = typer.Option("default", "--accuracy", help="fast, default or high."),
     window: str = typer.Option("64", "--window", help="PSF window in sensor pixels, or auto: the smallest that holds "
                                                       "--energy-target of the light reaching any window (computed at "
                                                       "--max-window, then cropped)."),
     max_window: int = typer.Option(512, "--max-window", help="With --window auto: the widest window considered."),
     energy_target: float = typer.Option(0.995, "--energy-target", help="With --window auto: the share of the light to hold."),
-    wavelength_samples: Optional[int] = typer.Option(None, "--wavelength-samples"),
-    sweep_samples: Optional[int] = typer.Option(None, "--sweep-samples"),
-    pupil_n: Optional[int] = typer.Option(None, "--pupil-n"),
-    oversample: Optional[int] = typer.Option(None, "--oversample"),
-    method: Optional[str] = typer.Option(None, "--method", help="auto, radial or 2d."),
-    transform: Optional[str] = typer.Option(None, "--transform",
+    wavelength_samples: Optional[int] = typer.Option(None, "--wavelength-samples", min=1,
+                                                     help="Propagated wavelengths per channel (bins of its spectrum; "
+                                                          "preset: fast 1, default 3, high 5)."),
+    sweep_samples: Optional[int] = typer.Option(None, "--sweep-samples", min=1,
+                                                help="Sensor positions integrated over the sweep (default: from the "
+                                                     "preset's sweep factor and the defocus the sweep spans)."),
+    pupil_n: Optional[int] = typer.Option(None, "--pupil-n", min=16,
+                                          help="2D path: pupil samples per side (preset: fast 512, default 1024, high 2048)."),
+    oversample: Optional[int] = typer.Option(None, "--oversample", min=0,
+                                             help="Pixel-integration nodes per pixel side (Gauss-Legendre; 0 = the fewest "
+                                                  "that meet the preset's tolerance)."),
+    method: Optional[PSFMethod] = typer.Option(None, "--method", help="auto, radial or 2d."),
+    transform: Optional[Transform] = typer.Option(None, "--transform",
                                             help="2D path: auto (by cost), mft (matrix DFT) or fft (zero-padded FFT)."),
     share: Optional[bool] = typer.Option(None, "--share/--no-share",
                                          help="Share propagations between (depth, sensor position) pairs of equal 1/u + 1/d "
@@ -323,25 +363,21 @@ def psf(
                                              "plus this table (green)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Compute the shared batch's wavelength groups on a "
                                             "dask cluster: local[:N] or tcp://HOST:PORT (one OpenCL device per worker)."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout (the rest goes to stderr)."),
     device: Optional[str] = DeviceOpt,
-    precision: Optional[str] = PrecisionOpt,
+    precision: Optional[Precision] = PrecisionOpt,
 ):
     """Compute a table of swept, pixel-integrated PSFs (Eq. 3) per channel and depth."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from .device import select_device
-    from .optics.sensor import SENSORS
     from .paths import check_output_file
-    from .psf.builder import TableBuilder
+    from .pipeline import table_builder
     from .psf.metrics import depth_variation
     from .psf.ranges import parse_depths, parse_sweep
-    from .psf.settings import preset
-    from .psf.spectrum import channel_spectra
-    from .psf.table import write_table
+    from .psf.table import content_sha256, write_table
+    from .summary import json_summary
 
     check_output_file(out)
-    if sensor not in SENSORS:
-        raise FocalSweepError(f"unknown sensor {sensor!r}; use {', '.join(SENSORS)}.")
     auto = window.strip().lower() == "auto"
     try:
         window_px = int(max_window if auto else window)
@@ -349,86 +385,89 @@ def psf(
         raise FocalSweepError(f"--window must be a whole number of pixels or auto, got {window!r}.") from None
     if not 1 <= window_px <= 4096:
         raise FocalSweepError(f"the window must be 1-4096 px, got {window_px}.")
-    from .psf.optic import resolve_optic
-
-    optic = resolve_optic(design_spec)
-    settings = preset(accuracy, wavelength_samples=wavelength_samples, sweep_samples=sweep_samples,
-                      pupil_n=pupil_n, oversample=oversample, method=method, precision=precision, share=share, transform=transform,
-                      fold_spectrum=fold_spectrum)
-    chans = {"rgb": "rgb", "mono": "g"}.get(channels)
-    if chans is None:
-        raise FocalSweepError(f"--channels must be rgb or mono, got {channels!r}.")
-    spectra = channel_spectra(chans, spectrum, settings.wavelength_samples)
     depths = parse_depths(depths_m)
     sweep = parse_sweep(sensor_range_mm)
-    needs_device = not optic.rotationally_symmetric or settings.method == "2d"
-    if needs_device:
-        _measure_default(device)
-    dev = select_device(device, precision=settings.precision) if needs_device else None
-    builder = TableBuilder(optic, spectra=spectra, sensor_range_mm=sweep, pitch_um=SENSORS[sensor].pixel_pitch_um,
-                           window_px=window_px, settings=settings, device=dev)
-    # the sampling checks run in the engine itself (refusals before any propagation, warnings logged)
-    console.print(
-        f"[bold]{optic.name}[/bold] [{optic.content_hash}]: {builder.engine.method} path, {len(spectra)} channel(s) x "
-        f"{len(depths)} depth(s), {settings.wavelength_samples} wavelengths, sweep {sweep[0]:g}-{sweep[1]:g} mm"
-        + (f"; device {dev.describe()}" if dev else "; host (radial path)")
-    )
-    t0 = time.perf_counter()
-    client = batch = None
-    if scheduler is not None:
-        from .cluster import client_for, device_workers, psf_batch_on
+    with json_summary(as_json, console) as summary:
+        from .psf.optic import resolve_optic
 
-        if not builder.engine.shares(sweep):
-            raise FocalSweepError("--scheduler distributes the shared batch's wavelengths; this table has no shared "
-                                  "batch (a single sensor distance, or --no-share): run it without --scheduler.")
-        client = client_for(scheduler)
-        batch = psf_batch_on(builder, client)
-        console.print(f"[bold]cluster[/bold] {client.scheduler.address}: {len(device_workers(client))} device worker(s); "
-                      f"dashboard {client.dashboard_link}", highlight=False)
-    try:
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      TimeRemainingColumn(), console=console) as prog:
-            task = prog.add_task("PSF entries", total=len(spectra) * len(depths))
-            table = builder.table(depths, batch=batch, progress=lambda n, tot, info: prog.update(
-                task, completed=n, total=tot, description=f"{info['label']} ({info['source']})"))
-    finally:
-        if client is not None:
-            _close_client(client)
-    if auto:
-        from .psf.window import crop, window_holding
+        if not resolve_optic(design_spec).rotationally_symmetric or method == "2d":
+            _measure_default(device)  # the 2D path runs on a device
+        builder = table_builder(design_spec, sweep, sensor=sensor, channels=channels, spectrum=spectrum, accuracy=accuracy,
+                                window_px=window_px, device=device, wavelength_samples=wavelength_samples,
+                                sweep_samples=sweep_samples, pupil_n=pupil_n, oversample=oversample, method=method,
+                                precision=precision, share=share, transform=transform, fold_spectrum=fold_spectrum)
+        optic, spectra, dev, settings = builder.optic, builder.spectra, builder.device, builder.settings
+        # the sampling checks run in the engine itself (refusals before any propagation, warnings logged)
+        console.print(
+            f"[bold]{escape(optic.name)}[/bold] {escape(f'[{optic.content_hash}]')}: {builder.engine.method} path, "
+            f"{len(spectra)} channel(s) x {len(depths)} depth(s), {settings.wavelength_samples} wavelengths, sensor "
+            f"{sweep[0]:g}-{sweep[1]:g} mm" + (f"; device {dev.describe()}" if dev else "; host (radial path)"))
+        t0 = time.perf_counter()
+        client = batch = None
+        if scheduler is not None:
+            from .cluster import client_for, device_workers, psf_batch_on
 
-        w, frac = window_holding(table, energy_target)
-        if frac < energy_target:
-            console.print(f"[yellow]warning:[/yellow] even {w} px hold only {frac:.2%} of the light that reaches any window "
-                          f"(target {energy_target:.2%}): raise --max-window (a 2D optic may need a larger --pupil-n).")
-        else:
-            console.print(f"window auto: {w} px hold {frac:.2%} of the light that reaches any window (computed at {window_px} px)")
-        table = crop(table, w)
-    table.attrs["sensor"] = sensor
-    write_table(out, table)
-    wall = time.perf_counter() - t0
-    console.print(f"wrote {out}: psf{list(table.psf.shape)} in {wall:.1f} s ({builder.computed} computed, "
-                  f"{len(spectra) * len(depths) - builder.computed} from the cache)")
-    if builder.last_stats:
-        st = builder.last_stats
-        console.print(f"  shared propagations: {st['wavelengths']} wavelengths x {st['nodes']} psi nodes = "
-                      f"{st['propagations']} (unshared: {st['pairs_unshared']})")
-    for c, s in enumerate(spectra):
-        eo = table.energy()[c]
-        console.print(f"  {s.channel}: depth variation {depth_variation(table.psf[c]):.3f}, energy outside window "
-                      f"{eo.min():.3%}–{eo.max():.3%}")
-    if plot:
-        from .psf.fig2 import fig2_panels
-        from .psf.metrics import plot_cross_sections
+            if not builder.engine.shares(sweep):
+                raise FocalSweepError("--scheduler distributes the shared batch's wavelengths; this table has no shared "
+                                      "batch (a single sensor distance, or --no-share): run it without --scheduler.")
+            client = client_for(scheduler)
+            batch = psf_batch_on(builder, client)
+            console.print(f"[bold]cluster[/bold] {client.scheduler.address}: {len(device_workers(client))} device worker(s); "
+                          f"dashboard {client.dashboard_link}", highlight=False)
+        try:
+            with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                          TimeRemainingColumn(), console=console) as prog:
+                task = prog.add_task("PSF entries", total=len(spectra) * len(depths))
+                table = builder.table(depths, batch=batch, progress=lambda n, tot, info: prog.update(
+                    task, completed=n, total=tot, description=f"{info['label']} ({info['source']})"))
+        finally:
+            if client is not None:
+                _close_client(client)
+        if auto:
+            from .psf.window import crop, window_holding
 
-        g = next((c for c, s in enumerate(spectra) if s.channel == "g"), 0)
-        finite = [d for d in depths if np.isfinite(d)] or [2.0]
-        pitch = SENSORS[sensor].pixel_pitch_um
-        panels = [*fig2_panels(depths_m=finite, pitch_um=pitch),
-                  (f"{optic.name} ({spectra[g].channel}, this table)", depths, table.psf[g])]
-        plot_cross_sections(panels, plot, pitch)
-        var = {t: depth_variation(p) for t, _, p in panels}
-        console.print(f"figure {plot}: depth variation " + "; ".join(f"{k} {v:.3f}" for k, v in var.items()))
+            w, frac = window_holding(table, energy_target)
+            if frac < energy_target:
+                console.print(f"[yellow]warning:[/yellow] even {w} px hold only {frac:.2%} of the light that reaches any "
+                              f"window (target {energy_target:.2%}): raise --max-window (a 2D optic may need a larger --pupil-n).")
+            else:
+                console.print(f"window auto: {w} px hold {frac:.2%} of the light that reaches any window (computed at "
+                              f"{window_px} px)")
+            table = crop(table, w)
+        table.attrs["sensor"] = builder.sensor
+        write_table(out, table)
+        wall = time.perf_counter() - t0
+        console.print(f"wrote {out}: psf{list(table.psf.shape)} in {wall:.1f} s ({builder.computed} computed, "
+                      f"{len(spectra) * len(depths) - builder.computed} from the cache)")
+        if builder.last_stats:
+            st = builder.last_stats
+            console.print(f"  shared propagations: {st['wavelengths']} wavelengths x {st['nodes']} psi nodes = "
+                          f"{st['propagations']} (unshared: {st['pairs_unshared']})")
+        var = {s.channel: depth_variation(table.psf[c]) for c, s in enumerate(spectra)}
+        for c, s in enumerate(spectra):
+            eo = table.energy()[c]
+            console.print(f"  {s.channel}: depth variation {var[s.channel]:.3f}, energy outside window "
+                          f"{eo.min():.3%}–{eo.max():.3%}")
+        summary.update(out=str(out), shape=list(table.psf.shape), channels=table.channels, depths_m=list(table.depth_m),
+                       sensor_range_mm=list(sweep), sensor=builder.sensor, optic=optic.name, optic_hash=optic.content_hash,
+                       method=builder.engine.method, device=dev.describe() if dev else None, seconds=wall,
+                       computed=builder.computed, from_cache=len(spectra) * len(depths) - builder.computed,
+                       depth_variation=var, energy_outside=table.energy().tolist(), content_sha256=content_sha256(table),
+                       settings=settings.as_dict())
+        if plot:
+            from .psf.fig2 import fig2_panels
+            from .psf.metrics import plot_cross_sections
+
+            g = next((c for c, s in enumerate(spectra) if s.channel == "g"), 0)
+            finite = [d for d in depths if np.isfinite(d)] or [2.0]
+            pitch = builder.pitch_um
+            with err.status("figure: the Fresnel and tri-focal references of Fig. 2 (radial path)"):
+                panels = [*fig2_panels(depths_m=finite, pitch_um=pitch),
+                          (f"{optic.name} ({spectra[g].channel}, this table)", depths, table.psf[g])]
+                plot_cross_sections(panels, plot, pitch)
+            pvar = {t: depth_variation(p) for t, _, p in panels}
+            console.print(f"figure {plot}: depth variation " + "; ".join(f"{k} {v:.3f}" for k, v in pvar.items()))
+            summary["figure"] = str(plot)
 
 
 # --------------------------------------------------------------------------------------------
@@ -438,40 +477,42 @@ def simulate(
     out: Path = typer.Option(Path("captures"), "--out", help="Output folder."),
     explain: bool = typer.Option(False, "--explain", help="Print the plan of stages (and do nothing else)."),
     psf_table: Optional[Path] = typer.Option(None, "--psf", help="A PSF table whose entries may be reused."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout (the rest goes to stderr)."),
     device: Optional[str] = DeviceOpt,
 ):
     """Simulate a capture of a scene (Eq. 2), running only the stages the scene calls for."""
     from .io import write_image
     from .paths import check_output_dir
+    from .pipeline import simulate as run_scene
     from .psf.table import read_table
-    from .scene.scene import load_scene, make_plan
+    from .scene.scene import load_scene
     from .scene.simulate import Simulator
+    from .summary import json_summary
 
     if not explain:
         check_output_dir(out)
     sc = load_scene(scene_path)
     table = read_table(psf_table) if psf_table else None
-    sim = Simulator(sc, table=table)
     if explain:
-        dmap = None
-        if sc.depth_map:
-            dmap = np.load(Path(sc.base_dir) / sc.depth_map)
-        plan = make_plan(sc, dmap, cached=lambda c, d: sim._from_table(c, d) is not None)
-        console.print(plan.explain())
+        console.print(Simulator(sc, table=table).planned().explain())
         return
-    if device:
-        from .device import select_device
-
-        _measure_default(device)
-        sim.device = select_device(device)
-    t0 = time.perf_counter()
-    img, meta = sim.run()
-    paths = write_image(out / f"{scene_path.stem}.tif", img, meta)
-    console.print(sim.plan.explain())
-    for w in meta.get("warnings", []):
-        console.print(f"[yellow]warning:[/yellow] {w}")
-    console.print(f"wrote {paths[0]} ({img.dtype}, {img.shape}) in {time.perf_counter() - t0:.1f} s; "
-                  f"{sim.propagated} PSF entries propagated, {sim.random_draws} random numbers drawn")
+    with json_summary(as_json, console) as summary:
+        if device:
+            _measure_default(device)
+        t0 = time.perf_counter()
+        info: dict = {}
+        with err.status(f"simulating {scene_path.name}: PSFs for the scene's depths, then blur, noise and sensor"):
+            img, meta = run_scene(sc, table=table, device=device, info=info)
+        paths = write_image(out / f"{scene_path.stem}.tif", img, meta)
+        console.print(info["plan"].explain())
+        for w in meta.get("warnings", []):
+            console.print(f"[yellow]warning:[/yellow] {escape(w)}")
+        wall = time.perf_counter() - t0
+        console.print(f"wrote {paths[0]} ({img.dtype}, {img.shape}) in {wall:.1f} s; "
+                      f"{info['propagated']} PSF entries propagated, {info['random_draws']} random numbers drawn")
+        summary.update(out=str(paths[0]), files=[str(p) for p in paths], shape=list(img.shape), dtype=str(img.dtype),
+                       seconds=wall, propagated=info["propagated"], random_draws=info["random_draws"],
+                       stages=[list(x) for x in info["plan"].stages], warnings=meta.get("warnings", []))
 
 
 def _close_client(client) -> None:
@@ -496,7 +537,7 @@ def reconstruct(
     mu: float = typer.Option(8000.0, "--mu", help="Data weight (mu = alpha)."),
     gamma: float = typer.Option(0.75, "--gamma", help="Cross-channel weight."),
     tol: Optional[float] = typer.Option(None, "--tol", help="Stop when the relative change is below this."),
-    boundary: str = typer.Option("unknown", "--boundary", help="unknown (default) or mirror."),
+    boundary: Boundary = typer.Option("unknown", "--boundary", help="unknown (default) or mirror."),
     tile: Optional[int] = typer.Option(None, "--tile", help="Tile size in pixels (default: only when memory needs it)."),
     accept_mismatch: bool = typer.Option(False, "--accept-mismatch", help="Reconstruct even when a capture's sidecar "
                                          "records another lens, pixel pitch or channels than the PSF table (warns)."),
@@ -506,40 +547,50 @@ def reconstruct(
                                        "(default OUT/reconstruct-log.jsonl)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run on a dask cluster: local[:N] (N worker "
                                             "processes here) or tcp://HOST:PORT; one OpenCL device per worker."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout (each capture's run-log record; "
+                                 "the rest goes to stderr)."),
     device: Optional[str] = DeviceOpt,
-    precision: Optional[str] = PrecisionOpt,
-    fft: Optional[str] = FFTOpt,
+    precision: Optional[Precision] = PrecisionOpt,
+    fft: Optional[FFTName] = FFTOpt,
 ):
     """Reconstruct captures with TV (Eq. 4) and TV + cross-channel (Eq. 5) deconvolution.
 
     Exit code 0: every capture reconstructed; 2: bad input or usage (nothing computed); 3: some
     captures failed (each reported; the others were written)."""
-    from .reconstruct import run_batch
+    from .jsonl import read_records
+    from .reconstruct import LOG_NAME, run_batch
+    from .summary import json_summary
 
-    client = None
-    if scheduler is not None:
-        from .cluster import client_for, reconstruct_batch
+    log_path = Path(log) if log is not None else Path(out) / LOG_NAME
+    before = len(read_records(log_path)[0]) if log_path.is_file() else 0
+    with json_summary(as_json, console) as summary:
+        client = None
+        if scheduler is not None:
+            from .cluster import client_for, reconstruct_batch
 
-        client = client_for(scheduler)
-        run = functools.partial(reconstruct_batch, client=client)
-    else:
-        _measure_default(device)
-        run = run_batch
-    try:
-        failures = run(
-            captures, psf_path=psf, out=out, depth_m=depth_m,
-            params=dict(
-                cross=not no_cross, reference=reference, iterations_tv=iterations_tv,
-                iterations_cross=iterations_cross, mu=mu, gamma=gamma, tol=tol, boundary=boundary,
-            ),
-            tile=tile, device_pattern=device, precision=precision, fft=fft, console=console,
-            accept_mismatch=accept_mismatch, resume=resume, log_path=log,
-        )
-    finally:
-        if client is not None:
-            _close_client(client)
-    if failures:
-        raise typer.Exit(code=EXIT_SOME_FAILED)
+            client = client_for(scheduler)
+            run = functools.partial(reconstruct_batch, client=client)
+        else:
+            _measure_default(device)
+            run = run_batch
+        try:
+            failures = run(
+                captures, psf_path=psf, out=out, depth_m=depth_m,
+                params=dict(
+                    cross=not no_cross, reference=reference, iterations_tv=iterations_tv,
+                    iterations_cross=iterations_cross, mu=mu, gamma=gamma, tol=tol, boundary=boundary,
+                ),
+                tile=tile, device_pattern=device, precision=precision, fft=fft, console=console,
+                accept_mismatch=accept_mismatch, resume=resume, log_path=log,
+            )
+        finally:
+            if client is not None:
+                _close_client(client)
+        records = read_records(log_path)[0][before:] if log_path.is_file() else []
+        summary.update(out=str(out), log=str(log_path), psf=str(psf), captures=records,
+                       counts={k: sum(r.get("status") == k for r in records) for k in ("ok", "failed", "skipped")})
+        if failures:
+            raise typer.Exit(code=EXIT_SOME_FAILED)
 
 
 # --------------------------------------------------------------------------------------------
@@ -647,7 +698,6 @@ def stage_simulate(
 def main() -> None:
     """Exit codes: 0 success, 2 bad input or usage, 3 a batch where some items failed, 1 an
     internal error (a bug: the message says to report it)."""
-    from rich.markup import escape
 
     try:
         app()  # click's own usage errors exit 2 and Ctrl-C exits 1 ("Aborted!") inside

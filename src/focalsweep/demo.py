@@ -72,8 +72,10 @@ def load_images(rows: int = 256):
 
 
 def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
-             stages=None, rows: int = 256, fft: str | None = None) -> dict:
-    """The whole pipeline (see cli.demo); ``fft`` forces the solver's FFT backend (None: measured)."""
+             stages=None, rows: int = 256, fft: str | None = None, progress=None, on_stage=None) -> dict:
+    """The whole pipeline (see cli.demo); ``fft`` forces the solver's FFT backend (None: measured).
+    ``progress(text)`` is told what runs now (the CLI's status line), ``on_stage(name, seconds)``
+    each step as it ends."""
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
     stages = stages if stages is not None else []
@@ -81,8 +83,15 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
 
     def stage(name, t0):
         stages.append((name, time.perf_counter() - t0))
+        if on_stage:
+            on_stage(*stages[-1])
+
+    def say(text):
+        if progress:
+            progress(text)
 
     t0 = time.perf_counter()
+    say("sweep plan (Eq. 1)")
     plan = plan_sweep(50.0, 1.5, 9.0, 0.5)
     plot_plan(plan, out / "fig1-sweep-plan.png")
     with atomic_write(out / "sweep-plan.json", "w") as fh:
@@ -93,6 +102,7 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
     for make, ref in ((tri_focal, "g"), (novem_focal, "all")):
         t0 = time.perf_counter()
         d = make(focal_lengths_mm=plan.focal_lengths_mm)
+        say(f"design {d.name}: height map {grid} x {grid}")
         write_design(d, out / "designs", grid=grid)
         lenses.append((d, ref))
         stage(f"design {d.name}", t0)
@@ -105,14 +115,18 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
         t0 = time.perf_counter()
         b = TableBuilder(DOEOptic(d), spectra=spectra, sensor_range_mm=plan.sensor_range_mm, pitch_um=PITCH_UM,
                          window_px=WINDOW_PX, settings=settings, device=device)
-        tables[d.name] = b.table(depths)
+        say(f"PSF table {d.name} ({b.engine.method} path, {3 * len(depths)} entries)")
+        tables[d.name] = b.table(depths, progress=lambda n, tot, info, name=d.name: say(
+            f"PSF table {name}: {info.get('label', '')} ({n} of {tot})"))
         stage(f"PSFs {d.name} ({b.engine.method}, {b.computed} of {3 * len(depths)} propagated)", t0)
         t0 = time.perf_counter()
+        say(f"render PSFs {d.name} (wide window for the simulated captures)")
         wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sensor_range_mm, settings, device)
         stage(f"render PSFs {d.name} ({wb.window_px} px at {wb.pitch_um:g} um, {wb.engine.method}, "
               f"{wb.computed} of {3 * len(depths)} propagated)", t0)
 
     t0 = time.perf_counter()
+    say("simulated captures (Eq. 2)")
     images = load_images(rows)
     rng = np.random.default_rng(2018)
     captures = {}
@@ -128,7 +142,8 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
     for d, ref in lenses:
         t0 = time.perf_counter()
         t = tables[d.name]
-        for name, depth, img in images:
+        for i, (name, depth, img) in enumerate(images):
+            say(f"reconstruct {d.name}: {name} at {depth:g} m ({i + 1} of {len(images)}; TV, then TV + cross)")
             k = depths.index(depth)
             psf = t.psf[:, k]
             cap = captures[(d.name, name)]
@@ -143,6 +158,7 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
         stage(f"reconstruct {d.name} (TV, TV + cross)", t0)
 
     t0 = time.perf_counter()
+    say("figures and tables")
     for d, ref in lenses:
         _panel(out / f"fig5-{d.name}.png", d.name, ref, images, tables[d.name], depths, captures, recon, results)
     _psf_figure(out / "fig-psfs.png", tables, depths)

@@ -163,7 +163,7 @@ def _attr_value(v):
     containers as JSON (an HDF5 bool is an enum type, which netCDF does not read)."""
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, str, np.integer, np.floating)):
         return json.dumps(v, default=_json_default)
-    return v
+    return str(v) if isinstance(v, str) else v  # a str subclass (an enum's value) as a plain string
 
 
 def _json_default(o):

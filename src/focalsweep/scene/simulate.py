@@ -110,6 +110,12 @@ class Simulator:
         return p
 
     # -- run ------------------------------------------------------------------------------------------
+    def planned(self):
+        """The plan of stages :meth:`run` would follow (nothing computed; for ``simulate --explain``)."""
+        sc = self.scene
+        dmap = np.load(Path(sc.base_dir) / sc.depth_map) if sc.depth_map else None
+        return make_plan(sc, dmap, cached=lambda c, d: self._from_table(c, d) is not None)
+
     def run(self):
         sc = self.scene
         mono = sc.channels == "mono"
