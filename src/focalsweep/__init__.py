@@ -2,6 +2,68 @@
 
 Implements and extends Peng, Dun, Sun, Heide, Heidrich, "Focal Sweep Imaging with Multi-focal
 Diffractive Optics" (ICCP 2018).
+
+The notebook surface (``import focalsweep as fs``), loaded on first use (importing the package
+starts no OpenCL runtime and no plotting library):
+
+- design: :func:`tri_focal`, :func:`novem_focal`, :func:`load_design`, :func:`resolve_design`, :class:`LensDesign`
+- sweep planning (Eq. 1): :func:`plan_sweep`, :class:`SweepPlan`
+- PSF tables (Eq. 3): :func:`psf_table`, :func:`table_builder`, :func:`read_table`, :func:`write_table`, :class:`PSFTable`
+- scenes and simulated captures (Eq. 2): :func:`load_scene`, :class:`Scene`, :func:`simulate`
+- captures: :func:`read_capture`
+- deconvolution (Eq. 4, Eq. 5): :func:`deconvolve`, :class:`Solver`, :class:`SolverParams`
+- devices: :func:`select_device`, :func:`list_devices`
+- figures: :mod:`focalsweep.plots` (functions returning matplotlib Figures)
+
+Conventions: lengths carry their unit in the name (``_mm``, ``_m``, ``_um``, ``_nm``); images are
+channel-last (``H x W x C``, float in [0, 1]) with ``channel_axis`` as in scikit-image; PSF tables
+are channel-first, ``psf[channel, depth, y, x]``, the centre pixel at index ``w // 2``.
 """
 
+from __future__ import annotations
+
+import importlib
+
 __version__ = "0.1.0"
+
+_EXPORTS = {
+    "LensDesign": "focalsweep.optics.doe",
+    "tri_focal": "focalsweep.optics.doe",
+    "novem_focal": "focalsweep.optics.doe",
+    "load_design": "focalsweep.optics.doe",
+    "resolve_design": "focalsweep.optics.doe",
+    "plan_sweep": "focalsweep.optics.thinlens",
+    "SweepPlan": "focalsweep.optics.thinlens",
+    "psf_table": "focalsweep.pipeline",
+    "table_builder": "focalsweep.pipeline",
+    "simulate": "focalsweep.pipeline",
+    "PSFTable": "focalsweep.psf.table",
+    "read_table": "focalsweep.psf.table",
+    "write_table": "focalsweep.psf.table",
+    "Scene": "focalsweep.scene.scene",
+    "load_scene": "focalsweep.scene.scene",
+    "read_capture": "focalsweep.io",
+    "deconvolve": "focalsweep.solve.api",
+    "Solver": "focalsweep.solve.api",
+    "SolverParams": "focalsweep.solve.params",
+    "select_device": "focalsweep.device",
+    "list_devices": "focalsweep.device",
+}
+_MODULES = ("plots",)
+
+__all__ = ["__version__", *_EXPORTS, *_MODULES]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    elif name in _MODULES:
+        value = importlib.import_module(f"focalsweep.{name}")
+    else:
+        raise AttributeError(f"module 'focalsweep' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -423,14 +423,10 @@ def side_by_side(result: dict) -> list[str]:
 
 
 def _plot(result: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    from .figures import subplots
     from .paths import atomic_write
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
+    fig, axes = subplots(1, 2, figsize=(11, 4), dpi=110)
     for ax, wl, key in ((axes[0], "solve-accuracy", "max_abs_vs_float64_at_full_iterations"), (axes[1], "psf-accuracy", "rel_l2_vs_high")):
         for d in result["devices"]:
             pts = [(c["ours"]["median_s"], c["accuracy"][key], c["name"])
@@ -449,4 +445,3 @@ def _plot(result: dict, path: Path) -> None:
     fig.tight_layout()
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png")
-    plt.close(fig)

@@ -170,12 +170,9 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
 
 
 def _panel(path, lens, ref, images, table, depths, captures, recon, results):
-    import matplotlib
+    from .figures import subplots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(images), 4, figsize=(13, 3.1 * len(images)), dpi=100, squeeze=False)
+    fig, axes = subplots(len(images), 4, figsize=(13, 3.1 * len(images)), dpi=100, squeeze=False)
     for r, (name, depth, img) in enumerate(images):
         res = next(x for x in results if x["lens"] == lens and x["image"] == name)
         psf = table.psf[:, depths.index(depth)]
@@ -197,17 +194,13 @@ def _panel(path, lens, ref, images, table, depths, captures, recon, results):
     fig.tight_layout()
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png")
-    plt.close(fig)
 
 
 def _psf_figure(path, tables, depths):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .figures import subplots
 
     names = list(tables)
-    fig, axes = plt.subplots(2, len(names) * 1, figsize=(6 * len(names), 7), dpi=100, squeeze=False)
+    fig, axes = subplots(2, len(names) * 1, figsize=(6 * len(names), 7), dpi=100, squeeze=False)
     for j, n in enumerate(names):
         t = tables[n]
         w = t.psf.shape[-1]
@@ -228,7 +221,6 @@ def _psf_figure(path, tables, depths):
     fig.tight_layout()
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png")
-    plt.close(fig)
 
 
 def _write_table(path, results, tables, wide):

@@ -190,7 +190,15 @@ def _all_cl_devices() -> list[tuple[Any, DeviceInfo]]:
 
 
 def list_devices() -> list[DeviceInfo]:
-    """Every OpenCL device on every platform."""
+    """Every OpenCL device on every platform the ICD loader sees (PoCL, Intel's runtime and
+    Oclgrind from pip are made visible to it: focalsweep/icd.py).
+
+    Returns
+    -------
+    list of DeviceInfo
+        Platform and device names, type, compute units, memory, fp64, ``label`` (a pattern that
+        selects exactly this device).
+    """
     return [info for _, info in _all_cl_devices()]
 
 
@@ -462,7 +470,25 @@ def select_device(
     precision: str | None = None,
     fast_math: bool = False,
 ) -> Device:
-    """Choose a device by name or pattern (or ``FOCALSWEEP_DEVICE``), else the one measured fastest."""
+    """An OpenCL device by name or pattern (or ``FOCALSWEEP_DEVICE``), else the one measured fastest.
+
+    An ambiguous pattern is an error that lists the matches; the choice is logged.
+
+    Parameters
+    ----------
+    pattern : str, optional
+        A runtime's name (``pocl``, ``intel``, ``oclgrind``, ``nvidia``, ``amd``), ``gpu`` / ``cpu``,
+        or a substring of a platform or device name.
+    precision : str, optional
+        ``"float32"`` (default) or ``"float64"`` (refused where the device lacks cl_khr_fp64).
+    fast_math : bool
+        Build kernels with -cl-fast-relaxed-math.
+
+    Returns
+    -------
+    Device
+        ``describe()`` says which device, runtime and precision.
+    """
     pattern = pattern if pattern is not None else os.environ.get("FOCALSWEEP_DEVICE") or None
     precision = precision or os.environ.get("FOCALSWEEP_PRECISION") or "float32"
     dev, _ = _pick(pattern)

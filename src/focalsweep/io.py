@@ -160,7 +160,23 @@ def _channels_last(a: np.ndarray, path: Path) -> np.ndarray:
 
 
 def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
-    """(image as float64 in [0, 1], H x W or H x W x C; metadata). Raw mosaics are demosaiced."""
+    """A capture and its metadata: any image focalsweep or a camera wrote, with its JSON sidecar.
+
+    Raw counts are scaled by the sidecar's black and white levels (``bit_depth`` gives the white
+    level 2**bits - 1 when it is absent); raw mosaics (``cfa``) are demosaiced.
+
+    Parameters
+    ----------
+    path : str or Path
+        A TIFF, PNG or NPY file; ``NAME.json`` beside it is its sidecar (optional for float images).
+
+    Returns
+    -------
+    image : ndarray
+        float64 in [0, 1], ``H x W`` or ``H x W x C`` (channel-last).
+    meta : dict
+        The sidecar, plus ``input_warnings`` for values that needed a note.
+    """
     path = Path(path)
     meta = read_sidecar(path)
     raw = _channels_last(read_image_array(path), path)

@@ -141,7 +141,33 @@ register_scheme("sectors", _scheme_sectors)
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class LensDesign:
-    """A multi-focal diffractive lens, as a value (TOML in, TOML out, content hash)."""
+    """A multi-focal diffractive lens, as a value (TOML in, TOML out, content hash).
+
+    Parameters
+    ----------
+    name : str
+        The design's name (also the stem of the files ``focalsweep design`` writes).
+    foci : tuple of Focus
+        Focal length (mm) and design wavelength (nm) of each focus.
+    fusion : Fusion
+        How the foci share the aperture: ``"rings"`` (equal-area rings), ``"ring-sectors"``
+        (rings of sectors, the novem-focal lens) or a registered scheme.
+    aperture_diameter_mm : float
+        Clear aperture (8 mm: the paper's f/6.25 at 50 mm).
+    phase_order : int
+        Phase wrapping in units of 2 pi (2: the paper's 4 pi profile).
+    levels : int
+        Height levels of the quantized profile (16 for the paper's 4-step x 4 lithography).
+    material : str
+        Substrate (``"fused_silica"``: Sellmeier dispersion, optics/materials.py).
+    min_feature_um : float
+        The finest feature the fabrication can make; designs finer than it are refused.
+
+    Attributes
+    ----------
+    content_hash : str
+        16 hex digits of the design's TOML: tables and captures record it.
+    """
 
     name: str
     foci: tuple[Focus, ...]
@@ -425,6 +451,18 @@ def _checked(d: dict, where: str, allowed: set[str]) -> dict:
 
 
 def load_design(path: str | Path) -> LensDesign:
+    """A design from its TOML file (as ``focalsweep design`` writes it, or by hand).
+
+    Parameters
+    ----------
+    path : str or Path
+        The TOML file: ``name``, ``[[foci]]`` tables (``focal_length_mm``, ``design_wavelength_nm``),
+        ``[fusion]`` and the other :class:`LensDesign` fields.
+
+    Returns
+    -------
+    LensDesign
+    """
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -450,7 +488,22 @@ def design_to_toml(design: LensDesign) -> str:
 def tri_focal(
     focal_lengths_mm=(49.5, 50.0, 50.5), wavelength_nm: float = 550.0, **kw
 ) -> LensDesign:
-    """Three Fresnel lenses at 550 nm fused as three rings of equal area (paper, Sec. 3)."""
+    """The paper's tri-focal lens: three Fresnel lenses at one wavelength fused as three rings of
+    equal area (Sec. 3).
+
+    Parameters
+    ----------
+    focal_lengths_mm : sequence of float
+        The foci, mm (Eq. 1 for 1.5-9 m and a 0.5 mm sweep: 49.5, 50, 50.5).
+    wavelength_nm : float
+        Design wavelength of every zone, nm.
+    **kw
+        Further :class:`LensDesign` fields (aperture_diameter_mm, phase_order, levels...).
+
+    Returns
+    -------
+    LensDesign
+    """
     foci = tuple(Focus(f, wavelength_nm) for f in focal_lengths_mm)
     return LensDesign(
         name="tri-focal", foci=foci, fusion=Fusion("rings", n_rings=len(foci)), **kw
@@ -463,10 +516,27 @@ def novem_focal(
     sector_twist_deg: float = 60.0,
     **kw,
 ) -> LensDesign:
-    """Tri-focal designs at 640 / 550 / 460 nm mixed axially asymmetrically (9 foci).
+    """The paper's novem-focal lens: tri-focal designs at 640 / 550 / 460 nm mixed axially
+    asymmetrically (9 foci).
 
     Ring k (equal area) carries focal length f_k; its sector s (120 degrees, rotated by
     k * ``sector_twist_deg``) carries the design wavelength lambda_s.
+
+    Parameters
+    ----------
+    focal_lengths_mm : sequence of float
+        One focal length per ring, mm.
+    wavelengths_nm : sequence of float
+        One design wavelength per sector, nm.
+    sector_twist_deg : float
+        Rotation of each ring's sectors against the previous ring's, degrees.
+    **kw
+        Further :class:`LensDesign` fields.
+
+    Returns
+    -------
+    LensDesign
+        Not rotationally symmetric: its PSFs take the 2D path (an OpenCL device).
     """
     foci = tuple(Focus(f, lam) for f in focal_lengths_mm for lam in wavelengths_nm)
     fusion = Fusion(
@@ -487,7 +557,17 @@ BUILTIN = {"tri-focal": tri_focal, "novem-focal": novem_focal, "fresnel": single
 
 
 def resolve_design(spec: str) -> LensDesign:
-    """A built-in design name, a TOML path, or a PSF table (.h5) that records its design."""
+    """A design from a built-in name, a TOML path, or a PSF table (.h5) that records its design.
+
+    Parameters
+    ----------
+    spec : str
+        ``"tri-focal"``, ``"novem-focal"``, ``"fresnel"``, a design TOML path, or a table file.
+
+    Returns
+    -------
+    LensDesign
+    """
     if spec in BUILTIN:
         return BUILTIN[spec]()
     path = Path(spec)

@@ -64,14 +64,11 @@ def write_design(
 
 
 def _preview(design: LensDesign, height: np.ndarray, pitch_um: float, report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..figures import subplots
 
     n = height.shape[0]
     half = n * pitch_um / 2e3
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), dpi=110)
+    fig, axes = subplots(1, 3, figsize=(13, 4.2), dpi=110)
     im = axes[0].imshow(height, extent=(-half, half, -half, half), cmap="viridis", origin="lower")
     axes[0].set_title(f"{design.name}: height map [µm]")
     axes[0].set_xlabel("x [mm]")
@@ -102,4 +99,3 @@ def _preview(design: LensDesign, height: np.ndarray, pitch_um: float, report: di
     fig.tight_layout()
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png")
-    plt.close(fig)

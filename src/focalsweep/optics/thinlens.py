@@ -61,6 +61,35 @@ class FocusCoverage:
 
 @dataclass(frozen=True)
 class SweepPlan:
+    """A multi-focal sweep planned by Eq. 1 (:func:`plan_sweep`); ``to_json()`` for files.
+
+    Attributes
+    ----------
+    focal_length_mm, near_m, far_m, sweep_length_mm : float
+        What was asked (far_m may be inf); the sweep length in mm of sensor travel.
+    image_near_mm, image_far_mm, image_range_mm : float
+        Image distances of the near and far object through f, and the range l between them.
+    min_foci : int
+        N >= l / s.
+    min_delta_f_mm : float
+        The minimum focal span (N - 1) l / N.
+    foci : int
+        The foci used (the minimum unless given).
+    delta_f_mm : float
+        The focal span used.
+    focal_lengths_mm : tuple of float
+        The foci, mm.
+    sensor_range_mm : (float, float)
+        The sensor's START, END distances behind the lens during the sweep, mm.
+    single_focus_sensor_range_mm : (float, float)
+        The range a single-focus lens would have to sweep.
+    coverage : tuple of FocusCoverage
+        Exact thin-lens object range in focus for each focus during the sweep.
+    gaps_m : tuple of (float, float)
+        Object ranges no focus covers.
+    warnings : tuple of str
+    """
+
     focal_length_mm: float
     near_m: float
     far_m: float
@@ -122,6 +151,27 @@ def plan_sweep(
 
     Without ``delta_f_mm`` the minimum focal span is rounded up to ``delta_f_step_mm``
     (0.963 -> 1.0 mm, the paper's choice). Without ``foci`` the minimum count is used.
+
+    Parameters
+    ----------
+    focal_length_mm : float
+        The nominal (middle) focal length f, mm.
+    near_m, far_m : float
+        The object distances to keep in focus, m (``far_m`` may be inf).
+    sweep_length_mm : float
+        How far the sensor travels during the exposure (s of Eq. 1), mm.
+    foci : int, optional
+        Check this many foci instead of planning the minimum.
+    delta_f_mm : float, optional
+        Check this focal span instead of planning the minimum.
+    delta_f_step_mm : float
+        Rounding step of the planned focal span, mm.
+
+    Returns
+    -------
+    SweepPlan
+        ``focal_lengths_mm``, ``sensor_range_mm`` (START, END: what :func:`focalsweep.psf_table`
+        takes), the exact thin-lens ``coverage`` and ``gaps_m``, and ``warnings``.
     """
     f = float(focal_length_mm)
     if not (f > 0 and math.isfinite(f)):
@@ -207,18 +257,31 @@ def plan_sweep(
 
 
 def plot_plan(plan: SweepPlan, path) -> None:
-    """Fig. 1: focused image distance against object distance for each focus, sweep band."""
-    import matplotlib
+    """Fig. 1 (:func:`sweep_plan_figure`) written to *path* as PNG."""
+    from ..figures import save_png
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    save_png(sweep_plan_figure(plan), path)
+
+
+def sweep_plan_figure(plan: SweepPlan):
+    """Fig. 1: focused image distance against object distance for each focus, sweep band.
+
+    Parameters
+    ----------
+    plan : SweepPlan
+        From :func:`plan_sweep`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
     import numpy as np
 
-    from ..paths import atomic_write
+    from ..figures import subplots
 
     far = plan.far_m if math.isfinite(plan.far_m) else 100.0
     u = np.geomspace(plan.near_m * 0.8, far * 1.5, 400)
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=130)
+    fig, ax = subplots(figsize=(6.4, 4.2), dpi=130)
     ax.axvspan(plan.near_m, far, color="0.92", label="object range")
     d1, d2 = plan.sensor_range_mm
     ax.axhspan(d1, d2, color="tab:orange", alpha=0.25, label=f"sweep {d1:.2f}–{d2:.2f} mm")
@@ -234,6 +297,4 @@ def plot_plan(plan: SweepPlan, path) -> None:
     ax.set_title(f"Sweep plan: f = {plan.focal_length_mm:g} mm, s = {plan.sweep_length_mm:g} mm")
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
-    with atomic_write(path, "wb") as fh:
-        fig.savefig(fh, format="png")
-    plt.close(fig)
+    return fig

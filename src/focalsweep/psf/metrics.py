@@ -55,15 +55,29 @@ def min_otf(psf: np.ndarray, max_freq: float = 0.5) -> float:
 
 
 def plot_cross_sections(panels, path, pitch_um: float) -> None:
-    """panels: [(title, depths_m, psfs (D, h, w))]: one subplot of centre-row cross-sections each."""
-    import matplotlib
+    """:func:`cross_sections_figure` written to *path* as PNG."""
+    from ..figures import save_png
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    save_png(cross_sections_figure(panels, pitch_um), path)
 
-    from ..paths import atomic_write
 
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), dpi=120, squeeze=False)
+def cross_sections_figure(panels, pitch_um: float):
+    """Centre-row cross-sections of PSFs over depth, one subplot per panel (Fig. 2).
+
+    Parameters
+    ----------
+    panels : list of (str, sequence of float, ndarray)
+        (title, depths in m, PSFs ``(D, h, w)``) per subplot.
+    pitch_um : float
+        Pixel pitch, for the x axis in um.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from ..figures import subplots
+
+    fig, axes = subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), dpi=120, squeeze=False)
     for ax, (title, depths, psfs) in zip(axes[0], panels):
         h, w = psfs.shape[-2:]
         x = (np.arange(w) - w // 2) * pitch_um
@@ -75,6 +89,4 @@ def plot_cross_sections(panels, path, pitch_um: float) -> None:
     axes[0][0].set_ylabel("PSF (centre row, sum-normalized)")
     axes[0][-1].legend(fontsize=6)
     fig.tight_layout()
-    with atomic_write(path, "wb") as fh:
-        fig.savefig(fh, format="png")
-    plt.close(fig)
+    return fig

@@ -68,6 +68,28 @@ def energy_warnings(spectra, outside, lost, window_px: int | None = None) -> lis
 
 @dataclass
 class PSFTable:
+    """Swept PSFs per channel and depth, with their provenance.
+
+    Parameters
+    ----------
+    psf : ndarray
+        ``(C, D, h, w)``: channel, depth, y, x; each entry's pixels the share of the light entering
+        the aperture that reaches them (the sum is 1 - energy outside the window). Centre pixel at
+        index ``w // 2``.
+    depth_m : ndarray
+        ``(D,)`` object distances, m (inf allowed).
+    channels : str
+        One letter per channel, e.g. ``"rgb"`` or ``"g"``.
+    attrs : dict
+        Provenance: ``pitch_um``, ``optic``, ``optic_hash``, ``design_toml``, ``sensor``,
+        ``sensor_range_mm``, ``settings``, ``spectra``, ``energy_outside`` (C, D), ...
+
+    Notes
+    -----
+    ``entry(depth_m)`` gives the ``(C, h, w)`` PSFs at the nearest tabulated depth (in dioptres),
+    each normalized to sum 1, or the depth average with no depth: what :func:`deconvolve` takes.
+    """
+
     psf: np.ndarray  # (C, D, h, w)
     depth_m: np.ndarray  # (D,)
     channels: str = "rgb"
@@ -175,12 +197,24 @@ def _json_default(o):
 
 
 def write_table(path: str | Path, table: PSFTable) -> None:
-    """Write a table as HDF5 that netCDF-4 readers understand (xarray ``engine="h5netcdf"``,
-    ncdump): ``psf(channel, depth, y, x)`` with dimension scales ``channel`` (letters), ``depth``
-    (m, inf allowed), ``y`` and ``x`` (um from the centre pixel; pixels where the pitch is unknown),
+    """Write a table as HDF5 that netCDF-4 readers understand (xarray ``engine="h5netcdf"``, ncdump).
+
+    ``psf(channel, depth, y, x)`` with dimension scales ``channel`` (letters), ``depth`` (m, inf
+    allowed), ``y`` and ``x`` (um from the centre pixel; pixels where the pitch is unknown),
     ``units`` on every variable, and as global attributes the format and its version, the table's
     content hash, the creation time and the provenance the table carries (design TOML, sensor,
-    spectra, PSF settings, code version)."""
+    spectra, PSF settings, code version). The file is replaced atomically.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.h5`` file to write.
+    table : PSFTable
+
+    Returns
+    -------
+    None
+    """
     import time
 
     import h5py
@@ -233,9 +267,19 @@ def _decoded(v):
 
 
 def read_table(path: str | Path) -> PSFTable:
-    """A table written by :func:`write_table` (format 2, or format 1 without the dimension
-    scales), its attributes decoded (lists and dicts, not JSON text). A table whose content no
-    longer matches its recorded hash (edited by another tool) is read with a warning."""
+    """A table written by :func:`write_table` (format 2, or format 1 without the dimension scales).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.h5`` file (``focalsweep psf`` or ``focalsweep capture psf``).
+
+    Returns
+    -------
+    PSFTable
+        Its attributes decoded (lists and dicts, not JSON text). A table whose content no longer
+        matches its recorded hash (edited by another tool) is read with a warning.
+    """
     import h5py
 
     path = Path(path)

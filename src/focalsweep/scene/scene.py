@@ -89,6 +89,37 @@ class Layer:
 
 @dataclass(frozen=True)
 class Scene:
+    """What to simulate (a scene TOML's content; :func:`load_scene`); only the stages it calls
+    for run (``Simulator.planned()`` lists them).
+
+    Parameters
+    ----------
+    image : str
+        ``"skimage:NAME"`` or an image file (relative to ``base_dir``).
+    rows : int, optional
+        Resize to this many rows.
+    channels : str
+        ``"rgb"`` or ``"mono"``.
+    lens : str
+        A design name or TOML (``"ideal"`` allowed).
+    spectrum, accuracy : str
+        As :func:`focalsweep.psf_table` (accuracy ``"fast"`` by default here).
+    window_px : int
+        PSF window of the blur, pixels; ``halo_window_px`` a wider one for the halo.
+    depth_m, depth_map, layers
+        Exactly one: one depth (m), a per-pixel depth map (``.npy``, m; binned into ``depth_bins``),
+        or ``[[layers]]`` (image, alpha, depth) composited with occlusion.
+    noise : Noise
+        ``kind`` none | gaussian (``sigma``) | poisson (``full_well_e``, ``read_noise_e``), ``seed``.
+    sensor : SensorSpec
+        ``name``, ``pixel_pitch_um``, ``cfa`` (a mosaic), ``bit_depth`` (quantized counts),
+        ``black_level``, ``saturation``.
+    sweep : SweepSpec
+        ``start_mm``, ``end_mm`` (sensor distances behind the lens), ``samples``, ``tilt_shift_px``.
+    base_dir : str
+        Folder that relative paths are taken from (the TOML's).
+    """
+
     image: str = "skimage:astronaut"
     rows: int | None = None
     channels: str = "rgb"
@@ -202,6 +233,16 @@ def _layer_depth(x: dict) -> dict:
 
 
 def load_scene(path: str | Path) -> Scene:
+    """A scene from its TOML file (the keys of :class:`Scene`; relative paths from its folder).
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    Scene
+    """
     path = Path(path)
     try:
         return scene_from_dict(tomllib.loads(path.read_text()), base_dir=str(path.parent))

@@ -102,6 +102,25 @@ class Solver:
             out = solver(img)
 
     ``deconvolve`` is ``Solver(...)(image)`` for a single image.
+
+    Parameters
+    ----------
+    psf : ndarray
+        ``(h, w)`` or ``(C, h, w)``, as :func:`deconvolve` takes it.
+    shape : tuple of int
+        The images' shape (with the channel axis).
+    channel_axis : int, optional
+        As :func:`deconvolve`.
+    params : SolverParams, optional
+    device : Device, optional
+    fft : str, optional
+
+    Attributes
+    ----------
+    images : int
+        Images solved so far.
+    choice : FFTChoice
+        The FFT backend and why (measured, cached, override).
     """
 
     def __init__(self, psf, shape, *, channel_axis: int | None = None, params: SolverParams | None = None,
@@ -150,6 +169,15 @@ class Solver:
         chans, out_dtype, restore = _as_channels(image, self.channel_axis)
         b, observed = self.grid.pad(chans)
         eng.load(b, observed)
+        history: list[dict] = []
+        if p.tol is not None or callback is not None:  # the relative change is measured anyway: keep it
+            user_callback = callback
+
+            def callback(k, res, elapsed):
+                history.append({"iteration": k + (done_tv if res.get("phase") == "cross" else 0), **res, "elapsed_s": elapsed})
+                if user_callback is not None:
+                    user_callback(k, res, elapsed)
+        done_tv = 0
         t0 = time.perf_counter()
         eng.configure(otf, alpha=p.mu, rho=p.rho_tv, use_refs=False, rho_v=p.rho_v)
         eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=p.rho_tv, tol=p.tol, check_every=p.check_every,
@@ -157,7 +185,7 @@ class Solver:
         if self.use_cross:
             eng.snapshot_reference()
             eng.configure(otf, alpha=p.alpha, rho=p.rho, use_refs=True, refresh=self._refresh, rho_v=p.rho_v)
-            done = eng.iterations_done
+            done = done_tv = eng.iterations_done
             eng.run(p.iterations_cross, beta=p.beta, gamma=p.gamma, rho=p.rho, tol=p.tol,
                     check_every=p.check_every, callback=callback, phase="cross", t0=t0,
                     progress=None if progress is None else (lambda k: progress(done + k)))
@@ -171,6 +199,8 @@ class Solver:
                 boundary=p.boundary, reference=p.reference if self.use_cross else "none",
                 iterations=eng.iterations_done, solve_s=t_solve, params={k: v for k, v in p.__dict__.items()},
             )
+            if history:
+                info["convergence"] = history  # iteration (both phases counted), phase, rel_change, elapsed_s
         if not np.isfinite(out).all():
             raise InputError(
                 "the solve produced non-finite values; this is a bug or an extreme parameter set — "
@@ -199,11 +229,37 @@ def deconvolve(
     Eq. 4 (TV) per channel, then for several channels Eq. 5 with the Eq. 4 results as
     references (``reference``: "all" — every other channel, the novem-focal case; "g" — green for
     red and blue, the tri-focal case; "none"; "refresh" — references follow the current estimates).
-    Returns an array of the input's shape; float types are preserved.
-    ``callback(iteration, residuals, elapsed_s)`` is called every ``check_every`` iterations (the
-    relative change costs two reductions, so it is computed only with a callback or ``tol``);
-    ``progress(k)`` every iteration, for free. A dict passed as ``info`` is filled with what ran
-    (device, FFT backend, padded size, timings). For many images of one shape use :class:`Solver`.
+    For many images of one shape use :class:`Solver`.
+
+    Parameters
+    ----------
+    image : ndarray
+        ``H x W`` or with a channel axis (``channel_axis``), float in [0, 1].
+    psf : ndarray
+        ``(h, w)`` for every channel or ``(C, h, w)`` one per channel (a table's ``entry(depth)``).
+    channel_axis : int, optional
+        The image's channel axis (-1 for ``H x W x C``), as in scikit-image; None: a 2D image.
+    params : SolverParams, optional
+        All solver settings; keyword ``**overrides`` (``mu``, ``gamma``, ``reference``,
+        ``iterations_tv``, ``iterations_cross``, ``boundary``, ``tol``...) replace single fields.
+    device : Device, optional
+        Default: :func:`select_device`.
+    fft : str, optional
+        Force an FFT backend (host, vkfft, reikna); default measured per device and shape.
+    callback : callable, optional
+        ``callback(iteration, residuals, elapsed_s)`` every ``check_every`` iterations (the relative
+        change costs two reductions, so it is computed only with a callback or ``tol``).
+    info : dict, optional
+        Filled with what ran: device, FFT backend, padded size, iterations, timings, and with
+        ``tol`` or a callback the ``convergence`` history.
+    progress : callable, optional
+        ``progress(k)`` every iteration, for free.
+
+    Returns
+    -------
+    ndarray
+        The reconstruction, the input's shape; float types are preserved (clipped to [0, 1] unless
+        ``clip=False``).
     """
     p = _resolve(params, overrides)
     chans, _, _ = _as_channels(image, channel_axis)  # checks the image before any device work

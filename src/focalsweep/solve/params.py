@@ -16,6 +16,37 @@ CHANNEL_NAMES = {"r": 0, "red": 0, "g": 1, "green": 1, "b": 2, "blue": 2}
 
 @dataclass(frozen=True)
 class SolverParams:
+    """The solver's settings (Eq. 4 and Eq. 5 weights, iterations, boundary model); ``resolved()``
+    fills the defaults and checks every value.
+
+    Parameters
+    ----------
+    mu : float
+        Eq. 4 data weight (8000 for noise sigma = 0.005 on [0, 1] images).
+    rho_tv : float, optional
+        Eq. 4 (TV) splitting weight; default mu / 30 (formerly ``lam``).
+    alpha, beta, gamma : float
+        Eq. 5 data, TV and cross-channel weights (alpha default mu).
+    rho : float, optional
+        Eq. 5 penalty; default alpha / 30.
+    iterations_tv, iterations_cross : int
+        Iterations of each phase.
+    tol : float, optional
+        Stop a phase when the relative change falls below it (checked every ``check_every``).
+    isotropic : bool
+        Isotropic (True) or anisotropic TV.
+    reference : str or int
+        Cross-channel references: ``"all"``, ``"g"`` (or r / b / an index), ``"refresh"``, ``"none"``.
+    cross : bool
+        Run Eq. 5 after Eq. 4.
+    boundary : str
+        ``"unknown"`` (Almeida-Figueiredo: the image continues beyond its edges) or ``"mirror"``.
+    rho_v : float, optional
+        Unknown-boundary slack penalty; default alpha / 30.
+    taper, clip : bool
+        Taper the mirror padding; clip the result to [0, 1].
+    """
+
     mu: float = 8000.0  # Eq. 4 data weight
     rho_tv: float | None = None  # Eq. 4 (TV only) splitting weight; default mu / 30 (formerly lam)
     alpha: float | None = None  # Eq. 5 data weight; default mu

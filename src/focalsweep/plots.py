@@ -1,0 +1,269 @@
+"""Figures, as library functions that return a :class:`matplotlib.figure.Figure` (no pyplot, no
+backend switched: figures.py) and as ``focalsweep plot KIND FILE``.
+
+==========================  ===================================================================
+``sweep_plan(plan)``        Fig. 1: focused image distance vs object distance, the sweep band
+``psf_grid(table)``         channel x depth grid of a table's PSFs (sqrt scale, um axes)
+``mtf_vs_depth(table)``     per channel, the MTF at a few frequencies against object distance
+``psf_cross_sections(..)``  Fig. 2: centre-row cross-sections over depth, per panel
+``sweep_log(manifest)``     a captured sweep: position and speed against time, exposure window
+``measured_vs_simulated``   a measured PSF table against a simulated one, per channel
+``convergence(history)``    the solver's relative change per iteration (Eq. 4, then Eq. 5)
+==========================  ===================================================================
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError
+from .figures import subplots
+from .optics.thinlens import sweep_plan_figure as sweep_plan
+from .psf.metrics import cross_sections_figure as psf_cross_sections
+from .psf.metrics import depth_variation, mtf_radial
+
+__all__ = ["sweep_plan", "psf_grid", "mtf_vs_depth", "psf_cross_sections", "sweep_log", "measured_vs_simulated",
+           "convergence", "KINDS"]
+
+
+def _table(table):
+    from .psf.table import PSFTable, read_table
+
+    return table if isinstance(table, PSFTable) else read_table(table)
+
+
+def _depth_label(d: float) -> str:
+    return "∞" if math.isinf(d) else f"{d:g} m"
+
+
+def psf_grid(table, *, gamma: float = 0.5):
+    """A table's PSFs as a channel x depth grid of images.
+
+    Parameters
+    ----------
+    table : PSFTable or path
+        A table (``psf[channel, depth, y, x]``) or its HDF5 file.
+    gamma : float
+        Display exponent (0.5: square root, which shows the halo beside the core).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    t = _table(table)
+    C, D, h, w = t.psf.shape
+    pitch = t.attrs.get("pitch_um")
+    ext = None
+    if pitch:
+        ext = [(-(w // 2) - 0.5) * pitch, (w - w // 2 - 0.5) * pitch, (h - h // 2 - 0.5) * pitch, (-(h // 2) - 0.5) * pitch]
+    fig, axes = subplots(C, D, figsize=(1.9 * D + 0.6, 1.9 * C + 0.6), dpi=110, squeeze=False)
+    cmaps = {"r": "Reds", "g": "Greens", "b": "Blues"}
+    for c in range(C):
+        for k in range(D):
+            p = t.psf[c, k]
+            ax = axes[c][k]
+            ax.imshow((p / max(p.max(), 1e-300)) ** gamma, cmap=cmaps.get(t.channels[c], "gray"), extent=ext,
+                      interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if c == 0:
+                ax.set_title(_depth_label(float(t.depth_m[k])), fontsize=8)
+            if k == 0:
+                ax.set_ylabel(t.channels[c], fontsize=9)
+    span = f"{w * pitch:.0f} um" if pitch else f"{w} px"
+    fig.suptitle(f"{t.attrs.get('optic', 'PSF table')}: {C} channel(s) x {D} depth(s), window {span} "
+                 f"(intensity^{gamma:g})", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def mtf_vs_depth(table, *, freqs=(0.05, 0.1, 0.2, 0.3)):
+    """The radially averaged MTF at a few spatial frequencies against object distance, per channel
+    (the depth invariance the sweep buys, seen as contrast).
+
+    Parameters
+    ----------
+    table : PSFTable or path
+    freqs : sequence of float
+        Frequencies in cycles per pixel (0-0.5).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    t = _table(table)
+    C, D = t.psf.shape[:2]
+    inv = np.array([0.0 if math.isinf(d) else 1.0 / d for d in t.depth_m])  # dioptres: defocus is linear in 1/u
+    fig, axes = subplots(1, C, figsize=(3.6 * C + 0.4, 3.2), dpi=110, squeeze=False)
+    for c in range(C):
+        ax = axes[0][c]
+        curves = []
+        for k in range(D):
+            f, m = mtf_radial(t.psf[c, k])
+            curves.append(np.interp(freqs, f, m))
+        curves = np.array(curves)  # (D, F)
+        order = np.argsort(inv)
+        for j, fq in enumerate(freqs):
+            ax.plot(inv[order], curves[order, j], "o-", ms=3, lw=1.2, label=f"{fq:g} cyc/px")
+        ax.set_xlabel("1 / object distance [1/m]")
+        ax.set_ylim(0, 1.02)
+        ax.set_title(f"{t.channels[c]}: depth variation {depth_variation(t.psf[c]):.3f}", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("MTF")
+    axes[0][-1].legend(fontsize=7)
+    fig.suptitle(f"{t.attrs.get('optic', 'PSF table')}: MTF against depth", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def sweep_log(manifest):
+    """A captured sweep: stage position and speed against time, the exposure window shaded.
+
+    Parameters
+    ----------
+    manifest : dict or path
+        A frame manifest (``NAME.json`` of a capture run, with its ``NAME.polls.csv``), or the dict
+        :func:`focalsweep.capture.store.read_frame_manifest` gives.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from .capture.store import read_frame_manifest
+
+    m = manifest if isinstance(manifest, dict) else read_frame_manifest(Path(manifest))
+    log = m.get("sweep_log") or {}
+    polls = log.get("polls") or []
+    if len(polls) < 2:
+        raise ConfigError("this manifest holds no sweep log (fewer than two position polls): pass a frame manifest "
+                          "written by `focalsweep capture`.")
+    t = np.array([p["t"] for p in polls], dtype=float)
+    x = np.array([p["pos_mm"] for p in polls], dtype=float)
+    t0 = t[0]
+    v = np.gradient(x, t)
+    fig, (ax1, ax2) = subplots(2, 1, figsize=(6.4, 4.8), dpi=110, sharex=True)
+    win = log.get("window_host_s")
+    for ax in (ax1, ax2):
+        if win:
+            ax.axvspan(win[0] - t0, win[1] - t0, color="tab:orange", alpha=0.2, label="exposure")
+        ax.grid(alpha=0.3)
+    ax1.plot(t - t0, x, ".-", ms=2, lw=0.8)
+    ax1.set_ylabel("stage position [mm]")
+    ax2.plot(t - t0, v, ".-", ms=2, lw=0.8, color="tab:green")
+    cmd = (log.get("commanded") or {}).get("velocity_mm_s")
+    if cmd:
+        ax2.axhline(cmd, color="k", ls=":", lw=0.8, label=f"commanded {cmd:g} mm/s")
+    ax2.set_ylabel("speed [mm/s]")
+    ax2.set_xlabel("time [s]")
+    ax2.legend(fontsize=7)
+    a = log.get("achieved") or {}
+    title = f"sweep: gating {log.get('gating', '?')}, {len(polls)} polls"
+    if a.get("speed_error") is not None:
+        title += f", speed error {a['speed_error']:+.2%}, non-uniformity {a.get('nonuniformity', 0):.2%}"
+    ax1.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def measured_vs_simulated(measured, simulated, *, depth_m: float | None = None):
+    """A measured PSF table against a simulated one: per channel the two PSFs (normalized) and
+    their centre rows, at the measured depth nearest *depth_m* (default: the first).
+
+    Parameters
+    ----------
+    measured, simulated : PSFTable or path
+        E.g. from ``focalsweep capture psf`` and ``focalsweep psf``; their windows are centre-cropped
+        to the smaller of the two.
+    depth_m : float, optional
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    a, b = _table(measured), _table(simulated)
+    common = [c for c in a.channels if c in b.channels]
+    if not common:
+        raise ConfigError(f"the tables share no channel ({a.channels!r} vs {b.channels!r}).")
+    d = float(a.depth_m[0]) if depth_m is None else float(depth_m)
+    pa, pb = a.entry(d), b.entry(d)
+    w = min(pa.shape[-1], pb.shape[-1])
+
+    def crop(p):
+        o = p.shape[-1] // 2 - w // 2
+        q = p[..., o:o + w, o:o + w]
+        return q / q.sum(axis=(-2, -1), keepdims=True)
+
+    pa, pb = crop(pa), crop(pb)
+    fig, axes = subplots(len(common), 3, figsize=(9, 2.8 * len(common)), dpi=110, squeeze=False)
+    pitch = a.attrs.get("pitch_um") or b.attrs.get("pitch_um")
+    xs = (np.arange(w) - w // 2) * (pitch or 1.0)
+    for r, ch in enumerate(common):
+        ma, mb = pa[a.channels.index(ch)], pb[b.channels.index(ch)]
+        err = float(np.linalg.norm(ma - mb) / np.linalg.norm(mb))
+        top = max(ma.max(), mb.max())
+        for j, (p, name) in enumerate(((ma, "measured"), (mb, "simulated"))):
+            axes[r][j].imshow(np.sqrt(p / top), cmap="magma", interpolation="nearest")
+            axes[r][j].set_title(f"{ch}: {name}", fontsize=8)
+            axes[r][j].set_xticks([])
+            axes[r][j].set_yticks([])
+        ax = axes[r][2]
+        ax.plot(xs, ma[w // 2], label="measured")
+        ax.plot(xs, mb[w // 2], "--", label="simulated")
+        ax.set_title(f"centre row; relative L2 difference {err:.3f}", fontsize=8)
+        ax.set_xlabel("x [um]" if pitch else "x [px]")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"measured vs simulated PSF at {_depth_label(d)}", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def convergence(history):
+    """The solver's relative change per iteration, Eq. 4 (TV) then Eq. 5 (cross-channel).
+
+    Parameters
+    ----------
+    history : list of dict, or path
+        Records with ``iteration``, ``phase`` and ``rel_change`` — a solve's ``info["convergence"]``
+        (kept when ``tol`` or a callback is given), or a reconstruction's JSON sidecar holding it
+        (``focalsweep reconstruct --tol T``).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    import json
+
+    if isinstance(history, (str, Path)):
+        path = Path(history)
+        try:
+            history = json.loads(path.read_text()).get("convergence")
+        except (OSError, ValueError, AttributeError) as exc:
+            raise ConfigError(f"cannot read {path} as a reconstruction's JSON sidecar ({exc}).") from None
+        if not history:
+            raise ConfigError(f"{path} holds no convergence record: the relative change is measured only with a "
+                              "stopping tolerance; reconstruct with --tol (e.g. --tol 1e-4).")
+    fig, ax = subplots(figsize=(6, 3.6), dpi=110)
+    for phase, style in (("tv", "o-"), ("cross", "s-")):
+        pts = [(h["iteration"], h["rel_change"]) for h in history if h.get("phase") == phase]
+        if pts:
+            it, rc = zip(*pts)
+            ax.semilogy(it, rc, style, ms=3, label={"tv": "Eq. 4 (TV)", "cross": "Eq. 5 (TV + cross-channel)"}[phase])
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("relative change")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+# what `focalsweep plot KIND FILE [FILE2]` draws from which file(s)
+KINDS = {
+    "psf-grid": (psf_grid, "a PSF table (.h5)"),
+    "mtf": (mtf_vs_depth, "a PSF table (.h5)"),
+    "sweep-log": (sweep_log, "a capture frame manifest (NAME.json)"),
+    "measured-vs-simulated": (measured_vs_simulated, "a measured table and a simulated table (.h5, two files)"),
+    "convergence": (convergence, "a reconstruction's JSON sidecar (made with --tol)"),
+}
