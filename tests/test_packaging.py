@@ -144,3 +144,39 @@ def test_license_citation_and_python_requirement():
     paper = cff["preferred-citation"]
     assert paper["title"] == "Focal Sweep Imaging with Multi-focal Diffractive Optics" and paper["year"] == 2018
     assert [a["family-names"] for a in paper["authors"]] == ["Peng", "Dun", "Sun", "Heide", "Heidrich"]
+
+
+# import name -> distribution name, where they differ
+DISTRIBUTIONS = {"skimage": "scikit-image", "serial": "pyserial", "png": "pypng", "gi": "PyGObject", "tomli_w": "tomli-w",
+                 "yaml": "pyyaml"}
+
+
+def test_every_imported_package_is_declared():
+    """Each third-party package src/ imports is a dependency or in an extra of pyproject.toml."""
+    import ast
+    import tomllib
+
+    meta = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    declared = {re.split(r"[<>=~!; \[]", d, maxsplit=1)[0].lower()
+                for d in meta["dependencies"] + [x for v in meta["optional-dependencies"].values() for x in v]}
+    stdlib = set(sys.stdlib_module_names) | {"focalsweep"}
+    found = set()
+    for path in (REPO / "src" / "focalsweep").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module.split(".")[0])
+    missing = sorted(m for m in found - stdlib if DISTRIBUTIONS.get(m, m).lower() not in declared)
+    assert not missing, f"imported but not declared in pyproject.toml: {missing}"
+
+
+def test_types_check():
+    """mypy over src/ (settings in pyproject.toml: [tool.mypy])."""
+    import shutil
+
+    mypy = shutil.which("mypy", path=str(Path(sys.executable).parent)) or shutil.which("mypy")
+    if mypy is None:
+        pytest.skip("mypy is not installed (pip install -e '.[test]' installs it)")
+    r = subprocess.run([mypy, "--no-incremental"], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -27,6 +27,7 @@ import platform
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,7 +35,7 @@ from . import __version__
 from .timing import measure
 from .workloads import solve_workload
 
-SIZES = {
+SIZES: dict[str, dict[str, Any]] = {
     "S": {"fft": [(256, 256)], "pupil": 256, "window": 32, "image": (128, 160), "iters": (10, 10)},
     "M": {"fft": [(1024, 1024), (3, 1080, 1440)], "pupil": 512, "window": 64, "image": (512, 640), "iters": (25, 25)},
     "L": {"fft": [(1024, 1024), (1036, 1384), (3, 1080, 1440)], "pupil": 1024, "window": 64, "image": (1036, 1384), "iters": (50, 50)},
@@ -281,7 +282,7 @@ def environment() -> dict:
 def run_bench(devices, workloads, size: str, repeat: int, progress=None) -> dict:
     """Runs every workload on every device; a failing device is recorded with its reason and the
     run goes on; Ctrl-C stops and returns what has finished (marked interrupted)."""
-    result = {"schema_version": SCHEMA_VERSION, "environment": environment(), "size": size, "repeat": repeat,
+    result: dict[str, Any] = {"schema_version": SCHEMA_VERSION, "environment": environment(), "size": size, "repeat": repeat,
               "workloads": list(workloads), "devices": [], "interrupted": False}
     try:
         for label, make in devices:
@@ -416,7 +417,7 @@ def side_by_side(result: dict) -> list[str]:
         tot = {d["label"]: sum(t[(d["label"], wl, n)] for n in names) for d in devs
                if all((d["label"], wl, n) in t for n in names)}
         if len(tot) >= 2:
-            order = sorted(tot, key=tot.get)
+            order = sorted(tot, key=lambda k: tot[k])
             L.append(f"- fastest device for {wl}: **{order[0]}** ({tot[order[0]]:.3f} s over its {len(names)} cases; "
                      f"next {order[1]} {tot[order[1]] / tot[order[0]]:.2f}x slower)")
     return L + [""]

@@ -8,17 +8,56 @@ from __future__ import annotations
 from enum import StrEnum
 
 
-def _choice(name: str, values) -> type[StrEnum]:
-    return StrEnum(name, [(str(v), str(v)) for v in values])  # type: ignore[return-value]
+class FFTName(StrEnum):  # fft.BACKENDS
+    host = "host"
+    vkfft = "vkfft"
+    reikna = "reikna"
 
 
-FFTName = _choice("FFTName", ("host", "vkfft", "reikna"))  # fft.BACKENDS
-Precision = _choice("Precision", ("float32", "float64"))
-Accuracy = _choice("Accuracy", ("fast", "default", "high"))  # psf.settings.PRESETS
-Sensor = _choice("Sensor", ("gs3", "synthetic"))  # optics.sensor.SENSORS
-Channels = _choice("Channels", ("rgb", "mono"))
-Spectrum = _choice("Spectrum", ("narrowband", "broadband"))
-PSFMethod = _choice("PSFMethod", ("auto", "radial", "2d"))
-Transform = _choice("Transform", ("auto", "mft", "fft"))
-Boundary = _choice("Boundary", ("unknown", "mirror"))
-Gating = _choice("Gating", ("auto", "trigger", "software"))
+class Precision(StrEnum):
+    float32 = "float32"
+    float64 = "float64"
+
+
+class Accuracy(StrEnum):  # psf.settings.PRESETS
+    fast = "fast"
+    default = "default"
+    high = "high"
+
+
+class Sensor(StrEnum):  # optics.sensor.SENSORS
+    gs3 = "gs3"
+    synthetic = "synthetic"
+
+
+class Channels(StrEnum):
+    rgb = "rgb"
+    mono = "mono"
+
+
+class Spectrum(StrEnum):
+    narrowband = "narrowband"
+    broadband = "broadband"
+
+
+class PSFMethod(StrEnum):
+    auto = "auto"
+    radial = "radial"
+    two_d = "2d"
+
+
+class Transform(StrEnum):
+    auto = "auto"
+    mft = "mft"
+    fft = "fft"
+
+
+class Boundary(StrEnum):
+    unknown = "unknown"
+    mirror = "mirror"
+
+
+class Gating(StrEnum):
+    auto = "auto"
+    trigger = "trigger"
+    software = "software"

@@ -8,6 +8,7 @@ import logging
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Optional
 
@@ -569,7 +570,7 @@ def reconstruct(
             from .cluster import client_for, reconstruct_batch
 
             client = client_for(scheduler)
-            run = functools.partial(reconstruct_batch, client=client)
+            run: Callable[..., list] = functools.partial(reconstruct_batch, client=client)
         else:
             _measure_default(device)
             run = run_batch
@@ -635,7 +636,7 @@ def bench(
         devs = [(p, (lambda p=p: select_device(p))) for p in device]
     else:
         _measure_default(None)
-        devs = [("default", lambda: select_device())]
+        devs = [("default", select_device)]
     with console.status("benchmark") as status:
         result = run_bench(devs, wls, size, repeat, progress=lambda lab, w: status.update(f"{lab}: {w}"))
     paths = write_report(result, out)

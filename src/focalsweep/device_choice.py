@@ -69,7 +69,7 @@ def fastest(candidates, *, measure) -> tuple[object, dict]:
                         type(exc).__name__, exc)
     if not times:
         return candidates[0], {"key": infos[0].key, "label": infos[0].label, "seconds": {}, "source": "unmeasured"}
-    label = min(times, key=times.get)
+    label = min(times, key=lambda k: times[k])
     chosen = next(c for c in candidates if c[1].label == label)
     rec = {"key": chosen[1].key, "label": label, "seconds": times, "workload": WORKLOAD, "date": time.strftime("%Y-%m-%d")}
     cache[key] = rec

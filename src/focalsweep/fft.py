@@ -238,7 +238,7 @@ class HostFFT(FFTBackend):
 
 
 # --------------------------------------------------------------------------------------------
-class _ComplexToRealMixin:
+class _ComplexToRealMixin(FFTBackend):
     """Real transforms built from complex ones with the helpers in kernels/fft.cl."""
 
     def _k(self, dtype, name):
@@ -548,14 +548,14 @@ def choose_backend(
         skipped["reikna"] = "a CPU device, where the host FFT shares its memory"
         usable = [n for n in usable if n != "reikna"]
     for name in usable:
-        tshape = shape[:-2] + fast_shape(shape[-2:], name) if pad else shape
+        tshape = shape[:-2] + fast_shape((shape[-2], shape[-1]), name) if pad else shape
         try:
             times[name] = time_backend(get_backend(device, name), tshape, dtype)
         except Exception as exc:  # a backend that fails is reported, not hidden
             log.warning("FFT backend %s failed on %s: %s", name, device.info.label, exc)
     if not times:
         raise FFTError(f"no FFT backend ran on {device.info.label!r}; see the warnings above.")
-    best = min(times, key=times.get)
+    best = min(times, key=lambda k: times[k])
     _store_cache(key, {"backend": best, "times_ms": times, "device": device.info.label})
     choice = FFTChoice(get_backend(device, best), "measured", times, shape, dtype.name, pad, skipped)
     log.info("FFT backend: %s", choice.describe())

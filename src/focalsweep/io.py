@@ -243,7 +243,8 @@ def raw_tiff_tags(meta: dict) -> dict:
     the CFA (TIFF/EP CFARepeatPatternDim 33421 + CFAPattern 33422), the black and white levels
     (DNG BlackLevel 50714, WhiteLevel 50717) and the pixel pitch (X/YResolution in pixels per cm,
     which Fiji and napari's readers show as the pixel size)."""
-    tags, kw = [], {}
+    tags: list[tuple] = []
+    kw: dict = {}
     cfa = meta.get("cfa")
     if isinstance(cfa, str) and len(cfa) == 4 and set(cfa) <= set(CFA_CODES):
         tags += [(33421, "H", 2, (2, 2), True), (33422, "B", 4, tuple(CFA_CODES[c] for c in cfa), True)]

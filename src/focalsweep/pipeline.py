@@ -141,7 +141,7 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     auto = isinstance(window_px, str) and window_px.strip().lower() == "auto"
     if isinstance(window_px, str) and not auto:
         raise ConfigError(f"window_px must be a whole number of pixels or 'auto', got {window_px!r}.")
-    b = table_builder(design, sensor_range_mm, window_px=max_window_px if auto else window_px, **kw)
+    b = table_builder(design, sensor_range_mm, window_px=max_window_px if auto else int(window_px), **kw)
     if info is not None:
         info["builder"] = b
     table = b.table(_depths(depths_m), progress=progress, batch=batch)

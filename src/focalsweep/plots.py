@@ -15,6 +15,7 @@ backend switched: figures.py) and as ``focalsweep plot KIND FILE``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -260,7 +261,7 @@ def convergence(history):
 
 
 # what `focalsweep plot KIND FILE [FILE2]` draws from which file(s)
-KINDS = {
+KINDS: dict[str, tuple[Callable, str]] = {
     "psf-grid": (psf_grid, "a PSF table (.h5)"),
     "mtf": (mtf_vs_depth, "a PSF table (.h5)"),
     "sweep-log": (sweep_log, "a capture frame manifest (NAME.json)"),

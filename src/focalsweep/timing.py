@@ -8,6 +8,7 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 
 def stats(times: list[float]) -> dict:
@@ -17,7 +18,7 @@ def stats(times: list[float]) -> dict:
             "spread": (max(times) - min(times)) / med if med > 0 else 0.0}
 
 
-def measure(f: Callable, repeat: int = 3, *, warmup: bool = True, budget_s: float | None = None) -> tuple[object, dict]:
+def measure(f: Callable, repeat: int = 3, *, warmup: bool = True, budget_s: float | None = None) -> tuple[Any, dict]:
     """(the last result of ``f()``, ``stats`` of ``repeat`` timed calls), after one untimed call
     unless ``warmup`` is False (for work that is itself long and has nothing to warm). With
     ``budget_s``, stops early (after at least one timed call) once that many seconds are spent."""

@@ -21,6 +21,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -105,10 +106,10 @@ class AravisCamera(Camera):
         except Exception as exc:  # GLib.Error
             raise CameraError(f"no camera {name!r} through Aravis ({exc}); `arv-tool-0.8` lists the cameras.") from None
         self.name = f"aravis:{name}"
-        self.stream = None
-        self.mode = None
+        self.stream: Any = None  # an Aravis stream, once configured
+        self.mode: str | None = None
         self.hardware_trigger = True  # Line0; whether it is wired to the stage is the user's to say (--gating trigger)
-        self._sent = None
+        self._sent: float | None = None
 
     def configure(self, exposure_ms: float, trigger: str) -> dict:
         cam = self.cam
@@ -213,9 +214,9 @@ class FileCamera(Camera):
             raise CameraError(f"files camera: no frames ({', '.join(self.SUFFIXES)}) in {self.folder}.")
         self.name = f"files:{self.folder}"
         self.k = 0
-        self.mode = None
-        self.exposure_ms = None
-        self._trig = None
+        self.mode: str | None = None
+        self.exposure_ms: float | None = None
+        self._trig: float | None = None
 
     def configure(self, exposure_ms: float, trigger: str) -> dict:
         self.exposure_ms, self.mode = exposure_ms, trigger

@@ -21,6 +21,8 @@ from ..errors import ConfigError
 from ..renames import old_option
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from .camera import Camera
 
 capture_app = typer.Typer(help="Sweep captures and PSF calibration on a stage and a camera.", no_args_is_help=True)
@@ -56,8 +58,9 @@ class Rig:
         if camera.split(":", 1)[0].partition("@")[0] == "sim":
             from ..psf.optic import resolve_optic
 
+            sim = self.sim
             kw = dict(optic=resolve_optic(lens), depth_m=depth_m, sensor_mm_at_start=sensor_mm, stage_mm_at_start=self.start_mm,
-                      tilt_deg=tilt_deg, edges=(lambda: self.sim.trigger_edges) if self.sim else None,
+                      tilt_deg=tilt_deg, edges=(lambda: sim.trigger_edges) if sim is not None else None,
                       scene_rows=scene_rows, window_px=window_px, seed=seed)
         self.camera = open_camera(camera, **kw)
 
@@ -77,11 +80,11 @@ def open_camera(spec: str, **sim_kw) -> Camera:
         arg, _, fmt2 = arg.partition("@")
         if fmt or fmt2:
             sim_kw["pixel_format"] = fmt or fmt2
-        scene = arg or "point"
+        scene: str | np.ndarray = arg or "point"
         if scene != "point":
             from ..scene.scene import load_image
 
-            scene = load_image(scene, ".", rows=sim_kw.pop("scene_rows", 96))
+            scene = load_image(arg, ".", rows=sim_kw.pop("scene_rows", 96))
         else:
             sim_kw.pop("scene_rows", None)
         from ..scene.camera import SimulatedCamera
@@ -302,7 +305,7 @@ def psf(
         if pitch is None:
             console.print("[yellow]note:[/yellow] the frames record no pixel pitch: the table's x / y axes are in pixels; "
                           "pass --pitch-um to record it.")
-        table = table_from_measurements(psfs, list(depth_m), infos, channels, srcs, pitch_um=pitch)
+        table = table_from_measurements(psfs, list(depth_m), infos, channels or "g", srcs, pitch_um=pitch)
         write_table(out, table)
         console.print(f"wrote {out}: psf{list(table.psf.shape)} (measured)")
         summary.update(out=str(out), shape=list(table.psf.shape), channels=table.channels, depths_m=list(table.depth_m),

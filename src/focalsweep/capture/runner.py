@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -72,7 +73,7 @@ def analyse_window(polls: list[dict], t_open: float, t_close: float, v_cmd: floa
     t = np.array([p["t"] for p in polls])
     x = np.array([p["pos_mm"] for p in polls])
     inside = (t >= t_open) & (t <= t_close)
-    out = {"polls_in_window": int(inside.sum())}
+    out: dict[str, Any] = {"polls_in_window": int(inside.sum())}
     if inside.sum() < 4:
         out.update(speed_mm_s=None, speed_error=None, nonuniformity=None, travel_mm=None)
         return out
@@ -297,7 +298,7 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
         stage.arm_position_trigger(plan.start_mm)
     stage.set_speed_mm_s(plan.velocity_mm_s)
     polls: list[dict] = []
-    record = {"plan": plan.as_dict(), "gating": gating, "polls": polls, "commanded": {
+    record: dict[str, Any] = {"plan": plan.as_dict(), "gating": gating, "polls": polls, "commanded": {
         "velocity_mm_s": plan.velocity_mm_s, "accel_mm_s2": accel, "window_mm": [plan.start_mm, plan.end_mm],
         "exposure_ms": s.exposure_ms}}
     state["moving"] = True
@@ -343,7 +344,7 @@ def _close_sweep(stage, store, entry: dict, out: _Outcome, frame, saved: dict, s
     if failed:
         store.run.setdefault("stage_cleanup_failed", []).extend(failed)
     if out.interrupted is not None:
-        store.finish("aborted", aborted + f"; the stage was {'not ' if failed else ''}stopped and its settings "
+        store.finish("aborted", (aborted or "interrupted") + f"; the stage was {'not ' if failed else ''}stopped and its settings "
                      f"{'not ' if failed else ''}restored")
         raise out.interrupted
     if disconnected is not None:

@@ -22,7 +22,9 @@ import os
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from .zaber import ACCEL_FACTOR, SPEED_FACTOR, format_alert, format_reply, parse_command
 
@@ -115,7 +117,7 @@ SIMULATOR_DEVICE_ID = 99001  # the simulator's own device.id (not a Zaber produc
 
 @dataclass
 class StageModel:
-    clock: object = field(default_factory=lambda: time.monotonic)
+    clock: Callable[[], float] = field(default_factory=lambda: time.monotonic)
     full_step_um: float = 3.048  # a 0.6096 mm lead screw at 200 steps per turn
     resolution: int = 64  # microsteps per full step (the `resolution` setting)
     limit_min: int = 0
@@ -226,7 +228,7 @@ class ZaberSimulator:
         self.device_id = device_id
         self.peripheral_id = peripheral_id  # None: an integrated device (get peripheral.id is rejected)
         self.trigger_edges: list[tuple[float, int]] = []  # (clock time, position) when a trigger fired
-        self.trigger = {"when": None, "action": None, "count": 0}  # trigger 1
+        self.trigger: dict[str, Any] = {"when": None, "action": None, "count": 0}  # trigger 1
         self._trigger_checked = None
         self.moves = 0  # motion commands received
         self.pending: tuple[float, str] | None = None  # (clock time, kind) of a scheduled mid-move fault

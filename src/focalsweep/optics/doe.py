@@ -553,7 +553,7 @@ def single_fresnel(focal_length_mm: float = 50.0, wavelength_nm: float = 550.0, 
     return LensDesign(name="fresnel", foci=(Focus(focal_length_mm, wavelength_nm),), **kw)
 
 
-BUILTIN = {"tri-focal": tri_focal, "novem-focal": novem_focal, "fresnel": single_fresnel}
+BUILTIN: dict[str, Callable[[], LensDesign]] = {"tri-focal": tri_focal, "novem-focal": novem_focal, "fresnel": single_fresnel}
 
 
 def resolve_design(spec: str) -> LensDesign:

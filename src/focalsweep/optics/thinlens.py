@@ -204,6 +204,7 @@ def plan_sweep(
         df = float(delta_f_mm)
         if df < 0:
             raise ConfigError(f"the focal span Δf must be >= 0, got {df} mm.")
+    fls: tuple[float, ...]
     if n == 1:
         fls = (f,)
     else:

@@ -54,6 +54,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -98,7 +99,7 @@ class PSFEngine:
         self._pupils = None  # propagate.Pupils, on first 2D use
         self._pupil_cache: dict = {}  # (wavelength, d_ref) -> device pupil, per-pair entries only
         self._gemm = None
-        self._radial_grid = None
+        self._radial_grid: RadialGrid | None = None
         self.transforms_used: dict[float, str] = {}  # wavelength -> transform of the last 2D walk
         self.gridded: dict[int, int] = {}  # pixel nodes -> coarse samples per side, where the last 2D walk gridded
         self.notes: list[str] = []  # sampling warnings so far
@@ -299,6 +300,7 @@ class PSFEngine:
             if n not in per_count:
                 g, _ = pixel_rule(n)
                 xf = (((np.arange(M + 2 * pad) - pad - M // 2)[:, None] + 0.5 * g[None, :]) * p).ravel()
+                mft: Any
                 if s.grid and GriddedDFT.worth_it(N, len(xf), lamd_min, float(np.abs(xf).max()), delta, grid_tol):
                     mft = GriddedDFT(dev, xi, xf, pad, self._gemm_provider(), lamd_min, grid_tol)
                     self.gridded[n] = mft.Mc

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import Any
 
 import numpy as np
 import pyopencl.array as cla
@@ -86,10 +87,10 @@ def choose_transform(settings, aperture_radius_mm, lam_nm, d_mm, pitch_um, windo
         raise ConfigError(f"transform must be auto, mft or fft, got {settings.transform!r}.")
     if settings.tolerance < FFT_PATH_ERROR:  # accuracy first: the FFT path misses this tolerance
         return "mft", est
-    return min(est, key=est.get), est
+    return min(est, key=lambda k: est[k]), est
 
 
-RATE_PROBE = {"gemm": (512, 512, 256), "fft": 512}  # (M, K, N) complex product; N x N complex FFT
+RATE_PROBE: dict[str, Any] = {"gemm": (512, 512, 256), "fft": 512}  # (M, K, N) complex product; N x N complex FFT
 
 
 def device_rates(dev, gemm) -> dict:
@@ -354,7 +355,7 @@ class MatrixDFT:
         N, MF = len(xi), len(xf)
         cdt = dev.complex_dtype
         self.F = cla.empty(dev.queue, (MF, MF), cdt)
-        self._factor_key = None
+        self._factor_key: Any = None
         if gemm.kind != "host":  # the device-side factors and intermediate (host BLAS needs none)
             self.Dm, self.Bx, self.Tm = (cla.empty(dev.queue, (N, MF), cdt) for _ in range(3))
             self.ByT = cla.empty(dev.queue, (MF, N), cdt)
@@ -464,7 +465,8 @@ class GriddedDFT:
             self.Bx = cla.to_device(dev.queue, self.Dh)
             self.ByT = cla.to_device(dev.queue, np.ascontiguousarray(self.Dh.T))
             self.Tm = cla.empty(dev.queue, (self.Mc, MF), cdt)
-        self._taps_key, self._taps = None, None
+        self._taps_key: float | None = None
+        self._taps: Any = None
 
     @staticmethod
     def coarse_size(N: int, delta_mm: float, xmax_mm: float, lamd_min_mm2: float, w: int, sigma: float) -> int:
@@ -558,7 +560,7 @@ class Accumulator:
         self.k_wrap = dev.kernel("propagate.cl", "accumulate_scaled", {"WRAP": 1})
         g, om = pixel_rule(OS)
         self.nodes = cla.to_device(dev.queue, np.concatenate([g, om]).astype(dev.real_dtype))
-        self.w = None
+        self.w: Any = None
 
     def set_weights(self, w: np.ndarray) -> None:
         """w: (reads, channels) for the reads of one wavelength, in walk order."""

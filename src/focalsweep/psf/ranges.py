@@ -14,8 +14,8 @@ def parse_depths(text: str) -> list[float]:
     '2,3,inf' -> a list."""
     try:
         if ":" in text:
-            a, b, n = text.split(":")
-            a, b, n = float(a), float(b), int(n)
+            ta, tb, tn = text.split(":")
+            a, b, n = float(ta), float(tb), int(tn)
             if not (0 < a < b) or not math.isfinite(a) or math.isnan(b) or n < 1:
                 raise ValueError
             if n == 1:

@@ -138,7 +138,7 @@ class PSFTable:
         Channels come in the table's order; ``info`` gets the depth used and any warning."""
         if depth_m is None:
             p = self.psf.mean(axis=1)
-            used = "mean over depths"
+            used: str | float = "mean over depths"
         else:
             k = self.nearest(depth_m)
             p = self.psf[:, k]

@@ -71,8 +71,8 @@ class SimulatedCamera(Camera):
 
         self.spectra = channel_spectra("rgb" if cfa else "g", "narrowband", self.engine.settings.wavelength_samples)
         self._psf_cache: dict = {}
-        self.exposure_ms = None
-        self.mode = None
+        self.exposure_ms: float | None = None
+        self.mode: str | None = None
         self._trig: float | None = None
         self.frame_id = 0
 
@@ -120,6 +120,8 @@ class SimulatedCamera(Camera):
         import scipy.ndimage as ndi
 
         t0 = self.exposure_start(timeout_s)
+        if self.exposure_ms is None:
+            raise CameraError("fetch before configure: the simulated camera has no exposure time.")
         T = self.exposure_ms / 1e3
         polls = record.get("polls") or []
         ts = np.array([p["t"] for p in polls])
@@ -137,7 +139,8 @@ class SimulatedCamera(Camera):
             if shift:
                 k = np.stack([ndi.shift(c, (0.0, shift), order=1, mode="constant") for c in k])
             acc = k if acc is None else acc + k
-        psf = acc / len(travel)  # the time average over the exposure (equal time per sample)
+        assert acc is not None  # the exposure has samples
+        psf: np.ndarray = acc / len(travel)  # the time average over the exposure (equal time per sample)
         H, W = self.shape
         if not self.light:
             img = np.zeros((H, W, psf.shape[0]))

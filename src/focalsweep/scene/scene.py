@@ -328,6 +328,8 @@ def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c
         depths = sorted({float(layer.depth_m) for layer in scene.layers}, reverse=True)
         how = f"{len(scene.layers)} layers, composited back to front with occlusion"
     else:
+        if depth_map is None:
+            raise ConfigError("the scene names a depth map; load it (np.load) and pass it to make_plan.")
         depths, _ = depth_bins(depth_map, scene.depth_bins)
         how = f"depth map binned into {len(depths)} depth(s), even in 1/u"
     todo = [(c, d) for c in chans for d in depths if not cached(c, d)]

@@ -80,6 +80,12 @@ def _stack_psfs(psfs):
     return out
 
 
+def _set(x: float | None) -> float:
+    """A weight of resolved parameters (SolverParams.resolved fills every default)."""
+    assert x is not None, "parameters must be resolved first"
+    return x
+
+
 def _resolve(params: SolverParams | None, overrides: dict) -> SolverParams:
     p = params or SolverParams()
     if overrides:
@@ -179,14 +185,14 @@ class Solver:
                     user_callback(k, res, elapsed)
         done_tv = 0
         t0 = time.perf_counter()
-        eng.configure(otf, alpha=p.mu, rho=p.rho_tv, use_refs=False, rho_v=p.rho_v)
-        eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=p.rho_tv, tol=p.tol, check_every=p.check_every,
+        eng.configure(otf, alpha=p.mu, rho=_set(p.rho_tv), use_refs=False, rho_v=p.rho_v)
+        eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=_set(p.rho_tv), tol=p.tol, check_every=p.check_every,
                 callback=callback, phase="tv", t0=t0, progress=progress)
         if self.use_cross:
             eng.snapshot_reference()
-            eng.configure(otf, alpha=p.alpha, rho=p.rho, use_refs=True, refresh=self._refresh, rho_v=p.rho_v)
+            eng.configure(otf, alpha=_set(p.alpha), rho=_set(p.rho), use_refs=True, refresh=self._refresh, rho_v=p.rho_v)
             done = done_tv = eng.iterations_done
-            eng.run(p.iterations_cross, beta=p.beta, gamma=p.gamma, rho=p.rho, tol=p.tol,
+            eng.run(p.iterations_cross, beta=p.beta, gamma=p.gamma, rho=_set(p.rho), tol=p.tol,
                     check_every=p.check_every, callback=callback, phase="cross", t0=t0,
                     progress=None if progress is None else (lambda k: progress(done + k)))
         t_solve = time.perf_counter() - t0
@@ -313,7 +319,8 @@ def deconvolve_tiled(
     ov = 2 * support if overlap is None else int(overlap)
     if ov < support:
         raise ConfigError(f"tile overlap {ov} is below the PSF support {support}; use at least {support}.")
-    th, tw = (tile, tile) if np.ndim(tile) == 0 else tuple(tile)
+    tt = np.atleast_1d(np.asarray(tile)).astype(int)
+    th, tw = int(tt[0]), int(tt[-1])
     if min(th, tw) < 2 * ov and (H > th or W > tw):
         # each tile must add at least an overlap's width of new pixels, or the tile count explodes
         # (tile 65 over a 64 px overlap: a 1 px step, thousands of solves)
@@ -324,7 +331,7 @@ def deconvolve_tiled(
     p = _resolve(kwargs.pop("params", None), {k: kwargs.pop(k) for k in list(kwargs)
                                               if k not in ("device", "fft")})
     solvers: dict = {}  # one warm solver per tile shape (most tiles share one)
-    out = None
+    out: np.ndarray | None = None
     wsum = np.zeros((H, W))
     total = len(ys) * len(xs)
     done = 0
@@ -354,6 +361,7 @@ def deconvolve_tiled(
             if progress:
                 progress(done, total, {"tile": (y0, x0)})
     norm = wsum if channel_axis is None else np.expand_dims(wsum, ax)
+    assert out is not None  # at least one tile
     out = out / norm
     dtype = np.asarray(image).dtype
     return out.astype(dtype if dtype.kind == "f" and dtype.itemsize >= 4 else np.float32)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import scipy.fft as sfft
@@ -55,6 +56,24 @@ def _reductions(device: Device):
 
 
 class ADMMEngine:
+    # the device buffers of buffer_shapes, allocated by name in __init__ (pyopencl arrays)
+    img: Any
+    ref: Any
+    u: Any
+    v: Any
+    qf: Any
+    r: Any
+    R: Any
+    ktb: Any
+    den: Any
+    kx: Any
+    dv: Any
+    wb: Any
+    wm: Any
+    s: Any
+    S: Any
+    otf: Any
+
     @staticmethod
     def buffer_shapes(C: int, H: int, W: int, M: int, unknown: bool) -> dict[str, tuple[tuple, str]]:
         """Every device buffer of a solve on a (C, H, W) padded grid with M references per channel:
@@ -103,7 +122,7 @@ class ADMMEngine:
         else:  # small placeholders for the unused kernel arguments
             self.kx = self.dv = self.wb = self.wm = self.s = self._zeroed(cla.empty(q, 1, rdt))
         self._const: dict = {}  # (kind, weights) -> device buffer, for the OTF in _otf_host
-        self._otf_host = None
+        self._otf_host: np.ndarray | None = None
         self.load(b_pad, observed)
         self.rho_v = 0.0
         self._shrink_variants: dict = {}
@@ -111,7 +130,7 @@ class ADMMEngine:
         self._k_fourier = device.kernel("solver.cl", "admm_fourier")
         self._k_fourier_unk = device.kernel("solver.cl", "admm_fourier_unknown")
         self._k_diff, self._k_norm = _reductions(device)
-        self._prev = None
+        self._prev: Any = None
         self._active_M = 0
         self._groups = [(0, C, 0)]
         self._refresh = False
@@ -132,7 +151,7 @@ class ADMMEngine:
         if self.unknown:
             self._obs = np.asarray(observed, dtype=np.float64) * self._mask
             self._kx_valid = False
-        self._ktb_for = None  # the alpha the mirror model's ktb holds
+        self._ktb_for: float | None = None  # the alpha the mirror model's ktb holds
         self.iterations_done = 0
 
     def _constant(self, key, make):
