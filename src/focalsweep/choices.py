@@ -61,3 +61,7 @@ class Gating(StrEnum):
     auto = "auto"
     trigger = "trigger"
     software = "software"
+
+
+class MaskFormat(StrEnum):
+    gds = "gds"
