@@ -372,7 +372,7 @@ def psf(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from .paths import check_output_file
-    from .pipeline import table_builder
+    from .pipeline import build_table, table_builder
     from .psf.metrics import depth_variation
     from .psf.ranges import parse_depths, parse_sweep
     from .psf.table import content_sha256, write_table
@@ -415,27 +415,25 @@ def psf(
             batch = psf_batch_on(builder, client)
             console.print(f"[bold]cluster[/bold] {client.scheduler.address}: {len(device_workers(client))} device worker(s); "
                           f"dashboard {client.dashboard_link}", highlight=False)
+        made: dict = {}
         try:
             with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                           TimeRemainingColumn(), console=console) as prog:
                 task = prog.add_task("PSF entries", total=len(spectra) * len(depths))
-                table = builder.table(depths, batch=batch, progress=lambda n, tot, info: prog.update(
-                    task, completed=n, total=tot, description=f"{info['label']} ({info['source']})"))
+                table = build_table(builder, depths, energy_target=energy_target if auto else None, batch=batch,
+                                    info=made, progress=lambda n, tot, info: prog.update(
+                                        task, completed=n, total=tot, description=f"{info['label']} ({info['source']})"))
         finally:
             if client is not None:
                 _close_client(client)
         if auto:
-            from .psf.window import crop, window_holding
-
-            w, frac = window_holding(table, energy_target)
+            w, frac = made["window"]["px"], made["window"]["held"]
             if frac < energy_target:
                 console.print(f"[yellow]warning:[/yellow] even {w} px hold only {frac:.2%} of the light that reaches any "
                               f"window (target {energy_target:.2%}): raise --max-window (a 2D optic may need a larger --pupil-n).")
             else:
                 console.print(f"window auto: {w} px hold {frac:.2%} of the light that reaches any window (computed at "
                               f"{window_px} px)")
-            table = crop(table, w)
-        table.attrs["sensor"] = builder.sensor
         write_table(out, table)
         wall = time.perf_counter() - t0
         console.print(f"wrote {out}: psf{list(table.psf.shape)} in {wall:.1f} s ({builder.computed} computed, "

@@ -144,15 +144,37 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     b = table_builder(design, sensor_range_mm, window_px=max_window_px if auto else int(window_px), **kw)
     if info is not None:
         info["builder"] = b
-    table = b.table(_depths(depths_m), progress=progress, batch=batch)
-    if auto:
+    return build_table(b, depths_m, energy_target=energy_target if auto else None, progress=progress, batch=batch,
+                       info=info)
+
+
+def build_table(builder, depths_m, *, energy_target: float | None = None, progress: Callable | None = None,
+                batch: Callable | None = None, info: dict | None = None):
+    """The table of a :func:`table_builder` over *depths_m*, cropped to the smallest window that
+    holds *energy_target* of the light reaching any window where one is given.
+
+    Parameters
+    ----------
+    builder : TableBuilder
+    depths_m : sequence of float or str
+    energy_target : float, optional
+        With it, the table (computed at the builder's window) is cropped (psf/window.py).
+    progress, batch, info
+        As :func:`psf_table`; ``info["window"]`` says the crop (px, held, target, computed_at_px).
+
+    Returns
+    -------
+    PSFTable
+    """
+    table = builder.table(_depths(depths_m), progress=progress, batch=batch)
+    if energy_target is not None:
         from .psf.window import crop, window_holding
 
         w, frac = window_holding(table, energy_target)
         table = crop(table, w)
         if info is not None:
-            info["window"] = {"px": w, "held": frac, "target": energy_target, "computed_at_px": max_window_px}
-    table.attrs["sensor"] = b.sensor
+            info["window"] = {"px": w, "held": frac, "target": energy_target, "computed_at_px": builder.window_px}
+    table.attrs["sensor"] = builder.sensor
     return table
 
 
