@@ -206,7 +206,7 @@ def test_a_capture_is_as_bright_as_the_table_says():
     table = PSFTable(psf, np.array([4.2]), "rgb", {"energy_outside": [[0.25]] * 3, "energy_lost": [[0.05]] * 3})
     img, meta = Simulator(Scene(**BASE, depth_m=4.2), table=table).run()
     np.testing.assert_allclose(img, 0.75 * load_image("skimage:astronaut", ".", 48), atol=1e-9)
-    assert meta["energy"][0]["outside_window"] == 0.25 and "render window misses up to 20.0%" in meta["warnings"][0]
+    assert meta["energy"][0]["outside_window"] == 0.25 and any("render window misses up to 20.0%" in w for w in meta["warnings"])
 
 
 def test_two_scale_kernels_keep_the_core_and_the_halo():
@@ -340,3 +340,24 @@ def test_tri_focal_halo_carries_the_light_to_the_sensor_diagonal(device):
     np.testing.assert_allclose(held, 1 - halo.energy()[:, 0], atol=2e-3)  # the core replaces the halo's centre
     frac = held / representable
     assert frac[1] > 0.995 and (frac[[0, 2]] > 0.985).all(), frac
+
+
+def test_a_table_of_another_lens_or_sweep_is_not_reused(tmp_path, monkeypatch):
+    """A table that records another lens, pitch or sensor range is this scene's in no entry: the
+    entries are computed and the capture's metadata says why; a table recording none is used, noted."""
+    from focalsweep.psf.optic import resolve_optic
+    from focalsweep.psf.table import PSFTable
+
+    psf = np.zeros((3, 1, 16, 16))
+    psf[:, :, 8, 8] = 1.0
+    mine = {"optic_hash": resolve_optic("tri-focal").content_hash, "pitch_um": 6.45, "sensor_range_mm": [50.75, 51.25]}
+    for attrs, reused, note in ((mine, True, None),
+                                ({**mine, "optic_hash": resolve_optic("novem-focal").content_hash}, False, "optic_hash"),
+                                ({**mine, "sensor_range_mm": [50.0, 50.5]}, False, "sensor_range_mm"),
+                                ({}, True, "records no lens")):
+        monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / str(len(attrs)) / str(hash(str(attrs)))))  # nothing cached
+        sim = Simulator(Scene(**BASE, depth_m=4.2), table=PSFTable(psf, np.array([4.2]), "rgb", attrs))
+        _, meta = sim.run()
+        assert (sim.propagated == 0) == reused, attrs
+        warn = " ".join(meta.get("warnings", []))
+        assert (note is None and "PSF table" not in warn) or (note is not None and note in warn), (attrs, warn)

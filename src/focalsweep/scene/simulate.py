@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 
@@ -11,6 +12,8 @@ from ..errors import ConfigError
 from .render import absolute_kernels, blur, two_scale_kernels
 from .scene import Scene, depth_bins, load_image, make_plan
 from .sensor_noise import gaussian_noise, shot_and_read_noise, to_counts
+
+log = logging.getLogger("focalsweep.scene")
 
 
 def _same_depth(a: float, b: float) -> bool:
@@ -36,7 +39,9 @@ class Simulator:
 
     def __init__(self, scene: Scene, *, table=None, device=None):
         self.scene = scene
-        self.table = table  # a PSFTable whose entries may be reused
+        self.table = table  # a PSFTable whose entries may be reused (when it is this scene's: _table_usable)
+        self._usable: bool | None = None
+        self.notes: list[str] = []  # what the capture's metadata warns of, besides the render window
         self.device = device
         self.propagated = 0
         self.random_draws = 0
@@ -45,10 +50,42 @@ class Simulator:
         self.energy: dict = {}  # (channel, depth) -> (energy outside the render window, energy no window holds)
 
     # -- PSFs ---------------------------------------------------------------------------------------
+    def _table_usable(self) -> bool:
+        """Whether the given table's entries are this scene's. A table that records its lens, pixel
+        pitch or sensor range must record the scene's (else none of it is reused, and the capture's
+        metadata says why); one that records none of them (measured or made by hand) is taken as
+        given, with a note."""
+        if self._usable is None:
+            from ..optics.sensor import SENSORS
+            from ..psf.optic import resolve_optic
+
+            t, sc = self.table, self.scene
+            assert t is not None
+            pitch = sc.sensor.pixel_pitch_um or SENSORS[sc.sensor.name].pixel_pitch_um
+            want = {"optic_hash": resolve_optic(sc.lens).content_hash, "pitch_um": pitch,
+                    "sensor_range_mm": [sc.sweep.start_mm, sc.sweep.end_mm]}
+            have = {k: t.attr(k) for k in want if t.attr(k) is not None}
+            wrong = []
+            for k, v in have.items():
+                same = (v == want[k] if isinstance(v, str) else
+                        np.allclose(np.atleast_1d(np.asarray(v, float)), np.atleast_1d(np.asarray(want[k], float)), rtol=1e-9))
+                if not same:
+                    wrong.append(f"{k} {v} (the scene's: {want[k]})")
+            if wrong:
+                self.notes.append("the PSF table given is not this scene's (" + "; ".join(wrong) + "): none of its "
+                                  "entries was used")
+            elif not have:
+                self.notes.append("the PSF table given records no lens, pitch or sensor range (measured or made by hand): "
+                                  "its entries were used as this scene's")
+            self._usable = not wrong
+            if self.notes:
+                log.warning("%s", self.notes[-1])
+        return self._usable
+
     def _from_table(self, channel: str, depth: float):
         """(normalized PSF, energy outside, energy lost) of a table entry, or None."""
         t = self.table
-        if t is None or channel not in t.channels:
+        if t is None or channel not in t.channels or not self._table_usable():
             return None
         c = t.channels.index(channel)
         for k, d in enumerate(np.atleast_1d(t.depth_m)):
@@ -181,9 +218,11 @@ class Simulator:
         if halo:
             worst = max(halo, key=lambda x: x[2])
             win = sc.halo_window_px or sc.window_px
-            meta["warnings"] = [f"the {win} px render window misses up to {worst[2]:.1%} of the light that reaches "
+            self.notes.append(f"the {win} px render window misses up to {worst[2]:.1%} of the light that reaches "
                                 f"the sensor (channel {worst[0]} at {worst[1]:g} m): the capture is darker and sharper than "
-                                "the optics makes it; raise window_px"]
+                                "the optics makes it; raise window_px")
+        if self.notes:
+            meta["warnings"] = list(self.notes)
         if mono:
             out = out[..., 0]
         if self.plan.mosaic:
