@@ -391,13 +391,14 @@ def psf(
     with json_summary(as_json, console) as summary:
         from .psf.optic import resolve_optic
 
-        if not resolve_optic(design_spec).rotationally_symmetric or method == "2d":
+        optic = resolve_optic(design_spec)  # read once: the builder takes the optic
+        if not optic.rotationally_symmetric or method == "2d":
             _measure_default(device)  # the 2D path runs on a device
-        builder = table_builder(design_spec, sweep, sensor=sensor, channels=channels, spectrum=spectrum, accuracy=accuracy,
+        builder = table_builder(optic, sweep, sensor=sensor, channels=channels, spectrum=spectrum, accuracy=accuracy,
                                 window_px=window_px, device=device, wavelength_samples=wavelength_samples,
                                 sweep_samples=sweep_samples, pupil_n=pupil_n, oversample=oversample, method=method,
                                 precision=precision, share=share, transform=transform, fold_spectrum=fold_spectrum)
-        optic, spectra, dev, settings = builder.optic, builder.spectra, builder.device, builder.settings
+        spectra, dev, settings = builder.spectra, builder.device, builder.settings
         # the sampling checks run in the engine itself (refusals before any propagation, warnings logged)
         console.print(
             f"[bold]{escape(optic.name)}[/bold] {escape(f'[{optic.content_hash}]')}: {builder.engine.method} path, "

@@ -232,9 +232,9 @@ def etch_levels(masks: list[Mask], x_um: np.ndarray, y_um: np.ndarray) -> np.nda
     2^bit over the masks whose polygons hold the point (a rasterization of the exported layout)."""
     import gdstk
 
-    pts = np.column_stack([np.ravel(x_um), np.ravel(y_um)])
+    pts = [(float(x), float(y)) for x, y in zip(np.ravel(x_um), np.ravel(y_um))]  # once, for every mask
     out = np.zeros(len(pts), dtype=np.int64)
     for m in masks:
         if m.polygons:
-            out += (1 << m.bit) * np.asarray(gdstk.inside([(float(x), float(y)) for x, y in pts], m.polygons), dtype=np.int64)
+            out += (1 << m.bit) * np.asarray(gdstk.inside(pts, m.polygons), dtype=np.int64)
     return out.reshape(np.shape(x_um))

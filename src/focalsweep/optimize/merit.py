@@ -187,7 +187,8 @@ def lens_merit(table, *, sigma: float = 0.005, over: str = "mean", grid: int = 2
     if rho > 0 and C > 1:
         mse = joint_wiener_mse(k, sigma=sigma, rho=rho, grid=g)
     else:
-        mse = np.stack([wiener_mse(k[c], sigma=sigma, grid=g) for c in range(C)])
+        S = natural_spectrum((g, g))  # once for every channel
+        mse = np.stack([wiener_mse(k[c], sigma=sigma, grid=g, spectrum=S) for c in range(C)])
     per = mse.mean(axis=1) if over == "mean" else mse.max(axis=1)
     db = -10 * np.log10(mse)
     return {"merit_db": float(-10 * np.log10(per.mean())), "per_channel_db": (-10 * np.log10(per)).tolist(),

@@ -56,14 +56,10 @@ class Simulator:
         metadata says why); one that records none of them (measured or made by hand) is taken as
         given, with a note."""
         if self._usable is None:
-            from ..optics.sensor import SENSORS
-            from ..psf.optic import resolve_optic
-
-            t, sc = self.table, self.scene
+            t, b = self.table, self._builder_for()  # the builder holds the scene's lens, pitch and sweep
             assert t is not None
-            pitch = sc.sensor.pixel_pitch_um or SENSORS[sc.sensor.name].pixel_pitch_um
-            want = {"optic_hash": resolve_optic(sc.lens).content_hash, "pitch_um": pitch,
-                    "sensor_range_mm": [sc.sweep.start_mm, sc.sweep.end_mm]}
+            want = {"optic_hash": b.optic.content_hash, "pitch_um": b.pitch_um,
+                    "sensor_range_mm": list(np.atleast_1d(b.sensor_range_mm))}
             have = {k: t.attr(k) for k in want if t.attr(k) is not None}
             wrong = []
             for k, v in have.items():
