@@ -183,6 +183,30 @@ def test_float32_matches_float64(gray, device, device64):
     assert np.abs(o32 - o64).max() < 1e-4
 
 
+def test_an_8_wide_shrink_kernel_that_does_not_build_falls_back_to_1_wide(gray, device, monkeypatch, caplog):
+    """PoCL 3.0 from pip builds double8 on some AVX-512 CPUs without the kernel in the program
+    (INVALID_KERNEL_NAME); the engine then runs the 1-wide kernel, says so, and gets the same image."""
+    from focalsweep.device import _cl
+    from focalsweep.solve import engine
+
+    b, _ = capture(gray[:64, :64], disk(2))
+    want = deconvolve(b, disk(2), device=device, iterations_tv=20, iterations_cross=5)
+    monkeypatch.setattr(engine, "_NO_VEC8", set())
+    real = type(device).kernel
+
+    def kernel(self, filename, name, defines=None):
+        if name == "admm_shrink" and (defines or {}).get("VEC") == 8:
+            raise _cl().LogicError("clCreateKernel failed: INVALID_KERNEL_NAME")
+        return real(self, filename, name, defines)
+
+    monkeypatch.setattr(type(device), "kernel", kernel)
+    with caplog.at_level("WARNING", logger="focalsweep.solve"):
+        got = deconvolve(b, disk(2), device=device, iterations_tv=20, iterations_cross=5)
+    assert np.abs(got - want).max() < 1e-5
+    assert "does not build" in caplog.text and "one pixel per work-item" in caplog.text
+    assert (device.info.label, device.precision) in engine._NO_VEC8  # later engines skip the attempt
+
+
 # -- hard cases ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("mu", [1e-6, 1e8])
 @pytest.mark.parametrize("boundary", ["unknown", "mirror"])

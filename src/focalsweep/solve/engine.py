@@ -23,6 +23,7 @@ reduced on the device every ``check_every`` iterations, the only host round trip
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from typing import Any
@@ -33,6 +34,9 @@ import scipy.fft as sfft
 from ..device import Device, _cl
 from ..fft import FFTBackend
 from .operators import laplacian_spectrum
+
+log = logging.getLogger("focalsweep.solve")
+_NO_VEC8: set[tuple[str, str]] = set()  # (device, precision) where the 8-wide shrink kernel does not build
 
 Callback = Callable[[int, dict, float], None]
 
@@ -105,7 +109,8 @@ class ADMMEngine:
         self.refs_host = np.asarray(refs, dtype=np.int32).reshape(C, -1)
         self.M = self.refs_host.shape[1]
         self.iso = bool(iso)
-        self.vec = 8 if W % 8 == 0 else 1  # float8 pixels per work-item where rows allow it
+        # 8 pixels per work-item (real8 vectors) where rows allow it and the device builds it
+        self.vec = 8 if W % 8 == 0 and (device.info.label, device.precision) not in _NO_VEC8 else 1
         rdt, cdt = device.real_dtype, device.complex_dtype
         q = self.queue
         unknown = mask is not None
@@ -244,7 +249,19 @@ class ADMMEngine:
         k = self._shrink_variants.get(key)
         if k is None:
             defines = {"NREF": nref, "ISO": int(self.iso), "UNK": int(self.unknown), "VEC": self.vec}
-            k = self._shrink_variants[key] = self.device.kernel("solver.cl", "admm_shrink", defines)
+            try:
+                k = self._shrink_variants[key] = self.device.kernel("solver.cl", "admm_shrink", defines)
+            except _cl().LogicError as exc:
+                if self.vec == 1:
+                    raise
+                # PoCL 3.0 from pip on an AVX-512 CPU: double8 builds "successfully" without the kernel in it
+                # (INVALID_KERNEL_NAME: its builtins were compiled without avx512f, an ABI mismatch)
+                _NO_VEC8.add((self.device.info.label, self.device.precision))
+                log.warning("admm_shrink with %s-wide %s vectors does not build on %s (%s); using one pixel per "
+                            "work-item (the same results, slower)", self.vec, self.device.precision,
+                            self.device.info.label, exc)
+                self.vec = 1
+                return self._shrink_kernel(nref)
         return k
 
     def step(self, beta: float, gamma: float, rho: float) -> None:
