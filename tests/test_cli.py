@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -144,7 +145,7 @@ def test_version_verbosity_anywhere_and_markup_kept(tmp_path, cli):
 def test_capture_sweep_with_every_frame_invalid_does_not_exit_0(tmp_path, cli):
     res = cli(["capture", "sweep", "--stage", "sim", "--out", tmp_path / "r", "--gating", "software",
                "--jitter-bound-ms", "0.00001", "--exposure-ms", "200"])
-    assert res.code == 3 and "1 invalid" in res.flat, res
+    assert res.code == 3 and re.search(r"1\s*invalid", res.output), res  # rich may wrap between the words
     assert (tmp_path / "r" / "sweep_0000.tif").is_file()  # the frame is kept, marked invalid
 
 
