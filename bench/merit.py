@@ -1,10 +1,12 @@
 """Does the image-free lens merit (focalsweep.optimize.merit) rank lenses as simulated captures do?
 
-    python bench/merit.py [--rows 128] [--out bench/results]
+    python bench/merit.py [--rows 128] [--extra DESIGN.toml ...] [--out bench/results]
 
 Candidates: the paper's tri- and novem-focal lenses, a single Fresnel lens, a bi-focal lens, tri-focal
-lenses with a narrower and a wider focal span, five foci, unequal ring areas, and nine rings (three
-focal lengths x three design wavelengths, rotationally symmetric). For each: the merit (expected
+lenses with a narrower and a wider focal span, five foci, unequal ring areas, nine rings (three
+focal lengths x three design wavelengths, rotationally symmetric), the novem-focal layout at phase
+orders 3, 4 and 5 (the direction `focalsweep optimize` moves in), and any ``--extra`` designs (e.g. a
+search's best.toml). For each: the merit (expected
 Wiener PSNR over 1.5 / 3 / 9 m, sigma 0.005) from PSF tables at the fast and the default preset, and
 the reference it must follow: the Table 1 protocol (bench/table1.py: captures rendered with the
 light that reaches the sensor, 0.5 % noise, flat-field gain; TV + cross-channel reconstruction with
@@ -21,24 +23,19 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 from scipy.stats import kendalltau, spearmanr
-from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX, render_tables
+from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX
 from focalsweep.device import select_device
-from focalsweep.optics.doe import Focus, Fusion, LensDesign, novem_focal, single_fresnel, tri_focal
+from focalsweep.optics.doe import Focus, Fusion, LensDesign, load_design, novem_focal, single_fresnel, tri_focal
 from focalsweep.optimize.merit import lens_merit
+from focalsweep.optimize.protocol import load_images, protocol_psnr
 from focalsweep.paths import write_text_atomic
 from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.scene.kernels import render_kernels
-from focalsweep.scene.render import flat_fielded_capture
-from focalsweep.scene.scene import load_image
-from focalsweep.solve import deconvolve
 
 DEPTHS = (1.5, 3.0, 9.0)
 RHO = 0.9  # the joint merit's channel correlation (natural photographs: ~0.9 between R, G, B)
@@ -57,18 +54,21 @@ def rings(name: str, focal_lengths_mm, edges=()) -> LensDesign:
                       fusion=Fusion("rings", n_rings=len(focal_lengths_mm), ring_edges=tuple(edges)))
 
 
-def candidates() -> list[tuple[LensDesign, str]]:
+def candidates() -> list[LensDesign]:
+    """The lenses ranked (the cross-channel reference of each: protocol.reference_for)."""
+    from dataclasses import replace
+
     return [
-        (single_fresnel(), "g"),
-        (rings("bi-focal", (49.75, 50.25)), "g"),
-        (rings("tri-focal-0.6", (49.7, 50.0, 50.3)), "g"),
-        (tri_focal(), "g"),
-        (rings("tri-focal-1.4", (49.3, 50.0, 50.7)), "g"),
-        (rings("penta-focal", (49.5, 49.75, 50.0, 50.25, 50.5)), "g"),
-        (rings("tri-focal-unequal", (49.5, 50.0, 50.5), edges=(0.45, 0.8, 1.0)), "g"),
-        (nine_rings(), "all"),
-        (novem_focal(), "all"),
-    ]
+        single_fresnel(),
+        rings("bi-focal", (49.75, 50.25)),
+        rings("tri-focal-0.6", (49.7, 50.0, 50.3)),
+        tri_focal(),
+        rings("tri-focal-1.4", (49.3, 50.0, 50.7)),
+        rings("penta-focal", (49.5, 49.75, 50.0, 50.25, 50.5)),
+        rings("tri-focal-unequal", (49.5, 50.0, 50.5), edges=(0.45, 0.8, 1.0)),
+        nine_rings(),
+        novem_focal(),
+    ] + [replace(novem_focal(phase_order=p), name=f"novem-focal-{2 * p}pi") for p in (3, 4, 5)]
 
 
 def table(design, accuracy, dev):
@@ -81,6 +81,7 @@ def table(design, accuracy, dev):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=128)
+    ap.add_argument("--extra", type=Path, action="append", default=[], help="a further design TOML to rank")
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--warm-cache", action="store_true", help="use the PSF entry cache (default: a fresh one, so the "
@@ -92,10 +93,11 @@ def main(argv=None):
 
         os.environ["FOCALSWEEP_CACHE_DIR"] = tempfile.mkdtemp(prefix="focalsweep-merit-cache-")
     dev = select_device(args.device)
-    imgs = [(n, load_image(f"skimage:{n}", ".", args.rows)) for n in IMAGES]
+    imgs = load_images(IMAGES, args.rows)
     rows = []
     t_all = time.perf_counter()
-    for design, ref in candidates():
+    extra = [load_design(p) for p in args.extra]
+    for design in candidates() + extra:
         row = {"lens": design.name}
         for acc in ("fast", "default"):
             t0 = time.perf_counter()
@@ -111,15 +113,9 @@ def main(argv=None):
             if acc == "default":
                 core = t
         t0 = time.perf_counter()
-        wide = render_tables(DOEOptic(design), list(DEPTHS), SENSOR_RANGE, preset("default"), dev)[0]
-        rng = np.random.default_rng(2018)
-        ps = []
-        for _, img in imgs:
-            for k in range(len(DEPTHS)):
-                cap = flat_fielded_capture(img, render_kernels(core, wide, k), SIGMA, rng)
-                rec = deconvolve(cap, core.psf[:, k], channel_axis=-1, device=dev, reference=ref)
-                ps.append(peak_signal_noise_ratio(img, rec, data_range=1))
-        row["psnr"] = float(np.mean(ps))
+        sim = protocol_psnr(design, imgs, sensor_range_mm=SENSOR_RANGE, depths_m=DEPTHS, accuracy="default", device=dev,
+                            core=core, tv=False)
+        row["psnr"] = sim["cross_db"]
         row["simulate_s"] = time.perf_counter() - t0
         rows.append(row)
         print(f"{design.name}: merit fast {row['merit_fast']:.2f} dB, default {row['merit_default']:.2f} dB, joint "

@@ -5,6 +5,7 @@ README's Python example runs as written."""
 from __future__ import annotations
 
 import inspect
+import json
 import re
 import subprocess
 import sys
@@ -87,7 +88,10 @@ def test_focalsweep_plot_draws_each_kind_from_its_file(tmp_path, cli):
     assert res.code == 0, res
     side = tmp_path / "rec.json"
     side.write_text('{"convergence": [{"iteration": 5, "phase": "tv", "rel_change": 0.01}]}')
-    files = {"psf-grid": [tmp_path / "t.h5"], "mtf": [tmp_path / "t.h5"], "sweep-log": [tmp_path / "cap" / "sweep_0000.json"],
+    log = tmp_path / "evaluations.jsonl"
+    log.write_text("".join(json.dumps({"i": i, "feasible": i != 2, "score": 15.0 + 0.1 * i}) + "\n" for i in range(6)))
+    files = {"search": [log],
+             "psf-grid": [tmp_path / "t.h5"], "mtf": [tmp_path / "t.h5"], "sweep-log": [tmp_path / "cap" / "sweep_0000.json"],
              "measured-vs-simulated": [tmp_path / "t.h5", tmp_path / "t.h5"], "convergence": [side]}
     assert set(files) == set(KINDS)
     for kind, fl in files.items():

@@ -12,6 +12,7 @@ starts no OpenCL runtime and no plotting library):
 - scenes and simulated captures (Eq. 2): :func:`load_scene`, :class:`Scene`, :func:`simulate`
 - captures: :func:`read_capture`
 - deconvolution (Eq. 4, Eq. 5): :func:`deconvolve`, :class:`Solver`, :class:`SolverParams`
+- fusion-scheme search: :func:`optimize_lens`, :class:`SearchSpace`
 - devices: :func:`select_device`, :func:`list_devices`
 - figures: :mod:`focalsweep.plots` (functions returning matplotlib Figures)
 
@@ -46,6 +47,8 @@ _EXPORTS = {
     "deconvolve": "focalsweep.solve.api",
     "Solver": "focalsweep.solve.api",
     "SolverParams": "focalsweep.solve.params",
+    "optimize_lens": "focalsweep.optimize.run",
+    "SearchSpace": "focalsweep.optimize.space",
     "select_device": "focalsweep.device",
     "list_devices": "focalsweep.device",
 }

@@ -9,6 +9,8 @@ backend switched: figures.py) and as ``focalsweep plot KIND FILE``.
 ``sweep_log(manifest)``     a captured sweep: position and speed against time, exposure window
 ``measured_vs_simulated``   a measured PSF table against a simulated one, per channel
 ``convergence(history)``    the solver's relative change per iteration (Eq. 4, then Eq. 5)
+``search_progress(log)``    a fusion-scheme search: each candidate's score and the best so far
+``compare_lenses(tables)``  several lenses' PSFs over depth (RGB) above their MTF against depth
 ==========================  ===================================================================
 """
 
@@ -27,7 +29,7 @@ from .psf.metrics import cross_sections_figure as psf_cross_sections
 from .psf.metrics import depth_variation, mtf_radial
 
 __all__ = ["sweep_plan", "psf_grid", "mtf_vs_depth", "psf_cross_sections", "sweep_log", "measured_vs_simulated",
-           "convergence", "KINDS"]
+           "convergence", "search_progress", "compare_lenses", "KINDS"]
 
 
 def _table(table):
@@ -260,6 +262,101 @@ def convergence(history):
     return fig
 
 
+def search_progress(log):
+    """A fusion-scheme search (``focalsweep optimize``): every candidate's score in the order it was
+    proposed, the best so far, and the start design's score.
+
+    Parameters
+    ----------
+    log : list of dict, or path
+        The search's records (``SearchResult.history``) or its ``evaluations.jsonl``.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    if isinstance(log, (str, Path)):
+        from .jsonl import read_records
+
+        log, _ = read_records(log)
+        if not log:
+            raise ConfigError("the search log holds no evaluations; pass a search's evaluations.jsonl.")
+    ok = [(r["i"], r["score"]) for r in log if r.get("feasible")]
+    bad = [r["i"] for r in log if not r.get("feasible")]
+    fig, ax = subplots(figsize=(6.4, 3.6), dpi=110)
+    if ok:
+        i, sc = (np.array(v) for v in zip(*ok))
+        ax.plot(i, sc, "o", ms=3, alpha=0.6, label="candidate")
+        ax.step(i, np.maximum.accumulate(sc), where="post", lw=1.5, label="best so far")
+        ax.axhline(sc[0], color="0.4", ls="--", lw=1, label=f"start ({sc[0]:.2f} dB)")
+        if bad:
+            ax.plot(bad, np.full(len(bad), sc.min()), "x", color="tab:red", ms=4, label="cannot be fabricated")
+    ax.set_xlabel("evaluation")
+    ax.set_ylabel("score [dB]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def compare_lenses(tables: dict, *, freqs=(0.1, 0.25), gamma: float = 0.5):
+    """Several lenses side by side: each one's PSFs over depth as RGB images (a row per lens, each
+    channel scaled to its own peak, intensity^gamma), and below them each lens's MTF at *freqs*
+    against depth, averaged over its channels (a lens sharp in green only scores low).
+
+    Parameters
+    ----------
+    tables : dict of str to PSFTable
+        Lens name -> its table (the same depths).
+    freqs : sequence of float
+        MTF frequencies, cycles per pixel.
+    gamma : float
+        Display exponent of the PSF images.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from matplotlib.figure import Figure
+
+    if not tables:
+        raise ConfigError("compare_lenses needs at least one table.")
+    names = list(tables)
+    ts = [_table(tables[n]) for n in names]
+    D = ts[0].psf.shape[1]
+    fig = Figure(figsize=(2.0 * D + 1.0, 2.0 * len(ts) + 3.0), dpi=110)
+    gs = fig.add_gridspec(len(ts) + 1, D, height_ratios=[1.0] * len(ts) + [1.5])
+    inv = np.array([0.0 if math.isinf(d) else 1.0 / d for d in ts[0].depth_m])
+    for r, (name, t) in enumerate(zip(names, ts)):
+        for k in range(D):
+            p = t.psf[:, k]
+            rgb = np.stack([(c / max(c.max(), 1e-300)) ** gamma for c in p[:3]], axis=-1)
+            if rgb.shape[-1] < 3:
+                rgb = np.repeat(rgb[..., :1], 3, axis=-1)
+            ax = fig.add_subplot(gs[r, k])
+            ax.imshow(rgb, interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(_depth_label(float(t.depth_m[k])), fontsize=8)
+            if k == 0:
+                ax.set_ylabel(name, fontsize=8)
+    ax = fig.add_subplot(gs[-1, :])
+    order = np.argsort(inv)
+    for n, (name, t) in enumerate(zip(names, ts)):
+        C = t.psf.shape[0]
+        curves = np.array([[np.interp(freqs, *mtf_radial(t.psf[c, k])) for k in range(D)] for c in range(C)]).mean(axis=0)
+        for j, fq in enumerate(freqs):
+            ax.plot(inv[order], curves[order, j], "o-" if j == 0 else "s--", color=f"C{n}", ms=3, lw=1.1,
+                    label=f"{name}, {fq:g} cyc/px")
+    ax.set_xlabel("1 / object distance [1/m]")
+    ax.set_ylabel("MTF, mean over channels")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, ncol=2, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    return fig
+
+
 # what `focalsweep plot KIND FILE [FILE2]` draws from which file(s)
 KINDS: dict[str, tuple[Callable, str]] = {
     "psf-grid": (psf_grid, "a PSF table (.h5)"),
@@ -267,4 +364,5 @@ KINDS: dict[str, tuple[Callable, str]] = {
     "sweep-log": (sweep_log, "a capture frame manifest (NAME.json)"),
     "measured-vs-simulated": (measured_vs_simulated, "a measured table and a simulated table (.h5, two files)"),
     "convergence": (convergence, "a reconstruction's JSON sidecar (made with --tol)"),
+    "search": (search_progress, "a search's evaluations.jsonl (focalsweep optimize)"),
 }
