@@ -184,8 +184,8 @@ def test_float32_matches_float64(gray, device, device64):
 
 
 def test_an_8_wide_shrink_kernel_that_does_not_build_falls_back_to_1_wide(gray, device, monkeypatch, caplog):
-    """PoCL 3.0 from pip builds double8 on some AVX-512 CPUs without the kernel in the program
-    (INVALID_KERNEL_NAME); the engine then runs the 1-wide kernel, says so, and gets the same image."""
+    """A device whose compiler drops the 8-wide variant (INVALID_KERNEL_NAME, as PoCL 3.0 did with
+    double8 on an AVX-512 CPU): the engine runs the 1-wide kernel, says so, and gets the same image."""
     from focalsweep.device import _cl
     from focalsweep.solve import engine
 
@@ -205,6 +205,14 @@ def test_an_8_wide_shrink_kernel_that_does_not_build_falls_back_to_1_wide(gray, 
     assert np.abs(got - want).max() < 1e-5
     assert "does not build" in caplog.text and "one pixel per work-item" in caplog.text
     assert (device.info.label, device.precision) in engine._NO_VEC8  # later engines skip the attempt
+    assert engine.shrink_width(device, 64) == 1
+
+
+def test_float64_solves_run_one_pixel_per_work_item(device, device64):
+    from focalsweep.solve import engine
+
+    assert engine.shrink_width(device, 64) == 8 and engine.shrink_width(device, 63) == 1
+    assert engine.shrink_width(device64, 64) == 1
 
 
 # -- hard cases ---------------------------------------------------------------------------------

@@ -35,6 +35,9 @@ def dev(request, device):
 @pytest.mark.parametrize("unk", [0, 1])
 @pytest.mark.parametrize("W, vec", [(13, 1), (24, 8), (8, 8)])
 def test_admm_shrink_kernel(dev, iso, unk, W, vec):
+    from focalsweep.solve.engine import shrink_width
+
+    vec = min(vec, shrink_width(dev, W))  # the width the engine runs (float64: 1, solve/engine.py says why)
     C, M, H = 3, 2, 9
     rdt = dev.real_dtype
     img, refimg = RNG.standard_normal((2, C, H, W))

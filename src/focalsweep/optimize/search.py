@@ -229,7 +229,8 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, budget: int = 
     try:
         import cma
     except ImportError:
-        raise ConfigError("focalsweep optimize needs CMA-ES: pip install 'focalsweep[optimize]' (the cma package).") from None
+        raise ConfigError("focalsweep optimize needs CMA-ES, a dependency of focalsweep: pip install 'cma>=3.2' (or "
+                          "reinstall focalsweep).") from None
     from ..device import Device
     from ..optics.doe import design_from_dict, design_to_toml
 
@@ -280,7 +281,7 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, budget: int = 
             # rewritten with the complete records only, so the next append starts on a line of its own
             write_text_atomic(log_file, "".join(json.dumps(r, default=json_default, sort_keys=True) + "\n" for r in logged))
     elif not resume:
-        for f in (log_file, out / "best.toml"):
+        for f in (log_file, out / "best.toml", out / "verify.json"):
             f.unlink(missing_ok=True)
     vsettings = {"k": int(verify_k), "rows": int(verify_rows), "images": int(verify_images)}
     write_text_atomic(run_file, json.dumps({**settings, "verify": vsettings}, indent=2, sort_keys=True) + "\n")

@@ -38,6 +38,16 @@ from .operators import laplacian_spectrum
 log = logging.getLogger("focalsweep.solve")
 _NO_VEC8: set[tuple[str, str]] = set()  # (device, precision) where the 8-wide shrink kernel does not build
 
+
+def shrink_width(device: Device, W: int) -> int:
+    """Pixels per work-item of admm_shrink: 8 (real8 vectors) for float32 rows of a multiple of 8,
+    else 1. float64 always runs 1 wide: PoCL 3.0 from pip on an AVX-512 CPU (AMD EPYC, CI) builds the
+    double8 variant with builtins compiled without avx512f ("double8 ... changes the ABI") and the
+    kernel is then missing (INVALID_KERNEL_NAME) or, from a fresh cache, computes wrong values (an
+    error of 1.05 against numpy): float64 is the verification precision, so it takes the plain body."""
+    ok = device.precision == "float32" and (device.info.label, device.precision) not in _NO_VEC8
+    return 8 if ok and W % 8 == 0 else 1
+
 Callback = Callable[[int, dict, float], None]
 
 
@@ -109,8 +119,7 @@ class ADMMEngine:
         self.refs_host = np.asarray(refs, dtype=np.int32).reshape(C, -1)
         self.M = self.refs_host.shape[1]
         self.iso = bool(iso)
-        # 8 pixels per work-item (real8 vectors) where rows allow it and the device builds it
-        self.vec = 8 if W % 8 == 0 and (device.info.label, device.precision) not in _NO_VEC8 else 1
+        self.vec = shrink_width(device, W)
         rdt, cdt = device.real_dtype, device.complex_dtype
         q = self.queue
         unknown = mask is not None
@@ -254,8 +263,7 @@ class ADMMEngine:
             except _cl().LogicError as exc:
                 if self.vec == 1:
                     raise
-                # PoCL 3.0 from pip on an AVX-512 CPU: double8 builds "successfully" without the kernel in it
-                # (INVALID_KERNEL_NAME: its builtins were compiled without avx512f, an ABI mismatch)
+                # a device whose compiler drops the 8-wide variant (as PoCL did with double8: shrink_width)
                 _NO_VEC8.add((self.device.info.label, self.device.precision))
                 log.warning("admm_shrink with %s-wide %s vectors does not build on %s (%s); using one pixel per "
                             "work-item (the same results, slower)", self.vec, self.device.precision,
