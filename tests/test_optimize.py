@@ -231,7 +231,10 @@ def test_the_best_candidates_are_re_ranked_by_simulated_captures(tmp_path, monke
     monkeypatch.setattr(verify_mod, "verify", counting)
     out = tmp_path / "v"
     res = mono_search(out, verify_k=2, verify_rows=24, verify_images=1)
-    assert len(res.verified) in (2, 3) and res.verified[-1]["i"] == 0 or any(v["i"] == 0 for v in res.verified)
+    # the 2 best by merit, and the start unless it is one of them
+    assert len(res.verified) in (2, 3) and any(v["i"] == 0 for v in res.verified)
+    best2 = sorted((h for h in res.history if h["feasible"] and h.get("duplicate_of") is None), key=lambda h: -h["score"])[:2]
+    assert {h["i"] for h in best2} <= {v["i"] for v in res.verified}
     pick = max(res.verified, key=lambda v: v["verified_db"])
     assert res.best.content_hash == pick["content_hash"] == load_design(out / "best.toml").content_hash
     assert res.merit_best.content_hash == max((h for h in res.history if h["feasible"]), key=lambda h: h["score"])["content_hash"]
