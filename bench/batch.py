@@ -75,9 +75,12 @@ def fft_floor(sol, iterations):
     return float(np.median(ts)) * iterations
 
 
-def through_files(caps, psfs, dev, tmp: Path, dask: bool, rounds: int = 2):
+def through_files(caps, psfs, dev, tmp: Path, dask: bool, rounds: int = 4):
     """Seconds per image of run_batch over files: one process, and LocalClusters of 1 and 2
-    workers (two threads each), all warm, interleaved over *rounds* rounds (medians)."""
+    workers (two threads each), all warm, interleaved over *rounds* rounds, the order reversed
+    every other round: {row: (median s/image, mean solve s, [this row / one process, per round])}.
+    The per-round ratios are the overhead's measure: this shared machine's speed drifts by more
+    than 5 % between minutes, and within a round both rows see the same minute."""
     import contextlib
 
     from focalsweep.cluster import reconstruct_batch
@@ -108,14 +111,16 @@ def through_files(caps, psfs, dev, tmp: Path, dask: bool, rounds: int = 2):
         times: dict = {k: [] for k in runs}
         solve: dict = {k: [] for k in runs}
         for r in range(rounds + 1):  # round 0 warms every contender (kernels, engines on every worker)
-            for k, f in runs.items():
+            for k, f in (list(runs.items()) if r % 2 else list(runs.items())[::-1]):
                 out = tmp / f"{r}-{abs(hash(k))}"
                 t0 = time.perf_counter()
                 f(out)
                 if r:
                     times[k].append((time.perf_counter() - t0) / len(caps))
                     solve[k] += [rec["solve_s"] for rec in read_records(out / LOG_NAME)[0] if "solve_s" in rec]
-    return {k: (float(np.median(v)), float(np.mean(solve[k]))) for k, v in times.items()}
+    base = times["one process (run_batch)"]
+    return {k: (float(np.median(v)), float(np.mean(solve[k])), [a / b for a, b in zip(v, base)])
+            for k, v in times.items()}
 
 
 def main(argv=None):
@@ -125,6 +130,7 @@ def main(argv=None):
     ap.add_argument("--captures", type=int, default=12)
     ap.add_argument("--reference-images", type=int, default=3)
     ap.add_argument("--no-dask", action="store_true")
+    ap.add_argument("--rounds", type=int, default=4, help="interleaved rounds of the through-files rows")
     ap.add_argument("--psf-only", action="store_true", help="only the PSF table: one process against a 2-worker "
                                                             "LocalCluster (written to batch-psf-*.md)")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
@@ -170,9 +176,10 @@ def main(argv=None):
     print(f"FFT floor: {floor:.2f} s/image")
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
-        rows = through_files(caps, psfs, dev, Path(tmp), dask=not args.no_dask)
-    for k, (v, sv) in rows.items():
-        print(f"{k}: {v:.2f} s/image (the solve alone {sv:.2f} s)")
+        rows = through_files(caps, psfs, dev, Path(tmp), dask=not args.no_dask, rounds=args.rounds)
+    for k, (v, sv, ratios) in rows.items():
+        print(f"{k}: {v:.2f} s/image (the solve alone {sv:.2f} s); per round / one process: "
+              + " ".join(f"{x:.3f}" for x in ratios))
     write_report(args, argv, dev, (H, W), info, t_np, t_loop, t_warm_i, t_warm, t_first, floor, rows,
                  psnr(r_np, gt), psnr(r_warm, gt))
 
@@ -196,15 +203,17 @@ def write_report(args, argv, dev, shape, info, t_np, t_loop, t_warm_i, t_warm, t
          f"| warm batch, all {args.captures} images (not interleaved) | {t_warm:.2f} | {t_np / t_warm:.2f}× |",
          f"| FFT floor (only the transforms of those iterations, same buffers and backend) | {floor:.2f} | "
          f"{t_np / floor:.2f}× |"]
-    for k, (v, sv) in rows.items():
+    for k, (v, sv, _) in rows.items():
         L.append(f"| through files: {k} (the solve alone, from the run log: {sv:.2f} s) | {v:.2f} | {t_np / v:.2f}× |")
     L += ["", f"First image of the warm batch, with the engine build: {t_first:.2f} s. "
           f"PSNR: ours {p_ours:.3f} dB, numpy {p_np:.3f} dB (the last image, against the ground truth)."]
     if "LocalCluster, 1 worker(s)" in rows:
-        (one, one_s), (d1, d1_s) = rows["one process (run_batch)"], rows["LocalCluster, 1 worker(s)"]
-        L.append(f"Dask's overhead at equal worker count (1 worker against one process, both through files, interleaved): "
-                 f"{(d1 / one - 1) * 100:+.1f} % per image, of which the solve itself inside the worker "
-                 f"{(d1_s / one_s - 1) * 100:+.1f} %.")
+        (_, one_s, _), (_, d1_s, ratios) = rows["one process (run_batch)"], rows["LocalCluster, 1 worker(s)"]
+        L.append(f"Dask's overhead at equal worker count (1 worker against one process, both through files, "
+                 f"{len(ratios)} interleaved rounds, the order reversed every other round): median of the per-round "
+                 f"ratios {(np.median(ratios) - 1) * 100:+.1f} % per image (rounds: "
+                 + ", ".join(f"{(x - 1) * 100:+.1f} %" for x in ratios)
+                 + f"); the solve itself inside the worker {(d1_s / one_s - 1) * 100:+.1f} % (means).")
     write_text_atomic(md, "\n".join(L) + "\n")
     print(f"wrote {md}")
 

@@ -11,6 +11,7 @@ import pytest
 import scipy.signal as ss
 from skimage import data
 
+from focalsweep import jsonl
 from focalsweep.cluster import reconstruct_batch
 from focalsweep.errors import ConfigError
 from focalsweep.io import read_capture, write_image
@@ -125,8 +126,7 @@ def test_cluster_matches_one_process_and_logs_each_capture_once(tmp_path, batch,
         assert what == "unchanged" if not envs[addr] else what.startswith("mmap threshold 64 MiB")
 
 
-def test_a_worker_killed_mid_batch_its_captures_rerun_elsewhere(tmp_path, batch, cluster, device):
-    import distributed
+def test_a_worker_killed_mid_batch_its_captures_rerun_elsewhere(tmp_path, batch, cluster, device, monkeypatch):
 
     cap, table = batch
     for k in range(6, 12):  # twelve captures, each a few tenths of a second
@@ -134,23 +134,19 @@ def test_a_worker_killed_mid_batch_its_captures_rerun_elsewhere(tmp_path, batch,
     out = tmp_path / "out"
     pids = cluster.run(os.getpid)
     killed = {}
-    real = distributed.as_completed
+    real = jsonl.append_record
 
-    def killing(futures, *a, **k):  # the first capture back: kill a worker that still has work
-        for n, fut in enumerate(real(futures, *a, **k)):
-            if n == 0:
-                victim = next(addr for addr in pids if addr != fut.result().get("worker")) if len(pids) > 1 else None
-                if victim:
-                    killed["pid"] = pids[victim]
-                    os.kill(pids[victim], signal.SIGKILL)
-            yield fut
+    def killing(path, rec):  # the first capture logged: kill a worker that still has work
+        if not killed and len(pids) > 1:
+            victim = next(addr for addr in pids if addr != rec.get("worker"))
+            killed["pid"] = pids[victim]
+            os.kill(pids[victim], signal.SIGKILL)
+        return real(path, rec)
 
-    distributed.as_completed = killing
-    try:
-        failures = reconstruct_batch([cap], psf_path=table, out=out, params={**PARAMS, "iterations_tv": 30},
-                                     device_pattern=_worker_env(device), client=cluster)
-    finally:
-        distributed.as_completed = real
+    monkeypatch.setattr(jsonl, "append_record", killing)
+    failures = reconstruct_batch([cap], psf_path=table, out=out, params={**PARAMS, "iterations_tv": 30},
+                                 device_pattern=_worker_env(device), client=cluster)
+    monkeypatch.undo()
     assert killed and failures == []
     recs = _log(out)
     assert sorted(r["input"] for r in recs) == sorted(str(cap / f"c{k}.tif") for k in range(12))  # once each
@@ -159,6 +155,54 @@ def test_a_worker_killed_mid_batch_its_captures_rerun_elsewhere(tmp_path, batch,
         img, meta = read_capture(out / f"c{k}-recon.tif")
         assert img.shape == (64, 64, 3) and np.isfinite(img).all() and meta["input_sha256"]
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_a_tiled_capture_is_one_task_per_tile_and_equals_one_process(tmp_path, batch, cluster, device):
+    cap, table = batch
+    kw = dict(psf_path=table, params=PARAMS, device_pattern=_worker_env(device), tile=40)  # 64 x 64: 2 x 2 tiles
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert run_batch([cap], out=one, **kw) == []
+    assert reconstruct_batch([cap], out=two, client=cluster, **kw) == []
+    workers = set()
+    for k in range(6):
+        a, ma = read_capture(one / f"c{k}-recon.tif")
+        b, mb = read_capture(two / f"c{k}-recon.tif")
+        np.testing.assert_allclose(b, a, atol=1e-6)  # blended in the same tile order as deconvolve_tiled
+        assert ma["tiled"] == mb["tiled"] == 40 and ma["tiles"] == mb["tiles"] == 4
+        workers.update(mb["tile_workers"])
+    assert len(workers) == 2  # the tiles ran as tasks on both device workers
+    assert {r["status"] for r in _log(two)} == {"ok"} and len(_log(two)) == 6
+
+
+def test_at_most_three_captures_per_device_are_in_flight(tmp_path, batch, cluster, device):
+    import distributed
+
+    cap, table = batch
+    for k in range(6, 14):
+        write_image(cap / f"c{k}.tif", read_capture(cap / f"c{k % 6}.tif")[0][::-1].copy(), {}, preview=False)
+    with distributed.get_task_stream(cluster) as ts:
+        assert reconstruct_batch([cap], out=tmp_path / "out", psf_path=table, params=PARAMS,
+                                 device_pattern=_worker_env(device), client=cluster) == []
+    span: dict = {}  # capture -> [first read start, last write stop]
+    for t in ts.data:
+        kind, i = t["key"].split("-")[1], int(t["key"].split("-")[2])
+        times = [s for ss in t["startstops"] if ss["action"] == "compute" for s in (ss["start"], ss["stop"])]
+        lo, hi = span.get(i, [np.inf, -np.inf])
+        span[i] = [min(lo, min(times)) if kind == "read" else lo, max(hi, max(times)) if kind == "write" else hi]
+    assert sorted(span) == list(range(14))
+    events = sorted([(a, 1) for a, _ in span.values()] + [(b, -1) for _, b in span.values()])
+    in_flight = np.cumsum([d for _, d in events])
+    assert 2 <= in_flight.max() <= 3 * 2  # two device workers: a read-ahead, never the whole batch
+
+
+def test_auto_tile_follows_the_smallest_budget():
+    from focalsweep.reconstruct import auto_tile, bytes_per_pixel
+
+    per_px = bytes_per_pixel(3, 2, 4)
+    assert auto_tile((1000, 1000), 3, None, 21, budget=(int(1100 * 1100 * per_px), 4)) is None
+    side = auto_tile((1000, 1000), 3, None, 21, budget=(int(500 * 500 * per_px), 4))
+    assert side == 500 - 2 * 21 - 1 or side == 500 - 2 * 21  # the tile plus its padding fits the budget
+    assert (side + 2 * 21) ** 2 * per_px <= 500 * 500 * per_px
 
 
 def test_cli_scheduler_local_and_bad_scheduler(tmp_path, batch, device):

@@ -9,23 +9,29 @@ one host, or many hosts, each run their own engine::
     FOCALSWEEP_DEVICE="NVIDIA:1" dask worker tcp://HOST:8786 --nthreads 2 --resources opencl=1
     focalsweep reconstruct captures/ --psf table.h5 --out recon/ --scheduler tcp://HOST:8786 --resume
 
-A capture is three tasks: read (and hash) it, solve it on the worker's warm engine (kept across
-tasks, one per image shape, as in a single process; the only task that takes the ``opencl``
-resource, so a worker with two threads reads and writes other captures meanwhile) and write the
-output atomically (image, preview, then the sidecar), so a task re-run after its worker died
-rewrites the same complete files. The client
-appends one run-log line per capture as results arrive, so the log has one line per capture
-whichever worker ran it. ``--scheduler local:N`` starts a LocalCluster of N worker processes (two threads each) here.
+A capture is a chain of tasks: read (and hash) it; probe it (its shape, and whether it matches the
+PSF table); solve it on the worker's warm engine (kept across tasks, one per image shape, as in a
+single process; the only task that takes the ``opencl`` resource, so a worker with two threads
+reads and writes other captures meanwhile) — or, when it would not fit the smallest device's
+memory (or ``--tile`` asks), one task per tile, run by whichever device workers are free and
+blended in tile order as ``deconvolve_tiled`` does; and write the output atomically (image,
+preview, then the sidecar), so a task re-run after its worker died rewrites the same complete
+files. At most three captures per device are in flight (read but not yet written), so a batch of
+10 000 captures never holds them all in the workers' memory. The client appends one run-log line
+per capture as results arrive, so the log has one line per capture whichever worker ran it.
+``--scheduler local:N`` starts a LocalCluster of N worker processes (two threads each) here.
 The dashboard (its address is printed) shows the tasks' progress.
 """
 
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
-from .errors import ConfigError
-from .reconstruct import Solvers, plan_batch, stage_read, stage_solve, stage_write
+from .errors import ConfigError, FocalSweepError
+from .reconstruct import Solvers, auto_tile, capture_psf, device_budget, plan_batch, stage_read, stage_solve, stage_write
+from .solve.tiles import TileLayout
 
 RESOURCE = "opencl"
 _STATE: dict = {}  # per worker process: its device and warm solvers
@@ -90,25 +96,37 @@ def _large_allocations_reused() -> str:
     return what
 
 
-def _worker_solvers(plan, device_pattern, precision, fft):
-    """This worker's device and the warm solvers for *plan*'s PSF and parameters (kept across tasks)."""
+def _worker_device(device_pattern, precision):
+    """This worker's device (opened once, kept across tasks)."""
     from .device import select_device
 
     malloc = _large_allocations_reused()
-
     pattern = device_pattern or os.environ.get("FOCALSWEEP_DEVICE")
     key = (pattern, precision)
     if _STATE.get("device_key") != key:
         _STATE.clear()
         _STATE["malloc"] = malloc
         _STATE["device_key"], _STATE["device"] = key, select_device(pattern, precision=precision)
+    return _STATE["device"]
+
+
+def _worker_solvers(plan, device_pattern, precision, fft):
+    """This worker's device and the warm solvers for *plan*'s PSF and parameters (kept across tasks)."""
+    dev = _worker_device(device_pattern, precision)
     skey = (plan.psf_sha256, plan.params_sha256, fft)
     solvers = _STATE.setdefault("solvers", {})
     if skey not in solvers:
         if len(solvers) >= 2:
             solvers.pop(next(iter(solvers)))
-        solvers[skey] = Solvers(plan.params, _STATE["device"], fft)
-    return _STATE["device"], solvers[skey]
+        solvers[skey] = Solvers(plan.params, dev, fft)
+    return dev, solvers[skey]
+
+
+def device_task(device_pattern=None, precision=None) -> dict:
+    """On a device worker (run on each before a batch): its device and how much of its memory a
+    solve may use, so the client tiles a capture that would not fit the smallest device."""
+    dev = _worker_device(device_pattern, precision)
+    return {"device": dev.describe(), "budget": device_budget(dev)}
 
 
 def _tag(rec: dict) -> dict:
@@ -138,6 +156,49 @@ def write_task(plan, i: int, solved: dict) -> dict:
     return _tag(stage_write(plan, i, solved))
 
 
+def probe_task(plan, i: int, read: dict) -> dict:
+    """What the client needs to schedule capture *i* (beside its read, no device): the image
+    shape, channel axis and PSF support, or the capture's finished record (skipped, unreadable,
+    or not matching the PSF table)."""
+    if "status" in read:
+        return read
+    try:
+        _, axis, support = capture_psf(plan.files[i], read["image"], read["meta"], plan.psf, plan.psf_info,
+                                       accept_mismatch=plan.accept_mismatch, warn=lambda m: None)
+    except FocalSweepError as exc:
+        return plan.record(i, "failed", input_sha256=read["sha"], error=str(exc))
+    return {"shape": tuple(read["image"].shape), "axis": axis, "support": support}
+
+
+def tile_task(plan, i: int, read: dict, layout: TileLayout, k: int, device_pattern=None, precision=None,
+              fft=None) -> dict:
+    """Tile *k* of capture *i* on this worker's warm engine for the tile's shape (the ``opencl``
+    resource): a capture too large for one device becomes tasks that any device worker runs."""
+    dev, solvers = _worker_solvers(plan, device_pattern, precision, fft)
+    pimg, axis, _ = capture_psf(plan.files[i], read["image"], read["meta"], plan.psf, plan.psf_info,
+                                accept_mismatch=True, warn=lambda m: None)
+    piece = layout.piece(read["image"], k)
+    t0 = time.perf_counter()
+    try:
+        res = solvers.get(piece.shape, pimg, axis)(piece)
+    except FocalSweepError as exc:
+        return plan.record(i, "failed", input_sha256=read["sha"], device=dev.describe(),
+                           error=f"tile {k + 1} of {len(layout)}: {exc}")
+    return _tag({"result": res, "wall": time.perf_counter() - t0, "device": dev.describe()})
+
+
+def blend_task(plan, i: int, read: dict, layout: TileLayout, tile: int, *tiles: dict) -> dict:
+    """Capture *i* from its tiles' results, blended in tile order (as ``deconvolve_tiled`` does,
+    so the image is the one-process one); the same record as a solve task's."""
+    failed = [t for t in tiles if "status" in t]
+    if failed:
+        return failed[0]
+    res = layout.blend((t["result"] for t in tiles), read["image"].dtype)
+    info = {"tiled": tile, "tiles": len(layout), "tile_workers": sorted({str(t.get("worker")) for t in tiles})}
+    return {"result": res, "info": info, "wall": sum(t["wall"] for t in tiles), "meta": read["meta"],
+            "sha": read["sha"], "read_s": read["read_s"], "device": tiles[0]["device"]}
+
+
 def run_on_cluster(plan, client, *, device_pattern=None, precision=None, fft=None, resume: bool = False,
                    console=None) -> list:
     """Every capture of *plan* as a task on *client*'s device workers; the run log is written
@@ -160,39 +221,83 @@ def run_on_cluster(plan, client, *, device_pattern=None, precision=None, fft=Non
         console.print(f"[bold]cluster[/bold] {client.scheduler.address}: {len(workers)} device worker(s); "
                       f"dashboard {client.dashboard_link}", highlight=False)
         console.print(f"[bold]log[/bold]     {escape(str(plan.log_path))}", highlight=False)
+    try:
+        devices = client.run(device_task, device_pattern, precision, workers=list(workers))
+    except FocalSweepError as exc:
+        raise ConfigError(f"a device worker could not open its OpenCL device: {exc} (nothing was computed).") from None
+    budget = min((d["budget"] for d in devices.values()), key=lambda b: b[0] / b[1])  # the smallest device
     shared = client.scatter(plan, broadcast=True, hash=False)
     tag = f"{plan.params_sha256[:8]}-{os.getpid()}-{id(plan):x}"
-    futures = {}
-    for i in range(len(plan.files)):  # read -> solve (one per device) -> write: I/O overlaps the solves
-        r = client.submit(read_task, shared, i, resume, key=f"focalsweep-read-{i}-{tag}")
-        s = client.submit(solve_task, shared, i, r, device_pattern, precision, fft, resources={RESOURCE: 1},
-                          key=f"focalsweep-solve-{i}-{tag}")
-        futures[client.submit(write_task, shared, i, s, key=f"focalsweep-write-{i}-{tag}")] = i
+    # read -> probe (shape) -> solve on a device (or one task per tile) -> write, with at most
+    # `window` captures in flight, so 10 000 captures are never all read into the workers' memory
+    window = max(2, 3 * int(sum(workers.values())))
+    pending = distributed.as_completed()
+    stage: dict = {}  # future -> ("probe" | "write", capture)
+    reads: dict = {}
+    started = 0
+
+    def start_next():
+        nonlocal started
+        if started < len(plan.files):
+            i, started = started, started + 1
+            reads[i] = client.submit(read_task, shared, i, resume, key=f"focalsweep-read-{i}-{tag}")
+            fut = client.submit(probe_task, shared, i, reads[i], key=f"focalsweep-probe-{i}-{tag}")
+            stage[fut] = ("probe", i)
+            pending.add(fut)
+
+    def solve_and_write(i: int, probe: dict):
+        r, (H, W) = reads[i], probe["shape"][:2]
+        tsize = plan.tile or auto_tile((H, W), probe["shape"][2] if len(probe["shape"]) == 3 else 1, None,
+                                       probe["support"], budget=budget)
+        if tsize:
+            layout = TileLayout.plan(probe["shape"], probe["axis"], tsize, probe["support"])
+            tiles = [client.submit(tile_task, shared, i, r, layout, k, device_pattern, precision, fft,
+                                   resources={RESOURCE: 1}, key=f"focalsweep-tile-{i}-{k}-{tag}") for k in range(len(layout))]
+            s = client.submit(blend_task, shared, i, r, layout, tsize, *tiles, key=f"focalsweep-blend-{i}-{tag}")
+        else:
+            s = client.submit(solve_task, shared, i, r, device_pattern, precision, fft, resources={RESOURCE: 1},
+                              key=f"focalsweep-solve-{i}-{tag}")
+        fut = client.submit(write_task, shared, i, s, key=f"focalsweep-write-{i}-{tag}")
+        stage[fut] = ("write", i)
+        pending.add(fut)
+
     failures, seen_devices = [], set()
     progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                         TimeRemainingColumn(), console=console, disable=console is None)
+
+    def finished(i: int, rec: dict):
+        reads.pop(i, None)
+        append_record(plan.log_path, rec)
+        if rec["status"] == "ok":  # a worker killed mid-write left temporaries beside the now complete files
+            t = plan.targets[i]
+            for f in (t, t.with_suffix(".png"), sidecar(t)):
+                remove_temporaries(f)
+        if rec.get("device") and (rec.get("worker"), rec["device"]) not in seen_devices and console is not None:
+            seen_devices.add((rec.get("worker"), rec["device"]))
+            progress.console.print(f"[bold]device[/bold]  {rec.get('worker', '?')}: {escape(rec['device'])}",
+                                   highlight=False)
+        if rec["status"] == "failed":
+            failures.append((plan.files[i], rec["error"]))
+            progress.console.print(f"[red]error[/red] {escape(str(plan.files[i]))}: {escape(rec['error'])}",
+                                   highlight=False)
+        progress.advance(bar)
+        start_next()
+
     with progress:
-        bar = progress.add_task("captures", total=len(futures))
-        for fut in distributed.as_completed(futures):
-            i = futures[fut]
+        bar = progress.add_task("captures", total=len(plan.files))
+        for _ in range(window):
+            start_next()
+        for fut in pending:
+            kind, i = stage.pop(fut)
             try:
-                rec = fut.result()
+                res = fut.result()
             except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: that capture's failure, reported
-                rec = plan.record(i, "failed", error=f"the task failed on the cluster ({type(exc).__name__}: {exc})")
-            append_record(plan.log_path, rec)
-            if rec["status"] == "ok":  # a worker killed mid-write left temporaries beside the now complete files
-                t = plan.targets[i]
-                for f in (t, t.with_suffix(".png"), sidecar(t)):
-                    remove_temporaries(f)
-            if rec.get("device") and (rec.get("worker"), rec["device"]) not in seen_devices and console is not None:
-                seen_devices.add((rec.get("worker"), rec["device"]))
-                progress.console.print(f"[bold]device[/bold]  {rec.get('worker', '?')}: {escape(rec['device'])}",
-                                       highlight=False)
-            if rec["status"] == "failed":
-                failures.append((plan.files[i], rec["error"]))
-                progress.console.print(f"[red]error[/red] {escape(str(plan.files[i]))}: {escape(rec['error'])}",
-                                       highlight=False)
-            progress.advance(bar)
+                finished(i, plan.record(i, "failed", error=f"the task failed on the cluster ({type(exc).__name__}: {exc})"))
+                continue
+            if kind == "probe" and "status" not in res:
+                solve_and_write(i, res)
+            else:
+                finished(i, res)
     if console is not None:
         ok = len(plan.files) - len(failures)
         console.print(f"{ok} of {len(plan.files)} capture(s) done on the cluster into {escape(str(plan.out))}"

@@ -33,6 +33,7 @@ from .jsonl import append_record
 from .paths import check_output_dir
 from .psf.table import load_psf
 from .solve.api import Solver, SolverParams, deconvolve_tiled
+from .solve.tiles import TileLayout
 
 
 def bytes_per_pixel(channels: int, refs: int, itemsize: int) -> float:
@@ -43,15 +44,21 @@ def bytes_per_pixel(channels: int, refs: int, itemsize: int) -> float:
     return ADMMEngine.device_bytes(channels, 64, 64, refs, True, itemsize) / (64 * 64)
 
 
-def auto_tile(shape, channels: int, dev, psf_support: int) -> int | None:
-    """A tile size when the whole image would not fit in half the device memory, else None."""
+def device_budget(dev) -> tuple[int, int]:
+    """(bytes of device memory a solve may use, bytes per real value) of *dev*."""
+    return int(min(dev.info.global_mem_bytes // 2, dev.info.max_alloc_bytes * 4)), int(dev.real_dtype.itemsize)
+
+
+def auto_tile(shape, channels: int, dev, psf_support: int, budget: tuple[int, int] | None = None) -> int | None:
+    """A tile size when the whole image would not fit in half the device memory, else None
+    (*budget*: a :func:`device_budget` to use instead of *dev*'s, e.g. the smallest of a cluster's)."""
     H, W = shape
-    per_px = bytes_per_pixel(channels, channels - 1, dev.real_dtype.itemsize)
+    budget_bytes, itemsize = budget or device_budget(dev)
+    per_px = bytes_per_pixel(channels, channels - 1, itemsize)
     need = (H + 2 * psf_support) * (W + 2 * psf_support) * per_px
-    budget = min(dev.info.global_mem_bytes // 2, dev.info.max_alloc_bytes * 4)
-    if need <= budget:
+    if need <= budget_bytes:
         return None
-    side = int(np.sqrt(budget / per_px)) - 2 * psf_support
+    side = int(np.sqrt(budget_bytes / per_px)) - 2 * psf_support
     return max(side, 4 * psf_support)
 
 
@@ -134,10 +141,10 @@ class Solvers:
         return sol
 
 
-def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev, tile, fft, progress,
-                     accept_mismatch: bool, warn, solvers: Solvers) -> tuple[np.ndarray, dict, float]:
-    """One capture through the solver: (result, solver info, wall seconds); raises ConfigError
-    when the capture and the PSF table do not match (unless accepted, then ``warn`` is told)."""
+def capture_psf(path: Path, img, meta: dict, psf, psf_info: dict, *, accept_mismatch: bool, warn):
+    """The PSF a capture is solved with and its channel axis: (psf, channel axis, PSF support);
+    raises ConfigError when the capture and the PSF table do not match (unless accepted, then
+    ``warn`` is told)."""
     n_ch = img.shape[2] if img.ndim == 3 else 1
     mismatch = check_match(path, meta, psf_info, n_ch)
     if mismatch and not accept_mismatch:
@@ -150,14 +157,19 @@ def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev
         if psf.shape[0] != 1:
             raise ConfigError(f"{path} is a mono image but the PSF has {psf.shape[0]} channels; pass a mono PSF.")
         pimg = psf[0]
-    support = int(max(np.shape(pimg)[-2:]))
-    tsize = tile or auto_tile(img.shape[:2], n_ch, dev, support)
+    return pimg, (-1 if img.ndim == 3 else None), int(max(np.shape(pimg)[-2:]))
+
+
+def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev, tile, fft, progress,
+                     accept_mismatch: bool, warn, solvers: Solvers) -> tuple[np.ndarray, dict, float]:
+    """One capture through the solver: (result, solver info, wall seconds)."""
+    pimg, axis, support = capture_psf(path, img, meta, psf, psf_info, accept_mismatch=accept_mismatch, warn=warn)
+    tsize = tile or auto_tile(img.shape[:2], img.shape[2] if img.ndim == 3 else 1, dev, support)
     info: dict = {}
     t0 = time.perf_counter()
-    axis = -1 if img.ndim == 3 else None
     if tsize:
         res = deconvolve_tiled(img, pimg, tile=tsize, channel_axis=axis, params=p, device=dev, fft=fft)
-        info["tiled"] = tsize
+        info["tiled"], info["tiles"] = tsize, len(TileLayout.plan(img.shape, axis, tsize, support))
     else:
         res = solvers.get(img.shape, pimg, axis)(img, info=info, progress=progress)
     return res, info, time.perf_counter() - t0

@@ -25,6 +25,7 @@ from .boundary import grid_for
 from .checks import InputError, check_finite, check_psf, to_float
 from .engine import ADMMEngine
 from .params import CHANNEL_NAMES, SolverParams, reference_table  # noqa: F401 - the public names live here too
+from .tiles import TileLayout
 
 
 def _as_channels(image, channel_axis):
@@ -273,25 +274,6 @@ def deconvolve(
         image, callback=callback, progress=progress, info=info)
 
 
-def _tile_starts(n: int, tile: int, overlap: int) -> list[int]:
-    if n <= tile:
-        return [0]
-    step = tile - overlap
-    starts = list(range(0, n - tile, step)) + [n - tile]
-    return sorted(set(starts))
-
-
-def _blend_weight(length: int, overlap: int, first: bool, last: bool) -> np.ndarray:
-    w = np.ones(length)
-    if overlap > 0:
-        ramp = 0.5 - 0.5 * np.cos(np.pi * (np.arange(overlap) + 0.5) / overlap)
-        if not first:
-            w[:overlap] = ramp
-        if not last:
-            w[-overlap:] = ramp[::-1]
-    return w
-
-
 def deconvolve_tiled(
     image,
     psf,
@@ -309,59 +291,21 @@ def deconvolve_tiled(
     unity. Use it for images larger than the device memory.
     """
     a = np.asarray(image)
-    if channel_axis is None:
-        H, W = a.shape[-2:]
-    else:
-        ax = channel_axis % a.ndim
-        H, W = [s for i, s in enumerate(a.shape) if i != ax]
     psf_arr = [np.asarray(p) for p in (psf if np.ndim(psf) == 3 else [psf])]
-    support = max(max(p.shape) for p in psf_arr)
-    ov = 2 * support if overlap is None else int(overlap)
-    if ov < support:
-        raise ConfigError(f"tile overlap {ov} is below the PSF support {support}; use at least {support}.")
-    tt = np.atleast_1d(np.asarray(tile)).astype(int)
-    th, tw = int(tt[0]), int(tt[-1])
-    if min(th, tw) < 2 * ov and (H > th or W > tw):
-        # each tile must add at least an overlap's width of new pixels, or the tile count explodes
-        # (tile 65 over a 64 px overlap: a 1 px step, thousands of solves)
-        raise ConfigError(f"tile size {min(th, tw)} px steps only {min(th, tw) - ov} px past the {ov} px overlap "
-                          f"(twice the PSF support {support}); use a tile of at least {2 * ov} px.")
-    ys, xs = _tile_starts(H, th, ov), _tile_starts(W, tw, ov)
+    layout = TileLayout.plan(a.shape, channel_axis, tile, max(max(p.shape) for p in psf_arr), overlap)
     per_call = {k: kwargs.pop(k) for k in ("callback", "progress", "info") if k in kwargs}
     p = _resolve(kwargs.pop("params", None), {k: kwargs.pop(k) for k in list(kwargs)
                                               if k not in ("device", "fft")})
     solvers: dict = {}  # one warm solver per tile shape (most tiles share one)
-    out: np.ndarray | None = None
-    wsum = np.zeros((H, W))
-    total = len(ys) * len(xs)
-    done = 0
-    for iy, y0 in enumerate(ys):
-        for ix, x0 in enumerate(xs):
-            hh, ww = min(th, H - y0), min(tw, W - x0)
-            sl = [slice(None)] * a.ndim
-            if channel_axis is None:
-                sl[-2], sl[-1] = slice(y0, y0 + hh), slice(x0, x0 + ww)
-            else:
-                dims = [i for i in range(a.ndim) if i != ax]
-                sl[dims[0]], sl[dims[1]] = slice(y0, y0 + hh), slice(x0, x0 + ww)
-            piece = a[tuple(sl)]
+
+    def results():
+        for k, (y0, x0) in enumerate(layout.origins):
+            piece = layout.piece(a, k)
             sol = solvers.get(piece.shape)
             if sol is None:
                 sol = solvers[piece.shape] = Solver(psf, piece.shape, channel_axis=channel_axis, params=p, **kwargs)
-            res = sol(piece, **per_call)
-            wy = _blend_weight(hh, ov if len(ys) > 1 else 0, iy == 0, iy == len(ys) - 1)
-            wx = _blend_weight(ww, ov if len(xs) > 1 else 0, ix == 0, ix == len(xs) - 1)
-            wgt = wy[:, None] * wx[None, :]
-            if out is None:
-                out = np.zeros(a.shape, dtype=np.float64)
-            wb = wgt if channel_axis is None else np.expand_dims(wgt, ax)
-            out[tuple(sl)] += res * wb
-            wsum[y0 : y0 + hh, x0 : x0 + ww] += wgt
-            done += 1
+            yield sol(piece, **per_call)
             if progress:
-                progress(done, total, {"tile": (y0, x0)})
-    norm = wsum if channel_axis is None else np.expand_dims(wsum, ax)
-    assert out is not None  # at least one tile
-    out = out / norm
-    dtype = np.asarray(image).dtype
-    return out.astype(dtype if dtype.kind == "f" and dtype.itemsize >= 4 else np.float32)
+                progress(k + 1, len(layout), {"tile": (y0, x0)})
+
+    return layout.blend(results(), a.dtype)
