@@ -115,9 +115,12 @@ def devices(
     measure: bool = typer.Option(True, "--measure/--no-measure", help="Measure the FFT backends."),
     fft_shape: str = typer.Option("1024x1024", "--fft-shape", help="Transform size used to choose the backend."),
     fft: Optional[FFTName] = FFTOpt,
+    tune: bool = typer.Option(False, "--tune", help="Sweep the hot kernels' work-group / vector width on each "
+                              "device where no choice is cached (seconds per device; Oclgrind is not timed)."),
 ):
     """List every OpenCL platform and device (every runtime the ICD loader sees, focalsweep/icd.py),
-    the default device and how it was chosen, and the FFT backend chosen for each."""
+    the default device and how it was chosen, the FFT backend chosen for each, and the hot
+    kernels' measured work-group / vector-width choices (focalsweep/tuning.py)."""
     from .device import Device, _all_cl_devices, last_choice, select_device
     from .fft import available_backends, choose_backend, fast_shape
     from .icd import vendors_state
@@ -150,6 +153,10 @@ def devices(
 
                 g = Gemm(dev, "auto")
                 row["psf_transform_rates"] = {**device_rates(dev, g), "gemm_kind": g.kind, "gemm_tile": g.tile}
+                from . import tuning
+                from .workloads import tune_kernels
+
+                row["kernel_tuning"] = tune_kernels(dev) if tune and not info.is_simulator else tuning.records(dev)
             except Exception as exc:  # report and continue with the next device
                 row["fft"] = {"error": f"{type(exc).__name__}: {exc}"}
         rows.append(row)
@@ -163,7 +170,7 @@ def devices(
         f"{k} {v:.3f} s" for k, v in how.get("seconds", {}).items()) + ")" if how else
         (" (the only real device)" if default and not chosen.get("pattern") else "")))
     table = Table(title="OpenCL devices")
-    for col in ("platform", "device", "type", "CU", "memory", "fp64", "FFT backend (measured)"):
+    for col in ("platform", "device", "type", "CU", "memory", "fp64", "FFT backend (measured)", "kernels (tuned)"):
         table.add_column(col)
     for r in rows:
         fftd = r.get("fft", {})
@@ -186,6 +193,8 @@ def devices(
             f"{r['global_mem_bytes'] / 2**30:.1f} GiB",
             "yes" if r["fp64"] else "no",
             ftxt,
+            "\n".join(f"{k} {v['choice']} ({v['source']})" for k, v in sorted(r.get("kernel_tuning", {}).items()))
+            or ("-" if not measure else "none cached (--tune)"),
         )
     console.print(table)
 

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import DeviceError, KernelBuildError, PrecisionError
+from .errors import ConfigError, DeviceError, KernelBuildError, PrecisionError
 from .paths import cache_dir, kernel_dir, kernel_path
 
 log = logging.getLogger("focalsweep.device")
@@ -435,6 +435,21 @@ class Device:
 
     def __repr__(self) -> str:
         return f"Device({self.describe()})"
+
+
+def max_work_group(dev, kernel=None) -> int:
+    """The work-group size a launch may use: the device's limit, the kernel's (when given) and the
+    cap FOCALSWEEP_MAX_WORK_GROUP (a knob for testing smaller devices: 64, 128, 256)."""
+    cl = _cl()
+    limit = int(dev.cl_device.max_work_group_size)
+    if kernel is not None:
+        limit = min(limit, int(kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, dev.cl_device)))
+    cap = os.environ.get("FOCALSWEEP_MAX_WORK_GROUP", "").strip()
+    if cap:
+        if not cap.isdigit() or int(cap) < 1:
+            raise ConfigError(f"FOCALSWEEP_MAX_WORK_GROUP must be a whole number of work-items, got {cap!r}.")
+        limit = min(limit, int(cap))
+    return limit
 
 
 @contextlib.contextmanager

@@ -23,7 +23,6 @@ what it chose; nothing is silently substituted.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from dataclasses import dataclass, field
@@ -33,9 +32,10 @@ import numpy as np
 
 from .device import Device, _cl, mapped
 from .errors import FFTError
-from .paths import atomic_write, cache_dir
+from .paths import read_cache, store_cache
 from .timing import timed
 
+CACHE_FILE = "fft-choice.json"
 log = logging.getLogger("focalsweep.fft")
 
 BACKENDS = ("host", "vkfft", "reikna")
@@ -486,22 +486,8 @@ def time_backend(backend: FFTBackend, shape, dtype, *, repeats: int = 5, budget_
     return timed(once, repeats, warmup=True, budget_s=budget_s)[1] * 1e3
 
 
-def _cache_file():
-    return cache_dir() / "fft-choice.json"
-
-
 def _load_cache() -> dict:
-    try:
-        return json.loads(_cache_file().read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return {}
-
-
-def _store_cache(key: str, entry: dict) -> None:
-    data = _load_cache()
-    data[key] = entry
-    with atomic_write(_cache_file(), "w") as fh:
-        json.dump(data, fh, indent=1, sort_keys=True)
+    return read_cache(CACHE_FILE)
 
 
 def choose_backend(
@@ -556,7 +542,7 @@ def choose_backend(
     if not times:
         raise FFTError(f"no FFT backend ran on {device.info.label!r}; see the warnings above.")
     best = min(times, key=lambda k: times[k])
-    _store_cache(key, {"backend": best, "times_ms": times, "device": device.info.label})
+    store_cache(CACHE_FILE, key, {"backend": best, "times_ms": times, "device": device.info.label})
     choice = FFTChoice(get_backend(device, best), "measured", times, shape, dtype.name, pad, skipped)
     log.info("FFT backend: %s", choice.describe())
     return choice

@@ -32,6 +32,27 @@ def cache_dir() -> Path:
     return path
 
 
+def read_cache(name: str) -> dict:
+    """The JSON object in the cache file *name* ({} when it is missing or unreadable: a cache)."""
+    import json
+
+    try:
+        data = json.loads((cache_dir() / name).read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def store_cache(name: str, key: str, entry: dict) -> None:
+    """Set *key* of the cache file *name* to *entry*, written atomically (the other keys kept)."""
+    import json
+
+    data = read_cache(name)
+    data[key] = entry
+    with atomic_write(cache_dir() / name, "w") as fh:
+        json.dump(data, fh, indent=1, sort_keys=True)
+
+
 def kernel_dir() -> Path:
     """The folder holding the OpenCL sources (see the module docstring for the order)."""
     candidates: list[tuple[str, Path]] = []

@@ -68,3 +68,25 @@ def measure_default():
     if len(cands) < 2:
         return None
     return fastest(cands, measure=time_choice_solve)[1]
+
+
+def tune_kernels(dev, *, small: bool = False) -> dict:
+    """Sweep the tuned kernels of focalsweep.tuning on *dev* where no choice is cached, on
+    representative sizes (a 600 x 512 RGB solve, one iteration per phase; one novem-focal pupil at
+    1024^2 x 4^2 sub-samples, the default preset's; *small*: 240 x 248 and 512^2 x 1, the
+    smallest that are swept), and return every choice with its timings."""
+    from dataclasses import replace
+
+    from . import tuning
+    from .optics.doe import novem_focal
+    from .psf.optic import DOEOptic
+    from .psf.propagate import Pupils
+    from .psf.settings import preset
+    from .solve import deconvolve
+
+    cap, _, psfs = solve_workload((240, 248) if small else (600, 512))
+    deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=1, iterations_cross=1)
+    st = replace(preset("fast"), pupil_n=512, subsamples=1) if small else preset("default")
+    Pupils(DOEOptic(novem_focal()), st, dev).pupil(550.0, 51.0)
+    dev.queue.finish()
+    return tuning.records(dev)

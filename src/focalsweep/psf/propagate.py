@@ -41,10 +41,12 @@ from typing import Any
 import numpy as np
 import pyopencl.array as cla
 
-from ..device import mapped
+from .. import tuning
+from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
 from ..fft import choose_backend, fast_len
 
+TUNE_MIN_ITEMS = 512 * 512  # pupil_synth is swept on the first pupil this large (accumulate: 128 x 128)
 log = logging.getLogger("focalsweep.psf")
 
 # flop rates of the two transforms, measured on the 2-core development machine inside a table run
@@ -279,29 +281,17 @@ class Pupils:
                 (np.array([L["twist"]]), np.float64 if dev.info.fp64 else np.float32))]
         ipar, ring_thr, zone, thr, twist = self._tables[ns]
         t = cla.empty(dev.queue, (s.pupil_n, s.pupil_n), cdt)
-        dev.kernel("propagate.cl", "pupil_synth")(
-            dev.queue, (s.pupil_n, s.pupil_n), None, t.data, cla.to_device(dev.queue, eq.astype(cdt)).data,
-            cla.to_device(dev.queue, par.astype(rdt)).data, ipar.data, ring_thr.data, zone.data,
-            cla.to_device(dev.queue, elev.astype(cdt)).data, thr.data, twist.data,
-            np.int32(s.pupil_n), np.int32(s.subsamples), np.int32(L["n_rings"]), np.int32(L["n_sectors"]))
+        k = dev.kernel("propagate.cl", "pupil_synth")
+        args = (t.data, cla.to_device(dev.queue, eq.astype(cdt)).data, cla.to_device(dev.queue, par.astype(rdt)).data,
+                ipar.data, ring_thr.data, zone.data, cla.to_device(dev.queue, elev.astype(cdt)).data, thr.data,
+                twist.data, np.int32(s.pupil_n), np.int32(s.subsamples), np.int32(L["n_rings"]), np.int32(L["n_sectors"]))
+        gshape = (s.pupil_n, s.pupil_n)
+
+        def launch(local):
+            k(dev.queue, gshape, local, *args)
+
+        launch(tuning.local_2d(dev, "pupil_synth", k, gshape, launch, min_items=TUNE_MIN_ITEMS))
         return t
-
-
-def max_work_group(dev, kernel=None) -> int:
-    """The work-group size a launch may use: the device's limit, the kernel's (when given) and the
-    cap FOCALSWEEP_MAX_WORK_GROUP (a knob for testing smaller devices: 64, 128, 256)."""
-    import os
-
-    cl = __import__("pyopencl")
-    limit = int(dev.cl_device.max_work_group_size)
-    if kernel is not None:
-        limit = min(limit, int(kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, dev.cl_device)))
-    cap = os.environ.get("FOCALSWEEP_MAX_WORK_GROUP", "").strip()
-    if cap:
-        if not cap.isdigit() or int(cap) < 1:
-            raise ConfigError(f"FOCALSWEEP_MAX_WORK_GROUP must be a whole number of work-items, got {cap!r}.")
-        limit = min(limit, int(cap))
-    return limit
 
 
 def gemm_tile(dev) -> int:
@@ -561,6 +551,7 @@ class Accumulator:
         g, om = pixel_rule(OS)
         self.nodes = cla.to_device(dev.queue, np.concatenate([g, om]).astype(dev.real_dtype))
         self.w: Any = None
+        self.local: tuple | None = None  # (work-group,) once chosen (focalsweep.tuning)
 
     def set_weights(self, w: np.ndarray) -> None:
         """w: (reads, channels) for the reads of one wavelength, in walk order."""
@@ -574,6 +565,15 @@ class Accumulator:
         M, OS, C = self.M, self.OS, self.out.shape[0]
         rdt = self.dev.real_dtype
         kern = self.k_wrap if wrap else self.k_window
-        kern(self.dev.queue, (M, M), None, F.data, self.out.data, np.int32(M), np.int32(OS), np.int32(Fn), np.int32(pad_px),
-             rdt.type(s), np.int32(k * M * M), np.int32(self.D * M * M), np.int32(C), self.w.data,
-             np.int32(read_index * C), self.nodes.data)
+        args = (F.data, self.out.data, np.int32(M), np.int32(OS), np.int32(Fn), np.int32(pad_px), rdt.type(s),
+                np.int32(k * M * M), np.int32(self.D * M * M), np.int32(C), self.w.data, np.int32(read_index * C),
+                self.nodes.data)
+        if self.local is None:  # the work-group, once per accumulator (a sweep adds into a zeroed copy)
+            scratch = cla.zeros_like(self.out)
+
+            def launch(local):
+                kern(self.dev.queue, (M, M), local, F.data, scratch.data, *args[2:])
+
+            self.local = (tuning.local_2d(self.dev, "accumulate_scaled", kern, (M, M), launch,
+                                          min_items=TUNE_MIN_ITEMS // 16),)
+        kern(self.dev.queue, (M, M), self.local[0], *args)

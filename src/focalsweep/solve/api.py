@@ -206,6 +206,8 @@ class Solver:
                 boundary=p.boundary, reference=p.reference if self.use_cross else "none",
                 iterations=eng.iterations_done, solve_s=t_solve, params={k: v for k, v in p.__dict__.items()},
             )
+            if eng.tuning is not None:  # admm_shrink's pixels per work-item / work-group, and why
+                info["admm_shrink"] = f"{eng.tuning['applied']} ({eng.tuning['source']})"
             if history:
                 info["convergence"] = history  # iteration (both phases counted), phase, rel_change, elapsed_s
         if not np.isfinite(out).all():

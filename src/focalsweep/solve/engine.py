@@ -36,6 +36,7 @@ from ..fft import FFTBackend
 from .operators import laplacian_spectrum
 
 log = logging.getLogger("focalsweep.solve")
+TUNE_MIN_PIXELS = 256 * 256  # admm_shrink is swept on the first grid at least this large (smaller: too noisy)
 _NO_VEC8: set[tuple[str, str]] = set()  # (device, precision) where the 8-wide shrink kernel does not build
 
 
@@ -120,6 +121,8 @@ class ADMMEngine:
         self.M = self.refs_host.shape[1]
         self.iso = bool(iso)
         self.vec = shrink_width(device, W)
+        self.shrink_local: int | None = None  # work-group along a row (None: the runtime's)
+        self.tuning: dict | None = None  # admm_shrink's measured choice, set before the first step
         rdt, cdt = device.real_dtype, device.complex_dtype
         q = self.queue
         unknown = mask is not None
@@ -252,39 +255,81 @@ class ADMMEngine:
         self._copy(self.img, self.ref)
 
     # ------------------------------------------------------------------------------------------
-    def _shrink_kernel(self, nref: int):
-        """admm_shrink specialised at compile time (NREF, ISO, UNK), built once per variant."""
-        key = (nref, self.iso, self.unknown, self.vec)
+    def _shrink_kernel(self, nref: int, vec: int | None = None):
+        """admm_shrink specialised at compile time (NREF, ISO, UNK, VEC), built once per variant."""
+        vec = self.vec if vec is None else vec
+        key = (nref, self.iso, self.unknown, vec)
         k = self._shrink_variants.get(key)
         if k is None:
-            defines = {"NREF": nref, "ISO": int(self.iso), "UNK": int(self.unknown), "VEC": self.vec}
+            defines = {"NREF": nref, "ISO": int(self.iso), "UNK": int(self.unknown), "VEC": vec}
             try:
                 k = self._shrink_variants[key] = self.device.kernel("solver.cl", "admm_shrink", defines)
             except _cl().LogicError as exc:
-                if self.vec == 1:
+                if vec == 1:
                     raise
                 # a device whose compiler drops the 8-wide variant (as PoCL did with double8: shrink_width)
                 _NO_VEC8.add((self.device.info.label, self.device.precision))
                 log.warning("admm_shrink with %s-wide %s vectors does not build on %s (%s); using one pixel per "
-                            "work-item (the same results, slower)", self.vec, self.device.precision,
+                            "work-item (the same results, slower)", vec, self.device.precision,
                             self.device.info.label, exc)
                 self.vec = 1
-                return self._shrink_kernel(nref)
+                return self._shrink_kernel(nref, 1)
         return k
 
-    def step(self, beta: float, gamma: float, rho: float) -> None:
+    def _shrink(self, beta: float, gamma: float, rho: float, vec: int, local: int | None) -> None:
+        """Enqueue admm_shrink over every channel group, *vec* pixels per work-item, work-groups of
+        *local* along a row (None: the runtime's choice)."""
         C, H, W = self.shape
         rdt = self.device.real_dtype
         ref = self.img if self._refresh else self.ref
         ms = np.int32(max(self.M, 1))
         for first, count, nref in self._groups:
-            self._shrink_kernel(nref)(
-                self.queue, (W // self.vec, H, count), None,
-                self.img.data, ref.data, self.u.data, self.v.data, self.qf.data, self.refs.data, ms,
-                np.int32(H), np.int32(W), rdt.type(beta / rho), rdt.type(gamma / rho if gamma > 0 else 0.0),
-                self.kx.data, self.dv.data, self.wb.data, self.wm.data, self.s.data, rdt.type(self.rho_v),
-                global_offset=(0, 0, first),
-            )
+            k = self._shrink_kernel(nref, vec)
+            vec = self.vec if vec > self.vec else vec  # the 8-wide variant did not build: 1 wide
+            k(self.queue, (W // vec, H, count), (local, 1, 1) if local else None,
+              self.img.data, ref.data, self.u.data, self.v.data, self.qf.data, self.refs.data, ms,
+              np.int32(H), np.int32(W), rdt.type(beta / rho), rdt.type(gamma / rho if gamma > 0 else 0.0),
+              self.kx.data, self.dv.data, self.wb.data, self.wm.data, self.s.data, rdt.type(self.rho_v),
+              global_offset=(0, 0, first))
+
+    def _tune_shrink(self, beta: float, gamma: float, rho: float) -> None:
+        """admm_shrink's vector width and work-group along a row: the device's measured choice
+        (focalsweep.tuning; swept on this engine's buffers the first time a device runs it, before
+        the first iteration, whose state is then restored), applied where this grid allows it."""
+        from .. import tuning
+        from ..device import max_work_group
+
+        C, H, W = self.shape
+
+        def candidates():
+            out = {}
+            for vec in (1, 8) if self.vec == 8 else (1,):
+                try:
+                    limit = max_work_group(self.device, self._shrink_kernel(self._groups[0][2], vec))
+                except _cl().LogicError:
+                    continue
+                for lx in [None, *tuning.local_extents(W // vec, limit)]:
+                    out[f"vec{vec}/{lx or 'auto'}"] = (lambda vec=vec, lx=lx: self._shrink(beta, gamma, rho, vec, lx))
+            return out
+
+        rec = tuning.choose(self.device, "admm_shrink", candidates, finish=self.queue.finish,
+                            default=f"vec{self.vec}/auto", sweep=H * W >= TUNE_MIN_PIXELS)
+        self._zeroed(self.u)  # the sweep iterated on this engine's state: back to configure()'s
+        self._zeroed(self.v)
+        if self.unknown:
+            self._zeroed(self.dv)
+        vec_txt, lx_txt = rec["choice"].split("/")
+        vec = min(int(vec_txt[3:]), self.vec)  # 8 only where the rows allow it (shrink_width)
+        lx = None if lx_txt == "auto" else int(lx_txt)
+        self.vec, self.shrink_local = vec, lx if lx and (W // vec) % lx == 0 else None
+        self.tuning = {**rec, "applied": f"vec{self.vec}/{self.shrink_local or 'auto'}"}
+
+    def step(self, beta: float, gamma: float, rho: float) -> None:
+        C, H, W = self.shape
+        if self.tuning is None:
+            self._tune_shrink(beta, gamma, rho)
+        self._shrink(beta, gamma, rho, self.vec, self.shrink_local)
+        rdt = self.device.real_dtype
         self._k_div(self.queue, (W, H, C), None, self.qf.data, self.r.data, np.int32(H), np.int32(W))
         self.fft.rfft2(self.r, self.R)
         if self.unknown:
