@@ -166,7 +166,10 @@ def test_json_summaries_on_the_commands_that_do_work(tmp_path, cli):
     assert d["method"] == "radial" and d["device"] is None and len(d["content_sha256"]) == 64
     d, _ = js(["capture", "sweep", "--stage", "sim", "--camera", "sim:point@Mono12", "--out", tmp_path / "cap",
                "--exposure-ms", "200", "--json"])
-    assert d["invalid"] == 0 and d["frames"][0]["valid"], d["frames"][0].get("reasons")  # real-time: load-sensitive
+    # the summary, not the sweep's quality (a real-time simulated sweep: on a loaded 2-core machine its
+    # speed bounds can fail, which test_capture checks on its own): consistent with its frames
+    assert d["invalid"] == sum(not f["valid"] for f in d["frames"]) and len(d["frames"]) == 1
+    assert d["frames"][0]["valid"] or d["frames"][0]["reasons"]
     assert d["stage"]["device_id"] == 99001
     assert d["camera"]["pixel_format"] == "Mono12"
     d, _ = js(["reconstruct", tmp_path / "cap", "--psf", tmp_path / "t.h5", "--out", tmp_path / "rec",

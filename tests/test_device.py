@@ -265,3 +265,23 @@ for name in ("two", "vec"):
     assert out.returncode == 0, out.stderr
     two, vec = out.stderr.split("== two")[0], out.stderr.split("== two")[1].split("== vec")[0]
     assert "Uninitialized" not in two and vec.count("Uninitialized value written") == 4
+
+
+def test_typed_kernels_take_numbers_and_names_and_say_what_is_wrong(device):
+    from focalsweep.typed_kernels import KernelFile, signatures
+
+    sig = dict(signatures("solver.cl")["admm_divergence"])
+    assert sig == {"q": "buffer", "r": "buffer", "H": "int", "W": "int"}
+    assert [k for k, _ in signatures("propagate.cl")["accumulate_scaled"]][-1] == "node"
+    k = KernelFile(device, "fft.cl").get("crop_half")
+    assert k is KernelFile(device, "fft.cl").get("crop_half")  # built and typed once per device and variant
+    z = cla.to_device(device.queue, (np.arange(21).reshape(3, 7) + 1j).astype(device.complex_dtype))
+    h = cla.empty(device.queue, (3, 4), device.complex_dtype)
+    k((4, 3), None, z=z, h=h, nx=7, nh=4)  # plain Python ints, by the source's names
+    np.testing.assert_array_equal(h.get(), z.get()[:, :4])
+    with pytest.raises(TypeError, match=r"crop_half takes 4 arguments \(z, h, nx, nh\), got 3"):
+        k((4, 3), None, z, h, 7)
+    with pytest.raises(TypeError, match=r"missing \['nh'\], unknown \['n_half'\]"):
+        k((4, 3), None, z=z, h=h, nx=7, n_half=4)
+    with pytest.raises(ValueError, match="has no kernel 'nosuch'"):
+        KernelFile(device, "fft.cl").get("nosuch")

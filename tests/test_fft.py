@@ -8,6 +8,7 @@ import pytest
 
 from focalsweep import fft
 from focalsweep.errors import FFTError
+from focalsweep.typed_kernels import KernelFile
 
 SHAPES = [(16, 16), (2, 33, 47), (1, 31, 50), (3, 64, 96), (128, 81)]
 
@@ -120,9 +121,7 @@ def test_hermitian_expand_kernel(device):
         full_ref = np.fft.fft2(x)
         hd = cla.to_device(device.queue, half.astype(np.complex64))
         zd = cla.empty(device.queue, (2, ny, nx), np.complex64)
-        device.kernel("fft.cl", "hermitian_expand")(
-            device.queue, (nx, ny, 2), None, hd.data, zd.data, np.int32(ny), np.int32(nx), np.int32(nx // 2 + 1)
-        )
+        KernelFile(device, "fft.cl").get("hermitian_expand")((nx, ny, 2), None, hd, zd, ny, nx, nx // 2 + 1)
         np.testing.assert_allclose(zd.get(), full_ref, rtol=0, atol=1e-5 * np.abs(full_ref).max())
 
 
@@ -131,10 +130,10 @@ def test_crop_half_and_real_kernels(device):
     z = (rng.standard_normal((3, 7)) + 1j * rng.standard_normal((3, 7))).astype(np.complex64)
     zd = cla.to_device(device.queue, z)
     hd = cla.empty(device.queue, (3, 4), np.complex64)
-    device.kernel("fft.cl", "crop_half")(device.queue, (4, 3), None, zd.data, hd.data, np.int32(7), np.int32(4))
+    KernelFile(device, "fft.cl").get("crop_half")((4, 3), None, zd, hd, 7, 4)
     np.testing.assert_array_equal(hd.get(), z[:, :4])
     rd = cla.empty(device.queue, (3, 7), np.float32)
-    device.kernel("fft.cl", "take_real")(device.queue, (21,), None, zd.data, rd.data)
+    KernelFile(device, "fft.cl").get("take_real")((21,), None, zd, rd)
     np.testing.assert_array_equal(rd.get(), z.real)
 
 

@@ -23,7 +23,8 @@ def test_each_kernel_file_has_one_owning_module():
     src = REPO / "src" / "focalsweep"
     owners: dict[str, list[str]] = {}
     for f in src.rglob("*.py"):
-        for name in set(re.findall(r'kernel\(\s*"([A-Za-z0-9_]+\.cl)"', f.read_text())):
+        # dev.kernel("x.cl", ...) or the typed wrapper KernelFile(dev, "x.cl")
+        for name in set(re.findall(r'(?:kernel|KernelFile)\(\s*(?:[\w.]+,\s*)?"([A-Za-z0-9_]+\.cl)"', f.read_text())):
             owners.setdefault(name, []).append(str(f.relative_to(src)))
     cl_files = [k for k in KERNEL_FILES if k.endswith(".cl")]
     assert "common.h" in KERNEL_FILES and cl_files

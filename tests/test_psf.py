@@ -3,6 +3,7 @@ energy; the radial path against the 2D path; kernels against numpy float64."""
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -17,6 +18,7 @@ from focalsweep.optics.materials import refractive_index
 from focalsweep.psf.engine import PSFEngine
 from focalsweep.psf.metrics import depth_variation, min_otf, mtf50
 from focalsweep.psf.optic import DOEOptic, IdealLens
+from focalsweep.psf.propagate import kernels
 from focalsweep.psf.quadrature import sweep_nodes, sweep_positions
 from focalsweep.psf.sampling import check_sampling
 from focalsweep.psf.settings import PSFSettings
@@ -245,9 +247,8 @@ def test_spread_kernel(device):
     W = rng.standard_normal((Mc, T)).astype(np.float32)
     s0 = rng.integers(0, Nin - T + 1, Mc).astype(np.int32)
     out = cla.empty(device.queue, (Mc, Rn), np.complex64)
-    device.kernel("propagate.cl", "spread")(device.queue, (Mc, Rn), None, cla.to_device(device.queue, a).data,
-                                            cla.to_device(device.queue, c).data, cla.to_device(device.queue, W).data,
-                                            cla.to_device(device.queue, s0).data, out.data, np.int32(Nin), np.int32(Rn), np.int32(T))
+    up = functools.partial(cla.to_device, device.queue)
+    kernels(device).get("spread")((Mc, Rn), None, up(a), up(c), up(W), up(s0), out, Nin, Rn, T)
     j = s0[:, None] + np.arange(T)[None, :]
     ref = np.einsum("mt,mt,rmt->mr", W.astype(np.float64), c.astype(np.complex128)[j], a.astype(np.complex128)[:, j])
     np.testing.assert_allclose(out.get(), ref, rtol=1e-5, atol=1e-5)
@@ -315,9 +316,8 @@ def test_chirp_factors_kernel(device):
     c = np.exp(1j * rng.uniform(0, 2 * np.pi, N))
     Bx = cla.empty(device.queue, (N, MF), np.complex64)
     ByT = cla.empty(device.queue, (MF, N), np.complex64)
-    device.kernel("propagate.cl", "chirp_factors")(device.queue, (MF, N), None, cla.to_device(device.queue, D.astype(np.complex64)).data,
-                                                   cla.to_device(device.queue, c.astype(np.complex64)).data, Bx.data, ByT.data,
-                                                   np.int32(N), np.int32(MF))
+    kernels(device).get("chirp_factors")((MF, N), None, cla.to_device(device.queue, D.astype(np.complex64)),
+                                         cla.to_device(device.queue, c.astype(np.complex64)), Bx, ByT, N, MF)
     np.testing.assert_allclose(Bx.get(), c[:, None] * D, atol=1e-5)
     np.testing.assert_allclose(ByT.get(), (c[:, None] * D).T, atol=1e-5)
 
@@ -329,8 +329,8 @@ def test_chirp_pad_kernel(device):
     t = rng.standard_normal((N, N)) + 1j * rng.standard_normal((N, N))
     c = np.exp(1j * rng.uniform(0, 2 * np.pi, N))
     P = cla.to_device(device.queue, np.full((NF, NF), 3 + 3j, np.complex64))
-    device.kernel("propagate.cl", "chirp_pad")(device.queue, (NF, NF), None, cla.to_device(device.queue, t.astype(np.complex64)).data,
-                                               cla.to_device(device.queue, c.astype(np.complex64)).data, P.data, np.int32(N), np.int32(NF))
+    kernels(device).get("chirp_pad")((NF, NF), None, cla.to_device(device.queue, t.astype(np.complex64)),
+                                     cla.to_device(device.queue, c.astype(np.complex64)), P, N, NF)
     ref = np.zeros((NF, NF), complex)
     ref[:N, :N] = t * c[None, :] * c[:, None]
     np.testing.assert_allclose(P.get(), ref, atol=1e-5)
@@ -365,10 +365,9 @@ def _accumulate(device, F, M, OS, Fn, pad, s, wrap, C=1, D=1, k=0, w=(1.0,), wof
     out = cla.to_device(device.queue, np.full((C, D, M, M), start, np.float32))
     wbuf = cla.to_device(device.queue, np.array(w, np.float32))
     nodes = cla.to_device(device.queue, np.concatenate([g, om]).astype(np.float32))
-    device.kernel("propagate.cl", "accumulate_scaled", {"WRAP": int(wrap)})(
-        device.queue, (M, M), None, cla.to_device(device.queue, F.astype(np.complex64)).data, out.data, np.int32(M),
-        np.int32(OS), np.int32(Fn), np.int32(pad), np.float32(s), np.int32(k * M * M), np.int32(D * M * M), np.int32(C),
-        wbuf.data, np.int32(woff), nodes.data)
+    kernels(device).get("accumulate_scaled", WRAP=int(wrap))(
+        (M, M), None, F=cla.to_device(device.queue, F.astype(np.complex64)), out=out, M=M, OS=OS, MF=Fn, PAD=pad, s=s,
+        base=k * M * M, cstride=D * M * M, C=C, w=wbuf, woff=woff, node=nodes)
     u = ((np.arange(M)[:, None] - M // 2) + 0.5 * g[None, :]).ravel() * s  # read positions, pixels (x s)
     return out.get(), u, om
 
@@ -422,8 +421,8 @@ def test_pupil_average_kernel(device):
     X, Y = np.meshgrid(xs, xs)
     ref = (np.exp(1j * phase.astype(np.float64)) * (X**2 + Y**2 <= R * R)).reshape(N, S, N, S).mean(axis=(1, 3))
     t = cla.empty(device.queue, (N, N), np.complex64)
-    device.kernel("propagate.cl", "pupil_average")(device.queue, (N, N), None, cla.to_device(device.queue, phase).data,
-                                                   t.data, np.int32(N), np.int32(S), np.float32(ds), np.float32(R), np.float32(R * R))
+    kernels(device).get("pupil_average")((N, N), None, phase=cla.to_device(device.queue, phase), t=t, N=N, S=S, ds=ds,
+                                         half_width=R, R2=R * R)
     np.testing.assert_allclose(t.get(), ref, atol=2e-6)
 
 

@@ -192,6 +192,7 @@ def test_an_8_wide_shrink_kernel_that_does_not_build_falls_back_to_1_wide(gray, 
     b, _ = capture(gray[:64, :64], disk(2))
     want = deconvolve(b, disk(2), device=device, iterations_tv=20, iterations_cross=5)
     monkeypatch.setattr(engine, "_NO_VEC8", set())
+    monkeypatch.setitem(device.memo, ("typed", "solver.cl"), {})  # the typed kernels built by the first solve
     real = type(device).kernel
 
     def kernel(self, filename, name, defines=None):

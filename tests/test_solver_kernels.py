@@ -10,6 +10,7 @@ from focalsweep import fft
 from focalsweep.solve import reference as ref
 from focalsweep.solve.boundary import prepare
 from focalsweep.solve.engine import ADMMEngine
+from focalsweep.typed_kernels import KernelFile
 
 RNG = np.random.default_rng(7)
 
@@ -54,11 +55,8 @@ def test_admm_shrink_kernel(dev, iso, unk, W, vec):
          dict(img=img, ref=refimg, u=u, v=v, kx=kx, dv=dv, wb=wb, wm=wm).items()}
     qf = cla.empty(q, (C, 2, H, W), rdt)
     s = cla.zeros(q, (C, H, W), rdt)
-    dev.kernel("solver.cl", "admm_shrink", {"NREF": M, "ISO": iso, "UNK": unk, "VEC": vec})(
-        q, (W // vec, H, C), None, d["img"].data, d["ref"].data, d["u"].data, d["v"].data, qf.data,
-        cla.to_device(q, refs).data, np.int32(M), np.int32(H), np.int32(W), rdt.type(kb), rdt.type(kg),
-        d["kx"].data, d["dv"].data, d["wb"].data, d["wm"].data, s.data, rdt.type(rho_v),
-    )
+    KernelFile(dev, "solver.cl").get("admm_shrink", NREF=M, ISO=iso, UNK=unk, VEC=vec)(
+        (W // vec, H, C), None, **d, q=qf, refs=cla.to_device(q, refs), ms=M, H=H, W=W, kb=kb, kg=kg, s=s, rho_v=rho_v)
     tol = _tol(dev)
     np.testing.assert_allclose(d["u"].get(), u_ref, atol=tol)
     np.testing.assert_allclose(qf.get(), q_ref, atol=tol)
@@ -75,9 +73,7 @@ def test_divergence_is_adjoint_of_gradient(dev):
     rdt = dev.real_dtype
     qf = RNG.standard_normal((C, 2, H, W))
     r = cla.empty(dev.queue, (C, H, W), rdt)
-    dev.kernel("solver.cl", "admm_divergence")(
-        dev.queue, (W, H, C), None, cla.to_device(dev.queue, qf.astype(rdt)).data, r.data, np.int32(H), np.int32(W)
-    )
+    KernelFile(dev, "solver.cl").get("admm_divergence")((W, H, C), None, cla.to_device(dev.queue, qf.astype(rdt)), r, H, W)
     np.testing.assert_allclose(r.get(), ref.grad_adjoint(qf), atol=_tol(dev))
     # dot test <D x, q> == <x, D^T q> on the reference
     x = RNG.standard_normal((C, H, W))
@@ -92,13 +88,12 @@ def test_fourier_kernels(dev):
     rho, rho_v = 3.0, 2.0
     q = dev.queue
     Rd = cla.to_device(q, R.astype(cdt))
-    dev.kernel("solver.cl", "admm_fourier")(q, (n,), None, cla.to_device(q, ktb.astype(cdt)).data,
-                                             cla.to_device(q, den.astype(rdt)).data, Rd.data, rdt.type(rho))
+    k = KernelFile(dev, "solver.cl")
+    k.get("admm_fourier")((n,), None, cla.to_device(q, ktb.astype(cdt)), cla.to_device(q, den.astype(rdt)), Rd, rho)
     np.testing.assert_allclose(Rd.get(), (ktb + rho * R) / den, atol=_tol(dev))
     Rd, Sd = cla.to_device(q, R.astype(cdt)), cla.to_device(q, S.astype(cdt))
-    dev.kernel("solver.cl", "admm_fourier_unknown")(q, (n,), None, cla.to_device(q, otf.astype(cdt)).data,
-                                                     cla.to_device(q, den.astype(rdt)).data, Rd.data, Sd.data,
-                                                     rdt.type(rho), rdt.type(rho_v))
+    k.get("admm_fourier_unknown")((n,), None, cla.to_device(q, otf.astype(cdt)), cla.to_device(q, den.astype(rdt)), Rd, Sd,
+                                  rho, rho_v)
     X = (rho_v * np.conj(otf) * S + rho * R) / den
     np.testing.assert_allclose(Rd.get(), X, atol=_tol(dev))
     np.testing.assert_allclose(Sd.get(), otf * X, atol=_tol(dev))
@@ -155,7 +150,7 @@ def test_set_zero_and_copy_real_kernels(dev):
     rdt = dev.real_dtype
     x = cla.to_device(dev.queue, RNG.standard_normal(37).astype(rdt))
     y = cla.to_device(dev.queue, RNG.standard_normal(37).astype(rdt))
-    dev.kernel("solver.cl", "copy_real")(dev.queue, (37,), None, x.data, y.data)
+    KernelFile(dev, "solver.cl").get("copy_real")((37,), None, x, y)
     np.testing.assert_array_equal(y.get(), x.get())
-    dev.kernel("solver.cl", "set_zero")(dev.queue, (37,), None, x.data)
+    KernelFile(dev, "solver.cl").get("set_zero")((37,), None, x)
     np.testing.assert_array_equal(x.get(), np.zeros(37, rdt))

@@ -34,6 +34,7 @@ from .device import Device, _cl, mapped
 from .errors import FFTError
 from .paths import read_cache, store_cache
 from .timing import timed
+from .typed_kernels import KernelFile
 
 CACHE_FILE = "fft-choice.json"
 log = logging.getLogger("focalsweep.fft")
@@ -249,21 +250,18 @@ class _ComplexToRealMixin(FFTBackend):
                 f"{self.device.precision}; convert the array or create the Device with "
                 f"precision={precision!r}."
             )
-        return self.device.kernel("fft.cl", name)
+        return KernelFile(self.device, "fft.cl").get(name)
 
     def rfft2(self, x, out=None):
         _check(x, kind="real")
         cdt = _complex_of(x.dtype)
         z = self._empty(x.shape, cdt)
-        self._k(x.dtype, "real_to_complex")(self.queue, (x.size,), None, x.data, z.data)
+        self._k(x.dtype, "real_to_complex")((x.size,), None, x, z)
         self.fft2(z, z)
         half = self._half_shape(x.shape)
         out_ = self._out(out, half, cdt)
         rows = int(np.prod(x.shape[:-1]))
-        self._k(x.dtype, "crop_half")(
-            self.queue, (half[-1], rows), None, z.data, out_.data,
-            np.int32(x.shape[-1]), np.int32(half[-1]),
-        )
+        self._k(x.dtype, "crop_half")((half[-1], rows), None, z, out_, x.shape[-1], half[-1])
         return out_
 
     def irfft2(self, X, nx: int, out=None, *, destroy_input: bool = False):
@@ -272,13 +270,10 @@ class _ComplexToRealMixin(FFTBackend):
         ny = shape[-2]
         batch = int(np.prod(shape[:-2])) if len(shape) > 2 else 1
         z = self._empty(shape, X.dtype)
-        self._k(X.dtype, "hermitian_expand")(
-            self.queue, (nx, ny, batch), None, X.data, z.data,
-            np.int32(ny), np.int32(nx), np.int32(X.shape[-1]),
-        )
+        self._k(X.dtype, "hermitian_expand")((nx, ny, batch), None, X, z, ny, nx, X.shape[-1])
         self.fft2(z, z, inverse=True)
         out_ = self._out(out, shape, _real_of(X.dtype))
-        self._k(X.dtype, "take_real")(self.queue, (z.size,), None, z.data, out_.data)
+        self._k(X.dtype, "take_real")((z.size,), None, z, out_)
         return out_
 
 

@@ -45,6 +45,13 @@ from .. import tuning
 from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
 from ..fft import choose_backend, fast_len
+from ..typed_kernels import KernelFile
+
+
+def kernels(dev):
+    """propagate.cl's kernels on *dev*, with typed and named arguments (focalsweep/typed_kernels.py)."""
+    return KernelFile(dev, "propagate.cl")
+
 
 TUNE_MIN_ITEMS = 512 * 512  # pupil_synth is swept on the first pupil this large (accumulate: 128 x 128)
 log = logging.getLogger("focalsweep.psf")
@@ -250,11 +257,7 @@ class Pupils:
         ph = cla.to_device(dev.queue, phase)
         t = cla.empty(dev.queue, (s.pupil_n, s.pupil_n), dev.complex_dtype)
         R = self.optic.aperture_radius_mm
-        rdt = dev.real_dtype
-        dev.kernel("propagate.cl", "pupil_average")(
-            dev.queue, (s.pupil_n, s.pupil_n), None, ph.data, t.data, np.int32(s.pupil_n), np.int32(s.subsamples),
-            rdt.type(ds_), rdt.type(R), rdt.type(R * R),
-        )
+        kernels(dev).get("pupil_average")((s.pupil_n, s.pupil_n), None, ph, t, s.pupil_n, s.subsamples, ds_, R, R * R)
         return t
 
     def _synth(self, wavelength_nm: float, d_ref: float):
@@ -281,16 +284,16 @@ class Pupils:
                 (np.array([L["twist"]]), np.float64 if dev.info.fp64 else np.float32))]
         ipar, ring_thr, zone, thr, twist = self._tables[ns]
         t = cla.empty(dev.queue, (s.pupil_n, s.pupil_n), cdt)
-        k = dev.kernel("propagate.cl", "pupil_synth")
-        args = (t.data, cla.to_device(dev.queue, eq.astype(cdt)).data, cla.to_device(dev.queue, par.astype(rdt)).data,
-                ipar.data, ring_thr.data, zone.data, cla.to_device(dev.queue, elev.astype(cdt)).data, thr.data,
-                twist.data, np.int32(s.pupil_n), np.int32(s.subsamples), np.int32(L["n_rings"]), np.int32(L["n_sectors"]))
+        k = kernels(dev).get("pupil_synth")
+        args = (t, cla.to_device(dev.queue, eq.astype(cdt)), cla.to_device(dev.queue, par.astype(rdt)), ipar, ring_thr,
+                zone, cla.to_device(dev.queue, elev.astype(cdt)), thr, twist, s.pupil_n, s.subsamples, L["n_rings"],
+                L["n_sectors"])
         gshape = (s.pupil_n, s.pupil_n)
 
         def launch(local):
-            k(dev.queue, gshape, local, *args)
+            k(gshape, local, *args)
 
-        launch(tuning.local_2d(dev, "pupil_synth", k, gshape, launch, min_items=TUNE_MIN_ITEMS))
+        launch(tuning.local_2d(dev, "pupil_synth", k.kernel, gshape, launch, min_items=TUNE_MIN_ITEMS))
         return t
 
 
@@ -330,8 +333,7 @@ class Gemm:
         N = B.shape[1]
         T = self.tile
         gs = (-(-N // T) * T, -(-M // T) * T)
-        dev.kernel("propagate.cl", "cgemm", {"TILE": T})(dev.queue, gs, (T, T), A.data, B.data, C.data,
-                                                          np.int32(M), np.int32(N), np.int32(K))
+        kernels(dev).get("cgemm", TILE=T)(gs, (T, T), A, B, C, M, N, K)
 
 
 class MatrixDFT:
@@ -375,8 +377,7 @@ class MatrixDFT:
                 np.matmul(bx.T, th @ bx, out=fh)
         else:
             self.cv.set(c_host)
-            dev.kernel("propagate.cl", "chirp_factors")(dev.queue, (MF, N), None, self.Dm.data, self.cv.data, self.Bx.data,
-                                                        self.ByT.data, np.int32(N), np.int32(MF))
+            kernels(dev).get("chirp_factors")((MF, N), None, self.Dm, self.cv, self.Bx, self.ByT, N, MF)
             self.gemm(t, self.Bx, self.Tm)
             self.gemm(self.ByT, self.Tm, self.F)
         return self.F, MF, self.pad_px, 1.0
@@ -498,10 +499,9 @@ class GriddedDFT:
         # a new buffer from the host array (Oclgrind's uninitialized-value check does not count a
         # write into an existing buffer, Array.set, as initialization)
         cv = cla.to_device(dev.queue, np.ascontiguousarray(c_host, dtype=dev.complex_dtype))
-        k = dev.kernel("propagate.cl", "spread")
-        k(dev.queue, (Mc, N), None, t.data, cv.data, W.data, s0.data, self.u1.data, np.int32(N), np.int32(N), np.int32(T))
-        k(dev.queue, (Mc, Mc), None, self.u1.data, cv.data, W.data, s0.data, self.u2.data, np.int32(N), np.int32(Mc),
-          np.int32(T))
+        k = kernels(dev).get("spread")
+        k((Mc, N), None, t, cv, W, s0, self.u1, N, N, T)
+        k((Mc, Mc), None, self.u1, cv, W, s0, self.u2, N, Mc, T)
         if self.gemm.kind == "host":
             with mapped(dev.queue, self.u2, write=False) as uh, mapped(dev.queue, self.F, write=True, read=False) as fh:
                 np.matmul(self.Dh.T, uh @ self.Dh, out=fh)
@@ -531,8 +531,7 @@ class PaddedFFT:
                               choose_backend(dev, (NF, NF), dev.complex_dtype, pad=False).backend)
         buf, fft = self._bufs[NF]
         self.cv.set(c_host)
-        dev.kernel("propagate.cl", "chirp_pad")(dev.queue, (NF, NF), None, t.data, self.cv.data, buf.data, np.int32(N),
-                                                np.int32(NF))
+        kernels(dev).get("chirp_pad")((NF, NF), None, t, self.cv, buf, N, NF)
         fft.fft2(buf, out=buf)
         # FFT sample k sits at x = k lambda d / (NF delta) (wrapped): FFT samples per pixel
         delta = 2 * self.R / N
@@ -546,8 +545,8 @@ class Accumulator:
 
     def __init__(self, dev, out, M: int, OS: int, depths: int):
         self.dev, self.out, self.M, self.OS, self.D = dev, out, M, OS, depths
-        self.k_window = dev.kernel("propagate.cl", "accumulate_scaled")
-        self.k_wrap = dev.kernel("propagate.cl", "accumulate_scaled", {"WRAP": 1})
+        self.k_window = kernels(dev).get("accumulate_scaled")
+        self.k_wrap = kernels(dev).get("accumulate_scaled", WRAP=1)
         g, om = pixel_rule(OS)
         self.nodes = cla.to_device(dev.queue, np.concatenate([g, om]).astype(dev.real_dtype))
         self.w: Any = None
@@ -563,17 +562,15 @@ class Accumulator:
 
     def add(self, F, Fn: int, pad_px: int, s: float, wrap: bool, k: int, read_index: int) -> None:
         M, OS, C = self.M, self.OS, self.out.shape[0]
-        rdt = self.dev.real_dtype
         kern = self.k_wrap if wrap else self.k_window
-        args = (F.data, self.out.data, np.int32(M), np.int32(OS), np.int32(Fn), np.int32(pad_px), rdt.type(s),
-                np.int32(k * M * M), np.int32(self.D * M * M), np.int32(C), self.w.data, np.int32(read_index * C),
-                self.nodes.data)
+        args = dict(F=F, out=self.out, M=M, OS=OS, MF=Fn, PAD=pad_px, s=s, base=k * M * M, cstride=self.D * M * M, C=C,
+                    w=self.w, woff=read_index * C, node=self.nodes)
         if self.local is None:  # the work-group, once per accumulator (a sweep adds into a zeroed copy)
             scratch = cla.zeros_like(self.out)
 
             def launch(local):
-                kern(self.dev.queue, (M, M), local, F.data, scratch.data, *args[2:])
+                kern((M, M), local, **{**args, "out": scratch})
 
-            self.local = (tuning.local_2d(self.dev, "accumulate_scaled", kern, (M, M), launch,
+            self.local = (tuning.local_2d(self.dev, "accumulate_scaled", kern.kernel, (M, M), launch,
                                           min_items=TUNE_MIN_ITEMS // 16),)
-        kern(self.dev.queue, (M, M), self.local[0], *args)
+        kern((M, M), self.local[0], **args)

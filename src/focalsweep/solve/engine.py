@@ -33,6 +33,7 @@ import scipy.fft as sfft
 
 from ..device import Device, _cl
 from ..fft import FFTBackend
+from ..typed_kernels import KernelFile
 from .operators import laplacian_spectrum
 
 log = logging.getLogger("focalsweep.solve")
@@ -127,8 +128,9 @@ class ADMMEngine:
         q = self.queue
         unknown = mask is not None
         shapes = self.buffer_shapes(C, H, W, self.M, unknown)
-        self._k_zero = device.kernel("solver.cl", "set_zero")
-        self._k_copy = device.kernel("solver.cl", "copy_real")
+        self.kernels = KernelFile(device, "solver.cl")  # typed calls (focalsweep/typed_kernels.py)
+        self._k_zero = self.kernels.get("set_zero")
+        self._k_copy = self.kernels.get("copy_real")
         for name, (shape, kind) in shapes.items():
             if name not in ("den", "wm"):  # per-phase constants: see _constant
                 setattr(self, name, self._zeroed(cla.empty(q, shape, rdt if kind == "real" else cdt)))
@@ -143,9 +145,9 @@ class ADMMEngine:
         self.load(b_pad, observed)
         self.rho_v = 0.0
         self._shrink_variants: dict = {}
-        self._k_div = device.kernel("solver.cl", "admm_divergence")
-        self._k_fourier = device.kernel("solver.cl", "admm_fourier")
-        self._k_fourier_unk = device.kernel("solver.cl", "admm_fourier_unknown")
+        self._k_div = self.kernels.get("admm_divergence")
+        self._k_fourier = self.kernels.get("admm_fourier")
+        self._k_fourier_unk = self.kernels.get("admm_fourier_unknown")
         self._k_diff, self._k_norm = _reductions(device)
         self._prev: Any = None
         self._active_M = 0
@@ -241,13 +243,13 @@ class ADMMEngine:
     def _copy(self, src, dst) -> None:
         """dst[:] = src (same size) by the copy_real kernel (see kernels/solver.cl)."""
         n = src.nbytes // self.device.real_dtype.itemsize
-        self._k_copy(self.queue, (n,), None, src.data, dst.data)
+        self._k_copy((n,), None, src, dst)
 
     def _zeroed(self, arr):
         """arr set to 0 by the set_zero kernel (not a fill: see kernels/solver.cl); returns arr."""
         n = arr.nbytes // self.device.real_dtype.itemsize
         if n:
-            self._k_zero(self.queue, (n,), None, arr.data)
+            self._k_zero((n,), None, arr)
         return arr
 
     def snapshot_reference(self) -> None:
@@ -261,9 +263,9 @@ class ADMMEngine:
         key = (nref, self.iso, self.unknown, vec)
         k = self._shrink_variants.get(key)
         if k is None:
-            defines = {"NREF": nref, "ISO": int(self.iso), "UNK": int(self.unknown), "VEC": vec}
             try:
-                k = self._shrink_variants[key] = self.device.kernel("solver.cl", "admm_shrink", defines)
+                k = self._shrink_variants[key] = self.kernels.get("admm_shrink", NREF=nref, ISO=int(self.iso),
+                                                                  UNK=int(self.unknown), VEC=vec)
             except _cl().LogicError as exc:
                 if vec == 1:
                     raise
@@ -280,17 +282,14 @@ class ADMMEngine:
         """Enqueue admm_shrink over every channel group, *vec* pixels per work-item, work-groups of
         *local* along a row (None: the runtime's choice)."""
         C, H, W = self.shape
-        rdt = self.device.real_dtype
         ref = self.img if self._refresh else self.ref
-        ms = np.int32(max(self.M, 1))
         for first, count, nref in self._groups:
             k = self._shrink_kernel(nref, vec)
             vec = self.vec if vec > self.vec else vec  # the 8-wide variant did not build: 1 wide
-            k(self.queue, (W // vec, H, count), (local, 1, 1) if local else None,
-              self.img.data, ref.data, self.u.data, self.v.data, self.qf.data, self.refs.data, ms,
-              np.int32(H), np.int32(W), rdt.type(beta / rho), rdt.type(gamma / rho if gamma > 0 else 0.0),
-              self.kx.data, self.dv.data, self.wb.data, self.wm.data, self.s.data, rdt.type(self.rho_v),
-              global_offset=(0, 0, first))
+            k((W // vec, H, count), (local, 1, 1) if local else None, img=self.img, ref=ref, u=self.u, v=self.v,
+              q=self.qf, refs=self.refs, ms=max(self.M, 1), H=H, W=W, kb=beta / rho,
+              kg=gamma / rho if gamma > 0 else 0.0, kx=self.kx, dv=self.dv, wb=self.wb, wm=self.wm, s=self.s,
+              rho_v=self.rho_v, global_offset=(0, 0, first))
 
     def _tune_shrink(self, beta: float, gamma: float, rho: float) -> None:
         """admm_shrink's vector width and work-group along a row: the device's measured choice
@@ -305,7 +304,7 @@ class ADMMEngine:
             out = {}
             for vec in (1, 8) if self.vec == 8 else (1,):
                 try:
-                    limit = max_work_group(self.device, self._shrink_kernel(self._groups[0][2], vec))
+                    limit = max_work_group(self.device, self._shrink_kernel(self._groups[0][2], vec).kernel)
                 except _cl().LogicError:
                     continue
                 for lx in [None, *tuning.local_extents(W // vec, limit)]:
@@ -329,18 +328,14 @@ class ADMMEngine:
         if self.tuning is None:
             self._tune_shrink(beta, gamma, rho)
         self._shrink(beta, gamma, rho, self.vec, self.shrink_local)
-        rdt = self.device.real_dtype
-        self._k_div(self.queue, (W, H, C), None, self.qf.data, self.r.data, np.int32(H), np.int32(W))
+        self._k_div((W, H, C), None, self.qf, self.r, H, W)
         self.fft.rfft2(self.r, self.R)
         if self.unknown:
             self.fft.rfft2(self.s, self.S)
-            self._k_fourier_unk(
-                self.queue, (self.R.size,), None, self.otf.data, self.den.data, self.R.data, self.S.data,
-                rdt.type(rho), rdt.type(self.rho_v),
-            )
+            self._k_fourier_unk((self.R.size,), None, self.otf, self.den, self.R, self.S, rho, self.rho_v)
             self.fft.irfft2(self.S, W, self.kx, destroy_input=True)
         else:
-            self._k_fourier(self.queue, (self.R.size,), None, self.ktb.data, self.den.data, self.R.data, rdt.type(rho))
+            self._k_fourier((self.R.size,), None, self.ktb, self.den, self.R, rho)
         self.fft.irfft2(self.R, W, self.img, destroy_input=True)
         self.iterations_done += 1
 
