@@ -303,9 +303,8 @@ class ADMMEngine:
         def candidates():
             out = {}
             for vec in (1, 8) if self.vec == 8 else (1,):
-                try:
-                    limit = max_work_group(self.device, self._shrink_kernel(self._groups[0][2], vec).kernel)
-                except _cl().LogicError:
+                limit = max_work_group(self.device, self._shrink_kernel(self._groups[0][2], vec).kernel)
+                if vec > self.vec:  # the 8-wide variant did not build here (_shrink_kernel fell back)
                     continue
                 for lx in [None, *tuning.local_extents(W // vec, limit)]:
                     out[f"vec{vec}/{lx or 'auto'}"] = (lambda vec=vec, lx=lx: self._shrink(beta, gamma, rho, vec, lx))
