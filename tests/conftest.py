@@ -207,3 +207,25 @@ def sim_camera():
                                stage_mm_at_start=10.0, edges=(lambda: sim.trigger_edges) if sim is not None else None, **kw)
 
     return make
+
+
+@pytest.fixture
+def without_vec8_shrink(device, monkeypatch):
+    """Call it to make *device* one whose compiler drops the 8-wide admm_shrink variant
+    (INVALID_KERNEL_NAME, as PoCL 3.0 did with double8 on an AVX-512 CPU) for the rest of the test."""
+    from focalsweep.device import _cl
+    from focalsweep.solve import engine
+
+    def apply():
+        monkeypatch.setattr(engine, "_NO_VEC8", set())
+        monkeypatch.setitem(device.memo, ("typed", "solver.cl"), {})  # kernels built before: built again
+        real = type(device).kernel
+
+        def kernel(self, filename, name, defines=None):
+            if name == "admm_shrink" and (defines or {}).get("VEC") == 8:
+                raise _cl().LogicError("clCreateKernel failed: INVALID_KERNEL_NAME")
+            return real(self, filename, name, defines)
+
+        monkeypatch.setattr(type(device), "kernel", kernel)
+
+    return apply

@@ -183,24 +183,14 @@ def test_float32_matches_float64(gray, device, device64):
     assert np.abs(o32 - o64).max() < 1e-4
 
 
-def test_an_8_wide_shrink_kernel_that_does_not_build_falls_back_to_1_wide(gray, device, monkeypatch, caplog):
+def test_an_8_wide_shrink_kernel_that_does_not_build_falls_back_to_1_wide(gray, device, without_vec8_shrink, caplog):
     """A device whose compiler drops the 8-wide variant (INVALID_KERNEL_NAME, as PoCL 3.0 did with
     double8 on an AVX-512 CPU): the engine runs the 1-wide kernel, says so, and gets the same image."""
-    from focalsweep.device import _cl
     from focalsweep.solve import engine
 
     b, _ = capture(gray[:64, :64], disk(2))
     want = deconvolve(b, disk(2), device=device, iterations_tv=20, iterations_cross=5)
-    monkeypatch.setattr(engine, "_NO_VEC8", set())
-    monkeypatch.setitem(device.memo, ("typed", "solver.cl"), {})  # the typed kernels built by the first solve
-    real = type(device).kernel
-
-    def kernel(self, filename, name, defines=None):
-        if name == "admm_shrink" and (defines or {}).get("VEC") == 8:
-            raise _cl().LogicError("clCreateKernel failed: INVALID_KERNEL_NAME")
-        return real(self, filename, name, defines)
-
-    monkeypatch.setattr(type(device), "kernel", kernel)
+    without_vec8_shrink()
     with caplog.at_level("WARNING", logger="focalsweep.solve"):
         got = deconvolve(b, disk(2), device=device, iterations_tv=20, iterations_cross=5)
     assert np.abs(got - want).max() < 1e-5

@@ -137,22 +137,10 @@ def test_every_pupil_work_group_gives_the_same_pupil(device, fresh_cache):
         np.testing.assert_array_equal(pup.pupil(550.0, 51.0).get(), first, err_msg=name)
 
 
-def test_a_device_without_the_8_wide_shrink_sweeps_only_the_1_wide(device, fresh_cache, workload, monkeypatch):
-    from focalsweep.device import _cl
-    from focalsweep.solve import engine
-
+def test_a_device_without_the_8_wide_shrink_sweeps_only_the_1_wide(device, fresh_cache, workload, without_vec8_shrink):
     if device.info.is_simulator or device.precision != "float32":
         pytest.skip("the 8-wide variant is a float32 candidate on a timed device")
-    monkeypatch.setattr(engine, "_NO_VEC8", set())
-    monkeypatch.setitem(device.memo, ("typed", "solver.cl"), {})
-    real = type(device).kernel
-
-    def kernel(self, filename, name, defines=None):
-        if name == "admm_shrink" and (defines or {}).get("VEC") == 8:
-            raise _cl().LogicError("clCreateKernel failed: INVALID_KERNEL_NAME")
-        return real(self, filename, name, defines)
-
-    monkeypatch.setattr(type(device), "kernel", kernel)
+    without_vec8_shrink()
     _, info = _solve(device, workload)
     names = tuning.records(device)["admm_shrink"]["times_ms"]
     assert names and all(n.startswith("vec1/") for n in names)  # no 8-wide label timed as 1-wide
