@@ -229,3 +229,21 @@ def without_vec8_shrink(device, monkeypatch):
         monkeypatch.setattr(type(device), "kernel", kernel)
 
     return apply
+
+
+REALTIME_BOUNDS = ("speed", "non-uniformity", "nonuniformity", "jitter", "travel")
+
+
+def assert_sweep_ran(code: int, run_dir, output="") -> None:
+    """A `capture sweep` on the real-time simulators ran and wrote its frames: exit 0, or exit 3
+    (frames marked invalid) only where every reason is one of the motion bounds a loaded 2-core
+    machine can break (the simulated stage's polls run late); for tests whose subject is not the
+    sweep's quality (test_capture checks that)."""
+    import json
+    from pathlib import Path
+
+    assert code in (0, 3), output
+    if code == 3:
+        metas = [json.loads(p.read_text()) for p in sorted(Path(run_dir).glob("sweep_*.json"))]
+        reasons = [r for m in metas if not m.get("valid", True) for r in m.get("reasons", [])]
+        assert reasons and all(any(b in r for b in REALTIME_BOUNDS) for r in reasons), (reasons, output)

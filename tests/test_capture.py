@@ -12,6 +12,7 @@ import textwrap
 
 import numpy as np
 import pytest
+from conftest import assert_sweep_ran
 
 from focalsweep.capture.camera import CameraError, FileCamera, cfa_of_pixel_format, read_frame_file
 from focalsweep.capture.runner import SweepAborted, SweepSettings, analyse_window, run_sweep
@@ -317,7 +318,7 @@ def test_capture_psf_makes_a_table_that_reconstruct_accepts(tmp_path):
     assert cal["hot_pixels"] == 5 and cal["background"] == "dark frames"
     r = run.invoke(app, ["capture", "sweep", "--stage", "sim", "--camera", "sim:skimage:astronaut", "--scene-rows", "48",
                          "--out", str(tmp_path / "caps")])
-    assert r.exit_code == 0, r.output
+    assert_sweep_ran(r.exit_code, tmp_path / "caps", r.output)
     r = run.invoke(app, ["reconstruct", str(tmp_path / "caps"), "--psf", str(tmp_path / "psf.h5"), "--out", str(tmp_path / "rec"),
                          "--iterations-tv", "3", "--iterations-cross", "2"])
     assert r.exit_code == 0, r.output

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_sweep_ran
 
 import focalsweep as fs
 
@@ -85,7 +86,7 @@ def test_focalsweep_plot_draws_each_kind_from_its_file(tmp_path, cli):
     fs.write_table(tmp_path / "t.h5", t)
     res = cli(["capture", "sweep", "--stage", "sim", "--camera", "sim:point@Mono8", "--out", tmp_path / "cap",
                "--exposure-ms", "200"])
-    assert res.code == 0, res
+    assert_sweep_ran(res.code, tmp_path / "cap", res)
     side = tmp_path / "rec.json"
     side.write_text('{"convergence": [{"iteration": 5, "phase": "tv", "rel_change": 0.01}]}')
     log = tmp_path / "evaluations.jsonl"

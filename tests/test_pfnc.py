@@ -7,6 +7,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import assert_sweep_ran
 
 from focalsweep.capture.camera import CameraError
 from focalsweep.capture.pfnc import decode, encode, pixel_format
@@ -137,7 +138,7 @@ def test_raw_frames_carry_cfa_levels_and_pitch_in_tiff_tags(tmp_path, cli):
 
     out = tmp_path / "run"
     res = cli(["capture", "sweep", "--stage", "sim", "--camera", "sim:point@BayerGR12p", "--out", out])
-    assert res.code == 0, res
+    assert_sweep_ran(res.code, out, res)
     tif = out / "sweep_0000.tif"
     with tifffile.TiffFile(tif) as t:
         tags = t.pages[0].tags

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import pytest
+from conftest import assert_sweep_ran
 
 from focalsweep.capture.simulator import Faults, PtyServer, StageModel, VirtualClock, ZaberSimulator, plan_move
 from focalsweep.capture.stage import StageRangeError, StageRejected, StageTimeout, ZaberStage
@@ -305,7 +306,7 @@ def test_device_and_axis_numbers_are_options(tmp_path, cli):
     finally:
         srv.close()
     res = cli(["capture", "sweep", "--stage", "sim", "--stage-device", "3", "--out", tmp_path / "run", "--exposure-ms", "200"])
-    assert res.code == 0, res
+    assert_sweep_ran(res.code, tmp_path / "run", res)
     import json
 
     m = json.loads((tmp_path / "run" / "sweep_0000.json").read_text())
