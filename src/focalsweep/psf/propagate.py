@@ -566,10 +566,12 @@ class Accumulator:
         args = dict(F=F, out=self.out, M=M, OS=OS, MF=Fn, PAD=pad_px, s=s, base=k * M * M, cstride=self.D * M * M, C=C,
                     w=self.w, woff=read_index * C, node=self.nodes)
         if self.local is None:  # the work-group, once per accumulator (a sweep adds into a zeroed copy)
-            scratch = cla.zeros_like(self.out)
+            scratch: list = []  # allocated only if a sweep runs
 
             def launch(local):
-                kern((M, M), local, **{**args, "out": scratch})
+                if not scratch:
+                    scratch.append(cla.zeros_like(self.out))
+                kern((M, M), local, **{**args, "out": scratch[0]})
 
             self.local = (tuning.local_2d(self.dev, "accumulate_scaled", kern.kernel, (M, M), launch,
                                           min_items=TUNE_MIN_ITEMS // 16),)
