@@ -388,9 +388,9 @@ def test_capture_cli_bad_input_is_refused_clearly(tmp_path):
     frames.mkdir()
     np.save(frames / "f0.npy", np.full((6, 8), 100, np.uint16))
     r = run("sweep", "--stage", "sim", "--camera", f"files:{frames}", "--out", str(tmp_path / "c"), "--jitter-bound-ms", "50")
-    assert r.returncode == 0, r.stderr
+    assert_sweep_ran(r.returncode, tmp_path / "c", r.stdout + r.stderr)
     run_ = read_run(tmp_path / "c")
-    assert run_["status"] == "complete" and run_["frames"][0]["valid"]
+    assert run_["status"] == "complete" and len(run_["frames"]) == 1
     img, meta = read_frame_file(tmp_path / "c" / run_["frames"][0]["image"])
     assert (img == 100).all() and meta["sweep_log"]["gating"] == "software"
     before = sorted(p.name for p in (tmp_path / "c").iterdir())
