@@ -13,8 +13,8 @@
  *    psi = 1/u + 1/d node): DFT factors at d_ref times a residual chirp, and the pixel integral
  *    of the intensity (a Gauss-Legendre rule per pixel; the field is computed at its nodes, read
  *    magnified by d_ref / d, bilinear between nodes) into every channel at once (a weights buffer).
- *    spread: the gridding pass that decimates the chirped pupil to the band the window sees (twice,
- *    once per axis), so the matrix DFT runs on a coarse grid.
+ *    spread_cols / spread_rows: the gridding passes that decimate the chirped pupil to the band the
+ *    window sees (one per axis), so the matrix DFT runs on a coarse grid.
  * 4. chirp_pad: the same node through a zero-padded FFT instead (large windows), read back by
  *    accumulate_scaled with WRAP = 1 and the FFT's pitch.
  */
@@ -211,22 +211,51 @@ __kernel void chirp_factors(__global const cplx_t *D, __global const cplx_t *c, 
     ByT[(size_t)x * N + k] = v;
 }
 
-/* spread: one pass of the gridding that decimates the chirped pupil onto a coarse grid (the matrix
- * DFT then runs on it; GriddedDFT in propagate.py): out[m, r] = sum_tau W[m T + tau] c[s_m + tau]
- * in[r, s_m + tau] for coarse m < Mc and rows r < Rn of in (Rn x Nin, row-major); W are the
- * kernel's weights at the fine samples in coarse m's support, starting at s_m = start[m] (zero
- * past the fine grid). Applied to the pupil (rows: fine y) and then to its result (rows: coarse x),
- * it gives the coarse (y, x) grid. Global size (Mc, Rn). */
-__kernel void spread(__global const cplx_t *in, __global const cplx_t *c, __global const real_t *W,
-                     __global const int *start, __global cplx_t *out, const int Nin, const int Rn, const int T) {
-    const int m = get_global_id(0), r = get_global_id(1);
+/* spread_cols / spread_rows: the two passes of the gridding that decimates the chirped pupil onto a
+ * coarse grid (the matrix DFT then runs on it; GriddedDFT in propagate.py). A (Mc x T, complex) holds
+ * the kernel's weights at the fine samples in coarse m's support times the residual chirp there,
+ * A[m, tau] = W(m, tau) c[s_m + tau], starting at s_m = start[m] (zero past the fine grid); the
+ * pupil is square and the chirp separable, so both axes use the same A.
+ * spread_cols: out[m, x] = sum_tau A[m, tau] in[s_m + tau, x], in (Nr x Nx), out (Mc x Nx); the
+ *   work-items along x read consecutive addresses with the same weight (global size (Nx, Mc)).
+ * spread_rows: out[y, m] = sum_tau A[m, tau] in[y, s_m + tau], in (Ny x Nin), out (Ny x Mc); run
+ *   second, on the column pass's Mc rows rather than the pupil's N (global size (Mc, Ny)). */
+#ifndef SPREAD_VEC
+#define SPREAD_VEC 1
+#endif
+/* SPREAD_VEC = 4: four consecutive x per work-item as one real8_t (Nx a multiple of 4, the global
+ * size (Nx / 4, Mc)): explicit vectors, since a CPU runtime that vectorizes the innermost loop
+ * would otherwise vectorize the tau loop, across rows. The host uses it in float32 only (PoCL 3.0
+ * builds a program without kernels from double8 loads on a CPU without AVX-512). */
+__kernel void spread_cols(__global const cplx_t *in, __global const cplx_t *A, __global const int *start,
+                          __global cplx_t *out, const int Nx, const int T) {
+    const int x = get_global_id(0), m = get_global_id(1);
     const int s0 = start[m];
-    cplx_t acc = (cplx_t)(0, 0);
+#if SPREAD_VEC == 4
+    __global const real_t *src = (__global const real_t *)in + (size_t)s0 * 2 * Nx + 8 * x;
+    real8_t acc = (real8_t)(0);
     for (int tau = 0; tau < T; ++tau) {
-        const int j = s0 + tau;
-        acc += W[(size_t)m * T + tau] * c_mul(c[j], in[(size_t)r * Nin + j]);
+        const cplx_t a = A[(size_t)m * T + tau];
+        const real8_t v = vload8(0, src + (size_t)tau * 2 * Nx);
+        const real8_t vs = v.s10325476; /* (im, re) of each */
+        acc += a.x * v + a.y * vs * (real8_t)(-1, 1, -1, 1, -1, 1, -1, 1);
     }
-    out[(size_t)m * Rn + r] = acc;
+    vstore8(acc, 0, (__global real_t *)out + (size_t)m * 2 * Nx + 8 * x);
+#else
+    cplx_t acc = (cplx_t)(0, 0);
+    for (int tau = 0; tau < T; ++tau) acc += c_mul(A[(size_t)m * T + tau], in[(size_t)(s0 + tau) * Nx + x]);
+    out[(size_t)m * Nx + x] = acc;
+#endif
+}
+
+__kernel void spread_rows(__global const cplx_t *in, __global const cplx_t *A, __global const int *start,
+                          __global cplx_t *out, const int Nin, const int Mc, const int T) {
+    const int m = get_global_id(0), y = get_global_id(1);
+    const int s0 = start[m];
+    __global const cplx_t *row = in + (size_t)y * Nin + s0;
+    cplx_t acc = (cplx_t)(0, 0);
+    for (int tau = 0; tau < T; ++tau) acc += c_mul(A[(size_t)m * T + tau], row[tau]);
+    out[(size_t)y * Mc + m] = acc;
 }
 
 #ifndef WRAP

@@ -238,20 +238,28 @@ def test_gridded_matrix_dft_matches_the_direct_one(device, optic, share, window)
     assert rel < 1e-5, rel
 
 
-def test_spread_kernel(device):
-    """One gridding pass against numpy float64: out[m, r] = sum_tau W[m, tau] c[s_m + tau] in[r, s_m + tau]."""
+@pytest.mark.parametrize("vec", [1, 4])
+def test_spread_kernels(device, vec):
+    """The two gridding passes against numpy float64, A[m, tau] = W[m, tau] c[s_m + tau]:
+    spread_cols out[m, x] = sum_tau A[m, tau] in[s_m + tau, x] (four x per work-item as one vector
+    for vec = 4), spread_rows out[y, m] = sum_tau A[m, tau] in[y, s_m + tau]."""
     rng = np.random.default_rng(3)
-    Rn, Nin, Mc, T = 7, 23, 9, 5
-    a = (rng.standard_normal((Rn, Nin)) + 1j * rng.standard_normal((Rn, Nin))).astype(np.complex64)
-    c = np.exp(1j * rng.uniform(0, 2 * np.pi, Nin)).astype(np.complex64)
-    W = rng.standard_normal((Mc, T)).astype(np.float32)
-    s0 = rng.integers(0, Nin - T + 1, Mc).astype(np.int32)
-    out = cla.empty(device.queue, (Mc, Rn), np.complex64)
+    Nr, Nx, Mc, T = 23, 12, 9, 5
+    a = (rng.standard_normal((Nr, Nx)) + 1j * rng.standard_normal((Nr, Nx))).astype(np.complex64)
+    A = (rng.standard_normal((Mc, T)) + 1j * rng.standard_normal((Mc, T))).astype(np.complex64)
+    s0 = rng.integers(0, Nr - T + 1, Mc).astype(np.int32)
     up = functools.partial(cla.to_device, device.queue)
-    kernels(device).get("spread")((Mc, Rn), None, up(a), up(c), up(W), up(s0), out, Nin, Rn, T)
     j = s0[:, None] + np.arange(T)[None, :]
-    ref = np.einsum("mt,mt,rmt->mr", W.astype(np.float64), c.astype(np.complex128)[j], a.astype(np.complex128)[:, j])
-    np.testing.assert_allclose(out.get(), ref, rtol=1e-5, atol=1e-5)
+    A64 = A.astype(np.complex128)
+    cols = cla.empty(device.queue, (Mc, Nx), np.complex64)
+    kernels(device).get("spread_cols", SPREAD_VEC=vec)((Nx // vec, Mc), None, up(a), up(A), up(s0), cols, Nx, T)
+    ref = np.einsum("mt,mtx->mx", A64, a.astype(np.complex128)[j])
+    np.testing.assert_allclose(cols.get(), ref, rtol=1e-5, atol=1e-5)
+    b = np.ascontiguousarray(a.T)  # (Nx rows, Nr samples along them)
+    rows = cla.empty(device.queue, (Nx, Mc), np.complex64)
+    kernels(device).get("spread_rows")((Mc, Nx), None, up(b), up(A), up(s0), rows, Nr, Mc, T)
+    ref = np.einsum("mt,ymt->ym", A64, b.astype(np.complex128)[:, j])
+    np.testing.assert_allclose(rows.get(), ref, rtol=1e-5, atol=1e-5)
 
 
 def test_fft_transform_matches_matrix_dft(device):

@@ -419,9 +419,9 @@ class GriddedDFT:
     """The matrix DFT on a coarse grid: the chirped pupil decimated to the band the window sees.
 
     The window reads the chirped pupil's transform only at |f| <= f_max = max|x| / (lambda d). The
-    pupil is spread onto a grid of pitch delta' = 1 / (2 sigma f_max) (``spread``, per axis, an ES
-    kernel of w coarse samples), transformed there and divided by the kernel's transform Phi(f delta')
-    (deapodization): the aliases the coarse grid folds in are damped by the kernel to about
+    pupil is spread onto a grid of pitch delta' = 1 / (2 sigma f_max) (``spread_cols`` then
+    ``spread_rows``, an ES kernel of w coarse samples), transformed there and divided by the
+    kernel's transform Phi(f delta') (deapodization): the aliases the coarse grid folds in are damped by the kernel to about
     exp(-pi w sqrt(1 - 1/sigma)) of the field. In coarse units the factor exp(-2 pi i xi' x / (lambda d))
     = exp(-2 pi i (m - m0) x / (2 sigma x_max)) and Phi do not depend on lambda d: one factor per
     window grid; only the spreading weights follow lambda d. Cost ~ w N (N + Mc) for the spreading and
@@ -476,7 +476,8 @@ class GriddedDFT:
         return gridded < 0.8 * direct
 
     def _weights(self, lamd: float):
-        """Spreading weights and starts for this lambda d (cached for the last one)."""
+        """Spreading weights (host, float64) and starts (host and device) for this lambda d (cached
+        for the last one)."""
         if self._taps_key != lamd:
             dp = lamd / (2 * self.sigma * self.xmax)  # coarse pitch, mm
             N = len(self.xi)
@@ -488,20 +489,23 @@ class GriddedDFT:
             s0 = np.clip(s0, 0, N - T)
             j = s0[:, None] + np.arange(T)[None, :]
             W = self.phi((xc[:, None] - self.xi[j]) / dp)
-            rdt = self.dev.real_dtype
-            self._taps = (cla.to_device(self.dev.queue, W.astype(rdt)), cla.to_device(self.dev.queue, s0.astype(np.int32)), T)
+            self._taps = (W, j, cla.to_device(self.dev.queue, s0.astype(np.int32)), T)
             self._taps_key = lamd
         return self._taps
 
     def field(self, t, c_host: np.ndarray, lam_nm: float, d_mm: float):
         dev, N, MF, Mc = self.dev, len(self.xi), len(self.xf), self.Mc
-        W, s0, T = self._weights(lam_nm * 1e-6 * d_mm)
+        W, j, s0, T = self._weights(lam_nm * 1e-6 * d_mm)
+        # the weights times the node's chirp at their fine samples (both axes: the pupil is square);
         # a new buffer from the host array (Oclgrind's uninitialized-value check does not count a
         # write into an existing buffer, Array.set, as initialization)
-        cv = cla.to_device(dev.queue, np.ascontiguousarray(c_host, dtype=dev.complex_dtype))
-        k = kernels(dev).get("spread")
-        k((Mc, N), None, t, cv, W, s0, self.u1, N, N, T)
-        k((Mc, Mc), None, self.u1, cv, W, s0, self.u2, N, Mc, T)
+        A = cla.to_device(dev.queue, (W * np.asarray(c_host, np.complex128)[j]).astype(dev.complex_dtype))
+        kn = kernels(dev)
+        # four x per work-item as one float8 (2x on PoCL, measured); not in float64: PoCL 3.0 builds
+        # a program of no kernels from double8 loads on a CPU without AVX-512
+        vec = 4 if N % 4 == 0 and dev.real_dtype == np.float32 else 1
+        kn.get("spread_cols", SPREAD_VEC=vec)((N // vec, Mc), None, t, A, s0, self.u1, N, T)  # (Mc coarse y, N fine x)
+        kn.get("spread_rows")((Mc, Mc), None, self.u1, A, s0, self.u2, N, Mc, T)  # (Mc y, Mc x)
         if self.gemm.kind == "host":
             with mapped(dev.queue, self.u2, write=False) as uh, mapped(dev.queue, self.F, write=True, read=False) as fh:
                 np.matmul(self.Dh.T, uh @ self.Dh, out=fh)
