@@ -21,6 +21,9 @@ the accuracy table are relative L2 distances to the ``high`` preset's PSF of the
 
 from __future__ import annotations
 
+import focalsweep  # first: it sets OpenBLAS's thread timeout before numpy loads OpenBLAS
+
+# isort: split
 import argparse
 import datetime as _dt
 import platform
@@ -58,6 +61,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     dev = select_device(args.device)
     print(f"device: {dev.describe()}")
+    print(f"host BLAS: {focalsweep.BLAS_THREAD_TIMEOUT}")
     tag = dev.info.file_tag
     for flag, section, name, title in ((args.full_only, full_table, "full", "full table"),
                                        (args.peers_only, peers, "peers", "against its peers")):
@@ -67,7 +71,9 @@ def main(argv=None):
             path = args.out / f"psf-{name}-{tag}.md"
             write_text_atomic(path, "\n".join([f"# PSF engine, {title} — {dev.info.device_name}", "",
                                                 f"- date {_dt.date.today()}; focalsweep {__version__}; numpy {np.__version__}",
-                                                f"- device: {dev.describe()}", f"- command: `python bench/psf.py --{name}-only`"] + L)
+                                                f"- device: {dev.describe()}", f"- host BLAS: {focalsweep.BLAS_THREAD_TIMEOUT}",
+                                                f"- command: `python bench/psf.py --{name}-only"
+                                                + (f" --device {args.device}`" if args.device else "`")] + L)
                               + "\n")
             print(f"wrote {path}")
             return

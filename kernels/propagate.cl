@@ -4,6 +4,7 @@
  * 1. pupil_average: the area-averaged complex pupil field of one wavelength, from sub-sample
  *    phases that the host reduced mod 2 pi in float64 (lens + spherical phases), inside the
  *    circular aperture: t[j, i] = mean over the S x S sub-samples of exp(i phase).
+ *    pupil_ideal: an ideal lens's, each sample inside the rim summed in O(1) (per-axis moments).
  *    pupil_synth: the same average with the phases computed per sub-sample on the device (the
  *    built-in optics: an ideal lens, DOEs of rings and sectors), from a separable paraxial part the
  *    host reduced in float64 and small remainders.
@@ -63,6 +64,9 @@ __kernel void pupil_average(__global const real_t *phase, __global cplx_t *t, co
  * m2 h^2 with the integer m2 = mx^2 + my^2 exact: every edge (the rim, ring edges, DOE level edges)
  * is an integer threshold on m2 that the host computed in float64, so a sub-sample's side of an edge
  * is decided exactly, as on the host (float32 r^2 misplaced about 1e-4 of them).
+ * Sub-samples per side S = PS_S and PS_IDEAL = 1 (an ideal lens: no rings) are build options.
+ * PS_LIST = 1: only the samples listed in list ((i, j) pairs; global size their count; no division
+ * by N: Oclgrind's uninitialized-value check does not implement the freeze LLVM adds to one).
  * DOE (n_rings > 0): the ring from ring_thr (the outer edges of rings 0..n_rings-2), the sector from
  * atan2 rotated by twist per ring (per sample where its four corners agree for every ring, else per
  * sub-sample), region g = ring * n_sectors + sector; zone[4 g ..] = (offset of its focus's level-edge
@@ -71,20 +75,101 @@ __kernel void pupil_average(__global const real_t *phase, __global cplx_t *t, co
  * followed along the row of sub-samples; the level is L - 1 - n mod L (floor(frac(-psi / p) L), as
  * LensDesign.level_of). par: h, k, d, fi (reals); ipar: NS^2 (the rim), L; par_twist: the twist (exact_t). */
 #define PS_MAX_RINGS 8
+#ifndef PS_S
+#define PS_S 1
+#endif
+#ifndef PS_IDEAL
+#define PS_IDEAL 0
+#endif
+#ifndef PS_LIST
+#define PS_LIST 0
+#endif
 
-inline real_t ps_remainder(const real_t r2, const real_t k, const real_t d, const real_t fi, real_t *slope) {
-    /* w(r2) and dw/dr2 */
-    const real_t sd = sqrt(r2 + d * d), ad = sd + d;
-    real_t w = -k * r2 * r2 / (2 * d * ad * ad);
-    real_t g = -k * r2 * (2 * ad - r2 / sd) / (2 * d * ad * ad * ad);
-    if (fi > 0) {
-        const real_t sf = sqrt(r2 + fi * fi), af = sf + fi;
-        w += k * r2 * r2 / (2 * fi * af * af);
-        g += k * r2 * (2 * af - r2 / sf) / (2 * fi * af * af * af);
+/* sin and cos of a moderate phase (|x| < 1e4 rad: the remainder w), branch-free (PoCL 3.0 calls a
+ * scalar sincos: measured 20 ms of a 1024^2 pupil's 40). float32: x reduced by 2 pi (two-part
+ * constant, the first exact in 8 bits), the half angle h in [-pi/2, pi/2] by Taylor polynomials to
+ * degree 11 / 12 (truncation < 6e-8), then doubled: sin x = 2 sin h cos h, cos x = (cos h - sin h)
+ * (cos h + sin h); measured in float32 over |x| <= 1e4: 4.5e-7 from float64 (the built-in float32
+ * sincos: 7e-8). float64: the built-in. Each helper below is written once for a type T and made for
+ * real_t and for pv_t, PI_VEC reals (pupil_ideal's lanes). */
+#if FS_FP64
+#define FS_SINCOS_MODERATE(NAME, T)                                                                   \
+    inline void NAME(const T x, T *sn, T *cs) {                                                       \
+        T s_, c_;                                                                                     \
+        FS_SINCOS_OF(x, s_, c_);                                                                      \
+        *sn = s_;                                                                                     \
+        *cs = c_;                                                                                     \
     }
-    *slope = g;
-    return w;
-}
+#else
+#define FS_SINCOS_MODERATE(NAME, T)                                                                   \
+    inline void NAME(const T x, T *sn, T *cs) {                                                       \
+        const T n = rint(x * 0.15915494309189535f);                                                   \
+        const T r = (x - n * 6.28125f) - n * 1.9353071795864769e-3f;                                  \
+        const T h = 0.5f * r, h2 = h * h;                                                             \
+        const T s = h * (1 + h2 * (-1.0f / 6 + h2 * (1.0f / 120 + h2 * (-1.0f / 5040 + h2 * (1.0f / 362880 \
+                    + h2 * (-1.0f / 39916800))))));                                                   \
+        const T c = 1 + h2 * (-0.5f + h2 * (1.0f / 24 + h2 * (-1.0f / 720 + h2 * (1.0f / 40320        \
+                    + h2 * (-1.0f / 3628800 + h2 / 479001600)))));                                    \
+        *sn = 2 * s * c;                                                                              \
+        *cs = (c - s) * (c + s);                                                                      \
+    }
+#endif
+
+/* w(r2) and dw/dr2 */
+#define PS_REMAINDER(NAME, T)                                                                         \
+    inline T NAME(const T r2, const real_t k, const real_t d, const real_t fi, T *slope) {            \
+        const T sd = sqrt(r2 + d * d), ad = sd + d;                                                   \
+        T w = -k * r2 * r2 / (2 * d * ad * ad);                                                       \
+        T g = -k * r2 * (2 * ad - r2 / sd) / (2 * d * ad * ad * ad);                                  \
+        if (fi > 0) {                                                                                 \
+            const T sf = sqrt(r2 + fi * fi), af = sf + fi;                                            \
+            w += k * r2 * r2 / (2 * fi * af * af);                                                    \
+            g += k * r2 * (2 * af - r2 / sf) / (2 * fi * af * af * af);                               \
+        }                                                                                             \
+        *slope = g;                                                                                   \
+        return w;                                                                                     \
+    }
+
+/* w at a sample's centre r2c = m2c h^2, its slope dw/dr2 there and its curvature d2w/dr2^2 over the sample */
+#define PS_CENTRE(NAME, T, REMAINDER)                                                                 \
+    inline T NAME(const T r2c, const int S, const real_t h2, const real_t k, const real_t d, const real_t fi, \
+                  T *slope, T *curv) {                                                                \
+        const real_t dr = (real_t)(4 * S * S) * h2;                                                   \
+        T s_lo = 0, s_hi = 0;                                                                         \
+        const T wc = REMAINDER(r2c, k, d, fi, slope);                                                 \
+        if (S > 1) { /* one sub-sample sits at the centre: no change to follow */                    \
+            REMAINDER(r2c + dr, k, d, fi, &s_hi);                                                     \
+            REMAINDER(fmax(r2c - dr, (T)0), k, d, fi, &s_lo);                                         \
+        }                                                                                             \
+        *curv = (s_hi - s_lo) / (r2c + dr - fmax(r2c - dr, (T)0));                                    \
+        return wc;                                                                                    \
+    }
+
+#ifndef PI_VEC
+#define PI_VEC 1
+#endif
+#if PI_VEC == 8
+typedef real8_t pv_t;
+typedef int8 piv_t;
+#define PV_REAL(x) convert_float8(x)
+#define PV_LANES (int8)(0, 1, 2, 3, 4, 5, 6, 7)
+#define PV_SELECT(a, b, c) select((a), (b), (c))
+#elif PI_VEC == 1
+typedef real_t pv_t;
+typedef int piv_t;
+#define PV_REAL(x) ((real_t)(x))
+#define PV_LANES 0
+#define PV_SELECT(a, b, c) ((c) ? (b) : (a)) /* (select on a double needs a long condition) */
+#else
+#error "PI_VEC must be 1 or 8"
+#endif
+
+FS_SINCOS_MODERATE(fs_sincos_moderate, real_t)
+FS_SINCOS_MODERATE(pv_sincos_moderate, pv_t)
+PS_REMAINDER(ps_remainder, real_t)
+PS_REMAINDER(pv_remainder, pv_t)
+PS_CENTRE(ps_centre, real_t, ps_remainder)
+PS_CENTRE(pv_centre, pv_t, pv_remainder)
 
 inline int ps_sector(const exact_t th0, const int ring, const exact_t twist, const int n_sectors) {
     /* th0 = atan2(y, x), in the widest precision the device has (a sub-sample on an edge, e.g. the
@@ -110,11 +195,19 @@ inline int ps_levels_reached(const int m2, const real_t r2, __global const real_
     return ps_follow(m2, n, zone, thr, g);
 }
 
-__kernel void pupil_synth(__global cplx_t *t, __global const cplx_t *eq, __global const real_t *par,
+__kernel void pupil_synth(__global cplx_t *t, __global const cplx_t *eq, __global const int *list, __global const real_t *par,
                           __global const int *ipar, __global const int *ring_thr, __global const real_t *zone,
                           __global const cplx_t *elev, __global const int *thr, __global const exact_t *par_twist,
-                          const int N, const int S, const int n_rings, const int n_sectors) {
+                          const int N, const int n_rings_in, const int n_sectors) {
+#if PS_LIST /* the samples listed as (i, j) pairs: the rim's, after pupil_ideal */
+    const int i = list[2 * get_global_id(0)], j = list[2 * get_global_id(0) + 1];
+#else
     const int i = get_global_id(0), j = get_global_id(1);
+#endif
+    /* the sub-samples per side and the lens kind are compile-time constants (PS_S, PS_IDEAL): the
+     * loops over them unroll */
+    const int S = PS_S;
+    const int n_rings = PS_IDEAL ? 0 : n_rings_in;
     const real_t h = par[0], k = par[1], d = par[2], fi = par[3];
     const int rim = ipar[0], L = ipar[1];
     const int NS = N * S;
@@ -122,14 +215,9 @@ __kernel void pupil_synth(__global cplx_t *t, __global const cplx_t *eq, __globa
     /* the sample's centre and the remainder there */
     const int mxc = S * (2 * i + 1) - NS, myc = S * (2 * j + 1) - NS;
     const int m2c = mxc * mxc + myc * myc;
-    const real_t h2 = h * h, r2c = (real_t)m2c * h2, dr = (real_t)(4 * S * S) * h2;
-    real_t slope, s_lo = 0, s_hi = 0;
-    const real_t wc = ps_remainder(r2c, k, d, fi, &slope);
-    if (S > 1) {  /* one sub-sample sits at the centre: no change to follow */
-        ps_remainder(r2c + dr, k, d, fi, &s_hi);
-        ps_remainder(fmax(r2c - dr, (real_t)0), k, d, fi, &s_lo);
-    }
-    const real_t curv = (s_hi - s_lo) / (r2c + dr - fmax(r2c - dr, (real_t)0));  /* d2w / dr2^2 */
+    const real_t h2 = h * h;
+    real_t slope, curv;
+    const real_t wc = ps_centre((real_t)m2c * h2, S, h2, k, d, fi, &slope, &curv);
     /* the sector of every ring, where the sample's four corners agree on it */
     int sec[PS_MAX_RINGS];
     for (int e = 0; e < PS_MAX_RINGS; ++e) sec[e] = 0;
@@ -178,8 +266,78 @@ __kernel void pupil_synth(__global cplx_t *t, __global const cplx_t *eq, __globa
         acc += c_mul(row, er);
     }
     real_t cs, sn;
-    FS_SINCOS_OF(wc, sn, cs);
+    fs_sincos_moderate(wc, &sn, &cs);
     t[(size_t)j * N + i] = c_mul(acc, (cplx_t)(cs, sn)) * ((real_t)1 / (real_t)(S * S));
+}
+
+/* pupil_ideal: an ideal lens's pupil (PS_S sub-samples per side; par and eq as for pupil_synth),
+ * each sample whose sub-samples all lie inside the rim (m2 <= rim) summed in O(1): with A = ax + ay,
+ * ax = (mx^2 - mxc^2) h^2 (ay alike), the remainder's change over the sample e = slope A + (curv / 2) A^2
+ * and pupil_synth's expansion of exp(i e) taken to third order in A, 1 + c1 A + c2 A^2 + c3 A^3, the
+ * sum of eq[c] eq[r] A^n over the sample is the binomial sum of the per-axis moments
+ * X_q(i) = sum_b eq[i S + b] ax_b^q (q = 0..3, the host's float64; rows and columns share the
+ * table). PI_VEC = 8 (float32, N a multiple of 8): eight samples per work-item as vectors. It
+ * differs from pupil_synth's loop by terms of (curv A^2)^2. Samples wholly outside (their
+ * sub-sample nearest the centre, near2[i] + near2[j], beyond the rim): 0.
+ * The samples the rim crosses are left to pupil_synth with PS_LIST = 1 (their list, from the host). */
+__kernel void pupil_ideal(__global cplx_t *t, __global const real_t *mom, __global const int *near2, __global const real_t *par,
+                          const int rim, const int N) {
+    /* PI_VEC consecutive samples i0.. of row j per work-item (global size (N / PI_VEC, N)); mom is
+     * planar: mom[q N + i] the real part of X_q at column i, mom[(4 + q) N + i] its imaginary part */
+    const int i0 = get_global_id(0) * PI_VEC, j = get_global_id(1);
+    const int S = PS_S, NS = N * S;
+    const real_t h = par[0], k = par[1], d = par[2], fi = par[3];
+    const piv_t mxc = S * (2 * (i0 + PV_LANES) + 1) - NS;
+    const int myc = S * (2 * j + 1) - NS;
+    /* near2[i]: the squared coordinate of column i's sub-sample nearest the axis (from the host: an
+     * abs / max here compiles to intrinsics Oclgrind does not implement) */
+#if PI_VEC == 8
+    const piv_t lx2 = vload8(0, near2 + i0);
+#else
+    const piv_t lx2 = near2[i0];
+#endif
+    pv_t slope, curv;
+    const pv_t wc = pv_centre(PV_REAL(mxc * mxc + myc * myc) * (h * h), S, h * h, k, d, fi, &slope, &curv);
+#if PI_VEC == 8
+#define MOM(q) vload8(0, mom + (size_t)(q) * N + i0)
+#else
+#define MOM(q) mom[(size_t)(q) * N + i0]
+#endif
+    /* X_q (this work-item's columns) and Y_q (row j), real and imaginary parts */
+    const pv_t xr0 = MOM(0), xr1 = MOM(1), xr2 = MOM(2), xr3 = MOM(3), xi0 = MOM(4), xi1 = MOM(5), xi2 = MOM(6), xi3 = MOM(7);
+#undef MOM
+    const real_t yr0 = mom[j], yr1 = mom[N + j], yr2 = mom[2 * N + j], yr3 = mom[3 * N + j];
+    const real_t yi0 = mom[4 * N + j], yi1 = mom[5 * N + j], yi2 = mom[6 * N + j], yi3 = mom[7 * N + j];
+    /* products X_a Y_b */
+#define XY_RE(a, b) (xr##a * yr##b - xi##a * yi##b)
+#define XY_IM(a, b) (xr##a * yi##b + xi##a * yr##b)
+    const pv_t s0r = XY_RE(0, 0), s0i = XY_IM(0, 0);
+    const pv_t s1r = XY_RE(1, 0) + XY_RE(0, 1), s1i = XY_IM(1, 0) + XY_IM(0, 1);
+    const pv_t s2r = XY_RE(2, 0) + 2 * XY_RE(1, 1) + XY_RE(0, 2), s2i = XY_IM(2, 0) + 2 * XY_IM(1, 1) + XY_IM(0, 2);
+    const pv_t s3r = XY_RE(3, 0) + 3 * (XY_RE(2, 1) + XY_RE(1, 2)) + XY_RE(0, 3);
+    const pv_t s3i = XY_IM(3, 0) + 3 * (XY_IM(2, 1) + XY_IM(1, 2)) + XY_IM(0, 3);
+#undef XY_RE
+#undef XY_IM
+    /* acc = S0 + c1 S1 + c2 S2 + c3 S3, c1 = i slope, c2 = -slope^2 / 2 + i kap, c3 = -slope kap - i slope^3 / 6 */
+    const pv_t kap = (real_t)0.5 * curv;
+    const pv_t c2r = -slope * slope / 2, c3r = -slope * kap, c3i = -slope * slope * slope / 6;
+    const pv_t ar = s0r - slope * s1i + (c2r * s2r - kap * s2i) + (c3r * s3r - c3i * s3i);
+    const pv_t ai = s0i + slope * s1r + (c2r * s2i + kap * s2r) + (c3r * s3i + c3i * s3r);
+    pv_t cs, sn;
+    pv_sincos_moderate(wc, &sn, &cs);
+    const real_t norm = (real_t)1 / (real_t)(S * S);
+    const piv_t inside = lx2 + near2[j] <= rim;
+    const pv_t vr = PV_SELECT((pv_t)0, (ar * cs - ai * sn) * norm, inside), vi = PV_SELECT((pv_t)0, (ar * sn + ai * cs) * norm, inside);
+    __global real_t *o = (__global real_t *)t + 2 * ((size_t)j * N + i0);
+#if PI_VEC == 8
+    /* interleaved by shuffles (Oclgrind's uninitialized-value check reports the store of a vector
+     * literal built from components: a false positive, see pupil_average) */
+    vstore8(shuffle2(vr, vi, (uint8)(0, 8, 1, 9, 2, 10, 3, 11)), 0, o);
+    vstore8(shuffle2(vr, vi, (uint8)(4, 12, 5, 13, 6, 14, 7, 15)), 0, o + 8);
+#else
+    o[0] = vr;
+    o[1] = vi;
+#endif
 }
 
 /* C (M x N) = A (M x K) B (K x N), complex, row-major. Global size rounded up to TILE. */
@@ -317,11 +475,16 @@ __kernel void chirp_pad(__global const cplx_t *t, __global const cplx_t *c, __gl
  * [-1, 1], then their weights scaled to sum OS (omega). Pixel (i, j) of the window at sensor
  * distance d sums omega_a omega_b |F|^2 read (bilinear, see locate) at u = ((i - M/2) + g_b / 2,
  * (j - M/2) + g_a / 2) * s, s the magnification (x FFT samples per pixel for WRAP = 1), and adds
- * w[woff + ch] times that sum to out[ch * cstride + base + j * M + i] for every ch < C. */
-__kernel void accumulate_scaled(__global const cplx_t *F, __global real_t *out, const int M, const int OS,
+ * w[woff + ch] times that sum to out[ch * cstride + base + j * M + i] for every ch < C. The nodes
+ * per pixel side, OS = ACC_OS, are a build option. */
+#ifndef ACC_OS
+#define ACC_OS 3
+#endif
+__kernel void accumulate_scaled(__global const cplx_t *F, __global real_t *out, const int M,
                                 const int MF, const int PAD, const real_t s, const int base, const int cstride,
                                 const int C, __global const real_t *w, const int woff, __global const real_t *node) {
     const int i = get_global_id(0), j = get_global_id(1);
+    const int OS = ACC_OS; /* a build option: the loops over the nodes unroll (PoCL then vectorizes across pixels) */
     real_t acc = 0;
     for (int a = 0; a < OS; ++a) {
         real_t ty;

@@ -69,7 +69,7 @@ def test_devices_json_shows_pocl_and_fft():
     out = json.loads(res.stdout)  # a first-use measurement of the default says so on stderr
     rows = out["devices"]
     assert sum(r["default"] for r in rows) == 1 and out["default"]["label"] in [r["label"] for r in rows]
-    assert "reason" in out["vendors"]
+    assert "reason" in out["vendors"] and "OPENBLAS_THREAD_TIMEOUT" in out["blas_thread_timeout"]
     pocl = [r for r in rows if "Portable Computing Language" in r["platform_name"]]
     assert pocl
     f = pocl[0]["fft"]

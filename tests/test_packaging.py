@@ -116,6 +116,28 @@ def test_no_import_cycles():
             visit(m, [])
 
 
+def test_importing_focalsweep_first_shortens_openblas_busy_wait():
+    """focalsweep sets OPENBLAS_THREAD_TIMEOUT=10 (OpenBLAS's threads sleep after 2^10 cycles instead
+    of busy-waiting ~0.1 s between the PSF engine's products) only where it can still apply and the
+    user has not chosen; it says which."""
+    code = "import os, sys; {pre}import focalsweep as fs; print(os.environ.get('OPENBLAS_THREAD_TIMEOUT')); print(fs.BLAS_THREAD_TIMEOUT)"
+
+    def run(pre="", **env):
+        import os
+
+        e = {k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"} | env
+        r = subprocess.run([sys.executable, "-c", code.format(pre=pre)], capture_output=True, text=True, env=e, timeout=60)
+        assert r.returncode == 0, r.stderr
+        return r.stdout.splitlines()
+
+    value, how = run()
+    assert value == "10" and "set by focalsweep" in how
+    value, how = run(pre="import numpy; ")
+    assert value == "None" and "numpy was imported before focalsweep" in how and "OPENBLAS_THREAD_TIMEOUT=10" in how
+    value, how = run(OPENBLAS_THREAD_TIMEOUT="20")
+    assert value == "20" and "set by the user" in how
+
+
 def test_lint_is_clean():
     """ruff (pyflakes, pycodestyle, import order, bugbear, pyupgrade; settings in pyproject.toml)
     over the package, the tests and the benchmarks."""

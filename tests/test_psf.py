@@ -373,8 +373,8 @@ def _accumulate(device, F, M, OS, Fn, pad, s, wrap, C=1, D=1, k=0, w=(1.0,), wof
     out = cla.to_device(device.queue, np.full((C, D, M, M), start, np.float32))
     wbuf = cla.to_device(device.queue, np.array(w, np.float32))
     nodes = cla.to_device(device.queue, np.concatenate([g, om]).astype(np.float32))
-    kernels(device).get("accumulate_scaled", WRAP=int(wrap))(
-        (M, M), None, F=cla.to_device(device.queue, F.astype(np.complex64)), out=out, M=M, OS=OS, MF=Fn, PAD=pad, s=s,
+    kernels(device).get("accumulate_scaled", WRAP=int(wrap), ACC_OS=OS)(
+        (M, M), None, F=cla.to_device(device.queue, F.astype(np.complex64)), out=out, M=M, MF=Fn, PAD=pad, s=s,
         base=k * M * M, cstride=D * M * M, C=C, w=wbuf, woff=woff, node=nodes)
     u = ((np.arange(M)[:, None] - M // 2) + 0.5 * g[None, :]).ravel() * s  # read positions, pixels (x s)
     return out.get(), u, om
@@ -468,6 +468,18 @@ def test_pupil_synth_kernel(device, optic, N, S):
         ref = _numpy_pupil(optic, lam, 50.9, N, S)[keep]
         assert np.linalg.norm(got - ref) / np.linalg.norm(ref) < 1e-5
         assert np.abs(got - ref).max() < 2e-5
+
+
+@pytest.mark.parametrize("N,S", [(64, 3), (50, 4), (33, 2), (16, 1)])
+def test_rim_samples_are_exactly_those_the_rim_crosses(N, S):
+    """pupil_ideal sums the samples wholly inside the rim in O(1) and leaves the rest to
+    pupil_synth's loop: the host's list is every sample with sub-samples on both sides of the rim."""
+    from focalsweep.psf.propagate import rim_samples
+
+    ns = N * S
+    mx = 2 * np.arange(ns) + 1 - ns
+    inside = (mx[None, :] ** 2 + mx[:, None] ** 2 <= ns * ns).reshape(N, S, N, S).sum(axis=(1, 3))
+    assert set(rim_samples(N, S)) == set(np.flatnonzero(((inside > 0) & (inside < S * S)).ravel()))
 
 
 def test_pupils_of_a_registered_scheme_come_from_host_phases(device):

@@ -24,8 +24,26 @@ are channel-first, ``psf[channel, depth, y, x]``, the centre pixel at index ``w 
 from __future__ import annotations
 
 import importlib
+import os as _os
+import sys as _sys
 
 __version__ = "0.1.0"
+
+# OpenBLAS's worker threads busy-wait for 2^28 cycles (about 0.1 s) after each matrix product before
+# they sleep; on a CPU OpenCL device the kernels the PSF engine launches between its host products
+# then share the cores with them (measured: the gridding pass 2.3x slower on PoCL, 2 cores). OpenBLAS
+# reads OPENBLAS_THREAD_TIMEOUT (2^n cycles) once, when it loads: set here to 2^10 where that can
+# still apply (numpy not loaded yet) and the user has not set it. BLAS_THREAD_TIMEOUT says which
+# (psf/propagate.py logs it with the PSF engine's matrix products).
+if "OPENBLAS_THREAD_TIMEOUT" in _os.environ:
+    BLAS_THREAD_TIMEOUT = f"OPENBLAS_THREAD_TIMEOUT={_os.environ['OPENBLAS_THREAD_TIMEOUT']} (set by the user)"
+elif "numpy" in _sys.modules:
+    BLAS_THREAD_TIMEOUT = ("OpenBLAS's default (numpy was imported before focalsweep: its threads busy-wait about 0.1 s after "
+                           "each product, slowing the CPU device's kernels between the PSF engine's products; import focalsweep "
+                           "first or set OPENBLAS_THREAD_TIMEOUT=10)")
+else:
+    _os.environ["OPENBLAS_THREAD_TIMEOUT"] = "10"
+    BLAS_THREAD_TIMEOUT = "OPENBLAS_THREAD_TIMEOUT=10 (set by focalsweep)"
 
 _EXPORTS = {
     "LensDesign": "focalsweep.optics.doe",

@@ -161,10 +161,14 @@ def devices(
                 row["fft"] = {"error": f"{type(exc).__name__}: {exc}"}
         rows.append(row)
     vendors = vendors_state()
+    from . import BLAS_THREAD_TIMEOUT
+
     if as_json:
-        print(json.dumps({"vendors": vendors, "default": {**chosen, "label": default}, "devices": rows}, indent=2))
+        print(json.dumps({"vendors": vendors, "default": {**chosen, "label": default}, "devices": rows,
+                          "blas_thread_timeout": BLAS_THREAD_TIMEOUT}, indent=2))
         return
     console.print(f"ICD vendors: {vendors.get('folder')} ({vendors.get('reason')})")
+    console.print(f"host BLAS (the PSF engine's products on a CPU device): {BLAS_THREAD_TIMEOUT}")
     how = chosen.get("measured")
     console.print(f"default device: {default}" + (f" (fastest on a short solve, {how['source']}: " + ", ".join(
         f"{k} {v:.3f} s" for k, v in how.get("seconds", {}).items()) + ")" if how else

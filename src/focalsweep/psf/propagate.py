@@ -216,6 +216,38 @@ def synth_tables(layout: dict, R: float, ns: int) -> dict:
     return out
 
 
+def ideal_moments(eq: np.ndarray, settings, h: float) -> np.ndarray:
+    """(N, 4) complex: per sample column i, sum_b eq[i S + b] ax_b^q for q = 0..3, ax_b = (mx_b^2 -
+    mxc^2) h^2 in float64 (pupil_ideal's separable sum; the rows share the table)."""
+    N, S = settings.pupil_n, settings.subsamples
+    ns = N * S
+    mx = (2 * np.arange(ns) + 1 - ns).reshape(N, S).astype(np.float64)
+    mxc = (S * (2 * np.arange(N) + 1) - ns).astype(np.float64)
+    ax = (mx**2 - mxc[:, None] ** 2) * (h * h)  # mm^2, as the remainder's slope is per mm^2
+    return np.stack([(eq.reshape(N, S) * ax**q).sum(axis=1) for q in range(4)], axis=1)
+
+
+_RIM: dict = {}  # (N, S) -> the samples the rim crosses
+
+
+def rim_samples(N: int, S: int) -> np.ndarray:
+    """Pixel indices j N + i (int32) of the samples with sub-samples on both sides of the rim (m2 =
+    mx^2 + my^2 <= (N S)^2 for some, not all): pupil_ideal leaves them to pupil_synth (which takes
+    them as (i, j) pairs). Geometry only: kept per (N, S)."""
+    if (N, S) not in _RIM:
+        ns = N * S
+        a = np.abs(S * (2 * np.arange(N, dtype=np.int64) + 1) - ns)
+        hi2, lo2 = (a + S - 1) ** 2, np.maximum(a - (S - 1), 0) ** 2
+        rows, B = [], max(1, 2**20 // N)
+        for j0 in range(0, N, B):  # blocks of rows: "all inside" fails and "all outside" fails
+            jj, ii = np.nonzero((hi2[None, :] + hi2[j0:j0 + B, None] > ns * ns) & (lo2[None, :] + lo2[j0:j0 + B, None] <= ns * ns))
+            rows.append((jj + j0) * N + ii)
+        while len(_RIM) >= 8:
+            _RIM.pop(next(iter(_RIM)))
+        _RIM[(N, S)] = np.concatenate(rows).astype(np.int32)
+    return _RIM[(N, S)]
+
+
 class Pupils:
     """Area-averaged 2D pupil fields of one optic, one per (wavelength, d_ref): synthesized on the
     device sub-sample by sub-sample for the built-in optics (``pupil_synth``), else averaged from
@@ -284,11 +316,34 @@ class Pupils:
                 (np.array([L["twist"]]), np.float64 if dev.info.fp64 else np.float32))]
         ipar, ring_thr, zone, thr, twist = self._tables[ns]
         t = cla.empty(dev.queue, (s.pupil_n, s.pupil_n), cdt)
-        k = kernels(dev).get("pupil_synth")
-        args = (t, cla.to_device(dev.queue, eq.astype(cdt)), cla.to_device(dev.queue, par.astype(rdt)), ipar, ring_thr,
-                zone, cla.to_device(dev.queue, elev.astype(cdt)), thr, twist, s.pupil_n, s.subsamples, L["n_rings"],
-                L["n_sectors"])
         gshape = (s.pupil_n, s.pupil_n)
+        eq_d, par_d = cla.to_device(dev.queue, eq.astype(cdt)), cla.to_device(dev.queue, par.astype(rdt))
+        ideal = not L["n_rings"]
+        listed = ipar  # pupil_synth's sample list: none (a placeholder) for a DOE's whole grid
+        if ideal:  # every sample inside the rim in O(1) from per-axis moments, then the rim's samples
+            X = ideal_moments(eq, s, h)  # (N, 4) complex -> planar (8, N): real parts, then imaginary
+            mom = cla.to_device(dev.queue, np.ascontiguousarray(np.concatenate([X.real.T, X.imag.T]), rdt))
+            # eight samples per work-item as vectors (float32; double8 breaks PoCL 3.0's build, see spread_cols)
+            vec = 8 if s.pupil_n % 8 == 0 and rdt == np.float32 else 1
+            ki = kernels(dev).get("pupil_ideal", PS_S=s.subsamples, PI_VEC=vec)
+            a = np.abs(s.subsamples * (2 * np.arange(s.pupil_n, dtype=np.int64) + 1) - ns)
+            near2 = cla.to_device(dev.queue, (np.maximum(a - (s.subsamples - 1), 0) ** 2).astype(np.int32))
+            vshape = (s.pupil_n // vec, s.pupil_n)
+
+            def launch_ideal(local):
+                ki(vshape, local, t, mom, near2, par_d, ns * ns, s.pupil_n)
+
+            launch_ideal(tuning.local_2d(dev, "pupil_ideal", ki.kernel, vshape, launch_ideal, min_items=TUNE_MIN_ITEMS // 8))
+            rim = rim_samples(s.pupil_n, s.subsamples)
+            if not len(rim):
+                return t
+            listed = cla.to_device(dev.queue, np.stack([rim % s.pupil_n, rim // s.pupil_n], axis=1).astype(np.int32))
+        k = kernels(dev).get("pupil_synth", PS_S=s.subsamples, PS_IDEAL=int(ideal), PS_LIST=int(ideal))
+        args = (t, eq_d, listed, par_d, ipar, ring_thr, zone, cla.to_device(dev.queue, elev.astype(cdt)), thr, twist, s.pupil_n,
+                L["n_rings"], L["n_sectors"])
+        if ideal:
+            k((len(rim),), None, *args)
+            return t
 
         def launch(local):
             k(gshape, local, *args)
@@ -319,8 +374,10 @@ class Gemm:
             raise ConfigError(f"gemm must be auto, host or opencl, got {kind!r}.")
         self.dev, self.kind = dev, kind
         self.tile = gemm_tile(dev) if kind == "opencl" else 0
+        from .. import BLAS_THREAD_TIMEOUT
+
         log.info("PSF matrix products: %s (%s device%s)", kind, dev.info.device_type,
-                 f", {self.tile}x{self.tile} work-groups" if self.tile else "")
+                 f", {self.tile}x{self.tile} work-groups" if self.tile else f"; OpenBLAS thread timeout: {BLAS_THREAD_TIMEOUT}")
 
     def __call__(self, A, B, C):
         dev = self.dev
@@ -549,8 +606,8 @@ class Accumulator:
 
     def __init__(self, dev, out, M: int, OS: int, depths: int):
         self.dev, self.out, self.M, self.OS, self.D = dev, out, M, OS, depths
-        self.k_window = kernels(dev).get("accumulate_scaled")
-        self.k_wrap = kernels(dev).get("accumulate_scaled", WRAP=1)
+        self.k_window = kernels(dev).get("accumulate_scaled", ACC_OS=OS)
+        self.k_wrap = kernels(dev).get("accumulate_scaled", WRAP=1, ACC_OS=OS)
         g, om = pixel_rule(OS)
         self.nodes = cla.to_device(dev.queue, np.concatenate([g, om]).astype(dev.real_dtype))
         self.w: Any = None
@@ -565,9 +622,9 @@ class Accumulator:
             self.w.set(w)
 
     def add(self, F, Fn: int, pad_px: int, s: float, wrap: bool, k: int, read_index: int) -> None:
-        M, OS, C = self.M, self.OS, self.out.shape[0]
+        M, C = self.M, self.out.shape[0]
         kern = self.k_wrap if wrap else self.k_window
-        args = dict(F=F, out=self.out, M=M, OS=OS, MF=Fn, PAD=pad_px, s=s, base=k * M * M, cstride=self.D * M * M, C=C,
+        args = dict(F=F, out=self.out, M=M, MF=Fn, PAD=pad_px, s=s, base=k * M * M, cstride=self.D * M * M, C=C,
                     w=self.w, woff=read_index * C, node=self.nodes)
         if self.local is None:  # the work-group, once per accumulator (a sweep adds into a zeroed copy)
             scratch: list = []  # allocated only if a sweep runs
