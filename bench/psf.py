@@ -175,23 +175,31 @@ def full_table(dev) -> list[str]:
     depths = parse_depths("1.5:9:11")
     sp = channel_spectra("rgb", "broadband", 31)
     out = []
-    for os_, how in ((2, "auto"), (3, "auto"), (3, "mft")):
+    from focalsweep.psf.sampling import pixel_nodes
+
+    # the default preset (pixel nodes per wavelength for its tolerance, the transform it allows); the
+    # fixed 2 and 3 nodes per pixel timed before miss that tolerance at the short wavelengths (the
+    # sampling check refuses them now)
+    for os_, how in ((0, "auto"),):
         st = PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=os_, sweep_samples=21, transform=how)
         b = TableBuilder(DOEOptic(novem_focal()), spectra=sp, sensor_range_mm=SWEEP, pitch_um=6.45, window_px=256, settings=st,
                          device=dev, cache=False)
         _, t = timed(lambda: b.table(depths))
         s = b.last_stats
         # numpy float64 reference of the same physics: per (wavelength, depth, sensor position), shared
-        # wavelengths across channels counted once (what a careful numpy user would do)
+        # wavelengths across channels counted once (what a careful numpy user would do), at the
+        # engine's pixel nodes for that wavelength
         novem = DOEOptic(novem_focal())
         samples = [(sp[0].wavelengths_nm[i], depths[k], d) for i, k, d in ((3, 0, 50.8), (15, 5, 51.0), (27, 10, 51.2))]
-        t_ref = min(timed(lambda a=a: numpy_psf(novem, a[0], a[1] * 1e3, a[2], 1024, 4, 256, os_, 6.45))[1] for a in samples)
+        t_ref = float(np.mean([timed(lambda a=a: numpy_psf(novem, a[0], a[1] * 1e3, a[2], 1024, 4, 256,
+                                                        pixel_nodes(st, novem.aperture_radius_mm, a[0], a[2], 6.45), 6.45))[1]
+                               for a in samples]))
         n_ref = 31 * 21 * len(depths)
         used = sorted(set(b.engine.transforms_used.values()))
-        out += [f"| full novem-focal, oversample {os_}, transform {how} → {'/'.join(used)} | {t:.0f} s ({s['propagations']} propagations, "
-                f"{t / s['propagations'] * 1e3:.0f} ms each) | {t_ref:.2f} s × {n_ref} = {t_ref * n_ref / 60:.0f} min "
-                f"(extrapolated) | {t_ref * n_ref / t:.0f}× |"]
-        print(out[-1])
+        out += [f"| full novem-focal, default preset (pixel nodes {os_ or 'automatic'}), transform {how} → {'/'.join(used)} | "
+                f"{t:.0f} s ({s['propagations']} propagations, {t / s['propagations'] * 1e3:.0f} ms each) | {t_ref:.2f} s × {n_ref} "
+                f"= {t_ref * n_ref / 60:.0f} min (extrapolated, mean of 3 samples) | {t_ref * n_ref / t:.0f}× |"]
+        print(out[-1], flush=True)
     return ["", "## The full novem-focal table (3 ch, broadband 31 λ, 21 sweep samples, 11 depths, 256² at 6.45 µm, "
             "pupil 1024² × 4²)", "", "Target on this CPU: ≤ 5 min.", "",
             "| table | ours | numpy float64 reference | ratio |", "|---|---|---|---|"] + out

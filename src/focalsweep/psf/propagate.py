@@ -481,7 +481,9 @@ class GriddedDFT:
     kernel's transform Phi(f delta') (deapodization): the aliases the coarse grid folds in are damped by the kernel to about
     exp(-pi w sqrt(1 - 1/sigma)) of the field. In coarse units the factor exp(-2 pi i xi' x / (lambda d))
     = exp(-2 pi i (m - m0) x / (2 sigma x_max)) and Phi do not depend on lambda d: one factor per
-    window grid; only the spreading weights follow lambda d. Cost ~ w N (N + Mc) for the spreading and
+    window grid; only the spreading weights follow lambda d. The grid is sized for the walk's smallest
+    lambda d; with host products each field trims it to the aperture at its own lambda d (the
+    factor's centred rows: Mc falls as 1 / (lambda d)). Cost ~ w N (N + Mc) for the spreading and
     Mc^2 MF + MF^2 Mc for the products, against N^2 MF + MF^2 N direct."""
 
     name = "mft"
@@ -533,26 +535,30 @@ class GriddedDFT:
         return gridded < 0.8 * direct
 
     def _weights(self, lamd: float):
-        """Spreading weights (host, float64) and starts (host and device) for this lambda d (cached
-        for the last one)."""
+        """Coarse samples per side at this lambda d (the host products trim the grid to the aperture
+        there: fewer at longer lambda d; the device products keep the walk's largest), spreading
+        weights (host, float64) and starts (host and device); cached for the last lambda d."""
         if self._taps_key != lamd:
             dp = lamd / (2 * self.sigma * self.xmax)  # coarse pitch, mm
             N = len(self.xi)
+            Mc = self.Mc
+            if self.gemm.kind == "host":
+                Mc = min(self.Mc, self.coarse_size(N, self.delta, self.xmax, lamd, self.w, self.sigma))
             T = int(math.ceil(self.w * dp / self.delta)) + 2
             T = min(T, N)
-            xc = (np.arange(self.Mc) - self.m0) * dp
+            xc = (np.arange(Mc) - Mc // 2) * dp
             # fine samples j with |xc - xi_j| < w dp / 2: from ceil((xc - w dp/2 - xi_0) / delta)
             s0 = np.ceil((xc - 0.5 * self.w * dp - self.xi[0]) / self.delta).astype(np.int64)
             s0 = np.clip(s0, 0, N - T)
             j = s0[:, None] + np.arange(T)[None, :]
             W = self.phi((xc[:, None] - self.xi[j]) / dp)
-            self._taps = (W, j, cla.to_device(self.dev.queue, s0.astype(np.int32)), T)
+            self._taps = (Mc, W, j, cla.to_device(self.dev.queue, s0.astype(np.int32)), T)
             self._taps_key = lamd
         return self._taps
 
     def field(self, t, c_host: np.ndarray, lam_nm: float, d_mm: float):
-        dev, N, MF, Mc = self.dev, len(self.xi), len(self.xf), self.Mc
-        W, j, s0, T = self._weights(lam_nm * 1e-6 * d_mm)
+        dev, N, MF = self.dev, len(self.xi), len(self.xf)
+        Mc, W, j, s0, T = self._weights(lam_nm * 1e-6 * d_mm)
         # the weights times the node's chirp at their fine samples (both axes: the pupil is square);
         # a new buffer from the host array (Oclgrind's uninitialized-value check does not count a
         # write into an existing buffer, Array.set, as initialization)
@@ -561,11 +567,15 @@ class GriddedDFT:
         # four x per work-item as one float8 (2x on PoCL, measured); not in float64: PoCL 3.0 builds
         # a program of no kernels from double8 loads on a CPU without AVX-512
         vec = 4 if N % 4 == 0 and dev.real_dtype == np.float32 else 1
-        kn.get("spread_cols", SPREAD_VEC=vec)((N // vec, Mc), None, t, A, s0, self.u1, N, T)  # (Mc coarse y, N fine x)
-        kn.get("spread_rows")((Mc, Mc), None, self.u1, A, s0, self.u2, N, Mc, T)  # (Mc y, Mc x)
+        u1 = cla.Array(dev.queue, (Mc, N), dev.complex_dtype, data=self.u1.base_data)  # the first Mc rows' worth
+        u2 = cla.Array(dev.queue, (Mc, Mc), dev.complex_dtype, data=self.u2.base_data)
+        kn.get("spread_cols", SPREAD_VEC=vec)((N // vec, Mc), None, t, A, s0, u1, N, T)  # (Mc coarse y, N fine x)
+        kn.get("spread_rows")((Mc, Mc), None, u1, A, s0, u2, N, Mc, T)  # (Mc y, Mc x)
         if self.gemm.kind == "host":
-            with mapped(dev.queue, self.u2, write=False) as uh, mapped(dev.queue, self.F, write=True, read=False) as fh:
-                np.matmul(self.Dh.T, uh @ self.Dh, out=fh)
+            off = (self.Mc - Mc) // 2  # the factor's rows of this grid: the centred block (both sizes even)
+            Dh = self.Dh[off:off + Mc]
+            with mapped(dev.queue, u2, write=False) as uh, mapped(dev.queue, self.F, write=True, read=False) as fh:
+                np.matmul(Dh.T, uh @ Dh, out=fh)
         else:
             self.gemm(self.u2, self.Bx, self.Tm)
             self.gemm(self.ByT, self.Tm, self.F)
