@@ -478,10 +478,11 @@ class GriddedDFT:
     The window reads the chirped pupil's transform only at |f| <= f_max = max|x| / (lambda d). The
     pupil is spread onto a grid of pitch delta' = 1 / (2 sigma f_max) (``spread_cols`` then
     ``spread_rows``, an ES kernel of w coarse samples), transformed there and divided by the
-    kernel's transform Phi(f delta') (deapodization): the aliases the coarse grid folds in are damped by the kernel to about
-    exp(-pi w sqrt(1 - 1/sigma)) of the field. In coarse units the factor exp(-2 pi i xi' x / (lambda d))
-    = exp(-2 pi i (m - m0) x / (2 sigma x_max)) and Phi do not depend on lambda d: one factor per
-    window grid; only the spreading weights follow lambda d. The grid is sized for the walk's smallest
+    kernel's transform Phi(f delta') (deapodization): the aliases the coarse grid folds in are
+    damped by the kernel to about exp(-pi w sqrt(1 - 1/sigma)) of the field. In coarse units the
+    factor exp(-2 pi i xi' x / (lambda d)) = exp(-2 pi i (m - m0) x / (2 sigma x_max)) and Phi do
+    not depend on lambda d: one factor per window grid; only the spreading weights follow lambda
+    d. The grid is sized for the walk's smallest
     lambda d; with host products each field trims it to the aperture at its own lambda d (the
     factor's centred rows: Mc falls as 1 / (lambda d)). Cost ~ w N (N + Mc) for the spreading and
     Mc^2 MF + MF^2 Mc for the products, against N^2 MF + MF^2 N direct."""
