@@ -448,7 +448,7 @@ def _numpy_pupil(optic, lam_nm, d_mm, N, S):
 @pytest.mark.parametrize("optic", [IdealLens(50.0, 8.0), DOEOptic(tri_focal()), DOEOptic(novem_focal()),
                                    DOEOptic(novem_focal(sector_twist_deg=45.0, levels=8, phase_order=1))],
                          ids=["ideal", "tri-focal", "novem-focal", "novem-twist45-8levels"])
-@pytest.mark.parametrize("N,S", [(64, 3), (128, 4), (256, 1)])
+@pytest.mark.parametrize("N,S", [(64, 3), (128, 4), (256, 1), (60, 2)])  # 60: pupil_ideal one sample per work-item
 def test_pupil_synth_kernel(device, optic, N, S):
     """The device synthesis of the built-in optics (every level, ring and sector edge decided on
     integer radii; the non-paraxial remainder to second order per sample) against the float64
