@@ -87,6 +87,35 @@ OCLGRIND_FALSE_POSITIVES = {(report, kernel) for report in ("Uninitialized value
                             for kernel in ("kernel_fft", "VkFFT_main")}
 
 
+def _keep_oclgrind_buffers_alive() -> None:
+    """With Oclgrind's uninitialized-value check on, no OpenCL buffer is released before the process
+    ends. The plugin keeps a released buffer's shadow memory (it has no handler for a release) and
+    Oclgrind gives the next buffer the freed slot, so the new buffer inherits the old one's shadow:
+    its size (stores past it are dropped, loads past it read as uninitialized) and its state. A
+    solve after another solve in one process was reported so although every buffer it reads was
+    written (tests/test_device.py::test_oclgrind_keeps_a_released_buffers_shadow shows it on two
+    lines). Buffers kept alive never give their slot away; every run of the check then starts each
+    buffer fresh, so a read of memory nothing wrote is still reported."""
+    from focalsweep.device import _cl
+
+    cl = _cl()
+    if getattr(cl.Buffer, "_focalsweep_kept", None) is not None:
+        return
+
+    class KeptBuffer(cl.Buffer):
+        _focalsweep_kept: list = []
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            KeptBuffer._focalsweep_kept.append(self)
+
+    cl.Buffer = KeptBuffer
+
+
+if "oclgrind" in os.environ.get("FOCALSWEEP_DEVICE", "").lower() and os.environ.get("OCLGRIND_UNINITIALIZED") == "1":
+    _keep_oclgrind_buffers_alive()
+
+
 def oclgrind_findings(err: str) -> list[str]:
     """Oclgrind's reports in a process's stderr, one line each (its first and its kernel), less
     the known false positives."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pyopencl.array as cla
@@ -265,6 +266,48 @@ for name in ("two", "vec"):
     assert out.returncode == 0, out.stderr
     two, vec = out.stderr.split("== two")[0], out.stderr.split("== two")[1].split("== vec")[0]
     assert "Uninitialized" not in two and vec.count("Uninitialized value written") == 4
+
+
+def test_oclgrind_keeps_a_released_buffers_shadow():
+    """Why conftest keeps every buffer alive under Oclgrind's uninitialized-value check: the plugin
+    keeps a released buffer's shadow memory (it has no release handler) and Oclgrind gives the
+    freed slot to the next buffer, which inherits the old shadow's size. Here a 4-byte buffer is
+    written and released; a 1000-float buffer then takes its slot, is zeroed by a kernel and read by
+    another: 999 reads are reported uninitialized (all past the old 4 bytes), none without the
+    release, none with conftest's keep-alive. This is what made a whole solve after another solve
+    report admm_shrink's stores and the 2D engine report its gridding passes, by test order."""
+    import subprocess
+    import sys
+
+    if not any(i.is_simulator for i in list_devices()):
+        pytest.skip("Oclgrind is not installed (pip install 'focalsweep[oclgrind]')")
+    code = """
+import sys, numpy as np
+sys.path.insert(0, sys.argv[2])
+if sys.argv[1] == "keep":
+    import conftest; conftest._keep_oclgrind_buffers_alive()
+from focalsweep.device import select_device, _cl
+cl = _cl()
+d = select_device("oclgrind"); q = d.queue
+prg = cl.Program(d.context, '''__kernel void zero(__global float *x) { x[get_global_id(0)] = 0.0f; }
+__kernel void twice(__global const float *a, __global float *b) { b[get_global_id(0)] = 2.0f * a[get_global_id(0)]; }''').build()
+if sys.argv[1] != "fresh":
+    small = cl.Buffer(d.context, cl.mem_flags.READ_WRITE, 4)
+    prg.zero(q, (1,), None, small); q.finish()
+    del small
+a = cl.Buffer(d.context, cl.mem_flags.READ_WRITE, 4000); b = cl.Buffer(d.context, cl.mem_flags.READ_WRITE, 4000)
+prg.zero(q, (1000,), None, a); prg.twice(q, (1000,), None, a, b); q.finish()
+out = np.empty(1000, np.float32); cl.enqueue_copy(q, out, b); assert not out.any()
+"""
+    env = {k: v for k, v in os.environ.items() if k != "FOCALSWEEP_DEVICE"}
+    env["OCLGRIND_UNINITIALIZED"] = "1"
+    counts = {}
+    for case in ("fresh", "reuse", "keep"):
+        out = subprocess.run([sys.executable, "-c", code, case, str(Path(__file__).parent)], env=env,
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        counts[case] = out.stderr.count("Uninitialized value written")
+    assert counts == {"fresh": 0, "reuse": 999, "keep": 0}
 
 
 def test_typed_kernels_take_numbers_and_names_and_say_what_is_wrong(device):
