@@ -10,14 +10,15 @@
  *    host reduced in float64 and small remainders.
  * 2. cgemm: C = A B for complex matrices, tiled through local memory (the matrix DFT onto the
  *    sensor window: T = t Bx, then F = By T).
- * 3. chirp_factors / accumulate_scaled: the shared-propagation path (one field per wavelength and
- *    psi = 1/u + 1/d node): DFT factors at d_ref times a residual chirp, and the pixel integral
- *    of the intensity (a Gauss-Legendre rule per pixel; the field is computed at its nodes, read
- *    magnified by d_ref / d, bilinear between nodes) into every channel at once (a weights buffer).
+ * 3. chirp_factors, intensity / pixel_locate / pixel_rows / accumulate_scaled: the shared-
+ *    propagation path (one field per wavelength and psi = 1/u + 1/d node): DFT factors at d_ref
+ *    times a residual chirp, and the pixel integral of the intensity (a Gauss-Legendre rule per
+ *    pixel, one axis per pass; the field is computed at its nodes, read magnified by d_ref / d,
+ *    bilinear between nodes) into every channel at once (a weights buffer).
  *    spread_cols / spread_rows: the gridding passes that decimate the chirped pupil to the band the
  *    window sees (one per axis), so the matrix DFT runs on a coarse grid.
  * 4. chirp_pad: the same node through a zero-padded FFT instead (large windows), read back by
- *    accumulate_scaled with WRAP = 1 and the FFT's pitch.
+ *    the same passes with WRAP = 1 and the FFT's pitch.
  */
 #include "common.h"
 
@@ -450,14 +451,21 @@ inline int locate(const real_t u, const int M, const int OS, const int PAD, __gl
 #endif
 }
 
-/* |F|^2 at (r, c): zero outside the window grid; periodic for the FFT. */
-inline real_t abs2_at(__global const cplx_t *F, const int MF, int r, int c) {
+/* |F|^2 of a field, once per field: the pixel integrals then read intensities (each sample is read
+ * by up to four bilinear reads per node of every read of the field). Global size (n,). */
+__kernel void intensity(__global const cplx_t *F, __global real_t *I) {
+    const size_t k = get_global_id(0);
+    I[k] = c_abs2(F[k]);
+}
+
+/* |F|^2 at (r, c) from the intensity I = |F|^2: zero outside the window grid; periodic for the FFT. */
+inline real_t abs2_at(__global const real_t *I, const int MF, int r, int c) {
 #if WRAP
     r = ((r % MF) + MF) % MF;
     c = ((c % MF) + MF) % MF;
-    return c_abs2(F[(size_t)r * MF + c]);
+    return I[(size_t)r * MF + c];
 #else
-    return (r >= 0 && r < MF && c >= 0 && c < MF) ? c_abs2(F[(size_t)r * MF + c]) : (real_t)0;
+    return (r >= 0 && r < MF && c >= 0 && c < MF) ? I[(size_t)r * MF + c] : (real_t)0;
 #endif
 }
 
@@ -471,32 +479,68 @@ __kernel void chirp_pad(__global const cplx_t *t, __global const cplx_t *c, __gl
     P[(size_t)j * NF + i] = v;
 }
 
-/* The pixel integral of |F|^2 by a Gauss-Legendre rule: node holds the OS nodes g of a pixel in
- * [-1, 1], then their weights scaled to sum OS (omega). Pixel (i, j) of the window at sensor
- * distance d sums omega_a omega_b |F|^2 read (bilinear, see locate) at u = ((i - M/2) + g_b / 2,
- * (j - M/2) + g_a / 2) * s, s the magnification (x FFT samples per pixel for WRAP = 1), and adds
- * w[woff + ch] times that sum to out[ch * cstride + base + j * M + i] for every ch < C. The nodes
- * per pixel side, OS = ACC_OS, are a build option. */
+/* The pixel integral of |F|^2 by a Gauss-Legendre rule, in two passes (the rule and the bilinear
+ * reads are separable): node holds the OS nodes g of a pixel in [-1, 1], then their weights scaled
+ * to sum OS (omega). Pixel (i, j) of the window at sensor distance d sums omega_a omega_b |F|^2
+ * read (bilinear, see locate) at u = ((i - M/2) + g_b / 2, (j - M/2) + g_a / 2) * s, s the
+ * magnification (x FFT samples per pixel for WRAP = 1), and adds w[woff + ch] times that sum to
+ * out[ch * cstride + base + j * M + i] for every ch < C. The nodes per pixel side, OS = ACC_OS,
+ * are a build option (the loops over the nodes unroll). */
 #ifndef ACC_OS
 #define ACC_OS 3
 #endif
-__kernel void accumulate_scaled(__global const cplx_t *F, __global real_t *out, const int M,
-                                const int MF, const int PAD, const real_t s, const int base, const int cstride,
-                                const int C, __global const real_t *w, const int woff, __global const real_t *node) {
+
+/* Where node b of window pixel i reads F (see locate), for both axes (the window is square and
+ * both are magnified alike): li[i OS + b] the sample below, lt[i OS + b] the fraction to the next.
+ * Global size (M OS,). */
+__kernel void pixel_locate(__global int *li, __global real_t *lt, const int M, const int PAD, const real_t s,
+                           __global const real_t *node) {
+    const int k = get_global_id(0);
+    const int OS = ACC_OS, i = k / ACC_OS, b = k - i * ACC_OS;
+    real_t t;
+    li[k] = locate(((real_t)(i - M / 2) + (real_t)0.5 * node[b]) * s, M, OS, PAD, node, &t);
+    lt[k] = t;
+}
+
+/* Pass 1: every row y of the intensity I (MF x MF, from the intensity kernel) integrated along x
+ * over each window pixel i: R[y, i] = sum_b omega_b I(y, x) read at pixel_locate's places.
+ * Global size (M, MF). */
+__kernel void pixel_rows(__global const real_t *I, __global real_t *R, __global const int *li,
+                         __global const real_t *lt, const int M, const int MF, __global const real_t *node) {
+    const int i = get_global_id(0), y = get_global_id(1);
+    const int OS = ACC_OS;
+    real_t row = 0;
+    for (int b = 0; b < OS; ++b) {
+        const int x0 = li[i * OS + b];
+        const real_t tx = lt[i * OS + b];
+        row += node[OS + b] * ((1 - tx) * abs2_at(I, MF, y, x0) + tx * abs2_at(I, MF, y, x0 + 1));
+    }
+    R[(size_t)y * M + i] = row;
+}
+
+/* R[y, i]: zero outside the window grid's MF rows; periodic for the FFT. */
+inline real_t row_at(__global const real_t *R, const int M, const int MF, int y, const int i) {
+#if WRAP
+    y = ((y % MF) + MF) % MF;
+    return R[(size_t)y * M + i];
+#else
+    return (y >= 0 && y < MF) ? R[(size_t)y * M + i] : (real_t)0;
+#endif
+}
+
+/* Pass 2: the rows of pass 1 (R: MF x M) integrated along y over each window pixel j, times the
+ * weights, into the table. Global size (M, M). */
+__kernel void accumulate_scaled(__global const real_t *R, __global real_t *out, __global const int *li,
+                                __global const real_t *lt, const int M, const int MF, const int base,
+                                const int cstride, const int C, __global const real_t *w, const int woff,
+                                __global const real_t *node) {
     const int i = get_global_id(0), j = get_global_id(1);
-    const int OS = ACC_OS; /* a build option: the loops over the nodes unroll (PoCL then vectorizes across pixels) */
+    const int OS = ACC_OS;
     real_t acc = 0;
     for (int a = 0; a < OS; ++a) {
-        real_t ty;
-        const int y0 = locate(((real_t)(j - M / 2) + (real_t)0.5 * node[a]) * s, M, OS, PAD, node, &ty);
-        real_t row = 0;
-        for (int b = 0; b < OS; ++b) {
-            real_t tx;
-            const int x0 = locate(((real_t)(i - M / 2) + (real_t)0.5 * node[b]) * s, M, OS, PAD, node, &tx);
-            row += node[OS + b] * ((1 - ty) * ((1 - tx) * abs2_at(F, MF, y0, x0) + tx * abs2_at(F, MF, y0, x0 + 1))
-                                   + ty * ((1 - tx) * abs2_at(F, MF, y0 + 1, x0) + tx * abs2_at(F, MF, y0 + 1, x0 + 1)));
-        }
-        acc += node[OS + a] * row;
+        const int y0 = li[j * OS + a];
+        const real_t ty = lt[j * OS + a];
+        acc += node[OS + a] * ((1 - ty) * row_at(R, M, MF, y0, i) + ty * row_at(R, M, MF, y0 + 1, i));
     }
     const size_t o = (size_t)base + (size_t)j * M + i;
     for (int ch = 0; ch < C; ++ch) out[(size_t)ch * cstride + o] += w[woff + ch] * acc;

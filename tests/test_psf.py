@@ -373,9 +373,18 @@ def _accumulate(device, F, M, OS, Fn, pad, s, wrap, C=1, D=1, k=0, w=(1.0,), wof
     out = cla.to_device(device.queue, np.full((C, D, M, M), start, np.float32))
     wbuf = cla.to_device(device.queue, np.array(w, np.float32))
     nodes = cla.to_device(device.queue, np.concatenate([g, om]).astype(np.float32))
-    kernels(device).get("accumulate_scaled", WRAP=int(wrap), ACC_OS=OS)(
-        (M, M), None, F=cla.to_device(device.queue, F.astype(np.complex64)), out=out, M=M, MF=Fn, PAD=pad, s=s,
-        base=k * M * M, cstride=D * M * M, C=C, w=wbuf, woff=woff, node=nodes)
+    Fd = cla.to_device(device.queue, F.astype(np.complex64))
+    inten = cla.to_device(device.queue, np.zeros(F.size, np.float32))
+    kernels(device).get("intensity")((F.size,), None, Fd, inten)  # |F|^2 once per field
+    np.testing.assert_allclose(inten.get().reshape(F.shape), np.abs(F) ** 2, rtol=1e-6)
+    R = cla.to_device(device.queue, np.zeros(Fn * M, np.float32))
+    li = cla.to_device(device.queue, np.zeros(M * OS, np.int32))
+    lt = cla.to_device(device.queue, np.zeros(M * OS, np.float32))
+    kn = functools.partial(kernels(device).get, WRAP=int(wrap), ACC_OS=OS)
+    kn("pixel_locate")((M * OS,), None, li=li, lt=lt, M=M, PAD=pad, s=s, node=nodes)
+    kn("pixel_rows")((M, Fn), None, I=inten, R=R, li=li, lt=lt, M=M, MF=Fn, node=nodes)
+    kn("accumulate_scaled")((M, M), None, R=R, out=out, li=li, lt=lt, M=M, MF=Fn, base=k * M * M, cstride=D * M * M,
+                            C=C, w=wbuf, woff=woff, node=nodes)
     u = ((np.arange(M)[:, None] - M // 2) + 0.5 * g[None, :]).ravel() * s  # read positions, pixels (x s)
     return out.get(), u, om
 
@@ -686,3 +695,34 @@ def test_transform_rates_are_measured_on_the_device_and_cached(device, monkeypat
     slow_gemm = {"gemm": 1e6, "fft": 1e12}
     assert choose_transform(st, 4.0, 550.0, 51.0, 6.45, 32, 3, slow_gemm)[0] == "fft"
     assert choose_transform(st, 4.0, 550.0, 51.0, 6.45, 256, 3, {"gemm": 1e15, "fft": 1e6})[0] == "mft"
+
+
+@pytest.mark.parametrize("L,n0,nodes,j0", [(40, 20, 3, -11), (37, 18, 1, -11), (64, 20, 4, -11), (40, 20, 2, 3),
+                                           (40, 20, 2, -40)])
+def test_pixel_grid_dft_is_the_matrix_product(L, n0, nodes, j0):
+    """PixelGridDFT (the coarse grid's DFT onto pixel x node samples as folds, twiddles and K-point
+    FFTs) against the matrix product with the factor exp(-2 pi i (m - n0)(j + g/2) / K) / Phi in
+    float64: one side, and both sides of a square grid, to float32 rounding; L from under one
+    period of K to over two (the fold's blocks), pixels on both sides of the centre, on one side
+    only, and more than a period away."""
+    from focalsweep.psf.propagate import PixelGridDFT, pixel_rule
+
+    rng = np.random.default_rng(5)
+    K = 30
+    j = np.arange(j0, j0 + 24)
+    g, _ = pixel_rule(nodes)
+    u = ((j[:, None] + 0.5 * g[None, :]) / K).ravel()
+    D = np.exp(-2j * np.pi * np.outer(np.arange(L) - n0, u))
+    inv_phi = 1 + 0.1 * rng.random(len(u))
+    U = rng.standard_normal((L, L)) + 1j * rng.standard_normal((L, L))
+    pg = PixelGridDFT(j, g, K, np.complex64)
+    one = pg.side(U.astype(np.complex64), n0)
+    assert np.linalg.norm(one - U @ D) / np.linalg.norm(U @ D) < 2e-6
+    out = np.empty((len(u), len(u)), np.complex64)
+    pg.product(U.astype(np.complex64), n0, inv_phi.astype(np.float32), out)
+    ref = (D.T @ U @ D) * np.outer(inv_phi, inv_phi)
+    assert np.linalg.norm(out - ref) / np.linalg.norm(ref) < 2e-6
+    with pytest.raises(ConfigError, match="do not fit one period"):
+        PixelGridDFT(np.arange(-20, 20), g, K, np.complex64)
+    with pytest.raises(ConfigError, match="consecutive"):
+        PixelGridDFT(np.arange(-10, 10, 2), g, K, np.complex64)

@@ -11,7 +11,7 @@ nothing: it is not swept, it runs the defaults (recorded as such).
 
 Tuned: ``admm_shrink`` (solver.cl: pixels per work-item 1 or 8, and the work-group's extent along a
 row; the runtime's own choice is a candidate) — ``solve.engine``; ``pupil_synth``, ``pupil_ideal``
-and ``accumulate_scaled`` (propagate.cl: the work-group) — ``psf.propagate``.
+and ``pixel_rows`` (propagate.cl: the work-group) — ``psf.propagate``.
 """
 
 from __future__ import annotations

@@ -299,13 +299,15 @@ class PSFEngine:
         def transforms(n: int):
             if n not in per_count:
                 g, _ = pixel_rule(n)
-                xf = (((np.arange(M + 2 * pad) - pad - M // 2)[:, None] + 0.5 * g[None, :]) * p).ravel()
+                jpx = np.arange(M + 2 * pad) - pad - M // 2  # the pixels, in pixels from the centre
+                xf = ((jpx[:, None] + 0.5 * g[None, :]) * p).ravel()
                 mft: Any
                 if s.grid and GriddedDFT.worth_it(N, len(xf), lamd_min, float(np.abs(xf).max()), delta, grid_tol):
-                    mft = GriddedDFT(dev, xi, xf, pad, self._gemm_provider(), lamd_min, grid_tol)
+                    mft = GriddedDFT(dev, xi, xf, pad, self._gemm_provider(), lamd_min, grid_tol, pixel_grid=(jpx, g, p))
                     self.gridded[n] = mft.Mc
                     log.info("2D transforms: the pupil gridded from %d to %d samples per side (ES kernel of %d), then "
-                             "the matrix DFT onto %d nodes", N, mft.Mc, mft.w, len(xf))
+                             "the DFT onto %d nodes (%s)", N, mft.Mc, mft.w, len(xf),
+                             f"{mft.pixel_dft.K}-point FFTs over the pixel grid" if mft.pixel_dft else "matrix products")
                 else:
                     mft = MatrixDFT(dev, xi, xf, pad, self._gemm_provider())
                 per_count[n] = [mft, Accumulator(dev, out, M, n, q.depths), None]
@@ -344,9 +346,10 @@ class PSFEngine:
             for node in nodes:
                 c_host = chirp(xi, node.psi - 1.0 / q.d_ref_mm, lam_nm, cdt)
                 F, Fn, pad_px, per_px = tr.field(t, c_host, lam_nm, node.d_dft_mm)
+                acc.load(F, Fn)
                 for r in node.reads:
                     # the field was taken at lambda d_dft; this read sees it at its own lambda d
-                    acc.add(F, Fn, pad_px, per_px * lam * node.d_dft_mm / r.scale_mm2, tr.wrap, r.k, ri)
+                    acc.add(pad_px, per_px * lam * node.d_dft_mm / r.scale_mm2, tr.wrap, r.k, ri)
                     ri += 1
                 done += 1
                 if progress:

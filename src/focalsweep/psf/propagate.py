@@ -14,6 +14,11 @@ exp(i pi (psi - 1/d_ref) xi^2 / lambda), phases reduced mod 2 pi in float64):
     F = By^T (t By) with By = c x exp(-2 pi i xi x / (lambda d)): the pupil straight onto the
     fine sensor samples (cost ~ N^2 M + M^2 N). The products run on a ``Gemm`` provider: host
     BLAS on zero-copy maps (CPU devices) or the tiled ``cgemm`` kernel (elsewhere).
+``GriddedDFT``
+    the chirped pupil spread onto a coarse grid of the window's band first (ES kernel,
+    deapodized), then the matrix DFT from there; with host products (CPU devices) that DFT runs
+    as K-point FFTs over the pixel grid (``PixelGridDFT``: the window's nodes are pixels plus
+    Gauss-Legendre offsets, so the factor folds exactly), 3-5x faster than the products.
 ``PaddedFFT``
     the chirped pupil zero-padded to NF (``chirp_pad``) and one FFT; NF is set so the output
     pitch is at most both p / oversample and the intensity's Nyquist spacing lambda d / 4R, and
@@ -25,17 +30,21 @@ from the 2-core development machine, only where none is given), among the transf
 settings' tolerance (the FFT path's bilinear read is 2.1 % off the matrix DFT: only the fast
 preset admits it).
 
-``Accumulator``: ``accumulate_scaled`` integrates |F|^2 over each pixel by a Gauss-Legendre rule
-of ``oversample`` nodes per side (``pixel_rule``; the matrix DFT computes the field at exactly
-those nodes, so a read at magnification 1 is the rule itself; magnified reads interpolate
-bilinearly between nodes), and adds the result, times one weight per channel (a weights buffer,
-any number of channels), to the table.
+``Accumulator``: integrates |F|^2 over each pixel by a Gauss-Legendre rule of ``oversample``
+nodes per side (``pixel_rule``; the matrix DFT computes the field at exactly those nodes, so a
+read at magnification 1 is the rule itself; magnified reads interpolate bilinearly between nodes),
+and adds the result, times one weight per channel (a weights buffer, any number of channels), to
+the table. The rule and the bilinear reads are separable: ``intensity`` once per field, then per
+read ``pixel_locate`` (where each node reads), ``pixel_rows`` (every row over the pixels' x
+nodes) and ``accumulate_scaled`` (those rows over the y nodes, into the table): ~OS reads per
+sample instead of 4 OS^2 per pixel (6 ms against 43 ms per read at 256² x 7², PoCL).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 from typing import Any
 
 import numpy as np
@@ -44,7 +53,7 @@ import pyopencl.array as cla
 from .. import tuning
 from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
-from ..fft import choose_backend, fast_len
+from ..fft import choose_backend, fast_len, next_smooth
 from ..typed_kernels import KernelFile
 
 
@@ -469,6 +478,69 @@ def gridding_width(tolerance: float, sigma: float) -> int:
     return int(min(16, max(4, math.ceil(math.log(1 / tolerance) / (math.pi * math.sqrt(1 - 1 / sigma))) + 1)))
 
 
+class PixelGridDFT:
+    """The coarse grid's DFT onto the window's pixel nodes as FFTs over the pixel grid, exactly.
+
+    The factor is exp(-2 pi i n u) with n = m - m0 the coarse index and u = (j + g / 2) / K at pixel
+    j and Gauss-Legendre node g (in pixels) when the coarse period holds K pixels. Split n = r + q K
+    (0 <= r < K): exp(-2 pi i n u) = exp(-2 pi i r j / K) exp(-i pi r g / K) exp(-i pi q g), since
+    exp(-2 pi i q j) = 1. So one side of the product is: fold the Q blocks of K coarse samples with
+    weights exp(-i pi q g) (a Q x nodes matrix), twiddle by exp(-i pi r g / K), a K-point FFT per
+    node, read at j mod K (the pixels are consecutive: two runs). Cost ~ B K nodes (Q + log K) per
+    side for B rows against B Mc MF for the matrix product (Mc = 832 coarse onto MF = 1834 nodes on
+    2 cores: see bench/psf.py); the same numbers to float32 rounding (tests/test_psf.py)."""
+
+    def __init__(self, j: np.ndarray, g: np.ndarray, K: int, cdt):
+        j = np.asarray(j)
+        self.g, self.K, self.cdt = np.asarray(g, np.float64), int(K), np.dtype(cdt)
+        if len(j) > self.K:
+            raise ConfigError(f"{len(j)} pixels do not fit one period of {self.K}")
+        if not np.array_equal(j, np.arange(j[0], j[0] + len(j))):
+            raise ConfigError("the pixel grid's pixels must be consecutive")
+        # j mod K as (output start, FFT start, length) runs: up to the wrap to 0, then the rest
+        P = len(j)
+        jm = np.mod(j, self.K)
+        wrap = int(np.argmax(jm == 0)) if (jm[1:] == 0).any() else P
+        self.runs = [(0, int(jm[0]), wrap), (wrap, 0, P - wrap)]
+        self.P = P
+        r = np.arange(self.K)
+        self.twiddle = np.exp(-1j * math.pi * np.outer(r, self.g) / self.K).astype(self.cdt)  # (K, nodes)
+        try:
+            self.workers = len(os.sched_getaffinity(0))
+        except AttributeError:  # pragma: no cover - non-Linux
+            self.workers = os.cpu_count() or 1
+
+    def side(self, A: np.ndarray, n0: int, out: np.ndarray | None = None) -> np.ndarray:
+        """A (B, L) times the factor along its last axis (L coarse samples, n = index - n0):
+        (B, pixels x nodes), pixel-major (the order of xf), into *out* if given."""
+        import scipy.fft
+
+        B, L = A.shape
+        K, nodes = self.K, len(self.g)
+        q0 = -(-n0 // K)
+        start = q0 * K - n0  # where index 0 sits on the zero-padded axis of whole blocks
+        Q = -(-(start + L) // K)
+        Z = np.zeros((B, Q * K), self.cdt)
+        Z[:, start:start + L] = A
+        c = np.exp(-1j * math.pi * np.outer(np.arange(Q) - q0, self.g)).astype(self.cdt)  # (Q, nodes)
+        Y = np.matmul(Z.reshape(B, Q, K).transpose(0, 2, 1), c)  # (B, K, nodes)
+        Y *= self.twiddle
+        Y = scipy.fft.fft(Y, axis=1, workers=self.workers, overwrite_x=True)
+        res = np.empty((B, self.P * nodes), self.cdt) if out is None else out
+        r3 = res.reshape(B, self.P, nodes)
+        for o, f, n in self.runs:
+            if n:
+                r3[:, o:o + n] = Y[:, f:f + n]
+        return res
+
+    def product(self, U: np.ndarray, n0: int, inv_phi: np.ndarray, out: np.ndarray) -> None:
+        """out = D^T U D / (Phi Phi^T) for the square coarse grid U (both axes centred at n0)."""
+        G = self.side(U.T, n0)  # U^T D: (L, MF)
+        G *= inv_phi
+        self.side(G.T, n0, out=out)  # G^T D = D^T U D
+        out *= inv_phi
+
+
 _GRID_FACTORS: dict = {}  # (coarse size, width, sigma, dtype, window grid) -> coarse DFT factor / Phi
 
 
@@ -491,24 +563,36 @@ class GriddedDFT:
     wrap = False
 
     def __init__(self, dev, xi: np.ndarray, xf: np.ndarray, pad_px: int, gemm: Gemm, lamd_min_mm2: float,
-                 tolerance: float, sigma: float = 1.25):
+                 tolerance: float, sigma: float = 1.25, pixel_grid: tuple | None = None):
         self.dev, self.xi, self.xf, self.pad_px, self.gemm = dev, xi, xf, int(pad_px), gemm
         self.sigma, self.w = float(sigma), gridding_width(tolerance, sigma)
         self.xmax = float(np.abs(xf).max())
         N, MF = len(xi), len(xf)
+        # xf = (j + g / 2) p (pixels j, Gauss-Legendre nodes g, pitch p): with host products the two
+        # matrix products become FFTs over the pixel grid (PixelGridDFT), exactly, once sigma is
+        # raised so that one period of the coarse factor spans a whole (5-smooth) number K of pixels
+        self.pixel_dft: PixelGridDFT | None = None
+        if pixel_grid is not None and gemm.kind == "host":
+            j, g, p = pixel_grid
+            K = next_smooth(int(math.ceil(2 * self.sigma * self.xmax / p)))
+            self.sigma = K * p / (2 * self.xmax)  # >= the given sigma: the aliases only damp more
+            self.pixel_dft = PixelGridDFT(np.asarray(j), np.asarray(g, np.float64), K, dev.complex_dtype)
         self.delta = float(xi[1] - xi[0])
         self.Mc = self.coarse_size(N, self.delta, self.xmax, lamd_min_mm2, self.w, self.sigma)
         self.m0 = self.Mc // 2
         self.phi, Phi = es_kernel(self.w, self.sigma)
         cdt = dev.complex_dtype
         key = (self.Mc, self.w, self.sigma, cdt.str, hash(xf.tobytes()))
-        if key not in _GRID_FACTORS:  # one factor per window grid, kept across engines (a table's entries)
-            u = xf / (2 * self.sigma * self.xmax)  # f delta' in cycles per coarse sample
-            D = np.exp(-2j * math.pi * np.mod(np.outer(np.arange(self.Mc) - self.m0, u), 1.0)) / Phi(u)[None, :]
-            while len(_GRID_FACTORS) >= 4:
-                _GRID_FACTORS.pop(next(iter(_GRID_FACTORS)))
-            _GRID_FACTORS[key] = D.astype(cdt)
-        self.Dh = _GRID_FACTORS[key]
+        u = xf / (2 * self.sigma * self.xmax)  # f delta' in cycles per coarse sample
+        self.inv_phi = (1.0 / Phi(u)).astype(dev.real_dtype)
+        self.Dh: Any = None  # the coarse factor / Phi for the matrix products (the FFTs need none)
+        if self.pixel_dft is None:
+            if key not in _GRID_FACTORS:  # one factor per window grid, kept across engines (a table's entries)
+                D = np.exp(-2j * math.pi * np.mod(np.outer(np.arange(self.Mc) - self.m0, u), 1.0)) / Phi(u)[None, :]
+                while len(_GRID_FACTORS) >= 4:
+                    _GRID_FACTORS.pop(next(iter(_GRID_FACTORS)))
+                _GRID_FACTORS[key] = D.astype(cdt)
+            self.Dh = _GRID_FACTORS[key]
         self.F = cla.empty(dev.queue, (MF, MF), cdt)
         self.u1 = cla.empty(dev.queue, (self.Mc, N), cdt)
         self.u2 = cla.empty(dev.queue, (self.Mc, self.Mc), cdt)
@@ -572,7 +656,10 @@ class GriddedDFT:
         u2 = cla.Array(dev.queue, (Mc, Mc), dev.complex_dtype, data=self.u2.base_data)
         kn.get("spread_cols", SPREAD_VEC=vec)((N // vec, Mc), None, t, A, s0, u1, N, T)  # (Mc coarse y, N fine x)
         kn.get("spread_rows")((Mc, Mc), None, u1, A, s0, u2, N, Mc, T)  # (Mc y, Mc x)
-        if self.gemm.kind == "host":
+        if self.pixel_dft is not None:
+            with mapped(dev.queue, u2, write=False) as uh, mapped(dev.queue, self.F, write=True, read=False) as fh:
+                self.pixel_dft.product(uh, Mc // 2, self.inv_phi, fh)
+        elif self.gemm.kind == "host":
             off = (self.Mc - Mc) // 2  # the factor's rows of this grid: the centred block (both sizes even)
             Dh = self.Dh[off:off + Mc]
             with mapped(dev.queue, u2, write=False) as uh, mapped(dev.queue, self.F, write=True, read=False) as fh:
@@ -613,16 +700,27 @@ class PaddedFFT:
 
 class Accumulator:
     """out[ch, k] += w[ch] * pixel integrals of |F|^2 read at magnification s, every channel in
-    one launch; the weights of all the reads of one wavelength go to the device at once."""
+    one launch; the weights of all the reads of one wavelength go to the device at once. A field
+    is loaded once (its intensity, :meth:`load`), then read by each of its reads (:meth:`add`:
+    ``pixel_rows`` integrates every row over the window's pixels, ``accumulate_scaled`` those
+    rows over the pixels' other side into the table)."""
 
     def __init__(self, dev, out, M: int, OS: int, depths: int):
         self.dev, self.out, self.M, self.OS, self.D = dev, out, M, OS, depths
-        self.k_window = kernels(dev).get("accumulate_scaled", ACC_OS=OS)
-        self.k_wrap = kernels(dev).get("accumulate_scaled", WRAP=1, ACC_OS=OS)
+        kn = kernels(dev)
+        self.k_locate = {wrap: kn.get("pixel_locate", WRAP=int(wrap), ACC_OS=OS) for wrap in (False, True)}
+        self.k_rows = {wrap: kn.get("pixel_rows", WRAP=int(wrap), ACC_OS=OS) for wrap in (False, True)}
+        self.li = cla.empty(dev.queue, (M * OS,), np.int32)  # where each pixel node reads (pixel_locate)
+        self.lt = cla.empty(dev.queue, (M * OS,), dev.real_dtype)
+        self.k_cols = {wrap: kn.get("accumulate_scaled", WRAP=int(wrap), ACC_OS=OS) for wrap in (False, True)}
+        self.k_intensity = kn.get("intensity")
+        self.I: Any = None  # the loaded field's intensity (load)
+        self.R: Any = None  # its rows integrated over the window's pixels (add)
+        self.Fn = 0
         g, om = pixel_rule(OS)
         self.nodes = cla.to_device(dev.queue, np.concatenate([g, om]).astype(dev.real_dtype))
         self.w: Any = None
-        self.local: tuple | None = None  # (work-group,) once chosen (focalsweep.tuning)
+        self.local: tuple | None = None  # (work-group,) of pixel_rows once chosen (focalsweep.tuning)
 
     def set_weights(self, w: np.ndarray) -> None:
         """w: (reads, channels) for the reads of one wavelength, in walk order."""
@@ -632,19 +730,26 @@ class Accumulator:
         else:
             self.w.set(w)
 
-    def add(self, F, Fn: int, pad_px: int, s: float, wrap: bool, k: int, read_index: int) -> None:
-        M, C = self.M, self.out.shape[0]
-        kern = self.k_wrap if wrap else self.k_window
-        args = dict(F=F, out=self.out, M=M, MF=Fn, PAD=pad_px, s=s, base=k * M * M, cstride=self.D * M * M, C=C,
-                    w=self.w, woff=read_index * C, node=self.nodes)
-        if self.local is None:  # the work-group, once per accumulator (a sweep adds into a zeroed copy)
-            scratch: list = []  # allocated only if a sweep runs
+    def load(self, F, Fn: int) -> None:
+        """|F|^2 of a node's field (Fn x Fn) into the intensity buffer its reads (:meth:`add`) use:
+        once per field, not once per bilinear read of a sample."""
+        n = Fn * Fn
+        if self.I is None or self.I.size < n:
+            self.I = cla.empty(self.dev.queue, (n,), self.dev.real_dtype)
+        if self.R is None or self.R.size < Fn * self.M:
+            self.R = cla.empty(self.dev.queue, (Fn * self.M,), self.dev.real_dtype)
+        self.k_intensity((n,), None, F, self.I)
+        self.Fn = Fn
 
-            def launch(local):
-                if not scratch:
-                    scratch.append(cla.zeros_like(self.out))
-                kern((M, M), local, **{**args, "out": scratch[0]})
-
-            self.local = (tuning.local_2d(self.dev, "accumulate_scaled", kern.kernel, (M, M), launch,
-                                          min_items=TUNE_MIN_ITEMS // 16),)
-        kern((M, M), self.local[0], **args)
+    def add(self, pad_px: int, s: float, wrap: bool, k: int, read_index: int) -> None:
+        """One read of the loaded field into entry k (see the class)."""
+        M, C, Fn = self.M, self.out.shape[0], self.Fn
+        rows, cols = self.k_rows[wrap], self.k_cols[wrap]
+        self.k_locate[wrap]((M * self.OS,), None, li=self.li, lt=self.lt, M=M, PAD=pad_px, s=s, node=self.nodes)
+        rargs = dict(I=self.I, R=self.R, li=self.li, lt=self.lt, M=M, MF=Fn, node=self.nodes)
+        if self.local is None:  # the work-group along the pixels, once per accumulator
+            self.local = (tuning.local_2d(self.dev, "pixel_rows", rows.kernel, (M, Fn),
+                                          lambda local: rows((M, Fn), local, **rargs), min_items=TUNE_MIN_ITEMS // 16),)
+        rows((M, Fn), self.local[0], **rargs)
+        cols((M, M), None, R=self.R, out=self.out, li=self.li, lt=self.lt, M=M, MF=Fn, base=k * M * M,
+             cstride=self.D * M * M, C=C, w=self.w, woff=read_index * C, node=self.nodes)
