@@ -509,10 +509,29 @@ class PixelGridDFT:
             self.workers = len(os.sched_getaffinity(0))
         except AttributeError:  # pragma: no cover - non-Linux
             self.workers = os.cpu_count() or 1
+        self._pool: Any = None
 
-    def side(self, A: np.ndarray, n0: int, out: np.ndarray | None = None) -> np.ndarray:
-        """A (B, L) times the factor along its last axis (L coarse samples, n = index - n0):
-        (B, pixels x nodes), pixel-major (the order of xf), into *out* if given."""
+    def side(self, A: np.ndarray, n0: int, out: np.ndarray | None = None, scale: np.ndarray | None = None) -> np.ndarray:
+        """A (B, L) times the factor along its last axis (L coarse samples, n = index - n0), times
+        *scale* per output column if given: (B, pixels x nodes), pixel-major (the order of xf),
+        into *out* if given. The rows go in blocks to one thread per core (numpy's element-wise
+        steps run on one core each: 832 coarse samples onto 1834 nodes 85 -> 38 ms on 2 cores)."""
+        B = A.shape[0]
+        res = np.empty((B, self.P * len(self.g)), self.cdt) if out is None else out
+        if self.workers == 1 or B < 64:
+            self._rows(A, n0, res, scale)
+            return res
+        if self._pool is None or self._pool[0] != os.getpid():  # threads do not survive a fork: a new pool
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = (os.getpid(), ThreadPoolExecutor(self.workers, thread_name_prefix="focalsweep-pixel-dft"))
+        edges = np.linspace(0, B, 2 * self.workers + 1).astype(int)
+        pool = self._pool[1]
+        for f in [pool.submit(self._rows, A[a:b], n0, res[a:b], scale) for a, b in zip(edges[:-1], edges[1:])]:
+            f.result()
+        return res
+
+    def _rows(self, A: np.ndarray, n0: int, res: np.ndarray, scale: np.ndarray | None) -> None:
         import scipy.fft
 
         B, L = A.shape
@@ -525,20 +544,18 @@ class PixelGridDFT:
         c = np.exp(-1j * math.pi * np.outer(np.arange(Q) - q0, self.g)).astype(self.cdt)  # (Q, nodes)
         Y = np.matmul(Z.reshape(B, Q, K).transpose(0, 2, 1), c)  # (B, K, nodes)
         Y *= self.twiddle
-        Y = scipy.fft.fft(Y, axis=1, workers=self.workers, overwrite_x=True)
-        res = np.empty((B, self.P * nodes), self.cdt) if out is None else out
+        Y = scipy.fft.fft(Y, axis=1, workers=1, overwrite_x=True)
         r3 = res.reshape(B, self.P, nodes)
         for o, f, n in self.runs:
             if n:
                 r3[:, o:o + n] = Y[:, f:f + n]
-        return res
+        if scale is not None:
+            res *= scale
 
     def product(self, U: np.ndarray, n0: int, inv_phi: np.ndarray, out: np.ndarray) -> None:
         """out = D^T U D / (Phi Phi^T) for the square coarse grid U (both axes centred at n0)."""
-        G = self.side(U.T, n0)  # U^T D: (L, MF)
-        G *= inv_phi
-        self.side(G.T, n0, out=out)  # G^T D = D^T U D
-        out *= inv_phi
+        G = self.side(U.T, n0, scale=inv_phi)  # U^T D / Phi: (L, MF)
+        self.side(G.T, n0, out=out, scale=inv_phi)  # G^T D = D^T U D, / Phi
 
 
 _GRID_FACTORS: dict = {}  # (coarse size, width, sigma, dtype, window grid) -> coarse DFT factor / Phi
