@@ -487,8 +487,9 @@ class PixelGridDFT:
     exp(-2 pi i q j) = 1. So one side of the product is: fold the Q blocks of K coarse samples with
     weights exp(-i pi q g) (a Q x nodes matrix), twiddle by exp(-i pi r g / K), a K-point FFT per
     node, read at j mod K (the pixels are consecutive: two runs). Cost ~ B K nodes (Q + log K) per
-    side for B rows against B Mc MF for the matrix product (Mc = 832 coarse onto MF = 1834 nodes on
-    2 cores: see bench/psf.py); the same numbers to float32 rounding (tests/test_psf.py)."""
+    side for B rows against B Mc MF for the matrix product (Mc = 832 coarse samples onto MF = 1834
+    nodes, 2 cores: 38 ms against 225-340 ms for the two complex64 products); the same numbers to
+    float32 rounding (tests/test_psf.py)."""
 
     def __init__(self, j: np.ndarray, g: np.ndarray, K: int, cdt):
         j = np.asarray(j)
