@@ -263,6 +263,17 @@ def without_vec8_shrink(device, monkeypatch):
 REALTIME_BOUNDS = ("speed", "non-uniformity", "nonuniformity", "jitter", "travel")
 
 
+def sweep_until_valid(sweep, attempts: int = 3) -> dict:
+    """``sweep(attempt)`` -> a store entry, run again (at most ``attempts`` times in all) while the
+    frame is invalid only for motion or jitter bounds: the simulated stage runs in real time on
+    this host, and a busy 2-core machine can make one sweep miss them. Any other reason ends it."""
+    for attempt in range(attempts):
+        e = sweep(attempt)
+        if e["valid"] or not all(any(b in r for b in REALTIME_BOUNDS) for r in e["reasons"]):
+            break
+    return e
+
+
 def assert_sweep_ran(code: int, run_dir, output="") -> None:
     """A `capture sweep` on the real-time simulators ran and wrote its frames: exit 0, or exit 3
     (frames marked invalid) only where every reason is one of the motion bounds a loaded 2-core

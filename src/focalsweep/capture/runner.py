@@ -18,7 +18,9 @@
    (if any) and the partial log are saved. The run manifest says "aborted" in both cases.
 5. Fetch the frame; from the log inside the exposure window: achieved speed (least squares), its
    error against the commanded speed, non-uniformity (RMS of the speed over 8 sub-windows, over
-   the mean) and the distance travelled; checked against bounds; stored with the frame.
+   the mean) and the distance travelled; checked against bounds; stored with the frame. Each poll
+   counts by its timing uncertainty (its round trip), so a poll a busy host answered late does not
+   make a uniform sweep look uneven.
 """
 
 from __future__ import annotations
@@ -68,24 +70,45 @@ class SweepAborted(StageError):
         self.entry = entry
 
 
+def _timing(polls: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Poll times, positions, the fit weights and the reliable polls. A poll's time is the midpoint
+    of its round trip, so the position was read up to half a round trip before or after it: on a
+    loaded host a few polls take 10-30 ms against a median of 0.5 ms, and at 1 mm/s one such poll
+    moves a 62 ms sub-window's speed by several per cent. Fits weight each poll by 1 / max(its
+    round trip, the median one); crossings and the travel interpolate between the polls whose round
+    trip is at most 3x the median (all polls where fewer than 4 are)."""
+    t = np.array([p["t"] for p in polls], dtype=float)
+    x = np.array([p["pos_mm"] for p in polls], dtype=float)
+    rtt = np.array([p.get("rtt_ms", 0.0) for p in polls], dtype=float)
+    med = float(np.median(rtt)) if rtt.size else 0.0
+    floor = max(med, 1e-3)
+    w = 1.0 / np.maximum(rtt, floor)
+    good = rtt <= 3.0 * floor
+    if good.sum() < 4:
+        good = np.ones_like(good)
+    return t, x, w, good
+
+
 def analyse_window(polls: list[dict], t_open: float, t_close: float, v_cmd: float, sweep_length_mm: float) -> dict:
-    """Achieved speed and its uniformity inside the exposure window, from the position log."""
-    t = np.array([p["t"] for p in polls])
-    x = np.array([p["pos_mm"] for p in polls])
+    """Achieved speed and its uniformity inside the exposure window, from the position log
+    (weighted by each poll's timing uncertainty, see `_timing`)."""
+    t, x, w, good = _timing(polls)
     inside = (t >= t_open) & (t <= t_close)
-    out: dict[str, Any] = {"polls_in_window": int(inside.sum())}
+    out: dict[str, Any] = {"polls_in_window": int(inside.sum()),
+                           "slow_polls_in_window": int((inside & ~good).sum())}
     if inside.sum() < 4:
         out.update(speed_mm_s=None, speed_error=None, nonuniformity=None, travel_mm=None)
         return out
     ti, xi = t[inside], x[inside]
-    v = float(np.polyfit(ti - ti[0], xi, 1)[0])
+    v = float(np.polyfit(ti - ti[0], xi, 1, w=w[inside])[0])
     edges = np.linspace(t_open, t_close, 9)
     seg = []
     for a, b in zip(edges[:-1], edges[1:]):
         m = (t >= a) & (t <= b)
         if m.sum() >= 2:
-            seg.append(np.polyfit(t[m] - t[m][0], x[m], 1)[0])
-    travel = float(np.interp(t_close, t, x) - np.interp(t_open, t, x))
+            seg.append(np.polyfit(t[m] - t[m][0], x[m], 1, w=w[m])[0])
+    tg, xg = t[good], x[good]
+    travel = float(np.interp(t_close, tg, xg) - np.interp(t_open, tg, xg))
     out.update(speed_mm_s=v, speed_error=v / v_cmd - 1 if v_cmd else None,
                nonuniformity=float(np.std(seg) / abs(v)) if len(seg) >= 3 and v else None,
                travel_mm=travel, travel_error=travel / sweep_length_mm - 1,
@@ -94,11 +117,16 @@ def analyse_window(polls: list[dict], t_open: float, t_close: float, v_cmd: floa
 
 
 def time_at_position(polls: list[dict], x_mm: float) -> float | None:
-    """When the logged trajectory first passed x_mm (linear between polls), or None."""
-    for a, b in zip(polls[:-1], polls[1:]):
-        if (a["pos_mm"] - x_mm) * (b["pos_mm"] - x_mm) <= 0 and b["pos_mm"] != a["pos_mm"]:
-            f = (x_mm - a["pos_mm"]) / (b["pos_mm"] - a["pos_mm"])
-            return a["t"] + f * (b["t"] - a["t"])
+    """When the logged trajectory first passed x_mm (linear between the reliable polls, see
+    `_timing`), or None."""
+    if len(polls) < 2:
+        return None
+    t, x, _, good = _timing(polls)
+    t, x = t[good], x[good]
+    for i in range(len(t) - 1):
+        if (x[i] - x_mm) * (x[i + 1] - x_mm) <= 0 and x[i + 1] != x[i]:
+            f = (x_mm - x[i]) / (x[i + 1] - x[i])
+            return float(t[i] + f * (t[i + 1] - t[i]))
     return None
 
 
