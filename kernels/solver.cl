@@ -40,14 +40,19 @@
 
 #if VEC == 8
 typedef real8_t rv;
-#define LD(ptr, i) vload8(0, (ptr) + (i))
-#define ST(val, ptr, i) vstore8((val), 0, (ptr) + (i))
+/* Plain vector loads and stores: every offset is a multiple of 8 elements (x % 8 == 0, W % 8 == 0)
+ * and buffers are aligned to CL_DEVICE_MEM_BASE_ADDR_ALIGN, so a real8_t pointer is aligned.
+ * PoCL 3.0 compiled vload8 / vstore8 as out-of-line calls (84 per work-item, seen in the cached
+ * binary): this kernel took 25-34 ms at 3 x 1080 x 1440 with two references, 11-15 ms with the
+ * casts, bit-identical results. */
+#define LD(ptr, i) (*(__global const rv *)((ptr) + (i)))
+#define ST(val, ptr, i) (*(__global rv *)((ptr) + (i)) = (val))
 /* values at x+1 .. x+8 of the row starting at row, periodic in x */
 inline rv ld_right(__global const real_t *row, int x, int W, rv here) {
-    if (x + 8 < W) return vload8(0, row + x + 1);
+    const real_t next = row[x + 8 < W ? x + 8 : 0];
     /* one component at a time: Oclgrind's uninitialized-value check crashed on a vector built
      * from multi-component swizzles (here.s1234, here.s567) */
-    return (rv)(here.s1, here.s2, here.s3, here.s4, here.s5, here.s6, here.s7, row[0]);
+    return (rv)(here.s1, here.s2, here.s3, here.s4, here.s5, here.s6, here.s7, next);
 }
 #elif VEC == 1
 typedef real_t rv;
@@ -61,9 +66,12 @@ inline rv ld_right(__global const real_t *row, int x, int W, rv here) {
 #endif
 
 /* isotropic shrinkage factor of the 2-vector (tx, ty): max(1 - kappa / |t|, 0) */
+/* fmax as a compare and select (PoCL 3.0 called fmax(float8) out of line). Its second operand is
+ * a constant here, so the values are fmax's, NaN included: fmax(NaN, b) = b = (NaN > b ? NaN : b). */
+inline rv vmax(rv a, rv b) { return a > b ? a : b; }
 inline rv iso_scale(rv tx, rv ty, real_t kappa) {
     const rv mag = sqrt(tx * tx + ty * ty);
-    return fmax((rv)(1) - kappa / fmax(mag, (rv)(1e-30)), (rv)(0));
+    return vmax((rv)(1) - kappa / vmax(mag, (rv)(1e-30)), (rv)(0));
 }
 /* anisotropic (per component) soft threshold */
 inline rv soft(rv t, real_t kappa) { return copysign(fmax(fabs(t) - kappa, (rv)(0)), t); }
