@@ -58,7 +58,7 @@ def per_iteration(dev, backend, b, otf, kw, p, workers, repeat, n=5):
     """Median seconds per iteration (3 channels) for ours and the reference, interleaved."""
     C = b.shape[0]
     refs, _ = reference_table(C, "all")
-    eng = ADMMEngine(dev, backend, b, refs, mask=kw.get("mask"), observed=kw.get("observed"))
+    eng = ADMMEngine(dev, backend, b, refs, mask=kw.get("mask"))
     out = {}
     for phase, use_refs, gamma in (("eq4", False, 0.0), ("eq5", True, p.gamma)):
         eng.configure(otf, alpha=p.mu, rho=p.rho_tv, use_refs=use_refs)

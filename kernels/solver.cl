@@ -195,3 +195,31 @@ __kernel void set_zero(__global real_t *x) { x[get_global_id(0)] = (real_t)0; }
 /* y[i] = x[i]: a kernel rather than clEnqueueCopyBuffer, for the same reason as set_zero (Oclgrind
  * does not carry the copied values' initialization through a buffer copy). Global size (n,). */
 __kernel void copy_real(__global const real_t *x, __global real_t *y) { y[get_global_id(0)] = x[get_global_id(0)]; }
+
+/* ---- per-image preparation on the device (ADMMEngine.load): the edge taper, the observed data
+ * and the OTF products, in the engine's precision instead of float64 on the host per image ---- */
+
+/* wb = m b per channel: the data on the observed pixels (m: 1 observed, 0 in the pad).
+ * Global size (H * W, C). */
+__kernel void mask_data(__global const real_t *m, __global const real_t *b, __global real_t *wb) {
+    const size_t p = get_global_id(0), i = get_global_id(1) * get_global_size(0) + p;
+    wb[i] = m[p] * b[i];
+}
+
+/* x = w x + (1 - w) y per channel: the edge taper of the mirror-padded data x toward its blur y
+ * (w: 1 on the image, a raised cosine down to 0 across the pad). Global size (H * W, C). */
+__kernel void taper_blend(__global real_t *x, __global const real_t *y, __global const real_t *w) {
+    const size_t p = get_global_id(0), i = get_global_id(1) * get_global_size(0) + p;
+    const real_t a = w[p];
+    x[i] = a * x[i] + ((real_t)1 - a) * y[i];
+}
+
+/* X = K X (conj == 0) or conj(K) X (conj != 0), half spectra in place. Global size (n,). */
+__kernel void otf_apply(__global const cplx_t *otf, __global cplx_t *X, const int conj) {
+    const size_t i = get_global_id(0);
+    const cplx_t k = otf[i];
+    X[i] = c_mul(conj ? c_conj(k) : k, X[i]);
+}
+
+/* x = s x. Global size (n,). */
+__kernel void scale_real(__global real_t *x, const real_t s) { x[get_global_id(0)] *= s; }

@@ -192,3 +192,27 @@ def test_transform_shape_pads_to_fast_size(device):
     assert c.transform_shape() == (1080, 1440)
     c = fft.choose_backend(device, (1036, 1384), override="reikna")
     assert c.transform_shape() == (2048, 2048)
+
+
+@pytest.mark.parametrize("shape", [(3, 24, 30), (2, 17, 13)])
+def test_host_fft_writes_into_the_mapped_buffers_like_the_public_api(device, shape, monkeypatch):
+    """The host backend's r2c / c2r through scipy's pocketfft binding with an output array (no copy)
+    give scipy.fft's public results bit for bit, at both widths' parities; without the binding
+    (monkeypatched away) the public path runs and agrees too."""
+    if fft.HostFFT.unavailable_reason(device):
+        pytest.skip("no host FFT on this device")
+    assert fft.pocketfft_with_out() is not None  # the binding works with this scipy
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal(shape).astype(np.float32)
+    outs = []
+    for pf in (fft.pocketfft_with_out(), None):
+        be = fft.HostFFT(device)
+        monkeypatch.setattr(be, "_pf", pf)
+        X = be.rfft2(cla.to_device(device.queue, x))
+        back = be.irfft2(X.copy(), shape[-1], destroy_input=True)
+        outs.append((X.get(), back.get()))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+    import scipy.fft
+
+    np.testing.assert_array_equal(outs[0][0], scipy.fft.rfft2(x, workers=fft.HostFFT(device).workers))

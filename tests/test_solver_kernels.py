@@ -117,8 +117,7 @@ def test_whole_solve_matches_reference(dev, boundary, reference):
     r4 = ref.admm(bp, otf, np.full((3, 1), -1), alpha=a, beta=1, gamma=0, rho=rho, iterations=15, **kw)
     r5 = ref.admm(bp, otf, refs, alpha=a, beta=1, gamma=0.75, rho=rho, iterations=15, ref_images=r4, init=r4,
                   refresh=refresh, **kw)
-    eng = ADMMEngine(dev, fft.get_backend(dev, "host"), bp, refs,
-                     mask=mask if boundary == "unknown" else None, observed=obs if boundary == "unknown" else None)
+    eng = ADMMEngine(dev, fft.get_backend(dev, "host"), bp, refs, mask=mask if boundary == "unknown" else None)
     eng.configure(otf, alpha=a, rho=rho, use_refs=False, rho_v=300.0)
     eng.run(15, beta=1, gamma=0, rho=rho)
     np.testing.assert_allclose(eng.result(), r4, atol=_tol(dev, 1e-11, 3e-5))
@@ -135,7 +134,7 @@ def test_every_fft_backend_gives_the_same_solve(device):
     for name, why in fft.available_backends(device).items():
         if why:
             continue
-        eng = ADMMEngine(device, fft.get_backend(device, name), bp, refs, mask=mask, observed=obs)
+        eng = ADMMEngine(device, fft.get_backend(device, name), bp, refs, mask=mask)
         eng.configure(otf, alpha=8000, rho=267, use_refs=True)
         eng.run(10, beta=1, gamma=0.5, rho=267)
         outs[name] = eng.result()
@@ -154,3 +153,58 @@ def test_set_zero_and_copy_real_kernels(dev):
     np.testing.assert_array_equal(y.get(), x.get())
     KernelFile(dev, "solver.cl").get("set_zero")((37,), None, x)
     np.testing.assert_array_equal(x.get(), np.zeros(37, rdt))
+
+
+def test_preparation_kernels(dev):
+    """The per-image preparation kernels (mask_data, taper_blend, otf_apply, scale_real) against
+    float64 numpy on odd sizes."""
+    C, H, W = 3, 7, 11
+    rdt, cdt, q = dev.real_dtype, dev.complex_dtype, dev.queue
+    k = KernelFile(dev, "solver.cl")
+    b, y = RNG.standard_normal((2, C, H, W))
+    m = (RNG.random((H, W)) > 0.4).astype(float)
+    w = RNG.random((H, W))
+    bd, yd, wb = (cla.to_device(q, a.astype(rdt)) for a in (b, y, np.zeros_like(b)))
+    k.get("mask_data")((H * W, C), None, cla.to_device(q, m.astype(rdt)), bd, wb)
+    np.testing.assert_allclose(wb.get(), m * b, atol=_tol(dev))
+    k.get("taper_blend")((H * W, C), None, bd, yd, cla.to_device(q, w.astype(rdt)))
+    np.testing.assert_allclose(bd.get(), w * b + (1 - w) * y, atol=_tol(dev))
+    otf, X = RNG.standard_normal((2, C, H, 6)) + 1j * RNG.standard_normal((2, C, H, 6))
+    for conj in (0, 1):
+        Xd = cla.to_device(q, X.astype(cdt))
+        k.get("otf_apply")((X.size,), None, cla.to_device(q, otf.astype(cdt)), Xd, conj)
+        np.testing.assert_allclose(Xd.get(), (np.conj(otf) if conj else otf) * X, atol=_tol(dev, f32=1e-5))
+    Xd = cla.to_device(q, X.astype(cdt))
+    k.get("scale_real")((2 * X.size,), None, Xd, 2.5)
+    np.testing.assert_allclose(Xd.get(), 2.5 * X, atol=_tol(dev, f32=1e-5))
+
+
+@pytest.mark.parametrize("boundary", ["mirror", "unknown"])
+def test_whole_solve_prepared_on_the_device_matches_the_host_preparation(dev, boundary):
+    """ADMMEngine.load with taper weights (what Solver does per image) gives the host float64
+    preparation: the edge taper of boundary.pad_image, the data on the observed pixels, K x and
+    conj(K) B; and the solve from it matches a solve from the host-prepared data."""
+    from focalsweep.solve.boundary import grid_for
+
+    C = 3
+    b = RNG.random((C, 30, 41))
+    g = grid_for(b.shape[-2:], np.stack([_disk(3)] * C), "host", unknown=boundary == "unknown")
+    tapered, observed = g.pad(b)  # host, float64
+    refs = np.array([[1], [2], [0]])
+    host = ADMMEngine(dev, fft.get_backend(dev, "host"), tapered, refs, mask=g.mask)
+    ours = ADMMEngine(dev, fft.get_backend(dev, "host"), g.mirror(b, dev.real_dtype), refs, mask=g.mask, otf=g.otf,
+                      taper=g.weights)
+    tol = _tol(dev, 1e-12, 2e-6)
+    for eng in (host, ours):
+        eng.configure(g.otf, alpha=8000.0, rho=267.0, use_refs=False, rho_v=300.0)
+    np.testing.assert_allclose(ours.img.get(), tapered, atol=tol)
+    if boundary == "unknown":
+        kx = np.fft.irfft2(g.otf * np.fft.rfft2(tapered), s=tapered.shape[-2:])
+        np.testing.assert_allclose(ours.wb.get(), observed, atol=tol)
+        np.testing.assert_allclose(ours.kx.get(), kx, atol=tol)
+    else:
+        ktb = 8000.0 * np.conj(g.otf) * np.fft.rfft2(tapered)
+        np.testing.assert_allclose(ours.ktb.get(), ktb, rtol=tol, atol=tol * np.abs(ktb).max())
+    for eng in (host, ours):
+        eng.run(10, beta=1, gamma=0, rho=267.0)
+    np.testing.assert_allclose(ours.result(), host.result(), atol=_tol(dev, 1e-11, 2e-5))

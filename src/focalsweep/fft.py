@@ -33,6 +33,7 @@ import numpy as np
 from .device import Device, _cl, mapped
 from .errors import FFTError
 from .paths import read_cache, store_cache
+from .threads import cpu_workers
 from .timing import timed
 from .typed_kernels import KernelFile
 
@@ -164,6 +165,41 @@ class FFTBackend:
 
 
 # --------------------------------------------------------------------------------------------
+_PF: list = []  # [binding or None], probed once per process
+
+
+def pocketfft_with_out():
+    """scipy's pocketfft binding (``scipy.fft._pocketfft.pypocketfft``), whose r2c / c2r take an
+    output array, so a transform writes straight into a mapped device buffer instead of into a new
+    array that is then copied (18.7 MB per transform at 3 x 1080 x 1440 float32: 0.5-1.5 ms of a
+    10-15 ms transform, four per unknown-boundary iteration). It is scipy's private module, so it
+    is probed once on small arrays against scipy.fft's public results; where it is missing or
+    differs, None (the public functions and a copy; logged once)."""
+    if not _PF:
+        pf = None
+        try:
+            import scipy.fft
+            from scipy.fft._pocketfft import pypocketfft as cand
+
+            x = np.random.default_rng(0).standard_normal((2, 6, 10)).astype(np.float32)
+            X = np.empty((2, 6, 6), np.complex64)
+            cand.r2c(x, (-2, -1), True, 0, X, 1)
+            y = np.empty_like(x)
+            cand.c2r(X.copy(), (-1,), 10, False, 2, y, 1)
+            if (np.allclose(X, scipy.fft.rfft2(x), atol=1e-5)
+                    and np.allclose(y, scipy.fft.irfft(X, n=10, axis=-1), atol=1e-5)):
+                pf = cand
+        except Exception as exc:  # noqa: BLE001 - any failure means: use the public API
+            log.info("host FFT: scipy's pocketfft binding cannot write into given arrays (%s); "
+                     "transforms are copied into the mapped buffers", exc)
+        else:
+            if pf is None:
+                log.info("host FFT: scipy's pocketfft binding gave other results than scipy.fft; "
+                         "transforms are copied into the mapped buffers")
+        _PF.append(pf)
+    return _PF[0]
+
+
 class HostFFT(FFTBackend):
     """scipy.fft on the host, through zero-copy mapped buffers (CPU devices only)."""
 
@@ -177,10 +213,8 @@ class HostFFT(FFTBackend):
         import scipy.fft
 
         self._sfft = scipy.fft
-        try:
-            self.workers = len(os.sched_getaffinity(0))
-        except AttributeError:  # pragma: no cover - non-Linux
-            self.workers = os.cpu_count() or 1
+        self.workers = cpu_workers()
+        self._pf = pocketfft_with_out()
 
     @staticmethod
     def unavailable_reason(device: Device) -> str | None:
@@ -221,20 +255,26 @@ class HostFFT(FFTBackend):
         _check(x, kind="real")
         out_ = self._out(out, self._half_shape(x.shape), _complex_of(x.dtype))
         with self._mapped(x, write=False) as hx, self._mapped(out_, write=True, read=False) as ho:
-            ho[...] = self._sfft.rfft2(hx, axes=(-2, -1), workers=self.workers)
+            if self._pf is not None:  # straight into the mapped output (see pocketfft_with_out)
+                self._pf.r2c(hx, (-2, -1), True, 0, ho, self.workers)
+            else:
+                ho[...] = self._sfft.rfft2(hx, axes=(-2, -1), workers=self.workers)
         return out_
 
     def irfft2(self, X, nx: int, out=None, *, destroy_input: bool = False):
         _check(X)
         shape = self._irfft_shape(X, nx)
         out_ = self._out(out, shape, _real_of(X.dtype))
-        # Inverse along the rows in place, then complex-to-real along the last axis: measured
-        # 12-16 ms against 21-25 ms for scipy.fft.irfft2 (3 x 1080 x 1440, 2 workers), which
-        # copies its input first. Without destroy_input the input is copied to scratch first.
+        # Inverse along the columns in place, then complex-to-real along the rows into the output:
+        # measured 12-16 ms against 21-25 ms for scipy.fft.irfft2 (3 x 1080 x 1440, 2 workers),
+        # which copies its input first. Without destroy_input the input is copied to scratch first.
         with self._mapped(X, write=destroy_input) as hX, self._mapped(out_, write=True, read=False) as ho:
             work = hX if destroy_input else hX.copy()
             a = self._sfft.ifft(work, axis=-2, workers=self.workers, overwrite_x=True)
-            ho[...] = self._sfft.irfft(a, n=nx, axis=-1, workers=self.workers, overwrite_x=True)
+            if self._pf is not None:
+                self._pf.c2r(a, (-1,), nx, False, 2, ho, self.workers)
+            else:
+                ho[...] = self._sfft.irfft(a, n=nx, axis=-1, workers=self.workers, overwrite_x=True)
         return out_
 
 

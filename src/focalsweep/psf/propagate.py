@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 from typing import Any
 
 import numpy as np
@@ -54,6 +53,7 @@ from .. import tuning
 from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
 from ..fft import choose_backend, fast_len, next_smooth
+from ..threads import cpu_workers, in_blocks
 from ..typed_kernels import KernelFile
 
 
@@ -506,11 +506,7 @@ class PixelGridDFT:
         self.P = P
         r = np.arange(self.K)
         self.twiddle = np.exp(-1j * math.pi * np.outer(r, self.g) / self.K).astype(self.cdt)  # (K, nodes)
-        try:
-            self.workers = len(os.sched_getaffinity(0))
-        except AttributeError:  # pragma: no cover - non-Linux
-            self.workers = os.cpu_count() or 1
-        self._pool: Any = None
+        self.workers = cpu_workers()
 
     def side(self, A: np.ndarray, n0: int, out: np.ndarray | None = None, scale: np.ndarray | None = None) -> np.ndarray:
         """A (B, L) times the factor along its last axis (L coarse samples, n = index - n0), times
@@ -522,14 +518,7 @@ class PixelGridDFT:
         if self.workers == 1 or B < 64:
             self._rows(A, n0, res, scale)
             return res
-        if self._pool is None or self._pool[0] != os.getpid():  # threads do not survive a fork: a new pool
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._pool = (os.getpid(), ThreadPoolExecutor(self.workers, thread_name_prefix="focalsweep-pixel-dft"))
-        edges = np.linspace(0, B, 2 * self.workers + 1).astype(int)
-        pool = self._pool[1]
-        for f in [pool.submit(self._rows, A[a:b], n0, res[a:b], scale) for a, b in zip(edges[:-1], edges[1:])]:
-            f.result()
+        in_blocks(lambda a, b: self._rows(A[a:b], n0, res[a:b], scale), B, self.workers, "pixel-dft")
         return res
 
     def _rows(self, A: np.ndarray, n0: int, res: np.ndarray, scale: np.ndarray | None) -> None:

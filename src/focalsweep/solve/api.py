@@ -101,8 +101,9 @@ class Solver:
     """A warm solver: one engine for every image of one shape, PSF set and parameter set.
 
     Built once: the FFT backend choice, the padding plan, the OTF, the taper weights, the kernels,
-    every device buffer and the Fourier-domain denominators. Per image only the padding, the
-    upload, the iterations and the download remain, so a batch pays the fixed costs once::
+    every device buffer and the Fourier-domain denominators. Per image only the mirror padding,
+    the upload, the preparation on the device (edge taper, observed data, K x), the iterations and
+    the download remain, so a batch pays the fixed costs once::
 
         solver = Solver(psfs, (512, 600, 3), channel_axis=-1)
         for img in images:
@@ -154,9 +155,9 @@ class Solver:
         self.grid = grid_for((H, W), stack, self.choice.name, taper=p.taper, unknown=p.boundary == "unknown")
         self.use_cross = p.cross and C > 1 and p.reference not in ("none", None) and p.iterations_cross > 0
         refs, self._refresh = reference_table(C, p.reference if self.use_cross else "none")
-        b0 = np.zeros((C,) + self.grid.plan.padded)
+        b0 = np.zeros((C,) + self.grid.plan.padded, dev.real_dtype)
         self.engine = ADMMEngine(dev, self.choice.backend, b0, refs, iso=p.isotropic, mask=self.grid.mask,
-                                 observed=None if self.grid.mask is None else b0)
+                                 otf=self.grid.otf, taper=self.grid.weights)
         self.images = 0
 
     @property
@@ -174,8 +175,7 @@ class Solver:
                              "build one Solver per image shape.")
         p, eng, otf = self.params, self.engine, self.grid.otf
         chans, out_dtype, restore = _as_channels(image, self.channel_axis)
-        b, observed = self.grid.pad(chans)
-        eng.load(b, observed)
+        eng.load(self.grid.mirror(chans, self.device.real_dtype))  # tapered on the device
         history: list[dict] = []
         if p.tol is not None or callback is not None:  # the relative change is measured anyway: keep it
             user_callback = callback
@@ -197,7 +197,7 @@ class Solver:
                     check_every=p.check_every, callback=callback, phase="cross", t0=t0,
                     progress=None if progress is None else (lambda k: progress(done + k)))
         t_solve = time.perf_counter() - t0
-        out = self.grid.plan.crop(eng.result())
+        out = self.grid.plan.crop(eng.result(None)).astype(np.float64)  # cropped before the conversion
         self.images += 1
         if info is not None:
             info.update(

@@ -107,6 +107,12 @@ class Grid:
     weights: np.ndarray | None  # taper weights, None without taper
     mask: np.ndarray | None  # unknown boundaries: (H2, W2), 1 where observed
 
+    def mirror(self, chans: np.ndarray, dtype=np.float32) -> np.ndarray:
+        """Channels-first data (C, H, W) mirror-padded to the plan's grid, untapered, in *dtype*:
+        what the engine tapers on the device (ADMMEngine.load)."""
+        (h, w), (H2, W2), (t, left) = self.plan.shape, self.plan.padded, self.plan.offset
+        return np.pad(np.asarray(chans, dtype=dtype), ((0, 0), (t, H2 - h - t), (left, W2 - w - left)), mode="symmetric")
+
     def pad(self, chans: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """(b, observed) for channels-first data (C, H, W) of the plan's shape."""
         b = pad_image(chans, self.plan, self.otf, taper=self.weights is not None, weights=self.weights)

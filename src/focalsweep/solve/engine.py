@@ -29,7 +29,6 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import scipy.fft as sfft
 
 from ..device import Device, _cl
 from ..fft import FFTBackend
@@ -89,18 +88,21 @@ class ADMMEngine:
     s: Any
     S: Any
     otf: Any
+    taper: Any
 
     @staticmethod
     def buffer_shapes(C: int, H: int, W: int, M: int, unknown: bool) -> dict[str, tuple[tuple, str]]:
         """Every device buffer of a solve on a (C, H, W) padded grid with M references per channel:
-        name -> (shape, "real" | "complex"). The engine allocates exactly these."""
+        name -> (shape, "real" | "complex"). The engine allocates exactly these (taper only with taper
+        weights, wm only with unknown boundaries)."""
         wh = W // 2 + 1
         out = {"img": ((C, H, W), "real"), "ref": ((C, H, W), "real"), "u": ((C, 2, H, W), "real"),
                "v": ((C, max(M, 1), 2, H, W), "real"), "qf": ((C, 2, H, W), "real"), "r": ((C, H, W), "real"),
-               "R": ((C, H, wh), "complex"), "ktb": ((C, H, wh), "complex"), "den": ((C, H, wh), "real")}
+               "R": ((C, H, wh), "complex"), "ktb": ((C, H, wh), "complex"), "den": ((C, H, wh), "real"),
+               "otf": ((C, H, wh), "complex"), "taper": ((H, W), "real")}
         if unknown:
             out.update(kx=((C, H, W), "real"), dv=((C, H, W), "real"), wb=((C, H, W), "real"), wm=((H, W), "real"),
-                       s=((C, H, W), "real"), S=((C, H, wh), "complex"), otf=((C, H, wh), "complex"))
+                       s=((C, H, W), "real"), S=((C, H, wh), "complex"))
         return out
 
     @classmethod
@@ -110,7 +112,12 @@ class ADMMEngine:
                    for shape, kind in cls.buffer_shapes(C, H, W, M, unknown).values())
 
     def __init__(self, device: Device, fft: FFTBackend, b_pad: np.ndarray, refs: np.ndarray, *, iso: bool = True,
-                 mask: np.ndarray | None = None, observed: np.ndarray | None = None):
+                 mask: np.ndarray | None = None, otf: np.ndarray | None = None, taper: np.ndarray | None = None):
+        """An engine for (C, H, W) grids (the shape of *b_pad*, which is loaded as the first image).
+        *mask*: (H, W), 1 on the observed pixels: the unknown-boundary model (else mirror). *otf*:
+        (C, H, W // 2 + 1), also settable by :meth:`configure`. *taper*: (H, W) edge-taper
+        weights (:func:`boundary.taper_weights`): then :meth:`load` takes mirror-padded data and
+        tapers it on the device (needs *otf*); without, the data is used as given."""
         _cl()  # configures the PoCL cache before pyopencl is imported
         import pyopencl.array as cla
 
@@ -132,17 +139,28 @@ class ADMMEngine:
         self._k_zero = self.kernels.get("set_zero")
         self._k_copy = self.kernels.get("copy_real")
         for name, (shape, kind) in shapes.items():
-            if name not in ("den", "wm"):  # per-phase constants: see _constant
+            if name not in ("den", "wm", "taper", "otf"):  # constants: uploaded below, or see _constant
                 setattr(self, name, self._zeroed(cla.empty(q, shape, rdt if kind == "real" else cdt)))
+        self._const: dict = {}  # (kind, weights) -> device buffer, for the OTF in _otf_host
+        self._otf_host: np.ndarray | None = None
+        self.otf = cla.empty(q, shapes["otf"][0], cdt)
+        if otf is not None:
+            self._set_otf(otf)
+        self.taper = None if taper is None else cla.to_device(q, np.ascontiguousarray(np.asarray(taper).astype(rdt)))
         self.refs = cla.to_device(q, np.full((C, max(self.M, 1)), -1, np.int32))
         self.unknown = unknown
         if self.unknown:
-            self._mask = np.asarray(mask, dtype=np.float64)
+            # the observed pixels; admm_shrink's data slack takes (wb + r t) / (wm + r) with wb = m b,
+            # wm = m and r = rho_v / alpha: the same as (alpha m b + rho_v t) / (alpha m + rho_v)
+            self.wm = cla.to_device(q, np.ascontiguousarray(np.asarray(mask).astype(rdt)))
         else:  # small placeholders for the unused kernel arguments
             self.kx = self.dv = self.wb = self.wm = self.s = self._zeroed(cla.empty(q, 1, rdt))
-        self._const: dict = {}  # (kind, weights) -> device buffer, for the OTF in _otf_host
-        self._otf_host: np.ndarray | None = None
-        self.load(b_pad, observed)
+        self._alpha = self._ktb_scale = 1.0  # the weights configure set (the data term's alpha, ktb's)
+        self._k_mask_data = self.kernels.get("mask_data")
+        self._k_blend = self.kernels.get("taper_blend")
+        self._k_otf = self.kernels.get("otf_apply")
+        self._k_scale = self.kernels.get("scale_real")
+        self.load(b_pad)
         self.rho_v = 0.0
         self._shrink_variants: dict = {}
         self._k_div = self.kernels.get("admm_divergence")
@@ -155,23 +173,48 @@ class ADMMEngine:
         self._refresh = False
 
     # ------------------------------------------------------------------------------------------
-    def load(self, b_pad: np.ndarray, observed: np.ndarray | None = None) -> None:
-        """A new image on the same grid: the padded data (and, with unknown boundaries, the observed
-        pixels), the starting estimate; the Fourier-domain constants of :meth:`configure` stay on
-        the device. Call :meth:`configure` before the next :meth:`run`."""
-        C, H, W = self.shape
+    def load(self, b_pad: np.ndarray) -> None:
+        """A new image on the same grid, prepared on the device: the padded data is uploaded as the
+        starting estimate (edge-tapered toward its own blur first when the engine has taper
+        weights: then *b_pad* is the mirror-padded, untapered data); with unknown boundaries the
+        data on the observed pixels (mask x data: the taper leaves them as they are) and K x of
+        the estimate, with the mirror model conj(K) B. The Fourier-domain constants of
+        :meth:`configure` stay on the device. Call :meth:`configure` before the next :meth:`run`."""
         if tuple(np.shape(b_pad)) != self.shape:
             raise ValueError(f"this engine solves {self.shape} grids, got {np.shape(b_pad)}")
-        rdt = self.device.real_dtype
-        self._b = np.asarray(b_pad, dtype=np.float64)
-        # B = FFT(b), float64, host; only the mirror model's alpha conj(K) B needs it
-        self._B = sfft.rfft2(self._b, workers=-1) if not self.unknown else None
-        self.img.set(np.ascontiguousarray(self._b.astype(rdt)))
-        if self.unknown:
-            self._obs = np.asarray(observed, dtype=np.float64) * self._mask
-            self._kx_valid = False
-        self._ktb_for: float | None = None  # the alpha the mirror model's ktb holds
+        self._loaded = np.asarray(b_pad)
         self.iterations_done = 0
+        if self._otf_host is not None:  # every preparation needs the OTF: else the first configure's
+            self._prepare()
+
+    def _prepare(self) -> None:
+        """The loaded image on the device (what :meth:`load` says), with the current OTF."""
+        C, H, W = self.shape
+        self.img.set(np.ascontiguousarray(self._loaded.astype(self.device.real_dtype)))
+        plane = (H * W, C)
+        if self.unknown:
+            self._k_mask_data(plane, None, self.wm, self.img, self.wb)
+        if self.taper is not None:
+            self._apply_otf(self.img, self.r)  # r: scratch (admm_divergence writes it each step)
+            self._k_blend(plane, None, self.img, self.r, self.taper)
+        if self.unknown:
+            self._apply_otf(self.img, self.kx)  # K x of the starting estimate; later kept by the iteration
+        else:
+            self.fft.rfft2(self.img, self.ktb)
+            self._k_otf((self.ktb.size,), None, self.otf, self.ktb, 1)
+            self._ktb_scale = 1.0  # ktb = conj(K) B; configure scales it to alpha conj(K) B
+        self.iterations_done = 0
+
+    def _apply_otf(self, x, out) -> None:
+        """out = K x (periodic convolution with the PSF), through R as scratch."""
+        self.fft.rfft2(x, self.R)
+        self._k_otf((self.R.size,), None, self.otf, self.R, 0)
+        self.fft.irfft2(self.R, self.shape[-1], out, destroy_input=True)
+
+    def _set_otf(self, otf: np.ndarray) -> None:
+        self._const.clear()
+        self._otf_host = otf
+        self.otf.set(np.ascontiguousarray(np.asarray(otf).astype(self.device.complex_dtype)))
 
     def _constant(self, key, make):
         """A device buffer computed once per OTF (``make()`` on the host, float64) and kept."""
@@ -184,39 +227,31 @@ class ADMMEngine:
 
     def configure(self, otf: np.ndarray, *, alpha: float, rho: float, use_refs: bool, refresh: bool = False,
                   ref_images=None, rho_v: float | None = None) -> None:
-        """Set the weights. The Fourier-domain denominators (and, with unknown boundaries, the OTF
-        and the observed-pixel weights) are computed once per OTF in float64 on the host and kept
-        on the device, so a batch of images on one engine computes them once."""
+        """Set the weights. The Fourier-domain denominators are computed once per OTF in float64
+        on the host and kept on the device, so a batch of images on one engine computes them once;
+        a new OTF (another object than the last) is uploaded and the loaded image prepared again
+        with it (its estimate starts over)."""
         C, H, W = self.shape
-        rdt, cdt = self.device.real_dtype, self.device.complex_dtype
         refs = self.refs_host if use_refs else np.full_like(self.refs_host, -1)
         mc = (refs >= 0).sum(axis=1)
         if otf is not self._otf_host:
-            self._const.clear()
-            self._otf_host, self._ktb_for = otf, None
-            if self.unknown:
-                self.otf.set(np.ascontiguousarray(otf.astype(cdt)))
+            self._set_otf(otf)
+            self._prepare()
         mc_key = tuple(int(m) for m in mc)
 
         def den(weight):
             lap = laplacian_spectrum((H, W))
             return weight * np.abs(otf) ** 2 + rho * (1 + mc[:, None, None]) * lap[None]
 
+        self._alpha = float(alpha)
         if self.unknown:
             self.rho_v = float(alpha / 30 if rho_v is None else rho_v)
             self.den = self._constant(("den", self.rho_v, rho, mc_key), lambda: den(self.rho_v))
-            self.wm = self._constant(("wm", alpha), lambda: alpha * self._mask)
-            self.wb.set(np.ascontiguousarray((alpha * self._obs).astype(rdt)))
             self._zeroed(self.dv)
-            if not self._kx_valid:  # K x of the starting estimate; later kept by the iteration
-                x = self._b.astype(rdt).astype(np.float64)  # the uploaded estimate, without a download
-                self.kx.set(np.ascontiguousarray(sfft.irfft2(otf * sfft.rfft2(x, workers=-1), s=(H, W),
-                                                             workers=-1).astype(rdt)))
-                self._kx_valid = True
         else:
-            if self._ktb_for != alpha:
-                self.ktb.set(np.ascontiguousarray((alpha * np.conj(otf) * self._B).astype(cdt)))
-                self._ktb_for = alpha
+            if self._ktb_scale != alpha:
+                self._k_scale((2 * self.ktb.size,), None, self.ktb, alpha / self._ktb_scale)
+                self._ktb_scale = float(alpha)
             self.den = self._constant(("den", alpha, rho, mc_key), lambda: den(alpha))
         # refs rows are packed (valid entries first); channels with equal counts share a launch
         packed = np.full((C, max(self.M, 1)), -1, np.int32)
@@ -236,7 +271,7 @@ class ADMMEngine:
         self._active_M = max(counts) if counts else 0
         self._refresh = bool(refresh)
         if ref_images is not None:
-            self.ref.set(np.ascontiguousarray(np.asarray(ref_images).astype(rdt)))
+            self.ref.set(np.ascontiguousarray(np.asarray(ref_images).astype(self.device.real_dtype)))
         self._zeroed(self.u)
         self._zeroed(self.v)
 
@@ -289,7 +324,7 @@ class ADMMEngine:
             k((W // vec, H, count), (local, 1, 1) if local else None, img=self.img, ref=ref, u=self.u, v=self.v,
               q=self.qf, refs=self.refs, ms=max(self.M, 1), H=H, W=W, kb=beta / rho,
               kg=gamma / rho if gamma > 0 else 0.0, kx=self.kx, dv=self.dv, wb=self.wb, wm=self.wm, s=self.s,
-              rho_v=self.rho_v, global_offset=(0, 0, first))
+              rho_v=self.rho_v / self._alpha, global_offset=(0, 0, first))
 
     def _tune_shrink(self, beta: float, gamma: float, rho: float) -> None:
         """admm_shrink's vector width and work-group along a row: the device's measured choice
@@ -379,5 +414,7 @@ class ADMMEngine:
         self.queue.finish()
         return iterations
 
-    def result(self) -> np.ndarray:
-        return self.img.get().astype(np.float64)
+    def result(self, dtype=np.float64) -> np.ndarray:
+        """The current estimate on the padded grid, in *dtype* (None: the device's precision)."""
+        out = self.img.get()
+        return out if dtype is None else out.astype(dtype)
