@@ -114,16 +114,18 @@ def test_whole_solve_matches_reference(dev, boundary, reference):
     refs, refresh = reference_table(3, reference)
     kw = dict(mask=mask, observed=obs, rho_v=300.0) if boundary == "unknown" else {}
     a, rho = 8000.0, 8000.0 / 30
-    r4 = ref.admm(bp, otf, np.full((3, 1), -1), alpha=a, beta=1, gamma=0, rho=rho, iterations=15, **kw)
-    r5 = ref.admm(bp, otf, refs, alpha=a, beta=1, gamma=0.75, rho=rho, iterations=15, ref_images=r4, init=r4,
+    # Oclgrind checks every access of every iteration alike: 5 + 5 there (CI's time), 15 + 15 elsewhere
+    n = 5 if "oclgrind" in dev.info.platform_name.lower() else 15
+    r4 = ref.admm(bp, otf, np.full((3, 1), -1), alpha=a, beta=1, gamma=0, rho=rho, iterations=n, **kw)
+    r5 = ref.admm(bp, otf, refs, alpha=a, beta=1, gamma=0.75, rho=rho, iterations=n, ref_images=r4, init=r4,
                   refresh=refresh, **kw)
     eng = ADMMEngine(dev, fft.get_backend(dev, "host"), bp, refs, mask=mask if boundary == "unknown" else None)
     eng.configure(otf, alpha=a, rho=rho, use_refs=False, rho_v=300.0)
-    eng.run(15, beta=1, gamma=0, rho=rho)
+    eng.run(n, beta=1, gamma=0, rho=rho)
     np.testing.assert_allclose(eng.result(), r4, atol=_tol(dev, 1e-11, 3e-5))
     eng.snapshot_reference()
     eng.configure(otf, alpha=a, rho=rho, use_refs=True, refresh=refresh, rho_v=300.0)
-    eng.run(15, beta=1, gamma=0.75, rho=rho)
+    eng.run(n, beta=1, gamma=0.75, rho=rho)
     np.testing.assert_allclose(eng.result(), r5, atol=_tol(dev, 1e-11, 1e-4))
 
 
@@ -187,8 +189,8 @@ def test_whole_solve_prepared_on_the_device_matches_the_host_preparation(dev, bo
     from focalsweep.solve.boundary import grid_for
 
     C = 3
-    b = RNG.random((C, 30, 41))
-    g = grid_for(b.shape[-2:], np.stack([_disk(3)] * C), "host", unknown=boundary == "unknown")
+    b = RNG.random((C, 14, 19))  # small: this runs under Oclgrind's every check in CI
+    g = grid_for(b.shape[-2:], np.stack([_disk(2)] * C), "host", unknown=boundary == "unknown")
     tapered, observed = g.pad(b)  # host, float64
     refs = np.array([[1], [2], [0]])
     host = ADMMEngine(dev, fft.get_backend(dev, "host"), tapered, refs, mask=g.mask)
@@ -206,5 +208,5 @@ def test_whole_solve_prepared_on_the_device_matches_the_host_preparation(dev, bo
         ktb = 8000.0 * np.conj(g.otf) * np.fft.rfft2(tapered)
         np.testing.assert_allclose(ours.ktb.get(), ktb, rtol=tol, atol=tol * np.abs(ktb).max())
     for eng in (host, ours):
-        eng.run(10, beta=1, gamma=0, rho=267.0)
+        eng.run(5, beta=1, gamma=0, rho=267.0)
     np.testing.assert_allclose(ours.result(), host.result(), atol=_tol(dev, 1e-11, 2e-5))
