@@ -157,7 +157,7 @@ class Solver:
         refs, self._refresh = reference_table(C, p.reference if self.use_cross else "none")
         b0 = np.zeros((C,) + self.grid.plan.padded, dev.real_dtype)
         self.engine = ADMMEngine(dev, self.choice.backend, b0, refs, iso=p.isotropic, mask=self.grid.mask,
-                                 otf=self.grid.otf, taper=self.grid.weights)
+                                 taper=self.grid.weights)  # the OTF: set (and the image prepared) by configure
         self.images = 0
 
     @property

@@ -29,6 +29,11 @@ class PadPlan:
         (h, w), (t, left) = self.shape, self.offset
         return x[..., t : t + h, left : left + w]
 
+    def mirror(self, x, dtype=np.float64) -> np.ndarray:
+        """Channels-first (C, H, W) mirror-padded to the padded grid, in *dtype*."""
+        (h, w), (H2, W2), (t, left) = self.shape, self.padded, self.offset
+        return np.pad(np.asarray(x, dtype=dtype), ((0, 0), (t, H2 - h - t), (left, W2 - w - left)), mode="symmetric")
+
 
 def plan_padding(shape, psf_shape, backend: str, *, margin: int | None = None) -> PadPlan:
     """Pad each side by at least the PSF support (or *margin*), to a fast size for *backend*."""
@@ -77,12 +82,9 @@ def taper_weights(plan: PadPlan) -> np.ndarray:
 def pad_image(img, plan: PadPlan, otf=None, *, taper: bool = True, weights: np.ndarray | None = None):
     """Mirror-pad (C, H, W) to the plan's grid; with an OTF (one per channel, or one for all) and
     ``taper``, edge-taper the pad toward its own blur (``weights``: :func:`taper_weights`, if known)."""
-    img = np.asarray(img, dtype=np.float64)
-    (h, w), (H2, W2), (t, left) = plan.shape, plan.padded, plan.offset
-    pad = ((0, 0), (t, H2 - h - t), (left, W2 - w - left))
-    out = np.pad(img, pad, mode="symmetric")
+    out = plan.mirror(img)
     if taper and otf is not None:
-        blurred = sfft.irfft2(sfft.rfft2(out, workers=-1) * otf, s=(H2, W2), workers=-1)
+        blurred = sfft.irfft2(sfft.rfft2(out, workers=-1) * otf, s=plan.padded, workers=-1)
         wgt = taper_weights(plan) if weights is None else weights
         out = wgt * out + (1 - wgt) * blurred
     return out
@@ -110,8 +112,7 @@ class Grid:
     def mirror(self, chans: np.ndarray, dtype=np.float32) -> np.ndarray:
         """Channels-first data (C, H, W) mirror-padded to the plan's grid, untapered, in *dtype*:
         what the engine tapers on the device (ADMMEngine.load)."""
-        (h, w), (H2, W2), (t, left) = self.plan.shape, self.plan.padded, self.plan.offset
-        return np.pad(np.asarray(chans, dtype=dtype), ((0, 0), (t, H2 - h - t), (left, W2 - w - left)), mode="symmetric")
+        return self.plan.mirror(chans, dtype)
 
     def pad(self, chans: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """(b, observed) for channels-first data (C, H, W) of the plan's shape."""
