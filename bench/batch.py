@@ -150,7 +150,7 @@ def main(argv=None):
     print(f"FFT: {info['fft']}; padded {info['padded_shape']}")
 
     def numpy_solve(c):
-        pp = prepare(np.moveaxis(c, -1, 0), np.stack(psfs), "host", unknown=True)
+        pp = prepare(np.moveaxis(c, -1, 0), np.stack(psfs), unknown=True)
         return np.moveaxis(ref.solve(pp, p, dtype=np.float32, workers=workers), 0, -1)
 
     sol = Solver(psfs, caps[0].shape, **kw)

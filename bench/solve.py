@@ -48,7 +48,7 @@ def psnr(a, b):
 
 def reference_solve(cap, psfs, p: SolverParams, boundary: str, workers: int, iters=(50, 50), dtype=np.float32):
     """The reference, end to end (padding, Eq. 4, Eq. 5, crop), on the host FFT's padded grid."""
-    pp = prepare(np.moveaxis(cap, -1, 0), np.stack(psfs), "host", unknown=boundary == "unknown")
+    pp = prepare(np.moveaxis(cap, -1, 0), np.stack(psfs), unknown=boundary == "unknown")
     out = ref.solve(pp, p, iterations=iters, dtype=dtype, workers=workers)
     kw = dict(mask=pp.mask, observed=pp.observed) if pp.mask is not None else {}
     return np.moveaxis(np.clip(out, 0, 1), 0, -1), (pp.b, pp.otf, kw, pp.plan)

@@ -12,6 +12,8 @@ from focalsweep.solve import Solver, deconvolve, deconvolve_tiled
 from focalsweep.solve.checks import InputError
 from focalsweep.workloads import disk
 
+pytestmark = [pytest.mark.device_matrix]
+
 RNG = np.random.default_rng(11)
 
 
@@ -111,6 +113,7 @@ def test_channel_axis_required_for_3d(rgb, device):
         deconvolve(rgb, disk(2), device=device)
 
 
+@pytest.mark.slow
 def test_callback_and_tolerance(gray, device):
     b, _ = capture(gray, disk(2))
     seen = []
@@ -176,6 +179,7 @@ def test_tiled_rejects_small_overlap(gray, device):
         deconvolve_tiled(gray, disk(5), tile=64, overlap=5, device=device)
 
 
+@pytest.mark.slow
 def test_float32_matches_float64(gray, device, device64):
     b, _ = capture(gray[:64, :64], disk(2))
     o32 = deconvolve(b, disk(2), device=device, iterations_tv=100, clip=False)
@@ -255,18 +259,18 @@ def test_degenerate_images(device, kind):
         np.testing.assert_allclose(out, img, atol=1e-3)
 
 
-def _numpy_solve(img, psf, iterations, fft_backend="host"):
+def _numpy_solve(img, psf, iterations):
     """The float64 numpy reference of the same solve (boundary 'unknown', Eq. 4 only)."""
     from focalsweep.solve.boundary import prepare
     from focalsweep.solve.params import SolverParams
     from focalsweep.solve.reference import solve
 
-    pp = prepare(np.asarray(img, np.float64)[None], psf[None], fft_backend, unknown=True)
+    pp = prepare(np.asarray(img, np.float64)[None], psf[None], unknown=True)
     return np.clip(solve(pp, SolverParams().resolved(), reference="none", iterations=(iterations, 0))[0], 0, 1)
 
 
 def _agree(out, img, psf, iterations, info):
-    ref = _numpy_solve(img, psf, iterations, info["fft_backend"])
+    ref = _numpy_solve(img, psf, iterations)
     assert np.abs(out - ref).max() < 2e-3, np.abs(out - ref).max()
 
 
@@ -368,6 +372,8 @@ def test_operators_adjoint_and_laplacian_spectrum():
                                    grad_adjoint(grad(x)), atol=1e-10)
 
 
+@pytest.mark.slow
+@pytest.mark.oclgrind_memory
 def test_device_resident_paths_give_the_host_paths_results(device, monkeypatch):
     """FOCALSWEEP_DEVICE_RESIDENT=1: a CPU device runs what a GPU runs (FFT on the device, the
     cgemm kernel, copies instead of maps). A full solve and a 2D PSF entry agree with the host
@@ -401,3 +407,31 @@ def test_device_resident_paths_give_the_host_paths_results(device, monkeypatch):
     x1, p1 = run(dev)
     assert np.abs(x1 - x0).max() < 2e-4
     assert np.linalg.norm(p1 - p0) / np.linalg.norm(p0) < 1e-4
+
+
+@pytest.mark.oclgrind_memory
+def test_every_fft_backend_solves_the_same_problem(device):
+    """The padded grid is fixed by the image and the PSF, not by the FFT backend: reikna (whose
+    fast sizes are powers of two) once solved a 40 x 48 image on a 64 x 64 grid where the host FFT
+    used 54 x 64, and the two answers differed by 6.5e-3 after 6 + 6 iterations (2e-2 at convergence)."""
+    from focalsweep.workloads import solve_workload
+
+    cap, _, psfs = solve_workload((24, 30))
+    outs, shapes = {}, set()
+    for name, why in fft_available(device).items():
+        if why:
+            continue
+        info: dict = {}
+        outs[name] = deconvolve(cap, psfs, channel_axis=-1, device=device, fft=name, reference="all",
+                                iterations_tv=4, iterations_cross=4, info=info)
+        shapes.add(tuple(info["padded_shape"]))
+    assert len(shapes) == 1 and "reikna" in outs
+    base = outs.pop("host") if "host" in outs else outs.pop("reikna")
+    for name, o in outs.items():
+        assert np.abs(o - base).max() < 1e-4, name
+
+
+def fft_available(device):
+    from focalsweep import fft
+
+    return fft.available_backends(device)

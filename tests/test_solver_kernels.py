@@ -12,6 +12,8 @@ from focalsweep.solve.boundary import prepare
 from focalsweep.solve.engine import ADMMEngine
 from focalsweep.typed_kernels import KernelFile
 
+pytestmark = [pytest.mark.device_matrix]
+
 RNG = np.random.default_rng(7)
 
 
@@ -32,6 +34,7 @@ def dev(request, device):
     return device if request.param == "float32" else request.getfixturevalue("device64")
 
 
+@pytest.mark.oclgrind
 @pytest.mark.parametrize("iso", [1, 0])
 @pytest.mark.parametrize("unk", [0, 1])
 @pytest.mark.parametrize("W, vec", [(13, 1), (24, 8), (8, 8)])
@@ -68,6 +71,7 @@ def test_admm_shrink_kernel(dev, iso, unk, W, vec):
         np.testing.assert_array_equal(d["dv"].get(), dv.astype(rdt))
 
 
+@pytest.mark.oclgrind
 def test_divergence_is_adjoint_of_gradient(dev):
     C, H, W = 2, 7, 10
     rdt = dev.real_dtype
@@ -80,6 +84,7 @@ def test_divergence_is_adjoint_of_gradient(dev):
     assert np.vdot(ref.grad(x), qf) == pytest.approx(np.vdot(x, ref.grad_adjoint(qf)), rel=1e-12)
 
 
+@pytest.mark.oclgrind
 def test_fourier_kernels(dev):
     n = 37
     rdt, cdt = dev.real_dtype, dev.complex_dtype
@@ -101,10 +106,11 @@ def test_fourier_kernels(dev):
 
 def _problem(C=3, H=40, W=52, r=3):
     b = RNG.random((C, H, W))
-    pp = prepare(b, np.stack([_disk(r)] * C), "host", unknown=True)
+    pp = prepare(b, np.stack([_disk(r)] * C), unknown=True)
     return pp.b, pp.otf, pp.mask, pp.observed
 
 
+@pytest.mark.oclgrind
 @pytest.mark.parametrize("boundary", ["mirror", "unknown"])
 @pytest.mark.parametrize("reference", ["all", "g", "refresh"])
 def test_whole_solve_matches_reference(dev, boundary, reference):
@@ -129,6 +135,8 @@ def test_whole_solve_matches_reference(dev, boundary, reference):
     np.testing.assert_allclose(eng.result(), r5, atol=_tol(dev, 1e-11, 1e-4))
 
 
+@pytest.mark.slow
+@pytest.mark.oclgrind_memory
 def test_every_fft_backend_gives_the_same_solve(device):
     bp, otf, mask, obs = _problem(C=2, H=24, W=30)
     refs = np.array([[1], [0]])
@@ -145,6 +153,7 @@ def test_every_fft_backend_gives_the_same_solve(device):
         np.testing.assert_allclose(o, base, atol=1e-4, err_msg=name)
 
 
+@pytest.mark.oclgrind
 def test_set_zero_and_copy_real_kernels(dev):
     """The buffer kernels the engine zeroes and copies with (instead of a fill or buffer copy,
     which Oclgrind does not count as initialization): exact at both precisions."""
@@ -157,6 +166,7 @@ def test_set_zero_and_copy_real_kernels(dev):
     np.testing.assert_array_equal(x.get(), np.zeros(37, rdt))
 
 
+@pytest.mark.oclgrind
 def test_preparation_kernels(dev):
     """The per-image preparation kernels (mask_data, taper_blend, otf_apply, scale_real) against
     float64 numpy on odd sizes."""
@@ -181,6 +191,7 @@ def test_preparation_kernels(dev):
     np.testing.assert_allclose(Xd.get(), 2.5 * X, atol=_tol(dev, f32=1e-5))
 
 
+@pytest.mark.oclgrind
 @pytest.mark.parametrize("boundary", ["mirror", "unknown"])
 def test_whole_solve_prepared_on_the_device_matches_the_host_preparation(dev, boundary):
     """ADMMEngine.load with taper weights (what Solver does per image) gives the host float64
@@ -190,7 +201,7 @@ def test_whole_solve_prepared_on_the_device_matches_the_host_preparation(dev, bo
 
     C = 3
     b = RNG.random((C, 14, 19))  # small: this runs under Oclgrind's every check in CI
-    g = grid_for(b.shape[-2:], np.stack([_disk(2)] * C), "host", unknown=boundary == "unknown")
+    g = grid_for(b.shape[-2:], np.stack([_disk(2)] * C), unknown=boundary == "unknown")
     tapered, observed = g.pad(b)  # host, float64
     refs = np.array([[1], [2], [0]])
     host = ADMMEngine(dev, fft.get_backend(dev, "host"), tapered, refs, mask=g.mask)

@@ -175,7 +175,7 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
                                       boundary="mirror", clip=False, info=info), repeat)
     # the reference: same ADMM, numpy float32 (timed) and float64 (the accuracy yardstick)
     p = SolverParams().resolved()
-    pp = prepare(np.moveaxis(cap, -1, 0), np.stack(psfs), info.get("fft_backend", "host"), unknown=False)
+    pp = prepare(np.moveaxis(cap, -1, 0), np.stack(psfs), unknown=False)
     plan = pp.plan
 
     def reference(dtype):

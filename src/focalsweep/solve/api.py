@@ -129,6 +129,25 @@ class Solver:
         Images solved so far.
     choice : FFTChoice
         The FFT backend and why (measured, cached, override).
+
+    Examples
+    --------
+    One solver for two 32 x 32 grey images blurred by a 5 x 5 box (the host FFT here, as
+    ``FOCALSWEEP_FFT=host`` or ``fft="host"`` asks):
+
+    >>> import focalsweep as fs
+    >>> from scipy.ndimage import convolve
+    >>> psf = np.ones((5, 5)) / 25
+    >>> sharp = [np.kron(np.random.default_rng(k).random((4, 4)), np.ones((8, 8))) for k in (0, 1)]
+    >>> blurred = [convolve(s, psf, mode="nearest") for s in sharp]
+    >>> solver = fs.Solver(psf, (32, 32), fft="host", iterations_tv=20)
+    >>> solver.choice.name, solver.iterations
+    ('host', 20)
+    >>> out = [solver(b) for b in blurred]
+    >>> solver.images, out[0].shape, out[0].dtype
+    (2, (32, 32), dtype('float64'))
+    >>> [bool(np.abs(o - s).mean() < np.abs(b - s).mean()) for o, s, b in zip(out, sharp, blurred)]  # sharper
+    [True, True]
     """
 
     def __init__(self, psf, shape, *, channel_axis: int | None = None, params: SolverParams | None = None,
@@ -150,9 +169,9 @@ class Solver:
             raise InputError(f"the image is empty (shape {self.shape}); pass an image with at least one pixel.")
         stack = _stack_psfs(_psfs(psf, C))
         self.device = dev = device or default_device()
-        ph, pw = stack.shape[-2:]
-        self.choice = choose_backend(dev, (C, H + 2 * max(ph, 4), W + 2 * max(pw, 4)), dev.real_dtype, override=fft)
-        self.grid = grid_for((H, W), stack, self.choice.name, taper=p.taper, unknown=p.boundary == "unknown")
+        self.grid = grid_for((H, W), stack, taper=p.taper, unknown=p.boundary == "unknown")
+        # the backend is timed on the solve's own grid (the same grid for every backend)
+        self.choice = choose_backend(dev, (C,) + self.grid.plan.padded, dev.real_dtype, override=fft, pad=False)
         self.use_cross = p.cross and C > 1 and p.reference not in ("none", None) and p.iterations_cross > 0
         refs, self._refresh = reference_table(C, p.reference if self.use_cross else "none")
         b0 = np.zeros((C,) + self.grid.plan.padded, dev.real_dtype)
@@ -269,6 +288,30 @@ def deconvolve(
     ndarray
         The reconstruction, the input's shape; float types are preserved (clipped to [0, 1] unless
         ``clip=False``).
+
+    Examples
+    --------
+    A 32 x 32 grey image blurred by a 5 x 5 box, reconstructed with 20 TV iterations: the same
+    shape and dtype, and nearer the sharp image than the blurred one is.
+
+    >>> import focalsweep as fs
+    >>> from scipy.ndimage import convolve
+    >>> psf = np.ones((5, 5)) / 25
+    >>> sharp = np.kron(np.random.default_rng(0).random((4, 4)), np.ones((8, 8))).astype(np.float32)
+    >>> blurred = convolve(sharp, psf, mode="nearest")
+    >>> out = fs.deconvolve(blurred, psf, iterations_tv=20)
+    >>> out.shape, out.dtype
+    ((32, 32), dtype('float32'))
+    >>> bool(np.abs(out - sharp).mean() < np.abs(blurred - sharp).mean())
+    True
+
+    A colour image (channel-last): Eq. 4 per channel, then Eq. 5 across them; ``info`` says what ran.
+
+    >>> rgb = np.repeat(blurred[..., None], 3, axis=-1)
+    >>> info = {}
+    >>> out = fs.deconvolve(rgb, psf, channel_axis=-1, iterations_tv=5, iterations_cross=5, info=info)
+    >>> out.shape, out.dtype, info["iterations"], info["fft_backend"]
+    ((32, 32, 3), dtype('float32'), 10, 'host')
     """
     p = _resolve(params, overrides)
     chans, _, _ = _as_channels(image, channel_axis)  # checks the image before any device work

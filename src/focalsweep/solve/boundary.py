@@ -1,8 +1,11 @@
 """Boundaries: real captures are not periodic.
 
 The solver works on a padded grid: symmetric (mirror) padding of at least the PSF support on
-every side (half the support with unknown boundaries, all that model needs), grown to a fast FFT
-size for the chosen backend; then an edge taper blends the pad toward its own blur by the PSF, so
+every side (half the support with unknown boundaries, all that model needs), grown to a 5-smooth
+size (rows a multiple of 8). The grid is fixed by the image and the PSF alone, never by the FFT
+backend: a solve is periodic over its grid, so a backend-dependent grid is a different problem (a
+reikna grid padded to powers of two moved a 40x48 solve by 2e-2 at convergence against the host
+FFT's; on one grid they agree to 1e-5); then an edge taper blends the pad toward its own blur by the PSF, so
 the wrap-around seam of the periodic FFT model is smooth and consistent with the forward model
 (Matlab's ``edgetaper`` idea). The result is cropped back to
 the input's size. Measured with the numpy reference: solving at the exact size with periodic
@@ -16,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft as sfft
 
-from ..fft import fast_len
+from ..fft import next_smooth
 
 
 @dataclass(frozen=True)
@@ -35,15 +38,15 @@ class PadPlan:
         return np.pad(np.asarray(x, dtype=dtype), ((0, 0), (t, H2 - h - t), (left, W2 - w - left)), mode="symmetric")
 
 
-def plan_padding(shape, psf_shape, backend: str, *, margin: int | None = None) -> PadPlan:
-    """Pad each side by at least the PSF support (or *margin*), to a fast size for *backend*."""
+def plan_padding(shape, psf_shape, *, margin: int | None = None) -> PadPlan:
+    """Pad each side by at least the PSF support (or *margin*), to a 5-smooth size."""
     h, w = int(shape[0]), int(shape[1])
     ph, pw = int(psf_shape[0]), int(psf_shape[1])
     my = max(ph if margin is None else margin, 4)
     mx = max(pw if margin is None else margin, 4)
-    H2 = fast_len(h + 2 * my, backend)
+    H2 = next_smooth(h + 2 * my)
     # rows a multiple of 8 wide (still a fast size) let the solver's kernels use float8
-    W2 = 8 * fast_len(-(-(w + 2 * mx) // 8), backend)
+    W2 = 8 * next_smooth(-(-(w + 2 * mx) // 8))
     return PadPlan((h, w), (H2, W2), ((H2 - h) // 2, (W2 - w) // 2))
 
 
@@ -125,13 +128,13 @@ class Grid:
         return b, observed
 
 
-def grid_for(shape, psfs: np.ndarray, backend: str, *, taper: bool = True, unknown: bool = True) -> Grid:
-    """The :class:`Grid` of (H, W) images and (C, h, w) PSFs for *backend*'s fast sizes."""
+def grid_for(shape, psfs: np.ndarray, *, taper: bool = True, unknown: bool = True) -> Grid:
+    """The :class:`Grid` of (H, W) images and (C, h, w) PSFs."""
     # the unknown-boundary model needs half the support per side: an observed pixel then sees only
     # latent pixels inside the grid, so the periodic model is exactly the linear one there; the
     # mirror model keeps the whole support, room for its taper
     margin = max(psfs.shape[-2:]) // 2 + 1 if unknown else None
-    plan = plan_padding(shape, psfs.shape[-2:], backend, margin=margin)
+    plan = plan_padding(shape, psfs.shape[-2:], margin=margin)
     mask = None
     if unknown:
         (H, W), (t, left) = plan.shape, plan.offset
@@ -140,8 +143,8 @@ def grid_for(shape, psfs: np.ndarray, backend: str, *, taper: bool = True, unkno
     return Grid(plan, psf_to_otf(psfs, plan.padded), taper_weights(plan) if taper else None, mask)
 
 
-def prepare(chans: np.ndarray, psfs: np.ndarray, backend: str, *, taper: bool = True, unknown: bool = True) -> Padded:
+def prepare(chans: np.ndarray, psfs: np.ndarray, *, taper: bool = True, unknown: bool = True) -> Padded:
     """Everything a solve needs on the padded grid, for channels-first data (C, H, W) and (C, h, w) PSFs."""
-    g = grid_for(chans.shape[-2:], psfs, backend, taper=taper, unknown=unknown)
+    g = grid_for(chans.shape[-2:], psfs, taper=taper, unknown=unknown)
     b, observed = g.pad(chans)
     return Padded(g.plan, g.otf, b, g.mask, observed)
