@@ -224,7 +224,9 @@ __kernel void pupil_synth(__global cplx_t *t, __global const cplx_t *eq, __globa
     for (int e = 0; e < PS_MAX_RINGS; ++e) sec[e] = 0;
     int uniform = 1;
     if (n_rings > 0 && n_sectors > 1) {
-        uniform = n_rings <= PS_MAX_RINGS && S > 1;  /* one sub-sample: its own atan2 is cheaper */
+        /* one sub-sample: its own atan2 is cheaper (a conditional, not &&: S is a build constant,
+           and clang warns of a logical operator with a constant operand) */
+        uniform = (S > 1) ? (n_rings <= PS_MAX_RINGS) : 0;
         if (uniform) {
             const exact_t t0 = atan2((exact_t)(myc - S), (exact_t)(mxc - S)), t1 = atan2((exact_t)(myc - S), (exact_t)(mxc + S));
             const exact_t t2 = atan2((exact_t)(myc + S), (exact_t)(mxc - S)), t3 = atan2((exact_t)(myc + S), (exact_t)(mxc + S));

@@ -37,6 +37,7 @@ import functools
 import hashlib
 import logging
 import os
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -198,6 +199,20 @@ def list_devices() -> list[DeviceInfo]:
     list of DeviceInfo
         Platform and device names, type, compute units, memory, fp64, ``label`` (a pattern that
         selects exactly this device).
+
+    Examples
+    --------
+    What is listed depends on the machine; every entry's label selects it:
+
+    >>> import focalsweep as fs
+    >>> devices = fs.list_devices()
+    >>> len(devices) >= 1, all(" : " in d.label for d in devices)
+    (True, True)
+    >>> info = next(d for d in devices if not d.is_simulator)
+    >>> fs.select_device(info.label).info.label == info.label
+    True
+    >>> sorted(info.as_dict())[:4]
+    ['compute_units', 'device_name', 'device_type', 'driver_version']
     """
     return [info for _, info in _all_cl_devices()]
 
@@ -409,7 +424,14 @@ class Device:
             return prg
         prg = cl.Program(self.context, source)
         try:
-            prg.build(options=opts)
+            with warnings.catch_warnings(record=True) as said:
+                warnings.simplefilter("always", cl.CompilerWarning)
+                prg.build(options=opts)
+            for w in said:  # a build that succeeded but said something: the log, not the user's terminal
+                if issubclass(w.category, cl.CompilerWarning):
+                    log.debug("compiler output for %s on %s: %s", filename, self.info.label, w.message)
+                else:
+                    warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         except (cl.RuntimeError, cl.LogicError) as exc:
             try:
                 build_log = prg.get_build_info(self.cl_device, cl.program_build_info.LOG)
@@ -503,6 +525,24 @@ def select_device(
     -------
     Device
         ``describe()`` says which device, runtime and precision.
+
+    Examples
+    --------
+    The default device (the machine decides which; ``FOCALSWEEP_DEVICE`` names one):
+
+    >>> import focalsweep as fs
+    >>> dev = fs.select_device()
+    >>> dev.precision, dev.real_dtype, dev.complex_dtype
+    ('float32', dtype('float32'), dtype('complex64'))
+    >>> dev.describe()  # doctest: +ELLIPSIS
+    '... on ... precision float32...'
+
+    A pattern that matches no device is an error listing the devices there are:
+
+    >>> fs.select_device("no-such-device")
+    Traceback (most recent call last):
+        ...
+    focalsweep.errors.DeviceError: no OpenCL device matches 'no-such-device'; the available devices are: ...
     """
     pattern = pattern if pattern is not None else os.environ.get("FOCALSWEEP_DEVICE") or None
     precision = precision or os.environ.get("FOCALSWEEP_PRECISION") or "float32"
