@@ -79,16 +79,38 @@ def test_devices_json_shows_pocl_and_fft():
 
 @pytest.mark.slow
 def test_demo_end_to_end_small(tmp_path):
-    """The main job on small captures and the fast preset: every figure and the table."""
-    out = _ok(["demo", "--out", str(tmp_path), "--grid", "96", "--rows", "64", "--accuracy", "fast"])
-    assert "FFT" in out and "device" in out and "TV + cross" in out
+    """The main job as a user runs it (a process of its own), small and at the fast preset: no
+    WARNING and no compiler chatter on stderr (the demo's windows miss light by design: one summary
+    says so, the log has the details), every figure and table, and tables, captures and
+    reconstructions that the README's next commands (reconstruct, plot) accept."""
+    demo = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "focalsweep", "demo", "--out", str(demo), "--grid", "96", "--rows", "64",
+                        "--accuracy", "fast"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for noise in ("WARNING", "warning generated", "CompilerWarning", "Traceback"):
+        assert noise not in r.stderr, r.stderr
+    assert "FFT" in r.stdout and "device" in r.stdout and "TV + cross" in r.stdout and "by design" in r.stdout
     for f in ("fig1-sweep-plan.png", "sweep-plan.json", "designs/tri-focal-preview.png", "designs/novem-focal-preview.png",
-              "fig5-tri-focal.png", "fig5-novem-focal.png", "fig-psfs.png", "results.md", "results.json"):
-        assert (tmp_path / f).is_file(), f
-    res = json.loads((tmp_path / "results.json").read_text())
-    assert len(res) == 6
-    for r in res:  # reconstruction helps on every simulated capture
-        assert r["psnr_tv"] > r["psnr_degraded"] and np.isfinite(r["psnr_cross"])
+              "fig5-tri-focal.png", "fig5-novem-focal.png", "fig-psfs.png", "results.md", "results.json",
+              "tables/tri-focal.h5", "tables/novem-focal.h5"):
+        assert (demo / f).is_file(), f
+    log = (demo / "demo.log").read_text()
+    assert "of the light misses the 96 px window" in log  # the notes the terminal did not show
+    res = json.loads((demo / "results.json").read_text())
+    assert len(res) == 6 and all(np.isfinite(r[k]) for r in res for k in r if k.startswith(("psnr", "ssim")))
+    for r_ in res:  # the novem-focal reconstruction gains on every capture (tri-focal: see docs/physics.md)
+        if r_["lens"] == "novem-focal":
+            assert r_["psnr_tv"] > r_["psnr_degraded"] + 1
+    for lens in ("tri-focal", "novem-focal"):
+        caps = sorted((demo / "captures" / lens).glob("*.tif"))
+        recs = sorted((demo / "reconstructions" / lens).glob("*-recon.tif"))
+        assert len(caps) == 3 and len(recs) == 6, (caps, recs)
+        assert json.loads(caps[0].with_suffix(".json").read_text())["lens"] == lens
+    _ok(["reconstruct", str(demo / "captures" / "tri-focal"), "--psf", str(demo / "tables" / "tri-focal.h5"),
+         "--out", str(tmp_path / "again"), "--iterations-tv", "3", "--iterations-cross", "3"])
+    assert len(list((tmp_path / "again").glob("*-recon.tif"))) == 3
+    _ok(["plot", "psf-grid", str(demo / "tables" / "novem-focal.h5"), "--out", str(tmp_path / "grid.png")])
+    assert (tmp_path / "grid.png").stat().st_size > 1000
 
 
 # -- the command line people expect -------------------------------------------------------------

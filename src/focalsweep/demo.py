@@ -12,6 +12,14 @@ for the radial tri-focal lens coarsely sampled out to the sensor's diagonal, for
 lens a 256 px window; both as fractions of the light entering the aperture; the rest lands beyond
 or reaches no window), noise is added, and a flat-field gain restores each channel's brightness; the solver
 gets the 96 px core a user would have, normalized.
+
+Everything a user continues with is written: ``tables/<lens>.h5`` (the 96 px tables, as ``focalsweep
+psf`` writes them), ``captures/<lens>/<image>-<depth>m.tif`` with JSON sidecars (what ``focalsweep
+reconstruct`` reads), ``reconstructions/<lens>/<image>-<depth>m-{tv,cross}-recon.tif`` with sidecars,
+the figures and ``results.md`` / ``results.json``.
+
+``--accuracy fast`` trades for time (``DEMO_FAST``): the fast PSF preset, 128-row images and
+25 + 25 solver iterations (the table's rows are then not comparable with the default demo's).
 """
 
 from __future__ import annotations
@@ -19,9 +27,11 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from .io import RECON_SUFFIX, write_image
 from .optics.doe import novem_focal, tri_focal
 from .optics.export import write_design
 from .optics.sensor import SENSORS
@@ -32,6 +42,7 @@ from .psf.metrics import depth_variation
 from .psf.optic import DOEOptic
 from .psf.settings import preset
 from .psf.spectrum import channel_spectra
+from .psf.table import write_table
 from .scene.kernels import HALO_FACTOR, halo_builder, radial_path, render_kernels, wide_builder
 from .scene.render import flat_fielded_capture
 from .scene.scene import load_image
@@ -46,18 +57,24 @@ SIGMA = 0.005
 # pupil holds alias-free) at the fast preset, whose FFT path it admits
 RENDER_WINDOW_PX = {"2d": 256}
 SENSOR = "gs3"
+# what --accuracy fast trades on top of the fast PSF preset: smaller images and previews, fewer
+# iterations, a coarser radial halo (13 x 13 px blocks) and a 160 px 2D render window on a 640-sample
+# pupil (it holds less of the novem-focal light than the 256 px one: the summary says how much)
+DEMO_FAST = {"rows": 128, "grid": 256, "iterations_tv": 25, "iterations_cross": 25, "halo_factor": 13,
+             "render_window_px_2d": 160, "render_pupil_n_2d": 640}
 
 
-def render_tables(optic, depths, sensor_range_mm, settings, device):
+def render_tables(optic, depths, sensor_range_mm, settings, device, *, fast: bool = False):
     """The table the captures' halo is rendered with (the accurate core table replaces its centre,
-    scene.kernels.render_kernels) and its builder."""
+    scene.kernels.render_kernels) and its builder; ``fast``: DEMO_FAST's coarser halo and window."""
     if radial_path(optic, settings):
         b = halo_builder(optic, channels="rgb", spectrum="narrowband", sensor_range_mm=sensor_range_mm, pitch_um=PITCH_UM,
                          radius_mm=SENSORS[SENSOR].diagonal_mm, settings=preset("fast", precision=settings.precision),
-                         device=device)
+                         device=device, factor=DEMO_FAST["halo_factor"] if fast else HALO_FACTOR)
     else:
         b = wide_builder(optic, channels="rgb", spectrum="narrowband", sensor_range_mm=sensor_range_mm, pitch_um=PITCH_UM,
-                         window_px=RENDER_WINDOW_PX["2d"], settings=settings, device=device)
+                         window_px=DEMO_FAST["render_window_px_2d"] if fast else RENDER_WINDOW_PX["2d"], settings=settings,
+                         device=device, pupil_n=DEMO_FAST["render_pupil_n_2d"] if fast else None)
     return b.table(depths), b
 
 
@@ -71,15 +88,21 @@ def load_images(rows: int = 256):
     return [(name, depth, load_image(f"skimage:{name}", ".", rows)) for name, depth in IMAGES]
 
 
-def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
-             stages=None, rows: int = 256, fft: str | None = None, progress=None, on_stage=None) -> dict:
+def run_demo(out: Path, *, device, accuracy: str = "default", grid: int | None = None,
+             stages=None, rows: int | None = None, fft: str | None = None, progress=None, on_stage=None) -> dict:
     """The whole pipeline (see cli.demo); ``fft`` forces the solver's FFT backend (None: measured).
+    ``rows`` is the images' height and ``grid`` the height maps' pixels per side (None: 256 and 512,
+    or DEMO_FAST's at ``accuracy="fast"``).
     ``progress(text)`` is told what runs now (the CLI's status line), ``on_stage(name, seconds)``
-    each step as it ends."""
+    each step as it ends. Returns the results, the tables and the files written."""
     from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
     stages = stages if stages is not None else []
     out.mkdir(parents=True, exist_ok=True)
+    fast = accuracy == "fast"
+    rows = rows if rows is not None else (DEMO_FAST["rows"] if fast else 256)
+    grid = grid if grid is not None else (DEMO_FAST["grid"] if fast else 512)
+    iters: dict[str, Any] = {k: DEMO_FAST[k] for k in ("iterations_tv", "iterations_cross")} if fast else {}
 
     def stage(name, t0):
         stages.append((name, time.perf_counter() - t0))
@@ -118,10 +141,11 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
         say(f"PSF table {d.name} ({b.engine.method} path, {3 * len(depths)} entries)")
         tables[d.name] = b.table(depths, progress=lambda n, tot, info, name=d.name: say(
             f"PSF table {name}: {info.get('label', '')} ({n} of {tot})"))
+        write_table(out / "tables" / f"{d.name}.h5", tables[d.name])
         stage(f"PSFs {d.name} ({b.engine.method}, {b.computed} of {3 * len(depths)} propagated)", t0)
         t0 = time.perf_counter()
         say(f"render PSFs {d.name} (wide window for the simulated captures)")
-        wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sensor_range_mm, settings, device)
+        wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sensor_range_mm, settings, device, fast=fast)
         stage(f"render PSFs {d.name} ({wb.window_px} px at {wb.pitch_um:g} um, {wb.engine.method}, "
               f"{wb.computed} of {3 * len(depths)} propagated)", t0)
 
@@ -134,7 +158,12 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
         t = tables[d.name]
         for name, depth, img in images:
             k = depths.index(depth)
-            captures[(d.name, name)] = flat_fielded_capture(img, render_kernels(t, wide[d.name], k), SIGMA, rng)
+            cap = captures[(d.name, name)] = flat_fielded_capture(img, render_kernels(t, wide[d.name], k), SIGMA, rng)
+            meta = {"kind": "capture", "simulated": True, "scene": f"skimage:{name}", "rows": rows, "lens": d.name,
+                    "lens_hash": DOEOptic(d).content_hash, "depth_m": depth, "channels": "rgb", "sensor": SENSOR,
+                    "pixel_pitch_um": PITCH_UM, "sensor_range_mm": list(plan.sensor_range_mm),
+                    "noise": {"kind": "gaussian", "sigma": SIGMA}, "render": render_description()}
+            write_image(_capture_path(out, d.name, name, depth), cap, meta)
     stage("simulated captures (Eq. 2)", t0)
 
     results = []
@@ -147,14 +176,21 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
             k = depths.index(depth)
             psf = t.psf[:, k]
             cap = captures[(d.name, name)]
-            tv = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, reference="none")
-            cross = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, reference=ref)
+            tv = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, reference="none", **iters)
+            cross = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, reference=ref, **iters)
             recon[(d.name, name)] = (tv, cross)
             row = {"lens": d.name, "image": name, "depth_m": depth}
             for label, x in (("degraded", cap), ("tv", tv), ("cross", cross)):
                 row[f"psnr_{label}"] = float(peak_signal_noise_ratio(img, x, data_range=1.0))
                 row[f"ssim_{label}"] = float(structural_similarity(img, x, channel_axis=-1, data_range=1.0))
             results.append(row)
+            source = _capture_path(out, d.name, name, depth)
+            for label, x, r in (("tv", tv, "none"), ("cross", cross, ref)):
+                target = out / "reconstructions" / d.name / f"{source.stem}-{label}{RECON_SUFFIX}.tif"
+                write_image(target, x.astype(np.float32), {
+                    "kind": "reconstruction", "source": str(source.relative_to(out)), "psf": f"tables/{d.name}.h5",
+                    "depth_m": depth, "reference": r, "lens": d.name, "channels": "rgb", "pixel_pitch_um": PITCH_UM,
+                    "psnr_db": row[f"psnr_{label}"], "ssim": row[f"ssim_{label}"], **iters})
         stage(f"reconstruct {d.name} (TV, TV + cross)", t0)
 
     t0 = time.perf_counter()
@@ -166,7 +202,11 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int = 512,
     with atomic_write(out / "results.json", "w") as fh:
         json.dump(results, fh, indent=2)
     stage("figures and tables", t0)
-    return {"results": results, "tables": tables}
+    return {"results": results, "tables": tables, "wide": wide, "rows": rows}
+
+
+def _capture_path(out: Path, lens: str, image: str, depth_m: float) -> Path:
+    return out / "captures" / lens / f"{image}-{depth_m:g}m.tif"
 
 
 def _panel(path, lens, ref, images, table, depths, captures, recon, results):

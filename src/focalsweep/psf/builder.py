@@ -269,7 +269,7 @@ class TableBuilder:
         }
         attrs["energy_warnings"] = energy_warnings(attrs["spectra"], outside, lost, self.window_px)
         for w in attrs["energy_warnings"]:
-            log.warning("PSF table: %s", w)
+            log.warning("PSF table: %s", w, extra={"note": "energy"})
         from .. import __version__
 
         attrs["code_version"] = __version__

@@ -180,7 +180,7 @@ class PSFEngine:
         new = check_sampling(self.optic, self.settings, spectra, depths_m, sensor_range_mm, window_px, pitch_um, self.method)
         for n in new:
             if n not in self.notes:
-                log.warning("PSF sampling: %s", n)
+                log.warning("PSF sampling: %s", n, extra={"note": "sampling"})
                 self.notes.append(n)
         return new
 

@@ -23,6 +23,8 @@ import math
 import numpy as np
 import scipy.special as sps
 
+from ..threads import cpu_workers, in_blocks
+
 
 class RadialGrid:
     def __init__(self, radius_mm: float, n_annuli: int, subsamples: int):
@@ -80,9 +82,14 @@ def annulus_kernel(edges: np.ndarray, q: np.ndarray) -> np.ndarray:
     (point rings at the annuli's centroids, A_i J0(2 pi r_i q), repeat at q = n / R and put up to
     2.5 times too much light near half of that)."""
     q = np.asarray(q, dtype=np.float64)
-    qs = np.where(q > 0, q, 1.0)
-    E = edges[:, None] * sps.j1(2 * np.pi * edges[:, None] * qs[None, :]) / qs[None, :]
-    K = E[1:] - E[:-1]
+    K = np.empty((len(edges) - 1, len(q)))
+
+    def columns(a: int, b: int) -> None:  # scipy's j1 runs on one core: column blocks on every core
+        qs = np.where(q[a:b] > 0, q[a:b], 1.0)
+        E = edges[:, None] * sps.j1(2 * np.pi * edges[:, None] * qs[None, :]) / qs[None, :]
+        K[:, a:b] = E[1:] - E[:-1]
+
+    in_blocks(columns, len(q), cpu_workers(), "radial")
     K[:, q == 0] = (np.pi * (edges[1:] ** 2 - edges[:-1] ** 2))[:, None]
     return K
 

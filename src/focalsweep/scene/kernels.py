@@ -31,17 +31,18 @@ def radial_path(optic, settings: PSFSettings) -> bool:
     return optic.rotationally_symmetric and settings.method != "2d"
 
 
-def wide_settings(optic, settings: PSFSettings) -> PSFSettings:
-    """The settings of a wide (halo) table for this optic, given the core's."""
+def wide_settings(optic, settings: PSFSettings, *, pupil_n: int | None = None) -> PSFSettings:
+    """The settings of a wide (halo) table for this optic, given the core's (``pupil_n``: the 2D
+    pupil's samples, default at least 1024; the alias-free window scales with it, 256 px at 1024)."""
     if radial_path(optic, settings):
         return settings
-    return preset("fast", pupil_n=max(1024, settings.pupil_n), precision=settings.precision)
+    return preset("fast", pupil_n=pupil_n or max(1024, settings.pupil_n), precision=settings.precision)
 
 
 def wide_builder(optic, *, channels: str, spectrum: str, sensor_range_mm, pitch_um: float, window_px: int,
-                 settings: PSFSettings, device=None) -> TableBuilder:
+                 settings: PSFSettings, device=None, pupil_n: int | None = None) -> TableBuilder:
     """A TableBuilder for the wide window of ``optic`` (``wide_settings``)."""
-    st = wide_settings(optic, settings)
+    st = wide_settings(optic, settings, pupil_n=pupil_n)
     return TableBuilder(optic, spectra=channel_spectra(channels, spectrum, st.wavelength_samples), sensor_range_mm=sensor_range_mm,
                         pitch_um=pitch_um, window_px=window_px, settings=st, device=device)
 
