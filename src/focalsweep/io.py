@@ -176,6 +176,32 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
         float64 in [0, 1], ``H x W`` or ``H x W x C`` (channel-last).
     meta : dict
         The sidecar, plus ``input_warnings`` for values that needed a note.
+
+    Examples
+    --------
+    Raw 12-bit counts (a 16-bit TIFF) with their sidecar: scaled by the black and white levels.
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> from focalsweep.io import write_image
+    >>> counts = np.array([[64, 4095], [2079, 64]], dtype=np.uint16)
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     _ = write_image(Path(tmp) / "raw.tif", counts, {"bit_depth": 12, "black_level": 64}, preview=False)
+    ...     image, meta = fs.read_capture(Path(tmp) / "raw.tif")
+    >>> image.dtype, image.round(3).tolist()
+    (dtype('float64'), [[0.0, 1.0], [0.5, 0.0]])
+    >>> meta
+    {'bit_depth': 12, 'black_level': 64}
+
+    A float colour capture comes back as written (float32 on disk), channel-last:
+
+    >>> rgb = np.random.default_rng(0).random((4, 6, 3))
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     _ = write_image(Path(tmp) / "rgb.tif", rgb, {"sensor": "gs3"}, preview=False)
+    ...     image, meta = fs.read_capture(Path(tmp) / "rgb.tif")
+    >>> image.shape, np.allclose(image, rgb, atol=1e-6), meta["sensor"]
+    ((4, 6, 3), True, 'gs3')
     """
     path = Path(path)
     meta = read_sidecar(path)

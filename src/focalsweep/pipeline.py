@@ -84,6 +84,19 @@ def table_builder(design, sensor_range_mm, *, sensor: str = "gs3", channels: str
     TableBuilder
         ``.table(depths_m, progress=...)`` computes the table; ``.engine.method`` says which path
         runs, ``.device`` on which device (None: the radial path, on the host).
+
+    Examples
+    --------
+    The tri-focal lens is rotationally symmetric: its PSFs take the radial path, on the host.
+
+    >>> import focalsweep as fs
+    >>> b = fs.table_builder("tri-focal", (50.75, 51.25), channels="mono", accuracy="fast", window_px=16,
+    ...                      cache=False)
+    >>> b.engine.method, b.device is None, b.window_px
+    ('radial', True, 16)
+    >>> t = b.table([2.0, 4.0])
+    >>> t.psf.shape, t.channels, t.depth_m.tolist()
+    ((1, 2, 16, 16), 'g', [2.0, 4.0])
     """
     from .device import Device, select_device
     from .optics.sensor import SENSORS
@@ -137,6 +150,27 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     PSFTable
         ``psf[channel, depth, y, x]`` (float64; centre pixel at index ``w // 2``), ``depth_m``,
         ``channels``, and the provenance in ``attrs`` (what :func:`write_table` stores).
+
+    Examples
+    --------
+    A small green-channel table of the tri-focal lens at the ends of the paper's depth range, for
+    the sensor range the sweep plan gives (the ``"fast"`` preset and a 32 pixel window keep it quick):
+
+    >>> import focalsweep as fs
+    >>> plan = fs.plan_sweep(50.0, near_m=1.5, far_m=9.0, sweep_length_mm=0.5)
+    >>> table = fs.psf_table("tri-focal", [1.5, 9.0], plan.sensor_range_mm, channels="mono", accuracy="fast",
+    ...                      window_px=32, cache=False)
+    >>> table.psf.shape, table.psf.dtype, table.channels, table.depth_m.tolist()
+    ((1, 2, 32, 32), dtype('float64'), 'g', [1.5, 9.0])
+    >>> table.attrs["optic"], table.attrs["sensor"], table.attrs["pitch_um"]
+    ('tri-focal', 'gs3', 6.45)
+    >>> [np.unravel_index(table.psf[0, k].argmax(), (32, 32)) == (16, 16) for k in range(2)]  # peak at w // 2
+    [True, True]
+
+    The share of the light that misses the window is recorded per channel and depth:
+
+    >>> bool((table.energy("energy_outside") < 0.2).all())
+    True
     """
     auto = isinstance(window_px, str) and window_px.strip().lower() == "auto"
     if isinstance(window_px, str) and not auto:
@@ -200,6 +234,30 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
         the scene's sensor has a CFA; uint16 counts when it asks for quantization).
     meta : dict
         What a capture's JSON sidecar holds (lens, sensor, sweep, noise, warnings).
+
+    Examples
+    --------
+    A 32-row grey capture of scikit-image's camera picture through the tri-focal lens at 2 m, its
+    PSF taken from a table computed beforehand (nothing left to propagate), then the same scene
+    with Gaussian noise:
+
+    >>> import focalsweep as fs
+    >>> from focalsweep.scene.scene import Noise
+    >>> table = fs.psf_table("tri-focal", [2.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px=16,
+    ...                      cache=False)
+    >>> scene = fs.Scene(image="skimage:camera", rows=32, channels="mono", window_px=16, depth_m=2.0)
+    >>> info = {}
+    >>> image, meta = fs.simulate(scene, table=table, info=info)
+    >>> image.shape, image.dtype, meta["lens"], meta["depth_m"], info["propagated"]
+    ((32, 32), dtype('float64'), 'tri-focal', [2.0], 0)
+    >>> [name for name, _ in info["plan"].stages]
+    ['load', 'depths', 'PSFs', 'blur', 'write']
+    >>> noisy, meta = fs.simulate(fs.Scene(image="skimage:camera", rows=32, channels="mono", window_px=16,
+    ...                                    depth_m=2.0, noise=Noise("gaussian", sigma=0.01, seed=1)), table=table)
+    >>> meta["noise"]
+    {'kind': 'gaussian', 'sigma': 0.01, 'seed': 1}
+    >>> round(float(np.std(noisy - image)), 2)
+    0.01
     """
     from pathlib import Path
 

@@ -55,6 +55,22 @@ def psf_grid(table, *, gamma: float = 0.5):
     Returns
     -------
     matplotlib.figure.Figure
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> table = fs.psf_table("tri-focal", [1.5, 3.0, 9.0], (50.75, 51.25), accuracy="fast", window_px=16, cache=False)
+    >>> fig = fs.plots.psf_grid(table)
+    >>> len(fig.axes), [ax.get_title() for ax in fig.axes[:3]], [ax.get_ylabel() for ax in fig.axes[::3]]
+    (9, ['1.5 m', '3 m', '9 m'], ['r', 'g', 'b'])
+    >>> fig.get_suptitle()
+    'tri-focal: 3 channel(s) x 3 depth(s), window 103 um (intensity^0.5)'
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fig.savefig(Path(tmp) / "psf-grid.png")
+    ...     (Path(tmp) / "psf-grid.png").stat().st_size > 0
+    True
     """
     t = _table(table)
     C, D, h, w = t.psf.shape
@@ -96,6 +112,27 @@ def mtf_vs_depth(table, *, freqs=(0.05, 0.1, 0.2, 0.3)):
     Returns
     -------
     matplotlib.figure.Figure
+
+    Examples
+    --------
+    Gaussian PSFs that widen with distance (a table of any origin, here made by hand):
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> y, x = np.mgrid[-8:9, -8:9]
+    >>> blur = np.stack([np.exp(-(x**2 + y**2) / (2 * s**2)) for s in (1.0, 1.5, 2.0)])
+    >>> table = fs.PSFTable(blur[None], [1.5, 3.0, 9.0], "g", {"optic": "gaussian"})
+    >>> fig = fs.plots.mtf_vs_depth(table, freqs=(0.1, 0.2))
+    >>> len(fig.axes), len(fig.axes[0].lines)  # one panel per channel, one curve per frequency
+    (1, 2)
+    >>> mtf = fig.axes[0].lines[0].get_ydata()  # 0.1 cycles/px, from far (1/9 m) to near (1/1.5 m)
+    >>> bool(mtf[0] < mtf[1] < mtf[2])
+    True
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fig.savefig(Path(tmp) / "mtf.png")
+    ...     (Path(tmp) / "mtf.png").stat().st_size > 0
+    True
     """
     t = _table(table)
     C, D = t.psf.shape[:2]
@@ -134,6 +171,27 @@ def sweep_log(manifest):
     Returns
     -------
     matplotlib.figure.Figure
+
+    Examples
+    --------
+    A manifest's sweep log, written by hand: the stage polled every 10 ms while it moved 0.5 mm
+    at 1 mm/s.
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> t = np.arange(0.0, 0.5, 0.01)
+    >>> manifest = {"sweep_log": {"polls": [{"t": ti, "pos_mm": 10.0 + ti} for ti in t], "gating": "hardware",
+    ...                           "window_host_s": [0.0, 0.5], "commanded": {"velocity_mm_s": 1.0}}}
+    >>> fig = fs.plots.sweep_log(manifest)
+    >>> len(fig.axes), fig.axes[0].get_title()
+    (2, 'sweep: gating hardware, 50 polls')
+    >>> round(float(np.mean(fig.axes[1].lines[0].get_ydata())), 3)  # the speed panel
+    1.0
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fig.savefig(Path(tmp) / "sweep-log.png")
+    ...     (Path(tmp) / "sweep-log.png").stat().st_size > 0
+    True
     """
     from .capture.store import read_frame_manifest
 
@@ -185,6 +243,29 @@ def measured_vs_simulated(measured, simulated, *, depth_m: float | None = None):
     Returns
     -------
     matplotlib.figure.Figure
+
+    Examples
+    --------
+    A "measured" Gaussian PSF (9 pixels) against a slightly wider "simulated" one (13 pixels,
+    centre-cropped to 9):
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> def gaussian(w, s):
+    ...     y, x = np.mgrid[:w, :w] - w // 2
+    ...     return np.exp(-(x**2 + y**2) / (2 * s**2))[None, None]
+    >>> measured = fs.PSFTable(gaussian(9, 1.2), [2.0], "g", {"pitch_um": 6.45})
+    >>> simulated = fs.PSFTable(gaussian(13, 1.4), [2.0], "g", {"pitch_um": 6.45})
+    >>> fig = fs.plots.measured_vs_simulated(measured, simulated)
+    >>> len(fig.axes), fig.get_suptitle()
+    (3, 'measured vs simulated PSF at 2 m')
+    >>> fig.axes[2].get_title()
+    'centre row; relative L2 difference 0.233'
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fig.savefig(Path(tmp) / "measured-vs-simulated.png")
+    ...     (Path(tmp) / "measured-vs-simulated.png").stat().st_size > 0
+    True
     """
     a, b = _table(measured), _table(simulated)
     common = [c for c in a.channels if c in b.channels]
@@ -236,6 +317,24 @@ def convergence(history):
     Returns
     -------
     matplotlib.figure.Figure
+
+    Examples
+    --------
+    A history as ``deconvolve(..., tol=1e-4, info=info)`` leaves it in ``info["convergence"]``:
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> history = [{"iteration": 10, "phase": "tv", "rel_change": 2e-2}, {"iteration": 20, "phase": "tv", "rel_change": 6e-3},
+    ...            {"iteration": 30, "phase": "cross", "rel_change": 1e-3}, {"iteration": 40, "phase": "cross", "rel_change": 2e-4}]
+    >>> fig = fs.plots.convergence(history)
+    >>> ax = fig.axes[0]
+    >>> [line.get_label() for line in ax.lines], ax.get_yscale()
+    (['Eq. 4 (TV)', 'Eq. 5 (TV + cross-channel)'], 'log')
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fig.savefig(Path(tmp) / "convergence.png")
+    ...     (Path(tmp) / "convergence.png").stat().st_size > 0
+    True
     """
     import json
 
@@ -274,6 +373,25 @@ def search_progress(log):
     Returns
     -------
     matplotlib.figure.Figure
+
+    Examples
+    --------
+    Four evaluations, one of a lens the fabrication cannot make:
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> log = [{"i": 0, "score": 30.2, "feasible": True}, {"i": 1, "score": 30.9, "feasible": True},
+    ...        {"i": 2, "score": -1000.0, "feasible": False}, {"i": 3, "score": 30.5, "feasible": True}]
+    >>> fig = fs.plots.search_progress(log)
+    >>> [line.get_label() for line in fig.axes[0].lines]
+    ['candidate', 'best so far', 'start (30.20 dB)', 'cannot be fabricated']
+    >>> fig.axes[0].lines[1].get_ydata().tolist()  # the best so far
+    [30.2, 30.9, 30.9]
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fig.savefig(Path(tmp) / "search.png")
+    ...     (Path(tmp) / "search.png").stat().st_size > 0
+    True
     """
     if isinstance(log, (str, Path)):
         from .jsonl import read_records
@@ -316,6 +434,26 @@ def compare_lenses(tables: dict, *, freqs=(0.1, 0.25), gamma: float = 0.5):
     Returns
     -------
     matplotlib.figure.Figure
+
+    Examples
+    --------
+    The single-focus Fresnel lens against the tri-focal one, green channel, three depths:
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> depths, sensor = [1.5, 3.0, 9.0], (50.75, 51.25)
+    >>> tables = {name: fs.psf_table(name, depths, sensor, channels="mono", accuracy="fast", window_px=16, cache=False)
+    ...           for name in ("fresnel", "tri-focal")}
+    >>> fig = fs.plots.compare_lenses(tables, freqs=(0.1, 0.25))
+    >>> len(fig.axes)  # 2 lenses x 3 depths of PSF images, and the MTF panel
+    7
+    >>> [line.get_label() for line in fig.axes[-1].lines]
+    ['fresnel, 0.1 cyc/px', 'fresnel, 0.25 cyc/px', 'tri-focal, 0.1 cyc/px', 'tri-focal, 0.25 cyc/px']
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fig.savefig(Path(tmp) / "lenses.png")
+    ...     (Path(tmp) / "lenses.png").stat().st_size > 0
+    True
     """
     from matplotlib.figure import Figure
 

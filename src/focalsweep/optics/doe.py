@@ -167,6 +167,25 @@ class LensDesign:
     ----------
     content_hash : str
         16 hex digits of the design's TOML: tables and captures record it.
+
+    Examples
+    --------
+    Three equal-area rings at 550 nm, built by hand: the same physics as :func:`tri_focal`, so the
+    same content hash (the name does not count).
+
+    >>> import focalsweep as fs
+    >>> from focalsweep.optics.doe import Focus, Fusion
+    >>> lens = fs.LensDesign(name="mine", foci=tuple(Focus(f, 550.0) for f in (49.5, 50.0, 50.5)),
+    ...                      fusion=Fusion("rings", n_rings=3))
+    >>> lens.content_hash == fs.tri_focal().content_hash
+    True
+    >>> lens.aperture_radius_mm, lens.phase_order, lens.levels
+    (4.0, 2, 16)
+
+    The outermost ring's zones are the finest (about 14 um), well above the 0.5 um feature limit:
+
+    >>> round(lens.check_fabrication()["finest_zone_um"], 1)
+    13.9
     """
 
     name: str
@@ -462,6 +481,34 @@ def load_design(path: str | Path) -> LensDesign:
     Returns
     -------
     LensDesign
+
+    Examples
+    --------
+    A bi-focal lens of two equal-area rings, written by hand:
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> toml = '''
+    ... name = "bi-focal"
+    ... [[foci]]
+    ... focal_length_mm = 49.75
+    ... design_wavelength_nm = 550.0
+    ... [[foci]]
+    ... focal_length_mm = 50.25
+    ... design_wavelength_nm = 550.0
+    ... [fusion]
+    ... scheme = "rings"
+    ... n_rings = 2
+    ... '''
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     path = Path(tmp) / "bi-focal.toml"
+    ...     _ = path.write_text(toml)
+    ...     lens = fs.load_design(path)
+    >>> lens.name, [f.focal_length_mm for f in lens.foci], lens.fusion.n_rings
+    ('bi-focal', [49.75, 50.25], 2)
+    >>> lens.aperture_diameter_mm  # the fields the file leaves out keep their defaults
+    8.0
     """
     path = Path(path)
     try:
@@ -503,6 +550,19 @@ def tri_focal(
     Returns
     -------
     LensDesign
+
+    Examples
+    --------
+    >>> import focalsweep as fs
+    >>> lens = fs.tri_focal()
+    >>> len(lens.foci), [f.focal_length_mm for f in lens.foci]
+    (3, [49.5, 50.0, 50.5])
+    >>> lens.fusion.scheme, lens.fusion.n_rings
+    ('rings', 3)
+    >>> np.round(lens.fusion.edges(), 3)  # equal-area rings: edges at R sqrt(k / 3)
+    array([0.577, 0.816, 1.   ])
+    >>> fs.tri_focal(levels=8).levels
+    8
     """
     foci = tuple(Focus(f, wavelength_nm) for f in focal_lengths_mm)
     return LensDesign(
@@ -537,6 +597,24 @@ def novem_focal(
     -------
     LensDesign
         Not rotationally symmetric: its PSFs take the 2D path (an OpenCL device).
+
+    Examples
+    --------
+    >>> import focalsweep as fs
+    >>> lens = fs.novem_focal()
+    >>> len(lens.foci), lens.fusion.n_rings, lens.fusion.n_sectors, lens.fusion.sector_twist_deg
+    (9, 3, 3, 60.0)
+    >>> sorted({f.design_wavelength_nm for f in lens.foci})
+    [460.0, 550.0, 640.0]
+
+    The focus of a point depends on its angle, not only on its radius: two points of the inner
+    ring (1 mm from the axis), 120 degrees apart, lie in sectors of different design wavelengths.
+
+    >>> theta = np.deg2rad([10.0, 130.0])
+    >>> regions = lens.region_of(np.cos(theta), np.sin(theta))
+    >>> focus = [lens.foci[lens.fusion.assignment[r]] for r in regions]
+    >>> [(f.focal_length_mm, f.design_wavelength_nm) for f in focus]
+    [(49.5, 640.0), (49.5, 550.0)]
     """
     foci = tuple(Focus(f, lam) for f in focal_lengths_mm for lam in wavelengths_nm)
     fusion = Fusion(
@@ -567,6 +645,18 @@ def resolve_design(spec: str) -> LensDesign:
     Returns
     -------
     LensDesign
+
+    Examples
+    --------
+    >>> import focalsweep as fs
+    >>> fs.resolve_design("tri-focal") == fs.tri_focal()
+    True
+    >>> len(fs.resolve_design("novem-focal").foci), len(fs.resolve_design("fresnel").foci)
+    (9, 1)
+    >>> fs.resolve_design("no-such-lens")
+    Traceback (most recent call last):
+        ...
+    focalsweep.errors.ConfigError: unknown design 'no-such-lens': use one of tri-focal, novem-focal, fresnel or the path of a TOML file.
     """
     if spec in BUILTIN:
         return BUILTIN[spec]()

@@ -88,6 +88,22 @@ class SweepPlan:
     gaps_m : tuple of (float, float)
         Object ranges no focus covers.
     warnings : tuple of str
+
+    Examples
+    --------
+    The paper's plan, and what it covers exactly (Eq. 1 is first order: the thin-lens law leaves
+    two narrow gaps, about 4 cm near 2 m and 7 cm near 3.4 m):
+
+    >>> import focalsweep as fs
+    >>> plan = fs.plan_sweep(50.0, near_m=1.5, far_m=9.0, sweep_length_mm=0.5)
+    >>> plan.satisfies_eq1, plan.min_foci, round(plan.min_delta_f_mm, 3), plan.delta_f_mm
+    (True, 3, 0.963, 1.0)
+    >>> [(c.focal_length_mm, round(c.near_m, 2), round(c.far_m, 2)) for c in plan.coverage]
+    [(49.5, 1.45, 2.01), (50.0, 2.05, 3.38), (50.5, 3.44, 10.18)]
+    >>> [tuple(round(x, 2) for x in gap) for gap in plan.gaps_m]
+    [(2.01, 2.05), (3.38, 3.44)]
+    >>> plan.to_json()["focal_lengths_mm"]
+    [49.5, 50.0, 50.5]
     """
 
     focal_length_mm: float
@@ -172,6 +188,26 @@ def plan_sweep(
     SweepPlan
         ``focal_lengths_mm``, ``sensor_range_mm`` (START, END: what :func:`focalsweep.psf_table`
         takes), the exact thin-lens ``coverage`` and ``gaps_m``, and ``warnings``.
+
+    Examples
+    --------
+    The paper's setting: f = 50 mm, objects at 1.5-9 m, a 0.5 mm sweep. Three foci 1 mm apart
+    (49.5 / 50 / 50.5 mm) let the sensor sweep 50.75-51.25 mm instead of the 1.44 mm a single
+    focus needs.
+
+    >>> import focalsweep as fs
+    >>> plan = fs.plan_sweep(50.0, near_m=1.5, far_m=9.0, sweep_length_mm=0.5)
+    >>> plan.focal_lengths_mm
+    (49.5, 50.0, 50.5)
+    >>> tuple(round(x, 2) for x in plan.sensor_range_mm)
+    (50.75, 51.25)
+    >>> tuple(round(x, 2) for x in plan.single_focus_sensor_range_mm)
+    (50.28, 51.72)
+
+    Checking a given design instead: two foci are fewer than Eq. 1 needs.
+
+    >>> fs.plan_sweep(50.0, 1.5, 9.0, 0.5, foci=2, delta_f_mm=1.0).warnings[0]
+    '2 foci are fewer than Eq. 1 needs (N >= span/s = 2.890 -> 3).'
     """
     f = float(focal_length_mm)
     if not (f > 0 and math.isfinite(f)):
@@ -275,6 +311,20 @@ def sweep_plan_figure(plan: SweepPlan):
     Returns
     -------
     matplotlib.figure.Figure
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> fig = fs.plots.sweep_plan(fs.plan_sweep(50.0, near_m=1.5, far_m=9.0, sweep_length_mm=0.5))
+    >>> ax = fig.axes[0]
+    >>> len(ax.lines), ax.get_xscale()  # one curve per focus, the two single-focus limits
+    (5, 'log')
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fig.savefig(Path(tmp) / "plan.png")
+    ...     (Path(tmp) / "plan.png").stat().st_size > 0
+    True
     """
     import numpy as np
 

@@ -63,6 +63,31 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
     -------
     (SearchResult, dict)
         The search and the report (report.json's content).
+
+    Examples
+    --------
+    The cheapest real run, two evaluations of a grey (one-wavelength) search, takes about half a
+    minute on two CPU cores: even without ``evaluate`` the report computes the tri-focal and
+    novem-focal references (the novem-focal one on the 2D path), so it is not run here.
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> with tempfile.TemporaryDirectory() as tmp:  # doctest: +SKIP
+    ...     result, report = fs.optimize_lens([1.5, 3.0, 9.0], tmp, channels="mono", budget=2, verify_k=0,
+    ...                                       evaluate=False)
+    ...     sorted(p.name for p in Path(tmp).iterdir())
+    ['best.toml', 'evaluations.jsonl', 'lenses.png', 'report.json', 'report.md', 'run.json', 'search.png']
+    >>> result.evaluated, sorted(report["merit_db"]["fast"])  # doctest: +SKIP
+    (2, ['novem-focal', 'optimized', 'tri-focal'])
+
+    Settings are checked before anything is computed or written:
+
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fs.optimize_lens([1.5, 9.0], tmp, space={"rings": 4})
+    Traceback (most recent call last):
+        ...
+    focalsweep.errors.ConfigError: unknown search-space setting (...); see focalsweep.optimize.space.SearchSpace.
     """
     from ..device import Device, select_device
     from ..optics.doe import LensDesign, novem_focal, resolve_design, tri_focal

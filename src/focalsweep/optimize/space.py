@@ -76,6 +76,27 @@ class SearchSpace:
         Clear aperture.
     min_feature_um : float
         The fabrication's smallest feature.
+
+    Examples
+    --------
+    The default space has 16 coordinates; its start point decodes to the paper's novem-focal lens:
+
+    >>> import focalsweep as fs
+    >>> space = fs.SearchSpace()
+    >>> space.dim, space.names[:6]
+    (16, ('spacing', 'shift', 'wave0', 'wave1', 'wave2', 'twist'))
+    >>> start = space.decode(space.start_point(fs.novem_focal()))
+    >>> start.content_hash == fs.novem_focal().content_hash
+    True
+
+    Fixing parts takes their coordinates out: here only the focal spacing is left to search.
+
+    >>> narrow = fs.SearchSpace(shift_mm=0, wave_span_nm=0, twist=False, free_edges=False, phase_orders=(2,),
+    ...                         ring_repeats=(1,), sector_repeats=(1,), wave_kinds=(3,))
+    >>> narrow.names
+    ('spacing',)
+    >>> [f.focal_length_mm for f in narrow.decode([1.0]).foci[::3]]  # the widest spacing, 0.8 mm
+    [49.2, 50.0, 50.8]
     """
 
     focal_center_mm: float = 50.0

@@ -74,6 +74,29 @@ def cross_sections_figure(panels, pitch_um: float):
     Returns
     -------
     matplotlib.figure.Figure
+
+    Examples
+    --------
+    The Fresnel lens against the tri-focal one over the paper's depths: the tri-focal PSF varies
+    less with depth.
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> depths, sensor = [1.5, 3.0, 9.0], (50.75, 51.25)
+    >>> panels = []
+    >>> for name in ("fresnel", "tri-focal"):
+    ...     t = fs.psf_table(name, depths, sensor, channels="mono", accuracy="fast", window_px=16, cache=False)
+    ...     panels.append((name, t.depth_m, t.psf[0]))
+    >>> fig = fs.plots.psf_cross_sections(panels, pitch_um=6.45)
+    >>> [ax.get_title().splitlines() for ax in fig.axes]
+    [['fresnel', 'depth variation 0.399'], ['tri-focal', 'depth variation 0.315']]
+    >>> len(fig.axes[0].lines)  # a centre row per depth
+    3
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fig.savefig(Path(tmp) / "cross-sections.png")
+    ...     (Path(tmp) / "cross-sections.png").stat().st_size > 0
+    True
     """
     from ..figures import subplots
 

@@ -73,9 +73,9 @@ class PSFTable:
     Parameters
     ----------
     psf : ndarray
-        ``(C, D, h, w)``: channel, depth, y, x; each entry's pixels the share of the light entering
-        the aperture that reaches them (the sum is 1 - energy outside the window). Centre pixel at
-        index ``w // 2``.
+        ``(C, D, h, w)``: channel, depth, y, x; each entry normalized to sum 1 over its window (the
+        light the window holds is ``1 - energy("energy_outside")`` of what enters the aperture:
+        ``psf * (1 - energy_outside)`` is the absolute kernel). Centre pixel at index ``w // 2``.
     depth_m : ndarray
         ``(D,)`` object distances, m (inf allowed).
     channels : str
@@ -88,6 +88,27 @@ class PSFTable:
     -----
     ``entry(depth_m)`` gives the ``(C, h, w)`` PSFs at the nearest tabulated depth (in dioptres),
     each normalized to sum 1, or the depth average with no depth: what :func:`deconvolve` takes.
+
+    Examples
+    --------
+    A table of Gaussian PSFs (a measured table, say) for two channels and three depths; depths are
+    matched in dioptres, so 12 m (1/12 dioptre) is nearer to infinity (0) than to 4 m (1/4):
+
+    >>> import focalsweep as fs
+    >>> y, x = np.mgrid[-4:5, -4:5]
+    >>> blobs = np.stack([np.exp(-(x**2 + y**2) / (2 * s**2)) for s in (1.0, 1.5, 2.0)])  # (D, h, w)
+    >>> table = fs.PSFTable(np.stack([blobs, blobs]), [2.0, 4.0, np.inf], "rg", {"pitch_um": 6.45})
+    >>> table.psf.shape, table.channels
+    ((2, 3, 9, 9), 'rg')
+    >>> float(table.depth_m[table.nearest(12.0)])
+    inf
+    >>> psf = table.entry(3.0)  # (C, h, w), each channel summing to 1
+    >>> psf.shape, np.allclose(psf.sum(axis=(1, 2)), 1.0)
+    ((2, 9, 9), True)
+    >>> fs.PSFTable(np.stack([blobs, blobs]), [2.0, 4.0, np.inf], "rgb")
+    Traceback (most recent call last):
+        ...
+    focalsweep.errors.ConfigError: table channels 'rgb' do not describe 2 channel(s): ...
     """
 
     psf: np.ndarray  # (C, D, h, w)
@@ -214,6 +235,23 @@ def write_table(path: str | Path, table: PSFTable) -> None:
     Returns
     -------
     None
+
+    Examples
+    --------
+    A table written and read back (the file stores the PSFs as float32):
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> table = fs.PSFTable(np.random.default_rng(0).random((3, 2, 8, 8)), [2.0, np.inf], "rgb",
+    ...                     {"pitch_um": 6.45, "optic": "example"})
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fs.write_table(Path(tmp) / "psf.h5", table)
+    ...     back = fs.read_table(Path(tmp) / "psf.h5")
+    >>> np.allclose(back.psf, table.psf), back.depth_m.tolist(), back.channels
+    (True, [2.0, inf], 'rgb')
+    >>> back.attrs["optic"], back.attrs["pitch_um"], back.attrs["format_version"]
+    ('example', 6.45, 2)
     """
     import time
 
@@ -279,6 +317,27 @@ def read_table(path: str | Path) -> PSFTable:
     PSFTable
         Its attributes decoded (lists and dicts, not JSON text). A table whose content no longer
         matches its recorded hash (edited by another tool) is read with a warning.
+
+    Examples
+    --------
+    A table computed, written and read back: its provenance comes back as Python values.
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> table = fs.psf_table("tri-focal", [2.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px=16,
+    ...                      cache=False)
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fs.write_table(Path(tmp) / "tri.h5", table)
+    ...     back = fs.read_table(Path(tmp) / "tri.h5")
+    >>> back.psf.shape, back.channels, back.attrs["sensor_range_mm"]
+    ((1, 1, 16, 16), 'g', [50.75, 51.25])
+    >>> np.allclose(back.psf, table.psf, atol=1e-7), len(back.attrs["content_sha256"])
+    (True, 64)
+    >>> fs.read_table(Path(tmp) / "tri.h5")  # the folder is gone with its table
+    Traceback (most recent call last):
+        ...
+    focalsweep.errors.ConfigError: PSF table ... does not exist; make one with `focalsweep psf` or `focalsweep capture psf`.
     """
     import h5py
 

@@ -118,6 +118,25 @@ class Scene:
         ``start_mm``, ``end_mm`` (sensor distances behind the lens), ``samples``, ``tilt_shift_px``.
     base_dir : str
         Folder that relative paths are taken from (the TOML's).
+
+    Examples
+    --------
+    A raw 12-bit Bayer capture of a scene at 3 m; the plan lists the stages it calls for:
+
+    >>> import focalsweep as fs
+    >>> from focalsweep.scene.scene import SensorSpec, make_plan
+    >>> scene = fs.Scene(depth_m=3.0, sensor=SensorSpec(cfa="RGGB", bit_depth=12, black_level=64))
+    >>> scene.lens, scene.accuracy, scene.sweep.start_mm, scene.sweep.end_mm
+    ('tri-focal', 'fast', 50.75, 51.25)
+    >>> [name for name, _ in make_plan(scene).stages]
+    ['load', 'depths', 'PSFs', 'blur', 'saturation', 'mosaic', 'quantize', 'write']
+
+    A scene places its image at exactly one kind of depth:
+
+    >>> fs.Scene()
+    Traceback (most recent call last):
+        ...
+    focalsweep.errors.ConfigError: a scene needs exactly one of depth_m, depth_map or [[layers]].
     """
 
     image: str = "skimage:astronaut"
@@ -242,6 +261,31 @@ def load_scene(path: str | Path) -> Scene:
     Returns
     -------
     Scene
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> toml = '''
+    ... image = "skimage:camera"
+    ... rows = 64
+    ... channels = "mono"
+    ... depth_m = 2.0
+    ... [noise]
+    ... kind = "gaussian"
+    ... sigma = 0.005
+    ... '''
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     path = Path(tmp) / "scene.toml"
+    ...     _ = path.write_text(toml)
+    ...     scene = fs.load_scene(path)
+    ...     scene.base_dir == tmp  # relative image paths are taken from the TOML's folder
+    True
+    >>> scene.image, scene.rows, scene.channels, scene.depth_m, scene.noise.kind, scene.noise.sigma
+    ('skimage:camera', 64, 'mono', 2.0, 'gaussian', 0.005)
+    >>> scene.lens  # keys the file leaves out keep their defaults
+    'tri-focal'
     """
     path = Path(path)
     try:

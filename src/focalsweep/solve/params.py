@@ -45,6 +45,22 @@ class SolverParams:
         Unknown-boundary slack penalty; default alpha / 30.
     taper, clip : bool
         Taper the mirror padding; clip the result to [0, 1].
+
+    Examples
+    --------
+    The splitting weights default to a thirtieth of the data weights; ``resolved()`` fills them:
+
+    >>> import focalsweep as fs
+    >>> p = fs.SolverParams(mu=4000.0, iterations_cross=0).resolved()
+    >>> p.rho_tv, p.alpha, p.rho
+    (133.33333333333334, 4000.0, 133.33333333333334)
+    >>> fs.SolverParams(boundary="periodic").resolved()
+    Traceback (most recent call last):
+        ...
+    focalsweep.errors.ConfigError: boundary must be 'unknown' or 'mirror', got 'periodic'.
+
+    The same settings as keywords of :func:`deconvolve` (``deconvolve(image, psf, params=p)``, or
+    ``deconvolve(image, psf, mu=4000.0, iterations_cross=0)``).
     """
 
     mu: float = 8000.0  # Eq. 4 data weight
