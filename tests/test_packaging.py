@@ -194,6 +194,7 @@ def test_every_imported_package_is_declared():
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
 
 
+@pytest.mark.slow
 def test_types_check():
     """mypy over src/ (settings in pyproject.toml: [tool.mypy])."""
     import shutil
@@ -203,3 +204,31 @@ def test_types_check():
         pytest.skip("mypy is not installed (pip install -e '.[test]' installs it)")
     r = subprocess.run([mypy, "--no-incremental"], cwd=REPO, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_docs_build_without_warnings(tmp_path):
+    """The documentation site (mkdocs.yml, docs/, the API pages from the numpydoc docstrings)
+    builds with warnings as errors: a broken link, anchor or docstring section fails here."""
+    import shutil
+
+    mkdocs = shutil.which("mkdocs", path=str(Path(sys.executable).parent)) or shutil.which("mkdocs")
+    if mkdocs is None:
+        pytest.skip("mkdocs is not installed (pip install -e '.[test]' installs it)")
+    r = subprocess.run([mkdocs, "build", "--strict", "--quiet", "-d", str(tmp_path / "site")], cwd=REPO,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (tmp_path / "site" / "api" / "index.html").is_file()
+
+
+def test_readme_is_a_front_door():
+    """README.md: at most 150 lines, the two set-up commands verbatim, its picture present, and no
+    dated timings on its first screen (measurements live in docs/ and bench/results)."""
+    text = (REPO / "README.md").read_text()
+    lines = text.splitlines()
+    assert len(lines) <= 150, len(lines)
+    assert "python3 -m venv .venv && .venv/bin/pip install -q -e . && .venv/bin/focalsweep demo" in text
+    assert "python3 -m venv .venv && .venv/bin/pip install -q -e '.[test]' && .venv/bin/python -m pytest" in text
+    for img in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text):
+        assert (REPO / img).is_file(), img
+    first = "\n".join(lines[:40])
+    assert not re.search(r"\b20\d\d-\d\d-\d\d\b|\b\d+(\.\d+)? ?(s|ms|min)\b", first), first
