@@ -24,6 +24,20 @@ for var in ("FOCALSWEEP_FFT", "FOCALSWEEP_PRECISION", "FOCALSWEEP_KERNEL_DIR"):
     os.environ.pop(var, None)
 
 
+# Optional pieces a test needs (aravis, vkfft, ...) skip the test where they are missing, as they
+# would on a newcomer's machine; FOCALSWEEP_REQUIRE=aravis,vkfft (set by .ci/run's extras pass,
+# which installs them) makes a missing one a failure instead of a skip.
+REQUIRED = {x.strip().lower() for x in os.environ.get("FOCALSWEEP_REQUIRE", "").split(",") if x.strip()}
+
+
+def require_or_skip(what: str, why: str):
+    """Skip the calling test because the optional *what* is missing (``why`` says how to install
+    it), or fail where FOCALSWEEP_REQUIRE names it."""
+    if what.lower() in REQUIRED:
+        pytest.fail(f"{what} is required here (FOCALSWEEP_REQUIRE) but missing: {why}", pytrace=False)
+    pytest.skip(why)
+
+
 def pytest_addoption(parser):
     parser.addoption("--devices", default="default",
                      help="OpenCL devices the `device` fixtures run on: default (FOCALSWEEP_DEVICE, else the default "

@@ -223,6 +223,7 @@ def test_cli_scheduler_local_and_bad_scheduler(tmp_path, batch, device):
     assert not (tmp_path / "o2").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["radial", "2d"])
 def test_psf_table_on_the_cluster_equals_one_process(cluster, method):
     """The shared batch's wavelengths as groups on two workers, summed in group order: the same

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 import textwrap
 
 import numpy as np
 import pytest
-from conftest import assert_sweep_ran, sweep_until_valid
+from conftest import assert_sweep_ran, require_or_skip, sweep_until_valid
 
 from focalsweep.capture.camera import CameraError, FileCamera, cfa_of_pixel_format, read_frame_file
 from focalsweep.capture.runner import SweepAborted, SweepSettings, analyse_window, run_sweep
@@ -273,11 +272,10 @@ def _aravis_or_skip():
     try:
         return list_aravis()
     except CameraError as exc:
-        if os.environ.get("CI"):
-            raise  # .ci/run installs Aravis: it must be there
-        pytest.skip(str(exc))
+        require_or_skip("aravis", str(exc))  # .ci/run's extras pass installs Aravis: required there
 
 
+@pytest.mark.hardware
 def test_sweep_with_the_aravis_fake_camera(tmp_path, stage_rig):
     from focalsweep.capture.camera import AravisCamera
 
@@ -336,6 +334,7 @@ def test_a_slow_poll_does_not_make_a_uniform_sweep_look_uneven():
 
 
 # -- PSF calibration ------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_capture_psf_makes_a_table_that_reconstruct_accepts(tmp_path):
     from typer.testing import CliRunner
 

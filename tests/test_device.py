@@ -236,6 +236,7 @@ def test_vendors_folder_lists_this_environments_runtimes(tmp_path, monkeypatch):
     assert not (tmp_path / "cache2").exists()
 
 
+@pytest.mark.oclgrind_memory
 def test_oclgrind_false_positive_on_a_vector_of_scalars():
     """Why conftest.OCLGRIND_FALSE_POSITIVES exists: with its uninitialized-value check on,
     Oclgrind reports every store of (float2)(a[i], 0) as uninitialized although a was uploaded
@@ -268,6 +269,7 @@ for name in ("two", "vec"):
     assert "Uninitialized" not in two and vec.count("Uninitialized value written") == 4
 
 
+@pytest.mark.oclgrind_memory
 def test_oclgrind_keeps_a_released_buffers_shadow():
     """Why conftest keeps every buffer alive under Oclgrind's uninitialized-value check: the plugin
     keeps a released buffer's shadow memory (it has no release handler) and Oclgrind gives the

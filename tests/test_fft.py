@@ -5,10 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pyopencl.array as cla
 import pytest
+from conftest import require_or_skip
 
 from focalsweep import fft
 from focalsweep.errors import FFTError
 from focalsweep.typed_kernels import KernelFile
+
+pytestmark = [pytest.mark.device_matrix, pytest.mark.oclgrind_memory]
 
 SHAPES = [(16, 16), (2, 33, 47), (1, 31, 50), (3, 64, 96), (128, 81)]
 
@@ -31,7 +34,7 @@ def _rel(a, b):
 def backend(request, device):
     why = fft.available_backends(device)[request.param]
     if why:
-        pytest.skip(why)
+        require_or_skip(request.param, why)
     return fft.get_backend(device, request.param)
 
 
@@ -87,6 +90,7 @@ def test_parseval(backend, device):
     assert np.sum(np.abs(X) ** 2) / x.size == pytest.approx(np.sum(np.abs(x.astype(np.complex128)) ** 2), rel=1e-5)
 
 
+@pytest.mark.slow
 def test_float64_backends(device64):
     rng = np.random.default_rng(4)
     x = rng.standard_normal((2, 40, 60)) + 1j * rng.standard_normal((2, 40, 60))

@@ -218,6 +218,7 @@ def test_a_dask_cluster_gives_the_serial_result(tmp_path):
     assert [h["score"] for h in dist.history] == pytest.approx([h["score"] for h in serial.history], abs=1e-9)
 
 
+@pytest.mark.slow
 def test_the_best_candidates_are_re_ranked_by_simulated_captures(tmp_path, monkeypatch):
     from focalsweep.optimize import verify as verify_mod
 
@@ -276,6 +277,7 @@ def test_reference_channel_follows_the_design_wavelengths():
     assert reference_for(tri_focal()) == "g" and reference_for(novem_focal()) == "all"
 
 
+@pytest.mark.slow
 def test_the_command_writes_a_design_every_command_loads(tmp_path, cli):
     out = tmp_path / "opt"
     r = CliRunner().invoke(app, ["optimize", "--channels", "mono", "--budget", "4", "--no-evaluate", "--verify-k", "0",
@@ -303,6 +305,7 @@ def test_the_command_refuses_bad_input_before_any_work(tmp_path, cli):
     assert not (tmp_path / "o" / "evaluations.jsonl").exists()
 
 
+@pytest.mark.slow
 def test_the_protocol_scores_lenses_on_the_same_captures(device):
     """The Table 1 protocol as a function: seeded noise (the same captures every run), one score per
     image and depth, and less noise scores higher."""

@@ -3,11 +3,9 @@ simulated camera sends every format's bytes, the Aravis fake camera every format
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
-from conftest import assert_sweep_ran
+from conftest import assert_sweep_ran, require_or_skip
 
 from focalsweep.capture.camera import CameraError
 from focalsweep.capture.pfnc import decode, encode, pixel_format
@@ -89,11 +87,10 @@ def _fake_camera_or_skip():
     try:
         return list_aravis()
     except CameraError as exc:
-        if os.environ.get("CI"):
-            raise
-        pytest.skip(str(exc))
+        require_or_skip("aravis", str(exc))  # .ci/run's extras pass installs Aravis: required there
 
 
+@pytest.mark.hardware
 def test_the_aravis_fake_camera_in_every_format_it_offers():
     from focalsweep.capture.camera import AravisCamera
 

@@ -24,6 +24,8 @@ from focalsweep.psf.sampling import check_sampling
 from focalsweep.psf.settings import PSFSettings
 from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
 
+pytestmark = [pytest.mark.device_matrix]
+
 MONO = ChannelSpectrum("g", (550.0,), (1.0,))
 LAM = 550e-6
 F_NUM = 50.0 / 8.0
@@ -58,6 +60,7 @@ def airy_outside_square(pitch_um, window, lam=LAM, d=50.0, a=4.0):
     return 1 - pixel_integrate_radial(rho, inten, window, pitch_um, 12).sum()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["radial", "2d"])
 def test_in_focus_ideal_lens_is_airy(method, device):
     """Fine pixels (lambda F# / 8): every pixel against the closed form integrated over it."""
@@ -72,6 +75,7 @@ def test_in_focus_ideal_lens_is_airy(method, device):
     assert abs(e.energy_outside - airy_outside_square(pitch, 129)) < 1e-3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["radial", "2d"])
 def test_pixel_integrated_airy_at_the_default_preset(method, device):
     """The issue's case: an in-focus f/6.25 lens at 550 nm on 6.45 um pixels, default preset. The
@@ -160,6 +164,7 @@ def test_quantized_kinoform_efficiency(lam):
         assert np.sinc(p / L) ** 2 == pytest.approx(0.9496, abs=1e-4)
 
 
+@pytest.mark.slow
 def test_radial_path_matches_2d_path(device):
     optic = DOEOptic(tri_focal())
     kw = dict(pitch_um=6.45, window_px=32)
@@ -171,6 +176,7 @@ def test_radial_path_matches_2d_path(device):
     assert abs(rad.energy_outside - two.energy_outside) < 0.01
 
 
+@pytest.mark.slow
 def test_float32_matches_float64_2d(device, device64):
     optic = DOEOptic(tri_focal())
     st = PSFSettings(method="2d", pupil_n=256, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=2)
@@ -238,6 +244,7 @@ def test_gridded_matrix_dft_matches_the_direct_one(device, optic, share, window)
     assert rel < 1e-5, rel
 
 
+@pytest.mark.oclgrind
 @pytest.mark.parametrize("vec", [1, 4])
 def test_spread_kernels(device, vec):
     """The two gridding passes against numpy float64, A[m, tau] = W[m, tau] c[s_m + tau]:
@@ -317,6 +324,7 @@ def test_sweep_nodes_quadrature():
 
 
 # -- kernels against numpy float64 (the shared path) -------------------------------------------
+@pytest.mark.oclgrind
 def test_chirp_factors_kernel(device):
     N, MF = 7, 5
     rng = np.random.default_rng(3)
@@ -330,6 +338,7 @@ def test_chirp_factors_kernel(device):
     np.testing.assert_allclose(ByT.get(), (c[:, None] * D).T, atol=1e-5)
 
 
+@pytest.mark.oclgrind
 def test_chirp_pad_kernel(device):
     """P = t c[i] c[j] on the N x N block, zero elsewhere of NF x NF (the old contents overwritten)."""
     N, NF = 5, 8
@@ -389,6 +398,7 @@ def _accumulate(device, F, M, OS, Fn, pad, s, wrap, C=1, D=1, k=0, w=(1.0,), wof
     return out.get(), u, om
 
 
+@pytest.mark.oclgrind
 def test_accumulate_scaled_wrap_kernel(device):
     """WRAP = 1: F is a whole periodic FFT with x = 0 at index 0 (s = FFT samples per pixel);
     negative positions wrap around; each pixel sums its Gauss-Legendre reads times the weights."""
@@ -402,6 +412,7 @@ def test_accumulate_scaled_wrap_kernel(device):
     np.testing.assert_allclose(got[0, 0], 2.0 * ref, rtol=2e-5)
 
 
+@pytest.mark.oclgrind
 def test_accumulate_scaled_kernel(device):
     """WRAP = 0: the field at the Gauss-Legendre nodes of the padded window; a read at s = 1 is the
     rule itself (the nodes' own samples), a magnified read interpolates between neighbouring nodes
@@ -428,6 +439,7 @@ def test_accumulate_scaled_kernel(device):
 
 
 # -- kernels against numpy float64 -----------------------------------------------------------
+@pytest.mark.oclgrind
 def test_pupil_average_kernel(device):
     N, S, R = 6, 3, 1.0
     ns = N * S
@@ -457,6 +469,7 @@ def _numpy_pupil(optic, lam_nm, d_mm, N, S):
 @pytest.mark.parametrize("optic", [IdealLens(50.0, 8.0), DOEOptic(tri_focal()), DOEOptic(novem_focal()),
                                    DOEOptic(novem_focal(sector_twist_deg=45.0, levels=8, phase_order=1))],
                          ids=["ideal", "tri-focal", "novem-focal", "novem-twist45-8levels"])
+@pytest.mark.oclgrind
 @pytest.mark.parametrize("N,S", [(64, 3), (128, 4), (256, 1), (60, 2)])  # 60: pupil_ideal one sample per work-item
 def test_pupil_synth_kernel(device, optic, N, S):
     """The device synthesis of the built-in optics (every level, ring and sector edge decided on
@@ -505,6 +518,7 @@ def test_pupils_of_a_registered_scheme_come_from_host_phases(device):
     np.testing.assert_allclose(got, _numpy_pupil(DOEOptic(design), 550.0, 51.0, 64, 2), atol=2e-5)
 
 
+@pytest.mark.oclgrind
 @pytest.mark.parametrize("shape", [(5, 7, 3), (33, 17, 40), (16, 16, 16)])
 @pytest.mark.parametrize("cap", [None, "256", "128", "64"])
 def test_cgemm_kernel(device, shape, cap, monkeypatch):
@@ -595,6 +609,7 @@ def _swept(optic, spectrum, depths, settings, device, window):
 
 @pytest.mark.parametrize("lens, method, window, ch", [("tri-focal", "radial", 96, "g"), ("tri-focal", "radial", 96, "b"),
                                                       ("novem-focal", "2d", 32, "g")])
+@pytest.mark.slow
 def test_folded_spectrum_matches_a_dense_line_spectrum(device, lens, method, window, ch):
     """Folding each bin's fine spectrum into the psi grid (a diffractive lens's wavelength is a
     defocus) against a brute-force spectrum of 61 lines 0.5 nm apart, each propagated: 3 folded
@@ -629,6 +644,7 @@ def test_equivalent_psi_is_the_same_pupil_phase():
     assert phase(ideal.equivalent_psi(psi, lam, lam_i), 1 / f, lam_i) == pytest.approx(phase(psi, 1 / f, lam))
 
 
+@pytest.mark.oclgrind
 @pytest.mark.parametrize("lens", ["novem-focal", "tri-focal"])
 def test_2d_engine_matches_the_numpy_float64_model(device, lens):
     """One static (lambda, u, d) entry of the 2D path against psf/reference.py's plain numpy

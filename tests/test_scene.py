@@ -309,6 +309,7 @@ def test_coarse_halo_blur_conserves_light_and_matches_the_fine_blur():
     assert np.abs(a - b).max() < 0.01 * (b.max() - b.min())
 
 
+@pytest.mark.slow
 def test_tri_focal_halo_carries_the_light_to_the_sensor_diagonal(device):
     """The tri-focal lens's red and blue light (designed at 550 nm only) spreads far beyond any
     kernel a solver takes: its 96 px core misses more than 60 % of it. The render kernel (core

@@ -15,6 +15,8 @@ from focalsweep.device import max_work_group
 from focalsweep.solve import deconvolve
 from focalsweep.workloads import solve_workload
 
+pytestmark = [pytest.mark.device_matrix]
+
 KW = dict(channel_axis=-1, iterations_tv=3, iterations_cross=3)
 
 
@@ -105,6 +107,7 @@ def test_small_grids_and_simulators_are_not_timed(fresh_cache):
     assert tuning.local_extents(96, 64) == [8, 16, 32]  # whole groups only, within the limit
 
 
+@pytest.mark.slow
 def test_tune_kernels_sweeps_the_solver_and_the_pupil(device, fresh_cache):
     from focalsweep.workloads import tune_kernels
 
