@@ -651,7 +651,10 @@ def test_2d_engine_matches_the_numpy_float64_model(device, lens):
     float64 model (exact spheres inside the sub-sample average, matrix DFT, bins). At u = inf the
     models are the same (float32 against float64). For a finite u the engine applies the object-side
     defocus as a chirp at the pupil samples, after the sub-sample average: measured 1.5e-2 / 5e-3
-    (novem / tri) at N = 128 and 7.6e-4 / 3.5e-4 at N = 512, falling as about 1/N^2."""
+    (novem / tri) at N = 128 and 7.6e-4 / 3.5e-4 at N = 512, falling as about 1/N^2. On a
+    simulator (Oclgrind: the kernels' memory and race checks) both entries run at N = 128 only;
+    the N = 512 convergence is the physics, checked on every real device (1 min 50 s a lens under
+    Oclgrind's every check)."""
     from focalsweep.psf.optic import resolve_optic
     from focalsweep.psf.reference import numpy_psf
 
@@ -664,7 +667,11 @@ def test_2d_engine_matches_the_numpy_float64_model(device, lens):
         return np.linalg.norm(e.psf - ref) / np.linalg.norm(ref)
 
     assert rel(128, math.inf) < 1e-5
-    coarse, fine = rel(128, 2000.0), rel(512, 2000.0)
+    coarse = rel(128, 2000.0)
+    assert coarse < 3e-2, coarse
+    if device.info.is_simulator:
+        return
+    fine = rel(512, 2000.0)
     assert fine < 1e-3 and fine < coarse / 8, (coarse, fine)
 
 

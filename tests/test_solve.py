@@ -269,7 +269,7 @@ def _numpy_solve(img, psf, iterations):
     return np.clip(solve(pp, SolverParams().resolved(), reference="none", iterations=(iterations, 0))[0], 0, 1)
 
 
-def _agree(out, img, psf, iterations, info):
+def _agree(out, img, psf, iterations):
     ref = _numpy_solve(img, psf, iterations)
     assert np.abs(out - ref).max() < 2e-3, np.abs(out - ref).max()
 
@@ -277,27 +277,24 @@ def _agree(out, img, psf, iterations, info):
 @pytest.mark.parametrize("shape", [(1, 57), (57, 1), (1, 1), (31, 47), (30, 47)])
 def test_odd_thin_and_prime_shapes(device, shape):
     img = RNG.random(shape)
-    info: dict = {}
-    out = deconvolve(img, disk(2), device=device, iterations_tv=10, info=info)
+    out = deconvolve(img, disk(2), device=device, iterations_tv=10)
     assert out.shape == shape
-    _agree(out, img, disk(2), 10, info)
+    _agree(out, img, disk(2), 10)
 
 
 @pytest.mark.slow
 def test_prime_sized_large_image(device):
     img = RNG.random((1031, 1297)).astype(np.float32)
-    info: dict = {}
-    out = deconvolve(img, disk(2), device=device, iterations_tv=3, info=info)
+    out = deconvolve(img, disk(2), device=device, iterations_tv=3)
     assert out.shape == (1031, 1297) and out.dtype == np.float32
-    _agree(out, img, disk(2), 3, info)
+    _agree(out, img, disk(2), 3)
 
 
 def test_psf_larger_than_image(device):
     img = RNG.random((9, 11))
-    info: dict = {}
-    out = deconvolve(img, disk(12), device=device, iterations_tv=10, info=info)
+    out = deconvolve(img, disk(12), device=device, iterations_tv=10)
     assert out.shape == img.shape
-    _agree(out, img, disk(12), 10, info)
+    _agree(out, img, disk(12), 10)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
@@ -409,7 +406,7 @@ def test_device_resident_paths_give_the_host_paths_results(device, monkeypatch):
     assert np.linalg.norm(p1 - p0) / np.linalg.norm(p0) < 1e-4
 
 
-@pytest.mark.oclgrind_memory
+@pytest.mark.fft_backends
 def test_every_fft_backend_solves_the_same_problem(device):
     """The padded grid is fixed by the image and the PSF, not by the FFT backend: reikna (whose
     fast sizes are powers of two) once solved a 40 x 48 image on a 64 x 64 grid where the host FFT

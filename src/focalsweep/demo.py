@@ -156,11 +156,12 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int | None =
     captures = {}
     for d, _ in lenses:
         t = tables[d.name]
+        lens_hash = DOEOptic(d).content_hash
         for name, depth, img in images:
             k = depths.index(depth)
             cap = captures[(d.name, name)] = flat_fielded_capture(img, render_kernels(t, wide[d.name], k), SIGMA, rng)
             meta = {"kind": "capture", "simulated": True, "scene": f"skimage:{name}", "rows": rows, "lens": d.name,
-                    "lens_hash": DOEOptic(d).content_hash, "depth_m": depth, "channels": "rgb", "sensor": SENSOR,
+                    "lens_hash": lens_hash, "depth_m": depth, "channels": "rgb", "sensor": SENSOR,
                     "pixel_pitch_um": PITCH_UM, "sensor_range_mm": list(plan.sensor_range_mm),
                     "noise": {"kind": "gaussian", "sigma": SIGMA}, "render": render_description()}
             write_image(_capture_path(out, d.name, name, depth), cap, meta)
