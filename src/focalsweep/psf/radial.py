@@ -23,7 +23,7 @@ import math
 import numpy as np
 import scipy.special as sps
 
-from ..threads import cpu_workers, in_blocks
+from ..threads import cpu_workers, in_blocks, pool
 
 
 class RadialGrid:
@@ -156,20 +156,35 @@ def pixel_integrate_radial(rho_mm: np.ndarray, intensity: np.ndarray, window_px:
     uw = np.tile(gw, m) / (2 * m)
     spline = CubicSpline(rho_mm, intensity, extrapolate=False)
     e = np.empty(len(a))
-    step = max(1, 4_000_000 // (8 * m * int(nodes)))  # pixels per slice: bounded memory for a wide halo
-    for s0 in range(0, len(a), step):
-        sl = slice(s0, s0 + step)
+
+    def pixels(sl: slice) -> None:
         lo, hi = kinks[sl, :-1, None], kinks[sl, 1:, None]  # (pixels, pieces, 1)
         rho = lo + (hi - lo) * u
         w = (hi - lo) * uw
         vals = np.nan_to_num(spline(rho), nan=0.0)  # nan beyond the profile: no light there
         ang = _arc_in_rect(x0[sl, None, None], x1[sl, None, None], y0[sl, None, None], y1[sl, None, None], rho)
         e[sl] = (w * vals * rho * ang).sum(axis=(1, 2))
+
+    _in_slices(pixels, len(a), max(1, 4_000_000 // (8 * m * int(nodes))))  # bounded memory for a wide halo
     octant = np.zeros((amax + 1, amax + 1))
     octant[a, b] = e
     octant[b, a] = e
     offs = np.abs(np.arange(window_px) - c)
     return octant[np.ix_(offs, offs)]  # energy per pixel
+
+
+def _in_slices(fn, n: int, step: int) -> None:
+    """fn(slice) over [0, n) in slices of *step* pixels, one slice per core at a time (numpy's
+    element-wise steps and the spline's evaluation run on one core each; memory stays bounded)."""
+    slices = [slice(s0, s0 + step) for s0 in range(0, n, step)]
+    workers = min(cpu_workers(), len(slices))
+    if workers <= 1:
+        for sl in slices:
+            fn(sl)
+        return
+    ex = pool("radial-pixels", workers)
+    for f in [ex.submit(fn, sl) for sl in slices]:
+        f.result()
 
 
 def _octant_pixels(window_px: int, pitch_um: float):
@@ -200,15 +215,16 @@ def pixel_integrate_rings(rho_mm: np.ndarray, intensity: np.ndarray, window_px: 
     m = max(1, int(math.ceil(float(np.diff(kinks, axis=1).max()) * rings_per_pixel / (pitch_um * 1e-3))))
     t = 0.5 * (1 - np.cos(np.pi * np.arange(m + 1) / m))  # rings crowd at the kinks, where the angle goes as a square root
     e = np.empty(len(a))
-    step = max(1, 4_000_000 // (8 * m))
-    for s0 in range(0, len(a), step):
-        sl = slice(s0, s0 + step)
+
+    def pixels(sl: slice) -> None:
         lo, hi = kinks[sl, :-1, None], kinks[sl, 1:, None]
         edges = lo + (hi - lo) * t  # (pixels, pieces, m + 1)
         dE = np.diff(E(np.minimum(edges, r_end)), axis=-1)
         mid = 0.5 * (edges[..., 1:] + edges[..., :-1])
         ang = _arc_in_rect(x0[sl, None, None], x1[sl, None, None], y0[sl, None, None], y1[sl, None, None], mid)
         e[sl] = (dE * ang).sum(axis=(1, 2)) / (2 * np.pi)
+
+    _in_slices(pixels, len(a), max(1, 4_000_000 // (8 * m)))
     octant = np.zeros((amax + 1, amax + 1))
     octant[a, b] = e
     octant[b, a] = e
