@@ -12,7 +12,7 @@ f/6.25; f/12 collects (6.25/12)^2 of the light, so its shot-noise-limited sigma 
 larger. The conventional captures are scored as captured (no deconvolution), as in Fig. 8.
 
 Honest simulation (as the demo): every capture is rendered with the light that reaches the
-sensor (demo.render_tables: the 96 px core in a halo (coarse, out to the sensor's diagonal, for
+sensor (scene.kernels.render_tables: the 96 px core in a halo (coarse, out to the sensor's diagonal, for
 radial lenses; a 256 px window for 2D ones); what lands beyond or reaches no window is
 missing), noise added, a flat-field gain applied; the reconstructions use the 96 px core.
 ``--windowed-render`` renders with the normalized 96 px kernel instead (the old setting).
@@ -29,7 +29,6 @@ import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX, render_description, render_tables
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import image_distance_mm, plan_sweep
@@ -38,7 +37,7 @@ from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic, IdealLens
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.scene.kernels import render_kernels
+from focalsweep.scene.kernels import PITCH_UM, SIGMA, WINDOW_PX, render_description, render_kernels, render_tables
 from focalsweep.scene.render import add_gaussian_noise, blur, flat_fielded_capture
 from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve

@@ -20,7 +20,7 @@ BASE = dict(image="skimage:astronaut", rows=48, lens="tri-focal", accuracy="fast
 def test_constant_depth_mono_needs_one_entry_per_channel(tmp_path, monkeypatch):
     for channels, n in (("mono", 1), ("rgb", 3)):
         monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / channels))  # its own cache: nothing cached
-        sc = Scene(**BASE, channels=channels, depth_m=2.7)
+        sc = Scene(**BASE, channels=channels, depth_m=2.7, halo="none")
         sim = Simulator(sc)
         img, meta = sim.run()
         assert len(sim.plan.psf_entries) == n
@@ -33,7 +33,7 @@ def test_no_noise_draws_no_random_numbers(monkeypatch):
         raise AssertionError("a random generator was created for a noiseless scene")
 
     monkeypatch.setattr(np.random, "default_rng", boom)
-    sim = Simulator(Scene(**BASE, depth_m=3.1))
+    sim = Simulator(Scene(**BASE, depth_m=3.1, halo="none"))
     img, _ = sim.run()
     assert sim.random_draws == 0 and not sim.plan.noise
     assert all(name != "noise" for name, _ in sim.plan.stages)
@@ -50,7 +50,7 @@ def test_depths_already_in_the_table_trigger_no_propagation(monkeypatch):
         raise AssertionError("propagated although the table has the entry")
 
     monkeypatch.setattr(psf_engine.PSFEngine, "entry", boom)
-    sim = Simulator(Scene(**BASE, depth_m=4.2), table=table)
+    sim = Simulator(Scene(**BASE, depth_m=4.2, halo="none"), table=table)
     img, _ = sim.run()
     assert sim.propagated == 0
     assert "0 to propagate, 3 already available" in sim.plan.explain()
@@ -71,7 +71,7 @@ def test_layers_occlude(tmp_path):
     np.save(tmp_path / "near.npy", near)
     np.save(tmp_path / "far.npy", far)
     np.save(tmp_path / "alpha.npy", alpha)
-    sc = Scene(image="near.npy", lens="ideal", accuracy="fast", window_px=32, base_dir=str(tmp_path),
+    sc = Scene(image="near.npy", lens="ideal", accuracy="fast", window_px=32, halo="none", base_dir=str(tmp_path),
                layers=(Layer("far.npy", None, 9.0), Layer("near.npy", "alpha.npy", 1.5)))
     sim = Simulator(sc)
     img, _ = sim.run()
@@ -91,9 +91,10 @@ def test_depth_map_is_binned(tmp_path):
 
 
 def test_poisson_noise_statistics():
-    sc = Scene(**{**BASE, "lens": "ideal"}, depth_m=3.0, noise=Noise("poisson", full_well_e=1000.0, read_noise_e=0.0, seed=3))
+    raw = {**BASE, "lens": "ideal", "flat_field": False}  # the light as it falls: counts of electrons
+    sc = Scene(**raw, depth_m=3.0, noise=Noise("poisson", full_well_e=1000.0, read_noise_e=0.0, seed=3))
     a, _ = Simulator(sc).run()
-    b, _ = Simulator(Scene(**{**BASE, "lens": "ideal"}, depth_m=3.0)).run()
+    b, _ = Simulator(Scene(**raw, depth_m=3.0)).run()
     diff = a - b
     assert abs(diff.mean()) < 2e-3
     # shot noise: variance = signal / full well
@@ -204,7 +205,7 @@ def test_a_capture_is_as_bright_as_the_table_says():
     psf = np.zeros((3, 1, 16, 16))
     psf[:, :, 8, 8] = 1.0
     table = PSFTable(psf, np.array([4.2]), "rgb", {"energy_outside": [[0.25]] * 3, "energy_lost": [[0.05]] * 3})
-    img, meta = Simulator(Scene(**BASE, depth_m=4.2), table=table).run()
+    img, meta = Simulator(Scene(**BASE, depth_m=4.2, halo="none", flat_field=False), table=table).run()
     np.testing.assert_allclose(img, 0.75 * load_image("skimage:astronaut", ".", 48), atol=1e-9)
     assert meta["energy"][0]["outside_window"] == 0.25 and any("render window misses up to 20.0%" in w for w in meta["warnings"])
 
@@ -227,13 +228,13 @@ def test_a_halo_window_brings_back_the_light_a_small_window_misses():
     the same 16 px core inside a 64 px window that holds it, and the capture is brighter by what
     the wide window adds (the scene is uniform, so its mean is the kernel's energy)."""
     img_flat = np.full((40, 40, 3), 0.5)
-    base = dict(image="flat.npy", lens="ideal", accuracy="fast", depth_m=1.5, channels="rgb")
+    base = dict(image="flat.npy", lens="ideal", accuracy="fast", depth_m=1.5, channels="rgb", flat_field=False)
     import tempfile
     from pathlib import Path
 
     with tempfile.TemporaryDirectory() as d:
         np.save(Path(d) / "flat.npy", img_flat)
-        small = Simulator(Scene(**base, window_px=16, base_dir=d))
+        small = Simulator(Scene(**base, window_px=16, halo="none", base_dir=d))
         a, ma = small.run()
         wide = Simulator(Scene(**base, window_px=16, halo_window_px=64, base_dir=d))
         b, mb = wide.run()
@@ -357,8 +358,32 @@ def test_a_table_of_another_lens_or_sweep_is_not_reused(tmp_path, monkeypatch):
                                 ({**mine, "sensor_range_mm": [50.0, 50.5]}, False, "sensor_range_mm"),
                                 ({}, True, "records no lens")):
         monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / str(len(attrs)) / str(hash(str(attrs)))))  # nothing cached
-        sim = Simulator(Scene(**BASE, depth_m=4.2), table=PSFTable(psf, np.array([4.2]), "rgb", attrs))
+        sim = Simulator(Scene(**BASE, depth_m=4.2, halo="none"), table=PSFTable(psf, np.array([4.2]), "rgb", attrs))
         _, meta = sim.run()
         assert (sim.propagated == 0) == reused, attrs
         warn = " ".join(meta.get("warnings", []))
         assert (note is None and "PSF table" not in warn) or (note is not None and note in warn), (attrs, warn)
+
+
+def test_by_default_a_capture_holds_the_light_that_reaches_the_sensor(tmp_path):
+    """The default render (halo = "sensor", as every simulated capture of the package: the demo,
+    the benches, the optimizer): the tri-focal lens's light beyond a 16 px core is rendered out to
+    the sensor's diagonal, and the flat-field gain makes a white target white. The core alone
+    (halo = "none") loses that light, and the capture says how much."""
+    np.save(tmp_path / "white.npy", np.full((48, 48, 3), 0.5))
+    base = dict(image="white.npy", lens="tri-focal", accuracy="fast", window_px=16, depth_m=3.0, base_dir=str(tmp_path))
+    sim = Simulator(Scene(**base))
+    img, meta = sim.run()
+    kept = {e["channel"]: 1 - e["outside_window"] for e in meta["energy"]}
+    core = Simulator(Scene(**base, halo="none", flat_field=False))
+    raw, meta_core = core.run()
+    kept_core = {e["channel"]: 1 - e["outside_window"] for e in meta_core["energy"]}
+    for c, ch in enumerate("rgb"):
+        assert kept[ch] > kept_core[ch] + (0.2 if ch in "rb" else 0.05)  # red and blue spread far beyond 16 px
+        assert meta["flat_field_gain"][c] == pytest.approx(1 / kept[ch])
+        assert img[20:28, 20:28, c].mean() == pytest.approx(0.5, abs=1e-6)  # a white target comes out white
+        assert raw[20:28, 20:28, c].mean() == pytest.approx(0.5 * kept_core[ch], rel=1e-6)
+    assert "halo of" in meta["render"] and "flat-field" in meta["render"]
+    assert any('render the halo (halo = "sensor")' in w for w in meta_core["warnings"])
+    with pytest.raises(ConfigError, match="halo"):
+        Scene(**base, halo="far")

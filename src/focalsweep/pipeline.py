@@ -238,9 +238,10 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
     Examples
     --------
     A 32-row grey capture of scikit-image's camera picture through the tri-focal lens at 2 m, its
-    PSF taken from a table computed beforehand (nothing left to propagate), then the same scene
-    with Gaussian noise:
+    16 px core taken from a table computed beforehand; by default the light beyond the core is
+    rendered too (out to the sensor's diagonal, coarsely) and the flat-field gain applied:
 
+    >>> import dataclasses
     >>> import focalsweep as fs
     >>> from focalsweep.scene.scene import Noise
     >>> table = fs.psf_table("tri-focal", [2.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px=16,
@@ -248,15 +249,26 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
     >>> scene = fs.Scene(image="skimage:camera", rows=32, channels="mono", window_px=16, depth_m=2.0)
     >>> info = {}
     >>> image, meta = fs.simulate(scene, table=table, info=info)
-    >>> image.shape, image.dtype, meta["lens"], meta["depth_m"], info["propagated"]
-    ((32, 32), dtype('float64'), 'tri-focal', [2.0], 0)
+    >>> image.shape, image.dtype, meta["lens"], meta["depth_m"]
+    ((32, 32), dtype('float64'), 'tri-focal', [2.0])
     >>> [name for name, _ in info["plan"].stages]
-    ['load', 'depths', 'PSFs', 'blur', 'write']
-    >>> noisy, meta = fs.simulate(fs.Scene(image="skimage:camera", rows=32, channels="mono", window_px=16,
-    ...                                    depth_m=2.0, noise=Noise("gaussian", sigma=0.01, seed=1)), table=table)
+    ['load', 'depths', 'PSFs', 'halo', 'blur', 'flat field', 'write']
+    >>> meta["render"]
+    '16 px core inside a halo of 693 px at 32.25 um; flat-field gain'
+
+    A scene that asks for less gets it, and is told what it drops: the core window alone (nothing
+    left to propagate), the raw light, then Gaussian noise on top:
+
+    >>> small = dataclasses.replace(scene, halo="none", flat_field=False)
+    >>> raw, meta = fs.simulate(small, table=table, info=info)
+    >>> info["propagated"], [name for name, _ in info["plan"].stages]
+    (0, ['load', 'depths', 'PSFs', 'blur', 'write'])
+    >>> print(meta["warnings"][0])  # doctest: +ELLIPSIS
+    the 16 px render window misses up to 18.1% of the light that reaches the sensor (channel g at 2 m): ...
+    >>> noisy, meta = fs.simulate(dataclasses.replace(small, noise=Noise("gaussian", sigma=0.01, seed=1)), table=table)
     >>> meta["noise"]
     {'kind': 'gaussian', 'sigma': 0.01, 'seed': 1}
-    >>> round(float(np.std(noisy - image)), 2)
+    >>> round(float(np.std(noisy - raw)), 2)
     0.01
     """
     from pathlib import Path

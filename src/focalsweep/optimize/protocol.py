@@ -1,7 +1,7 @@
 """The Table 1 protocol as a function: simulated captures of images through a lens, reconstructed.
 
 Each image is placed at each depth; its capture is rendered with the light that reaches the sensor
-(demo.render_tables: the accurate core table inside a halo or wide window), 0.5 % Gaussian noise
+(scene.kernels.render_tables: the accurate core table inside a halo or wide window), 0.5 % Gaussian noise
 is added (seeded), a flat-field gain applied, and the capture is reconstructed with the core
 kernel by TV alone and by TV + cross-channel (every channel a reference for lenses with several
 design wavelengths, green for the single-wavelength ones, as bench/table1.py). The PSNR of each
@@ -73,12 +73,11 @@ def protocol_psnr(design, images, *, sensor_range_mm, depths_m=TABLE1_DEPTHS, ac
     """
     from skimage.metrics import peak_signal_noise_ratio
 
-    from ..demo import PITCH_UM, SIGMA, WINDOW_PX, render_tables
     from ..psf.builder import TableBuilder
     from ..psf.optic import DOEOptic
     from ..psf.settings import preset
     from ..psf.spectrum import channel_spectra
-    from ..scene.kernels import render_kernels
+    from ..scene.kernels import PITCH_UM, SIGMA, WINDOW_PX, render_kernels, render_tables
     from ..scene.render import flat_fielded_capture
     from ..solve import deconvolve
 

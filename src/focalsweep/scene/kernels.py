@@ -71,11 +71,74 @@ def render_kernels(core, wide, k: int):
     """The absolute render kernels of depth index k from a core and a wide table of one optic: a
     wide table at the core's pitch gives one array (render.two_scale_kernels), a coarser one (a
     whole odd multiple: halo_builder) gives render.CoarseHaloKernels."""
-    pc, pw = core.attr("pitch_um"), wide.attr("pitch_um")
-    ratio = 1.0 if pc is None or pw is None else pw / pc
+    return halo_kernels(core.psf[:, k], core.energy()[:, k], core.attr("pitch_um"),
+                        wide.psf[:, k], wide.energy()[:, k], wide.attr("pitch_um"))
+
+
+def halo_kernels(core, core_outside, core_pitch_um, wide, wide_outside, wide_pitch_um):
+    """Absolute render kernels from (C, M, M) core PSFs and (C, W, W) wide ones of one optic, each
+    normalized with its energy outside: the same pitch gives one array (two_scale_kernels), a wide
+    pitch a whole odd multiple of the core's gives CoarseHaloKernels."""
+    ratio = 1.0 if core_pitch_um is None or wide_pitch_um is None else wide_pitch_um / core_pitch_um
     if abs(ratio - 1.0) < 1e-9:
-        return two_scale_kernels(core.psf[:, k], core.energy()[:, k], wide.psf[:, k], wide.energy()[:, k])
+        return two_scale_kernels(core, core_outside, wide, wide_outside)
     f = int(round(ratio))
     if abs(ratio - f) > 1e-6 or f % 2 == 0:
-        raise ConfigError(f"a halo table at {pw} um does not tile the core's {pc} um pixels (an odd whole multiple is needed).")
-    return coarse_halo_kernels(core.psf[:, k], core.energy()[:, k], wide.psf[:, k], wide.energy()[:, k], f)
+        raise ConfigError(f"a halo table at {wide_pitch_um} um does not tile the core's {core_pitch_um} um pixels "
+                          "(an odd whole multiple is needed).")
+    return coarse_halo_kernels(core, core_outside, wide, wide_outside, f)
+
+# The physical render every simulated capture of the package uses (the demo, bench/table1.py,
+# bench/dof.py, the optimizer's protocol, the solver tuning): what a user deconvolves with
+# (WINDOW_PX at the gs3 sensor's pitch) and what the optics did (render_tables).
+PITCH_UM = 6.45
+WINDOW_PX = 96  # the kernel a user deconvolves with
+SENSOR = "gs3"
+SIGMA = 0.005  # the Gaussian sensor noise of these captures (of full scale), as Table 1's
+# the render's halo: radial optics out to the sensor's diagonal at HALO_FACTOR x HALO_FACTOR pixels
+# (halo_builder, at the fast preset: the halo's shape within 3 %); 2D optics a 256 px window (the
+# widest a 1024-sample pupil holds alias-free) at the fast preset, whose FFT path it admits
+RENDER_WINDOW_PX = {"2d": 256}
+# fast=True: a coarser radial halo (13 x 13 px blocks) and a 160 px 2D window on a 640-sample pupil
+FAST_RENDER = {"halo_factor": 13, "window_px_2d": 160, "pupil_n_2d": 640}
+
+
+def render_builder(optic, *, sensor_range_mm, settings: PSFSettings, device=None, channels: str = "rgb",
+                   spectrum: str = "narrowband", pitch_um: float = PITCH_UM, radius_mm: float | None = None,
+                   core_window_px: int = WINDOW_PX, fast: bool = False) -> TableBuilder | None:
+    """The builder of the light around a core window that a capture is rendered with: for a radial
+    optic the coarse halo out to ``radius_mm`` (default the gs3 sensor's diagonal), for a 2D optic
+    a RENDER_WINDOW_PX window at the sensor pitch (None when the core is already that wide).
+    ``fast``: FAST_RENDER's coarser halo and window. Every simulated capture of the package goes
+    through it (:func:`render_tables`, scene.simulate)."""
+    if radial_path(optic, settings):
+        if radius_mm is None:
+            from ..optics.sensor import SENSORS
+
+            radius_mm = SENSORS[SENSOR].diagonal_mm
+        return halo_builder(optic, channels=channels, spectrum=spectrum, sensor_range_mm=sensor_range_mm, pitch_um=pitch_um,
+                            radius_mm=radius_mm, settings=preset("fast", precision=settings.precision), device=device,
+                            factor=FAST_RENDER["halo_factor"] if fast else HALO_FACTOR)
+    window = FAST_RENDER["window_px_2d"] if fast else RENDER_WINDOW_PX["2d"]
+    if window <= core_window_px:
+        return None
+    return wide_builder(optic, channels=channels, spectrum=spectrum, sensor_range_mm=sensor_range_mm, pitch_um=pitch_um,
+                        window_px=window, settings=settings, device=device, pupil_n=FAST_RENDER["pupil_n_2d"] if fast else None)
+
+
+def render_tables(optic, depths, sensor_range_mm, settings: PSFSettings, device, *, fast: bool = False):
+    """The table the captures' halo is rendered with (the accurate core table replaces its centre,
+    :func:`render_kernels`) and its builder, for RGB narrowband captures at PITCH_UM around a
+    WINDOW_PX core (:func:`render_builder`)."""
+    b = render_builder(optic, sensor_range_mm=sensor_range_mm, settings=settings, device=device, fast=fast)
+    assert b is not None  # WINDOW_PX is narrower than every render window
+    return b.table(depths), b
+
+
+def render_description() -> str:
+    """How :func:`render_tables` renders, in words (the captures' sidecars and the benches' reports)."""
+    from ..optics.sensor import SENSORS
+
+    return (f"the light reaching the sensor: the {WINDOW_PX} px core, radial lenses inside a halo of "
+            f"{HALO_FACTOR} x {HALO_FACTOR} px out to the {SENSOR} sensor's diagonal ({SENSORS[SENSOR].diagonal_mm:.1f} mm), "
+            f"2D lenses inside a {RENDER_WINDOW_PX['2d']} px window; flat-field gain")

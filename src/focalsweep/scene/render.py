@@ -100,6 +100,16 @@ def coarse_halo_kernels(core: np.ndarray, core_outside, halo: np.ndarray, halo_o
     return CoarseHaloKernels(c, h, f)
 
 
+def stack_kernels(parts):
+    """One channel's kernels each ((1, h, w) arrays, or CoarseHaloKernels of one channel, all of
+    one kind and factor) -> the kernels of every channel."""
+    if all(not isinstance(k, CoarseHaloKernels) for k in parts):
+        return np.concatenate([np.asarray(k) for k in parts])
+    if not all(isinstance(k, CoarseHaloKernels) for k in parts) or len({k.factor for k in parts}) != 1:
+        raise ConfigError("every channel's kernels must be of one kind (all with a coarse halo of one factor, or none).")
+    return CoarseHaloKernels(np.concatenate([k.core for k in parts]), np.concatenate([k.halo for k in parts]), parts[0].factor)
+
+
 def kernel_energy(kernels) -> np.ndarray:
     """Each channel's kernel sum (the light it renders), for arrays and ``CoarseHaloKernels``."""
     if isinstance(kernels, CoarseHaloKernels):

@@ -7,11 +7,15 @@ channels = "rgb"                  # rgb | mono
 lens = "tri-focal"                # built-in design, "ideal", or a design TOML
 spectrum = "narrowband"           # narrowband | broadband
 accuracy = "fast"                 # PSF preset
-window_px = 64                    # the render's kernel window (what the optics did): wide enough to hold
-                                  # the light (the capture warns when it misses > 1 %); what a user
-                                  # deconvolves with is a separate table (focalsweep psf)
-# halo_window_px = 512            # optional: render with window_px's kernel inside a wide window that
-                                  # holds the halo (2D lenses: computed at the fast preset, FFT path)
+window_px = 64                    # the accurate core of the render's kernels; what a user deconvolves
+                                  # with is a separate table (focalsweep psf)
+halo = "sensor"                   # sensor: the light beyond window_px too (radial lenses: coarse, out to
+                                  # the sensor's diagonal; 2D lenses: a 256 px window); none: window_px
+                                  # only (faster; the capture says how much light that drops)
+# halo_window_px = 512            # optional: the halo in a wide window at the sensor pitch instead
+                                  # (2D lenses: computed at the fast preset, FFT path)
+flat_field = true                 # each channel's gain from a white target (1 / the light its kernels
+                                  # hold), after the noise: the light the optics loses costs SNR
 depth_m = 3.0                     # one distance ...
 # depth_map = "depth.npy"         # ... or a per-pixel map in metres (binned into depth_bins, even in 1/u)
 # depth_bins = 5
@@ -105,7 +109,15 @@ class Scene:
     spectrum, accuracy : str
         As :func:`focalsweep.psf_table` (accuracy ``"fast"`` by default here).
     window_px : int
-        PSF window of the blur, pixels; ``halo_window_px`` a wider one for the halo.
+        The accurate core window of the blur, pixels.
+    halo : str
+        ``"sensor"`` (default): the light beyond the core too, as every simulated capture of the
+        package is rendered (scene.kernels.render_builder: radial lenses out to the sensor's
+        diagonal, coarsely sampled; 2D lenses a 256 px window); ``"none"``: the core window only.
+        ``halo_window_px``: a wide window at the sensor pitch instead.
+    flat_field : bool
+        Apply each channel's flat-field gain (1 / the light its kernels hold) after the noise, as a
+        camera's calibration does (True), or keep the raw light (False).
     depth_m, depth_map, layers
         Exactly one: one depth (m), a per-pixel depth map (``.npy``, m; binned into ``depth_bins``),
         or ``[[layers]]`` (image, alpha, depth) composited with occlusion.
@@ -129,7 +141,7 @@ class Scene:
     >>> scene.lens, scene.accuracy, scene.sweep.start_mm, scene.sweep.end_mm
     ('tri-focal', 'fast', 50.75, 51.25)
     >>> [name for name, _ in make_plan(scene).stages]
-    ['load', 'depths', 'PSFs', 'blur', 'saturation', 'mosaic', 'quantize', 'write']
+    ['load', 'depths', 'PSFs', 'halo', 'blur', 'saturation', 'flat field', 'mosaic', 'quantize', 'write']
 
     A scene places its image at exactly one kind of depth:
 
@@ -146,7 +158,9 @@ class Scene:
     spectrum: str = "narrowband"
     accuracy: str = "fast"
     window_px: int = 64
-    halo_window_px: int | None = None  # a wide window holding the halo around window_px (scene.kernels)
+    halo: str = "sensor"  # sensor: the light beyond window_px out to the sensor (scene.kernels.render_builder); none
+    halo_window_px: int | None = None  # a wide window holding the halo around window_px instead (scene.kernels)
+    flat_field: bool = True  # per-channel gain 1 / (the light the kernels hold), after the noise
     depth_m: float | None = None
     depth_map: str | None = None
     depth_bins: int = 5
@@ -171,6 +185,9 @@ class Scene:
         number(w, "rows", self.rows, lo=1, hi=20000, integer=True, allow_none=True)
         number(w, "window_px", self.window_px, lo=1, hi=4096, integer=True)
         number(w, "halo_window_px", self.halo_window_px, lo=self.window_px, hi=4096, integer=True, allow_none=True)
+        text(w, "halo", self.halo, choices=("sensor", "none"))
+        if not isinstance(self.flat_field, bool):
+            raise ConfigError(f"scene: flat_field must be true or false, got {self.flat_field!r}.")
         number(w, "depth_m", self.depth_m, lo=0, lo_open=True, allow_inf=True, allow_none=True)
         text(w, "depth_map", self.depth_map, allow_none=True)
         number(w, "depth_bins", self.depth_bins, lo=1, hi=256, integer=True)
@@ -385,6 +402,11 @@ def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c
     shift = any(abs(s) > 0 for s in scene.sweep.tilt_shift_px)
     if shift:
         stages.append(("sweep shift", f"PSFs smeared along {tuple(scene.sweep.tilt_shift_px)} px (tilted sweep axis)"))
+    if scene.halo_window_px and scene.halo_window_px > scene.window_px:
+        stages.append(("halo", f"the light beyond the {scene.window_px} px core in a {scene.halo_window_px} px window"))
+    elif scene.halo == "sensor":
+        stages.append(("halo", f"the light beyond the {scene.window_px} px core: radial lenses out to the "
+                               f"{scene.sensor.name} sensor's diagonal (coarse), 2D lenses in a 256 px window"))
     stages.append(("blur", "b_c = K_c i_c per channel (Eq. 2), linear convolution"))
     if scene.noise.kind != "none":
         n = scene.noise
@@ -395,6 +417,8 @@ def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c
         stages.append(("noise", detail + f", seed {n.seed}"))
     if scene.sensor.saturation < 1.0 or scene.sensor.bit_depth:
         stages.append(("saturation", f"clip at {scene.sensor.saturation:g}"))
+    if scene.flat_field:
+        stages.append(("flat field", "each channel's gain 1 / (the light its kernels hold), after the noise"))
     if scene.sensor.cfa:
         stages.append(("mosaic", f"{scene.sensor.cfa} Bayer mosaic"))
     if scene.sensor.bit_depth:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from .render import absolute_kernels, blur, two_scale_kernels
+from .render import CoarseHaloKernels, absolute_kernels, blur, kernel_energy, stack_kernels
 from .scene import Scene, depth_bins, load_image, make_plan
 from .sensor_noise import gaussian_noise, shot_and_read_noise, to_counts
 
@@ -46,7 +46,7 @@ class Simulator:
         self.propagated = 0
         self.random_draws = 0
         self._builder = None
-        self._wide = None  # the halo's builder (halo_window_px)
+        self._wide = None  # the halo's builder (False: the scene renders none)
         self.energy: dict = {}  # (channel, depth) -> (energy outside the render window, energy no window holds)
 
     # -- PSFs ---------------------------------------------------------------------------------------
@@ -115,32 +115,53 @@ class Simulator:
         return p, outside, lost
 
     def _wide_for(self):
+        """The builder of the light around the core window (None: the scene asks for none):
+        ``halo_window_px`` a wide window at the sensor pitch, else with ``halo = "sensor"`` the
+        package's render (scene.kernels.render_builder) out to the scene's sensor's diagonal."""
         if self._wide is None:
-            from .kernels import wide_builder
+            from ..optics.sensor import SENSORS
+            from .kernels import render_builder, wide_builder
 
             core = self._builder_for()
             sc = self.scene
-            self._wide = wide_builder(core.optic, channels="rgb" if sc.channels == "rgb" else "g", spectrum=sc.spectrum,
-                                      sensor_range_mm=core.sensor_range_mm, pitch_um=core.pitch_um, window_px=sc.halo_window_px,
-                                      settings=core.settings, device=self.device)
-        return self._wide
+            chans = "rgb" if sc.channels == "rgb" else "g"
+            if sc.halo_window_px and sc.halo_window_px > sc.window_px:
+                self._wide = wide_builder(core.optic, channels=chans, spectrum=sc.spectrum, sensor_range_mm=core.sensor_range_mm,
+                                          pitch_um=core.pitch_um, window_px=sc.halo_window_px, settings=core.settings,
+                                          device=self.device)
+            elif sc.halo == "sensor":
+                s = SENSORS[sc.sensor.name]
+                radius = math.hypot(s.width_px, s.height_px) * core.pitch_um * 1e-3
+                self._wide = render_builder(core.optic, sensor_range_mm=core.sensor_range_mm, settings=core.settings,
+                                            device=self.device, channels=chans, spectrum=sc.spectrum, pitch_um=core.pitch_um,
+                                            radius_mm=radius, core_window_px=sc.window_px) or False
+            else:
+                self._wide = False
+        return self._wide or None
 
-    def psf(self, channel: str, depth: float) -> np.ndarray:
-        """The render kernel: the light of a point reaching each pixel of the window, as a fraction
-        of the light entering the aperture (what misses the window is missing from the capture);
-        with ``halo_window_px``, the core inside a wide window that holds the halo."""
+    def psf(self, channel: str, depth: float):
+        """The render kernels of one channel ((1, h, w), or CoarseHaloKernels of one channel): the
+        light of a point reaching each pixel, as a fraction of the light entering the aperture; the
+        accurate core inside the halo the scene asks for (:meth:`_wide_for`); what lands nowhere
+        the kernels reach is missing from the capture."""
+        from .kernels import halo_kernels
+
         hit = self._from_table(channel, depth)
-        p, outside, lost = hit if hit is not None else self._entry(self._builder_for(), channel, depth)
-        if self.scene.halo_window_px and self.scene.halo_window_px > p.shape[-1]:
-            wp, wout, lost = self._entry(self._wide_for(), channel, depth)
-            p = two_scale_kernels(p[None], [outside], wp[None], [wout])[0]
-            outside = 1.0 - float(p.sum())  # the kernel rendered: the wide halo around the accurate core
+        core = self._builder_for()
+        p, outside, lost = hit if hit is not None else self._entry(core, channel, depth)
+        wb = self._wide_for()
+        if wb is not None:
+            wp, wout, lost = self._entry(wb, channel, depth)
+            k = halo_kernels(p[None], [outside], core.pitch_um, wp[None], [wout], wb.pitch_um)
         else:
-            p = absolute_kernels(p[None], [outside])[0]
-        self.energy[(channel, float(depth))] = (outside, lost)
+            k = absolute_kernels(p[None], [outside])
+        self.energy[(channel, float(depth))] = (1.0 - float(kernel_energy(k)[0]), lost)
         if self.plan.shift:
-            p = _smear(p, self.scene.sweep.tilt_shift_px)
-        return p
+            if isinstance(k, CoarseHaloKernels):  # the halo is coarser than the shift: the core moves
+                k = CoarseHaloKernels(_smear(k.core[0], self.scene.sweep.tilt_shift_px)[None], k.halo, k.factor)
+            else:
+                k = _smear(k[0], self.scene.sweep.tilt_shift_px)[None]
+        return k
 
     # -- run ------------------------------------------------------------------------------------------
     def planned(self):
@@ -168,7 +189,7 @@ class Simulator:
         img3 = img[..., None] if mono else img
 
         def K(depth):
-            return np.stack([self.psf(c, depth) for c in chans])
+            return stack_kernels([self.psf(c, depth) for c in chans])
 
         if sc.depth_m is not None:
             out = blur(img3, K(sc.depth_m), normalize=False)
@@ -189,7 +210,7 @@ class Simulator:
                 k = K(depth)
                 colour = blur(li * a[..., None], k, normalize=False)
                 # occlusion: the share of the light behind that this layer blocks (its normalized blur)
-                cover = blur(np.repeat(a[..., None], k.shape[0], axis=-1), k)
+                cover = blur(np.repeat(a[..., None], kernel_energy(k).size, axis=-1), k)
                 out = colour if out is None else colour + (1 - cover) * out
         if self.plan.noise:
             rng = np.random.default_rng(sc.noise.seed)  # drawn only when the scene asks for noise
@@ -199,6 +220,10 @@ class Simulator:
                 out = shot_and_read_noise(out, sc.noise.full_well_e, sc.noise.read_noise_e, rng)
             self.random_draws += out.size
         out = np.clip(out, 0, sc.sensor.saturation)
+        gain = None
+        if sc.flat_field:  # a white target's calibration: each channel's mean light over the scene's depths
+            gain = np.array([1.0 / np.mean([1.0 - o for (ch, _), (o, _) in self.energy.items() if ch == c]) for c in chans])
+            out = np.clip(out * gain, 0, sc.sensor.saturation)
         meta = {
             "scene": sc.image, "lens": sc.lens, "depth_m": self.plan.depths_m, "channels": chans,
             "sweep": {"start_mm": sc.sweep.start_mm, "end_mm": sc.sweep.end_mm, "tilt_shift_px": list(sc.sweep.tilt_shift_px)},
@@ -208,15 +233,27 @@ class Simulator:
         }
         if self._builder is not None:
             meta["lens_hash"] = self._builder.optic.content_hash
+        if gain is not None:
+            meta["flat_field_gain"] = [float(g) for g in gain]
+        wb = self._wide or None
+        meta["render"] = (f"{sc.window_px} px core" + (f" inside a halo of {wb.window_px} px at {wb.pitch_um:g} um" if wb else ", no halo")
+                          + ("; flat-field gain" if gain is not None else "; raw light"))
         meta["energy"] = [{"channel": c, "depth_m": d, "outside_window": o, "no_window": lo}
                           for (c, d), (o, lo) in sorted(self.energy.items())]
         halo = [(c, d, o - lo) for (c, d), (o, lo) in self.energy.items() if o - lo > 0.01]
         if halo:
             worst = max(halo, key=lambda x: x[2])
-            win = sc.halo_window_px or sc.window_px
-            self.notes.append(f"the {win} px render window misses up to {worst[2]:.1%} of the light that reaches "
-                                f"the sensor (channel {worst[0]} at {worst[1]:g} m): the capture is darker and sharper than "
-                                "the optics makes it; raise window_px")
+            wb = self._wide or None
+            win = f"{wb.window_px} px halo at {wb.pitch_um:g} um" if wb else f"{sc.window_px} px render window"
+            if wb is None:
+                fix = 'render the halo (halo = "sensor")'
+            elif sc.halo_window_px:
+                fix = "raise halo_window_px"
+            else:
+                fix = "a 2D lens's halo is rendered in the widest window its pupil holds alias-free"
+            self.notes.append(f"the {win} misses up to {worst[2]:.1%} of the light that reaches "
+                              f"the sensor (channel {worst[0]} at {worst[1]:g} m): the capture is darker and sharper than "
+                              f"the optics makes it; {fix}")
         if self.notes:
             meta["warnings"] = list(self.notes)
         if mono:
