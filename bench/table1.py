@@ -7,11 +7,15 @@ Images: scikit-image's bundled natural RGB photographs astronaut, chelsea, coffe
 resized to ``--rows`` rows (aspect kept), each placed at 1.5, 3 and 9 m (12 captures per lens),
 0.5 % Gaussian noise (seeded), PSFs from our simulated designs (narrowband, 6.45 µm pixels, the
 Eq. 1 sweep of 50.75-51.25 mm). Columns: tri w/o cross, tri with cross (green as the reference),
-novem w/o cross, novem with cross (every channel a reference). The paper used 100 BSDS500 images,
+novem w/o cross, novem with cross. Each kernel is reconstructed twice: with the solver's general
+cross-channel settings (green as the reference for the tri-focal lens, every channel for the
+novem-focal one, gamma 0.75) and with the lens's tuned settings its table carries
+(psf/solver_defaults.py, chosen on dead leaves by bench/solver_defaults.py: what `focalsweep
+reconstruct` uses by default). The paper used 100 BSDS500 images,
 which are not available offline, so absolute values are not comparable; the shape is.
 
 Honest simulation (as the demo): the captures are rendered with the light that reaches the
-sensor (demo.render_tables: the 96 px core inside a halo out to the sensor's diagonal at 5 x 5
+sensor (scene.kernels.render_tables: the 96 px core inside a halo out to the sensor's diagonal at 5 x 5
 pixels (tri-focal) / a 256 px window (novem-focal); what lands beyond or reaches no window is
 missing), noise added, a flat-field gain applied. Rows: the reconstruction with the 96 px core a
 user would have, and (``--wide``) with the render's kernel at the sensor pitch out to
@@ -33,7 +37,6 @@ import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX, render_description, render_tables
 from focalsweep.device import select_device
 from focalsweep.optics.doe import novem_focal, tri_focal
 from focalsweep.optics.thinlens import plan_sweep
@@ -41,8 +44,9 @@ from focalsweep.paths import write_text_atomic
 from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.settings import preset
+from focalsweep.psf.solver_defaults import solver_settings
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.scene.kernels import render_kernels
+from focalsweep.scene.kernels import PITCH_UM, SIGMA, WINDOW_PX, render_description, render_kernels, render_tables
 from focalsweep.scene.render import CoarseHaloKernels, add_gaussian_noise, blur, flat_fielded_capture
 from focalsweep.scene.scene import load_image
 from focalsweep.solve import deconvolve
@@ -76,15 +80,17 @@ def main(argv=None):
     settings = preset(args.accuracy)
     spectra = channel_spectra("rgb", "narrowband", settings.wavelength_samples)
     t_start = time.perf_counter()
-    scores = {k: [] for k in PAPER}
-    wide_scores = {k: [] for k in PAPER}
+    rows_out = {}  # (kernel, settings) -> {column: [PSNR]}
     rng = np.random.default_rng(2018)
     imgs = [(name, load_image(f"skimage:{name}", ".", args.rows)) for name in IMAGES]
+    tuned_used = {}
     for label, design, ref in (("tri", tri_focal(focal_lengths_mm=plan.focal_lengths_mm), "g"),
                                ("novem", novem_focal(focal_lengths_mm=plan.focal_lengths_mm), "all")):
         optic = DOEOptic(design)
         table = TableBuilder(optic, spectra=spectra, sensor_range_mm=plan.sensor_range_mm, pitch_um=PITCH_UM,
                              window_px=WINDOW_PX, settings=settings, device=dev).table(list(DEPTHS))
+        tuned = {"reference": ref, **solver_settings(table.attr("solver_defaults"))}
+        tuned_used[label] = tuned
         wide = None if args.windowed_render else render_tables(optic, list(DEPTHS), plan.sensor_range_mm, settings, dev)[0]
         for name, img in imgs:
             for k, depth in enumerate(DEPTHS):
@@ -94,37 +100,40 @@ def main(argv=None):
                 else:
                     kern = render_kernels(table, wide, k)
                     cap = flat_fielded_capture(img, kern, SIGMA, rng)
-                whole = [(whole_kernel(kern), wide_scores)] if args.wide and wide is not None else []
-                for kernel, sc in [(psf, scores)] + whole:
-                    tv = deconvolve(cap, kernel, channel_axis=-1, device=dev, reference="none")
-                    cross = deconvolve(cap, kernel, channel_axis=-1, device=dev, reference=ref)
-                    sc[f"{label} w/o cross"].append(peak_signal_noise_ratio(img, tv, data_range=1))
-                    sc[f"{label} with cross"].append(peak_signal_noise_ratio(img, cross, data_range=1))
-                    print(f"{label} {name} @ {depth:g} m, {kernel.shape[-1]} px kernel: TV {sc[f'{label} w/o cross'][-1]:.2f} dB, "
-                          f"TV + cross {sc[f'{label} with cross'][-1]:.2f} dB", flush=True)
+                kernels = [(f"the {WINDOW_PX} px kernel", psf)]
+                if args.wide and wide is not None:
+                    kernels.append(("the render's whole kernel", whole_kernel(kern)))
+                for kname, kernel in kernels:
+                    tv = peak_signal_noise_ratio(img, deconvolve(cap, kernel, channel_axis=-1, device=dev, reference="none"), data_range=1)
+                    for sname, kw in (("general", {"reference": ref}), ("tuned", tuned)):
+                        sc = rows_out.setdefault((kname, sname), {c: [] for c in PAPER})
+                        cross = peak_signal_noise_ratio(img, deconvolve(cap, kernel, channel_axis=-1, device=dev, **kw), data_range=1)
+                        sc[f"{label} w/o cross"].append(tv)
+                        sc[f"{label} with cross"].append(cross)
+                        print(f"{label} {name} @ {depth:g} m, {kernel.shape[-1]} px kernel, {sname} settings: TV {tv:.2f} dB, "
+                              f"TV + cross {cross:.2f} dB", flush=True)
     wall = time.perf_counter() - t_start
-    means = {k: float(np.mean(v)) for k, v in scores.items()}
-    wmeans = {k: float(np.mean(v)) for k, v in wide_scores.items() if v}
+    means = {key: {c: float(np.mean(v)) for c, v in sc.items()} for key, sc in rows_out.items()}
     render = ("normalized 96 px kernel (optimistic: the light outside it is put inside)" if args.windowed_render else
               render_description())
+    tuned_txt = "; ".join(f"{lab}: reference {t['reference']}, γ = {t.get('gamma', 0.75):g}" for lab, t in tuned_used.items())
     lines = [
         "# Table 1: average PSNR [dB], ours beside the paper's", "",
         f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",
         f"- images: scikit-image {', '.join(IMAGES)} at {args.rows} rows, each at {', '.join(f'{d:g}' for d in DEPTHS)} m "
         f"({len(IMAGES) * len(DEPTHS)} captures per lens); σ = {SIGMA}; PSF preset {args.accuracy}, {WINDOW_PX} px window at {PITCH_UM} µm",
         f"- captures rendered with {render}",
-        f"- solver defaults (μ = 8000, γ = 0.75, 50 + 50 iterations, unknown boundaries); wall time {wall:.0f} s",
-        f"- command: `python bench/table1.py {' '.join(sys.argv[1:] if argv is None else argv)}`", "",
-        "| | " + " | ".join(PAPER) + " |", "|---|" + "---|" * len(PAPER),
-        f"| ours, deconvolved with the {WINDOW_PX} px kernel | " + " | ".join(f"{means[k]:.3f}" for k in PAPER) + " |",
-    ] + ([f"| ours, deconvolved with the render's whole kernel | {' | '.join(f'{wmeans[k]:.3f}' for k in PAPER)} |"]
-         if wmeans else []) + [
-        "| paper (100 BSDS500 images) | " + " | ".join(f"{PAPER[k]:.3f}" for k in PAPER) + " |",
-        "",
-        f"Cross-channel gain: tri {means['tri with cross'] - means['tri w/o cross']:+.2f} dB (paper +2.91), "
-        f"novem {means['novem with cross'] - means['novem w/o cross']:+.2f} dB (paper +1.10); "
-        f"novem over tri without cross {means['novem w/o cross'] - means['tri w/o cross']:+.2f} dB (paper +3.13).",
+        "- solver: μ = 8000, 50 + 50 iterations, unknown boundaries; general cross-channel settings: reference g (tri) / "
+        f"all (novem), γ = 0.75; tuned (the tables' solver_defaults, chosen on dead leaves): {tuned_txt}",
+        f"- wall time {wall:.0f} s; command: `python bench/table1.py {' '.join(sys.argv[1:] if argv is None else argv)}`", "",
+        "| deconvolved with | cross-channel settings | " + " | ".join(PAPER) + " |", "|---|---|" + "---|" * len(PAPER),
     ]
+    for (kname, sname), m in means.items():
+        lines.append(f"| {kname} | {sname} | " + " | ".join(f"{m[c]:.3f}" for c in PAPER) + " |")
+    lines += ["| paper (100 BSDS500 images) | | " + " | ".join(f"{PAPER[c]:.3f}" for c in PAPER) + " |", ""]
+    for (kname, sname), m in means.items():
+        lines.append(f"Cross-channel gain, {kname}, {sname} settings: tri {m['tri with cross'] - m['tri w/o cross']:+.2f} dB "
+                     f"(paper +2.91), novem {m['novem with cross'] - m['novem w/o cross']:+.2f} dB (paper +1.10).")
     args.out.mkdir(parents=True, exist_ok=True)
     name = "table1-windowed-render.md" if args.windowed_render else "table1.md"
     write_text_atomic(args.out / name, "\n".join(lines) + "\n")

@@ -586,6 +586,7 @@ def simulate(
             img, meta = run_scene(sc, table=table, device=device, info=info)
         paths = write_image(out / f"{scene_path.stem}.tif", img, meta)
         console.print(info["plan"].explain())
+        console.print(f"render: {escape(meta['render'])}", highlight=False)
         for w in meta.get("warnings", []):
             console.print(f"[yellow]warning:[/yellow] {escape(w)}")
         wall = time.perf_counter() - t0
@@ -612,11 +613,13 @@ def reconstruct(
     out: Path = typer.Option(Path("reconstructions"), "--out", help="Output folder."),
     depth_m: Optional[float] = typer.Option(None, "--depth-m", help="Table depth to use (default: depth-averaged PSF)."),
     no_cross: bool = typer.Option(False, "--no-cross", help="Eq. 4 (TV) only, no cross-channel step."),
-    reference: str = typer.Option("all", "--reference", help="Cross-channel references: all, g (or r/b/index), refresh, none."),
+    reference: Optional[str] = typer.Option(None, "--reference", help="Cross-channel references: all, g (or r/b/index), "
+                                            "refresh, none (default: the table's tuned setting for its lens, else all)."),
     iterations_tv: int = typer.Option(50, "--iterations-tv", help="Eq. 4 iterations."),
     iterations_cross: int = typer.Option(50, "--iterations-cross", help="Eq. 5 iterations."),
     mu: float = typer.Option(8000.0, "--mu", help="Data weight (mu = alpha)."),
-    gamma: float = typer.Option(0.75, "--gamma", help="Cross-channel weight."),
+    gamma: Optional[float] = typer.Option(None, "--gamma", help="Cross-channel weight (default: the table's tuned "
+                                          "setting for its lens, else 0.75)."),
     tol: Optional[float] = typer.Option(None, "--tol", help="Stop when the relative change is below this."),
     boundary: Boundary = typer.Option("unknown", "--boundary", help="unknown (default) or mirror."),
     tile: Optional[int] = typer.Option(None, "--tile", help="Tile size in pixels (default: only when memory needs it)."),

@@ -7,7 +7,7 @@ green as the reference for the tri-focal lens, every channel for the novem-focal
 PSF entries of those three depths are computed (and they come from the entry cache on a rerun).
 
 What the optics did and what a user deconvolves with are separate: the captures are rendered
-with the light that reaches the sensor (``render_tables``: the accurate 96 px core inside a halo,
+with the light that reaches the sensor (``scene.kernels.render_tables``: the accurate 96 px core inside a halo,
 for the radial tri-focal lens coarsely sampled out to the sensor's diagonal, for the novem-focal
 lens a 256 px window; both as fractions of the light entering the aperture; the rest lands beyond
 or reaches no window), noise is added, and a flat-field gain restores each channel's brightness; the solver
@@ -34,54 +34,25 @@ import numpy as np
 from .io import RECON_SUFFIX, write_image
 from .optics.doe import novem_focal, tri_focal
 from .optics.export import write_design
-from .optics.sensor import SENSORS
 from .optics.thinlens import plan_sweep, plot_plan
 from .paths import atomic_write
 from .psf.builder import TableBuilder
 from .psf.metrics import depth_variation
 from .psf.optic import DOEOptic
 from .psf.settings import preset
+from .psf.solver_defaults import solver_settings
 from .psf.spectrum import channel_spectra
 from .psf.table import write_table
-from .scene.kernels import HALO_FACTOR, halo_builder, radial_path, render_kernels, wide_builder
+from .scene.kernels import PITCH_UM, SENSOR, SIGMA, WINDOW_PX, render_description, render_kernels, render_tables
 from .scene.render import flat_fielded_capture
 from .scene.scene import load_image
-from .solve import deconvolve
+from .solve import SolverParams, deconvolve
 
 IMAGES = (("astronaut", 1.5), ("coffee", 3.0), ("chelsea", 9.0))
-PITCH_UM = 6.45
-WINDOW_PX = 96  # the kernel a user deconvolves with
-SIGMA = 0.005
-# the render's halo: radial optics out to the sensor's diagonal at 5 x 5 pixels (scene.kernels.halo_builder,
-# at the fast preset: the halo's shape within 3 %); 2D optics a 256 px window (the widest a 1024-sample
-# pupil holds alias-free) at the fast preset, whose FFT path it admits
-RENDER_WINDOW_PX = {"2d": 256}
-SENSOR = "gs3"
 # what --accuracy fast trades on top of the fast PSF preset: smaller images and previews, fewer
-# iterations, a coarser radial halo (13 x 13 px blocks) and a 160 px 2D render window on a 640-sample
-# pupil (it holds less of the novem-focal light than the 256 px one: the summary says how much)
-DEMO_FAST = {"rows": 128, "grid": 256, "iterations_tv": 25, "iterations_cross": 25, "halo_factor": 13,
-             "render_window_px_2d": 160, "render_pupil_n_2d": 640}
-
-
-def render_tables(optic, depths, sensor_range_mm, settings, device, *, fast: bool = False):
-    """The table the captures' halo is rendered with (the accurate core table replaces its centre,
-    scene.kernels.render_kernels) and its builder; ``fast``: DEMO_FAST's coarser halo and window."""
-    if radial_path(optic, settings):
-        b = halo_builder(optic, channels="rgb", spectrum="narrowband", sensor_range_mm=sensor_range_mm, pitch_um=PITCH_UM,
-                         radius_mm=SENSORS[SENSOR].diagonal_mm, settings=preset("fast", precision=settings.precision),
-                         device=device, factor=DEMO_FAST["halo_factor"] if fast else HALO_FACTOR)
-    else:
-        b = wide_builder(optic, channels="rgb", spectrum="narrowband", sensor_range_mm=sensor_range_mm, pitch_um=PITCH_UM,
-                         window_px=DEMO_FAST["render_window_px_2d"] if fast else RENDER_WINDOW_PX["2d"], settings=settings,
-                         device=device, pupil_n=DEMO_FAST["render_pupil_n_2d"] if fast else None)
-    return b.table(depths), b
-
-
-def render_description() -> str:
-    return (f"the light reaching the sensor: the {WINDOW_PX} px core, radial lenses inside a halo of "
-            f"{HALO_FACTOR} x {HALO_FACTOR} px out to the {SENSOR} sensor's diagonal ({SENSORS[SENSOR].diagonal_mm:.1f} mm), "
-            f"2D lenses inside a {RENDER_WINDOW_PX['2d']} px window; flat-field gain")
+# iterations and the render's fast halo (scene.kernels.FAST_RENDER: 13 x 13 px halo blocks, a 160 px
+# 2D window on a 640-sample pupil, which holds less of the novem-focal light: the summary says how much)
+DEMO_FAST = {"rows": 128, "grid": 256, "iterations_tv": 25, "iterations_cross": 25}
 
 
 def load_images(rows: int = 256):
@@ -169,20 +140,25 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int | None =
 
     results = []
     recon = {}
-    for d, ref in lenses:
+    for j, (d, ref) in enumerate(lenses):
         t0 = time.perf_counter()
         t = tables[d.name]
+        cross_kw = {"reference": ref, **solver_settings(t.attr("solver_defaults"))}  # the lens's tuned settings, if any
+        ref = cross_kw["reference"]
+        lenses[j] = (d, ref)
         for i, (name, depth, img) in enumerate(images):
             say(f"reconstruct {d.name}: {name} at {depth:g} m ({i + 1} of {len(images)}; TV, then TV + cross)")
             k = depths.index(depth)
             psf = t.psf[:, k]
             cap = captures[(d.name, name)]
             tv = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, reference="none", **iters)
-            cross = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, reference=ref, **iters)
+            cross = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, **cross_kw, **iters)
             recon[(d.name, name)] = (tv, cross)
             row = {"lens": d.name, "image": name, "depth_m": depth}
             for label, x in (("degraded", cap), ("tv", tv), ("cross", cross)):
                 row[f"psnr_{label}"] = float(peak_signal_noise_ratio(img, x, data_range=1.0))
+                # colour cast: the largest per-channel mean error against the ground truth
+                row[f"cast_{label}"] = float(np.abs(x.mean(axis=(0, 1)) - img.mean(axis=(0, 1))).max())
                 row[f"ssim_{label}"] = float(structural_similarity(img, x, channel_axis=-1, data_range=1.0))
             results.append(row)
             source = _capture_path(out, d.name, name, depth)
@@ -190,8 +166,9 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int | None =
                 target = out / "reconstructions" / d.name / f"{source.stem}-{label}{RECON_SUFFIX}.tif"
                 write_image(target, x.astype(np.float32), {
                     "kind": "reconstruction", "source": str(source.relative_to(out)), "psf": f"tables/{d.name}.h5",
-                    "depth_m": depth, "reference": r, "lens": d.name, "channels": "rgb", "pixel_pitch_um": PITCH_UM,
-                    "psnr_db": row[f"psnr_{label}"], "ssim": row[f"ssim_{label}"], **iters})
+                    "depth_m": depth, "reference": r, "gamma": None if r == "none" else cross_kw.get("gamma", SolverParams.gamma),
+                    "lens": d.name, "channels": "rgb", "pixel_pitch_um": PITCH_UM, "psnr_db": row[f"psnr_{label}"],
+                    "ssim": row[f"ssim_{label}"], **iters})
         stage(f"reconstruct {d.name} (TV, TV + cross)", t0)
 
     t0 = time.perf_counter()
@@ -265,15 +242,19 @@ def _psf_figure(path, tables, depths):
 
 
 def _write_table(path, results, tables, wide):
-    lines = ["| lens | image | depth [m] | degraded PSNR / SSIM | TV only | TV + cross |", "|---|---|---|---|---|---|"]
+    lines = ["| lens | image | depth [m] | degraded PSNR / SSIM | TV only | TV + cross | colour cast of TV + cross |",
+             "|---|---|---|---|---|---|---|"]
     for r in results:
         lines.append(f"| {r['lens']} | {r['image']} | {r['depth_m']:g} | {r['psnr_degraded']:.2f} / {r['ssim_degraded']:.3f} | "
-                     f"{r['psnr_tv']:.2f} / {r['ssim_tv']:.3f} | {r['psnr_cross']:.2f} / {r['ssim_cross']:.3f} |")
+                     f"{r['psnr_tv']:.2f} / {r['ssim_tv']:.3f} | {r['psnr_cross']:.2f} / {r['ssim_cross']:.3f} | "
+                     f"{r['cast_cross']:.3f} |")
     for lens in tables:
         rs = [r for r in results if r["lens"] == lens]
         lines.append(f"| **{lens} mean** | | | {np.mean([r['psnr_degraded'] for r in rs]):.2f} | "
-                     f"{np.mean([r['psnr_tv'] for r in rs]):.2f} | {np.mean([r['psnr_cross'] for r in rs]):.2f} |")
-    lines += ["", "Energy (fractions of the light entering the aperture, min-max over the depths): "
+                     f"{np.mean([r['psnr_tv'] for r in rs]):.2f} | {np.mean([r['psnr_cross'] for r in rs]):.2f} | "
+                     f"{max(r['cast_cross'] for r in rs):.3f} |")
+    lines += ["", "Colour cast: the largest per-channel mean error of the reconstruction against the ground truth (of full scale).",
+              "", "Energy (fractions of the light entering the aperture, min-max over the depths): "
               "in the 96 px kernel the solver gets / in the render's wide window / reaching no window."]
     for lens in tables:
         for c, col in enumerate("rgb"):

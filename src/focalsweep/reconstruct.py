@@ -257,6 +257,25 @@ class BatchPlan:
                 "psf_sha256": self.psf_sha256, "params_sha256": self.params_sha256, "status": status, **kw}
 
 
+def with_table_defaults(params: dict, psf_info: dict) -> dict:
+    """The solver parameters with the unset (None) ones filled: from the table's ``solver_defaults``
+    (a lens whose cross-channel settings were tuned, psf/solver_defaults.py), else the solver's
+    general defaults. ``psf_info["solver_settings"]`` says which came from where."""
+    from .psf.solver_defaults import solver_settings
+
+    tuned = solver_settings(psf_info.get("solver_defaults"))
+    out = {k: v for k, v in params.items() if v is not None}
+    used = {}
+    for k, v in params.items():
+        if v is None and k in tuned:
+            out[k] = used[k] = tuned[k]
+    if used:
+        d = psf_info["solver_defaults"]
+        psf_info["solver_settings"] = (", ".join(f"{k} {v}" for k, v in used.items())
+                                       + f" from the table (tuned for {d.get('lens', 'this lens')}: {d.get('tuned_on', '')})")
+    return out
+
+
 def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, accept_mismatch: bool = False,
                log_path: Path | None = None) -> BatchPlan:
     """Check and fix everything a batch needs before any solve (see the module docstring)."""
@@ -264,7 +283,7 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
     files = find_captures(inputs)
     psf_info: dict = {}
     psf = load_psf(psf_path, depth_m, info=psf_info)
-    p = SolverParams(**params).resolved()
+    p = SolverParams(**with_table_defaults(params, psf_info)).resolved()
     names = output_names(files)
     inputs_resolved = {f.resolve() for f in files}
     for n in names:
@@ -289,6 +308,7 @@ def _read_job(path: Path, target: Path, plan: BatchPlan, resume: bool):
 def _output_meta(plan: BatchPlan, path: Path, meta: dict, info: dict, wall: float, sha: str) -> dict:
     return {"kind": "reconstruction", "source": str(path), "source_metadata": meta, "psf": str(plan.psf_path),
             "depth_m": plan.depth_m, "psf_depth_m": plan.psf_info.get("psf_depth_m"), "wall_s": wall, **info,
+            **({"solver_settings": plan.psf_info["solver_settings"]} if plan.psf_info.get("solver_settings") else {}),
             **plan.hashes(sha)}
 
 
@@ -363,6 +383,8 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
         console.print(f"[bold]device[/bold]  {dev.describe()}")
         for w in plan.psf_info.get("warnings", []):
             console.print(f"[yellow]warning:[/yellow] {escape(w)}")
+        if plan.psf_info.get("solver_settings"):
+            console.print(f"[bold]solver[/bold]  {escape(plan.psf_info['solver_settings'])}", highlight=False)
         console.print(f"[bold]log[/bold]     {escape(str(plan.log_path))}", highlight=False)
     failures: list[tuple[Path, str]] = []
     total_iters = p.iterations_tv + (p.iterations_cross if p.cross else 0)

@@ -274,6 +274,11 @@ class TableBuilder:
 
         attrs["code_version"] = __version__
         attrs.update(optic_provenance(self.optic))
+        from .solver_defaults import tuned_for
+
+        tuned = tuned_for(self.optic.content_hash) if C > 1 else None  # the cross-channel settings of a tuned lens
+        if tuned:
+            attrs["solver_defaults"] = tuned
         return PSFTable(psf, np.asarray(depths_m, dtype=np.float64), "".join(s.channel for s in self.spectra), attrs)
 
 

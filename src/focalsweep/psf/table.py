@@ -403,7 +403,7 @@ def load_psf(path: str | Path, depth_m: float | None = None, *, info: dict | Non
         if info is not None:
             info.update(channels="".join(sorted(t.channels, key=CHANNEL_LETTERS.index)) if len(t.channels) == 3 else t.channels,
                         stored_channels=t.channels, optic_hash=t.attrs.get("optic_hash"), optic=t.attrs.get("optic"),
-                        pitch_um=t.attrs.get("pitch_um"))
+                        pitch_um=t.attrs.get("pitch_um"), solver_defaults=t.attr("solver_defaults"))
         return rgb_order(e, t.channels)
     if not path.is_file():
         raise ConfigError(f"PSF file {path} does not exist.")

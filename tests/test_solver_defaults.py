@@ -1,0 +1,91 @@
+"""Per-lens cross-channel settings: chosen by data, carried by the lens's tables, used by default."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from focalsweep.cli import app
+from focalsweep.io import read_capture, write_image
+from focalsweep.psf import solver_defaults
+from focalsweep.psf.optic import resolve_optic
+from focalsweep.psf.table import PSFTable, write_table
+from focalsweep.reconstruct import with_table_defaults
+from focalsweep.workloads import disk
+
+runner = CliRunner()
+
+
+def test_the_built_in_lenses_are_tuned_and_their_tables_carry_it():
+    """bench/solver_defaults.py recorded a setting for each built-in lens, by its content hash; a
+    table of such a lens carries it, a lens nobody tuned gets none."""
+    import focalsweep as fs
+
+    doc = json.loads(solver_defaults.DATA.read_text())
+    assert doc["format"] == solver_defaults.FORMAT
+    for name in ("tri-focal", "novem-focal"):
+        tuned = solver_defaults.tuned_for(resolve_optic(name).content_hash)
+        assert tuned and tuned["lens"] == name and tuned["gamma"] > 0 and tuned["reference"] in ("g", "all")
+        assert "dead-leaves" in tuned["tuned_on"]
+    assert solver_defaults.tuned_for("0" * 16) is None and solver_defaults.tuned_for(None) is None
+    t = fs.psf_table("tri-focal", [3.0], (50.75, 51.25), accuracy="fast", window_px=16, cache=False)
+    assert t.attr("solver_defaults")["gamma"] == solver_defaults.tuned_for(resolve_optic("tri-focal").content_hash)["gamma"]
+    mono = fs.psf_table("tri-focal", [3.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px=16, cache=False)
+    assert mono.attr("solver_defaults") is None  # one channel: no cross-channel step to set
+
+
+def test_unset_parameters_come_from_the_table_and_the_users_win():
+    info = {"solver_defaults": {"lens": "tri-focal", "reference": "g", "gamma": 3.0, "tuned_on": "dead leaves"}}
+    p = with_table_defaults({"reference": None, "gamma": None, "mu": 8000.0}, info)
+    assert p == {"reference": "g", "gamma": 3.0, "mu": 8000.0}
+    assert "from the table" in info["solver_settings"] and "tri-focal" in info["solver_settings"]
+    info = {"solver_defaults": {"reference": "g", "gamma": 3.0}}
+    assert with_table_defaults({"reference": "all", "gamma": 0.5}, info) == {"reference": "all", "gamma": 0.5}
+    assert "solver_settings" not in info
+    assert with_table_defaults({"reference": None, "gamma": None}, {}) == {}  # the solver's general defaults
+
+
+@pytest.fixture
+def tuned_table(tmp_path):
+    rng = np.random.default_rng(3)
+    b = np.clip(rng.random((40, 48, 3)), 0, 1)
+    write_image(tmp_path / "caps" / "c.tif", b, {"sensor": "synthetic"}, preview=False)
+    psf = disk(2)
+    table = tmp_path / "psf.h5"
+    write_table(table, PSFTable(np.stack([np.stack([psf])] * 3), np.array([3.0]), "rgb",
+                                {"solver_defaults": {"lens": "test", "reference": "g", "gamma": 4.5, "tuned_on": "a test"}}))
+    return tmp_path / "caps", table
+
+
+def test_reconstruct_uses_the_tables_settings_unless_told_otherwise(tmp_path, tuned_table):
+    caps, table = tuned_table
+    args = ["reconstruct", str(caps), "--psf", str(table), "--iterations-tv", "3", "--iterations-cross", "3"]
+    res = runner.invoke(app, args + ["--out", str(tmp_path / "a")])
+    assert res.exit_code == 0, res.output
+    assert "gamma 4.5" in res.output and "from the table" in res.output  # said, not silent
+    _, meta = read_capture(tmp_path / "a" / "c-recon.tif")
+    assert meta["params"]["gamma"] == 4.5 and meta["reference"] == "g" and "a test" in meta["solver_settings"]
+    res = runner.invoke(app, args + ["--out", str(tmp_path / "b"), "--gamma", "0.5", "--reference", "all"])
+    assert res.exit_code == 0, res.output
+    _, meta = read_capture(tmp_path / "b" / "c-recon.tif")
+    assert meta["params"]["gamma"] == 0.5 and meta["reference"] == "all" and "solver_settings" not in meta
+
+
+def test_tuning_picks_the_best_of_its_grid(device):
+    """The tuning's choice is the best mean PSNR of its grid, on dead-leaves captures (a tiny run)."""
+    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optimize.solver_tuning import tune_cross
+
+    r = tune_cross(tri_focal(), sensor_range_mm=(50.75, 51.25), depths_m=(3.0,), images=1, rows=48, gammas=(0.75, 6.0),
+                   references=("g",), accuracy="fast", device=device, max_doublings=0)
+    assert set(r["grid"]) == {("g", 0.75), ("g", 6.0), ("all", 0.75)}  # the general settings always compared
+    best = max(r["grid"].values())
+    b = r["best"]
+    if b["general"]:  # the best did not beat the general settings by the margin
+        assert (b["reference"], b["gamma"]) == ("all", 0.75) and best < r["grid"][("all", 0.75)] + 0.1
+    else:
+        assert b["psnr_db"] == best
+    assert b["gain_db"] == pytest.approx(b["psnr_db"] - r["tv_db"])
