@@ -101,3 +101,21 @@ def test_features_below_the_minimum_are_refused_naming_the_zone(tmp_path, cli):
     rep = json.loads((tmp_path / "masks" / "small.json").read_text())
     assert rep["below_min_feature"] and len(rep["masks"]) == 4
     assert cli(["export", toml, "--out", out, "--format", "oasis"]).code == 2  # the parser knows the formats
+
+
+def test_an_export_or_a_table_never_replaces_its_input_or_its_own_mask(tmp_path, cli):
+    """`export tri-focal --out lens.json` once wrote the report over the mask, and `export mine.toml
+    --out mine.toml` / `psf mine.toml --out mine.toml` replaced the design given: each is refused
+    before any work, the files left as they were."""
+    from focalsweep.optics.doe import design_to_toml
+
+    toml = tmp_path / "mine.toml"
+    toml.write_text(design_to_toml(tri_focal(aperture_diameter_mm=0.8)))
+    before = toml.read_bytes()
+    res = cli(["export", "tri-focal", "--out", tmp_path / "lens.json"])
+    assert res.clear_error and "two of the outputs" in res.flat and not (tmp_path / "lens.json").exists()
+    for args in (["export", toml, "--out", toml],
+                 ["psf", toml, "--out", toml, "--depths-m", "2", "--accuracy", "fast", "--window", "8"]):
+        res = cli(args)
+        assert res.clear_error and "would replace the input" in res.flat, (args, res.flat)
+        assert toml.read_bytes() == before

@@ -452,7 +452,7 @@ def psf(
     """Compute a table of swept, pixel-integrated PSFs (Eq. 3) per channel and depth."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from .paths import check_output_file
+    from .paths import check_not_input, check_output_file
     from .pipeline import build_table, table_builder
     from .psf.metrics import depth_variation
     from .psf.ranges import parse_depths, parse_sweep
@@ -460,6 +460,7 @@ def psf(
     from .summary import json_summary
 
     check_output_file(out)
+    check_not_input(out, [design_spec])
     auto = window.strip().lower() == "auto"
     try:
         window_px = int(max_window if auto else window)
@@ -766,12 +767,13 @@ def export(
     one set per level height, alignment crosses on every mask, and a report per mask."""
     from .optics.doe import resolve_design
     from .optics.masks import write_gds
-    from .paths import atomic_write, check_output_file
+    from .paths import atomic_write, check_not_input, check_output_file
     from .summary import json_summary
 
     check_output_file(out)
     report_path = out.with_suffix(".json")
     check_output_file(report_path)
+    check_not_input([out, report_path], [design_spec])  # the report beside the mask, neither the design given
     d = resolve_design(design_spec)
     with json_summary(as_json, console) as summary:
         t0 = time.perf_counter()

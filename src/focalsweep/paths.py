@@ -157,6 +157,30 @@ def check_output_file(path: str | os.PathLike, what: str = "--out") -> Path:
     return p
 
 
+def check_not_input(outputs, inputs, what: str = "--out") -> None:
+    """Before any work: no output (a path, or several) is one of the inputs (existing files given
+    by the user), and no two outputs are one file; ConfigError otherwise (nothing was written)."""
+    from .errors import ConfigError
+
+    def same(a: Path, b: Path) -> bool:
+        try:
+            return a.exists() and b.exists() and os.path.samefile(a, b) or a.resolve() == b.resolve()
+        except OSError:
+            return False
+
+    outs = [Path(o) for o in (outputs if isinstance(outputs, (list, tuple)) else [outputs])]
+    ins = [Path(i) for i in inputs if i is not None and Path(i).is_file()]
+    for o in outs:
+        for i in ins:
+            if same(o, i):
+                raise ConfigError(f"{what} {o} would replace the input {i}; choose another {what} (nothing was written).")
+    for k, a in enumerate(outs):
+        for b in outs[k + 1:]:
+            if same(a, b):
+                raise ConfigError(f"{what} {a}: two of the outputs would be this one file ({a} and {b}); "
+                                  f"choose another name (nothing was written).")
+
+
 def safe_name(name: str) -> str:
     """A file name made of *name* (letters, digits, '.', '_', '-'), never a path."""
     import re
