@@ -67,7 +67,7 @@ def main() -> None:
         lines.append(f"| {acc} | {r['rows']} | {r['wall']:.1f} s | {r['wall'] / ref:.2f}x | "
                      + " | ".join(f"{r['psnr'][x]:.2f}" for x in lenses) + " |")
     lines += ["", "Stages (s):", "", "| stage | " + " | ".join(runs) + " |", "|---|" + "---|" * len(runs)]
-    names = [n for n, _ in runs["default"]["stages"]]
+    names = [n.split(" (")[0] for n, _ in runs["default"]["stages"]]  # each run's details (halo sizes) differ
     for i, n in enumerate(names):
         lines.append(f"| {n} | " + " | ".join(f"{r['stages'][i][1]:.1f}" if i < len(r["stages"]) else "" for r in runs.values()) + " |")
     text = "\n".join(lines) + "\n"

@@ -6,7 +6,8 @@ dead-leaves captures, and the choice recorded for the lens's PSF tables.
 For the tri-focal and novem-focal lenses of the demo's sweep plan, optimize.solver_tuning.tune_cross
 renders dead-leaves images (seeded; never an image any result is reported on) at 1.5, 3 and 9 m
 with the physical render (scene.kernels.render_tables), adds 0.5 % noise and the flat-field gain,
-and deconvolves with the 96 px core table by TV alone and by TV + cross-channel at every
+and deconvolves them as `focalsweep reconstruct` does with the table `focalsweep psf` writes
+(halo-aware, scene.halo_solve) by TV alone and by TV + cross-channel at every
 (reference, gamma), the best weight doubled past the grid's top until the PSNR falls. The
 reference is TV alone and the solver's general settings (all, 0.75), in
 the same run; a lens's own settings are recorded only where they beat the general ones by
@@ -54,7 +55,7 @@ def main(argv=None) -> None:
         lenses[DOEOptic(d).content_hash] = {
             "lens": d.name, "reference": b["reference"], "gamma": b["gamma"],
             "tuned_on": (f"{r['images']} dead-leaves images of {r['rows']} rows at {', '.join(f'{x:g}' for x in r['depths_m'])} m, "
-                         f"sigma {r['sigma']}, physical render, 96 px core, {r['accuracy']} preset: "
+                         f"sigma {r['sigma']}, physical render, halo-aware model, {r['accuracy']} preset: "
                          f"{b['psnr_db']:.2f} dB, {b['gain_db']:+.2f} dB over TV "
                          f"(bench/solver_defaults.py, {_dt.date.today()})")}
         print(f"{d.name}: reference {b['reference']}, gamma {b['gamma']:g}: {b['psnr_db']:.2f} dB "

@@ -18,7 +18,9 @@ Honest simulation (as the demo): the captures are rendered with the light that r
 sensor (scene.kernels.render_tables: the 96 px core inside a halo out to the sensor's diagonal at 5 x 5
 pixels (tri-focal) / a 256 px window (novem-focal); what lands beyond or reaches no window is
 missing), noise added, a flat-field gain applied. Rows: the reconstruction with the 96 px core a
-user would have, and (``--wide``) with the render's kernel at the sensor pitch out to
+user would have, halo-aware (what `focalsweep reconstruct` does with a table that carries its halo:
+scene.halo_solve, the 256 px near kernels in the model and the far light subtracted), and
+(``--wide``) with the render's kernel at the sensor pitch out to
 WHOLE_PX (512 px; the whole of the novem-focal one), normalized. ``--windowed-render`` reproduces the old, optimistic setting (rendered with
 the normalized 96 px kernel) for comparison.
 The numpy/scipy reference solver is not re-run here (bench/solve.py compares it at equal
@@ -46,6 +48,7 @@ from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.settings import preset
 from focalsweep.psf.solver_defaults import solver_settings
 from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.scene.halo_solve import NEAR_PX, halo_data
 from focalsweep.scene.kernels import PITCH_UM, SIGMA, WINDOW_PX, render_description, render_kernels, render_tables
 from focalsweep.scene.render import CoarseHaloKernels, add_gaussian_noise, blur, flat_fielded_capture
 from focalsweep.scene.scene import load_image
@@ -100,14 +103,17 @@ def main(argv=None):
                 else:
                     kern = render_kernels(table, wide, k)
                     cap = flat_fielded_capture(img, kern, SIGMA, rng)
-                kernels = [(f"the {WINDOW_PX} px kernel", psf)]
+                kernels = [(f"the {WINDOW_PX} px kernel", cap, psf)]
+                if wide is not None:  # the default path of reconstruct: the table carries its halo
+                    kernels.append((f"halo-aware ({NEAR_PX} px near kernels, far light subtracted)", *halo_data(cap, kern)))
                 if args.wide and wide is not None:
-                    kernels.append(("the render's whole kernel", whole_kernel(kern)))
-                for kname, kernel in kernels:
-                    tv = peak_signal_noise_ratio(img, deconvolve(cap, kernel, channel_axis=-1, device=dev, reference="none"), data_range=1)
+                    kernels.append(("the render's whole kernel", cap, whole_kernel(kern)))
+                for kname, data, kernel in kernels:
+                    tv = peak_signal_noise_ratio(img, deconvolve(data, kernel, channel_axis=-1, device=dev, reference="none"),
+                                                 data_range=1)
                     for sname, kw in (("general", {"reference": ref}), ("tuned", tuned)):
                         sc = rows_out.setdefault((kname, sname), {c: [] for c in PAPER})
-                        cross = peak_signal_noise_ratio(img, deconvolve(cap, kernel, channel_axis=-1, device=dev, **kw), data_range=1)
+                        cross = peak_signal_noise_ratio(img, deconvolve(data, kernel, channel_axis=-1, device=dev, **kw), data_range=1)
                         sc[f"{label} w/o cross"].append(tv)
                         sc[f"{label} with cross"].append(cross)
                         print(f"{label} {name} @ {depth:g} m, {kernel.shape[-1]} px kernel, {sname} settings: TV {tv:.2f} dB, "

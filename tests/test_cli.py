@@ -201,5 +201,5 @@ def test_json_summaries_on_the_commands_that_do_work(tmp_path, cli):
     scene.write_text('image = "skimage:camera"\nrows = 32\nchannels = "mono"\nlens = "ideal"\ndepth_m = 2.0\nwindow_px = 9\n'
                      '[sweep]\nstart_mm = 50.0\nend_mm = 50.2\n')
     d, _ = js(["simulate", scene, "--out", tmp_path / "sim", "--psf", tmp_path / "t.h5", "--json"])
-    # the core from the table; the halo around it (the default render) is the one entry propagated
-    assert d["shape"][0] == 32 and d["propagated"] == 1 and {"blur", "halo"} <= {s[0] for s in d["stages"]}
+    # the core from the table, the halo around it (the default render) from the entry cache `psf` filled
+    assert d["shape"][0] == 32 and d["propagated"] == 0 and {"blur", "halo"} <= {s[0] for s in d["stages"]}

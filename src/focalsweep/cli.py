@@ -384,8 +384,9 @@ def _demo_notes(res: dict, notes: list) -> str:
     """The demo's expected physics, said once: how much light the solver's kernel and the render's
     window hold per lens and channel (the tables record it), and how many sampling notes the log has."""
     lines = ["[bold]by design[/bold] (fractions of the light entering the aperture; OUT/demo.log and results.md have "
-             "the details): the solver gets the 96 px kernel a user would have; the captures are rendered with a wider "
-             "window; the rest of the light lands farther out (far diffraction orders)."]
+             "the details): the captures are rendered with the 96 px kernel inside the light around it, and the "
+             "reconstruction's model holds the same (its 256 px near kernels, the far light subtracted); the rest of the "
+             "light lands farther out (far diffraction orders)."]
     for lens, table in res["tables"].items():
         core, wide = 1 - table.energy(), 1 - res["wide"][lens].energy()
         lines.append(f"  {lens}: in the 96 px kernel " + ", ".join(
@@ -445,6 +446,9 @@ def psf(
                                              "plus this table (green)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Compute the shared batch's wavelength groups on a "
                                             "dask cluster: local[:N] or tcp://HOST:PORT (one OpenCL device per worker)."),
+    halo: bool = typer.Option(True, "--halo/--no-halo", help="Also compute the light around the window (radial lenses: "
+                              "coarse, out to the sensor's diagonal; 2D lenses: a 256 px window), stored in the table: "
+                              "reconstruct's halo-aware model uses it."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout (the rest goes to stderr)."),
     device: Optional[str] = DeviceOpt,
     precision: Optional[Precision] = PrecisionOpt,
@@ -517,6 +521,22 @@ def psf(
             else:
                 console.print(f"window auto: {w} px hold {frac:.2%} of the light that reaches any window (computed at "
                               f"{window_px} px)")
+        if halo:  # the light around the window, as the render holds it: what reconstruct's halo-aware model uses
+            from .optics.sensor import SENSORS
+            from .scene.kernels import render_builder
+
+            hb = render_builder(optic, sensor_range_mm=sweep, settings=settings, device=dev,
+                                channels="rgb" if len(spectra) == 3 else "g", spectrum=spectrum, pitch_um=builder.pitch_um,
+                                radius_mm=SENSORS[sensor].diagonal_mm * builder.pitch_um / SENSORS[sensor].pixel_pitch_um,
+                                core_window_px=table.psf.shape[-1])
+            if hb is not None:
+                with err.status(f"halo: {hb.window_px} px at {hb.pitch_um:g} um ({hb.engine.method} path)"):
+                    table.halo = hb.table(depths)
+                held, core = 1 - table.halo.energy(), 1 - table.energy()
+                console.print(f"halo: {hb.window_px} px at {hb.pitch_um:g} um holds " + ", ".join(
+                    f"{s.channel} {held[c].min():.0%}-{held[c].max():.0%}" for c, s in enumerate(spectra))
+                    + " of the light entering the aperture (the window itself: " + ", ".join(
+                    f"{s.channel} {core[c].min():.0%}-{core[c].max():.0%}" for c, s in enumerate(spectra)) + ")")
         write_table(out, table)
         wall = time.perf_counter() - t0
         console.print(f"wrote {out}: psf{list(table.psf.shape)} in {wall:.1f} s ({builder.computed} computed, "
@@ -626,6 +646,8 @@ def reconstruct(
     tile: Optional[int] = typer.Option(None, "--tile", help="Tile size in pixels (default: only when memory needs it)."),
     accept_mismatch: bool = typer.Option(False, "--accept-mismatch", help="Reconstruct even when a capture's sidecar "
                                          "records another lens, pixel pitch or channels than the PSF table (warns)."),
+    halo: bool = typer.Option(True, "--halo/--no-halo", help="With a table that carries its halo (focalsweep psf): the "
+                              "near kernels in the model and the far light subtracted (--no-halo: the window alone)."),
     resume: bool = typer.Option(False, "--resume", help="Skip captures whose output and sidecar record the same input, "
                                 "PSF table and parameters (by SHA-256)."),
     log: Optional[Path] = typer.Option(None, "--log", help="Run log, one JSON line per capture, appended "
@@ -666,7 +688,7 @@ def reconstruct(
                     iterations_cross=iterations_cross, mu=mu, gamma=gamma, tol=tol, boundary=boundary,
                 ),
                 tile=tile, device_pattern=device, precision=precision, fft=fft, console=console,
-                accept_mismatch=accept_mismatch, resume=resume, log_path=log,
+                accept_mismatch=accept_mismatch, resume=resume, log_path=log, halo=halo,
             )
         finally:
             if client is not None:

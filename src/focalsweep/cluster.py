@@ -307,11 +307,11 @@ def run_on_cluster(plan, client, *, device_pattern=None, precision=None, fft=Non
 
 def reconstruct_batch(inputs, *, psf_path, out: Path, client, depth_m=None, params: dict | None = None, tile=None,
                       device_pattern=None, precision=None, fft=None, console=None, accept_mismatch: bool = False,
-                      resume: bool = False, log_path: Path | None = None) -> list:
+                      resume: bool = False, log_path: Path | None = None, halo: bool = True) -> list:
     """:func:`focalsweep.reconstruct.run_batch` on a dask cluster: the same checks before any
     work, the same outputs, log and resume, one task per capture on *client*'s device workers."""
     plan = plan_batch(inputs, psf_path=psf_path, out=out, depth_m=depth_m, params=params or {}, tile=tile,
-                      accept_mismatch=accept_mismatch, log_path=log_path)
+                      accept_mismatch=accept_mismatch, log_path=log_path, halo=halo)
     return run_on_cluster(plan, client, device_pattern=device_pattern, precision=precision, fft=fft, resume=resume,
                           console=console)
 

@@ -43,6 +43,7 @@ from .psf.settings import preset
 from .psf.solver_defaults import solver_settings
 from .psf.spectrum import channel_spectra
 from .psf.table import write_table
+from .scene.halo_solve import halo_data
 from .scene.kernels import PITCH_UM, SENSOR, SIGMA, WINDOW_PX, render_description, render_kernels, render_tables
 from .scene.render import flat_fielded_capture
 from .scene.scene import load_image
@@ -112,11 +113,12 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int | None =
         say(f"PSF table {d.name} ({b.engine.method} path, {3 * len(depths)} entries)")
         tables[d.name] = b.table(depths, progress=lambda n, tot, info, name=d.name: say(
             f"PSF table {name}: {info.get('label', '')} ({n} of {tot})"))
-        write_table(out / "tables" / f"{d.name}.h5", tables[d.name])
         stage(f"PSFs {d.name} ({b.engine.method}, {b.computed} of {3 * len(depths)} propagated)", t0)
         t0 = time.perf_counter()
-        say(f"render PSFs {d.name} (wide window for the simulated captures)")
+        say(f"render PSFs {d.name} (the halo around the window: the captures and the halo-aware model)")
         wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sensor_range_mm, settings, device, fast=fast)
+        tables[d.name].halo = wide[d.name]  # the table carries its halo, as `focalsweep psf` writes it
+        write_table(out / "tables" / f"{d.name}.h5", tables[d.name])
         stage(f"render PSFs {d.name} ({wb.window_px} px at {wb.pitch_um:g} um, {wb.engine.method}, "
               f"{wb.computed} of {3 * len(depths)} propagated)", t0)
 
@@ -149,10 +151,11 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int | None =
         for i, (name, depth, img) in enumerate(images):
             say(f"reconstruct {d.name}: {name} at {depth:g} m ({i + 1} of {len(images)}; TV, then TV + cross)")
             k = depths.index(depth)
-            psf = t.psf[:, k]
             cap = captures[(d.name, name)]
-            tv = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, reference="none", **iters)
-            cross = deconvolve(cap, psf, channel_axis=-1, device=device, fft=fft, **cross_kw, **iters)
+            # halo-aware (scene.halo_solve): the near kernels in the model, the far light subtracted
+            y, near = halo_data(cap, render_kernels(t, wide[d.name], k))
+            tv = deconvolve(y, near, channel_axis=-1, device=device, fft=fft, reference="none", **iters)
+            cross = deconvolve(y, near, channel_axis=-1, device=device, fft=fft, **cross_kw, **iters)
             recon[(d.name, name)] = (tv, cross)
             row = {"lens": d.name, "image": name, "depth_m": depth}
             for label, x in (("degraded", cap), ("tv", tv), ("cross", cross)):
@@ -255,7 +258,7 @@ def _write_table(path, results, tables, wide):
                      f"{max(r['cast_cross'] for r in rs):.3f} |")
     lines += ["", "Colour cast: the largest per-channel mean error of the reconstruction against the ground truth (of full scale).",
               "", "Energy (fractions of the light entering the aperture, min-max over the depths): "
-              "in the 96 px kernel the solver gets / in the render's wide window / reaching no window."]
+              "in the 96 px core / in the table's halo (what the captures and the halo-aware model hold) / reaching no window."]
     for lens in tables:
         for c, col in enumerate("rgb"):
             core = 1 - tables[lens].energy()[c]

@@ -23,6 +23,7 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -214,10 +215,12 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def params_sha256(p: SolverParams, depth_m, tile, accept_mismatch: bool) -> str:
+def params_sha256(p: SolverParams, depth_m, tile, accept_mismatch: bool, halo: bool = False) -> str:
     """The hash of everything besides the input and the PSF that changes an output."""
-    text = json.dumps({"params": p.__dict__, "depth_m": depth_m, "tile": tile, "accept_mismatch": accept_mismatch},
-                      sort_keys=True, default=str)
+    doc = {"params": p.__dict__, "depth_m": depth_m, "tile": tile, "accept_mismatch": accept_mismatch}
+    if halo:
+        doc["halo"] = True
+    text = json.dumps(doc, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -238,6 +241,7 @@ class BatchPlan:
     params_sha256: str
     log_path: Path
     out: Path
+    halo: Any = None  # the table's render kernels (r, g, b order) when the halo-aware model is used
 
     def hashes(self, input_sha256: str) -> dict:
         return {"input_sha256": input_sha256, "psf_sha256": self.psf_sha256, "params_sha256": self.params_sha256}
@@ -277,12 +281,27 @@ def with_table_defaults(params: dict, psf_info: dict) -> dict:
 
 
 def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, accept_mismatch: bool = False,
-               log_path: Path | None = None) -> BatchPlan:
-    """Check and fix everything a batch needs before any solve (see the module docstring)."""
+               log_path: Path | None = None, halo: bool = True) -> BatchPlan:
+    """Check and fix everything a batch needs before any solve (see the module docstring). With
+    ``halo`` and a table that carries its halo, the halo-aware model (scene.halo_solve): the near
+    kernels are the PSF, the far light is subtracted from each capture as it is read."""
     out = check_output_dir(out)
     files = find_captures(inputs)
     psf_info: dict = {}
     psf = load_psf(psf_path, depth_m, info=psf_info)
+    table = psf_info.pop("table", None)
+    kernels = None
+    if halo and table is not None and table.halo is not None:
+        from .scene.halo_solve import NEAR_PX
+        from .scene.kernels import table_kernels
+        from .scene.render import split_kernels
+
+        kernels = table_kernels(table, depth_m)
+        near = split_kernels(kernels, NEAR_PX)[0]
+        psf = near / near.sum(axis=(-2, -1), keepdims=True)
+        hp = table.halo.attr("pitch_um")
+        psf_info["halo"] = (f"halo-aware: the table's {near.shape[-1]} px near kernels in the model, the far light of its "
+                            f"{table.halo.psf.shape[-1]} px halo at {hp:g} um subtracted from each capture")
     p = SolverParams(**with_table_defaults(params, psf_info)).resolved()
     names = output_names(files)
     inputs_resolved = {f.resolve() for f in files}
@@ -293,7 +312,8 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
     if log_path.exists() and not log_path.is_file():
         raise ConfigError(f"the run log {log_path} is not a file; pass --log FILE (nothing was written).")
     return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch,
-                     file_sha256(psf_path), params_sha256(p, depth_m, tile, accept_mismatch), log_path, out)
+                     file_sha256(psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=kernels is not None),
+                     log_path, out, kernels)
 
 
 def _read_job(path: Path, target: Path, plan: BatchPlan, resume: bool):
@@ -309,6 +329,7 @@ def _output_meta(plan: BatchPlan, path: Path, meta: dict, info: dict, wall: floa
     return {"kind": "reconstruction", "source": str(path), "source_metadata": meta, "psf": str(plan.psf_path),
             "depth_m": plan.depth_m, "psf_depth_m": plan.psf_info.get("psf_depth_m"), "wall_s": wall, **info,
             **({"solver_settings": plan.psf_info["solver_settings"]} if plan.psf_info.get("solver_settings") else {}),
+            **({"halo": plan.psf_info["halo"]} if plan.halo is not None else {}),
             **plan.hashes(sha)}
 
 
@@ -326,6 +347,16 @@ def stage_read(plan: BatchPlan, i: int, resume: bool = False) -> dict:
     if kind == "skip":
         return plan.record(i, "skipped", input_sha256=sha, reason="resume: output made from the same input, PSF "
                            "and parameters", seconds=time.perf_counter() - t0)
+    if plan.halo is not None:  # the far light subtracted: what the near kernels blurred (scene.halo_solve)
+        from .scene.halo_solve import halo_data
+        from .scene.render import kernel_energy
+
+        n = img.shape[2] if img.ndim == 3 else 1
+        if n != kernel_energy(plan.halo).size:
+            return plan.record(i, "failed", input_sha256=sha, seconds=time.perf_counter() - t0,
+                               error=f"{path} has {n} channel(s) but the table's halo {kernel_energy(plan.halo).size}; "
+                                     "use the matching table, or --no-halo")
+        img = halo_data(img, plan.halo, channel_axis=-1)[0]
     return {"image": img, "meta": meta, "sha": sha, "read_s": time.perf_counter() - t0}
 
 
@@ -363,7 +394,7 @@ def stage_write(plan: BatchPlan, i: int, solved: dict) -> dict:
 
 def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, device_pattern=None,
               precision=None, fft=None, console=None, accept_mismatch: bool = False, resume: bool = False,
-              log_path: Path | None = None, solvers: Solvers | None = None) -> list[tuple[Path, str]]:
+              log_path: Path | None = None, solvers: Solvers | None = None, halo: bool = True) -> list[tuple[Path, str]]:
     """Reconstruct every capture in this process; returns [(path, error)] for those that failed
     (nothing written). ``resume`` skips captures already reconstructed from the same input, PSF and
     parameters. ``solvers`` (a :class:`Solvers` of the same parameters) keeps the warm engines
@@ -372,7 +403,7 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     plan = plan_batch(inputs, psf_path=psf_path, out=out, depth_m=depth_m, params=params, tile=tile,
-                      accept_mismatch=accept_mismatch, log_path=log_path)
+                      accept_mismatch=accept_mismatch, log_path=log_path, halo=halo)
     files, p = plan.files, plan.params
     if solvers is not None and solvers.params != p:
         raise ConfigError("the warm solvers passed were built for other solver parameters; pass solvers=None "
@@ -385,6 +416,8 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
             console.print(f"[yellow]warning:[/yellow] {escape(w)}")
         if plan.psf_info.get("solver_settings"):
             console.print(f"[bold]solver[/bold]  {escape(plan.psf_info['solver_settings'])}", highlight=False)
+        if plan.halo is not None:
+            console.print(f"[bold]model[/bold]   {escape(plan.psf_info['halo'])}", highlight=False)
         console.print(f"[bold]log[/bold]     {escape(str(plan.log_path))}", highlight=False)
     failures: list[tuple[Path, str]] = []
     total_iters = p.iterations_tv + (p.iterations_cross if p.cross else 0)

@@ -2,13 +2,13 @@
 
 Dead-leaves images (optimize/verify.py; never Table 1's or any reported image) are placed at each
 depth, rendered through the lens with the light that reaches the sensor (scene.kernels: the core
-table inside its halo), given Gaussian noise and the flat-field gain, and deconvolved with the
-core kernel a user would have, by TV alone and by TV + cross-channel at every (reference, gamma)
-of a grid. The best mean PSNR wins if it beats the solver's general settings (every channel a
-reference, gamma 0.75) by MARGIN_DB (on a plateau, the smallest weight within PLATEAU_DB of the
-best); else the general settings stand (a difference of a few
-hundredths of a dB between settings is the images' noise, not the lens). The whole grid is
-returned for the report.
+table inside its halo), given Gaussian noise and the flat-field gain, and deconvolved as
+`focalsweep reconstruct` does with the table `focalsweep psf` writes (halo-aware: scene.halo_solve),
+by TV alone and by TV + cross-channel at every (reference, gamma) of a grid. The best mean PSNR
+wins if it beats the solver's general settings (every channel a reference, gamma 0.75) by
+MARGIN_DB (on a plateau, the smallest weight within PLATEAU_DB of the best); else the general
+settings stand (a difference of a few hundredths of a dB between settings is the images' noise,
+not the lens). The whole grid is returned for the report.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ def tune_cross(design, *, sensor_range_mm, depths_m=(1.5, 3.0, 9.0), images: int
     from ..psf.optic import DOEOptic
     from ..psf.settings import preset
     from ..psf.spectrum import channel_spectra
+    from ..scene.halo_solve import halo_data
     from ..scene.kernels import PITCH_UM, WINDOW_PX, render_kernels, render_tables
     from ..scene.render import flat_fielded_capture
     from ..solve import deconvolve
@@ -54,14 +55,18 @@ def tune_cross(design, *, sensor_range_mm, depths_m=(1.5, 3.0, 9.0), images: int
     wide = render_tables(optic, depths, tuple(sensor_range_mm), st, device)[0]
     rng = np.random.default_rng(seed)
     imgs = [dead_leaves(rows, seed=1000 + seed + i) for i in range(images)]
-    caps = [(img, k, flat_fielded_capture(img, render_kernels(core, wide, k), sigma, rng)) for img in imgs for k in range(len(depths))]
+    caps = []
+    for img in imgs:
+        for k in range(len(depths)):
+            kern = render_kernels(core, wide, k)
+            caps.append((img, *halo_data(flat_fielded_capture(img, kern, sigma, rng), kern)))  # (image, y, near PSFs)
 
     def score(r, g) -> list[float]:
         if progress:
             progress(f"{design.name}: reference {r}, gamma {g:g} on {len(caps)} captures")
-        return [float(peak_signal_noise_ratio(img, deconvolve(cap, core.psf[:, k], channel_axis=-1, device=device,
+        return [float(peak_signal_noise_ratio(img, deconvolve(y, near, channel_axis=-1, device=device,
                                                                 reference=r, gamma=g or 0.75), data_range=1))
-                for img, k, cap in caps]
+                for img, y, near in caps]
 
     keys = [("none", 0.0), *[(r, float(g)) for r in references for g in gammas]]
     scores = {key: score(*key) for key in dict.fromkeys([*keys, GENERAL])}

@@ -83,6 +83,10 @@ class PSFTable:
     attrs : dict
         Provenance: ``pitch_um``, ``optic``, ``optic_hash``, ``design_toml``, ``sensor``,
         ``sensor_range_mm``, ``settings``, ``spectra``, ``energy_outside`` (C, D), ...
+    halo : PSFTable, optional
+        The light around the window, as the render holds it (scene.kernels.render_builder: for a
+        radial lens a coarse table out to the sensor's diagonal, its own ``pitch_um``; for a 2D
+        lens a wider window): what halo-aware deconvolution (scene.halo_solve) uses.
 
     Notes
     -----
@@ -115,6 +119,7 @@ class PSFTable:
     depth_m: np.ndarray  # (D,)
     channels: str = "rgb"
     attrs: dict = field(default_factory=dict)
+    halo: PSFTable | None = None  # the light around the window (same channels and depths; its own pitch_um)
 
     def __post_init__(self):
         psf = np.asarray(self.psf)
@@ -131,6 +136,10 @@ class PSFTable:
             raise ConfigError(f"table channels {ch!r} do not describe {psf.shape[0]} channel(s): use distinct letters "
                               f"of {CHANNEL_LETTERS!r}, one per channel (e.g. 'rgb' or 'g').")
         self.depth_m = depth
+        h = self.halo
+        if h is not None and (h.channels != ch or h.depth_m.shape != depth.shape or not np.allclose(h.depth_m, depth)):
+            raise ConfigError(f"the table's halo ({h.channels!r} at {h.depth_m.tolist()} m) must have its channels and "
+                              f"depths ({ch!r} at {depth.tolist()} m).")
 
     def attr(self, key: str, default=None):
         """An attribute as a Python value: lists and dicts come back from JSON once read from a file."""
@@ -288,6 +297,16 @@ def write_table(path: str | Path, table: PSFTable) -> None:
             for k, v in table.attrs.items():
                 if k not in ("format", "format_version", "content_sha256", "created", "channels"):
                     f.attrs[k] = _attr_value(v)
+            if table.halo is not None:  # a group of its own: psf(channel, depth, hy, hx) at the halo's pitch
+                h = table.halo
+                g = f.create_group("halo")
+                hd = g.create_dataset("psf", data=h.psf.astype(np.float32), chunks=(1, 1) + h.psf.shape[-2:])
+                hd.attrs["units"] = "1"
+                hd.attrs["long_name"] = "the light around the window: normalized PSF of the render's halo, per pixel"
+                g.create_dataset("depth", data=np.asarray(h.depth_m, dtype=np.float64)).attrs.update(units="m")
+                for k in ("pitch_um", "window_px", "energy_outside", "energy_lost", "settings", "method"):
+                    if h.attrs.get(k) is not None:
+                        g.attrs[k] = _attr_value(h.attrs[k])
 
 
 def _decoded(v):
@@ -356,6 +375,10 @@ def read_table(path: str | Path) -> PSFTable:
             key = "depth" if isinstance(f.get("depth"), h5py.Dataset) else "depth_m"
             depth = f[key][...] if key in f else np.full(psf.shape[1], np.nan)
             attrs = {k: _decoded(v) for k, v in f.attrs.items()}
+            halo = None
+            if isinstance(f.get("halo"), h5py.Group) and isinstance(f["halo"].get("psf"), h5py.Dataset):
+                g = f["halo"]
+                halo = (g["psf"][...].astype(np.float64), g["depth"][...], {k: _decoded(v) for k, v in g.attrs.items()})
     except ConfigError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as exc:
@@ -367,7 +390,12 @@ def read_table(path: str | Path) -> PSFTable:
         raise ConfigError(f"{path}: the PSFs hold non-finite or negative values; recompute the table.")
     try:
         depth = np.asarray(depth, dtype=np.float64).reshape(-1)
-        table = PSFTable(psf, depth, channels, attrs)
+        halo_table = None
+        if halo is not None:
+            if not np.isfinite(halo[0]).all() or (halo[0] < 0).any():
+                raise ConfigError("its halo holds non-finite or negative values; recompute the table")
+            halo_table = PSFTable(halo[0], np.asarray(halo[1], dtype=np.float64).reshape(-1), channels, halo[2])
+        table = PSFTable(psf, depth, channels, attrs, halo_table)
     except (ConfigError, ValueError, TypeError) as exc:
         raise ConfigError(f"{path}: {exc}") from None
     recorded = attrs.get("content_sha256")
@@ -403,7 +431,7 @@ def load_psf(path: str | Path, depth_m: float | None = None, *, info: dict | Non
         if info is not None:
             info.update(channels="".join(sorted(t.channels, key=CHANNEL_LETTERS.index)) if len(t.channels) == 3 else t.channels,
                         stored_channels=t.channels, optic_hash=t.attrs.get("optic_hash"), optic=t.attrs.get("optic"),
-                        pitch_um=t.attrs.get("pitch_um"), solver_defaults=t.attr("solver_defaults"))
+                        pitch_um=t.attrs.get("pitch_um"), solver_defaults=t.attr("solver_defaults"), table=t)
         return rgb_order(e, t.channels)
     if not path.is_file():
         raise ConfigError(f"PSF file {path} does not exist.")

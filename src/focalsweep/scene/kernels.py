@@ -75,6 +75,23 @@ def render_kernels(core, wide, k: int):
                         wide.psf[:, k], wide.energy()[:, k], wide.attr("pitch_um"))
 
 
+def table_kernels(table, depth_m: float | None = None):
+    """The render kernels of a table that carries its halo (``table.halo``; None without), at the
+    nearest tabulated depth or, without a depth, averaged over the depths (as ``entry``), channels
+    in r, g, b order (as ``load_psf``)."""
+    from ..psf.table import CHANNEL_LETTERS
+    from .render import mean_kernels, select_channels
+
+    if table.halo is None:
+        return None
+    ks = range(table.psf.shape[1]) if depth_m is None else [table.nearest(depth_m)]
+    k = mean_kernels([render_kernels(table, table.halo, i) for i in ks])
+    ch = table.channels
+    if len(ch) == 3 and sorted(ch) == sorted(CHANNEL_LETTERS) and ch != CHANNEL_LETTERS:
+        k = select_channels(k, [ch.index(c) for c in CHANNEL_LETTERS])
+    return k
+
+
 def halo_kernels(core, core_outside, core_pitch_um, wide, wide_outside, wide_pitch_um):
     """Absolute render kernels from (C, M, M) core PSFs and (C, W, W) wide ones of one optic, each
     normalized with its energy outside: the same pitch gives one array (two_scale_kernels), a wide

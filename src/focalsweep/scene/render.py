@@ -68,15 +68,24 @@ class CoarseHaloKernels:
         """The kernels at the sensor pitch (each halo pixel spread over its block), cropped to
         ``window_px`` (default: the halo's whole extent)."""
         f, M, H = self.factor, self.core.shape[-1], self.halo.shape[-1]
-        up = np.repeat(np.repeat(self.halo, f, axis=-2), f, axis=-1) / (f * f)
         cu = (H // 2) * f + f // 2  # the fine centre pixel of the upsampled halo
-        o = cu - M // 2
-        up[..., o:o + M, o:o + M] += self.core
-        if window_px is not None:
+        if window_px is None or window_px < M:
+            up = np.repeat(np.repeat(self.halo, f, axis=-2), f, axis=-1) / (f * f)
+            o = cu - M // 2
+            up[..., o:o + M, o:o + M] += self.core
+            if window_px is None:
+                return up
             lo = cu - window_px // 2
-            if lo < 0:
-                raise ConfigError(f"a {window_px} px crop exceeds the halo's {up.shape[-1]} px.")
-            up = up[..., lo:lo + window_px, lo:lo + window_px]
+            return up[..., lo:lo + window_px, lo:lo + window_px]
+        lo = cu - window_px // 2
+        if lo < 0 or lo + window_px > H * f:
+            raise ConfigError(f"a {window_px} px crop exceeds the halo's {H * f} px.")
+        i0, i1 = lo // f, -(-(lo + window_px) // f)  # only the halo pixels the crop touches are spread
+        up = np.repeat(np.repeat(self.halo[..., i0:i1, i0:i1], f, axis=-2), f, axis=-1) / (f * f)
+        s = lo - i0 * f
+        up = up[..., s:s + window_px, s:s + window_px].copy()
+        o = window_px // 2 - M // 2
+        up[..., o:o + M, o:o + M] += self.core
         return up
 
 
@@ -91,13 +100,42 @@ def coarse_halo_kernels(core: np.ndarray, core_outside, halo: np.ndarray, halo_o
     M, H = c.shape[-1], h.shape[-1]
     if H * f < M or c.shape[0] != h.shape[0]:
         raise ConfigError(f"the halo ({h.shape} at {f}x the pitch) must hold the core ({c.shape}), channel for channel.")
-    # the share of each halo pixel that the core window covers, by axis: halo pixel i covers fine
-    # offsets (i - H // 2) f - f // 2 ... + f // 2 from the centre; the core covers -M // 2 ... M - 1 - M // 2
+    return CoarseHaloKernels(c, _outside_window(h, f, M), f)
+
+
+def _outside_window(halo: np.ndarray, f: int, M: int) -> np.ndarray:
+    """The (C, H, H) coarse halo (pixels of f x f) less its light inside the central M x M fine
+    window: each halo pixel scaled by the share of it the window does not cover. Halo pixel i
+    covers fine offsets (i - H // 2) f - f // 2 ... + f // 2 from the centre; the window covers
+    -M // 2 ... M - 1 - M // 2."""
+    H = halo.shape[-1]
     off = (np.arange(H) - H // 2) * f
     lo, hi = off - f // 2, off + f // 2
     cov = (np.clip(np.minimum(hi, M - 1 - M // 2) - np.maximum(lo, -(M // 2)) + 1, 0, f)) / f
-    h *= 1.0 - np.outer(cov, cov)
-    return CoarseHaloKernels(c, h, f)
+    return halo * (1.0 - np.outer(cov, cov))
+
+
+def split_kernels(kernels, near_px: int):
+    """Render kernels (an array, or CoarseHaloKernels) split at a near window: (near, far) with
+    near the (C, n, n) kernels at the sensor pitch inside ``near_px`` (n = near_px, or the whole
+    array when it is smaller) and far the light beyond (CoarseHaloKernels without a core, an array
+    zero inside the window, or None when nothing lies beyond); near + far is the light of the
+    kernels (the halo's pixels shared by the window's edge split by area)."""
+    if isinstance(kernels, CoarseHaloKernels):
+        f = kernels.factor
+        if near_px < kernels.core.shape[-1]:
+            raise ConfigError(f"the near window ({near_px} px) must hold the core ({kernels.core.shape[-1]} px).")
+        near = kernels.fine(near_px)
+        far = CoarseHaloKernels(np.zeros_like(kernels.core[:, :1, :1]), _outside_window(kernels.halo, f, near_px), f)
+        return near, far
+    k = np.asarray(kernels, dtype=np.float64)
+    W = k.shape[-1]
+    if W <= near_px:
+        return k, None
+    o = W // 2 - near_px // 2
+    beyond = k.copy()
+    beyond[..., o:o + near_px, o:o + near_px] = 0.0
+    return k[..., o:o + near_px, o:o + near_px].copy(), beyond
 
 
 def stack_kernels(parts):
@@ -108,6 +146,21 @@ def stack_kernels(parts):
     if not all(isinstance(k, CoarseHaloKernels) for k in parts) or len({k.factor for k in parts}) != 1:
         raise ConfigError("every channel's kernels must be of one kind (all with a coarse halo of one factor, or none).")
     return CoarseHaloKernels(np.concatenate([k.core for k in parts]), np.concatenate([k.halo for k in parts]), parts[0].factor)
+
+
+def mean_kernels(parts):
+    """The depth average of several depths' render kernels (as a table's depth-averaged entry)."""
+    if all(isinstance(k, CoarseHaloKernels) for k in parts):
+        return CoarseHaloKernels(np.mean([k.core for k in parts], axis=0), np.mean([k.halo for k in parts], axis=0),
+                                 parts[0].factor)
+    return np.mean([np.asarray(k) for k in parts], axis=0)
+
+
+def select_channels(kernels, index):
+    """The kernels of the channels *index* (a list), in that order."""
+    if isinstance(kernels, CoarseHaloKernels):
+        return CoarseHaloKernels(kernels.core[index], kernels.halo[index], kernels.factor)
+    return np.asarray(kernels)[index]
 
 
 def kernel_energy(kernels) -> np.ndarray:
