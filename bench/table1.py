@@ -77,6 +77,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--wide", action="store_true", help="also reconstruct with the render's whole kernel")
     ap.add_argument("--windowed-render", action="store_true", help="render with the normalized 96 px kernel (the old setting)")
+    ap.add_argument("--sigma", type=float, default=SIGMA, help="the captures' noise (0: noise-free, where the limit is the optics)")
+    ap.add_argument("--lenses", default="tri,novem", help="which lenses (tri, novem)")
     args = ap.parse_args(argv)
     dev = select_device(args.device)
     plan = plan_sweep(50.0, 1.5, 9.0, 0.5)
@@ -87,8 +89,9 @@ def main(argv=None):
     rng = np.random.default_rng(2018)
     imgs = [(name, load_image(f"skimage:{name}", ".", args.rows)) for name in IMAGES]
     tuned_used = {}
-    for label, design, ref in (("tri", tri_focal(focal_lengths_mm=plan.focal_lengths_mm), "g"),
-                               ("novem", novem_focal(focal_lengths_mm=plan.focal_lengths_mm), "all")):
+    lenses = [x for x in (("tri", tri_focal(focal_lengths_mm=plan.focal_lengths_mm), "g"),
+                          ("novem", novem_focal(focal_lengths_mm=plan.focal_lengths_mm), "all")) if x[0] in args.lenses.split(",")]
+    for label, design, ref in lenses:
         optic = DOEOptic(design)
         table = TableBuilder(optic, spectra=spectra, sensor_range_mm=plan.sensor_range_mm, pitch_um=PITCH_UM,
                              window_px=WINDOW_PX, settings=settings, device=dev).table(list(DEPTHS))
@@ -99,10 +102,10 @@ def main(argv=None):
             for k, depth in enumerate(DEPTHS):
                 psf = table.psf[:, k]
                 if wide is None:
-                    cap = np.clip(add_gaussian_noise(blur(img, psf), SIGMA, rng), 0, 1)
+                    cap = np.clip(add_gaussian_noise(blur(img, psf), args.sigma, rng), 0, 1)
                 else:
                     kern = render_kernels(table, wide, k)
-                    cap = flat_fielded_capture(img, kern, SIGMA, rng)
+                    cap = flat_fielded_capture(img, kern, args.sigma, rng)
                 kernels = [(f"the {WINDOW_PX} px kernel", cap, psf)]
                 if wide is not None:  # the default path of reconstruct: the table carries its halo
                     kernels.append((f"halo-aware ({NEAR_PX} px near kernels, far light subtracted)", *halo_data(cap, kern)))
@@ -119,7 +122,7 @@ def main(argv=None):
                         print(f"{label} {name} @ {depth:g} m, {kernel.shape[-1]} px kernel, {sname} settings: TV {tv:.2f} dB, "
                               f"TV + cross {cross:.2f} dB", flush=True)
     wall = time.perf_counter() - t_start
-    means = {key: {c: float(np.mean(v)) for c, v in sc.items()} for key, sc in rows_out.items()}
+    means = {key: {c: float(np.mean(v)) if v else float("nan") for c, v in sc.items()} for key, sc in rows_out.items()}
     render = ("normalized 96 px kernel (optimistic: the light outside it is put inside)" if args.windowed_render else
               render_description())
     tuned_txt = "; ".join(f"{lab}: reference {t['reference']}, γ = {t.get('gamma', 0.75):g}" for lab, t in tuned_used.items())
@@ -127,7 +130,8 @@ def main(argv=None):
         "# Table 1: average PSNR [dB], ours beside the paper's", "",
         f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",
         f"- images: scikit-image {', '.join(IMAGES)} at {args.rows} rows, each at {', '.join(f'{d:g}' for d in DEPTHS)} m "
-        f"({len(IMAGES) * len(DEPTHS)} captures per lens); σ = {SIGMA}; PSF preset {args.accuracy}, {WINDOW_PX} px window at {PITCH_UM} µm",
+        f"({len(IMAGES) * len(DEPTHS)} captures per lens); σ = {args.sigma}; PSF preset {args.accuracy}, "
+        f"{WINDOW_PX} px window at {PITCH_UM} µm",
         f"- captures rendered with {render}",
         "- solver: μ = 8000, 50 + 50 iterations, unknown boundaries; general cross-channel settings: reference g (tri) / "
         f"all (novem), γ = 0.75; tuned (the tables' solver_defaults, chosen on dead leaves): {tuned_txt}",
@@ -135,13 +139,16 @@ def main(argv=None):
         "| deconvolved with | cross-channel settings | " + " | ".join(PAPER) + " |", "|---|---|" + "---|" * len(PAPER),
     ]
     for (kname, sname), m in means.items():
-        lines.append(f"| {kname} | {sname} | " + " | ".join(f"{m[c]:.3f}" for c in PAPER) + " |")
+        lines.append(f"| {kname} | {sname} | " + " | ".join("–" if np.isnan(m[c]) else f"{m[c]:.3f}" for c in PAPER) + " |")
     lines += ["| paper (100 BSDS500 images) | | " + " | ".join(f"{PAPER[c]:.3f}" for c in PAPER) + " |", ""]
     for (kname, sname), m in means.items():
-        lines.append(f"Cross-channel gain, {kname}, {sname} settings: tri {m['tri with cross'] - m['tri w/o cross']:+.2f} dB "
-                     f"(paper +2.91), novem {m['novem with cross'] - m['novem w/o cross']:+.2f} dB (paper +1.10).")
+        gains = [f"{lab} {m[f'{lab} with cross'] - m[f'{lab} w/o cross']:+.2f} dB (paper {paper})"
+                 for lab, paper in (("tri", "+2.91"), ("novem", "+1.10")) if not np.isnan(m[f"{lab} with cross"])]
+        lines.append(f"Cross-channel gain, {kname}, {sname} settings: " + ", ".join(gains) + ".")
     args.out.mkdir(parents=True, exist_ok=True)
     name = "table1-windowed-render.md" if args.windowed_render else "table1.md"
+    if args.sigma != SIGMA or args.lenses != "tri,novem":
+        name = name.replace(".md", f"-sigma{args.sigma:g}-{args.lenses.replace(',', '-')}.md")
     write_text_atomic(args.out / name, "\n".join(lines) + "\n")
     print("\n".join(lines))
 
