@@ -113,3 +113,13 @@ def test_psf_writes_the_halo_and_reconstruct_uses_it_unless_told_not_to(tmp_path
     res = runner.invoke(app, ["psf", "ideal", "--depths-m", "2", "--sensor-range-mm", "50.0:50.2", "--channels", "mono",
                               "--accuracy", "fast", "--window", "9", "--no-halo", "--out", str(tmp_path / "n.h5")])
     assert res.exit_code == 0 and read_table(tmp_path / "n.h5").halo is None
+
+
+def test_the_notebook_table_gets_the_same_halo_as_the_command():
+    """fs.psf_table(..., halo=True) attaches the halo `focalsweep psf` computes (pipeline.attach_halo)."""
+    import focalsweep as fs
+
+    kw = dict(channels="mono", accuracy="fast", window_px=9, cache=False)
+    t = fs.psf_table("ideal", [2.0], (50.0, 50.2), halo=True, **kw)
+    assert t.halo is not None and t.halo.psf.shape[:2] == (1, 1) and t.halo.attr("pitch_um") == pytest.approx(5 * 6.45)
+    assert fs.psf_table("ideal", [2.0], (50.0, 50.2), **kw).halo is None

@@ -522,16 +522,11 @@ def psf(
                 console.print(f"window auto: {w} px hold {frac:.2%} of the light that reaches any window (computed at "
                               f"{window_px} px)")
         if halo:  # the light around the window, as the render holds it: what reconstruct's halo-aware model uses
-            from .optics.sensor import SENSORS
-            from .scene.kernels import render_builder
+            from .pipeline import attach_halo
 
-            hb = render_builder(optic, sensor_range_mm=sweep, settings=settings, device=dev,
-                                channels="rgb" if len(spectra) == 3 else "g", spectrum=spectrum, pitch_um=builder.pitch_um,
-                                radius_mm=SENSORS[sensor].diagonal_mm * builder.pitch_um / SENSORS[sensor].pixel_pitch_um,
-                                core_window_px=table.psf.shape[-1])
-            if hb is not None:
-                with err.status(f"halo: {hb.window_px} px at {hb.pitch_um:g} um ({hb.engine.method} path)"):
-                    table.halo = hb.table(depths)
+            with err.status("halo: the light around the window (the render's builder)"):
+                hb = attach_halo(table, builder, spectrum=spectrum)
+            if hb is not None and table.halo is not None:
                 held, core = 1 - table.halo.energy(), 1 - table.energy()
                 console.print(f"halo: {hb.window_px} px at {hb.pitch_um:g} um holds " + ", ".join(
                     f"{s.channel} {held[c].min():.0%}-{held[c].max():.0%}" for c, s in enumerate(spectra))

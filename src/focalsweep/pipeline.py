@@ -125,7 +125,7 @@ def table_builder(design, sensor_range_mm, *, sensor: str = "gs3", channels: str
 
 def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, max_window_px: int = 512,
               energy_target: float = 0.995, progress: Callable | None = None, batch: Callable | None = None,
-              info: dict | None = None, **kw):
+              info: dict | None = None, halo: bool = False, **kw):
     """A table of swept, pixel-integrated PSFs (Eq. 3) per channel and depth.
 
     Parameters
@@ -144,6 +144,9 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
         Computes the shared batch elsewhere (:func:`focalsweep.cluster.psf_batch_on`).
     info : dict, optional
         Filled with ``builder`` (the TableBuilder), ``window`` (with ``"auto"``: pixels and the share held).
+    halo : bool
+        Also the light around the window (:func:`attach_halo`, what `focalsweep psf` does by
+        default): the table then carries what halo-aware deconvolution uses.
 
     Returns
     -------
@@ -178,8 +181,30 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     b = table_builder(design, sensor_range_mm, window_px=max_window_px if auto else int(window_px), **kw)
     if info is not None:
         info["builder"] = b
-    return build_table(b, depths_m, energy_target=energy_target if auto else None, progress=progress, batch=batch,
-                       info=info)
+    table = build_table(b, depths_m, energy_target=energy_target if auto else None, progress=progress, batch=batch,
+                        info=info)
+    if halo:
+        attach_halo(table, b, spectrum=kw.get("spectrum", "narrowband"))
+    return table
+
+
+def attach_halo(table, builder, *, spectrum: str = "narrowband"):
+    """Compute the light around the table's window as the render holds it
+    (scene.kernels.render_builder: radial lenses a coarse table out to the builder's sensor's
+    diagonal, 2D lenses a 256 px window) and attach it (``table.halo``); returns the halo's builder,
+    or None where the window is already that wide. ``focalsweep psf`` and :func:`psf_table`
+    (``halo=True``) call it."""
+    from .optics.sensor import SENSORS
+    from .scene.kernels import render_builder
+
+    sensor = SENSORS[builder.sensor]
+    hb = render_builder(builder.optic, sensor_range_mm=builder.sensor_range_mm, settings=builder.settings,
+                        device=builder.device, channels="rgb" if len(builder.spectra) == 3 else "g", spectrum=spectrum,
+                        pitch_um=builder.pitch_um, radius_mm=sensor.diagonal_mm * builder.pitch_um / sensor.pixel_pitch_um,
+                        core_window_px=table.psf.shape[-1])
+    if hb is not None:
+        table.halo = hb.table(list(table.depth_m))
+    return hb
 
 
 def build_table(builder, depths_m, *, energy_target: float | None = None, progress: Callable | None = None,
