@@ -194,14 +194,11 @@ def attach_halo(table, builder, *, spectrum: str = "narrowband"):
     diagonal, 2D lenses a 256 px window) and attach it (``table.halo``); returns the halo's builder,
     or None where the window is already that wide. ``focalsweep psf`` and :func:`psf_table`
     (``halo=True``) call it."""
-    from .optics.sensor import SENSORS
     from .scene.kernels import render_builder
 
-    sensor = SENSORS[builder.sensor]
     hb = render_builder(builder.optic, sensor_range_mm=builder.sensor_range_mm, settings=builder.settings,
                         device=builder.device, channels="rgb" if len(builder.spectra) == 3 else "g", spectrum=spectrum,
-                        pitch_um=builder.pitch_um, radius_mm=sensor.diagonal_mm * builder.pitch_um / sensor.pixel_pitch_um,
-                        core_window_px=table.psf.shape[-1])
+                        pitch_um=builder.pitch_um, sensor=builder.sensor, core_window_px=table.psf.shape[-1])
     if hb is not None:
         table.halo = hb.table(list(table.depth_m))
     return hb

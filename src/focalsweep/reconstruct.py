@@ -241,7 +241,7 @@ class BatchPlan:
     params_sha256: str
     log_path: Path
     out: Path
-    halo: Any = None  # the table's render kernels (r, g, b order) when the halo-aware model is used
+    halo: Any = None  # the HaloModel (scene.halo_solve; r, g, b order) when the halo-aware model is used
 
     def hashes(self, input_sha256: str) -> dict:
         return {"input_sha256": input_sha256, "psf_sha256": self.psf_sha256, "params_sha256": self.params_sha256}
@@ -290,17 +290,15 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
     psf_info: dict = {}
     psf = load_psf(psf_path, depth_m, info=psf_info)
     table = psf_info.pop("table", None)
-    kernels = None
+    model = None
     if halo and table is not None and table.halo is not None:
-        from .scene.halo_solve import NEAR_PX
+        from .scene.halo_solve import halo_model
         from .scene.kernels import table_kernels
-        from .scene.render import split_kernels
 
-        kernels = table_kernels(table, depth_m)
-        near = split_kernels(kernels, NEAR_PX)[0]
-        psf = near / near.sum(axis=(-2, -1), keepdims=True)
+        model = halo_model(table_kernels(table, depth_m))  # split once for the batch
+        psf = model.near
         hp = table.halo.attr("pitch_um")
-        psf_info["halo"] = (f"halo-aware: the table's {near.shape[-1]} px near kernels in the model, the far light of its "
+        psf_info["halo"] = (f"halo-aware: the table's {psf.shape[-1]} px near kernels in the model, the far light of its "
                             f"{table.halo.psf.shape[-1]} px halo at {hp:g} um subtracted from each capture")
     p = SolverParams(**with_table_defaults(params, psf_info)).resolved()
     names = output_names(files)
@@ -312,8 +310,8 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
     if log_path.exists() and not log_path.is_file():
         raise ConfigError(f"the run log {log_path} is not a file; pass --log FILE (nothing was written).")
     return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch,
-                     file_sha256(psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=kernels is not None),
-                     log_path, out, kernels)
+                     file_sha256(psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=model is not None),
+                     log_path, out, model)
 
 
 def _read_job(path: Path, target: Path, plan: BatchPlan, resume: bool):
@@ -348,15 +346,12 @@ def stage_read(plan: BatchPlan, i: int, resume: bool = False) -> dict:
         return plan.record(i, "skipped", input_sha256=sha, reason="resume: output made from the same input, PSF "
                            "and parameters", seconds=time.perf_counter() - t0)
     if plan.halo is not None:  # the far light subtracted: what the near kernels blurred (scene.halo_solve)
-        from .scene.halo_solve import halo_data
-        from .scene.render import kernel_energy
-
         n = img.shape[2] if img.ndim == 3 else 1
-        if n != kernel_energy(plan.halo).size:
+        if n != plan.halo.energy.size:
             return plan.record(i, "failed", input_sha256=sha, seconds=time.perf_counter() - t0,
-                               error=f"{path} has {n} channel(s) but the table's halo {kernel_energy(plan.halo).size}; "
+                               error=f"{path} has {n} channel(s) but the table's halo {plan.halo.energy.size}; "
                                      "use the matching table, or --no-halo")
-        img = halo_data(img, plan.halo, channel_axis=-1)[0]
+        img = plan.halo.data(img)
     return {"image": img, "meta": meta, "sha": sha, "read_s": time.perf_counter() - t0}
 
 

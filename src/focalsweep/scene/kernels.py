@@ -121,18 +121,18 @@ FAST_RENDER = {"halo_factor": 13, "window_px_2d": 160, "pupil_n_2d": 640}
 
 
 def render_builder(optic, *, sensor_range_mm, settings: PSFSettings, device=None, channels: str = "rgb",
-                   spectrum: str = "narrowband", pitch_um: float = PITCH_UM, radius_mm: float | None = None,
+                   spectrum: str = "narrowband", pitch_um: float = PITCH_UM, sensor: str = SENSOR,
                    core_window_px: int = WINDOW_PX, fast: bool = False) -> TableBuilder | None:
     """The builder of the light around a core window that a capture is rendered with: for a radial
-    optic the coarse halo out to ``radius_mm`` (default the gs3 sensor's diagonal), for a 2D optic
+    optic the coarse halo out to the diagonal of ``sensor``'s pixel array at ``pitch_um``, for a 2D optic
     a RENDER_WINDOW_PX window at the sensor pitch (None when the core is already that wide).
     ``fast``: FAST_RENDER's coarser halo and window. Every simulated capture of the package goes
     through it (:func:`render_tables`, scene.simulate)."""
     if radial_path(optic, settings):
-        if radius_mm is None:
-            from ..optics.sensor import SENSORS
+        from ..optics.sensor import SENSORS
 
-            radius_mm = SENSORS[SENSOR].diagonal_mm
+        s = SENSORS[sensor]
+        radius_mm = s.diagonal_mm * pitch_um / s.pixel_pitch_um  # the array's diagonal at this pitch
         return halo_builder(optic, channels=channels, spectrum=spectrum, sensor_range_mm=sensor_range_mm, pitch_um=pitch_um,
                             radius_mm=radius_mm, settings=preset("fast", precision=settings.precision), device=device,
                             factor=FAST_RENDER["halo_factor"] if fast else HALO_FACTOR)

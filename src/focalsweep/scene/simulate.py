@@ -119,7 +119,6 @@ class Simulator:
         ``halo_window_px`` a wide window at the sensor pitch, else with ``halo = "sensor"`` the
         package's render (scene.kernels.render_builder) out to the scene's sensor's diagonal."""
         if self._wide is None:
-            from ..optics.sensor import SENSORS
             from .kernels import render_builder, wide_builder
 
             core = self._builder_for()
@@ -130,11 +129,9 @@ class Simulator:
                                           pitch_um=core.pitch_um, window_px=sc.halo_window_px, settings=core.settings,
                                           device=self.device)
             elif sc.halo == "sensor":
-                s = SENSORS[sc.sensor.name]
-                radius = math.hypot(s.width_px, s.height_px) * core.pitch_um * 1e-3
                 self._wide = render_builder(core.optic, sensor_range_mm=core.sensor_range_mm, settings=core.settings,
                                             device=self.device, channels=chans, spectrum=sc.spectrum, pitch_um=core.pitch_um,
-                                            radius_mm=radius, core_window_px=sc.window_px) or False
+                                            sensor=sc.sensor.name, core_window_px=sc.window_px) or False
             else:
                 self._wide = False
         return self._wide or None
