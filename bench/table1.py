@@ -79,7 +79,10 @@ def main(argv=None):
     ap.add_argument("--windowed-render", action="store_true", help="render with the normalized 96 px kernel (the old setting)")
     ap.add_argument("--sigma", type=float, default=SIGMA, help="the captures' noise (0: noise-free, where the limit is the optics)")
     ap.add_argument("--lenses", default="tri,novem", help="which lenses (tri, novem)")
+    ap.add_argument("--images", default=",".join(IMAGES),
+                    help="comma-separated scikit-image names or image files (held-out images: never used in tuning)")
     args = ap.parse_args(argv)
+    names = [x for x in args.images.split(",") if x]
     dev = select_device(args.device)
     plan = plan_sweep(50.0, 1.5, 9.0, 0.5)
     settings = preset(args.accuracy)
@@ -87,7 +90,8 @@ def main(argv=None):
     t_start = time.perf_counter()
     rows_out = {}  # (kernel, settings) -> {column: [PSNR]}
     rng = np.random.default_rng(2018)
-    imgs = [(name, load_image(f"skimage:{name}", ".", args.rows)) for name in IMAGES]
+    imgs = [(Path(n).stem if Path(n).suffix else n, load_image(n if Path(n).suffix else f"skimage:{n}", ".", args.rows))
+            for n in names]
     tuned_used = {}
     lenses = [x for x in (("tri", tri_focal(focal_lengths_mm=plan.focal_lengths_mm), "g"),
                           ("novem", novem_focal(focal_lengths_mm=plan.focal_lengths_mm), "all")) if x[0] in args.lenses.split(",")]
@@ -129,8 +133,8 @@ def main(argv=None):
     lines = [
         "# Table 1: average PSNR [dB], ours beside the paper's", "",
         f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",
-        f"- images: scikit-image {', '.join(IMAGES)} at {args.rows} rows, each at {', '.join(f'{d:g}' for d in DEPTHS)} m "
-        f"({len(IMAGES) * len(DEPTHS)} captures per lens); σ = {args.sigma}; PSF preset {args.accuracy}, "
+        f"- images: {', '.join(n for n, _ in imgs)} at {args.rows} rows, each at {', '.join(f'{d:g}' for d in DEPTHS)} m "
+        f"({len(imgs) * len(DEPTHS)} captures per lens); σ = {args.sigma}; PSF preset {args.accuracy}, "
         f"{WINDOW_PX} px window at {PITCH_UM} µm",
         f"- captures rendered with {render}",
         "- solver: μ = 8000, 50 + 50 iterations, unknown boundaries; general cross-channel settings: reference g (tri) / "
@@ -149,6 +153,8 @@ def main(argv=None):
     name = "table1-windowed-render.md" if args.windowed_render else "table1.md"
     if args.sigma != SIGMA or args.lenses != "tri,novem":
         name = name.replace(".md", f"-sigma{args.sigma:g}-{args.lenses.replace(',', '-')}.md")
+    if names != list(IMAGES):
+        name = name.replace(".md", "-held-out.md")
     write_text_atomic(args.out / name, "\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -438,3 +438,43 @@ def test_d15_nan_frames_and_foreign_bench_json(tmp_path, cli):
     res = cli(["bench", "--compare", tmp_path / "o.json", "--out", tmp_path / "b"])
     assert res.code == 2 and "not a focalsweep bench result" in res.flat, res
     assert not (tmp_path / "b").exists()  # refused before benchmarking
+
+
+# -- round 2: the run log ----------------------------------------------------------------------------
+def test_r2_a_torn_log_line_is_set_aside_never_merged(tmp_path, table, good, cli):
+    """A crash mid-append leaves a torn last line; the next record once merged with it and both
+    were unreadable. The fragment goes to NAME.torn, the new record starts its own line."""
+    from focalsweep.jsonl import append_record, read_records
+
+    out = tmp_path / "o"
+    assert cli(R + [good, "--psf", table, "--out", out]).code == 0
+    log = out / "reconstruct-log.jsonl"
+    with open(log, "a") as fh:
+        fh.write('{"input": "cut')
+    res = cli(R + [good, "--psf", table, "--out", out])
+    assert res.code == 0, res.flat
+    recs, torn = read_records(log)
+    assert len(recs) == 2 and torn == 0 and all(r["status"] == "ok" for r in recs)
+    assert (out / "reconstruct-log.jsonl.torn").read_text() == '{"input": "cut\n'
+    p = tmp_path / "frames.jsonl"  # the same for every JSON-lines file (the capture store's)
+    p.write_bytes(b'{"a": 1}\n{"b"')
+    append_record(p, {"c": 3})
+    assert read_records(p) == ([{"a": 1}, {"c": 3}], 0)
+
+
+def test_r2_log_appends_only_to_a_run_log(tmp_path, table, good, cli):
+    """`--log b/c00.json` once appended run records to a capture's sidecar (rc 0): --log takes a
+    new file or a run log; a sidecar, an image or an input is refused and left as it was."""
+    out = tmp_path / "o"
+    side = good.with_suffix(".json")
+    before = side.read_bytes()
+    for target in (side, good, table):
+        snap = target.read_bytes()
+        res = cli(R + [good, "--psf", table, "--out", out, "--log", target])
+        assert res.clear_error and ("is not a run log" in res.flat or "an input or an output" in res.flat), res.flat
+        assert target.read_bytes() == snap
+    assert side.read_bytes() == before and not (out / "good.tif").exists()
+    mine = tmp_path / "runs.jsonl"
+    assert cli(R + [good, "--psf", table, "--out", out, "--log", mine]).code == 0
+    assert cli(R + [good, "--psf", table, "--out", tmp_path / "o2", "--log", mine]).code == 0  # a run log: appended
+    assert len(mine.read_text().splitlines()) == 2

@@ -119,3 +119,51 @@ def test_an_export_or_a_table_never_replaces_its_input_or_its_own_mask(tmp_path,
         res = cli(args)
         assert res.clear_error and "would replace the input" in res.flat, (args, res.flat)
         assert toml.read_bytes() == before
+
+
+def test_a_tolerance_the_file_cannot_hold_or_memory_cannot_build_is_refused_before_work(tmp_path, cli, monkeypatch):
+    """`export tri-focal --tolerance-um 1e-9` once grew to 15.8 GB in 50 s: a tolerance below the
+    file's 1 nm precision is refused at once, and a vertex count over the budget (estimated per
+    arc, before gdstk builds it) is refused naming the setting; nothing is written."""
+    import time
+
+    from focalsweep.optics import masks
+
+    out = tmp_path / "t.gds"
+    t0 = time.perf_counter()
+    res = cli(["export", "tri-focal", "--tolerance-um", "1e-9", "--out", out])
+    assert res.clear_error and "precision is 1 nm" in res.flat and not out.exists()
+    assert time.perf_counter() - t0 < 30
+    monkeypatch.setattr(masks, "MAX_VERTICES", 100_000)
+    with pytest.raises(masks.ConfigError, match="raise --tolerance-um"):
+        masks.write_gds(tri_focal(), out, tolerance_um=0.001)
+    assert not out.exists() and not list(tmp_path.iterdir())
+    assert masks.arc_vertices(4000.0, 2 * math.pi, 0.05) == pytest.approx(2 * math.pi / (2 * math.acos(1 - 0.05 / 4000)) + 1)
+
+
+def test_two_exports_to_one_file_never_share_a_temporary(tmp_path):
+    """Two exports to one --out once shared `.NAME.write.tmp`: both exited 0 and gdstk could not
+    read the result. Each writer has its own temporary; the file reads back whole."""
+    import threading
+
+    import gdstk
+
+    out = tmp_path / "lens.gds"
+    d = tri_focal(aperture_diameter_mm=2.0)
+    errors = []
+
+    def run():
+        try:
+            write_gds(d, out)
+        except Exception as exc:  # noqa: BLE001 - collected for the assertion
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    lib = gdstk.read_gds(str(out))
+    assert any(c.name.endswith("_all") for c in lib.cells)
+    assert [p.name for p in tmp_path.iterdir()] == ["lens.gds"]

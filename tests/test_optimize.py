@@ -174,6 +174,12 @@ def test_a_folder_of_another_search_is_refused_not_overwritten(tmp_path):
     assert (stray / "evaluations.jsonl").read_text() == '{"i": 0}\n'
     res = mono_search(out, seed=4, resume=False)  # asked for: starts over there
     assert res.reused == 0 and len(read_records(out / "evaluations.jsonl")[0]) == 8
+    mine = tmp_path / "mine"  # the user's own best.toml in a folder no search wrote: kept
+    mine.mkdir()
+    (mine / "best.toml").write_text("# my lens\n")
+    with pytest.raises(ConfigError, match="holds best.toml but no run.json"):
+        mono_search(mine)
+    assert (mine / "best.toml").read_text() == "# my lens\n" and sorted(p.name for p in mine.iterdir()) == ["best.toml"]
 
 
 def test_candidates_the_fabrication_cannot_make_are_scored_not_fatal(tmp_path):

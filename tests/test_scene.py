@@ -207,7 +207,11 @@ def test_a_capture_is_as_bright_as_the_table_says():
     table = PSFTable(psf, np.array([4.2]), "rgb", {"energy_outside": [[0.25]] * 3, "energy_lost": [[0.05]] * 3})
     img, meta = Simulator(Scene(**BASE, depth_m=4.2, halo="none", flat_field=False), table=table).run()
     np.testing.assert_allclose(img, 0.75 * load_image("skimage:astronaut", ".", 48), atol=1e-9)
-    assert meta["energy"][0]["outside_window"] == 0.25 and any("render window misses up to 20.0%" in w for w in meta["warnings"])
+    # the light that misses the sensor is the order model's (the lens's far orders), not the table's
+    e = {x["channel"]: x for x in meta["energy"]}
+    missed = max(0.25 - x["no_window"] for x in e.values())
+    assert all(x["outside_window"] == 0.25 and 0.03 < x["no_window"] < 0.1 for x in e.values()), e
+    assert any(f"render window misses up to {missed:.1%}" in w for w in meta["warnings"]), meta["warnings"]
 
 
 def test_two_scale_kernels_keep_the_core_and_the_halo():
@@ -311,37 +315,43 @@ def test_coarse_halo_blur_conserves_light_and_matches_the_fine_blur():
 
 
 @pytest.mark.slow
-def test_tri_focal_halo_carries_the_light_to_the_sensor_diagonal(device):
+def test_tri_focal_render_holds_the_light_every_order_lands_on_the_sensor(device):
     """The tri-focal lens's red and blue light (designed at 550 nm only) spreads far beyond any
     kernel a solver takes: its 96 px core misses more than 60 % of it. The render kernel (core
-    plus the coarse halo out to the gs3 sensor's diagonal, scene.kernels.halo_builder) holds all
-    the light a point sends onto the sensor: 99.9 % of the light that reaches any window in green,
-    98.5 % or more in red and blue (measured 98.6-98.8 %), whose weak orders (|c_m|^2 falls as
-    1 / m^2) land beyond the diagonal, reaching the sensor from no point of the field of view; and
-    its energy plus what misses the halo's window is the light entering the aperture."""
+    plus the coarse halo out to the gs3 sensor's diagonal) holds the light every diffraction order
+    lands within the diagonal (optics/orders.py: 94.5 / 95.5 / 92.9 %), whatever the halo's
+    sampling: the fast preset's 1000 annuli lose 5-10 points of red and blue to the area
+    average (the wave converges to the order model as the annuli shrink: 4000 halve the gap),
+    and the render gives that light back."""
     from focalsweep.optics.doe import tri_focal
     from focalsweep.optics.sensor import SENSORS
     from focalsweep.psf.builder import TableBuilder
     from focalsweep.psf.optic import DOEOptic
     from focalsweep.psf.settings import preset
     from focalsweep.psf.spectrum import channel_spectra
-    from focalsweep.scene.kernels import halo_builder, render_kernels
+    from focalsweep.scene.kernels import halo_builder, render_kernels, sensor_share
 
-    optic, st, sweep = DOEOptic(tri_focal()), preset("fast"), (50.75, 51.25)
+    optic, sweep = DOEOptic(tri_focal()), (50.75, 51.25)
+    st = preset("fast")
     core = TableBuilder(optic, spectra=channel_spectra("rgb", "narrowband", st.wavelength_samples), sensor_range_mm=sweep,
                         pitch_um=6.45, window_px=96, settings=st, device=device, cache=False).table([3.0])
-    hb = halo_builder(optic, channels="rgb", spectrum="narrowband", sensor_range_mm=sweep, pitch_um=6.45,
-                      radius_mm=SENSORS["gs3"].diagonal_mm, settings=st, device=device)
-    hb.cache_dir = None
-    halo = hb.table([3.0])
+    halos = {}
+    for annuli in (1000, 4000):
+        hb = halo_builder(optic, channels="rgb", spectrum="narrowband", sensor_range_mm=sweep, pitch_um=6.45,
+                          radius_mm=SENSORS["gs3"].diagonal_mm, settings=preset("fast", radial_annuli=annuli), device=device)
+        hb.cache_dir = None
+        halos[annuli] = hb.table([3.0])
+    halo = halos[1000]
     assert (halo.psf.shape[-1] // 2) * hb.pitch_um * 1e-3 >= SENSORS["gs3"].diagonal_mm
     k = render_kernels(core, halo, 0)
-    held = k.energy()
-    representable = 1 - halo.energy("energy_lost")[:, 0]
+    orders = np.array([sensor_share(optic.design, (s["wavelengths_nm"], s["weights"]), 3.0, sweep, pitch_um=6.45)
+                       for s in halo.attrs["spectra"]])
     assert (core.energy()[[0, 2], 0] > 0.6).all()  # the core misses most of the red and blue light
-    np.testing.assert_allclose(held, 1 - halo.energy()[:, 0], atol=2e-3)  # the core replaces the halo's centre
-    frac = held / representable
-    assert frac[1] > 0.995 and (frac[[0, 2]] > 0.985).all(), frac
+    np.testing.assert_allclose(k.energy(), orders, atol=1e-9)  # the render holds what the orders land on the sensor
+    assert (orders > 0.92).all() and (orders < 0.96).all(), orders
+    gap = {a: orders - (1 - h.energy()[:, 0]) for a, h in halos.items()}
+    assert (gap[1000][[0, 2]] > 0.04).all(), gap  # the coarse wave loses red and blue light ...
+    assert (np.abs(gap[4000][[0, 2]]) < 0.6 * gap[1000][[0, 2]]).all(), gap  # ... that finer annuli find where the orders put it
 
 
 def test_a_table_of_another_lens_or_sweep_is_not_reused(tmp_path, monkeypatch):
@@ -387,3 +397,31 @@ def test_by_default_a_capture_holds_the_light_that_reaches_the_sensor(tmp_path):
     assert any('render the halo (halo = "sensor")' in w for w in meta_core["warnings"])
     with pytest.raises(ConfigError, match="halo"):
         Scene(**base, halo="far")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("accuracy", ["fast", "default"])
+def test_a_novem_focal_point_puts_its_far_orders_into_the_capture(tmp_path, accuracy):
+    """A point through the novem-focal lens (a 2D lens, whose propagation holds 256 px), rendered
+    with the defaults: the capture holds the light every order lands on the sensor, 11-27 % of
+    it outside a 256 px box (the far orders' veil, optics/orders.py), and what the capture lacks
+    is the light that misses the sensor (``no_window``), the same at every preset to 1 point."""
+    n = 3501  # the veil reaches 1730 px: the mirror-extended border stays out of its reach
+    img = np.zeros((n, n, 3))
+    img[n // 2, n // 2] = 1.0
+    np.save(tmp_path / "point.npy", img)
+    sim = Simulator(Scene(image="point.npy", lens="novem-focal", accuracy=accuracy, depth_m=3.0, flat_field=False,
+                          base_dir=str(tmp_path)))
+    out, meta = sim.run()
+    c = n // 2
+    box = out[c - 128:c + 128, c - 128:c + 128].sum(axis=(0, 1))
+    total = out.sum(axis=(0, 1))
+    e = {x["channel"]: x for x in meta["energy"]}
+    held = np.array([1 - e[ch]["outside_window"] for ch in "rgb"])
+    missed = np.array([e[ch]["no_window"] for ch in "rgb"])
+    np.testing.assert_allclose(total, held, rtol=1e-6)
+    share = 1 - box / total
+    assert (share > 0.09).all() and (share < 0.29).all(), share
+    np.testing.assert_allclose(held + missed, 1.0, atol=1e-9)  # nothing else is lost
+    assert (missed > 0.03).all() and (missed < 0.09).all(), missed
+    assert "warnings" not in meta or not any("misses up to" in w for w in meta["warnings"])

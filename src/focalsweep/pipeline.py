@@ -286,7 +286,7 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
     >>> info["propagated"], [name for name, _ in info["plan"].stages]
     (0, ['load', 'depths', 'PSFs', 'blur', 'write'])
     >>> print(meta["warnings"][0])  # doctest: +ELLIPSIS
-    the 16 px render window misses up to 18.1% of the light that reaches the sensor (channel g at 2 m): ...
+    the 16 px render window misses up to 16.9% of the light that reaches the sensor (channel g at 2 m): ...
     >>> noisy, meta = fs.simulate(dataclasses.replace(small, noise=Noise("gaussian", sigma=0.01, seed=1)), table=table)
     >>> meta["noise"]
     {'kind': 'gaussian', 'sigma': 0.01, 'seed': 1}

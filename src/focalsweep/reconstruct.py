@@ -30,7 +30,7 @@ import numpy as np
 from .device import select_device
 from .errors import ConfigError, FocalSweepError
 from .io import RECON_SUFFIX, find_captures, read_capture, read_sidecar, sidecar, write_image
-from .jsonl import append_record
+from .jsonl import append_record, check_run_log
 from .paths import check_output_dir
 from .psf.table import load_psf
 from .solve.api import Solver, SolverParams, deconvolve_tiled
@@ -205,6 +205,7 @@ class _Writer:
 
 
 LOG_NAME = "reconstruct-log.jsonl"
+LOG_KEYS = ("input", "output", "status")  # what every record of a run log holds
 
 
 def file_sha256(path: str | Path) -> str:
@@ -297,9 +298,13 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
 
         model = halo_model(table_kernels(table, depth_m))  # split once for the batch
         psf = model.near
-        hp = table.halo.attr("pitch_um")
+        from .scene.render import CoarseHaloKernels
+
+        far = model.far
+        far_txt = (f"{far.halo.shape[-1]} px coarse halo at {far.factor * table.attr('pitch_um', 0):g} um"
+                   if isinstance(far, CoarseHaloKernels) else "halo")
         psf_info["halo"] = (f"halo-aware: the table's {psf.shape[-1]} px near kernels in the model, the far light of its "
-                            f"{table.halo.psf.shape[-1]} px halo at {hp:g} um subtracted from each capture")
+                            f"{far_txt} (every diffraction order where it lands) subtracted from each capture")
     p = SolverParams(**with_table_defaults(params, psf_info)).resolved()
     names = output_names(files)
     inputs_resolved = {f.resolve() for f in files}
@@ -307,8 +312,9 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
         if (out / n).resolve() in inputs_resolved:
             raise ConfigError(f"the output {out / n} would replace an input; choose another --out (nothing was written).")
     log_path = Path(log_path) if log_path is not None else out / LOG_NAME
-    if log_path.exists() and not log_path.is_file():
-        raise ConfigError(f"the run log {log_path} is not a file; pass --log FILE (nothing was written).")
+    if log_path.resolve() in inputs_resolved or log_path.resolve() in {(out / n).resolve() for n in names}:
+        raise ConfigError(f"the run log {log_path} is an input or an output of this run; pass another --log (nothing was written).")
+    check_run_log(log_path, LOG_KEYS)
     return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch,
                      file_sha256(psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=model is not None),
                      log_path, out, model)

@@ -28,6 +28,7 @@ import numpy as np
 from ..errors import ConfigError, FabricationError
 from .doe import LensDesign
 
+MAX_VERTICES = 40_000_000  # ~1 GB while gdstk builds them, ~0.3 GB of file: refused beyond, before it is built
 MARK_OFFSET_UM = 300.0  # alignment crosses this far outside the aperture
 MARK_ARM_UM, MARK_WIDTH_UM = 100.0, 10.0
 
@@ -110,8 +111,8 @@ def design_masks(design: LensDesign, *, tolerance_um: float = 0.05, allow_small:
     """
     import gdstk
 
-    if not 0 < tolerance_um < 1:
-        raise ConfigError(f"the polygon tolerance must be in (0, 1) um, got {tolerance_um}.")
+    if not 1e-3 <= tolerance_um < 1:
+        raise ConfigError(f"the polygon tolerance must be in [0.001, 1) um (the file's precision is 1 nm), got {tolerance_um}.")
     L = design.levels
     nbits = max(1, math.ceil(math.log2(L)))
     amap = design.fusion.focus_of_region()
@@ -122,6 +123,7 @@ def design_masks(design: LensDesign, *, tolerance_um: float = 0.05, allow_small:
     mf = design.min_feature_um
     masks: list[Mask] = []
     info: dict = {"slivers_merged": 0, "sliver_area_mm2": 0.0, "below_min_feature": []}
+    budget = {"vertices": 0.0, "tolerance_um": tolerance_um}
     for g, (dh, regions) in enumerate(sorted(heights.items())):
         group = [Mask(f"{design.name}_h{g}_mask{b}", layer=1 + g * nbits + b, bit=b, level_height_um=dh,
                       etch_depth_um=dh * 2**b, regions=regions) for b in range(nbits)]
@@ -152,18 +154,32 @@ def design_masks(design: LensDesign, *, tolerance_um: float = 0.05, allow_small:
                         run = [a, b] if run is None else [run[0], b]
                         continue
                     if run is not None:
-                        _add_run(gdstk, m, region, run, t0, t1, tolerance_um)
+                        _add_run(gdstk, m, region, run, t0, t1, tolerance_um, budget)
                         run = None
         masks += group
     return masks, info
 
 
-def _add_run(gdstk, m: Mask, region: int, run, t0, t1, tol: float) -> None:
+def arc_vertices(radius_um: float, span_rad: float, tolerance_um: float) -> float:
+    """About how many vertices an arc of ``span_rad`` at ``radius_um`` takes within ``tolerance_um``
+    (each chord's sagitta at most the tolerance)."""
+    if radius_um <= 0:
+        return 1.0
+    step = 2 * math.acos(max(-1.0, 1 - tolerance_um / radius_um))
+    return span_rad / step + 1
+
+
+def _add_run(gdstk, m: Mask, region: int, run, t0, t1, tol: float, budget: dict) -> None:
     a, b = run
     if b - a < m.min_feature_um:
         m.min_feature_um, m.min_feature_at = b - a, f"region {region}, r = {a / 1e3:.4f}-{b / 1e3:.4f} mm"
     if t0 is None:
         t0, t1 = 0.0, 2 * math.pi
+    budget["vertices"] += arc_vertices(b, t1 - t0, tol) + arc_vertices(a, t1 - t0, tol)
+    if budget["vertices"] > MAX_VERTICES:
+        raise ConfigError(f"a polygon tolerance of {tol:g} um needs more than {MAX_VERTICES / 1e6:.0f} million vertices "
+                          f"(the count grows as 1 / sqrt(tolerance)); nothing was written: raise --tolerance-um "
+                          "(tolerance_um; the default 0.05 um is far below any lithography's resolution).")
     n = max(1, math.ceil((t1 - t0) / math.pi - 1e-12))  # pieces of at most half a turn: simple polygons
     for k in range(n):
         s0, s1 = t0 + (t1 - t0) * k / n, t0 + (t1 - t0) * (k + 1) / n
@@ -213,7 +229,12 @@ def write_gds(design: LensDesign, path: str | Path, *, tolerance_um: float = 0.0
         top.add(gdstk.Reference(cell))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.write.tmp")
+    import os
+    import tempfile
+
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".gds.tmp", dir=path.parent)  # unique: writers never share it
+    os.close(fd)
+    tmp = Path(name)
     try:
         lib.write_gds(str(tmp))  # gdstk writes to a path; then atomically into place
         data = tmp.read_bytes()

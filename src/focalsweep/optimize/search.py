@@ -258,6 +258,10 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, budget: int = 
     settings = _run_settings(space, ctx, seed, budget, sigma0, popsize, start_design.content_hash)
     run_file, log_file = out / "run.json", out / "evaluations.jsonl"
     logged: list[dict] = []
+    foreign = [f.name for f in (out / "best.toml", out / "verify.json", out / "report.md") if f.exists()]
+    if resume and foreign and not (run_file.exists() or log_file.exists()):
+        raise ConfigError(f"{out} holds {', '.join(foreign)} but no run.json: not a search this can resume, and a search "
+                          "would replace them; pass a new --out (or --no-resume to replace them; nothing was written).")
     if (run_file.exists() or log_file.exists()) and resume:
         if not run_file.exists():
             raise ConfigError(f"{out} holds an evaluations.jsonl but no run.json: not a search this can resume; pass a new "

@@ -1,29 +1,55 @@
-"""Render kernels that hold the light: an accurate core window inside a wide one (the halo).
+"""Render kernels that hold the light: an accurate core window inside a wide one (the halo), and
+every diffraction order's light where it lands on the sensor.
 
 What the optics did and what a user deconvolves with are separate choices. A capture is rendered
 with the light that reaches each pixel (render.two_scale_kernels): the core table's entries (at
 the scene's accuracy) replace the centre of a wide table's, which holds the halo; both are
-fractions of the light entering the aperture, and what reaches no window is missing. The wide
-table of a radial optic takes the core's settings (it is cheap); a 2D optic's takes the fast
-preset with a pupil of at least 1024 samples, whose zero-padded FFT path makes wide windows
-affordable (its 2.1 % error lands in the halo only).
+fractions of the light entering the aperture. The wide table of a radial optic takes the core's
+settings (it is cheap); a 2D optic's takes the fast preset with a pupil of at least 1024
+samples, whose zero-padded FFT path makes wide windows affordable (its 2.1 % error lands in the
+halo only).
 
-A radial optic's halo can go further, coarsely sampled (``halo_builder``): pixels of 5 x 5 sensor
+A radial optic's halo goes further, coarsely sampled (``halo_builder``): pixels of 5 x 5 sensor
 pixels out to the sensor's diagonal, beyond which a point anywhere in the field of view sends no
 light onto the sensor; render.CoarseHaloKernels convolves it on the image binned by 5. The
 tri-focal lens's red and blue light reaches that far: its orders -1 and 3 land in discs of about
 two aperture radii (8 mm), the weaker orders beyond (|c_m|^2 falls only as 1 / m^2).
+
+The energy is the order model's (optics/orders.py, :func:`order_light_kernels`): a propagation's
+sampling removes part of the off-design orders' light (the area average of steep zones; the fast
+preset's 1000 annuli lose 5-10 points of the tri-focal lens's red and blue, converging to the
+order model as the annuli shrink), so the light around the core is scaled to what the orders put
+inside the propagated window, and beyond a 2D lens's 256 px window the orders' light lands on the
+same coarse halo out to the diagonal. What a kernel lacks is then the light that misses the sensor.
 """
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..errors import ConfigError
+from ..optics.orders import order_light
 from ..psf.builder import TableBuilder
 from ..psf.settings import PSFSettings, preset
 from ..psf.spectrum import channel_spectra
-from .render import coarse_halo_kernels, two_scale_kernels
+from .render import CoarseHaloKernels, coarse_halo_kernels, outside_window, two_scale_kernels
+
+# The physical render every simulated capture of the package uses (the demo, bench/table1.py,
+# bench/dof.py, the optimizer's protocol, the solver tuning): what a user deconvolves with
+# (WINDOW_PX at the gs3 sensor's pitch) and what the optics did (render_tables).
+PITCH_UM = 6.45
+WINDOW_PX = 96  # the kernel a user deconvolves with
+SENSOR = "gs3"
+SIGMA = 0.005  # the Gaussian sensor noise of these captures (of full scale), as Table 1's
+# the render's halo: radial optics out to the sensor's diagonal at HALO_FACTOR x HALO_FACTOR pixels
+# (halo_builder, at the fast preset: the halo's shape within 3 %); 2D optics a 256 px window (the
+# widest a 1024-sample pupil holds alias-free) at the fast preset, whose FFT path it admits, and
+# the order model's light beyond it on the radial optics' coarse halo (order_light_kernels)
+RENDER_WINDOW_PX = {"2d": 256}
+# fast=True: a coarser radial halo (13 x 13 px blocks) and a 160 px 2D window on a 640-sample pupil
+FAST_RENDER = {"halo_factor": 13, "window_px_2d": 160, "pupil_n_2d": 640}
 
 
 def radial_path(optic, settings: PSFSettings) -> bool:
@@ -70,9 +96,106 @@ def halo_builder(optic, *, channels: str, spectrum: str, sensor_range_mm, pitch_
 def render_kernels(core, wide, k: int):
     """The absolute render kernels of depth index k from a core and a wide table of one optic: a
     wide table at the core's pitch gives one array (render.two_scale_kernels), a coarser one (a
-    whole odd multiple: halo_builder) gives render.CoarseHaloKernels."""
-    return halo_kernels(core.psf[:, k], core.energy()[:, k], core.attr("pitch_um"),
+    whole odd multiple: halo_builder) gives render.CoarseHaloKernels. A lens whose tables record
+    their design gets the light of every diffraction order where it lands (:func:`order_light_kernels`)."""
+    kern = halo_kernels(core.psf[:, k], core.energy()[:, k], core.attr("pitch_um"),
                         wide.psf[:, k], wide.energy()[:, k], wide.attr("pitch_um"))
+    design = table_design(wide)
+    if design is None:
+        return kern
+    return order_light_kernels(kern, design, [(s["wavelengths_nm"], s["weights"]) for s in wide.attrs["spectra"]],
+                               float(wide.depth_m[k]), wide.attr("sensor_range_mm"), pitch_um=core.attr("pitch_um"),
+                               core_px=core.psf.shape[-1])
+
+
+def table_design(table):
+    """The lens design a table records (``design_toml``), or None (an ideal lens, a measured table)."""
+    text = table.attr("design_toml")
+    return None if not text else _design_of(text)
+
+
+@functools.lru_cache(maxsize=16)
+def _design_of(text: str):
+    import tomllib
+
+    from ..optics.doe import design_from_dict
+
+    return design_from_dict(tomllib.loads(text), source="design_toml")
+
+
+def halo_radius_mm(pitch_um: float, sensor: str = SENSOR) -> float:
+    """The halo's half-width: the diagonal of ``sensor``'s pixel array at ``pitch_um`` (beyond it a
+    point anywhere in the field of view sends no light onto the sensor)."""
+    from ..optics.sensor import SENSORS
+
+    s = SENSORS[sensor]
+    return s.diagonal_mm * pitch_um / s.pixel_pitch_um
+
+
+@functools.lru_cache(maxsize=256)
+def _order_grid(design, spectrum, depth_m: float, sensor_range_mm: tuple, pitch_mm: float, n: int):
+    """(the order model's light on an n x n grid of ``pitch_mm`` pixels, all its light)."""
+    wl, w = spectrum
+    pl = order_light(design, wl, w, depth_m, sensor_range_mm, radius_mm=pitch_mm * (n // 2 + 1) * 1.5,
+                     bin_mm=pitch_mm / 2)
+    return pl.on_grid(n, pitch_mm, sub=2), pl.total
+
+
+def order_light_kernels(kern, design, spectra, depth_m: float, sensor_range_mm, *, pitch_um: float, core_px: int,
+                        factor: int = HALO_FACTOR, sensor: str = SENSOR):
+    """Render kernels with every diffraction order's light where it lands (optics/orders.py).
+
+    ``kern``: the propagated kernels (the core inside a wide window at the sensor pitch, (C, W, W),
+    or inside a coarse halo, CoarseHaloKernels), ``spectra`` one (wavelengths, weights) per channel.
+    The propagation's sampling removes part of the light of the off-design orders (the area
+    average of steep zones; 5-10 points of the tri-focal lens's red and blue at the fast preset,
+    converging to the order model as the annuli shrink): its light around the ``core_px`` core is
+    scaled to what the order model puts inside the window, and beyond the window (a 2D lens's
+    256 px) the order model's light lands on a coarse halo (``factor`` x the pitch, out to the
+    diagonal of ``sensor``: halo_radius_mm). What is left is the light that misses the sensor."""
+    sr = tuple(float(x) for x in np.atleast_1d(sensor_range_mm))
+    spectra = [(tuple(map(float, wl)), tuple(map(float, w))) for wl, w in spectra]
+    if isinstance(kern, CoarseHaloKernels):
+        f, H = kern.factor, kern.halo.shape[-1]
+        halo = kern.halo.copy()
+        for c, sp in enumerate(spectra):
+            grid, _ = _order_grid(design, sp, depth_m, sr, f * pitch_um * 1e-3, H)
+            halo[c] *= _scale(grid.sum(), kern.core[c].sum(), halo[c].sum())
+        return CoarseHaloKernels(kern.core, halo, f)
+    k = np.asarray(kern, dtype=np.float64).copy()
+    W, M = k.shape[-1], int(core_px)
+    n = halo_grid_px(pitch_um, factor, sensor)
+    o = W // 2 - M // 2
+    halos = []
+    for c, sp in enumerate(spectra):
+        grid, _ = _order_grid(design, sp, depth_m, sr, factor * pitch_um * 1e-3, n)
+        beyond = outside_window(grid[None], factor, W)[0]
+        core = k[c, o:o + M, o:o + M].copy()
+        a = _scale(grid.sum() - beyond.sum(), core.sum(), k[c].sum() - core.sum())
+        k[c] *= a
+        k[c, o:o + M, o:o + M] = core
+        halos.append(beyond)
+    return CoarseHaloKernels(k, np.stack(halos), factor)
+
+
+def halo_grid_px(pitch_um: float, factor: int = HALO_FACTOR, sensor: str = SENSOR) -> int:
+    """The side of the coarse halo grid (odd) out to ``sensor``'s diagonal."""
+    return 2 * int(np.ceil(halo_radius_mm(pitch_um, sensor) / (factor * pitch_um * 1e-3))) + 1
+
+
+def sensor_share(design, spectrum, depth_m: float, sensor_range_mm, *, pitch_um: float, sensor: str = SENSOR,
+                 factor: int = HALO_FACTOR) -> float:
+    """The share of the light entering the aperture that the order model lands within the
+    halo grid (out to ``sensor``'s diagonal): 1 minus the light that misses the sensor."""
+    sr = tuple(float(x) for x in np.atleast_1d(sensor_range_mm))
+    sp = (tuple(map(float, spectrum[0])), tuple(map(float, spectrum[1])))
+    grid, _ = _order_grid(design, sp, float(depth_m), sr, factor * pitch_um * 1e-3, halo_grid_px(pitch_um, factor, sensor))
+    return float(grid.sum())
+
+
+def _scale(window: float, core: float, around: float) -> float:
+    """The factor that gives the light around the core the order model's share of the window."""
+    return max(window - core, 0.0) / around if around > 0 else 1.0
 
 
 def table_kernels(table, depth_m: float | None = None):
@@ -105,21 +228,6 @@ def halo_kernels(core, core_outside, core_pitch_um, wide, wide_outside, wide_pit
                           "(an odd whole multiple is needed).")
     return coarse_halo_kernels(core, core_outside, wide, wide_outside, f)
 
-# The physical render every simulated capture of the package uses (the demo, bench/table1.py,
-# bench/dof.py, the optimizer's protocol, the solver tuning): what a user deconvolves with
-# (WINDOW_PX at the gs3 sensor's pitch) and what the optics did (render_tables).
-PITCH_UM = 6.45
-WINDOW_PX = 96  # the kernel a user deconvolves with
-SENSOR = "gs3"
-SIGMA = 0.005  # the Gaussian sensor noise of these captures (of full scale), as Table 1's
-# the render's halo: radial optics out to the sensor's diagonal at HALO_FACTOR x HALO_FACTOR pixels
-# (halo_builder, at the fast preset: the halo's shape within 3 %); 2D optics a 256 px window (the
-# widest a 1024-sample pupil holds alias-free) at the fast preset, whose FFT path it admits
-RENDER_WINDOW_PX = {"2d": 256}
-# fast=True: a coarser radial halo (13 x 13 px blocks) and a 160 px 2D window on a 640-sample pupil
-FAST_RENDER = {"halo_factor": 13, "window_px_2d": 160, "pupil_n_2d": 640}
-
-
 def render_builder(optic, *, sensor_range_mm, settings: PSFSettings, device=None, channels: str = "rgb",
                    spectrum: str = "narrowband", pitch_um: float = PITCH_UM, sensor: str = SENSOR,
                    core_window_px: int = WINDOW_PX, fast: bool = False) -> TableBuilder | None:
@@ -129,13 +237,9 @@ def render_builder(optic, *, sensor_range_mm, settings: PSFSettings, device=None
     ``fast``: FAST_RENDER's coarser halo and window. Every simulated capture of the package goes
     through it (:func:`render_tables`, scene.simulate)."""
     if radial_path(optic, settings):
-        from ..optics.sensor import SENSORS
-
-        s = SENSORS[sensor]
-        radius_mm = s.diagonal_mm * pitch_um / s.pixel_pitch_um  # the array's diagonal at this pitch
         return halo_builder(optic, channels=channels, spectrum=spectrum, sensor_range_mm=sensor_range_mm, pitch_um=pitch_um,
-                            radius_mm=radius_mm, settings=preset("fast", precision=settings.precision), device=device,
-                            factor=FAST_RENDER["halo_factor"] if fast else HALO_FACTOR)
+                            radius_mm=halo_radius_mm(pitch_um, sensor), settings=preset("fast", precision=settings.precision),
+                            device=device, factor=FAST_RENDER["halo_factor"] if fast else HALO_FACTOR)
     window = FAST_RENDER["window_px_2d"] if fast else RENDER_WINDOW_PX["2d"]
     if window <= core_window_px:
         return None
@@ -158,4 +262,5 @@ def render_description() -> str:
 
     return (f"the light reaching the sensor: the {WINDOW_PX} px core, radial lenses inside a halo of "
             f"{HALO_FACTOR} x {HALO_FACTOR} px out to the {SENSOR} sensor's diagonal ({SENSORS[SENSOR].diagonal_mm:.1f} mm), "
-            f"2D lenses inside a {RENDER_WINDOW_PX['2d']} px window; flat-field gain")
+            f"2D lenses inside a {RENDER_WINDOW_PX['2d']} px window and that halo beyond it; every diffraction order's "
+            "light where it lands (optics/orders.py); flat-field gain")

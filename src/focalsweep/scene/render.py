@@ -100,10 +100,10 @@ def coarse_halo_kernels(core: np.ndarray, core_outside, halo: np.ndarray, halo_o
     M, H = c.shape[-1], h.shape[-1]
     if H * f < M or c.shape[0] != h.shape[0]:
         raise ConfigError(f"the halo ({h.shape} at {f}x the pitch) must hold the core ({c.shape}), channel for channel.")
-    return CoarseHaloKernels(c, _outside_window(h, f, M), f)
+    return CoarseHaloKernels(c, outside_window(h, f, M), f)
 
 
-def _outside_window(halo: np.ndarray, f: int, M: int) -> np.ndarray:
+def outside_window(halo: np.ndarray, f: int, M: int) -> np.ndarray:
     """The (C, H, H) coarse halo (pixels of f x f) less its light inside the central M x M fine
     window: each halo pixel scaled by the share of it the window does not cover. Halo pixel i
     covers fine offsets (i - H // 2) f - f // 2 ... + f // 2 from the centre; the window covers
@@ -126,7 +126,7 @@ def split_kernels(kernels, near_px: int):
         if near_px < kernels.core.shape[-1]:
             raise ConfigError(f"the near window ({near_px} px) must hold the core ({kernels.core.shape[-1]} px).")
         near = kernels.fine(near_px)
-        far = CoarseHaloKernels(np.zeros_like(kernels.core[:, :1, :1]), _outside_window(kernels.halo, f, near_px), f)
+        far = CoarseHaloKernels(np.zeros_like(kernels.core[:, :1, :1]), outside_window(kernels.halo, f, near_px), f)
         return near, far
     k = np.asarray(kernels, dtype=np.float64)
     W = k.shape[-1]

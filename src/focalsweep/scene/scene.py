@@ -321,9 +321,14 @@ def load_image(spec: str, base_dir: str, rows: int | None = None, mono: bool = F
         from skimage import data
 
         name = spec.split(":", 1)[1]
-        if not hasattr(data, name):
+        if not hasattr(data, name) or name.startswith("_") or name in ("download_all", "data_dir", "lbp_frontal_face_cascade_filename"):
             raise ConfigError(f"scikit-image has no bundled image {name!r}.")
-        img = np.asarray(getattr(data, name)())
+        img = getattr(data, name)()
+        if isinstance(img, tuple):  # a stereo pair and its disparity (stereo_motorcycle): the left view
+            img = img[0]
+        img = np.asarray(img)
+        if img.dtype == object or img.ndim not in (2, 3):
+            raise ConfigError(f"skimage:{name} is not an image (got {img.dtype} of shape {img.shape}).")
     else:
         p = Path(spec) if Path(spec).is_absolute() else Path(base_dir) / spec
         if not p.is_file():

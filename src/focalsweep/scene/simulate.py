@@ -141,7 +141,7 @@ class Simulator:
         light of a point reaching each pixel, as a fraction of the light entering the aperture; the
         accurate core inside the halo the scene asks for (:meth:`_wide_for`); what lands nowhere
         the kernels reach is missing from the capture."""
-        from .kernels import halo_kernels
+        from .kernels import halo_kernels, order_light_kernels, sensor_share
 
         hit = self._from_table(channel, depth)
         core = self._builder_for()
@@ -152,7 +152,19 @@ class Simulator:
             k = halo_kernels(p[None], [outside], core.pitch_um, wp[None], [wout], wb.pitch_um)
         else:
             k = absolute_kernels(p[None], [outside])
-        self.energy[(channel, float(depth))] = (1.0 - float(kernel_energy(k)[0]), lost)
+        design = getattr(core.optic, "design", None)
+        sp = [(s.wavelengths_nm, s.weights) for s in self._spectra if s.channel == channel]
+        sensor = self.scene.sensor.name
+        if design is not None and wb is not None and not self.scene.halo_window_px:
+            # the package's physical render: every order's light where it lands on the sensor
+            k = order_light_kernels(k, design, sp, float(depth), core.sensor_range_mm, pitch_um=core.pitch_um,
+                                    core_px=self.scene.window_px, sensor=sensor)
+        held = float(kernel_energy(k)[0])
+        # the light that misses the sensor: what the order model puts beyond its diagonal (an ideal
+        # lens, which has no far orders: what its propagation reaches no window with)
+        lost = lost if design is None else 1.0 - sensor_share(design, sp[0], float(depth), core.sensor_range_mm,
+                                                                    pitch_um=core.pitch_um, sensor=sensor)
+        self.energy[(channel, float(depth))] = (1.0 - held, min(lost, 1.0 - held))
         if self.plan.shift:
             if isinstance(k, CoarseHaloKernels):  # the halo is coarser than the shift: the core moves
                 k = CoarseHaloKernels(_smear(k.core[0], self.scene.sweep.tilt_shift_px)[None], k.halo, k.factor)

@@ -1,0 +1,199 @@
+"""Where every diffraction order's light lands: a closed-form, order-by-order model of a
+multi-focal diffractive lens. It renders the veil of the far orders (light no propagated window
+holds) and checks the propagated PSFs independently of the wave optics.
+
+Each region r of a :class:`~focalsweep.optics.doe.LensDesign` is a Fresnel lens of focal length
+f_r at design wavelength lambda_r, its phase wrapped every p waves (``phase_order``) and quantized
+to L ``levels``. At a wavelength lambda its transmittance is a periodic function of u = -psi / p
+(psi the lens phase in waves at lambda_r): G(u) = exp(i 2 pi alpha floor(L frac(u)) / L), with the
+phase depth alpha = p (n(lambda) - 1) lambda_r / ((n(lambda_r) - 1) lambda). Its Fourier series
+G = sum_m c_m exp(i 2 pi m u) has
+
+    |c_m|^2 = sinc^2(m / L) |(1 / L) sum_k exp(i 2 pi (alpha - m) k / L)|^2,   sum_m |c_m|^2 = 1,
+
+and order m is a thin lens of power m lambda / (p lambda_r f_r) (m = p at lambda_r is the design
+focus; m = 0 the undiffracted light). A point at distance z in front of the lens and the sensor
+at s behind it: the order's ray from pupil point rho lands at k rho,
+
+    k = 1 - s (m lambda / (p lambda_r f_r) - 1 / z)
+
+(paraxial geometry, no diffraction: right for the far orders, whose light spreads over discs
+of millimetres): the region's aperture scaled by |k|, turned by pi where k < 0, its light
+spread evenly. A sweep averages k over the sensor positions.
+
+The model is computed on polar grids (the pupil's regions sampled once; each order a radial
+rescaling, so all orders of a region are one matrix product) and read out on a square pixel
+grid: :func:`order_light`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+
+N_THETA = 360  # angular bins (even: a turn by pi is a shift by half of them)
+N_PUPIL = 256  # equal-area radial bins of the pupil
+MIN_EFFICIENCY = 1e-7  # orders weaker than this (per region and wavelength) are left out
+
+
+def phase_depth(design, focus, wavelength_nm: float) -> float:
+    """alpha: the wrapped profile's phase depth at ``wavelength_nm``, in waves (p at the design
+    wavelength of ``focus``)."""
+    lr = focus.design_wavelength_nm
+    return design.phase_order * (design.index(wavelength_nm) - 1.0) * lr / ((design.index(lr) - 1.0) * wavelength_nm)
+
+
+def order_efficiencies(alpha: float, levels: int, orders) -> np.ndarray:
+    """|c_m|^2 of an L-level staircase of phase depth ``alpha`` waves, for each order m."""
+    m = np.asarray(orders, dtype=np.float64)
+    d = alpha - m
+    k = np.arange(levels)
+    s = np.exp(2j * np.pi * np.outer(d, k) / levels).mean(axis=1)
+    return np.sinc(m / levels) ** 2 * np.abs(s) ** 2
+
+
+def kept_orders(design, max_order: int | None = None) -> np.ndarray:
+    """The orders the model follows: |m| <= 4 L + p by default (the rest, under 1 % of the light,
+    land tens of centimetres off the axis: they miss every sensor)."""
+    M = max_order if max_order is not None else 4 * design.levels + int(math.ceil(design.phase_order))
+    return np.arange(-M, M + 1)
+
+
+@dataclass(frozen=True)
+class PolarLight:
+    """Light of an on-axis point at the sensor, as fractions of the light entering the aperture:
+    ``energy`` (Nr, N_THETA) per polar cell (radial ``edges_mm``, angular bins of 2 pi / N_THETA
+    from the x axis) and ``total``, all the light of the orders followed (also beyond the last edge)."""
+
+    edges_mm: np.ndarray
+    energy: np.ndarray
+    total: float
+
+    def within(self, radius_mm: float) -> float:
+        """The light inside a disc of ``radius_mm`` (linear in area inside the bin it cuts)."""
+        e = self.edges_mm
+        ring = self.energy.sum(axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(ring)])
+        if radius_mm >= e[-1]:
+            return float(cum[-1])
+        i = int(np.searchsorted(e, radius_mm, side="right")) - 1
+        t = (radius_mm**2 - e[i] ** 2) / (e[i + 1] ** 2 - e[i] ** 2)
+        return float(cum[i] + t * ring[i])
+
+    def on_grid(self, n: int, pitch_mm: float, *, sub: int = 3) -> np.ndarray:
+        """(n, n) the light per square pixel of ``pitch_mm`` (n odd, the point at pixel n // 2).
+        Where the polar cells are smaller than a pixel (near the centre) each cell's light goes
+        to the pixel holding the cell's centre; beyond, each pixel's intensity is averaged over
+        sub x sub points."""
+        if n % 2 == 0:
+            raise ConfigError(f"the grid must have an odd size (the point at its centre pixel), got {n}.")
+        e = self.edges_mm
+        dth = 2 * np.pi / N_THETA
+        area = (e[1:] ** 2 - e[:-1] ** 2) / 2 * dth
+        inner = e[1:] * dth < pitch_mm  # cells narrower than a pixel
+        r0 = float(e[int(inner.sum())]) if inner.any() else 0.0
+        out = np.zeros((n, n))
+        ni = int(inner.sum())
+        if ni:  # the inner cells, each at its centre
+            rc = (e[:ni] + e[1:ni + 1]) / 2
+            tc = (np.arange(N_THETA) + 0.5) * dth
+            ix = np.rint(rc[:, None] * np.cos(tc)[None, :] / pitch_mm).astype(np.int64) + n // 2
+            iy = np.rint(rc[:, None] * np.sin(tc)[None, :] / pitch_mm).astype(np.int64) + n // 2
+            ok = (ix >= 0) & (ix < n) & (iy >= 0) & (iy < n)
+            np.add.at(out, (iy[ok], ix[ok]), self.energy[:ni][ok])
+        inten = self.energy / area[:, None]  # per mm^2
+        off = (np.arange(sub) + 0.5) / sub - 0.5
+        c = (np.arange(n) - n // 2) * pitch_mm
+        acc = np.zeros((n, n))
+        for dy in off:
+            y = (c + dy * pitch_mm)[:, None]
+            for dx in off:
+                x = (c + dx * pitch_mm)[None, :]
+                r = np.hypot(x, y)
+                ir = np.searchsorted(e, r, side="right") - 1
+                it = (np.mod(np.arctan2(y, x), 2 * np.pi) / dth).astype(np.int64) % N_THETA
+                use = (r >= r0) & (ir < len(area))
+                acc += np.where(use, inten[np.clip(ir, 0, len(area) - 1), it], 0.0)
+        return out + acc / (sub * sub) * pitch_mm**2
+
+
+@functools.lru_cache(maxsize=8)
+def _pupil_cumulative(design) -> np.ndarray:
+    """(regions, N_PUPIL + 1, N_THETA): the light of each region within radius edge i of the
+    pupil, per angular bin (equal-area radial bins; each region's share of a cell from 3 x 3
+    sub-samples)."""
+    R = design.aperture_radius_mm
+    s = (np.arange(3) + 0.5) / 3
+    r2 = (np.arange(N_PUPIL)[:, None] + s[None, :]).ravel() / N_PUPIL * R * R
+    th = (np.arange(N_THETA)[:, None] + s[None, :]).ravel() * (2 * np.pi / N_THETA)
+    rho = np.sqrt(r2)[:, None]
+    region = design.region_of(rho * np.cos(th)[None, :], rho * np.sin(th)[None, :])
+    region = region.reshape(N_PUPIL, 3, N_THETA, 3)
+    n_regions = design.fusion.n_regions
+    cell = 1.0 / (N_PUPIL * N_THETA)
+    occ = np.stack([(region == r).mean(axis=(1, 3)) for r in range(n_regions)]) * cell
+    return np.concatenate([np.zeros((n_regions, 1, N_THETA)), np.cumsum(occ, axis=1)], axis=1)
+
+
+def _sweep_positions(sensor_range_mm, samples: int) -> np.ndarray:
+    s = np.atleast_1d(np.asarray(sensor_range_mm, dtype=np.float64))
+    if s.size == 1 or s[1] == s[0]:
+        return s[:1]
+    return s[0] + (np.arange(samples) + 0.5) / samples * (s[1] - s[0])
+
+
+def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm, *, radius_mm: float,
+                bin_mm: float, sweep_samples: int = 5, orders=None) -> PolarLight:
+    """The light of an on-axis point at ``depth_m`` (m; inf for a point at infinity) at the
+    sensor (``sensor_range_mm``: its distance behind the lens, one value or a sweep's start and
+    end), summed over the spectrum (``wavelengths_nm``, ``weights`` summing to 1), every region
+    and every order: a :class:`PolarLight` out to ``radius_mm`` in radial bins of ``bin_mm``."""
+    lam = np.atleast_1d(np.asarray(wavelengths_nm, dtype=np.float64))
+    w = np.atleast_1d(np.asarray(weights, dtype=np.float64))
+    if lam.shape != w.shape or not np.all(w >= 0) or not (abs(w.sum() - 1) < 1e-6):
+        raise ConfigError("the spectrum needs one non-negative weight per wavelength, summing to 1.")
+    if not (radius_mm > 0 and bin_mm > 0):
+        raise ConfigError(f"radius_mm and bin_mm must be > 0, got {radius_mm}, {bin_mm}.")
+    inv_z = 0.0 if not math.isfinite(depth_m) else 1.0 / (depth_m * 1e3)
+    s = _sweep_positions(sensor_range_mm, sweep_samples)
+    m = kept_orders(design) if orders is None else np.asarray(orders)
+    cum = _pupil_cumulative(design)
+    R2 = design.aperture_radius_mm**2
+    n_out = int(math.ceil(radius_mm / bin_mm))
+    edges = np.arange(n_out + 1) * bin_mm
+    amap = design.fusion.focus_of_region()
+    half = N_THETA // 2
+    out = np.zeros((n_out + 1, N_THETA))
+    total = 0.0
+    for r in range(design.fusion.n_regions):
+        fc = design.foci[amap[r]]
+        S = {1: np.zeros((n_out + 1, N_PUPIL + 1)), -1: np.zeros((n_out + 1, N_PUPIL + 1))}
+        for li, wl in zip(lam, w):
+            eff = order_efficiencies(phase_depth(design, fc, li), design.levels, m)
+            keep = eff > MIN_EFFICIENCY
+            power = m[keep] * li / (design.phase_order * fc.design_wavelength_nm * fc.focal_length_mm)
+            k = 1.0 - s[None, :] * (power[:, None] - inv_z)  # (orders, sweep)
+            wt = (wl * eff[keep])[:, None] / len(s) * np.ones_like(k)
+            k, wt = k.ravel(), wt.ravel()
+            total += float(wt.sum() * cum[r, -1].sum())
+            ak = np.maximum(np.abs(k), 1e-9)
+            x = np.minimum((edges[None, :] / ak[:, None]) ** 2 / R2 * N_PUPIL, N_PUPIL)  # (terms, edges)
+            i = np.minimum(x.astype(np.int64), N_PUPIL - 1)
+            f = x - i
+            cols = N_PUPIL + 1
+            for sign in (1, -1):
+                sel = (k >= 0) if sign == 1 else (k < 0)
+                if not sel.any():
+                    continue
+                flat = np.arange(n_out + 1)[None, :] * cols + i[sel]  # (terms, edges) into S
+                ws = wt[sel][:, None]
+                S[sign] += (np.bincount(flat.ravel(), (ws * (1 - f[sel])).ravel(), minlength=S[sign].size)
+                            + np.bincount(flat.ravel() + 1, (ws * f[sel]).ravel(), minlength=S[sign].size)
+                            ).reshape(S[sign].shape)
+        out += S[1] @ cum[r] + np.roll(S[-1] @ cum[r], half, axis=1)
+    return PolarLight(edges, np.diff(out, axis=0), total)
