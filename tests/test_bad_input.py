@@ -478,3 +478,42 @@ def test_r2_log_appends_only_to_a_run_log(tmp_path, table, good, cli):
     assert cli(R + [good, "--psf", table, "--out", out, "--log", mine]).code == 0
     assert cli(R + [good, "--psf", table, "--out", tmp_path / "o2", "--log", mine]).code == 0  # a run log: appended
     assert len(mine.read_text().splitlines()) == 2
+
+
+def test_r2_api_arguments_are_checked_at_the_boundary():
+    """`fs.deconvolve(..., channel_axis=4)` on an H x W x 3 image was taken modulo 3 (columns as
+    channels); `fs.psf_table(..., window_px=2.5)` built a 2 px table; a float image in 0..255
+    had 65 % of its pixels clipped to 1 without a word. Each is a clear error naming the fix."""
+    import focalsweep as fs
+    from focalsweep.errors import ConfigError
+    from focalsweep.solve.checks import InputError
+
+    img = np.full((16, 16, 3), 0.5)
+    psf = gauss(1.0)
+    for axis in (4, -4, 1.0, True, "x"):
+        with pytest.raises(InputError, match="channel_axis must be an axis"):
+            fs.deconvolve(img, psf, channel_axis=axis, iterations_tv=1, iterations_cross=0)
+    with pytest.raises(InputError, match="divide by 255"):
+        fs.deconvolve(img * 255, psf, channel_axis=-1, iterations_tv=1, iterations_cross=0)
+    with pytest.raises(InputError, match="divide by 65535"):
+        fs.deconvolve(img[..., 0] * 60000, psf, iterations_tv=1)
+    assert fs.deconvolve(img * 1.2, psf, channel_axis=-1, iterations_tv=2, iterations_cross=0).shape == img.shape
+    for w in (2.5, "12", 0, -3):
+        with pytest.raises(ConfigError, match="window_px"):
+            fs.psf_table("tri-focal", [2.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px=w, cache=False)
+
+
+def test_r2_device_and_shape_errors_are_errors_not_table_cells(tmp_path, cli, monkeypatch):
+    """`devices --fft-shape 0x0` / `-4x8`, `devices --fft vkfft` without pyvkfft and `bench --device
+    nosuch` once put the error in a table cell and exited 0: each exits non-zero with one line."""
+    import importlib.util
+
+    for shape in ("0x0", "-4x8", "12"):
+        res = cli(["devices", "--fft-shape", shape, "--no-measure"])
+        assert res.clear_error and "1024x1024" in res.flat, (shape, res.flat)
+    if importlib.util.find_spec("pyvkfft") is None:
+        res = cli(["devices", "--fft", "vkfft"])
+        assert res.clear_error and "pyvkfft" in res.flat, res.flat
+    monkeypatch.chdir(tmp_path)
+    res = cli(["bench", "--device", "nosuch", "--out", tmp_path / "b"])
+    assert res.clear_error and "nosuch" in res.flat and not (tmp_path / "b").exists()

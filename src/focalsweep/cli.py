@@ -105,9 +105,11 @@ FFTOpt = typer.Option(None, "--fft", help="Force an FFT backend: host, vkfft or 
 def _parse_shape(text: str) -> tuple[int, int]:
     try:
         a, b = (int(t) for t in text.lower().split("x"))
-        return a, b
     except ValueError:
         raise FocalSweepError(f"shape {text!r} must look like 1024x1024.") from None
+    if not (1 <= a <= 65536 and 1 <= b <= 65536):
+        raise FocalSweepError(f"shape {text!r}: both sides must be 1-65536 pixels (e.g. 1024x1024).")
+    return a, b
 
 
 @app.command()
@@ -161,6 +163,9 @@ def devices(
             except Exception as exc:  # report and continue with the next device
                 row["fft"] = {"error": f"{type(exc).__name__}: {exc}"}
         rows.append(row)
+    failed = [r["fft"]["error"] for r in rows if "error" in r.get("fft", {})]
+    if fft is not None and rows and len(failed) == len(rows):  # the backend asked for runs nowhere: an error, not a cell
+        raise FocalSweepError(f"--fft {getattr(fft, 'value', fft)}: {failed[0]}")
     vendors = vendors_state()
     from . import BLAS_THREAD_TIMEOUT
 
@@ -734,6 +739,8 @@ def bench(
     if all_devices:
         devs = [(i.label, (lambda d=d: Device(d))) for d, i in _all_cl_devices() if simulators or not i.is_simulator]
     elif device:
+        for p in device:  # a pattern no device matches is the user's error: said before any work, not in a table cell
+            select_device(p)
         devs = [(p, (lambda p=p: select_device(p))) for p in device]
     else:
         _measure_default(None)

@@ -110,6 +110,9 @@ def table_builder(design, sensor_range_mm, *, sensor: str = "gs3", channels: str
     chans = {"rgb": "rgb", "mono": "g"}.get(channels)
     if chans is None:
         raise ConfigError(f"channels must be rgb or mono, got {channels!r}.")
+    from .validate import number
+
+    window_px = number("table_builder", "window_px", window_px, lo=1, hi=8192, integer=True)
     optic = _optic(design)
     st = preset(accuracy, **settings)
     spectra = channel_spectra(chans, spectrum, st.wavelength_samples)
@@ -178,7 +181,11 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     auto = isinstance(window_px, str) and window_px.strip().lower() == "auto"
     if isinstance(window_px, str) and not auto:
         raise ConfigError(f"window_px must be a whole number of pixels or 'auto', got {window_px!r}.")
-    b = table_builder(design, sensor_range_mm, window_px=max_window_px if auto else int(window_px), **kw)
+    from .validate import number
+
+    w = number("psf_table", "max_window_px" if auto else "window_px", max_window_px if auto else window_px, lo=1, hi=8192,
+               integer=True)
+    b = table_builder(design, sensor_range_mm, window_px=w, **kw)
     if info is not None:
         info["builder"] = b
     table = build_table(b, depths_m, energy_target=energy_target if auto else None, progress=progress, batch=batch,

@@ -28,11 +28,26 @@ from .params import CHANNEL_NAMES, SolverParams, reference_table  # noqa: F401 -
 from .tiles import TileLayout
 
 
+LARGEST_VALUE = 2.0  # a float image beyond this is on another scale (0-255, 0-65535), not [0, 1]
+
+
+def _axis(channel_axis) -> int:
+    """The channel axis of a 3D image, 0..2 (-3..-1 counted from the end); anything else refused."""
+    if isinstance(channel_axis, (bool, np.bool_)) or not isinstance(channel_axis, (int, np.integer)) or not -3 <= channel_axis <= 2:
+        raise InputError(f"channel_axis must be an axis of a 3D image (-3 ... 2, e.g. -1 for H x W x 3), got {channel_axis!r}.")
+    return int(channel_axis) % 3
+
+
 def _as_channels(image, channel_axis):
     a, out_dtype = to_float(image)
     if a.size == 0 or min(a.shape, default=0) == 0:
         raise InputError(f"the image is empty (shape {a.shape}); pass an image with at least one pixel.")
     check_finite(a, "image")  # before any reordering: the location is in the caller's layout
+    top = float(np.max(a))
+    if top > LARGEST_VALUE:
+        scale = 255 if top <= 255 else 65535 if top <= 65535 else None
+        raise InputError(f"the image's values reach {top:g}: deconvolve takes floats in [0, 1] (or integer images, "
+                         "scaled by their type's maximum)" + (f"; divide by {scale} first." if scale else "; rescale it first."))
     if channel_axis is None:
         if a.ndim != 2:
             raise InputError(
@@ -42,7 +57,7 @@ def _as_channels(image, channel_axis):
         return a[None], out_dtype, lambda x: x[0]
     if a.ndim != 3:
         raise InputError(f"with channel_axis set the image must be 3D, got shape {a.shape}.")
-    ax = channel_axis % 3
+    ax = _axis(channel_axis)
     moved = np.moveaxis(a, ax, 0)
     return moved, out_dtype, lambda x: np.moveaxis(x, 0, ax)
 
@@ -162,7 +177,7 @@ class Solver:
         else:
             if len(self.shape) != 3:
                 raise InputError(f"with channel_axis set the image must be 3D, got shape {self.shape}.")
-            ax = channel_axis % 3
+            ax = _axis(channel_axis)
             C = self.shape[ax]
             H, W = [n for i, n in enumerate(self.shape) if i != ax]
         if min(C, H, W) == 0:
