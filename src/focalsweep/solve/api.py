@@ -27,7 +27,6 @@ from .engine import ADMMEngine
 from .params import CHANNEL_NAMES, SolverParams, reference_table  # noqa: F401 - the public names live here too
 from .tiles import TileLayout
 
-
 LARGEST_VALUE = 2.0  # a float image beyond this is on another scale (0-255, 0-65535), not [0, 1]
 
 
