@@ -739,8 +739,8 @@ def bench(
     if all_devices:
         devs = [(i.label, (lambda d=d: Device(d))) for d, i in _all_cl_devices() if simulators or not i.is_simulator]
     elif device:
-        for p in device:  # a pattern no device matches is the user's error: said before any work, not in a table cell
-            select_device(p)
+        for pattern in device:  # a pattern no device matches is the user's error: said before any work, not in a table cell
+            select_device(pattern)
         devs = [(p, (lambda p=p: select_device(p))) for p in device]
     else:
         _measure_default(None)

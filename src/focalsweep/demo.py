@@ -9,9 +9,10 @@ PSF entries of those three depths are computed (and they come from the entry cac
 What the optics did and what a user deconvolves with are separate: the captures are rendered
 with the light that reaches the sensor (``scene.kernels.render_tables``: the accurate 96 px core inside a halo,
 for the radial tri-focal lens coarsely sampled out to the sensor's diagonal, for the novem-focal
-lens a 256 px window; both as fractions of the light entering the aperture; the rest lands beyond
-or reaches no window), noise is added, and a flat-field gain restores each channel's brightness; the solver
-gets the 96 px core a user would have, normalized.
+lens a 256 px window and that halo beyond it; every diffraction order's light where it lands, as
+fractions of the light entering the aperture; the rest misses the sensor), noise is added, and a
+flat-field gain restores each channel's brightness; the solver gets the 96 px core a user would
+have, normalized.
 
 Everything a user continues with is written: ``tables/<lens>.h5`` (the 96 px tables, as ``focalsweep
 psf`` writes them), ``captures/<lens>/<image>-<depth>m.tif`` with JSON sidecars (what ``focalsweep
@@ -258,13 +259,16 @@ def _write_table(path, results, tables, wide):
                      f"{max(r['cast_cross'] for r in rs):.3f} |")
     lines += ["", "Colour cast: the largest per-channel mean error of the reconstruction against the ground truth (of full scale).",
               "", "Energy (fractions of the light entering the aperture, min-max over the depths): "
-              "in the 96 px core / in the table's halo (what the captures and the halo-aware model hold) / reaching no window."]
+              "in the 96 px core / on the sensor (what the captures and the halo-aware model hold: every diffraction "
+              "order where it lands) / missing the sensor."]
+    from .scene.render import kernel_energy
+
     for lens in tables:
+        held = np.array([kernel_energy(render_kernels(tables[lens], wide[lens], k))
+                         for k in range(len(tables[lens].depth_m))]).T  # (C, D)
         for c, col in enumerate("rgb"):
             core = 1 - tables[lens].energy()[c]
-            wid = 1 - wide[lens].energy()[c]
-            lost = wide[lens].energy("energy_lost")[c]
-            lines.append(f"- {lens} {col}: {core.min():.1%}–{core.max():.1%} / {wid.min():.1%}–{wid.max():.1%} "
-                         f"({wide[lens].psf.shape[-1]} px) / {lost.min():.1%}–{lost.max():.1%}")
+            lines.append(f"- {lens} {col}: {core.min():.1%}–{core.max():.1%} / {held[c].min():.1%}–{held[c].max():.1%} / "
+                         f"{1 - held[c].max():.1%}–{1 - held[c].min():.1%}")
     with atomic_write(path, "w") as fh:
         fh.write("\n".join(lines) + "\n")

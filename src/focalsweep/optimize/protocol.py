@@ -1,9 +1,11 @@
 """The Table 1 protocol as a function: simulated captures of images through a lens, reconstructed.
 
 Each image is placed at each depth; its capture is rendered with the light that reaches the sensor
-(scene.kernels.render_tables: the accurate core table inside a halo or wide window), 0.5 % Gaussian noise
-is added (seeded), a flat-field gain applied, and the capture is reconstructed with the core
-kernel by TV alone and by TV + cross-channel (every channel a reference for lenses with several
+(scene.kernels.render_tables: the accurate core table inside a halo or wide window, every
+diffraction order's light where it lands), 0.5 % Gaussian noise is added (seeded), a flat-field
+gain applied, and the capture is reconstructed as `focalsweep reconstruct` does with a table that
+carries its halo (scene.halo_solve: the near kernels in the model, the far light subtracted) by TV
+alone and by TV + cross-channel (every channel a reference for lenses with several
 design wavelengths, green for the single-wavelength ones, as bench/table1.py). The PSNR of each
 reconstruction against the image is returned. bench/table1.py, bench/merit.py and
 ``focalsweep optimize``'s report all score lenses with it.
@@ -60,7 +62,9 @@ def protocol_psnr(design, images, *, sensor_range_mm, depths_m=TABLE1_DEPTHS, ac
     core : PSFTable, optional
         The core table, if already computed (at *depths_m*, 96 px).
     solver : dict, optional
-        Solver parameters overriding the defaults.
+        Solver parameters overriding the defaults (the lens's tuned cross-channel settings where its
+        table carries them, psf/solver_defaults.py, else the solver's general ones: as
+        ``focalsweep reconstruct``).
     tv : bool
         Also reconstruct by TV alone (False: only TV + cross-channel, half the solves; ``tv_db`` is then None).
     progress : callable, optional
@@ -77,6 +81,7 @@ def protocol_psnr(design, images, *, sensor_range_mm, depths_m=TABLE1_DEPTHS, ac
     from ..psf.optic import DOEOptic
     from ..psf.settings import preset
     from ..psf.spectrum import channel_spectra
+    from ..scene.halo_solve import halo_data
     from ..scene.kernels import PITCH_UM, SIGMA, WINDOW_PX, render_kernels, render_tables
     from ..scene.render import flat_fielded_capture
     from ..solve import deconvolve
@@ -90,18 +95,23 @@ def protocol_psnr(design, images, *, sensor_range_mm, depths_m=TABLE1_DEPTHS, ac
                             sensor_range_mm=tuple(sensor_range_mm), pitch_um=PITCH_UM, window_px=WINDOW_PX, settings=st,
                             device=device).table(depths)
     wide = render_tables(optic, depths, tuple(sensor_range_mm), st, device)[0]
-    ref = reference_for(design)
+    from ..psf.solver_defaults import solver_settings
+
+    solver = {**solver_settings(core.attr("solver_defaults")), **(solver or {})}
+    ref = solver.pop("reference", reference_for(design))
     rng = np.random.default_rng(seed)
     rows = []
     for name, img in images:
         for k, depth in enumerate(depths):
             if progress:
                 progress(f"{design.name}: {name} at {depth:g} m")
-            cap = flat_fielded_capture(img, render_kernels(core, wide, k), sigma, rng)
+            kern = render_kernels(core, wide, k)
+            cap = flat_fielded_capture(img, kern, sigma, rng)
+            data, psf = halo_data(cap, kern)  # as `focalsweep reconstruct` with a table that carries its halo
             kw = dict(channel_axis=-1, device=device, **(solver or {}))
-            tv_db = float(peak_signal_noise_ratio(img, deconvolve(cap, core.psf[:, k], reference="none", **kw),
+            tv_db = float(peak_signal_noise_ratio(img, deconvolve(data, psf, reference="none", **kw),
                                                   data_range=1)) if tv else None
-            cross = deconvolve(cap, core.psf[:, k], reference=ref, **kw)
+            cross = deconvolve(data, psf, reference=ref, **kw)
             rows.append((name, depth, tv_db, float(peak_signal_noise_ratio(img, cross, data_range=1))))
     return {"tv_db": float(np.mean([r[2] for r in rows])) if tv else None, "cross_db": float(np.mean([r[3] for r in rows])),
             "per_capture": rows, "reference": ref, "core": core}
