@@ -13,8 +13,10 @@ larger. The conventional captures are scored as captured (no deconvolution), as 
 
 Honest simulation (as the demo): every capture is rendered with the light that reaches the
 sensor (scene.kernels.render_tables: the 96 px core in a halo (coarse, out to the sensor's diagonal, for
-radial lenses; a 256 px window for 2D ones); what lands beyond or reaches no window is
-missing), noise added, a flat-field gain applied; the reconstructions use the 96 px core.
+radial lenses; a 256 px window and that halo beyond it for 2D ones), every diffraction order's
+light where it lands), noise added, a flat-field gain applied; the reconstructions are the
+default path of `focalsweep reconstruct` with a table that carries its halo (halo-aware, the
+lens's tuned cross-channel settings where its table carries them).
 ``--windowed-render`` renders with the normalized 96 px kernel instead (the old setting).
 """
 
@@ -36,7 +38,9 @@ from focalsweep.paths import save_figure, write_text_atomic
 from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic, IdealLens
 from focalsweep.psf.settings import preset
+from focalsweep.psf.solver_defaults import solver_settings
 from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.scene.halo_solve import halo_data
 from focalsweep.scene.kernels import PITCH_UM, SIGMA, WINDOW_PX, render_description, render_kernels, render_tables
 from focalsweep.scene.render import add_gaussian_noise, blur, flat_fielded_capture
 from focalsweep.scene.scene import load_image
@@ -77,12 +81,17 @@ def main(argv=None):
             wide = None if args.windowed_render else render_tables(optic, depths, sweep, settings, dev)[0]
             scores = []
             for k in range(len(depths)):
+                data, psf = None, t.psf[:, k]
                 if wide is None:
                     cap = np.clip(add_gaussian_noise(blur(img, t.psf[:, k]), sigma, rng), 0, 1)
                 else:
-                    cap = flat_fielded_capture(img, render_kernels(t, wide, k), sigma, rng)
-                if recon:
-                    cap = deconvolve(cap, t.psf[:, k], channel_axis=-1, device=dev, reference=recon)
+                    kern = render_kernels(t, wide, k)
+                    cap = flat_fielded_capture(img, kern, sigma, rng)
+                    if recon:  # as `focalsweep reconstruct` with a table that carries its halo
+                        data, psf = halo_data(cap, kern)
+                if recon:  # the lens's tuned cross-channel settings where its table carries them
+                    kw = {"reference": recon, **solver_settings(t.attr("solver_defaults"))}
+                    cap = deconvolve(cap if data is None else data, psf, channel_axis=-1, device=dev, **kw)
                 scores.append(peak_signal_noise_ratio(img, cap, data_range=1))
             rows.append(((near, far), name, depths, scores))
             print(f"{near:g}-{far:g} m | {name}: " + ", ".join(f"{d:.2f} m {s:.2f} dB" for d, s in zip(depths, scores)), flush=True)

@@ -517,3 +517,58 @@ def test_r2_device_and_shape_errors_are_errors_not_table_cells(tmp_path, cli, mo
     monkeypatch.chdir(tmp_path)
     res = cli(["bench", "--device", "nosuch", "--out", tmp_path / "b"])
     assert res.clear_error and "nosuch" in res.flat and not (tmp_path / "b").exists()
+
+
+def test_r2_an_image_and_its_sidecar_are_one_unit(tmp_path, table, good, cli):
+    """An image and its sidecar were two atomic files: a crash between them left a new image
+    beside the old sidecar, which read as valid, and --resume skipped an output damaged after it
+    was written. The sidecar carries the image's SHA-256; the reader refuses a pair that does not
+    match, and --resume computes such an output again."""
+    from focalsweep.io import read_capture, read_sidecar
+
+    out = tmp_path / "o"
+    assert cli(R + [good, "--psf", table, "--out", out]).code == 0
+    target = out / "good-cross-recon.tif"
+    if not target.exists():
+        target = next(p for p in out.glob("*.tif"))
+    assert "image_sha256" in read_sidecar(target) and "image_sha256" not in read_capture(target)[1]
+    data = bytearray(target.read_bytes())
+    data[-1] ^= 0xFF  # damaged after writing (or a crash left another run's image here)
+    target.write_bytes(bytes(data))
+    with pytest.raises(Exception, match="not the image its sidecar"):
+        read_capture(target)
+    res = cli(R + [good, "--psf", table, "--out", out, "--resume"])
+    assert res.code == 0 and "skipped" not in res.flat.split("reconstructed")[0][-40:], res.flat
+    read_capture(target)  # written again, whole
+
+
+def test_r2_tables_say_what_they_are_and_what_they_hold(tmp_path, table, caplog):
+    """PSF tables: format / format_version were never checked (format_version 99 was used
+    silently), a float64 psf dataset skipped the content hash, and measured-vs-simulated
+    compared a 5 um table with a 6.45 um one pixel by pixel."""
+    import h5py
+
+    from focalsweep.errors import ConfigError
+    from focalsweep.plots import measured_vs_simulated
+
+    for key, value, match in (("format_version", 99, "format_version 99"), ("format", "something else", "not a")):
+        p = tmp_path / f"{key}.h5"
+        p.write_bytes(table.read_bytes())
+        with h5py.File(p, "a") as f:
+            f.attrs[key] = value
+        with pytest.raises(ConfigError, match=match):
+            read_table(p)
+    p = tmp_path / "f64.h5"
+    p.write_bytes(table.read_bytes())
+    with h5py.File(p, "a") as f:
+        data = f["psf"][...].astype(np.float64)
+        data[0, 0, 4, 4] *= 1.5  # edited by another tool, and stored as float64
+        del f["psf"]
+        f["psf"] = data
+    with caplog.at_level("WARNING"):
+        read_table(p)
+    assert "no longer matches the hash" in caplog.text
+    t = read_table(table)
+    other = PSFTable(t.psf, t.depth_m, t.channels, {**t.attrs, "pitch_um": 5.0})
+    with pytest.raises(ConfigError, match="5 and 6.45 um"):
+        measured_vs_simulated(other, t)

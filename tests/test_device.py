@@ -330,3 +330,30 @@ def test_typed_kernels_take_numbers_and_names_and_say_what_is_wrong(device):
         k((4, 3), None, z=z, h=h, nx=7, n_half=4)
     with pytest.raises(ValueError, match="has no kernel 'nosuch'"):
         KernelFile(device, "fft.cl").get("nosuch")
+
+
+def test_one_context_per_device_in_a_process(monkeypatch):
+    """`fs.psf_table(...)` (a 2D lens: the PSF engine runs on a device) then `fs.deconvolve(...)` in
+    one notebook once held two OpenCL contexts on one device: every layer now resolves its device
+    through select_device, which keeps one per device and settings."""
+    import pyopencl as cl
+
+    import focalsweep as fs
+
+    monkeypatch.setattr(devmod, "_DEVICES", {})
+    devmod._default.cache_clear()
+    made = []
+    real = cl.Context
+
+    def counting(*a, **kw):
+        ctx = real(*a, **kw)
+        made.append(ctx)
+        return ctx
+
+    monkeypatch.setattr(cl, "Context", counting)
+    table = fs.psf_table("novem-focal", [2.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px=16, cache=False)
+    out = fs.deconvolve(np.full((24, 24), 0.5), table.psf[0, 0], iterations_tv=2)
+    assert out.shape == (24, 24)
+    assert select_device() is select_device() and select_device(precision="float32") is devmod.default_device()
+    assert len(made) == 1, made
+    devmod._default.cache_clear()

@@ -272,9 +272,12 @@ def test_dead_leaves_images_have_natural_statistics():
 
 def test_bad_settings_get_clear_errors(tmp_path):
     for kw, msg in ((dict(budget=1), "budget"), (dict(over="median"), "over"), (dict(sigma0=2.0), "sigma0"),
-                    (dict(workers=0), "workers"), (dict(spread_weight=-1), "spread_weight"), (dict(verify_k=-1), "verify_k")):
+                    (dict(workers=0), "workers"), (dict(spread_weight=-1), "spread_weight"), (dict(verify_k=-1), "verify_k"),
+                    (dict(sigma=0.0), "sigma")):
         with pytest.raises(ConfigError, match=msg):
             mono_search(tmp_path / "bad", **kw)
+    # a refused run leaves nothing that would refuse the corrected retry (a --sigma 0 run once left a run.json)
+    assert not (tmp_path / "bad").exists() or not any((tmp_path / "bad").iterdir())
 
 
 def test_reference_channel_follows_the_design_wavelengths():

@@ -75,6 +75,14 @@ _MODULES = ("plots",)
 __all__ = ["__version__", *_EXPORTS, *_MODULES]
 
 
+def _measure_default():
+    """Measure which OpenCL device is fastest, once per machine (the library's and the CLI's one
+    rule, device.select_device): a short solve on each (focalsweep/workloads.py), recorded."""
+    from .workloads import measure_default
+
+    return measure_default()
+
+
 def __getattr__(name: str):
     if name in _EXPORTS:
         value = getattr(importlib.import_module(_EXPORTS[name]), name)

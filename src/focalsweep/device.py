@@ -37,6 +37,7 @@ import functools
 import hashlib
 import logging
 import os
+import sys
 import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -286,6 +287,12 @@ def _pick(pattern: str | None):
             from .device_choice import cached
 
             hit = cached(cands)
+            measure = getattr(sys.modules.get(__package__ or ""), "_measure_default", None)
+            if hit is None and measure is not None:  # the library measures as the CLI does, once per machine
+                log.warning("%d OpenCL devices and no measurement of which is fastest yet: measuring it once for this "
+                            "machine (a short solve on each; pass --device or FOCALSWEEP_DEVICE to skip)", len(cands))
+                measure()
+                hit = cached(cands)
             if hit is not None:
                 chosen, record = hit
                 log.info("default OpenCL device: %s, measured fastest on the choice workload (%s)", chosen[1].label,
@@ -547,7 +554,20 @@ def select_device(
     pattern = pattern if pattern is not None else os.environ.get("FOCALSWEEP_DEVICE") or None
     precision = precision or os.environ.get("FOCALSWEEP_PRECISION") or "float32"
     dev, _ = _pick(pattern)
-    return Device(dev, precision=precision, fast_math=fast_math)
+    # the settings a Device reads from the environment when made (resident mode, fp64, work-group caps)
+    env = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith("FOCALSWEEP_")))
+    key = (int(dev.int_ptr), precision, bool(fast_math), env)
+    d = _DEVICES.get(key)
+    if d is None:  # one context per device and settings in a process: every layer that asks shares it
+        d = _DEVICES[key] = Device(dev, precision=precision, fast_math=fast_math)
+    return d
+
+
+# select_device's resolved devices, by (OpenCL device, precision, fast math, FOCALSWEEP_* settings): the
+# library, the CLI and every layer share one context per device in a process. Where several
+# devices are present and none is recorded, the default is measured by the package's
+# ``_measure_default`` (focalsweep/__init__.py wires it: the measurement is a solve, above this layer).
+_DEVICES: dict[tuple, Device] = {}
 
 
 @functools.cache

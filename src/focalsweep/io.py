@@ -34,6 +34,23 @@ def sidecar(path: Path) -> Path:
     return path.with_suffix(".json")
 
 
+IMAGE_HASH = "image_sha256"  # the sidecar's record of its image's bytes (write_image)
+
+
+def image_matches(path: str | Path, sha256: str) -> bool:
+    """Whether the file's bytes have this SHA-256."""
+    import hashlib
+
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return False
+    return h.hexdigest() == sha256
+
+
 def read_sidecar(path: str | Path) -> dict:
     """The JSON object beside an image ({} when there is none); ConfigError for anything else."""
     sc = sidecar(Path(path))
@@ -205,6 +222,13 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
     """
     path = Path(path)
     meta = read_sidecar(path)
+    if IMAGE_HASH in meta:
+        meta = dict(meta)
+        want = meta.pop(IMAGE_HASH)
+        if not image_matches(path, want):
+            raise ConfigError(f"{path} is not the image its sidecar {sidecar(path).name} was written with (a run "
+                              "stopped between the two files, or the image changed since): write the pair again, or "
+                              f"remove {IMAGE_HASH} from the sidecar to take the image as it is.")
     raw = _channels_last(read_image_array(path), path)
     notes: list[str] = []
     if raw.dtype.kind in "ui":
@@ -301,7 +325,12 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
     data = img if integer else img.astype(np.float32)  # raw counts stay integers (16-bit TIFF)
     tifffile.imwrite(buf, data, photometric="rgb" if img.ndim == 3 and img.shape[-1] == 3 else "minisblack",
                      **(raw_tiff_tags(meta) if integer and img.ndim == 2 else {}))
-    meta_text = json.dumps(meta, indent=2, default=str)  # before any file is replaced
+    import hashlib
+
+    # the sidecar names its image by content: a crash between the two writes, or an image changed
+    # afterwards, leaves a pair that read_capture and --resume refuse to trust
+    meta_text = json.dumps({**meta, IMAGE_HASH: hashlib.sha256(buf.getvalue()).hexdigest()}, indent=2,
+                           default=str)  # before any file is replaced
     png_bytes = None
     if preview:
         import imageio.v3 as iio

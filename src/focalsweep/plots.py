@@ -272,6 +272,11 @@ def measured_vs_simulated(measured, simulated, *, depth_m: float | None = None):
     if not common:
         raise ConfigError(f"the tables share no channel ({a.channels!r} vs {b.channels!r}).")
     d = float(a.depth_m[0]) if depth_m is None else float(depth_m)
+    qa, qb = a.attrs.get("pitch_um"), b.attrs.get("pitch_um")
+    if qa is not None and qb is not None and abs(float(qa) - float(qb)) > 1e-6 * max(float(qa), float(qb)):
+        raise ConfigError(f"the tables are sampled at {float(qa):g} and {float(qb):g} um pixels: a pixel-by-pixel comparison "
+                          "needs one pitch; compute the simulated table for the measuring camera's sensor (focalsweep psf "
+                          "--sensor).")
     pa, pb = a.entry(d), b.entry(d)
     w = min(pa.shape[-1], pb.shape[-1])
 

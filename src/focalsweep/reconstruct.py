@@ -29,7 +29,7 @@ import numpy as np
 
 from .device import select_device
 from .errors import ConfigError, FocalSweepError
-from .io import RECON_SUFFIX, find_captures, read_capture, read_sidecar, sidecar, write_image
+from .io import IMAGE_HASH, RECON_SUFFIX, find_captures, image_matches, read_capture, read_sidecar, sidecar, write_image
 from .jsonl import append_record, check_run_log
 from .paths import check_output_dir
 from .psf.table import load_psf
@@ -255,6 +255,8 @@ class BatchPlan:
             meta = read_sidecar(target)
         except FocalSweepError:
             return False
+        if IMAGE_HASH in meta and not image_matches(target, meta[IMAGE_HASH]):
+            return False  # the image is not the one this sidecar was written with: computed again
         return all(meta.get(k) == v for k, v in self.hashes(input_sha256).items())
 
     def record(self, i: int, status: str, **kw) -> dict:

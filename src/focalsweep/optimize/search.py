@@ -242,6 +242,9 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, budget: int = 
         raise ConfigError(f"spread_weight must be >= 0, got {spread_weight}.")
     if not 0 < sigma0 <= 1:
         raise ConfigError(f"sigma0 is a step in the unit box: it must be in (0, 1], got {sigma0}.")
+    if not (isinstance(sigma, (int, float)) and 0 < sigma < 1 and math.isfinite(sigma)):  # before run.json is written
+        raise ConfigError(f"sigma (the merit's noise, of full scale) must be in (0, 1), got {sigma!r}: a noise-free merit "
+                          "has no Wiener floor to rank lenses by.")
     if int(workers) != workers or workers < 1:
         raise ConfigError(f"workers must be a whole number >= 1, got {workers}.")
     if int(verify_k) != verify_k or verify_k < 0 or verify_rows < 16 or verify_images < 1:

@@ -383,8 +383,13 @@ def read_table(path: str | Path) -> PSFTable:
         raise
     except (OSError, KeyError, ValueError, TypeError) as exc:
         raise ConfigError(f"{path} is not a readable HDF5 file ({exc}).") from None
+    fmt, version = attrs.get("format"), attrs.get("format_version")
+    if fmt is not None and fmt != FORMAT:
+        raise ConfigError(f"{path} is a {fmt!r} file, not a {FORMAT!r}; pass a table of `focalsweep psf` or `capture psf`.")
+    if version is not None and (not isinstance(version, (int, np.integer)) or not 1 <= int(version) <= FORMAT_VERSION):
+        raise ConfigError(f"{path}: format_version {version!r} is not one this focalsweep reads (1-{FORMAT_VERSION}); "
+                          "a newer focalsweep wrote it: upgrade, or recompute the table.")
     channels = str(attrs.pop("channels", "rgb"[: psf.shape[0]]))
-    stored = psf
     psf = psf.astype(np.float64)
     if not np.isfinite(psf).all() or (psf < 0).any():
         raise ConfigError(f"{path}: the PSFs hold non-finite or negative values; recompute the table.")
@@ -399,7 +404,7 @@ def read_table(path: str | Path) -> PSFTable:
     except (ConfigError, ValueError, TypeError) as exc:
         raise ConfigError(f"{path}: {exc}") from None
     recorded = attrs.get("content_sha256")
-    if recorded and stored.dtype == np.float32 and content_sha256(table) != recorded:
+    if recorded and content_sha256(table) != recorded:  # the hash is of float32 values: a float64 copy is checked too
         log.warning("%s: its content no longer matches the hash it was written with (edited by another tool?)", path)
     return table
 
