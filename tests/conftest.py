@@ -240,9 +240,9 @@ def sim_camera():
     """A factory for the simulated camera the capture tests use: a point source (or ``scene``)
     through the tri-focal lens at 2 m, sensor 50.75 mm behind the lens at stage position 10 mm,
     hardware-triggered by ``sim``'s position trigger when a simulator is given."""
+    from focalsweep.capture.sim_camera import SimulatedCamera
     from focalsweep.optics.doe import tri_focal
     from focalsweep.psf.optic import DOEOptic
-    from focalsweep.scene.camera import SimulatedCamera
 
     def make(sim=None, scene="point", optic=None, **kw):
         kw.setdefault("window_px", 16)

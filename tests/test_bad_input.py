@@ -572,3 +572,17 @@ def test_r2_tables_say_what_they_are_and_what_they_hold(tmp_path, table, caplog)
     other = PSFTable(t.psf, t.depth_m, t.channels, {**t.attrs, "pitch_um": 5.0})
     with pytest.raises(ConfigError, match="5 and 6.45 um"):
         measured_vs_simulated(other, t)
+
+
+def test_r2_a_table_whose_design_is_not_toml_is_a_clear_error(tmp_path, table, cli):
+    """A table whose design_toml is not TOML once gave a traceback in export and psf."""
+    import h5py
+
+    p = tmp_path / "broken.h5"
+    p.write_bytes(table.read_bytes())
+    with h5py.File(p, "a") as f:
+        f.attrs["design_toml"] = "this is = = not toml"
+    for args in (["export", p, "--out", tmp_path / "x.gds"],
+                 ["psf", p, "--out", tmp_path / "x.h5", "--depths-m", "2", "--accuracy", "fast", "--window", "8"]):
+        res = cli(args)
+        assert res.clear_error and "not TOML" in res.flat, (args, res.flat)

@@ -74,9 +74,9 @@ def test_atomic_write_keeps_old_file_on_error(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["a.txt"]
 
 
-def test_no_import_cycles():
-    """The static import graph of the package (module-level and function-level imports) has no
-    cycle (solve.api -> solve.engine -> solve.reference -> solve.api was one)."""
+def _import_graph() -> dict[str, set[str]]:
+    """The package's static import graph, module -> modules it imports (module-level and
+    function-level imports; the root package, which holds only the version and lazy exports, left out)."""
     import ast
 
     root = REPO / "src" / "focalsweep"
@@ -84,7 +84,7 @@ def test_no_import_cycles():
     for f in root.rglob("*.py"):
         rel = f.relative_to(root.parent).with_suffix("")
         mods[".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)] = f
-    graph = {m: set() for m in mods}
+    graph: dict[str, set[str]] = {m: set() for m in mods}
     for m, f in mods.items():
         base_pkg = m.split(".") if f.name == "__init__.py" else m.split(".")[:-1]
         for node in ast.walk(ast.parse(f.read_text())):
@@ -101,6 +101,54 @@ def test_no_import_cycles():
                     t = t.rpartition(".")[0]
                 if t and t not in (m, "focalsweep"):
                     graph[m].add(t)
+    return graph
+
+
+# The layers, bottom first: a unit (a package or a top-level module) imports only units of its own
+# layer or below. docs/layout.md has the same list in words.
+LAYERS = [
+    ("base", {"errors", "validate", "paths", "jsonl", "renames", "timing", "threads", "figures", "summary", "choices"}),
+    ("runtime", {"icd", "device_choice", "device", "typed_kernels", "tuning", "fft"}),
+    ("optics", {"optics"}),
+    ("files", {"io"}),
+    ("physics", {"psf", "solve"}),
+    ("scenes", {"scene"}),
+    ("workflows", {"capture", "pipeline", "reconstruct"}),
+    ("services", {"cluster", "plots", "optimize"}),
+    ("application", {"workloads", "benchmark", "demo", "cli", "__main__"}),
+]
+
+
+def test_the_packages_keep_their_layers():
+    """No package imports a package above it, no two units of a layer import each other both ways,
+    and only the application (the CLI, the demo, the benchmarks) imports the application: the
+    package-level cycles optics <-> psf (resolve_design read tables through psf) and capture <->
+    scene (the simulated camera lived in scene/) are gone."""
+    graph = _import_graph()
+    level = {u: i for i, (_, units) in enumerate(LAYERS) for u in units}
+    unit = lambda m: m.split(".")[1]  # noqa: E731
+    units = {unit(m) for m in graph if m != "focalsweep"}
+    assert units == set(level), f"units without a layer: {units - set(level)}; layers naming no unit: {set(level) - units}"
+    wrong, pairs = [], set()
+    for m, targets in graph.items():
+        if m == "focalsweep":  # the root: the version and the lazy exports (and the default device's measurement)
+            continue
+        for t in targets:
+            a, b = unit(m), unit(t)
+            if a == b:
+                continue
+            pairs.add((a, b))
+            if level[b] > level[a]:
+                wrong.append(f"{m} ({LAYERS[level[a]][0]}) imports {t} ({LAYERS[level[b]][0]})")
+    assert not wrong, "imports upward:\n" + "\n".join(sorted(wrong))
+    both = sorted({tuple(sorted(p)) for p in pairs if p[::-1] in pairs})
+    assert not both, f"units that import each other: {both}"
+
+
+def test_no_import_cycles():
+    """The static import graph of the package (module-level and function-level imports) has no
+    cycle (solve.api -> solve.engine -> solve.reference -> solve.api was one)."""
+    graph = _import_graph()
     state: dict[str, int] = {}
 
     def visit(m, path):

@@ -6,7 +6,7 @@ position trigger), ``trigger()`` (a software trigger; returns the host time it w
 exposure: window, trajectory), ``describe()`` (what the camera reports of itself: model, pixel
 format, CFA, trigger mode, exposure, read back, never assumed) and ``close()``.
 
-- ``SimulatedCamera`` (in ``scene/camera.py``, beside the scene simulator whose sensor model it
+- ``SimulatedCamera`` (in ``capture/sim_camera.py``, with the scene simulator's sensor model, which it
   shares) renders a scene through the optics along the logged trajectory of the sensor.
 - ``AravisCamera``: GenICam cameras (USB3 Vision, GigE Vision: the paper's GS3) through Aravis
   (PyGObject); tests use Aravis's fake camera ``Fake_1``.

@@ -87,7 +87,7 @@ def open_camera(spec: str, **sim_kw) -> Camera:
             scene = load_image(arg, ".", rows=sim_kw.pop("scene_rows", 96))
         else:
             sim_kw.pop("scene_rows", None)
-        from ..scene.camera import SimulatedCamera
+        from .sim_camera import SimulatedCamera
 
         return SimulatedCamera(scene, **sim_kw)
     if kind == "aravis":

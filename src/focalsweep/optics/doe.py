@@ -662,15 +662,35 @@ def resolve_design(spec: str) -> LensDesign:
         return BUILTIN[spec]()
     path = Path(spec)
     if path.suffix.lower() in (".h5", ".hdf5"):
-        from ..psf.table import read_table
-
-        text = read_table(path).attrs.get("design_toml")
+        text = _table_design_toml(path)
         if not text:
             raise ConfigError(f"the PSF table {path} records no lens design (an ideal lens, a measured table, or "
                               "written before format 2); pass the design's TOML file.")
-        return design_from_dict(tomllib.loads(text), source=f"{path} (design_toml)")
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"the PSF table {path} records a design_toml that is not TOML ({exc}); recompute the "
+                              "table or pass the design's TOML file.") from None
+        return design_from_dict(data, source=f"{path} (design_toml)")
     if path.suffix.lower() == ".toml" or path.exists():
         return load_design(path)
     raise ConfigError(
         f"unknown design {spec!r}: use one of {', '.join(BUILTIN)} or the path of a TOML file."
     )
+
+
+def _table_design_toml(path: Path) -> str | None:
+    """The ``design_toml`` attribute of a PSF table file (read here, not through psf/table.py: the
+    optics layer sits below the PSF layer)."""
+    import h5py
+
+    if not path.is_file():
+        raise ConfigError(f"PSF table {path} does not exist; make one with `focalsweep psf` or `focalsweep capture psf`.")
+    try:
+        with h5py.File(path, "r") as f:
+            text = f.attrs.get("design_toml")
+    except OSError as exc:
+        raise ConfigError(f"{path} is not a readable HDF5 file ({exc}).") from None
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", "replace")
+    return None if text is None else str(text)

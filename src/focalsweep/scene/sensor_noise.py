@@ -1,7 +1,7 @@
 """The one sensor model of simulated captures: shot and read noise, then counts.
 
 Used by the scene simulator (``scene/simulate.py``) and by the simulated camera of the capture
-layer (``scene/camera.py``), so a simulated capture and a simulated bench frame of the same signal
+layer (``capture/sim_camera.py``), so a simulated capture and a simulated bench frame of the same signal
 have the same statistics.
 """
 

@@ -14,10 +14,10 @@ import time
 
 import numpy as np
 
-from ..capture.camera import Camera, CameraError, Frame
 from ..optics.sensor import mosaic
-from .render import absolute_kernels, blur
-from .sensor_noise import shot_and_read_noise, to_counts
+from ..scene.render import absolute_kernels, blur
+from ..scene.sensor_noise import shot_and_read_noise, to_counts
+from .camera import Camera, CameraError, Frame
 
 
 class SimulatedCamera(Camera):
@@ -44,7 +44,7 @@ class SimulatedCamera(Camera):
         self.depth_m = float(depth_m)
         self.d0, self.x0, self.direction = float(sensor_mm_at_start), float(stage_mm_at_start), int(direction)
         self.tilt = math.radians(tilt_deg)
-        from ..capture.pfnc import pixel_format as pfnc_format
+        from .pfnc import pixel_format as pfnc_format
 
         # frames leave the camera as the bytes of a GenICam pixel format and are decoded as a real
         # camera's are (capture/pfnc.py); the format names the CFA and the bit depth
@@ -155,7 +155,7 @@ class SimulatedCamera(Camera):
                        normalize=False)
         raw = mosaic(img, self.cfa) if self.cfa else (img if img.ndim == 2 else img[..., 0])
         counts = to_counts(shot_and_read_noise(raw, self.full_well, self.read_noise, self.rng), self.bits, self.black, hot=self.hot)
-        from ..capture.pfnc import decode, encode
+        from .pfnc import decode, encode
 
         counts = decode(encode(counts, self.pf), W, H, self.pf)  # the camera's bytes, decoded as a real camera's
         top = self.pf.white_level
