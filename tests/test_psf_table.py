@@ -234,6 +234,35 @@ def test_tables_are_self_describing_netcdf(tmp_path):
     assert resolve_design(str(out)).content_hash == t.attrs["optic_hash"]
 
 
+def test_an_xarray_round_trip_keeps_a_table_readable(tmp_path):
+    """`xr.open_dataset(t.h5).load().to_netcdf(rt.nc)` once broke focalsweep's own reader (pitch_um
+    came back as a 1-element array), and a `.sel(channel=["g"])` copy was refused (channels were
+    read from the global attribute, its per-channel energies stale). The channel coordinate is the
+    truth; per-channel attributes follow it; a depth selection drops the rows that no longer fit."""
+    xr = pytest.importorskip("xarray")
+    pytest.importorskip("h5netcdf")
+    from focalsweep.plots import psf_grid
+
+    t = PSFTable(np.random.default_rng(0).random((3, 2, 9, 9)), np.array([2.0, 3.0]), "rgb",
+                 {"pitch_um": 6.45, "optic": "tri-focal", "energy_outside": [[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]]})
+    write_table(tmp_path / "t.h5", t)
+    with xr.open_dataset(tmp_path / "t.h5", engine="h5netcdf") as ds:
+        ds = ds.load()
+    ds.to_netcdf(tmp_path / "rt.nc", engine="h5netcdf")
+    ds.sel(channel=["g"]).to_netcdf(tmp_path / "g.nc", engine="h5netcdf")
+    ds.sel(depth=[3.0]).to_netcdf(tmp_path / "d.nc", engine="h5netcdf")
+    rt = read_table(tmp_path / "rt.nc")
+    assert rt.attrs["pitch_um"] == 6.45 and isinstance(rt.attrs["pitch_um"], float)
+    np.testing.assert_allclose(rt.psf, t.psf, rtol=1e-6)  # float32 on disk
+    psf_grid(tmp_path / "rt.nc")  # the command that failed with a TypeError
+    g = read_table(tmp_path / "g.nc")
+    assert g.channels == "g" and g.psf.shape == (1, 2, 9, 9)
+    np.testing.assert_allclose(g.energy(), [[0.3, 0.4]])
+    d = read_table(tmp_path / "d.nc")
+    assert d.psf.shape == (3, 1, 9, 9) and "energy_outside" not in d.attrs
+    assert repr(t) == "PSFTable('rgb', 2 depth(s) [2, 3] m, 9x9 px at 6.45 um, lens 'tri-focal')"
+
+
 def test_a_table_edited_elsewhere_is_read_with_a_warning(tmp_path, caplog):
     import h5py
 

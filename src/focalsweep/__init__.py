@@ -6,11 +6,13 @@ Diffractive Optics" (ICCP 2018).
 The notebook surface (``import focalsweep as fs``), loaded on first use (importing the package
 starts no OpenCL runtime and no plotting library):
 
-- design: :func:`tri_focal`, :func:`novem_focal`, :func:`load_design`, :func:`resolve_design`, :class:`LensDesign`
+- design: :func:`tri_focal`, :func:`novem_focal`, :func:`load_design`, :func:`resolve_design`, :class:`LensDesign`,
+  :class:`Focus`, :class:`Fusion`
 - sweep planning (Eq. 1): :func:`plan_sweep`, :class:`SweepPlan`
 - PSF tables (Eq. 3): :func:`psf_table`, :func:`table_builder`, :func:`read_table`, :func:`write_table`, :class:`PSFTable`
-- scenes and simulated captures (Eq. 2): :func:`load_scene`, :class:`Scene`, :func:`simulate`
-- captures: :func:`read_capture`
+- scenes and simulated captures (Eq. 2): :func:`load_scene`, :class:`Scene`, :class:`Noise`, :class:`SensorSpec`,
+  :class:`SweepSpec`, :func:`simulate`
+- captures: :func:`read_capture`, :func:`write_capture`
 - deconvolution (Eq. 4, Eq. 5): :func:`deconvolve`, :class:`Solver`, :class:`SolverParams`
 - fusion-scheme search: :func:`optimize_lens`, :class:`SearchSpace`
 - devices: :func:`select_device`, :func:`list_devices`
@@ -47,6 +49,8 @@ else:
 
 _EXPORTS = {
     "LensDesign": "focalsweep.optics.doe",
+    "Focus": "focalsweep.optics.doe",
+    "Fusion": "focalsweep.optics.doe",
     "tri_focal": "focalsweep.optics.doe",
     "novem_focal": "focalsweep.optics.doe",
     "load_design": "focalsweep.optics.doe",
@@ -60,8 +64,12 @@ _EXPORTS = {
     "read_table": "focalsweep.psf.table",
     "write_table": "focalsweep.psf.table",
     "Scene": "focalsweep.scene.scene",
+    "Noise": "focalsweep.scene.scene",
+    "SensorSpec": "focalsweep.scene.scene",
+    "SweepSpec": "focalsweep.scene.scene",
     "load_scene": "focalsweep.scene.scene",
     "read_capture": "focalsweep.io",
+    "write_capture": "focalsweep.io",
     "deconvolve": "focalsweep.solve.api",
     "Solver": "focalsweep.solve.api",
     "SolverParams": "focalsweep.solve.params",

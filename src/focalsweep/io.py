@@ -310,6 +310,40 @@ def raw_tiff_tags(meta: dict) -> dict:
     return kw
 
 
+def write_capture(path: str | Path, image: np.ndarray, meta: dict | None = None, *, preview: bool = False) -> list[Path]:
+    """Write a capture as every command reads it, the inverse of :func:`read_capture`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.tif`` file; its sidecar is ``NAME.json`` beside it.
+    image : ndarray
+        ``H x W`` or ``H x W x C``: floats (written as float32) or integer counts (with
+        ``bit_depth`` / ``black_level`` in ``meta``).
+    meta : dict, optional
+        The sidecar's metadata (sensor, depth, lens...); the image's SHA-256 is added.
+    preview : bool
+        Also write an 8-bit PNG preview.
+
+    Returns
+    -------
+    list of Path
+        The files written, the sidecar last.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     files = fs.write_capture(Path(tmp) / "c.tif", np.full((4, 4, 3), 0.5), {"sensor": "gs3"})
+    ...     img, meta = fs.read_capture(files[0])
+    >>> [f.name for f in files], float(img.mean()), meta
+    (['c.tif', 'c.json'], 0.5, {'sensor': 'gs3'})
+    """
+    return write_image(path, image, dict(meta or {}), preview=preview)
+
+
 def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool = True) -> list[Path]:
     """float32 TIFF (raw counts: integer TIFF with the CFA, levels and pitch as tags,
     raw_tiff_tags) + optional 8-bit PNG preview + JSON sidecar (last). Refuses non-finite data."""

@@ -44,6 +44,22 @@ from .materials import material as _material
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Focus:
+    """One focus of a multi-focal lens: a Fresnel lens's focal length at its design wavelength.
+
+    Parameters
+    ----------
+    focal_length_mm : float
+        The focal length at the design wavelength, mm.
+    design_wavelength_nm : float
+        The wavelength whose phase the zones wrap, nm (200-3000).
+
+    Examples
+    --------
+    >>> import focalsweep as fs
+    >>> fs.Focus(50.0, 550.0)
+    Focus(focal_length_mm=50.0, design_wavelength_nm=550.0)
+    """
+
     focal_length_mm: float
     design_wavelength_nm: float
 
@@ -60,6 +76,28 @@ class Focus:
 
 @dataclass(frozen=True)
 class Fusion:
+    """How a lens's foci share its aperture: regions of rings and sectors, each carrying one focus.
+
+    Parameters
+    ----------
+    scheme : str
+        ``"rings"``, ``"ring-sectors"`` or ``"sectors"`` (or one added with :func:`register_scheme`).
+    n_rings, n_sectors : int
+        Rings (equal area unless ``ring_edges``) and sectors per ring.
+    sector_twist_deg : float
+        Rotation of each ring's sectors against the previous ring's, degrees.
+    ring_edges : tuple of float
+        Normalized outer ring edges, 0 < e_1 < ... < e_N = 1 (empty: equal areas).
+    assignment : tuple of int
+        Region (ring * n_sectors + sector) -> focus index (empty: region i carries focus i).
+
+    Examples
+    --------
+    >>> import focalsweep as fs
+    >>> fs.Fusion("ring-sectors", n_rings=3, n_sectors=3).n_regions
+    9
+    """
+
     scheme: str = "rings"
     n_rings: int = 1
     n_sectors: int = 1

@@ -141,6 +141,16 @@ class PSFTable:
             raise ConfigError(f"the table's halo ({h.channels!r} at {h.depth_m.tolist()} m) must have its channels and "
                               f"depths ({ch!r} at {depth.tolist()} m).")
 
+    def __repr__(self) -> str:
+        """One line: shape, channels, depths, pitch, lens and halo (the arrays and provenance stay out)."""
+        C, D, h, w = np.shape(self.psf)
+        depths = ", ".join(f"{d:g}" for d in self.depth_m[:6]) + (", ..." if D > 6 else "")
+        pitch = self.attrs.get("pitch_um")
+        halo = "" if self.halo is None else f", halo {self.halo.psf.shape[-1]} px"
+        return (f"PSFTable({self.channels!r}, {D} depth(s) [{depths}] m, {h}x{w} px"
+                + (f" at {float(np.ravel(pitch)[0]):g} um" if pitch is not None else "")
+                + (f", lens {self.attrs['optic']!r}" if self.attrs.get("optic") else "") + halo + ")")
+
     def attr(self, key: str, default=None):
         """An attribute as a Python value: lists and dicts come back from JSON once read from a file."""
         v = self.attrs.get(key, default)
@@ -309,6 +319,28 @@ def write_table(path: str | Path, table: PSFTable) -> None:
                         g.attrs[k] = _attr_value(h.attrs[k])
 
 
+PER_CHANNEL = ("energy_outside", "energy_lost", "spectra")  # attributes with one row per channel
+
+
+def _select_channels(attrs: dict, channels: str, path) -> None:
+    """Make a table's attributes follow its channel coordinate: where a tool selected channels
+    (xarray's .sel(channel=[...]) keeps the global attributes as they were), the per-channel rows
+    of the channels kept; rows that no longer fit are dropped, with a warning."""
+    before = str(attrs.get("channels", channels))
+    attrs["channels"] = channels
+    if before == channels:
+        return
+    rows = [before.index(c) for c in channels] if all(c in before for c in channels) else None
+    for k in PER_CHANNEL:
+        v = attrs.get(k)
+        if isinstance(v, list) and len(v) == len(before):
+            if rows is not None:
+                attrs[k] = [v[i] for i in rows]
+            else:
+                attrs.pop(k)
+                log.warning("%s: its %s no longer matches its channels (%r, was %r): left out", path, k, channels, before)
+
+
 def _decoded(v):
     """An attribute as written by write_table: JSON strings back to Python values."""
     if isinstance(v, bytes):
@@ -320,6 +352,8 @@ def _decoded(v):
             return v
     if isinstance(v, np.generic):
         return v.item()
+    if isinstance(v, np.ndarray) and v.size == 1 and v.dtype.kind in "fiub":  # a netCDF tool's 1-element array
+        return v.reshape(-1)[0].item()
     return v
 
 
@@ -375,6 +409,17 @@ def read_table(path: str | Path) -> PSFTable:
             key = "depth" if isinstance(f.get("depth"), h5py.Dataset) else "depth_m"
             depth = f[key][...] if key in f else np.full(psf.shape[1], np.nan)
             attrs = {k: _decoded(v) for k, v in f.attrs.items()}
+            coord = f.get("channel")
+            if isinstance(coord, h5py.Dataset) and coord.ndim == 1 and coord.shape[0] == psf.shape[0]:
+                # the channel coordinate is the truth (a netCDF tool's .sel(channel=...) keeps it, not the attribute)
+                names = [c.decode() if isinstance(c, bytes) else str(c) for c in coord[...]]
+                if all(len(c) == 1 for c in names):
+                    _select_channels(attrs, "".join(names), path)
+            for k in ("energy_outside", "energy_lost"):  # a depth selection elsewhere leaves them stale: said, left out
+                if k in attrs and np.shape(attrs[k]) != psf.shape[:2]:
+                    log.warning("%s: its %s (%s) does not fit its %d channel(s) x %d depth(s): left out", path, k,
+                                "x".join(map(str, np.shape(attrs[k]))), *psf.shape[:2])
+                    attrs.pop(k)
             halo = None
             if isinstance(f.get("halo"), h5py.Group) and isinstance(f["halo"].get("psf"), h5py.Dataset):
                 g = f["halo"]

@@ -59,6 +59,26 @@ from ..validate import array_of_tables, number, table, text
 
 @dataclass(frozen=True)
 class Noise:
+    """A scene's sensor noise (``[noise]`` in a scene TOML).
+
+    Parameters
+    ----------
+    kind : str
+        ``"none"``, ``"gaussian"`` or ``"poisson"`` (shot noise plus read noise).
+    sigma : float
+        The Gaussian noise's standard deviation, of full scale.
+    full_well_e, read_noise_e : float
+        Poisson noise: the well's electrons at full scale and the read noise, electrons.
+    seed : int
+        The noise generator's seed (the same capture every run).
+
+    Examples
+    --------
+    >>> import focalsweep as fs
+    >>> fs.Scene(image="skimage:camera", depth_m=2.0, noise=fs.Noise("gaussian", sigma=0.01)).noise.sigma
+    0.01
+    """
+
     kind: str = "none"  # none | gaussian | poisson
     sigma: float = 0.005
     full_well_e: float = 10000.0
@@ -68,6 +88,30 @@ class Noise:
 
 @dataclass(frozen=True)
 class SensorSpec:
+    """The sensor a scene is captured on (``[sensor]`` in a scene TOML).
+
+    Parameters
+    ----------
+    name : str
+        A named sensor: ``gs3`` (6.45 um pixels) or ``synthetic`` (5 um).
+    pixel_pitch_um : float, optional
+        The pitch, um (default: the named sensor's).
+    cfa : str, optional
+        A Bayer pattern (``"RGGB"``, ...): the capture is a raw mosaic.
+    bit_depth : int, optional
+        Integer counts of this many bits (with ``black_level``); default float.
+    black_level : int
+        The counts of no light.
+    saturation : float
+        Full scale, where the sensor clips.
+
+    Examples
+    --------
+    >>> import focalsweep as fs
+    >>> fs.Scene(image="skimage:camera", depth_m=2.0, sensor=fs.SensorSpec(cfa="RGGB", bit_depth=12)).sensor.cfa
+    'RGGB'
+    """
+
     name: str = "gs3"
     pixel_pitch_um: float | None = None  # default from the named sensor
     cfa: str | None = None
@@ -78,6 +122,25 @@ class SensorSpec:
 
 @dataclass(frozen=True)
 class SweepSpec:
+    """The sensor's sweep during the exposure (``[sweep]`` in a scene TOML).
+
+    Parameters
+    ----------
+    start_mm, end_mm : float
+        The sensor's distance behind the lens at the start and end of the exposure, mm (equal: a
+        static sensor).
+    samples : int, optional
+        Sweep positions the PSF integrates (default: the accuracy preset's).
+    tilt_shift_px : tuple of float
+        The image's lateral shift (x, y) over the sweep, pixels (a tilted stage axis).
+
+    Examples
+    --------
+    >>> import focalsweep as fs
+    >>> fs.Scene(image="skimage:camera", depth_m=2.0, sweep=fs.SweepSpec(50.8, 51.2)).sweep.end_mm
+    51.2
+    """
+
     start_mm: float = 50.75
     end_mm: float = 51.25
     samples: int | None = None
