@@ -448,3 +448,25 @@ def test_the_poll_log_is_its_own_csv_and_the_manifest_stays_small(tmp_path, stag
     assert len(rows) == raw["sweep_log"]["polls_count"] > 50 and {"t", "pos_mm", "rtt_ms"} <= set(rows[0])
     assert side.stat().st_size < 8000  # was ~41 KB with the polls inline
     assert manifest(store, e)["sweep_log"]["polls"][3]["pos_mm"] == pytest.approx(float(rows[3]["pos_mm"]))
+
+
+def test_without_darks_a_hot_pixel_does_not_outshine_the_source(sim_camera):
+    """`capture psf --from DIR` without `--dark` once locked onto a hot pixel and reported "no
+    point source" (with darks the peak SNR is 296): pixels far above every neighbour are set aside
+    before the source is searched for."""
+    from focalsweep.capture.calibrate import measure_psf
+
+    cam = sim_camera(window_px=16, read_noise=1.0)
+    cam.configure(500, "software")
+    polls = [{"t": 0.0, "pos_mm": START}, {"t": 1.0, "pos_mm": START + 1.0}]
+    frames = []
+    for _ in range(3):
+        cam._trig = 0.25
+        f = cam.fetch({"polls": polls})
+        img = np.array(f.image)
+        img[5, 7] = np.iinfo(img.dtype).max if img.dtype.kind == "u" else 4095  # a hot pixel far from the source
+        frames.append((img, f.meta))
+    psf, info = measure_psf(frames, None, window_px=16)
+    H, W = cam.shape
+    assert np.hypot(info["centroid_px"][0] - H // 2, info["centroid_px"][1] - W // 2) < 1.0, info
+    assert info["hot_pixels"] >= 1 and info["peak_snr"] > 20

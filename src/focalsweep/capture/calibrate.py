@@ -115,13 +115,16 @@ def measure_psf(frames, darks=None, *, window_px: int = 64, min_snr: float = 20.
         img = img - bg
         info["background"] = f"border median ({float(np.median(bg)):.2f} counts)"
         hot = None
-    # the PSF region (to keep it out of the isolated-outlier rule): the smoothed brightest spot
-    smooth = ndi.uniform_filter(img, 2 * (window_px // 8) + 1)
+    # the PSF region (to keep it out of the isolated-outlier rule): the smoothed brightest spot,
+    # searched without the pixels far above all their neighbours (without darks a hot pixel
+    # outshone a defocused source)
+    strict = hot_pixels_isolated(img, cfa, ratio=30.0) if hot is None else hot
+    smooth = ndi.uniform_filter(_replace(img, strict, cfa), 2 * (window_px // 8) + 1)
     cy, cx = np.unravel_index(np.argmax(smooth), img.shape)
     near = np.zeros_like(img, bool)
     near[max(0, cy - window_px // 2):cy + window_px // 2, max(0, cx - window_px // 2):cx + window_px // 2] = True
     if hot is None:  # no darks: isolated outliers; stricter inside the PSF region (its core is sharp)
-        hot = hot_pixels_isolated(img, cfa, exclude=near) | (hot_pixels_isolated(img, cfa, ratio=30.0) & near)
+        hot = hot_pixels_isolated(img, cfa, exclude=near) | (strict & near)
     img = _replace(img, hot, cfa)
     info["hot_pixels"] = int(hot.sum())
     top = meta0.get("white_level")
