@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -586,3 +587,29 @@ def test_r2_a_table_whose_design_is_not_toml_is_a_clear_error(tmp_path, table, c
                  ["psf", p, "--out", tmp_path / "x.h5", "--depths-m", "2", "--accuracy", "fast", "--window", "8"]):
         res = cli(args)
         assert res.clear_error and "not TOML" in res.flat, (args, res.flat)
+
+
+def test_r2_a_full_disk_or_read_only_folder_is_one_line_not_an_internal_error(monkeypatch, capsys):
+    """A full disk gave "internal error" in 9 of 10 commands: ENOSPC, EDQUOT, EROFS, EACCES and
+    EMFILE are one line saying where and what to do, exit 2; any other OSError is still a bug."""
+    import errno
+
+    from focalsweep import cli as cli_mod
+
+    for code, said in ((errno.ENOSPC, "no space left"), (errno.EROFS, "read-only"), (errno.EACCES, "permission denied")):
+        def boom(code=code):
+            raise OSError(code, os.strerror(code), "/data/out/t.h5")
+
+        monkeypatch.setattr(cli_mod, "app", boom)
+        with pytest.raises(SystemExit) as ex:
+            cli_mod.main()
+        out = capsys.readouterr().err
+        assert ex.value.code == 2 and said in out and "/data/out/t.h5" in out and "internal error" not in out, out
+
+    def other():
+        raise OSError(errno.EIO, "I/O error")
+
+    monkeypatch.setattr(cli_mod, "app", other)
+    with pytest.raises(SystemExit) as ex:
+        cli_mod.main()
+    assert ex.value.code == 1 and "internal error" in capsys.readouterr().err

@@ -1016,6 +1016,24 @@ def stage_simulate(
         srv.close()
 
 
+def _os_error_line(exc: OSError) -> str | None:
+    """One line for the file-system conditions a user fixes (a full disk, a read-only or forbidden
+    folder, too many open files): what happened, where, and what to do. None for anything else."""
+    import errno
+
+    where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+    fixes = {
+        errno.ENOSPC: "no space left on the device" + where + ": free space or write elsewhere (--out); files already "
+                      "written are whole (every write is atomic)",
+        errno.EDQUOT: "disk quota exceeded" + where + ": free space or write elsewhere (--out)",
+        errno.EROFS: "the file system is read-only" + where + ": write elsewhere (--out; the cache: FOCALSWEEP_CACHE_DIR)",
+        errno.EACCES: "permission denied" + where + ": write elsewhere (--out; the cache: FOCALSWEEP_CACHE_DIR) or fix "
+                      "the folder's permissions",
+        errno.EMFILE: "too many open files: raise the limit (ulimit -n) or run fewer workers",
+    }
+    return fixes.get(exc.errno)
+
+
 def main() -> None:
     """Exit codes: 0 success, 2 bad input or usage, 3 a batch where some items failed, 1 an
     internal error (a bug: the message says to report it)."""
@@ -1026,6 +1044,10 @@ def main() -> None:
         err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
         sys.exit(EXIT_BAD_INPUT)
     except Exception as exc:  # noqa: BLE001 - the last line of defence: a bug, said as one
+        said = _os_error_line(exc) if isinstance(exc, OSError) else None
+        if said is not None:  # a full disk, a read-only folder: the user's to fix, said in one line
+            err.print(f"[red]error:[/red] {escape(said)}", highlight=False)
+            sys.exit(EXIT_BAD_INPUT)
         import traceback
 
         err.print(traceback.format_exc(), markup=False, highlight=False)
