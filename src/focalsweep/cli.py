@@ -1031,7 +1031,7 @@ def _os_error_line(exc: OSError) -> str | None:
                       "the folder's permissions",
         errno.EMFILE: "too many open files: raise the limit (ulimit -n) or run fewer workers",
     }
-    return fixes.get(exc.errno)
+    return fixes.get(exc.errno) if exc.errno is not None else None
 
 
 def main() -> None:
