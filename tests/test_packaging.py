@@ -61,6 +61,7 @@ def test_wheel_contains_every_kernel(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     for f in KERNEL_FILES:
         assert f"focalsweep/kernels/{f}" in names, f"{f} missing from the wheel"
+    assert "focalsweep/py.typed" in names  # PEP 561: type checkers read the package's annotations
 
 
 def test_atomic_write_keeps_old_file_on_error(tmp_path):

@@ -140,11 +140,11 @@ def mtf_vs_depth(table, *, freqs=(0.05, 0.1, 0.2, 0.3)):
     fig, axes = subplots(1, C, figsize=(3.6 * C + 0.4, 3.2), dpi=110, squeeze=False)
     for c in range(C):
         ax = axes[0][c]
-        curves = []
+        rows = []
         for k in range(D):
             f, m = mtf_radial(t.psf[c, k])
-            curves.append(np.interp(freqs, f, m))
-        curves = np.array(curves)  # (D, F)
+            rows.append(np.interp(freqs, f, m))
+        curves = np.array(rows)  # (D, F)
         order = np.argsort(inv)
         for j, fq in enumerate(freqs):
             ax.plot(inv[order], curves[order, j], "o-", ms=3, lw=1.2, label=f"{fq:g} cyc/px")

@@ -229,7 +229,7 @@ class ZaberSimulator:
         self.peripheral_id = peripheral_id  # None: an integrated device (get peripheral.id is rejected)
         self.trigger_edges: list[tuple[float, int]] = []  # (clock time, position) when a trigger fired
         self.trigger: dict[str, Any] = {"when": None, "action": None, "count": 0}  # trigger 1
-        self._trigger_checked = None
+        self._trigger_checked: float | None = None
         self.moves = 0  # motion commands received
         self.pending: tuple[float, str] | None = None  # (clock time, kind) of a scheduled mid-move fault
         self.unplug_requested = False
@@ -501,7 +501,7 @@ class TcpServer:
         self.sock.settimeout(0.05)
         self.url = f"socket://127.0.0.1:{self.sock.getsockname()[1]}"
         self._stop = threading.Event()
-        self._conn = None
+        self._conn: Any = None  # the connected socket
         self._thread = threading.Thread(target=self._accept, daemon=True)
         self._thread.start()
 

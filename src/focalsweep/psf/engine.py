@@ -96,9 +96,9 @@ class PSFEngine:
             raise ConfigError(f"method must be auto, radial or 2d, got {method!r}.")
         self.method = method
         self._device = device
-        self._pupils = None  # propagate.Pupils, on first 2D use
+        self._pupils: Any = None  # propagate.Pupils, on first 2D use
         self._pupil_cache: dict = {}  # (wavelength, d_ref) -> device pupil, per-pair entries only
-        self._gemm = None
+        self._gemm: Any = None  # propagate.Gemm, on first use
         self._radial_grid: RadialGrid | None = None
         self.transforms_used: dict[float, str] = {}  # wavelength -> transform of the last 2D walk
         self.gridded: dict[int, int] = {}  # pixel nodes -> coarse samples per side, where the last 2D walk gridded

@@ -303,6 +303,7 @@ class Pupils:
 
     def _synth(self, wavelength_nm: float, d_ref: float):
         dev, s, L = self.dev, self.settings, self.layout
+        assert L is not None  # the device path runs only for the layouts its kernel knows
         rdt, cdt = dev.real_dtype, dev.complex_dtype
         R = self.optic.aperture_radius_mm
         ns = s.pupil_n * s.subsamples

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,8 +46,8 @@ class Simulator:
         self.device = device
         self.propagated = 0
         self.random_draws = 0
-        self._builder = None
-        self._wide = None  # the halo's builder (False: the scene renders none)
+        self._builder: Any = None  # psf.builder.TableBuilder of the core window, on first use
+        self._wide: Any = None  # the halo's builder (False: the scene renders none)
         self.energy: dict = {}  # (channel, depth) -> (energy outside the render window, energy no window holds)
 
     # -- PSFs ---------------------------------------------------------------------------------------
@@ -211,6 +212,7 @@ class Simulator:
                     a = np.ones(li.shape[:2]) if L.alpha is None else np.load(Path(sc.base_dir) / L.alpha).astype(np.float64)
                     layers.append((L.depth_m, li, a))
             else:
+                assert dmap is not None  # a scene without a depth or layers has a depth map (Scene checks)
                 depths, labels = depth_bins(dmap, sc.depth_bins)
                 layers = [(d, img3, (labels == k).astype(float)) for k, d in enumerate(depths)]
             layers.sort(key=lambda x: 1.0 / x[0])  # far first (1/inf = 0)
@@ -221,6 +223,7 @@ class Simulator:
                 # occlusion: the share of the light behind that this layer blocks (its normalized blur)
                 cover = blur(np.repeat(a[..., None], kernel_energy(k).size, axis=-1), k)
                 out = colour if out is None else colour + (1 - cover) * out
+        assert out is not None  # at least one depth or layer (Scene checks)
         if self.plan.noise:
             rng = np.random.default_rng(sc.noise.seed)  # drawn only when the scene asks for noise
             if sc.noise.kind == "gaussian":
@@ -233,7 +236,7 @@ class Simulator:
         if sc.flat_field:  # a white target's calibration: each channel's mean light over the scene's depths
             gain = np.array([1.0 / np.mean([1.0 - o for (ch, _), (o, _) in self.energy.items() if ch == c]) for c in chans])
             out = np.clip(out * gain, 0, sc.sensor.saturation)
-        meta = {
+        meta: dict[str, Any] = {
             "scene": sc.image, "lens": sc.lens, "depth_m": self.plan.depths_m, "channels": chans,
             "sweep": {"start_mm": sc.sweep.start_mm, "end_mm": sc.sweep.end_mm, "tilt_shift_px": list(sc.sweep.tilt_shift_px)},
             "noise": {"kind": sc.noise.kind, "sigma": sc.noise.sigma, "seed": sc.noise.seed},
@@ -270,10 +273,12 @@ class Simulator:
         if self.plan.mosaic:
             from ..optics.sensor import mosaic
 
+            assert sc.sensor.cfa is not None  # the plan mosaics only with a CFA
             out = mosaic(out, sc.sensor.cfa)
             meta["cfa"] = sc.sensor.cfa
         if self.plan.quantize:
-            black = sc.sensor.black_level
-            out = to_counts(out, sc.sensor.bit_depth, black)
-            meta.update(black_level=black, white_level=2 ** sc.sensor.bit_depth - 1, bit_depth=sc.sensor.bit_depth)
+            black, bits = sc.sensor.black_level, sc.sensor.bit_depth
+            assert bits is not None  # the plan quantizes only with a bit depth
+            out = to_counts(out, bits, black)
+            meta.update(black_level=black, white_level=2 ** bits - 1, bit_depth=bits)
         return out, meta
