@@ -121,8 +121,8 @@ def table_builder(design, sensor_range_mm, *, sensor: str = "gs3", channels: str
     if needs_device:
         dev = device if isinstance(device, Device) else select_device(device, precision=st.precision)
     b = TableBuilder(optic, spectra=spectra, sensor_range_mm=_sensor_range(sensor_range_mm),
-                     pitch_um=SENSORS[sensor].pixel_pitch_um, window_px=window_px, settings=st, device=dev, cache=cache)
-    b.sensor, b.device = sensor, dev  # the sensor's name and the device the 2D path uses (None: the host radial path)
+                     pitch_um=SENSORS[sensor].pixel_pitch_um, window_px=window_px, settings=st, device=dev, cache=cache,
+                     sensor=sensor)
     return b
 
 
@@ -312,9 +312,8 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
         scene = load_scene(scene)
     elif not isinstance(scene, Scene):
         raise ConfigError(f"scene must be a Scene, a dict or a scene TOML path, got {type(scene).__name__}.")
-    sim = Simulator(scene, table=table)
-    if device is not None:
-        sim.device = device if isinstance(device, Device) else select_device(device)
+    sim = Simulator(scene, table=table,
+                    device=None if device is None else device if isinstance(device, Device) else select_device(device))
     img, meta = sim.run()
     if info is not None:
         info.update(plan=sim.plan, propagated=sim.propagated, random_draws=sim.random_draws, simulator=sim)

@@ -104,7 +104,7 @@ class TableBuilder:
 
     @renamed(sweep_mm=SENSOR_RANGE)
     def __init__(self, optic, *, spectra, sensor_range_mm, pitch_um: float, window_px: int, settings=None, device=None,
-                 cache: bool = True):
+                 cache: bool = True, sensor: str | None = None):
         from ..paths import cache_dir
         from .engine import PSFEngine
         from .optic import as_optic
@@ -124,6 +124,8 @@ class TableBuilder:
         self.window_px = int(window_px)
         self.settings = settings or PSFSettings()
         self.engine = PSFEngine(self.optic, settings=self.settings, device=device)
+        self.device = device  # the device the 2D path uses (None: chosen when first needed, or the host radial path)
+        self.sensor = sensor  # the sensor's name, where known (the tables record it)
         self.cache_dir = (cache_dir() / "psf-entries") if cache else None
         self.computed = 0  # entries propagated by this builder (not read from the cache)
         self.checkpoint_s = 20.0  # minimum seconds between batch checkpoints
