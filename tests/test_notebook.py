@@ -105,3 +105,13 @@ def test_focalsweep_plot_draws_each_kind_from_its_file(tmp_path, cli):
     res = cli(["plot", "convergence", side])
     assert res.clear_error and "--tol" in res.flat
     assert cli(["plot", "nosuch", side]).clear_error
+
+
+def test_a_scene_takes_a_design_object():
+    """`Scene(lens=<LensDesign>)` raised "lens must be a string": a notebook's own design renders
+    as a named one does, and the capture's metadata names it."""
+    d = fs.tri_focal(levels=8)
+    scene = fs.Scene(image="skimage:camera", rows=24, channels="mono", lens=d, accuracy="fast", window_px=16, depth_m=2.0,
+                     halo="none")
+    img, meta = fs.simulate(scene)
+    assert img.shape == (24, 24) and meta["lens"] == "tri-focal" and meta["lens_hash"] == d.content_hash

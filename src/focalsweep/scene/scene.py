@@ -50,6 +50,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -167,8 +168,8 @@ class Scene:
         Resize to this many rows.
     channels : str
         ``"rgb"`` or ``"mono"``.
-    lens : str
-        A design name or TOML (``"ideal"`` allowed).
+    lens : str or LensDesign
+        A design name or TOML (``"ideal"`` allowed), or a design object (a notebook's own lens).
     spectrum, accuracy : str
         As :func:`focalsweep.psf_table` (accuracy ``"fast"`` by default here).
     window_px : int
@@ -217,7 +218,7 @@ class Scene:
     image: str = "skimage:astronaut"
     rows: int | None = None
     channels: str = "rgb"
-    lens: str = "tri-focal"
+    lens: Any = "tri-focal"  # a name, a TOML path, "ideal", or a LensDesign
     spectrum: str = "narrowband"
     accuracy: str = "fast"
     window_px: int = 64
@@ -239,7 +240,10 @@ class Scene:
         if given != 1:
             raise ConfigError("a scene needs exactly one of depth_m, depth_map or [[layers]].")
         text(w, "image", self.image)
-        text(w, "lens", self.lens)
+        from ..optics.doe import LensDesign
+
+        if not isinstance(self.lens, LensDesign):  # a design object as it is (a notebook's own lens)
+            text(w, "lens", self.lens)
         text(w, "channels", self.channels, choices=("rgb", "mono"))
         text(w, "spectrum", self.spectrum, choices=("narrowband", "broadband"))
         from ..psf.settings import PRESETS
@@ -464,8 +468,8 @@ def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c
     todo = [(c, d) for c in chans for d in depths if not cached(c, d)]
     stages = [("load", f"{scene.image}" + (f" resized to {scene.rows} rows" if scene.rows else "") + f", {scene.channels}"),
               ("depths", how + ": " + ", ".join(f"{d:g} m" for d in depths))]
-    stages.append(("PSFs", f"{len(chans) * len(depths)} entries ({len(chans)} channel(s) x {len(depths)} depth(s)) of {scene.lens}, "
-                           f"{scene.spectrum}, {scene.accuracy} preset; {len(todo)} to propagate, "
+    stages.append(("PSFs", f"{len(chans) * len(depths)} entries ({len(chans)} channel(s) x {len(depths)} depth(s)) of "
+                           f"{lens_name(scene.lens)}, {scene.spectrum}, {scene.accuracy} preset; {len(todo)} to propagate, "
                            f"{len(chans) * len(depths) - len(todo)} already available"))
     shift = any(abs(s) > 0 for s in scene.sweep.tilt_shift_px)
     if shift:
@@ -493,3 +497,8 @@ def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c
         stages.append(("quantize", f"{scene.sensor.bit_depth} bit, black level {scene.sensor.black_level}"))
     stages.append(("write", "capture: " + ("16-bit TIFF" if scene.sensor.bit_depth else "float32 TIFF") + " + JSON metadata"))
     return Plan(stages, depths, chans, scene.noise.kind != "none", bool(scene.sensor.cfa), bool(scene.sensor.bit_depth), shift)
+
+
+def lens_name(lens) -> str:
+    """How a scene's lens is named in plans and metadata (a design object by its name)."""
+    return getattr(lens, "name", None) or str(lens)

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from .render import CoarseHaloKernels, absolute_kernels, blur, kernel_energy, stack_kernels
-from .scene import Scene, depth_bins, load_image, make_plan
+from .scene import Scene, depth_bins, lens_name, load_image, make_plan
 from .sensor_noise import gaussian_noise, shot_and_read_noise, to_counts
 
 log = logging.getLogger("focalsweep.scene")
@@ -103,7 +103,10 @@ class Simulator:
             settings = preset(sc.accuracy, sweep_samples=sc.sweep.samples)
             chans = "rgb" if sc.channels == "rgb" else "g"
             self._spectra = channel_spectra(chans, sc.spectrum, settings.wavelength_samples)
-            self._builder = TableBuilder(resolve_optic(sc.lens), spectra=self._spectra,
+            from ..psf.optic import as_optic
+
+            optic = resolve_optic(sc.lens) if isinstance(sc.lens, str) else as_optic(sc.lens)
+            self._builder = TableBuilder(optic, spectra=self._spectra,
                                          sensor_range_mm=(sc.sweep.start_mm, sc.sweep.end_mm), pitch_um=pitch,
                                          window_px=sc.window_px, settings=settings, device=self.device)
         return self._builder
@@ -237,7 +240,7 @@ class Simulator:
             gain = np.array([1.0 / np.mean([1.0 - o for (ch, _), (o, _) in self.energy.items() if ch == c]) for c in chans])
             out = np.clip(out * gain, 0, sc.sensor.saturation)
         meta: dict[str, Any] = {
-            "scene": sc.image, "lens": sc.lens, "depth_m": self.plan.depths_m, "channels": chans,
+            "scene": sc.image, "lens": lens_name(sc.lens), "depth_m": self.plan.depths_m, "channels": chans,
             "sweep": {"start_mm": sc.sweep.start_mm, "end_mm": sc.sweep.end_mm, "tilt_shift_px": list(sc.sweep.tilt_shift_px)},
             "noise": {"kind": sc.noise.kind, "sigma": sc.noise.sigma, "seed": sc.noise.seed},
             "sensor": {"name": sc.sensor.name, "pixel_pitch_um": sc.sensor.pixel_pitch_um, "saturation": sc.sensor.saturation},
