@@ -533,6 +533,7 @@ def test_r2_an_image_and_its_sidecar_are_one_unit(tmp_path, table, good, cli):
     if not target.exists():
         target = next(p for p in out.glob("*.tif"))
     assert "image_sha256" in read_sidecar(target) and "image_sha256" not in read_capture(target)[1]
+    assert "image_file" not in read_capture(target)[1]
     data = bytearray(target.read_bytes())
     data[-1] ^= 0xFF  # damaged after writing (or a crash left another run's image here)
     target.write_bytes(bytes(data))

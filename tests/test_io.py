@@ -50,4 +50,23 @@ def test_write_refuses_nonfinite_and_keeps_old_file(tmp_path):
     with pytest.raises(ConfigError, match="non-finite"):
         write_image(tmp_path / "o.tif", bad, {"v": 2}, preview=False)
     assert (tmp_path / "o.tif").read_bytes() == before
-    assert json.loads((tmp_path / "o.json").read_text()) == {"v": 1}
+    side = json.loads((tmp_path / "o.json").read_text())
+    assert side.pop("image_sha256") and side.pop("image_file") == "o.tif" and side == {"v": 1}  # names its image
+
+
+def test_captures_and_reconstructions_carry_their_pixel_pitch(tmp_path):
+    """Reconstructions carried no pixel pitch (X/YResolution 1/1): every TIFF whose sidecar knows
+    the pitch (its own, a PSF's, or its sensor's) records it in pixels per cm, as Fiji and napari
+    read it."""
+    import tifffile
+
+    import focalsweep as fs
+    from focalsweep.io import pixel_pitch_of
+
+    assert pixel_pitch_of({"sensor": "gs3"}) == 6.45 and pixel_pitch_of({"sensor": {"name": "synthetic"}}) == 5.0
+    assert pixel_pitch_of({"pitch_um": 3.2}) == 3.2 and pixel_pitch_of({}) is None
+    for meta, want in (({"sensor": "gs3"}, 6.45), ({"kind": "reconstruction", "pixel_pitch_um": 5.0}, 5.0)):
+        f = fs.write_capture(tmp_path / "c.tif", np.full((4, 4, 3), 0.5), meta)[0]
+        with tifffile.TiffFile(f) as tf:
+            num, den = tf.pages[0].tags["XResolution"].value
+            assert tf.pages[0].tags["ResolutionUnit"].value == 3 and abs(1e4 / (num / den) - want) < 1e-3

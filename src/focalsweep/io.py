@@ -35,6 +35,12 @@ def sidecar(path: Path) -> Path:
 
 
 IMAGE_HASH = "image_sha256"  # the sidecar's record of its image's bytes (write_image)
+IMAGE_FILE = "image_file"  # ... and of its name (NAME.tif and NAME.npy would share NAME.json)
+
+
+def pairs_with(path: str | Path, meta: dict) -> bool:
+    """Whether a sidecar's image hash is about this file (written with it, by name)."""
+    return IMAGE_HASH in meta and meta.get(IMAGE_FILE, Path(path).name) == Path(path).name
 
 
 def image_matches(path: str | Path, sha256: str) -> bool:
@@ -224,8 +230,9 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
     meta = read_sidecar(path)
     if IMAGE_HASH in meta:
         meta = dict(meta)
-        want = meta.pop(IMAGE_HASH)
-        if not image_matches(path, want):
+        mine = pairs_with(path, meta)
+        want, _ = meta.pop(IMAGE_HASH), meta.pop(IMAGE_FILE, None)
+        if mine and not image_matches(path, want):
             raise ConfigError(f"{path} is not the image its sidecar {sidecar(path).name} was written with (a run "
                               "stopped between the two files, or the image changed since): write the pair again, or "
                               f"remove {IMAGE_HASH} from the sidecar to take the image as it is.")
@@ -288,6 +295,29 @@ def _levels(meta: dict, dtype, path: Path) -> tuple[float, float]:
 CFA_CODES = {"R": 0, "G": 1, "B": 2}  # TIFF/EP CFAPattern colour codes
 
 
+def pixel_pitch_of(meta: dict) -> float | None:
+    """The pixel pitch (um) a sidecar records: ``pixel_pitch_um``, a PSF's ``pitch_um``, the
+    ``sensor``'s pitch (a dict with ``pixel_pitch_um`` or a known sensor's name); None if none."""
+    from .optics.sensor import SENSORS
+
+    sensor = meta.get("sensor")
+    for v in (meta.get("pixel_pitch_um"), meta.get("pitch_um"),
+              sensor.get("pixel_pitch_um") if isinstance(sensor, dict) else None,
+              (sensor.get("name") if isinstance(sensor, dict) else sensor)):
+        if isinstance(v, str) and v in SENSORS:
+            v = SENSORS[v].pixel_pitch_um
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and np.isfinite(v):
+            return float(v)
+    return None
+
+
+def resolution_tags(meta: dict) -> dict:
+    """tifffile keywords for the pixel pitch as X/YResolution (pixels per cm): what Fiji and
+    napari show as the pixel size ({} without a pitch)."""
+    pitch = pixel_pitch_of(meta)
+    return {} if pitch is None else {"resolution": (1e4 / pitch, 1e4 / pitch), "resolutionunit": "CENTIMETER"}
+
+
 def raw_tiff_tags(meta: dict) -> dict:
     """tifffile.imwrite keywords that say in the TIFF itself what a raw frame's sidecar says:
     the CFA (TIFF/EP CFARepeatPatternDim 33421 + CFAPattern 33422), the black and white levels
@@ -302,9 +332,7 @@ def raw_tiff_tags(meta: dict) -> dict:
         v = meta.get(key)
         if isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0:
             tags.append((code, "I", 1, int(round(v)), True))
-    pitch = meta.get("pixel_pitch_um")
-    if isinstance(pitch, (int, float)) and not isinstance(pitch, bool) and pitch > 0:
-        kw.update(resolution=(1e4 / pitch, 1e4 / pitch), resolutionunit="CENTIMETER")
+    kw.update(resolution_tags(meta))
     if tags:
         kw["extratags"] = tags
     return kw
@@ -358,13 +386,13 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
     buf = _io.BytesIO()
     data = img if integer else img.astype(np.float32)  # raw counts stay integers (16-bit TIFF)
     tifffile.imwrite(buf, data, photometric="rgb" if img.ndim == 3 and img.shape[-1] == 3 else "minisblack",
-                     **(raw_tiff_tags(meta) if integer and img.ndim == 2 else {}))
+                     **(raw_tiff_tags(meta) if integer and img.ndim == 2 else resolution_tags(meta)))
     import hashlib
 
     # the sidecar names its image by content: a crash between the two writes, or an image changed
     # afterwards, leaves a pair that read_capture and --resume refuse to trust
-    meta_text = json.dumps({**meta, IMAGE_HASH: hashlib.sha256(buf.getvalue()).hexdigest()}, indent=2,
-                           default=str)  # before any file is replaced
+    meta_text = json.dumps({**meta, IMAGE_HASH: hashlib.sha256(buf.getvalue()).hexdigest(), IMAGE_FILE: path.name},
+                           indent=2, default=str)  # before any file is replaced
     png_bytes = None
     if preview:
         import imageio.v3 as iio

@@ -29,7 +29,18 @@ import numpy as np
 
 from .device import select_device
 from .errors import ConfigError, FocalSweepError
-from .io import IMAGE_HASH, RECON_SUFFIX, find_captures, image_matches, read_capture, read_sidecar, sidecar, write_image
+from .io import (
+    IMAGE_HASH,
+    RECON_SUFFIX,
+    find_captures,
+    image_matches,
+    pairs_with,
+    pixel_pitch_of,
+    read_capture,
+    read_sidecar,
+    sidecar,
+    write_image,
+)
 from .jsonl import append_record, check_run_log
 from .paths import check_output_dir
 from .psf.table import load_psf
@@ -89,21 +100,6 @@ def output_names(files: list[Path]) -> list[str]:
     return out
 
 
-def _capture_pitch_um(meta: dict) -> float | None:
-    from .optics.sensor import SENSORS
-
-    s = meta.get("sensor")
-    if isinstance(s, dict):
-        if isinstance(s.get("pixel_pitch_um"), (int, float)):
-            return float(s["pixel_pitch_um"])
-        s = s.get("name")
-    if isinstance(meta.get("pixel_pitch_um"), (int, float)):
-        return float(meta["pixel_pitch_um"])
-    if isinstance(s, str) and s in SENSORS:
-        return SENSORS[s].pixel_pitch_um
-    return None
-
-
 def check_match(path: Path, meta: dict, psf_info: dict, n_channels: int) -> list[str]:
     """What the capture's sidecar records against what the PSF table says of itself: each
     disagreement, naming both values (empty when they agree or one side does not say)."""
@@ -112,7 +108,7 @@ def check_match(path: Path, meta: dict, psf_info: dict, n_channels: int) -> list
     if isinstance(lens, str) and isinstance(table_lens, str) and lens != table_lens:
         issues.append(f"the capture was made with lens {meta.get('lens', '?')} [{lens}] but the PSF table is of "
                       f"{psf_info.get('optic', '?')} [{table_lens}]")
-    pitch, table_pitch = _capture_pitch_um(meta), psf_info.get("pitch_um")
+    pitch, table_pitch = pixel_pitch_of(meta), psf_info.get("pitch_um")
     if pitch is not None and isinstance(table_pitch, (int, float)) and abs(pitch - table_pitch) > 1e-6 * table_pitch:
         issues.append(f"the capture's sensor has {pitch:g} um pixels but the PSF table was computed for {table_pitch:g} um")
     ch = psf_info.get("channels")
@@ -255,7 +251,7 @@ class BatchPlan:
             meta = read_sidecar(target)
         except FocalSweepError:
             return False
-        if IMAGE_HASH in meta and not image_matches(target, meta[IMAGE_HASH]):
+        if pairs_with(target, meta) and not image_matches(target, meta[IMAGE_HASH]):
             return False  # the image is not the one this sidecar was written with: computed again
         return all(meta.get(k) == v for k, v in self.hashes(input_sha256).items())
 
@@ -332,7 +328,9 @@ def _read_job(path: Path, target: Path, plan: BatchPlan, resume: bool):
 
 
 def _output_meta(plan: BatchPlan, path: Path, meta: dict, info: dict, wall: float, sha: str) -> dict:
+    pitch = pixel_pitch_of(meta) or plan.psf_info.get("pitch_um")  # the output TIFF's X/YResolution
     return {"kind": "reconstruction", "source": str(path), "source_metadata": meta, "psf": str(plan.psf_path),
+            **({"pixel_pitch_um": float(pitch)} if isinstance(pitch, (int, float)) else {}),
             "depth_m": plan.depth_m, "psf_depth_m": plan.psf_info.get("psf_depth_m"), "wall_s": wall, **info,
             **({"solver_settings": plan.psf_info["solver_settings"]} if plan.psf_info.get("solver_settings") else {}),
             **({"halo": plan.psf_info["halo"]} if plan.halo is not None else {}),
