@@ -104,10 +104,13 @@ def test_psf_writes_the_halo_and_reconstruct_uses_it_unless_told_not_to(tmp_path
     res = runner.invoke(app, args + ["--out", str(tmp_path / "a")])
     assert res.exit_code == 0, res.output
     assert "halo-aware" in res.output
+    # the window's energy warnings are moot where the halo holds that light (they once filled the terminal)
+    assert "misses the 9 px window" not in res.output, res.output
     _, meta = read_capture(tmp_path / "a" / "c-recon.tif")
     assert "halo-aware" in meta["halo"]
     res = runner.invoke(app, args + ["--out", str(tmp_path / "b"), "--no-halo"])
     assert res.exit_code == 0, res.output
+    assert "misses the 9 px window" in res.output  # deconvolved without the halo: said
     _, meta = read_capture(tmp_path / "b" / "c-recon.tif")
     assert "halo" not in meta
     res = runner.invoke(app, ["psf", "ideal", "--depths-m", "2", "--sensor-range-mm", "50.0:50.2", "--channels", "mono",

@@ -19,6 +19,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import hashlib
 import json
+import logging
 import time
 from collections import defaultdict
 from dataclasses import dataclass
@@ -46,6 +47,8 @@ from .paths import check_output_dir
 from .psf.table import load_psf
 from .solve.api import Solver, SolverParams, deconvolve_tiled
 from .solve.tiles import TileLayout
+
+log = logging.getLogger("focalsweep.reconstruct")
 
 
 def bytes_per_pixel(channels: int, refs: int, itemsize: int) -> float:
@@ -303,6 +306,11 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
                    if isinstance(far, CoarseHaloKernels) else "halo")
         psf_info["halo"] = (f"halo-aware: the table's {psf.shape[-1]} px near kernels in the model, the far light of its "
                             f"{far_txt} (every diffraction order where it lands) subtracted from each capture")
+    window_warnings = psf_info.pop("window_warnings", [])
+    if model is None and window_warnings:  # a table with a halo deconvolved without it (--no-halo): said
+        for w in window_warnings:
+            log.warning("%s", w)
+        psf_info.setdefault("warnings", []).extend(window_warnings)
     p = SolverParams(**with_table_defaults(params, psf_info)).resolved()
     names = output_names(files)
     inputs_resolved = {f.resolve() for f in files}

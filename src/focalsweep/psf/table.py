@@ -474,10 +474,12 @@ def load_psf(path: str | Path, depth_m: float | None = None, *, info: dict | Non
         t = read_table(path)
         e = t.entry(depth_m, info=info)
         w = t.attr("energy_warnings") or []
+        held = t.halo is not None  # the light beyond the window is in the table's halo: moot where the caller uses it
         for msg in [w] if isinstance(w, str) else w:  # said at creation, said again at use
-            log.warning("%s: %s", path, msg)
+            if not held:
+                log.warning("%s: %s", path, msg)
             if info is not None:
-                info.setdefault("warnings", []).append(f"{path.name}: {msg}")
+                info.setdefault("window_warnings" if held else "warnings", []).append(f"{path.name}: {msg}")
         if info is not None:
             info.update(channels="".join(sorted(t.channels, key=CHANNEL_LETTERS.index)) if len(t.channels) == 3 else t.channels,
                         stored_channels=t.channels, optic_hash=t.attrs.get("optic_hash"), optic=t.attrs.get("optic"),
