@@ -288,10 +288,14 @@ def _pick(pattern: str | None):
 
             hit = cached(cands)
             measure = getattr(sys.modules.get(__package__ or ""), "_measure_default", None)
-            if hit is None and measure is not None:  # the library measures as the CLI does, once per machine
+            if hit is None and measure is not None and not _measuring:  # the library measures as the CLI does, once
+                _measuring.append(True)  # (a nested choice during the measurement takes the preference below)
                 log.warning("%d OpenCL devices and no measurement of which is fastest yet: measuring it once for this "
                             "machine (a short solve on each; pass --device or FOCALSWEEP_DEVICE to skip)", len(cands))
-                measure()
+                try:
+                    measure()
+                finally:
+                    _measuring.clear()
                 hit = cached(cands)
             if hit is not None:
                 chosen, record = hit
@@ -568,6 +572,7 @@ def select_device(
 # devices are present and none is recorded, the default is measured by the package's
 # ``_measure_default`` (focalsweep/__init__.py wires it: the measurement is a solve, above this layer).
 _DEVICES: dict[tuple, Device] = {}
+_measuring: list[bool] = []  # non-empty while the default device is being measured
 
 
 @functools.cache
