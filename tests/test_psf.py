@@ -476,7 +476,7 @@ def test_pupil_synth_kernel(device, optic, N, S):
     integer radii; the non-paraxial remainder to second order per sample) against the float64
     numpy average of the optic's phase: below 1e-5 of the field (float32), the rim and every
     edge included."""
-    from focalsweep.psf.propagate import Pupils
+    from focalsweep.psf.pupil import Pupils
 
     pupils = Pupils(optic, PSFSettings(method="2d", pupil_n=N, subsamples=S), device)
     assert pupils.layout is not None
@@ -496,7 +496,7 @@ def test_pupil_synth_kernel(device, optic, N, S):
 def test_rim_samples_are_exactly_those_the_rim_crosses(N, S):
     """pupil_ideal sums the samples wholly inside the rim in O(1) and leaves the rest to
     pupil_synth's loop: the host's list is every sample with sub-samples on both sides of the rim."""
-    from focalsweep.psf.propagate import rim_samples
+    from focalsweep.psf.pupil import rim_samples
 
     ns = N * S
     mx = 2 * np.arange(ns) + 1 - ns
@@ -508,7 +508,7 @@ def test_pupils_of_a_registered_scheme_come_from_host_phases(device):
     """A fusion scheme registered from Python is unknown to the kernel: its pupils are averaged from
     phases computed on the host, and agree with the same numpy average."""
     from focalsweep.optics.doe import Focus, Fusion, LensDesign, register_scheme
-    from focalsweep.psf.propagate import Pupils
+    from focalsweep.psf.pupil import Pupils
 
     register_scheme("halves-test", lambda fusion, rho, theta: (theta > 0).astype(np.int64))
     design = LensDesign("halves", (Focus(49.5, 550.0), Focus(50.5, 550.0)), Fusion("halves-test", n_rings=1, n_sectors=2))
@@ -524,7 +524,7 @@ def test_pupils_of_a_registered_scheme_come_from_host_phases(device):
 def test_cgemm_kernel(device, shape, cap, monkeypatch):
     """The tiled complex GEMM against numpy, at the tile the work-group limit allows (uncapped,
     and capped at 256 / 128 / 64 work-items: tiles 16, 8, 8)."""
-    from focalsweep.psf.propagate import Gemm
+    from focalsweep.psf.transforms import Gemm
 
     if cap:
         monkeypatch.setenv("FOCALSWEEP_MAX_WORK_GROUP", cap)
@@ -700,7 +700,8 @@ def test_defocused_blur_against_the_geometric_disk():
 def test_transform_rates_are_measured_on_the_device_and_cached(device, monkeypatch, tmp_path):
     """The transform choice weighs rates measured on the device it runs on (one 512 x 512 x 256
     complex product and one 512^2 FFT), cached per device; the same rates give the same choice."""
-    from focalsweep.psf.propagate import Gemm, choose_transform, device_rates
+    from focalsweep.psf.propagate import choose_transform, device_rates
+    from focalsweep.psf.transforms import Gemm
 
     monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path))
     g = Gemm(device, "auto")
@@ -728,7 +729,8 @@ def test_pixel_grid_dft_is_the_matrix_product(L, n0, nodes, j0):
     float64: one side, and both sides of a square grid, to float32 rounding; L from under one
     period of K to over two (the fold's blocks), pixels on both sides of the centre, on one side
     only, and more than a period away."""
-    from focalsweep.psf.propagate import PixelGridDFT, pixel_rule
+    from focalsweep.psf.propagate import pixel_rule
+    from focalsweep.psf.transforms import PixelGridDFT
 
     rng = np.random.default_rng(5)
     K = 30

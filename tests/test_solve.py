@@ -398,7 +398,7 @@ def test_device_resident_paths_give_the_host_paths_results(device, monkeypatch):
     dev = select_device(device.info.label)
     assert dev.resident and "device-resident" in dev.describe()
     from focalsweep import fft
-    from focalsweep.psf.propagate import Gemm
+    from focalsweep.psf.transforms import Gemm
 
     assert fft.available_backends(dev)["host"] is not None and Gemm(dev, "auto").kind == "opencl"
     x1, p1 = run(dev)

@@ -126,7 +126,7 @@ def test_every_pupil_work_group_gives_the_same_pupil(device, fresh_cache):
 
     from focalsweep.optics.doe import novem_focal
     from focalsweep.psf.optic import DOEOptic
-    from focalsweep.psf.propagate import Pupils
+    from focalsweep.psf.pupil import Pupils
     from focalsweep.psf.settings import preset
 
     if device.info.is_simulator:

@@ -152,7 +152,8 @@ def devices(
                     "padded_shapes": {k: list(fast_shape(shape, k)) for k in choice.times_ms},
                     "times_ms": choice.times_ms,
                 }
-                from .psf.propagate import Gemm, device_rates
+                from .psf.propagate import device_rates
+                from .psf.transforms import Gemm
 
                 g = Gemm(dev, "auto")
                 row["psf_transform_rates"] = {**device_rates(dev, g), "gemm_kind": g.kind, "gemm_tile": g.tile}

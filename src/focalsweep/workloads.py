@@ -80,7 +80,7 @@ def tune_kernels(dev, *, small: bool = False) -> dict:
     from . import tuning
     from .optics.doe import novem_focal
     from .psf.optic import DOEOptic
-    from .psf.propagate import Pupils
+    from .psf.pupil import Pupils
     from .psf.settings import preset
     from .solve import deconvolve
 

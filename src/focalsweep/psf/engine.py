@@ -96,9 +96,9 @@ class PSFEngine:
             raise ConfigError(f"method must be auto, radial or 2d, got {method!r}.")
         self.method = method
         self._device = device
-        self._pupils: Any = None  # propagate.Pupils, on first 2D use
+        self._pupils: Any = None  # pupil.Pupils, on first 2D use
         self._pupil_cache: dict = {}  # (wavelength, d_ref) -> device pupil, per-pair entries only
-        self._gemm: Any = None  # propagate.Gemm, on first use
+        self._gemm: Any = None  # transforms.Gemm, on first use
         self._radial_grid: RadialGrid | None = None
         self.transforms_used: dict[float, str] = {}  # wavelength -> transform of the last 2D walk
         self.gridded: dict[int, int] = {}  # pixel nodes -> coarse samples per side, where the last 2D walk gridded
@@ -259,17 +259,8 @@ class PSFEngine:
         import pyopencl.array as cla
 
         from ..device import mapped
-        from .propagate import (
-            FFT_PATH_ERROR,
-            Accumulator,
-            GriddedDFT,
-            MatrixDFT,
-            PaddedFFT,
-            chirp,
-            choose_transform,
-            device_rates,
-            pixel_rule,
-        )
+        from .propagate import FFT_PATH_ERROR, Accumulator, chirp, choose_transform, device_rates, pixel_rule
+        from .transforms import GriddedDFT, MatrixDFT, PaddedFFT
 
         dev = self._dev()
         s = self.settings
@@ -368,14 +359,14 @@ class PSFEngine:
 
     def _pupil_source(self):
         if self._pupils is None:
-            from .propagate import Pupils
+            from .pupil import Pupils
 
             self._pupils = Pupils(self.optic, self.settings, self._dev())
         return self._pupils
 
     def _gemm_provider(self):
         if self._gemm is None:
-            from .propagate import Gemm
+            from .transforms import Gemm
 
             self._gemm = Gemm(self._dev(), self.settings.gemm)
         return self._gemm
