@@ -539,8 +539,11 @@ def test_r2_an_image_and_its_sidecar_are_one_unit(tmp_path, table, good, cli):
     target.write_bytes(bytes(data))
     with pytest.raises(Exception, match="not the image its sidecar"):
         read_capture(target)
+    from focalsweep.jsonl import read_records
+
     res = cli(R + [good, "--psf", table, "--out", out, "--resume"])
-    assert res.code == 0 and "skipped" not in res.flat.split("reconstructed")[0][-40:], res.flat
+    assert res.code == 0, res.flat
+    assert read_records(out / "reconstruct-log.jsonl")[0][-1]["status"] == "ok"  # computed again, not skipped
     read_capture(target)  # written again, whole
 
 

@@ -361,17 +361,24 @@ def test_capture_psf_makes_a_table_that_reconstruct_accepts(tmp_path):
     assert "sweep_0000.png" not in r.output  # the capture's preview is not taken for a capture
 
 
+def _point_frames(cam, n: int) -> list:
+    """n frames of the simulated camera's point source over a 1 mm sweep, as (image, meta)."""
+    cam.configure(500, "software")
+    polls = [{"t": 0.0, "pos_mm": START}, {"t": 1.0, "pos_mm": START + 1.0}]
+    frames = []
+    for _ in range(n):
+        cam._trig = 0.25
+        f = cam.fetch({"polls": polls})
+        frames.append((np.array(f.image), f.meta))
+    return frames
+
+
 def test_measured_psf_matches_the_rendered_one_and_bad_frames_are_refused(sim_camera):
     from focalsweep.capture.calibrate import measure_psf
 
     cam = sim_camera(window_px=16, read_noise=1.0)
-    cam.configure(500, "software")
+    frames = _point_frames(cam, 3)
     polls = [{"t": 0.0, "pos_mm": START}, {"t": 1.0, "pos_mm": START + 1.0}]
-    frames = []
-    for _ in range(3):
-        cam._trig = 0.25
-        f = cam.fetch({"polls": polls})
-        frames.append((f.image, f.meta))
     cam.light = False
     darks = []
     for _ in range(2):
@@ -457,15 +464,9 @@ def test_without_darks_a_hot_pixel_does_not_outshine_the_source(sim_camera):
     from focalsweep.capture.calibrate import measure_psf
 
     cam = sim_camera(window_px=16, read_noise=1.0)
-    cam.configure(500, "software")
-    polls = [{"t": 0.0, "pos_mm": START}, {"t": 1.0, "pos_mm": START + 1.0}]
-    frames = []
-    for _ in range(3):
-        cam._trig = 0.25
-        f = cam.fetch({"polls": polls})
-        img = np.array(f.image)
+    frames = _point_frames(cam, 3)
+    for img, _ in frames:
         img[5, 7] = np.iinfo(img.dtype).max if img.dtype.kind == "u" else 4095  # a hot pixel far from the source
-        frames.append((img, f.meta))
     psf, info = measure_psf(frames, None, window_px=16)
     H, W = cam.shape
     assert np.hypot(info["centroid_px"][0] - H // 2, info["centroid_px"][1] - W // 2) < 1.0, info

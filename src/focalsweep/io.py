@@ -43,18 +43,23 @@ def pairs_with(path: str | Path, meta: dict) -> bool:
     return IMAGE_HASH in meta and meta.get(IMAGE_FILE, Path(path).name) == Path(path).name
 
 
-def image_matches(path: str | Path, sha256: str) -> bool:
-    """Whether the file's bytes have this SHA-256."""
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes (read in 1 MiB blocks)."""
     import hashlib
 
     h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def image_matches(path: str | Path, sha256: str) -> bool:
+    """Whether the file's bytes have this SHA-256 (False for a file that cannot be read)."""
     try:
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        return file_sha256(path) == sha256
     except OSError:
         return False
-    return h.hexdigest() == sha256
 
 
 def read_sidecar(path: str | Path) -> dict:

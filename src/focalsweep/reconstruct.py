@@ -33,6 +33,7 @@ from .errors import ConfigError, FocalSweepError
 from .io import (
     IMAGE_HASH,
     RECON_SUFFIX,
+    file_sha256,
     find_captures,
     image_matches,
     pairs_with,
@@ -205,14 +206,6 @@ class _Writer:
 
 LOG_NAME = "reconstruct-log.jsonl"
 LOG_KEYS = ("input", "output", "status")  # what every record of a run log holds
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def params_sha256(p: SolverParams, depth_m, tile, accept_mismatch: bool, halo: bool = False) -> str:
