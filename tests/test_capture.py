@@ -413,6 +413,22 @@ def test_measured_psf_matches_the_rendered_one_and_bad_frames_are_refused(sim_ca
         measure_psf(frames, [(np.zeros((4, 4), np.uint16), {})], window_px=16)
 
 
+def test_the_simulated_camera_renders_every_order_that_lands_on_the_sensor(sim_camera):
+    """The camera's kernels are the render's: its 16 px window plus every diffraction order's light
+    beyond it out to the sensor's diagonal, so a frame holds what lands on the sensor (1 minus the
+    light that misses it, to 1 point), not only the window (under 1 % of the tri-focal's red)."""
+    from focalsweep.optics.doe import tri_focal
+    from focalsweep.scene.kernels import sensor_share
+    from focalsweep.scene.render import kernel_energy
+
+    cam = sim_camera(window_px=16)
+    core = cam._psf(50.75)
+    k = cam._with_orders(core, 50.75, 51.25)
+    share = [sensor_share(tri_focal(), (s.wavelengths_nm, s.weights), 2.0, (50.75, 51.25), pitch_um=6.45) for s in cam.spectra]
+    np.testing.assert_allclose(kernel_energy(k), share, atol=0.01)
+    assert core[0].sum() < 0.02 and kernel_energy(k)[0] > 0.9
+
+
 def test_capture_cli_bad_input_is_refused_clearly(tmp_path):
     import subprocess as sp
 

@@ -208,6 +208,24 @@ def test_default_is_the_device_measured_fastest_and_cached(monkeypatch, tmp_path
     (tmp_path / "device-choice.json").unlink()
     assert device_choice.fastest(devmod.candidates_for_default(), measure=broken)[0][1].is_pocl
 
+    # PoCL 3.0 from pip (LLVM 14) on AMD's Zen 5 builds no kernel: left out of the default, the
+    # record says why and what to do (`focalsweep devices` prints it)
+    from focalsweep.errors import KernelBuildError
+
+    def zen5(cl_dev):
+        if cl_dev == "pocl":
+            info = next(i for d, i in _fakes() if d == "pocl")
+            raise KernelBuildError("building solver.cl for 'pocl' with -DX failed; "
+                                   + devmod._build_advice(info, "error: unknown target CPU 'generic'"), "unknown target CPU")
+        return 0.9
+
+    (tmp_path / "device-choice.json").unlink()
+    chosen, rec = device_choice.fastest(devmod.candidates_for_default(), measure=zen5)
+    assert chosen[1].platform_name == "Intel(R) OpenCL"
+    [(label, why)] = rec["failed"].items()
+    assert "Portable" in label and why.startswith("the compiler of") and "--device intel" in why
+    assert devmod._build_advice(chosen[1], "syntax error").startswith("fix the kernel source")
+
 
 def test_vendors_folder_lists_this_environments_runtimes(tmp_path, monkeypatch):
     """icd.assemble_vendors: the system's ICD files and Intel's runtime at its real path (its own

@@ -149,6 +149,27 @@ def test_a_table_that_drops_light_says_so_at_creation_and_at_use(tmp_path, caplo
     assert sum("channel r" in w for w in info["warnings"]) == 1
 
 
+def test_energy_lost_is_the_light_that_misses_the_sensor_at_every_preset():
+    """A diffractive lens's table records as energy_lost the light the order model puts beyond the
+    sensor's diagonal: the same at every preset (the propagation's own figure moves with the
+    annuli by 5-10 points), and the figure the render's halo leaves out (scene.kernels.sensor_share)."""
+    from focalsweep.psf.settings import preset
+    from focalsweep.scene.kernels import sensor_share
+
+    sp = channel_spectra("rgb", "narrowband", 2)
+    lost = {}
+    for name in ("fast", "default"):
+        b = TableBuilder(DOEOptic(tri_focal()), spectra=sp, sensor_range_mm=(50.75, 51.25), pitch_um=6.45, window_px=16,
+                         settings=preset(name, wavelength_samples=2, sweep_samples=3), cache=False, sensor="gs3")
+        t = b.table([3.0])
+        lost[name] = np.asarray(t.attrs["energy_lost"])
+        assert "gs3 sensor's diagonal" in t.attrs["energy_lost_model"]
+    np.testing.assert_allclose(lost["fast"], lost["default"], atol=1e-9)
+    share = np.array([sensor_share(tri_focal(), (s.wavelengths_nm, s.weights), 3.0, (50.75, 51.25), pitch_um=6.45) for s in sp])
+    np.testing.assert_allclose(lost["fast"][:, 0], 1 - share, atol=0.01)
+    assert (0.03 < lost["fast"]).all() and (lost["fast"] < 0.1).all()  # 5-7 % of the tri-focal's light misses the sensor
+
+
 def test_an_ideal_lens_loses_no_light_to_orders():
     """No diffraction orders: what misses a generous window is the Airy halo only, none 'lost'."""
     from focalsweep.psf.engine import PSFEngine

@@ -97,7 +97,8 @@ def _measure_default(pattern) -> None:
     if len(cands) > 1 and cached(cands) is None:
         with err.status(f"measuring which of {len(cands)} OpenCL devices is fastest (once per machine)"):
             rec = measure_default()
-        err.print("default device measured: " + ", ".join(f"{k} {v:.3f} s" for k, v in rec["seconds"].items()))
+        err.print("default device measured: " + ", ".join(f"{k} {v:.3f} s" for k, v in rec["seconds"].items())
+                  + "".join(f"; {k} could not run it" for k in rec.get("failed", {})))
 PrecisionOpt = typer.Option(None, "--precision", help="float32 (default) or float64.")
 FFTOpt = typer.Option(None, "--fft", help="Force an FFT backend: host, vkfft or reikna (or FOCALSWEEP_FFT).")
 
@@ -180,6 +181,8 @@ def devices(
     console.print(f"default device: {default}" + (f" (fastest on a short solve, {how['source']}: " + ", ".join(
         f"{k} {v:.3f} s" for k, v in how.get("seconds", {}).items()) + ")" if how else
         (" (the only real device)" if default and not chosen.get("pattern") else "")))
+    for label, why in ((how or {}).get("failed") or {}).items():
+        console.print(f"not a candidate: {label}: {why}")
     table = Table(title="OpenCL devices")
     for col in ("platform", "device", "type", "CU", "memory", "fp64", "FFT backend (measured)", "kernels (tuned)"):
         table.add_column(col)

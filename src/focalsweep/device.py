@@ -327,6 +327,18 @@ def _pick(pattern: str | None):
 _last_choice: dict = {}
 
 
+def _build_advice(info: DeviceInfo, build_log: str) -> str:
+    """What to do about a failed build: a runtime whose compiler does not know this CPU (PoCL 3.0
+    from pip links LLVM 14, which names AMD's Zen 5 and newer CPUs 'generic' and then refuses
+    that name) cannot build any kernel here, so another runtime is the way out; otherwise the
+    kernel source is at fault."""
+    if "unknown target CPU" in build_log:
+        return (f"the compiler of {info.platform_name or 'this runtime'} does not know this CPU, so it builds no kernel "
+                "here: use another OpenCL runtime (--device intel: Intel's CPU runtime, which focalsweep installs from "
+                "pip on Linux x86-64; or a GPU driver).")
+    return "fix the kernel source (or report it with the log below)."
+
+
 def _distinct(matches):
     """One (cl_device, info) per label, the best-ranked of twins, in rank order."""
     distinct: dict = {}
@@ -450,7 +462,7 @@ class Device:
                 build_log = str(exc)
             raise KernelBuildError(
                 f"building {filename} for {self.info.label!r} with {' '.join(opts)} failed; "
-                "fix the kernel source (or report it with the log below).",
+                + _build_advice(self.info, build_log or str(exc)),
                 build_log or str(exc),
             ) from exc
         self._programs[key] = prg

@@ -61,17 +61,21 @@ def fastest(candidates, *, measure) -> tuple[object, dict]:
         return hit
     cache = _load()
     times = {}
+    failed: dict[str, str] = {}
     for cl_dev, info in candidates:
         try:
             times[info.label] = measure(cl_dev)
         except Exception as exc:  # noqa: BLE001 - a device that cannot run the solve is not the default
             log.warning("device %s could not run the choice workload (%s: %s); not a candidate", info.label,
-                        type(exc).__name__, exc)
+                        type(exc).__name__, str(exc).split("\n--- compiler log ---")[0])
+            failed[info.label] = str(exc).split("\n")[0].split(" failed; ", 1)[-1][:400]
     if not times:
         return candidates[0], {"key": infos[0].key, "label": infos[0].label, "seconds": {}, "source": "unmeasured"}
     label = min(times, key=lambda k: times[k])
     chosen = next(c for c in candidates if c[1].label == label)
     rec = {"key": chosen[1].key, "label": label, "seconds": times, "workload": WORKLOAD, "date": time.strftime("%Y-%m-%d")}
+    if failed:
+        rec["failed"] = failed  # the devices that could not run it (focalsweep devices shows why)
     cache[key] = rec
     try:
         from .paths import write_text_atomic

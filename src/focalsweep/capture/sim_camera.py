@@ -2,9 +2,11 @@
 logged trajectory of the sensor.
 
 The PSF at each sampled sensor distance, shifted laterally when the stage axis is tilted, weighted
-by the time spent there; then the Bayer mosaic and the sensor model the scene simulator uses
-(``sensor_noise``: shot and read noise, counts), plus hot pixels. It stands in for a bench camera
-behind the capture layer's ``Camera`` interface (``capture/camera.py``).
+by the time spent there, and, for a diffractive lens, every diffraction order's light beyond that
+window where it lands on the sensor (the render's coarse halo, scene.kernels.order_light_kernels,
+over the sensor distances the exposure covered); then the Bayer mosaic and the sensor model the
+scene simulator uses (``sensor_noise``: shot and read noise, counts), plus hot pixels. It stands
+in for a bench camera behind the capture layer's ``Camera`` interface (``capture/camera.py``).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import time
 import numpy as np
 
 from ..optics.sensor import mosaic
-from ..scene.render import absolute_kernels, blur
+from ..scene.render import CoarseHaloKernels, absolute_kernels, blur, select_channels
 from ..scene.sensor_noise import shot_and_read_noise, to_counts
 from .camera import Camera, CameraError, Frame
 
@@ -103,6 +105,36 @@ class SimulatedCamera(Camera):
             self._psf_cache[key] = absolute_kernels(np.stack([e.psf for e in es]), [e.energy_outside for e in es])
         return self._psf_cache[key]
 
+    def _with_orders(self, core: np.ndarray, d_lo: float, d_hi: float):
+        """The exposure's kernels, as the render's (scene.kernels.render_kernels): ``core`` (C, w, w)
+        inside a wide window (the render's 96 px at the sensor pitch, which holds the design
+        orders' diffraction) and, for a diffractive lens, every order's light beyond it on the
+        coarse halo out to the sensor's diagonal (order_light_kernels). The wide window and the
+        halo are computed once for the sensor distances d_lo..d_hi the exposure covered (to 10 um:
+        they are smooth; unshifted by a tilt, whose shift over the sweep is far below their reach)."""
+        design = getattr(self.optic, "design", None)
+        if design is None:
+            return core
+        from ..scene.kernels import WINDOW_PX, order_light_kernels
+
+        lo, hi = round(d_lo, 2), round(d_hi, 2)
+        sr = (lo, hi) if hi > lo else (lo,)
+        M, W = core.shape[-1], max(WINDOW_PX, core.shape[-1])
+        key = ("wide", sr, W)
+        if key not in self._psf_cache:
+            from ..psf.engine import PSFEngine
+            from ..psf.settings import preset
+
+            eng = PSFEngine(self.optic, settings=preset("fast"))
+            es = [eng.entry(sp, self.depth_m, sr if len(sr) == 2 else sr[0], pitch_um=self.pitch_um, window_px=W)
+                  for sp in self.spectra]
+            self._psf_cache[key] = absolute_kernels(np.stack([e.psf for e in es]), [e.energy_outside for e in es])
+        kern = self._psf_cache[key].copy()
+        o = W // 2 - M // 2
+        kern[:, o:o + M, o:o + M] = core
+        return order_light_kernels(kern, design, [(sp.wavelengths_nm, sp.weights) for sp in self.spectra], self.depth_m,
+                                   sr, pitch_um=self.pitch_um, core_px=M)
+
     def exposure_start(self, timeout_s: float) -> float:
         if self.mode == "hardware":
             t_end = time.monotonic() + timeout_s
@@ -140,19 +172,25 @@ class SimulatedCamera(Camera):
                 k = np.stack([ndi.shift(c, (0.0, shift), order=1, mode="constant") for c in k])
             acc = k if acc is None else acc + k
         assert acc is not None  # the exposure has samples
-        psf: np.ndarray = acc / len(travel)  # the time average over the exposure (equal time per sample)
+        core: np.ndarray = acc / len(travel)  # the time average over the exposure (equal time per sample)
+        psf = self._with_orders(core, self.d0 + float(travel.min()), self.d0 + float(travel.max()))
         H, W = self.shape
+        nc = core.shape[0]
         if not self.light:
-            img = np.zeros((H, W, psf.shape[0]))
-        elif isinstance(self.scene, str):  # a point source: the PSF itself, centred
-            img = np.zeros((H, W, psf.shape[0]))
-            h, w = psf.shape[-2:]
+            img = np.zeros((H, W, nc))
+        elif isinstance(self.scene, str):  # a point source: its light on the frame, centred
+            img = np.zeros((H, W, nc))
+            fine = psf.fine(2 * (max(H, W) // 2) + 1) if isinstance(psf, CoarseHaloKernels) else psf
+            h, w = fine.shape[-2:]
             y0, x0 = H // 2 - h // 2, W // 2 - w // 2
-            img[y0:y0 + h, x0:x0 + w] = np.moveaxis(psf, 0, -1) / psf.max() * self.point_level
+            ya, yb, xa, xb = max(y0, 0), min(y0 + h, H), max(x0, 0), min(x0 + w, W)
+            part = fine[:, ya - y0:yb - y0, xa - x0:xb - x0]
+            img[ya:yb, xa:xb] = np.moveaxis(part, 0, -1) / core.max() * self.point_level
         else:
             scene = np.asarray(self.scene, dtype=np.float64)
-            img = blur(scene if self.cfa else scene.mean(axis=-1), psf if self.cfa else psf[1 if len(psf) > 1 else 0],
-                       normalize=False)
+            one = psf if self.cfa else select_channels(psf, [1 if nc > 1 else 0])
+            img = blur(scene if self.cfa else scene.mean(axis=-1, keepdims=True), one, normalize=False)
+            img = img if self.cfa else img[..., 0]
         raw = mosaic(img, self.cfa) if self.cfa else (img if img.ndim == 2 else img[..., 0])
         counts = to_counts(shot_and_read_noise(raw, self.full_well, self.read_noise, self.rng), self.bits, self.black, hot=self.hot)
         from .pfnc import decode, encode

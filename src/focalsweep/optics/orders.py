@@ -85,6 +85,23 @@ class PolarLight:
         t = (radius_mm**2 - e[i] ** 2) / (e[i + 1] ** 2 - e[i] ** 2)
         return float(cum[i] + t * ring[i])
 
+    def within_square(self, half_mm: float, *, sub: int = 4) -> float:
+        """The light inside the square |x|, |y| <= ``half_mm`` (each polar cell's light shared by
+        the part of ``sub`` x ``sub`` points of it inside; cells wholly inside or outside exactly)."""
+        e = self.edges_mm
+        inside = e[1:] <= half_mm
+        cut = (e[1:] > half_mm) & (e[:-1] < half_mm * math.sqrt(2))
+        total = float(self.energy[inside].sum())
+        if cut.any():
+            lo, hi = e[:-1][cut], e[1:][cut]
+            t = (np.arange(sub) + 0.5) / sub
+            r = np.sqrt(lo[:, None] ** 2 + t[None, :] * (hi[:, None] ** 2 - lo[:, None] ** 2))  # equal-area points
+            th = (np.arange(N_THETA)[:, None] + t[None, :]).ravel() * (2 * np.pi / N_THETA)
+            x, y = r[:, :, None] * np.cos(th)[None, None, :], r[:, :, None] * np.sin(th)[None, None, :]
+            ok = ((np.abs(x) <= half_mm) & (np.abs(y) <= half_mm)).reshape(len(lo), sub, N_THETA, sub)
+            total += float((self.energy[cut] * ok.mean(axis=(1, 3))).sum())
+        return total
+
     def on_grid(self, n: int, pitch_mm: float, *, sub: int = 3) -> np.ndarray:
         """(n, n) the light per square pixel of ``pitch_mm`` (n odd, the point at pixel n // 2).
         Where the polar cells are smaller than a pixel (near the centre) each cell's light goes
@@ -197,3 +214,23 @@ def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm
                             ).reshape(S[sign].shape)
         out += S[1] @ cum[r] + np.roll(S[-1] @ cum[r], half, axis=1)
     return PolarLight(edges, np.diff(out, axis=0), total)
+
+
+@functools.lru_cache(maxsize=1024)
+def _missed(design, spectrum: tuple, depth_m: float, sensor_range_mm: tuple, half_mm: float) -> float:
+    wl, w = spectrum
+    pl = order_light(design, wl, w, depth_m, sensor_range_mm, radius_mm=half_mm * math.sqrt(2) * 1.01,
+                     bin_mm=half_mm / 96)
+    return max(0.0, 1.0 - pl.within_square(half_mm))
+
+
+def missed_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm, *, half_mm: float) -> float:
+    """The share of the light entering the aperture that lands outside the square |x|, |y| <=
+    ``half_mm`` around the image of an on-axis point (the sensor's diagonal: what no point of the
+    field of view sends onto the sensor), by the order model: the light that misses the sensor.
+    Independent of any propagation's sampling; cached per design, spectrum, depth and sweep."""
+    if not half_mm > 0:
+        raise ConfigError(f"the sensor's half-width must be > 0 mm, got {half_mm!r}.")
+    sr = tuple(float(x) for x in np.atleast_1d(sensor_range_mm))
+    sp = (tuple(float(x) for x in np.atleast_1d(wavelengths_nm)), tuple(float(x) for x in np.atleast_1d(weights)))
+    return _missed(design, sp, float(depth_m), sr, float(half_mm))

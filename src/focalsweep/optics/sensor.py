@@ -34,6 +34,15 @@ SENSORS = {
     # the paper's synthetic studies
     "synthetic": Sensor("synthetic", 1384, 1036, 5.0, None, 16),
 }
+DEFAULT_SENSOR = "gs3"  # the paper's camera: the sensor a table or a render assumes when none is named
+
+
+def diagonal_at_pitch_mm(pitch_um: float, sensor: str | None = None) -> float:
+    """The diagonal of ``sensor``'s pixel array (default DEFAULT_SENSOR; a name not in SENSORS
+    takes it too) at ``pitch_um``: the half-width beyond which a point anywhere in the field of
+    view sends no light onto the sensor."""
+    s = SENSORS.get(sensor or DEFAULT_SENSOR, SENSORS[DEFAULT_SENSOR])
+    return s.diagonal_mm * pitch_um / s.pixel_pitch_um
 
 
 def cfa_masks(shape, pattern: str) -> np.ndarray:

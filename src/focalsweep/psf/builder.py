@@ -222,6 +222,24 @@ class TableBuilder:
             for k, d in enumerate(depths):
                 self._store(c, d, psf[ci, k], float(outside[ci, k]), float(lost[ci, k]))
 
+    def missed_sensor(self, depths_m, outside, lost):
+        """(energy_lost (C, D), how it was found): for a diffractive lens the light that misses the
+        sensor by the order model (optics.orders.missed_light: beyond the sensor's diagonal, a
+        physical figure independent of the preset's sampling), at most the light outside the
+        window; else the propagation's (the light no window holds)."""
+        design = getattr(self.optic, "design", None)
+        if design is None:
+            return lost, "propagation: the light no window holds"
+        from ..optics.orders import missed_light
+        from ..optics.sensor import DEFAULT_SENSOR, SENSORS, diagonal_at_pitch_mm
+
+        name = self.sensor if self.sensor in SENSORS else DEFAULT_SENSOR
+        half = diagonal_at_pitch_mm(self.pitch_um, name)
+        phys = np.array([[missed_light(design, sp.wavelengths_nm, sp.weights, d, self.sensor_range_mm, half_mm=half)
+                          for d in depths_m] for sp in self.spectra])
+        return np.minimum(phys, outside), (f"orders: the light beyond {half:.2f} mm of the axis "
+                                           f"(the {name} sensor's diagonal at {self.pitch_um:g} um)")
+
     def table(self, depths_m, *, progress=None, batch=None) -> PSFTable:
         """Every (channel, depth) entry: cached ones read, the rest computed, in one shared batch
         where the engine shares propagations, else entry by entry. ``batch(chans, depths, progress)``
@@ -258,6 +276,7 @@ class TableBuilder:
                     dm = depths_m[k]
                     progress(n, C * D, {"channel": self.spectra[c].channel, "depth_m": dm, "source": src,
                                         "label": f"{self.spectra[c].channel} @ {dm:.2f} m"})
+        lost, lost_model = self.missed_sensor(depths_m, outside, lost)
         attrs = {
             "optic": self.optic.name, "optic_hash": self.optic.content_hash, "pitch_um": self.pitch_um,
             "window_px": self.window_px, "sensor_range_mm": [float(s) for s in np.atleast_1d(self.sensor_range_mm)],
@@ -268,6 +287,7 @@ class TableBuilder:
             "spectrum_folded": bool(self.engine.shares(self.sensor_range_mm) and folds(self.spectra, self.settings, self.optic)),
             "energy_outside": outside.tolist(),
             "energy_lost": lost.tolist(),
+            "energy_lost_model": lost_model,
         }
         attrs["energy_warnings"] = energy_warnings(attrs["spectra"], outside, lost, self.window_px)
         for w in attrs["energy_warnings"]:

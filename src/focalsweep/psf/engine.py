@@ -44,7 +44,10 @@ by a Gauss-Legendre rule whose node count meets the settings' tolerance on the 2
 (psf/sampling.py has the error model). The energy is accounted for as fractions of the light
 entering the aperture: ``energy_outside`` misses the window, and ``energy_lost``, part of it,
 reaches no window at all (Parseval on the sampled, area-averaged pupil: far diffraction orders
-and what the averaging removes); the window's sum plus energy_outside is 1.
+and what the averaging removes); the window's sum plus energy_outside is 1. A table of a
+diffractive lens records instead, as its energy_lost, the light that misses the sensor by the
+order model (TableBuilder.missed_sensor): a physical figure, where the propagation's depends on
+the preset's sampling.
 """
 
 from __future__ import annotations

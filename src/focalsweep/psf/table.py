@@ -45,8 +45,8 @@ DROP_WARN = 0.01  # a table that drops more than this fraction of a channel's li
 
 def energy_warnings(spectra, outside, lost, window_px: int | None = None) -> list[str]:
     """One line per channel whose window misses more than DROP_WARN of the light entering the
-    aperture: how much falls outside the window (a halo a larger window holds) and how much no
-    window holds (far diffraction orders, sub-sample averaging)."""
+    aperture: how much falls outside the window (a halo a larger window holds) and how much misses
+    the sensor (``lost``: the table's energy_lost, far diffraction orders)."""
     out = []
     outside, lost = np.atleast_2d(np.asarray(outside, float)), np.atleast_2d(np.asarray(lost, float))
     for c, sp in enumerate(spectra):
@@ -57,7 +57,7 @@ def energy_warnings(spectra, outside, lost, window_px: int | None = None) -> lis
         halo = o - lo
         win = f"the {window_px} px window" if window_px else "the window"
         msg = (f"channel {name}: {o.min():.1%}–{o.max():.1%} of the light misses {win} "
-               f"({halo.min():.1%}–{halo.max():.1%} falls outside it, {lo.min():.1%}–{lo.max():.1%} reaches no window: "
+               f"({halo.min():.1%}–{halo.max():.1%} falls outside it, {lo.min():.1%}–{lo.max():.1%} misses the sensor: "
                "far diffraction orders)")
         if halo.max() > DROP_WARN:
             msg += ("; a capture rendered with it alone is sharper than the optics makes it: render with a wider "

@@ -30,7 +30,8 @@ import functools
 import numpy as np
 
 from ..errors import ConfigError
-from ..optics.orders import order_light
+from ..optics.orders import missed_light, order_light
+from ..optics.sensor import DEFAULT_SENSOR, diagonal_at_pitch_mm
 from ..psf.builder import TableBuilder
 from ..psf.settings import PSFSettings, preset
 from ..psf.spectrum import channel_spectra
@@ -41,7 +42,7 @@ from .render import CoarseHaloKernels, coarse_halo_kernels, outside_window, two_
 # (WINDOW_PX at the gs3 sensor's pitch) and what the optics did (render_tables).
 PITCH_UM = 6.45
 WINDOW_PX = 96  # the kernel a user deconvolves with
-SENSOR = "gs3"
+SENSOR = DEFAULT_SENSOR
 SIGMA = 0.005  # the Gaussian sensor noise of these captures (of full scale), as Table 1's
 # the render's halo: radial optics out to the sensor's diagonal at HALO_FACTOR x HALO_FACTOR pixels
 # (halo_builder, at the fast preset: the halo's shape within 3 %); 2D optics a 256 px window (the
@@ -126,10 +127,7 @@ def _design_of(text: str):
 def halo_radius_mm(pitch_um: float, sensor: str = SENSOR) -> float:
     """The halo's half-width: the diagonal of ``sensor``'s pixel array at ``pitch_um`` (beyond it a
     point anywhere in the field of view sends no light onto the sensor)."""
-    from ..optics.sensor import SENSORS
-
-    s = SENSORS[sensor]
-    return s.diagonal_mm * pitch_um / s.pixel_pitch_um
+    return diagonal_at_pitch_mm(pitch_um, sensor)
 
 
 @functools.lru_cache(maxsize=256)
@@ -186,11 +184,10 @@ def halo_grid_px(pitch_um: float, factor: int = HALO_FACTOR, sensor: str = SENSO
 def sensor_share(design, spectrum, depth_m: float, sensor_range_mm, *, pitch_um: float, sensor: str = SENSOR,
                  factor: int = HALO_FACTOR) -> float:
     """The share of the light entering the aperture that the order model lands within the
-    halo grid (out to ``sensor``'s diagonal): 1 minus the light that misses the sensor."""
-    sr = tuple(float(x) for x in np.atleast_1d(sensor_range_mm))
-    sp = (tuple(map(float, spectrum[0])), tuple(map(float, spectrum[1])))
-    grid, _ = _order_grid(design, sp, float(depth_m), sr, factor * pitch_um * 1e-3, halo_grid_px(pitch_um, factor, sensor))
-    return float(grid.sum())
+    halo grid (out to ``sensor``'s diagonal): 1 minus the light that misses the sensor
+    (optics.orders.missed_light, the figure a table's energy_lost records)."""
+    half = (halo_grid_px(pitch_um, factor, sensor) // 2 + 0.5) * factor * pitch_um * 1e-3
+    return 1.0 - missed_light(design, spectrum[0], spectrum[1], depth_m, sensor_range_mm, half_mm=half)
 
 
 def _scale(window: float, core: float, around: float) -> float:
