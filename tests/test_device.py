@@ -375,3 +375,11 @@ def test_one_context_per_device_in_a_process(monkeypatch):
     assert select_device() is select_device() and select_device(precision="float32") is devmod.default_device()
     assert len(made) == 1, made
     devmod._default.cache_clear()
+
+
+def test_cannot_build_is_none_on_a_device_that_builds_kernels(device):
+    """The probe CI runs before the device matrix on a runtime: None on a device that builds kernels
+    (every test's device does), else the advice of the failed build."""
+    from focalsweep.device import cannot_build
+
+    assert cannot_build(device.cl_device) is None

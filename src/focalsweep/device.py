@@ -327,6 +327,25 @@ def _pick(pattern: str | None):
 _last_choice: dict = {}
 
 
+def cannot_build(cl_device) -> str | None:
+    """None where ``cl_device`` builds a one-line kernel, else why it cannot (and what to do):
+    the check CI makes before it runs the device matrix on a runtime."""
+    cl = _cl()
+    prg = None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", cl.CompilerWarning)
+            prg = cl.Program(cl.Context([cl_device]), "__kernel void probe(__global float *x) { x[get_global_id(0)] = 1.0f; }")
+            prg.build()
+        return None
+    except (cl.RuntimeError, cl.LogicError) as exc:
+        try:
+            text = prg.get_build_info(cl_device, cl.program_build_info.LOG) if prg is not None else str(exc)
+        except Exception:  # noqa: BLE001 - the log is a courtesy; the failure is what is reported
+            text = str(exc)
+        return _build_advice(DeviceInfo.from_cl(cl_device), f"{text}\n{exc}")
+
+
 def _build_advice(info: DeviceInfo, build_log: str) -> str:
     """What to do about a failed build: a runtime whose compiler does not know this CPU (PoCL 3.0
     from pip links LLVM 14, which names AMD's Zen 5 and newer CPUs 'generic' and then refuses

@@ -107,9 +107,11 @@ def evaluate(design_dict: dict, ctx: dict, device=None) -> dict:
         table = b.table(list(ctx["depths_m"]))
     m = lens_merit(table, sigma=ctx["sigma"], over=ctx["over"])
     score = m["merit_db"] - ctx["spread_weight"] * m["depth_spread_db"]
-    missed = float((table.energy() + table.energy("energy_lost")).mean())
+    outside = float(table.energy().mean())  # misses the 96 px window (its light is rendered beyond it)
+    missed = float(table.energy("energy_lost").mean())  # misses the sensor (the order model: optics.orders.missed_light)
     return {"feasible": True, "score": float(score), "merit_db": m["merit_db"], "per_channel_db": m["per_channel_db"],
-            "depth_spread_db": m["depth_spread_db"], "light_missed": missed, "notes": notes, "path": b.engine.method,
+            "depth_spread_db": m["depth_spread_db"], "light_outside_window": outside, "light_missed": missed,
+            "notes": notes, "path": b.engine.method,
             "seconds": time.perf_counter() - t0}
 
 
