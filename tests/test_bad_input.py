@@ -370,6 +370,54 @@ def test_d3_ctrl_c_mid_sweep_stops_the_stage_and_keeps_the_log(tmp_path, stage_r
     assert m["aborted"] and len(m["sweep_log"]["polls"]) == 40
 
 
+def test_d12_a_killed_sweep_leaves_its_polls_and_the_next_one_restores_the_stage(tmp_path, stage_rig, sim_camera, caplog):
+    """kill -9 mid-sweep (os._exit in a forked client): the stage keeps the sweep's speed, the run
+    still says "running" and no frame was written. Its polls were appended as they came; read_run
+    says the run was interrupted and names them; the next sweep, from a new client, finds the
+    journal of the killed one, restores the stage's own settings first and sweeps at full speed."""
+    import os
+
+    from focalsweep.capture.runner import SweepSettings, run_sweep
+    from focalsweep.capture.stage import ZaberStage
+    from focalsweep.capture.store import CaptureStore, read_run
+
+    sim, st = stage_rig(timeout_s=0.3)
+    before = (sim.model.maxspeed, sim.model.accel)
+    pid = os.fork()
+    if pid == 0:  # the client that is killed
+        n = [0]
+
+        def on_poll(p):
+            n[0] += 1
+            if n[0] == 30:
+                os._exit(9)
+
+        try:
+            run_sweep(st, sim_camera(), SweepSettings(start_mm=10.0, gating="software"), CaptureStore(tmp_path / "k"),
+                      on_poll=on_poll)
+        finally:
+            os._exit(3)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 9
+    assert sim.model.maxspeed != before[0]  # the killed sweep's speed stayed
+    run = read_run(tmp_path / "k")
+    assert run["status"] == "interrupted" and "killed" in run["reason"] and run["frames"] == []
+    assert run["unfinished_polls"] == {"sweep_0000": 30}
+    st.close()  # the killed client's port (the fork's copy held it too)
+    st2 = ZaberStage(st.url, timeout_s=0.3)
+    try:
+        sim.model.busy() and st2.command("stop")
+        st2.wait_idle(5.0)
+        with caplog.at_level("WARNING", logger="focalsweep.capture"):
+            e = run_sweep(st2, sim_camera(), SweepSettings(start_mm=10.0, exposure_ms=400, gating="software"),
+                          CaptureStore(tmp_path / "next"))
+        assert e["valid"], e["reasons"]
+        assert any("ended without restoring" in r.message for r in caplog.records)
+        assert (sim.model.maxspeed, sim.model.accel) == before
+    finally:
+        st2.close()
+
+
 # -- defect 14: cache entries unchecked -----------------------------------------------------------------------
 def test_d14_damaged_or_edited_cache_entries_are_recomputed(tmp_path, monkeypatch, caplog):
     from focalsweep.psf.builder import TableBuilder

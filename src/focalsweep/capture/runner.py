@@ -165,15 +165,23 @@ def run_sweep(stage, camera, settings: SweepSettings, store, *, name: str | None
     """One swept exposure; returns the store entry (``valid``, ``reasons``, names of the files).
 
     On every exit path — done, aborted, timed out, Ctrl-C, an error — the stage is stopped if it may
-    still move and its speed and acceleration are put back as they were before the sweep."""
-    saved = stage_settings(stage)
-    state = {"moving": False, "cleaned": False}
+    still move and its speed and acceleration are put back as they were before the sweep. A killed
+    process sees no exit path: the settings are journaled first and the next sweep restores them
+    (capture/journal.py)."""
+    from . import journal
+
+    saved = journal.recovered_settings(stage, stage_settings(stage),
+                                       lambda s: cleanup_stage(stage, s, stop=False))
+    journal.record(stage, saved)
+    state: dict[str, Any] = {"moving": False, "cleaned": False, "failed": []}
     try:
         return _run_sweep(stage, camera, settings, store, name=name, extra_meta=extra_meta, on_poll=on_poll,
                           saved=saved, state=state)
     finally:
         if not state["cleaned"]:
-            cleanup_stage(stage, saved, stop=state["moving"])
+            state["failed"] = cleanup_stage(stage, saved, stop=state["moving"])
+        if not state["failed"]:
+            journal.clear(stage)
 
 
 def _refuse_unless_ready(stage) -> None:
@@ -334,7 +342,20 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
     t_open_planned = t_move + plan.window_times_s()[0]
     record["t_move_command"] = t_move
     deadline = t_move + plan.window_times_s()[1] + s.idle_timeout_s
-    out = _poll(stage, camera, s, gating, t_open_planned, deadline, record, on_poll)
+    from .journal import LivePolls
+
+    live = LivePolls(store.folder, name)  # the polls as they come: a killed sweep keeps them
+
+    def each_poll(p):
+        live(p)
+        if on_poll:
+            on_poll(p)
+
+    try:
+        out = _poll(stage, camera, s, gating, t_open_planned, deadline, record, each_poll)
+    except BaseException:
+        live.close(keep=True)
+        raise
     aborted, disconnected = out.aborted, out.disconnected
     if aborted and disconnected is None:
         try:  # stop first, before anything is saved: the stage must not run on
@@ -359,6 +380,7 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
     if aborted:
         meta["aborted"] = True
     entry = store.add(name, frame.image if frame is not None else None, meta, valid=not reasons, reasons=reasons)
+    live.close()  # the frame's polls file holds them now
     return _close_sweep(stage, store, entry, out, frame, saved, state)
 
 
@@ -368,7 +390,7 @@ def _close_sweep(stage, store, entry: dict, out: _Outcome, frame, saved: dict, s
     aborted, disconnected = out.aborted, out.disconnected
     failed = cleanup_stage(stage, saved, stop=state["moving"] and disconnected is None) if disconnected is None else \
         ["stage disconnected: speed and acceleration not restored"]
-    state["cleaned"] = True
+    state["cleaned"], state["failed"] = True, failed
     if failed:
         store.run.setdefault("stage_cleanup_failed", []).extend(failed)
     if out.interrupted is not None:

@@ -40,7 +40,11 @@ class CaptureStore:
             raise ConfigError(f"{self.folder} already holds a capture run ({self.path.name}); choose a new --out "
                               "folder (nothing there was changed).")
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.run = {"status": "running", "started": _now(), "frames_log": FRAMES, **(run_info or {})}
+        import os
+        import socket
+
+        self.run = {"status": "running", "started": _now(), "frames_log": FRAMES, "pid": os.getpid(),
+                    "host": socket.gethostname(), **(run_info or {})}
         self.frames: list[dict] = []
         self._write_run()
 
@@ -143,6 +147,15 @@ def read_run(folder: str | Path) -> dict:
         run["frames"], torn = read_records(Path(folder) / run["frames_log"])
         if torn:
             run["torn_lines"] = torn
+    from .journal import process_alive, unfinished_polls
+
+    if run.get("status") == "running" and "pid" in run and not process_alive(run["pid"], run.get("host")):
+        run["status"] = "interrupted"  # (as read: the file keeps what the killed process wrote)
+        run["reason"] = (f"the process (pid {run['pid']}) ended without closing the run (killed?); the frames in "
+                         f"{run.get('frames_log', FRAMES)} are complete")
+    left = unfinished_polls(Path(folder))
+    if left:
+        run["unfinished_polls"] = left  # {frame: polls} a killed sweep appended to .NAME.polls.live.jsonl
     return run
 
 

@@ -165,15 +165,21 @@ def _sweep_positions(sensor_range_mm, samples: int) -> np.ndarray:
 
 
 def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm, *, radius_mm: float,
-                bin_mm: float, sweep_samples: int = 5, orders=None) -> PolarLight:
+                bin_mm: float, sweep_samples: int = 5, orders=None, efficiency_nm=None) -> PolarLight:
     """The light of an on-axis point at ``depth_m`` (m; inf for a point at infinity) at the
     sensor (``sensor_range_mm``: its distance behind the lens, one value or a sweep's start and
     end), summed over the spectrum (``wavelengths_nm``, ``weights`` summing to 1), every region
-    and every order: a :class:`PolarLight` out to ``radius_mm`` in radial bins of ``bin_mm``."""
+    and every order: a :class:`PolarLight` out to ``radius_mm`` in radial bins of ``bin_mm``.
+    ``efficiency_nm`` (one per wavelength, default the wavelengths): the wavelengths whose order
+    efficiencies are used, e.g. a folded spectrum's bin wavelengths (psf/quadrature.py's fold keeps
+    them across a bin; spectral_correction compares)."""
     lam = np.atleast_1d(np.asarray(wavelengths_nm, dtype=np.float64))
     w = np.atleast_1d(np.asarray(weights, dtype=np.float64))
     if lam.shape != w.shape or not np.all(w >= 0) or not (abs(w.sum() - 1) < 1e-6):
         raise ConfigError("the spectrum needs one non-negative weight per wavelength, summing to 1.")
+    lam_eff = lam if efficiency_nm is None else np.atleast_1d(np.asarray(efficiency_nm, dtype=np.float64))
+    if lam_eff.shape != lam.shape:
+        raise ConfigError("efficiency_nm needs one wavelength per wavelength of the spectrum.")
     if not (radius_mm > 0 and bin_mm > 0):
         raise ConfigError(f"radius_mm and bin_mm must be > 0, got {radius_mm}, {bin_mm}.")
     inv_z = 0.0 if not math.isfinite(depth_m) else 1.0 / (depth_m * 1e3)
@@ -190,8 +196,8 @@ def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm
     for r in range(design.fusion.n_regions):
         fc = design.foci[amap[r]]
         S = {1: np.zeros((n_out + 1, N_PUPIL + 1)), -1: np.zeros((n_out + 1, N_PUPIL + 1))}
-        for li, wl in zip(lam, w):
-            eff = order_efficiencies(phase_depth(design, fc, li), design.levels, m)
+        for li, wl, le in zip(lam, w, lam_eff):
+            eff = order_efficiencies(phase_depth(design, fc, le), design.levels, m)
             keep = eff > MIN_EFFICIENCY
             power = m[keep] * li / (design.phase_order * fc.design_wavelength_nm * fc.focal_length_mm)
             k = 1.0 - s[None, :] * (power[:, None] - inv_z)  # (orders, sweep)
