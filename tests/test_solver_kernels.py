@@ -187,7 +187,9 @@ def test_preparation_kernels(dev):
         k.get("otf_apply")((X.size,), None, cla.to_device(q, otf.astype(cdt)), Xd, conj)
         np.testing.assert_allclose(Xd.get(), (np.conj(otf) if conj else otf) * X, atol=_tol(dev, f32=1e-5))
     Xd = cla.to_device(q, X.astype(cdt))
-    k.get("scale_real")((2 * X.size,), None, Xd, 2.5)
+    with pytest.raises(TypeError, match="argument x holds complex.* the kernel reads float"):
+        k.get("scale_real")((2 * X.size,), None, Xd, 2.5)  # a typed array of the wrong element type: refused
+    k.get("scale_real")((2 * X.size,), None, Xd.data, 2.5)  # its bare buffer: complex scaled as 2 reals, knowingly
     np.testing.assert_allclose(Xd.get(), 2.5 * X, atol=_tol(dev, f32=1e-5))
 
 

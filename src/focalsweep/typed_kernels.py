@@ -7,7 +7,10 @@ argument), so a kernel is built once per device and variant (``Device.kernel``) 
 ``set_scalar_arg_dtypes`` set from the source: a call passes device arrays (or buffers) and plain
 Python numbers, positionally or by the names the source uses, and a wrong count or an unknown or
 missing name is a TypeError that lists the kernel's arguments (instead of a 17-argument positional
-call with a hand-written ``np.int32`` per scalar, repeated in tests).
+call with a hand-written ``np.int32`` per scalar, repeated in tests). A device array whose element
+type is not the one the source reads (``real_t``, ``cplx_t`` at the device's precision, ``int``,
+``exact_t``...) is a TypeError naming the argument: a float64 array given to a float32 kernel
+would otherwise be read as garbage. Bare buffers carry no type and pass unchecked.
 """
 
 from __future__ import annotations
@@ -44,6 +47,27 @@ def signatures(filename: str) -> dict[str, tuple[tuple[str, str], ...]]:
     return _signatures(filename, os.environ.get("FOCALSWEEP_KERNEL_DIR"))
 
 
+@functools.cache
+def _elements(filename: str, kernel_dir: str | None) -> dict[str, tuple[str | None, ...]]:
+    """{kernel: (the C element type of each buffer argument, None for a scalar)} of kernels/<filename>."""
+    out = {}
+    for m in _KERNEL.finditer(kernel_path(filename).read_text()):
+        elems: list[str | None] = []
+        for a in " ".join(m.group(2).split()).split(","):
+            words = a.replace("*", " * ").split()
+            elems.append(words[words.index("*") - 1] if "*" in words else None)
+        out[m.group(1)] = tuple(elems)
+    return out
+
+
+def _element_dtypes(device) -> dict[str, np.dtype]:
+    """The numpy dtype of each buffer element type the kernels use, on ``device`` at its precision
+    (exact_t: double where the device has it, kernels/common.h)."""
+    return {"real_t": device.real_dtype, "cplx_t": device.complex_dtype, "int": np.dtype(np.int32),
+            "uint": np.dtype(np.uint32), "float": np.dtype(np.float32), "double": np.dtype(np.float64),
+            "exact_t": np.dtype(np.float64 if device.info.fp64 else np.float32)}
+
+
 class TypedKernel:
     """One kernel variant on one device, called as ``k(global_size, local_size, *args)`` or with the
     source's argument names as keywords (``global_offset=`` and ``wait_for=`` pass through)."""
@@ -64,6 +88,10 @@ class TypedKernel:
             else:
                 raise ValueError(f"{filename}: {name}'s argument {arg} has a type ({kind}) this wrapper does not know")
         self.kernel.set_scalar_arg_dtypes(dtypes)
+        known = _element_dtypes(device)
+        elems = _elements(filename, os.environ.get("FOCALSWEEP_KERNEL_DIR"))[name]
+        # (argument index, its name, the dtype its elements must have): what every call checks
+        self._checks = [(i, arg, known[e]) for i, ((arg, _), e) in enumerate(zip(sig, elems)) if e in known]
 
     @property
     def names(self) -> list[str]:
@@ -80,6 +108,11 @@ class TypedKernel:
             args = tuple(named[n] for n in self.names)
         elif len(args) != len(self.args):
             raise TypeError(f"{self.name} takes {len(self.args)} arguments ({', '.join(self.names)}), got {len(args)}")
+        for i, arg, want in self._checks:  # a device array of the wrong element type is a TypeError, not garbage
+            got = getattr(args[i], "dtype", None)
+            if got is not None and got != want:
+                raise TypeError(f"{self.name}: argument {arg} holds {got} elements, the kernel reads {want} "
+                                f"({self.device.precision} on {self.device.info.label})")
         values = [a.data if kind == "buffer" and hasattr(a, "base_data") else a for a, (_, kind) in zip(args, self.args)]
         return self.kernel(self.device.queue, global_size, local_size, *values, global_offset=global_offset,
                            wait_for=wait_for)

@@ -250,7 +250,7 @@ class ADMMEngine:
             self._zeroed(self.dv)
         else:
             if self._ktb_scale != alpha:
-                self._k_scale((2 * self.ktb.size,), None, self.ktb, alpha / self._ktb_scale)
+                self._k_scale((2 * self.ktb.size,), None, self.ktb.data, alpha / self._ktb_scale)  # complex as 2 reals
                 self._ktb_scale = float(alpha)
             self.den = self._constant(("den", alpha, rho, mc_key), lambda: den(alpha))
         # refs rows are packed (valid entries first); channels with equal counts share a launch
@@ -278,13 +278,13 @@ class ADMMEngine:
     def _copy(self, src, dst) -> None:
         """dst[:] = src (same size) by the copy_real kernel (see kernels/solver.cl)."""
         n = src.nbytes // self.device.real_dtype.itemsize
-        self._k_copy((n,), None, src, dst)
+        self._k_copy((n,), None, src.data, dst.data)  # bare buffers: complex arrays are copied as reals, knowingly
 
     def _zeroed(self, arr):
         """arr set to 0 by the set_zero kernel (not a fill: see kernels/solver.cl); returns arr."""
         n = arr.nbytes // self.device.real_dtype.itemsize
         if n:
-            self._k_zero((n,), None, arr)
+            self._k_zero((n,), None, arr.data)  # a bare buffer: complex arrays are zeroed as reals, knowingly
         return arr
 
     def snapshot_reference(self) -> None:
