@@ -165,14 +165,16 @@ def _sweep_positions(sensor_range_mm, samples: int) -> np.ndarray:
 
 
 def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm, *, radius_mm: float,
-                bin_mm: float, sweep_samples: int = 5, orders=None, efficiency_nm=None) -> PolarLight:
+                bin_mm: float, sweep_samples: int = 5, orders=None, efficiency_nm=None,
+                min_efficiency: float = MIN_EFFICIENCY) -> PolarLight:
     """The light of an on-axis point at ``depth_m`` (m; inf for a point at infinity) at the
     sensor (``sensor_range_mm``: its distance behind the lens, one value or a sweep's start and
     end), summed over the spectrum (``wavelengths_nm``, ``weights`` summing to 1), every region
     and every order: a :class:`PolarLight` out to ``radius_mm`` in radial bins of ``bin_mm``.
     ``efficiency_nm`` (one per wavelength, default the wavelengths): the wavelengths whose order
-    efficiencies are used, e.g. a folded spectrum's bin wavelengths (psf/quadrature.py's fold keeps
-    them across a bin; spectral_correction compares)."""
+    efficiencies are used, e.g. a folded spectrum's bin wavelengths (the fold keeps them across a
+    bin; psf/spectral.py compares). Orders weaker than ``min_efficiency`` (per region and
+    wavelength) are left out, of ``total`` too."""
     lam = np.atleast_1d(np.asarray(wavelengths_nm, dtype=np.float64))
     w = np.atleast_1d(np.asarray(weights, dtype=np.float64))
     if lam.shape != w.shape or not np.all(w >= 0) or not (abs(w.sum() - 1) < 1e-6):
@@ -198,7 +200,7 @@ def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm
         S = {1: np.zeros((n_out + 1, N_PUPIL + 1)), -1: np.zeros((n_out + 1, N_PUPIL + 1))}
         for li, wl, le in zip(lam, w, lam_eff):
             eff = order_efficiencies(phase_depth(design, fc, le), design.levels, m)
-            keep = eff > MIN_EFFICIENCY
+            keep = eff > min_efficiency
             power = m[keep] * li / (design.phase_order * fc.design_wavelength_nm * fc.focal_length_mm)
             k = 1.0 - s[None, :] * (power[:, None] - inv_z)  # (orders, sweep)
             wt = (wl * eff[keep])[:, None] / len(s) * np.ones_like(k)

@@ -136,7 +136,26 @@ class PSFEngine:
         """
         q = self.batch_quadrature(spectra, depths_m, sensor_range_mm, pitch_um, window_px)
         psf, outside, lost = self._walk(q, pitch_um, window_px, progress, resume, checkpoint)
+        if self.settings.fold_efficiency and q.stats.get("folded") and hasattr(self.optic, "design"):
+            psf, outside = self._fold_efficiencies(spectra, depths_m, sensor_range_mm, pitch_um, window_px, psf, outside)
         return psf, outside, {**q.stats, "energy_lost": lost}
+
+    def _fold_efficiencies(self, spectra, depths_m, sensor_range_mm, pitch_um, window_px, psf, outside):
+        """Folded entries with each order's efficiency at its own wavelength (psf/spectral.py)."""
+        from .quadrature import wavelength_weights
+        from .spectral import fold_correction, wide_bins
+
+        bins = wavelength_weights(spectra)[0]
+        psf, outside = psf.copy(), np.array(outside, dtype=np.float64)
+        for c, sp in enumerate(spectra):
+            if not wide_bins(sp):
+                continue
+            for k, d in enumerate(depths_m):
+                a = psf[c, k] * (1.0 - outside[c, k]) * fold_correction(
+                    self.optic.design, sp, bins, float(d), sensor_range_mm, pitch_um=pitch_um, window_px=window_px)
+                outside[c, k] = 1.0 - a.sum()
+                psf[c, k] = a / a.sum()
+        return psf, outside
 
     def batch_quadrature(self, spectra, depths_m, sensor_range_mm, pitch_um: float, window_px: int):
         r"""The nodes :meth:`entries` walks (the shared grid, or one per pair where sharing saves

@@ -15,6 +15,10 @@ class PSFSettings:
     radial_annuli: int = 2000
     wavelength_samples: int = 3  # propagated wavelengths per channel (bins of its spectrum)
     fold_spectrum: bool = True  # shared path: integrate each bin's fine spectrum through its chromatic focal shift
+    # a folded diffractive lens: give each order its own wavelength's efficiency, by the order model
+    # (psf/spectral.py): the tri-focal lens's Bayer-like blue 15 % -> 1.8 % off a dense reference at 3
+    # bins (2x the radial table's time), 2.1 % -> 0.9 % at the high preset's 5 (1.4x); docs/accuracy.md
+    fold_efficiency: bool = False
     sweep_factor: float = 2.0  # sweep samples = factor x (sweep in 1/d) / (lambda / a^2), >= 3
     sweep_samples: int | None = None  # explicit count overrides the factor
     oversample: int = 0  # pixel-integration nodes per pixel side (Gauss-Legendre); 0 = the fewest that meet `tolerance`
@@ -36,7 +40,8 @@ class PSFSettings:
 PRESETS = {
     "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=1, sweep_factor=1.0, tolerance=3e-2),
     "default": PSFSettings(),
-    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=5, sweep_factor=4.0, tolerance=3e-4),
+    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=5, sweep_factor=4.0, tolerance=3e-4,
+                        fold_efficiency=True),
 }
 
 
