@@ -135,6 +135,28 @@ def test_a_killed_search_resumes_from_its_log_to_the_same_result(tmp_path):
     assert torn == 0 and [r["i"] for r in recs] == list(range(8))
 
 
+def test_an_edited_score_in_the_log_is_not_taken_as_one(tmp_path):
+    """Each logged evaluation carries a checksum: a record whose score was edited (here to 99 dB,
+    which would become best.toml) is evaluated again with the ones after it, said; the result is
+    the untouched run's."""
+    import json
+
+    full = mono_search(tmp_path / "full")
+    out = tmp_path / "edited"
+    mono_search(out)
+    log = out / "evaluations.jsonl"
+    recs = [json.loads(line) for line in log.read_text().splitlines()]
+    assert all("sha256" in r for r in recs)
+    recs[5]["score"] = recs[5]["merit_db"] = 99.0
+    log.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in recs))
+    with pytest.warns(UserWarning, match="evaluation 5 does not match its checksum.*2 after it"):
+        res = mono_search(out)
+    assert res.reused == 5 and res.evaluated == 3
+    assert res.best_score == pytest.approx(full.best_score, abs=1e-9) and res.best_score < 99
+    again, torn = read_records(log)
+    assert torn == 0 and [r["i"] for r in again] == list(range(8)) and max(r["score"] for r in again) < 99
+
+
 def test_each_candidate_is_logged_as_it_finishes(tmp_path, monkeypatch):
     from focalsweep.optimize import search as search_mod
 

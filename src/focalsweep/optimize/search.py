@@ -115,6 +115,29 @@ def evaluate(design_dict: dict, ctx: dict, device=None) -> dict:
             "seconds": time.perf_counter() - t0}
 
 
+SEAL = "sha256"  # each logged evaluation's checksum: an edited score is not taken as one
+
+
+def _seal_of(rec: dict) -> str:
+    import hashlib
+
+    from ..jsonl import json_default
+
+    body = json.dumps({k: v for k, v in rec.items() if k != SEAL}, default=json_default, sort_keys=True)
+    return hashlib.sha256(body.encode()).hexdigest()
+
+
+def _sealed(rec: dict) -> dict:
+    """The record with its checksum (of its canonical JSON without it)."""
+    return {**{k: v for k, v in rec.items() if k != SEAL}, SEAL: _seal_of(rec)}
+
+
+def _seal_ok(rec: dict) -> bool:
+    """Whether a logged record is as it was written (a record of a log written before checksums
+    carries none and is taken as it is)."""
+    return SEAL not in rec or rec[SEAL] == _seal_of(rec)
+
+
 def _symmetric(design) -> bool:
     from ..psf.optic import DOEOptic
 
@@ -282,9 +305,15 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, budget: int = 
             raise ConfigError(f"{out} holds a search with other settings ({', '.join(diff)} differ); pass a new --out, "
                               "the same settings to resume it, or --no-resume to start over there.")
         logged, torn = read_records(log_file)
+        bad = next((k for k, r in enumerate(logged) if not _seal_ok(r)), None)
+        if bad is not None:  # an edited or damaged record is not a score: it and the rest are evaluated again
+            warnings.warn(f"{log_file}: evaluation {bad} does not match its checksum (edited or damaged); it and the "
+                          f"{len(logged) - bad - 1} after it are evaluated again.", stacklevel=2)
+            logged = logged[:bad]
         if torn:
             warnings.warn(f"{log_file}: {torn} incomplete line(s) skipped (a run killed mid-write); they are evaluated again.",
                           stacklevel=2)
+        if torn or bad is not None:
             from ..jsonl import json_default
 
             # rewritten with the complete records only, so the next append starts on a line of its own
@@ -337,6 +366,7 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, budget: int = 
             if rec.get("duplicate_of") is None:
                 by_hash.setdefault(rec["content_hash"], rec)
             if kind != "log":
+                rec = _sealed(rec)
                 append_record(log_file, rec)
             history.append(rec)
             if rec["feasible"] and (best is None or rec["score"] > best["score"]):
