@@ -256,11 +256,16 @@ def sim_camera():
 def without_vec8_shrink(device, monkeypatch):
     """Call it to make *device* one whose compiler drops the 8-wide admm_shrink variant
     (INVALID_KERNEL_NAME, as PoCL 3.0 did with double8 on an AVX-512 CPU) for the rest of the test."""
+    from focalsweep import tuning
     from focalsweep.device import _cl
     from focalsweep.solve import engine
 
     def apply():
         monkeypatch.setattr(engine, "_NO_VEC8", set())
+        # a choice remembered from an earlier test (this process's memo or the cache) would skip
+        # the 8-wide kernel altogether where 1 wide measured faster (as on CI's Intel runtime)
+        monkeypatch.setattr(tuning, "_memo", {})
+        monkeypatch.setattr(tuning, "_load", dict)
         monkeypatch.setitem(device.memo, ("typed", "solver.cl"), {})  # kernels built before: built again
         real = type(device).kernel
 
