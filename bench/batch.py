@@ -85,7 +85,8 @@ def through_files(caps, psfs, dev, tmp: Path, dask: bool, rounds: int = 4):
 
     from focalsweep.cluster import reconstruct_batch
     from focalsweep.jsonl import read_records
-    from focalsweep.psf.table import PSFTable, write_table
+    from focalsweep.psf.table import PSFTable
+    from focalsweep.psf.tablefile import write_table
     from focalsweep.reconstruct import LOG_NAME, Solvers, run_batch
     from focalsweep.solve.api import SolverParams
 
@@ -224,7 +225,7 @@ def psf_table(args, argv, dev):
     import distributed
 
     from focalsweep.cluster import psf_batch_on
-    from focalsweep.optics.doe import novem_focal
+    from focalsweep.optics.designs import novem_focal
     from focalsweep.psf.builder import TableBuilder
     from focalsweep.psf.optic import DOEOptic
     from focalsweep.psf.settings import preset

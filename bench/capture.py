@@ -29,7 +29,8 @@ import numpy as np
 from focalsweep import __version__
 from focalsweep.capture.camera import Camera, Frame
 from focalsweep.capture.runner import SweepSettings, run_sweep
-from focalsweep.capture.simulator import PtyServer, StageModel, ZaberSimulator
+from focalsweep.capture.servers import PtyServer
+from focalsweep.capture.simulator import StageModel, ZaberSimulator
 from focalsweep.capture.stage import ZaberStage
 from focalsweep.capture.store import CaptureStore
 from focalsweep.paths import write_text_atomic

@@ -22,7 +22,7 @@ import numpy as np
 import scipy
 import scipy.fft
 
-from focalsweep import __version__, fft
+from focalsweep import __version__, fft, fft_choice
 from focalsweep.device import select_device
 from focalsweep.paths import write_text_atomic
 from focalsweep.timing import measure
@@ -55,7 +55,7 @@ def main(argv=None):
         row = {"shape": shape, "scipy": ref, "scipy_spread": ref_spread}
         for name in backends:
             b = fft.get_backend(dev, name)
-            row[name] = fft.time_backend(b, shape, np.complex64, repeats=args.repeat, budget_s=10.0)
+            row[name] = fft_choice.time_backend(b, shape, np.complex64, repeats=args.repeat, budget_s=10.0)
         rows.append(row)
         print(f"{shape[0]}x{shape[1]}: scipy {ref:.2f} ms | " + " | ".join(
             f"{n} {row[n]:.2f} ms ({row[n] / ref:.2f}x scipy)" for n in backends))

@@ -28,7 +28,9 @@ from scipy.stats import kendalltau, spearmanr
 from focalsweep import __version__
 from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX
 from focalsweep.device import select_device
-from focalsweep.optics.doe import Focus, Fusion, LensDesign, load_design, novem_focal, single_fresnel, tri_focal
+from focalsweep.optics.designs import load_design, novem_focal, single_fresnel, tri_focal
+from focalsweep.optics.doe import Focus, LensDesign
+from focalsweep.optics.fusion import Fusion
 from focalsweep.optimize.merit import lens_merit
 from focalsweep.optimize.protocol import load_images, protocol_psnr
 from focalsweep.paths import write_text_atomic

@@ -28,7 +28,7 @@ import scipy.special as sps
 
 from focalsweep import __version__
 from focalsweep.device import select_device
-from focalsweep.optics.doe import novem_focal, tri_focal
+from focalsweep.optics.designs import novem_focal, tri_focal
 from focalsweep.paths import write_text_atomic
 from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.engine import PSFEngine

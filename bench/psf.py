@@ -35,7 +35,7 @@ import numpy as np
 
 from focalsweep import __version__
 from focalsweep.device import select_device
-from focalsweep.optics.doe import novem_focal, tri_focal
+from focalsweep.optics.designs import novem_focal, tri_focal
 from focalsweep.paths import save_figure, write_text_atomic
 from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.engine import PSFEngine

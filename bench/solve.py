@@ -27,7 +27,7 @@ import numpy as np
 
 from focalsweep import __version__
 from focalsweep.device import select_device
-from focalsweep.fft import choose_backend
+from focalsweep.fft_choice import choose_backend
 from focalsweep.paths import save_figure, write_text_atomic
 from focalsweep.solve import deconvolve
 from focalsweep.solve import reference as ref

@@ -40,7 +40,7 @@ from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
 from focalsweep.device import select_device
-from focalsweep.optics.doe import novem_focal, tri_focal
+from focalsweep.optics.designs import novem_focal, tri_focal
 from focalsweep.optics.thinlens import plan_sweep
 from focalsweep.paths import write_text_atomic
 from focalsweep.psf.builder import TableBuilder

@@ -217,7 +217,8 @@ def stage_rig():
     """A factory: ``stage_rig(faults=None, homed=True, checksums=False, timeout_s=0.5)`` ->
     (simulator, stage) with the stage client connected over a pty to the Zaber simulator; every
     stage and server it opened is closed at teardown, whatever the test did."""
-    from focalsweep.capture.simulator import Faults, PtyServer, StageModel, ZaberSimulator
+    from focalsweep.capture.servers import PtyServer
+    from focalsweep.capture.simulator import Faults, StageModel, ZaberSimulator
     from focalsweep.capture.stage import ZaberStage
 
     opened = []
@@ -241,7 +242,7 @@ def sim_camera():
     through the tri-focal lens at 2 m, sensor 50.75 mm behind the lens at stage position 10 mm,
     hardware-triggered by ``sim``'s position trigger when a simulator is given."""
     from focalsweep.capture.sim_camera import SimulatedCamera
-    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.designs import tri_focal
     from focalsweep.psf.optic import DOEOptic
 
     def make(sim=None, scene="point", optic=None, **kw):

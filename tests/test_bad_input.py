@@ -15,7 +15,8 @@ from focalsweep.capture.store import read_frame_manifest
 from focalsweep.errors import ConfigError
 from focalsweep.io import read_capture, write_image
 from focalsweep.psf.ranges import parse_depths, parse_sweep
-from focalsweep.psf.table import PSFTable, load_psf, read_table, write_table
+from focalsweep.psf.table import PSFTable
+from focalsweep.psf.tablefile import load_psf, read_table, write_table
 
 R = ["reconstruct", "--iterations-tv", "3", "--iterations-cross", "2"]
 
@@ -269,7 +270,7 @@ def test_d11_design_inputs_and_names_that_are_paths(tmp_path, cli):
     res = cli(["design", "tri-focal", "--grid", "32", "--supersample", "0", "--out", tmp_path / "d"])
     assert res.code == 2 and "supersample" in res.flat, res
     assert not (tmp_path / "d").exists()
-    from focalsweep.optics.doe import design_from_dict
+    from focalsweep.optics.designs import design_from_dict
 
     base = {"name": "x", "foci": [{"focal_length_mm": 50.0, "design_wavelength_nm": 550.0}]}
     for patch, what in [({"aperture_diameter_mm": math.inf}, "aperture"), ({"min_feature_um": -1}, "min_feature"),

@@ -16,7 +16,8 @@ from focalsweep.cluster import reconstruct_batch
 from focalsweep.errors import ConfigError
 from focalsweep.io import read_capture, write_image
 from focalsweep.jsonl import read_records
-from focalsweep.psf.table import PSFTable, write_table
+from focalsweep.psf.table import PSFTable
+from focalsweep.psf.tablefile import write_table
 from focalsweep.reconstruct import LOG_NAME, run_batch
 from focalsweep.workloads import disk
 
@@ -196,7 +197,7 @@ def test_at_most_three_captures_per_device_are_in_flight(tmp_path, batch, cluste
 
 
 def test_auto_tile_follows_the_smallest_budget():
-    from focalsweep.reconstruct import auto_tile, bytes_per_pixel
+    from focalsweep.solve.tiles import auto_tile, bytes_per_pixel
 
     per_px = bytes_per_pixel(3, 2, 4)
     assert auto_tile((1000, 1000), 3, None, 21, budget=(int(1100 * 1100 * per_px), 4)) is None
@@ -229,7 +230,7 @@ def test_psf_table_on_the_cluster_equals_one_process(cluster, method):
     """The shared batch's wavelengths as groups on two workers, summed in group order: the same
     table as one process (1e-6), the same energy bookkeeping, every group run."""
     from focalsweep.cluster import psf_batch_on
-    from focalsweep.optics.doe import novem_focal, tri_focal
+    from focalsweep.optics.designs import novem_focal, tri_focal
     from focalsweep.psf.builder import TableBuilder
     from focalsweep.psf.optic import DOEOptic
     from focalsweep.psf.settings import PSFSettings
@@ -263,7 +264,7 @@ def test_cli_psf_scheduler_local(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
     from focalsweep.cli import app
-    from focalsweep.psf.table import read_table
+    from focalsweep.psf.tablefile import read_table
 
     runner = CliRunner()
     args = ["psf", "tri-focal", "--depths-m", "2,5", "--channels", "mono", "--accuracy", "fast", "--window", "16"]

@@ -15,7 +15,8 @@ from conftest import assert_sweep_ran, require_or_skip, sweep_until_valid
 
 from focalsweep.capture.camera import CameraError, FileCamera, cfa_of_pixel_format, read_frame_file
 from focalsweep.capture.runner import SweepAborted, SweepSettings, analyse_window, run_sweep
-from focalsweep.capture.simulator import Faults, PtyServer, StageModel, TcpServer, ZaberSimulator
+from focalsweep.capture.servers import PtyServer, TcpServer
+from focalsweep.capture.simulator import Faults, StageModel, ZaberSimulator
 from focalsweep.capture.stage import StageDisconnected, StageNotHomed, ZaberStage
 from focalsweep.capture.store import CaptureStore, read_run
 from focalsweep.capture.zaber import StageError
@@ -339,7 +340,7 @@ def test_capture_psf_makes_a_table_that_reconstruct_accepts(tmp_path):
     from typer.testing import CliRunner
 
     from focalsweep.cli import app
-    from focalsweep.psf.table import read_table
+    from focalsweep.psf.tablefile import read_table
 
     run = CliRunner()
     r = run.invoke(app, ["capture", "psf", "--stage", "sim", "--camera", "sim", "--depth-m", "2", "--frames", "2",
@@ -417,7 +418,7 @@ def test_the_simulated_camera_renders_every_order_that_lands_on_the_sensor(sim_c
     """The camera's kernels are the render's: its 16 px window plus every diffraction order's light
     beyond it out to the sensor's diagonal, so a frame holds what lands on the sensor (1 minus the
     light that misses it, to 1 point), not only the window (under 1 % of the tri-focal's red)."""
-    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.designs import tri_focal
     from focalsweep.scene.kernels import sensor_share
     from focalsweep.scene.render import kernel_energy
 

@@ -158,7 +158,7 @@ def test_version_verbosity_anywhere_and_markup_kept(tmp_path, cli):
     res = cli(["plan", "--json", "-v"])  # -v after the subcommand
     assert res.code == 0 and json.loads(res.output)["min_foci"] == 3
     assert cli(["plan", "-q", "--json"]).code == 0
-    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.designs import tri_focal
 
     res = cli(["design", "tri-focal", "--out", tmp_path, "--grid", "64"])
     assert res.code == 0 and f"[{tri_focal().content_hash}]" in res.flat  # the hash is not eaten as rich markup

@@ -11,7 +11,8 @@ import pytest
 import tifffile
 
 from focalsweep.io import write_image
-from focalsweep.psf.table import PSFTable, write_table
+from focalsweep.psf.table import PSFTable
+from focalsweep.psf.tablefile import write_table
 
 ERR, OK = "error", "ok"
 

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from focalsweep.errors import ConfigError, FabricationError
-from focalsweep.optics.doe import (
-    LensDesign,
+from focalsweep.optics.designs import (
     design_from_dict,
     design_to_toml,
     load_design,
@@ -18,6 +17,7 @@ from focalsweep.optics.doe import (
     single_fresnel,
     tri_focal,
 )
+from focalsweep.optics.doe import LensDesign
 from focalsweep.optics.materials import refractive_index
 
 

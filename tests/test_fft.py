@@ -7,7 +7,7 @@ import pyopencl.array as cla
 import pytest
 from conftest import require_or_skip
 
-from focalsweep import fft
+from focalsweep import fft, fft_choice
 from focalsweep.errors import FFTError
 from focalsweep.typed_kernels import KernelFile
 
@@ -160,25 +160,25 @@ def test_fast_sizes():
 
 
 def test_choice_is_measured_then_cached(device):
-    c1 = fft.choose_backend(device, (64, 96), np.complex64)
+    c1 = fft_choice.choose_backend(device, (64, 96), np.complex64)
     assert c1.source == "measured" and c1.name in c1.times_ms
     # every usable backend is timed or named as not timed (reikna on a CPU device beside the host FFT)
     assert set(c1.times_ms) | set(c1.skipped) == set(_backends(device)) and not set(c1.times_ms) & set(c1.skipped)
     if device.info.is_cpu and "host" in _backends(device):
         assert "reikna" in c1.skipped and "reikna not timed" in c1.describe()
     assert c1.name == min(c1.times_ms, key=c1.times_ms.get)
-    c2 = fft.choose_backend(device, (64, 96), np.complex64)
+    c2 = fft_choice.choose_backend(device, (64, 96), np.complex64)
     assert c2.source == "cache" and c2.name == c1.name
     assert c1.name in c2.describe()
 
 
 def test_override_and_env(device, monkeypatch):
-    c = fft.choose_backend(device, (32, 32), override="reikna")
+    c = fft_choice.choose_backend(device, (32, 32), override="reikna")
     assert c.source == "override" and c.name == "reikna"
     monkeypatch.setenv("FOCALSWEEP_FFT", "reikna")
-    assert fft.choose_backend(device, (32, 32)).name == "reikna"
+    assert fft_choice.choose_backend(device, (32, 32)).name == "reikna"
     with pytest.raises(FFTError, match="unknown FFT backend"):
-        fft.choose_backend(device, (32, 32), override="fftw")
+        fft_choice.choose_backend(device, (32, 32), override="fftw")
 
 
 def test_unavailable_override_is_an_error_not_a_fallback(device, monkeypatch):
@@ -186,15 +186,15 @@ def test_unavailable_override_is_an_error_not_a_fallback(device, monkeypatch):
     device.memo.pop("fft_backends", None)
     try:
         with pytest.raises(FFTError, match="pretend GPU"):
-            fft.choose_backend(device, (32, 32), override="host")
+            fft_choice.choose_backend(device, (32, 32), override="host")
     finally:
         device.memo.pop("fft_backends", None)
 
 
 def test_transform_shape_pads_to_fast_size(device):
-    c = fft.choose_backend(device, (1036, 1384), override="host")
+    c = fft_choice.choose_backend(device, (1036, 1384), override="host")
     assert c.transform_shape() == (1080, 1440)
-    c = fft.choose_backend(device, (1036, 1384), override="reikna")
+    c = fft_choice.choose_backend(device, (1036, 1384), override="reikna")
     assert c.transform_shape() == (2048, 2048)
 
 

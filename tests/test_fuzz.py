@@ -59,7 +59,7 @@ GOOD = {"name": "x", "aperture_diameter_mm": 8.0, "phase_order": 2, "levels": 16
 @given(top=partial(DESIGN_KEYS, GOOD), foci=st.one_of(st.lists(partial(FOCUS_KEYS, GOOD), max_size=3), values),
        fusion=st.one_of(partial(FUSION_KEYS, GOOD), values))
 def test_design_from_dict(top, foci, fusion):
-    from focalsweep.optics.doe import design_from_dict
+    from focalsweep.optics.designs import design_from_dict
 
     d = expect_clear(design_from_dict, {**top, "foci": foci, "fusion": fusion})
     if d is not None:
@@ -84,7 +84,8 @@ SWEEP_GOOD = {"start_mm": 50.75, "end_mm": 51.25, "samples": 3, "tilt_shift_px":
        sensor=st.one_of(partial(list(SENSOR_GOOD), SENSOR_GOOD), values),
        sweep=st.one_of(partial(list(SWEEP_GOOD), SWEEP_GOOD), values))
 def test_scene_from_dict(top, noise, sensor, sweep):
-    from focalsweep.scene.scene import make_plan, scene_from_dict
+    from focalsweep.scene.plan import make_plan
+    from focalsweep.scene.scene import scene_from_dict
 
     sc = expect_clear(scene_from_dict, {**top, "noise": noise, "sensor": sensor, "sweep": sweep})
     if sc is not None and sc.depth_m is not None:
@@ -148,7 +149,7 @@ def test_read_capture_sidecars(tmp_path_factory, side, dtype):
 def test_psf_table_files(tmp_path_factory, C, D, n, channels, depths, fill, depth):
     import h5py
 
-    from focalsweep.psf.table import load_psf
+    from focalsweep.psf.tablefile import load_psf
 
     path = tmp_path_factory.mktemp("tab") / "t.h5"
     psf = np.random.default_rng(0).random((C, D, n, n))

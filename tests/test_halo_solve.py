@@ -8,7 +8,8 @@ from typer.testing import CliRunner
 
 from focalsweep.cli import app
 from focalsweep.io import read_capture, write_image
-from focalsweep.psf.table import PSFTable, read_table, write_table
+from focalsweep.psf.table import PSFTable
+from focalsweep.psf.tablefile import read_table, write_table
 from focalsweep.scene.halo_solve import deconvolve_with_halo, halo_data
 from focalsweep.scene.kernels import table_kernels
 from focalsweep.scene.render import CoarseHaloKernels, blur, coarse_halo_kernels, flat_fielded_capture, split_kernels

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from focalsweep.errors import FabricationError
-from focalsweep.optics.doe import novem_focal, tri_focal
+from focalsweep.optics.designs import novem_focal, tri_focal
 
 gdstk = pytest.importorskip("gdstk")
 
@@ -90,7 +90,7 @@ def test_features_below_the_minimum_are_refused_naming_the_zone(tmp_path, cli):
     masks, info = design_masks(d, allow_small=True)
     assert info["below_min_feature"] and all("um wide" in w for w in info["below_min_feature"])
     toml = tmp_path / "small.toml"
-    from focalsweep.optics.doe import design_to_toml
+    from focalsweep.optics.designs import design_to_toml
 
     toml.write_text(design_to_toml(d))
     out = tmp_path / "masks" / "small.gds"
@@ -107,7 +107,7 @@ def test_an_export_or_a_table_never_replaces_its_input_or_its_own_mask(tmp_path,
     """`export tri-focal --out lens.json` once wrote the report over the mask, and `export mine.toml
     --out mine.toml` / `psf mine.toml --out mine.toml` replaced the design given: each is refused
     before any work, the files left as they were."""
-    from focalsweep.optics.doe import design_to_toml
+    from focalsweep.optics.designs import design_to_toml
 
     toml = tmp_path / "mine.toml"
     toml.write_text(design_to_toml(tri_focal(aperture_diameter_mm=0.8)))

@@ -68,7 +68,7 @@ def test_defocus_studies_within_a_tenth_of_f_are_allowed():
     with pytest.raises(ConfigError, match="come to focus at 50.00-50.00 mm"):
         check_sensor_images(b.optic, b.spectra, 60.0, [float("inf")])
     # a diffractive lens focuses blue farther: its in-focus range spans the channel's wavelengths
-    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.designs import tri_focal
 
     doe = resolve_optic("tri-focal")
     assert [f.focal_length_mm for f in tri_focal().foci] == pytest.approx(doe.focal_lengths_mm(550.0), rel=0.02)

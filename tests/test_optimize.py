@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from focalsweep.cli import app
 from focalsweep.errors import ConfigError
 from focalsweep.jsonl import read_records
-from focalsweep.optics.doe import load_design, novem_focal
+from focalsweep.optics.designs import load_design, novem_focal
 from focalsweep.optimize.protocol import reference_for
 from focalsweep.optimize.search import INFEASIBLE, search
 from focalsweep.optimize.space import SearchSpace
@@ -39,7 +39,7 @@ def test_the_start_point_is_the_novem_focal_lens():
 
 
 def test_the_tri_focal_lens_is_in_the_space_too():
-    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.designs import tri_focal
 
     space = SearchSpace()
     t = tri_focal()
@@ -303,7 +303,7 @@ def test_bad_settings_get_clear_errors(tmp_path):
 
 
 def test_reference_channel_follows_the_design_wavelengths():
-    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.designs import tri_focal
 
     assert reference_for(tri_focal()) == "g" and reference_for(novem_focal()) == "all"
 
@@ -340,7 +340,7 @@ def test_the_command_refuses_bad_input_before_any_work(tmp_path, cli):
 def test_the_protocol_scores_lenses_on_the_same_captures(device):
     """The Table 1 protocol as a function: seeded noise (the same captures every run), one score per
     image and depth, and less noise scores higher."""
-    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.designs import tri_focal
     from focalsweep.optimize.protocol import load_images, protocol_psnr
 
     imgs = load_images(("astronaut",), 64)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from focalsweep.optics.doe import single_fresnel, tri_focal
+from focalsweep.optics.designs import single_fresnel, tri_focal
 from focalsweep.optics.orders import PolarLight, order_efficiencies, order_light, phase_depth
 
 
@@ -73,7 +73,8 @@ def test_a_sector_turns_where_its_order_inverts():
     a point at infinity, the design wavelength: the first focuses, the second's design order
     converges at 25 mm and lands past it inverted (k = -1), in the upper half-plane, a half-disc
     of R holding its half of the aperture's light times sinc^2(1 / 16)."""
-    from focalsweep.optics.doe import Focus, Fusion, LensDesign
+    from focalsweep.optics.doe import Focus, LensDesign
+    from focalsweep.optics.fusion import Fusion
 
     lens = LensDesign(name="halves", foci=(Focus(50.0, 550.0), Focus(25.0, 550.0)), fusion=Fusion("sectors", n_sectors=2),
                       phase_order=1)

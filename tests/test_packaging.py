@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import re
 import subprocess
 import sys
@@ -109,14 +110,14 @@ def _import_graph() -> dict[str, set[str]]:
 # layer or below. docs/layout.md has the same list in words.
 LAYERS = [
     ("base", {"errors", "validate", "paths", "jsonl", "renames", "timing", "threads", "figures", "summary", "choices"}),
-    ("runtime", {"icd", "device_choice", "device", "typed_kernels", "tuning", "fft"}),
+    ("runtime", {"icd", "device_choice", "device", "typed_kernels", "tuning", "fft", "fft_choice"}),
     ("optics", {"optics"}),
     ("files", {"io"}),
     ("physics", {"psf", "solve"}),
     ("scenes", {"scene"}),
     ("workflows", {"capture", "pipeline", "reconstruct"}),
-    ("services", {"cluster", "plots", "optimize"}),
-    ("application", {"workloads", "benchmark", "demo", "cli", "__main__"}),
+    ("services", {"cluster", "plots", "run_plots", "optimize"}),
+    ("application", {"workloads", "benchmark", "demo", "device_report", "cli", "__main__"}),
 ]
 
 
@@ -144,6 +145,35 @@ def test_the_packages_keep_their_layers():
     assert not wrong, "imports upward:\n" + "\n".join(sorted(wrong))
     both = sorted({tuple(sorted(p)) for p in pairs if p[::-1] in pairs})
     assert not both, f"units that import each other: {both}"
+
+
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 450, 80
+# Over the limits today, at most this long (lines): the list may only shrink. An entry whose module
+# or function is back within the limit (or gone) fails the test until it is taken off.
+OVERSIZE = {
+    "device.py": 619, "fft.py": 461, "reconstruct.py": 462, "optimize/run.py:optimize_lens": 84,
+}
+
+
+def test_modules_and_functions_stay_small():
+    """No module over 450 lines and no function over 80 in src/ (an ast walk), but for the listed
+    ones, which may not grow."""
+    root = REPO / "src" / "focalsweep"
+    sizes = {}
+    for path in sorted(root.rglob("*.py")):
+        rel, text = path.relative_to(root).as_posix(), path.read_text()
+        sizes[rel] = text.count("\n")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                key = f"{rel}:{node.name}"
+                sizes[key] = max(sizes.get(key, 0), node.end_lineno - node.lineno + 1)
+    limit = lambda key: MAX_FUNCTION_LINES if ":" in key else MAX_MODULE_LINES  # noqa: E731
+    over = {k: n for k, n in sizes.items() if n > limit(k)}
+    grown = [f"{k}: {n} lines (limit {limit(k)}{f', listed at {OVERSIZE[k]}' if k in OVERSIZE else ''})"
+             for k, n in sorted(over.items()) if n > OVERSIZE.get(k, limit(k))]
+    assert not grown, "too long (split it):\n" + "\n".join(grown)
+    fixed = sorted(k for k in OVERSIZE if k not in over)
+    assert not fixed, f"within the limits now: take them off OVERSIZE: {fixed}"
 
 
 def test_no_import_cycles():

@@ -13,7 +13,7 @@ import pytest
 import scipy.special as sps
 
 from focalsweep.errors import ConfigError
-from focalsweep.optics.doe import novem_focal, single_fresnel, tri_focal
+from focalsweep.optics.designs import novem_focal, single_fresnel, tri_focal
 from focalsweep.optics.materials import refractive_index
 from focalsweep.psf.engine import PSFEngine
 from focalsweep.psf.metrics import depth_variation, min_otf, mtf50
@@ -273,7 +273,7 @@ def test_fft_transform_matches_matrix_dft(device):
     """The zero-padded FFT path (read back at the FFT's pitch, bilinear) against the matrix DFT onto
     the window, for the same shared propagations; and the cost model picks the matrix DFT for a
     small window and the FFT for a large one."""
-    from focalsweep.optics.doe import novem_focal
+    from focalsweep.optics.designs import novem_focal
 
     optic = DOEOptic(novem_focal())
     out = {}
@@ -507,7 +507,8 @@ def test_rim_samples_are_exactly_those_the_rim_crosses(N, S):
 def test_pupils_of_a_registered_scheme_come_from_host_phases(device):
     """A fusion scheme registered from Python is unknown to the kernel: its pupils are averaged from
     phases computed on the host, and agree with the same numpy average."""
-    from focalsweep.optics.doe import Focus, Fusion, LensDesign, register_scheme
+    from focalsweep.optics.doe import Focus, LensDesign
+    from focalsweep.optics.fusion import Fusion, register_scheme
     from focalsweep.psf.pupil import Pupils
 
     register_scheme("halves-test", lambda fusion, rho, theta: (theta > 0).astype(np.int64))
@@ -572,7 +573,7 @@ def test_sampling_check_refuses_coarse_pupils():
 
 
 def test_radial_refused_for_sectors():
-    from focalsweep.optics.doe import novem_focal
+    from focalsweep.optics.designs import novem_focal
 
     with pytest.raises(ConfigError, match="not rotationally symmetric"):
         PSFEngine(DOEOptic(novem_focal()), settings=PSFSettings(method="radial"))
@@ -732,7 +733,7 @@ def test_transform_rates_are_measured_on_the_device_and_cached(device, monkeypat
     r = device_rates(device, g)
     assert r["gemm"] > 1e8 and r["fft"] > 1e8 and r["fft_backend"]
     assert (tmp_path / "psf-rates.json").is_file()
-    from focalsweep import fft as fftmod
+    from focalsweep import fft_choice as fftmod
 
     def no_timing(*a, **k):
         raise AssertionError("timed again")

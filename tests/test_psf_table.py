@@ -10,13 +10,14 @@ from typer.testing import CliRunner
 
 from focalsweep.cli import app
 from focalsweep.errors import ConfigError
-from focalsweep.optics.doe import tri_focal
+from focalsweep.optics.designs import tri_focal
 from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.ranges import parse_depths, parse_sweep
 from focalsweep.psf.settings import PSFSettings
 from focalsweep.psf.spectrum import channel_spectra
-from focalsweep.psf.table import PSFTable, load_psf, read_table, write_table
+from focalsweep.psf.table import PSFTable
+from focalsweep.psf.tablefile import load_psf, read_table, write_table
 
 FAST = PSFSettings(method="radial", radial_annuli=600, subsamples=2, wavelength_samples=2, sweep_samples=3, oversample=2)
 
@@ -229,7 +230,7 @@ def test_tables_are_self_describing_netcdf(tmp_path):
     carries its format version, content hash, design TOML, sensor, spectra and PSF settings."""
     xr = pytest.importorskip("xarray")
     pytest.importorskip("h5netcdf")
-    from focalsweep.optics.doe import resolve_design
+    from focalsweep.optics.designs import resolve_design
     from focalsweep.psf.table import FORMAT_VERSION, content_sha256
 
     out = tmp_path / "t.h5"

@@ -11,7 +11,8 @@ from typer.testing import CliRunner
 from focalsweep.cli import app
 from focalsweep.errors import ConfigError
 from focalsweep.io import find_captures, read_capture, write_image
-from focalsweep.psf.table import PSFTable, write_table
+from focalsweep.psf.table import PSFTable
+from focalsweep.psf.tablefile import write_table
 from focalsweep.workloads import disk
 
 runner = CliRunner()

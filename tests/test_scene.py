@@ -10,8 +10,9 @@ from focalsweep.cli import app
 from focalsweep.errors import ConfigError
 from focalsweep.io import read_capture, write_image
 from focalsweep.psf import engine as psf_engine
+from focalsweep.scene.plan import make_plan
 from focalsweep.scene.render import blur
-from focalsweep.scene.scene import Layer, Noise, Scene, SensorSpec, load_scene, make_plan, scene_from_dict
+from focalsweep.scene.scene import Layer, Noise, Scene, SensorSpec, load_scene, scene_from_dict
 from focalsweep.scene.simulate import Simulator, _smear
 
 BASE = dict(image="skimage:astronaut", rows=48, lens="tri-focal", accuracy="fast", window_px=16)
@@ -323,7 +324,7 @@ def test_tri_focal_render_holds_the_light_every_order_lands_on_the_sensor(device
     sampling: the fast preset's 1000 annuli lose 5-10 points of red and blue to the area
     average (the wave converges to the order model as the annuli shrink: 4000 halve the gap),
     and the render gives that light back."""
-    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.designs import tri_focal
     from focalsweep.optics.sensor import SENSORS
     from focalsweep.psf.builder import TableBuilder
     from focalsweep.psf.optic import DOEOptic

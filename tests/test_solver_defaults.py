@@ -12,7 +12,8 @@ from focalsweep.cli import app
 from focalsweep.io import read_capture, write_image
 from focalsweep.psf import solver_defaults
 from focalsweep.psf.optic import resolve_optic
-from focalsweep.psf.table import PSFTable, write_table
+from focalsweep.psf.table import PSFTable
+from focalsweep.psf.tablefile import write_table
 from focalsweep.reconstruct import with_table_defaults
 from focalsweep.workloads import disk
 
@@ -76,7 +77,7 @@ def test_reconstruct_uses_the_tables_settings_unless_told_otherwise(tmp_path, tu
 
 def test_tuning_picks_the_best_of_its_grid(device):
     """The tuning's choice is the best mean PSNR of its grid, on dead-leaves captures (a tiny run)."""
-    from focalsweep.optics.doe import tri_focal
+    from focalsweep.optics.designs import tri_focal
     from focalsweep.optimize.solver_tuning import tune_cross
 
     r = tune_cross(tri_focal(), sensor_range_mm=(50.75, 51.25), depths_m=(3.0,), images=1, rows=48, gammas=(0.75, 6.0),

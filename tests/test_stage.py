@@ -7,7 +7,8 @@ import time
 import pytest
 from conftest import assert_sweep_ran
 
-from focalsweep.capture.simulator import Faults, PtyServer, StageModel, VirtualClock, ZaberSimulator, plan_move
+from focalsweep.capture.servers import PtyServer
+from focalsweep.capture.simulator import Faults, StageModel, VirtualClock, ZaberSimulator, plan_move
 from focalsweep.capture.stage import StageRangeError, StageRejected, StageTimeout, ZaberStage
 from focalsweep.capture.zaber import StageError, StageProtocolError, checksum, encode_command, format_reply, parse_reply
 

@@ -124,7 +124,7 @@ def test_tune_kernels_sweeps_the_solver_and_the_pupil(device, fresh_cache):
 def test_every_pupil_work_group_gives_the_same_pupil(device, fresh_cache):
     from dataclasses import replace
 
-    from focalsweep.optics.doe import novem_focal
+    from focalsweep.optics.designs import novem_focal
     from focalsweep.psf.optic import DOEOptic
     from focalsweep.psf.pupil import Pupils
     from focalsweep.psf.settings import preset

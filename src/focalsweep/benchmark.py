@@ -99,7 +99,7 @@ def bench_fft(dev, size: str, repeat: int) -> list[Case]:
 
 
 def bench_psf(dev, size: str, repeat: int) -> list[Case]:
-    from .optics.doe import novem_focal, tri_focal
+    from .optics.designs import novem_focal, tri_focal
     from .psf.builder import TableBuilder
     from .psf.engine import PSFEngine
     from .psf.optic import DOEOptic
@@ -184,7 +184,7 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
     _, tref = measure(lambda: reference(np.float32), 1)
     r64 = reference(np.float64)
     H, W = cfg["image"]
-    from .reconstruct import bytes_per_pixel
+    from .solve.tiles import bytes_per_pixel
 
     mem = plan.padded[0] * plan.padded[1] * bytes_per_pixel(3, 2, dev.real_dtype.itemsize)
     t4 = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=it4, reference="none",
@@ -221,7 +221,7 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
 
 
 def bench_pipeline(dev, size: str, repeat: int) -> list[Case]:
-    from .optics.doe import tri_focal
+    from .optics.designs import tri_focal
     from .psf.builder import TableBuilder
     from .psf.optic import DOEOptic
     from .psf.settings import PRESETS

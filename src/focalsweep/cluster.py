@@ -30,8 +30,8 @@ import time
 from pathlib import Path
 
 from .errors import ConfigError, FocalSweepError
-from .reconstruct import Solvers, auto_tile, capture_psf, device_budget, plan_batch, stage_read, stage_solve, stage_write
-from .solve.tiles import TileLayout
+from .reconstruct import Solvers, capture_psf, plan_batch, stage_read, stage_solve, stage_write
+from .solve.tiles import TileLayout, auto_tile, device_budget
 
 RESOURCE = "opencl"
 _STATE: dict = {}  # per worker process: its device and warm solvers
@@ -205,11 +205,6 @@ def run_on_cluster(plan, client, *, device_pattern=None, precision=None, fft=Non
     here, one line per capture as it finishes. Returns [(path, error)] of the failures."""
     distributed = _import_distributed()
     from rich.markup import escape
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    from .io import sidecar
-    from .jsonl import append_record
-    from .paths import remove_temporaries
 
     workers = device_workers(client)
     if not workers:
@@ -226,83 +221,103 @@ def run_on_cluster(plan, client, *, device_pattern=None, precision=None, fft=Non
     except FocalSweepError as exc:
         raise ConfigError(f"a device worker could not open its OpenCL device: {exc} (nothing was computed).") from None
     budget = min((d["budget"] for d in devices.values()), key=lambda b: b[0] / b[1])  # the smallest device
-    shared = client.scatter(plan, broadcast=True, hash=False)
-    tag = f"{plan.params_sha256[:8]}-{os.getpid()}-{id(plan):x}"
+    run = _ClusterRun(plan, client, distributed.as_completed(), budget=budget, device=(device_pattern, precision, fft),
+                      resume=resume, console=console)
     # read -> probe (shape) -> solve on a device (or one task per tile) -> write, with at most
     # `window` captures in flight, so 10 000 captures are never all read into the workers' memory
-    window = max(2, 3 * int(sum(workers.values())))
-    pending = distributed.as_completed()
-    stage: dict = {}  # future -> ("probe" | "write", capture)
-    reads: dict = {}
-    started = 0
+    run.run(window=max(2, 3 * int(sum(workers.values()))))
+    if console is not None:
+        ok = len(plan.files) - len(run.failures)
+        console.print(f"{ok} of {len(plan.files)} capture(s) done on the cluster into {escape(str(plan.out))}"
+                      + (f"; [red]{len(run.failures)} failed[/red]" if run.failures else ""), highlight=False)
+    return run.failures
 
-    def start_next():
-        nonlocal started
-        if started < len(plan.files):
-            i, started = started, started + 1
-            reads[i] = client.submit(read_task, shared, i, resume, key=f"focalsweep-read-{i}-{tag}")
-            fut = client.submit(probe_task, shared, i, reads[i], key=f"focalsweep-probe-{i}-{tag}")
-            stage[fut] = ("probe", i)
-            pending.add(fut)
 
-    def solve_and_write(i: int, probe: dict):
-        r, (H, W) = reads[i], probe["shape"][:2]
-        tsize = plan.tile or auto_tile((H, W), probe["shape"][2] if len(probe["shape"]) == 3 else 1, None,
-                                       probe["support"], budget=budget)
+class _ClusterRun:
+    """The captures in flight on a cluster: each read, probed, solved (or tiled) and written by its
+    own chain of tasks; a finished capture's record logged here and the next capture started."""
+
+    def __init__(self, plan, client, pending, *, budget, device: tuple, resume: bool, console):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.plan, self.client, self.pending, self.budget, self.device = plan, client, pending, budget, device
+        self.resume, self.console = resume, console
+        self.shared = client.scatter(plan, broadcast=True, hash=False)
+        self.tag = f"{plan.params_sha256[:8]}-{os.getpid()}-{id(plan):x}"
+        self.stage: dict = {}  # future -> ("probe" | "write", capture)
+        self.reads: dict = {}
+        self.started = 0
+        self.failures: list = []
+        self.seen_devices: set = set()
+        self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                                 TimeRemainingColumn(), console=console, disable=console is None)
+
+    def start_next(self) -> None:
+        if self.started < len(self.plan.files):
+            i, self.started = self.started, self.started + 1
+            self.reads[i] = self.client.submit(read_task, self.shared, i, self.resume, key=f"focalsweep-read-{i}-{self.tag}")
+            fut = self.client.submit(probe_task, self.shared, i, self.reads[i], key=f"focalsweep-probe-{i}-{self.tag}")
+            self.stage[fut] = ("probe", i)
+            self.pending.add(fut)
+
+    def solve_and_write(self, i: int, probe: dict) -> None:
+        client, shared, tag, (pattern, precision, fft) = self.client, self.shared, self.tag, self.device
+        r, (H, W) = self.reads[i], probe["shape"][:2]
+        tsize = self.plan.tile or auto_tile((H, W), probe["shape"][2] if len(probe["shape"]) == 3 else 1, None,
+                                            probe["support"], budget=self.budget)
         if tsize:
             layout = TileLayout.plan(probe["shape"], probe["axis"], tsize, probe["support"])
-            tiles = [client.submit(tile_task, shared, i, r, layout, k, device_pattern, precision, fft,
+            tiles = [client.submit(tile_task, shared, i, r, layout, k, pattern, precision, fft,
                                    resources={RESOURCE: 1}, key=f"focalsweep-tile-{i}-{k}-{tag}") for k in range(len(layout))]
             s = client.submit(blend_task, shared, i, r, layout, tsize, *tiles, key=f"focalsweep-blend-{i}-{tag}")
         else:
-            s = client.submit(solve_task, shared, i, r, device_pattern, precision, fft, resources={RESOURCE: 1},
+            s = client.submit(solve_task, shared, i, r, pattern, precision, fft, resources={RESOURCE: 1},
                               key=f"focalsweep-solve-{i}-{tag}")
         fut = client.submit(write_task, shared, i, s, key=f"focalsweep-write-{i}-{tag}")
-        stage[fut] = ("write", i)
-        pending.add(fut)
+        self.stage[fut] = ("write", i)
+        self.pending.add(fut)
 
-    failures, seen_devices = [], set()
-    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                        TimeRemainingColumn(), console=console, disable=console is None)
+    def finished(self, i: int, rec: dict) -> None:
+        from rich.markup import escape
 
-    def finished(i: int, rec: dict):
-        reads.pop(i, None)
-        append_record(plan.log_path, rec)
+        from .io import sidecar
+        from .jsonl import append_record
+        from .paths import remove_temporaries
+
+        self.reads.pop(i, None)
+        append_record(self.plan.log_path, rec)
         if rec["status"] == "ok":  # a worker killed mid-write left temporaries beside the now complete files
-            t = plan.targets[i]
+            t = self.plan.targets[i]
             for f in (t, t.with_suffix(".png"), sidecar(t)):
                 remove_temporaries(f)
-        if rec.get("device") and (rec.get("worker"), rec["device"]) not in seen_devices and console is not None:
-            seen_devices.add((rec.get("worker"), rec["device"]))
-            progress.console.print(f"[bold]device[/bold]  {rec.get('worker', '?')}: {escape(rec['device'])}",
-                                   highlight=False)
+        if rec.get("device") and (rec.get("worker"), rec["device"]) not in self.seen_devices and self.console is not None:
+            self.seen_devices.add((rec.get("worker"), rec["device"]))
+            self.progress.console.print(f"[bold]device[/bold]  {rec.get('worker', '?')}: {escape(rec['device'])}",
+                                        highlight=False)
         if rec["status"] == "failed":
-            failures.append((plan.files[i], rec["error"]))
-            progress.console.print(f"[red]error[/red] {escape(str(plan.files[i]))}: {escape(rec['error'])}",
-                                   highlight=False)
-        progress.advance(bar)
-        start_next()
+            self.failures.append((self.plan.files[i], rec["error"]))
+            self.progress.console.print(f"[red]error[/red] {escape(str(self.plan.files[i]))}: {escape(rec['error'])}",
+                                        highlight=False)
+        self.progress.advance(self.bar)
+        self.start_next()
 
-    with progress:
-        bar = progress.add_task("captures", total=len(plan.files))
-        for _ in range(window):
-            start_next()
-        for fut in pending:
-            kind, i = stage.pop(fut)
-            try:
-                res = fut.result()
-            except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: that capture's failure, reported
-                finished(i, plan.record(i, "failed", error=f"the task failed on the cluster ({type(exc).__name__}: {exc})"))
-                continue
-            if kind == "probe" and "status" not in res:
-                solve_and_write(i, res)
-            else:
-                finished(i, res)
-    if console is not None:
-        ok = len(plan.files) - len(failures)
-        console.print(f"{ok} of {len(plan.files)} capture(s) done on the cluster into {escape(str(plan.out))}"
-                      + (f"; [red]{len(failures)} failed[/red]" if failures else ""), highlight=False)
-    return failures
+    def run(self, window: int) -> None:
+        with self.progress:
+            self.bar = self.progress.add_task("captures", total=len(self.plan.files))
+            for _ in range(window):
+                self.start_next()
+            for fut in self.pending:
+                kind, i = self.stage.pop(fut)
+                try:
+                    res = fut.result()
+                except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: that capture's failure, reported
+                    self.finished(i, self.plan.record(i, "failed",
+                                                      error=f"the task failed on the cluster ({type(exc).__name__}: {exc})"))
+                    continue
+                if kind == "probe" and "status" not in res:
+                    self.solve_and_write(i, res)
+                else:
+                    self.finished(i, res)
 
 
 def reconstruct_batch(inputs, *, psf_path, out: Path, client, depth_m=None, params: dict | None = None, tile=None,

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from .io import RECON_SUFFIX, write_image
-from .optics.doe import novem_focal, tri_focal
+from .optics.designs import novem_focal, tri_focal
 from .optics.export import write_design
 from .optics.thinlens import plan_sweep, plot_plan
 from .paths import atomic_write
@@ -43,7 +43,7 @@ from .psf.optic import DOEOptic
 from .psf.settings import preset
 from .psf.solver_defaults import solver_settings
 from .psf.spectrum import channel_spectra
-from .psf.table import write_table
+from .psf.tablefile import write_table
 from .scene.halo_solve import halo_data
 from .scene.kernels import PITCH_UM, SENSOR, SIGMA, WINDOW_PX, render_description, render_kernels, render_tables
 from .scene.render import flat_fielded_capture
@@ -68,95 +68,128 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int | None =
     or DEMO_FAST's at ``accuracy="fast"``).
     ``progress(text)`` is told what runs now (the CLI's status line), ``on_stage(name, seconds)``
     each step as it ends. Returns the results, the tables and the files written."""
-    from skimage.metrics import peak_signal_noise_ratio, structural_similarity
-
-    stages = stages if stages is not None else []
-    out.mkdir(parents=True, exist_ok=True)
     fast = accuracy == "fast"
+    run = _DemoRun(out, device, stages if stages is not None else [], progress, on_stage)
+    out.mkdir(parents=True, exist_ok=True)
     rows = rows if rows is not None else (DEMO_FAST["rows"] if fast else 256)
-    grid = grid if grid is not None else (DEMO_FAST["grid"] if fast else 512)
-    iters: dict[str, Any] = {k: DEMO_FAST[k] for k in ("iterations_tv", "iterations_cross")} if fast else {}
-
-    def stage(name, t0):
-        stages.append((name, time.perf_counter() - t0))
-        if on_stage:
-            on_stage(*stages[-1])
-
-    def say(text):
-        if progress:
-            progress(text)
-
-    t0 = time.perf_counter()
-    say("sweep plan (Eq. 1)")
-    plan = plan_sweep(50.0, 1.5, 9.0, 0.5)
-    plot_plan(plan, out / "fig1-sweep-plan.png")
-    with atomic_write(out / "sweep-plan.json", "w") as fh:
-        json.dump(plan.to_json(), fh, indent=2)
-    stage("sweep plan (Eq. 1)", t0)
-
-    lenses = []
-    for make, ref in ((tri_focal, "g"), (novem_focal, "all")):
-        t0 = time.perf_counter()
-        d = make(focal_lengths_mm=plan.focal_lengths_mm)
-        say(f"design {d.name}: height map {grid} x {grid}")
-        write_design(d, out / "designs", grid=grid)
-        lenses.append((d, ref))
-        stage(f"design {d.name}", t0)
-
+    plan = run.plan()
+    lenses = run.designs(plan, grid if grid is not None else (DEMO_FAST["grid"] if fast else 512))
     depths = sorted({dep for _, dep in IMAGES})
-    settings = preset(accuracy)
-    spectra = channel_spectra("rgb", "narrowband", settings.wavelength_samples)
-    tables, wide = {}, {}
-    for d, _ in lenses:
-        t0 = time.perf_counter()
-        b = TableBuilder(DOEOptic(d), spectra=spectra, sensor_range_mm=plan.sensor_range_mm, pitch_um=PITCH_UM,
-                         window_px=WINDOW_PX, settings=settings, device=device)
-        say(f"PSF table {d.name} ({b.engine.method} path, {3 * len(depths)} entries)")
-        tables[d.name] = b.table(depths, progress=lambda n, tot, info, name=d.name: say(
-            f"PSF table {name}: {info.get('label', '')} ({n} of {tot})"))
-        stage(f"PSFs {d.name} ({b.engine.method}, {b.computed} of {3 * len(depths)} propagated)", t0)
-        t0 = time.perf_counter()
-        say(f"render PSFs {d.name} (the halo around the window: the captures and the halo-aware model)")
-        wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sensor_range_mm, settings, device, fast=fast)
-        tables[d.name].halo = wide[d.name]  # the table carries its halo, as `focalsweep psf` writes it
-        write_table(out / "tables" / f"{d.name}.h5", tables[d.name])
-        stage(f"render PSFs {d.name} ({wb.window_px} px at {wb.pitch_um:g} um, {wb.engine.method}, "
-              f"{wb.computed} of {3 * len(depths)} propagated)", t0)
-
-    t0 = time.perf_counter()
-    say("simulated captures (Eq. 2)")
-    images = load_images(rows)
-    rng = np.random.default_rng(2018)
-    captures = {}
-    for d, _ in lenses:
-        t = tables[d.name]
-        lens_hash = DOEOptic(d).content_hash
-        for name, depth, img in images:
-            k = depths.index(depth)
-            cap = captures[(d.name, name)] = flat_fielded_capture(img, render_kernels(t, wide[d.name], k), SIGMA, rng)
-            meta = {"kind": "capture", "simulated": True, "scene": f"skimage:{name}", "rows": rows, "lens": d.name,
-                    "lens_hash": lens_hash, "depth_m": depth, "channels": "rgb", "sensor": SENSOR,
-                    "pixel_pitch_um": PITCH_UM, "sensor_range_mm": list(plan.sensor_range_mm),
-                    "noise": {"kind": "gaussian", "sigma": SIGMA}, "render": render_description()}
-            write_image(_capture_path(out, d.name, name, depth), cap, meta)
-    stage("simulated captures (Eq. 2)", t0)
-
-    results = []
-    recon = {}
+    tables, wide = run.tables(lenses, plan, depths, accuracy, fast)
+    images, captures = run.captures(lenses, plan, depths, tables, wide, rows)
+    iters: dict[str, Any] = {k: DEMO_FAST[k] for k in ("iterations_tv", "iterations_cross")} if fast else {}
+    results: list[dict] = []
+    recon: dict = {}
     for j, (d, ref) in enumerate(lenses):
+        lenses[j] = run.reconstruct(d, ref, depths, tables[d.name], wide[d.name], images, captures, iters, fft,
+                                    results, recon)
+    t0 = time.perf_counter()
+    run.say("figures and tables")
+    for d, ref in lenses:
+        _panel(out / f"fig5-{d.name}.png", d.name, ref, images, tables[d.name], depths, captures, recon, results)
+    _psf_figure(out / "fig-psfs.png", tables, depths)
+    _write_table(out / "results.md", results, tables, wide)
+    with atomic_write(out / "results.json", "w") as fh:
+        json.dump(results, fh, indent=2)
+    run.stage("figures and tables", t0)
+    return {"results": results, "tables": tables, "wide": wide, "rows": rows}
+
+
+class _DemoRun:
+    """The demo's steps, each timed into ``stages`` and told to ``on_stage`` as it ends."""
+
+    def __init__(self, out: Path, device, stages: list, progress, on_stage):
+        self.out, self.device, self.stages, self.progress, self.on_stage = out, device, stages, progress, on_stage
+
+    def stage(self, name: str, t0: float) -> None:
+        self.stages.append((name, time.perf_counter() - t0))
+        if self.on_stage:
+            self.on_stage(*self.stages[-1])
+
+    def say(self, text: str) -> None:
+        if self.progress:
+            self.progress(text)
+
+    def plan(self):
         t0 = time.perf_counter()
-        t = tables[d.name]
+        self.say("sweep plan (Eq. 1)")
+        plan = plan_sweep(50.0, 1.5, 9.0, 0.5)
+        plot_plan(plan, self.out / "fig1-sweep-plan.png")
+        with atomic_write(self.out / "sweep-plan.json", "w") as fh:
+            json.dump(plan.to_json(), fh, indent=2)
+        self.stage("sweep plan (Eq. 1)", t0)
+        return plan
+
+    def designs(self, plan, grid: int) -> list:
+        """(design, its general cross-channel reference) of both lenses, their files written."""
+        lenses = []
+        for make, ref in ((tri_focal, "g"), (novem_focal, "all")):
+            t0 = time.perf_counter()
+            d = make(focal_lengths_mm=plan.focal_lengths_mm)
+            self.say(f"design {d.name}: height map {grid} x {grid}")
+            write_design(d, self.out / "designs", grid=grid)
+            lenses.append((d, ref))
+            self.stage(f"design {d.name}", t0)
+        return lenses
+
+    def tables(self, lenses, plan, depths, accuracy: str, fast: bool):
+        """Each lens's core table (its halo attached, written) and its render table."""
+        settings = preset(accuracy)
+        spectra = channel_spectra("rgb", "narrowband", settings.wavelength_samples)
+        tables, wide = {}, {}
+        for d, _ in lenses:
+            t0 = time.perf_counter()
+            b = TableBuilder(DOEOptic(d), spectra=spectra, sensor_range_mm=plan.sensor_range_mm, pitch_um=PITCH_UM,
+                             window_px=WINDOW_PX, settings=settings, device=self.device)
+            self.say(f"PSF table {d.name} ({b.engine.method} path, {3 * len(depths)} entries)")
+            tables[d.name] = b.table(depths, progress=lambda n, tot, info, name=d.name: self.say(
+                f"PSF table {name}: {info.get('label', '')} ({n} of {tot})"))
+            self.stage(f"PSFs {d.name} ({b.engine.method}, {b.computed} of {3 * len(depths)} propagated)", t0)
+            t0 = time.perf_counter()
+            self.say(f"render PSFs {d.name} (the halo around the window: the captures and the halo-aware model)")
+            wide[d.name], wb = render_tables(DOEOptic(d), depths, plan.sensor_range_mm, settings, self.device, fast=fast)
+            tables[d.name].halo = wide[d.name]  # the table carries its halo, as `focalsweep psf` writes it
+            write_table(self.out / "tables" / f"{d.name}.h5", tables[d.name])
+            self.stage(f"render PSFs {d.name} ({wb.window_px} px at {wb.pitch_um:g} um, {wb.engine.method}, "
+                       f"{wb.computed} of {3 * len(depths)} propagated)", t0)
+        return tables, wide
+
+    def captures(self, lenses, plan, depths, tables, wide, rows: int):
+        """The images, and {(lens, image): its simulated capture (Eq. 2, the physical render, noise,
+        flat field)}, written."""
+        t0 = time.perf_counter()
+        self.say("simulated captures (Eq. 2)")
+        images = load_images(rows)
+        rng = np.random.default_rng(2018)
+        captures = {}
+        for d, _ in lenses:
+            lens_hash = DOEOptic(d).content_hash
+            for name, depth, img in images:
+                kern = render_kernels(tables[d.name], wide[d.name], depths.index(depth))
+                cap = captures[(d.name, name)] = flat_fielded_capture(img, kern, SIGMA, rng)
+                meta = {"kind": "capture", "simulated": True, "scene": f"skimage:{name}", "rows": rows, "lens": d.name,
+                        "lens_hash": lens_hash, "depth_m": depth, "channels": "rgb", "sensor": SENSOR,
+                        "pixel_pitch_um": PITCH_UM, "sensor_range_mm": list(plan.sensor_range_mm),
+                        "noise": {"kind": "gaussian", "sigma": SIGMA}, "render": render_description()}
+                write_image(_capture_path(self.out, d.name, name, depth), cap, meta)
+        self.stage("simulated captures (Eq. 2)", t0)
+        return images, captures
+
+    def reconstruct(self, d, ref, depths, t, wide_t, images, captures, iters, fft, results, recon):
+        """TV and TV + cross of one lens's captures (halo-aware, the lens's tuned settings): rows
+        appended to *results*, images to *recon*, files written; (design, the reference used)."""
+        from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+        t0 = time.perf_counter()
         cross_kw = {"reference": ref, **solver_settings(t.attr("solver_defaults"))}  # the lens's tuned settings, if any
         ref = cross_kw["reference"]
-        lenses[j] = (d, ref)
         for i, (name, depth, img) in enumerate(images):
-            say(f"reconstruct {d.name}: {name} at {depth:g} m ({i + 1} of {len(images)}; TV, then TV + cross)")
-            k = depths.index(depth)
+            self.say(f"reconstruct {d.name}: {name} at {depth:g} m ({i + 1} of {len(images)}; TV, then TV + cross)")
             cap = captures[(d.name, name)]
             # halo-aware (scene.halo_solve): the near kernels in the model, the far light subtracted
-            y, near = halo_data(cap, render_kernels(t, wide[d.name], k))
-            tv = deconvolve(y, near, channel_axis=-1, device=device, fft=fft, reference="none", **iters)
-            cross = deconvolve(y, near, channel_axis=-1, device=device, fft=fft, **cross_kw, **iters)
+            y, near = halo_data(cap, render_kernels(t, wide_t, depths.index(depth)))
+            tv = deconvolve(y, near, channel_axis=-1, device=self.device, fft=fft, reference="none", **iters)
+            cross = deconvolve(y, near, channel_axis=-1, device=self.device, fft=fft, **cross_kw, **iters)
             recon[(d.name, name)] = (tv, cross)
             row = {"lens": d.name, "image": name, "depth_m": depth}
             for label, x in (("degraded", cap), ("tv", tv), ("cross", cross)):
@@ -165,26 +198,16 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int | None =
                 row[f"cast_{label}"] = float(np.abs(x.mean(axis=(0, 1)) - img.mean(axis=(0, 1))).max())
                 row[f"ssim_{label}"] = float(structural_similarity(img, x, channel_axis=-1, data_range=1.0))
             results.append(row)
-            source = _capture_path(out, d.name, name, depth)
+            source = _capture_path(self.out, d.name, name, depth)
             for label, x, r in (("tv", tv, "none"), ("cross", cross, ref)):
-                target = out / "reconstructions" / d.name / f"{source.stem}-{label}{RECON_SUFFIX}.tif"
+                target = self.out / "reconstructions" / d.name / f"{source.stem}-{label}{RECON_SUFFIX}.tif"
                 write_image(target, x.astype(np.float32), {
-                    "kind": "reconstruction", "source": str(source.relative_to(out)), "psf": f"tables/{d.name}.h5",
+                    "kind": "reconstruction", "source": str(source.relative_to(self.out)), "psf": f"tables/{d.name}.h5",
                     "depth_m": depth, "reference": r, "gamma": None if r == "none" else cross_kw.get("gamma", SolverParams.gamma),
                     "lens": d.name, "channels": "rgb", "pixel_pitch_um": PITCH_UM, "psnr_db": row[f"psnr_{label}"],
                     "ssim": row[f"ssim_{label}"], **iters})
-        stage(f"reconstruct {d.name} (TV, TV + cross)", t0)
-
-    t0 = time.perf_counter()
-    say("figures and tables")
-    for d, ref in lenses:
-        _panel(out / f"fig5-{d.name}.png", d.name, ref, images, tables[d.name], depths, captures, recon, results)
-    _psf_figure(out / "fig-psfs.png", tables, depths)
-    _write_table(out / "results.md", results, tables, wide)
-    with atomic_write(out / "results.json", "w") as fh:
-        json.dump(results, fh, indent=2)
-    stage("figures and tables", t0)
-    return {"results": results, "tables": tables, "wide": wide, "rows": rows}
+        self.stage(f"reconstruct {d.name} (TV, TV + cross)", t0)
+        return d, ref
 
 
 def _capture_path(out: Path, lens: str, image: str, depth_m: float) -> Path:

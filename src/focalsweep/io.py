@@ -232,32 +232,8 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
     ((4, 6, 3), True, 'gs3')
     """
     path = Path(path)
-    meta = read_sidecar(path)
-    if IMAGE_HASH in meta:
-        meta = dict(meta)
-        mine = pairs_with(path, meta)
-        want, _ = meta.pop(IMAGE_HASH), meta.pop(IMAGE_FILE, None)
-        if mine and not image_matches(path, want):
-            raise ConfigError(f"{path} is not the image its sidecar {sidecar(path).name} was written with (a run "
-                              "stopped between the two files, or the image changed since): write the pair again, or "
-                              f"remove {IMAGE_HASH} from the sidecar to take the image as it is.")
-    raw = _channels_last(read_image_array(path), path)
-    notes: list[str] = []
-    if raw.dtype.kind in "ui":
-        white, black = _levels(meta, raw.dtype, path)
-        img = (raw.astype(np.float64) - black) / (white - black)
-        if raw.max() > white:
-            notes.append(f"{int((raw > white).sum())} pixel(s) above the white level {white:g}")
-    else:
-        img = raw.astype(np.float64)
-        if np.isfinite(img).all():  # (non-finite values: the solver's check names the count and location)
-            lo, hi = float(img.min()), float(img.max())
-            outside = float(((img < -0.05) | (img > 1.05)).mean())
-            if hi > 1.5 or lo < -0.5 or outside > 0.01:
-                notes.append(f"float values span [{lo:.3g}, {hi:.3g}] ({outside:.1%} of the pixels outside [0, 1]); "
-                             "float captures are taken as already scaled to [0, 1] (no rescaling was applied, and the "
-                             "result is clipped to [0, 1]): divide by the white level first, or store integer counts "
-                             "with white_level in the sidecar")
+    meta = _paired_sidecar(path)
+    img, notes = _scaled(_channels_last(read_image_array(path), path), meta, path)
     cfa = meta.get("cfa")
     if cfa and img.ndim == 2:
         from .optics.sensor import demosaic_bilinear
@@ -271,6 +247,42 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
             log.warning("%s: %s", path, n)
         meta = {**meta, "input_warnings": notes}
     return img, meta
+
+
+def _paired_sidecar(path: Path) -> dict:
+    """The image's sidecar, its pairing hash checked (and taken off) where it records one."""
+    meta = read_sidecar(path)
+    if IMAGE_HASH in meta:
+        meta = dict(meta)
+        mine = pairs_with(path, meta)
+        want, _ = meta.pop(IMAGE_HASH), meta.pop(IMAGE_FILE, None)
+        if mine and not image_matches(path, want):
+            raise ConfigError(f"{path} is not the image its sidecar {sidecar(path).name} was written with (a run "
+                              "stopped between the two files, or the image changed since): write the pair again, or "
+                              f"remove {IMAGE_HASH} from the sidecar to take the image as it is.")
+    return meta
+
+
+def _scaled(raw: np.ndarray, meta: dict, path: Path) -> tuple[np.ndarray, list[str]]:
+    """float64 values in [0, 1]: counts by the black and white levels, floats as they are; notes on
+    values outside (above the white level, or floats far from [0, 1])."""
+    notes: list[str] = []
+    if raw.dtype.kind in "ui":
+        white, black = _levels(meta, raw.dtype, path)
+        img = (raw.astype(np.float64) - black) / (white - black)
+        if raw.max() > white:
+            notes.append(f"{int((raw > white).sum())} pixel(s) above the white level {white:g}")
+        return img, notes
+    img = raw.astype(np.float64)
+    if np.isfinite(img).all():  # (non-finite values: the solver's check names the count and location)
+        lo, hi = float(img.min()), float(img.max())
+        outside = float(((img < -0.05) | (img > 1.05)).mean())
+        if hi > 1.5 or lo < -0.5 or outside > 0.01:
+            notes.append(f"float values span [{lo:.3g}, {hi:.3g}] ({outside:.1%} of the pixels outside [0, 1]); "
+                         "float captures are taken as already scaled to [0, 1] (no rescaling was applied, and the "
+                         "result is clipped to [0, 1]): divide by the white level first, or store integer counts "
+                         "with white_level in the sidecar")
+    return img, notes
 
 
 def _levels(meta: dict, dtype, path: Path) -> tuple[float, float]:

@@ -126,6 +126,26 @@ def table_builder(design, sensor_range_mm, *, sensor: str = "gs3", channels: str
     return b
 
 
+def window_request(window_px, max_window_px: int = 512, *, where: str = "psf_table",
+                   names: tuple[str, str] = ("window_px", "max_window_px"), typed: bool = False) -> tuple[bool, int]:
+    """``(auto, pixels to compute)`` of a window request: a whole number of pixels (with *typed*, the
+    command line's text of one too), or ``"auto"`` (then *max_window_px* is computed and the table
+    cropped to the smallest window holding the energy target). 1-8192 px; ConfigError otherwise,
+    naming *names*."""
+    from .validate import number
+
+    auto = isinstance(window_px, str) and window_px.strip().lower() == "auto"
+    if isinstance(window_px, str) and not auto:
+        try:
+            if not typed:
+                raise ValueError
+            window_px = int(window_px.strip())
+        except ValueError:
+            raise ConfigError(f"{where}: {names[0]} must be a whole number of pixels or 'auto', got {window_px!r}.") from None
+    w = number(where, names[1] if auto else names[0], max_window_px if auto else window_px, lo=1, hi=8192, integer=True)
+    return auto, w
+
+
 def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, max_window_px: int = 512,
               energy_target: float = 0.995, progress: Callable | None = None, batch: Callable | None = None,
               info: dict | None = None, halo: bool = False, **kw):
@@ -178,13 +198,7 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     >>> bool((table.energy("energy_outside") < 0.2).all())
     True
     """
-    auto = isinstance(window_px, str) and window_px.strip().lower() == "auto"
-    if isinstance(window_px, str) and not auto:
-        raise ConfigError(f"window_px must be a whole number of pixels or 'auto', got {window_px!r}.")
-    from .validate import number
-
-    w = number("psf_table", "max_window_px" if auto else "window_px", max_window_px if auto else window_px, lo=1, hi=8192,
-               integer=True)
+    auto, w = window_request(window_px, max_window_px)
     b = table_builder(design, sensor_range_mm, window_px=w, **kw)
     if info is not None:
         info["builder"] = b

@@ -45,37 +45,11 @@ from .io import (
 )
 from .jsonl import append_record, check_run_log
 from .paths import check_output_dir
-from .psf.table import load_psf
+from .psf.tablefile import load_psf
 from .solve.api import Solver, SolverParams, deconvolve_tiled
-from .solve.tiles import TileLayout
+from .solve.tiles import TileLayout, auto_tile
 
 log = logging.getLogger("focalsweep.reconstruct")
-
-
-def bytes_per_pixel(channels: int, refs: int, itemsize: int) -> float:
-    """Device memory of the solver per padded pixel, as the engine allocates it (unknown boundary,
-    the default and the larger model), measured on a 64 x 64 grid."""
-    from .solve.engine import ADMMEngine
-
-    return ADMMEngine.device_bytes(channels, 64, 64, refs, True, itemsize) / (64 * 64)
-
-
-def device_budget(dev) -> tuple[int, int]:
-    """(bytes of device memory a solve may use, bytes per real value) of *dev*."""
-    return int(min(dev.info.global_mem_bytes // 2, dev.info.max_alloc_bytes * 4)), int(dev.real_dtype.itemsize)
-
-
-def auto_tile(shape, channels: int, dev, psf_support: int, budget: tuple[int, int] | None = None) -> int | None:
-    """A tile size when the whole image would not fit in half the device memory, else None
-    (*budget*: a :func:`device_budget` to use instead of *dev*'s, e.g. the smallest of a cluster's)."""
-    H, W = shape
-    budget_bytes, itemsize = budget or device_budget(dev)
-    per_px = bytes_per_pixel(channels, channels - 1, itemsize)
-    need = (H + 2 * psf_support) * (W + 2 * psf_support) * per_px
-    if need <= budget_bytes:
-        return None
-    side = int(np.sqrt(budget_bytes / per_px)) - 2 * psf_support
-    return max(side, 4 * psf_support)
 
 
 def output_names(files: list[Path]) -> list[str]:
@@ -413,14 +387,7 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
     dev = solvers.device if solvers is not None else select_device(device_pattern, precision=precision)
     plan.out.mkdir(parents=True, exist_ok=True)
     if console is not None:
-        console.print(f"[bold]device[/bold]  {dev.describe()}")
-        for w in plan.psf_info.get("warnings", []):
-            console.print(f"[yellow]warning:[/yellow] {escape(w)}")
-        if plan.psf_info.get("solver_settings"):
-            console.print(f"[bold]solver[/bold]  {escape(plan.psf_info['solver_settings'])}", highlight=False)
-        if plan.halo is not None:
-            console.print(f"[bold]model[/bold]   {escape(plan.psf_info['halo'])}", highlight=False)
-        console.print(f"[bold]log[/bold]     {escape(str(plan.log_path))}", highlight=False)
+        _announce(console, dev, plan)
     failures: list[tuple[Path, str]] = []
     total_iters = p.iterations_tv + (p.iterations_cross if p.cross else 0)
     reader = cf.ThreadPoolExecutor(1, thread_name_prefix="read")
@@ -479,3 +446,17 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
                       + (f", {skipped} already done (resume)" if skipped else "")
                       + (f"; [red]{len(failures)} failed[/red]" if failures else ""), highlight=False)
     return failures
+
+
+def _announce(console, dev, plan) -> None:
+    """Say the device, the table's warnings, the solver settings it carries, the model and the log."""
+    from rich.markup import escape
+
+    console.print(f"[bold]device[/bold]  {dev.describe()}")
+    for w in plan.psf_info.get("warnings", []):
+        console.print(f"[yellow]warning:[/yellow] {escape(w)}")
+    if plan.psf_info.get("solver_settings"):
+        console.print(f"[bold]solver[/bold]  {escape(plan.psf_info['solver_settings'])}", highlight=False)
+    if plan.halo is not None:
+        console.print(f"[bold]model[/bold]   {escape(plan.psf_info['halo'])}", highlight=False)
+    console.print(f"[bold]log[/bold]     {escape(str(plan.log_path))}", highlight=False)

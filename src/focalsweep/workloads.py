@@ -78,7 +78,7 @@ def tune_kernels(dev, *, small: bool = False) -> dict:
     from dataclasses import replace
 
     from . import tuning
-    from .optics.doe import novem_focal
+    from .optics.designs import novem_focal
     from .psf.optic import DOEOptic
     from .psf.pupil import Pupils
     from .psf.settings import preset

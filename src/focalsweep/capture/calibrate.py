@@ -73,39 +73,17 @@ def _border_background(img: np.ndarray, cfa: str | None) -> np.ndarray:
 
 
 def measure_psf(frames, darks=None, *, window_px: int = 64, min_snr: float = 20.0) -> tuple[np.ndarray, dict]:
-    """frames / darks: lists of (raw image, meta). Returns ((C, window, window) PSFs, info)."""
+    """frames / darks: lists of (raw image, meta). Returns ((C, window, window) PSFs, info):
+    background (dark frames, else the border's median) and hot pixels removed, the source's
+    centroid found twice above 5 sigma, the window cropped around it with a sub-pixel shift."""
     from ..optics.sensor import demosaic_bilinear
 
-    if not frames:
-        raise ConfigError("no point-source frames to calibrate from.")
+    _check_frames(frames, darks, window_px)
     meta0 = frames[0][1]
     cfa = meta0.get("cfa")
-    shape = np.shape(frames[0][0])
-    from ..validate import number
-
-    for img, m in frames + list(darks or []):
-        where = str(m.get("source_file", "a frame"))
-        number(where, "black_level", m.get("black_level", 0), lo=0)
-        number(where, "white_level", m.get("white_level"), lo=0, lo_open=True, allow_none=True)
-        if m.get("cfa") not in (None, "RGGB", "BGGR", "GRBG", "GBRG"):
-            raise ConfigError(f"{where}: cfa {m.get('cfa')!r} is not a Bayer pattern (RGGB, BGGR, GRBG or GBRG).")
-        a = np.asarray(img)
-        if a.dtype.kind not in "uif" or a.ndim != 2:
-            raise ConfigError(f"{m.get('source_file', 'a frame')}: a raw frame is a 2D array of counts, got "
-                              f"{a.dtype} of shape {a.shape}.")
-        if a.dtype.kind == "f" and not np.isfinite(a).all():
-            raise ConfigError(f"{m.get('source_file', 'a frame')} has {int((~np.isfinite(a)).sum())} non-finite "
-                              "pixel(s) (NaN or Inf); a camera frame holds finite counts: recapture it or leave it out.")
-    if not (isinstance(window_px, (int, np.integer)) and 4 <= window_px <= min(shape)):
-        raise ConfigError(f"--window {window_px} does not fit the {shape[0]} x {shape[1]} frames; use 4-{min(shape)} px.")
-    for img, m in frames:
-        if np.shape(img) != shape or m.get("cfa") != cfa:
-            raise ConfigError("the point-source frames differ in size or CFA pattern; calibrate them separately.")
     img = np.mean([_as_counts(i, m) for i, m in frames], axis=0)
     info = {"frames": len(frames), "darks": len(darks or []), "cfa": cfa}
     if darks:
-        if any(np.shape(d) != shape for d, _ in darks):
-            raise ConfigError("the dark frames differ in size from the point-source frames.")
         dark = np.median([_as_counts(d, m) for d, m in darks], axis=0)
         hot = hot_pixels_from_darks(dark)
         img = img - dark
@@ -131,10 +109,50 @@ def measure_psf(frames, darks=None, *, window_px: int = 64, min_snr: float = 20.
     if top is not None and (np.max([np.asarray(i) for i, _ in frames], axis=0) >= float(top))[near & ~hot].any():
         raise ConfigError("the point source saturates the sensor; shorten the exposure or dim the source, then capture again.")
     rgb = demosaic_bilinear(img, cfa) if cfa else img[..., None]
-    lum = rgb.sum(axis=-1)
+    (y0, x0), noise, peak_snr = _centroid(rgb.sum(axis=-1), (cy, cx), window_px, min_snr)
+    out, edge_energy = _crop_at(rgb, y0, x0, window_px)
+    info.update(centroid_px=[y0, x0], peak_snr=peak_snr, noise_counts=float(noise), edge_energy=edge_energy,
+                window_px=window_px)
+    if edge_energy > 0.05:
+        info["warning"] = f"{edge_energy:.1%} of a channel's energy lies within 2 px of the window edge: use a larger --window."
+    return out, info
+
+
+def _check_frames(frames, darks, window_px) -> None:
+    """ConfigError for frames a calibration cannot use: none, levels or CFA out of range, not 2D
+    counts, non-finite, of different sizes or patterns, or smaller than the window."""
+    from ..validate import number
+
+    if not frames:
+        raise ConfigError("no point-source frames to calibrate from.")
+    cfa, shape = frames[0][1].get("cfa"), np.shape(frames[0][0])
+    for img, m in frames + list(darks or []):
+        where = str(m.get("source_file", "a frame"))
+        number(where, "black_level", m.get("black_level", 0), lo=0)
+        number(where, "white_level", m.get("white_level"), lo=0, lo_open=True, allow_none=True)
+        if m.get("cfa") not in (None, "RGGB", "BGGR", "GRBG", "GBRG"):
+            raise ConfigError(f"{where}: cfa {m.get('cfa')!r} is not a Bayer pattern (RGGB, BGGR, GRBG or GBRG).")
+        a = np.asarray(img)
+        if a.dtype.kind not in "uif" or a.ndim != 2:
+            raise ConfigError(f"{m.get('source_file', 'a frame')}: a raw frame is a 2D array of counts, got "
+                              f"{a.dtype} of shape {a.shape}.")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise ConfigError(f"{m.get('source_file', 'a frame')} has {int((~np.isfinite(a)).sum())} non-finite "
+                              "pixel(s) (NaN or Inf); a camera frame holds finite counts: recapture it or leave it out.")
+    if not (isinstance(window_px, (int, np.integer)) and 4 <= window_px <= min(shape)):
+        raise ConfigError(f"--window {window_px} does not fit the {shape[0]} x {shape[1]} frames; use 4-{min(shape)} px.")
+    for img, m in frames:
+        if np.shape(img) != shape or m.get("cfa") != cfa:
+            raise ConfigError("the point-source frames differ in size or CFA pattern; calibrate them separately.")
+    if darks and any(np.shape(d) != shape for d, _ in darks):
+        raise ConfigError("the dark frames differ in size from the point-source frames.")
+
+
+def _centroid(lum: np.ndarray, spot, window_px: int, min_snr: float):
+    """The centroid of the luminance above 5 sigma in a window around *spot*, found twice; with the
+    noise (a MAD estimate) and the peak's SNR, refused below *min_snr*."""
     noise = 1.4826 * np.median(np.abs(lum - np.median(lum))) + 1e-12
-    # centroid of the luminance above 5 sigma, in a window around the brightest spot, twice
-    y0, x0 = float(cy), float(cx)
+    y0, x0 = float(spot[0]), float(spot[1])
     for _ in range(2):
         ys = slice(max(0, int(round(y0)) - window_px // 2), int(round(y0)) + window_px // 2)
         xs = slice(max(0, int(round(x0)) - window_px // 2), int(round(x0)) + window_px // 2)
@@ -147,6 +165,12 @@ def measure_psf(frames, darks=None, *, window_px: int = 64, min_snr: float = 20.
     if peak_snr < min_snr:
         raise ConfigError(f"the point source is only {peak_snr:.1f}x the noise (need >= {min_snr}); average more frames "
                           "or lengthen the exposure.")
+    return (y0, x0), noise, peak_snr
+
+
+def _crop_at(rgb: np.ndarray, y0: float, x0: float, window_px: int):
+    """The (C, w, w) window centred on (y0, x0) (a cubic sub-pixel shift), each channel normalized
+    to sum 1; and the largest share of a channel's light within 2 px of the window's edge."""
     c = window_px // 2
     iy, ix = int(np.floor(y0)), int(np.floor(x0))
     pad = window_px // 2 + 4
@@ -161,12 +185,7 @@ def measure_psf(frames, darks=None, *, window_px: int = 64, min_snr: float = 20.
         raise ConfigError("a colour channel of the PSF is empty after background subtraction.")
     edge = np.ones((window_px, window_px), bool)
     edge[2:-2, 2:-2] = False
-    edge_energy = float((out[:, edge].sum(axis=-1) / sums).max())
-    info.update(centroid_px=[y0, x0], peak_snr=peak_snr, noise_counts=float(noise), edge_energy=edge_energy,
-                window_px=window_px)
-    if edge_energy > 0.05:
-        info["warning"] = f"{edge_energy:.1%} of a channel's energy lies within 2 px of the window edge: use a larger --window."
-    return out / sums[:, None, None], info
+    return out / sums[:, None, None], float((out[:, edge].sum(axis=-1) / sums).max())
 
 
 def table_from_measurements(psfs: list[np.ndarray], depths_m: list[float], infos: list[dict], channels: str, sources,

@@ -13,7 +13,7 @@ format, CFA, trigger mode, exposure, read back, never assumed) and ``close()``.
 - ``FileCamera``: captures made elsewhere: TIFF / NPY, or raw + JSON sidecar (width, height,
   dtype), one per trigger, in name order.
 
-``capture.commands.open_camera(spec)`` parses ``sim[:SCENE]``, ``aravis:NAME`` and ``files:DIR``.
+``capture.rig.open_camera(spec)`` parses ``sim[:SCENE]``, ``aravis:NAME`` and ``files:DIR``.
 """
 
 from __future__ import annotations

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from ..paths import atomic_write
-from .doe import LensDesign, design_to_toml
+from .designs import design_to_toml
+from .doe import LensDesign
 
 
 def write_design(

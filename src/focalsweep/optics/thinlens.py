@@ -209,23 +209,7 @@ def plan_sweep(
     >>> fs.plan_sweep(50.0, 1.5, 9.0, 0.5, foci=2, delta_f_mm=1.0).warnings[0]
     '2 foci are fewer than Eq. 1 needs (N >= span/s = 2.890 -> 3).'
     """
-    f = float(focal_length_mm)
-    if not (f > 0 and math.isfinite(f)):
-        raise ConfigError(f"focal length must be a positive number of mm, got {focal_length_mm}.")
-    if not (sweep_length_mm > 0 and math.isfinite(sweep_length_mm)):
-        raise ConfigError(f"sweep length must be positive, got {sweep_length_mm} mm; try --sweep-length-mm 0.5.")
-    if not near_m > 0 or not far_m > 0:
-        raise ConfigError(f"object distances must be positive, got near={near_m} m, far={far_m} m.")
-    if near_m >= far_m:
-        raise ConfigError(
-            f"the near distance ({near_m} m) must be smaller than the far distance ({far_m} m); "
-            "swap them."
-        )
-    if near_m * 1e3 <= f:
-        raise ConfigError(
-            f"near distance {near_m} m is at or inside the focal length {f} mm: no real image; "
-            "choose a near distance beyond the focal length."
-        )
+    f = _check_plan_inputs(focal_length_mm, near_m, far_m, sweep_length_mm)
     v_near = image_distance_mm(f, near_m)
     v_far = image_distance_mm(f, far_m)
     span = v_near - v_far
@@ -234,25 +218,53 @@ def plan_sweep(
     if n < 1:
         raise ConfigError(f"the number of foci must be >= 1, got {n}.")
     df_min = (n - 1) * span / n
+    df, fls = _foci(f, n, df_min, delta_f_mm, delta_f_step_mm)
+    centre = 0.5 * (v_near + v_far)
+    d1, d2 = centre - sweep_length_mm / 2, centre + sweep_length_mm / 2
+    cov = [FocusCoverage(fi, *rng) for fi in fls if (rng := _covered_range(fi, d1, d2)) is not None]
+    gaps = _gaps(cov, near_m, far_m)
+    warnings = _plan_warnings(n, n_min, df, df_min, span, sweep_length_mm, gaps)
+    return SweepPlan(
+        focal_length_mm=f, near_m=float(near_m), far_m=float(far_m), sweep_length_mm=float(sweep_length_mm),
+        image_near_mm=v_near, image_far_mm=v_far, image_range_mm=span, min_foci=n_min,
+        min_delta_f_mm=df_min if n > 1 else 0.0, foci=n, delta_f_mm=df, focal_lengths_mm=fls, sensor_range_mm=(d1, d2),
+        single_focus_sensor_range_mm=(v_far, v_near), coverage=tuple(cov), gaps_m=tuple(gaps), warnings=tuple(warnings),
+    )
+
+
+def _foci(f: float, n: int, df_min: float, delta_f_mm, step_mm: float) -> tuple[float, tuple[float, ...]]:
+    """The focal span (the minimum rounded up to *step_mm*, or the one given) and *n* focal lengths
+    evenly over it around *f*."""
     if delta_f_mm is None:
-        df = math.ceil(df_min / delta_f_step_mm - 1e-9) * delta_f_step_mm if n > 1 else 0.0
+        df = math.ceil(df_min / step_mm - 1e-9) * step_mm if n > 1 else 0.0
     else:
         df = float(delta_f_mm)
         if df < 0:
             raise ConfigError(f"the focal span Δf must be >= 0, got {df} mm.")
-    fls: tuple[float, ...]
     if n == 1:
-        fls = (f,)
-    else:
-        fls = tuple(round(f + (i - (n - 1) / 2) * df / (n - 1), 9) for i in range(n))
-    centre = 0.5 * (v_near + v_far)
-    d1, d2 = centre - sweep_length_mm / 2, centre + sweep_length_mm / 2
-    cov = []
-    for fi in fls:
-        rng = _covered_range(fi, d1, d2)
-        if rng is not None:
-            cov.append(FocusCoverage(fi, rng[0], rng[1]))
-    # gaps: parts of [near, far] no focus covers
+        return df, (f,)
+    return df, tuple(round(f + (i - (n - 1) / 2) * df / (n - 1), 9) for i in range(n))
+
+
+def _check_plan_inputs(focal_length_mm, near_m, far_m, sweep_length_mm) -> float:
+    """The focal length as a float, after refusing a plan with no real image or no sweep."""
+    f = float(focal_length_mm)
+    if not (f > 0 and math.isfinite(f)):
+        raise ConfigError(f"focal length must be a positive number of mm, got {focal_length_mm}.")
+    if not (sweep_length_mm > 0 and math.isfinite(sweep_length_mm)):
+        raise ConfigError(f"sweep length must be positive, got {sweep_length_mm} mm; try --sweep-length-mm 0.5.")
+    if not near_m > 0 or not far_m > 0:
+        raise ConfigError(f"object distances must be positive, got near={near_m} m, far={far_m} m.")
+    if near_m >= far_m:
+        raise ConfigError(f"the near distance ({near_m} m) must be smaller than the far distance ({far_m} m); swap them.")
+    if near_m * 1e3 <= f:
+        raise ConfigError(f"near distance {near_m} m is at or inside the focal length {f} mm: no real image; "
+                          "choose a near distance beyond the focal length.")
+    return f
+
+
+def _gaps(cov, near_m: float, far_m: float) -> list[tuple[float, float]]:
+    """The parts of [near, far] no focus covers during the sweep."""
     gaps = []
     pos = near_m
     for c in sorted(cov, key=lambda c: c.near_m):
@@ -261,6 +273,10 @@ def plan_sweep(
         pos = max(pos, c.far_m)
     if pos < far_m:
         gaps.append((pos, far_m))
+    return gaps
+
+
+def _plan_warnings(n, n_min, df, df_min, span, sweep_length_mm, gaps) -> list[str]:
     warnings = []
     if n < n_min:
         warnings.append(f"{n} foci are fewer than Eq. 1 needs (N >= span/s = {span / sweep_length_mm:.3f} -> {n_min}).")
@@ -272,25 +288,7 @@ def plan_sweep(
             f"exact thin-lens coverage leaves {len(gaps)} gap(s) totalling {total:.3g} m of object "
             "distance out of focus during the sweep (Eq. 1 is a first-order rule)."
         )
-    return SweepPlan(
-        focal_length_mm=f,
-        near_m=float(near_m),
-        far_m=float(far_m),
-        sweep_length_mm=float(sweep_length_mm),
-        image_near_mm=v_near,
-        image_far_mm=v_far,
-        image_range_mm=span,
-        min_foci=n_min,
-        min_delta_f_mm=df_min if n > 1 else 0.0,
-        foci=n,
-        delta_f_mm=df,
-        focal_lengths_mm=fls,
-        sensor_range_mm=(d1, d2),
-        single_focus_sensor_range_mm=(v_far, v_near),
-        coverage=tuple(cov),
-        gaps_m=tuple(gaps),
-        warnings=tuple(warnings),
-    )
+    return warnings
 
 
 def plot_plan(plan: SweepPlan, path) -> None:

@@ -68,8 +68,8 @@ def write_report(result, *, device, tri, novem, evaluate: bool = True, rows: int
     """
     from ..figures import save_png
     from ..optimize.merit import lens_merit
-    from ..plots import compare_lenses, search_progress
-    from .protocol import HELD_OUT_IMAGES, TABLE1_IMAGES, load_images, protocol_psnr
+    from ..plots import compare_lenses
+    from ..run_plots import search_progress
 
     say = progress or (lambda _t: None)
     out = Path(result.out)
@@ -89,30 +89,10 @@ def write_report(result, *, device, tri, novem, evaluate: bool = True, rows: int
         if acc == "fast":
             tables_fast = tabs
     save_png(compare_lenses(tables_fast), out / "lenses.png")
-    protocol: dict = {}
-    if evaluate:
-        for label, names in (("Table 1 images", TABLE1_IMAGES), ("held-out images", HELD_OUT_IMAGES)):
-            imgs = load_images(names, rows)
-            protocol[label] = {"images": list(names)}
-            for n, d in lenses.items():
-                r = protocol_psnr(d, imgs, sensor_range_mm=ctx["sensor_range_mm"], depths_m=ctx["depths_m"],
-                                  accuracy=eval_accuracy, device=device, progress=say)
-                protocol[label][n] = {"tv_db": r["tv_db"], "cross_db": r["cross_db"], "per_capture": r["per_capture"]}
-    feasible = sum(1 for h in result.history if h.get("feasible"))
-    noted = [h for h in result.history if h.get("notes")]
-    own = [h for h in result.history if h.get("duplicate_of") is None]  # each evaluated once, here or in a run resumed
-    by_path = {p: [h["seconds"] for h in own if h.get("path") == p] for p in ("2d", "radial")}
+    protocol = _protocol(lenses, ctx, rows, eval_accuracy, device, say) if evaluate else {}
     rep = {
         "date": str(_dt.date.today()), "device": device.describe() if device is not None else None, "command": command,
-        "search": {"evaluations": len(result.history), "evaluated": result.evaluated, "from_log": result.reused,
-                   "duplicates": sum(1 for h in result.history if h.get("duplicate_of") is not None),
-                   "infeasible": len(result.history) - feasible, "wall_s": result.wall_s,
-                   "start_score_db": result.start_score, "best_score_db": result.best_score, "seed": run["seed"],
-                   "merit_best_db": max(h["score"] for h in result.history if h.get("feasible")),
-                   "budget": run["budget"], "accuracy": ctx["accuracy"], "with_psf_notes": len(noted),
-                   "logged_evaluation_s": float(sum(h["seconds"] for h in own)),
-                   "seconds_per_candidate": {p: float(np.median(v)) for p, v in by_path.items() if v},
-                   "psf_notes_example": noted[0]["notes"][:2] if noted else []},
+        "search": _search_summary(result, run, ctx),
         "best": result.best.to_dict(), "best_hash": result.best.content_hash, "merit_db": merits, "psf_notes": psf_notes,
         "protocol": protocol, "protocol_rows": rows, "protocol_accuracy": eval_accuracy,
         "verified": result.verified, "verify": run.get("verify"),
@@ -121,6 +101,38 @@ def write_report(result, *, device, tri, novem, evaluate: bool = True, rows: int
     write_text_atomic(out / "report.json", json.dumps(rep, indent=2, default=str) + "\n")
     write_text_atomic(out / "report.md", _markdown(rep, ctx))
     return rep
+
+
+def _protocol(lenses: dict, ctx: dict, rows: int, accuracy: str, device, say) -> dict:
+    """TV and TV + cross PSNR of every lens on the Table 1 protocol, for Table 1's and held-out images."""
+    from .protocol import HELD_OUT_IMAGES, TABLE1_IMAGES, load_images, protocol_psnr
+
+    protocol: dict = {}
+    for label, names in (("Table 1 images", TABLE1_IMAGES), ("held-out images", HELD_OUT_IMAGES)):
+        imgs = load_images(names, rows)
+        protocol[label] = {"images": list(names)}
+        for n, d in lenses.items():
+            r = protocol_psnr(d, imgs, sensor_range_mm=ctx["sensor_range_mm"], depths_m=ctx["depths_m"],
+                              accuracy=accuracy, device=device, progress=say)
+            protocol[label][n] = {"tv_db": r["tv_db"], "cross_db": r["cross_db"], "per_capture": r["per_capture"]}
+    return protocol
+
+
+def _search_summary(result, run: dict, ctx: dict) -> dict:
+    """The search's counts, scores and times (report.json's ``search``)."""
+    feasible = sum(1 for h in result.history if h.get("feasible"))
+    noted = [h for h in result.history if h.get("notes")]
+    own = [h for h in result.history if h.get("duplicate_of") is None]  # each evaluated once, here or in a run resumed
+    by_path = {p: [h["seconds"] for h in own if h.get("path") == p] for p in ("2d", "radial")}
+    return {"evaluations": len(result.history), "evaluated": result.evaluated, "from_log": result.reused,
+            "duplicates": sum(1 for h in result.history if h.get("duplicate_of") is not None),
+            "infeasible": len(result.history) - feasible, "wall_s": result.wall_s,
+            "start_score_db": result.start_score, "best_score_db": result.best_score, "seed": run["seed"],
+            "merit_best_db": max(h["score"] for h in result.history if h.get("feasible")),
+            "budget": run["budget"], "accuracy": ctx["accuracy"], "with_psf_notes": len(noted),
+            "logged_evaluation_s": float(sum(h["seconds"] for h in own)),
+            "seconds_per_candidate": {p: float(np.median(v)) for p, v in by_path.items() if v},
+            "psf_notes_example": noted[0]["notes"][:2] if noted else []}
 
 
 def _markdown(rep: dict, ctx: dict) -> str:

@@ -12,12 +12,10 @@ from .space import BASE_WAVES_NM, SearchSpace
 
 
 def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.5, focal_length_mm: float = 50.0,
-                  sensor: str = "gs3", channels: str = "rgb", budget: int = 60, seed: int = 0, start=None,
-                  space: dict | None = None, accuracy: str = "fast", over: str = "mean", spread_weight: float = 0.0,
-                  sigma: float = 0.005, workers: int = 1, client=None, device=None, resume: bool = True,
-                  verify_k: int = 6, verify_rows: int = 96,
-                  evaluate: bool = True, eval_rows: int = 256, eval_accuracy: str = "default", command: str | None = None,
-                  progress: Callable[[dict], None] | None = None, say: Callable[[str], None] | None = None):
+                  channels: str = "rgb", start=None, space: dict | None = None, client=None, device=None,
+                  resume: bool = True, evaluate: bool = True, eval_rows: int = 256, eval_accuracy: str = "default",
+                  command: str | None = None, progress: Callable[[dict], None] | None = None,
+                  say: Callable[[str], None] | None = None, **search_kw):
     """Find the fusion scheme of the best merit for a depth range, sweep and sensor; write it to *out*.
 
     Parameters
@@ -29,35 +27,23 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
         ``search.png``, ``lenses.png``.
     sweep_length_mm, focal_length_mm : float
         The sensor's travel and the nominal focal length (Eq. 1: they fix the foci and the sensor range).
-    sensor, channels : str
-        ``"gs3"`` or ``"synthetic"``; ``"rgb"`` (a design wavelength per channel) or ``"mono"`` (550 nm).
-    budget, seed : int
-        Evaluations in all; the CMA-ES seed (same seed and settings: the same run).
+    channels : str
+        ``"rgb"`` (a design wavelength per channel) or ``"mono"`` (550 nm).
     start : LensDesign or str, optional
         Start design (a name or TOML; default the novem-focal layout on the plan's foci).
     space : dict, optional
         :class:`SearchSpace` fields overriding the defaults (``phase_orders``, ``ring_repeats``,
         ``sector_repeats``, ``free_edges``, ``twist``, ``wave_span_nm``, ``spacing_mm``, ``shift_mm``,
         ``levels``, ``min_feature_um``...).
-    accuracy, over, spread_weight, sigma
-        The merit's PSF preset, depth combination, depth-spread weight and noise level.
-    workers, client, device
-        Parallel evaluation (processes or a dask client) and the OpenCL device.
-    resume : bool
-        Continue the run in *out* from its log.
-    verify_k, verify_rows : int
-        Re-rank the best *verify_k* candidates (and the start) by simulated captures of synthetic
-        dead-leaves images of *verify_rows* rows; the best of them is the result (0: best by merit).
-    evaluate : bool
-        Run the Table 1 protocol for the report (minutes).
-    eval_rows, eval_accuracy
-        The protocol's image rows and PSF preset.
-    command : str, optional
-        The command line, for the report.
-    progress : callable, optional
-        Called per generation (search.search's dict).
-    say : callable, optional
-        Told each report step.
+    client, device, resume
+        A dask client to evaluate on, the OpenCL device; continue the run in *out* from its log.
+    **search_kw
+        :class:`~focalsweep.optimize.search.SearchSettings` fields: ``budget``, ``seed``, ``sensor``,
+        ``accuracy``, ``over``, ``spread_weight``, ``sigma``, ``workers``, ``verify_k``, ``verify_rows``.
+    evaluate, eval_rows, eval_accuracy : bool, int, str
+        Run the Table 1 protocol for the report (minutes), on images of *eval_rows* rows at that PSF preset.
+    command, progress, say
+        The command line (for the report); called per generation (search.search's dict); told each report step.
 
     Returns
     -------
@@ -90,7 +76,8 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
     focalsweep.errors.ConfigError: unknown search-space setting (...); see focalsweep.optimize.space.SearchSpace.
     """
     from ..device import Device, select_device
-    from ..optics.doe import LensDesign, novem_focal, resolve_design, tri_focal
+    from ..optics.designs import novem_focal, resolve_design, tri_focal
+    from ..optics.doe import LensDesign
     from ..optics.thinlens import plan_sweep
     from .report import write_report
     from .search import search
@@ -99,23 +86,26 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
     if len(depths) < 1:
         raise ConfigError("optimize needs at least one depth.")
     plan = plan_sweep(focal_length_mm, depths[0], depths[-1], sweep_length_mm)
+    sp = _space_around(plan, channels, space)
+    focals = plan.focal_lengths_mm
+    tri, novem = tri_focal(focal_lengths_mm=focals), novem_focal(focal_lengths_mm=focals)
+    start_design = novem if start is None else (start if isinstance(start, LensDesign) else resolve_design(str(start)))
+    dev = device if isinstance(device, Device) else select_device(device)
+    result = search(sp, out, depths_m=depths, sensor_range_mm=plan.sensor_range_mm, start=start_design, channels=channels,
+                    client=client, device=dev, resume=resume, progress=progress, **search_kw)
+    return result, write_report(result, device=dev, tri=tri, novem=novem, evaluate=evaluate, rows=eval_rows,
+                                eval_accuracy=eval_accuracy, command=command, progress=say)
+
+
+def _space_around(plan, channels: str, space: dict | None) -> SearchSpace:
+    """The search space centred on the plan's foci (their spacing free within 0.4-1.6x the plan's),
+    a design wavelength per channel for rgb, with *space*'s fields overriding the defaults."""
     focals = plan.focal_lengths_mm
     waves = BASE_WAVES_NM if str(channels) == "rgb" else (550.0,)
     step = plan.delta_f_mm / max(len(focals) - 1, 1) if len(focals) > 1 else 0.5
     base = SearchSpace(focal_center_mm=float(focals[len(focals) // 2]) if len(focals) % 2 else float(sum(focals) / len(focals)),
                        spacing_mm=(round(0.4 * step, 4), round(1.6 * step, 4)), n_foci=max(len(focals), 1), waves_nm=waves)
     try:
-        sp = replace(base, **(space or {}))
+        return replace(base, **(space or {}))
     except TypeError as exc:
         raise ConfigError(f"unknown search-space setting ({exc}); see focalsweep.optimize.space.SearchSpace.") from None
-    tri = tri_focal(focal_lengths_mm=focals)
-    novem = novem_focal(focal_lengths_mm=focals)
-    start_design = novem if start is None else (start if isinstance(start, LensDesign) else resolve_design(str(start)))
-    dev = device if isinstance(device, Device) else select_device(device)
-    result = search(sp, out, depths_m=depths, sensor_range_mm=plan.sensor_range_mm, budget=budget, seed=seed,
-                    start=start_design, accuracy=accuracy, sensor=sensor, channels=channels, sigma=sigma, over=over,
-                    spread_weight=spread_weight, workers=workers, client=client, device=dev, resume=resume,
-                    verify_k=verify_k, verify_rows=verify_rows, progress=progress)
-    report = write_report(result, device=dev, tri=tri, novem=novem, evaluate=evaluate, rows=eval_rows,
-                          eval_accuracy=eval_accuracy, command=command, progress=say)
-    return result, report

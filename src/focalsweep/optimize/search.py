@@ -41,8 +41,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, FabricationError
-from ..jsonl import append_record, read_records
 from ..paths import write_text_atomic
+from .runlog import RunLog, open_run, run_settings_of
 from .space import SearchSpace
 
 INFEASIBLE = -1000.0  # the score of a lens the fabrication cannot make (merits are tens of dB)
@@ -88,7 +88,7 @@ def evaluate(design_dict: dict, ctx: dict, device=None) -> dict:
 
     *ctx* holds ``depths_m``, ``sensor_range_mm``, ``sensor``, ``channels``, ``accuracy``,
     ``window_px``, ``sigma``, ``over``, ``spread_weight`` and ``device`` (a pattern)."""
-    from ..optics.doe import design_from_dict
+    from ..optics.designs import design_from_dict
     from ..pipeline import table_builder
     from .merit import lens_merit
 
@@ -113,29 +113,6 @@ def evaluate(design_dict: dict, ctx: dict, device=None) -> dict:
             "depth_spread_db": m["depth_spread_db"], "light_outside_window": outside, "light_missed": missed,
             "notes": notes, "path": b.engine.method,
             "seconds": time.perf_counter() - t0}
-
-
-SEAL = "sha256"  # each logged evaluation's checksum: an edited score is not taken as one
-
-
-def _seal_of(rec: dict) -> str:
-    import hashlib
-
-    from ..jsonl import json_default
-
-    body = json.dumps({k: v for k, v in rec.items() if k != SEAL}, default=json_default, sort_keys=True)
-    return hashlib.sha256(body.encode()).hexdigest()
-
-
-def _sealed(rec: dict) -> dict:
-    """The record with its checksum (of its canonical JSON without it)."""
-    return {**{k: v for k, v in rec.items() if k != SEAL}, SEAL: _seal_of(rec)}
-
-
-def _seal_ok(rec: dict) -> bool:
-    """Whether a logged record is as it was written (a record of a log written before checksums
-    carries none and is taken as it is)."""
-    return SEAL not in rec or rec[SEAL] == _seal_of(rec)
 
 
 def _symmetric(design) -> bool:
@@ -163,11 +140,6 @@ class SearchResult:
     @property
     def gain_db(self) -> float:
         return self.best_score - self.start_score
-
-
-def _run_settings(space, ctx, seed, budget, sigma0, popsize, start_hash) -> dict:
-    return {"space": space.to_dict(), "context": {k: v for k, v in ctx.items() if k != "device"}, "seed": seed,
-            "budget": budget, "sigma0": sigma0, "popsize": popsize, "start": start_hash}
 
 
 class _Evaluator:
@@ -200,12 +172,78 @@ class _Evaluator:
             self.pool.shutdown()
 
 
-def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, budget: int = 60, seed: int = 0, start=None,
-           sigma0: float = 0.25, popsize: int | None = None, accuracy: str = "fast", sensor: str = "gs3",
-           channels: str = "rgb", window_px: int = 96, sigma: float = 0.005, over: str = "mean",
-           spread_weight: float = 0.0, workers: int = 1, client=None, device=None, resume: bool = True,
-           verify_k: int = 6, verify_rows: int = 96, verify_images: int = 2,
-           progress: Callable[[dict], None] | None = None) -> SearchResult:
+@dataclass(frozen=True)
+class SearchSettings:
+    """How a search runs and scores (all but the space, the folder, the depths and the sweep).
+
+    Parameters
+    ----------
+    budget : int
+        Evaluations in all (the start design counts as the first).
+    seed : int
+        CMA-ES seed: the same seed and settings propose the same candidates.
+    sigma0 : float
+        Initial CMA-ES step in the unit box.
+    popsize : int, optional
+        Candidates per generation (default cma's 4 + 3 ln n).
+    accuracy, sensor, channels, window_px : str, str, str, int
+        How the candidates' PSF tables are computed.
+    sigma, over, spread_weight : float, str, float
+        The merit: noise level, ``"mean"`` or ``"worst"`` over depth, weight of the depth spread.
+    workers : int
+        Processes evaluating a generation's candidates in parallel (1: in this process).
+    verify_k, verify_rows, verify_images : int
+        Re-rank the *verify_k* best distinct candidates and the start by simulated captures of
+        *verify_images* dead-leaves images of *verify_rows* rows (verify.py); the best of them is the
+        result. 0: the result is the best by merit.
+    """
+
+    budget: int = 60
+    seed: int = 0
+    sigma0: float = 0.25
+    popsize: int | None = None
+    accuracy: str = "fast"
+    sensor: str = "gs3"
+    channels: str = "rgb"
+    window_px: int = 96
+    sigma: float = 0.005
+    over: str = "mean"
+    spread_weight: float = 0.0
+    workers: int = 1
+    verify_k: int = 6
+    verify_rows: int = 96
+    verify_images: int = 2
+
+    def __post_init__(self):
+        budget, sigma, k = self.budget, self.sigma, self.verify_k
+        if int(budget) != budget or budget < 2:
+            raise ConfigError(f"the budget must be a whole number of evaluations >= 2, got {budget}.")
+        if self.over not in ("mean", "worst"):
+            raise ConfigError(f"over must be 'mean' or 'worst', got {self.over!r}.")
+        if not (self.spread_weight >= 0 and math.isfinite(self.spread_weight)):
+            raise ConfigError(f"spread_weight must be >= 0, got {self.spread_weight}.")
+        if not 0 < self.sigma0 <= 1:
+            raise ConfigError(f"sigma0 is a step in the unit box: it must be in (0, 1], got {self.sigma0}.")
+        if not (isinstance(sigma, (int, float)) and 0 < sigma < 1 and math.isfinite(sigma)):  # before run.json is written
+            raise ConfigError(f"sigma (the merit's noise, of full scale) must be in (0, 1), got {sigma!r}: a noise-free "
+                              "merit has no Wiener floor to rank lenses by.")
+        if int(self.workers) != self.workers or self.workers < 1:
+            raise ConfigError(f"workers must be a whole number >= 1, got {self.workers}.")
+        if int(k) != k or k < 0 or self.verify_rows < 16 or self.verify_images < 1:
+            raise ConfigError(f"verify_k must be a whole number >= 0 (got {k}), verify_rows >= 16 (got "
+                              f"{self.verify_rows}) and verify_images >= 1 (got {self.verify_images}).")
+
+    def context(self, depths_m, sensor_range_mm, pattern) -> dict:
+        """What an evaluation needs (the ctx every worker gets)."""
+        return {"depths_m": [float(d) for d in depths_m], "sensor_range_mm": [float(s) for s in sensor_range_mm],
+                "sensor": str(self.sensor), "channels": str(self.channels), "accuracy": str(self.accuracy),
+                "window_px": int(self.window_px), "sigma": float(self.sigma), "over": self.over,
+                "spread_weight": float(self.spread_weight), "device": pattern}
+
+
+def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, start=None, settings: SearchSettings | None = None,
+           client=None, device=None, resume: bool = True, progress: Callable[[dict], None] | None = None,
+           **kw) -> SearchResult:
     """Search *space* for the lens of the highest merit; the run is written to (and resumed from) *out*.
 
     Parameters
@@ -218,32 +256,16 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, budget: int = 
         Depths the merit averages over.
     sensor_range_mm : (float, float)
         The sweep.
-    budget : int
-        Evaluations in all (the start design counts as the first).
-    seed : int
-        CMA-ES seed: the same seed and settings propose the same candidates.
     start : LensDesign, optional
         Where the search starts (its nearest point of the space); default the novem-focal layout.
-    sigma0 : float
-        Initial CMA-ES step in the unit box.
-    popsize : int, optional
-        Candidates per generation (default cma's 4 + 3 ln n).
-    accuracy, sensor, channels, window_px : str, str, str, int
-        How the candidates' PSF tables are computed.
-    sigma, over, spread_weight : float, str, float
-        The merit: noise level, ``"mean"`` or ``"worst"`` over depth, weight of the depth spread.
-    workers : int
-        Processes evaluating a generation's candidates in parallel (1: in this process).
+    settings : SearchSettings, optional
+        Budget, seed, merit and verification; ``**kw`` are its fields (``budget=8, seed=3``) instead.
     client : dask.distributed.Client, optional
         Evaluate on this cluster instead (workers offering the ``opencl`` resource).
     device : Device or str, optional
         The OpenCL device (this process) or pattern (worker processes).
     resume : bool
         Take every candidate already in ``out/evaluations.jsonl`` from there (the run's settings must match).
-    verify_k, verify_rows, verify_images : int
-        Re-rank the *verify_k* best distinct candidates and the start by simulated captures of
-        *verify_images* dead-leaves images of *verify_rows* rows (verify.py); the best of them is the
-        result. 0: the result is the best by merit.
     progress : callable, optional
         Called after each generation with ``evaluations``, ``budget``, ``best_score``, ``rate`` (evaluations/s).
 
@@ -251,171 +273,89 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, budget: int = 
     -------
     SearchResult
     """
+    from ..device import Device
+
+    st = dataclasses.replace(settings, **kw) if settings is not None else SearchSettings(**kw)
+    cma = _cma()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pattern = device.info.label if isinstance(device, Device) else device  # worker processes select the same device
+    ctx = st.context(depths_m, sensor_range_mm, pattern)
+    x0 = space.start_point(start)
+    start_design = space.decode(x0, name="start")
+    run_settings = run_settings_of(space, ctx, st.seed, st.budget, st.sigma0, st.popsize, start_design.content_hash)
+    logged = open_run(out, run_settings, resume)
+    vsettings = {"k": int(st.verify_k), "rows": int(st.verify_rows), "images": int(st.verify_images)}
+    write_text_atomic(out / "run.json", json.dumps({**run_settings, "verify": vsettings}, indent=2, sort_keys=True) + "\n")
+    dev_here = device if isinstance(device, Device) else None
+    if dev_here is None and client is None and st.workers == 1 and not _symmetric(start_design):
+        dev_here = _device(pattern)
+    run = RunLog(out, logged, _Evaluator(ctx, workers=st.workers, client=client, device=dev_here))
+    try:
+        first = run.take([x0], [start_design])[0]
+        if not first["feasible"]:
+            raise ConfigError(f"the start design cannot be fabricated: {first['reason']}")
+        _cma_loop(cma, run, space, x0, st, first, progress)
+    finally:
+        run.ev.close()
+    return _result(run, first, vsettings, ctx, st.verify_k,
+                   (lambda: dev_here if dev_here is not None else _device(pattern)))
+
+
+def _cma():
     try:
         import cma
     except ImportError:
         raise ConfigError("focalsweep optimize needs CMA-ES, a dependency of focalsweep: pip install 'cma>=3.2' (or "
                           "reinstall focalsweep).") from None
-    from ..device import Device
-    from ..optics.doe import design_from_dict, design_to_toml
+    return cma
 
-    if int(budget) != budget or budget < 2:
-        raise ConfigError(f"the budget must be a whole number of evaluations >= 2, got {budget}.")
-    if over not in ("mean", "worst"):
-        raise ConfigError(f"over must be 'mean' or 'worst', got {over!r}.")
-    if not (spread_weight >= 0 and math.isfinite(spread_weight)):
-        raise ConfigError(f"spread_weight must be >= 0, got {spread_weight}.")
-    if not 0 < sigma0 <= 1:
-        raise ConfigError(f"sigma0 is a step in the unit box: it must be in (0, 1], got {sigma0}.")
-    if not (isinstance(sigma, (int, float)) and 0 < sigma < 1 and math.isfinite(sigma)):  # before run.json is written
-        raise ConfigError(f"sigma (the merit's noise, of full scale) must be in (0, 1), got {sigma!r}: a noise-free merit "
-                          "has no Wiener floor to rank lenses by.")
-    if int(workers) != workers or workers < 1:
-        raise ConfigError(f"workers must be a whole number >= 1, got {workers}.")
-    if int(verify_k) != verify_k or verify_k < 0 or verify_rows < 16 or verify_images < 1:
-        raise ConfigError(f"verify_k must be a whole number >= 0 (got {verify_k}), verify_rows >= 16 (got {verify_rows}) "
-                          f"and verify_images >= 1 (got {verify_images}).")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    pattern = device.info.label if isinstance(device, Device) else device  # worker processes select the same device
-    ctx = {"depths_m": [float(d) for d in depths_m], "sensor_range_mm": [float(s) for s in sensor_range_mm],
-           "sensor": str(sensor), "channels": str(channels), "accuracy": str(accuracy), "window_px": int(window_px),
-           "sigma": float(sigma), "over": over, "spread_weight": float(spread_weight), "device": pattern}
-    x0 = space.start_point(start)
-    start_design = space.decode(x0, name="start")
-    settings = _run_settings(space, ctx, seed, budget, sigma0, popsize, start_design.content_hash)
-    run_file, log_file = out / "run.json", out / "evaluations.jsonl"
-    logged: list[dict] = []
-    foreign = [f.name for f in (out / "best.toml", out / "verify.json", out / "report.md") if f.exists()]
-    if resume and foreign and not (run_file.exists() or log_file.exists()):
-        raise ConfigError(f"{out} holds {', '.join(foreign)} but no run.json: not a search this can resume, and a search "
-                          "would replace them; pass a new --out (or --no-resume to replace them; nothing was written).")
-    if (run_file.exists() or log_file.exists()) and resume:
-        if not run_file.exists():
-            raise ConfigError(f"{out} holds an evaluations.jsonl but no run.json: not a search this can resume; pass a new "
-                              "--out (or --no-resume to replace it).")
-        old = json.loads(run_file.read_text())
-        old.pop("verify", None)  # the re-ranking does not change the search: a resumed run may verify otherwise
-        for f in dataclasses.fields(SearchSpace):  # a field added since that run was written: it ran with the default
-            if isinstance(old.get("space"), dict) and f.name not in old["space"] and f.name != "names" \
-                    and f.default is not dataclasses.MISSING:
-                old["space"][f.name] = list(f.default) if isinstance(f.default, tuple) else f.default
-        if old != json.loads(json.dumps(settings)):
-            diff = sorted(k for k in settings if json.loads(json.dumps(settings[k])) != old.get(k))
-            raise ConfigError(f"{out} holds a search with other settings ({', '.join(diff)} differ); pass a new --out, "
-                              "the same settings to resume it, or --no-resume to start over there.")
-        logged, torn = read_records(log_file)
-        bad = next((k for k, r in enumerate(logged) if not _seal_ok(r)), None)
-        if bad is not None:  # an edited or damaged record is not a score: it and the rest are evaluated again
-            warnings.warn(f"{log_file}: evaluation {bad} does not match its checksum (edited or damaged); it and the "
-                          f"{len(logged) - bad - 1} after it are evaluated again.", stacklevel=2)
-            logged = logged[:bad]
-        if torn:
-            warnings.warn(f"{log_file}: {torn} incomplete line(s) skipped (a run killed mid-write); they are evaluated again.",
-                          stacklevel=2)
-        if torn or bad is not None:
-            from ..jsonl import json_default
 
-            # rewritten with the complete records only, so the next append starts on a line of its own
-            write_text_atomic(log_file, "".join(json.dumps(r, default=json_default, sort_keys=True) + "\n" for r in logged))
-    elif not resume:
-        for f in (log_file, out / "best.toml", out / "verify.json"):
-            f.unlink(missing_ok=True)
-    vsettings = {"k": int(verify_k), "rows": int(verify_rows), "images": int(verify_images)}
-    write_text_atomic(run_file, json.dumps({**settings, "verify": vsettings}, indent=2, sort_keys=True) + "\n")
+def _cma_loop(cma, run: RunLog, space: SearchSpace, x0: np.ndarray, st: SearchSettings, first: dict, progress) -> None:
+    """Ask CMA-ES for generations until the budget is spent (or it stops), scoring each by run.take."""
+    opts = {"bounds": [0, 1], "seed": int(st.seed) + 1, "verbose": -9, "verb_log": 0, "verb_disp": 0,
+            "maxfevals": int(st.budget) - 1}
+    if st.popsize:
+        opts["popsize"] = int(st.popsize)
+    es = cma.CMAEvolutionStrategy(x0.tolist(), st.sigma0, opts)
+    while len(run.history) < st.budget:
+        X = es.ask()[: st.budget - len(run.history)]
+        designs = [space.decode(x, name=f"candidate-{len(run.history) + j}") for j, x in enumerate(X)]
+        recs = run.take(X, designs)
+        if len(X) == es.popsize:
+            es.tell(X, [-r["score"] for r in recs])
+        if progress and run.best is not None:
+            wall = time.perf_counter() - run.t_start
+            progress({"evaluations": len(run.history), "budget": st.budget, "best_score": run.best["score"],
+                      "start_score": first["score"], "rate": run.evaluated / wall if wall > 0 else 0.0,
+                      "evaluated": run.evaluated, "reused": run.reused})
+        if es.stop() and len(X) == es.popsize and "maxfevals" not in es.stop():
+            break
 
-    dev_here = device if isinstance(device, Device) else None
-    if dev_here is None and client is None and workers == 1 and not _symmetric(start_design):
-        dev_here = _device(pattern)
-    ev = _Evaluator(ctx, workers=workers, client=client, device=dev_here)
-    by_hash: dict[str, dict] = {}
-    history: list[dict] = []
-    reused = evaluated = 0
-    t_start = time.perf_counter()
-    best: dict | None = None
 
-    def take(points: list[np.ndarray], designs) -> list[dict]:
-        """Score a generation in order: from the log (a resumed run), as a duplicate of an equal
-        design, or evaluated; each record is appended to the log as soon as it is known."""
-        nonlocal reused, evaluated, best
-        first_i = len(history)
-        plan, todo, pending = [], [], set()
-        for j, (x, d) in enumerate(zip(points, designs)):
-            i = first_i + j
-            old = logged[i] if i < len(logged) else None
-            if old is not None and np.allclose(old["x"], x, rtol=0, atol=1e-12) and old["content_hash"] == d.content_hash:
-                plan.append("log")
-            elif d.content_hash in by_hash or d.content_hash in pending:
-                plan.append("dup")
-            else:
-                plan.append("eval")
-                pending.add(d.content_hash)
-                todo.append(designs[j].to_dict())
-        results = ev.run(todo)  # an iterator, in order: serial candidates are evaluated as it is read
-        for j, kind in enumerate(plan):
-            x, d, i = points[j], designs[j], first_i + j
-            if kind == "log":
-                rec = logged[i]
-                reused += 1
-            elif kind == "eval":
-                rec = {**next(results), "x": list(map(float, x)), "content_hash": d.content_hash, "design": d.to_dict(), "i": i}
-                evaluated += 1
-            else:
-                src = by_hash[d.content_hash]
-                rec = {**src, "x": list(map(float, x)), "i": i, "duplicate_of": src["i"]}
-            if rec.get("duplicate_of") is None:
-                by_hash.setdefault(rec["content_hash"], rec)
-            if kind != "log":
-                rec = _sealed(rec)
-                append_record(log_file, rec)
-            history.append(rec)
-            if rec["feasible"] and (best is None or rec["score"] > best["score"]):
-                best = rec
-                write_text_atomic(out / "best.toml", design_to_toml(design_from_dict({**rec["design"], "name": "optimized"})))
-        return history[first_i:]
+def _result(self: RunLog, first: dict, vsettings: dict, ctx: dict, verify_k: int, device) -> SearchResult:
+    """The SearchResult: the best by merit, re-ranked by simulated captures with *verify_k*
+    (``device()`` gives the device for that)."""
+    from ..optics.designs import design_from_dict, design_to_toml
 
-    try:
-        first = take([x0], [start_design])[0]
-        if not first["feasible"]:
-            raise ConfigError(f"the start design cannot be fabricated: {first['reason']}")
-        opts = {"bounds": [0, 1], "seed": int(seed) + 1, "verbose": -9, "verb_log": 0, "verb_disp": 0,
-                "maxfevals": int(budget) - 1}
-        if popsize:
-            opts["popsize"] = int(popsize)
-        es = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts)
-        while len(history) < budget:
-            X = es.ask()
-            X = X[: budget - len(history)]
-            designs = [space.decode(x, name=f"candidate-{len(history) + j}") for j, x in enumerate(X)]
-            recs = take(X, designs)
-            if len(X) == es.popsize:
-                es.tell(X, [-r["score"] for r in recs])
-            if progress and best is not None:
-                wall = time.perf_counter() - t_start
-                progress({"evaluations": len(history), "budget": budget, "best_score": best["score"],
-                          "start_score": first["score"], "rate": evaluated / wall if wall > 0 else 0.0,
-                          "evaluated": evaluated, "reused": reused})
-            if es.stop() and len(X) == es.popsize and "maxfevals" not in es.stop():
-                break
-    finally:
-        ev.close()
+    best = self.best
     assert best is not None
     merit_best = design_from_dict({**best["design"], "name": "optimized"})
-    verified = _verify(history, out, vsettings, ctx, dev_here if dev_here is not None else _device(pattern)) if verify_k else []
+    verified = _verify(self.history, self.out, vsettings, ctx, device()) if verify_k else []
     pick = best
     if verified:
-        pick = history[max(verified, key=lambda v: v["verified_db"])["i"]]
-        write_text_atomic(out / "best.toml", design_to_toml(design_from_dict({**pick["design"], "name": "optimized"})))
-    design = design_from_dict({**pick["design"], "name": "optimized"})
-    return SearchResult(best=design, best_score=pick["score"], start_score=first["score"], history=history,
-                        wall_s=time.perf_counter() - t_start, evaluated=evaluated, reused=reused, out=out,
-                        merit_best=merit_best, verified=verified)
+        pick = self.history[max(verified, key=lambda v: v["verified_db"])["i"]]
+        write_text_atomic(self.out / "best.toml", design_to_toml(design_from_dict({**pick["design"], "name": "optimized"})))
+    return SearchResult(best=design_from_dict({**pick["design"], "name": "optimized"}), best_score=pick["score"],
+                        start_score=first["score"], history=self.history, wall_s=time.perf_counter() - self.t_start,
+                        evaluated=self.evaluated, reused=self.reused, out=self.out, merit_best=merit_best,
+                        verified=verified)
 
 
 def _verify(history, out: Path, vsettings: dict, ctx: dict, device) -> list[dict]:
     """Simulated-capture PSNR of the best distinct candidates and the start (verify.json: reused when
     the same candidates were verified with the same settings)."""
-    from ..optics.doe import design_from_dict
+    from ..optics.designs import design_from_dict
     from .verify import verify
 
     feasible = [h for h in history if h["feasible"] and h.get("duplicate_of") is None]

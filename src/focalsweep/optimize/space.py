@@ -30,7 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ConfigError
-from ..optics.doe import Focus, Fusion, LensDesign
+from ..optics.doe import Focus, LensDesign
+from ..optics.fusion import Fusion
 
 BASE_WAVES_NM = (640.0, 550.0, 460.0)
 

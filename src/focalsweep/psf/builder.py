@@ -308,7 +308,7 @@ def optic_provenance(optic) -> dict:
     """What a table records of its optic: the design as TOML (loadable by every command) for a
     diffractive lens, the focal length and aperture for the ideal one."""
     if hasattr(optic, "design"):
-        from ..optics.doe import design_to_toml
+        from ..optics.designs import design_to_toml
 
         return {"design_toml": design_to_toml(optic.design)}
     return {"optic_params": {k: getattr(optic, k) for k in ("focal_length_mm", "aperture_diameter_mm")}}

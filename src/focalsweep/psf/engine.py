@@ -84,6 +84,31 @@ class PSFEntry:
     energy_lost: float = 0.0  # the part of energy_outside no window holds (far orders, sub-sample averaging)
 
 
+@dataclass(frozen=True)
+class _PixelGrid:
+    """The 2D walk's sampling: pupil samples ``xi`` (mm) at spacing ``delta``, the window of
+    ``window_px`` pixels of ``pitch_mm`` padded by ``pad`` pixels, and the gridded DFT's bounds."""
+
+    xi: np.ndarray
+    delta: float
+    pad: int
+    pitch_mm: float
+    window_px: int
+    lamd_min: float
+    grid_tol: float
+
+
+@dataclass
+class PixelTransforms:
+    """The 2D walk's transforms for one count of nodes per pixel side: the DFT onto them (a
+    MatrixDFT or GriddedDFT), the Accumulator binning them into the table, and the PaddedFFT,
+    made when a wavelength first chooses it."""
+
+    dft: Any
+    acc: Any
+    fft: Any = None
+
+
 class PSFEngine:
     """Computes PSF entries for one optic; keeps the pupils of the per-pair 2D path across entries."""
 
@@ -280,9 +305,7 @@ class PSFEngine:
     def _walk_2d(self, q: Quadrature, pitch_um, window_px, progress, resume, checkpoint, start=0, stop=None):
         import pyopencl.array as cla
 
-        from ..device import mapped
-        from .propagate import FFT_PATH_ERROR, Accumulator, chirp, choose_transform, device_rates, pixel_rule
-        from .transforms import GriddedDFT, MatrixDFT, PaddedFFT
+        from .propagate import FFT_PATH_ERROR, device_rates
 
         dev = self._dev()
         s = self.settings
@@ -290,42 +313,22 @@ class PSFEngine:
         N, M = s.pupil_n, window_px
         delta = 2 * R / N
         xi = (np.arange(N) + 0.5) * delta - R
-        p = pitch_um * 1e-3
         # the field at the Gauss-Legendre nodes of every pixel, the window padded by the largest
         # magnification shift (plus one pixel for the interpolation between nodes)
         dev_m = max(abs(lam * 1e-6 * node.d_dft_mm / r.scale_mm2 - 1.0)
                     for lam, nodes in zip(q.wavelengths_nm, q.nodes) for node in nodes for r in node.reads)
         pad = int(math.ceil(dev_m * (M / 2 + 1))) + 1
-        rdt, cdt = dev.real_dtype, dev.complex_dtype
         # the walk's state: the table (C, D, M, M) and, in one more column, the representable energy;
         # uploaded rather than cla.zeros (a fill): Oclgrind's uninitialized-value check does not
         # count clEnqueueFillBuffer as initialization
         C, D = q.channels, q.depths
         l0, state = (resume[0], resume[1]) if resume is not None else (start, np.zeros((C, D, M * M + 1)))
-        out = cla.to_device(dev.queue, np.ascontiguousarray(state[..., :-1].reshape(C, D, M, M), dtype=rdt))
+        out = cla.to_device(dev.queue, np.ascontiguousarray(state[..., :-1].reshape(C, D, M, M), dtype=dev.real_dtype))
         rep = state[..., -1].copy()
-        per_count: dict = {}  # pixel nodes -> (matrix DFT onto them, accumulator, padded FFT or None)
-
         lamd_min = min(lam * 1e-6 * node.d_dft_mm for lam, nodes in zip(q.wavelengths_nm, q.nodes) for node in nodes)
-        grid_tol = min(s.tolerance / 30, 1e-5)  # the gridding's share of the error: small against the rest
-
-        def transforms(n: int):
-            if n not in per_count:
-                g, _ = pixel_rule(n)
-                jpx = np.arange(M + 2 * pad) - pad - M // 2  # the pixels, in pixels from the centre
-                xf = ((jpx[:, None] + 0.5 * g[None, :]) * p).ravel()
-                mft: Any
-                if s.grid and GriddedDFT.worth_it(N, len(xf), lamd_min, float(np.abs(xf).max()), delta, grid_tol):
-                    mft = GriddedDFT(dev, xi, xf, pad, self._gemm_provider(), lamd_min, grid_tol, pixel_grid=(jpx, g, p))
-                    self.gridded[n] = mft.Mc
-                    log.info("2D transforms: the pupil gridded from %d to %d samples per side (ES kernel of %d), then "
-                             "the DFT onto %d nodes (%s)", N, mft.Mc, mft.w, len(xf),
-                             f"{mft.pixel_dft.K}-point FFTs over the pixel grid" if mft.pixel_dft else "matrix products")
-                else:
-                    mft = MatrixDFT(dev, xi, xf, pad, self._gemm_provider())
-                per_count[n] = [mft, Accumulator(dev, out, M, n, q.depths), None]
-            return per_count[n]
-
+        grid = _PixelGrid(xi=xi, delta=delta, pad=pad, pitch_mm=pitch_um * 1e-3, window_px=M, lamd_min=lamd_min,
+                          grid_tol=min(s.tolerance / 30, 1e-5))  # the gridding's share of the error: small against the rest
+        per_count: dict[int, PixelTransforms] = {}  # pixel nodes -> the transforms onto them
         total, done = q.n_nodes, sum(len(n) for n in q.nodes[:l0])
         self.transforms_used = {}
         self.gridded = {}
@@ -334,42 +337,77 @@ class PSFEngine:
         rates = device_rates(dev, self._gemm_provider()) if q.shared and s.transform == "auto" \
             and s.tolerance >= FFT_PATH_ERROR else None
         for li in range(l0, len(q.wavelengths_nm) if stop is None else stop):
-            lam_nm, nodes, reads = q.wavelengths_nm[li], q.nodes[li], q.reads(li)
-            lam = lam_nm * 1e-6
-            OS = self.nodes_per_pixel(q, pitch_um, li)  # fewer nodes at longer wavelengths
-            tf = transforms(OS)
-            mft, acc = tf[0], tf[1]
-            if q.shared:  # used once per batch: not kept (a broadband table has 31 of them)
-                t = self._pupil_source().pupil(lam_nm, q.d_ref_mm)
-                how, est = choose_transform(s, R, lam_nm, q.d_ref_mm, pitch_um, M, OS, rates)
-                log.debug("%.1f nm: %s (estimated mft %.1f ms, fft %.1f ms)", lam_nm, how, est["mft"] * 1e3, est["fft"] * 1e3)
-            else:
-                t = self.pupil(lam_nm, q.d_ref_mm)
-                how = "fft" if s.transform == "fft" else "mft"
-            self.transforms_used[lam_nm] = how
-            with mapped(dev.queue, t, write=False) as th:  # Parseval: what this pupil sends anywhere
-                kept = float(np.vdot(th, th).real) * delta * delta
-            for _, r in reads:
-                rep[:, r.k] += r.w * kept
-            if how == "fft" and tf[2] is None:
-                tf[2] = PaddedFFT(dev, s, R, pitch_um)
-            tr = tf[2] if how == "fft" else mft
-            acc.set_weights(np.array([r.wi * delta**4 * (p / OS) ** 2 for _, r in reads]))
-            ri = 0
-            for node in nodes:
-                c_host = chirp(xi, node.psi - 1.0 / q.d_ref_mm, lam_nm, cdt)
-                F, Fn, pad_px, per_px = tr.field(t, c_host, lam_nm, node.d_dft_mm)
-                acc.load(F, Fn)
-                for r in node.reads:
-                    # the field was taken at lambda d_dft; this read sees it at its own lambda d
-                    acc.add(pad_px, per_px * lam * node.d_dft_mm / r.scale_mm2, tr.wrap, r.k, ri)
-                    ri += 1
-                done += 1
-                if progress:
-                    progress(done, total, {"lambda_nm": lam_nm, "source": "computed"})
+            n = self.nodes_per_pixel(q, pitch_um, li)  # fewer nodes at longer wavelengths
+            if n not in per_count:
+                per_count[n] = self._pixel_transforms(dev, grid, n, out, D)
+            done = self._walk_wavelength(dev, q, li, per_count[n], grid, pitch_um, n, rates, rep, progress, done, total)
             if checkpoint:
                 checkpoint(li + 1, np.concatenate([out.get().reshape(C, D, M * M), rep[..., None]], axis=-1))
         return out.get().astype(np.float64), rep, float(np.pi * R * R)
+
+    def _pixel_transforms(self, dev, grid: _PixelGrid, n: int, out, depths: int) -> PixelTransforms:
+        """The DFT onto *n* nodes per pixel side (gridded where that is cheaper within its share of
+        the error, else the matrix DFT) and the accumulator binning them into *out*."""
+        from .propagate import Accumulator, pixel_rule
+        from .transforms import GriddedDFT, MatrixDFT
+
+        N, M, p = len(grid.xi), grid.window_px, grid.pitch_mm
+        g, _ = pixel_rule(n)
+        jpx = np.arange(M + 2 * grid.pad) - grid.pad - M // 2  # the pixels, in pixels from the centre
+        xf = ((jpx[:, None] + 0.5 * g[None, :]) * p).ravel()
+        dft: Any
+        if self.settings.grid and GriddedDFT.worth_it(N, len(xf), grid.lamd_min, float(np.abs(xf).max()), grid.delta,
+                                                      grid.grid_tol):
+            dft = GriddedDFT(dev, grid.xi, xf, grid.pad, self._gemm_provider(), grid.lamd_min, grid.grid_tol,
+                             pixel_grid=(jpx, g, p))
+            self.gridded[n] = dft.Mc
+            log.info("2D transforms: the pupil gridded from %d to %d samples per side (ES kernel of %d), then "
+                     "the DFT onto %d nodes (%s)", N, dft.Mc, dft.w, len(xf),
+                     f"{dft.pixel_dft.K}-point FFTs over the pixel grid" if dft.pixel_dft else "matrix products")
+        else:
+            dft = MatrixDFT(dev, grid.xi, xf, grid.pad, self._gemm_provider())
+        return PixelTransforms(dft=dft, acc=Accumulator(dev, out, M, n, depths))
+
+    def _walk_wavelength(self, dev, q: Quadrature, li: int, tf: PixelTransforms, grid: _PixelGrid, pitch_um, n: int,
+                         rates, rep, progress, done: int, total: int) -> int:
+        """One wavelength's pupil through every node (the matrix DFT or the padded FFT, chosen by
+        cost on a shared batch), each read accumulated into the table; the nodes done after it."""
+        from ..device import mapped
+        from .propagate import chirp, choose_transform
+        from .transforms import PaddedFFT
+
+        s, R, M = self.settings, self.optic.aperture_radius_mm, grid.window_px
+        lam_nm, nodes, reads = q.wavelengths_nm[li], q.nodes[li], q.reads(li)
+        lam, delta = lam_nm * 1e-6, grid.delta
+        if q.shared:  # used once per batch: not kept (a broadband table has 31 of them)
+            t = self._pupil_source().pupil(lam_nm, q.d_ref_mm)
+            how, est = choose_transform(s, R, lam_nm, q.d_ref_mm, pitch_um, M, n, rates)
+            log.debug("%.1f nm: %s (estimated mft %.1f ms, fft %.1f ms)", lam_nm, how, est["mft"] * 1e3, est["fft"] * 1e3)
+        else:
+            t = self.pupil(lam_nm, q.d_ref_mm)
+            how = "fft" if s.transform == "fft" else "mft"
+        self.transforms_used[lam_nm] = how
+        with mapped(dev.queue, t, write=False) as th:  # Parseval: what this pupil sends anywhere
+            kept = float(np.vdot(th, th).real) * delta * delta
+        for _, r in reads:
+            rep[:, r.k] += r.w * kept
+        if how == "fft" and tf.fft is None:
+            tf.fft = PaddedFFT(dev, s, R, pitch_um)
+        tr = tf.fft if how == "fft" else tf.dft
+        tf.acc.set_weights(np.array([r.wi * delta**4 * (grid.pitch_mm / n) ** 2 for _, r in reads]))
+        ri = 0
+        for node in nodes:
+            c_host = chirp(grid.xi, node.psi - 1.0 / q.d_ref_mm, lam_nm, dev.complex_dtype)
+            F, Fn, pad_px, per_px = tr.field(t, c_host, lam_nm, node.d_dft_mm)
+            tf.acc.load(F, Fn)
+            for r in node.reads:
+                # the field was taken at lambda d_dft; this read sees it at its own lambda d
+                tf.acc.add(pad_px, per_px * lam * node.d_dft_mm / r.scale_mm2, tr.wrap, r.k, ri)
+                ri += 1
+            done += 1
+            if progress:
+                progress(done, total, {"lambda_nm": lam_nm, "source": "computed"})
+        return done
 
     # -- resources --------------------------------------------------------------------------------
     def _dev(self):

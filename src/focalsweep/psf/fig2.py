@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..optics.doe import single_fresnel, tri_focal
+from ..optics.designs import single_fresnel, tri_focal
 from .engine import PSFEngine
 from .optic import DOEOptic
 from .settings import PSFSettings

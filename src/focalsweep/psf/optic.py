@@ -121,6 +121,6 @@ def resolve_optic(spec: str):
     """'ideal' (50 mm, 8 mm aperture), a built-in design name, or a design TOML."""
     if spec == "ideal":
         return IdealLens(50.0, 8.0)
-    from ..optics.doe import resolve_design
+    from ..optics.designs import resolve_design
 
     return DOEOptic(resolve_design(spec))

@@ -53,7 +53,8 @@ import pyopencl.array as cla
 from .. import tuning
 from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
-from ..fft import choose_backend, fast_len
+from ..fft import fast_len
+from ..fft_choice import choose_backend
 from ..typed_kernels import KernelFile
 
 
@@ -118,7 +119,7 @@ def device_rates(dev, gemm) -> dict:
     follows the device it runs on rather than the machine the constants came from."""
     import json
 
-    from ..fft import time_backend
+    from ..fft_choice import time_backend
     from ..paths import cache_dir, write_text_atomic
     from ..timing import timed
 

@@ -119,7 +119,7 @@ def table_design(table):
 def _design_of(text: str):
     import tomllib
 
-    from ..optics.doe import design_from_dict
+    from ..optics.designs import design_from_dict
 
     return design_from_dict(tomllib.loads(text), source="design_toml")
 

@@ -10,8 +10,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
+from .plan import depth_bins, make_plan
 from .render import CoarseHaloKernels, absolute_kernels, blur, kernel_energy, stack_kernels
-from .scene import Scene, depth_bins, lens_name, load_image, make_plan
+from .scene import Scene, lens_name, load_image
 from .sensor_noise import gaussian_noise, shot_and_read_noise, to_counts
 
 log = logging.getLogger("focalsweep.scene")
@@ -184,51 +185,84 @@ class Simulator:
         return make_plan(sc, dmap, cached=lambda c, d: self._from_table(c, d) is not None)
 
     def run(self):
+        """The capture and its metadata: the scene's light through the lens (Eq. 2), then only the
+        sensor stages the scene asks for (noise, flat field, mosaic, counts)."""
         sc = self.scene
         mono = sc.channels == "mono"
         img = load_image(sc.image, sc.base_dir, sc.rows, mono=mono)
-        dmap = None
-        if sc.depth_map:
-            p = Path(sc.base_dir) / sc.depth_map
-            if not p.is_file():
-                raise ConfigError(f"depth map {p} does not exist.")
-            dmap = np.load(p)
-            if dmap.shape != img.shape[:2]:
-                raise ConfigError(f"depth map shape {dmap.shape} differs from the image's {img.shape[:2]}.")
-            if not (np.isfinite(dmap).all() and (dmap > 0).all()):
-                raise ConfigError("the depth map must be finite and > 0 everywhere (metres).")
+        dmap = self._depth_map(img.shape[:2])
         self.plan = make_plan(sc, dmap, cached=lambda c, d: self._from_table(c, d) is not None)
-        chans = self.plan.channels
-        img3 = img[..., None] if mono else img
+        out = self._light(img[..., None] if mono else img, dmap)
+        out, gain = self._exposed(out)
+        meta = self._meta(gain)
+        if mono:
+            out = out[..., 0]
+        if self.plan.mosaic:
+            from ..optics.sensor import mosaic
+
+            assert sc.sensor.cfa is not None  # the plan mosaics only with a CFA
+            out = mosaic(out, sc.sensor.cfa)
+            meta["cfa"] = sc.sensor.cfa
+        if self.plan.quantize:
+            black, bits = sc.sensor.black_level, sc.sensor.bit_depth
+            assert bits is not None  # the plan quantizes only with a bit depth
+            out = to_counts(out, bits, black)
+            meta.update(black_level=black, white_level=2 ** bits - 1, bit_depth=bits)
+        return out, meta
+
+    def _depth_map(self, shape):
+        """The scene's depth map (metres per pixel), checked; None without one."""
+        sc = self.scene
+        if not sc.depth_map:
+            return None
+        p = Path(sc.base_dir) / sc.depth_map
+        if not p.is_file():
+            raise ConfigError(f"depth map {p} does not exist.")
+        dmap = np.load(p)
+        if dmap.shape != shape:
+            raise ConfigError(f"depth map shape {dmap.shape} differs from the image's {shape}.")
+        if not (np.isfinite(dmap).all() and (dmap > 0).all()):
+            raise ConfigError("the depth map must be finite and > 0 everywhere (metres).")
+        return dmap
+
+    def _light(self, img3, dmap):
+        """The light on the sensor: one depth, or layers (or depth-map bins) composited back to
+        front, near layers occluding what is behind them."""
+        sc, mono, chans = self.scene, self.scene.channels == "mono", self.plan.channels
 
         def K(depth):
             return stack_kernels([self.psf(c, depth) for c in chans])
 
         if sc.depth_m is not None:
-            out = blur(img3, K(sc.depth_m), normalize=False)
+            return blur(img3, K(sc.depth_m), normalize=False)
+        if sc.layers:
+            layers = []
+            for L in sc.layers:
+                li = load_image(L.image, sc.base_dir, sc.rows, mono=mono)
+                li = li[..., None] if mono else li
+                a = np.ones(li.shape[:2]) if L.alpha is None else np.load(Path(sc.base_dir) / L.alpha).astype(np.float64)
+                layers.append((L.depth_m, li, a))
         else:
-            if sc.layers:
-                layers = []
-                for L in sc.layers:
-                    li = load_image(L.image, sc.base_dir, sc.rows, mono=mono)
-                    li = li[..., None] if mono else li
-                    a = np.ones(li.shape[:2]) if L.alpha is None else np.load(Path(sc.base_dir) / L.alpha).astype(np.float64)
-                    layers.append((L.depth_m, li, a))
-            else:
-                assert dmap is not None  # a scene without a depth or layers has a depth map (Scene checks)
-                depths, labels = depth_bins(dmap, sc.depth_bins)
-                layers = [(d, img3, (labels == k).astype(float)) for k, d in enumerate(depths)]
-            layers.sort(key=lambda x: 1.0 / x[0])  # far first (1/inf = 0)
-            out = None
-            for depth, li, a in layers:  # back to front: near layers occlude what is behind them
-                k = K(depth)
-                colour = blur(li * a[..., None], k, normalize=False)
-                # occlusion: the share of the light behind that this layer blocks (its normalized blur)
-                cover = blur(np.repeat(a[..., None], kernel_energy(k).size, axis=-1), k)
-                out = colour if out is None else colour + (1 - cover) * out
-        assert out is not None  # at least one depth or layer (Scene checks)
+            assert dmap is not None  # a scene without a depth or layers has a depth map (Scene checks)
+            depths, labels = depth_bins(dmap, sc.depth_bins)
+            layers = [(d, img3, (labels == k).astype(float)) for k, d in enumerate(depths)]
+        layers.sort(key=lambda x: 1.0 / x[0])  # far first (1/inf = 0)
+        out = None
+        for depth, li, a in layers:
+            k = K(depth)
+            colour = blur(li * a[..., None], k, normalize=False)
+            # occlusion: the share of the light behind that this layer blocks (its normalized blur)
+            cover = blur(np.repeat(a[..., None], kernel_energy(k).size, axis=-1), k)
+            out = colour if out is None else colour + (1 - cover) * out
+        assert out is not None  # at least one layer (Scene checks)
+        return out
+
+    def _exposed(self, out):
+        """Noise (drawn only when the scene asks for it), saturation and the flat-field gain (a white
+        target's calibration: each channel's mean light over the scene's depths); (image, gain or None)."""
+        sc = self.scene
         if self.plan.noise:
-            rng = np.random.default_rng(sc.noise.seed)  # drawn only when the scene asks for noise
+            rng = np.random.default_rng(sc.noise.seed)
             if sc.noise.kind == "gaussian":
                 out = gaussian_noise(out, sc.noise.sigma, rng)
             else:
@@ -236,11 +270,18 @@ class Simulator:
             self.random_draws += out.size
         out = np.clip(out, 0, sc.sensor.saturation)
         gain = None
-        if sc.flat_field:  # a white target's calibration: each channel's mean light over the scene's depths
-            gain = np.array([1.0 / np.mean([1.0 - o for (ch, _), (o, _) in self.energy.items() if ch == c]) for c in chans])
+        if sc.flat_field:
+            gain = np.array([1.0 / np.mean([1.0 - o for (ch, _), (o, _) in self.energy.items() if ch == c])
+                             for c in self.plan.channels])
             out = np.clip(out * gain, 0, sc.sensor.saturation)
+        return out, gain
+
+    def _meta(self, gain) -> dict[str, Any]:
+        """The capture's sidecar: the scene, lens, sweep, noise, sensor, plan, render and the light
+        each kernel holds, with a warning where the render window misses light that reaches the sensor."""
+        sc = self.scene
         meta: dict[str, Any] = {
-            "scene": sc.image, "lens": lens_name(sc.lens), "depth_m": self.plan.depths_m, "channels": chans,
+            "scene": sc.image, "lens": lens_name(sc.lens), "depth_m": self.plan.depths_m, "channels": self.plan.channels,
             "sweep": {"start_mm": sc.sweep.start_mm, "end_mm": sc.sweep.end_mm, "tilt_shift_px": list(sc.sweep.tilt_shift_px)},
             "noise": {"kind": sc.noise.kind, "sigma": sc.noise.sigma, "seed": sc.noise.seed},
             "sensor": {"name": sc.sensor.name, "pixel_pitch_um": sc.sensor.pixel_pitch_um, "saturation": sc.sensor.saturation},
@@ -258,7 +299,6 @@ class Simulator:
         halo = [(c, d, o - lo) for (c, d), (o, lo) in self.energy.items() if o - lo > 0.01]
         if halo:
             worst = max(halo, key=lambda x: x[2])
-            wb = self._wide or None
             win = f"{wb.window_px} px halo at {wb.pitch_um:g} um" if wb else f"{sc.window_px} px render window"
             if wb is None:
                 fix = 'render the halo (halo = "sensor")'
@@ -271,17 +311,4 @@ class Simulator:
                               f"the optics makes it; {fix}")
         if self.notes:
             meta["warnings"] = list(self.notes)
-        if mono:
-            out = out[..., 0]
-        if self.plan.mosaic:
-            from ..optics.sensor import mosaic
-
-            assert sc.sensor.cfa is not None  # the plan mosaics only with a CFA
-            out = mosaic(out, sc.sensor.cfa)
-            meta["cfa"] = sc.sensor.cfa
-        if self.plan.quantize:
-            black, bits = sc.sensor.black_level, sc.sensor.bit_depth
-            assert bits is not None  # the plan quantizes only with a bit depth
-            out = to_counts(out, bits, black)
-            meta.update(black_level=black, white_level=2 ** bits - 1, bit_depth=bits)
-        return out, meta
+        return meta

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..device import Device, default_device
 from ..errors import ConfigError
-from ..fft import choose_backend
+from ..fft_choice import choose_backend
 from .boundary import grid_for
 from .checks import InputError, check_finite, check_psf, to_float
 from .engine import ADMMEngine

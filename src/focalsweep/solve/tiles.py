@@ -121,3 +121,29 @@ class TileLayout:
         out /= wsum if self.channel_axis is None else np.expand_dims(wsum, self.channel_axis)
         dt = np.dtype(dtype)
         return out.astype(dt if dt.kind == "f" and dt.itemsize >= 4 else np.float32)
+
+
+def bytes_per_pixel(channels: int, refs: int, itemsize: int) -> float:
+    """Device memory of the solver per padded pixel, as the engine allocates it (unknown boundary,
+    the default and the larger model), measured on a 64 x 64 grid."""
+    from .engine import ADMMEngine
+
+    return ADMMEngine.device_bytes(channels, 64, 64, refs, True, itemsize) / (64 * 64)
+
+
+def device_budget(dev) -> tuple[int, int]:
+    """(bytes of device memory a solve may use, bytes per real value) of *dev*."""
+    return int(min(dev.info.global_mem_bytes // 2, dev.info.max_alloc_bytes * 4)), int(dev.real_dtype.itemsize)
+
+
+def auto_tile(shape, channels: int, dev, psf_support: int, budget: tuple[int, int] | None = None) -> int | None:
+    """A tile size when the whole image would not fit in half the device memory, else None
+    (*budget*: a :func:`device_budget` to use instead of *dev*'s, e.g. the smallest of a cluster's)."""
+    H, W = shape
+    budget_bytes, itemsize = budget or device_budget(dev)
+    per_px = bytes_per_pixel(channels, channels - 1, itemsize)
+    need = (H + 2 * psf_support) * (W + 2 * psf_support) * per_px
+    if need <= budget_bytes:
+        return None
+    side = int(np.sqrt(budget_bytes / per_px)) - 2 * psf_support
+    return max(side, 4 * psf_support)

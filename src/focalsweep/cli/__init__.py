@@ -1,0 +1,61 @@
+"""The ``focalsweep`` command line: one module per command group, each command parsing its options,
+calling the library and rendering what it returns.
+
+``app`` (cli/common.py) is the typer group, ``main`` its entry point (exit codes: 0 success, 2 bad input
+or usage, 3 a batch where some items failed, 1 an internal error). Importing this package registers
+every command, in the order ``focalsweep --help`` lists them.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from rich.markup import escape
+
+from ..errors import FocalSweepError
+from .common import EXIT_BAD_INPUT, EXIT_INTERNAL, app, console, err
+
+# the commands register in the order `focalsweep --help` lists them
+from . import devices, plan, demo, psf, batch, bench, export, optimize, plot, stage  # noqa: E402, F401, I001  # isort: skip
+
+__all__ = ["app", "console", "err", "main"]
+
+
+def _os_error_line(exc: OSError) -> str | None:
+    """One line for the file-system conditions a user fixes (a full disk, a read-only or forbidden
+    folder, too many open files): what happened, where, and what to do. None for anything else."""
+    import errno
+
+    where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+    fixes = {
+        errno.ENOSPC: "no space left on the device" + where + ": free space or write elsewhere (--out); files already "
+                      "written are whole (every write is atomic)",
+        errno.EDQUOT: "disk quota exceeded" + where + ": free space or write elsewhere (--out)",
+        errno.EROFS: "the file system is read-only" + where + ": write elsewhere (--out; the cache: FOCALSWEEP_CACHE_DIR)",
+        errno.EACCES: "permission denied" + where + ": write elsewhere (--out; the cache: FOCALSWEEP_CACHE_DIR) or fix "
+                      "the folder's permissions",
+        errno.EMFILE: "too many open files: raise the limit (ulimit -n) or run fewer workers",
+    }
+    return fixes.get(exc.errno) if exc.errno is not None else None
+
+
+def main() -> None:
+    """Exit codes: 0 success, 2 bad input or usage, 3 a batch where some items failed, 1 an
+    internal error (a bug: the message says to report it)."""
+
+    try:
+        app()  # click's own usage errors exit 2 and Ctrl-C exits 1 ("Aborted!") inside
+    except FocalSweepError as exc:
+        err.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False)
+        sys.exit(EXIT_BAD_INPUT)
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: a bug, said as one
+        said = _os_error_line(exc) if isinstance(exc, OSError) else None
+        if said is not None:  # a full disk, a read-only folder: the user's to fix, said in one line
+            err.print(f"[red]error:[/red] {escape(said)}", highlight=False)
+            sys.exit(EXIT_BAD_INPUT)
+        import traceback
+
+        err.print(traceback.format_exc(), markup=False, highlight=False)
+        err.print(f"[red]internal error[/red] ({escape(type(exc).__name__)}: {escape(str(exc))}): this is a bug in "
+                  "focalsweep; please report it with the command and the traceback above.", highlight=False)
+        sys.exit(EXIT_INTERNAL)

@@ -1,0 +1,105 @@
+"""The command group, its consoles and logging, and the options the commands share."""
+
+from __future__ import annotations
+
+import logging
+
+import typer
+import typer.core
+from rich.console import Console
+from rich.logging import RichHandler
+
+from ..errors import FocalSweepError
+
+EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_SOME_FAILED = 0, 1, 2, 3
+
+VERBOSITY_FLAGS = ("-v", "-vv", "-vvv", "--verbose", "-q", "--quiet")
+
+
+class _Group(typer.core.TyperGroup):
+    """The top-level command group: -v / -q are accepted anywhere (``focalsweep psf ... -v``), as
+    users type them; they are moved before the subcommand, where the callback reads them."""
+
+    def parse_args(self, ctx, args):
+        end = args.index("--") if "--" in args else len(args)
+        flags = [a for a in args[:end] if a in VERBOSITY_FLAGS]
+        rest = [a for a in args[:end] if a not in VERBOSITY_FLAGS] + args[end:]
+        return super().parse_args(ctx, flags + rest)
+
+
+app = typer.Typer(
+    cls=_Group,
+    add_completion=False,
+    no_args_is_help=True,
+    help="Focal sweep imaging with multi-focal diffractive optics, on OpenCL.",
+)
+console = Console(stderr=False)
+err = Console(stderr=True)
+
+
+def _setup_logging(verbose: int, quiet: bool = False) -> None:
+    level = logging.ERROR if quiet else logging.WARNING - 10 * verbose
+    handler = RichHandler(console=err, show_time=False, show_path=False, markup=False)
+    root = logging.getLogger("focalsweep")
+    root.handlers[:] = [handler]
+    root.setLevel(max(level, logging.DEBUG))
+    root.propagate = False
+
+
+def _version(value: bool) -> None:
+    if value:
+        from .. import __version__
+
+        print(f"focalsweep {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output (-vv: debug); anywhere on the line."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only errors in the log output; anywhere on the line."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+):
+    _setup_logging(verbose, quiet)
+
+
+# --------------------------------------------------------------------------------------------
+DeviceOpt = typer.Option(None, "--device", help="A runtime's name (pocl, intel, oclgrind, nvidia, amd), gpu/cpu, or a "
+                                               "platform/device name substring (or FOCALSWEEP_DEVICE).")
+
+
+def measure_default(pattern) -> None:
+    """With no device asked for: measure which real device is fastest, once per machine (where
+    several are present and none is recorded; workloads.measure_default), and say so."""
+    import os
+
+    if pattern or os.environ.get("FOCALSWEEP_DEVICE"):
+        return
+    from ..device import candidates_for_default
+    from ..device_choice import cached
+    from ..workloads import measure_default
+
+    cands = candidates_for_default()
+    if len(cands) > 1 and cached(cands) is None:
+        with err.status(f"measuring which of {len(cands)} OpenCL devices is fastest (once per machine)"):
+            rec = measure_default()
+        err.print("default device measured: " + ", ".join(f"{k} {v:.3f} s" for k, v in rec["seconds"].items())
+                  + "".join(f"; {k} could not run it" for k in rec.get("failed", {})))
+PrecisionOpt = typer.Option(None, "--precision", help="float32 (default) or float64.")
+FFTOpt = typer.Option(None, "--fft", help="Force an FFT backend: host, vkfft or reikna (or FOCALSWEEP_FFT).")
+
+
+def parse_shape(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(t) for t in text.lower().split("x"))
+    except ValueError:
+        raise FocalSweepError(f"shape {text!r} must look like 1024x1024.") from None
+    if not (1 <= a <= 65536 and 1 <= b <= 65536):
+        raise FocalSweepError(f"shape {text!r}: both sides must be 1-65536 pixels (e.g. 1024x1024).")
+    return a, b
+def close_client(client) -> None:
+    """Close a dask client and, for --scheduler local[:N], the cluster it started."""
+    cluster = getattr(client, "cluster", None)
+    client.close()
+    if cluster is not None:
+        cluster.close()

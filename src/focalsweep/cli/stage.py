@@ -1,0 +1,40 @@
+"""``focalsweep stage simulate`` and the ``capture`` group."""
+
+from __future__ import annotations
+
+import time
+from typing import Optional
+
+import typer
+import typer.core
+
+from .common import app
+
+# --------------------------------------------------------------------------------------------
+stage_app = typer.Typer(help="Motorized stage: the Zaber ASCII simulator.", no_args_is_help=True)
+app.add_typer(stage_app, name="stage")
+from .capture import capture_app  # noqa: E402
+
+app.add_typer(capture_app, name="capture")
+
+
+@stage_app.command("simulate")
+def stage_simulate(
+    checksums: bool = typer.Option(False, "--checksums", help="Append checksums to replies."),
+    homed: bool = typer.Option(False, "--homed", help="Start homed (no WR warning)."),
+    seconds: Optional[float] = typer.Option(None, "--seconds", help="Stop after this long (default: until Ctrl-C)."),
+):
+    """Serve a simulated Zaber stage on a pty; prints the path to open, runs until stopped."""
+    from ..capture.servers import PtyServer
+    from ..capture.simulator import StageModel, ZaberSimulator
+
+    srv = PtyServer(ZaberSimulator(StageModel(homed=homed), checksums=checksums))
+    print(srv.path, flush=True)
+    t0 = time.monotonic()
+    try:
+        while seconds is None or time.monotonic() - t0 < seconds:
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        srv.close()

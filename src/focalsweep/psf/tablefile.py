@@ -1,0 +1,316 @@
+"""PSF tables on disk: HDF5 with psf[channel, depth, y, x], chunked per (channel, depth).
+
+The file is netCDF-4 compatible (write_table): dimension scales ``channel``, ``depth`` (m, inf
+allowed), ``y``, ``x`` (um), ``units`` attributes, and the provenance as global attributes; the
+halo a table carries is the group ``halo``. read_table checks what it reads and says what it
+leaves out.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..paths import atomic_write
+from .table import CHANNEL_LETTERS, FORMAT, FORMAT_VERSION, PSFTable, check_depth, content_sha256
+
+log = logging.getLogger("focalsweep.psf")
+DIMS = ("channel", "depth", "y", "x")
+
+
+def pixel_axis_um(n: int, pitch_um: float) -> np.ndarray:
+    """Pixel centres (um) of an n-pixel axis, 0 at the centre pixel (index n // 2, the engine's)."""
+    return (np.arange(n) - n // 2) * float(pitch_um)
+
+
+def _attr_value(v):
+    """An HDF5 attribute netCDF readers accept: numbers and strings as they are, bools and
+    containers as JSON (an HDF5 bool is an enum type, which netCDF does not read)."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, str, np.integer, np.floating)):
+        return json.dumps(v, default=_json_default)
+    return str(v) if isinstance(v, str) else v  # a str subclass (an enum's value) as a plain string
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON serializable")
+
+
+def write_table(path: str | Path, table: PSFTable) -> None:
+    """Write a table as HDF5 that netCDF-4 readers understand (xarray ``engine="h5netcdf"``, ncdump).
+
+    ``psf(channel, depth, y, x)`` with dimension scales ``channel`` (letters), ``depth`` (m, inf
+    allowed), ``y`` and ``x`` (um from the centre pixel; pixels where the pitch is unknown),
+    ``units`` on every variable, and as global attributes the format and its version, the table's
+    content hash, the creation time and the provenance the table carries (design TOML, sensor,
+    spectra, PSF settings, code version). The file is replaced atomically.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.h5`` file to write.
+    table : PSFTable
+
+    Returns
+    -------
+    None
+
+    Examples
+    --------
+    A table written and read back (the file stores the PSFs as float32):
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> table = fs.PSFTable(np.random.default_rng(0).random((3, 2, 8, 8)), [2.0, np.inf], "rgb",
+    ...                     {"pitch_um": 6.45, "optic": "example"})
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fs.write_table(Path(tmp) / "psf.h5", table)
+    ...     back = fs.read_table(Path(tmp) / "psf.h5")
+    >>> np.allclose(back.psf, table.psf), back.depth_m.tolist(), back.channels
+    (True, [2.0, inf], 'rgb')
+    >>> back.attrs["optic"], back.attrs["pitch_um"], back.attrs["format_version"]
+    ('example', 6.45, 2)
+    """
+    import time
+
+    import h5py
+
+    C, D, h, w = table.psf.shape
+    pitch = table.attrs.get("pitch_um")
+    path = Path(path)
+    with atomic_write(path, "w+b") as fh:  # read as well: attaching dimension scales reads back
+        with h5py.File(fh, "w") as f:
+            ds = f.create_dataset("psf", data=table.psf.astype(np.float32), chunks=(1, 1, h, w))
+            ds.attrs["units"] = "1"
+            ds.attrs["long_name"] = "swept, pixel-integrated PSF: share of the light entering the aperture, per pixel"
+            ds.attrs["axes"] = ", ".join(DIMS)
+            ch = f.create_dataset("channel", data=np.array(list(table.channels), dtype=object), dtype=h5py.string_dtype())
+            ch.attrs["long_name"] = "colour channel (r, g, b)"
+            dp = f.create_dataset("depth", data=np.asarray(table.depth_m, dtype=np.float64))
+            dp.attrs.update(units="m", long_name="object distance (inf: at infinity)")
+            for name, n in (("y", h), ("x", w)):
+                if pitch:
+                    v = f.create_dataset(name, data=pixel_axis_um(n, float(pitch)))
+                    v.attrs.update(units="um", long_name=f"sensor {name} from the centre pixel")
+                else:
+                    v = f.create_dataset(name, data=(np.arange(n) - n // 2).astype(np.float64))
+                    v.attrs.update(units="pixel", long_name=f"sensor {name} from the centre pixel (pitch unknown)")
+            for i, name in enumerate(DIMS):
+                f[name].make_scale(name)
+                ds.dims[i].attach_scale(f[name])
+            f.attrs["format"] = FORMAT
+            f.attrs["format_version"] = FORMAT_VERSION
+            f.attrs["content_sha256"] = content_sha256(table)
+            f.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            f.attrs["channels"] = table.channels
+            for k, v in table.attrs.items():
+                if k not in ("format", "format_version", "content_sha256", "created", "channels"):
+                    f.attrs[k] = _attr_value(v)
+            if table.halo is not None:
+                _write_halo(f, table.halo)
+
+
+def _write_halo(f, h: PSFTable) -> None:
+    """The halo a table carries, a group of its own: psf(channel, depth, hy, hx) at the halo's pitch."""
+    g = f.create_group("halo")
+    hd = g.create_dataset("psf", data=h.psf.astype(np.float32), chunks=(1, 1) + h.psf.shape[-2:])
+    hd.attrs["units"] = "1"
+    hd.attrs["long_name"] = "the light around the window: normalized PSF of the render's halo, per pixel"
+    g.create_dataset("depth", data=np.asarray(h.depth_m, dtype=np.float64)).attrs.update(units="m")
+    for k in ("pitch_um", "window_px", "energy_outside", "energy_lost", "settings", "method"):
+        if h.attrs.get(k) is not None:
+            g.attrs[k] = _attr_value(h.attrs[k])
+
+
+PER_CHANNEL = ("energy_outside", "energy_lost", "spectra")  # attributes with one row per channel
+
+
+def _select_channels(attrs: dict, channels: str, path) -> None:
+    """Make a table's attributes follow its channel coordinate: where a tool selected channels
+    (xarray's .sel(channel=[...]) keeps the global attributes as they were), the per-channel rows
+    of the channels kept; rows that no longer fit are dropped, with a warning."""
+    before = str(attrs.get("channels", channels))
+    attrs["channels"] = channels
+    if before == channels:
+        return
+    rows = [before.index(c) for c in channels] if all(c in before for c in channels) else None
+    for k in PER_CHANNEL:
+        v = attrs.get(k)
+        if isinstance(v, list) and len(v) == len(before):
+            if rows is not None:
+                attrs[k] = [v[i] for i in rows]
+            else:
+                attrs.pop(k)
+                log.warning("%s: its %s no longer matches its channels (%r, was %r): left out", path, k, channels, before)
+
+
+def _decoded(v):
+    """An attribute as written by write_table: JSON strings back to Python values."""
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, str) and (v[:1] in "[{" or v in ("true", "false", "null")):
+        try:
+            return json.loads(v)
+        except ValueError:
+            return v
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray) and v.size == 1 and v.dtype.kind in "fiub":  # a netCDF tool's 1-element array
+        return v.reshape(-1)[0].item()
+    return v
+
+
+def read_table(path: str | Path) -> PSFTable:
+    """A table written by :func:`write_table` (format 2, or format 1 without the dimension scales).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.h5`` file (``focalsweep psf`` or ``focalsweep capture psf``).
+
+    Returns
+    -------
+    PSFTable
+        Its attributes decoded (lists and dicts, not JSON text). A table whose content no longer
+        matches its recorded hash (edited by another tool) is read with a warning.
+
+    Examples
+    --------
+    A table computed, written and read back: its provenance comes back as Python values.
+
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> import focalsweep as fs
+    >>> table = fs.psf_table("tri-focal", [2.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px=16,
+    ...                      cache=False)
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     fs.write_table(Path(tmp) / "tri.h5", table)
+    ...     back = fs.read_table(Path(tmp) / "tri.h5")
+    >>> back.psf.shape, back.channels, back.attrs["sensor_range_mm"]
+    ((1, 1, 16, 16), 'g', [50.75, 51.25])
+    >>> np.allclose(back.psf, table.psf, atol=1e-7), len(back.attrs["content_sha256"])
+    (True, 64)
+    >>> fs.read_table(Path(tmp) / "tri.h5")  # the folder is gone with its table
+    Traceback (most recent call last):
+        ...
+    focalsweep.errors.ConfigError: PSF table ... does not exist; make one with `focalsweep psf` or `focalsweep capture psf`.
+    """
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"PSF table {path} does not exist; make one with `focalsweep psf` or `focalsweep capture psf`.")
+    psf, depth, attrs, halo = _read_hdf5(path)
+    fmt, version = attrs.get("format"), attrs.get("format_version")
+    if fmt is not None and fmt != FORMAT:
+        raise ConfigError(f"{path} is a {fmt!r} file, not a {FORMAT!r}; pass a table of `focalsweep psf` or `capture psf`.")
+    if version is not None and (not isinstance(version, (int, np.integer)) or not 1 <= int(version) <= FORMAT_VERSION):
+        raise ConfigError(f"{path}: format_version {version!r} is not one this focalsweep reads (1-{FORMAT_VERSION}); "
+                          "a newer focalsweep wrote it: upgrade, or recompute the table.")
+    channels = str(attrs.pop("channels", "rgb"[: psf.shape[0]]))
+    psf = psf.astype(np.float64)
+    if not np.isfinite(psf).all() or (psf < 0).any():
+        raise ConfigError(f"{path}: the PSFs hold non-finite or negative values; recompute the table.")
+    try:
+        depth = np.asarray(depth, dtype=np.float64).reshape(-1)
+        halo_table = None
+        if halo is not None:
+            if not np.isfinite(halo[0]).all() or (halo[0] < 0).any():
+                raise ConfigError("its halo holds non-finite or negative values; recompute the table")
+            halo_table = PSFTable(halo[0], np.asarray(halo[1], dtype=np.float64).reshape(-1), channels, halo[2])
+        table = PSFTable(psf, depth, channels, attrs, halo_table)
+    except (ConfigError, ValueError, TypeError) as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    recorded = attrs.get("content_sha256")
+    if recorded and content_sha256(table) != recorded:  # the hash is of float32 values: a float64 copy is checked too
+        log.warning("%s: its content no longer matches the hash it was written with (edited by another tool?)", path)
+    return table
+
+
+def _read_hdf5(path: Path):
+    """(psf, depths, decoded attributes, halo (psf, depths, attrs) or None) as the file holds them;
+    attributes that no longer fit the channels or depths (another tool's selection) left out, said."""
+    import h5py
+
+    halo = None
+    try:
+        with h5py.File(path, "r") as f:
+            if "psf" not in f or not isinstance(f["psf"], h5py.Dataset):
+                raise ConfigError(f"{path} has no 'psf' dataset; it is not a focalsweep PSF table.")
+            psf = f["psf"][...]
+            if psf.ndim != 4:
+                raise ConfigError(f"{path}: psf must be 4D (channel, depth, y, x), got shape {psf.shape}.")
+            if psf.dtype.kind not in "fiu":
+                raise ConfigError(f"{path}: psf holds {psf.dtype} values, not intensities.")
+            key = "depth" if isinstance(f.get("depth"), h5py.Dataset) else "depth_m"
+            depth = f[key][...] if key in f else np.full(psf.shape[1], np.nan)
+            attrs = {k: _decoded(v) for k, v in f.attrs.items()}
+            coord = f.get("channel")
+            if isinstance(coord, h5py.Dataset) and coord.ndim == 1 and coord.shape[0] == psf.shape[0]:
+                # the channel coordinate is the truth (a netCDF tool's .sel(channel=...) keeps it, not the attribute)
+                names = [c.decode() if isinstance(c, bytes) else str(c) for c in coord[...]]
+                if all(len(c) == 1 for c in names):
+                    _select_channels(attrs, "".join(names), path)
+            for k in ("energy_outside", "energy_lost"):  # a depth selection elsewhere leaves them stale: said, left out
+                if k in attrs and np.shape(attrs[k]) != psf.shape[:2]:
+                    log.warning("%s: its %s (%s) does not fit its %d channel(s) x %d depth(s): left out", path, k,
+                                "x".join(map(str, np.shape(attrs[k]))), *psf.shape[:2])
+                    attrs.pop(k)
+            if isinstance(f.get("halo"), h5py.Group) and isinstance(f["halo"].get("psf"), h5py.Dataset):
+                g = f["halo"]
+                halo = (g["psf"][...].astype(np.float64), g["depth"][...], {k: _decoded(v) for k, v in g.attrs.items()})
+    except ConfigError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise ConfigError(f"{path} is not a readable HDF5 file ({exc}).") from None
+    return psf, depth, attrs, halo
+
+
+def rgb_order(psf: np.ndarray, channels: str) -> np.ndarray:
+    """(C, h, w) PSFs in r, g, b order whatever order the table stores them in."""
+    if len(channels) == 3 and sorted(channels) == sorted(CHANNEL_LETTERS) and channels != CHANNEL_LETTERS:
+        return psf[[channels.index(c) for c in CHANNEL_LETTERS]]
+    return psf
+
+
+def load_psf(path: str | Path, depth_m: float | None = None, *, info: dict | None = None) -> np.ndarray:
+    """PSFs for reconstruction from a table (.h5) or an array file (.npy / .tif): 2D or (C, h, w).
+
+    A table's channels come back in r, g, b order; ``info`` (a dict) gets what the table says of
+    itself (channels, optic hash, pixel pitch, the depth used) for the caller's consistency checks."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if depth_m is not None:
+        check_depth(depth_m, "--depth-m")
+    if suffix in (".h5", ".hdf5"):
+        t = read_table(path)
+        e = t.entry(depth_m, info=info)
+        w = t.attr("energy_warnings") or []
+        held = t.halo is not None  # the light beyond the window is in the table's halo: moot where the caller uses it
+        for msg in [w] if isinstance(w, str) else w:  # said at creation, said again at use
+            if not held:
+                log.warning("%s: %s", path, msg)
+            if info is not None:
+                info.setdefault("window_warnings" if held else "warnings", []).append(f"{path.name}: {msg}")
+        if info is not None:
+            info.update(channels="".join(sorted(t.channels, key=CHANNEL_LETTERS.index)) if len(t.channels) == 3 else t.channels,
+                        stored_channels=t.channels, optic_hash=t.attrs.get("optic_hash"), optic=t.attrs.get("optic"),
+                        pitch_um=t.attrs.get("pitch_um"), solver_defaults=t.attr("solver_defaults"), table=t)
+        return rgb_order(e, t.channels)
+    if not path.is_file():
+        raise ConfigError(f"PSF file {path} does not exist.")
+    if suffix not in (".npy", ".tif", ".tiff"):
+        raise ConfigError(f"PSF file {path}: use an HDF5 table (.h5), .npy or .tif.")
+    from ..io import read_image_array
+
+    arr = np.asarray(read_image_array(path), dtype=np.float64)
+    if arr.ndim not in (2, 3):
+        raise ConfigError(f"PSF array in {path} must be 2D or (channels, h, w), got shape {arr.shape}.")
+    return arr
