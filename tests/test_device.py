@@ -10,8 +10,9 @@ import pyopencl.array as cla
 import pytest
 
 from focalsweep import device as devmod
+from focalsweep import device_list as devlist
 from focalsweep.device import DeviceInfo, list_devices, select_device
-from focalsweep.errors import DeviceError, KernelBuildError, PrecisionError
+from focalsweep.errors import ConfigError, DeviceError, KernelBuildError, PrecisionError
 
 
 def _info(name, dtype, platform="Portable Computing Language", version="OpenCL 3.0 PoCL 3.0"):
@@ -32,7 +33,7 @@ def test_preference_gpu_then_pocl_cpu_then_cpu():
     gpu = _info("gpu", "GPU", platform="NVIDIA CUDA", version="OpenCL 3.0 CUDA")
     pocl = _info("pthread", "CPU")
     other = _info("cpu", "CPU", platform="Intel(R) OpenCL", version="OpenCL 3.0")
-    ranked = sorted([other, pocl, gpu], key=devmod._rank)
+    ranked = sorted([other, pocl, gpu], key=devlist._rank)
     assert [r.device_name for r in ranked] == ["gpu", "pthread", "cpu"]
 
 
@@ -41,12 +42,12 @@ def test_a_simulator_is_never_the_default(monkeypatch):
     unless asked for by name (it once became the default and ran the whole suite in simulation)."""
     sim = _info("Oclgrind Simulator", "ACCELERATOR | ALL | CPU | DEFAULT | GPU", platform="Oclgrind", version="OpenCL 1.2")
     pocl = _info("pthread", "CPU")
-    monkeypatch.setattr(devmod, "_all_cl_devices", lambda: [("sim", sim), ("pocl", pocl)])
-    assert devmod._pick(None)[1].device_name == "pthread"
-    assert devmod._pick("oclgrind")[1].device_name == "Oclgrind Simulator"
-    monkeypatch.setattr(devmod, "_all_cl_devices", lambda: [("sim", sim)])
+    monkeypatch.setattr(devlist, "opencl_devices", lambda: [("sim", sim), ("pocl", pocl)])
+    assert devlist._pick(None)[1].device_name == "pthread"
+    assert devlist._pick("oclgrind")[1].device_name == "Oclgrind Simulator"
+    monkeypatch.setattr(devlist, "opencl_devices", lambda: [("sim", sim)])
     with pytest.raises(DeviceError, match="only a simulator"):
-        devmod._pick(None)
+        devlist._pick(None)
 
 
 def test_key_is_identity_not_index():
@@ -163,18 +164,18 @@ def test_runtime_names_match_the_platform_and_ambiguity_is_an_error(monkeypatch)
     """'intel' once chose PoCL (its device is named pthread-Intel(R) Xeon(R)) and 'pocl' matched
     nothing: a runtime's name matches the platform; a pattern that matches two devices is an
     error that lists them, never a silent choice."""
-    monkeypatch.setattr(devmod, "_all_cl_devices", _fakes)
-    assert devmod._pick("intel")[1].platform_name == "Intel(R) OpenCL"
-    assert devmod._pick("POCL")[1].is_pocl
-    assert devmod._pick("oclgrind")[1].is_simulator
-    assert devmod._pick("pthread")[1].is_pocl
+    monkeypatch.setattr(devlist, "opencl_devices", _fakes)
+    assert devlist._pick("intel")[1].platform_name == "Intel(R) OpenCL"
+    assert devlist._pick("POCL")[1].is_pocl
+    assert devlist._pick("oclgrind")[1].is_simulator
+    assert devlist._pick("pthread")[1].is_pocl
     for pattern in ("xeon", "cpu"):
         with pytest.raises(DeviceError) as exc:
-            devmod._pick(pattern)
+            devlist._pick(pattern)
         assert "matches 2 OpenCL devices" in str(exc.value) and "Intel(R) OpenCL" in str(exc.value) \
             and "Portable Computing Language" in str(exc.value)
     with pytest.raises(DeviceError, match="nvidia"):
-        devmod._pick("gpu")  # the simulator calls itself a GPU but is no candidate
+        devlist._pick("gpu")  # the simulator calls itself a GPU but is no candidate
 
 
 def test_default_is_the_device_measured_fastest_and_cached(monkeypatch, tmp_path):
@@ -184,8 +185,8 @@ def test_default_is_the_device_measured_fastest_and_cached(monkeypatch, tmp_path
     from focalsweep import device_choice
 
     monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(devmod, "_all_cl_devices", _fakes)
-    assert devmod._pick(None)[1].is_pocl  # not measured yet: the preference
+    monkeypatch.setattr(devlist, "opencl_devices", _fakes)
+    assert devlist._pick(None)[1].is_pocl  # not measured yet: the preference
     assert "not measured" in devmod.last_choice()["measured"]["source"]
     calls = []
 
@@ -196,7 +197,7 @@ def test_default_is_the_device_measured_fastest_and_cached(monkeypatch, tmp_path
     chosen, rec = device_choice.fastest(devmod.candidates_for_default(), measure=fake)
     assert chosen[1].platform_name == "Intel(R) OpenCL" and sorted(calls) == ["intel", "pocl"]  # never the simulator
     assert rec["source"] == "measured" and rec["seconds"]["Intel(R) OpenCL : Intel(R) Xeon(R) Processor"] == 0.8
-    assert devmod._pick(None)[1].platform_name == "Intel(R) OpenCL"
+    assert devlist._pick(None)[1].platform_name == "Intel(R) OpenCL"
     assert devmod.last_choice()["measured"]["source"] == "cached"
     assert device_choice.fastest(devmod.candidates_for_default(), measure=fake)[1]["source"] == "cached" and len(calls) == 2
 
@@ -383,3 +384,28 @@ def test_cannot_build_is_none_on_a_device_that_builds_kernels(device):
     from focalsweep.device import cannot_build
 
     assert cannot_build(device.cl_device) is None
+
+
+def test_environment_settings_are_checked_and_a_device_keeps_its_own(device, monkeypatch):
+    """config() refuses a value it cannot use, naming the variable; select_device gives a new
+    device when a setting changes, and mapped() follows the device it is given (never the
+    environment of the moment: a resident device keeps copying after the variable is unset)."""
+    from focalsweep.config import config
+    from focalsweep.device import mapped
+
+    for name, bad in [("FOCALSWEEP_DEVICE_RESIDENT", "maybe"), ("FOCALSWEEP_MAX_WORK_GROUP", "-4"),
+                      ("FOCALSWEEP_PRECISION", "float16"), ("FOCALSWEEP_FFT", "fftw")]:
+        with pytest.raises(ConfigError, match=name):
+            config({name: bad})
+    assert config({}).device_key() == config({"FOCALSWEEP_DEVICE": "x"}).device_key()
+    pattern = device.info.label
+    host_dev = select_device(pattern, precision=device.precision)
+    monkeypatch.setenv("FOCALSWEEP_DEVICE_RESIDENT", "1")
+    res_dev = select_device(pattern, precision=device.precision)
+    assert res_dev is not host_dev and res_dev.resident and not host_dev.resident
+    monkeypatch.delenv("FOCALSWEEP_DEVICE_RESIDENT")
+    a = cla.to_device(res_dev.queue, np.arange(6, dtype=np.float32))
+    with mapped(res_dev, a, write=True) as h:
+        assert h.flags.owndata  # a host copy, not a map
+        h[:] = 7
+    np.testing.assert_array_equal(a.get(), 7)

@@ -109,8 +109,9 @@ def _import_graph() -> dict[str, set[str]]:
 # The layers, bottom first: a unit (a package or a top-level module) imports only units of its own
 # layer or below. docs/layout.md has the same list in words.
 LAYERS = [
-    ("base", {"errors", "validate", "paths", "jsonl", "renames", "timing", "threads", "figures", "summary", "choices"}),
-    ("runtime", {"icd", "device_choice", "device", "typed_kernels", "tuning", "fft", "fft_choice"}),
+    ("base", {"errors", "config", "validate", "paths", "jsonl", "renames", "timing", "threads", "figures", "summary",
+              "choices"}),
+    ("runtime", {"icd", "device_choice", "device_list", "device", "typed_kernels", "tuning", "fft", "fft_choice"}),
     ("optics", {"optics"}),
     ("files", {"io"}),
     ("physics", {"psf", "solve"}),
@@ -151,7 +152,7 @@ MAX_MODULE_LINES, MAX_FUNCTION_LINES = 450, 80
 # Over the limits today, at most this long (lines): the list may only shrink. An entry whose module
 # or function is back within the limit (or gone) fails the test until it is taken off.
 OVERSIZE = {
-    "device.py": 619, "fft.py": 461, "reconstruct.py": 462, "optimize/run.py:optimize_lens": 84,
+    "fft.py": 461, "reconstruct.py": 462, "optimize/run.py:optimize_lens": 84,
 }
 
 
@@ -311,3 +312,21 @@ def test_readme_is_a_front_door():
         assert (REPO / img).is_file(), img
     first = "\n".join(lines[:40])
     assert not re.search(r"\b20\d\d-\d\d-\d\d\b|\b\d+(\.\d+)? ?(s|ms|min)\b", first), first
+
+
+def test_the_environment_is_read_in_one_place():
+    """Every FOCALSWEEP_* variable is read by config.py alone (one parse, one error message per
+    variable); the rest of the package asks config()."""
+    root = REPO / "src" / "focalsweep"
+    readers = []
+    for path in sorted(root.rglob("*.py")):
+        if path.name == "config.py":
+            continue
+        for i, line in enumerate(path.read_text().splitlines(), 1):
+            if re.search(r"""(environ(\.get)?[\[(]|getenv\()\s*["']FOCALSWEEP_""", line) or "startswith(\"FOCALSWEEP_" in line:
+                readers.append(f"{path.relative_to(root)}:{i}: {line.strip()}")
+    assert not readers, "read FOCALSWEEP_* through focalsweep.config.config():\n" + "\n".join(readers)
+    from focalsweep.config import VARIABLES
+
+    doc = (REPO / "docs" / "devices.md").read_text()
+    assert not [v for v in VARIABLES if v not in doc], "docs/devices.md lists every variable"

@@ -76,7 +76,7 @@ _EXPORTS = {
     "optimize_lens": "focalsweep.optimize.run",
     "SearchSpace": "focalsweep.optimize.space",
     "select_device": "focalsweep.device",
-    "list_devices": "focalsweep.device",
+    "list_devices": "focalsweep.device_list",
 }
 _MODULES = ("plots",)
 

@@ -29,6 +29,7 @@ import os
 import time
 from pathlib import Path
 
+from .config import config
 from .errors import ConfigError, FocalSweepError
 from .reconstruct import Solvers, capture_psf, plan_batch, stage_read, stage_solve, stage_write
 from .solve.tiles import TileLayout, auto_tile, device_budget
@@ -101,7 +102,7 @@ def _worker_device(device_pattern, precision):
     from .device import select_device
 
     malloc = _large_allocations_reused()
-    pattern = device_pattern or os.environ.get("FOCALSWEEP_DEVICE")
+    pattern = device_pattern or config().device
     key = (pattern, precision)
     if _STATE.get("device_key") != key:
         _STATE.clear()
@@ -339,10 +340,10 @@ def _worker_engine(spec):
 
     optic, spectra, sensor_range_mm, pitch_um, window_px, settings, depths = spec
     _large_allocations_reused()
-    key = ("psf", optic.content_hash, repr(settings), os.environ.get("FOCALSWEEP_DEVICE"))
+    key = ("psf", optic.content_hash, repr(settings), config().device)
     if _STATE.get("psf_key") != key:
         needs_device = not optic.rotationally_symmetric or settings.method == "2d"
-        dev = select_device(os.environ.get("FOCALSWEEP_DEVICE"), precision=settings.precision) if needs_device else None
+        dev = select_device(config().device, precision=settings.precision) if needs_device else None
         _STATE["psf_key"], _STATE["psf_engine"] = key, PSFEngine(optic, settings=settings, device=dev)
     return _STATE["psf_engine"]
 

@@ -43,7 +43,7 @@ def device_report(*, measure: bool = True, shape: tuple[int, int] = (1024, 1024)
     backend that runs on no device is a FocalSweepError); *tune*: sweep the hot kernels where no
     choice is cached. The default device is the one ``select_device()`` picks, by the same rule."""
     from . import BLAS_THREAD_TIMEOUT
-    from .device import _all_cl_devices, last_choice, select_device
+    from .device import last_choice, opencl_devices, select_device
     from .icd import vendors_state
 
     try:
@@ -52,7 +52,7 @@ def device_report(*, measure: bool = True, shape: tuple[int, int] = (1024, 1024)
     except FocalSweepError as exc:
         default, chosen = None, {"error": str(exc)}
     rows = [_device_row(cl_dev, info, default=default, measure=measure, shape=shape, fft=fft, tune=tune)
-            for cl_dev, info in _all_cl_devices()]
+            for cl_dev, info in opencl_devices()]
     failed = [r["fft"]["error"] for r in rows if "error" in r.get("fft", {})]
     if fft is not None and rows and len(failed) == len(rows):  # the backend asked for runs nowhere: an error, not a cell
         raise FocalSweepError(f"--fft {getattr(fft, 'value', fft)}: {failed[0]}")

@@ -223,7 +223,7 @@ class HostFFT(FFTBackend):
         return None
 
     def _mapped(self, arr, write: bool, read: bool = True):
-        return mapped(self.queue, arr, write=write, read=read)
+        return mapped(self.device, arr, write=write, read=read)
 
     def _inplace(self, f, h):
         # pocketfft transforms a contiguous array of the right dtype in place with

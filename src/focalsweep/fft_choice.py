@@ -6,12 +6,12 @@ given and said. ``FFTChoice`` is the record the CLI reports."""
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from .config import config
 from .device import Device
 from .errors import FFTError
 from .fft import FFTBackend, _array_mod, _complex_of, available_backends, fast_shape, get_backend
@@ -98,7 +98,7 @@ def choose_backend(
     """
     dtype = np.dtype(dtype) if dtype is not None else device.complex_dtype
     shape = tuple(int(s) for s in shape)
-    override = override or os.environ.get("FOCALSWEEP_FFT") or None
+    override = override or config().fft
     if override:
         choice = FFTChoice(get_backend(device, override), "override", shape=shape, dtype=dtype.name, padded=pad)
         log.info("FFT backend: %s", choice.describe())

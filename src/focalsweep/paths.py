@@ -14,6 +14,7 @@ import os
 import tempfile
 from pathlib import Path
 
+from .config import config
 from .errors import KernelNotFoundError
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
@@ -21,10 +22,8 @@ _PACKAGE_DIR = Path(__file__).resolve().parent
 
 def cache_dir() -> Path:
     """Per-user cache folder (``$FOCALSWEEP_CACHE_DIR`` overrides), created on demand."""
-    env = os.environ.get("FOCALSWEEP_CACHE_DIR")
-    if env:
-        path = Path(env).expanduser()
-    else:
+    path = config().cache_dir
+    if path is None:
         import platformdirs
 
         path = Path(platformdirs.user_cache_dir("focalsweep"))
@@ -56,12 +55,11 @@ def store_cache(name: str, key: str, entry: dict) -> None:
 def kernel_dir() -> Path:
     """The folder holding the OpenCL sources (see the module docstring for the order)."""
     candidates: list[tuple[str, Path]] = []
-    env = os.environ.get("FOCALSWEEP_KERNEL_DIR")
-    if env:
-        path = Path(env).expanduser()
+    path = config().kernel_dir
+    if path is not None:
         if not path.is_dir() or not any(path.glob("*.cl")):
             raise KernelNotFoundError(
-                f"FOCALSWEEP_KERNEL_DIR={env!r} is not a folder with .cl files; "
+                f"FOCALSWEEP_KERNEL_DIR={str(path)!r} is not a folder with .cl files; "
                 "point it at the repository's kernels/ folder or unset it."
             )
         return path

@@ -17,9 +17,9 @@ and ``pixel_rows`` (propagate.cl: the work-group) — ``psf.propagate``.
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Callable
 
+from .config import config
 from .paths import read_cache, store_cache
 
 log = logging.getLogger("focalsweep.tuning")
@@ -37,7 +37,7 @@ def _load() -> dict:
 
 def device_key(dev) -> str:
     """The cache key of *dev*'s choices: device, precision and the work-group cap."""
-    cap = os.environ.get("FOCALSWEEP_MAX_WORK_GROUP", "").strip() or "none"
+    cap = config().max_work_group or "none"
     return f"{dev.info.key}|{dev.precision}|cap={cap}"
 
 

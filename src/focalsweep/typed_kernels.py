@@ -16,13 +16,18 @@ would otherwise be read as garbage. Bare buffers carry no type and pass unchecke
 from __future__ import annotations
 
 import functools
-import os
 import re
 from typing import Any
 
 import numpy as np
 
+from .config import config
 from .paths import kernel_path
+
+
+def _kernel_dir_key() -> str | None:
+    k = config().kernel_dir
+    return str(k) if k else None
 
 _KERNEL = re.compile(r"__kernel\s+void\s+(\w+)\s*\(([^)]*)\)")
 _SCALARS = {"int": np.int32, "uint": np.uint32, "long": np.int64, "ulong": np.uint64, "float": np.float32,
@@ -44,7 +49,7 @@ def _signatures(filename: str, kernel_dir: str | None) -> dict[str, tuple[tuple[
 
 
 def signatures(filename: str) -> dict[str, tuple[tuple[str, str], ...]]:
-    return _signatures(filename, os.environ.get("FOCALSWEEP_KERNEL_DIR"))
+    return _signatures(filename, _kernel_dir_key())
 
 
 @functools.cache
@@ -89,7 +94,7 @@ class TypedKernel:
                 raise ValueError(f"{filename}: {name}'s argument {arg} has a type ({kind}) this wrapper does not know")
         self.kernel.set_scalar_arg_dtypes(dtypes)
         known = _element_dtypes(device)
-        elems = _elements(filename, os.environ.get("FOCALSWEEP_KERNEL_DIR"))[name]
+        elems = _elements(filename, _kernel_dir_key())[name]
         # (argument index, its name, the dtype its elements must have): what every call checks
         self._checks = [(i, arg, known[e]) for i, ((arg, _), e) in enumerate(zip(sig, elems)) if e in known]
 
@@ -127,7 +132,7 @@ class KernelFile:
         self._memo = device.memo.setdefault(("typed", filename), {})
 
     def get(self, name: str, **defines) -> TypedKernel:
-        key = (name, os.environ.get("FOCALSWEEP_KERNEL_DIR"), tuple(sorted(defines.items())))
+        key = (name, _kernel_dir_key(), tuple(sorted(defines.items())))
         k = self._memo.get(key)
         if k is None:
             k = self._memo[key] = TypedKernel(self.device, self.filename, name, defines or None)

@@ -28,7 +28,7 @@ def bench(
 ):
     """The same workloads on every OpenCL device, side by side, with what accuracy costs in time."""
     from ..benchmark import SIZES, WORKLOADS, compare, run_bench, write_report
-    from ..device import Device, _all_cl_devices, select_device
+    from ..device import Device, opencl_devices, select_device
     from ..paths import check_output_dir
 
     check_output_dir(out)
@@ -51,7 +51,7 @@ def bench(
             raise FocalSweepError(f"{compare_with} is not a focalsweep bench result (schema_version {SCHEMA_VERSION} with a "
                                   "devices list); pass a JSON written by `focalsweep bench`.")
     if all_devices:
-        devs = [(i.label, (lambda d=d: Device(d))) for d, i in _all_cl_devices() if simulators or not i.is_simulator]
+        devs = [(i.label, (lambda d=d: Device(d))) for d, i in opencl_devices() if simulators or not i.is_simulator]
     elif device:
         for pattern in device:  # a pattern no device matches is the user's error: said before any work, not in a table cell
             select_device(pattern)

@@ -71,9 +71,9 @@ DeviceOpt = typer.Option(None, "--device", help="A runtime's name (pocl, intel, 
 def measure_default(pattern) -> None:
     """With no device asked for: measure which real device is fastest, once per machine (where
     several are present and none is recorded; workloads.measure_default), and say so."""
-    import os
+    from ..config import config
 
-    if pattern or os.environ.get("FOCALSWEEP_DEVICE"):
+    if pattern or config().device:
         return
     from ..device import candidates_for_default
     from ..device_choice import cached

@@ -387,7 +387,7 @@ class PSFEngine:
             t = self.pupil(lam_nm, q.d_ref_mm)
             how = "fft" if s.transform == "fft" else "mft"
         self.transforms_used[lam_nm] = how
-        with mapped(dev.queue, t, write=False) as th:  # Parseval: what this pupil sends anywhere
+        with mapped(dev, t, write=False) as th:  # Parseval: what this pupil sends anywhere
             kept = float(np.vdot(th, th).real) * delta * delta
         for _, r in reads:
             rep[:, r.k] += r.w * kept

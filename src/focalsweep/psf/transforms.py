@@ -36,8 +36,7 @@ class Gemm:
     def __call__(self, A, B, C):
         dev = self.dev
         if self.kind == "host":
-            q = dev.queue
-            with mapped(q, A, write=False) as a, mapped(q, B, write=False) as b, mapped(q, C, write=True, read=False) as c:
+            with mapped(dev, A, write=False) as a, mapped(dev, B, write=False) as b, mapped(dev, C, write=True, read=False) as c:
                 np.matmul(a, b, out=c)
             return
         M, K = A.shape
@@ -84,7 +83,7 @@ class MatrixDFT:
             # CPU device: the factors and both products in host memory (BLAS), the pupil and the
             # result through zero-copy maps; the y factor is the x factor transposed
             bx = Dh * c_host[:, None]
-            with mapped(dev.queue, t, write=False) as th, mapped(dev.queue, self.F, write=True, read=False) as fh:
+            with mapped(dev, t, write=False) as th, mapped(dev, self.F, write=True, read=False) as fh:
                 np.matmul(bx.T, th @ bx, out=fh)
         else:
             self.cv.set(c_host)
@@ -309,12 +308,12 @@ class GriddedDFT:
         kn.get("spread_cols", SPREAD_VEC=vec)((N // vec, Mc), None, t, A, s0, u1, N, T)  # (Mc coarse y, N fine x)
         kn.get("spread_rows")((Mc, Mc), None, u1, A, s0, u2, N, Mc, T)  # (Mc y, Mc x)
         if self.pixel_dft is not None:
-            with mapped(dev.queue, u2, write=False) as uh, mapped(dev.queue, self.F, write=True, read=False) as fh:
+            with mapped(dev, u2, write=False) as uh, mapped(dev, self.F, write=True, read=False) as fh:
                 self.pixel_dft.product(uh, Mc // 2, self.inv_phi, fh)
         elif self.gemm.kind == "host":
             off = (self.Mc - Mc) // 2  # the factor's rows of this grid: the centred block (both sizes even)
             Dh = self.Dh[off:off + Mc]
-            with mapped(dev.queue, u2, write=False) as uh, mapped(dev.queue, self.F, write=True, read=False) as fh:
+            with mapped(dev, u2, write=False) as uh, mapped(dev, self.F, write=True, read=False) as fh:
                 np.matmul(Dh.T, uh @ Dh, out=fh)
         else:
             self.gemm(self.u2, self.Bx, self.Tm)

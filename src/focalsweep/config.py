@@ -1,0 +1,118 @@
+"""The process's settings from the environment: every ``FOCALSWEEP_*`` variable is read and checked
+here, and nowhere else (tests/test_packaging.py holds the rest of the package to that).
+
+:func:`config` reads them afresh on each call (a notebook or a test may change one between calls;
+reading eight variables costs microseconds) and returns a frozen :class:`Config`; a value it cannot
+use is a :class:`~focalsweep.errors.ConfigError` naming the variable and what it takes, never a
+silent default. A :class:`~focalsweep.device.Device` takes its settings from one :class:`Config`
+when it is made and keeps them (``Device.resident``, its fp64 support), so a variable changed
+later gives a new Device from ``select_device`` rather than a Device that disagrees with itself.
+
+=============================  ==============================================================
+variable                       meaning
+=============================  ==============================================================
+``FOCALSWEEP_DEVICE``          the device pattern when none is given (``--device``)
+``FOCALSWEEP_PRECISION``       ``float32`` (default) or ``float64`` (``--precision``)
+``FOCALSWEEP_FFT``             force an FFT backend: ``host``, ``vkfft``, ``reikna`` (``--fft``)
+``FOCALSWEEP_DEVICE_RESIDENT`` ``1``: a CPU device takes a GPU's code paths (FFT on the device)
+``FOCALSWEEP_DISABLE_FP64``    ``1``: every device reports no fp64 support
+``FOCALSWEEP_MAX_WORK_GROUP``  cap on work-group sizes (testing smaller devices: 64, 128...)
+``FOCALSWEEP_CACHE_DIR``       the cache folder (default: the platform's user cache folder)
+``FOCALSWEEP_KERNEL_DIR``      a folder of ``.cl`` sources to use instead of the package's
+=============================  ==============================================================
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import ConfigError
+
+VARIABLES = {
+    "FOCALSWEEP_DEVICE": "the device pattern when none is given (--device)",
+    "FOCALSWEEP_PRECISION": "float32 (default) or float64 (--precision)",
+    "FOCALSWEEP_FFT": "force an FFT backend: host, vkfft or reikna (--fft)",
+    "FOCALSWEEP_DEVICE_RESIDENT": "1: a CPU device takes a GPU's code paths (FFT on the device, copies for the host)",
+    "FOCALSWEEP_DISABLE_FP64": "1: every device reports no fp64 support",
+    "FOCALSWEEP_MAX_WORK_GROUP": "a cap on work-group sizes, in work-items (testing smaller devices)",
+    "FOCALSWEEP_CACHE_DIR": "the cache folder (kernel binaries, measured choices, PSF entries)",
+    "FOCALSWEEP_KERNEL_DIR": "a folder of .cl sources to use instead of the package's",
+}
+PRECISIONS = ("float32", "float64")
+FFT_BACKENDS = ("host", "vkfft", "reikna")
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("", "0", "false", "no", "off")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The ``FOCALSWEEP_*`` settings of this moment (see the module docstring's table); ``None``
+    where a variable is unset.
+
+    Examples
+    --------
+    >>> from focalsweep.config import config
+    >>> c = config({"FOCALSWEEP_DEVICE_RESIDENT": "yes", "FOCALSWEEP_MAX_WORK_GROUP": "64"})
+    >>> c.device_resident, c.max_work_group, c.precision
+    (True, 64, 'float32')
+    >>> config({"FOCALSWEEP_MAX_WORK_GROUP": "lots"})
+    Traceback (most recent call last):
+        ...
+    focalsweep.errors.ConfigError: FOCALSWEEP_MAX_WORK_GROUP must be a whole number of work-items (64, 128, ...), got 'lots': ...
+    """
+
+    device: str | None = None
+    precision: str = "float32"
+    fft: str | None = None
+    device_resident: bool = False
+    disable_fp64: bool = False
+    max_work_group: int | None = None
+    cache_dir: Path | None = None
+    kernel_dir: Path | None = None
+
+    def device_key(self) -> tuple:
+        """The settings a Device is made with (one context per device and these in a process)."""
+        return (self.device_resident, self.disable_fp64, self.max_work_group, self.kernel_dir)
+
+
+def _flag(env, name: str) -> bool:
+    v = env.get(name, "").strip().lower()
+    if v in _TRUE:
+        return True
+    if v in _FALSE:
+        return False
+    raise ConfigError(f"{name} must be 1 or 0 (true / false, yes / no), got {env[name]!r}: set it to one or unset it.")
+
+
+def _choice(env, name: str, allowed: tuple[str, ...], default: str | None) -> str | None:
+    v = env.get(name, "").strip()
+    if not v:
+        return default
+    if v.lower() not in allowed:
+        raise ConfigError(f"{name} must be {' or '.join(allowed)}, got {v!r}: set it to one or unset it.")
+    return v.lower()
+
+
+def _path(env, name: str) -> Path | None:
+    v = env.get(name, "").strip()
+    return Path(v).expanduser() if v else None
+
+
+def config(environ=None) -> Config:
+    """The settings the environment (or the mapping *environ*) holds now, each checked."""
+    env = os.environ if environ is None else environ
+    cap = env.get("FOCALSWEEP_MAX_WORK_GROUP", "").strip()
+    if cap and (not cap.isdigit() or int(cap) < 1):
+        raise ConfigError(f"FOCALSWEEP_MAX_WORK_GROUP must be a whole number of work-items (64, 128, ...), got {cap!r}: "
+                          "set it to one or unset it.")
+    return Config(
+        device=env.get("FOCALSWEEP_DEVICE", "").strip() or None,
+        precision=_choice(env, "FOCALSWEEP_PRECISION", PRECISIONS, "float32") or "float32",
+        fft=_choice(env, "FOCALSWEEP_FFT", FFT_BACKENDS, None),
+        device_resident=_flag(env, "FOCALSWEEP_DEVICE_RESIDENT"),
+        disable_fp64=_flag(env, "FOCALSWEEP_DISABLE_FP64"),
+        max_work_group=int(cap) if cap else None,
+        cache_dir=_path(env, "FOCALSWEEP_CACHE_DIR"),
+        kernel_dir=_path(env, "FOCALSWEEP_KERNEL_DIR"),
+    )
