@@ -634,25 +634,31 @@ def test_folded_spectrum_matches_a_dense_line_spectrum(device, lens, method, win
 def test_fold_efficiency_gives_each_order_its_own_wavelengths_efficiency(device):
     """Bayer-like bins of 100 nm keep their centre's order efficiencies across the bin: the
     tri-focal lens's blue kernel comes out about 15 % too dark against a dense (21-bin) reference.
-    ``fold_efficiency`` (psf/spectral.py, on in the high preset) gives each order its own
-    wavelength's efficiency by the order model: blue within 3 % and red, green within 1 %
-    (measured 1.8 / 0.4 / 0.3 % at the default preset, 1.5-9 m)."""
+    ``fold_efficiency`` (psf/spectral.py) gives each order its own wavelength's efficiency by the
+    order model: blue within 3 % and red, green within 1 % at 3 bins; the default preset's 7
+    Bayer-like bins with it hold every channel within 1 % (bench/results/broadband-tri-focal.md
+    has the rows over 1.5-9 m). Narrowband channels are never corrected."""
     from focalsweep.psf.optic import resolve_optic
     from focalsweep.psf.settings import preset
+    from focalsweep.psf.spectral import wide_bins
 
     optic = resolve_optic("tri-focal")
     base = PSFSettings(method="radial", radial_annuli=1000, subsamples=2)
 
     def kern(n, **kw):
-        psf, out, _ = PSFEngine(optic, settings=replace(base, wavelength_samples=n, **kw), device=device).entries(
+        psf, out, _ = PSFEngine(optic, settings=replace(base, broadband_samples=n, **kw), device=device).entries(
             channel_spectra("rgb", "broadband", n), [3.0], (50.75, 51.25), pitch_um=6.45, window_px=48)
         return psf[:, 0] * (1 - out[:, 0])[:, None, None]
 
-    ref = kern(21)
+    ref = kern(21, fold_efficiency=False)
     rel = lambda k: np.linalg.norm(k - ref, axis=(-2, -1)) / np.linalg.norm(ref, axis=(-2, -1))  # noqa: E731
-    off, on = rel(kern(3)), rel(kern(3, fold_efficiency=True))
+    off, on = rel(kern(3, fold_efficiency=False)), rel(kern(3))
     assert off[2] > 0.08 and on[2] < 0.03 and (on[:2] < 0.01).all(), (off, on)
-    assert preset("high").fold_efficiency and not preset("default").fold_efficiency
+    dflt = rel(kern(preset("default").samples_for("broadband")))
+    assert (dflt < 0.01).all(), dflt
+    assert preset("default").fold_efficiency and preset("default").samples_for("broadband") == 7
+    assert preset("default").samples_for("narrowband") == 3 and preset("default", wavelength_samples=9).samples_for("broadband") == 9
+    assert not any(wide_bins(s) for n in (1, 3) for s in channel_spectra("rgb", "narrowband", n))
 
 
 def test_equivalent_psi_is_the_same_pupil_phase():

@@ -115,7 +115,7 @@ def table_builder(design, sensor_range_mm, *, sensor: str = "gs3", channels: str
     window_px = number("table_builder", "window_px", window_px, lo=1, hi=8192, integer=True)
     optic = _optic(design)
     st = preset(accuracy, **settings)
-    spectra = channel_spectra(chans, spectrum, st.wavelength_samples)
+    spectra = channel_spectra(chans, spectrum, st.samples_for(spectrum))
     needs_device = not optic.rotationally_symmetric or st.method == "2d"
     dev = None
     if needs_device:

@@ -122,7 +122,7 @@ def _say_start(optic, builder, depths, sweep) -> None:
     dev = builder.device
     console.print(
         f"[bold]{escape(optic.name)}[/bold] {escape(f'[{optic.content_hash}]')}: {builder.engine.method} path, "
-        f"{len(builder.spectra)} channel(s) x {len(depths)} depth(s), {builder.settings.wavelength_samples} wavelengths, "
+        f"{len(builder.spectra)} channel(s) x {len(depths)} depth(s), {len(builder.spectra[0].wavelengths_nm)} wavelength bins each, "
         f"sensor {sweep[0]:g}-{sweep[1]:g} mm" + (f"; device {dev.describe()}" if dev else "; host (radial path)"))
 
 

@@ -41,9 +41,9 @@ N_PUPIL = 256  # equal-area radial bins of the pupil
 MIN_EFFICIENCY = 1e-7  # orders weaker than this (per region and wavelength) are left out
 
 
-def phase_depth(design, focus, wavelength_nm: float) -> float:
+def phase_depth(design, focus, wavelength_nm):
     """alpha: the wrapped profile's phase depth at ``wavelength_nm``, in waves (p at the design
-    wavelength of ``focus``)."""
+    wavelength of ``focus``); one per wavelength where ``wavelength_nm`` is an array."""
     lr = focus.design_wavelength_nm
     return design.phase_order * (design.index(wavelength_nm) - 1.0) * lr / ((design.index(lr) - 1.0) * wavelength_nm)
 
@@ -175,12 +175,26 @@ def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm
     efficiencies are used, e.g. a folded spectrum's bin wavelengths (the fold keeps them across a
     bin; psf/spectral.py compares). Orders weaker than ``min_efficiency`` (per region and
     wavelength) are left out, of ``total`` too."""
+    return order_light_sets(design, wavelengths_nm, weights, depth_m, sensor_range_mm, radius_mm=radius_mm,
+                            bin_mm=bin_mm, sweep_samples=sweep_samples, orders=orders,
+                            efficiency_sets=[efficiency_nm], min_efficiency=min_efficiency)[0]
+
+
+_CHUNK = 1 << 19  # (term, edge) elements per pass: bounds the temporaries to a few MB
+
+
+def order_light_sets(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm, *, radius_mm: float,
+                     bin_mm: float, sweep_samples: int = 5, orders=None, efficiency_sets=(None,),
+                     min_efficiency: float = MIN_EFFICIENCY) -> list[PolarLight]:
+    """:func:`order_light` for several sets of efficiency wavelengths at once (``efficiency_sets``:
+    each None or one wavelength per wavelength), one :class:`PolarLight` per set: where each order
+    lands depends on the wavelength alone, so the sets share it and differ only in the weights."""
     lam = np.atleast_1d(np.asarray(wavelengths_nm, dtype=np.float64))
     w = np.atleast_1d(np.asarray(weights, dtype=np.float64))
     if lam.shape != w.shape or not np.all(w >= 0) or not (abs(w.sum() - 1) < 1e-6):
         raise ConfigError("the spectrum needs one non-negative weight per wavelength, summing to 1.")
-    lam_eff = lam if efficiency_nm is None else np.atleast_1d(np.asarray(efficiency_nm, dtype=np.float64))
-    if lam_eff.shape != lam.shape:
+    sets = [lam if e is None else np.atleast_1d(np.asarray(e, dtype=np.float64)) for e in efficiency_sets]
+    if any(e.shape != lam.shape for e in sets):
         raise ConfigError("efficiency_nm needs one wavelength per wavelength of the spectrum.")
     if not (radius_mm > 0 and bin_mm > 0):
         raise ConfigError(f"radius_mm and bin_mm must be > 0, got {radius_mm}, {bin_mm}.")
@@ -193,35 +207,62 @@ def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm
     edges = np.arange(n_out + 1) * bin_mm
     amap = design.fusion.focus_of_region()
     half = N_THETA // 2
-    out = np.zeros((n_out + 1, N_THETA))
-    total = 0.0
+    outs = [np.zeros((n_out + 1, N_THETA)) for _ in sets]
+    totals = [0.0 for _ in sets]
+    cols = N_PUPIL + 1
+    row0 = np.arange(n_out + 1)[None, :] * cols
     for r in range(design.fusion.n_regions):
         fc = design.foci[amap[r]]
-        S = {1: np.zeros((n_out + 1, N_PUPIL + 1)), -1: np.zeros((n_out + 1, N_PUPIL + 1))}
-        for li, wl, le in zip(lam, w, lam_eff):
-            eff = order_efficiencies(phase_depth(design, fc, le), design.levels, m)
-            keep = eff > min_efficiency
-            power = m[keep] * li / (design.phase_order * fc.design_wavelength_nm * fc.focal_length_mm)
-            k = 1.0 - s[None, :] * (power[:, None] - inv_z)  # (orders, sweep)
-            wt = (wl * eff[keep])[:, None] / len(s) * np.ones_like(k)
-            k, wt = k.ravel(), wt.ravel()
-            total += float(wt.sum() * cum[r, -1].sum())
-            ak = np.maximum(np.abs(k), 1e-9)
-            x = np.minimum((edges[None, :] / ak[:, None]) ** 2 / R2 * N_PUPIL, N_PUPIL)  # (terms, edges)
-            i = np.minimum(x.astype(np.int64), N_PUPIL - 1)
+        # (wavelengths, orders) weights per set, the orders under min_efficiency left out of each
+        wts = []
+        for le in sets:
+            eff = _efficiencies(phase_depth(design, fc, le), design.levels, m)
+            wts.append(np.where(eff > min_efficiency, w[:, None] * eff, 0.0))
+        keep = np.any(np.stack(wts) > 0, axis=0)  # (W, M)
+        wi, mi = np.nonzero(keep)
+        power = m[mi] * lam[wi] / (design.phase_order * fc.design_wavelength_nm * fc.focal_length_mm)
+        k = (1.0 - s[None, :] * (power[:, None] - inv_z)).ravel()  # (terms = kept x sweep)
+        tw = [np.repeat(wt[wi, mi] / len(s), len(s)) for wt in wts]
+        for j, wt in enumerate(tw):
+            totals[j] += float(wt.sum() * cum[r, -1].sum())
+        size = (n_out + 1) * cols
+        S = [np.zeros(2 * size) for _ in sets]  # per set: the converging terms' bins, then the diverging ones'
+        c = N_PUPIL / R2 / np.maximum(k * k, 1e-18)  # x = edge^2 c: the pupil bin (fractional) an edge maps to
+        far = edges[-1] ** 2 * c < 1.0  # every edge inside the first pupil bin: linear in edge^2, summed in closed form
+        e2 = edges**2
+        for j, wt in enumerate(tw):
+            for half_, sel in ((0, far & (k >= 0)), (size, far & (k < 0))):
+                sw, swc = float(wt[sel].sum()), float((wt[sel] * c[sel]).sum())
+                if sw:
+                    S[j][half_:half_ + size:cols] += sw - e2 * swc  # bin 0 of every edge's row
+                    S[j][half_ + 1:half_ + size:cols] += e2 * swc  # bin 1
+        near = np.flatnonzero(~far)
+        step = max(1, _CHUNK // (n_out + 1))
+        for a in range(0, near.size, step):
+            sel = near[a:a + step]
+            x = np.minimum(e2[None, :] * c[sel, None], N_PUPIL)
+            i = np.minimum(x.astype(np.int64), N_PUPIL - 1)  # (terms, edges): the pupil bin each edge maps to
             f = x - i
-            cols = N_PUPIL + 1
-            for sign in (1, -1):
-                sel = (k >= 0) if sign == 1 else (k < 0)
-                if not sel.any():
-                    continue
-                flat = np.arange(n_out + 1)[None, :] * cols + i[sel]  # (terms, edges) into S
+            i += row0 + np.where(k[sel] < 0, size, 0)[:, None]
+            idx = np.concatenate([i.ravel(), i.ravel() + 1])
+            for j, wt in enumerate(tw):
                 ws = wt[sel][:, None]
-                S[sign] += (np.bincount(flat.ravel(), (ws * (1 - f[sel])).ravel(), minlength=S[sign].size)
-                            + np.bincount(flat.ravel() + 1, (ws * f[sel]).ravel(), minlength=S[sign].size)
-                            ).reshape(S[sign].shape)
-        out += S[1] @ cum[r] + np.roll(S[-1] @ cum[r], half, axis=1)
-    return PolarLight(edges, np.diff(out, axis=0), total)
+                S[j] += np.bincount(idx, np.concatenate([(ws * (1 - f)).ravel(), (ws * f).ravel()]), minlength=2 * size)
+        for j in range(len(sets)):
+            conv, div = S[j][:size].reshape(n_out + 1, cols), S[j][size:].reshape(n_out + 1, cols)
+            outs[j] += conv @ cum[r] + np.roll(div @ cum[r], half, axis=1)
+    return [PolarLight(edges, np.diff(o, axis=0), tot) for o, tot in zip(outs, totals)]
+
+
+def _efficiencies(alpha, levels: int, orders) -> np.ndarray:
+    """(wavelengths, orders) |c_m|^2 for the phase depths ``alpha`` (one per wavelength):
+    :func:`order_efficiencies`, vectorized over the wavelengths."""
+    a = np.atleast_1d(np.asarray(alpha, dtype=np.float64))
+    mm = np.asarray(orders, dtype=np.float64)
+    ph = np.exp(2j * np.pi * (a[:, None] - mm[None, :]) / levels)  # one level's phase step per (wavelength, order)
+    k = np.arange(levels)
+    s = (ph[..., None] ** k).mean(axis=-1)
+    return np.sinc(mm / levels)[None, :] ** 2 * np.abs(s) ** 2
 
 
 @functools.lru_cache(maxsize=1024)

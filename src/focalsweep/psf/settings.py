@@ -13,12 +13,15 @@ class PSFSettings:
     pupil_n: int = 1024  # 2D pupil samples per side
     subsamples: int = 4  # sub-samples per pupil sample side (2D) / per annulus (radial)
     radial_annuli: int = 2000
-    wavelength_samples: int = 3  # propagated wavelengths per channel (bins of its spectrum)
+    wavelength_samples: int = 3  # propagated wavelengths per narrowband channel (bins of its spectrum)
+    # bins per broadband (Bayer-like, 400-700 nm) channel; None: wavelength_samples. The channels share
+    # them (one propagation per bin serves r, g and b); docs/accuracy.md has the error-versus-time rows
+    broadband_samples: int | None = 7
     fold_spectrum: bool = True  # shared path: integrate each bin's fine spectrum through its chromatic focal shift
     # a folded diffractive lens: give each order its own wavelength's efficiency, by the order model
-    # (psf/spectral.py): the tri-focal lens's Bayer-like blue 15 % -> 1.8 % off a dense reference at 3
-    # bins (2x the radial table's time), 2.1 % -> 0.9 % at the high preset's 5 (1.4x); docs/accuracy.md
-    fold_efficiency: bool = False
+    # (psf/spectral.py; bins wider than 20 nm only: Bayer-like, never narrowband); docs/accuracy.md and
+    # bench/results/broadband-*.md measure what it and broadband_samples are worth
+    fold_efficiency: bool = True
     sweep_factor: float = 2.0  # sweep samples = factor x (sweep in 1/d) / (lambda / a^2), >= 3
     sweep_samples: int | None = None  # explicit count overrides the factor
     oversample: int = 0  # pixel-integration nodes per pixel side (Gauss-Legendre); 0 = the fewest that meet `tolerance`
@@ -36,19 +39,29 @@ class PSFSettings:
     def as_dict(self) -> dict:
         return asdict(self)
 
+    def samples_for(self, spectrum: str) -> int:
+        """The bins per channel of a ``"narrowband"`` or ``"broadband"`` spectrum."""
+        if spectrum == "broadband" and self.broadband_samples:
+            return int(self.broadband_samples)
+        return int(self.wavelength_samples)
+
 
 PRESETS = {
-    "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=1, sweep_factor=1.0, tolerance=3e-2),
+    "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=1, broadband_samples=3, sweep_factor=1.0,
+                        tolerance=3e-2),
     "default": PSFSettings(),
-    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=5, sweep_factor=4.0, tolerance=3e-4,
-                        fold_efficiency=True),
+    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=5, broadband_samples=7, sweep_factor=4.0,
+                        tolerance=3e-4),
 }
 
 
 def preset(name: str, **overrides) -> PSFSettings:
     if name not in PRESETS:
         raise ConfigError(f"unknown accuracy preset {name!r}; use {', '.join(PRESETS)}.")
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if "wavelength_samples" in given and "broadband_samples" not in overrides:
+        given["broadband_samples"] = None  # an explicit count is every spectrum's
     try:
-        return replace(PRESETS[name], **{k: v for k, v in overrides.items() if v is not None})
+        return replace(PRESETS[name], **given)
     except TypeError as exc:
         raise ConfigError(f"unknown PSF setting: {exc}") from None

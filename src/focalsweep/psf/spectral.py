@@ -5,18 +5,19 @@ The shared grid folds each fine wavelength of a bin into the propagation at the 
 (psf/quadrature.py): a diffractive lens's wavelength acts as a defocus, so every order lands where
 it should (order m's power m lambda / (p lambda_r f) scales with lambda as the design order's
 does). What the fold keeps from the bin's wavelength is each order's efficiency |c_m|^2, which
-moves across a wide bin: the default preset's three Bayer-like bins of 100 nm leave the tri-focal
-lens's blue 96 px kernel 14-16 % too dark (relative L2 14-15 % against a 21-bin reference);
-narrowband bins of 10 nm show no such effect.
+moves across a wide bin: three Bayer-like bins of 100 nm leave the tri-focal lens's blue 96 px
+kernel 14-16 % too dark (relative L2 14-15 % against a 21-bin reference).
 
 ``fold_correction`` compares two order-by-order models of the same light (optics/orders.py): the
 fine spectrum with its own efficiencies, and the fold's (each fine wavelength with its bin's
 efficiencies), ring by ring around the centre at the sensor pitch, and returns their ratio per
 pixel. Multiplied into a folded kernel it gives back the light the fold moved between orders.
-Measured (docs/accuracy.md): tri-focal, 3 Bayer-like bins, 1.5-9 m, r / g / b 0.34-0.40 /
-0.23-0.27 / 1.4-1.8 % (from 1.1-1.7 / 0.6-0.8 / 14-15 %) at 0.4 s per depth for three channels
-(about the radial table's own cost). What stays is the diffraction around the design focus, which
-the geometric order model places only to within a ring.
+Measured (docs/accuracy.md, bench/broadband.py): tri-focal, 1.5-9 m, r / g / b worst 0.40 / 0.27 /
+1.78 % at 3 bins (from 1.73 / 0.77 / 15.10 %), 0.22 / 0.18 / 0.49 % at the default preset's 7, for
+about 0.12 s per depth for three channels (the two models share where each order lands, and the far
+orders, whose light at the window is the middle of a wide disc, are summed in closed form:
+optics.orders.order_light_sets). What stays is the diffraction around the design focus, which the
+geometric order model places only to within a ring.
 """
 
 from __future__ import annotations
@@ -28,12 +29,13 @@ MIN_EFFICIENCY = 1e-4  # the orders the comparison follows
 SWEEP_SAMPLES = 3  # the model's sensor positions over the sweep
 
 
-WIDE_BIN_NM = 20.0  # the correction applies to spectra whose bins are wider than this (Bayer-like: 60-300 nm)
+WIDE_BIN_NM = 40.0  # the correction applies to spectra whose bins are wider than this (Bayer-like: 43-300 nm; a
+# narrowband channel spans 30 nm, so even its single-bin table (the fast preset) is left as propagated)
 
 
 def wide_bins(spectrum) -> bool:
     """Whether ``spectrum``'s bins are wide enough for the efficiencies to move across one (a
-    narrowband channel's 10 nm bins: no measurable effect, and the ring model's noise is left out)."""
+    narrowband channel spans 30 nm: never, so its tables stay as propagated)."""
     fine = np.asarray(spectrum.fine_nm, dtype=np.float64)
     return bool(spectrum.continuous and fine.size and (fine.max() - fine.min()) / len(spectrum.wavelengths_nm) > WIDE_BIN_NM)
 
@@ -61,7 +63,7 @@ def fold_correction(design, spectrum, bins_nm, depth_m: float, sensor_range_mm, 
     efficiency at its own wavelength: per one-pixel ring around the kernel's centre pixel, the order
     model's light at the fine wavelengths over the same with the bins' efficiencies (1 where the
     model puts none)."""
-    from ..optics.orders import order_light
+    from ..optics.orders import order_light_sets
 
     x, w, eff = _grouped(spectrum, bins_nm)
     p = pitch_um * 1e-3
@@ -69,8 +71,7 @@ def fold_correction(design, spectrum, bins_nm, depth_m: float, sensor_range_mm, 
     half = n // 2
     kw = {"radius_mm": (half + 1) * np.sqrt(2) * p, "bin_mm": p / 2, "sweep_samples": SWEEP_SAMPLES,
           "min_efficiency": MIN_EFFICIENCY}
-    true = order_light(design, x, w, depth_m, sensor_range_mm, **kw)
-    fold = order_light(design, x, w, depth_m, sensor_range_mm, efficiency_nm=eff, **kw)
+    true, fold = order_light_sets(design, x, w, depth_m, sensor_range_mm, efficiency_sets=[None, eff], **kw)
     yy, xx = np.mgrid[:n, :n]
     ring = np.floor(np.hypot(yy - half, xx - half) + 0.5).astype(np.int64)  # ring k: radii k -+ 1/2 px
     # the model's radial bins are half a pixel: ring 0 is bin 0, ring k >= 1 bins 2k - 1 and 2k

@@ -70,7 +70,7 @@ def wide_builder(optic, *, channels: str, spectrum: str, sensor_range_mm, pitch_
                  settings: PSFSettings, device=None, pupil_n: int | None = None) -> TableBuilder:
     """A TableBuilder for the wide window of ``optic`` (``wide_settings``)."""
     st = wide_settings(optic, settings, pupil_n=pupil_n)
-    return TableBuilder(optic, spectra=channel_spectra(channels, spectrum, st.wavelength_samples), sensor_range_mm=sensor_range_mm,
+    return TableBuilder(optic, spectra=channel_spectra(channels, spectrum, st.samples_for(spectrum)), sensor_range_mm=sensor_range_mm,
                         pitch_um=pitch_um, window_px=window_px, settings=st, device=device)
 
 
@@ -90,7 +90,7 @@ def halo_builder(optic, *, channels: str, spectrum: str, sensor_range_mm, pitch_
     if not (radius_mm > 0):
         raise ConfigError(f"the halo radius must be > 0 mm (the sensor's diagonal), got {radius_mm!r}.")
     n = int(np.ceil(radius_mm / (factor * pitch_um * 1e-3)))
-    return TableBuilder(optic, spectra=channel_spectra(channels, spectrum, settings.wavelength_samples), sensor_range_mm=sensor_range_mm,
+    return TableBuilder(optic, spectra=channel_spectra(channels, spectrum, settings.samples_for(spectrum)), sensor_range_mm=sensor_range_mm,
                         pitch_um=factor * pitch_um, window_px=2 * n + 1, settings=settings, device=device)
 
 

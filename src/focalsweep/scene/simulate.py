@@ -103,7 +103,7 @@ class Simulator:
             pitch = sc.sensor.pixel_pitch_um or SENSORS[sc.sensor.name].pixel_pitch_um
             settings = preset(sc.accuracy, sweep_samples=sc.sweep.samples)
             chans = "rgb" if sc.channels == "rgb" else "g"
-            self._spectra = channel_spectra(chans, sc.spectrum, settings.wavelength_samples)
+            self._spectra = channel_spectra(chans, sc.spectrum, settings.samples_for(sc.spectrum))
             from ..psf.optic import as_optic
 
             optic = resolve_optic(sc.lens) if isinstance(sc.lens, str) else as_optic(sc.lens)
