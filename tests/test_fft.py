@@ -41,7 +41,7 @@ def backend(request, device):
 def _vkfft_refuses(backend, device, shape) -> bool:
     """VkFFT on a CPU runtime refuses lengths with a prime factor above 13 (31 here): it was wrong
     about every other run there. True (and the refusal checked) where it applies."""
-    if backend.name != "vkfft" or not device.info.is_cpu or all(fft._largest_prime(n) <= 13 for n in shape[-2:]):
+    if backend.name != "vkfft" or not device.info.is_cpu or all(fft.largest_prime(n) <= 13 for n in shape[-2:]):
         return False
     x = cla.zeros(device.queue, shape, np.complex64)
     with pytest.raises(FFTError, match="prime factor above 13"):

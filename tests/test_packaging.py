@@ -111,7 +111,7 @@ def _import_graph() -> dict[str, set[str]]:
 LAYERS = [
     ("base", {"errors", "config", "validate", "paths", "jsonl", "renames", "timing", "threads", "figures", "summary",
               "choices"}),
-    ("runtime", {"icd", "device_choice", "device_list", "device", "typed_kernels", "tuning", "fft", "fft_choice"}),
+    ("runtime", {"icd", "device_choice", "device_list", "device", "typed_kernels", "tuning", "fft_sizes", "fft", "fft_choice"}),
     ("optics", {"optics"}),
     ("files", {"io"}),
     ("physics", {"psf", "solve"}),
@@ -152,7 +152,7 @@ MAX_MODULE_LINES, MAX_FUNCTION_LINES = 450, 80
 # Over the limits today, at most this long (lines): the list may only shrink. An entry whose module
 # or function is back within the limit (or gone) fails the test until it is taken off.
 OVERSIZE = {
-    "fft.py": 461, "reconstruct.py": 462, "optimize/run.py:optimize_lens": 84,
+    "reconstruct.py": 462,
 }
 
 

@@ -30,48 +30,20 @@ import numpy as np
 
 from .device import Device, _cl, mapped
 from .errors import FFTError
+from .fft_sizes import (  # noqa: F401  (re-exported: fft.next_smooth ... as before)
+    BACKENDS,
+    VKFFT_CPU_MAX_PRIME,
+    fast_len,
+    fast_shape,
+    largest_prime,
+    next_pow2,
+    next_smooth,
+)
 from .threads import cpu_workers
 from .typed_kernels import KernelFile
 
 log = logging.getLogger("focalsweep.fft")
 
-BACKENDS = ("host", "vkfft", "reikna")
-
-
-# --------------------------------------------------------------------------------------------
-# fast sizes
-def next_smooth(n: int, primes: tuple[int, ...] = (2, 3, 5)) -> int:
-    """Smallest m >= n whose prime factors are all in *primes*."""
-    if n < 1:
-        raise ValueError(f"FFT size must be >= 1, got {n}")
-    m = n
-    while True:
-        r = m
-        for p in primes:
-            while r % p == 0:
-                r //= p
-        if r == 1:
-            return m
-        m += 1
-
-
-def next_pow2(n: int) -> int:
-    if n < 1:
-        raise ValueError(f"FFT size must be >= 1, got {n}")
-    return 1 << (n - 1).bit_length()
-
-
-def fast_len(n: int, backend: str) -> int:
-    """A fast transform length >= n for *backend* (powers of two for reikna, 5-smooth else)."""
-    if backend == "reikna":
-        return next_pow2(n)
-    if backend in ("host", "vkfft"):
-        return next_smooth(n)
-    raise FFTError(f"unknown FFT backend {backend!r}; choose one of {BACKENDS}.")
-
-
-def fast_shape(shape: tuple[int, int], backend: str) -> tuple[int, int]:
-    return tuple(fast_len(int(n), backend) for n in shape)  # type: ignore[return-value]
 
 
 # --------------------------------------------------------------------------------------------
@@ -388,7 +360,7 @@ class VkFFT(FFTBackend):
         key = (tuple(shape), np.dtype(dtype).str, r2c, inplace)
         app = self._apps.get(key)
         if app is None:
-            big = [n for n in shape[-2:] if _largest_prime(int(n)) > VKFFT_CPU_MAX_PRIME]
+            big = [n for n in shape[-2:] if largest_prime(int(n)) > VKFFT_CPU_MAX_PRIME]
             if big and self.device.info.is_cpu:
                 raise FFTError(
                     f"VkFFT on a CPU OpenCL runtime gave wrong results about every other run for lengths with a prime "
@@ -426,18 +398,6 @@ class VkFFT(FFTBackend):
         app = self._app(shape, _real_of(X.dtype), r2c=True, inplace=False)
         app.ifft(X if destroy_input else X.copy(), out_)  # VkFFT may overwrite a C2R input
         return out_
-
-
-VKFFT_CPU_MAX_PRIME = 13  # VkFFT's own radix kernels; above, its Rader/Bluestein path
-
-
-def _largest_prime(n: int) -> int:
-    p, big = 2, 1
-    while p * p <= n:
-        while n % p == 0:
-            big, n = p, n // p
-        p += 1
-    return max(big, n)
 
 
 _CLASSES = {"host": HostFFT, "vkfft": VkFFT, "reikna": ReiknaFFT}

@@ -23,12 +23,10 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
     depths_m : sequence of float
         Object distances the merit averages over (the nearest and farthest set the sweep plan).
     out : str or Path
-        The run's folder: ``best.toml``, ``evaluations.jsonl``, ``run.json``, ``report.md``/``.json``,
-        ``search.png``, ``lenses.png``.
-    sweep_length_mm, focal_length_mm : float
-        The sensor's travel and the nominal focal length (Eq. 1: they fix the foci and the sensor range).
-    channels : str
-        ``"rgb"`` (a design wavelength per channel) or ``"mono"`` (550 nm).
+        The run's folder: ``best.toml``, ``evaluations.jsonl``, ``run.json``, ``report.md``/``.json``, PNGs.
+    sweep_length_mm, focal_length_mm, channels : float, float, str
+        The sensor's travel and the nominal focal length (Eq. 1: they fix the foci and the sensor
+        range); ``"rgb"`` (a design wavelength per channel) or ``"mono"`` (550 nm).
     start : LensDesign or str, optional
         Start design (a name or TOML; default the novem-focal layout on the plan's foci).
     space : dict, optional
@@ -40,10 +38,9 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
     **search_kw
         :class:`~focalsweep.optimize.search.SearchSettings` fields: ``budget``, ``seed``, ``sensor``,
         ``accuracy``, ``over``, ``spread_weight``, ``sigma``, ``workers``, ``verify_k``, ``verify_rows``.
-    evaluate, eval_rows, eval_accuracy : bool, int, str
-        Run the Table 1 protocol for the report (minutes), on images of *eval_rows* rows at that PSF preset.
-    command, progress, say
-        The command line (for the report); called per generation (search.search's dict); told each report step.
+    evaluate, eval_rows, eval_accuracy, command, progress, say
+        Run the Table 1 protocol for the report (minutes), on images of *eval_rows* rows at that PSF
+        preset; the command line (for the report); called per generation; told each report step.
 
     Returns
     -------
@@ -87,8 +84,7 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
         raise ConfigError("optimize needs at least one depth.")
     plan = plan_sweep(focal_length_mm, depths[0], depths[-1], sweep_length_mm)
     sp = _space_around(plan, channels, space)
-    focals = plan.focal_lengths_mm
-    tri, novem = tri_focal(focal_lengths_mm=focals), novem_focal(focal_lengths_mm=focals)
+    tri, novem = tri_focal(focal_lengths_mm=plan.focal_lengths_mm), novem_focal(focal_lengths_mm=plan.focal_lengths_mm)
     start_design = novem if start is None else (start if isinstance(start, LensDesign) else resolve_design(str(start)))
     dev = device if isinstance(device, Device) else select_device(device)
     result = search(sp, out, depths_m=depths, sensor_range_mm=plan.sensor_range_mm, start=start_design, channels=channels,

@@ -53,8 +53,8 @@ import pyopencl.array as cla
 from .. import tuning
 from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
-from ..fft import fast_len
 from ..fft_choice import choose_backend
+from ..fft_sizes import fast_len
 from ..typed_kernels import KernelFile
 
 

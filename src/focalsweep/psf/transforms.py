@@ -12,8 +12,8 @@ import pyopencl.array as cla
 
 from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
-from ..fft import next_smooth
 from ..fft_choice import choose_backend
+from ..fft_sizes import next_smooth
 from ..threads import cpu_workers, in_blocks
 from .propagate import fft_size, gemm_tile, kernels, log
 
