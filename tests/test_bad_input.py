@@ -666,3 +666,160 @@ def test_r2_a_full_disk_or_read_only_folder_is_one_line_not_an_internal_error(mo
     with pytest.raises(SystemExit) as ex:
         cli_mod.main()
     assert ex.value.code == 1 and "internal error" in capsys.readouterr().err
+
+
+# -- round 3 (a hostile pass of 182 cases, 2026-12-24): each failed before its fix ---------------------
+def test_r3_a_gds_the_writer_cut_short_replaces_nothing(tmp_path, monkeypatch):
+    """On a full disk gdstk stops writing without an error: export replaced a good 18 MB GDS with
+    a cut one and exited 0. A file without its ENDLIB record is an OSError (ENOSPC where the disk
+    is nearly full) and the old file stays."""
+    import errno
+    import shutil
+    from pathlib import Path
+
+    from focalsweep.optics.designs import tri_focal
+    from focalsweep.optics.masks import write_gds
+
+    path = tmp_path / "x.gds"
+    write_gds(tri_focal(), path, tolerance_um=0.5)
+    good = path.read_bytes()
+    real = Path.read_bytes
+
+    def cut(self):  # what gdstk leaves on a full disk: the stream stops mid-record
+        data = real(self)
+        return data[: len(data) // 2] if self.name.endswith(".gds.tmp") else data
+
+    monkeypatch.setattr(Path, "read_bytes", cut)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 1000, 1000))
+    with pytest.raises(OSError) as ex:
+        write_gds(tri_focal(), path, tolerance_um=0.5)
+    assert ex.value.errno == errno.ENOSPC and "nothing was replaced" in str(ex.value)
+    assert path.read_bytes() == good and not list(tmp_path.glob(".x.gds.*"))
+
+
+def test_r3_export_never_replaces_a_users_json_beside_the_mask(tmp_path, cli):
+    """`export tri-focal --out x.gds` replaced the user's own x.json (the report's name) without a
+    word; a file there that is not an export report is refused, and an old report is replaced."""
+    mine = tmp_path / "x.json"
+    mine.write_text('{"mine": 1}')
+    res = cli(["export", "tri-focal", "--out", tmp_path / "x.gds", "--tolerance-um", "0.5"])
+    assert res.clear_error and "not a mask report" in res.flat and mine.read_text() == '{"mine": 1}'
+    assert not (tmp_path / "x.gds").exists()
+    assert cli(["export", "tri-focal", "--out", tmp_path / "y.gds", "--tolerance-um", "0.5"]).code == 0
+    assert cli(["export", "tri-focal", "--out", tmp_path / "y.gds", "--tolerance-um", "0.5"]).code == 0  # its own report
+
+
+def test_r3_a_table_the_disk_cannot_hold_is_refused_before_hdf5_starts(tmp_path, table, monkeypatch):
+    """`psf` on a full disk printed the error and then segfaulted in HDF5 (rc 139): the room is
+    checked first (ENOSPC, one line at the command line) and the old table stays."""
+    import errno
+    import shutil
+
+    t = read_table(table)
+    before = table.read_bytes()
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 4096, 4096))
+    with pytest.raises(OSError) as ex:
+        write_table(table, t)
+    assert ex.value.errno == errno.ENOSPC and "MB are free" in str(ex.value) and table.read_bytes() == before
+
+
+def test_r3_a_cache_folder_that_is_a_file_is_a_clear_error(tmp_path, monkeypatch, cli):
+    """FOCALSWEEP_CACHE_DIR naming a file gave "internal error (FileExistsError)"."""
+    f = tmp_path / "cachefile"
+    f.write_text("x")
+    monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(f))
+    from focalsweep.paths import cache_dir
+
+    with pytest.raises(ConfigError, match="FOCALSWEEP_CACHE_DIR"):
+        cache_dir()
+
+
+def test_r3_a_log_that_is_an_output_of_the_run_is_refused(tmp_path, table, good, cli):
+    """`--log o/good-recon.json` (the sidecar the run itself writes) exited 0 and left the sidecar
+    unreadable: the run's outputs and their sidecars are refused as its log."""
+    out = tmp_path / "o"
+    res = cli(R + [good, "--psf", table, "--out", out, "--log", out / "good-recon.json"])
+    assert res.clear_error and "an input or an output" in res.flat, res.flat
+    assert not out.exists() or not list(out.iterdir())
+
+
+def test_r3_devices_errors_are_errors_not_lines(cli, monkeypatch):
+    """`FOCALSWEEP_DEVICE=nosuch focalsweep devices` printed "default device: None" and exited 0; a
+    shape no backend can transform anywhere filled every cell with the error and exited 0."""
+    from focalsweep import device_report as dr
+
+    monkeypatch.setenv("FOCALSWEEP_DEVICE", "nosuch")
+    res = cli(["devices", "--no-measure"])
+    assert res.clear_error and "FOCALSWEEP_DEVICE='nosuch'" in res.flat, res.flat
+    monkeypatch.delenv("FOCALSWEEP_DEVICE")
+    monkeypatch.setattr(dr, "_device_row", lambda *a, **k: {"fft": {"error": "FFTError: no FFT backend ran (32 GiB)"}})
+    from focalsweep.errors import FocalSweepError
+
+    with pytest.raises(FocalSweepError, match="a smaller --fft-shape"):
+        dr.device_report(measure=True, shape=(65536, 65536))
+
+
+def test_r3_a_frame_replaced_under_its_sidecar_is_refused(tmp_path):
+    """`capture psf --from DIR` took a frame whose image no longer matched its sidecar's hash (an
+    all-zero image, "background -32 counts"); reconstruct refused the same mismatch."""
+    from focalsweep.capture.camera import CameraError, read_frame_file
+
+    path = tmp_path / "psf_0000.tif"
+    write_image(path, np.full((16, 16), 1000, np.uint16), {"bit_depth": 12}, preview=False)
+    assert read_frame_file(path)[0].max() == 1000
+    tifffile.imwrite(path, np.zeros((16, 16), np.uint16))
+    with pytest.raises(CameraError, match="image_sha256 differs"):
+        read_frame_file(path)
+
+
+def test_r3_export_reads_only_tables_of_a_known_version(tmp_path, table):
+    """`export v99.h5` wrote masks from a table whose format_version plot and reconstruct refuse."""
+    import h5py
+
+    from focalsweep.optics.designs import TABLE_VERSIONS, resolve_design
+    from focalsweep.psf.table import FORMAT_VERSION
+
+    assert TABLE_VERSIONS[-1] == str(FORMAT_VERSION)
+    with h5py.File(table, "a") as f:
+        f.attrs["format_version"] = 99
+    with pytest.raises(ConfigError, match="format_version 99"):
+        resolve_design(str(table))
+
+
+def test_r3_plots_of_the_wrong_file_and_bad_schedulers_are_clear_errors(tmp_path, table, cli):
+    """`plot sweep-log T.h5` (UnicodeDecodeError), `plot sweep-log log.jsonl` (JSONDecodeError),
+    `plot search log.jsonl` (KeyError) and `--scheduler bogus://x` (ValueError) were internal errors."""
+    from focalsweep.cluster import client_for
+
+    log = tmp_path / "log.jsonl"
+    log.write_text('{"input": "a"}\n{"input": "b"}\n')
+    for kind, f in (("sweep-log", table), ("sweep-log", log), ("search", log)):
+        res = cli(["plot", kind, f, "--out", tmp_path / "p.png"])
+        assert res.clear_error and "not " in res.flat and not res.traceback, (kind, res.flat)
+    with pytest.raises(ConfigError, match="tcp://HOST:PORT"):
+        client_for("bogus://x")
+
+
+def test_r3_api_types_are_checked_with_the_fix_named(table):
+    """read_table(5), write_table(path, ndarray), simulate(scene, table=ndarray) and
+    plots.psf_grid(ndarray) raised bare TypeError / AttributeError from deep inside."""
+    import focalsweep as fs
+
+    with pytest.raises(TypeError, match="file path"):
+        fs.read_table(5)
+    with pytest.raises(TypeError, match="PSFTable"):
+        fs.write_table(table.with_name("x.h5"), np.zeros((1, 1, 4, 4)))
+    with pytest.raises(TypeError, match="PSFTable"):
+        fs.simulate({"image": "skimage:camera", "rows": 32, "depth_m": 2.0}, table=np.zeros((1, 1, 4, 4)))
+    with pytest.raises(TypeError, match="fs.PSFTable"):
+        fs.plots.psf_grid(np.zeros((1, 1, 4, 4)))
+
+
+def test_r3_simulate_says_the_dtype_it_wrote(tmp_path, cli):
+    """`simulate` said "wrote s.tif (float64, ...)" of a float32 file."""
+    sc = tmp_path / "s.toml"
+    sc.write_text('image = "skimage:camera"\nrows = 16\nchannels = "mono"\nlens = "ideal"\naccuracy = "fast"\n'
+                  'window_px = 8\ndepth_m = 2.0\n')
+    res = cli(["simulate", sc, "--out", tmp_path / "o"])
+    assert res.code == 0 and "(float32," in res.flat and "float64" not in res.flat, res.flat
+    assert tifffile.imread(tmp_path / "o" / "s.tif").dtype == np.float32

@@ -49,6 +49,11 @@ def _import_distributed():
 def client_for(scheduler: str):
     """A dask Client for ``local``, ``local:N`` (a LocalCluster of N worker processes of two
     threads, each offering one OpenCL device) or ``tcp://HOST:PORT`` (a running scheduler)."""
+    scheme = scheduler.partition("://")[0]
+    if not (scheduler == "local" or scheduler.startswith("local:")) and (
+            "://" not in scheduler or scheme not in ("tcp", "tls", "ws", "wss", "inproc", "ucx")):
+        raise ConfigError(f"--scheduler {scheduler!r}: use local, local:N or a scheduler address tcp://HOST:PORT "
+                          "(or tls://, ws://, wss://).")
     distributed = _import_distributed()
     if scheduler == "local" or scheduler.startswith("local:"):
         n = scheduler.partition(":")[2] or "2"
@@ -57,8 +62,6 @@ def client_for(scheduler: str):
         cluster = distributed.LocalCluster(n_workers=int(n), threads_per_worker=2, processes=True,
                                            resources={RESOURCE: 1}, dashboard_address=":0")
         return distributed.Client(cluster)
-    if "://" not in scheduler:
-        raise ConfigError(f"--scheduler {scheduler!r}: use local, local:N or a scheduler address tcp://HOST:PORT.")
     try:
         return distributed.Client(scheduler, timeout="20s")
     except OSError as exc:

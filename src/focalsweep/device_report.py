@@ -43,6 +43,7 @@ def device_report(*, measure: bool = True, shape: tuple[int, int] = (1024, 1024)
     backend that runs on no device is a FocalSweepError); *tune*: sweep the hot kernels where no
     choice is cached. The default device is the one ``select_device()`` picks, by the same rule."""
     from . import BLAS_THREAD_TIMEOUT
+    from .config import config
     from .device import last_choice, opencl_devices, select_device
     from .icd import vendors_state
 
@@ -50,11 +51,15 @@ def device_report(*, measure: bool = True, shape: tuple[int, int] = (1024, 1024)
         default = select_device().info.label
         chosen = last_choice()
     except FocalSweepError as exc:
+        if config().device:  # a device asked for and not there: an error, not a line of the report
+            raise FocalSweepError(f"FOCALSWEEP_DEVICE={config().device!r}: {exc}") from None
         default, chosen = None, {"error": str(exc)}
     rows = [_device_row(cl_dev, info, default=default, measure=measure, shape=shape, fft=fft, tune=tune)
             for cl_dev, info in opencl_devices()]
     failed = [r["fft"]["error"] for r in rows if "error" in r.get("fft", {})]
     if fft is not None and rows and len(failed) == len(rows):  # the backend asked for runs nowhere: an error, not a cell
         raise FocalSweepError(f"--fft {getattr(fft, 'value', fft)}: {failed[0]}")
+    if measure and rows and len(failed) == len(rows):  # no backend runs this shape anywhere (memory): an error, not cells
+        raise FocalSweepError(f"--fft-shape {shape[0]}x{shape[1]}: {failed[0]} (a smaller --fft-shape)")
     return {"vendors": vendors_state(), "default": {**chosen, "label": default}, "devices": rows,
             "blas_thread_timeout": BLAS_THREAD_TIMEOUT}

@@ -27,6 +27,11 @@ def cache_dir() -> Path:
         import platformdirs
 
         path = Path(platformdirs.user_cache_dir("focalsweep"))
+    if path.exists() and not path.is_dir():
+        from .errors import ConfigError
+
+        raise ConfigError(f"the cache folder {path} is a file, not a folder: point FOCALSWEEP_CACHE_DIR at a folder "
+                          "(or unset it).")
     path.mkdir(parents=True, exist_ok=True)
     return path
 

@@ -317,6 +317,7 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
     from pathlib import Path
 
     from .device import Device, select_device
+    from .psf.table import PSFTable
     from .scene.scene import Scene, load_scene, scene_from_dict
     from .scene.simulate import Simulator
 
@@ -326,6 +327,8 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
         scene = load_scene(scene)
     elif not isinstance(scene, Scene):
         raise ConfigError(f"scene must be a Scene, a dict or a scene TOML path, got {type(scene).__name__}.")
+    if table is not None and not isinstance(table, PSFTable):
+        raise TypeError(f"table must be a PSFTable (fs.psf_table, fs.read_table(path)), got {type(table).__name__}.")
     sim = Simulator(scene, table=table,
                     device=None if device is None else device if isinstance(device, Device) else select_device(device))
     img, meta = sim.run()

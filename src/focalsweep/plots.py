@@ -18,7 +18,9 @@ a solve, a search) are in run_plots.py.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -37,7 +39,12 @@ def _table(table):
     from .psf.table import PSFTable
     from .psf.tablefile import read_table
 
-    return table if isinstance(table, PSFTable) else read_table(table)
+    if isinstance(table, PSFTable):
+        return table
+    if not isinstance(table, (str, os.PathLike)):
+        raise TypeError(f"plots take a PSFTable or a table file's path, got {type(table).__name__}"
+                        + (" (wrap an array: fs.PSFTable(psf, depths_m, channels))." if hasattr(table, "shape") else "."))
+    return read_table(Path(table))
 
 
 def _depth_label(d: float) -> str:

@@ -285,7 +285,7 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
         if (out / n).resolve() in inputs_resolved:
             raise ConfigError(f"the output {out / n} would replace an input; choose another --out (nothing was written).")
     log_path = Path(log_path) if log_path is not None else out / LOG_NAME
-    if log_path.resolve() in inputs_resolved or log_path.resolve() in {(out / n).resolve() for n in names}:
+    if log_path.resolve() in inputs_resolved | {p.resolve() for n in names for p in (out / n, sidecar(out / n))}:
         raise ConfigError(f"the run log {log_path} is an input or an output of this run; pass another --log (nothing was written).")
     check_run_log(log_path, LOG_KEYS)
     return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch,

@@ -239,11 +239,14 @@ class FileCamera(Camera):
 
 def read_frame_file(path: Path) -> tuple[np.ndarray, dict]:
     """Raw counts and sidecar of one frame file (the capture reader of io.py, plus headerless .raw)."""
-    from ..io import read_image_array, read_sidecar
+    from ..io import IMAGE_HASH, image_matches, read_image_array, read_sidecar
 
     side = path.with_suffix(".json")
     try:
         meta = read_sidecar(path)
+        if meta.get(IMAGE_HASH) and not image_matches(path, meta[IMAGE_HASH]):
+            raise CameraError(f"{path} is not the frame {side.name} describes (its {IMAGE_HASH} differs: the image was "
+                              "replaced or damaged after it was written); capture it again or remove the pair.")
         if path.suffix.lower() == ".raw":
             try:
                 w, h, dt = int(meta["width"]), int(meta["height"]), np.dtype(meta.get("dtype", "uint16"))

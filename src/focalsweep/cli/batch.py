@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 import typer.core
 from rich.markup import escape
@@ -55,9 +56,10 @@ def simulate(
         for w in meta.get("warnings", []):
             console.print(f"[yellow]warning:[/yellow] {escape(w)}")
         wall = time.perf_counter() - t0
-        console.print(f"wrote {paths[0]} ({img.dtype}, {img.shape}) in {wall:.1f} s; "
+        stored = img.dtype if img.dtype.kind in "ui" else np.dtype(np.float32)  # write_image stores floats as float32
+        console.print(f"wrote {paths[0]} ({stored}, {img.shape}) in {wall:.1f} s; "
                       f"{info['propagated']} PSF entries propagated, {info['random_draws']} random numbers drawn")
-        summary.update(out=str(paths[0]), files=[str(p) for p in paths], shape=list(img.shape), dtype=str(img.dtype),
+        summary.update(out=str(paths[0]), files=[str(p) for p in paths], shape=list(img.shape), dtype=str(stored),
                        seconds=wall, propagated=info["propagated"], random_draws=info["random_draws"],
                        stages=[list(x) for x in info["plan"].stages], warnings=meta.get("warnings", []))
 # --------------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from ..choices import MaskFormat
+from ..errors import FocalSweepError
 from .common import app, console, err
 
 
@@ -38,6 +39,7 @@ def export(
     report_path = out.with_suffix(".json")
     check_output_file(report_path)
     check_not_input([out, report_path], [design_spec])  # the report beside the mask, neither the design given
+    _check_report_is_ours(report_path)
     d = resolve_design(design_spec)
     with json_summary(as_json, console) as summary:
         t0 = time.perf_counter()
@@ -60,3 +62,19 @@ def export(
             console.print(f"[yellow]below min_feature_um:[/yellow] {escape(w)}")
         console.print(f"wrote {out} and {report_path} in {rep['seconds']:.1f} s", highlight=False)
         summary.update(rep, report=str(report_path))
+
+
+def _check_report_is_ours(report_path: Path) -> None:
+    """The mask's report goes beside it as NAME.json: a file of that name that is not an export
+    report (the user's own) is refused, never replaced."""
+    if not report_path.exists():
+        return
+    try:
+        doc = json.loads(report_path.read_text())
+        ours = isinstance(doc, dict) and {"design_hash", "masks", "tolerance_um"} <= doc.keys()
+    except (OSError, ValueError):
+        ours = False
+    if not ours:
+        raise FocalSweepError(f"{report_path} exists and is not a mask report of `focalsweep export` (the report goes "
+                              "beside the mask as NAME.json): move it, or choose another --out.")
+

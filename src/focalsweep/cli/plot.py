@@ -40,7 +40,13 @@ def plot(
     target = out or files[0].with_name(f"{files[0].stem}-{kind}.png")
     check_output_file(target)
     fn = KINDS[kind][0]
-    fig = fn(*files, depth_m=depth_m) if kind == "measured-vs-simulated" else fn(files[0])
+    try:
+        fig = fn(*files, depth_m=depth_m) if kind == "measured-vs-simulated" else fn(files[0])
+    except (UnicodeDecodeError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        if isinstance(exc, FocalSweepError):
+            raise
+        raise FocalSweepError(f"{' and '.join(map(str, files))}: not {KINDS[kind][1]} "
+                              f"({type(exc).__name__}: {exc}); pass the file that kind is drawn from.") from None
     save_png(fig, target)
     console.print(f"figure {target}", highlight=False)
 

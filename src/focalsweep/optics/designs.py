@@ -5,6 +5,7 @@ table records)."""
 
 from __future__ import annotations
 
+import numbers
 import tomllib
 from collections.abc import Callable
 from dataclasses import fields
@@ -270,6 +271,9 @@ def resolve_design(spec: str) -> LensDesign:
     )
 
 
+TABLE_VERSIONS = ("1", "2")  # the PSF table versions read_table reads (psf/table.py FORMAT_VERSION; a test keeps them equal)
+
+
 def _table_design_toml(path: Path) -> str | None:
     """The ``design_toml`` attribute of a PSF table file (read here, not through psf/table.py: the
     optics layer sits below the PSF layer)."""
@@ -279,9 +283,13 @@ def _table_design_toml(path: Path) -> str | None:
         raise ConfigError(f"PSF table {path} does not exist; make one with `focalsweep psf` or `focalsweep capture psf`.")
     try:
         with h5py.File(path, "r") as f:
-            text = f.attrs.get("design_toml")
+            text, version = f.attrs.get("design_toml"), f.attrs.get("format_version")
     except OSError as exc:
         raise ConfigError(f"{path} is not a readable HDF5 file ({exc}).") from None
+    if version is not None and (not isinstance(version, numbers.Integral) or str(int(version)) not in TABLE_VERSIONS):
+        shown = version.item() if hasattr(version, "item") else version
+        raise ConfigError(f"{path}: format_version {shown!r} is not one this focalsweep reads "
+                          f"({TABLE_VERSIONS[0]}-{TABLE_VERSIONS[-1]}); recompute the table with `focalsweep psf`.")
     if isinstance(text, bytes):
         text = text.decode("utf-8", "replace")
     return None if text is None else str(text)

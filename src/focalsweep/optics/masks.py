@@ -196,6 +196,9 @@ def _marks(gdstk, R_um: float, layer: int) -> list:
     return out
 
 
+GDS_ENDLIB = b"\x00\x04\x04\x00"  # a GDSII stream's last record (ENDLIB, no data)
+
+
 def write_gds(design: LensDesign, path: str | Path, *, tolerance_um: float = 0.05, allow_small: bool = False) -> dict:
     """Write *design*'s masks as one GDSII library (unit 1 um, precision 1 nm): a cell per mask
     with its alignment crosses (the same four outside the aperture on every mask) and a top cell
@@ -240,6 +243,14 @@ def write_gds(design: LensDesign, path: str | Path, *, tolerance_um: float = 0.0
         data = tmp.read_bytes()
     finally:
         tmp.unlink(missing_ok=True)
+    if not data.endswith(GDS_ENDLIB):  # gdstk does not report a failed write (a full disk): the file is cut
+        import errno
+        import shutil
+
+        free = shutil.disk_usage(path.parent).free
+        raise OSError(errno.ENOSPC if free < 2 * max(len(data), 1 << 20) else errno.EIO,
+                      f"the GDS writer stopped after {len(data)} bytes ({free / 1e6:.1f} MB free); nothing was replaced",
+                      str(path))
     with atomic_write(path, "wb") as fh:
         fh.write(data)
     return {"design": design.name, "design_hash": design.content_hash, "material": design.material,

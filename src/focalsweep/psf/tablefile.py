@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +42,21 @@ def _json_default(o):
     if isinstance(o, np.ndarray):
         return o.tolist()
     raise TypeError(f"{type(o).__name__} is not JSON serializable")
+
+
+def _check_room(path: Path, data_bytes: int) -> None:
+    """Refuse a table the disk cannot hold before HDF5 starts (a full disk mid-write crashes the
+    HDF5 library, which no exception reaches): ENOSPC, which the command line says in one line."""
+    import errno
+    import shutil
+
+    anc = path.parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    need = int(data_bytes * 1.05) + (1 << 20)  # the data, its chunk index and the attributes
+    free = shutil.disk_usage(anc).free
+    if free < need:
+        raise OSError(errno.ENOSPC, f"the table needs about {need / 1e6:.1f} MB and {free / 1e6:.1f} MB are free", str(path))
 
 
 def write_table(path: str | Path, table: PSFTable) -> None:
@@ -83,9 +99,15 @@ def write_table(path: str | Path, table: PSFTable) -> None:
 
     import h5py
 
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"write_table takes a file path (str or Path) first, got {type(path).__name__}.")
+    if not isinstance(table, PSFTable):
+        raise TypeError(f"write_table writes a PSFTable (fs.psf_table, fs.read_table, or fs.PSFTable(psf, depths_m, "
+                        f"channels, attrs) around an array), got {type(table).__name__}.")
     C, D, h, w = table.psf.shape
     pitch = table.attrs.get("pitch_um")
     path = Path(path)
+    _check_room(path, 4 * (table.psf.size + (table.halo.psf.size if table.halo is not None else 0)))
     with atomic_write(path, "w+b") as fh:  # read as well: attaching dimension scales reads back
         with h5py.File(fh, "w") as f:
             ds = f.create_dataset("psf", data=table.psf.astype(np.float32), chunks=(1, 1, h, w))
@@ -204,6 +226,8 @@ def read_table(path: str | Path) -> PSFTable:
     focalsweep.errors.ConfigError: PSF table ... does not exist; make one with `focalsweep psf` or `focalsweep capture psf`.
     """
 
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"read_table takes a file path (str or Path), got {type(path).__name__}.")
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"PSF table {path} does not exist; make one with `focalsweep psf` or `focalsweep capture psf`.")
