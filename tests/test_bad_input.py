@@ -732,14 +732,18 @@ def test_r3_a_cache_folder_that_is_a_file_is_a_clear_error(tmp_path, monkeypatch
 
     with pytest.raises(ConfigError, match="FOCALSWEEP_CACHE_DIR"):
         cache_dir()
+    monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(f / "sub"))  # inside a file: NotADirectoryError before
+    with pytest.raises(ConfigError, match="FOCALSWEEP_CACHE_DIR"):
+        cache_dir()
 
 
 def test_r3_a_log_that_is_an_output_of_the_run_is_refused(tmp_path, table, good, cli):
     """`--log o/good-recon.json` (the sidecar the run itself writes) exited 0 and left the sidecar
     unreadable: the run's outputs and their sidecars are refused as its log."""
     out = tmp_path / "o"
-    res = cli(R + [good, "--psf", table, "--out", out, "--log", out / "good-recon.json"])
-    assert res.clear_error and "an input or an output" in res.flat, res.flat
+    for log in (out / "good-recon.json", out / "good-recon.png"):  # the sidecar, the preview
+        res = cli(R + [good, "--psf", table, "--out", out, "--log", log])
+        assert res.clear_error and "an input or an output" in res.flat, res.flat
     assert not out.exists() or not list(out.iterdir())
 
 
@@ -798,6 +802,9 @@ def test_r3_plots_of_the_wrong_file_and_bad_schedulers_are_clear_errors(tmp_path
         assert res.clear_error and "not " in res.flat and not res.traceback, (kind, res.flat)
     with pytest.raises(ConfigError, match="tcp://HOST:PORT"):
         client_for("bogus://x")
+    for addr in ("tcp://", "tcp://localhost"):  # no port: dask's ValueError was an internal error
+        with pytest.raises(ConfigError, match="tcp://HOST:PORT"):
+            client_for(addr)
 
 
 def test_r3_api_types_are_checked_with_the_fix_named(table):

@@ -49,9 +49,11 @@ def _import_distributed():
 def client_for(scheduler: str):
     """A dask Client for ``local``, ``local:N`` (a LocalCluster of N worker processes of two
     threads, each offering one OpenCL device) or ``tcp://HOST:PORT`` (a running scheduler)."""
-    scheme = scheduler.partition("://")[0]
+    scheme, _, where = scheduler.partition("://")
+    port = where.rpartition(":")[2].split("/")[0]
     if not (scheduler == "local" or scheduler.startswith("local:")) and (
-            "://" not in scheduler or scheme not in ("tcp", "tls", "ws", "wss", "inproc", "ucx")):
+            "://" not in scheduler or scheme not in ("tcp", "tls", "ws", "wss", "inproc", "ucx")
+            or (scheme != "inproc" and not port.isdigit())):
         raise ConfigError(f"--scheduler {scheduler!r}: use local, local:N or a scheduler address tcp://HOST:PORT "
                           "(or tls://, ws://, wss://).")
     distributed = _import_distributed()
@@ -66,6 +68,8 @@ def client_for(scheduler: str):
         return distributed.Client(scheduler, timeout="20s")
     except OSError as exc:
         raise ConfigError(f"no dask scheduler answered at {scheduler} ({exc}); start one with `dask scheduler`.") from None
+    except ValueError as exc:  # an address dask cannot parse (no port, no host)
+        raise ConfigError(f"--scheduler {scheduler!r}: {exc}; give the scheduler's address as tcp://HOST:PORT.") from None
 
 
 def device_workers(client) -> dict[str, float]:

@@ -27,12 +27,13 @@ def cache_dir() -> Path:
         import platformdirs
 
         path = Path(platformdirs.user_cache_dir("focalsweep"))
-    if path.exists() and not path.is_dir():
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):  # the folder, or one above it, is a file
         from .errors import ConfigError
 
-        raise ConfigError(f"the cache folder {path} is a file, not a folder: point FOCALSWEEP_CACHE_DIR at a folder "
-                          "(or unset it).")
-    path.mkdir(parents=True, exist_ok=True)
+        raise ConfigError(f"the cache folder {path} is a file or inside one, not a folder: point FOCALSWEEP_CACHE_DIR "
+                          "at a folder (or unset it).") from None
     return path
 
 

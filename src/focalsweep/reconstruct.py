@@ -285,12 +285,12 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
         if (out / n).resolve() in inputs_resolved:
             raise ConfigError(f"the output {out / n} would replace an input; choose another --out (nothing was written).")
     log_path = Path(log_path) if log_path is not None else out / LOG_NAME
-    if log_path.resolve() in inputs_resolved | {p.resolve() for n in names for p in (out / n, sidecar(out / n))}:
+    mine = {q.resolve() for n in names for q in (out / n, sidecar(out / n), (out / n).with_suffix(".png"))}  # + previews
+    if log_path.resolve() in inputs_resolved | mine:
         raise ConfigError(f"the run log {log_path} is an input or an output of this run; pass another --log (nothing was written).")
     check_run_log(log_path, LOG_KEYS)
-    return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch,
-                     file_sha256(psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=model is not None),
-                     log_path, out, model)
+    return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch, file_sha256(
+        psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=model is not None), log_path, out, model)
 
 
 def _read_job(path: Path, target: Path, plan: BatchPlan, resume: bool):
