@@ -115,7 +115,8 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb"):
         raise
 
 
-def _nearest_existing(path: Path) -> Path:
+def nearest_existing(path: Path) -> Path:
+    """*path* or its nearest ancestor that exists."""
     anc = path
     while not anc.exists() and anc != anc.parent:
         anc = anc.parent
@@ -141,7 +142,7 @@ def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise ConfigError(f"{what} {p} is a file, not a folder; give a folder (nothing was written).")
-    anc = _nearest_existing(p)
+    anc = nearest_existing(p)
     if not anc.is_dir():
         raise ConfigError(f"{what} {p} cannot be created: {anc} is a file, not a folder (nothing was written).")
     if not os.access(anc, os.W_OK | os.X_OK):

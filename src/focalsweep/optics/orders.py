@@ -48,12 +48,13 @@ def phase_depth(design, focus, wavelength_nm):
     return design.phase_order * (design.index(wavelength_nm) - 1.0) * lr / ((design.index(lr) - 1.0) * wavelength_nm)
 
 
-def order_efficiencies(alpha: float, levels: int, orders) -> np.ndarray:
-    """|c_m|^2 of an L-level staircase of phase depth ``alpha`` waves, for each order m."""
+def order_efficiencies(alpha, levels: int, orders) -> np.ndarray:
+    """|c_m|^2 of an L-level staircase of phase depth ``alpha`` waves, for each order m: one value
+    per order, or (one row per phase depth) where ``alpha`` is an array."""
+    a = np.asarray(alpha, dtype=np.float64)
     m = np.asarray(orders, dtype=np.float64)
-    d = alpha - m
     k = np.arange(levels)
-    s = np.exp(2j * np.pi * np.outer(d, k) / levels).mean(axis=1)
+    s = np.exp(2j * np.pi * (a[..., None, None] - m[:, None]) * k / levels).mean(axis=-1)
     return np.sinc(m / levels) ** 2 * np.abs(s) ** 2
 
 
@@ -216,7 +217,7 @@ def order_light_sets(design, wavelengths_nm, weights, depth_m: float, sensor_ran
         # (wavelengths, orders) weights per set, the orders under min_efficiency left out of each
         wts = []
         for le in sets:
-            eff = _efficiencies(phase_depth(design, fc, le), design.levels, m)
+            eff = order_efficiencies(phase_depth(design, fc, le), design.levels, m)
             wts.append(np.where(eff > min_efficiency, w[:, None] * eff, 0.0))
         keep = np.any(np.stack(wts) > 0, axis=0)  # (W, M)
         wi, mi = np.nonzero(keep)
@@ -252,17 +253,6 @@ def order_light_sets(design, wavelengths_nm, weights, depth_m: float, sensor_ran
             conv, div = S[j][:size].reshape(n_out + 1, cols), S[j][size:].reshape(n_out + 1, cols)
             outs[j] += conv @ cum[r] + np.roll(div @ cum[r], half, axis=1)
     return [PolarLight(edges, np.diff(o, axis=0), tot) for o, tot in zip(outs, totals)]
-
-
-def _efficiencies(alpha, levels: int, orders) -> np.ndarray:
-    """(wavelengths, orders) |c_m|^2 for the phase depths ``alpha`` (one per wavelength):
-    :func:`order_efficiencies`, vectorized over the wavelengths."""
-    a = np.atleast_1d(np.asarray(alpha, dtype=np.float64))
-    mm = np.asarray(orders, dtype=np.float64)
-    ph = np.exp(2j * np.pi * (a[:, None] - mm[None, :]) / levels)  # one level's phase step per (wavelength, order)
-    k = np.arange(levels)
-    s = (ph[..., None] ** k).mean(axis=-1)
-    return np.sinc(mm / levels)[None, :] ** 2 * np.abs(s) ** 2
 
 
 @functools.lru_cache(maxsize=1024)

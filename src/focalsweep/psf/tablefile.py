@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from ..paths import atomic_write
+from ..paths import atomic_write, nearest_existing
 from .table import CHANNEL_LETTERS, FORMAT, FORMAT_VERSION, PSFTable, check_depth, content_sha256
 
 log = logging.getLogger("focalsweep.psf")
@@ -50,9 +50,7 @@ def _check_room(path: Path, data_bytes: int) -> None:
     import errno
     import shutil
 
-    anc = path.parent
-    while not anc.exists() and anc != anc.parent:
-        anc = anc.parent
+    anc = nearest_existing(path.parent)
     need = int(data_bytes * 1.05) + (1 << 20)  # the data, its chunk index and the attributes
     free = shutil.disk_usage(anc).free
     if free < need:
