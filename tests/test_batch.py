@@ -267,7 +267,8 @@ def test_cli_psf_scheduler_local(tmp_path, monkeypatch):
     from focalsweep.psf.tablefile import read_table
 
     runner = CliRunner()
-    args = ["psf", "tri-focal", "--depths-m", "2,5", "--channels", "mono", "--accuracy", "fast", "--window", "16"]
+    args = ["psf", "tri-focal", "--depths-m", "2,5", "--channels", "mono", "--accuracy", "fast", "--window", "16",
+            "--no-halo"]  # the core table is what the cluster computes
     monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "c1"))
     res = runner.invoke(app, args + ["--out", str(tmp_path / "one.h5")])
     assert res.exit_code == 0, res.output

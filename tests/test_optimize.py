@@ -259,7 +259,8 @@ def test_the_best_candidates_are_re_ranked_by_simulated_captures(tmp_path, monke
 
     monkeypatch.setattr(verify_mod, "verify", counting)
     out = tmp_path / "v"
-    res = mono_search(out, verify_k=2, verify_rows=24, verify_images=1)
+    one = dict(depths_m=(3.0,), verify_rows=24, verify_images=1)  # one depth: the ranking logic, at a third of the captures
+    res = mono_search(out, verify_k=2, **one)
     # the 2 best by merit, and the start unless it is one of them
     assert len(res.verified) in (2, 3) and any(v["i"] == 0 for v in res.verified)
     best2 = sorted((h for h in res.history if h["feasible"] and h.get("duplicate_of") is None), key=lambda h: -h["score"])[:2]
@@ -267,9 +268,9 @@ def test_the_best_candidates_are_re_ranked_by_simulated_captures(tmp_path, monke
     pick = max(res.verified, key=lambda v: v["verified_db"])
     assert res.best.content_hash == pick["content_hash"] == load_design(out / "best.toml").content_hash
     assert res.merit_best.content_hash == max((h for h in res.history if h["feasible"]), key=lambda h: h["score"])["content_hash"]
-    again = mono_search(out, verify_k=2, verify_rows=24, verify_images=1)  # resumed: the log and verify.json reused
+    again = mono_search(out, verify_k=2, **one)  # resumed: the log and verify.json reused
     assert again.evaluated == 0 and again.verified == res.verified and calls == [len(res.verified)]
-    mono_search(out, verify_k=1, verify_rows=24, verify_images=1)  # other verify settings: the search still resumes
+    mono_search(out, verify_k=1, **one)  # other verify settings: the search still resumes
     assert len(calls) == 2
 
 
@@ -322,7 +323,7 @@ def test_the_command_writes_a_design_every_command_loads(tmp_path, cli):
     assert "Merit at two PSF presets" in (out / "report.md").read_text()
     table = tmp_path / "best.h5"
     r2 = cli(["psf", out / "best.toml", "--channels", "mono", "--depths-m", "2,4", "--accuracy", "fast", "--window", "16",
-              "--out", table])
+              "--no-halo", "--out", table])
     assert r2.code == 0, r2
     r3 = cli(["plot", "search", out / "evaluations.jsonl", "--out", tmp_path / "s.png"])
     assert r3.code == 0 and (tmp_path / "s.png").stat().st_size > 1000

@@ -478,6 +478,9 @@ def test_pupil_synth_kernel(device, optic, N, S):
     edge included."""
     from focalsweep.psf.pupil import Pupils
 
+    if "oclgrind" in device.info.platform_name.lower() and N * S >= 256:
+        N = max(64, 128 // S)  # the same code paths (the sub-sample count decides them) on a smaller grid; below 64
+        # samples the per-sample second-order phase remainder alone exceeds the 1e-5 asserted here
     pupils = Pupils(optic, PSFSettings(method="2d", pupil_n=N, subsamples=S), device)
     assert pupils.layout is not None
     keep = np.ones((N, N), bool)

@@ -211,7 +211,7 @@ def test_cli_psf_window_auto(tmp_path):
     --max-window with a warning naming what it holds."""
     out = tmp_path / "i.h5"
     res = CliRunner().invoke(app, ["psf", "ideal", "--depths-m", "2,5", "--sensor-range-mm", "50.75:51.25", "--accuracy", "fast",
-                                   "--window", "auto", "--max-window", "64", "--energy-target", "0.99", "--out", str(out)])
+                                   "--window", "auto", "--max-window", "64", "--energy-target", "0.99", "--no-halo", "--out", str(out)])
     assert res.exit_code == 0, res.output
     t = read_table(out)
     w = t.psf.shape[-1]
@@ -219,7 +219,7 @@ def test_cli_psf_window_auto(tmp_path):
     held = (1 - np.asarray(t.attrs["energy_outside"])) / (1 - np.asarray(t.attrs["energy_lost"]))
     assert held.min() >= 0.99
     res = CliRunner().invoke(app, ["psf", "tri-focal", "--depths-m", "2", "--accuracy", "fast", "--window", "auto",
-                                   "--max-window", "32", "--out", str(tmp_path / "t.h5")])
+                                   "--max-window", "32", "--no-halo", "--out", str(tmp_path / "t.h5")])
     assert res.exit_code == 0 and "raise --max-window" in res.output, res.output
     res = CliRunner().invoke(app, ["psf", "ideal", "--window", "big", "--out", str(tmp_path / "x.h5")])
     assert res.exit_code != 0 and "--window must be" in str(res.exception)
@@ -235,7 +235,7 @@ def test_tables_are_self_describing_netcdf(tmp_path):
 
     out = tmp_path / "t.h5"
     res = CliRunner().invoke(app, ["psf", "tri-focal", "--depths-m", "2,inf", "--sensor-range-mm", "50.75:51.25",
-                                   "--accuracy", "fast", "--window", "9", "--channels", "rgb", "--out", str(out)])
+                                   "--accuracy", "fast", "--window", "9", "--channels", "rgb", "--no-halo", "--out", str(out)])
     assert res.exit_code == 0, res.output
     t = read_table(out)
     with xr.open_dataset(out, engine="h5netcdf") as ds:

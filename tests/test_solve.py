@@ -386,8 +386,10 @@ def test_device_resident_paths_give_the_host_paths_results(device, monkeypatch):
     mono = ChannelSpectrum("g", (550.0,), (1.0,))
     st = PSFSettings(method="2d", pupil_n=128, subsamples=2, allow_coarse=True, oversample=2, sweep_samples=1)
 
+    n = 3 if "oclgrind" in device.info.platform_name.lower() else 6  # the simulator checks every iteration alike
+
     def run(dev):
-        x = deconvolve(cap, psfs, channel_axis=-1, device=dev, reference="all", iterations_tv=6, iterations_cross=6)
+        x = deconvolve(cap, psfs, channel_axis=-1, device=dev, reference="all", iterations_tv=n, iterations_cross=n)
         e = PSFEngine(resolve_optic("novem-focal"), settings=st, device=dev).entry(mono, 2.0, 51.0, pitch_um=6.45,
                                                                                   window_px=16)
         return x, e.psf

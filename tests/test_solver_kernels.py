@@ -120,8 +120,9 @@ def test_whole_solve_matches_reference(dev, boundary, reference):
     refs, refresh = reference_table(3, reference)
     kw = dict(mask=mask, observed=obs, rho_v=300.0) if boundary == "unknown" else {}
     a, rho = 8000.0, 8000.0 / 30
-    # Oclgrind checks every access of every iteration alike: 5 + 5 there (CI's time), 15 + 15 elsewhere
-    n = 5 if "oclgrind" in dev.info.platform_name.lower() else 15
+    # Oclgrind checks every access of every iteration alike: 3 + 3 there (the first iteration from the
+    # initial state and two from a previous one run every kernel and branch; CI's time), 15 + 15 elsewhere
+    n = 3 if "oclgrind" in dev.info.platform_name.lower() else 15
     r4 = ref.admm(bp, otf, np.full((3, 1), -1), alpha=a, beta=1, gamma=0, rho=rho, iterations=n, **kw)
     r5 = ref.admm(bp, otf, refs, alpha=a, beta=1, gamma=0.75, rho=rho, iterations=n, ref_images=r4, init=r4,
                   refresh=refresh, **kw)
@@ -146,7 +147,7 @@ def test_every_fft_backend_gives_the_same_solve(device):
             continue
         eng = ADMMEngine(device, fft.get_backend(device, name), bp, refs, mask=mask)
         eng.configure(otf, alpha=8000, rho=267, use_refs=True)
-        eng.run(10, beta=1, gamma=0.5, rho=267)
+        eng.run(3 if "oclgrind" in device.info.platform_name.lower() else 10, beta=1, gamma=0.5, rho=267)  # CI's time
         outs[name] = eng.result()
     base = outs.pop("host")
     for name, o in outs.items():
