@@ -152,3 +152,20 @@ def test_devices_side_by_side_names_the_fastest_per_workload():
     assert "| solve | a | 1.0000 | **0.5000** |" in text and "| fft | b | **0.2000** | 0.4000 |" in text
     assert "fastest device for solve: **other**" in text and "fastest device for fft: **dev**" in text
     assert benchmark.side_by_side(a) == []
+
+
+def test_the_scaling_bench_writes_its_table_and_plot(tmp_path):
+    """bench/scaling.py at a toy size: each point in processes of their own, ours against numpy and
+    the FFT floor, peak memory per pixel, the plot (one size: each point costs two process starts)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parent.parent / "bench" / "scaling.py"
+    r = subprocess.run([sys.executable, str(bench), "--sizes", "48x64", "--iterations", "2", "--repeats", "1",
+                        "--batches", "", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    (md,) = tmp_path.glob("scaling-*.md")
+    text = md.read_text()
+    assert "| 48x64 (0.00 MP) | 1 |" in text and "FFT floor" in text and "B per RGB px" in text
+    assert list(tmp_path.glob("scaling-*.png"))

@@ -24,6 +24,7 @@ what it chose; nothing is silently substituted.
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -291,17 +292,23 @@ class ReiknaFFT(_ComplexToRealMixin, FFTBackend):
 
     def __init__(self, device: Device):
         super().__init__(device)
-        from reikna.cluda import ocl_api
-
+        try:
+            from reikna.cluda import ocl_api
+        except Exception as exc:  # pragma: no cover - reikna is a hard dependency
+            raise FFTError(f"reikna is not importable ({type(exc).__name__}: {exc}); reinstall focalsweep.") from exc
         self._thr = ocl_api().Thread(device.queue)
         self._plans: dict[Any, Any] = {}
 
     @staticmethod
     def unavailable_reason(device: Device) -> str | None:
-        try:
-            import reikna.fft  # noqa: F401
-        except Exception as exc:  # pragma: no cover - reikna is a hard dependency
-            return f"reikna is not importable ({exc}); reinstall focalsweep."
+        # located, not imported: importing reikna costs 0.3-0.4 s of every process's start-up, also
+        # where a cached FFT choice never uses it (a broken install fails in __init__, as an FFTError)
+        import importlib.util
+
+        spec = importlib.util.find_spec("reikna")
+        locations = list(spec.submodule_search_locations or []) if spec else []
+        if not any((Path(loc) / "fft").is_dir() or (Path(loc) / "fft.py").is_file() for loc in locations):
+            return "reikna (a dependency of focalsweep) is not installed; reinstall focalsweep."  # pragma: no cover
         return None
 
     def _plan(self, shape, dtype):
