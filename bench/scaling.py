@@ -86,9 +86,9 @@ def child(args) -> dict:
     base = _status_bytes("VmRSS")  # the interpreter, the runtime, the capture and its truth (float64)
     _reset_peak()
     if args.child == "ours":
+        t0 = time.perf_counter()  # the first image with the engine build: kernels, FFT choice, buffers
         sol = Solver(psfs, cap.shape, channel_axis=-1, device=dev, iterations_tv=n, iterations_cross=n,
                      boundary=args.boundary)
-        t0 = time.perf_counter()
         sol(cap)
         out["first_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -264,8 +264,9 @@ def report(args, argv, dev, sizes, batch, tabs) -> None:
               "iterations; each in a process of its own, alternating; medians (min-max)", "",
               "## Image size", "",
               "| image | repeats | ours ms/iter | numpy ms/iter | numpy / ours | FFT floor ms/iter | floor / ours | "
-              "ours ms/iter/MP | peak GiB ours | B per RGB px ours | peak GiB numpy | B/px numpy | PSNR ours / numpy |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "ours ms/iter/MP | first image − warm image, s | peak GiB ours | B per RGB px ours | peak GiB numpy | B/px numpy | "
+              "PSNR ours / numpy |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in sizes:
             o, n = r["ours"], r["numpy"]
             it = [x["iter_s"] * 1e3 for x in o]
@@ -278,6 +279,7 @@ def report(args, argv, dev, sizes, batch, tabs) -> None:
                 num = ("not run (would not fit) | –", "– | –", "–")
             L.append(f"| {r['size']} ({r['pixels'] / 1e6:.2f} MP) | {r['reps']} | {spread(it)} | {num[0]} | {spread(fl)} | "
                      f"{np.median(fl) / np.median(it) * 100:.0f} % | {np.median(it) / (r['pixels'] / 1e6):.1f} | "
+                     f"{spread([x['first_s'] - x['solve_s'] for x in o])} | "
                      f"{max(x['peak_bytes'] for x in o) / 2**30:.2f} | {np.median([x['bytes_per_px'] for x in o]):.0f} | "
                      f"{num[1]} | {o[0]['psnr']:.2f} / {num[2]} |")
         px = [r["pixels"] for r in sizes]
@@ -318,6 +320,9 @@ def report(args, argv, dev, sizes, batch, tabs) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     md = args.out / f"scaling-{tag}.md"
     if sizes:
+        L += ["", "Each point is a process of its own started after others (pyopencl's kernel binaries and the FFT "
+              "choice are in their caches): 'first image − warm image' is what the first image of such a process "
+              "costs beyond a warm one (the engine build, the kernels loaded, the FFT choice read)."]
         L += ["", f"![time and memory against image size](scaling-{tag}.png)"]
         plot(sizes, args.out / f"scaling-{tag}.png", dev.info.device_name)
     write_text_atomic(md, "\n".join(L) + "\n")

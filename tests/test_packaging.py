@@ -116,7 +116,7 @@ LAYERS = [
     ("files", {"io"}),
     ("physics", {"psf", "solve"}),
     ("scenes", {"scene"}),
-    ("workflows", {"capture", "pipeline", "reconstruct"}),
+    ("workflows", {"capture", "pipeline", "capture_match", "reconstruct"}),
     ("services", {"cluster", "plots", "run_plots", "optimize"}),
     ("application", {"workloads", "benchmark", "demo", "device_report", "cli", "__main__"}),
 ]
@@ -151,9 +151,7 @@ def test_the_packages_keep_their_layers():
 MAX_MODULE_LINES, MAX_FUNCTION_LINES = 450, 80
 # Over the limits today, at most this long (lines): the list may only shrink. An entry whose module
 # or function is back within the limit (or gone) fails the test until it is taken off.
-OVERSIZE = {
-    "reconstruct.py": 462,
-}
+OVERSIZE: dict[str, int] = {}
 
 
 def test_modules_and_functions_stay_small():
@@ -330,3 +328,42 @@ def test_the_environment_is_read_in_one_place():
 
     doc = (REPO / "docs" / "devices.md").read_text()
     assert not [v for v in VARIABLES if v not in doc], "docs/devices.md lists every variable"
+
+
+def test_the_process_environment_is_written_in_one_place():
+    """Only config.set_for_libraries writes the process environment (an ast walk of src/ for
+    assignments to, and mutating calls on, os.environ, and os.putenv); it never overwrites what the
+    user set, and says what it set and why."""
+    import ast
+    import os
+
+    root = REPO / "src" / "focalsweep"
+    writers = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            hit = False
+            if isinstance(node, (ast.Assign, ast.AugAssign, ast.Delete)):
+                targets = node.targets if isinstance(node, (ast.Assign, ast.Delete)) else [node.target]
+                hit = any(isinstance(t, ast.Subscript) and ast.unparse(t.value).endswith("environ") for t in targets)
+            elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+                owner = ast.unparse(node.func.value)
+                hit = (owner.endswith("environ") and node.func.attr in ("setdefault", "update", "pop", "clear", "popitem")) \
+                    or node.func.attr in ("putenv", "unsetenv")
+            if hit:
+                writers.append(f"{path.relative_to(root)}:{node.lineno}: {ast.unparse(node)[:80]}")
+    assert [w.split(":")[0] for w in writers] == ["config.py"], "write the environment through config.set_for_libraries:\n" \
+        + "\n".join(writers)
+    from focalsweep import config as cfg
+
+    name = "POCL_CACHE_DIR"
+    saved, had = os.environ.get(name), name in os.environ
+    try:
+        os.environ[name] = "/the/users/own"
+        assert cfg.set_for_libraries(name, "/elsewhere", "test") is False and os.environ[name] == "/the/users/own"
+    finally:
+        if had:
+            os.environ[name] = saved
+        else:
+            os.environ.pop(name, None)
+    with pytest.raises(ValueError, match="LIBRARY_VARIABLES"):
+        cfg.set_for_libraries("PATH", "/x", "test")

@@ -44,7 +44,9 @@ elif "numpy" in _sys.modules:
                            "each product, slowing the CPU device's kernels between the PSF engine's products; import focalsweep "
                            "first or set OPENBLAS_THREAD_TIMEOUT=10)")
 else:
-    _os.environ["OPENBLAS_THREAD_TIMEOUT"] = "10"
+    from .config import set_for_libraries as _set_for_libraries
+
+    _set_for_libraries("OPENBLAS_THREAD_TIMEOUT", "10", "OpenBLAS's threads sleep after 2^10 cycles, not 2^28")
     BLAS_THREAD_TIMEOUT = "OPENBLAS_THREAD_TIMEOUT=10 (set by focalsweep)"
 
 _EXPORTS = {

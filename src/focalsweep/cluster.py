@@ -29,9 +29,10 @@ import os
 import time
 from pathlib import Path
 
+from .capture_match import capture_psf
 from .config import config
 from .errors import ConfigError, FocalSweepError
-from .reconstruct import Solvers, capture_psf, plan_batch, stage_read, stage_solve, stage_write
+from .reconstruct import Solvers, plan_batch, stage_read, stage_solve, stage_write
 from .solve.tiles import TileLayout, auto_tile, device_budget
 
 RESOURCE = "opencl"

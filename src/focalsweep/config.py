@@ -20,6 +20,12 @@ variable                       meaning
 ``FOCALSWEEP_CACHE_DIR``       the cache folder (default: the platform's user cache folder)
 ``FOCALSWEEP_KERNEL_DIR``      a folder of ``.cl`` sources to use instead of the package's
 =============================  ==============================================================
+
+The variables focalsweep itself sets for the libraries below it are set here too, and only here
+(:func:`set_for_libraries`; never over a value the user set): ``OPENBLAS_THREAD_TIMEOUT`` (at
+import, before numpy loads: focalsweep/__init__.py), ``POCL_CACHE_DIR`` and ``OCL_ICD_VENDORS``
+(before the first OpenCL call: device_list.py, icd.py). :func:`library_settings` lists what was set
+and why (``focalsweep devices`` and the device reports print it).
 """
 
 from __future__ import annotations
@@ -116,3 +122,27 @@ def config(environ=None) -> Config:
         cache_dir=_path(env, "FOCALSWEEP_CACHE_DIR"),
         kernel_dir=_path(env, "FOCALSWEEP_KERNEL_DIR"),
     )
+
+
+_SET: dict[str, tuple[str, str]] = {}  # name -> (value, why): what set_for_libraries wrote in this process
+LIBRARY_VARIABLES = ("OPENBLAS_THREAD_TIMEOUT", "POCL_CACHE_DIR", "OCL_ICD_VENDORS")
+
+
+def set_for_libraries(name: str, value: str, why: str) -> bool:
+    """Set the process environment variable *name* (one of LIBRARY_VARIABLES, read by a library
+    focalsweep loads) to *value* unless the user set it: True if it was set now or before by
+    focalsweep. The one place focalsweep writes the process environment."""
+    if name not in LIBRARY_VARIABLES:
+        raise ValueError(f"{name} is not a variable focalsweep sets; LIBRARY_VARIABLES lists them")
+    if name in _SET and os.environ.get(name) == _SET[name][0]:
+        return True
+    if os.environ.get(name):
+        return False
+    os.environ[name] = value
+    _SET[name] = (value, why)
+    return True
+
+
+def library_settings() -> dict[str, tuple[str, str]]:
+    """name -> (value, why) of each variable focalsweep set in this process."""
+    return dict(_SET)

@@ -28,9 +28,11 @@ def _configure_pocl_cache() -> None:
     # PoCL reads POCL_CACHE_DIR when the ICD initialises, so set it before the first
     # clGetPlatformIDs. This is the compile cache that counts on PoCL.
     if "POCL_CACHE_DIR" not in os.environ:
+        from .config import set_for_libraries
+
         path = cache_dir() / "pocl"
         path.mkdir(parents=True, exist_ok=True)
-        os.environ["POCL_CACHE_DIR"] = str(path)
+        set_for_libraries("POCL_CACHE_DIR", str(path), "PoCL's kernel binaries in focalsweep's cache folder")
 
 
 def _cl():

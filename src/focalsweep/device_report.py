@@ -38,12 +38,12 @@ def _device_row(cl_dev, info, *, default, measure: bool, shape, fft, tune: bool)
 
 
 def device_report(*, measure: bool = True, shape: tuple[int, int] = (1024, 1024), fft=None, tune: bool = False) -> dict:
-    """``{"vendors", "default", "devices", "blas_thread_timeout"}`` (the JSON of ``focalsweep devices
+    """``{"vendors", "default", "devices", "blas_thread_timeout", "set_for_libraries"}`` (the JSON of ``focalsweep devices
     --json``). *measure*: choose the FFT backend of each device at *shape* (``fft`` forces one; a
     backend that runs on no device is a FocalSweepError); *tune*: sweep the hot kernels where no
     choice is cached. The default device is the one ``select_device()`` picks, by the same rule."""
     from . import BLAS_THREAD_TIMEOUT
-    from .config import config
+    from .config import config, library_settings
     from .device import last_choice, opencl_devices, select_device
     from .icd import vendors_state
 
@@ -62,4 +62,5 @@ def device_report(*, measure: bool = True, shape: tuple[int, int] = (1024, 1024)
     if measure and rows and len(failed) == len(rows):  # no backend runs this shape anywhere (memory): an error, not cells
         raise FocalSweepError(f"--fft-shape {shape[0]}x{shape[1]}: {failed[0]} (a smaller --fft-shape)")
     return {"vendors": vendors_state(), "default": {**chosen, "label": default}, "devices": rows,
-            "blas_thread_timeout": BLAS_THREAD_TIMEOUT}
+            "blas_thread_timeout": BLAS_THREAD_TIMEOUT,
+            "set_for_libraries": {k: {"value": v, "why": w} for k, (v, w) in library_settings().items()}}

@@ -82,7 +82,9 @@ def assemble_vendors(cache: Path | None = None, *, prefix: Path | None = None, s
             tmp = path.with_suffix(".tmp")
             tmp.write_text(lib + "\n")
             os.replace(tmp, path)
-    os.environ["OCL_ICD_VENDORS"] = str(folder)
+    from .config import set_for_libraries
+
+    set_for_libraries("OCL_ICD_VENDORS", str(folder), f"the ICD loader finds {', '.join(sorted(extra))} there")
     _state.update(managed=True, folder=str(folder), entries=entries,
                   reason=f"runtimes of this environment added: {', '.join(sorted(extra))}")
     log.info("OpenCL vendors folder %s: %s", folder, ", ".join(f"{k} -> {v}" for k, v in entries.items()))

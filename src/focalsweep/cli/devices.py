@@ -46,6 +46,8 @@ def _print_header(rep: dict) -> None:
     default = chosen.get("label")
     console.print(f"ICD vendors: {vendors.get('folder')} ({vendors.get('reason')})")
     console.print(f"host BLAS (the PSF engine's products on a CPU device): {rep['blas_thread_timeout']}")
+    for name, v in rep["set_for_libraries"].items():
+        console.print(f"set by focalsweep: {name}={v['value']} ({v['why']})", markup=False)
     how = chosen.get("measured")
     console.print(f"default device: {default}" + (f" (fastest on a short solve, {how['source']}: " + ", ".join(
         f"{k} {v:.3f} s" for k, v in how.get("seconds", {}).items()) + ")" if how else

@@ -1,0 +1,48 @@
+"""Whether a capture and a PSF table belong together, and the PSF a capture is solved with: what the
+capture's sidecar records (lens, pixel pitch, channels) against what the table says of itself."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError
+from .io import pixel_pitch_of
+
+
+def check_match(path: Path, meta: dict, psf_info: dict, n_channels: int) -> list[str]:
+    """What the capture's sidecar records against what the PSF table says of itself: each
+    disagreement, naming both values (empty when they agree or one side does not say)."""
+    issues = []
+    lens, table_lens = meta.get("lens_hash"), psf_info.get("optic_hash")
+    if isinstance(lens, str) and isinstance(table_lens, str) and lens != table_lens:
+        issues.append(f"the capture was made with lens {meta.get('lens', '?')} [{lens}] but the PSF table is of "
+                      f"{psf_info.get('optic', '?')} [{table_lens}]")
+    pitch, table_pitch = pixel_pitch_of(meta), psf_info.get("pitch_um")
+    if pitch is not None and isinstance(table_pitch, (int, float)) and abs(pitch - table_pitch) > 1e-6 * table_pitch:
+        issues.append(f"the capture's sensor has {pitch:g} um pixels but the PSF table was computed for {table_pitch:g} um")
+    ch = psf_info.get("channels")
+    cap_ch = meta.get("channels")
+    if isinstance(cap_ch, str) and isinstance(ch, str) and n_channels == len(cap_ch) and sorted(cap_ch) != sorted(ch):
+        issues.append(f"the capture holds channels {cap_ch!r} but the PSF table {ch!r}")
+    return issues
+
+
+def capture_psf(path: Path, img, meta: dict, psf, psf_info: dict, *, accept_mismatch: bool, warn):
+    """The PSF a capture is solved with and its channel axis: (psf, channel axis, PSF support);
+    raises ConfigError when the capture and the PSF table do not match (unless accepted, then
+    ``warn`` is told)."""
+    n_ch = img.shape[2] if img.ndim == 3 else 1
+    mismatch = check_match(path, meta, psf_info, n_ch)
+    if mismatch and not accept_mismatch:
+        raise ConfigError("; ".join(mismatch) + ". Use the matching PSF table, or pass --accept-mismatch "
+                          "to reconstruct anyway.")
+    for m in mismatch:
+        warn(f"{m} (accepted)")
+    pimg = psf
+    if img.ndim == 2 and np.ndim(psf) == 3:
+        if psf.shape[0] != 1:
+            raise ConfigError(f"{path} is a mono image but the PSF has {psf.shape[0]} channels; pass a mono PSF.")
+        pimg = psf[0]
+    return pimg, (-1 if img.ndim == 3 else None), int(max(np.shape(pimg)[-2:]))
