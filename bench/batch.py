@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from focalsweep import __version__
-from focalsweep.device import select_device
 from focalsweep.io import write_image
 from focalsweep.paths import write_text_atomic
+from focalsweep.runtime.device import select_device
 from focalsweep.solve import Solver, deconvolve
 from focalsweep.solve import reference as ref
 from focalsweep.solve.api import SolverParams
@@ -83,11 +83,11 @@ def through_files(caps, psfs, dev, tmp: Path, dask: bool, rounds: int = 4):
     than 5 % between minutes, and within a round both rows see the same minute."""
     import contextlib
 
-    from focalsweep.cluster import reconstruct_batch
+    from focalsweep.batch.cluster import reconstruct_batch
+    from focalsweep.batch.reconstruct import LOG_NAME, Solvers, run_batch
     from focalsweep.jsonl import read_records
     from focalsweep.psf.table import PSFTable
     from focalsweep.psf.tablefile import write_table
-    from focalsweep.reconstruct import LOG_NAME, Solvers, run_batch
     from focalsweep.solve.api import SolverParams
 
     src = tmp / "caps"
@@ -224,7 +224,7 @@ def psf_table(args, argv, dev):
     process and as wavelength groups on LocalClusters of 1 and 2 workers, entry cache off, warm."""
     import distributed
 
-    from focalsweep.cluster import psf_batch_on
+    from focalsweep.batch.cluster import psf_batch_on
     from focalsweep.optics.designs import novem_focal
     from focalsweep.psf.builder import TableBuilder
     from focalsweep.psf.optic import DOEOptic

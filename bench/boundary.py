@@ -24,8 +24,8 @@ import numpy as np
 import scipy.signal as ss
 
 from focalsweep import __version__
-from focalsweep.device import select_device
 from focalsweep.paths import write_text_atomic
+from focalsweep.runtime.device import select_device
 from focalsweep.solve import Solver
 from focalsweep.workloads import disk
 

@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from focalsweep import __version__
-from focalsweep.device import select_device
 from focalsweep.paths import write_text_atomic
 from focalsweep.psf.engine import PSFEngine
 from focalsweep.psf.optic import resolve_optic
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.runtime.device import select_device
 
 
 def main(argv=None) -> int:

@@ -26,8 +26,8 @@ import numpy as np
 
 from focalsweep import __version__
 from focalsweep.demo import run_demo
-from focalsweep.device import select_device
 from focalsweep.paths import cache_dir, write_text_atomic
+from focalsweep.runtime.device import select_device
 
 
 def _one(accuracy: str, dev, **kw) -> dict:

@@ -22,9 +22,10 @@ import numpy as np
 import scipy
 import scipy.fft
 
-from focalsweep import __version__, fft, fft_choice
-from focalsweep.device import select_device
+from focalsweep import __version__
 from focalsweep.paths import write_text_atomic
+from focalsweep.runtime import fft, fft_choice
+from focalsweep.runtime.device import select_device
 from focalsweep.timing import measure
 
 SIZES = [(1024, 1024), (1024, 1536), (1036, 1384), (1080, 1440), (2048, 2048)]

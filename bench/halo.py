@@ -20,7 +20,6 @@ import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.device import select_device
 from focalsweep.optics.thinlens import plan_sweep
 from focalsweep.optimize.verify import dead_leaves
 from focalsweep.paths import write_text_atomic
@@ -29,6 +28,7 @@ from focalsweep.psf.optic import resolve_optic
 from focalsweep.psf.settings import preset
 from focalsweep.psf.solver_defaults import solver_settings
 from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.runtime.device import select_device
 from focalsweep.scene.halo_solve import NEAR_PX, halo_data
 from focalsweep.scene.kernels import PITCH_UM, SIGMA, WINDOW_PX, render_kernels, render_tables
 from focalsweep.scene.render import flat_fielded_capture

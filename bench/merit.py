@@ -27,7 +27,6 @@ from scipy.stats import kendalltau, spearmanr
 
 from focalsweep import __version__
 from focalsweep.demo import PITCH_UM, SIGMA, WINDOW_PX
-from focalsweep.device import select_device
 from focalsweep.optics.designs import load_design, novem_focal, single_fresnel, tri_focal
 from focalsweep.optics.doe import Focus, LensDesign
 from focalsweep.optics.fusion import Fusion
@@ -38,6 +37,7 @@ from focalsweep.psf.builder import TableBuilder
 from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.runtime.device import select_device
 
 DEPTHS = (1.5, 3.0, 9.0)
 RHO = 0.9  # the joint merit's channel correlation (natural photographs: ~0.9 between R, G, B)

@@ -27,7 +27,6 @@ import numpy as np
 import scipy.special as sps
 
 from focalsweep import __version__
-from focalsweep.device import select_device
 from focalsweep.optics.designs import novem_focal, tri_focal
 from focalsweep.paths import write_text_atomic
 from focalsweep.psf.builder import TableBuilder
@@ -36,6 +35,7 @@ from focalsweep.psf.optic import DOEOptic, IdealLens
 from focalsweep.psf.radial import pixel_integrate_radial
 from focalsweep.psf.settings import preset
 from focalsweep.psf.spectrum import CENTRES_NM, ChannelSpectrum, channel_spectra
+from focalsweep.runtime.device import select_device
 
 LAM, D_MM, A_MM, PITCH = 550e-6, 50.0, 4.0, 6.45
 SWEEP = (50.75, 51.25)

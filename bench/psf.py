@@ -34,7 +34,6 @@ from pathlib import Path
 import numpy as np
 
 from focalsweep import __version__
-from focalsweep.device import select_device
 from focalsweep.optics.designs import novem_focal, tri_focal
 from focalsweep.paths import save_figure, write_text_atomic
 from focalsweep.psf.builder import TableBuilder
@@ -44,6 +43,7 @@ from focalsweep.psf.quadrature import per_pair_grid
 from focalsweep.psf.reference import numpy_psf
 from focalsweep.psf.settings import PRESETS, PSFSettings
 from focalsweep.psf.spectrum import ChannelSpectrum, channel_spectra
+from focalsweep.runtime.device import select_device
 from focalsweep.timing import timed
 
 SWEEP = (50.75, 51.25)

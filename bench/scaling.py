@@ -23,7 +23,8 @@ Table size (``--tables``): the tri-focal (radial) and novem-focal (2D) tables at
 (depths x sweep samples x wavelengths), against the numpy float64 propagation per pair (bench/psf.py's
 ``numpy_psf``, sampled, times the pairs).
 
-Results: bench/results/scaling-<device>.md and scaling-<device>.png.
+Results: bench/results/scaling-<device>.md and scaling-<device>.png (``-mirror`` added with
+``--boundary mirror``).
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ def child(args) -> dict:
     n = args.iterations
     out: dict = {"size": args.size}
     if args.child == "ours":
-        from focalsweep.device import select_device
+        from focalsweep.runtime.device import select_device
         from focalsweep.solve import Solver
 
         dev = select_device(args.device)
@@ -251,7 +252,7 @@ def report(args, argv, dev, sizes, batch, tabs) -> None:
     from focalsweep import __version__
     from focalsweep.paths import write_text_atomic
 
-    tag = dev.info.file_tag
+    tag = dev.info.file_tag + ("" if args.boundary == "unknown" else f"-{args.boundary}")
     o0 = sizes[0]["ours"][0] if sizes else {}
     L = [f"# Cost growth — {dev.info.device_name}", "",
          f"- date {_dt.date.today()}; focalsweep {__version__}; python {platform.python_version()}; numpy {np.__version__}; "
@@ -373,7 +374,7 @@ def main(argv=None):
     if args.child:
         print(json.dumps(child(args)))
         return
-    from focalsweep.device import select_device
+    from focalsweep.runtime.device import select_device
 
     dev = select_device(args.device)
     print(f"device: {dev.describe()}", flush=True)

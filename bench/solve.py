@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from focalsweep import __version__
-from focalsweep.device import select_device
-from focalsweep.fft_choice import choose_backend
 from focalsweep.paths import save_figure, write_text_atomic
+from focalsweep.runtime.device import select_device
+from focalsweep.runtime.fft_choice import choose_backend
 from focalsweep.solve import deconvolve
 from focalsweep.solve import reference as ref
 from focalsweep.solve.api import SolverParams, reference_table

@@ -25,13 +25,13 @@ import time
 from pathlib import Path
 
 from focalsweep import __version__
-from focalsweep.device import select_device
 from focalsweep.optics.designs import novem_focal, tri_focal
 from focalsweep.optics.thinlens import plan_sweep
 from focalsweep.optimize.solver_tuning import GENERAL, MARGIN_DB, REFERENCES, tune_cross
 from focalsweep.paths import write_text_atomic
 from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.solver_defaults import DATA, FORMAT
+from focalsweep.runtime.device import select_device
 
 
 def main(argv=None) -> None:

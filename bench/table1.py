@@ -39,7 +39,6 @@ import numpy as np
 from skimage.metrics import peak_signal_noise_ratio
 
 from focalsweep import __version__
-from focalsweep.device import select_device
 from focalsweep.optics.designs import novem_focal, tri_focal
 from focalsweep.optics.thinlens import plan_sweep
 from focalsweep.paths import write_text_atomic
@@ -48,6 +47,7 @@ from focalsweep.psf.optic import DOEOptic
 from focalsweep.psf.settings import preset
 from focalsweep.psf.solver_defaults import solver_settings
 from focalsweep.psf.spectrum import channel_spectra
+from focalsweep.runtime.device import select_device
 from focalsweep.scene.halo_solve import NEAR_PX, halo_data
 from focalsweep.scene.kernels import PITCH_UM, SIGMA, WINDOW_PX, render_description, render_kernels, render_tables
 from focalsweep.scene.render import CoarseHaloKernels, add_gaussian_noise, blur, flat_fielded_capture

@@ -48,7 +48,7 @@ def _device_labels(config) -> list[str | None]:
     spec = config.getoption("--devices")
     if spec in (None, "", "default"):
         return [None]
-    from focalsweep.device import list_devices, select_device
+    from focalsweep.runtime.device import list_devices, select_device
 
     if spec == "all":
         return [i.label for i in list_devices() if not i.is_simulator]
@@ -71,14 +71,14 @@ def _short(label):
 
 @pytest.fixture(scope="session")
 def device(device_label):
-    from focalsweep.device import select_device
+    from focalsweep.runtime.device import select_device
 
     return select_device(device_label)
 
 
 @pytest.fixture(scope="session")
 def device64(device_label):
-    from focalsweep.device import select_device
+    from focalsweep.runtime.device import select_device
 
     dev = select_device(device_label)
     if not dev.info.fp64:
@@ -110,7 +110,7 @@ def _keep_oclgrind_buffers_alive() -> None:
     written (tests/test_device.py::test_oclgrind_keeps_a_released_buffers_shadow shows it on two
     lines). Buffers kept alive never give their slot away; every run of the check then starts each
     buffer fresh, so a read of memory nothing wrote is still reported."""
-    from focalsweep.device import _cl
+    from focalsweep.runtime.device import _cl
 
     cl = _cl()
     if getattr(cl.Buffer, "_focalsweep_kept", None) is not None:
@@ -257,8 +257,8 @@ def sim_camera():
 def without_vec8_shrink(device, monkeypatch):
     """Call it to make *device* one whose compiler drops the 8-wide admm_shrink variant
     (INVALID_KERNEL_NAME, as PoCL 3.0 did with double8 on an AVX-512 CPU) for the rest of the test."""
-    from focalsweep import tuning
-    from focalsweep.device import _cl
+    from focalsweep.runtime import tuning
+    from focalsweep.runtime.device import _cl
     from focalsweep.solve import engine
 
     def apply():

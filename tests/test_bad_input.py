@@ -793,7 +793,7 @@ def test_r3_export_reads_only_tables_of_a_known_version(tmp_path, table):
 def test_r3_plots_of_the_wrong_file_and_bad_schedulers_are_clear_errors(tmp_path, table, cli):
     """`plot sweep-log T.h5` (UnicodeDecodeError), `plot sweep-log log.jsonl` (JSONDecodeError),
     `plot search log.jsonl` (KeyError) and `--scheduler bogus://x` (ValueError) were internal errors."""
-    from focalsweep.cluster import client_for
+    from focalsweep.batch.cluster import client_for
 
     log = tmp_path / "log.jsonl"
     log.write_text('{"input": "a"}\n{"input": "b"}\n')

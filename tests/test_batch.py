@@ -12,13 +12,13 @@ import scipy.signal as ss
 from skimage import data
 
 from focalsweep import jsonl
-from focalsweep.cluster import reconstruct_batch
+from focalsweep.batch.cluster import reconstruct_batch
+from focalsweep.batch.reconstruct import LOG_NAME, run_batch
 from focalsweep.errors import ConfigError
 from focalsweep.io import read_capture, write_image
 from focalsweep.jsonl import read_records
 from focalsweep.psf.table import PSFTable
 from focalsweep.psf.tablefile import write_table
-from focalsweep.reconstruct import LOG_NAME, run_batch
 from focalsweep.workloads import disk
 
 PARAMS = dict(iterations_tv=6, iterations_cross=4)
@@ -121,7 +121,7 @@ def test_cluster_matches_one_process_and_logs_each_capture_once(tmp_path, batch,
     assert len({r["worker"] for r in recs}) == 2  # both workers took captures
     # dask's nanny sets MALLOC_TRIM_THRESHOLD_ (every FFT temporary a fresh mmap, ~20 % slower):
     # each worker that solved turned glibc's large-allocation reuse back on
-    malloc = cluster.run(lambda: __import__("focalsweep.cluster", fromlist=["_STATE"])._STATE.get("malloc"))
+    malloc = cluster.run(lambda: __import__("focalsweep.batch.cluster", fromlist=["_STATE"])._STATE.get("malloc"))
     envs = cluster.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
     for addr, what in malloc.items():
         assert what == "unchanged" if not envs[addr] else what.startswith("mmap threshold 64 MiB")
@@ -229,7 +229,7 @@ def test_cli_scheduler_local_and_bad_scheduler(tmp_path, batch, device):
 def test_psf_table_on_the_cluster_equals_one_process(cluster, method):
     """The shared batch's wavelengths as groups on two workers, summed in group order: the same
     table as one process (1e-6), the same energy bookkeeping, every group run."""
-    from focalsweep.cluster import psf_batch_on
+    from focalsweep.batch.cluster import psf_batch_on
     from focalsweep.optics.designs import novem_focal, tri_focal
     from focalsweep.psf.builder import TableBuilder
     from focalsweep.psf.optic import DOEOptic

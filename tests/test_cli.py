@@ -136,9 +136,9 @@ def test_every_option_and_argument_has_help():
 
 def test_choices_are_enums_that_match_the_library(cli):
     from focalsweep import choices
-    from focalsweep.fft import BACKENDS
     from focalsweep.optics.sensor import SENSORS
     from focalsweep.psf.settings import PRESETS
+    from focalsweep.runtime.fft import BACKENDS
 
     assert [c.value for c in choices.FFTName] == list(BACKENDS)
     assert [c.value for c in choices.Accuracy] == list(PRESETS)

@@ -9,10 +9,10 @@ import numpy as np
 import pyopencl.array as cla
 import pytest
 
-from focalsweep import device as devmod
-from focalsweep import device_list as devlist
-from focalsweep.device import DeviceInfo, list_devices, select_device
 from focalsweep.errors import ConfigError, DeviceError, KernelBuildError, PrecisionError
+from focalsweep.runtime import device as devmod
+from focalsweep.runtime import device_list as devlist
+from focalsweep.runtime.device import DeviceInfo, list_devices, select_device
 
 
 def _info(name, dtype, platform="Portable Computing Language", version="OpenCL 3.0 PoCL 3.0"):
@@ -145,7 +145,7 @@ def test_pocl_cache_dir_is_set_before_the_icd_loads(tmp_path):
 
     env = {k: v for k, v in os.environ.items() if k != "POCL_CACHE_DIR"}
     env["FOCALSWEEP_CACHE_DIR"] = str(tmp_path / "fscache")
-    code = ("import os; from focalsweep.device import list_devices; list_devices(); "
+    code = ("import os; from focalsweep.runtime.device import list_devices; list_devices(); "
             "print(os.environ.get('POCL_CACHE_DIR', ''))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
@@ -182,7 +182,7 @@ def test_default_is_the_device_measured_fastest_and_cached(monkeypatch, tmp_path
     """Without a pattern, several real devices: each runs the choice workload, the fastest is the
     default (not a fixed preference for PoCL), recorded per set of devices; devices that cannot
     run it are no candidates; unmeasured, the preference is used and said so."""
-    from focalsweep import device_choice
+    from focalsweep.runtime import device_choice
 
     monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(devlist, "opencl_devices", _fakes)
@@ -232,7 +232,7 @@ def test_vendors_folder_lists_this_environments_runtimes(tmp_path, monkeypatch):
     """icd.assemble_vendors: the system's ICD files and Intel's runtime at its real path (its own
     ICD file names a placeholder), OCL_ICD_VENDORS pointed at the folder; a user's own
     OCL_ICD_VENDORS is left as it is and said so."""
-    from focalsweep import icd
+    from focalsweep.runtime import icd
 
     prefix, system = tmp_path / "env", tmp_path / "etc-vendors"
     (prefix / "lib").mkdir(parents=True)
@@ -268,7 +268,7 @@ def test_oclgrind_false_positive_on_a_vector_of_scalars():
         pytest.skip("Oclgrind is not installed (pip install 'focalsweep[oclgrind]')")
     code = """
 import numpy as np, pyopencl as cl, pyopencl.array as cla
-from focalsweep.device import select_device
+from focalsweep.runtime.device import select_device
 d = select_device("oclgrind")
 src = '''__kernel void vec(__global const float *a, __global float *b) {
     ((__global float2 *)b)[get_global_id(0)] = (float2)(a[get_global_id(0)], 0.0f); }
@@ -307,7 +307,7 @@ import sys, numpy as np
 sys.path.insert(0, sys.argv[2])
 if sys.argv[1] == "keep":
     import conftest; conftest._keep_oclgrind_buffers_alive()
-from focalsweep.device import select_device, _cl
+from focalsweep.runtime.device import select_device, _cl
 cl = _cl()
 d = select_device("oclgrind"); q = d.queue
 prg = cl.Program(d.context, '''__kernel void zero(__global float *x) { x[get_global_id(0)] = 0.0f; }
@@ -332,7 +332,7 @@ out = np.empty(1000, np.float32); cl.enqueue_copy(q, out, b); assert not out.any
 
 
 def test_typed_kernels_take_numbers_and_names_and_say_what_is_wrong(device):
-    from focalsweep.typed_kernels import KernelFile, signatures
+    from focalsweep.runtime.typed_kernels import KernelFile, signatures
 
     sig = dict(signatures("solver.cl")["admm_divergence"])
     assert sig == {"q": "buffer", "r": "buffer", "H": "int", "W": "int"}
@@ -381,7 +381,7 @@ def test_one_context_per_device_in_a_process(monkeypatch):
 def test_cannot_build_is_none_on_a_device_that_builds_kernels(device):
     """The probe CI runs before the device matrix on a runtime: None on a device that builds kernels
     (every test's device does), else the advice of the failed build."""
-    from focalsweep.device import cannot_build
+    from focalsweep.runtime.device import cannot_build
 
     assert cannot_build(device.cl_device) is None
 
@@ -391,7 +391,7 @@ def test_environment_settings_are_checked_and_a_device_keeps_its_own(device, mon
     device when a setting changes, and mapped() follows the device it is given (never the
     environment of the moment: a resident device keeps copying after the variable is unset)."""
     from focalsweep.config import config
-    from focalsweep.device import mapped
+    from focalsweep.runtime.device import mapped
 
     for name, bad in [("FOCALSWEEP_DEVICE_RESIDENT", "maybe"), ("FOCALSWEEP_MAX_WORK_GROUP", "-4"),
                       ("FOCALSWEEP_PRECISION", "float16"), ("FOCALSWEEP_FFT", "fftw")]:

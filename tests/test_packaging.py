@@ -111,13 +111,13 @@ def _import_graph() -> dict[str, set[str]]:
 LAYERS = [
     ("base", {"errors", "config", "validate", "paths", "jsonl", "renames", "timing", "threads", "figures", "summary",
               "choices"}),
-    ("runtime", {"icd", "device_choice", "device_list", "device", "typed_kernels", "tuning", "fft_sizes", "fft", "fft_choice"}),
+    ("runtime", {"runtime"}),
     ("optics", {"optics"}),
     ("files", {"io"}),
     ("physics", {"psf", "solve"}),
     ("scenes", {"scene"}),
-    ("workflows", {"capture", "pipeline", "capture_match", "reconstruct"}),
-    ("services", {"cluster", "plots", "run_plots", "optimize"}),
+    ("workflows", {"capture", "pipeline"}),
+    ("services", {"batch", "plots", "run_plots", "optimize"}),
     ("application", {"workloads", "benchmark", "demo", "device_report", "cli", "__main__"}),
 ]
 
@@ -367,3 +367,18 @@ def test_the_process_environment_is_written_in_one_place():
             os.environ.pop(name, None)
     with pytest.raises(ValueError, match="LIBRARY_VARIABLES"):
         cfg.set_for_libraries("PATH", "/x", "test")
+
+
+def test_a_moved_module_says_where_it_is_now():
+    """runtime/ and batch/ hold what was loose at the top: an old import path is refused naming the
+    new one (no second copy answers it), and every new path imports."""
+    import importlib
+
+    from focalsweep.renames import MOVED_MODULES
+
+    for old, new in MOVED_MODULES.items():
+        importlib.import_module(new)
+        with pytest.raises(ModuleNotFoundError, match=f"{old} moved to {new}"):
+            importlib.import_module(old)
+    with pytest.raises(ImportError, match="focalsweep.runtime.fft"):
+        exec("from focalsweep import fft")

@@ -375,11 +375,11 @@ def test_device_resident_paths_give_the_host_paths_results(device, monkeypatch):
     """FOCALSWEEP_DEVICE_RESIDENT=1: a CPU device runs what a GPU runs (FFT on the device, the
     cgemm kernel, copies instead of maps). A full solve and a 2D PSF entry agree with the host
     path's to the kernels' float32 tolerance."""
-    from focalsweep.device import select_device
     from focalsweep.psf.engine import PSFEngine
     from focalsweep.psf.optic import resolve_optic
     from focalsweep.psf.settings import PSFSettings
     from focalsweep.psf.spectrum import ChannelSpectrum
+    from focalsweep.runtime.device import select_device
     from focalsweep.workloads import solve_workload
 
     cap, _, psfs = solve_workload((40, 48))
@@ -399,8 +399,8 @@ def test_device_resident_paths_give_the_host_paths_results(device, monkeypatch):
     monkeypatch.setenv("FOCALSWEEP_DEVICE_RESIDENT", "1")
     dev = select_device(device.info.label)
     assert dev.resident and "device-resident" in dev.describe()
-    from focalsweep import fft
     from focalsweep.psf.transforms import Gemm
+    from focalsweep.runtime import fft
 
     assert fft.available_backends(dev)["host"] is not None and Gemm(dev, "auto").kind == "opencl"
     x1, p1 = run(dev)
@@ -431,6 +431,6 @@ def test_every_fft_backend_solves_the_same_problem(device):
 
 
 def fft_available(device):
-    from focalsweep import fft
+    from focalsweep.runtime import fft
 
     return fft.available_backends(device)

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from focalsweep.batch.reconstruct import with_table_defaults
 from focalsweep.cli import app
 from focalsweep.io import read_capture, write_image
 from focalsweep.psf import solver_defaults
 from focalsweep.psf.optic import resolve_optic
 from focalsweep.psf.table import PSFTable
 from focalsweep.psf.tablefile import write_table
-from focalsweep.reconstruct import with_table_defaults
 from focalsweep.workloads import disk
 
 runner = CliRunner()

@@ -6,11 +6,11 @@ import numpy as np
 import pyopencl.array as cla
 import pytest
 
-from focalsweep import fft
+from focalsweep.runtime import fft
+from focalsweep.runtime.typed_kernels import KernelFile
 from focalsweep.solve import reference as ref
 from focalsweep.solve.boundary import prepare
 from focalsweep.solve.engine import ADMMEngine
-from focalsweep.typed_kernels import KernelFile
 
 pytestmark = [pytest.mark.device_matrix]
 
@@ -116,6 +116,9 @@ def _problem(C=3, H=40, W=52, r=3):
 def test_whole_solve_matches_reference(dev, boundary, reference):
     from focalsweep.solve.api import reference_table
 
+    if reference == "refresh" and dev.info.is_simulator:
+        pytest.skip("refresh passes admm_shrink another buffer of 'all''s compiled variant (NREF 2): the simulator "
+                    "checks that variant there (CI's time)")
     bp, otf, mask, obs = _problem()
     refs, refresh = reference_table(3, reference)
     kw = dict(mask=mask, observed=obs, rho_v=300.0) if boundary == "unknown" else {}

@@ -1,4 +1,4 @@
-"""Per-device tuning of the hot kernels (focalsweep.tuning): admm_shrink's vector width and
+"""Per-device tuning of the hot kernels (focalsweep.runtime.tuning): admm_shrink's vector width and
 work-group are swept once per device on a grid large enough to time, cached, shown, and every
 candidate gives the same solve."""
 
@@ -10,8 +10,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from focalsweep import tuning
-from focalsweep.device import max_work_group
+from focalsweep.runtime import tuning
+from focalsweep.runtime.device import max_work_group
 from focalsweep.solve import deconvolve
 from focalsweep.workloads import solve_workload
 

@@ -49,6 +49,11 @@ else:
     _set_for_libraries("OPENBLAS_THREAD_TIMEOUT", "10", "OpenBLAS's threads sleep after 2^10 cycles, not 2^28")
     BLAS_THREAD_TIMEOUT = "OPENBLAS_THREAD_TIMEOUT=10 (set by focalsweep)"
 
+from .renames import MovedModuleFinder as _MovedModuleFinder
+
+if not any(isinstance(f, type) and f is _MovedModuleFinder for f in _sys.meta_path):
+    _sys.meta_path.append(_MovedModuleFinder)  # after the real finders: only unknown (old) paths reach it
+
 _EXPORTS = {
     "LensDesign": "focalsweep.optics.doe",
     "Focus": "focalsweep.optics.doe",
@@ -77,8 +82,8 @@ _EXPORTS = {
     "SolverParams": "focalsweep.solve.params",
     "optimize_lens": "focalsweep.optimize.run",
     "SearchSpace": "focalsweep.optimize.space",
-    "select_device": "focalsweep.device",
-    "list_devices": "focalsweep.device_list",
+    "select_device": "focalsweep.runtime.device",
+    "list_devices": "focalsweep.runtime.device_list",
 }
 _MODULES = ("plots",)
 

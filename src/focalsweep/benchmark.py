@@ -68,7 +68,7 @@ def bench_fft(dev, size: str, repeat: int) -> list[Case]:
     import pyopencl.array as cla
     import scipy.fft as sfft
 
-    from . import fft
+    from .runtime import fft
 
     cases = []
     workers = len(os.sched_getaffinity(0))
@@ -209,7 +209,7 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
         cases.append(Case("solve-accuracy", f"tol {tol:g} ({inf['iterations']} iterations), {dev.precision}", t1, None,
                           {"max_abs_vs_float64_at_full_iterations": float(np.abs(o - long64).max())}, {}, None, {}))
     if dev.info.fp64 and dev.precision == "float32":
-        from .device import Device
+        from .runtime.device import Device
 
         d64 = Device(dev.cl_device, precision="float64")
         deconvolve(cap[:32, :32], psfs, channel_axis=-1, device=d64, iterations_tv=1, iterations_cross=1)

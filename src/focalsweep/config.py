@@ -4,7 +4,7 @@ here, and nowhere else (tests/test_packaging.py holds the rest of the package to
 :func:`config` reads them afresh on each call (a notebook or a test may change one between calls;
 reading eight variables costs microseconds) and returns a frozen :class:`Config`; a value it cannot
 use is a :class:`~focalsweep.errors.ConfigError` naming the variable and what it takes, never a
-silent default. A :class:`~focalsweep.device.Device` takes its settings from one :class:`Config`
+silent default. A :class:`~focalsweep.runtime.device.Device` takes its settings from one :class:`Config`
 when it is made and keeps them (``Device.resident``, its fp64 support), so a variable changed
 later gives a new Device from ``select_device`` rather than a Device that disagrees with itself.
 

@@ -1,5 +1,5 @@
 """What ``focalsweep devices`` reports, as one record: every OpenCL platform and device the ICD
-loader sees (focalsweep/icd.py), the default device and how it was chosen, the FFT backend
+loader sees (focalsweep/runtime/icd.py), the default device and how it was chosen, the FFT backend
 measured for each, the PSF engine's transform rates and the hot kernels' tuning records."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ from .errors import FocalSweepError
 
 def _device_row(cl_dev, info, *, default, measure: bool, shape, fft, tune: bool) -> dict:
     """One device's entry; a device that cannot be measured gets its error in ``fft``."""
-    from . import tuning
-    from .device import Device
-    from .fft import available_backends, fast_shape
-    from .fft_choice import choose_backend
+    from .runtime import tuning
+    from .runtime.device import Device
+    from .runtime.fft import available_backends, fast_shape
+    from .runtime.fft_choice import choose_backend
 
     row = info.as_dict()
     row["default"] = info.label == default
@@ -44,8 +44,8 @@ def device_report(*, measure: bool = True, shape: tuple[int, int] = (1024, 1024)
     choice is cached. The default device is the one ``select_device()`` picks, by the same rule."""
     from . import BLAS_THREAD_TIMEOUT
     from .config import config, library_settings
-    from .device import last_choice, opencl_devices, select_device
-    from .icd import vendors_state
+    from .runtime.device import last_choice, opencl_devices, select_device
+    from .runtime.icd import vendors_state
 
     try:
         default = select_device().info.label

@@ -98,11 +98,11 @@ def table_builder(design, sensor_range_mm, *, sensor: str = "gs3", channels: str
     >>> t.psf.shape, t.channels, t.depth_m.tolist()
     ((1, 2, 16, 16), 'g', [2.0, 4.0])
     """
-    from .device import Device, select_device
     from .optics.sensor import SENSORS
     from .psf.builder import TableBuilder
     from .psf.settings import preset
     from .psf.spectrum import channel_spectra
+    from .runtime.device import Device, select_device
 
     sensor, channels, spectrum, accuracy = str(sensor), str(channels), str(spectrum), str(accuracy)  # enums as plain str
     if sensor not in SENSORS:
@@ -164,7 +164,7 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     progress : callable, optional
         ``progress(done, total, info)`` as entries finish.
     batch : callable, optional
-        Computes the shared batch elsewhere (:func:`focalsweep.cluster.psf_batch_on`).
+        Computes the shared batch elsewhere (:func:`focalsweep.batch.cluster.psf_batch_on`).
     info : dict, optional
         Filled with ``builder`` (the TableBuilder), ``window`` (with ``"auto"``: pixels and the share held).
     halo : bool
@@ -316,8 +316,8 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
     """
     from pathlib import Path
 
-    from .device import Device, select_device
     from .psf.table import PSFTable
+    from .runtime.device import Device, select_device
     from .scene.scene import Scene, load_scene, scene_from_dict
     from .scene.simulate import Simulator
 

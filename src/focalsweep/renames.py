@@ -55,3 +55,23 @@ def old_option(old: str, new: str, meaning: str):
         return value
 
     return typer.Option(None, old, hidden=True, callback=refuse, expose_value=False)
+
+
+# Modules that moved into the runtime/ and batch/ packages: importing the old path is refused with the
+# new one (a ModuleNotFoundError that says where it is now), never served by a second copy.
+MOVED_MODULES = {f"focalsweep.{m}": f"focalsweep.runtime.{m}" for m in (
+    "device", "device_list", "device_choice", "icd", "typed_kernels", "tuning", "fft", "fft_sizes", "fft_choice")}
+MOVED_MODULES.update({f"focalsweep.{m}": f"focalsweep.batch.{m}" for m in ("reconstruct", "cluster")})
+
+
+class MovedModuleFinder:
+    """A meta-path finder that answers only the old paths of MOVED_MODULES, with the new path."""
+
+    @staticmethod
+    def find_spec(name, path=None, target=None):
+        new = MOVED_MODULES.get(name)
+        if new is None:
+            return None
+        # name=new: `from focalsweep import fft` swallows an error that names the module it asked for
+        raise ModuleNotFoundError(f"{name} moved to {new}: import it from there "
+                                  f"(e.g. `from {new} import ...`).", name=new)

@@ -42,7 +42,7 @@ def time_choice_solve(cl_device) -> float:
     kernel builds): a 384 x 320 RGB TV + cross-channel solve, 20 + 20 iterations."""
     import time
 
-    from .device import Device
+    from .runtime.device import Device
     from .solve import deconvolve
 
     dev = Device(cl_device)
@@ -61,8 +61,8 @@ def time_choice_solve(cl_device) -> float:
 def measure_default():
     """Measure the default device where several real devices are present and none is recorded
     (device_choice.py); returns the record, or None where there is nothing to measure."""
-    from .device import candidates_for_default
-    from .device_choice import fastest
+    from .runtime.device import candidates_for_default
+    from .runtime.device_choice import fastest
 
     cands = candidates_for_default()
     if len(cands) < 2:
@@ -71,17 +71,17 @@ def measure_default():
 
 
 def tune_kernels(dev, *, small: bool = False) -> dict:
-    """Sweep the tuned kernels of focalsweep.tuning on *dev* where no choice is cached, on
+    """Sweep the tuned kernels of focalsweep.runtime.tuning on *dev* where no choice is cached, on
     representative sizes (a 600 x 512 RGB solve, one iteration per phase; one novem-focal pupil at
     1024^2 x 4^2 sub-samples, the default preset's; *small*: 240 x 248 and 512^2 x 1, the
     smallest that are swept), and return every choice with its timings."""
     from dataclasses import replace
 
-    from . import tuning
     from .optics.designs import novem_focal
     from .psf.optic import DOEOptic
     from .psf.pupil import Pupils
     from .psf.settings import preset
+    from .runtime import tuning
     from .solve import deconvolve
 
     cap, _, psfs = solve_workload((240, 248) if small else (600, 512))

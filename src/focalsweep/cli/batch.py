@@ -100,8 +100,8 @@ def reconstruct(
 
     Exit code 0: every capture reconstructed; 2: bad input or usage (nothing computed); 3: some
     captures failed (each reported; the others were written)."""
+    from ..batch.reconstruct import LOG_NAME, run_batch
     from ..jsonl import read_records
-    from ..reconstruct import LOG_NAME, run_batch
     from ..summary import json_summary
 
     log_path = Path(log) if log is not None else Path(out) / LOG_NAME
@@ -109,7 +109,7 @@ def reconstruct(
     with json_summary(as_json, console) as summary:
         client = None
         if scheduler is not None:
-            from ..cluster import client_for, reconstruct_batch
+            from ..batch.cluster import client_for, reconstruct_batch
 
             client = client_for(scheduler)
             run: Callable[..., list] = functools.partial(reconstruct_batch, client=client)

@@ -28,8 +28,8 @@ def bench(
 ):
     """The same workloads on every OpenCL device, side by side, with what accuracy costs in time."""
     from ..benchmark import SIZES, WORKLOADS, compare, run_bench, write_report
-    from ..device import Device, opencl_devices, select_device
     from ..paths import check_output_dir
+    from ..runtime.device import Device, opencl_devices, select_device
 
     check_output_dir(out)
     if size not in SIZES:

@@ -75,8 +75,8 @@ def measure_default(pattern) -> None:
 
     if pattern or config().device:
         return
-    from ..device import candidates_for_default
-    from ..device_choice import cached
+    from ..runtime.device import candidates_for_default
+    from ..runtime.device_choice import cached
     from ..workloads import measure_default
 
     cands = candidates_for_default()

@@ -35,9 +35,9 @@ def demo(
     captures of bundled images at 1.5-9 m, reconstruct (TV, TV + cross-channel), write figures,
     tables, captures and reconstructions (OUT/demo.log has the whole log)."""
     from ..demo import run_demo
-    from ..device import select_device
-    from ..fft_choice import choose_backend
     from ..paths import check_output_dir
+    from ..runtime.device import select_device
+    from ..runtime.fft_choice import choose_backend
 
     check_output_dir(out)
     stages: list[tuple[str, float]] = []

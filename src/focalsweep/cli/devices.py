@@ -23,9 +23,9 @@ def devices(
     tune: bool = typer.Option(False, "--tune", help="Sweep the hot kernels' work-group / vector width on each "
                               "device where no choice is cached (seconds per device; Oclgrind is not timed)."),
 ):
-    """List every OpenCL platform and device (every runtime the ICD loader sees, focalsweep/icd.py),
+    """List every OpenCL platform and device (every runtime the ICD loader sees, focalsweep/runtime/icd.py),
     the default device and how it was chosen, the FFT backend chosen for each, and the hot
-    kernels' measured work-group / vector-width choices (focalsweep/tuning.py)."""
+    kernels' measured work-group / vector-width choices (focalsweep/runtime/tuning.py)."""
     from ..device_report import device_report
 
     shape = parse_shape(fft_shape)

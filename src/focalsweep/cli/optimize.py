@@ -90,8 +90,8 @@ def optimize(
 ):
     """Search fusion schemes (rings, sectors, twist, foci, design wavelengths, phase order) by CMA-ES for
     the lens of the best merit over a depth range; write the best design as TOML and a report."""
-    from ..device import select_device
     from ..paths import check_output_dir
+    from ..runtime.device import select_device
     from ..summary import json_summary
 
     check_output_dir(out)
@@ -125,7 +125,7 @@ def _run_search(depths, out, scheduler, budget: int, kw: dict) -> dict:
 
     client = None
     if scheduler is not None:
-        from ..cluster import client_for, device_workers
+        from ..batch.cluster import client_for, device_workers
 
         client = client_for(scheduler)
         console.print(f"[bold]cluster[/bold] {client.scheduler.address}: {len(device_workers(client))} device worker(s); "

@@ -134,7 +134,7 @@ def _compute(builder, depths, energy_target, scheduler, sweep):
 
     client = batch = None
     if scheduler is not None:
-        from ..cluster import client_for, device_workers, psf_batch_on
+        from ..batch.cluster import client_for, device_workers, psf_batch_on
 
         if not builder.engine.shares(sweep):
             raise FocalSweepError("--scheduler distributes the shared batch's wavelengths; this table has no shared "

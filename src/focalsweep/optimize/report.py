@@ -67,9 +67,9 @@ def write_report(result, *, device, tri, novem, evaluate: bool = True, rows: int
         What report.json holds.
     """
     from ..figures import save_png
-    from ..optimize.merit import lens_merit
     from ..plots import compare_lenses
     from ..run_plots import search_progress
+    from .merit import lens_merit
 
     say = progress or (lambda _t: None)
     out = Path(result.out)

@@ -72,10 +72,10 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
         ...
     focalsweep.errors.ConfigError: unknown search-space setting (...); see focalsweep.optimize.space.SearchSpace.
     """
-    from ..device import Device, select_device
     from ..optics.designs import novem_focal, resolve_design, tri_focal
     from ..optics.doe import LensDesign
     from ..optics.thinlens import plan_sweep
+    from ..runtime.device import Device, select_device
     from .report import write_report
     from .search import search
 

@@ -51,7 +51,7 @@ _DEVICES: dict = {}  # per process: the device of each pattern
 
 def _device(pattern):
     if pattern not in _DEVICES:
-        from ..device import select_device
+        from ..runtime.device import select_device
 
         _DEVICES[pattern] = select_device(pattern)
     return _DEVICES[pattern]
@@ -159,7 +159,7 @@ class _Evaluator:
         if not designs:
             return iter(())
         if self.client is not None:
-            from ..cluster import RESOURCE
+            from ..batch.cluster import RESOURCE
 
             futs = self.client.map(evaluate, designs, [self.ctx] * len(designs), resources={RESOURCE: 1}, pure=False)
             return (f.result() for f in futs)
@@ -273,7 +273,7 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, start=None, se
     -------
     SearchResult
     """
-    from ..device import Device
+    from ..runtime.device import Device
 
     st = dataclasses.replace(settings, **kw) if settings is not None else SearchSettings(**kw)
     cma = _cma()

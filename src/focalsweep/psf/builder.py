@@ -243,7 +243,7 @@ class TableBuilder:
     def table(self, depths_m, *, progress=None, batch=None) -> PSFTable:
         """Every (channel, depth) entry: cached ones read, the rest computed, in one shared batch
         where the engine shares propagations, else entry by entry. ``batch(chans, depths, progress)``
-        computes the shared batch instead of this process (focalsweep.cluster.psf_batch_on)."""
+        computes the shared batch instead of this process (focalsweep.batch.cluster.psf_batch_on)."""
         depths_m = [check_depth(d, "a table depth") for d in depths_m]
         if len(set(depths_m)) != len(depths_m) or not depths_m:
             raise ConfigError(f"table depths {depths_m} must be distinct and at least one.")

@@ -372,7 +372,7 @@ class PSFEngine:
                          rates, rep, progress, done: int, total: int) -> int:
         """One wavelength's pupil through every node (the matrix DFT or the padded FFT, chosen by
         cost on a shared batch), each read accumulated into the table; the nodes done after it."""
-        from ..device import mapped
+        from ..runtime.device import mapped
         from .propagate import chirp, choose_transform
         from .transforms import PaddedFFT
 
@@ -412,7 +412,7 @@ class PSFEngine:
     # -- resources --------------------------------------------------------------------------------
     def _dev(self):
         if self._device is None:
-            from ..device import select_device
+            from ..runtime.device import select_device
 
             self._device = select_device(precision=self.settings.precision)
         return self._device

@@ -50,16 +50,16 @@ from typing import Any
 import numpy as np
 import pyopencl.array as cla
 
-from .. import tuning
-from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
-from ..fft_choice import choose_backend
-from ..fft_sizes import fast_len
-from ..typed_kernels import KernelFile
+from ..runtime import tuning
+from ..runtime.device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
+from ..runtime.fft_choice import choose_backend
+from ..runtime.fft_sizes import fast_len
+from ..runtime.typed_kernels import KernelFile
 
 
 def kernels(dev):
-    """propagate.cl's kernels on *dev*, with typed and named arguments (focalsweep/typed_kernels.py)."""
+    """propagate.cl's kernels on *dev*, with typed and named arguments (focalsweep/runtime/typed_kernels.py)."""
     return KernelFile(dev, "propagate.cl")
 
 
@@ -119,8 +119,8 @@ def device_rates(dev, gemm) -> dict:
     follows the device it runs on rather than the machine the constants came from."""
     import json
 
-    from ..fft_choice import time_backend
     from ..paths import cache_dir, write_text_atomic
+    from ..runtime.fft_choice import time_backend
     from ..timing import timed
 
     path = cache_dir() / "psf-rates.json"
@@ -203,7 +203,7 @@ class Accumulator:
         g, om = pixel_rule(OS)
         self.nodes = cla.to_device(dev.queue, np.concatenate([g, om]).astype(dev.real_dtype))
         self.w: Any = None
-        self.local: tuple | None = None  # (work-group,) of pixel_rows once chosen (focalsweep.tuning)
+        self.local: tuple | None = None  # (work-group,) of pixel_rows once chosen (focalsweep.runtime.tuning)
 
     def set_weights(self, w: np.ndarray) -> None:
         """w: (reads, channels) for the reads of one wavelength, in walk order."""

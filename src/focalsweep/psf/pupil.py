@@ -10,9 +10,9 @@ import math
 import numpy as np
 import pyopencl.array as cla
 
-from .. import tuning
-from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
+from ..runtime import tuning
+from ..runtime.device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from .propagate import TUNE_MIN_ITEMS, kernels, log
 
 BUILTIN_SCHEMES = ("rings", "ring-sectors", "sectors")

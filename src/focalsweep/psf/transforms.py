@@ -10,10 +10,10 @@ from typing import Any
 import numpy as np
 import pyopencl.array as cla
 
-from ..device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
 from ..errors import ConfigError
-from ..fft_choice import choose_backend
-from ..fft_sizes import next_smooth
+from ..runtime.device import mapped, max_work_group  # noqa: F401 - max_work_group was defined here
+from ..runtime.fft_choice import choose_backend
+from ..runtime.fft_sizes import next_smooth
 from ..threads import cpu_workers, in_blocks
 from .propagate import fft_size, gemm_tile, kernels, log
 

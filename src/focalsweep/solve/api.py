@@ -18,9 +18,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..device import Device, default_device
 from ..errors import ConfigError
-from ..fft_choice import choose_backend
+from ..runtime.device import Device, default_device
+from ..runtime.fft_choice import choose_backend
 from .boundary import grid_for
 from .checks import InputError, check_finite, check_psf, to_float
 from .engine import ADMMEngine

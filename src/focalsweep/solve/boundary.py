@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft as sfft
 
-from ..fft_sizes import next_smooth
+from ..runtime.fft_sizes import next_smooth
 
 
 @dataclass(frozen=True)

@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from ..device import Device, _cl
-from ..fft import FFTBackend
-from ..typed_kernels import KernelFile
+from ..runtime.device import Device, _cl
+from ..runtime.fft import FFTBackend
+from ..runtime.typed_kernels import KernelFile
 from .operators import laplacian_spectrum
 
 log = logging.getLogger("focalsweep.solve")
@@ -135,7 +135,7 @@ class ADMMEngine:
         q = self.queue
         unknown = mask is not None
         shapes = self.buffer_shapes(C, H, W, self.M, unknown)
-        self.kernels = KernelFile(device, "solver.cl")  # typed calls (focalsweep/typed_kernels.py)
+        self.kernels = KernelFile(device, "solver.cl")  # typed calls (focalsweep/runtime/typed_kernels.py)
         self._k_zero = self.kernels.get("set_zero")
         self._k_copy = self.kernels.get("copy_real")
         for name, (shape, kind) in shapes.items():
@@ -328,10 +328,10 @@ class ADMMEngine:
 
     def _tune_shrink(self, beta: float, gamma: float, rho: float) -> None:
         """admm_shrink's vector width and work-group along a row: the device's measured choice
-        (focalsweep.tuning; swept on this engine's buffers the first time a device runs it, before
+        (focalsweep.runtime.tuning; swept on this engine's buffers the first time a device runs it, before
         the first iteration, whose state is then restored), applied where this grid allows it."""
-        from .. import tuning
-        from ..device import max_work_group
+        from ..runtime import tuning
+        from ..runtime.device import max_work_group
 
         C, H, W = self.shape
 

@@ -3,7 +3,7 @@
 A :class:`TileLayout` says where the tiles are and how much each counts where they overlap
 (raised-cosine weights forming a partition of unity). :func:`~focalsweep.solve.api.deconvolve_tiled`
 solves its tiles one after another; a dask cluster solves them as separate tasks
-(``focalsweep.cluster``) and blends them with the same :meth:`TileLayout.blend`, in the same tile
+(``focalsweep.batch.cluster``) and blends them with the same :meth:`TileLayout.blend`, in the same tile
 order, so both give the same image.
 """
 

@@ -24,7 +24,7 @@ WORKLOAD = {"shape": (320, 384), "iterations": 20, "reps": 2}
 
 
 def _cache_file():
-    from .paths import cache_dir
+    from ..paths import cache_dir
 
     return cache_dir() / "device-choice.json"
 
@@ -78,7 +78,7 @@ def fastest(candidates, *, measure) -> tuple[object, dict]:
         rec["failed"] = failed  # the devices that could not run it (focalsweep devices shows why)
     cache[key] = rec
     try:
-        from .paths import write_text_atomic
+        from ..paths import write_text_atomic
 
         write_text_atomic(_cache_file(), json.dumps(cache, indent=1))
     except OSError as exc:

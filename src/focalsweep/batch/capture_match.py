@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
-from .io import pixel_pitch_of
+from ..errors import ConfigError
+from ..io import pixel_pitch_of
 
 
 def check_match(path: Path, meta: dict, psf_info: dict, n_channels: int) -> list[str]:

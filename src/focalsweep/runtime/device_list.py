@@ -1,6 +1,6 @@
 """The OpenCL devices of this machine: what each one is (:class:`DeviceInfo`), the listing, the
 patterns and runtime names that choose one (``ALIASES``), the measured default among several, and
-whether a runtime builds kernels here at all. device.py makes a :class:`~focalsweep.device.Device`
+whether a runtime builds kernels here at all. device.py makes a :class:`~focalsweep.runtime.device.Device`
 (a context) of the one chosen.
 
 Devices are never chosen by index alone: two installed PoCLs show two platforms with the same
@@ -18,9 +18,9 @@ import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from .config import config
-from .errors import DeviceError
-from .paths import cache_dir
+from ..config import config
+from ..errors import DeviceError
+from ..paths import cache_dir
 
 log = logging.getLogger("focalsweep.device")
 
@@ -28,7 +28,7 @@ def _configure_pocl_cache() -> None:
     # PoCL reads POCL_CACHE_DIR when the ICD initialises, so set it before the first
     # clGetPlatformIDs. This is the compile cache that counts on PoCL.
     if "POCL_CACHE_DIR" not in os.environ:
-        from .config import set_for_libraries
+        from ..config import set_for_libraries
 
         path = cache_dir() / "pocl"
         path.mkdir(parents=True, exist_ok=True)
@@ -163,7 +163,7 @@ def opencl_devices() -> list[tuple[Any, DeviceInfo]]:
 
 def list_devices() -> list[DeviceInfo]:
     """Every OpenCL device on every platform the ICD loader sees (PoCL, Intel's runtime and
-    Oclgrind from pip are made visible to it: focalsweep/icd.py).
+    Oclgrind from pip are made visible to it: focalsweep/runtime/icd.py).
 
     Returns
     -------

@@ -29,8 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import FFTError
+from ..threads import cpu_workers
 from .device import Device, _cl, mapped
-from .errors import FFTError
 from .fft_sizes import (  # noqa: F401  (re-exported: fft.next_smooth ... as before)
     BACKENDS,
     VKFFT_CPU_MAX_PRIME,
@@ -40,7 +41,6 @@ from .fft_sizes import (  # noqa: F401  (re-exported: fft.next_smooth ... as bef
     next_pow2,
     next_smooth,
 )
-from .threads import cpu_workers
 from .typed_kernels import KernelFile
 
 log = logging.getLogger("focalsweep.fft")

@@ -68,7 +68,7 @@ def assemble_vendors(cache: Path | None = None, *, prefix: Path | None = None, s
                       reason="no OpenCL runtime in this environment beyond pyopencl's own and the system's")
         return dict(_state)
     if cache is None:
-        from .paths import cache_dir
+        from ..paths import cache_dir
 
         cache = cache_dir()
     folder = Path(cache) / "opencl-vendors"
@@ -82,7 +82,7 @@ def assemble_vendors(cache: Path | None = None, *, prefix: Path | None = None, s
             tmp = path.with_suffix(".tmp")
             tmp.write_text(lib + "\n")
             os.replace(tmp, path)
-    from .config import set_for_libraries
+    from ..config import set_for_libraries
 
     set_for_libraries("OCL_ICD_VENDORS", str(folder), f"the ICD loader finds {', '.join(sorted(extra))} there")
     _state.update(managed=True, folder=str(folder), entries=entries,

@@ -29,11 +29,11 @@ import os
 import time
 from pathlib import Path
 
+from ..config import config
+from ..errors import ConfigError, FocalSweepError
+from ..solve.tiles import TileLayout, auto_tile, device_budget
 from .capture_match import capture_psf
-from .config import config
-from .errors import ConfigError, FocalSweepError
 from .reconstruct import Solvers, plan_batch, stage_read, stage_solve, stage_write
-from .solve.tiles import TileLayout, auto_tile, device_budget
 
 RESOURCE = "opencl"
 _STATE: dict = {}  # per worker process: its device and warm solvers
@@ -107,7 +107,7 @@ def _large_allocations_reused() -> str:
 
 def _worker_device(device_pattern, precision):
     """This worker's device (opened once, kept across tasks)."""
-    from .device import select_device
+    from ..runtime.device import select_device
 
     malloc = _large_allocations_reused()
     pattern = device_pattern or config().device
@@ -289,9 +289,9 @@ class _ClusterRun:
     def finished(self, i: int, rec: dict) -> None:
         from rich.markup import escape
 
-        from .io import sidecar
-        from .jsonl import append_record
-        from .paths import remove_temporaries
+        from ..io import sidecar
+        from ..jsonl import append_record
+        from ..paths import remove_temporaries
 
         self.reads.pop(i, None)
         append_record(self.plan.log_path, rec)
@@ -332,7 +332,7 @@ class _ClusterRun:
 def reconstruct_batch(inputs, *, psf_path, out: Path, client, depth_m=None, params: dict | None = None, tile=None,
                       device_pattern=None, precision=None, fft=None, console=None, accept_mismatch: bool = False,
                       resume: bool = False, log_path: Path | None = None, halo: bool = True) -> list:
-    """:func:`focalsweep.reconstruct.run_batch` on a dask cluster: the same checks before any
+    """:func:`focalsweep.batch.reconstruct.run_batch` on a dask cluster: the same checks before any
     work, the same outputs, log and resume, one task per capture on *client*'s device workers."""
     plan = plan_batch(inputs, psf_path=psf_path, out=out, depth_m=depth_m, params=params or {}, tile=tile,
                       accept_mismatch=accept_mismatch, log_path=log_path, halo=halo)
@@ -343,8 +343,8 @@ def reconstruct_batch(inputs, *, psf_path, out: Path, client, depth_m=None, para
 # -- PSF tables ---------------------------------------------------------------------------------------
 def _worker_engine(spec):
     """This worker's PSF engine for a table spec (kept across its tasks)."""
-    from .device import select_device
-    from .psf.engine import PSFEngine
+    from ..psf.engine import PSFEngine
+    from ..runtime.device import select_device
 
     optic, spectra, sensor_range_mm, pitch_um, window_px, settings, depths = spec
     _large_allocations_reused()

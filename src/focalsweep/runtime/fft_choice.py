@@ -11,12 +11,12 @@ from typing import Any
 
 import numpy as np
 
-from .config import config
+from ..config import config
+from ..errors import FFTError
+from ..paths import read_cache, store_cache
+from ..timing import timed
 from .device import Device
-from .errors import FFTError
 from .fft import FFTBackend, _array_mod, _complex_of, available_backends, fast_shape, get_backend
-from .paths import read_cache, store_cache
-from .timing import timed
 
 log = logging.getLogger("focalsweep.fft")
 CACHE_FILE = "fft-choice.json"

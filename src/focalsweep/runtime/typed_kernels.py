@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from .config import config
-from .paths import kernel_path
+from ..config import config
+from ..paths import kernel_path
 
 
 def _kernel_dir_key() -> str | None:

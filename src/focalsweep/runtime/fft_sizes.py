@@ -4,7 +4,7 @@ decides VkFFT's path on a CPU."""
 
 from __future__ import annotations
 
-from .errors import FFTError
+from ..errors import FFTError
 
 BACKENDS = ("host", "vkfft", "reikna")
 

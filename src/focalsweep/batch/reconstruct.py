@@ -11,7 +11,7 @@ line in the run log (``reconstruct-log.jsonl`` in the output folder, append-only
 the SHA-256 of the input file, of the PSF file and of the parameters, device, seconds, status,
 error), and its output sidecar records the same three hashes, so ``resume`` skips exactly the
 captures whose output was made from the same input, PSF and parameters. With a dask client
-(:func:`focalsweep.cluster.reconstruct_batch`) the captures run as tasks on the cluster's workers.
+(:func:`focalsweep.batch.cluster.reconstruct_batch`) the captures run as tasks on the cluster's workers.
 """
 
 from __future__ import annotations
@@ -28,10 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from .capture_match import capture_psf
-from .device import select_device
-from .errors import ConfigError, FocalSweepError
-from .io import (
+from ..errors import ConfigError, FocalSweepError
+from ..io import (
     IMAGE_HASH,
     RECON_SUFFIX,
     file_sha256,
@@ -44,11 +42,13 @@ from .io import (
     sidecar,
     write_image,
 )
-from .jsonl import append_record, check_run_log
-from .paths import check_output_dir
-from .psf.tablefile import load_psf
-from .solve.api import Solver, SolverParams, deconvolve_tiled
-from .solve.tiles import TileLayout, auto_tile
+from ..jsonl import append_record, check_run_log
+from ..paths import check_output_dir
+from ..psf.tablefile import load_psf
+from ..runtime.device import select_device
+from ..solve.api import Solver, SolverParams, deconvolve_tiled
+from ..solve.tiles import TileLayout, auto_tile
+from .capture_match import capture_psf
 
 log = logging.getLogger("focalsweep.reconstruct")
 
@@ -198,7 +198,7 @@ def with_table_defaults(params: dict, psf_info: dict) -> dict:
     """The solver parameters with the unset (None) ones filled: from the table's ``solver_defaults``
     (a lens whose cross-channel settings were tuned, psf/solver_defaults.py), else the solver's
     general defaults. ``psf_info["solver_settings"]`` says which came from where."""
-    from .psf.solver_defaults import solver_settings
+    from ..psf.solver_defaults import solver_settings
 
     tuned = solver_settings(psf_info.get("solver_defaults"))
     out = {k: v for k, v in params.items() if v is not None}
@@ -225,12 +225,12 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
     table = psf_info.pop("table", None)
     model = None
     if halo and table is not None and table.halo is not None:
-        from .scene.halo_solve import halo_model
-        from .scene.kernels import table_kernels
+        from ..scene.halo_solve import halo_model
+        from ..scene.kernels import table_kernels
 
         model = halo_model(table_kernels(table, depth_m))  # split once for the batch
         psf = model.near
-        from .scene.render import CoarseHaloKernels
+        from ..scene.render import CoarseHaloKernels
 
         far = model.far
         far_txt = (f"{far.halo.shape[-1]} px coarse halo at {far.factor * table.attr('pitch_um', 0):g} um"
@@ -338,7 +338,7 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
     """Reconstruct every capture in this process; returns [(path, error)] for those that failed
     (nothing written). ``resume`` skips captures already reconstructed from the same input, PSF and
     parameters. ``solvers`` (a :class:`Solvers` of the same parameters) keeps the warm engines
-    across calls; its device is used. On a dask cluster: :func:`focalsweep.cluster.reconstruct_batch`."""
+    across calls; its device is used. On a dask cluster: :func:`focalsweep.batch.cluster.reconstruct_batch`."""
     from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 

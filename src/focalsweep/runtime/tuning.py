@@ -19,8 +19,8 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
-from .config import config
-from .paths import read_cache, store_cache
+from ..config import config
+from ..paths import read_cache, store_cache
 
 log = logging.getLogger("focalsweep.tuning")
 
@@ -69,7 +69,7 @@ def choose(dev, kernel: str, candidates: Callable[[], dict[str, Callable[[], Non
         rec = {"choice": default, "times_ms": {}, "source": "default (a simulator: not timed)"}
         _memo[key] = rec
         return rec
-    from .timing import timed
+    from ..timing import timed
 
     times = {}
     for name, launch in candidates().items():

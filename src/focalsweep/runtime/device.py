@@ -43,7 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import PRECISIONS, config
+from ..config import PRECISIONS, config
+from ..errors import KernelBuildError, PrecisionError
+from ..paths import kernel_dir, kernel_path
 from .device_list import (  # noqa: F401  (the device API, re-exported)
     ALIASES,
     DeviceInfo,
@@ -57,8 +59,6 @@ from .device_list import (  # noqa: F401  (the device API, re-exported)
     list_devices,
     opencl_devices,
 )
-from .errors import KernelBuildError, PrecisionError
-from .paths import kernel_dir, kernel_path
 
 log = logging.getLogger("focalsweep.device")
 
