@@ -830,3 +830,87 @@ def test_r3_simulate_says_the_dtype_it_wrote(tmp_path, cli):
     res = cli(["simulate", sc, "--out", tmp_path / "o"])
     assert res.code == 0 and "(float32," in res.flat and "float64" not in res.flat, res.flat
     assert tifffile.imread(tmp_path / "o" / "s.tif").dtype == np.float32
+
+
+# -- round 4: what two hostile passes of 99 cases on ef3b515 still found ------------------------------
+def test_r4_a_figure_replaces_only_a_png(tmp_path, table, cli):
+    """`plot psf-grid T.h5 --out T.h5` and `plan --plot mine.toml` exited 0 and left a PNG where the
+    table / design was; `--out x.tif` wrote PNG bytes under a TIFF name. A figure's target must end
+    in .png and may replace only a PNG; the refused file is unchanged."""
+    mine = tmp_path / "mine.toml"
+    mine.write_text("# my notes\n")
+    notes = tmp_path / "notes.png"
+    notes.write_text("not an image")
+    before = {p: p.read_bytes() for p in (table, mine, notes)}
+    for args, msg in ((["plot", "psf-grid", table, "--out", table], "would replace the input"),
+                      (["plot", "psf-grid", table, "--out", tmp_path / "x.tif"], "ending in .png"),
+                      (["plot", "psf-grid", table, "--out", notes], "is not a PNG image"),
+                      (["plan", "--plot", mine], "ending in .png")):
+        res = cli(args)
+        assert res.clear_error and msg in res.flat, (args, res.flat)
+    assert {p: p.read_bytes() for p in before} == before and not (tmp_path / "x.tif").exists()
+    assert cli(["plot", "psf-grid", table, "--out", tmp_path / "ok.png"]).code == 0
+    assert cli(["plot", "psf-grid", table, "--out", tmp_path / "ok.png"]).code == 0  # its own PNG: replaced
+
+
+def test_r4_design_replaces_only_its_own_unchanged_outputs(tmp_path, cli):
+    """`design tri-focal.toml --out .` rewrote its input (the user's comments lost) and `design
+    tri-focal --out d` replaced a user's own tri-focal.toml there: both refused; a second run
+    replaces the first run's outputs (listed with their hashes in the fabrication report)."""
+    from focalsweep.optics.designs import design_to_toml, tri_focal
+
+    d = tmp_path / "d"
+    d.mkdir()
+    own = d / "tri-focal.toml"
+    own.write_text("# my precious notes\n" + design_to_toml(tri_focal()))
+    before = own.read_text()
+    res = cli(["design", own, "--out", d, "--grid", "32", "--supersample", "1"])
+    assert res.clear_error and "would replace the input" in res.flat, res.flat
+    res = cli(["design", "tri-focal", "--out", d, "--grid", "32", "--supersample", "1"])
+    assert res.clear_error and "not an unchanged output" in res.flat, res.flat
+    assert own.read_text() == before and sorted(p.name for p in d.iterdir()) == ["tri-focal.toml"]
+    e = tmp_path / "e"
+    for _ in range(2):  # the second run replaces what the first wrote
+        assert cli(["design", "tri-focal", "--out", e, "--grid", "32", "--supersample", "1"]).code == 0
+    (e / "tri-focal-height.npy").write_bytes(b"edited by hand")  # changed since: no longer the run's own
+    res = cli(["design", "tri-focal", "--out", e, "--grid", "32", "--supersample", "1"])
+    assert res.clear_error and "tri-focal-height.npy" in res.flat, res.flat
+    assert (e / "tri-focal-height.npy").read_bytes() == b"edited by hand"
+
+
+def test_r4_simulate_never_replaces_the_scenes_own_files(tmp_path, cli):
+    """A scene `shot.toml` whose image is `shot.png`, simulated with --out beside it: the preview
+    (shot.png) replaced the scene's image. The scene's files are inputs: refused, unchanged."""
+    from skimage import io as skio
+
+    img = (np.random.default_rng(0).random((24, 24, 3)) * 255).astype(np.uint8)
+    skio.imsave(tmp_path / "shot.png", img, check_contrast=False)
+    (tmp_path / "shot.toml").write_text('image = "shot.png"\ndepth_m = 2.0\nlens = "ideal"\naccuracy = "fast"\n')
+    before = (tmp_path / "shot.png").read_bytes()
+    res = cli(["simulate", tmp_path / "shot.toml", "--out", tmp_path])
+    assert res.clear_error and "would replace the input" in res.flat, res.flat
+    assert (tmp_path / "shot.png").read_bytes() == before and not (tmp_path / "shot.tif").exists()
+
+
+def test_r4_log_is_checked_before_any_solve(tmp_path, table, good, cli):
+    """`--log o3` with o3 the (new) --out folder was an IsADirectoryError after the first capture was
+    written; `--log o4/sub/log.jsonl` a FileNotFoundError. The first is refused before work, the
+    second's folder is made."""
+    out = tmp_path / "o3"
+    res = cli(R + [good, "--psf", table, "--out", out, "--log", out])
+    assert res.clear_error and "is the --out folder" in res.flat and not out.exists(), res.flat
+    log = tmp_path / "o4" / "sub" / "log.jsonl"
+    res = cli(R + [good, "--psf", table, "--out", tmp_path / "o4", "--log", log])
+    assert res.code == 0 and len(log.read_text().splitlines()) == 1, res.flat
+
+
+def test_r4_api_ragged_psfs_and_a_table_file_that_is_a_folder(tmp_path, table):
+    import focalsweep as fs
+    from focalsweep.solve.checks import InputError
+
+    img = np.full((24, 24, 3), 0.5)
+    for psf in ([[1, 2], [3]], [np.ones((3, 3)), np.ones((3, 3)), [[1, 2], [3]]]):
+        with pytest.raises(InputError, match="ragged"):
+            fs.deconvolve(img, psf, channel_axis=-1, iterations_tv=1, iterations_cross=1)
+    with pytest.raises(ConfigError, match="is a folder"):
+        fs.write_table(tmp_path, read_table(table))

@@ -382,3 +382,7 @@ def test_a_moved_module_says_where_it_is_now():
             importlib.import_module(old)
     with pytest.raises(ImportError, match="focalsweep.runtime.fft"):
         exec("from focalsweep import fft")
+    import focalsweep as fs
+
+    with pytest.raises(AttributeError, match="moved to focalsweep.runtime.device"):
+        fs.device  # noqa: B018

@@ -51,7 +51,7 @@ else:
 
 from .renames import MovedModuleFinder as _MovedModuleFinder
 
-if not any(isinstance(f, type) and f is _MovedModuleFinder for f in _sys.meta_path):
+if _MovedModuleFinder not in _sys.meta_path:
     _sys.meta_path.append(_MovedModuleFinder)  # after the real finders: only unknown (old) paths reach it
 
 _EXPORTS = {
@@ -104,7 +104,11 @@ def __getattr__(name: str):
     elif name in _MODULES:
         value = importlib.import_module(f"focalsweep.{name}")
     else:
-        raise AttributeError(f"module 'focalsweep' has no attribute {name!r}")
+        from .renames import MOVED_MODULES
+
+        moved = MOVED_MODULES.get(f"focalsweep.{name}")
+        raise AttributeError(f"module 'focalsweep' has no attribute {name!r}"
+                             + (f": the module moved to {moved}" if moved else ""))
     globals()[name] = value
     return value
 

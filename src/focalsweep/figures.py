@@ -14,9 +14,37 @@ def subplots(nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), dpi: int = 1
     return fig, fig.subplots(nrows, ncols, squeeze=squeeze, **kw)
 
 
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def check_png_target(path, what: str = "--out") -> None:
+    """Before drawing: *path* names a .png file, and replaces only a PNG (a table, capture, design or
+    log named as the figure's output is refused, never overwritten). ConfigError otherwise."""
+    from pathlib import Path
+
+    from .errors import ConfigError
+    from .paths import check_output_file
+
+    p = Path(path)
+    if p.suffix.lower() != ".png":
+        raise ConfigError(f"{what} {p}: figures are written as PNG; give a name ending in .png (nothing was written).")
+    check_output_file(p, what)
+    if p.exists():
+        try:
+            with open(p, "rb") as fh:
+                ours = fh.read(len(PNG_MAGIC)) == PNG_MAGIC
+        except OSError:
+            ours = False
+        if not ours:
+            raise ConfigError(f"{what} {p} exists and is not a PNG image: a figure replaces only a PNG; move it or "
+                              "choose another name (nothing was written).")
+
+
 def save_png(fig, path) -> None:
-    """Write *fig* as PNG to *path* atomically (a temporary file, then renamed)."""
+    """Write *fig* as PNG to *path* atomically (a temporary file, then renamed), after
+    :func:`check_png_target`."""
     from .paths import atomic_write
 
+    check_png_target(path)
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format="png")

@@ -30,6 +30,7 @@ def append_record(path: str | Path, record: dict) -> None:
     of its own and never merges with the fragment."""
     line = (json.dumps(record, default=json_default, sort_keys=True) + "\n").encode("utf-8")
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # a log in a folder not made yet (--log new/run.jsonl)
     with open(path, "ab+") as fh:
         end = fh.seek(0, os.SEEK_END)
         if end:

@@ -43,7 +43,7 @@ from ..io import (
     write_image,
 )
 from ..jsonl import append_record, check_run_log
-from ..paths import check_output_dir
+from ..paths import check_output_dir, check_output_file
 from ..psf.tablefile import load_psf
 from ..runtime.device import select_device
 from ..solve.api import Solver, SolverParams, deconvolve_tiled
@@ -249,6 +249,9 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
         if (out / n).resolve() in inputs_resolved:
             raise ConfigError(f"the output {out / n} would replace an input; choose another --out (nothing was written).")
     log_path = Path(log_path) if log_path is not None else out / LOG_NAME
+    if log_path.resolve() == out.resolve():
+        raise ConfigError(f"--log {log_path} is the --out folder; pass --log FILE (nothing was written).")
+    check_output_file(log_path, "--log")  # a folder, a missing or read-only folder: refused before any solve
     mine = {q.resolve() for n in names for q in (out / n, sidecar(out / n), (out / n).with_suffix(".png"))}  # + previews
     if log_path.resolve() in inputs_resolved | mine:
         raise ConfigError(f"the run log {log_path} is an input or an output of this run; pass another --log (nothing was written).")

@@ -29,10 +29,10 @@ def simulate(
 ):
     """Simulate a capture of a scene (Eq. 2), running only the stages the scene calls for."""
     from ..io import write_image
-    from ..paths import check_output_dir
+    from ..paths import check_not_input, check_output_dir
     from ..pipeline import simulate as run_scene
     from ..psf.tablefile import read_table
-    from ..scene.scene import load_scene
+    from ..scene.scene import input_files, load_scene
     from ..scene.simulate import Simulator
     from ..summary import json_summary
 
@@ -43,6 +43,9 @@ def simulate(
     if explain:
         console.print(Simulator(sc, table=table).planned().explain())
         return
+    target = out / f"{scene_path.stem}.tif"  # and its .json sidecar and .png preview (io.write_image)
+    check_not_input([target, target.with_suffix(".json"), target.with_suffix(".png")],
+                    [scene_path, psf_table, *input_files(sc)])  # a scene's shot.png in --out: not replaced by the preview
     with json_summary(as_json, console) as summary:
         if device:
             measure_default(device)

@@ -31,8 +31,11 @@ def plan(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write Fig. 1 (image vs object distance) as PNG."),
 ):
     """Plan a multi-focal sweep with the thin-lens law (Eq. 1)."""
+    from ..figures import check_png_target
     from ..optics.thinlens import plan_sweep, plot_plan
 
+    if plot:
+        check_png_target(plot, "--plot")
     p = plan_sweep(focal_length_mm, near_m, far_m, sweep_length_mm, foci=foci, delta_f_mm=delta_f_mm)
     if plot:
         plot_plan(p, plot)
@@ -73,11 +76,12 @@ def design(
 ):
     """Design a multi-focal diffractive lens: TOML, height map (NPY, 16-bit TIFF), preview PNG."""
     from ..optics.designs import resolve_design
-    from ..optics.export import write_design
-    from ..paths import check_output_dir
+    from ..optics.export import design_paths, write_design
+    from ..paths import check_not_input, check_output_dir
 
     check_output_dir(out)
     d = resolve_design(spec)
+    check_not_input(list(design_paths(d, out).values()), [spec])  # design mine.toml --out . would rewrite mine.toml
     t0 = time.perf_counter()
     with err.status(f"design {escape(d.name)}: height map {grid} x {grid} ({supersample}² sub-samples at steps), "
                     "TIFF, preview"):

@@ -25,8 +25,8 @@ def plot(
     depth_m: Optional[float] = typer.Option(None, "--depth-m", help="measured-vs-simulated: the depth to compare."),
 ):
     """Draw a figure from a file focalsweep wrote (each KIND is also a function of focalsweep.plots)."""
-    from ..figures import save_png
-    from ..paths import check_output_file
+    from ..figures import check_png_target, save_png
+    from ..paths import check_not_input
     from ..plots import KINDS
 
     if kind not in KINDS:
@@ -38,7 +38,8 @@ def plot(
         if not f.is_file():
             raise FocalSweepError(f"{f} does not exist (plot {kind} takes {KINDS[kind][1]}).")
     target = out or files[0].with_name(f"{files[0].stem}-{kind}.png")
-    check_output_file(target)
+    check_not_input(target, files)
+    check_png_target(target)
     fn = KINDS[kind][0]
     try:
         fig = fn(*files, depth_m=depth_m) if kind == "measured-vs-simulated" else fn(files[0])

@@ -17,7 +17,6 @@ def write_design(
 ) -> dict[str, Path]:
     """Render and write every file of *design* into *out_dir*; returns {kind: path}."""
     from ..errors import ConfigError
-    from ..paths import safe_name
     from ..validate import number
 
     number("design", "--grid", grid, lo=2, hi=65536, integer=True)
@@ -27,17 +26,12 @@ def write_design(
     height, cover, pitch_um = design.render_height_map(grid, supersample=supersample)
     if not np.isfinite(height).all():
         raise ConfigError(f"design {design.name!r}: the height map has non-finite values; nothing was written.")
+    paths = design_paths(design, out)
+    toml_text = design_to_toml(design)
+    check_replaceable(paths, toml_text)
     out.mkdir(parents=True, exist_ok=True)
-    stem = safe_name(design.name)  # a name is never a path: "../x" stays inside out_dir
-    paths = {
-        "toml": out / f"{stem}.toml",
-        "npy": out / f"{stem}-height.npy",
-        "tiff": out / f"{stem}-height.tif",
-        "png": out / f"{stem}-preview.png",
-        "json": out / f"{stem}-fabrication.json",
-    }
     with atomic_write(paths["toml"], "w") as fh:
-        fh.write(design_to_toml(design))
+        fh.write(toml_text)
     with atomic_write(paths["npy"], "wb") as fh:
         np.save(fh, height)
     full_scale = max(design.max_height_um(f) for f in design.foci)
@@ -57,11 +51,57 @@ def write_design(
     tifffile.imwrite(buf, counts, description=json.dumps(meta), resolution=(1e4 / pitch_um, 1e4 / pitch_um), resolutionunit="CENTIMETER")
     with atomic_write(paths["tiff"], "wb") as fh:
         fh.write(buf.getvalue())
-    info = {**report, **meta, "grid": grid, "supersample": supersample}
+    _preview(design, height, pitch_um, report, paths["png"])
+    # the files this run wrote, by hash: a later run replaces them only while they are unchanged
+    files = {p.name: _sha256(p) for k, p in paths.items() if k != "json"}
+    info = {**report, **meta, "grid": grid, "supersample": supersample, FILES_KEY: files}
     with atomic_write(paths["json"], "w") as fh:
         json.dump(info, fh, indent=2)
-    _preview(design, height, pitch_um, report, paths["png"])
     return paths
+
+
+FILES_KEY = "files_written"
+
+
+def design_paths(design: LensDesign, out_dir: str | Path) -> dict[str, Path]:
+    """{kind: path} of the files :func:`write_design` writes for *design* into *out_dir*."""
+    from ..paths import safe_name
+
+    out, stem = Path(out_dir), safe_name(design.name)  # a name is never a path: "../x" stays inside out_dir
+    return {"toml": out / f"{stem}.toml", "npy": out / f"{stem}-height.npy", "tiff": out / f"{stem}-height.tif",
+            "png": out / f"{stem}-preview.png", "json": out / f"{stem}-fabrication.json"}
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def check_replaceable(paths: dict[str, Path], toml_text: str) -> None:
+    """Before anything is written: every existing file among *paths* is an unchanged output of an
+    earlier ``design`` run here (listed with its hash in the fabrication report beside it) or, for
+    the TOML, already holds what would be written; a user's own file is refused, never replaced."""
+    from ..errors import ConfigError
+
+    listed: dict = {}
+    rep = paths["json"]
+    if rep.is_file():
+        try:
+            doc = json.loads(rep.read_text())
+        except (OSError, ValueError):
+            doc = None
+        if not (isinstance(doc, dict) and isinstance(doc.get(FILES_KEY), dict) and "content_hash" in doc):
+            raise ConfigError(f"{rep} exists and is not a fabrication report of `focalsweep design`: move it, or choose "
+                              "another --out (nothing was written).")
+        listed = doc[FILES_KEY]
+    for kind, p in paths.items():
+        if kind == "json" or not p.exists():
+            continue
+        if p.is_file() and (listed.get(p.name) == _sha256(p) or (kind == "toml" and p.read_text(errors="replace") == toml_text)):
+            continue
+        raise ConfigError(f"{p} exists and is not an unchanged output of an earlier `focalsweep design` here (its "
+                          f"fabrication report lists what it wrote): move it, or choose another --out (nothing was written).")
 
 
 def _preview(design: LensDesign, height: np.ndarray, pitch_um: float, report: dict, path: Path) -> None:

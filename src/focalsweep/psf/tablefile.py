@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from ..paths import atomic_write, nearest_existing
+from ..paths import atomic_write, check_output_file, nearest_existing
 from .table import CHANNEL_LETTERS, FORMAT, FORMAT_VERSION, PSFTable, check_depth, content_sha256
 
 log = logging.getLogger("focalsweep.psf")
@@ -105,6 +105,7 @@ def write_table(path: str | Path, table: PSFTable) -> None:
     C, D, h, w = table.psf.shape
     pitch = table.attrs.get("pitch_um")
     path = Path(path)
+    check_output_file(path, "the table file")  # a folder, or a folder that cannot be written: said before writing
     _check_room(path, 4 * (table.psf.size + (table.halo.psf.size if table.halo is not None else 0)))
     with atomic_write(path, "w+b") as fh:  # read as well: attaching dimension scales reads back
         with h5py.File(fh, "w") as f:

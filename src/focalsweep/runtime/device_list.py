@@ -18,18 +18,17 @@ import warnings
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from ..config import config
+from ..config import config, set_for_libraries
 from ..errors import DeviceError
 from ..paths import cache_dir
 
 log = logging.getLogger("focalsweep.device")
 
+
 def _configure_pocl_cache() -> None:
     # PoCL reads POCL_CACHE_DIR when the ICD initialises, so set it before the first
     # clGetPlatformIDs. This is the compile cache that counts on PoCL.
-    if "POCL_CACHE_DIR" not in os.environ:
-        from ..config import set_for_libraries
-
+    if not os.environ.get("POCL_CACHE_DIR"):  # unset or empty, as set_for_libraries reads it
         path = cache_dir() / "pocl"
         path.mkdir(parents=True, exist_ok=True)
         set_for_libraries("POCL_CACHE_DIR", str(path), "PoCL's kernel binaries in focalsweep's cache folder")

@@ -382,6 +382,13 @@ def load_scene(path: str | Path) -> Scene:
         raise ConfigError(f"scene file {path} is a folder; pass a scene TOML file.") from None
 
 
+def input_files(scene: Scene) -> list[Path]:
+    """The files a scene reads (its image, a depth map, each layer's image and alpha; not the
+    ``skimage:`` ones), resolved against its ``base_dir``: what a command's outputs must not replace."""
+    specs = [scene.image, scene.depth_map] + [x for L in scene.layers for x in (L.image, L.alpha)]
+    return [Path(scene.base_dir) / s for s in specs if isinstance(s, str) and s and not s.startswith("skimage:")]
+
+
 def load_image(spec: str, base_dir: str, rows: int | None = None, mono: bool = False) -> np.ndarray:
     """'skimage:NAME' or a file -> float64 in [0, 1], H x W x 3 (or H x W for mono)."""
     if spec.startswith("skimage:"):

@@ -72,6 +72,9 @@ def _psfs(psf, C):
             raise InputError("a PSF given as a flat list of numbers is not 2D; pass a 2D array or one 2D array per channel.")
         seq = list(psf)
         if seq and all(isinstance(v, (list, tuple)) and all(np.ndim(x) == 0 for x in v) for v in seq):
+            if len({len(v) for v in seq}) > 1:
+                raise InputError(f"the PSF is a ragged nested list (rows of {sorted({len(v) for v in seq})} values); "
+                                 "pass a 2D array (every row as long) or one 2D array per channel.")
             return [check_psf(np.asarray(seq, dtype=np.float64))] * C  # a nested list: one 2D PSF
     else:
         seq = None
@@ -80,7 +83,14 @@ def _psfs(psf, C):
                          f"of shape {np.shape(psf) if isinstance(psf, np.ndarray) else '?'}.")
     if len(seq) != C:
         raise InputError(f"got {len(seq)} PSFs for {C} channel(s); pass one 2D PSF or one per channel.")
-    return [check_psf(np.asarray(p), f"PSF of channel {i}") for i, p in enumerate(seq)]
+    out = []
+    for i, p in enumerate(seq):
+        try:
+            a = np.asarray(p)
+        except ValueError:  # a ragged nested list: numpy's "inhomogeneous shape"
+            raise InputError(f"the PSF of channel {i} is a ragged nested list; pass a 2D array (every row as long).") from None
+        out.append(check_psf(a, f"PSF of channel {i}"))
+    return out
 
 
 def _stack_psfs(psfs):
