@@ -61,8 +61,8 @@ def _reset_peak() -> None:
 
 
 def _capture(shape, seed=0):
-    """A synthetic RGB capture of *shape* (H, W): the workloads' blurred test image, tiled up when
-    the image is larger than the workload's source."""
+    """A synthetic RGB capture of *shape* (H, W): the workloads' test image resized to it, blurred
+    per channel, with noise (focalsweep.workloads.solve_workload)."""
     from focalsweep.workloads import solve_workload
 
     cap, gt, psfs = solve_workload(shape, radii=RADII, seed=seed)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError
-from .paths import atomic_write
+from .paths import atomic_write, file_sha256  # noqa: F401  (file_sha256: io.file_sha256 as before)
 
 log = logging.getLogger("focalsweep.io")
 
@@ -41,17 +41,6 @@ IMAGE_FILE = "image_file"  # ... and of its name (NAME.tif and NAME.npy would sh
 def pairs_with(path: str | Path, meta: dict) -> bool:
     """Whether a sidecar's image hash is about this file (written with it, by name)."""
     return IMAGE_HASH in meta and meta.get(IMAGE_FILE, Path(path).name) == Path(path).name
-
-
-def file_sha256(path: str | Path) -> str:
-    """The SHA-256 of a file's bytes (read in 1 MiB blocks)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def image_matches(path: str | Path, sha256: str) -> bool:

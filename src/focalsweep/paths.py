@@ -207,3 +207,14 @@ def save_figure(fig, path: str | os.PathLike, **kw) -> Path:
     with atomic_write(path, "wb") as fh:
         fig.savefig(fh, format=path.suffix.lstrip(".") or "png", **kw)
     return path
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes (read in 1 MiB blocks)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..paths import atomic_write
+from ..paths import atomic_write, file_sha256
 from .designs import design_to_toml
 from .doe import LensDesign
 
@@ -53,7 +53,7 @@ def write_design(
         fh.write(buf.getvalue())
     _preview(design, height, pitch_um, report, paths["png"])
     # the files this run wrote, by hash: a later run replaces them only while they are unchanged
-    files = {p.name: _sha256(p) for k, p in paths.items() if k != "json"}
+    files = {p.name: file_sha256(p) for k, p in paths.items() if k != "json"}
     info = {**report, **meta, "grid": grid, "supersample": supersample, FILES_KEY: files}
     with atomic_write(paths["json"], "w") as fh:
         json.dump(info, fh, indent=2)
@@ -70,12 +70,6 @@ def design_paths(design: LensDesign, out_dir: str | Path) -> dict[str, Path]:
     out, stem = Path(out_dir), safe_name(design.name)  # a name is never a path: "../x" stays inside out_dir
     return {"toml": out / f"{stem}.toml", "npy": out / f"{stem}-height.npy", "tiff": out / f"{stem}-height.tif",
             "png": out / f"{stem}-preview.png", "json": out / f"{stem}-fabrication.json"}
-
-
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def check_replaceable(paths: dict[str, Path], toml_text: str) -> None:
@@ -98,7 +92,7 @@ def check_replaceable(paths: dict[str, Path], toml_text: str) -> None:
     for kind, p in paths.items():
         if kind == "json" or not p.exists():
             continue
-        if p.is_file() and (listed.get(p.name) == _sha256(p) or (kind == "toml" and p.read_text(errors="replace") == toml_text)):
+        if p.is_file() and (listed.get(p.name) == file_sha256(p) or (kind == "toml" and p.read_text(errors="replace") == toml_text)):
             continue
         raise ConfigError(f"{p} exists and is not an unchanged output of an earlier `focalsweep design` here (its "
                           f"fabrication report lists what it wrote): move it, or choose another --out (nothing was written).")
