@@ -914,3 +914,127 @@ def test_r4_api_ragged_psfs_and_a_table_file_that_is_a_folder(tmp_path, table):
             fs.deconvolve(img, psf, channel_axis=-1, iterations_tv=1, iterations_cross=1)
     with pytest.raises(ConfigError, match="is a folder"):
         fs.write_table(tmp_path, read_table(table))
+
+
+def test_r5_wording_the_third_pass_left(tmp_path, table):
+    """What the round-4 passes counted as clear but worded wrongly: a damaged format_version was
+    called the work of a newer focalsweep, a folder passed as a table was said not to exist, and
+    negative images were deconvolved without a word."""
+    import h5py
+
+    from focalsweep.solve.api import _as_channels
+    from focalsweep.solve.checks import InputError
+
+    for value, words in ((99, "a newer focalsweep"), (-1, "damaged"), ("2", "damaged")):
+        p = tmp_path / f"v{value}.h5"
+        p.write_bytes(table.read_bytes())
+        with h5py.File(p, "a") as f:
+            f.attrs["format_version"] = value
+        with pytest.raises(ConfigError, match=words):
+            read_table(p)
+    with pytest.raises(ConfigError, match="is a folder; pass the table file"):
+        read_table(tmp_path)
+    img = np.full((8, 8, 3), 0.5)
+    with pytest.raises(InputError, match=r"\(x \+ 1\) / 2"):
+        _as_channels(img - 2.0, -1)
+    with pytest.warns(UserWarning, match="dark subtraction"):
+        _as_channels(img - 0.9, -1)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _as_channels(img - 0.55, -1)  # -0.05: noise around a dark frame, taken as given
+
+
+def test_r5_every_output_replaces_only_its_own_kind(tmp_path, table, cli):
+    """The third pass's data lost: export, psf, write_table, simulate / reconstruct (write_image),
+    write_capture and capture sweep wrote over a user's file of the output's name (notes.txt,
+    a foreign HDF5, NAME.json, a non-run folder). Each output now replaces only a file of its own
+    kind that focalsweep wrote; the refused files are unchanged, and nothing was computed."""
+    import h5py
+
+    import focalsweep as fs
+
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes\n")
+    foreign = tmp_path / "u.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = [1, 2, 3]
+    sub = tmp_path / "ex"
+    sub.mkdir()
+    (sub / "sweep_0000.tif").write_text("mine")
+    user_json = tmp_path / "c.json"
+    user_json.write_text('{"mine": 1}')
+    keep = [notes, foreign, table, sub / "sweep_0000.tif", user_json]
+    before = {p: p.read_bytes() for p in keep}
+    psf = ["psf", "tri-focal", "--accuracy", "fast", "--window", "16", "--depths-m", "2", "--no-halo"]
+    for args, msg in ((["export", "tri-focal", "--out", notes], "is not a GDSII mask"),
+                      (psf + ["--out", notes], "is not a HDF5 file that focalsweep wrote"),
+                      (psf + ["--out", foreign], "is not a HDF5 file that focalsweep wrote"),
+                      (psf + ["--out", tmp_path / "q.h5", "--plot", table], "--plot"),
+                      (["capture", "sweep", "--stage", "sim", "--camera", "sim", "--out", sub], "holds files of its own")):
+        res = cli(args)
+        assert res.clear_error and msg in res.flat, (args, res.flat)
+    assert not (tmp_path / "q.h5").exists()  # --plot was refused before the table was computed
+    t = fs.read_table(table)
+    img = np.full((8, 8, 3), 0.5, np.float32)
+    for call, err, msg in ((lambda: fs.write_table(notes, t), ConfigError, "is not a HDF5 file"),
+                           (lambda: fs.write_capture(notes, img), ConfigError, "ending in .tif"),
+                           (lambda: fs.write_capture(tmp_path / "c.tif", img), ConfigError, "sidecar"),
+                           (lambda: fs.write_capture(tmp_path / "w.tif", img, "x"), TypeError, "dict"),
+                           (lambda: fs.write_capture(tmp_path, img), ConfigError, "is a folder")):
+        with pytest.raises(err, match=msg):
+            call()
+    assert {p: p.read_bytes() for p in before} == before
+    out = tmp_path / "ok.tif"
+    fs.write_capture(out, img, {"sensor": "gs3"})
+    fs.write_capture(out, img, {"sensor": "gs3"})  # its own capture and sidecar: replaced
+    fs.write_table(tmp_path / "t2.h5", t)
+    fs.write_table(tmp_path / "t2.h5", t)  # its own table: replaced
+
+
+def test_r5_bounds_types_and_scene_light(tmp_path):
+    """The third pass's hangs (1e8 depths / wavelength samples, 1e6 foci), out-of-memory tracebacks
+    (1e8 sweep samples, oversample 1e5, a 65536 px height map) and type tracebacks, and scene images
+    that are not light (NaN, negative, 0-255) simulated without a word: each is now a clear error."""
+    import focalsweep as fs
+    from focalsweep.optics.export import write_design
+    from focalsweep.optimize.runlog import open_run
+    from focalsweep.psf.settings import preset
+    from focalsweep.scene.scene import load_image, scene_from_dict
+
+    for kw in ({"wavelength_samples": 10**8}, {"sweep_samples": 10**8}, {"oversample": 10**5}, {"pupil_n": 0}):
+        with pytest.raises(ConfigError, match="give a whole number"):
+            preset("fast", **kw)
+    with pytest.raises(ConfigError, match="at most 1024 depths"):
+        parse_depths("1:2:100000000")
+    with pytest.raises(ConfigError, match="foci must be 1-64"):
+        fs.plan_sweep(50.0, 1.5, 9.0, 0.5, foci=10**6)
+    with pytest.raises(ConfigError, match="--grid"):
+        write_design(fs.tri_focal(), tmp_path / "d", grid=65536)
+    for call in (lambda: fs.select_device(5), lambda: fs.read_capture(5), lambda: fs.load_design(5),
+                 lambda: fs.plots.sweep_log(5), lambda: fs.plots.sweep_plan(None),
+                 lambda: fs.plots.mtf_radial(np.zeros((3, 2, 8, 8)))):
+        with pytest.raises(TypeError):
+            call()
+    with pytest.raises(ConfigError, match="no records"):
+        fs.plots.convergence({})
+    for name, arr, msg in (("nan", np.full((8, 8, 3), np.nan), "non-finite"), ("neg", -np.ones((8, 8, 3)), "go down to"),
+                           ("255", np.full((8, 8, 3), 200.0), "divide by 255")):
+        np.save(tmp_path / f"{name}.npy", arr)
+        with pytest.raises(ConfigError, match=msg):
+            load_image(f"{name}.npy", str(tmp_path), None)
+    with pytest.raises(ConfigError, match="needs depth_m"):
+        scene_from_dict({"lens": "tri-focal", "layers": [{"image": "a.npy"}]})
+    sc = scene_from_dict({"lens": "tri-focal", "layers": [{"image": "a.npy", "depth_m": 2.0}]})
+    assert sc.layers[0].alpha is None  # no alpha: an opaque layer
+    from focalsweep.scene.images import load_alpha
+
+    np.save(tmp_path / "a33.npy", np.ones((3, 3)))
+    with pytest.raises(ConfigError, match="give an alpha of the image's shape"):
+        load_alpha("a33.npy", str(tmp_path), (48, 64))
+    run = tmp_path / "op"
+    run.mkdir()
+    (run / "run.json").write_text('{"space": {"n_rings": 3')
+    with pytest.raises(ConfigError, match="damaged or not a search"):
+        open_run(run, {"space": {}, "budget": 2}, resume=True)

@@ -4,6 +4,7 @@ reinterpreted), and sensor positions that image none of a table's depths are ref
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from focalsweep.errors import ConfigError
@@ -74,3 +75,31 @@ def test_defocus_studies_within_a_tenth_of_f_are_allowed():
     assert [f.focal_length_mm for f in tri_focal().foci] == pytest.approx(doe.focal_lengths_mm(550.0), rel=0.02)
     lo, hi = in_focus_range_mm(doe, channel_spectra("rgb", "narrowband", 1), [2.0])
     assert hi - lo > 5.0  # chromatic focal shift of a DOE (f lambda = const) across red to blue
+
+
+def test_the_sensor_range_is_one_type_validated_at_the_boundary():
+    """Every spelling a user gives (string, pair, one distance) becomes one SensorRange where it
+    enters; below that the same object travels (no code normalises it again), and a bad one is a
+    ConfigError that says what to give."""
+    import focalsweep as fs
+    from focalsweep.psf.quadrature import shared_grid, sweep_positions
+    from focalsweep.psf.settings import PSFSettings
+    from focalsweep.sensor_range import SensorRange
+
+    r = SensorRange.of("50.75:51.25")
+    assert SensorRange.of(r) is r and r == (50.75, 51.25) and not r.static
+    assert SensorRange.of([50.75, 51.25]) == r and SensorRange.of(51.0) == (51.0, 51.0) and SensorRange.of(51.0).static
+    assert r.psi_width == pytest.approx(1 / 50.75 - 1 / 51.25) and r.mid_mm == 51.0
+    for bad, words in [("a:b", "START:END"), ((51.25, 50.75), "START <= END"), (-1.0, "> 0 mm"), ([1, 2, 3], "one distance"),
+                       (float("nan"), "finite")]:
+        with pytest.raises(ConfigError, match=words):
+            SensorRange.of(bad)
+    sp = channel_spectra("g", "narrowband", 1)
+    b = TableBuilder(resolve_optic("ideal"), spectra=sp, sensor_range_mm=[50.75, 51.25], pitch_um=6.45, window_px=8, cache=False)
+    assert isinstance(b.sensor_range_mm, SensorRange) and b.sensor_range_mm == r
+    # the sweep integral reads it as before: midpoints of equal bins, the grid's reference distance
+    d, w = sweep_positions(r, 4)
+    assert d == pytest.approx(50.75 + (np.arange(4) + 0.5) * 0.125) and w.sum() == pytest.approx(1.0)
+    q = shared_grid(sp, [3.0], r, PSFSettings(), b.optic)
+    assert q.d_ref_mm == 51.0
+    assert fs.SensorRange is SensorRange

@@ -565,7 +565,7 @@ def test_sweep_positions_and_errors():
     d, w = sweep_positions((50.75, 51.25), 5)
     np.testing.assert_allclose(d, 50.75 + (np.arange(5) + 0.5) * 0.1)
     assert w.sum() == pytest.approx(1.0)
-    with pytest.raises(ConfigError, match="reversed"):
+    with pytest.raises(ConfigError, match="START <= END"):
         sweep_positions((51.0, 50.0), 3)
 
 
@@ -640,12 +640,12 @@ def test_fold_efficiency_gives_each_order_its_own_wavelengths_efficiency(device)
     """Bayer-like bins of 100 nm keep their centre's order efficiencies across the bin: the
     tri-focal lens's blue kernel comes out about 15 % too dark against a dense (21-bin) reference.
     ``fold_efficiency`` (psf/spectral.py) gives each order its own wavelength's efficiency by the
-    order model: blue within 3 % and red, green within 1 % at 3 bins; the default preset's 7
+    order model: blue within 3 % and red, green within 1 % at 3 bins; the default preset's 9
     Bayer-like bins with it hold every channel within 1 % (bench/results/broadband-tri-focal.md
     has the rows over 1.5-9 m). Narrowband channels are never corrected."""
     from focalsweep.psf.optic import resolve_optic
     from focalsweep.psf.settings import preset
-    from focalsweep.psf.spectral import wide_bins
+    from focalsweep.psf.spectral import broad_spectrum
 
     optic = resolve_optic("tri-focal")
     base = PSFSettings(method="radial", radial_annuli=1000, subsamples=2)
@@ -661,9 +661,10 @@ def test_fold_efficiency_gives_each_order_its_own_wavelengths_efficiency(device)
     assert off[2] > 0.08 and on[2] < 0.03 and (on[:2] < 0.01).all(), (off, on)
     dflt = rel(kern(preset("default").samples_for("broadband")))
     assert (dflt < 0.01).all(), dflt
-    assert preset("default").fold_efficiency and preset("default").samples_for("broadband") == 7
+    assert preset("default").fold_efficiency and preset("default").samples_for("broadband") == 9
     assert preset("default").samples_for("narrowband") == 3 and preset("default", wavelength_samples=9).samples_for("broadband") == 9
-    assert not any(wide_bins(s) for n in (1, 3) for s in channel_spectra("rgb", "narrowband", n))
+    assert not any(broad_spectrum(s) for n in (1, 3) for s in channel_spectra("rgb", "narrowband", n))
+    assert all(broad_spectrum(s) for n in (3, 9, 21) for s in channel_spectra("rgb", "broadband", n))
 
 
 def test_equivalent_psi_is_the_same_pupil_phase():

@@ -59,12 +59,15 @@ def test_cli_reconstruct_bad_file_writes_nothing_and_fails(tmp_path, scene):
     np.save(cap / "bad.npy", bad)
     out = tmp_path / "out"
     out.mkdir()
-    (out / "bad-recon.tif").write_bytes(b"old result")
+    import tifffile
+
+    tifffile.imwrite(out / "bad-recon.tif", np.zeros((4, 4), np.float32))  # an earlier result (a TIFF: replaceable)
+    old = (out / "bad-recon.tif").read_bytes()
     res = runner.invoke(app, ["reconstruct", str(cap / "bad.npy"), str(cap / "one.tif"), "--psf", str(table),
                               "--out", str(out), "--no-cross", "--iterations-tv", "5"])
     assert res.exit_code == 3  # some captures of the batch failed
     assert "non-finite" in res.output and "(2, 3, 0)" in res.output
-    assert (out / "bad-recon.tif").read_bytes() == b"old result"  # not truncated, not replaced
+    assert (out / "bad-recon.tif").read_bytes() == old  # not truncated, not replaced
     assert not (out / "bad-recon.json").exists()
     assert (out / "one-recon.tif").is_file()  # the good file was still processed
 

@@ -8,7 +8,8 @@ starts no OpenCL runtime and no plotting library):
 
 - design: :func:`tri_focal`, :func:`novem_focal`, :func:`load_design`, :func:`resolve_design`, :class:`LensDesign`,
   :class:`Focus`, :class:`Fusion`
-- sweep planning (Eq. 1): :func:`plan_sweep`, :class:`SweepPlan`
+- sweep planning (Eq. 1): :func:`plan_sweep`, :class:`SweepPlan`, :class:`SensorRange` (the sweep's sensor
+  positions, validated once)
 - PSF tables (Eq. 3): :func:`psf_table`, :func:`table_builder`, :func:`read_table`, :func:`write_table`, :class:`PSFTable`
 - scenes and simulated captures (Eq. 2): :func:`load_scene`, :class:`Scene`, :class:`Noise`, :class:`SensorSpec`,
   :class:`SweepSpec`, :func:`simulate`
@@ -64,6 +65,7 @@ _EXPORTS = {
     "resolve_design": "focalsweep.optics.designs",
     "plan_sweep": "focalsweep.optics.thinlens",
     "SweepPlan": "focalsweep.optics.thinlens",
+    "SensorRange": "focalsweep.sensor_range",
     "psf_table": "focalsweep.pipeline",
     "table_builder": "focalsweep.pipeline",
     "simulate": "focalsweep.pipeline",

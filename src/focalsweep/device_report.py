@@ -59,6 +59,8 @@ def device_report(*, measure: bool = True, shape: tuple[int, int] = (1024, 1024)
     failed = [r["fft"]["error"] for r in rows if "error" in r.get("fft", {})]
     if fft is not None and rows and len(failed) == len(rows):  # the backend asked for runs nowhere: an error, not a cell
         raise FocalSweepError(f"--fft {getattr(fft, 'value', fft)}: {failed[0]}")
+    if measure and rows and len(failed) == len(rows) and config().fft and "cannot run on this device" in failed[0]:
+        raise FocalSweepError(f"FOCALSWEEP_FFT={config().fft}: {failed[0]} (or unset FOCALSWEEP_FFT)")
     if measure and rows and len(failed) == len(rows):  # no backend runs this shape anywhere (memory): an error, not cells
         raise FocalSweepError(f"--fft-shape {shape[0]}x{shape[1]}: {failed[0]} (a smaller --fft-shape)")
     return {"vendors": vendors_state(), "default": {**chosen, "label": default}, "devices": rows,

@@ -23,21 +23,13 @@ def check_png_target(path, what: str = "--out") -> None:
     from pathlib import Path
 
     from .errors import ConfigError
-    from .paths import check_output_file
+    from .paths import check_output_file, check_replaceable
 
     p = Path(path)
     if p.suffix.lower() != ".png":
         raise ConfigError(f"{what} {p}: figures are written as PNG; give a name ending in .png (nothing was written).")
     check_output_file(p, what)
-    if p.exists():
-        try:
-            with open(p, "rb") as fh:
-                ours = fh.read(len(PNG_MAGIC)) == PNG_MAGIC
-        except OSError:
-            ours = False
-        if not ours:
-            raise ConfigError(f"{what} {p} exists and is not a PNG image: a figure replaces only a PNG; move it or "
-                              "choose another name (nothing was written).")
+    check_replaceable(p, "PNG image", what)
 
 
 def save_png(fig, path) -> None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import io as _io
 import json
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -220,6 +221,8 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
     >>> image.shape, np.allclose(image, rgb, atol=1e-6), meta["sensor"]
     ((4, 6, 3), True, 'gs3')
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"read_capture takes a file path (str or Path), got {type(path).__name__}.")
     path = Path(path)
     meta = _paired_sidecar(path)
     img, notes = _scaled(_channels_last(read_image_array(path), path), meta, path)
@@ -375,7 +378,33 @@ def write_capture(path: str | Path, image: np.ndarray, meta: dict | None = None,
     >>> [f.name for f in files], float(img.mean()), meta
     (['c.tif', 'c.json'], 0.5, {'sensor': 'gs3'})
     """
+    if not isinstance(path, (str, os.PathLike)) or not isinstance(meta, (dict, type(None))):
+        raise TypeError(f"write_capture takes a file path (str or Path) and a dict of metadata (e.g. {{'sensor': 'gs3'}}), "
+                        f"got {type(path).__name__} and {type(meta).__name__}.")
     return write_image(path, image, dict(meta or {}), preview=preview)
+
+
+SIDECAR_KEYS = {IMAGE_HASH, IMAGE_FILE, "kind", "sensor", "lens", "depth_m", "source", "scene"}  # any one: ours
+
+
+def _is_sidecar(path: Path) -> bool:
+    try:
+        return bool(SIDECAR_KEYS & json.loads(path.read_text()).keys())
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_capture_target(path: str | Path, *, preview: bool = True, what: str = "the capture") -> Path:
+    """Before any work: NAME.tif, its preview NAME.png and sidecar NAME.json replace only a TIFF, a PNG
+    and a focalsweep sidecar; a user's other file of those names is refused, never overwritten."""
+    from .paths import check_output_file, check_replaceable
+
+    if (path := check_output_file(path, what)).suffix.lower() not in (".tif", ".tiff"):
+        raise ConfigError(f"{what} {path}: captures are written as TIFF; give a name ending in .tif (nothing was written).")
+    check_replaceable(path, "TIFF image", what)
+    for target, kind, ours in ((path.with_suffix(".png"), "PNG image", None),) * preview + ((sidecar(path), "JSON sidecar", _is_sidecar),):
+        check_replaceable(target, kind, f"{what}'s {kind.split()[-1]}", ours=ours)
+    return path
 
 
 def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool = True) -> list[Path]:
@@ -383,7 +412,7 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
     raw_tiff_tags) + optional 8-bit PNG preview + JSON sidecar (last). Refuses non-finite data."""
     import tifffile
 
-    path = Path(path)
+    path = check_capture_target(path, preview=preview)
     img = np.asarray(img)
     integer = img.dtype.kind in "ui"
     if not integer and not np.isfinite(img).all():

@@ -186,6 +186,42 @@ def check_not_input(outputs, inputs, what: str = "--out") -> None:
                                   f"choose another name (nothing was written).")
 
 
+# what a file of each kind begins with (the kinds focalsweep writes); a writer replaces only a file of its kind
+MAGIC = {
+    "PNG image": (b"\x89PNG\r\n\x1a\n",),
+    "TIFF image": (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"),
+    "HDF5 file": (b"\x89HDF\r\n\x1a\n",),
+    "GDSII mask": (b"\x00\x06\x00\x02",),  # the HEADER record: length 6, type 0x0002
+    "NumPy array": (b"\x93NUMPY",),
+    "JSON sidecar": (b"{",),
+}
+
+
+def is_kind(path: str | os.PathLike, kind: str) -> bool:
+    """Whether the file *path* begins as a file of *kind* (a key of MAGIC) does."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError:
+        return False
+    return any(head.startswith(m) for m in MAGIC[kind])
+
+
+def check_replaceable(path: str | os.PathLike, kind: str, what: str = "--out", ours=None) -> None:
+    """Before any work: an existing *path* is replaced only if it is a *kind* file (MAGIC) and, where
+    *ours* is given, ``ours(path)`` says it is one focalsweep wrote; a user's other file of that name
+    is refused (ConfigError, nothing written), never overwritten."""
+    from .errors import ConfigError
+
+    p = Path(path)
+    if not p.is_file():
+        return
+    if not is_kind(p, kind) or (ours is not None and not ours(p)):
+        mine = f"a {kind}" + (" that focalsweep wrote" if ours is not None else "")
+        raise ConfigError(f"{what} {p} exists and is not {mine}: this output replaces only that; move the file or "
+                          "choose another name (nothing was written).")
+
+
 def safe_name(name: str) -> str:
     """A file name made of *name* (letters, digits, '.', '_', '-'), never a path."""
     import re

@@ -11,6 +11,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .errors import ConfigError
+from .sensor_range import SensorRange
 
 
 def _optic(design):
@@ -36,15 +37,8 @@ def _depths(depths_m) -> list[float]:
     return vals
 
 
-def _sensor_range(sensor_range_mm) -> tuple[float, float]:
-    from .psf.ranges import parse_sweep
-
-    if isinstance(sensor_range_mm, str):
-        return parse_sweep(sensor_range_mm)
-    r = np.atleast_1d(np.asarray(sensor_range_mm, dtype=np.float64))
-    if r.size not in (1, 2):
-        raise ConfigError(f"sensor_range_mm is one distance or (START, END) in mm, got {sensor_range_mm!r}.")
-    return float(r[0]), float(r[-1])
+def _sensor_range(sensor_range_mm) -> SensorRange:
+    return SensorRange.of(sensor_range_mm)
 
 
 def table_builder(design, sensor_range_mm, *, sensor: str = "gs3", channels: str = "rgb", spectrum: str = "narrowband",

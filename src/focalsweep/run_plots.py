@@ -3,6 +3,7 @@ a captured sweep's motion log, a solve's convergence, a lens search's progress."
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +48,8 @@ def sweep_log(manifest):
     """
     from .capture.store import read_frame_manifest
 
+    if not isinstance(manifest, (dict, str, os.PathLike)):
+        raise TypeError(f"sweep_log draws a frame manifest (a dict, or the path of NAME.json), got {type(manifest).__name__}.")
     m = manifest if isinstance(manifest, dict) else read_frame_manifest(Path(manifest))
     log = m.get("sweep_log") or {}
     polls = log.get("polls") or []
@@ -124,6 +127,10 @@ def convergence(history):
         if not history:
             raise ConfigError(f"{path} holds no convergence record: the relative change is measured only with a "
                               "stopping tolerance; reconstruct with --tol (e.g. --tol 1e-4).")
+    if not isinstance(history, (list, tuple)) or not history or not all(isinstance(h, dict) for h in history):
+        raise ConfigError("the convergence history holds no records (a list of dicts with iteration, phase, rel_change): "
+                          "the relative change is measured only with a stopping tolerance; deconvolve with tol= (or "
+                          "reconstruct with --tol 1e-4).")
     fig, ax = subplots(figsize=(6, 3.6), dpi=110)
     for phase, style in (("tv", "o-"), ("cross", "s-")):
         pts = [(h["iteration"], h["rel_change"]) for h in history if h.get("phase") == phase]

@@ -32,6 +32,7 @@ from ..errors import ConfigError, FocalSweepError
 from ..io import (
     IMAGE_HASH,
     RECON_SUFFIX,
+    check_capture_target,
     file_sha256,
     find_captures,
     image_matches,
@@ -256,6 +257,8 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
     if log_path.resolve() in inputs_resolved | mine:
         raise ConfigError(f"the run log {log_path} is an input or an output of this run; pass another --log (nothing was written).")
     check_run_log(log_path, LOG_KEYS)
+    for n in names:  # a user's own NAME-recon.tif / .png / .json in --out: refused before any solve
+        check_capture_target(out / n, what="the output")
     return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch, file_sha256(
         psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=model is not None), log_path, out, model)
 

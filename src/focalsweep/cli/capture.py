@@ -104,6 +104,9 @@ def sweep(
     if (out / "manifest.json").exists():
         raise ConfigError(f"{out} already holds a capture run (manifest.json); choose a new --out folder "
                           "(nothing there was changed).")
+    if out.is_dir() and any(out.iterdir()):
+        raise ConfigError(f"{out} holds files of its own; a sweep writes into a new (or empty) --out folder "
+                          "(nothing there was changed).")
     from ..summary import json_summary
 
     with json_summary(as_json, console) as summary:
@@ -161,14 +164,13 @@ def psf(
     as_json: bool = JSONOpt,
 ):
     """A measured PSF table from a white point source: background, hot pixels, centroid, crop, normalize."""
-    from ..paths import check_output_file
     from ..psf.table import check_depth
-    from ..psf.tablefile import write_table
+    from ..psf.tablefile import check_table_target, write_table
     from ..summary import json_summary
 
     if out.suffix.lower() not in (".h5", ".hdf5"):
         raise ConfigError(f"--out {out}: a PSF table is an HDF5 file (.h5).")
-    check_output_file(out)
+    check_table_target(out)
     with json_summary(as_json, console) as summary:
         depth_m = [check_depth(z, "--depth-m") for z in depth_m]
         if len(set(depth_m)) != len(depth_m):

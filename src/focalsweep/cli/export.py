@@ -32,13 +32,14 @@ def export(
     one set per level height, alignment crosses on every mask, and a report per mask."""
     from ..optics.designs import resolve_design
     from ..optics.masks import write_gds
-    from ..paths import atomic_write, check_not_input, check_output_file
+    from ..paths import atomic_write, check_not_input, check_output_file, check_replaceable
     from ..summary import json_summary
 
     check_output_file(out)
     report_path = out.with_suffix(".json")
     check_output_file(report_path)
     check_not_input([out, report_path], [design_spec])  # the report beside the mask, neither the design given
+    check_replaceable(out, "GDSII mask")  # a user's other file named as the mask is refused, never overwritten
     _check_report_is_ours(report_path)
     d = resolve_design(design_spec)
     with json_summary(as_json, console) as summary:

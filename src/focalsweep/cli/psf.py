@@ -85,15 +85,20 @@ def psf(
     precision: Optional[Precision] = PrecisionOpt,
 ):
     """Compute a table of swept, pixel-integrated PSFs (Eq. 3) per channel and depth."""
-    from ..paths import check_not_input, check_output_file
+    from ..paths import check_not_input
     from ..pipeline import table_builder, window_request
     from ..psf.optic import resolve_optic
     from ..psf.ranges import parse_depths, parse_sweep
-    from ..psf.tablefile import write_table
+    from ..psf.tablefile import check_table_target, write_table
     from ..summary import json_summary
 
-    check_output_file(out)
     check_not_input(out, [design_spec])
+    check_table_target(out)
+    if plot is not None:
+        from ..figures import check_png_target
+
+        check_png_target(plot, "--plot")  # before the table is computed and written
+        check_not_input([out, plot], [design_spec], "--plot")
     auto, window_px = window_request(window, max_window, where="focalsweep psf", names=("--window", "--max-window"),
                                        typed=True)
     depths, sweep = parse_depths(depths_m), parse_sweep(sensor_range_mm)

@@ -6,6 +6,7 @@ table records)."""
 from __future__ import annotations
 
 import numbers
+import os
 import tomllib
 from collections.abc import Callable
 from dataclasses import fields
@@ -102,6 +103,8 @@ def load_design(path: str | Path) -> LensDesign:
     >>> lens.aperture_diameter_mm  # the fields the file leaves out keep their defaults
     8.0
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"load_design takes a design TOML path (str or Path), got {type(path).__name__}.")
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())

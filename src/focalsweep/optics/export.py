@@ -11,6 +11,8 @@ from ..paths import atomic_write, file_sha256
 from .designs import design_to_toml
 from .doe import LensDesign
 
+MAX_GRID = 8192  # beyond this the height map's arrays (several of grid^2 float64) outgrow a workstation's memory
+
 
 def write_design(
     design: LensDesign, out_dir: str | Path, *, grid: int = 1024, supersample: int = 4
@@ -19,7 +21,7 @@ def write_design(
     from ..errors import ConfigError
     from ..validate import number
 
-    number("design", "--grid", grid, lo=2, hi=65536, integer=True)
+    number("design", "--grid", grid, lo=2, hi=MAX_GRID, integer=True)  # 8192^2: 0.5 GB an array, 1 um pixels at 8 mm
     number("design", "--supersample", supersample, lo=1, hi=64, integer=True)
     out = Path(out_dir)
     report = design.check_fabrication()

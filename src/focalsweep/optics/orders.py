@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
+from ..sensor_range import SensorRange
 
 N_THETA = 360  # angular bins (even: a turn by pi is a shift by half of them)
 N_PUPIL = 256  # equal-area radial bins of the pupil
@@ -159,10 +160,10 @@ def _pupil_cumulative(design) -> np.ndarray:
 
 
 def _sweep_positions(sensor_range_mm, samples: int) -> np.ndarray:
-    s = np.atleast_1d(np.asarray(sensor_range_mm, dtype=np.float64))
-    if s.size == 1 or s[1] == s[0]:
-        return s[:1]
-    return s[0] + (np.arange(samples) + 0.5) / samples * (s[1] - s[0])
+    s = SensorRange.of(sensor_range_mm)
+    if s.static:
+        return np.array([s.start_mm])
+    return s.start_mm + (np.arange(samples) + 0.5) / samples * (s.end_mm - s.start_mm)
 
 
 def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm, *, radius_mm: float,
@@ -270,6 +271,6 @@ def missed_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_m
     Independent of any propagation's sampling; cached per design, spectrum, depth and sweep."""
     if not half_mm > 0:
         raise ConfigError(f"the sensor's half-width must be > 0 mm, got {half_mm!r}.")
-    sr = tuple(float(x) for x in np.atleast_1d(sensor_range_mm))
+    sr = SensorRange.of(sensor_range_mm)
     sp = (tuple(float(x) for x in np.atleast_1d(wavelengths_nm)), tuple(float(x) for x in np.atleast_1d(weights)))
     return _missed(design, sp, float(depth_m), sr, float(half_mm))

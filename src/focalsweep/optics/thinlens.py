@@ -25,6 +25,8 @@ from dataclasses import asdict, dataclass, field
 from ..errors import ConfigError
 from ..renames import SWEEP_LENGTH, renamed
 
+MAX_FOCI = 64  # foci fused on one lens: beyond this each zone set is narrower than any fabrication allows
+
 
 def image_distance_mm(focal_length_mm: float, object_distance_m: float) -> float:
     """Thin-lens image distance v for an object at u (``math.inf`` allowed) in front of f."""
@@ -215,8 +217,9 @@ def plan_sweep(
     span = v_near - v_far
     n_min = max(1, math.ceil(span / sweep_length_mm - 1e-12))
     n = int(foci) if foci is not None else n_min
-    if n < 1:
-        raise ConfigError(f"the number of foci must be >= 1, got {n}.")
+    if not 1 <= n <= MAX_FOCI:
+        raise ConfigError(f"the number of foci must be 1-{MAX_FOCI}, got {n} (a multi-focal lens fuses a few; "
+                          f"this depth range needs {n_min}).")
     df_min = (n - 1) * span / n
     df, fls = _foci(f, n, df_min, delta_f_mm, delta_f_step_mm)
     centre = 0.5 * (v_near + v_far)
@@ -324,6 +327,8 @@ def sweep_plan_figure(plan: SweepPlan):
     ...     (Path(tmp) / "plan.png").stat().st_size > 0
     True
     """
+    if not isinstance(plan, SweepPlan):
+        raise TypeError(f"sweep_plan draws a SweepPlan (fs.plan_sweep(...)), got {type(plan).__name__}.")
     import numpy as np
 
     from ..figures import subplots

@@ -64,7 +64,13 @@ def open_run(out: Path, settings: dict, resume: bool) -> list[dict]:
     if not run_file.exists():
         raise ConfigError(f"{out} holds an evaluations.jsonl but no run.json: not a search this can resume; pass a new "
                           "--out (or --no-resume to replace it).")
-    old = json.loads(run_file.read_text())
+    try:
+        old = json.loads(run_file.read_text())
+    except (OSError, ValueError):
+        old = None
+    if not isinstance(old, dict) or not {"space", "budget"} <= old.keys():
+        raise ConfigError(f"{run_file} is damaged or not a search's run.json (cut off, edited, or another program's); "
+                          "pass a new --out, or --no-resume to start over there (nothing was written).")
     old.pop("verify", None)  # the re-ranking does not change the search: a resumed run may verify otherwise
     for fld in dataclasses.fields(SearchSpace):  # a field added since that run was written: it ran with the default
         if isinstance(old.get("space"), dict) and fld.name not in old["space"] and fld.name != "names" \
@@ -97,6 +103,12 @@ class RunLog:
 
     def __init__(self, out: Path, logged: list[dict], ev):
         self.out, self.logged, self.ev = out, logged, ev
+        # by candidate index, not by line: a torn or dropped line loses its candidate only, and records
+        # appended after a resume (out of order) are found on the next one
+        self.logged_by_i: dict[int, dict] = {}
+        for r in logged:
+            if isinstance(r.get("i"), int):
+                self.logged_by_i.setdefault(r["i"], r)
         self.log_file = out / "evaluations.jsonl"
         self.by_hash: dict[str, dict] = {}
         self.history: list[dict] = []
@@ -109,7 +121,7 @@ class RunLog:
         plan, todo, pending = [], [], set()
         for j, (x, d) in enumerate(zip(points, designs)):
             i = len(self.history) + j
-            old = self.logged[i] if i < len(self.logged) else None
+            old = self.logged_by_i.get(i)
             if old is not None and np.allclose(old["x"], x, rtol=0, atol=1e-12) and old["content_hash"] == d.content_hash:
                 plan.append("log")
             elif d.content_hash in self.by_hash or d.content_hash in pending:
@@ -131,7 +143,7 @@ class RunLog:
         for j, kind in enumerate(plan):
             x, d, i = points[j], designs[j], first_i + j
             if kind == "log":
-                rec = self.logged[i]
+                rec = self.logged_by_i[i]
                 self.reused += 1
             elif kind == "eval":
                 rec = {**next(results), "x": list(map(float, x)), "content_hash": d.content_hash, "design": d.to_dict(), "i": i}

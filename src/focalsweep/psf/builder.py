@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..paths import atomic_write
 from ..renames import SENSOR_RANGE, renamed
+from ..sensor_range import SensorRange
 from .quadrature import folds
 from .table import PSFTable, check_depth, energy_warnings
 
@@ -48,7 +49,7 @@ def _entry_key(optic_hash: str, spectrum, depth_m: float, sensor_range_mm, pitch
     d = {
         "optic": optic_hash, "wl": list(spectrum.wavelengths_nm), "w": list(spectrum.weights), "depth": repr(float(depth_m)),
         "fine": hashlib.sha256(np.asarray([spectrum.fine_nm, spectrum.fine_weights], dtype=np.float64).tobytes()).hexdigest(),
-        "sweep": [float(s) for s in np.atleast_1d(sensor_range_mm)], "pitch": pitch_um, "window": window_px,
+        "sweep": list(SensorRange.of(sensor_range_mm)), "pitch": pitch_um, "window": window_px,
         "settings": settings.as_dict(), "engine": engine_identity(),
     }
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:24]
@@ -86,11 +87,11 @@ def check_sensor_images(optic, spectra, sensor_range_mm, depths_m) -> None:
     focus (e.g. 0.5 mm behind a 50 mm lens: a travel length passed as a position), saying which
     sensor range would image them."""
     lo, hi = in_focus_range_mm(optic, spectra, depths_m)
-    d = np.atleast_1d(np.asarray(sensor_range_mm, dtype=np.float64))
+    d = np.asarray(SensorRange.of(sensor_range_mm))
     f_min = min(min(optic.focal_lengths_mm(lam)) for s in spectra for lam in s.wavelengths_nm)
     margin = FOCUS_MARGIN * f_min
     if d.max() < lo - margin or d.min() > hi + margin:
-        given = f"{d[0]:g}" if d.size == 1 or d[0] == d[-1] else f"{d[0]:g}:{d[-1]:g}"
+        given = f"{d[0]:g}" if d[0] == d[-1] else f"{d[0]:g}:{d[-1]:g}"
         raise ConfigError(
             f"a sensor at {given} mm behind {optic.name} images none of the table's depths "
             f"({', '.join('inf' if math.isinf(x) else f'{x:g}' for x in depths_m)} m): they come to focus at "
@@ -112,10 +113,7 @@ class TableBuilder:
 
         self.optic = as_optic(optic)
         self.spectra = list(spectra)
-        sw = np.atleast_1d(np.asarray(sensor_range_mm, dtype=np.float64))
-        if sw.size not in (1, 2) or not np.isfinite(sw).all() or (sw <= 0).any() or (sw.size == 2 and sw[1] < sw[0]):
-            raise ConfigError(f"sensor positions {sensor_range_mm!r} must be one distance or START <= END, finite and > 0 mm.")
-        self.sensor_range_mm = sensor_range_mm
+        self.sensor_range_mm = SensorRange.of(sensor_range_mm)  # validated here, once
         if isinstance(window_px, bool) or int(window_px) != window_px or not 1 <= int(window_px) <= 8192:
             raise ConfigError(f"the PSF window must be a whole number of pixels in 1-8192, got {window_px!r}.")
         if not (isinstance(pitch_um, (int, float, np.floating)) and math.isfinite(pitch_um) and pitch_um > 0):
@@ -279,7 +277,7 @@ class TableBuilder:
         lost, lost_model = self.missed_sensor(depths_m, outside, lost)
         attrs = {
             "optic": self.optic.name, "optic_hash": self.optic.content_hash, "pitch_um": self.pitch_um,
-            "window_px": self.window_px, "sensor_range_mm": [float(s) for s in np.atleast_1d(self.sensor_range_mm)],
+            "window_px": self.window_px, "sensor_range_mm": list(self.sensor_range_mm),
             "method": self.engine.method, "settings": self.settings.as_dict(),
             "spectra": [{"channel": s.channel, "wavelengths_nm": s.wavelengths_nm, "weights": s.weights,
                          "fine_nm": [min(s.fine_nm), max(s.fine_nm), len(s.fine_nm)] if s.continuous else []}

@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
+from ..sensor_range import SensorRange
 from .optic import as_optic
 from .quadrature import Quadrature, per_pair_grid, shared_grid
 from .radial import RadialGrid, hankel_profiles, pixel_integrate_radial, pixel_integrate_rings
@@ -135,7 +136,7 @@ class PSFEngine:
     # -- public -----------------------------------------------------------------------------------
     def shares(self, sensor_range_mm) -> bool:
         """Whether entries over this sweep go through the shared psi grid."""
-        return bool(self.settings.share) and np.ndim(sensor_range_mm) == 1 and float(sensor_range_mm[1]) > float(sensor_range_mm[0]) \
+        return bool(self.settings.share) and not SensorRange.of(sensor_range_mm).static \
             and (self.settings.sweep_samples or 2) > 1
 
     def entry(self, spectrum: ChannelSpectrum, depth_m: float, sensor_range_mm, *, pitch_um: float, window_px: int) -> PSFEntry:
@@ -168,12 +169,12 @@ class PSFEngine:
     def _fold_efficiencies(self, spectra, depths_m, sensor_range_mm, pitch_um, window_px, psf, outside):
         """Folded entries with each order's efficiency at its own wavelength (psf/spectral.py)."""
         from .quadrature import wavelength_weights
-        from .spectral import fold_correction, wide_bins
+        from .spectral import broad_spectrum, fold_correction
 
         bins = wavelength_weights(spectra)[0]
         psf, outside = psf.copy(), np.array(outside, dtype=np.float64)
         for c, sp in enumerate(spectra):
-            if not wide_bins(sp):
+            if not broad_spectrum(sp):
                 continue
             for k, d in enumerate(depths_m):
                 a = psf[c, k] * (1.0 - outside[c, k]) * fold_correction(

@@ -21,6 +21,11 @@ def otf(psf: np.ndarray) -> np.ndarray:
 
 def mtf_radial(psf: np.ndarray, bins: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Radially averaged MTF; frequencies in cycles per pixel (0 .. 0.5)."""
+    psf = np.asarray(psf, dtype=np.float64)
+    if psf.ndim != 2:
+        raise TypeError(f"mtf_radial takes one 2D PSF (e.g. table.psf[channel, depth]), got shape {psf.shape}.")
+    if not np.isfinite(psf).all() or not psf.sum() > 0:
+        raise ValueError("mtf_radial needs a finite PSF with positive total light.")
     h, w = psf.shape
     m = np.abs(otf(psf))
     fy, fx = np.meshgrid(np.fft.fftfreq(h), np.fft.fftfreq(w), indexing="ij")

@@ -32,16 +32,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ConfigError
+from ..sensor_range import SensorRange
 
 
 def sweep_positions(sensor_range_mm, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Sensor distances and weights: midpoints of n equal bins of the sweep (or one position)."""
-    r = np.atleast_1d(np.asarray(sensor_range_mm, dtype=np.float64))
-    d1, d2 = float(r[0]), float(r[-1])
-    if d2 < d1:
-        raise ConfigError(f"sensor range {d1}-{d2} mm is reversed; give start <= end.")
-    if d1 <= 0:
-        raise ConfigError(f"sensor distances must be positive, got {d1} mm.")
+    d1, d2 = SensorRange.of(sensor_range_mm)
     if d2 == d1 or n <= 1:
         return np.array([0.5 * (d1 + d2)]), np.array([1.0])
     edges = np.linspace(d1, d2, n + 1)
@@ -50,9 +46,10 @@ def sweep_positions(sensor_range_mm, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 def default_sweep_samples(sensor_range_mm, aperture_radius_mm: float, wavelength_nm: float, factor: float) -> int:
     """From the depth of focus (about +-2 lambda / a^2 in 1/u + 1/d): factor samples per lambda/a^2."""
-    if np.ndim(sensor_range_mm) == 0 or sensor_range_mm[0] == sensor_range_mm[1]:
+    r = SensorRange.of(sensor_range_mm)
+    if r.static:
         return 1
-    dP = 1.0 / sensor_range_mm[0] - 1.0 / sensor_range_mm[1]
+    dP = r.psi_width
     lam = wavelength_nm * 1e-6
     return max(3, int(math.ceil(factor * dP * aperture_radius_mm**2 / lam)) + 1)
 
@@ -64,7 +61,7 @@ def sweep_nodes(u_mm: float, sensor_range_mm, n: int) -> tuple[np.ndarray, np.nd
     (hat functions times the constant-velocity time density d^2, summing to 1) and the sensor
     distance d_j = 1 / (psi_j - 1/u) at which each node is seen from this depth.
     """
-    d1, d2 = float(sensor_range_mm[0]), float(sensor_range_mm[1])
+    d1, d2 = SensorRange.of(sensor_range_mm)
     inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
     h = (1.0 / d1 - 1.0 / d2) / n
     a, b = inv_u + 1.0 / d2, inv_u + 1.0 / d1
@@ -180,7 +177,7 @@ def _fold(optic, u_mm, sensor_range_mm, n_d, lam_i, fl, wf, psi0, h):
     sweep sub-sample mapped to its equivalent psi at lam_i and spread on the psi grid by hat
     functions. Returns node indices j and per node: weights (C,), weights / (lambda d)^2 and the
     mean lambda d (weighted by the channels' summed weights)."""
-    d1, d2 = float(sensor_range_mm[0]), float(sensor_range_mm[1])
+    d1, d2 = SensorRange.of(sensor_range_mm)
     inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
     K = 64 * n_d
     psi = inv_u + 1.0 / d2 + (np.arange(K) + 0.5) * (1.0 / d1 - 1.0 / d2) / K
@@ -212,13 +209,13 @@ def _fold(optic, u_mm, sensor_range_mm, n_d, lam_i, fl, wf, psi0, h):
 
 def shared_grid(spectra, depths_m, sensor_range_mm, settings, optic) -> Quadrature:
     R = optic.aperture_radius_mm
-    sensor_range_mm = (float(sensor_range_mm[0]), float(sensor_range_mm[1]))
+    sensor_range_mm = SensorRange.of(sensor_range_mm)
     n_d = _sweep_count(spectra, sensor_range_mm, settings, R)
     u = object_distances_mm(depths_m, sensor_range_mm[1])
     lams, W = wavelength_weights(spectra)
-    h = (1.0 / sensor_range_mm[0] - 1.0 / sensor_range_mm[1]) / n_d
-    psi0 = 1.0 / sensor_range_mm[1]
-    d_ref = 0.5 * (sensor_range_mm[0] + sensor_range_mm[1])
+    h = sensor_range_mm.psi_width / n_d
+    psi0 = 1.0 / sensor_range_mm.end_mm
+    d_ref = sensor_range_mm.mid_mm
     folded = folds(spectra, settings, optic)
     if folded:
         fl, Wf, owner = fine_weights(spectra, lams)

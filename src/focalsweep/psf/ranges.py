@@ -7,6 +7,9 @@ import math
 import numpy as np
 
 from ..errors import ConfigError
+from ..sensor_range import SensorRange
+
+MAX_DEPTHS = 1024
 
 
 def parse_depths(text: str) -> list[float]:
@@ -18,6 +21,9 @@ def parse_depths(text: str) -> list[float]:
             a, b, n = float(ta), float(tb), int(tn)
             if not (0 < a < b) or not math.isfinite(a) or math.isnan(b) or n < 1:
                 raise ValueError
+            if n > MAX_DEPTHS:
+                raise ConfigError(f"depths {text!r}: at most {MAX_DEPTHS} depths in a table (each is a set of PSFs); "
+                                  "give fewer, e.g. 1.5:9:11.")
             if n == 1:
                 return [a]
             inv = np.linspace(1 / a, 0.0 if math.isinf(b) else 1 / b, n)
@@ -28,18 +34,12 @@ def parse_depths(text: str) -> list[float]:
         if len(set(vals)) != len(vals):
             raise ConfigError(f"depths {text!r} list a distance twice; give each depth once.")
         return vals
+    except ConfigError:
+        raise
     except ValueError:
         raise ConfigError(f"depths {text!r}: use NEAR:FAR:COUNT (e.g. 1.5:9:11) or a list like 2,3,inf (metres, > 0).") from None
 
 
-def parse_sweep(text: str) -> tuple[float, float]:
-    try:
-        if ":" in text:
-            a, b = (float(v) for v in text.split(":"))
-        else:
-            a = b = float(text)
-    except ValueError:
-        raise ConfigError(f"sweep {text!r}: use START:END in mm (e.g. 50.75:51.25) or one distance.") from None
-    if not (math.isfinite(a) and math.isfinite(b)) or a <= 0 or b < a:
-        raise ConfigError(f"sweep {text!r}: need finite 0 < START <= END (sensor distances in mm).")
-    return a, b
+def parse_sweep(text: str) -> SensorRange:
+    """'50.75:51.25' or one distance '51' (a static sensor), validated (sensor_range.SensorRange)."""
+    return SensorRange.of(str(text))

@@ -16,10 +16,10 @@ class PSFSettings:
     wavelength_samples: int = 3  # propagated wavelengths per narrowband channel (bins of its spectrum)
     # bins per broadband (Bayer-like, 400-700 nm) channel; None: wavelength_samples. The channels share
     # them (one propagation per bin serves r, g and b); docs/accuracy.md has the error-versus-time rows
-    broadband_samples: int | None = 7
+    broadband_samples: int | None = 9
     fold_spectrum: bool = True  # shared path: integrate each bin's fine spectrum through its chromatic focal shift
     # a folded diffractive lens: give each order its own wavelength's efficiency, by the order model
-    # (psf/spectral.py; bins wider than 20 nm only: Bayer-like, never narrowband); docs/accuracy.md and
+    # (psf/spectral.py; spectra wider than 100 nm only: Bayer-like, never narrowband); docs/accuracy.md and
     # bench/results/broadband-*.md measure what it and broadband_samples are worth
     fold_efficiency: bool = True
     sweep_factor: float = 2.0  # sweep samples = factor x (sweep in 1/d) / (lambda / a^2), >= 3
@@ -36,6 +36,18 @@ class PSFSettings:
     tolerance: float = 3e-3  # what each error model of psf/sampling.py may predict (relative), per pixel
     allow_coarse: bool = False  # True: a setting whose predicted error exceeds `tolerance` warns instead of failing
 
+    def __post_init__(self):
+        for name, (lo, hi) in BOUNDS.items():
+            v = getattr(self, name)
+            if v is None and name in ("broadband_samples", "sweep_samples"):
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi \
+                    or (name not in ("sweep_factor", "tolerance") and int(v) != v):
+                kind = "a number" if name in ("sweep_factor", "tolerance") else "a whole number"
+                raise ConfigError(f"PSF setting {name}={v!r}: give {kind} in {lo:g}-{hi:g} "
+                                  f"(--{name.replace('_', '-')} where the CLI has it); beyond that the table would not fit "
+                                  "in memory or time, or means nothing.")
+
     def as_dict(self) -> dict:
         return asdict(self)
 
@@ -46,11 +58,16 @@ class PSFSettings:
         return int(self.wavelength_samples)
 
 
+# what each count may be: past these a table exhausts memory or time (a 1e8-sample sweep is a 51 GB array)
+BOUNDS = {"pupil_n": (8, 16384), "subsamples": (1, 64), "radial_annuli": (8, 200000), "wavelength_samples": (1, 401),
+          "broadband_samples": (1, 401), "sweep_samples": (1, 10001), "oversample": (0, 64), "sweep_factor": (1e-3, 64.0),
+          "tolerance": (1e-9, 1.0)}
+
 PRESETS = {
     "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=1, broadband_samples=3, sweep_factor=1.0,
                         tolerance=3e-2),
     "default": PSFSettings(),
-    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=5, broadband_samples=7, sweep_factor=4.0,
+    "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=5, broadband_samples=13, sweep_factor=4.0,
                         tolerance=3e-4),
 }
 

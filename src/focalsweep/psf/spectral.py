@@ -29,15 +29,17 @@ MIN_EFFICIENCY = 1e-4  # the orders the comparison follows
 SWEEP_SAMPLES = 3  # the model's sensor positions over the sweep
 
 
-WIDE_BIN_NM = 40.0  # the correction applies to spectra whose bins are wider than this (Bayer-like: 43-300 nm; a
-# narrowband channel spans 30 nm, so even its single-bin table (the fast preset) is left as propagated)
+BROAD_NM = 100.0  # the correction applies to spectra wider than this (Bayer-like: 300 nm, at every bin count; a
+# narrowband channel spans 30 nm, so its tables, even the fast preset's single bin, stay as propagated)
 
 
-def wide_bins(spectrum) -> bool:
-    """Whether ``spectrum``'s bins are wide enough for the efficiencies to move across one (a
-    narrowband channel spans 30 nm: never, so its tables stay as propagated)."""
+def broad_spectrum(spectrum) -> bool:
+    """Whether ``spectrum`` spans enough wavelengths for the order efficiencies to move across its
+    bins (Bayer-like channels, at any bin count: until 2026-12-25 only bins wider than 40 nm were
+    corrected, and 9 bins of 33 nm left the novem-focal blue 2.1 % off where 7 corrected ones were
+    1.3 %; corrected, 9 bins are 0.77 %). A narrowband channel (30 nm): never."""
     fine = np.asarray(spectrum.fine_nm, dtype=np.float64)
-    return bool(spectrum.continuous and fine.size and (fine.max() - fine.min()) / len(spectrum.wavelengths_nm) > WIDE_BIN_NM)
+    return bool(spectrum.continuous and fine.size and fine.max() - fine.min() > BROAD_NM)
 
 
 def _grouped(spectrum, bins_nm):

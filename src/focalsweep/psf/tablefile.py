@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from ..paths import atomic_write, check_output_file, nearest_existing
+from ..paths import atomic_write, check_output_file, check_replaceable, nearest_existing
 from .table import CHANNEL_LETTERS, FORMAT, FORMAT_VERSION, PSFTable, check_depth, content_sha256
 
 log = logging.getLogger("focalsweep.psf")
@@ -55,6 +55,31 @@ def _check_room(path: Path, data_bytes: int) -> None:
     free = shutil.disk_usage(anc).free
     if free < need:
         raise OSError(errno.ENOSPC, f"the table needs about {need / 1e6:.1f} MB and {free / 1e6:.1f} MB are free", str(path))
+
+
+def _is_table(path: Path) -> bool:
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("format") == FORMAT
+    except (OSError, ValueError):
+        return False
+
+
+def check_table_target(path: str | Path, what: str = "--out") -> Path:
+    """Before any work: *path* can be written as a table and replaces only a PSF table (a user's other
+    file of that name, HDF5 or not, is refused, never overwritten)."""
+    p = check_output_file(path, what)
+    check_replaceable(p, "HDF5 file", what, ours=_is_table)
+    return p
+
+
+def _check_values(table: PSFTable, path: Path) -> Path:
+    if not np.isfinite(table.psf).all() or (table.psf < 0).any():
+        raise ConfigError(f"refusing to write {path}: the table's PSFs hold non-finite or negative values (read_table "
+                          "would refuse them); fix or recompute the table (nothing was written).")
+    return check_table_target(path, "the table file")
 
 
 def write_table(path: str | Path, table: PSFTable) -> None:
@@ -104,8 +129,7 @@ def write_table(path: str | Path, table: PSFTable) -> None:
                         f"channels, attrs) around an array), got {type(table).__name__}.")
     C, D, h, w = table.psf.shape
     pitch = table.attrs.get("pitch_um")
-    path = Path(path)
-    check_output_file(path, "the table file")  # a folder, or a folder that cannot be written: said before writing
+    path = _check_values(table, Path(path))  # and the target: a folder, an unwritable place or a user's other file
     _check_room(path, 4 * (table.psf.size + (table.halo.psf.size if table.halo is not None else 0)))
     with atomic_write(path, "w+b") as fh:  # read as well: attaching dimension scales reads back
         with h5py.File(fh, "w") as f:
@@ -228,6 +252,8 @@ def read_table(path: str | Path) -> PSFTable:
     if not isinstance(path, (str, os.PathLike)):
         raise TypeError(f"read_table takes a file path (str or Path), got {type(path).__name__}.")
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"PSF table {path} is a folder; pass the table file in it (e.g. {path / 'table.h5'}).")
     if not path.is_file():
         raise ConfigError(f"PSF table {path} does not exist; make one with `focalsweep psf` or `focalsweep capture psf`.")
     psf, depth, attrs, halo = _read_hdf5(path)
@@ -235,8 +261,10 @@ def read_table(path: str | Path) -> PSFTable:
     if fmt is not None and fmt != FORMAT:
         raise ConfigError(f"{path} is a {fmt!r} file, not a {FORMAT!r}; pass a table of `focalsweep psf` or `capture psf`.")
     if version is not None and (not isinstance(version, (int, np.integer)) or not 1 <= int(version) <= FORMAT_VERSION):
-        raise ConfigError(f"{path}: format_version {version!r} is not one this focalsweep reads (1-{FORMAT_VERSION}); "
-                          "a newer focalsweep wrote it: upgrade, or recompute the table.")
+        newer = isinstance(version, (int, np.integer)) and int(version) > FORMAT_VERSION
+        raise ConfigError(f"{path}: format_version {version!r} is not one this focalsweep reads (whole numbers 1-{FORMAT_VERSION}); "
+                          + ("a newer focalsweep wrote it: upgrade, or recompute the table." if newer else
+                             "the file's attribute is damaged or was written by another program: recompute the table."))
     channels = str(attrs.pop("channels", "rgb"[: psf.shape[0]]))
     psf = psf.astype(np.float64)
     if not np.isfinite(psf).all() or (psf < 0).any():

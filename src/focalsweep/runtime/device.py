@@ -271,6 +271,9 @@ def select_device(
         ...
     focalsweep.errors.DeviceError: no OpenCL device matches 'no-such-device'; the available devices are: ...
     """
+    if pattern is not None and not isinstance(pattern, str):
+        raise TypeError(f"select_device takes a device name or pattern (a str such as 'cpu' or 'pocl'; None: the "
+                        f"default), got {type(pattern).__name__}; `focalsweep devices` lists them.")
     cfg = config()
     pattern = pattern if pattern is not None else cfg.device
     precision = precision or cfg.precision

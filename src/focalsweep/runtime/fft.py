@@ -423,6 +423,6 @@ def get_backend(device: Device, name: str) -> FFTBackend:
     if name not in memo:
         reason = _CLASSES[name].unavailable_reason(device)
         if reason:
-            raise FFTError(f"FFT backend {name!r} cannot run on this device: {reason}")
+            raise FFTError(f"FFT backend '{getattr(name, 'value', name)}' cannot run on this device: {reason}")
         memo[name] = _CLASSES[name](device)
     return memo[name]

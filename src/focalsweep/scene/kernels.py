@@ -35,6 +35,7 @@ from ..optics.sensor import DEFAULT_SENSOR, diagonal_at_pitch_mm
 from ..psf.builder import TableBuilder
 from ..psf.settings import PSFSettings, preset
 from ..psf.spectrum import channel_spectra
+from ..sensor_range import SensorRange
 from .render import CoarseHaloKernels, coarse_halo_kernels, outside_window, two_scale_kernels
 
 # The physical render every simulated capture of the package uses (the demo, bench/table1.py,
@@ -151,7 +152,7 @@ def order_light_kernels(kern, design, spectra, depth_m: float, sensor_range_mm, 
     scaled to what the order model puts inside the window, and beyond the window (a 2D lens's
     256 px) the order model's light lands on a coarse halo (``factor`` x the pitch, out to the
     diagonal of ``sensor``: halo_radius_mm). What is left is the light that misses the sensor."""
-    sr = tuple(float(x) for x in np.atleast_1d(sensor_range_mm))
+    sr = SensorRange.of(sensor_range_mm)
     spectra = [(tuple(map(float, wl)), tuple(map(float, w))) for wl, w in spectra]
     if isinstance(kern, CoarseHaloKernels):
         f, H = kern.factor, kern.halo.shape[-1]

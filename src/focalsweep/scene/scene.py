@@ -55,6 +55,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..validate import array_of_tables, number, table, text
+from .images import check_radiance
 
 
 @dataclass(frozen=True)
@@ -303,6 +304,11 @@ def _sub(cls, d, where):
     unknown = set(d) - allowed
     if unknown:
         raise ConfigError(f"unknown key(s) {sorted(unknown)} in [{where}]; allowed: {sorted(allowed)}.")
+    from dataclasses import MISSING
+
+    missing = [f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING and f.name not in d]
+    if missing:
+        raise ConfigError(f"[{where}] needs {', '.join(missing)} (e.g. image = \"a.png\", depth_m = 1.5).")
     return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
 
 
@@ -330,6 +336,7 @@ def scene_from_dict(d: dict, base_dir: str = ".") -> Scene:
 
 def _layer_depth(x: dict) -> dict:
     x = dict(table("scene", "layers", x))
+    x.setdefault("alpha", None)  # no alpha: the layer is opaque
     if "depth_m" in x:
         x["depth_m"] = number("[[layers]]", "depth_m", x["depth_m"], lo=0, lo_open=True, allow_inf=True)
     return x
@@ -413,6 +420,7 @@ def load_image(spec: str, base_dir: str, rows: int | None = None, mono: bool = F
         if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[-1] not in (3, 4)):
             raise ConfigError(f"scene image {p} has shape {img.shape}; use H x W or H x W x 3.")
     img = img.astype(np.float64) / (np.iinfo(img.dtype).max if img.dtype.kind in "ui" else 1.0)
+    check_radiance(img, f"scene image {spec}")
     if img.ndim == 3 and img.shape[-1] == 4:
         img = img[..., :3]
     if rows:

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
+from .images import load_alpha
 from .plan import depth_bins, make_plan
 from .render import CoarseHaloKernels, absolute_kernels, blur, kernel_energy, stack_kernels
 from .scene import Scene, lens_name, load_image
@@ -61,7 +62,7 @@ class Simulator:
             t, b = self.table, self._builder_for()  # the builder holds the scene's lens, pitch and sweep
             assert t is not None
             want = {"optic_hash": b.optic.content_hash, "pitch_um": b.pitch_um,
-                    "sensor_range_mm": list(np.atleast_1d(b.sensor_range_mm))}
+                    "sensor_range_mm": list(b.sensor_range_mm)}
             have = {k: t.attr(k) for k in want if t.attr(k) is not None}
             wrong = []
             for k, v in have.items():
@@ -240,7 +241,7 @@ class Simulator:
             for L in sc.layers:
                 li = load_image(L.image, sc.base_dir, sc.rows, mono=mono)
                 li = li[..., None] if mono else li
-                a = np.ones(li.shape[:2]) if L.alpha is None else np.load(Path(sc.base_dir) / L.alpha).astype(np.float64)
+                a = np.ones(li.shape[:2]) if L.alpha is None else load_alpha(L.alpha, sc.base_dir, li.shape[:2])
                 layers.append((L.depth_m, li, a))
         else:
             assert dmap is not None  # a scene without a depth or layers has a depth map (Scene checks)

@@ -13,6 +13,7 @@ with 1 / sigma^2 relative to that point (the data term's weight is an inverse no
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
@@ -28,6 +29,7 @@ from .params import CHANNEL_NAMES, SolverParams, reference_table  # noqa: F401 -
 from .tiles import TileLayout
 
 LARGEST_VALUE = 2.0  # a float image beyond this is on another scale (0-255, 0-65535), not [0, 1]
+NEGATIVE_WARN = -0.25  # below this a value is more than dark-frame noise (5 sigma at sigma 0.05): warned
 
 
 def _axis(channel_axis) -> int:
@@ -47,6 +49,13 @@ def _as_channels(image, channel_axis):
         scale = 255 if top <= 255 else 65535 if top <= 65535 else None
         raise InputError(f"the image's values reach {top:g}: deconvolve takes floats in [0, 1] (or integer images, "
                          "scaled by their type's maximum)" + (f"; divide by {scale} first." if scale else "; rescale it first."))
+    bottom = float(np.min(a))
+    if bottom < -LARGEST_VALUE / 2:
+        raise InputError(f"the image's values go down to {bottom:g}: deconvolve takes floats in [0, 1] (a [-1, 1] image: "
+                         "pass (x + 1) / 2; a dark-subtracted capture's noise stays far above -1).")
+    if bottom < NEGATIVE_WARN:
+        warnings.warn(f"the image's values go down to {bottom:.3g}, more than noise around a dark frame: deconvolved as "
+                      "given; if they are not noise, check the dark subtraction (or clip at 0).", stacklevel=3)
     if channel_axis is None:
         if a.ndim != 2:
             raise InputError(
@@ -61,6 +70,14 @@ def _as_channels(image, channel_axis):
     return moved, out_dtype, lambda x: np.moveaxis(x, 0, ax)
 
 
+def _ndim(v) -> int:
+    """np.ndim, with -1 for a ragged nested list (numpy refuses to shape it)."""
+    try:
+        return int(np.ndim(v))
+    except ValueError:
+        return -1
+
+
 def _psfs(psf, C):
     """One 2D PSF for every channel, or a sequence (or (C, h, w) array) of per-channel PSFs of any sizes."""
     if isinstance(psf, np.ndarray):
@@ -68,10 +85,10 @@ def _psfs(psf, C):
             return [check_psf(psf)] * C
         seq = [psf[i] for i in range(psf.shape[0])] if psf.ndim == 3 else None
     elif isinstance(psf, (list, tuple)):
-        if psf and all(np.ndim(v) == 0 for v in psf):
+        if psf and all(_ndim(v) == 0 for v in psf):
             raise InputError("a PSF given as a flat list of numbers is not 2D; pass a 2D array or one 2D array per channel.")
         seq = list(psf)
-        if seq and all(isinstance(v, (list, tuple)) and all(np.ndim(x) == 0 for x in v) for v in seq):
+        if seq and all(isinstance(v, (list, tuple)) and all(_ndim(x) == 0 for x in v) for v in seq):
             if len({len(v) for v in seq}) > 1:
                 raise InputError(f"the PSF is a ragged nested list (rows of {sorted({len(v) for v in seq})} values); "
                                  "pass a 2D array (every row as long) or one 2D array per channel.")

@@ -29,7 +29,13 @@ def check_finite(a: np.ndarray, what: str) -> None:
 
 def check_psf(psf: np.ndarray, what: str = "PSF") -> np.ndarray:
     """Return a float64 copy normalized to sum 1 (with a warning if it was not)."""
-    psf = np.asarray(psf)
+    try:
+        psf = np.asarray(psf)
+    except ValueError:  # numpy: "inhomogeneous shape"
+        raise InputError(f"{what} is a ragged nested list (rows of different lengths); pass a 2D array (every row "
+                         "as long) per channel.") from None
+    if psf.dtype == object:
+        raise InputError(f"{what} is not a numeric 2D array (it holds Python objects); pass a 2D float array.")
     if psf.ndim != 2 or psf.size == 0:
         raise InputError(f"{what} must be a non-empty 2D array, got shape {psf.shape}.")
     check_finite(psf, what)
