@@ -152,7 +152,7 @@ def test_d7_tiny_tile_step_is_refused_naming_the_minimum(tmp_path, table, cli):
     psf = tmp_path / "p.npy"
     np.save(psf, gauss(3, 32))
     res = cli(R + [tmp_path / "big.npy", "--psf", psf, "--out", tmp_path / "o", "--tile", "65", "--no-cross"])
-    assert res.code == 3 and "128" in res.flat and "tile" in res.flat, res
+    assert res.clear_error and "128" in res.flat and "tile" in res.flat, res  # up front since round 5 (was: exit 3 per capture)
 
 
 # -- defect 8: capture values not validated ----------------------------------------------------------------
@@ -1038,3 +1038,30 @@ def test_r5_bounds_types_and_scene_light(tmp_path):
     (run / "run.json").write_text('{"space": {"n_rings": 3')
     with pytest.raises(ConfigError, match="damaged or not a search"):
         open_run(run, {"space": {}, "budget": 2}, resume=True)
+
+
+def test_r5_what_fails_every_capture_is_refused_before_any(tmp_path, table, cli):
+    """`--tile 1`, `--tile -4`, `--reference 7` and a negative .npy PSF failed each capture in turn
+    (exit 3, the --out folder and a log record made); they are bad input, refused before any solve
+    (exit 2, nothing written). Also: a damaged line inside a run log names the line and the fix,
+    `export --out lens.json` says to name the mask .gds, `plot --out FOLDER` says it is a folder."""
+    import focalsweep as fs
+
+    cap = tmp_path / "c.tif"
+    fs.write_capture(cap, np.full((40, 40, 3), 0.5, np.float32), {"depth_m": 3.0})
+    neg = tmp_path / "neg.npy"
+    np.save(neg, gauss(1.0) - 0.01)
+    for extra, msg in ((["--tile", "1"], "--tile 1"), (["--tile", "-4"], "--tile -4"), (["--reference", "7"], "outside 0..2")):
+        res = cli(R + [cap, "--psf", table, "--out", tmp_path / "o", "--depth-m", "3"] + extra)
+        assert res.clear_error and msg in res.flat, (extra, res.flat)
+    res = cli(R + [cap, "--psf", neg, "--out", tmp_path / "o"])
+    assert res.clear_error and "negative" in res.flat, res.flat
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+    log = tmp_path / "run.jsonl"
+    log.write_text('{"input": "a", "output": "b", "status": "done"}\n{"input": "cut\n{"input": "a", "output": "b", "status": "done"}\n')
+    from focalsweep.jsonl import check_run_log
+
+    with pytest.raises(ConfigError, match="line 2 of the run log .* is damaged"):
+        check_run_log(log, ("input", "output", "status"))
+    res = cli(["plot", "psf-grid", table, "--out", tmp_path])
+    assert res.clear_error and "is a folder" in res.flat, res.flat

@@ -26,6 +26,8 @@ def check_png_target(path, what: str = "--out") -> None:
     from .paths import check_output_file, check_replaceable
 
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{what} {p} is a folder; give a file name ending in .png (nothing was written).")
     if p.suffix.lower() != ".png":
         raise ConfigError(f"{what} {p}: figures are written as PNG; give a name ending in .png (nothing was written).")
     check_output_file(p, what)

@@ -84,6 +84,9 @@ def check_run_log(path: str | Path, keys: tuple[str, ...], what: str = "run log"
             rec = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError):
             rec = None
+        if rec is None and n > 1:  # a run log with a damaged line inside (not its last): say which, and how to go on
+            raise ConfigError(f"line {n} of the {what} {path} is damaged (not JSON): remove that line, or move the log "
+                              "aside (or pass --log another file), then run again (nothing was written).")
         if not isinstance(rec, dict) or not all(k in rec for k in keys):
             raise ConfigError(f"{path} is not a {what} (line {n} is not a record with {', '.join(keys)}): "
                               "--log appends to a run log only; pass a new file or a run log (nothing was written).")

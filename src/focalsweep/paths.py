@@ -135,6 +135,13 @@ def remove_temporaries(path: str | os.PathLike) -> int:
     return n
 
 
+def _read_only(path: Path) -> bool:
+    try:
+        return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+    except (OSError, AttributeError):  # no statvfs (Windows): the access check below decides
+        return False
+
+
 def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
     """Before any work: *path* is, or can become, a folder this process can write into."""
     from .errors import ConfigError
@@ -145,6 +152,9 @@ def check_output_dir(path: str | os.PathLike, what: str = "--out") -> Path:
     anc = nearest_existing(p)
     if not anc.is_dir():
         raise ConfigError(f"{what} {p} cannot be created: {anc} is a file, not a folder (nothing was written).")
+    if _read_only(anc):
+        raise ConfigError(f"{what} {p}: {anc} is on a read-only file system; choose a folder on a writable one "
+                          "(nothing was written).")
     if not os.access(anc, os.W_OK | os.X_OK):
         raise ConfigError(f"{what} {p}: {anc} is not writable by this user; choose a writable folder "
                           "(nothing was written).")

@@ -28,7 +28,8 @@ def _os_error_line(exc: OSError) -> str | None:
 
     where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
     fixes = {
-        errno.ENOSPC: "no space left on the device" + where + ": free space or write elsewhere (--out); files already "
+        errno.ENOSPC: "no space left on the device" + where + ": free space or write elsewhere (--out; the cache: "
+                      "FOCALSWEEP_CACHE_DIR); files already "
                       "written are whole (every write is atomic)",
         errno.EDQUOT: "disk quota exceeded" + where + ": free space or write elsewhere (--out)",
         errno.EROFS: "the file system is read-only" + where + ": write elsewhere (--out; the cache: FOCALSWEEP_CACHE_DIR)",

@@ -36,6 +36,9 @@ def export(
     from ..summary import json_summary
 
     check_output_file(out)
+    if out.suffix.lower() == ".json":
+        raise FocalSweepError(f"--out {out}: the mask is a GDSII file (name it .gds, e.g. {out.with_suffix('.gds')}); its "
+                              "report goes beside it as NAME.json (nothing was written).")
     report_path = out.with_suffix(".json")
     check_output_file(report_path)
     check_not_input([out, report_path], [design_spec])  # the report beside the mask, neither the design given

@@ -102,6 +102,9 @@ def psf(
     auto, window_px = window_request(window, max_window, where="focalsweep psf", names=("--window", "--max-window"),
                                        typed=True)
     depths, sweep = parse_depths(depths_m), parse_sweep(sensor_range_mm)
+    if auto and not 0 < energy_target < 1:
+        raise FocalSweepError(f"--energy-target {energy_target:g}: the share of the light the window holds is between 0 "
+                          "and 1, e.g. 0.995 (nothing was computed).")
     with json_summary(as_json, console) as summary:
         optic = resolve_optic(design_spec)  # read once: the builder takes the optic
         if not optic.rotationally_symmetric or method == "2d":

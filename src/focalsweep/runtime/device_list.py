@@ -324,6 +324,10 @@ def _build_advice(info: DeviceInfo, build_log: str) -> str:
         return (f"the compiler of {info.platform_name or 'this runtime'} does not know this CPU, so it builds no kernel "
                 "here: use another OpenCL runtime (--device intel: Intel's CPU runtime, which focalsweep installs from "
                 "pip on Linux x86-64; or a GPU driver).")
+    for d in {os.environ.get("POCL_CACHE_DIR") or "", str(config().cache_dir or "")} - {""}:
+        if os.path.isdir(d) and not os.access(d, os.W_OK | os.X_OK):  # PoCL writes its binaries there: a build fails
+            return (f"the kernel cache {d} is not writable (read-only, or another user's): set FOCALSWEEP_CACHE_DIR to "
+                    "a writable folder, or fix its permissions.")
     return "fix the kernel source (or report it with the log below)."
 
 

@@ -408,8 +408,9 @@ def load_image(spec: str, base_dir: str, rows: int | None = None, mono: bool = F
         if isinstance(img, tuple):  # a stereo pair and its disparity (stereo_motorcycle): the left view
             img = img[0]
         img = np.asarray(img)
-        if img.dtype == object or img.ndim not in (2, 3):
-            raise ConfigError(f"skimage:{name} is not an image (got {img.dtype} of shape {img.shape}).")
+        if img.dtype == object or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[-1] not in (3, 4)):
+            raise ConfigError(f"skimage:{name} is not one H x W (x 3) image (got {img.dtype} of shape {img.shape}: a "
+                              "stack or a data set); choose another, e.g. skimage:astronaut.")
     else:
         p = Path(spec) if Path(spec).is_absolute() else Path(base_dir) / spec
         if not p.is_file():
