@@ -1065,3 +1065,40 @@ def test_r5_what_fails_every_capture_is_refused_before_any(tmp_path, table, cli)
         check_run_log(log, ("input", "output", "status"))
     res = cli(["plot", "psf-grid", table, "--out", tmp_path])
     assert res.clear_error and "is a folder" in res.flat, res.flat
+
+
+def test_r5_a_resumed_search_finds_its_records_by_candidate_not_by_line(tmp_path):
+    """A torn first line of evaluations.jsonl shifted every record by one line: the resumed search
+    matched none, evaluated all again and appended duplicates, every time. Records are found by
+    their candidate index: only the torn candidate is evaluated again."""
+    from types import SimpleNamespace
+
+    from focalsweep.optimize.runlog import RunLog
+
+    xs = [np.array([0.1 * k, 1.0]) for k in range(3)]
+    designs = [SimpleNamespace(content_hash=f"h{k}", to_dict=lambda k=k: {"k": k}) for k in range(3)]
+    logged = [{"i": k, "x": list(xs[k]), "content_hash": f"h{k}", "feasible": True, "score": float(k)} for k in (1, 2)]
+    plan, todo = RunLog(tmp_path, logged, ev=None)._plan(xs, designs)
+    assert plan == ["eval", "log", "log"] and todo == [{"k": 0}]
+    # after that resume the log holds i = 1, 2, then 0 (appended): the next resume reuses all three
+    again = logged + [{"i": 0, "x": list(xs[0]), "content_hash": "h0", "feasible": True, "score": 0.0}]
+    assert RunLog(tmp_path, again, ev=None)._plan(xs, designs) == (["log", "log", "log"], [])
+
+
+def test_r5_run_figures_say_what_they_were_given(tmp_path, table):
+    """`plot sweep-log` on a run's manifest said "fewer than two position polls", a cut polls.csv
+    raised int()'s TypeError, and `plot search T.h5` said "holds no evaluations"."""
+    import json
+
+    import focalsweep as fs
+    from focalsweep.capture.store import read_polls
+
+    run = tmp_path / "manifest.json"
+    run.write_text(json.dumps({"status": "done", "frames_log": "frames.jsonl"}))
+    with pytest.raises(ConfigError, match="run's manifest, not a frame's"):
+        fs.plots.sweep_log(run)
+    polls = tmp_path / "f.polls.csv"
+    polls.write_text("t,pos_mm,rtt_s\n0.0,10.0,0.001\n0.01,10.01,0.001\n0.02")
+    assert [p["pos_mm"] for p in read_polls(polls)] == [10.0, 10.01]  # the cut last row is no poll
+    with pytest.raises(ConfigError, match="is not a search log"):
+        fs.plots.search_progress(table)

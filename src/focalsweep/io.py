@@ -152,8 +152,8 @@ def read_image_array(path: str | Path) -> np.ndarray:
     except MemoryError:
         raise ConfigError(f"{path}: its header asks for more memory than this machine has; the file is corrupt.") from None
     except Exception as exc:  # every reader has its own exceptions for a corrupt file
-        raise ConfigError(f"{path} is not a readable {suffix[1:].upper()} image ({type(exc).__name__}: {exc}); "
-                          "it may be truncated or of another format.") from None
+        raise ConfigError(f"{path} is not a readable {suffix[1:].upper()} image ({type(exc).__name__}: {exc}); " + (
+            "it holds objects: save numbers." if "Object arrays" in str(exc) else "it may be truncated or of another format.")) from None
     raw = np.asarray(raw)
     if raw.dtype.kind == "c":
         raise ConfigError(f"{path} holds complex values ({raw.dtype}); an image is an intensity: save its real "

@@ -51,6 +51,9 @@ def sweep_log(manifest):
     if not isinstance(manifest, (dict, str, os.PathLike)):
         raise TypeError(f"sweep_log draws a frame manifest (a dict, or the path of NAME.json), got {type(manifest).__name__}.")
     m = manifest if isinstance(manifest, dict) else read_frame_manifest(Path(manifest))
+    if "sweep_log" not in m and ("frames" in m or "frames_log" in m):
+        raise ConfigError("this is a capture run's manifest, not a frame's: pass one frame's NAME.json (e.g. "
+                          "sweep_0000.json beside it).")
     log = m.get("sweep_log") or {}
     polls = log.get("polls") or []
     if len(polls) < 2:
@@ -180,9 +183,11 @@ def search_progress(log):
     if isinstance(log, (str, Path)):
         from .jsonl import read_records
 
-        log, _ = read_records(log)
+        path = log
+        log, torn = read_records(path)
         if not log:
-            raise ConfigError("the search log holds no evaluations; pass a search's evaluations.jsonl.")
+            what = "holds no evaluations" if not torn else "is not a search log (no line of it is a JSON record)"
+            raise ConfigError(f"{path} {what}; pass a search's evaluations.jsonl (focalsweep optimize --out FOLDER).")
     ok = [(r["i"], r["score"]) for r in log if r.get("feasible")]
     bad = [r["i"] for r in log if not r.get("feasible")]
     fig, ax = subplots(figsize=(6.4, 3.6), dpi=110)

@@ -106,8 +106,8 @@ def _write_polls(path: Path, polls: list[dict]) -> None:
         fh.write(buf.getvalue())
 
 
-def _cell(text: str):
-    if text == "":
+def _cell(text: str | None):
+    if text is None or text == "":  # a row cut short (a killed write): its missing cells
         return None
     for kind in (int, float):
         try:
@@ -122,7 +122,8 @@ def read_polls(path: str | Path) -> list[dict]:
     import csv
 
     with open(path, newline="") as fh:
-        return [{k: _cell(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+        rows = [{k: _cell(v) for k, v in row.items() if k is not None} for row in csv.DictReader(fh)]
+    return [r for r in rows if r.get("t") is not None and r.get("pos_mm") is not None]  # a cut last row is no poll
 
 
 def read_frame_manifest(path: str | Path) -> dict:

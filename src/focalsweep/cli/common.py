@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 import typer
 import typer.core
@@ -29,12 +30,14 @@ class _Group(typer.core.TyperGroup):
 
 app = typer.Typer(
     cls=_Group,
-    add_completion=False,
+    add_completion=True,  # focalsweep --install-completion (bash, zsh, fish, PowerShell)
     no_args_is_help=True,
     help="Focal sweep imaging with multi-focal diffractive optics, on OpenCL.",
 )
-console = Console(stderr=False)
-err = Console(stderr=True)
+# piped or redirected output is not hard-wrapped at 80 columns (grep and log parsers see whole lines);
+# a terminal wraps as usual. Tables keep their layout either way.
+console = Console(stderr=False, soft_wrap=not sys.stdout.isatty())
+err = Console(stderr=True, soft_wrap=not sys.stderr.isatty())
 
 
 def _setup_logging(verbose: int, quiet: bool = False) -> None:
