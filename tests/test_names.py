@@ -103,3 +103,18 @@ def test_the_sensor_range_is_one_type_validated_at_the_boundary():
     q = shared_grid(sp, [3.0], r, PSFSettings(), b.optic)
     assert q.d_ref_mm == 51.0
     assert fs.SensorRange is SensorRange
+
+
+def test_a_solve_returns_its_report_as_a_record():
+    """deconvolve / Solver give what ran as a SolveReport (return_report=True), not only by filling
+    a caller's dict: the record, the solver's last_report and the info= dict agree."""
+    import focalsweep as fs
+
+    img = np.random.default_rng(0).random((16, 16, 3))
+    psf = np.ones((3, 3)) / 9
+    info: dict = {}
+    solver = fs.Solver(psf, img.shape, channel_axis=-1, iterations_tv=3, iterations_cross=2, tol=1e-9, check_every=1)
+    out, report = solver(img, info=info, return_report=True)
+    assert isinstance(report, fs.SolveReport) and solver.last_report is report
+    assert out.shape == img.shape and report.iterations == 5 and report.channels == 3
+    assert info == report.as_dict() and len(report.convergence) == 5 and report.convergence[-1]["phase"] == "cross"

@@ -14,7 +14,7 @@ starts no OpenCL runtime and no plotting library):
 - scenes and simulated captures (Eq. 2): :func:`load_scene`, :class:`Scene`, :class:`Noise`, :class:`SensorSpec`,
   :class:`SweepSpec`, :func:`simulate`
 - captures: :func:`read_capture`, :func:`write_capture`
-- deconvolution (Eq. 4, Eq. 5): :func:`deconvolve`, :class:`Solver`, :class:`SolverParams`
+- deconvolution (Eq. 4, Eq. 5): :func:`deconvolve`, :class:`Solver`, :class:`SolverParams`, :class:`SolveReport`
 - fusion-scheme search: :func:`optimize_lens`, :class:`SearchSpace`
 - devices: :func:`select_device`, :func:`list_devices`
 - figures: :mod:`focalsweep.plots` (functions returning matplotlib Figures)
@@ -82,6 +82,7 @@ _EXPORTS = {
     "deconvolve": "focalsweep.solve.api",
     "Solver": "focalsweep.solve.api",
     "SolverParams": "focalsweep.solve.params",
+    "SolveReport": "focalsweep.solve.report",
     "optimize_lens": "focalsweep.optimize.run",
     "SearchSpace": "focalsweep.optimize.space",
     "select_device": "focalsweep.runtime.device",

@@ -170,9 +170,10 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
     cfg = SIZES[size]
     cap, _, psfs = solve_workload(cfg["image"])
     it4, it5 = cfg["iters"]
-    info: dict = {}
-    out, t = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=it4, iterations_cross=it5,
-                                      boundary="mirror", clip=False, info=info), repeat)
+    (out, report), t = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=it4,
+                                                  iterations_cross=it5, boundary="mirror", clip=False, return_report=True),
+                               repeat)
+    info = report.as_dict()
     # the reference: same ADMM, numpy float32 (timed) and float64 (the accuracy yardstick)
     p = SolverParams().resolved()
     pp = prepare(np.moveaxis(cap, -1, 0), np.stack(psfs), unknown=False)
@@ -203,10 +204,10 @@ def bench_solve(dev, size: str, repeat: int) -> list[Case]:
         cases.append(Case("solve-accuracy", f"{k}+{k} iterations, {dev.precision}", t1, None,
                           {"max_abs_vs_float64_at_full_iterations": float(np.abs(o - long64).max())}, {}, None, {}))
     for tol in (1e-2, 1e-3):
-        inf: dict = {}
-        o, t1 = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=4 * it4, iterations_cross=4 * it5,
-                       boundary="mirror", clip=False, tol=tol, check_every=5, info=inf), 1, warmup=False)
-        cases.append(Case("solve-accuracy", f"tol {tol:g} ({inf['iterations']} iterations), {dev.precision}", t1, None,
+        (o, rep), t1 = measure(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=4 * it4,
+                                                  iterations_cross=4 * it5, boundary="mirror", clip=False, tol=tol,
+                                                  check_every=5, return_report=True), 1, warmup=False)
+        cases.append(Case("solve-accuracy", f"tol {tol:g} ({rep.iterations} iterations), {dev.precision}", t1, None,
                           {"max_abs_vs_float64_at_full_iterations": float(np.abs(o - long64).max())}, {}, None, {}))
     if dev.info.fp64 and dev.precision == "float32":
         from .runtime.device import Device

@@ -93,7 +93,7 @@ def convergence(history):
     Parameters
     ----------
     history : list of dict, or path
-        Records with ``iteration``, ``phase`` and ``rel_change`` — a solve's ``info["convergence"]``
+        Records with ``iteration``, ``phase`` and ``rel_change`` — a solve's ``report.convergence``
         (kept when ``tol`` or a callback is given), or a reconstruction's JSON sidecar holding it
         (``focalsweep reconstruct --tol T``).
 
@@ -103,7 +103,7 @@ def convergence(history):
 
     Examples
     --------
-    A history as ``deconvolve(..., tol=1e-4, info=info)`` leaves it in ``info["convergence"]``:
+    A history as ``deconvolve(..., tol=1e-4, return_report=True)`` gives it in ``report.convergence``:
 
     >>> import tempfile
     >>> from pathlib import Path

@@ -112,7 +112,8 @@ def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev
         res = deconvolve_tiled(img, pimg, tile=tsize, channel_axis=axis, params=p, device=dev, fft=fft)
         info["tiled"], info["tiles"] = tsize, len(TileLayout.plan(img.shape, axis, tsize, support))
     else:
-        res = solvers.get(img.shape, pimg, axis)(img, info=info, progress=progress)
+        res, report = solvers.get(img.shape, pimg, axis)(img, progress=progress, return_report=True)
+        info = report.as_dict()
     return res, info, time.perf_counter() - t0
 
 

@@ -26,6 +26,7 @@ from .boundary import grid_for
 from .checks import InputError, check_finite, check_psf, to_float
 from .engine import ADMMEngine
 from .params import CHANNEL_NAMES, SolverParams, reference_table  # noqa: F401 - the public names live here too
+from .report import SolveReport
 from .tiles import TileLayout
 
 LARGEST_VALUE = 2.0  # a float image beyond this is on another scale (0-255, 0-65535), not [0, 1]
@@ -219,6 +220,7 @@ class Solver:
         self.engine = ADMMEngine(dev, self.choice.backend, b0, refs, iso=p.isotropic, mask=self.grid.mask,
                                  taper=self.grid.weights)  # the OTF: set (and the image prepared) by configure
         self.images = 0
+        self.last_report: SolveReport | None = None  # what the latest call ran
 
     @property
     def iterations(self) -> int:
@@ -227,9 +229,10 @@ class Solver:
         return p.iterations_tv + (p.iterations_cross if self.use_cross else 0)
 
     def __call__(self, image, *, callback: Callable[[int, dict, float], None] | None = None,
-                 progress: Callable[[int], None] | None = None, info: dict | None = None) -> np.ndarray:
+                 progress: Callable[[int], None] | None = None, info: dict | None = None, return_report: bool = False):
         """Reconstruct one image of this solver's shape (see :func:`deconvolve` for the arguments;
-        ``progress(k)`` is told the iterations done so far, both phases counted)."""
+        ``progress(k)`` is told the iterations done so far, both phases counted); with
+        ``return_report`` (out, :class:`SolveReport`). ``last_report`` keeps the latest."""
         if np.shape(image) != self.shape:
             raise InputError(f"this solver was built for images of shape {self.shape}, got {np.shape(image)}; "
                              "build one Solver per image shape.")
@@ -259,17 +262,14 @@ class Solver:
         t_solve = time.perf_counter() - t0
         out = self.grid.plan.crop(eng.result(None)).astype(np.float64)  # cropped before the conversion
         self.images += 1
-        if info is not None:
-            info.update(
-                device=self.device.describe(), precision=self.device.precision, fft=self.choice.describe(),
-                fft_backend=self.choice.name, padded_shape=list(self.grid.plan.padded), channels=chans.shape[0],
-                boundary=p.boundary, reference=p.reference if self.use_cross else "none",
-                iterations=eng.iterations_done, solve_s=t_solve, params={k: v for k, v in p.__dict__.items()},
-            )
-            if eng.tuning is not None:  # admm_shrink's pixels per work-item / work-group, and why
-                info["admm_shrink"] = f"{eng.tuning['applied']} ({eng.tuning['source']})"
-            if history:
-                info["convergence"] = history  # iteration (both phases counted), phase, rel_change, elapsed_s
+        self.last_report = report = SolveReport(
+            device=self.device.describe(), precision=self.device.precision, fft=self.choice.describe(),
+            fft_backend=self.choice.name, padded_shape=tuple(self.grid.plan.padded), channels=chans.shape[0],
+            boundary=p.boundary, reference=p.reference if self.use_cross else "none", iterations=eng.iterations_done,
+            solve_s=t_solve, params=dict(p.__dict__), convergence=tuple(history),
+            admm_shrink=None if eng.tuning is None else f"{eng.tuning['applied']} ({eng.tuning['source']})")
+        if info is not None:  # the dict form, for code written before SolveReport
+            info.update(report.as_dict())
         if not np.isfinite(out).all():
             raise InputError(
                 "the solve produced non-finite values; this is a bug or an extreme parameter set — "
@@ -277,7 +277,8 @@ class Solver:
             )
         if p.clip:
             out = np.clip(out, 0.0, 1.0)
-        return restore(out).astype(out_dtype, copy=False)
+        out = restore(out).astype(out_dtype, copy=False)
+        return (out, report) if return_report else out
 
 
 def deconvolve(
@@ -291,8 +292,9 @@ def deconvolve(
     callback: Callable[[int, dict, float], None] | None = None,
     info: dict | None = None,
     progress: Callable[[int], None] | None = None,
+    return_report: bool = False,
     **overrides,
-) -> np.ndarray:
+):
     """Reconstruct an image blurred by *psf* (one 2D PSF, or one per channel).
 
     Eq. 4 (TV) per channel, then for several channels Eq. 5 with the Eq. 4 results as
@@ -319,14 +321,17 @@ def deconvolve(
         ``callback(iteration, residuals, elapsed_s)`` every ``check_every`` iterations (the relative
         change costs two reductions, so it is computed only with a callback or ``tol``).
     info : dict, optional
-        Filled with what ran: device, FFT backend, padded size, iterations, timings, and with
-        ``tol`` or a callback the ``convergence`` history.
+        Filled with :meth:`SolveReport.as_dict` (the form code written before ``return_report``
+        uses).
     progress : callable, optional
         ``progress(k)`` every iteration, for free.
+    return_report : bool
+        Also return a :class:`SolveReport`: device, FFT backend, padded size, iterations, timings,
+        and with ``tol`` or a callback the ``convergence`` history.
 
     Returns
     -------
-    ndarray
+    ndarray, or (ndarray, SolveReport) with ``return_report``
         The reconstruction, the input's shape; float types are preserved (clipped to [0, 1] unless
         ``clip=False``).
 
@@ -346,18 +351,17 @@ def deconvolve(
     >>> bool(np.abs(out - sharp).mean() < np.abs(blurred - sharp).mean())
     True
 
-    A colour image (channel-last): Eq. 4 per channel, then Eq. 5 across them; ``info`` says what ran.
+    A colour image (channel-last): Eq. 4 per channel, then Eq. 5 across them; the report says what ran.
 
     >>> rgb = np.repeat(blurred[..., None], 3, axis=-1)
-    >>> info = {}
-    >>> out = fs.deconvolve(rgb, psf, channel_axis=-1, iterations_tv=5, iterations_cross=5, info=info)
-    >>> out.shape, out.dtype, info["iterations"], info["fft_backend"]
+    >>> out, report = fs.deconvolve(rgb, psf, channel_axis=-1, iterations_tv=5, iterations_cross=5, return_report=True)
+    >>> out.shape, out.dtype, report.iterations, report.fft_backend
     ((32, 32, 3), dtype('float32'), 10, 'host')
     """
     p = _resolve(params, overrides)
     chans, _, _ = _as_channels(image, channel_axis)  # checks the image before any device work
     return Solver(psf, np.shape(image), channel_axis=channel_axis, params=p, device=device, fft=fft)(
-        image, callback=callback, progress=progress, info=info)
+        image, callback=callback, progress=progress, info=info, return_report=return_report)
 
 
 def deconvolve_tiled(
