@@ -1102,3 +1102,17 @@ def test_r5_run_figures_say_what_they_were_given(tmp_path, table):
     assert [p["pos_mm"] for p in read_polls(polls)] == [10.0, 10.01]  # the cut last row is no poll
     with pytest.raises(ConfigError, match="is not a search log"):
         fs.plots.search_progress(table)
+
+
+def test_r5_simulate_refuses_a_users_files_before_rendering(tmp_path, cli):
+    """`simulate s5.toml --out .` replaced the user's own s5.json / s5.png / s5.tif (exit 0); now
+    refused before the render, the files unchanged."""
+    np.save(tmp_path / "img.npy", np.random.default_rng(0).random((32, 32, 3)).astype(np.float32))
+    (tmp_path / "s5.toml").write_text('image = "img.npy"\nlens = "tri-focal"\naccuracy = "fast"\nwindow_px = 16\n'
+                                      'halo = "none"\ndepth_m = 2.0\n')
+    for name, text, msg in (("s5.json", '{"mine": 1}', "sidecar"), ("s5.png", "mine", "PNG image"), ("s5.tif", "mine", "TIFF image")):
+        (tmp_path / name).write_text(text)
+        res = cli(["simulate", tmp_path / "s5.toml", "--out", tmp_path])
+        assert res.clear_error and msg in res.flat, (name, res.flat)
+        assert (tmp_path / name).read_text() == text
+        (tmp_path / name).unlink()

@@ -28,7 +28,7 @@ def simulate(
     device: Optional[str] = DeviceOpt,
 ):
     """Simulate a capture of a scene (Eq. 2), running only the stages the scene calls for."""
-    from ..io import write_image
+    from ..io import check_capture_target, write_image
     from ..paths import check_not_input, check_output_dir
     from ..pipeline import simulate as run_scene
     from ..psf.tablefile import read_table
@@ -46,6 +46,7 @@ def simulate(
     target = out / f"{scene_path.stem}.tif"  # and its .json sidecar and .png preview (io.write_image)
     check_not_input([target, target.with_suffix(".json"), target.with_suffix(".png")],
                     [scene_path, psf_table, *input_files(sc)])  # a scene's shot.png in --out: not replaced by the preview
+    check_capture_target(target, what="--out")  # a user's own shot.tif / .json / .png there: refused before the render
     with json_summary(as_json, console) as summary:
         if device:
             measure_default(device)
