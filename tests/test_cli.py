@@ -203,3 +203,7 @@ def test_json_summaries_on_the_commands_that_do_work(tmp_path, cli):
     d, _ = js(["simulate", scene, "--out", tmp_path / "sim", "--psf", tmp_path / "t.h5", "--json"])
     # the core from the table, the halo around it (the default render) from the entry cache `psf` filled
     assert d["shape"][0] == 32 and d["propagated"] == 0 and {"blur", "halo"} <= {s[0] for s in d["stages"]}
+    d, _ = js(["design", "tri-focal", "--out", tmp_path / "d", "--grid", "32", "--json"])
+    assert d["design"] == "tri-focal" and set(d["files"]) >= {"toml", "npy", "png"} and "finest_zone_um" in d["fabrication"]
+    d, _ = js(["plot", "psf-grid", tmp_path / "t.h5", "--out", tmp_path / "g.png", "--json"])
+    assert d == {"kind": "psf-grid", "inputs": [str(tmp_path / "t.h5")], "figure": str(tmp_path / "g.png")}

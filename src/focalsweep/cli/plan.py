@@ -73,26 +73,31 @@ def design(
     out: Path = typer.Option(Path("designs"), "--out", help="Output folder."),
     grid: int = typer.Option(1024, "--grid", help="Height-map pixels per side."),
     supersample: int = typer.Option(4, "--supersample", help="Sub-samples per side for step/edge pixels."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout (the rest goes to stderr)."),
 ):
     """Design a multi-focal diffractive lens: TOML, height map (NPY, 16-bit TIFF), preview PNG."""
     from ..optics.designs import resolve_design
     from ..optics.export import design_paths, write_design
     from ..paths import check_not_input, check_output_dir
+    from ..summary import json_summary
 
     check_output_dir(out)
     d = resolve_design(spec)
     check_not_input(list(design_paths(d, out).values()), [spec])  # design mine.toml --out . would rewrite mine.toml
     t0 = time.perf_counter()
-    with err.status(f"design {escape(d.name)}: height map {grid} x {grid} ({supersample}² sub-samples at steps), "
-                    "TIFF, preview"):
-        paths = write_design(d, out, grid=grid, supersample=supersample)
-    rep = d.fabrication_report()
-    console.print(
-        f"[bold]{escape(d.name)}[/bold] {escape(f'[{d.content_hash}]')}: {len(d.foci)} foci, {d.fusion.scheme}, "
-        f"{d.levels} levels, {2 * d.phase_order}π; finest zone {rep['finest_zone_um']:.2f} µm, "
-        f"finest level {rep['finest_level_um']:.2f} µm, etch depth {rep['max_etch_depth_um']:.2f} µm "
-        f"({time.perf_counter() - t0:.1f} s)"
-    )
-    for kind, p in paths.items():
-        console.print(f"  {kind:5s} {p}")
+    with json_summary(as_json, console) as summary:
+        with err.status(f"design {escape(d.name)}: height map {grid} x {grid} ({supersample}² sub-samples at steps), "
+                        "TIFF, preview"):
+            paths = write_design(d, out, grid=grid, supersample=supersample)
+        rep = d.fabrication_report()
+        console.print(
+            f"[bold]{escape(d.name)}[/bold] {escape(f'[{d.content_hash}]')}: {len(d.foci)} foci, {d.fusion.scheme}, "
+            f"{d.levels} levels, {2 * d.phase_order}π; finest zone {rep['finest_zone_um']:.2f} µm, "
+            f"finest level {rep['finest_level_um']:.2f} µm, etch depth {rep['max_etch_depth_um']:.2f} µm "
+            f"({time.perf_counter() - t0:.1f} s)"
+        )
+        for kind, p in paths.items():
+            console.print(f"  {kind:5s} {p}")
+        summary.update(design=d.name, content_hash=d.content_hash, files={k: str(p) for k, p in paths.items()},
+                       fabrication=rep, seconds=time.perf_counter() - t0)
 

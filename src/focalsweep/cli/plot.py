@@ -23,6 +23,7 @@ def plot(
                                        "a search's evaluations.jsonl (search)."),
     out: Optional[Path] = typer.Option(None, "--out", help="PNG to write (default: FILE with -KIND.png)."),
     depth_m: Optional[float] = typer.Option(None, "--depth-m", help="measured-vs-simulated: the depth to compare."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary on stdout (the rest goes to stderr)."),
 ):
     """Draw a figure from a file focalsweep wrote (each KIND is also a function of focalsweep.plots)."""
     from ..figures import check_png_target, save_png
@@ -48,6 +49,10 @@ def plot(
             raise
         raise FocalSweepError(f"{' and '.join(map(str, files))}: not {KINDS[kind][1]} "
                               f"({type(exc).__name__}: {exc}); pass the file that kind is drawn from.") from None
-    save_png(fig, target)
-    console.print(f"figure {target}", highlight=False)
+    from ..summary import json_summary
+
+    with json_summary(as_json, console) as summary:
+        save_png(fig, target)
+        console.print(f"figure {target}", highlight=False)
+        summary.update(kind=kind, inputs=[str(f) for f in files], figure=str(target))
 
