@@ -207,3 +207,5 @@ def test_json_summaries_on_the_commands_that_do_work(tmp_path, cli):
     assert d["design"] == "tri-focal" and set(d["files"]) >= {"toml", "npy", "png"} and "finest_zone_um" in d["fabrication"]
     d, _ = js(["plot", "psf-grid", tmp_path / "t.h5", "--out", tmp_path / "g.png", "--json"])
     assert d == {"kind": "psf-grid", "inputs": [str(tmp_path / "t.h5")], "figure": str(tmp_path / "g.png")}
+    d, _ = js(["simulate", scene, "--explain", "--json"])
+    assert d["scene"] == str(scene) and d["stages"][0][0] == "load"

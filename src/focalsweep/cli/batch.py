@@ -41,7 +41,10 @@ def simulate(
     sc = load_scene(scene_path)
     table = read_table(psf_table) if psf_table else None
     if explain:
-        console.print(Simulator(sc, table=table).planned().explain())
+        plan = Simulator(sc, table=table).planned()
+        with json_summary(as_json, console) as summary:
+            console.print(plan.explain())
+            summary.update(scene=str(scene_path), stages=[list(x) for x in plan.stages])
         return
     target = out / f"{scene_path.stem}.tif"  # and its .json sidecar and .png preview (io.write_image)
     check_not_input([target, target.with_suffix(".json"), target.with_suffix(".png")],
