@@ -295,3 +295,30 @@ def test_a_table_edited_elsewhere_is_read_with_a_warning(tmp_path, caplog):
         f["psf"][0, 0, 1, 1] = 2.0
     read_table(tmp_path / "t.h5")
     assert "no longer matches the hash" in caplog.text
+
+
+def test_to_xarray_and_back_keeps_psfs_energies_and_channels(tmp_path):
+    """PSFTable.to_xarray: psf (channel, depth, y, x) with channel, depth_m and um coordinates, the
+    energies as (channel, depth) variables that a selection keeps in step; from_xarray reads a
+    selection or a netCDF round trip back into a table."""
+    xr = pytest.importorskip("xarray")
+    pytest.importorskip("h5netcdf")
+
+    t = PSFTable(np.random.default_rng(1).random((3, 2, 9, 9)), np.array([2.0, np.inf]), "rgb",
+                 {"pitch_um": 6.45, "optic": "tri-focal", "energy_outside": [[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]],
+                  "sensor_range_mm": [50.75, 51.25]})
+    ds = t.to_xarray()
+    assert ds["psf"].dims == ("channel", "depth", "y", "x") and list(ds["channel"].values) == ["r", "g", "b"]
+    assert ds["x_um"].values[4] == 0.0 and ds["x_um"].values[5] == pytest.approx(6.45) and ds.attrs["Conventions"]
+    g = PSFTable.from_xarray(ds.sel(channel=["g"]))
+    assert g.channels == "g" and g.psf.shape == (1, 2, 9, 9)
+    np.testing.assert_allclose(g.energy(), [[0.3, 0.4]])
+    np.testing.assert_allclose(g.psf[0], t.psf[1])
+    ds.to_netcdf(tmp_path / "x.nc", engine="h5netcdf")
+    with xr.open_dataset(tmp_path / "x.nc", engine="h5netcdf") as back:
+        b = PSFTable.from_xarray(back.load())
+    assert b.attrs["pitch_um"] == 6.45 and b.attr("sensor_range_mm") == [50.75, 51.25] and np.isinf(b.depth_m[1])
+    np.testing.assert_allclose(b.psf, t.psf)
+    np.testing.assert_allclose(b.energy(), t.energy())
+    with pytest.raises(ConfigError, match="no 'psf' variable"):
+        PSFTable.from_xarray(xr.Dataset())

@@ -148,6 +148,21 @@ class PSFTable:
                 + (f" at {float(np.ravel(pitch)[0]):g} um" if pitch is not None else "")
                 + (f", lens {self.attrs['optic']!r}" if self.attrs.get("optic") else "") + halo + ")")
 
+    def to_xarray(self):
+        """This table as an ``xarray.Dataset``: ``psf`` (channel, depth, y, x) with channel, depth_m and
+        µm coordinates, the energies as (channel, depth) variables (psf/xarray_table.py; needs xarray)."""
+        from .xarray_table import to_xarray
+
+        return to_xarray(self)
+
+    @classmethod
+    def from_xarray(cls, ds) -> PSFTable:
+        """The table of a Dataset made by :meth:`to_xarray` (a selection of it, or one read back from
+        netCDF): channels from the coordinate, attributes squeezed."""
+        from .xarray_table import from_xarray
+
+        return from_xarray(ds)
+
     def attr(self, key: str, default=None):
         """An attribute as a Python value: lists and dicts come back from JSON once read from a file."""
         v = self.attrs.get(key, default)
