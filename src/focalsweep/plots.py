@@ -48,11 +48,16 @@ def _table(table):
 
 
 def _depth_label(d: float) -> str:
-    return "∞" if math.isinf(d) else f"{d:g} m"
+    return "∞" if math.isinf(d) else f"{d:.3g} m"  # 2.57 m, not 2.57143 m
 
 
-def psf_grid(table, *, gamma: float = 0.5):
-    """A table's PSFs as a channel x depth grid of images.
+def psf_grid(table, *, gamma: float = 0.5, scale: str = "shared", log: bool = False):
+    """A table's PSFs as a channel x depth grid of images, on one intensity scale.
+
+    Each panel shows the light per pixel as a share of what enters the aperture (the PSF times the
+    light its window holds, ``1 - energy_outside``), so a channel whose window holds 2 % of its
+    light looks as faint as it is; a colourbar per channel gives the scale, the outer panels' axes
+    are in µm.
 
     Parameters
     ----------
@@ -60,6 +65,10 @@ def psf_grid(table, *, gamma: float = 0.5):
         A table (``psf[channel, depth, y, x]``) or its HDF5 file.
     gamma : float
         Display exponent (0.5: square root, which shows the halo beside the core).
+    scale : {"shared", "panel"}
+        One scale for every panel (the default), or each panel to its own peak (shapes only).
+    log : bool
+        A logarithmic scale over four decades below the peak (instead of ``gamma``).
 
     Returns
     -------
@@ -72,10 +81,10 @@ def psf_grid(table, *, gamma: float = 0.5):
     >>> import focalsweep as fs
     >>> table = fs.psf_table("tri-focal", [1.5, 3.0, 9.0], (50.75, 51.25), accuracy="fast", window_px=16, cache=False)
     >>> fig = fs.plots.psf_grid(table)
-    >>> len(fig.axes), [ax.get_title() for ax in fig.axes[:3]], [ax.get_ylabel() for ax in fig.axes[::3]]
-    (9, ['1.5 m', '3 m', '9 m'], ['r', 'g', 'b'])
+    >>> len(fig.axes), [ax.get_title() for ax in fig.axes[:3]], [ax.get_ylabel().split()[0] for ax in fig.axes[:9:3]]
+    (12, ['1.5 m', '3 m', '9 m'], ['r', 'g', 'b'])
     >>> fig.get_suptitle()
-    'tri-focal: 3 channel(s) x 3 depth(s), window 103 um (intensity^0.5)'
+    'tri-focal: 3 channel(s) x 3 depth(s), window 103 um (one scale, intensity^0.5)'
     >>> with tempfile.TemporaryDirectory() as tmp:
     ...     fig.savefig(Path(tmp) / "psf-grid.png")
     ...     (Path(tmp) / "psf-grid.png").stat().st_size > 0
@@ -87,24 +96,41 @@ def psf_grid(table, *, gamma: float = 0.5):
     ext = None
     if pitch:
         ext = [(-(w // 2) - 0.5) * pitch, (w - w // 2 - 0.5) * pitch, (h - h // 2 - 0.5) * pitch, (-(h // 2) - 0.5) * pitch]
-    fig, axes = subplots(C, D, figsize=(1.9 * D + 0.6, 1.9 * C + 0.6), dpi=110, squeeze=False)
+    from matplotlib.colors import LogNorm, PowerNorm
+
+    if scale not in ("shared", "panel"):
+        raise ValueError(f"scale is 'shared' or 'panel', got {scale!r}.")
+    absolute = t.psf * (1.0 - t.energy("energy_outside"))[..., None, None]
+    top = max(float(absolute.max()), 1e-300)
+    fig, axes = subplots(C, D, figsize=(1.9 * D + 1.4, 1.9 * C + 0.8), dpi=110, squeeze=False)
+    fig.set_layout_engine("constrained")
     cmaps = {"r": "Reds", "g": "Greens", "b": "Blues"}
+    unit = "um" if pitch else "px"
     for c in range(C):
         for k in range(D):
-            p = t.psf[c, k]
-            ax = axes[c][k]
-            ax.imshow((p / max(p.max(), 1e-300)) ** gamma, cmap=cmaps.get(t.channels[c], "gray"), extent=ext,
-                      interpolation="nearest")
-            ax.set_xticks([])
-            ax.set_yticks([])
+            p, ax = absolute[c, k], axes[c][k]
+            vmax = top if scale == "shared" else max(float(p.max()), 1e-300)
+            norm = LogNorm(vmin=vmax * 1e-4, vmax=vmax) if log else PowerNorm(gamma, vmin=0.0, vmax=vmax)
+            im = ax.imshow(np.maximum(p, vmax * 1e-4) if log else p, norm=norm, cmap=cmaps.get(t.channels[c], "gray"),
+                           extent=ext, interpolation="nearest")
+            ax.tick_params(labelsize=6)
+            if c < C - 1:
+                ax.set_xticks([])
+            else:
+                ax.set_xlabel(f"x [{unit}]", fontsize=7)
+            if k > 0:
+                ax.set_yticks([])
+            else:
+                ax.set_ylabel(f"{t.channels[c]}\ny [{unit}]", fontsize=8)
             if c == 0:
                 ax.set_title(_depth_label(float(t.depth_m[k])), fontsize=8)
-            if k == 0:
-                ax.set_ylabel(t.channels[c], fontsize=9)
+        cb = fig.colorbar(im, ax=list(axes[c]), shrink=0.9, pad=0.02)
+        cb.ax.tick_params(labelsize=6)
+        cb.set_label("light per pixel" if scale == "shared" else "of its peak", fontsize=6)
     span = f"{w * pitch:.0f} um" if pitch else f"{w} px"
+    how = "log" if log else f"intensity^{gamma:g}"
     fig.suptitle(f"{t.attrs.get('optic', 'PSF table')}: {C} channel(s) x {D} depth(s), window {span} "
-                 f"(intensity^{gamma:g})", fontsize=9)
-    fig.tight_layout()
+                 f"({'one scale' if scale == 'shared' else 'each to its peak'}, {how})", fontsize=9)
     return fig
 
 
