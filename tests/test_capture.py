@@ -343,7 +343,7 @@ def test_capture_psf_makes_a_table_that_reconstruct_accepts(tmp_path):
     from focalsweep.psf.tablefile import read_table
 
     run = CliRunner()
-    r = run.invoke(app, ["capture", "psf", "--stage", "sim", "--camera", "sim", "--depth-m", "2", "--frames", "2",
+    r = run.invoke(app, ["capture", "psf", "--stage", "sim", "--camera", "sim", "--depth-m", "2", "--average", "2",
                          "--window", "24", "--out", str(tmp_path / "psf.h5")])
     assert r.exit_code == 0, r.output
     t = read_table(tmp_path / "psf.h5")

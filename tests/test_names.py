@@ -18,10 +18,13 @@ from focalsweep.psf.spectrum import channel_spectra
     (["psf", "ideal", "--sweep-mm", "0.5"], "--sensor-range-mm"),
     (["capture", "sweep", "--stage", "sim", "--out", "x", "--sweep-mm", "0.5"], "--sweep-length-mm"),
     (["capture", "psf", "--out", "x.h5", "--sweep-mm", "0.5"], "--sweep-length-mm"),
+    (["capture", "sweep", "--stage", "sim", "--out", "x", "--frames", "2"], "--sweeps"),
+    (["capture", "psf", "--out", "x.h5", "--frames", "2"], "--average"),
 ])
 def test_old_cli_spelling_is_refused_with_the_new_one(tmp_path, cli, args, new):
     res = cli([a if a not in ("x", "x.h5") else str(tmp_path / a) for a in args])
-    assert res.clear_error and new in res.flat and "--sweep-mm was renamed" in res.flat, res
+    old = "--frames" if "--frames" in args else "--sweep-mm"
+    assert res.clear_error and new in res.flat and f"{old} was renamed" in res.flat, res
     assert not any(tmp_path.iterdir())  # nothing was written
 
 
