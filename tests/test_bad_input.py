@@ -1116,3 +1116,93 @@ def test_r5_simulate_refuses_a_users_files_before_rendering(tmp_path, cli):
         assert res.clear_error and msg in res.flat, (name, res.flat)
         assert (tmp_path / name).read_text() == text
         (tmp_path / name).unlink()
+
+
+def test_r5c_outputs_replace_only_what_focalsweep_wrote_in_that_role(tmp_path, table, cli):
+    """The fourth pass's data lost: a user's valid photo (PNG) or TIFF of an output's name was
+    replaced because it had the right format; a capture named NAME-recon by a reconstruction, a
+    reconstruction by a simulated capture, a capture run's preview by a figure, a user's demo.log
+    by the demo. Files now say who wrote them and as what (PNG tEXt / TIFF Software "focalsweep
+    ROLE"); the refused files are unchanged."""
+    import imageio.v3 as iio
+
+    import focalsweep as fs
+    from focalsweep.paths import software_of
+
+    photo = tmp_path / "photo.png"
+    iio.imwrite(photo, (np.random.default_rng(0).random((16, 16, 3)) * 255).astype(np.uint8))
+    before = photo.read_bytes()
+    for args in (["plot", "psf-grid", table, "--out", photo], ["plan", "--plot", photo],
+                 ["psf", "tri-focal", "--accuracy", "fast", "--window", "16", "--depths-m", "2", "--no-halo",
+                  "--out", tmp_path / "q.h5", "--plot", photo]):
+        res = cli(args)
+        assert res.clear_error and "that focalsweep wrote" in res.flat, (args, res.flat)
+    assert photo.read_bytes() == before and not (tmp_path / "q.h5").exists()
+    fig = tmp_path / "g.png"
+    assert cli(["plot", "psf-grid", table, "--out", fig]).code == 0 and software_of(fig) == "focalsweep figure"
+    assert cli(["plot", "psf-grid", table, "--out", fig]).code == 0  # its own figure: replaced
+    img = np.full((8, 8, 3), 0.5, np.float32)
+    cap = fs.write_capture(tmp_path / "a-recon.tif", img, {"sensor": "gs3"}, preview=True)
+    assert software_of(cap[0]) == "focalsweep capture" and software_of(cap[1]) == "focalsweep preview"
+    with pytest.raises(ConfigError, match="that focalsweep wrote"):  # a reconstruction does not replace a capture
+        fs.write_capture(tmp_path / "a-recon.tif", img, {"kind": "reconstruction"})
+    rec = fs.write_capture(tmp_path / "r.tif", img, {"kind": "reconstruction"})
+    with pytest.raises(ConfigError, match="that focalsweep wrote"):  # ... nor a capture a reconstruction
+        fs.write_capture(tmp_path / "r.tif", img, {"sensor": "gs3"})
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "u.tif", np.zeros((4, 4), np.uint16))  # a user's own TIFF
+    with pytest.raises(ConfigError, match="that focalsweep wrote"):
+        fs.write_capture(tmp_path / "u.tif", img)
+    assert software_of(rec[0]) == "focalsweep reconstruction"
+    dm = tmp_path / "dm"
+    dm.mkdir()
+    (dm / "demo.log").write_text("mine\n")
+    res = cli(["demo", "--out", dm])
+    assert res.clear_error and "not a demo's log" in res.flat and (dm / "demo.log").read_text() == "mine\n"
+    ex = tmp_path / "ex6"
+    ex.mkdir()
+    (ex / "psf_0001.polls.csv").write_text("my\n")
+    res = cli(["capture", "psf", "--stage", "sim", "--camera", "sim", "--depth-m", "2", "--captures", ex,
+               "--out", tmp_path / "cp.h5"])
+    assert res.clear_error and "--captures" in res.flat and (ex / "psf_0001.polls.csv").read_text() == "my\n"
+
+
+def test_r5c_bounds_and_types_of_the_fourth_pass(tmp_path):
+    """The fourth pass's hangs (sweep samples 2000, every count at its maximum together, bins=1e9,
+    a 8192 px height map) and tracebacks / silent results of the notebook surface."""
+    import focalsweep as fs
+    from focalsweep.optics.export import write_design
+    from focalsweep.psf.settings import preset
+    from focalsweep.solve.checks import InputError
+
+    with pytest.raises(ConfigError, match="sweep_samples"):
+        preset("fast", sweep_samples=2000)
+    with pytest.raises(ConfigError, match="pairs"):
+        fs.psf_table("tri-focal", "1:9:1024", (50.75, 51.25), accuracy="fast", window_px=8, sweep_samples=512,
+                     wavelength_samples=401, cache=False)
+    with pytest.raises(ConfigError, match="--grid"):
+        write_design(fs.tri_focal(), tmp_path / "d", grid=8192)
+    t = fs.PSFTable(np.ones((1, 2, 8, 8)) / 64, [2.0, 4.0], "g")
+    for call, err in ((lambda: fs.plots.mtf_radial(np.ones((8, 8)), bins=10**9), ValueError),
+                      (lambda: fs.plots.mtf_radial("T.h5"), TypeError), (lambda: fs.plots.depth_variation(t), TypeError),
+                      (lambda: fs.plots.depth_variation(np.zeros((2, 8, 8))), ValueError),
+                      (lambda: fs.plots.compare_lenses(5), TypeError), (lambda: fs.plots.search_progress(5), TypeError),
+                      (lambda: fs.plots.search_progress([]), ConfigError),
+                      (lambda: fs.plots.psf_cross_sections([], 6.45), TypeError),
+                      (lambda: fs.plots.psf_cross_sections([("a", [2.0], np.ones((1, 8, 8)))], float("nan")), ValueError),
+                      (lambda: fs.plots.mtf_vs_depth(t, freqs=(5.0,)), ValueError),
+                      (lambda: fs.plots.psf_grid(t, gamma=-1), ValueError),
+                      (lambda: fs.write_capture(tmp_path / "w1.tif", np.ones(8, np.float32)), ConfigError),
+                      (lambda: fs.read_capture(tmp_path), ConfigError), (lambda: fs.load_scene(5), TypeError),
+                      (lambda: fs.resolve_design(5), TypeError),
+                      (lambda: fs.plan_sweep(50, 1.5, 9, 0.5, delta_f_step_mm=0), ConfigError),
+                      (lambda: fs.Solver(np.ones((5, 5)) / 25, (-16, 16)), InputError),
+                      (lambda: fs.Solver(np.ones((5, 5)) / 25, (10**6, 10**6)), InputError),
+                      (lambda: fs.optimize_lens(5, tmp_path / "o", budget=2), TypeError),
+                      (lambda: fs.optimize_lens([2.0], tmp_path / "o", budget=2, channels="xyz"), ConfigError),
+                      (lambda: fs.PSFTable(np.ones((1, 2, 8, 8)), [2.0, 2.0], "g"), ConfigError),
+                      (lambda: fs.write_table(tmp_path / "z.h5", fs.PSFTable(np.zeros((1, 1, 8, 8)), [2.0], "g")), ConfigError)):
+        with pytest.raises(err):
+            call()
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())  # optimize wrote nothing

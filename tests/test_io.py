@@ -65,8 +65,8 @@ def test_captures_and_reconstructions_carry_their_pixel_pitch(tmp_path):
 
     assert pixel_pitch_of({"sensor": "gs3"}) == 6.45 and pixel_pitch_of({"sensor": {"name": "synthetic"}}) == 5.0
     assert pixel_pitch_of({"pitch_um": 3.2}) == 3.2 and pixel_pitch_of({}) is None
-    for meta, want in (({"sensor": "gs3"}, 6.45), ({"kind": "reconstruction", "pixel_pitch_um": 5.0}, 5.0)):
-        f = fs.write_capture(tmp_path / "c.tif", np.full((4, 4, 3), 0.5), meta)[0]
+    for k, (meta, want) in enumerate((({"sensor": "gs3"}, 6.45), ({"kind": "reconstruction", "pixel_pitch_um": 5.0}, 5.0))):
+        f = fs.write_capture(tmp_path / f"c{k}.tif", np.full((4, 4, 3), 0.5), meta)[0]
         with tifffile.TiffFile(f) as tf:
             num, den = tf.pages[0].tags["XResolution"].value
             assert tf.pages[0].tags["ResolutionUnit"].value == 3 and abs(1e4 / (num / den) - want) < 1e-3

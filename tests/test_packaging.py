@@ -113,7 +113,7 @@ LAYERS = [
               "choices", "sensor_range"}),
     ("runtime", {"runtime"}),
     ("optics", {"optics"}),
-    ("files", {"io"}),
+    ("files", {"io", "outputs"}),
     ("physics", {"psf", "solve"}),
     ("scenes", {"scene"}),
     ("workflows", {"capture", "pipeline"}),

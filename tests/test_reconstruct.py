@@ -59,9 +59,8 @@ def test_cli_reconstruct_bad_file_writes_nothing_and_fails(tmp_path, scene):
     np.save(cap / "bad.npy", bad)
     out = tmp_path / "out"
     out.mkdir()
-    import tifffile
-
-    tifffile.imwrite(out / "bad-recon.tif", np.zeros((4, 4), np.float32))  # an earlier result (a TIFF: replaceable)
+    write_image(out / "bad-recon.tif", np.zeros((4, 4), np.float32), {"kind": "reconstruction"}, preview=False)
+    (out / "bad-recon.json").unlink()  # an earlier result, its sidecar gone: the TIFF says it is a reconstruction
     old = (out / "bad-recon.tif").read_bytes()
     res = runner.invoke(app, ["reconstruct", str(cap / "bad.npy"), str(cap / "one.tif"), "--psf", str(table),
                               "--out", str(out), "--no-cross", "--iterations-tv", "5"])

@@ -23,7 +23,7 @@ def check_png_target(path, what: str = "--out") -> None:
     from pathlib import Path
 
     from .errors import ConfigError
-    from .paths import check_output_file, check_replaceable
+    from .paths import check_output_file, check_replaceable, written_as
 
     p = Path(path)
     if p.is_dir():
@@ -31,14 +31,14 @@ def check_png_target(path, what: str = "--out") -> None:
     if p.suffix.lower() != ".png":
         raise ConfigError(f"{what} {p}: figures are written as PNG; give a name ending in .png (nothing was written).")
     check_output_file(p, what)
-    check_replaceable(p, "PNG image", what)
+    check_replaceable(p, "PNG image", what, ours=lambda q: written_as(q, "figure"))  # a photo, a capture's preview: refused
 
 
 def save_png(fig, path) -> None:
     """Write *fig* as PNG to *path* atomically (a temporary file, then renamed), after
     :func:`check_png_target`."""
-    from .paths import atomic_write
+    from .paths import SOFTWARE, atomic_write
 
     check_png_target(path)
     with atomic_write(path, "wb") as fh:
-        fig.savefig(fh, format="png")
+        fig.savefig(fh, format="png", metadata={"Software": f"{SOFTWARE} figure"})

@@ -23,20 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError
-from .paths import atomic_write, file_sha256  # noqa: F401  (file_sha256: io.file_sha256 as before)
+from .outputs import IMAGE_FILE, IMAGE_HASH, check_capture_target, role_of, sidecar, software_tag  # noqa: F401
+from .paths import atomic_write, file_sha256, png_with_text  # noqa: F401  (file_sha256: io.file_sha256 as before)
 
 log = logging.getLogger("focalsweep.io")
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".npy")
 RECON_SUFFIX = "-recon"  # reconstructions are written as NAME-recon.tif; never read back as captures
-
-
-def sidecar(path: Path) -> Path:
-    return path.with_suffix(".json")
-
-
-IMAGE_HASH = "image_sha256"  # the sidecar's record of its image's bytes (write_image)
-IMAGE_FILE = "image_file"  # ... and of its name (NAME.tif and NAME.npy would share NAME.json)
 
 
 def pairs_with(path: str | Path, meta: dict) -> bool:
@@ -224,6 +217,8 @@ def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
     if not isinstance(path, (str, os.PathLike)):
         raise TypeError(f"read_capture takes a file path (str or Path), got {type(path).__name__}.")
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{path} is a folder; read_capture reads one image file (focalsweep reconstruct takes folders).")
     meta = _paired_sidecar(path)
     img, notes = _scaled(_channels_last(read_image_array(path), path), meta, path)
     cfa = meta.get("cfa")
@@ -384,36 +379,17 @@ def write_capture(path: str | Path, image: np.ndarray, meta: dict | None = None,
     return write_image(path, image, dict(meta or {}), preview=preview)
 
 
-SIDECAR_KEYS = {IMAGE_HASH, IMAGE_FILE, "kind", "sensor", "lens", "depth_m", "source", "scene"}  # any one: ours
-
-
-def _is_sidecar(path: Path) -> bool:
-    try:
-        return bool(SIDECAR_KEYS & json.loads(path.read_text()).keys())
-    except (OSError, ValueError, AttributeError):
-        return False
-
-
-def check_capture_target(path: str | Path, *, preview: bool = True, what: str = "the capture") -> Path:
-    """Before any work: NAME.tif, its preview NAME.png and sidecar NAME.json replace only a TIFF, a PNG
-    and a focalsweep sidecar; a user's other file of those names is refused, never overwritten."""
-    from .paths import check_output_file, check_replaceable
-
-    if (path := check_output_file(path, what)).suffix.lower() not in (".tif", ".tiff"):
-        raise ConfigError(f"{what} {path}: captures are written as TIFF; give a name ending in .tif (nothing was written).")
-    check_replaceable(path, "TIFF image", what)
-    for target, kind, ours in ((path.with_suffix(".png"), "PNG image", None),) * preview + ((sidecar(path), "JSON sidecar", _is_sidecar),):
-        check_replaceable(target, kind, f"{what}'s {kind.split()[-1]}", ours=ours)
-    return path
-
-
 def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool = True) -> list[Path]:
     """float32 TIFF (raw counts: integer TIFF with the CFA, levels and pitch as tags,
     raw_tiff_tags) + optional 8-bit PNG preview + JSON sidecar (last). Refuses non-finite data."""
     import tifffile
 
-    path = check_capture_target(path, preview=preview)
+    role = role_of(meta)
+    path = check_capture_target(path, preview=preview, role=role)
     img = np.asarray(img)
+    if img.dtype.kind not in "uif" or img.ndim not in (2, 3) or 0 in img.shape or (img.ndim == 3 and img.shape[-1] > 4):
+        raise ConfigError(f"refusing to write {path}: a capture is an H x W or H x W x C (C <= 4) array of numbers, got "
+                          f"{img.dtype} of shape {img.shape} (nothing was written).")
     integer = img.dtype.kind in "ui"
     if not integer and not np.isfinite(img).all():
         raise ConfigError(f"refusing to write {path}: the image has non-finite values.")
@@ -421,7 +397,7 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
     buf = _io.BytesIO()
     data = img if integer else img.astype(np.float32)  # raw counts stay integers (16-bit TIFF)
     tifffile.imwrite(buf, data, photometric="rgb" if img.ndim == 3 and img.shape[-1] == 3 else "minisblack",
-                     **(raw_tiff_tags(meta) if integer and img.ndim == 2 else resolution_tags(meta)))
+                     software=software_tag(role), **(raw_tiff_tags(meta) if integer and img.ndim == 2 else resolution_tags(meta)))
     import hashlib
 
     # the sidecar names its image by content: a crash between the two writes, or an image changed
@@ -435,7 +411,7 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
         b = _io.BytesIO()
         shown = img / max(1, int(img.max())) if integer else img
         iio.imwrite(b, (np.clip(shown, 0, 1) * 255 + 0.5).astype(np.uint8), extension=".png")
-        png_bytes = b.getvalue()
+        png_bytes = png_with_text(b.getvalue(), "Software", software_tag("preview"))  # a later run replaces its own only
     with atomic_write(path, "wb") as fh:
         fh.write(buf.getvalue())
     written.append(path)

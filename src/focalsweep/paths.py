@@ -207,6 +207,53 @@ MAGIC = {
 }
 
 
+# what focalsweep writes into the files it makes (PNG tEXt / TIFF Software): "focalsweep <role>", so a
+# writer can tell its own earlier output (replaced) from a user's file of the same kind (refused)
+SOFTWARE = "focalsweep"
+
+
+def software_of(path: str | os.PathLike) -> str | None:
+    """The Software text a PNG (tEXt chunk) or TIFF (tag 305) carries, or None."""
+    p = Path(path)
+    try:
+        if is_kind(p, "PNG image"):
+            with open(p, "rb") as fh:
+                data = fh.read(1 << 16)
+            pos = 8
+            while pos + 8 <= len(data):
+                n, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]
+                if kind == b"tEXt" and data[pos + 8:pos + 17] == b"Software\x00":
+                    return data[pos + 17:pos + 8 + n].decode("latin-1")
+                if kind == b"IDAT":
+                    break
+                pos += 12 + n
+            return None
+        if is_kind(p, "TIFF image"):
+            import tifffile
+
+            with tifffile.TiffFile(p) as tf:
+                return getattr(tf.pages[0], "software", None) or None
+    except Exception:  # noqa: BLE001 - a damaged file is simply not ours
+        return None
+    return None
+
+
+def png_with_text(png: bytes, key: str, value: str) -> bytes:
+    """*png* with a tEXt chunk ``key: value`` right after its header (IHDR)."""
+    import struct
+    import zlib
+
+    body = b"tEXt" + key.encode("latin-1") + b"\x00" + value.encode("latin-1")
+    chunk = struct.pack(">I", len(body) - 4) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+    end = 8 + 12 + int.from_bytes(png[8:12], "big")  # signature, then IHDR (length, type, data, CRC)
+    return png[:end] + chunk + png[end:]
+
+
+def written_as(path: str | os.PathLike, role: str) -> bool:
+    """Whether *path* says focalsweep wrote it as *role* (``"figure"``, ``"preview"``, ``"capture"``...)."""
+    return (software_of(path) or "").startswith(f"{SOFTWARE} {role}")
+
+
 def is_kind(path: str | os.PathLike, kind: str) -> bool:
     """Whether the file *path* begins as a file of *kind* (a key of MAGIC) does."""
     try:

@@ -51,6 +51,22 @@ def _depth_label(d: float) -> str:
     return "∞" if math.isinf(d) else f"{d:.3g} m"  # 2.57 m, not 2.57143 m
 
 
+def _panel(ax, p, vmax: float, log: bool, gamma: float, cmap: str, ext):
+    """One PSF image on a log (four decades) or power-law scale up to *vmax*."""
+    from matplotlib.colors import LogNorm, PowerNorm
+
+    norm = LogNorm(vmin=vmax * 1e-4, vmax=vmax) if log else PowerNorm(gamma, vmin=0.0, vmax=vmax)
+    im = ax.imshow(np.maximum(p, vmax * 1e-4) if log else p, norm=norm, cmap=cmap, extent=ext, interpolation="nearest")
+    ax.tick_params(labelsize=6)
+    return im
+
+
+def _check_freqs(freqs) -> None:
+    f = np.atleast_1d(np.asarray(freqs, dtype=np.float64))
+    if f.size == 0 or not np.isfinite(f).all() or (f <= 0).any() or (f > 0.5).any():
+        raise ValueError(f"freqs are spatial frequencies in (0, 0.5] cycles per pixel, got {freqs!r}.")
+
+
 def psf_grid(table, *, gamma: float = 0.5, scale: str = "shared", log: bool = False):
     """A table's PSFs as a channel x depth grid of images, on one intensity scale.
 
@@ -96,10 +112,10 @@ def psf_grid(table, *, gamma: float = 0.5, scale: str = "shared", log: bool = Fa
     ext = None
     if pitch:
         ext = [(-(w // 2) - 0.5) * pitch, (w - w // 2 - 0.5) * pitch, (h - h // 2 - 0.5) * pitch, (-(h // 2) - 0.5) * pitch]
-    from matplotlib.colors import LogNorm, PowerNorm
-
     if scale not in ("shared", "panel"):
         raise ValueError(f"scale is 'shared' or 'panel', got {scale!r}.")
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 < gamma <= 4:
+        raise ValueError(f"gamma is a display exponent in (0, 4] (0.5: square root), got {gamma!r}.")
     absolute = t.psf * (1.0 - t.energy("energy_outside"))[..., None, None]
     top = max(float(absolute.max()), 1e-300)
     fig, axes = subplots(C, D, figsize=(1.9 * D + 1.4, 1.9 * C + 0.8), dpi=110, squeeze=False)
@@ -109,11 +125,8 @@ def psf_grid(table, *, gamma: float = 0.5, scale: str = "shared", log: bool = Fa
     for c in range(C):
         for k in range(D):
             p, ax = absolute[c, k], axes[c][k]
-            vmax = top if scale == "shared" else max(float(p.max()), 1e-300)
-            norm = LogNorm(vmin=vmax * 1e-4, vmax=vmax) if log else PowerNorm(gamma, vmin=0.0, vmax=vmax)
-            im = ax.imshow(np.maximum(p, vmax * 1e-4) if log else p, norm=norm, cmap=cmaps.get(t.channels[c], "gray"),
-                           extent=ext, interpolation="nearest")
-            ax.tick_params(labelsize=6)
+            im = _panel(ax, p, top if scale == "shared" else max(float(p.max()), 1e-300), log, gamma,
+                        cmaps.get(t.channels[c], "gray"), ext)
             if c < C - 1:
                 ax.set_xticks([])
             else:
@@ -169,6 +182,7 @@ def mtf_vs_depth(table, *, freqs=(0.05, 0.1, 0.2, 0.3)):
     ...     (Path(tmp) / "mtf.png").stat().st_size > 0
     True
     """
+    _check_freqs(freqs)
     t = _table(table)
     C, D = t.psf.shape[:2]
     inv = np.array([0.0 if math.isinf(d) else 1.0 / d for d in t.depth_m])  # dioptres: defocus is linear in 1/u
@@ -314,8 +328,11 @@ def compare_lenses(tables: dict, *, freqs=(0.1, 0.25), gamma: float = 0.5):
     """
     from matplotlib.figure import Figure
 
+    if not isinstance(tables, dict):
+        raise TypeError(f"compare_lenses takes a dict of {{name: PSFTable or path}}, got {type(tables).__name__}.")
     if not tables:
         raise ConfigError("compare_lenses needs at least one table.")
+    _check_freqs(freqs)
     names = list(tables)
     ts = [_table(tables[n]) for n in names]
     D = ts[0].psf.shape[1]

@@ -50,7 +50,10 @@ def sweep_log(manifest):
 
     if not isinstance(manifest, (dict, str, os.PathLike)):
         raise TypeError(f"sweep_log draws a frame manifest (a dict, or the path of NAME.json), got {type(manifest).__name__}.")
-    m = manifest if isinstance(manifest, dict) else read_frame_manifest(Path(manifest))
+    try:
+        m = manifest if isinstance(manifest, dict) else read_frame_manifest(Path(manifest))
+    except (UnicodeDecodeError, ValueError, OSError) as exc:
+        raise ConfigError(f"{manifest} is not a frame manifest (NAME.json of `focalsweep capture`): {type(exc).__name__}.") from None
     if "sweep_log" not in m and ("frames" in m or "frames_log" in m):
         raise ConfigError("this is a capture run's manifest, not a frame's: pass one frame's NAME.json (e.g. "
                           "sweep_0000.json beside it).")
@@ -180,14 +183,20 @@ def search_progress(log):
     ...     (Path(tmp) / "search.png").stat().st_size > 0
     True
     """
-    if isinstance(log, (str, Path)):
+    if not isinstance(log, (str, os.PathLike, list, tuple)):
+        raise TypeError(f"search_progress draws a search log (evaluations.jsonl, or its records), got {type(log).__name__}.")
+    if isinstance(log, (str, os.PathLike)):
         from .jsonl import read_records
 
         path = log
-        log, torn = read_records(path)
+        if not Path(path).is_file():
+            raise ConfigError(f"{path} does not exist; pass a search's evaluations.jsonl (focalsweep optimize --out FOLDER).")
+        log, torn = read_records(Path(path))
         if not log:
             what = "holds no evaluations" if not torn else "is not a search log (no line of it is a JSON record)"
             raise ConfigError(f"{path} {what}; pass a search's evaluations.jsonl (focalsweep optimize --out FOLDER).")
+    if not log or not all(isinstance(r, dict) and "i" in r for r in log):
+        raise ConfigError("this is not a search log: it holds no evaluations (records with i, score, feasible).")
     ok = [(r["i"], r["score"]) for r in log if r.get("feasible")]
     bad = [r["i"] for r in log if not r.get("feasible")]
     fig, ax = subplots(figsize=(6.4, 3.6), dpi=110)

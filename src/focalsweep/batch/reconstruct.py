@@ -276,7 +276,7 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
         raise ConfigError(f"the run log {log_path} is an input or an output of this run; pass another --log (nothing was written).")
     check_run_log(log_path, LOG_KEYS)
     for n in names:  # a user's own NAME-recon.tif / .png / .json in --out: refused before any solve
-        check_capture_target(out / n, what="the output")
+        check_capture_target(out / n, what="the output", role="reconstruction")
     return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch, file_sha256(
         psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=model is not None), log_path, out, model)
 

@@ -99,15 +99,7 @@ def sweep(
 
     Exit code 0: every frame valid; 2: bad input (nothing moved); 3: some frames invalid (kept and
     marked so in their manifests, with the reasons)."""
-    from ..paths import check_output_dir
-
-    check_output_dir(out)
-    if (out / "manifest.json").exists():
-        raise ConfigError(f"{out} already holds a capture run (manifest.json); choose a new --out folder "
-                          "(nothing there was changed).")
-    if out.is_dir() and any(out.iterdir()):
-        raise ConfigError(f"{out} holds files of its own; a sweep writes into a new (or empty) --out folder "
-                          "(nothing there was changed).")
+    check_new_run_folder(out, "--out")
     from ..summary import json_summary
 
     with json_summary(as_json, console) as summary:
@@ -182,6 +174,7 @@ def psf(
             if len(depth_m) != 1:
                 raise ConfigError("capturing a PSF needs exactly one --depth-m (the point source distance).")
             cap = captures or out.with_name(out.stem + "-frames")
+            check_new_run_folder(cap, "--captures")  # before the stage or camera starts
             rig = Rig(stage, camera if camera != "sim" else "sim:point", lens=lens, depth_m=depth_m[0], sensor_mm=sensor_mm,
                       tilt_deg=0.0, start_mm=start_mm, timeout_s=0.5, checksums=False, scene_rows=96, window_px=window_px, seed=0,
                       stage_address=(stage_device, stage_axis), microstep_um=microstep_um)
@@ -197,6 +190,20 @@ def psf(
         console.print(f"wrote {out}: psf{list(table.psf.shape)} (measured)")
         summary.update(out=str(out), shape=list(table.psf.shape), channels=table.channels, depths_m=list(table.depth_m),
                        pitch_um=table.attrs.get("pitch_um"), sources=[str(d) for d in dirs], calibration=infos)
+
+
+def check_new_run_folder(folder: Path, what: str) -> None:
+    """Before the stage moves: *folder* is, or can become, a new (or empty) folder for a capture run;
+    a run's folder or a folder holding anything else is refused, unchanged."""
+    from ..paths import check_output_dir
+
+    check_output_dir(folder, what)
+    if (folder / "manifest.json").exists():
+        raise ConfigError(f"{what} {folder} already holds a capture run (manifest.json); choose a new {what} folder "
+                          "(nothing there was changed).")
+    if folder.is_dir() and any(folder.iterdir()):
+        raise ConfigError(f"{what} {folder} holds files of its own; a capture run writes into a new (or empty) "
+                          f"{what} folder (nothing there was changed).")
 
 
 def _capture_point_source(rig, cap: Path, depth_m: float, frames: int, dark, dark_frames: int, sweep_kw: dict):

@@ -14,6 +14,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from ..choices import Accuracy, FFTName, Precision
+from ..errors import FocalSweepError
 from .common import DeviceOpt, FFTOpt, PrecisionOpt, app, console, err, measure_default
 
 
@@ -30,16 +31,29 @@ def demo(
                                        "256 with --accuracy fast)."),
     rows: Optional[int] = typer.Option(None, "--rows", help="Image height of the simulated captures (default 256; 128 "
                                        "with --accuracy fast)."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON summary (device, FFT, PSNR / SSIM rows, stage "
+                                 "times) on stdout (the rest goes to stderr)."),
 ):
     """The main job: plan the sweep, design both lenses, compute their swept PSFs, simulate
     captures of bundled images at 1.5-9 m, reconstruct (TV, TV + cross-channel), write figures,
     tables, captures and reconstructions (OUT/demo.log has the whole log)."""
-    from ..demo import run_demo
     from ..paths import check_output_dir
+    from ..summary import json_summary
+
+    check_output_dir(out)
+    log = out / "demo.log"
+    if log.is_file() and " focalsweep" not in log.read_text(encoding="utf-8", errors="replace")[:2000].split("\n", 1)[0]:
+        raise FocalSweepError(f"{log} exists and is not a demo's log: the demo writes its log there; move it or choose "
+                              "another --out (nothing was written).")
+    with json_summary(as_json, console) as summary:
+        _run(out, device, precision, fft, accuracy, grid, rows, summary)
+
+
+def _run(out, device, precision, fft, accuracy, grid, rows, summary: dict) -> None:
+    from ..demo import run_demo
     from ..runtime.device import select_device
     from ..runtime.fft_choice import choose_backend
 
-    check_output_dir(out)
     stages: list[tuple[str, float]] = []
     t_all = time.perf_counter()
     with _demo_log(out) as notes:
@@ -73,6 +87,8 @@ def demo(
                   "fig*.png, results.md, designs/, demo.log", highlight=False)
     console.print(f"next: focalsweep reconstruct {out / 'captures' / 'tri-focal'} --psf {out / 'tables' / 'tri-focal.h5'} "
                   f"--out reconstructions;  focalsweep plot psf-grid {out / 'tables' / 'tri-focal.h5'}", highlight=False)
+    summary.update(out=str(out), device=dev.describe(), fft=choice.describe(), rows=res["rows"], results=res["results"],
+                   stages=[[name, sec] for name, sec in stages], seconds=time.perf_counter() - t_all)
 
 
 @contextlib.contextmanager

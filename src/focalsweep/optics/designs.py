@@ -255,6 +255,9 @@ def resolve_design(spec: str) -> LensDesign:
     """
     if spec in BUILTIN:
         return BUILTIN[spec]()
+    if not isinstance(spec, (str, os.PathLike)):
+        raise TypeError(f"a design is a LensDesign, a built-in name (tri-focal, novem-focal, fresnel) or a TOML / table "
+                        f"path, got {type(spec).__name__}.")
     path = Path(spec)
     if path.suffix.lower() in (".h5", ".hdf5"):
         text = _table_design_toml(path)

@@ -11,7 +11,7 @@ from ..paths import atomic_write, file_sha256
 from .designs import design_to_toml
 from .doe import LensDesign
 
-MAX_GRID = 8192  # beyond this the height map's arrays (several of grid^2 float64) outgrow a workstation's memory
+MAX_GRID = 4096  # 39 s and ~0.8 GB on a 2-core machine; 8192 took minutes and 3 GB (1.95 um pixels at 8 mm)
 
 
 def write_design(
@@ -21,7 +21,7 @@ def write_design(
     from ..errors import ConfigError
     from ..validate import number
 
-    number("design", "--grid", grid, lo=2, hi=MAX_GRID, integer=True)  # 8192^2: 0.5 GB an array, 1 um pixels at 8 mm
+    number("design", "--grid", grid, lo=2, hi=MAX_GRID, integer=True)
     number("design", "--supersample", supersample, lo=1, hi=64, integer=True)
     out = Path(out_dir)
     report = design.check_fabrication()

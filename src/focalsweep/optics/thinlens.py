@@ -221,6 +221,8 @@ def plan_sweep(
         raise ConfigError(f"the number of foci must be 1-{MAX_FOCI}, got {n} (a multi-focal lens fuses a few; "
                           f"this depth range needs {n_min}).")
     df_min = (n - 1) * span / n
+    if delta_f_mm is None and not (isinstance(delta_f_step_mm, (int, float)) and 0 < delta_f_step_mm < f):
+        raise ConfigError(f"delta_f_step_mm rounds the focal span; give a step > 0 mm (e.g. 0.1), got {delta_f_step_mm!r}.")
     df, fls = _foci(f, n, df_min, delta_f_mm, delta_f_step_mm)
     centre = 0.5 * (v_near + v_far)
     d1, d2 = centre - sweep_length_mm / 2, centre + sweep_length_mm / 2

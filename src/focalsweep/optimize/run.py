@@ -4,6 +4,7 @@ search (search.py), write the report (report.py). The command line and notebooks
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
@@ -79,9 +80,7 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
     from .report import write_report
     from .search import search
 
-    depths = sorted(float(d) for d in depths_m)
-    if len(depths) < 1:
-        raise ConfigError("optimize needs at least one depth.")
+    depths = _checked_args(depths_m, out, channels)
     plan = plan_sweep(focal_length_mm, depths[0], depths[-1], sweep_length_mm)
     sp = _space_around(plan, channels, space)
     tri, novem = tri_focal(focal_lengths_mm=plan.focal_lengths_mm), novem_focal(focal_lengths_mm=plan.focal_lengths_mm)
@@ -91,6 +90,24 @@ def optimize_lens(depths_m: Sequence[float], out, *, sweep_length_mm: float = 0.
                     client=client, device=dev, resume=resume, progress=progress, **search_kw)
     return result, write_report(result, device=dev, tri=tri, novem=novem, evaluate=evaluate, rows=eval_rows,
                                 eval_accuracy=eval_accuracy, command=command, progress=say)
+
+
+def _checked_args(depths_m, out, channels) -> list[float]:
+    """The depths, sorted, after refusing (before any search or file) what optimize_lens cannot take."""
+    from ..paths import check_output_dir
+
+    try:
+        depths = sorted(float(d) for d in depths_m)
+    except (TypeError, ValueError):
+        raise TypeError(f"depths_m is a list of object distances in m (e.g. [1.5, 3.0, 9.0]), got {depths_m!r}.") from None
+    if len(depths) < 1:
+        raise ConfigError("optimize needs at least one depth.")
+    if not isinstance(out, (str, os.PathLike)):
+        raise TypeError(f"out is the run's folder (str or Path), got {type(out).__name__}.")
+    check_output_dir(out, "the run folder")  # a file, a read-only place: refused before the search
+    if channels not in ("rgb", "mono"):
+        raise ConfigError(f"channels is 'rgb' or 'mono', got {channels!r} (nothing was written).")
+    return depths
 
 
 def _space_around(plan, channels: str, space: dict | None) -> SearchSpace:

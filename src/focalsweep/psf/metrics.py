@@ -5,10 +5,23 @@ from __future__ import annotations
 import numpy as np
 
 
+def _psf_array(psfs, ndim: int, what: str) -> np.ndarray:
+    """*psfs* as a float array of *ndim* dimensions of finite, non-negative PSFs each holding light."""
+    try:
+        p = np.asarray(psfs, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{what}; got {type(psfs).__name__}.") from None
+    if p.ndim != ndim or 0 in p.shape:
+        raise TypeError(f"{what}; got shape {p.shape}.")
+    if not np.isfinite(p).all() or (p < 0).any() or not (p.sum(axis=(-2, -1)) > 0).all():
+        raise ValueError(f"{what}: the PSFs must be finite, >= 0 and hold light (a zero PSF blurs nothing).")
+    return p
+
+
 def depth_variation(psfs: np.ndarray) -> float:
     """Mean relative L2 deviation of the PSFs of several depths (D, h, w) from their mean.
     0 for a perfectly depth-invariant PSF (the paper's Fig. 2 claim, as a number)."""
-    p = np.asarray(psfs, dtype=np.float64)
+    p = _psf_array(psfs, 3, "depth_variation takes the PSFs of several depths, (D, h, w) (e.g. table.psf[channel])")
     p = p / p.sum(axis=(-2, -1), keepdims=True)
     m = p.mean(axis=0)
     return float(np.mean(np.linalg.norm((p - m).reshape(len(p), -1), axis=1)) / np.linalg.norm(m))
@@ -21,11 +34,9 @@ def otf(psf: np.ndarray) -> np.ndarray:
 
 def mtf_radial(psf: np.ndarray, bins: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Radially averaged MTF; frequencies in cycles per pixel (0 .. 0.5)."""
-    psf = np.asarray(psf, dtype=np.float64)
-    if psf.ndim != 2:
-        raise TypeError(f"mtf_radial takes one 2D PSF (e.g. table.psf[channel, depth]), got shape {psf.shape}.")
-    if not np.isfinite(psf).all() or not psf.sum() > 0:
-        raise ValueError("mtf_radial needs a finite PSF with positive total light.")
+    psf = _psf_array(psf, 2, "mtf_radial takes one 2D PSF (e.g. table.psf[channel, depth])")
+    if bins is not None and (isinstance(bins, bool) or not isinstance(bins, (int, np.integer)) or not 1 <= bins <= 4096):
+        raise ValueError(f"bins must be a whole number in 1-4096 (or None: one per pixel of radius), got {bins!r}.")
     h, w = psf.shape
     m = np.abs(otf(psf))
     fy, fx = np.meshgrid(np.fft.fftfreq(h), np.fft.fftfreq(w), indexing="ij")
@@ -105,6 +116,13 @@ def cross_sections_figure(panels, pitch_um: float):
     """
     from ..figures import subplots
 
+    if not isinstance(panels, (list, tuple)) or not panels or not all(isinstance(x, (list, tuple)) and len(x) == 3 for x in panels):
+        raise TypeError("psf_cross_sections takes a non-empty list of (title, depths, psfs (D, h, w)) panels.")
+    if isinstance(pitch_um, bool) or not isinstance(pitch_um, (int, float)) or not np.isfinite(pitch_um) or pitch_um <= 0:
+        raise ValueError(f"pitch_um must be a pixel pitch > 0 um, got {pitch_um!r}.")
+    panels = [(t, list(np.atleast_1d(d)), _psf_array(p, 3, "each panel's psfs are (D, h, w)")) for t, d, p in panels]
+    if any(len(d) != len(p) for _, d, p in panels):
+        raise ValueError("each panel needs one depth per PSF.")
     fig, axes = subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), dpi=120, squeeze=False)
     for ax, (title, depths, psfs) in zip(axes[0], panels):
         h, w = psfs.shape[-2:]

@@ -207,10 +207,24 @@ def _fold(optic, u_mm, sensor_range_mm, n_d, lam_i, fl, wf, psi0, h):
     return np.arange(lo, lo + n)[keep], A[keep], B[keep], S
 
 
+MAX_PAIRS = 1_000_000  # (wavelength, depth, sweep position) pairs a table may ask for (the full novem-focal: 21483)
+
+
+def check_pairs(spectra, n_depths: int, n_d: int) -> None:
+    """Refuse, before any work, a table whose settings together ask for more than MAX_PAIRS pairs
+    (each within its own bound: 1024 depths x 512 sweep samples x 401 wavelengths)."""
+    pairs = sum(len(sp.wavelengths_nm) for sp in spectra) * n_depths * n_d
+    if pairs > MAX_PAIRS:
+        raise ConfigError(f"this table asks for {pairs:,} (wavelength, depth, sweep position) pairs ({n_depths} depth(s) x "
+                          f"{n_d} sweep samples x the channels' wavelengths); at most {MAX_PAIRS:,}: fewer depths, "
+                          "--sweep-samples or --wavelength-samples (nothing was computed).")
+
+
 def shared_grid(spectra, depths_m, sensor_range_mm, settings, optic) -> Quadrature:
     R = optic.aperture_radius_mm
     sensor_range_mm = SensorRange.of(sensor_range_mm)
     n_d = _sweep_count(spectra, sensor_range_mm, settings, R)
+    check_pairs(spectra, len(depths_m), n_d)
     u = object_distances_mm(depths_m, sensor_range_mm[1])
     lams, W = wavelength_weights(spectra)
     h = sensor_range_mm.psi_width / n_d
@@ -242,6 +256,7 @@ def shared_grid(spectra, depths_m, sensor_range_mm, settings, optic) -> Quadratu
 def per_pair_grid(spectra, depths_m, sensor_range_mm, settings, aperture_radius_mm: float) -> Quadrature:
     """One node per (depth, sensor position) pair; the spectrum as lines at its samples."""
     n_d = _sweep_count(spectra, sensor_range_mm, settings, aperture_radius_mm)
+    check_pairs(spectra, len(depths_m), n_d)
     ds, wd = sweep_positions(sensor_range_mm, n_d)
     u = object_distances_mm(depths_m, float(ds.max()))
     lams, W = wavelength_weights(spectra)

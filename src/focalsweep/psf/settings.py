@@ -60,7 +60,7 @@ class PSFSettings:
 
 # what each count may be: past these a table exhausts memory or time (a 1e8-sample sweep is a 51 GB array)
 BOUNDS = {"pupil_n": (8, 16384), "subsamples": (1, 64), "radial_annuli": (8, 200000), "wavelength_samples": (1, 401),
-          "broadband_samples": (1, 401), "sweep_samples": (1, 10001), "oversample": (0, 64), "sweep_factor": (1e-3, 64.0),
+          "broadband_samples": (1, 401), "sweep_samples": (1, 512), "oversample": (0, 64), "sweep_factor": (1e-3, 64.0),
           "tolerance": (1e-9, 1.0)}
 
 PRESETS = {

@@ -128,6 +128,8 @@ class PSFTable:
                               "give one distance per slice.")
         if np.isnan(depth).any() or (depth <= 0).any():
             raise ConfigError(f"table depths must be > 0 metres (inf allowed), got {depth.tolist()}.")
+        if len(set(depth.tolist())) != depth.size:
+            raise ConfigError(f"table depths {depth.tolist()} list a distance twice; give one slice per depth.")
         ch = str(self.channels)
         if len(ch) != psf.shape[0] or any(c not in CHANNEL_LETTERS for c in ch) or len(set(ch)) != len(ch):
             raise ConfigError(f"table channels {ch!r} do not describe {psf.shape[0]} channel(s): use distinct letters "
@@ -161,7 +163,7 @@ class PSFTable:
         netCDF): channels from the coordinate, attributes squeezed."""
         from .xarray_table import from_xarray
 
-        return from_xarray(ds)
+        return from_xarray(ds, cls)
 
     def attr(self, key: str, default=None):
         """An attribute as a Python value: lists and dicts come back from JSON once read from a file."""

@@ -76,9 +76,9 @@ def check_table_target(path: str | Path, what: str = "--out") -> Path:
 
 
 def _check_values(table: PSFTable, path: Path) -> Path:
-    if not np.isfinite(table.psf).all() or (table.psf < 0).any():
-        raise ConfigError(f"refusing to write {path}: the table's PSFs hold non-finite or negative values (read_table "
-                          "would refuse them); fix or recompute the table (nothing was written).")
+    if not np.isfinite(table.psf).all() or (table.psf < 0).any() or not (table.psf.sum(axis=(-2, -1)) > 0).all():
+        raise ConfigError(f"refusing to write {path}: the table's PSFs hold non-finite or negative values, or an entry "
+                          "with no light (read_table would refuse them); fix or recompute the table (nothing was written).")
     return check_table_target(path, "the table file")
 
 
@@ -267,8 +267,8 @@ def read_table(path: str | Path) -> PSFTable:
                              "the file's attribute is damaged or was written by another program: recompute the table."))
     channels = str(attrs.pop("channels", "rgb"[: psf.shape[0]]))
     psf = psf.astype(np.float64)
-    if not np.isfinite(psf).all() or (psf < 0).any():
-        raise ConfigError(f"{path}: the PSFs hold non-finite or negative values; recompute the table.")
+    if not np.isfinite(psf).all() or (psf < 0).any() or (psf.ndim == 4 and not (psf.sum(axis=(-2, -1)) > 0).all()):
+        raise ConfigError(f"{path}: the PSFs hold non-finite or negative values, or an entry with no light; recompute the table.")
     try:
         depth = np.asarray(depth, dtype=np.float64).reshape(-1)
         halo_table = None

@@ -49,11 +49,9 @@ def _scalar(v):
     return a.reshape(-1)[0].item() if a.dtype.kind in "iuf" and a.size == 1 else v
 
 
-def from_xarray(ds):
-    """A PSFTable from a Dataset of :func:`to_xarray`'s layout (after selections, or read back from
-    netCDF); ConfigError when it has no ``psf`` (channel, depth, y, x)."""
-    from .table import PSFTable
-
+def from_xarray(ds, table_class):
+    """A *table_class* (PSFTable) from a Dataset of :func:`to_xarray`'s layout (after selections, or
+    read back from netCDF); ConfigError when it has no ``psf`` (channel, depth, y, x)."""
     if "psf" not in getattr(ds, "data_vars", {}):
         raise ConfigError("the dataset has no 'psf' variable: pass one made by PSFTable.to_xarray (or read from a table).")
     da = ds["psf"].transpose("channel", "depth", "y", "x")
@@ -63,4 +61,4 @@ def from_xarray(ds):
         if key in ds.data_vars:
             attrs[key] = json.dumps(ds[key].transpose("channel", "depth").values.tolist())
     depth = np.atleast_1d(np.asarray(ds["depth_m"].values, dtype=np.float64))
-    return PSFTable(np.asarray(da.values, dtype=np.float64), depth, channels, attrs)
+    return table_class(np.asarray(da.values, dtype=np.float64), depth, channels, attrs)

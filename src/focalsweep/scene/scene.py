@@ -46,6 +46,7 @@ Only what a scene calls for is simulated: :func:`make_plan` lists the stages, an
 
 from __future__ import annotations
 
+import os
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -378,6 +379,8 @@ def load_scene(path: str | Path) -> Scene:
     >>> scene.lens  # keys the file leaves out keep their defaults
     'tri-focal'
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"load_scene takes a scene TOML path (str or Path), got {type(path).__name__}.")
     path = Path(path)
     try:
         return scene_from_dict(tomllib.loads(path.read_text()), base_dir=str(path.parent))
@@ -404,7 +407,11 @@ def load_image(spec: str, base_dir: str, rows: int | None = None, mono: bool = F
         name = spec.split(":", 1)[1]
         if not hasattr(data, name) or name.startswith("_") or name in ("download_all", "data_dir", "lbp_frontal_face_cascade_filename"):
             raise ConfigError(f"scikit-image has no bundled image {name!r}.")
-        img = getattr(data, name)()
+        try:
+            img = getattr(data, name)()
+        except ModuleNotFoundError as exc:  # the images scikit-image downloads need pooch
+            raise ConfigError(f"skimage:{name} is downloaded on first use and needs {exc.name or 'pooch'} "
+                              "(pip install pooch), or choose a bundled image, e.g. skimage:astronaut.") from None
         if isinstance(img, tuple):  # a stereo pair and its disparity (stereo_motorcycle): the left view
             img = img[0]
         img = np.asarray(img)

@@ -30,6 +30,7 @@ from .report import SolveReport
 from .tiles import TileLayout
 
 LARGEST_VALUE = 2.0  # a float image beyond this is on another scale (0-255, 0-65535), not [0, 1]
+MAX_PIXELS = 4e8  # values per image a solver takes whole (about 100 GB of buffers at ~250 B a value); beyond: tiles
 NEGATIVE_WARN = -0.25  # below this a value is more than dark-frame noise (5 sigma at sigma 0.05): warned
 
 
@@ -195,7 +196,13 @@ class Solver:
     def __init__(self, psf, shape, *, channel_axis: int | None = None, params: SolverParams | None = None,
                  device: Device | None = None, fft: str | None = None, **overrides):
         self.params = p = _resolve(params, overrides)
-        self.shape, self.channel_axis = tuple(int(s) for s in shape), channel_axis
+        try:
+            self.shape, self.channel_axis = tuple(int(s) for s in shape), channel_axis
+        except (TypeError, ValueError):
+            raise InputError(f"shape is the image's shape, a tuple of whole numbers (e.g. (480, 640, 3)), got {shape!r}.") from None
+        if any(s < 1 for s in self.shape) or np.prod(self.shape, dtype=np.float64) > MAX_PIXELS:
+            raise InputError(f"image shape {self.shape}: every side must be >= 1 and the image at most {MAX_PIXELS:.0e} "
+                             "values; solve larger images in tiles (deconvolve_tiled, reconstruct --tile).")
         if channel_axis is None:
             if len(self.shape) != 2:
                 raise InputError(f"a {len(self.shape)}D image needs channel_axis= (e.g. channel_axis=-1 for "
@@ -321,8 +328,7 @@ def deconvolve(
         ``callback(iteration, residuals, elapsed_s)`` every ``check_every`` iterations (the relative
         change costs two reductions, so it is computed only with a callback or ``tol``).
     info : dict, optional
-        Filled with :meth:`SolveReport.as_dict` (the form code written before ``return_report``
-        uses).
+        Filled with :meth:`SolveReport.as_dict` (for code written before ``return_report``).
     progress : callable, optional
         ``progress(k)`` every iteration, for free.
     return_report : bool
