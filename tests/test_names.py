@@ -91,6 +91,8 @@ def test_the_sensor_range_is_one_type_validated_at_the_boundary():
 
     r = SensorRange.of("50.75:51.25")
     assert SensorRange.of(r) is r and r == (50.75, 51.25) and not r.static
+    with pytest.raises(ConfigError, match="START <= END"):
+        SensorRange.of(SensorRange(51.25, 50.75))  # built directly, reversed: refused where it enters
     assert SensorRange.of([50.75, 51.25]) == r and SensorRange.of(51.0) == (51.0, 51.0) and SensorRange.of(51.0).static
     assert r.psi_width == pytest.approx(1 / 50.75 - 1 / 51.25) and r.mid_mm == 51.0
     for bad, words in [("a:b", "START:END"), ((51.25, 50.75), "START <= END"), (-1.0, "> 0 mm"), ([1, 2, 3], "one distance"),

@@ -42,8 +42,9 @@ class SensorRange(NamedTuple):
     @classmethod
     def of(cls, value, *, name: str = "sensor_range_mm") -> SensorRange:
         """``value`` as a SensorRange, or a ConfigError that says what to give."""
-        if isinstance(value, SensorRange):
-            return value
+        if isinstance(value, SensorRange) and math.isfinite(value.start_mm) and 0 < value.start_mm <= value.end_mm \
+                and math.isfinite(value.end_mm):
+            return value  # a SensorRange(...) built directly is checked here too
         if isinstance(value, str):
             return cls._parse(value)
         try:
