@@ -1206,3 +1206,13 @@ def test_r5c_bounds_and_types_of_the_fourth_pass(tmp_path):
         with pytest.raises(err):
             call()
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())  # optimize wrote nothing
+
+
+def test_r5c_a_search_space_with_unbuildable_edges_is_refused_before_its_run_folder(tmp_path, cli):
+    """`optimize --shift-mm 1000` failed in the search (focal_length_mm -256) after run.json was
+    written, and the corrected retry was refused; the space's edges are now built first."""
+    o = tmp_path / "opz"
+    res = cli(["optimize", "--budget", "2", "--verify-k", "0", "--no-evaluate", "--accuracy", "fast", "--shift-mm", "1000",
+               "--out", o])
+    assert res.clear_error and "cannot be built" in res.flat and "--shift-mm" in res.flat, res.flat
+    assert not o.exists() or not any(o.iterdir())

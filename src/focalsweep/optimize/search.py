@@ -277,6 +277,7 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, start=None, se
 
     st = dataclasses.replace(settings, **kw) if settings is not None else SearchSettings(**kw)
     cma = _cma()
+    space.check_edges()  # before the run folder holds anything
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pattern = device.info.label if isinstance(device, Device) else device  # worker processes select the same device

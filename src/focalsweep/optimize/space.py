@@ -200,6 +200,24 @@ class SearchSpace:
         return LensDesign(name=name, foci=foci, fusion=fusion, aperture_diameter_mm=self.aperture_diameter_mm,
                           phase_order=int(order), levels=self.levels, min_feature_um=self.min_feature_um)
 
+    def check_edges(self) -> None:
+        """Before a search writes anything: the lenses at the box's corners and at each coordinate's
+        two ends (the others mid-range) can be built; ConfigError naming the coordinate otherwise (a
+        --shift-mm of 1000 gave negative focal lengths only once CMA-ES reached that edge)."""
+        mid = np.full(self.dim, 0.5)
+        points = [("every coordinate at 0", np.zeros(self.dim)), ("every coordinate at 1", np.ones(self.dim))]
+        for k, n in enumerate(self.names):
+            for end in (0.0, 1.0):
+                x = mid.copy()
+                x[k] = end
+                points.append((f"{n} at {end:g}", x))
+        for where, x in points:
+            try:
+                self.decode(x, name="edge")
+            except ConfigError as exc:
+                raise ConfigError(f"the search space reaches lenses that cannot be built ({where}: {exc}); narrow it "
+                                  "(e.g. --shift-mm, --spacing-mm, --ring-repeats; nothing was written).") from None
+
     def start_point(self, design: LensDesign | None = None) -> np.ndarray:
         """The point of the space closest to *design* (default: the paper's novem-focal layout with
         the plan's focal lengths): equal areas, the 60 degree twist, phase order 2, no repeats."""
