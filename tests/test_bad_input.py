@@ -1056,6 +1056,9 @@ def test_r5_what_fails_every_capture_is_refused_before_any(tmp_path, table, cli)
         assert res.clear_error and msg in res.flat, (extra, res.flat)
     res = cli(R + [cap, "--psf", neg, "--out", tmp_path / "o"])
     assert res.clear_error and "negative" in res.flat, res.flat
+    np.save(tmp_path / "zero.npy", np.zeros((5, 5)))  # an all-zero PSF: the solver's own check, before any capture
+    res = cli(R + [cap, "--psf", tmp_path / "zero.npy", "--out", tmp_path / "o"])
+    assert res.clear_error and "all zero" in res.flat, res.flat
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
     log = tmp_path / "run.jsonl"
     log.write_text('{"input": "a", "output": "b", "status": "done"}\n{"input": "cut\n{"input": "a", "output": "b", "status": "done"}\n')

@@ -661,6 +661,8 @@ def test_fold_efficiency_gives_each_order_its_own_wavelengths_efficiency(device)
     assert off[2] > 0.08 and on[2] < 0.03 and (on[:2] < 0.01).all(), (off, on)
     dflt = rel(kern(preset("default").samples_for("broadband")))
     assert (dflt < 0.01).all(), dflt
+    off9 = rel(kern(9, fold_efficiency=False))  # 9 bins of 33 nm: corrected too (until 2026-12-25 only bins > 40 nm were)
+    assert dflt[2] < 0.8 * off9[2], (dflt, off9)
     assert preset("default").fold_efficiency and preset("default").samples_for("broadband") == 9
     assert preset("default").samples_for("narrowband") == 3 and preset("default", wavelength_samples=9).samples_for("broadband") == 9
     assert not any(broad_spectrum(s) for n in (1, 3) for s in channel_spectra("rgb", "narrowband", n))

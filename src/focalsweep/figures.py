@@ -14,9 +14,6 @@ def subplots(nrows: int = 1, ncols: int = 1, *, figsize=(6.4, 4.8), dpi: int = 1
     return fig, fig.subplots(nrows, ncols, squeeze=squeeze, **kw)
 
 
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
 def check_png_target(path, what: str = "--out") -> None:
     """Before drawing: *path* names a .png file, and replaces only a PNG (a table, capture, design or
     log named as the figure's output is refused, never overwritten). ConfigError otherwise."""

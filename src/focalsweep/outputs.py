@@ -14,7 +14,6 @@ from .paths import SOFTWARE, check_output_file, check_replaceable, file_sha256, 
 IMAGE_HASH = "image_sha256"  # the sidecar's record of its image's bytes (write_image)
 IMAGE_FILE = "image_file"  # ... and of its name (NAME.tif and NAME.npy would share NAME.json)
 SIDECAR_KEYS = {IMAGE_HASH, IMAGE_FILE, "kind", "sensor", "lens", "depth_m", "source", "scene"}  # any one: ours
-ROLES = ("capture", "reconstruction")
 
 
 def sidecar(path: Path) -> Path:

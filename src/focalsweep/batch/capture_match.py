@@ -1,5 +1,6 @@
 """Whether a capture and a PSF table belong together, and the PSF a capture is solved with: what the
-capture's sidecar records (lens, pixel pitch, channels) against what the table says of itself."""
+capture's sidecar records (lens, pixel pitch, channels) against what the table says of itself; and
+what about the table and settings would fail every capture (check_before_solving)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..io import pixel_pitch_of
+from ..solve.params import reference_table
 
 
 def check_match(path: Path, meta: dict, psf_info: dict, n_channels: int) -> list[str]:
@@ -46,3 +48,23 @@ def capture_psf(path: Path, img, meta: dict, psf, psf_info: dict, *, accept_mism
             raise ConfigError(f"{path} is a mono image but the PSF has {psf.shape[0]} channels; pass a mono PSF.")
         pimg = psf[0]
     return pimg, (-1 if img.ndim == 3 else None), int(max(np.shape(pimg)[-2:]))
+
+
+def check_before_solving(psf, psf_path, p, tile) -> None:
+    """What would fail every capture, refused before any (exit 2, nothing written): a PSF that is not
+    an intensity (the solver's own check_psf: non-finite, negative, all zero, not 2D), a reference
+    channel the table has not, a tile too small for the PSF's overlap."""
+    import warnings
+
+    from ..solve.checks import check_psf
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "sums to X, normalized": said once, by the solve
+        for c, q in enumerate(psf if isinstance(psf, (list, tuple)) or np.ndim(psf) == 3 else [psf]):
+            check_psf(q, f"the PSF {psf_path} (channel {c})")
+    reference_table(psf.shape[0] if getattr(psf, "ndim", 2) == 3 else 3, p.reference)
+    if tile is not None:
+        support = max(np.shape(x)[-1] for x in (psf if isinstance(psf, (list, tuple)) else [psf]))
+        if isinstance(tile, bool) or int(tile) != tile or tile < 4 * support:
+            raise ConfigError(f"--tile {tile}: a tile must be a whole number of pixels of at least {4 * support} (it "
+                              f"steps an overlap of twice the PSF support, {support} px, past the last; nothing was written).")

@@ -48,9 +48,8 @@ from ..paths import check_output_dir, check_output_file
 from ..psf.tablefile import load_psf
 from ..runtime.device import select_device
 from ..solve.api import Solver, SolverParams, deconvolve_tiled
-from ..solve.params import reference_table
 from ..solve.tiles import TileLayout, auto_tile
-from .capture_match import capture_psf
+from .capture_match import capture_psf, check_before_solving
 
 log = logging.getLogger("focalsweep.reconstruct")
 
@@ -214,21 +213,6 @@ def with_table_defaults(params: dict, psf_info: dict) -> dict:
         psf_info["solver_settings"] = (", ".join(f"{k} {v}" for k, v in used.items())
                                        + f" from the table (tuned for {d.get('lens', 'this lens')}: {d.get('tuned_on', '')})")
     return out
-
-
-def check_before_solving(psf, psf_path, p, tile) -> None:
-    """What would fail every capture, refused before any (exit 2, nothing written): a PSF that is not
-    an intensity, a reference channel the table has not, a tile too small for the PSF's overlap."""
-    a = np.asarray(psf) if not isinstance(psf, (list, tuple)) else np.concatenate([np.ravel(x) for x in psf])
-    if a.dtype == object or not np.isfinite(a).all() or (a < 0).any():
-        raise ConfigError(f"the PSF {psf_path} holds non-finite or negative values; a PSF is an intensity: clip "
-                          "background-subtracted data at 0 (nothing was written).")
-    reference_table(psf.shape[0] if getattr(psf, "ndim", 2) == 3 else 3, p.reference)
-    if tile is not None:
-        support = max(np.shape(x)[-1] for x in (psf if isinstance(psf, (list, tuple)) else [psf]))
-        if isinstance(tile, bool) or int(tile) != tile or tile < 4 * support:
-            raise ConfigError(f"--tile {tile}: a tile must be a whole number of pixels of at least {4 * support} (it "
-                              f"steps an overlap of twice the PSF support, {support} px, past the last; nothing was written).")
 
 
 def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, accept_mismatch: bool = False,

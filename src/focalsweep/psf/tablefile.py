@@ -75,11 +75,23 @@ def check_table_target(path: str | Path, what: str = "--out") -> Path:
     return p
 
 
-def _check_values(table: PSFTable, path: Path) -> Path:
-    if not np.isfinite(table.psf).all() or (table.psf < 0).any() or not (table.psf.sum(axis=(-2, -1)) > 0).all():
-        raise ConfigError(f"refusing to write {path}: the table's PSFs hold non-finite or negative values, or an entry "
-                          "with no light (read_table would refuse them); fix or recompute the table (nothing was written).")
-    return check_table_target(path, "the table file")
+def _bad_values(psf: np.ndarray) -> bool:
+    """Whether PSFs (C, D, h, w) hold non-finite or negative values or an entry with no light (what
+    read_table refuses, and write_table will not write)."""
+    return not np.isfinite(psf).all() or bool((psf < 0).any()) or (psf.ndim == 4 and not (psf.sum(axis=(-2, -1)) > 0).all())
+
+
+def _checked_write(path, table) -> Path:
+    """write_table's arguments refused before anything is written: types, PSF values (what
+    read_table would refuse), and the target (a folder, an unwritable place, a user's other file)."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"write_table takes a file path (str or Path) first, got {type(path).__name__}.")
+    if not isinstance(table, PSFTable):
+        raise TypeError(f"write_table writes a PSFTable (fs.psf_table, fs.read_table, or fs.PSFTable(psf, depths_m, "
+                        f"channels, attrs) around an array), got {type(table).__name__}.")
+    if _bad_values(table.psf):
+        raise ConfigError(f"refusing to write {path}: its PSFs hold non-finite or negative values, or an entry with no light.")
+    return check_table_target(Path(path), "the table file")
 
 
 def write_table(path: str | Path, table: PSFTable) -> None:
@@ -122,14 +134,9 @@ def write_table(path: str | Path, table: PSFTable) -> None:
 
     import h5py
 
-    if not isinstance(path, (str, os.PathLike)):
-        raise TypeError(f"write_table takes a file path (str or Path) first, got {type(path).__name__}.")
-    if not isinstance(table, PSFTable):
-        raise TypeError(f"write_table writes a PSFTable (fs.psf_table, fs.read_table, or fs.PSFTable(psf, depths_m, "
-                        f"channels, attrs) around an array), got {type(table).__name__}.")
+    path = _checked_write(path, table)
     C, D, h, w = table.psf.shape
     pitch = table.attrs.get("pitch_um")
-    path = _check_values(table, Path(path))  # and the target: a folder, an unwritable place or a user's other file
     _check_room(path, 4 * (table.psf.size + (table.halo.psf.size if table.halo is not None else 0)))
     with atomic_write(path, "w+b") as fh:  # read as well: attaching dimension scales reads back
         with h5py.File(fh, "w") as f:
@@ -267,7 +274,7 @@ def read_table(path: str | Path) -> PSFTable:
                              "the file's attribute is damaged or was written by another program: recompute the table."))
     channels = str(attrs.pop("channels", "rgb"[: psf.shape[0]]))
     psf = psf.astype(np.float64)
-    if not np.isfinite(psf).all() or (psf < 0).any() or (psf.ndim == 4 and not (psf.sum(axis=(-2, -1)) > 0).all()):
+    if _bad_values(psf):
         raise ConfigError(f"{path}: the PSFs hold non-finite or negative values, or an entry with no light; recompute the table.")
     try:
         depth = np.asarray(depth, dtype=np.float64).reshape(-1)

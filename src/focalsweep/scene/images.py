@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from ..solve.checks import scale_hint
 
 
 def check_radiance(img: np.ndarray, what: str) -> None:
@@ -18,9 +19,7 @@ def check_radiance(img: np.ndarray, what: str) -> None:
         raise ConfigError(f"{what} holds {bad} non-finite value(s) (NaN or inf); replace them (e.g. np.nan_to_num) first.")
     top, bottom = float(img.max(initial=0.0)), float(img.min(initial=0.0))
     if top > 2.0:
-        scale = 255 if top <= 255 else 65535 if top <= 65535 else None
-        raise ConfigError(f"{what}: values reach {top:g}; scene images are floats in [0, 1] (or integer images)"
-                          + (f"; divide by {scale} first." if scale else "; rescale it first."))
+        raise ConfigError(f"{what}: values reach {top:g}; scene images are floats in [0, 1] (or integer images)" + scale_hint(top))
     if bottom < -1e-3:  # resampling round-off aside
         raise ConfigError(f"{what}: values go down to {bottom:g}; a scene's light is >= 0 (rescale it to [0, 1], "
                           "or clip at 0).")

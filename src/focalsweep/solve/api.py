@@ -23,7 +23,7 @@ from ..errors import ConfigError
 from ..runtime.device import Device, default_device
 from ..runtime.fft_choice import choose_backend
 from .boundary import grid_for
-from .checks import InputError, check_finite, check_psf, to_float
+from .checks import InputError, check_finite, check_psf, scale_hint, to_float
 from .engine import ADMMEngine
 from .params import CHANNEL_NAMES, SolverParams, reference_table  # noqa: F401 - the public names live here too
 from .report import SolveReport
@@ -48,9 +48,8 @@ def _as_channels(image, channel_axis):
     check_finite(a, "image")  # before any reordering: the location is in the caller's layout
     top = float(np.max(a))
     if top > LARGEST_VALUE:
-        scale = 255 if top <= 255 else 65535 if top <= 65535 else None
         raise InputError(f"the image's values reach {top:g}: deconvolve takes floats in [0, 1] (or integer images, "
-                         "scaled by their type's maximum)" + (f"; divide by {scale} first." if scale else "; rescale it first."))
+                         "scaled by their type's maximum)" + scale_hint(top))
     bottom = float(np.min(a))
     if bottom < -LARGEST_VALUE / 2:
         raise InputError(f"the image's values go down to {bottom:g}: deconvolve takes floats in [0, 1] (a [-1, 1] image: "
@@ -102,14 +101,7 @@ def _psfs(psf, C):
                          f"of shape {np.shape(psf) if isinstance(psf, np.ndarray) else '?'}.")
     if len(seq) != C:
         raise InputError(f"got {len(seq)} PSFs for {C} channel(s); pass one 2D PSF or one per channel.")
-    out = []
-    for i, p in enumerate(seq):
-        try:
-            a = np.asarray(p)
-        except ValueError:  # a ragged nested list: numpy's "inhomogeneous shape"
-            raise InputError(f"the PSF of channel {i} is a ragged nested list; pass a 2D array (every row as long).") from None
-        out.append(check_psf(a, f"PSF of channel {i}"))
-    return out
+    return [check_psf(p, f"PSF of channel {i}") for i, p in enumerate(seq)]
 
 
 def _stack_psfs(psfs):

@@ -27,6 +27,12 @@ def check_finite(a: np.ndarray, what: str) -> None:
         )
 
 
+def scale_hint(top: float) -> str:
+    """How to bring an image whose values reach *top* into [0, 1] (the 8- or 16-bit scale it is on)."""
+    scale = 255 if top <= 255 else 65535 if top <= 65535 else None
+    return f"; divide by {scale} first." if scale else "; rescale it first."
+
+
 def check_psf(psf: np.ndarray, what: str = "PSF") -> np.ndarray:
     """Return a float64 copy normalized to sum 1 (with a warning if it was not)."""
     try:
