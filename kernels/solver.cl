@@ -54,12 +54,23 @@ inline rv ld_right(__global const real_t *row, int x, int W, rv here) {
      * from multi-component swizzles (here.s1234, here.s567) */
     return (rv)(here.s1, here.s2, here.s3, here.s4, here.s5, here.s6, here.s7, next);
 }
+/* values at x-1 .. x+6, periodic in x: the rotated vector with its first component replaced
+ * (Oclgrind's uninitialized-value check reported (rv)(prev, here.s0, ..., here.s6) and a shuffle of
+ * two loaded vectors as uninitialized, and crashed on here.s70123456; this form is clean) */
+inline rv ld_left(__global const real_t *row, int x, int W, rv here) {
+    rv out = (rv)(here.s7, here.s0, here.s1, here.s2, here.s3, here.s4, here.s5, here.s6);
+    out.s0 = row[x == 0 ? W - 1 : x - 1];
+    return out;
+}
 #elif VEC == 1
 typedef real_t rv;
 #define LD(ptr, i) (ptr)[i]
 #define ST(val, ptr, i) ((ptr)[i] = (val))
 inline rv ld_right(__global const real_t *row, int x, int W, rv here) {
     return row[x + 1 == W ? 0 : x + 1];
+}
+inline rv ld_left(__global const real_t *row, int x, int W, rv here) {
+    return row[x == 0 ? W - 1 : x - 1];
 }
 #else
 #error "VEC must be 1 or 8"
@@ -152,16 +163,18 @@ __kernel void admm_shrink(__global const real_t *img, __global const real_t *ref
 #endif
 }
 
-/* r = D^T q (the negative divergence, periodic). Global size (W, H, C). */
+/* r = D^T q (the negative divergence, periodic), VEC pixels per work-item (as admm_shrink).
+ * Global size (W / VEC, H, C). Measured 8 wide against 1 wide: see bench/results/kernels-*.md. */
 __kernel void admm_divergence(__global const real_t *q, __global real_t *r, const int H, const int W) {
-    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    const int x = get_global_id(0) * VEC, y = get_global_id(1), c = get_global_id(2);
     const size_t hw = (size_t)H * W;
-    const size_t p = (size_t)y * W + x;
-    const size_t xm = (size_t)y * W + (x == 0 ? W - 1 : x - 1);
+    const size_t rowp = (size_t)y * W;
+    const size_t p = rowp + x;
     const size_t ym = (size_t)(y == 0 ? H - 1 : y - 1) * W + x;
     __global const real_t *qx = q + (size_t)c * 2 * hw;
     __global const real_t *qy = qx + hw;
-    r[(size_t)c * hw + p] = (qx[xm] - qx[p]) + (qy[ym] - qy[p]);
+    const rv here = LD(qx, p);
+    ST((ld_left(qx + rowp, x, W, here) - here) + (LD(qy, ym) - LD(qy, p)), r + (size_t)c * hw, p);
 }
 
 /* Closed-form i-update in the Fourier domain (half spectrum, in place on R):

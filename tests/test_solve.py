@@ -434,3 +434,39 @@ def fft_available(device):
     from focalsweep.runtime import fft
 
     return fft.available_backends(device)
+
+
+@pytest.mark.parametrize("shape", [(2048, 3072), (4096, 6144), (3000, 4000), (1080, 1920), (1036, 1384), (600, 512),
+                                   (40, 48), (7, 5)])
+def test_padded_grid_avoids_planes_a_multiple_of_4_kib(shape):
+    """plan_padding's grid: 5-smooth, rows a multiple of 8, at least the margin on every side, and
+    no plane a multiple of 1024 elements (the solver kernels' twenty planes then share cache sets:
+    admm_shrink ran 2x slower on 2160 x 3200, which 2048 x 3072 got before), at most 10 % above
+    the smallest such grid."""
+    from focalsweep.runtime.fft_sizes import next_smooth
+    from focalsweep.solve.boundary import PLANE_ALIGN, plan_padding
+
+    plan = plan_padding(shape, (33, 33))
+    H, W = plan.padded
+    assert (H * W) % PLANE_ALIGN != 0 and PLANE_ALIGN == 1024
+    assert next_smooth(H) == H and W % 8 == 0 and next_smooth(W // 8) == W // 8
+    (t, left), (h, w) = plan.offset, shape
+    assert t >= 33 and left >= 33 and H - h - t >= 33 and W - w - left >= 33
+    H0, W0 = next_smooth(h + 66), 8 * next_smooth(-(-(w + 66) // 8))
+    assert H * W <= 1.10 * H0 * W0
+    if (H0 * W0) % PLANE_ALIGN:  # the smallest grid is kept where it is not aligned
+        assert (H, W) == (H0, W0)
+
+
+def test_a_solve_without_a_stopping_test_builds_no_reductions(device):
+    """The relative change's two reduction kernels (about 0.2 s of a new process's first image:
+    pyopencl's mako templates and a build) are built only for a solve that checks it (tol or a
+    callback)."""
+    cap = np.random.default_rng(0).random((24, 32, 3))
+    psfs = [disk(2)] * 3
+    dev = device
+    dev.memo.pop("admm_reductions", None)  # built again where a later test needs them
+    deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=2, iterations_cross=2)
+    assert "admm_reductions" not in dev.memo
+    deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=2, iterations_cross=2, tol=1e-9)
+    assert "admm_reductions" in dev.memo

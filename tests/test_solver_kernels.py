@@ -10,7 +10,7 @@ from focalsweep.runtime import fft
 from focalsweep.runtime.typed_kernels import KernelFile
 from focalsweep.solve import reference as ref
 from focalsweep.solve.boundary import prepare
-from focalsweep.solve.engine import ADMMEngine
+from focalsweep.solve.engine import ADMMEngine, shrink_width
 
 pytestmark = [pytest.mark.device_matrix]
 
@@ -72,12 +72,16 @@ def test_admm_shrink_kernel(dev, iso, unk, W, vec):
 
 
 @pytest.mark.oclgrind
-def test_divergence_is_adjoint_of_gradient(dev):
-    C, H, W = 2, 7, 10
+@pytest.mark.parametrize("vec", [1, 8])
+def test_divergence_is_adjoint_of_gradient(dev, vec):
+    C, H, W = 2, 7, 10 if vec == 1 else 24
+    if vec == 8 and shrink_width(dev, W) != 8:
+        pytest.skip("8-wide kernels run in float32 only (engine.shrink_width)")
     rdt = dev.real_dtype
     qf = RNG.standard_normal((C, 2, H, W))
     r = cla.empty(dev.queue, (C, H, W), rdt)
-    KernelFile(dev, "solver.cl").get("admm_divergence")((W, H, C), None, cla.to_device(dev.queue, qf.astype(rdt)), r, H, W)
+    KernelFile(dev, "solver.cl").get("admm_divergence", VEC=vec)((W // vec, H, C), None,
+                                                                cla.to_device(dev.queue, qf.astype(rdt)), r, H, W)
     np.testing.assert_allclose(r.get(), ref.grad_adjoint(qf), atol=_tol(dev))
     # dot test <D x, q> == <x, D^T q> on the reference
     x = RNG.standard_normal((C, H, W))

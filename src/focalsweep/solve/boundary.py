@@ -38,15 +38,39 @@ class PadPlan:
         return np.pad(np.asarray(x, dtype=dtype), ((0, 0), (t, H2 - h - t), (left, W2 - w - left)), mode="symmetric")
 
 
+PLANE_ALIGN = 1024  # plane sizes (H x W elements) a multiple of this are avoided (plan_padding)
+
+
+def _smooth_run(n: int, k: int, step: int = 1) -> list[int]:
+    """The k smallest multiples of *step* >= n whose quotient by *step* is 5-smooth."""
+    out: list[int] = []
+    m = -(-n // step)
+    while len(out) < k:
+        m = next_smooth(m)
+        out.append(step * m)
+        m += 1
+    return out
+
+
 def plan_padding(shape, psf_shape, *, margin: int | None = None) -> PadPlan:
-    """Pad each side by at least the PSF support (or *margin*), to a 5-smooth size."""
+    """Pad each side by at least the PSF support (or *margin*), to a 5-smooth size whose plane is
+    not a multiple of PLANE_ALIGN elements.
+
+    Rows are a multiple of 8 wide (still a fast size), so the solver's kernels use float8. Among
+    the first few such sizes the smallest area is taken whose H x W is not a multiple of 1024
+    elements (4 KiB of float32): the solver's kernels read some twenty planes at the same pixel, and
+    where every plane starts at the same offset modulo 4 KiB they fall into the same cache sets.
+    Measured (bench/kernels.py, 2-core AMD EPYC, Intel's CPU runtime, unknown boundaries):
+    admm_shrink moved 17-21 GB/s on 2160 x 3200, 2025 x 3072, 1920 x 3200 and 1080 x 1536 grids
+    (planes a multiple of 4 KiB), 26 GB/s on 1125 x 1536 (2 KiB: kept, a larger grid costs its
+    area in every pass), 30-42 GB/s on 1080 x 1440, 625 x 576 and 2160 x 3000 (1 KiB or less)."""
     h, w = int(shape[0]), int(shape[1])
     ph, pw = int(psf_shape[0]), int(psf_shape[1])
     my = max(ph if margin is None else margin, 4)
     mx = max(pw if margin is None else margin, 4)
-    H2 = next_smooth(h + 2 * my)
-    # rows a multiple of 8 wide (still a fast size) let the solver's kernels use float8
-    W2 = 8 * next_smooth(-(-(w + 2 * mx) // 8))
+    sizes = [(H * W, H, W) for H in _smooth_run(h + 2 * my, 4) for W in _smooth_run(w + 2 * mx, 4, 8)]
+    good = [s for s in sizes if (s[1] * s[2]) % PLANE_ALIGN]
+    _, H2, W2 = min(good or sizes)
     return PadPlan((h, w), (H2, W2), ((H2 - h) // 2, (W2 - w) // 2))
 
 

@@ -94,15 +94,17 @@ class ADMMEngine:
     def buffer_shapes(C: int, H: int, W: int, M: int, unknown: bool) -> dict[str, tuple[tuple, str]]:
         """Every device buffer of a solve on a (C, H, W) padded grid with M references per channel:
         name -> (shape, "real" | "complex"). The engine allocates exactly these (taper only with taper
-        weights, wm only with unknown boundaries)."""
+        weights; kx, dv, wb, wm and S only with unknown boundaries, ktb only without)."""
         wh = W // 2 + 1
         out = {"img": ((C, H, W), "real"), "ref": ((C, H, W), "real"), "u": ((C, 2, H, W), "real"),
                "v": ((C, max(M, 1), 2, H, W), "real"), "qf": ((C, 2, H, W), "real"), "r": ((C, H, W), "real"),
-               "R": ((C, H, wh), "complex"), "ktb": ((C, H, wh), "complex"), "den": ((C, H, wh), "real"),
+               "R": ((C, H, wh), "complex"), "den": ((C, H, wh), "real"),
                "otf": ((C, H, wh), "complex"), "taper": ((H, W), "real")}
-        if unknown:
+        if unknown:  # the data slack's s shares r's buffer (step transforms s before r is written)
             out.update(kx=((C, H, W), "real"), dv=((C, H, W), "real"), wb=((C, H, W), "real"), wm=((H, W), "real"),
-                       s=((C, H, W), "real"), S=((C, H, wh), "complex"))
+                       S=((C, H, wh), "complex"))
+        else:  # alpha conj(K) B: the unknown-boundary model takes the data through its slack instead
+            out.update(ktb=((C, H, wh), "complex"))
         return out
 
     @classmethod
@@ -153,6 +155,7 @@ class ADMMEngine:
             # the observed pixels; admm_shrink's data slack takes (wb + r t) / (wm + r) with wb = m b,
             # wm = m and r = rho_v / alpha: the same as (alpha m b + rho_v t) / (alpha m + rho_v)
             self.wm = cla.to_device(q, np.ascontiguousarray(np.asarray(mask).astype(rdt)))
+            self.s = self.r  # see step: s is transformed before admm_divergence writes r
         else:  # small placeholders for the unused kernel arguments
             self.kx = self.dv = self.wb = self.wm = self.s = self._zeroed(cla.empty(q, 1, rdt))
         self._alpha = self._ktb_scale = 1.0  # the weights configure set (the data term's alpha, ktb's)
@@ -163,10 +166,9 @@ class ADMMEngine:
         self.load(b_pad)
         self.rho_v = 0.0
         self._shrink_variants: dict = {}
-        self._k_div = self.kernels.get("admm_divergence")
+        self._div_variants: dict = {}
         self._k_fourier = self.kernels.get("admm_fourier")
         self._k_fourier_unk = self.kernels.get("admm_fourier_unknown")
-        self._k_diff, self._k_norm = _reductions(device)
         self._prev: Any = None
         self._active_M = 0
         self._groups = [(0, C, 0)]
@@ -313,6 +315,22 @@ class ADMMEngine:
                 return self._shrink_kernel(nref, 1)
         return k
 
+    def _divergence(self) -> None:
+        """Enqueue admm_divergence (r = D^T q), as many pixels per work-item as admm_shrink may take
+        (shrink_width; 1 where the 8-wide variant did not build)."""
+        C, H, W = self.shape
+        vec = shrink_width(self.device, W)
+        k = self._div_variants.get(vec)
+        if k is None:
+            try:
+                k = self._div_variants[vec] = self.kernels.get("admm_divergence", VEC=vec)
+            except _cl().LogicError:
+                if vec == 1:
+                    raise
+                _NO_VEC8.add((self.device.info.label, self.device.precision))  # shrink_width says 1 from now on
+                return self._divergence()
+        k((W // vec, H, C), None, self.qf, self.r, H, W)
+
     def _shrink(self, beta: float, gamma: float, rho: float, vec: int, local: int | None) -> None:
         """Enqueue admm_shrink over every channel group, *vec* pixels per work-item, work-groups of
         *local* along a row (None: the runtime's choice)."""
@@ -362,10 +380,11 @@ class ADMMEngine:
         if self.tuning is None:
             self._tune_shrink(beta, gamma, rho)
         self._shrink(beta, gamma, rho, self.vec, self.shrink_local)
-        self._k_div((W, H, C), None, self.qf, self.r, H, W)
+        if self.unknown:  # s first: it shares r's buffer, which admm_divergence writes next
+            self.fft.rfft2(self.s, self.S)
+        self._divergence()
         self.fft.rfft2(self.r, self.R)
         if self.unknown:
-            self.fft.rfft2(self.s, self.S)
             self._k_fourier_unk((self.R.size,), None, self.otf, self.den, self.R, self.S, rho, self.rho_v)
             self.fft.irfft2(self.S, W, self.kx, destroy_input=True)
         else:
@@ -397,8 +416,9 @@ class ADMMEngine:
         for k in range(1, iterations + 1):
             checking = (tol is not None or callback is not None) and (k % check_every == 0 or k == iterations)
             if checking:
-                if self._prev is None:
+                if self._prev is None:  # built on first use: a solve without tol or callback never needs them
                     self._prev = self.cla.empty_like(self.img)
+                    self._k_diff, self._k_norm = _reductions(self.device)
                 self._copy(self.img, self._prev)
             self.step(beta, gamma, rho)
             if progress is not None:
