@@ -1219,3 +1219,42 @@ def test_r5c_a_search_space_with_unbuildable_edges_is_refused_before_its_run_fol
                "--out", o])
     assert res.clear_error and "cannot be built" in res.flat and "--shift-mm" in res.flat, res.flat
     assert not o.exists() or not any(o.iterdir())
+
+
+def test_r6_an_energy_target_outside_0_1_is_refused_before_the_table_is_computed(monkeypatch):
+    """`fs.psf_table(..., window_px="auto", energy_target=1.5)` computed the whole table and then
+    cropped to nothing sensible; the target is checked first."""
+    import focalsweep as fs
+    from focalsweep.psf.builder import TableBuilder
+
+    def never(*a, **k):
+        raise AssertionError("the table was computed")
+
+    monkeypatch.setattr(TableBuilder, "table", never)
+    for target in (1.5, 0.0, -0.1):
+        with pytest.raises(ConfigError, match="between 0 and 1"):
+            fs.psf_table("tri-focal", [2.0], (50.75, 51.25), window_px="auto", energy_target=target, channels="mono",
+                         accuracy="fast", cache=False)
+
+
+def test_r6_an_unfabricable_start_is_refused_before_its_run_folder(tmp_path, cli):
+    """A start design the fabrication cannot make (here every zone below twice a 50 µm minimum
+    feature) was refused after run.json and its evaluation were written."""
+    o = tmp_path / "opz"
+    res = cli(["optimize", "--budget", "2", "--verify-k", "0", "--no-evaluate", "--accuracy", "fast",
+               "--min-feature-um", "50", "--out", o])
+    assert res.clear_error and "cannot be fabricated" in res.flat and "nothing was written" in res.flat, res.flat
+    assert not o.exists() or not any(o.iterdir())
+
+
+def test_r6_a_psf_table_given_as_the_psf_names_its_kernels():
+    """`fs.deconvolve(img, table)` said only 'got PSFTable of shape ?'."""
+    import focalsweep as fs
+    from focalsweep.solve.checks import InputError
+
+    t = PSFTable(np.ones((3, 2, 8, 8)) / 64, [2.0, 3.0], "rgb")
+    with pytest.raises(InputError, match=r"table\.entry\(\)"):
+        fs.deconvolve(np.random.default_rng(0).random((32, 32, 3)), t, channel_axis=-1)
+    out = fs.deconvolve(np.random.default_rng(0).random((32, 32, 3)), t.entry(), channel_axis=-1,
+                        iterations_tv=1, iterations_cross=1)
+    assert out.shape == (32, 32, 3)

@@ -112,8 +112,9 @@ def test_an_export_or_a_table_never_replaces_its_input_or_its_own_mask(tmp_path,
     toml = tmp_path / "mine.toml"
     toml.write_text(design_to_toml(tri_focal(aperture_diameter_mm=0.8)))
     before = toml.read_bytes()
-    res = cli(["export", "tri-focal", "--out", tmp_path / "lens.json"])
-    assert res.clear_error and "name it .gds" in res.flat and not (tmp_path / "lens.json").exists()
+    for name in ("lens.json", "lens.txt", "lens"):  # lens.txt once received GDSII bytes
+        res = cli(["export", "tri-focal", "--out", tmp_path / name])
+        assert res.clear_error and "name it .gds" in res.flat and not any(tmp_path.glob("lens*")), name
     for args in (["export", toml, "--out", toml],
                  ["psf", toml, "--out", toml, "--depths-m", "2", "--accuracy", "fast", "--window", "8"]):
         res = cli(args)

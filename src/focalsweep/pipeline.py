@@ -237,6 +237,9 @@ def build_table(builder, depths_m, *, energy_target: float | None = None, progre
     -------
     PSFTable
     """
+    if energy_target is not None and not 0 < energy_target < 1:  # before the work, not after it
+        raise ConfigError(f"energy_target={energy_target!r}: the share of the light the window holds is between 0 "
+                          "and 1 (e.g. 0.995); nothing was computed.")
     table = builder.table(_depths(depths_m), progress=progress, batch=batch)
     if energy_target is not None:
         from .psf.window import crop, window_holding

@@ -36,12 +36,13 @@ def export(
     from ..summary import json_summary
 
     check_output_file(out)
-    if out.suffix.lower() == ".json":
+    check_not_input([out], [design_spec])  # the design given is never replaced, whatever its name
+    if out.suffix.lower() not in (".gds", ".gds2", ".gdsii"):  # lens.txt once received GDSII bytes
         raise FocalSweepError(f"--out {out}: the mask is a GDSII file (name it .gds, e.g. {out.with_suffix('.gds')}); its "
                               "report goes beside it as NAME.json (nothing was written).")
     report_path = out.with_suffix(".json")
     check_output_file(report_path)
-    check_not_input([out, report_path], [design_spec])  # the report beside the mask, neither the design given
+    check_not_input([out, report_path], [design_spec])  # the report beside the mask is not the design either
     check_replaceable(out, "GDSII mask")  # a user's other file named as the mask is refused, never overwritten
     _check_report_is_ours(report_path)
     d = resolve_design(design_spec)

@@ -94,12 +94,9 @@ def evaluate(design_dict: dict, ctx: dict, device=None) -> dict:
 
     t0 = time.perf_counter()
     design = design_from_dict(design_dict, source="candidate")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # levels below the minimum feature merge: the table models the design as drawn
-            design.check_fabrication()
-    except FabricationError as exc:
-        return {"feasible": False, "reason": str(exc), "score": INFEASIBLE, "seconds": time.perf_counter() - t0}
+    reason = fabrication_problem(design)
+    if reason is not None:
+        return {"feasible": False, "reason": reason, "score": INFEASIBLE, "seconds": time.perf_counter() - t0}
     dev = device if device is not None else (_device(ctx["device"]) if not _symmetric(design) else None)
     b = table_builder(design, tuple(ctx["sensor_range_mm"]), sensor=ctx["sensor"], channels=ctx["channels"],
                       accuracy=ctx["accuracy"], window_px=ctx["window_px"], device=dev)
@@ -241,6 +238,17 @@ class SearchSettings:
                 "spread_weight": float(self.spread_weight), "device": pattern}
 
 
+def fabrication_problem(design) -> str | None:
+    """Why *design* cannot be fabricated (zones below twice the minimum feature...), or None."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # levels below the minimum feature merge: the table models the design as drawn
+            design.check_fabrication()
+    except FabricationError as exc:
+        return str(exc)
+    return None
+
+
 def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, start=None, settings: SearchSettings | None = None,
            client=None, device=None, resume: bool = True, progress: Callable[[dict], None] | None = None,
            **kw) -> SearchResult:
@@ -278,12 +286,16 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, start=None, se
     st = dataclasses.replace(settings, **kw) if settings is not None else SearchSettings(**kw)
     cma = _cma()
     space.check_edges()  # before the run folder holds anything
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     pattern = device.info.label if isinstance(device, Device) else device  # worker processes select the same device
     ctx = st.context(depths_m, sensor_range_mm, pattern)
     x0 = space.start_point(start)
     start_design = space.decode(x0, name="start")
+    reason = fabrication_problem(start_design)
+    if reason is not None:  # refused before the run folder holds anything (it once kept run.json)
+        raise ConfigError(f"the start design cannot be fabricated: {reason} (nothing was written; pass another --start "
+                          "or widen the search space)")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     run_settings = run_settings_of(space, ctx, st.seed, st.budget, st.sigma0, st.popsize, start_design.content_hash)
     logged = open_run(out, run_settings, resume)
     vsettings = {"k": int(st.verify_k), "rows": int(st.verify_rows), "images": int(st.verify_images)}
@@ -294,8 +306,6 @@ def search(space: SearchSpace, out, *, depths_m, sensor_range_mm, start=None, se
     run = RunLog(out, logged, _Evaluator(ctx, workers=st.workers, client=client, device=dev_here))
     try:
         first = run.take([x0], [start_design])[0]
-        if not first["feasible"]:
-            raise ConfigError(f"the start design cannot be fabricated: {first['reason']}")
         _cma_loop(cma, run, space, x0, st, first, progress)
     finally:
         run.ev.close()

@@ -96,6 +96,10 @@ def _psfs(psf, C):
             return [check_psf(np.asarray(seq, dtype=np.float64))] * C  # a nested list: one 2D PSF
     else:
         seq = None
+    if seq is None and hasattr(psf, "entry") and hasattr(psf, "depth_m"):  # a PSFTable
+        raise InputError("psf is a PSF table: pass its kernels, table.entry() (averaged over its depths, channels in "
+                         "the table's order) or table.entry(depth_m); `focalsweep reconstruct` takes the table file "
+                         "itself (and its halo, where it has one).")
     if seq is None:
         raise InputError(f"psf must be a 2D array or one 2D array per channel, got {type(psf).__name__} "
                          f"of shape {np.shape(psf) if isinstance(psf, np.ndarray) else '?'}.")
