@@ -97,7 +97,7 @@ def measure_point(dev, shape, boundary: str, repeat: int) -> dict:
         "admm_divergence": eng._divergence,
         fourier: (lambda: eng._k_fourier_unk((eng.R.size,), None, eng.otf, eng.den, eng.R, eng.S, rho, eng.rho_v))
         if unk else (lambda: eng._k_fourier((eng.R.size,), None, eng.ktb, eng.den, eng.R, rho)),
-        "copy_real": lambda: eng._copy(eng.img, eng.r),
+        "copy_real": lambda: eng._copy(eng.img, eng.ref),
     }
     host_a, host_b = np.random.default_rng(0).random((C, H, W), dtype=np.float32), np.empty((C, H, W), np.float32)
     pf, workers = pocketfft_with_out(), cpu_workers()

@@ -145,13 +145,13 @@ def test_progress_counts_iterations_without_reductions(rgb, device, monkeypatch)
     from focalsweep.solve import engine
 
     calls = []
-    real = engine._reductions
+    real = engine.reductions
 
     def counting(dev):
         diff, norm = real(dev)
         return (lambda *a, **k: calls.append(1) or diff(*a, **k)), norm
 
-    monkeypatch.setattr(engine, "_reductions", counting)
+    monkeypatch.setattr(engine, "reductions", counting)
     b, _ = capture(rgb, disk(2))
     seen = []
     deconvolve(b[:40, :48], disk(2), channel_axis=-1, device=device, iterations_tv=7, iterations_cross=5,

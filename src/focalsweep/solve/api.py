@@ -79,6 +79,10 @@ def _ndim(v) -> int:
         return -1
 
 
+def _as(a, dtype):
+    return None if a is None else a.astype(dtype)
+
+
 def _psfs(psf, C):
     """One 2D PSF for every channel, or a sequence (or (C, h, w) array) of per-channel PSFs of any sizes."""
     if isinstance(psf, np.ndarray):
@@ -222,6 +226,11 @@ class Solver:
         b0 = np.zeros((C,) + self.grid.plan.padded, dev.real_dtype)
         self.engine = ADMMEngine(dev, self.choice.backend, b0, refs, iso=p.isotropic, mask=self.grid.mask,
                                  taper=self.grid.weights)  # the OTF: set (and the image prepared) by configure
+        # kept on the host for every image in the device's precision (the engine uploads the OTF as is and
+        # computes its denominators from it once; float64 arithmetic there): 21 bytes per RGB pixel less
+        g = self.grid
+        self.grid = replace(g, otf=g.otf.astype(dev.complex_dtype), weights=_as(g.weights, dev.real_dtype),
+                                        mask=_as(g.mask, dev.real_dtype))
         self.images = 0
         self.last_report: SolveReport | None = None  # what the latest call ran
 

@@ -33,6 +33,7 @@ import numpy as np
 from ..runtime.device import Device, _cl
 from ..runtime.fft import FFTBackend
 from ..runtime.typed_kernels import KernelFile
+from .device_arrays import reductions, uploaded
 from .operators import laplacian_spectrum
 
 log = logging.getLogger("focalsweep.solve")
@@ -50,24 +51,6 @@ def shrink_width(device: Device, W: int) -> int:
     return 8 if ok and W % 8 == 0 else 1
 
 Callback = Callable[[int, dict, float], None]
-
-
-def _reductions(device: Device):
-    """The two reduction kernels of the stopping test, built once per device (building them for
-    every solve cost about 0.3 s on PoCL)."""
-    memo = device.memo.setdefault("admm_reductions", {})
-    key = device.precision
-    if key not in memo:
-        from pyopencl.reduction import ReductionKernel
-
-        rdt = device.real_dtype
-        ctype = "double" if rdt == np.float64 else "float"
-        diff = ReductionKernel(device.context, rdt, neutral="0", reduce_expr="a+b", map_expr="(x[i]-y[i])*(x[i]-y[i])",
-                               arguments=f"__global const {ctype} *x, __global const {ctype} *y")
-        norm = ReductionKernel(device.context, rdt, neutral="0", reduce_expr="a+b", map_expr="x[i]*x[i]",
-                               arguments=f"__global const {ctype} *x")
-        memo[key] = (diff, norm)
-    return memo[key]
 
 
 class ADMMEngine:
@@ -94,13 +77,16 @@ class ADMMEngine:
     def buffer_shapes(C: int, H: int, W: int, M: int, unknown: bool) -> dict[str, tuple[tuple, str]]:
         """Every device buffer of a solve on a (C, H, W) padded grid with M references per channel:
         name -> (shape, "real" | "complex"). The engine allocates exactly these (taper only with taper
-        weights; kx, dv, wb, wm and S only with unknown boundaries, ktb only without)."""
+        weights; kx, dv, wb, wm and S only with unknown boundaries, ktb only without). Two names share
+        a buffer each (see step): r = D^T q is written into img (dead between admm_shrink and the
+        inverse transform that writes the next estimate), the data slack's s into kx (admm_shrink
+        reads K x at a pixel before it writes s there; the transform of S writes the next K x)."""
         wh = W // 2 + 1
         out = {"img": ((C, H, W), "real"), "ref": ((C, H, W), "real"), "u": ((C, 2, H, W), "real"),
-               "v": ((C, max(M, 1), 2, H, W), "real"), "qf": ((C, 2, H, W), "real"), "r": ((C, H, W), "real"),
+               "v": ((C, max(M, 1), 2, H, W), "real"), "qf": ((C, 2, H, W), "real"),
                "R": ((C, H, wh), "complex"), "den": ((C, H, wh), "real"),
                "otf": ((C, H, wh), "complex"), "taper": ((H, W), "real")}
-        if unknown:  # the data slack's s shares r's buffer (step transforms s before r is written)
+        if unknown:
             out.update(kx=((C, H, W), "real"), dv=((C, H, W), "real"), wb=((C, H, W), "real"), wm=((H, W), "real"),
                        S=((C, H, wh), "complex"))
         else:  # alpha conj(K) B: the unknown-boundary model takes the data through its slack instead
@@ -148,16 +134,17 @@ class ADMMEngine:
         self.otf = cla.empty(q, shapes["otf"][0], cdt)
         if otf is not None:
             self._set_otf(otf)
-        self.taper = None if taper is None else cla.to_device(q, np.ascontiguousarray(np.asarray(taper).astype(rdt)))
-        self.refs = cla.to_device(q, np.full((C, max(self.M, 1)), -1, np.int32))
+        self.taper = None if taper is None else uploaded(cla.empty(q, np.shape(taper), rdt), taper)
+        self.refs = uploaded(cla.empty(q, (C, max(self.M, 1)), np.int32), np.full((C, max(self.M, 1)), -1, np.int32))
         self.unknown = unknown
         if self.unknown:
             # the observed pixels; admm_shrink's data slack takes (wb + r t) / (wm + r) with wb = m b,
             # wm = m and r = rho_v / alpha: the same as (alpha m b + rho_v t) / (alpha m + rho_v)
-            self.wm = cla.to_device(q, np.ascontiguousarray(np.asarray(mask).astype(rdt)))
-            self.s = self.r  # see step: s is transformed before admm_divergence writes r
+            self.wm = uploaded(cla.empty(q, np.asarray(mask).shape, rdt), mask)
+            self.s = self.kx  # see buffer_shapes
         else:  # small placeholders for the unused kernel arguments
             self.kx = self.dv = self.wb = self.wm = self.s = self._zeroed(cla.empty(q, 1, rdt))
+        self.r = self.img  # see buffer_shapes
         self._alpha = self._ktb_scale = 1.0  # the weights configure set (the data term's alpha, ktb's)
         self._k_mask_data = self.kernels.get("mask_data")
         self._k_blend = self.kernels.get("taper_blend")
@@ -181,7 +168,9 @@ class ADMMEngine:
         weights: then *b_pad* is the mirror-padded, untapered data); with unknown boundaries the
         data on the observed pixels (mask x data: the taper leaves them as they are) and K x of
         the estimate, with the mirror model conj(K) B. The Fourier-domain constants of
-        :meth:`configure` stay on the device. Call :meth:`configure` before the next :meth:`run`."""
+        :meth:`configure` stay on the device; the reference images do not (take them again with
+        :meth:`snapshot_reference` or ``configure(ref_images=...)``). Call :meth:`configure` before
+        the next :meth:`run`."""
         if tuple(np.shape(b_pad)) != self.shape:
             raise ValueError(f"this engine solves {self.shape} grids, got {np.shape(b_pad)}")
         self._loaded = np.asarray(b_pad)
@@ -192,13 +181,16 @@ class ADMMEngine:
     def _prepare(self) -> None:
         """The loaded image on the device (what :meth:`load` says), with the current OTF."""
         C, H, W = self.shape
-        self.img.set(np.ascontiguousarray(self._loaded.astype(self.device.real_dtype)))
+        uploaded(self.img, self._loaded)
         plane = (H * W, C)
         if self.unknown:
             self._k_mask_data(plane, None, self.wm, self.img, self.wb)
         if self.taper is not None:
-            self._apply_otf(self.img, self.r)  # r: scratch (admm_divergence writes it each step)
-            self._k_blend(plane, None, self.img, self.r, self.taper)
+            # ref as scratch: the reference images are taken (snapshot_reference) after the image is
+            # loaded. (A view of qf's first half, whose every element admm_shrink writes before it is
+            # read, made Oclgrind report admm_divergence's output as uninitialized.)
+            self._apply_otf(self.img, self.ref)
+            self._k_blend(plane, None, self.img, self.ref, self.taper)
         if self.unknown:
             self._apply_otf(self.img, self.kx)  # K x of the starting estimate; later kept by the iteration
         else:
@@ -216,7 +208,7 @@ class ADMMEngine:
     def _set_otf(self, otf: np.ndarray) -> None:
         self._const.clear()
         self._otf_host = otf
-        self.otf.set(np.ascontiguousarray(np.asarray(otf).astype(self.device.complex_dtype)))
+        uploaded(self.otf, otf)
 
     def _constant(self, key, make):
         """A device buffer computed once per OTF (``make()`` on the host, float64) and kept."""
@@ -224,7 +216,7 @@ class ADMMEngine:
         if buf is None:
             host = make()
             dt = self.device.complex_dtype if np.iscomplexobj(host) else self.device.real_dtype
-            buf = self._const[key] = self.cla.to_device(self.queue, np.ascontiguousarray(host.astype(dt)))
+            buf = self._const[key] = uploaded(self.cla.empty(self.queue, host.shape, dt), host)
         return buf
 
     def configure(self, otf: np.ndarray, *, alpha: float, rho: float, use_refs: bool, refresh: bool = False,
@@ -262,7 +254,7 @@ class ADMMEngine:
             valid = [int(r) for r in refs[c] if r >= 0]
             packed[c, : len(valid)] = valid
             counts.append(len(valid))
-        self.refs.set(packed)
+        uploaded(self.refs, packed)
         self._groups = []  # (first channel, number of channels, reference count)
         for c, n in enumerate(counts):
             if self._groups and self._groups[-1][2] == n:
@@ -273,7 +265,7 @@ class ADMMEngine:
         self._active_M = max(counts) if counts else 0
         self._refresh = bool(refresh)
         if ref_images is not None:
-            self.ref.set(np.ascontiguousarray(np.asarray(ref_images).astype(self.device.real_dtype)))
+            uploaded(self.ref, ref_images)
         self._zeroed(self.u)
         self._zeroed(self.v)
 
@@ -369,6 +361,7 @@ class ADMMEngine:
         self._zeroed(self.v)
         if self.unknown:
             self._zeroed(self.dv)
+            self._apply_otf(self.img, self.kx)  # admm_shrink wrote s into kx's buffer: K x again
         vec_txt, lx_txt = rec["choice"].split("/")
         vec = min(int(vec_txt[3:]), self.vec)  # 8 only where the rows allow it (shrink_width)
         lx = None if lx_txt == "auto" else int(lx_txt)
@@ -380,7 +373,7 @@ class ADMMEngine:
         if self.tuning is None:
             self._tune_shrink(beta, gamma, rho)
         self._shrink(beta, gamma, rho, self.vec, self.shrink_local)
-        if self.unknown:  # s first: it shares r's buffer, which admm_divergence writes next
+        if self.unknown:  # s (in kx's buffer) -> S; r = D^T q into img's buffer next
             self.fft.rfft2(self.s, self.S)
         self._divergence()
         self.fft.rfft2(self.r, self.R)
@@ -418,7 +411,7 @@ class ADMMEngine:
             if checking:
                 if self._prev is None:  # built on first use: a solve without tol or callback never needs them
                     self._prev = self.cla.empty_like(self.img)
-                    self._k_diff, self._k_norm = _reductions(self.device)
+                    self._k_diff, self._k_norm = reductions(self.device)
                 self._copy(self.img, self._prev)
             self.step(beta, gamma, rho)
             if progress is not None:
@@ -437,4 +430,5 @@ class ADMMEngine:
     def result(self, dtype=np.float64) -> np.ndarray:
         """The current estimate on the padded grid, in *dtype* (None: the device's precision)."""
         out = self.img.get()
+        self.img.finish()  # the read's event (and with it *out*) is not kept in img.events (see uploaded)
         return out if dtype is None else out.astype(dtype)
