@@ -965,10 +965,13 @@ def test_r5_every_output_replaces_only_its_own_kind(tmp_path, table, cli):
     (sub / "sweep_0000.tif").write_text("mine")
     user_json = tmp_path / "c.json"
     user_json.write_text('{"mine": 1}')
-    keep = [notes, foreign, table, sub / "sweep_0000.tif", user_json]
+    gds = tmp_path / "mine.gds"  # a .gds name, not a GDSII file (notes.txt is refused by its name now)
+    gds.write_text("my notes\n")
+    keep = [notes, foreign, table, sub / "sweep_0000.tif", user_json, gds]
     before = {p: p.read_bytes() for p in keep}
     psf = ["psf", "tri-focal", "--accuracy", "fast", "--window", "16", "--depths-m", "2", "--no-halo"]
-    for args, msg in ((["export", "tri-focal", "--out", notes], "is not a GDSII mask"),
+    for args, msg in ((["export", "tri-focal", "--out", gds], "is not a GDSII mask"),
+                      (["export", "tri-focal", "--out", notes], "name it .gds"),
                       (psf + ["--out", notes], "is not a HDF5 file that focalsweep wrote"),
                       (psf + ["--out", foreign], "is not a HDF5 file that focalsweep wrote"),
                       (psf + ["--out", tmp_path / "q.h5", "--plot", table], "--plot"),

@@ -394,10 +394,13 @@ def test_environment_settings_are_checked_and_a_device_keeps_its_own(device, mon
     from focalsweep.runtime.device import mapped
 
     for name, bad in [("FOCALSWEEP_DEVICE_RESIDENT", "maybe"), ("FOCALSWEEP_MAX_WORK_GROUP", "-4"),
-                      ("FOCALSWEEP_PRECISION", "float16"), ("FOCALSWEEP_FFT", "fftw")]:
+                      ("FOCALSWEEP_PRECISION", "float16"), ("FOCALSWEEP_FFT", "fftw"), ("FOCALSWEEP_MEMORY", "lots"),
+                      ("FOCALSWEEP_MEMORY", "0"), ("FOCALSWEEP_MEMORY", "-2G"), ("FOCALSWEEP_MEMORY", "100")]:
         with pytest.raises(ConfigError, match=name):
             config({name: bad})
     assert config({}).device_key() == config({"FOCALSWEEP_DEVICE": "x"}).device_key()
+    assert [config({"FOCALSWEEP_MEMORY": v}).memory_bytes for v in ("2G", "512m", "1.5GiB", "3000000")] == \
+        [2 * 2**30, 512 * 2**20, 3 * 2**29, 3000000] and config({}).memory_bytes is None
     pattern = device.info.label
     host_dev = select_device(pattern, precision=device.precision)
     monkeypatch.setenv("FOCALSWEEP_DEVICE_RESIDENT", "1")

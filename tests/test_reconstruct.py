@@ -78,3 +78,28 @@ def test_cli_reconstruct_tiled(tmp_path, scene):
     assert res.exit_code == 0, res.output
     _, meta = read_capture(tmp_path / "t" / "one-recon.tif")
     assert meta["tiled"] == 64
+
+
+def test_cli_reconstruct_memory_budget_decides_tiling(tmp_path, scene):
+    """--memory is the memory one solve may use: a 128 x 128 RGB capture (about 4 MB of engine
+    buffers untiled) is tiled under 1M and solved whole under 1G; a size it cannot read is refused
+    before any work."""
+    from focalsweep.solve.tiles import HOST_BYTES_PER_PX, bytes_per_pixel, device_budget
+
+    cap, table, _ = scene
+    for mem, tiled in (("1M", True), ("1G", False)):
+        out = tmp_path / mem
+        res = runner.invoke(app, ["reconstruct", str(cap / "one.tif"), "--psf", str(table), "--out", str(out),
+                                  "--memory", mem, "--iterations-tv", "3", "--iterations-cross", "3"])
+        assert res.exit_code == 0, res.output
+        _, meta = read_capture(out / "one-recon.tif")
+        assert ("tiled" in meta and meta["tiled"] < 128) == tiled, (mem, meta.get("tiled"))
+    res = runner.invoke(app, ["reconstruct", str(cap / "one.tif"), "--psf", str(table), "--out", str(tmp_path / "x"),
+                              "--memory", "two gigabytes"])
+    assert isinstance(res.exception, ConfigError) and "--memory" in str(res.exception) and not (tmp_path / "x").exists()
+    from focalsweep.runtime.device import select_device
+
+    dev = select_device()
+    per = bytes_per_pixel(3, 2, 4)
+    engine, _ = device_budget(dev, 2**30)
+    assert engine == (int(2**30 * per / (per + HOST_BYTES_PER_PX)) if dev.info.is_cpu else 2**30)

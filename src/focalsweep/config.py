@@ -19,6 +19,7 @@ variable                       meaning
 ``FOCALSWEEP_MAX_WORK_GROUP``  cap on work-group sizes (testing smaller devices: 64, 128...)
 ``FOCALSWEEP_CACHE_DIR``       the cache folder (default: the platform's user cache folder)
 ``FOCALSWEEP_KERNEL_DIR``      a folder of ``.cl`` sources to use instead of the package's
+``FOCALSWEEP_MEMORY``          the memory one solve may use (``2G``, ``512M``): decides tiling (``--memory``)
 =============================  ==============================================================
 
 The variables focalsweep itself sets for the libraries below it are set here too, and only here
@@ -45,6 +46,7 @@ VARIABLES = {
     "FOCALSWEEP_MAX_WORK_GROUP": "a cap on work-group sizes, in work-items (testing smaller devices)",
     "FOCALSWEEP_CACHE_DIR": "the cache folder (kernel binaries, measured choices, PSF entries)",
     "FOCALSWEEP_KERNEL_DIR": "a folder of .cl sources to use instead of the package's",
+    "FOCALSWEEP_MEMORY": "the memory one solve may use (2G, 512M): decides tiling (--memory)",
 }
 PRECISIONS = ("float32", "float64")
 FFT_BACKENDS = ("host", "vkfft", "reikna")
@@ -76,6 +78,7 @@ class Config:
     max_work_group: int | None = None
     cache_dir: Path | None = None
     kernel_dir: Path | None = None
+    memory_bytes: int | None = None
 
     def device_key(self) -> tuple:
         """The settings a Device is made with (one context per device and these in a process)."""
@@ -105,6 +108,22 @@ def _path(env, name: str) -> Path | None:
     return Path(v).expanduser() if v else None
 
 
+_UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+
+
+def parse_size(text: str, name: str = "--memory") -> int:
+    """'2G', '512M', '1.5g', '3000000' (bytes) -> bytes; a ConfigError naming *name* otherwise."""
+    t = str(text).strip().upper().removesuffix("IB").removesuffix("B")
+    unit = t[-1:] if t[-1:] in _UNITS and t[-1:] else ""
+    try:
+        value = float(t[: len(t) - len(unit)]) * _UNITS[unit]
+    except ValueError:
+        value = float("nan")
+    if not value >= 2**20 or value > 2**50:
+        raise ConfigError(f"{name} takes a size from 1M to 1024T such as 2G, 512M or 1.5G, got {text!r}.")
+    return int(value)
+
+
 def config(environ=None) -> Config:
     """The settings the environment (or the mapping *environ*) holds now, each checked."""
     env = os.environ if environ is None else environ
@@ -121,6 +140,7 @@ def config(environ=None) -> Config:
         max_work_group=int(cap) if cap else None,
         cache_dir=_path(env, "FOCALSWEEP_CACHE_DIR"),
         kernel_dir=_path(env, "FOCALSWEEP_KERNEL_DIR"),
+        memory_bytes=parse_size(mem, "FOCALSWEEP_MEMORY") if (mem := env.get("FOCALSWEEP_MEMORY", "").strip()) else None,
     )
 
 

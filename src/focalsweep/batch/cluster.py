@@ -131,11 +131,11 @@ def _worker_solvers(plan, device_pattern, precision, fft):
     return dev, solvers[skey]
 
 
-def device_task(device_pattern=None, precision=None) -> dict:
+def device_task(device_pattern=None, precision=None, memory=None) -> dict:
     """On a device worker (run on each before a batch): its device and how much of its memory a
     solve may use, so the client tiles a capture that would not fit the smallest device."""
     dev = _worker_device(device_pattern, precision)
-    return {"device": dev.describe(), "budget": device_budget(dev)}
+    return {"device": dev.describe(), "budget": device_budget(dev, memory)}
 
 
 def _tag(rec: dict) -> dict:
@@ -226,7 +226,7 @@ def run_on_cluster(plan, client, *, device_pattern=None, precision=None, fft=Non
                       f"dashboard {client.dashboard_link}", highlight=False)
         console.print(f"[bold]log[/bold]     {escape(str(plan.log_path))}", highlight=False)
     try:
-        devices = client.run(device_task, device_pattern, precision, workers=list(workers))
+        devices = client.run(device_task, device_pattern, precision, plan.memory, workers=list(workers))
     except FocalSweepError as exc:
         raise ConfigError(f"a device worker could not open its OpenCL device: {exc} (nothing was computed).") from None
     budget = min((d["budget"] for d in devices.values()), key=lambda b: b[0] / b[1])  # the smallest device
@@ -331,11 +331,12 @@ class _ClusterRun:
 
 def reconstruct_batch(inputs, *, psf_path, out: Path, client, depth_m=None, params: dict | None = None, tile=None,
                       device_pattern=None, precision=None, fft=None, console=None, accept_mismatch: bool = False,
-                      resume: bool = False, log_path: Path | None = None, halo: bool = True) -> list:
+                      resume: bool = False, log_path: Path | None = None, halo: bool = True,
+                      memory: int | None = None) -> list:
     """:func:`focalsweep.batch.reconstruct.run_batch` on a dask cluster: the same checks before any
     work, the same outputs, log and resume, one task per capture on *client*'s device workers."""
     plan = plan_batch(inputs, psf_path=psf_path, out=out, depth_m=depth_m, params=params or {}, tile=tile,
-                      accept_mismatch=accept_mismatch, log_path=log_path, halo=halo)
+                      accept_mismatch=accept_mismatch, log_path=log_path, halo=halo, memory=memory)
     return run_on_cluster(plan, client, device_pattern=device_pattern, precision=precision, fft=fft, resume=resume,
                           console=console)
 

@@ -48,7 +48,7 @@ from ..paths import check_output_dir, check_output_file
 from ..psf.tablefile import load_psf
 from ..runtime.device import select_device
 from ..solve.api import Solver, SolverParams, deconvolve_tiled
-from ..solve.tiles import TileLayout, auto_tile
+from ..solve.tiles import TileLayout, auto_tile, device_budget
 from .capture_match import capture_psf, check_before_solving
 
 log = logging.getLogger("focalsweep.reconstruct")
@@ -101,10 +101,11 @@ class Solvers:
 
 
 def _reconstruct_one(path: Path, img, meta: dict, psf, psf_info: dict, *, p, dev, tile, fft, progress,
-                     accept_mismatch: bool, warn, solvers: Solvers) -> tuple[np.ndarray, dict, float]:
+                     accept_mismatch: bool, warn, solvers: Solvers, memory=None) -> tuple[np.ndarray, dict, float]:
     """One capture through the solver: (result, solver info, wall seconds)."""
     pimg, axis, support = capture_psf(path, img, meta, psf, psf_info, accept_mismatch=accept_mismatch, warn=warn)
-    tsize = tile or auto_tile(img.shape[:2], img.shape[2] if img.ndim == 3 else 1, dev, support)
+    tsize = tile or auto_tile(img.shape[:2], img.shape[2] if img.ndim == 3 else 1, dev, support,
+                              budget=device_budget(dev, memory))
     info: dict = {}
     t0 = time.perf_counter()
     if tsize:
@@ -175,6 +176,7 @@ class BatchPlan:
     log_path: Path
     out: Path
     halo: Any = None  # the HaloModel (scene.halo_solve; r, g, b order) when the halo-aware model is used
+    memory: int | None = None  # bytes one solve may use (--memory; solve.tiles.device_budget), None: the default
 
     def hashes(self, input_sha256: str) -> dict:
         return {"input_sha256": input_sha256, "psf_sha256": self.psf_sha256, "params_sha256": self.params_sha256}
@@ -216,7 +218,7 @@ def with_table_defaults(params: dict, psf_info: dict) -> dict:
 
 
 def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, accept_mismatch: bool = False,
-               log_path: Path | None = None, halo: bool = True) -> BatchPlan:
+               log_path: Path | None = None, halo: bool = True, memory: int | None = None) -> BatchPlan:
     """Check and fix everything a batch needs before any solve (see the module docstring). With
     ``halo`` and a table that carries its halo, the halo-aware model (scene.halo_solve): the near
     kernels are the PSF, the far light is subtracted from each capture as it is read."""
@@ -262,7 +264,7 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
     for n in names:  # a user's own NAME-recon.tif / .png / .json in --out: refused before any solve
         check_capture_target(out / n, what="the output", role="reconstruction")
     return BatchPlan(files, [out / n for n in names], Path(psf_path), psf, psf_info, p, depth_m, tile, accept_mismatch, file_sha256(
-        psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=model is not None), log_path, out, model)
+        psf_path), params_sha256(p, depth_m, tile, accept_mismatch, halo=model is not None), log_path, out, model, memory)
 
 
 def _read_job(path: Path, target: Path, plan: BatchPlan, resume: bool):
@@ -317,7 +319,7 @@ def stage_solve(plan: BatchPlan, i: int, read: dict, *, dev, solvers: Solvers, f
         res, info, wall = _reconstruct_one(plan.files[i], read["image"], read["meta"], plan.psf, plan.psf_info,
                                            p=plan.params, dev=dev, tile=plan.tile, fft=fft, progress=progress,
                                            accept_mismatch=plan.accept_mismatch, warn=warn or (lambda m: None),
-                                           solvers=solvers)
+                                           solvers=solvers, memory=plan.memory)
     except FocalSweepError as exc:
         return plan.record(i, "failed", input_sha256=read["sha"], error=str(exc), device=dev.describe())
     return {"result": res, "info": info, "wall": wall, "meta": read["meta"], "sha": read["sha"],
@@ -342,7 +344,8 @@ def stage_write(plan: BatchPlan, i: int, solved: dict) -> dict:
 
 def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=None, device_pattern=None,
               precision=None, fft=None, console=None, accept_mismatch: bool = False, resume: bool = False,
-              log_path: Path | None = None, solvers: Solvers | None = None, halo: bool = True) -> list[tuple[Path, str]]:
+              log_path: Path | None = None, solvers: Solvers | None = None, halo: bool = True,
+              memory: int | None = None) -> list[tuple[Path, str]]:
     """Reconstruct every capture in this process; returns [(path, error)] for those that failed
     (nothing written). ``resume`` skips captures already reconstructed from the same input, PSF and
     parameters. ``solvers`` (a :class:`Solvers` of the same parameters) keeps the warm engines
@@ -351,7 +354,7 @@ def run_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=N
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     plan = plan_batch(inputs, psf_path=psf_path, out=out, depth_m=depth_m, params=params, tile=tile,
-                      accept_mismatch=accept_mismatch, log_path=log_path, halo=halo)
+                      accept_mismatch=accept_mismatch, log_path=log_path, halo=halo, memory=memory)
     files, p = plan.files, plan.params
     if solvers is not None and solvers.params != p:
         raise ConfigError("the warm solvers passed were built for other solver parameters; pass solvers=None "

@@ -87,6 +87,10 @@ def reconstruct(
     tol: Optional[float] = typer.Option(None, "--tol", help="Stop when the relative change is below this."),
     boundary: Boundary = typer.Option("unknown", "--boundary", help="unknown (default) or mirror."),
     tile: Optional[int] = typer.Option(None, "--tile", help="Tile size in pixels (default: only when memory needs it)."),
+    memory: Optional[str] = typer.Option(None, "--memory", help="The memory one solve's buffers may use (2G, 512M; "
+                                         "default FOCALSWEEP_MEMORY, else half the device's and, on a CPU, half the "
+                                         "host's available memory): a capture that would need more is solved in tiles "
+                                         "(the whole capture and its result, ~70 bytes per RGB pixel, come on top)."),
     accept_mismatch: bool = typer.Option(False, "--accept-mismatch", help="Reconstruct even when a capture's sidecar "
                                          "records another lens, pixel pitch or channels than the PSF table (warns)."),
     halo: bool = typer.Option(True, "--halo/--no-halo", help="With a table that carries its halo (focalsweep psf): the "
@@ -108,8 +112,11 @@ def reconstruct(
     Exit code 0: every capture reconstructed; 2: bad input or usage (nothing computed); 3: some
     captures failed (each reported; the others were written)."""
     from ..batch.reconstruct import LOG_NAME, run_batch
+    from ..config import parse_size
     from ..jsonl import read_records
     from ..summary import json_summary
+
+    memory_bytes = None if memory is None else parse_size(memory)  # before any work
 
     log_path = Path(log) if log is not None else Path(out) / LOG_NAME
     before = len(read_records(log_path)[0]) if log_path.is_file() else 0
@@ -132,6 +139,7 @@ def reconstruct(
                 ),
                 tile=tile, device_pattern=device, precision=precision, fft=fft, console=console,
                 accept_mismatch=accept_mismatch, resume=resume, log_path=log, halo=halo,
+                memory=memory_bytes,
             )
         finally:
             if client is not None:

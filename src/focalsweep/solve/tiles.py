@@ -131,14 +131,48 @@ def bytes_per_pixel(channels: int, refs: int, itemsize: int) -> float:
     return ADMMEngine.device_bytes(channels, 64, 64, refs, True, itemsize) / (64 * 64)
 
 
-def device_budget(dev) -> tuple[int, int]:
-    """(bytes of device memory a solve may use, bytes per real value) of *dev*."""
-    return int(min(dev.info.global_mem_bytes // 2, dev.info.max_alloc_bytes * 4)), int(dev.real_dtype.itemsize)
+HOST_BYTES_PER_PX = 100  # CPU devices: a solve's host arrays beyond the engine's buffers, per padded RGB pixel
+# (bench/scaling.py, 2026-12-25: 323-345 bytes per pixel at the peak in all, 224-229 the engine's)
+
+
+def device_budget(dev, memory_bytes: int | None = None) -> tuple[int, int]:
+    """(bytes the engine's buffers of one solve may use, bytes per real value) on *dev*.
+
+    The memory a solve may use is *memory_bytes*, else ``FOCALSWEEP_MEMORY``, else half the
+    device's memory (at most four of its largest allocations) and, on a CPU device, at most half
+    the host memory available now. On a CPU device the host arrays share that memory: the engine
+    gets its share by the measured bytes per pixel (HOST_BYTES_PER_PX beside bytes_per_pixel)."""
+    from ..config import config
+
+    itemsize = int(dev.real_dtype.itemsize)
+    total = memory_bytes if memory_bytes is not None else config().memory_bytes
+    if total is None:
+        total = int(min(dev.info.global_mem_bytes // 2, dev.info.max_alloc_bytes * 4))
+        avail = available_host_bytes() if dev.info.is_cpu else None
+        if avail is not None:
+            total = min(total, avail // 2)
+    if dev.info.is_cpu:
+        per = bytes_per_pixel(3, 2, itemsize)
+        total = int(total * per / (per + HOST_BYTES_PER_PX * itemsize / 4))
+    return int(total), itemsize
+
+
+def available_host_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo (Linux), else None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
 
 
 def auto_tile(shape, channels: int, dev, psf_support: int, budget: tuple[int, int] | None = None) -> int | None:
-    """A tile size when the whole image would not fit in half the device memory, else None
-    (*budget*: a :func:`device_budget` to use instead of *dev*'s, e.g. the smallest of a cluster's)."""
+    """A tile size when the whole image would not fit in *dev*'s :func:`device_budget`, else None
+    (*budget*: a :func:`device_budget` to use instead, e.g. the smallest of a cluster's or one for
+    a given ``memory_bytes``)."""
     H, W = shape
     budget_bytes, itemsize = budget or device_budget(dev)
     per_px = bytes_per_pixel(channels, channels - 1, itemsize)
