@@ -470,3 +470,18 @@ def test_a_solve_without_a_stopping_test_builds_no_reductions(device):
     assert "admm_reductions" not in dev.memo
     deconvolve(cap, psfs, channel_axis=-1, device=dev, iterations_tv=2, iterations_cross=2, tol=1e-9)
     assert "admm_reductions" in dev.memo
+
+
+def test_a_solve_leaves_no_host_copies_held_by_its_device_arrays(device):
+    """pyopencl keeps each copy's event, and with it the host array, in Array.events until finish():
+    the OTF's, the denominators' and the image's host copies (39 bytes per RGB pixel) stayed alive
+    for the solver's life. After a solve no engine array holds an event."""
+    cap = np.random.default_rng(0).random((40, 48, 3))
+    sol = Solver([disk(2)] * 3, cap.shape, channel_axis=-1, device=device, iterations_tv=2, iterations_cross=2)
+    sol(cap)
+    eng = sol.engine
+    arrays = {name: getattr(eng, name) for name in ("img", "ref", "otf", "refs", "wm", "taper", "kx")}
+    arrays.update({f"constant {k}": v for k, v in eng._const.items()})
+    assert eng._const and all(a is not None for a in arrays.values())
+    held = {name: len(a.events) for name, a in arrays.items() if a.events}
+    assert not held, held

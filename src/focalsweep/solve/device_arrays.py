@@ -17,6 +17,13 @@ def uploaded(arr, host):
     return arr
 
 
+def on_device(queue, host, dtype):
+    """A new device array holding *host* in *dtype* (:func:`uploaded` into a fresh buffer)."""
+    import pyopencl.array as cla
+
+    return uploaded(cla.empty(queue, np.shape(host), dtype), host)
+
+
 def reductions(device: Device):
     """The two reduction kernels of the stopping test, built once per device (building them for
     every solve cost about 0.3 s on PoCL)."""

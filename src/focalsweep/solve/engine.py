@@ -33,7 +33,7 @@ import numpy as np
 from ..runtime.device import Device, _cl
 from ..runtime.fft import FFTBackend
 from ..runtime.typed_kernels import KernelFile
-from .device_arrays import reductions, uploaded
+from .device_arrays import on_device, reductions, uploaded
 from .operators import laplacian_spectrum
 
 log = logging.getLogger("focalsweep.solve")
@@ -134,13 +134,13 @@ class ADMMEngine:
         self.otf = cla.empty(q, shapes["otf"][0], cdt)
         if otf is not None:
             self._set_otf(otf)
-        self.taper = None if taper is None else uploaded(cla.empty(q, np.shape(taper), rdt), taper)
-        self.refs = uploaded(cla.empty(q, (C, max(self.M, 1)), np.int32), np.full((C, max(self.M, 1)), -1, np.int32))
+        self.taper = None if taper is None else on_device(q, taper, rdt)
+        self.refs = on_device(q, np.full((C, max(self.M, 1)), -1, np.int32), np.int32)
         self.unknown = unknown
         if self.unknown:
             # the observed pixels; admm_shrink's data slack takes (wb + r t) / (wm + r) with wb = m b,
             # wm = m and r = rho_v / alpha: the same as (alpha m b + rho_v t) / (alpha m + rho_v)
-            self.wm = uploaded(cla.empty(q, np.asarray(mask).shape, rdt), mask)
+            self.wm = on_device(q, mask, rdt)
             self.s = self.kx  # see buffer_shapes
         else:  # small placeholders for the unused kernel arguments
             self.kx = self.dv = self.wb = self.wm = self.s = self._zeroed(cla.empty(q, 1, rdt))
@@ -216,7 +216,7 @@ class ADMMEngine:
         if buf is None:
             host = make()
             dt = self.device.complex_dtype if np.iscomplexobj(host) else self.device.real_dtype
-            buf = self._const[key] = uploaded(self.cla.empty(self.queue, host.shape, dt), host)
+            buf = self._const[key] = on_device(self.queue, host, dt)
         return buf
 
     def configure(self, otf: np.ndarray, *, alpha: float, rho: float, use_refs: bool, refresh: bool = False,
