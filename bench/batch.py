@@ -146,9 +146,8 @@ def main(argv=None):
     psfs = [disk(r, 21) for r in RADII]
     p = SolverParams().resolved()
     kw = dict(channel_axis=-1, device=dev)
-    info: dict = {}
-    deconvolve(caps[0], psfs, info=info, iterations_tv=1, iterations_cross=1, **kw)  # kernels, FFT choice
-    print(f"FFT: {info['fft']}; padded {info['padded_shape']}")
+    _, rep = deconvolve(caps[0], psfs, return_report=True, iterations_tv=1, iterations_cross=1, **kw)  # kernels, FFT
+    print(f"FFT: {rep.fft}; padded {rep.padded_shape}")
 
     def numpy_solve(c):
         pp = prepare(np.moveaxis(c, -1, 0), np.stack(psfs), unknown=True)
@@ -181,18 +180,18 @@ def main(argv=None):
     for k, (v, sv, ratios) in rows.items():
         print(f"{k}: {v:.2f} s/image (the solve alone {sv:.2f} s); per round / one process: "
               + " ".join(f"{x:.3f}" for x in ratios))
-    write_report(args, argv, dev, (H, W), info, t_np, t_loop, t_warm_i, t_warm, t_first, floor, rows,
+    write_report(args, argv, dev, (H, W), rep, t_np, t_loop, t_warm_i, t_warm, t_first, floor, rows,
                  psnr(r_np, gt), psnr(r_warm, gt))
 
 
-def write_report(args, argv, dev, shape, info, t_np, t_loop, t_warm_i, t_warm, t_first, floor, rows, p_np, p_ours):
+def write_report(args, argv, dev, shape, rep, t_np, t_loop, t_warm_i, t_warm, t_first, floor, rows, p_np, p_ours):
     tag = dev.info.file_tag
     args.out.mkdir(parents=True, exist_ok=True)
     md = args.out / f"batch-{shape[0]}x{shape[1]}-{tag}.md"
     L = [f"# Batch reconstruction, {shape[0]}×{shape[1]} RGB — {dev.info.device_name}", "",
          f"- date {_dt.date.today()}; focalsweep {__version__}; python {platform.python_version()}; "
          f"numpy {np.__version__}; {len(os.sched_getaffinity(0))} cores",
-         f"- device: {dev.describe()}", f"- FFT: {info['fft']}; padded grid {info['padded_shape']}",
+         f"- device: {dev.describe()}", f"- FFT: {rep.fft}; padded grid {rep.padded_shape}",
          f"- workload: {args.captures} captures (astronaut, own noise each), 21×21 disk PSFs r = 6/8/10 px, "
          "defaults: 50 + 50 iterations, unknown boundaries",
          f"- command: `python bench/batch.py {' '.join(argv if argv is not None else sys.argv[1:])}`", "",

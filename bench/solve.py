@@ -97,12 +97,12 @@ def main(argv=None):
         (ref_img, (b, otf, kw, plan)), t_ref = timed(lambda: reference_solve(cap, psfs, p, boundary, workers))
         deconvolve(cap[:64, :64], psfs, channel_axis=-1, device=dev, boundary=boundary,
                    iterations_tv=1, iterations_cross=1)  # warm-up: kernel builds, FFT choice
-        info = {}
-        ours, t_ours = timed(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary, info=info))
+        (ours, rep), t_ours = timed(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary,
+                                                       return_report=True))
         p_ref, p_ours = psnr(ref_img, gt), psnr(ours, gt)
-        lines_full.append((boundary, t_ours, t_ref, p_ours, p_ref, info["fft"], plan.padded))
+        lines_full.append((boundary, t_ours, t_ref, p_ours, p_ref, rep.fft, plan.padded))
         print(f"[{boundary}] 50+50 RGB {H}x{W}: ours {t_ours:.2f} s ({p_ours:.3f} dB), reference {t_ref:.2f} s "
-              f"({p_ref:.3f} dB): {t_ref / t_ours:.2f}x; FFT {info['fft']}")
+              f"({p_ref:.3f} dB): {t_ref / t_ours:.2f}x; FFT {rep.fft}")
         choice = choose_backend(dev, (3,) + plan.padded, dev.real_dtype, pad=False)
         pi = per_iteration(dev, choice.backend, b, otf, kw, p, workers, args.repeat)
         lines_iter.append((boundary, pi))
@@ -117,10 +117,9 @@ def main(argv=None):
                                             iterations_cross=it))
             sweep.append((boundary, "float32", f"{it}+{it}", None, t, psnr(o, gt)))
         for tol in (1e-2, 3e-3, 1e-3):
-            inf = {}
-            o, t = timed(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary, iterations_tv=200,
-                                            iterations_cross=200, tol=tol, info=inf))
-            sweep.append((boundary, "float32", f"tol {tol:g} ({inf['iterations']} it)", tol, t, psnr(o, gt)))
+            (o, rep), t = timed(lambda: deconvolve(cap, psfs, channel_axis=-1, device=dev, boundary=boundary,
+                                                   iterations_tv=200, iterations_cross=200, tol=tol, return_report=True))
+            sweep.append((boundary, "float32", f"tol {tol:g} ({rep.iterations} it)", tol, t, psnr(o, gt)))
     if not args.no_sweep and dev.info.fp64:
         d64 = select_device(args.device, precision="float64")
         deconvolve(cap[:64, :64], psfs, channel_axis=-1, device=d64, iterations_tv=1, iterations_cross=1)

@@ -1020,7 +1020,7 @@ def test_r5_bounds_types_and_scene_light(tmp_path):
                  lambda: fs.plots.mtf_radial(np.zeros((3, 2, 8, 8)))):
         with pytest.raises(TypeError):
             call()
-    with pytest.raises(ConfigError, match="no records"):
+    with pytest.raises(ConfigError, match="got dict"):  # not a history (round 7: said so, not 'use tol=')
         fs.plots.convergence({})
     for name, arr, msg in (("nan", np.full((8, 8, 3), np.nan), "non-finite"), ("neg", -np.ones((8, 8, 3)), "go down to"),
                            ("255", np.full((8, 8, 3), 200.0), "divide by 255")):
@@ -1261,3 +1261,94 @@ def test_r6_a_psf_table_given_as_the_psf_names_its_kernels():
     out = fs.deconvolve(np.random.default_rng(0).random((32, 32, 3)), t.entry(), channel_axis=-1,
                         iterations_tv=1, iterations_cross=1)
     assert out.shape == (32, 32, 3)
+
+
+def test_r7_capture_psf_refuses_before_capturing_and_keeps_what_it_captured(tmp_path, cli):
+    """capture psf left a run folder (manifest.json, status aborted) when the sweep plan was refused,
+    and that folder then refused the corrected retry; a window larger than the camera's frames ran
+    the simulated camera at 4000 px for minutes before the refusal; a refusal after capturing (here
+    dark frames of another size) left the frames without saying how to use them."""
+    cap, out = tmp_path / "frames", tmp_path / "psf.h5"
+    base = ["capture", "psf", "--stage", "sim", "--camera", "sim", "--depth-m", "2", "--average", "1",
+            "--captures", cap, "--out", out]
+    res = cli(base + ["--window", "24", "--exposure-ms", "0.5"])  # 1000 mm/s: above the stage's speed
+    assert res.clear_error and "lengthen the exposure" in res.flat and not cap.exists(), res.flat
+    res = cli(base + ["--window", "4000"])
+    assert res.clear_error and "does not fit the camera's 96 x 128 frames" in res.flat and not cap.exists(), res.flat
+    for bad in (["--window", "2"], ["--pitch-um", "-1"]):
+        res = cli(base + bad)
+        assert res.clear_error and not cap.exists(), (bad, res.flat)
+    dark = tmp_path / "dark"  # frames of another size than the point source's: refused after the capture
+    res = cli(["capture", "sweep", "--stage", "sim", "--camera", "sim:skimage:astronaut", "--scene-rows", "48",
+               "--out", dark])
+    assert res.code == 0, res.flat
+    res = cli(base + ["--window", "24", "--dark", dark])
+    assert res.clear_error and "differ in size" in res.flat and "kept in" in res.flat, res.flat
+    assert (cap / "manifest.json").is_file() and not out.exists()
+    again = ["capture", "psf", "--from", cap, "--depth-m", "2", "--window", "24", "--out", out]
+    assert f"--from {cap}" in res.flat
+    res = cli(again + ["--dark", cap / "dark"] if (cap / "dark").is_dir() else again)
+    assert res.code == 0 and out.is_file(), res.flat
+
+
+def test_r7_psfs_no_capture_has_the_channels_for_are_refused_before_any_solve(tmp_path, cli):
+    """Three PSFs for mono captures failed each capture (exit 3, a log written); now refused up
+    front from the files' headers (exit 2, nothing written). A batch where some match still fails
+    only the others (exit 3)."""
+    from focalsweep.io import capture_channels, write_image
+    from focalsweep.workloads import disk
+
+    rng = np.random.default_rng(1)
+    caps = tmp_path / "caps"
+    write_image(caps / "m1.tif", rng.random((24, 28)), {"sensor": "synthetic"}, preview=False)
+    write_image(caps / "m2.tif", rng.random((24, 28)), {"sensor": "synthetic"}, preview=False)
+    np.save(tmp_path / "psf3.npy", np.stack([disk(1, 5)] * 3))
+    assert capture_channels(caps / "m1.tif") == 1
+    o = tmp_path / "o"
+    res = cli(["reconstruct", caps, "--psf", tmp_path / "psf3.npy", "--out", o, "--iterations-tv", "2", "--iterations-cross", "2"])
+    assert res.code == 2 and not res.traceback and "every capture has 1 channel(s)" in res.flat, res.flat
+    assert not o.exists() or not any(o.iterdir())
+    write_image(caps / "c3.tif", rng.random((24, 28, 3)), {"sensor": "synthetic"}, preview=False)
+    assert capture_channels(caps / "c3.tif") == 3
+    res = cli(["reconstruct", caps, "--psf", tmp_path / "psf3.npy", "--out", o, "--iterations-tv", "2", "--iterations-cross", "2"])
+    assert res.code == 3 and (o / "c3-recon.tif").is_file() and not (o / "m1-recon.tif").exists(), res.flat
+
+
+def test_r7_a_read_only_cache_names_the_cache_setting_and_an_output_names_out(monkeypatch, capsys, tmp_path):
+    """A read-only cache folder was answered with 'write elsewhere (--out; ...)', which moves
+    nothing: the advice now names the setting that moves the file."""
+    import errno
+
+    from focalsweep import cli as cli_mod
+
+    monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "cache"))
+    for name, says, not_says in ((tmp_path / "cache" / "psf" / "e.npz", "FOCALSWEEP_CACHE_DIR", "--out"),
+                                 (tmp_path / "out" / "t.h5", "--out", "FOCALSWEEP_CACHE_DIR")):
+        def boom(name=name):
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(name))
+
+        monkeypatch.setattr(cli_mod, "app", boom)
+        with pytest.raises(SystemExit) as ex:
+            cli_mod.main()
+        out = " ".join(capsys.readouterr().err.split())
+        assert ex.value.code == 2 and says in out and not_says not in out, out
+
+
+def test_r7_capture_psf_names_the_option_of_a_folder_without_frames(tmp_path, cli):
+    """'files camera: no frames in d' did not say that d was the --dark (or --from) folder."""
+    (tmp_path / "empty").mkdir()
+    res = cli(["capture", "psf", "--from", tmp_path / "empty", "--depth-m", "2", "--out", tmp_path / "t.h5"])
+    assert res.clear_error and "--from" in res.flat and "no frames" in res.flat and "files camera" not in res.flat, res.flat
+    res = cli(["capture", "psf", "--from", tmp_path / "empty", "--depth-m", "2", "--dark", tmp_path / "nosuch",
+               "--out", tmp_path / "t.h5"])
+    assert res.clear_error and "--dark" in res.flat and "not a folder of frames" in res.flat, res.flat
+
+
+def test_r7_convergence_of_something_that_is_not_a_history_says_what_it_takes():
+    """plots.convergence(5) advised deconvolving with tol=, as if 5 were an empty history."""
+    import focalsweep as fs
+
+    with pytest.raises(ConfigError, match="got int"):
+        fs.plots.convergence(5)
+    with pytest.raises(ConfigError, match="tol="):
+        fs.plots.convergence([])

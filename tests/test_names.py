@@ -123,3 +123,45 @@ def test_a_solve_returns_its_report_as_a_record():
     assert isinstance(report, fs.SolveReport) and solver.last_report is report
     assert out.shape == img.shape and report.iterations == 5 and report.channels == 3
     assert info == report.as_dict() and len(report.convergence) == 5 and report.convergence[-1]["phase"] == "cross"
+
+
+def test_tables_loads_and_simulations_return_records_not_filled_dicts(tmp_path):
+    """psf_table / build_table (TableReport), PSFTable.pick (TableEntry), open_psf (LoadedPSF) and
+    simulate (SimulationReport) say what they did as records; the info= dicts older code passes
+    are filled from the same records, and no code in src/ or bench/ passes info= any more."""
+    import ast
+    from pathlib import Path
+
+    import focalsweep as fs
+    from focalsweep.pipeline import TableReport
+    from focalsweep.psf.tablefile import load_psf, open_psf, write_table
+
+    table, rep = fs.psf_table("tri-focal", [2.0, 3.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px="auto",
+                              max_window_px=48, cache=False, return_report=True)
+    assert isinstance(rep, TableReport) and rep.window is not None and rep.window.px == table.psf.shape[-1]
+    assert rep.builder.window_px == 48 and 0 < rep.window.held <= 1
+    info: dict = {}
+    fs.psf_table("tri-focal", [2.0, 3.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px="auto",
+                 max_window_px=48, cache=False, info=info)
+    assert info["window"] == rep.window.as_dict() and "builder" in info
+    e = table.pick(20.0)
+    assert e.depth_m == 3.0 and e.warnings and np.allclose(e.psf.sum(axis=(-2, -1)), 1)
+    np.testing.assert_array_equal(table.entry(20.0), e.psf)
+    write_table(tmp_path / "t.h5", table)
+    loaded = open_psf(tmp_path / "t.h5", 2.0)
+    assert loaded.depth_m == 2.0 and loaded.channels == "g" and loaded.pitch_um == 6.45 and loaded.table is not None
+    old: dict = {}
+    np.testing.assert_array_equal(load_psf(tmp_path / "t.h5", 2.0, info=old), loaded.psf)
+    assert old["psf_depth_m"] == 2.0 and old["optic"] == loaded.optic
+    scene = fs.Scene(image="skimage:camera", rows=24, channels="mono", window_px=16, depth_m=2.0, halo="none")
+    img, meta, srep = fs.simulate(scene, return_report=True)
+    assert srep.random_draws == 0 and [n for n, _ in srep.plan.stages][0] == "load" and srep.propagated >= 1
+    calls = []
+    root = Path(__file__).resolve().parents[1]
+    for f in [*(root / "src").rglob("*.py"), *(root / "bench").glob("*.py")]:
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Call) and any(k.arg == "info" for k in node.keywords):
+                name = getattr(node.func, "attr", getattr(node.func, "id", ""))
+                if name not in ("update", "add_task"):  # rich's progress fields, not an out-dict
+                    calls.append(f"{f.relative_to(root)}:{node.lineno} {name}")
+    assert calls == ["src/focalsweep/solve/api.py:376 __call__"] or all("solve/api.py" in c for c in calls), calls

@@ -80,6 +80,16 @@ def test_layers_occlude(tmp_path):
     left, right = img[:, :10], img[:, -10:]
     assert left[..., 0].mean() > 0.95 and left[..., 2].mean() < 0.05  # the near layer hides the far one
     assert right[..., 2].mean() > 0.95 and right[..., 0].mean() < 0.05
+    load = dict(sim.plan.stages)["load"]  # the plan names the layers' images, not the scene's unused image
+    assert "far.npy" in load and "near.npy (alpha alpha.npy)" in load, load
+    sc2 = Scene(lens="ideal", accuracy="fast", window_px=32, halo="none", base_dir=str(tmp_path),
+                layers=(Layer("far.npy", None, 9.0), Layer("near.npy", "alpha.npy", 1.5)))
+    assert "astronaut" not in dict(make_plan(sc2, None).stages)["load"]
+    np.save(tmp_path / "small.npy", far[:24])
+    sc3 = Scene(lens="ideal", accuracy="fast", window_px=32, halo="none", base_dir=str(tmp_path),
+                layers=(Layer("far.npy", None, 9.0), Layer("small.npy", None, 1.5)))
+    with pytest.raises(ConfigError, match="same size"):
+        Simulator(sc3).run()
 
 
 def test_depth_map_is_binned(tmp_path):

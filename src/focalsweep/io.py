@@ -170,6 +170,34 @@ def _channels_last(a: np.ndarray, path: Path) -> np.ndarray:
     return a
 
 
+def capture_channels(path: str | Path) -> int | None:
+    """The channel count :func:`read_capture` would return for *path*, from the file's header and
+    its sidecar only (no pixels read); None where the header does not say (then read the capture)."""
+    path = Path(path)
+    try:
+        meta = read_sidecar(path)
+        suffix = path.suffix.lower()
+        if suffix == ".npy":
+            shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
+        elif suffix in (".tif", ".tiff"):
+            import tifffile
+
+            with tifffile.TiffFile(path) as tf:
+                shape = tf.series[0].shape
+        else:
+            return None
+    except Exception:  # noqa: BLE001 - an unreadable file is read (and refused) with its capture
+        return None
+    if len(shape) == 3 and shape[-1] == 1:
+        shape = shape[:2]
+    if len(shape) == 2:
+        return 3 if meta.get("cfa") else 1
+    if len(shape) == 3:
+        n = shape[-1] if shape[-1] in (3, 4) else shape[0] if shape[0] in (3, 4) else None
+        return None if n is None else 3 if n == 4 else n
+    return None
+
+
 def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
     """A capture and its metadata: any image focalsweep or a camera wrote, with its JSON sidecar.
 

@@ -7,6 +7,8 @@ line is a thin layer over them. Array conventions: images channel-last (``H x W 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -142,7 +144,7 @@ def window_request(window_px, max_window_px: int = 512, *, where: str = "psf_tab
 
 def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, max_window_px: int = 512,
               energy_target: float = 0.995, progress: Callable | None = None, batch: Callable | None = None,
-              info: dict | None = None, halo: bool = False, **kw):
+              info: dict | None = None, halo: bool = False, return_report: bool = False, **kw):
     """A table of swept, pixel-integrated PSFs (Eq. 3) per channel and depth.
 
     Parameters
@@ -160,16 +162,19 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     batch : callable, optional
         Computes the shared batch elsewhere (:func:`focalsweep.batch.cluster.psf_batch_on`).
     info : dict, optional
-        Filled with ``builder`` (the TableBuilder), ``window`` (with ``"auto"``: pixels and the share held).
+        For code written before ``return_report``: filled with :meth:`TableReport.as_dict`.
     halo : bool
         Also the light around the window (:func:`attach_halo`, what `focalsweep psf` does by
         default): the table then carries what halo-aware deconvolution uses.
+    return_report : bool
+        Also return a :class:`TableReport`: the builder, and with ``"auto"`` the window chosen.
 
     Returns
     -------
     PSFTable
         ``psf[channel, depth, y, x]`` (float64; centre pixel at index ``w // 2``), ``depth_m``,
-        ``channels``, and the provenance in ``attrs`` (what :func:`write_table` stores).
+        ``channels``, and the provenance in ``attrs`` (what :func:`write_table` stores); with
+        ``return_report`` (table, :class:`TableReport`).
 
     Examples
     --------
@@ -194,13 +199,28 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     """
     auto, w = window_request(window_px, max_window_px)
     b = table_builder(design, sensor_range_mm, window_px=w, **kw)
-    if info is not None:
-        info["builder"] = b
-    table = build_table(b, depths_m, energy_target=energy_target if auto else None, progress=progress, batch=batch,
-                        info=info)
+    table, report = build_table(b, depths_m, energy_target=energy_target if auto else None, progress=progress,
+                                batch=batch, return_report=True)
     if halo:
         attach_halo(table, b, spectrum=kw.get("spectrum", "narrowband"))
-    return table
+    if info is not None:
+        info.update(report.as_dict())
+    return (table, report) if return_report else table
+
+
+@dataclass(frozen=True)
+class TableReport:
+    """How :func:`psf_table` / :func:`build_table` made a table: the ``builder``
+    (:class:`~focalsweep.psf.builder.TableBuilder`), and with an energy target the ``window``
+    chosen (:class:`~focalsweep.psf.window.WindowChoice`; None for a fixed window)."""
+
+    builder: Any
+    window: Any = None
+
+    def as_dict(self) -> dict:
+        """The dict older code read from ``info=``: ``builder``, and ``window`` (px, held, target,
+        computed_at_px) where one was chosen."""
+        return {"builder": self.builder, **({"window": self.window.as_dict()} if self.window is not None else {})}
 
 
 def attach_halo(table, builder, *, spectrum: str = "narrowband"):
@@ -220,7 +240,7 @@ def attach_halo(table, builder, *, spectrum: str = "narrowband"):
 
 
 def build_table(builder, depths_m, *, energy_target: float | None = None, progress: Callable | None = None,
-                batch: Callable | None = None, info: dict | None = None):
+                batch: Callable | None = None, info: dict | None = None, return_report: bool = False):
     """The table of a :func:`table_builder` over *depths_m*, cropped to the smallest window that
     holds *energy_target* of the light reaching any window where one is given.
 
@@ -230,29 +250,33 @@ def build_table(builder, depths_m, *, energy_target: float | None = None, progre
     depths_m : sequence of float or str
     energy_target : float, optional
         With it, the table (computed at the builder's window) is cropped (psf/window.py).
-    progress, batch, info
-        As :func:`psf_table`; ``info["window"]`` says the crop (px, held, target, computed_at_px).
+    progress, batch, info, return_report
+        As :func:`psf_table`; the report's ``window`` says the crop (px, held, target,
+        computed_at_px).
 
     Returns
     -------
-    PSFTable
+    PSFTable, or (PSFTable, TableReport) with ``return_report``
     """
     if energy_target is not None and not 0 < energy_target < 1:  # before the work, not after it
         raise ConfigError(f"energy_target={energy_target!r}: the share of the light the window holds is between 0 "
                           "and 1 (e.g. 0.995); nothing was computed.")
     table = builder.table(_depths(depths_m), progress=progress, batch=batch)
+    window = None
     if energy_target is not None:
-        from .psf.window import crop, window_holding
+        from .psf.window import WindowChoice, crop, window_holding
 
         w, frac = window_holding(table, energy_target)
         table = crop(table, w)
-        if info is not None:
-            info["window"] = {"px": w, "held": frac, "target": energy_target, "computed_at_px": builder.window_px}
+        window = WindowChoice(w, frac, energy_target, builder.window_px)
     table.attrs["sensor"] = builder.sensor
-    return table
+    report = TableReport(builder, window)
+    if info is not None:
+        info.update(report.as_dict())
+    return (table, report) if return_report else table
 
 
-def simulate(scene, *, table=None, device=None, info: dict | None = None):
+def simulate(scene, *, table=None, device=None, info: dict | None = None, return_report: bool = False):
     """A simulated capture of a scene (Eq. 2), running only the stages the scene calls for.
 
     Parameters
@@ -264,8 +288,10 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
     device : Device or str, optional
         For the 2D PSF path and the stages that run on OpenCL.
     info : dict, optional
-        Filled with ``plan`` (the stages run), ``propagated`` (PSF entries computed) and
-        ``random_draws``.
+        For code written before ``return_report``: filled with :meth:`SimulationReport.as_dict`.
+    return_report : bool
+        Also return a :class:`~focalsweep.scene.simulate.SimulationReport`: the ``plan`` (the
+        stages run), ``propagated`` (PSF entries computed) and ``random_draws``.
 
     Returns
     -------
@@ -274,6 +300,8 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
         the scene's sensor has a CFA; uint16 counts when it asks for quantization).
     meta : dict
         What a capture's JSON sidecar holds (lens, sensor, sweep, noise, warnings).
+    report : SimulationReport
+        With ``return_report`` only.
 
     Examples
     --------
@@ -287,11 +315,10 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
     >>> table = fs.psf_table("tri-focal", [2.0], (50.75, 51.25), channels="mono", accuracy="fast", window_px=16,
     ...                      cache=False)
     >>> scene = fs.Scene(image="skimage:camera", rows=32, channels="mono", window_px=16, depth_m=2.0)
-    >>> info = {}
-    >>> image, meta = fs.simulate(scene, table=table, info=info)
+    >>> image, meta, report = fs.simulate(scene, table=table, return_report=True)
     >>> image.shape, image.dtype, meta["lens"], meta["depth_m"]
     ((32, 32), dtype('float64'), 'tri-focal', [2.0])
-    >>> [name for name, _ in info["plan"].stages]
+    >>> [name for name, _ in report.plan.stages]
     ['load', 'depths', 'PSFs', 'halo', 'blur', 'flat field', 'write']
     >>> meta["render"]
     '16 px core inside a halo of 693 px at 32.25 um; flat-field gain'
@@ -300,8 +327,8 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
     left to propagate), the raw light, then Gaussian noise on top:
 
     >>> small = dataclasses.replace(scene, halo="none", flat_field=False)
-    >>> raw, meta = fs.simulate(small, table=table, info=info)
-    >>> info["propagated"], [name for name, _ in info["plan"].stages]
+    >>> raw, meta, report = fs.simulate(small, table=table, return_report=True)
+    >>> report.propagated, [name for name, _ in report.plan.stages]
     (0, ['load', 'depths', 'PSFs', 'blur', 'write'])
     >>> print(meta["warnings"][0])  # doctest: +ELLIPSIS
     the 16 px render window misses up to 16.9% of the light that reaches the sensor (channel g at 2 m): ...
@@ -329,7 +356,8 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None):
     sim = Simulator(scene, table=table,
                     device=None if device is None else device if isinstance(device, Device) else select_device(device))
     img, meta = sim.run()
+    report = sim.report()
     if info is not None:
-        info.update(plan=sim.plan, propagated=sim.propagated, random_draws=sim.random_draws, simulator=sim)
-    return img, meta
+        info.update(report.as_dict(), simulator=sim)
+    return (img, meta, report) if return_report else (img, meta)
 

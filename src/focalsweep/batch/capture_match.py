@@ -68,3 +68,20 @@ def check_before_solving(psf, psf_path, p, tile) -> None:
         if isinstance(tile, bool) or int(tile) != tile or tile < 4 * support:
             raise ConfigError(f"--tile {tile}: a tile must be a whole number of pixels of at least {4 * support} (it "
                               f"steps an overlap of twice the PSF support, {support} px, past the last; nothing was written).")
+
+
+def check_channels(files, psf, psf_path, halo=None) -> None:
+    """Per-channel PSFs (or a halo) that no capture of the batch has the channels for: refused
+    before any solve (exit 2, nothing written), from the files' headers. A batch where some
+    captures match fails only the others, each in its log record (exit 3)."""
+    from ..io import capture_channels
+
+    n = halo.energy.size if halo is not None else (np.shape(psf)[0] if np.ndim(psf) == 3 else None)
+    if n is None or not files:
+        return
+    counts = [capture_channels(f) for f in files]
+    if None in counts or n in counts:
+        return  # a header that does not say, or a capture that matches: decided per capture
+    have = ", ".join(f"{c} channel(s)" for c in sorted({c for c in counts if c is not None}))
+    raise ConfigError(f"the PSF {psf_path} has {n} channel(s) but every capture has {have}; pass the PSF table made "
+                      "for these captures (e.g. focalsweep psf --channels mono for mono captures; nothing was written).")

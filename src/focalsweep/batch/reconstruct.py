@@ -45,11 +45,11 @@ from ..io import (
 )
 from ..jsonl import append_record, check_run_log
 from ..paths import check_output_dir, check_output_file
-from ..psf.tablefile import load_psf
+from ..psf.tablefile import open_psf
 from ..runtime.device import select_device
 from ..solve.api import Solver, SolverParams, deconvolve_tiled
 from ..solve.tiles import TileLayout, auto_tile, device_budget
-from .capture_match import capture_psf, check_before_solving
+from .capture_match import capture_psf, check_before_solving, check_channels
 
 log = logging.getLogger("focalsweep.reconstruct")
 
@@ -224,9 +224,9 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
     kernels are the PSF, the far light is subtracted from each capture as it is read."""
     out = check_output_dir(out)
     files = find_captures(inputs)
-    psf_info: dict = {}
-    psf = load_psf(psf_path, depth_m, info=psf_info)
-    table = psf_info.pop("table", None)
+    loaded = open_psf(psf_path, depth_m)
+    psf, table = loaded.psf, loaded.table
+    psf_info = {k: v for k, v in loaded.as_dict().items() if k != "table"}  # what the sidecars and checks read
     model = None
     if halo and table is not None and table.halo is not None:
         from ..scene.halo_solve import halo_model
@@ -248,6 +248,7 @@ def plan_batch(inputs, *, psf_path, out: Path, depth_m=None, params: dict, tile=
         psf_info.setdefault("warnings", []).extend(window_warnings)
     p = SolverParams(**with_table_defaults(params, psf_info)).resolved()
     check_before_solving(psf, psf_path, p, tile)
+    check_channels(files, psf, psf_path, model)
     names = output_names(files)
     inputs_resolved = {f.resolve() for f in files}
     for n in names:

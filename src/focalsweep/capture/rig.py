@@ -92,8 +92,17 @@ def open_camera(spec: str, **sim_kw) -> Camera:
     raise ConfigError(f"unknown camera {spec!r}; use sim[:SCENE], aravis:NAME or files:DIR.")
 
 
-def capture_frames(folder: Path):
-    """Valid frames of a capture folder (its manifest says which), or every image in a plain folder."""
+def capture_frames(folder: Path, what: str | None = None):
+    """Valid frames of a capture folder (its manifest says which), or every image in a plain folder;
+    *what* (an option's name, e.g. "--dark") is named in the refusal of a folder without frames."""
+    if what is not None:
+        from .camera import CameraError
+
+        try:
+            return capture_frames(folder)
+        except (ConfigError, CameraError) as exc:
+            said = str(exc).removeprefix("files camera: ").replace(f"{Path(folder)} is not", "not").replace(f" in {Path(folder)}.", ".")
+            raise ConfigError(f"{what} {folder}: {said}") from None
     from .camera import FileCamera, read_frame_file
 
     folder = Path(folder)

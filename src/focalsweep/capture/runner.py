@@ -312,6 +312,17 @@ def _judge(record: dict, plan, s, gating: str, t_trigger, frame, reasons: list[s
         reasons.append(f"speed non-uniformity {ana['nonuniformity']:.1%} exceeds {s.nonuniformity_bound:.0%}")
 
 
+def check_sweep_plan(stage, settings: SweepSettings, accel_mm_s2: float | None = None):
+    """The sweep's motion plan on this stage (its limits, speed and acceleration, or *accel_mm_s2*),
+    computed without moving or writing anything: a run checks it before its folder holds a file (a
+    ConfigError names what to change)."""
+    s = settings
+    accel = accel_mm_s2 or s.accel_mm_s2 or stage.accel_mm_s2()
+    start = s.start_mm if s.start_mm is not None else stage.position_mm()
+    return plan_sweep_motion(start, s.sweep_length_mm, s.exposure_ms, accel, limits_mm=(stage.limit_min_mm, stage.limit_max_mm),
+                             max_speed_mm_s=stage.max_speed_mm_s * 10, margin_mm=s.margin_mm)
+
+
 def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, saved, state) -> dict:
     s = settings
     name = name or store.next_name()
@@ -319,9 +330,7 @@ def _run_sweep(stage, camera, settings, store, *, name, extra_meta, on_poll, sav
     accel = s.accel_mm_s2 or stage.accel_mm_s2()
     if s.accel_mm_s2:
         accel = stage.set_accel_mm_s2(s.accel_mm_s2)
-    start = s.start_mm if s.start_mm is not None else stage.position_mm()
-    plan = plan_sweep_motion(start, s.sweep_length_mm, s.exposure_ms, accel, limits_mm=(stage.limit_min_mm, stage.limit_max_mm),
-                             max_speed_mm_s=stage.max_speed_mm_s * 10, margin_mm=s.margin_mm)
+    plan = check_sweep_plan(stage, s, accel)
     gating = _gating(s.gating, camera, stage)
     # approach at full speed, then the sweep speed
     stage.set_speed_mm_s(s.approach_speed_mm_s or saved["maxspeed"] / SPEED_FACTOR * stage.step_mm)

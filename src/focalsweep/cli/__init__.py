@@ -9,6 +9,7 @@ every command, in the order ``focalsweep --help`` lists them.
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from rich.markup import escape
 
@@ -21,20 +22,33 @@ from . import devices, plan, demo, psf, batch, bench, export, optimize, plot, st
 __all__ = ["app", "console", "err", "main"]
 
 
+def _which_setting(filename) -> str:
+    """The setting that moves *filename*: the cache's (FOCALSWEEP_CACHE_DIR) for a file inside the
+    cache folder, else the command's output (--out); both where the file is not known."""
+    if not filename:
+        return "--out; the cache: FOCALSWEEP_CACHE_DIR"
+    from ..paths import cache_dir
+
+    try:
+        inside = Path(filename).resolve().is_relative_to(cache_dir().resolve())
+    except (OSError, ValueError):
+        inside = False
+    return "the cache folder: set FOCALSWEEP_CACHE_DIR to a writable folder" if inside else "--out"
+
+
 def _os_error_line(exc: OSError) -> str | None:
     """One line for the file-system conditions a user fixes (a full disk, a read-only or forbidden
     folder, too many open files): what happened, where, and what to do. None for anything else."""
     import errno
 
     where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+    elsewhere = "write elsewhere (" + _which_setting(getattr(exc, "filename", None)) + ")"
     fixes = {
-        errno.ENOSPC: "no space left on the device" + where + ": free space or write elsewhere (--out; the cache: "
-                      "FOCALSWEEP_CACHE_DIR); files already "
+        errno.ENOSPC: "no space left on the device" + where + ": free space or " + elsewhere + "; files already "
                       "written are whole (every write is atomic)",
-        errno.EDQUOT: "disk quota exceeded" + where + ": free space or write elsewhere (--out)",
-        errno.EROFS: "the file system is read-only" + where + ": write elsewhere (--out; the cache: FOCALSWEEP_CACHE_DIR)",
-        errno.EACCES: "permission denied" + where + ": write elsewhere (--out; the cache: FOCALSWEEP_CACHE_DIR) or fix "
-                      "the folder's permissions",
+        errno.EDQUOT: "disk quota exceeded" + where + ": free space or " + elsewhere,
+        errno.EROFS: "the file system is read-only" + where + ": " + elsewhere,
+        errno.EACCES: "permission denied" + where + ": " + elsewhere + " or fix the folder's permissions",
         errno.EMFILE: "too many open files: raise the limit (ulimit -n) or run fewer workers",
     }
     return fixes.get(exc.errno) if exc.errno is not None else None

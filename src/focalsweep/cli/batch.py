@@ -54,21 +54,20 @@ def simulate(
         if device:
             measure_default(device)
         t0 = time.perf_counter()
-        info: dict = {}
         with err.status(f"simulating {scene_path.name}: PSFs for the scene's depths, then blur, noise and sensor"):
-            img, meta = run_scene(sc, table=table, device=device, info=info)
+            img, meta, report = run_scene(sc, table=table, device=device, return_report=True)
         paths = write_image(out / f"{scene_path.stem}.tif", img, meta)
-        console.print(info["plan"].explain())
+        console.print(report.plan.explain())
         console.print(f"render: {escape(meta['render'])}", highlight=False)
         for w in meta.get("warnings", []):
             console.print(f"[yellow]warning:[/yellow] {escape(w)}")
         wall = time.perf_counter() - t0
         stored = img.dtype if img.dtype.kind in "ui" else np.dtype(np.float32)  # write_image stores floats as float32
         console.print(f"wrote {paths[0]} ({stored}, {img.shape}) in {wall:.1f} s; "
-                      f"{info['propagated']} PSF entries propagated, {info['random_draws']} random numbers drawn")
+                      f"{report.propagated} PSF entries propagated, {report.random_draws} random numbers drawn")
         summary.update(out=str(paths[0]), files=[str(p) for p in paths], shape=list(img.shape), dtype=str(stored),
-                       seconds=wall, propagated=info["propagated"], random_draws=info["random_draws"],
-                       stages=[list(x) for x in info["plan"].stages], warnings=meta.get("warnings", []))
+                       seconds=wall, propagated=report.propagated, random_draws=report.random_draws,
+                       stages=[list(x) for x in report.plan.stages], warnings=meta.get("warnings", []))
 # --------------------------------------------------------------------------------------------
 @app.command()
 def reconstruct(

@@ -36,15 +36,16 @@ CameraOpt = typer.Option("sim", "--camera", help="sim[:SCENE] (point source by d
 
 
 def _run_frames(rig, *, out: Path, sweep_length_mm, exposure_ms, frames, gating, jitter_ms, home, prefix, extra):
-    from ..capture.runner import SweepSettings, home_if_needed, run_sweep
+    from ..capture.runner import SweepSettings, check_sweep_plan, home_if_needed, run_sweep
     from ..capture.store import CaptureStore
 
     home_if_needed(rig.stage, home)
+    settings = SweepSettings(sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, start_mm=rig.start_mm, gating=gating,
+                             jitter_bound_ms=jitter_ms)
+    check_sweep_plan(rig.stage, settings)  # refused here, the run folder holds nothing yet
     store = CaptureStore(out, run_info={
         "stage": rig.stage.url, "device_id": rig.stage.device_id, "stage_identity": rig.stage.identity,
         "camera": rig.camera.describe(), "kind": prefix})
-    settings = SweepSettings(sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, start_mm=rig.start_mm, gating=gating,
-                             jitter_bound_ms=jitter_ms)
     entries = []
     try:
         for k in range(frames):
@@ -170,22 +171,39 @@ def psf(
         if len(set(depth_m)) != len(depth_m):
             raise ConfigError(f"--depth-m lists a distance twice ({depth_m}); give one distance per --from folder.")
         dirs = list(from_dirs)
+        if not (isinstance(window_px, int) and window_px >= 4):
+            raise ConfigError(f"--window {window_px}: the PSF window is a whole number of pixels, at least 4.")
+        if pitch_um is not None and not (math.isfinite(pitch_um) and pitch_um > 0):
+            raise ConfigError(f"--pitch-um must be finite and > 0, got {pitch_um}.")
         if stage:
             if len(depth_m) != 1:
                 raise ConfigError("capturing a PSF needs exactly one --depth-m (the point source distance).")
+            if frames < 1 or dark_frames < 0:
+                raise ConfigError(f"--average {frames} / --dark-frames {dark_frames}: average at least 1 sweep; "
+                                  "take 0 or more dark frames.")
             cap = captures or out.with_name(out.stem + "-frames")
             check_new_run_folder(cap, "--captures")  # before the stage or camera starts
             rig = Rig(stage, camera if camera != "sim" else "sim:point", lens=lens, depth_m=depth_m[0], sensor_mm=sensor_mm,
                       tilt_deg=0.0, start_mm=start_mm, timeout_s=0.5, checksums=False, scene_rows=96, window_px=window_px, seed=0,
                       stage_address=(stage_device, stage_axis), microstep_um=microstep_um)
             sweep_kw = dict(sweep_length_mm=sweep_length_mm, exposure_ms=exposure_ms, gating=gating, jitter_ms=5.0, home=home)
-            dark = _capture_point_source(rig, cap, depth_m[0], frames, dark, dark_frames, sweep_kw)
+            dark = _capture_point_source(rig, cap, depth_m[0], frames, dark, dark_frames, sweep_kw, window_px)
             dirs = [cap]
         if not dirs:
             raise ConfigError("give --from FOLDER (point-source captures) or --stage/--camera to capture them now.")
         if len(depth_m) != len(dirs):
             raise ConfigError(f"{len(dirs)} capture folder(s) but {len(depth_m)} --depth-m value(s); give one depth per folder.")
-        table, infos = _measured_table(dirs, depth_m, dark, window_px, pitch_um)
+        try:
+            table, infos = _measured_table(dirs, depth_m, dark, window_px, pitch_um)
+        except ConfigError as exc:
+            if not stage:
+                raise
+            again = f"focalsweep capture psf --from {dirs[0]} --depth-m {depth_m[0]:g} --out {out}"
+            if dark is not None:
+                again += f" --dark {dark}"
+            raise ConfigError(f"{exc} The frames just captured are kept in {dirs[0]}; once the cause is fixed, calibrate "
+                              f"them without capturing again: {again} (with the corrected options), or capture anew "
+                              "into another --captures folder.") from None
         write_table(out, table)
         console.print(f"wrote {out}: psf{list(table.psf.shape)} (measured)")
         summary.update(out=str(out), shape=list(table.psf.shape), channels=table.channels, depths_m=list(table.depth_m),
@@ -206,10 +224,15 @@ def check_new_run_folder(folder: Path, what: str) -> None:
                           f"{what} folder (nothing there was changed).")
 
 
-def _capture_point_source(rig, cap: Path, depth_m: float, frames: int, dark, dark_frames: int, sweep_kw: dict):
+def _capture_point_source(rig, cap: Path, depth_m: float, frames: int, dark, dark_frames: int, sweep_kw: dict,
+                          window_px: int):
     """Swept frames of the point source into *cap*, then (a simulated source, no --dark) dark frames
     with the source off; the dark folder to use (None: none)."""
     try:
+        shape = getattr(rig.camera, "shape", None)  # a camera that knows its frame size: the window is checked first
+        if shape is not None and window_px > min(shape):
+            raise ConfigError(f"--window {window_px} does not fit the camera's {shape[0]} x {shape[1]} frames; "
+                              f"use 4-{min(shape)} px (nothing was captured).")
         _run_frames(rig, out=cap, frames=frames, prefix="psf", extra={"depth_m": depth_m, "point_source": True}, **sweep_kw)
         if dark is None and hasattr(rig.camera, "light") and dark_frames > 0:
             rig.camera.light = False  # the simulated source off: dark frames with the same sweep
@@ -229,10 +252,10 @@ def _measured_table(dirs, depth_m, dark, window_px: int, pitch_um):
     from ..capture.calibrate import measure_psf, table_from_measurements
     from ..capture.store import read_run
 
-    darks = capture_frames(dark) if dark else None
+    darks = capture_frames(dark, "--dark") if dark else None
     psfs, infos, channels, pitches = [], [], None, set()
     for d, z in zip(dirs, depth_m):
-        fr = capture_frames(d)
+        fr = capture_frames(d, "--from")
         pitches |= {float(m["pixel_pitch_um"]) for _, m in fr if m.get("pixel_pitch_um")}
         p, info = measure_psf(fr, darks, window_px=window_px)
         ch = "rgb" if info["cfa"] else "g"

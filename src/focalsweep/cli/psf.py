@@ -115,9 +115,9 @@ def psf(
                                 precision=precision, share=share, transform=transform, fold_spectrum=fold_spectrum)
         _say_start(optic, builder, depths, sweep)  # the sampling checks ran in the engine (refusals, warnings logged)
         t0 = time.perf_counter()
-        table, made = _compute(builder, depths, energy_target if auto else None, scheduler, sweep)
+        table, made = _compute(builder, depths, energy_target if auto else None, scheduler, sweep)  # made: TableReport
         if auto:
-            _say_window(made["window"], energy_target, window_px)
+            _say_window(made.window, energy_target, window_px)
         if halo:  # the light around the window, as the render holds it: what reconstruct's halo-aware model uses
             _attach_halo(table, builder, spectrum)
         write_table(out, table)
@@ -151,12 +151,11 @@ def _compute(builder, depths, energy_target, scheduler, sweep):
         batch = psf_batch_on(builder, client)
         console.print(f"[bold]cluster[/bold] {client.scheduler.address}: {len(device_workers(client))} device worker(s); "
                       f"dashboard {client.dashboard_link}", highlight=False)
-    made: dict = {}
     try:
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                       TimeRemainingColumn(), console=console) as prog:
             task = prog.add_task("PSF entries", total=len(builder.spectra) * len(depths))
-            table = build_table(builder, depths, energy_target=energy_target, batch=batch, info=made,
+            table, made = build_table(builder, depths, energy_target=energy_target, batch=batch, return_report=True,
                                 progress=lambda n, tot, info: prog.update(
                                     task, completed=n, total=tot, description=f"{info['label']} ({info['source']})"))
     finally:
@@ -165,8 +164,8 @@ def _compute(builder, depths, energy_target, scheduler, sweep):
     return table, made
 
 
-def _say_window(window: dict, energy_target: float, computed_px: int) -> None:
-    w, frac = window["px"], window["held"]
+def _say_window(window, energy_target: float, computed_px: int) -> None:
+    w, frac = window.px, window.held
     if frac < energy_target:
         console.print(f"[yellow]warning:[/yellow] even {w} px hold only {frac:.2%} of the light that reaches any "
                       f"window (target {energy_target:.2%}): raise --max-window (a 2D optic may need a larger --pupil-n).")

@@ -186,10 +186,10 @@ class PSFTable:
         inv = _inverse(self.depth_m)
         return int(np.argmin(np.abs(inv - (0.0 if math.isinf(target) else 1.0 / target))))
 
-    def entry(self, depth_m: float | None = None, *, info: dict | None = None) -> np.ndarray:
-        """(C, h, w) PSFs at the nearest tabulated depth; without a depth the depth-averaged PSF
-        (the sweep makes the PSF nearly depth-invariant), each channel normalized to sum 1.
-        Channels come in the table's order; ``info`` gets the depth used and any warning."""
+    def pick(self, depth_m: float | None = None) -> TableEntry:
+        """The PSFs :meth:`entry` gives, with the depth they were taken at and any warning, as a
+        :class:`TableEntry` record."""
+        warnings: list[str] = []
         if depth_m is None:
             p = self.psf.mean(axis=1)
             used: str | float = "mean over depths"
@@ -205,12 +205,32 @@ class PSFTable:
                 msg = (f"depth {float(depth_m):g} m lies outside the table's depths ({far} m); using the nearest, "
                        f"{used:g} m: compute a table that covers it")
                 log.warning(msg)
-                if info is not None:
-                    info.setdefault("warnings", []).append(msg)
-        if info is not None:
-            info["psf_depth_m"] = used
+                warnings.append(msg)
         s = p.sum(axis=(-2, -1), keepdims=True)
-        return p / np.where(s > 0, s, 1)
+        return TableEntry(p / np.where(s > 0, s, 1), used, tuple(warnings))
+
+    def entry(self, depth_m: float | None = None, *, info: dict | None = None) -> np.ndarray:
+        """(C, h, w) PSFs at the nearest tabulated depth; without a depth the depth-averaged PSF
+        (the sweep makes the PSF nearly depth-invariant), each channel normalized to sum 1.
+        Channels come in the table's order; :meth:`pick` also says the depth used and any warning
+        (``info``, for code written before it, gets ``psf_depth_m`` and ``warnings``)."""
+        e = self.pick(depth_m)
+        if info is not None:
+            if e.warnings:
+                info.setdefault("warnings", []).extend(e.warnings)
+            info["psf_depth_m"] = e.depth_m
+        return e.psf
+
+
+@dataclass(frozen=True)
+class TableEntry:
+    """One entry of a table as :meth:`PSFTable.pick` gives it: ``psf`` (C, h, w), each channel
+    summing to 1, in the table's channel order; ``depth_m`` the depth it was taken at (or "mean
+    over depths"); ``warnings`` (a depth outside the table, for instance)."""
+
+    psf: np.ndarray
+    depth_m: float | str
+    warnings: tuple[str, ...] = ()
 
 
 FORMAT = "focalsweep PSF table"

@@ -9,6 +9,8 @@ light that reaches any window (1 - energy_lost) for every channel and depth; ``f
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
+
 import numpy as np
 
 from ..errors import ConfigError
@@ -54,3 +56,17 @@ def window_holding(table: PSFTable, target: float = 0.995) -> tuple[int, float]:
     ok = np.nonzero(frac >= target)[0]
     i = int(ok[0]) if ok.size else len(frac) - 1
     return i + 1, float(frac[i])
+
+
+@dataclass(frozen=True)
+class WindowChoice:
+    """The window an energy target chose (pipeline.build_table): ``px``, the worst share ``held``
+    of the light that reaches any window, the ``target``, and the window it was ``computed_at_px``."""
+
+    px: int
+    held: float
+    target: float
+    computed_at_px: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)

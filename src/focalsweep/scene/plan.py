@@ -58,7 +58,9 @@ def make_plan(scene: Scene, depth_map: np.ndarray | None = None, cached=lambda c
         depths, _ = depth_bins(depth_map, scene.depth_bins)
         how = f"depth map binned into {len(depths)} depth(s), even in 1/u"
     todo = [(c, d) for c in chans for d in depths if not cached(c, d)]
-    stages = [("load", f"{scene.image}" + (f" resized to {scene.rows} rows" if scene.rows else "") + f", {scene.channels}"),
+    images = (", ".join(f"{layer.image}" + (f" (alpha {layer.alpha})" if layer.alpha else "") for layer in scene.layers)
+              if scene.layers else f"{scene.image}")  # a layered scene renders its layers' images, not `image`
+    stages = [("load", images + (f" resized to {scene.rows} rows" if scene.rows else "") + f", {scene.channels}"),
               ("depths", how + ": " + ", ".join(f"{d:g} m" for d in depths))]
     stages.append(("PSFs", f"{len(chans) * len(depths)} entries ({len(chans)} channel(s) x {len(depths)} depth(s)) of "
                            f"{lens_name(scene.lens)}, {scene.spectrum}, {scene.accuracy} preset; {len(todo)} to propagate, "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,20 @@ def _smear(psf: np.ndarray, shift_px) -> np.ndarray:
     for t in np.linspace(-0.5, 0.5, n):
         acc += ndi.shift(psf, (t * shift_px[0], t * shift_px[1]), order=1, mode="constant")
     return acc / n
+
+
+@dataclass(frozen=True)
+class SimulationReport:
+    """What one simulated capture ran (:func:`focalsweep.simulate` with ``return_report=True``):
+    the ``plan`` (its stages), ``propagated`` (PSF entries computed rather than taken from a table
+    or the cache) and ``random_draws`` (noise samples drawn: 0 without noise)."""
+
+    plan: Any
+    propagated: int
+    random_draws: int
+
+    def as_dict(self) -> dict:
+        return {"plan": self.plan, "propagated": self.propagated, "random_draws": self.random_draws}
 
 
 class Simulator:
@@ -185,12 +200,16 @@ class Simulator:
         dmap = np.load(Path(sc.base_dir) / sc.depth_map) if sc.depth_map else None
         return make_plan(sc, dmap, cached=lambda c, d: self._from_table(c, d) is not None)
 
+    def report(self) -> SimulationReport:
+        """What the latest :meth:`run` did, as a record."""
+        return SimulationReport(self.plan, self.propagated, self.random_draws)
+
     def run(self):
         """The capture and its metadata: the scene's light through the lens (Eq. 2), then only the
         sensor stages the scene asks for (noise, flat field, mosaic, counts)."""
         sc = self.scene
         mono = sc.channels == "mono"
-        img = load_image(sc.image, sc.base_dir, sc.rows, mono=mono)
+        img = load_image(sc.layers[0].image if sc.layers else sc.image, sc.base_dir, sc.rows, mono=mono)  # layers: theirs
         dmap = self._depth_map(img.shape[:2])
         self.plan = make_plan(sc, dmap, cached=lambda c, d: self._from_table(c, d) is not None)
         out = self._light(img[..., None] if mono else img, dmap)
@@ -237,11 +256,14 @@ class Simulator:
         if sc.depth_m is not None:
             return blur(img3, K(sc.depth_m), normalize=False)
         if sc.layers:
-            layers = []
+            layers: list[tuple[float, np.ndarray, np.ndarray]] = []
             for L in sc.layers:
                 li = load_image(L.image, sc.base_dir, sc.rows, mono=mono)
                 li = li[..., None] if mono else li
                 a = np.ones(li.shape[:2]) if L.alpha is None else load_alpha(L.alpha, sc.base_dir, li.shape[:2])
+                if layers and li.shape != layers[0][1].shape:
+                    raise ConfigError(f"layer {L.image} is {li.shape[1]} x {li.shape[0]} px, the first layer "
+                                      f"{layers[0][1].shape[1]} x {layers[0][1].shape[0]}; give every layer the same size.")
                 layers.append((L.depth_m, li, a))
         else:
             assert dmap is not None  # a scene without a depth or layers has a depth map (Scene checks)
