@@ -22,7 +22,9 @@ user would have, halo-aware (what `focalsweep reconstruct` does with a table tha
 scene.halo_solve, the 256 px near kernels in the model and the far light subtracted), and
 (``--wide``) with the render's kernel at the sensor pitch out to
 WHOLE_PX (512 px; the whole of the novem-focal one), normalized. ``--windowed-render`` reproduces the old, optimistic setting (rendered with
-the normalized 96 px kernel) for comparison.
+the normalized 96 px kernel) for comparison. ``--oracle`` adds the default path's Eq. 5 given the
+ground truth as its references: not a method, the upper bound of what the cross-channel term can
+add on these captures (where the gain stops short of it, the references are the limit).
 The numpy/scipy reference solver is not re-run here (bench/solve.py compares it at equal
 iterations: identical PSNR to 3 decimals).
 """
@@ -59,6 +61,7 @@ IMAGES = ("astronaut", "chelsea", "coffee", "rocket")
 DEPTHS = (1.5, 3.0, 9.0)
 
 
+ORACLE = "halo-aware, Eq. 5 given the ground truth as its references (an upper bound, not a method)"
 WHOLE_PX = 512  # the widest kernel --wide deconvolves with (a 256-row solve with it: about 9 s)
 
 
@@ -77,6 +80,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--wide", action="store_true", help="also reconstruct with the render's whole kernel")
     ap.add_argument("--windowed-render", action="store_true", help="render with the normalized 96 px kernel (the old setting)")
+    ap.add_argument("--oracle", action="store_true", help="also Eq. 5 with the ground truth as its references (the "
+                    "default path): an upper bound of the cross-channel term, not a method")
     ap.add_argument("--sigma", type=float, default=SIGMA, help="the captures' noise (0: noise-free, where the limit is the optics)")
     ap.add_argument("--lenses", default="tri,novem", help="which lenses (tri, novem)")
     ap.add_argument("--images", default=",".join(IMAGES),
@@ -125,11 +130,20 @@ def main(argv=None):
                         sc[f"{label} with cross"].append(cross)
                         print(f"{label} {name} @ {depth:g} m, {kernel.shape[-1]} px kernel, {sname} settings: TV {tv:.2f} dB, "
                               f"TV + cross {cross:.2f} dB", flush=True)
+                    if args.oracle and kname.startswith("halo-aware"):
+                        sc = rows_out.setdefault((ORACLE, "tuned"), {c: [] for c in PAPER})
+                        best = peak_signal_noise_ratio(img, deconvolve(data, kernel, channel_axis=-1, device=dev,
+                                                                       references=img, **tuned), data_range=1)
+                        sc[f"{label} w/o cross"].append(tv)
+                        sc[f"{label} with cross"].append(best)
+                        print(f"{label} {name} @ {depth:g} m: TV + cross with the ground truth as references {best:.2f} dB",
+                              flush=True)
     wall = time.perf_counter() - t_start
     means = {key: {c: float(np.mean(v)) if v else float("nan") for c, v in sc.items()} for key, sc in rows_out.items()}
     render = ("normalized 96 px kernel (optimistic: the light outside it is put inside)" if args.windowed_render else
               render_description())
-    tuned_txt = "; ".join(f"{lab}: reference {t['reference']}, γ = {t.get('gamma', 0.75):g}" for lab, t in tuned_used.items())
+    tuned_txt = "; ".join(f"{lab}: reference {t['reference']}, γ = {t.get('gamma', 0.75):g}, reference sharpness "
+                          f"{t.get('reference_sharpness', 1.0):g}" for lab, t in tuned_used.items())
     lines = [
         "# Table 1: average PSNR [dB], ours beside the paper's", "",
         f"- date {_dt.date.today()}; focalsweep {__version__}; device {dev.describe()}",

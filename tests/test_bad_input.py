@@ -1295,7 +1295,8 @@ def test_r7_psfs_no_capture_has_the_channels_for_are_refused_before_any_solve(tm
     """Three PSFs for mono captures failed each capture (exit 3, a log written); now refused up
     front from the files' headers (exit 2, nothing written). A batch where some match still fails
     only the others (exit 3)."""
-    from focalsweep.io import capture_channels, write_image
+    from focalsweep.batch.capture_match import capture_channels
+    from focalsweep.io import write_image
     from focalsweep.workloads import disk
 
     rng = np.random.default_rng(1)
@@ -1352,3 +1353,123 @@ def test_r7_convergence_of_something_that_is_not_a_history_says_what_it_takes():
         fs.plots.convergence(5)
     with pytest.raises(ConfigError, match="tol="):
         fs.plots.convergence([])
+
+
+def test_r8_a_resumed_search_never_replaces_a_users_best_toml_or_report(tmp_path):
+    """`echo notes > run/best.toml` then `optimize --out run` (resuming) replaced the notes with the
+    search's design (and report.md likewise): the run records what it wrote (outputs.json) and
+    refuses to replace a file that changed since."""
+    from focalsweep.optimize.runlog import open_run, write_output
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.json").write_text("{}")
+    write_output(out, "best.toml", "name = 'optimized'\n")
+    write_output(out, "report.md", "# report\n")
+    with pytest.raises(ConfigError, match="run.json"):  # ours unchanged: on to the run.json check (a dummy here)
+        open_run(out, {"space": {}, "budget": 2}, resume=True)
+    (out / "best.toml").write_text("my notes\n")
+    with pytest.raises(ConfigError, match="changed since this search wrote it"):
+        open_run(out, {"space": {}, "budget": 2}, resume=True)
+    assert (out / "best.toml").read_text() == "my notes\n"
+
+
+def test_r8_the_fifth_pass_tracebacks_are_clear_errors(tmp_path, monkeypatch):
+    """Tracebacks of the fifth hostile pass (470 cases on 4474586): an edited table's pitch_um / a
+    solver_defaults that is not JSON, demo rows out of range, a depth map given as an array,
+    deconvolve's params as a dict / device as a name / a ragged list, write_capture of a ragged
+    list, something other than dask at --scheduler."""
+    import h5py
+
+    import focalsweep as fs
+    from focalsweep.batch import cluster
+    from focalsweep.demo import run_demo
+    from focalsweep.solve.checks import InputError
+
+    t = PSFTable(np.ones((3, 1, 8, 8)) / 64, [2.0], "rgb", {"pitch_um": 6.45})
+    for key, bad, says in (("pitch_um", 0.0, "pitch_um"), ("pitch_um", "abc", "pitch_um"),
+                           ("solver_defaults", "{bad json", "solver_defaults")):
+        p = tmp_path / f"t-{key}-{bad}.h5"
+        write_table(p, t)
+        with h5py.File(p, "a") as f:
+            f.attrs[key] = bad
+        with pytest.raises(ConfigError, match=says):
+            read_table(p)
+    for rows in (0, 1000000):
+        with pytest.raises(ConfigError, match="rows"):
+            run_demo(tmp_path / f"demo{rows}", device=None, rows=rows)
+        assert not (tmp_path / f"demo{rows}").exists()
+    with pytest.raises(ConfigError, match="depth_map is the path"):
+        fs.Scene(image="skimage:astronaut", depth_map=np.ones((5, 5)) * 3)
+    img, k = np.random.default_rng(0).random((16, 16, 3)), np.ones((3, 3)) / 9
+    with pytest.raises(ConfigError, match="params is a SolverParams"):
+        fs.deconvolve(img, k, channel_axis=-1, params={"mu": 100})
+    with pytest.raises(ConfigError, match="select_device"):
+        fs.deconvolve(img, k, channel_axis=-1, device="pocl")
+    with pytest.raises(InputError, match="ragged"):
+        fs.deconvolve([[0.1, 0.2], [0.3]], k)
+    with pytest.raises(ConfigError, match="ragged"):
+        fs.write_capture(tmp_path / "e.tif", [[1, 2], [3]])
+    assert not (tmp_path / "e.tif").exists()
+
+    class NotDask:
+        @staticmethod
+        def Client(*a, **kw):
+            raise MemoryError("Unable to allocate 3.07 EiB")
+
+    monkeypatch.setattr(cluster, "_import_distributed", lambda: NotDask)
+    with pytest.raises(ConfigError, match="not a dask scheduler"):
+        cluster.client_for("tcp://127.0.0.1:8798")
+
+
+def test_r8_the_fifth_pass_silent_results_are_refused_or_said(tmp_path, monkeypatch, cli):
+    """Silent results of the fifth pass: int32 / int64 counts with no white level (scaled to ~1e-9),
+    an image left without its sidecar by a full disk, a scene's sweep that images none of its
+    depths (rendered for 87 s), capture sweep --sweeps 0 / a negative jitter bound / a sensor at
+    0 mm (hung in the simulated camera), stage simulate --seconds -1, psf_table(sweep_mm=), a
+    read-only ~/.cache answered with --out."""
+    import errno
+
+    import focalsweep as fs
+    from focalsweep import io as fio
+    from focalsweep.cli import _which_setting
+    from focalsweep.solve.checks import InputError
+
+    counts = (np.random.default_rng(0).random((8, 8)) * 4000).astype(np.int32)
+    with pytest.raises(ConfigError, match="white_level or bit_depth"):
+        fs.write_capture(tmp_path / "i32.tif", counts)
+    fs.write_capture(tmp_path / "i32b.tif", counts, {"bit_depth": 12})  # with its levels: read as counts
+    assert read_capture(tmp_path / "i32b.tif")[0].max() == pytest.approx(counts.max() / 4095)
+    tifffile.imwrite(tmp_path / "foreign.tif", counts)  # another program's int32 TIFF, no sidecar
+    with pytest.raises(ConfigError, match="white level"):
+        read_capture(tmp_path / "foreign.tif")
+    with pytest.raises(InputError, match="no white level"):
+        fs.deconvolve(counts, np.ones((3, 3)) / 9)
+    real = fio.atomic_write
+
+    def full(path, *a, **kw):
+        if str(path).endswith(".json"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, *a, **kw)
+
+    monkeypatch.setattr(fio, "atomic_write", full)
+    with pytest.raises(OSError):
+        fs.write_capture(tmp_path / "a.tif", np.zeros((8, 8)), {"sensor": "synthetic"})
+    assert not (tmp_path / "a.tif").exists() and not (tmp_path / "a.png").exists()
+    monkeypatch.setattr(fio, "atomic_write", real)
+    sc = fs.Scene(image="skimage:astronaut", rows=32, lens="tri-focal", accuracy="fast", window_px=16, depth_m=3.0,
+                  halo="none", sweep=fs.SweepSpec(10.0, 11.0))
+    with pytest.raises(ConfigError, match=r"start_mm / end_mm"):
+        fs.simulate(sc)
+    base = ["capture", "sweep", "--stage", "sim", "--camera", "sim", "--home", "--exposure-ms", "100"]
+    for extra in (["--sweeps", "0"], ["--jitter-bound-ms", "-1"], ["--sensor-mm", "10"], ["--sensor-mm", "0"]):
+        res = cli(base + extra + ["--out", tmp_path / "x"])
+        assert res.clear_error and not (tmp_path / "x").exists(), (extra, res.flat)
+    assert "--sensor-mm" in cli(base + ["--sensor-mm", "10", "--out", tmp_path / "x"]).flat
+    res = cli(["stage", "simulate", "--seconds", "-1"])
+    assert res.clear_error and "--seconds" in res.flat
+    with pytest.raises(ConfigError, match="sensor_range_mm"):
+        fs.psf_table("tri-focal", [3.0], (50.75, 51.25), accuracy="fast", window_px=16, sweep_mm=0.5)
+    monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "home" / ".cache" / "focalsweep"))
+    assert "FOCALSWEEP_CACHE_DIR" in _which_setting(str(tmp_path / "home" / ".cache"))
+    assert _which_setting(str(tmp_path / "out" / "t.h5")) == "--out"

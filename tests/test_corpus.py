@@ -149,6 +149,8 @@ def _check(res, expected, batch=False):
     assert not res.traceback, res
     if expected == OK:
         assert res.code == 0, res
+    elif batch and "every capture has" in res.flat:  # channels no capture has: refused before any solve
+        assert res.code == 2 and "nothing was written" in res.flat, res
     else:
         assert res.code == (3 if batch else 2), res
 

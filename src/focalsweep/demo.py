@@ -68,7 +68,11 @@ def run_demo(out: Path, *, device, accuracy: str = "default", grid: int | None =
     or DEMO_FAST's at ``accuracy="fast"``).
     ``progress(text)`` is told what runs now (the CLI's status line), ``on_stage(name, seconds)``
     each step as it ends. Returns the results, the tables and the files written."""
+    from .validate import number
+
     fast = accuracy == "fast"
+    number("demo", "rows", rows, lo=16, hi=4096, integer=True, allow_none=True)  # before anything is written
+    number("demo", "grid", grid, lo=16, hi=4096, integer=True, allow_none=True)
     run = _DemoRun(out, device, stages if stages is not None else [], progress, on_stage)
     out.mkdir(parents=True, exist_ok=True)
     rows = rows if rows is not None else (DEMO_FAST["rows"] if fast else 256)
@@ -204,6 +208,8 @@ class _DemoRun:
                 write_image(target, x.astype(np.float32), {
                     "kind": "reconstruction", "source": str(source.relative_to(self.out)), "psf": f"tables/{d.name}.h5",
                     "depth_m": depth, "reference": r, "gamma": None if r == "none" else cross_kw.get("gamma", SolverParams.gamma),
+                    "reference_sharpness": None if r == "none" else cross_kw.get("reference_sharpness",
+                                                                                 SolverParams.reference_sharpness),
                     "lens": d.name, "channels": "rgb", "pixel_pitch_um": PITCH_UM, "psnr_db": row[f"psnr_{label}"],
                     "ssim": row[f"ssim_{label}"], **iters})
         self.stage(f"reconstruct {d.name} (TV, TV + cross)", t0)

@@ -170,34 +170,6 @@ def _channels_last(a: np.ndarray, path: Path) -> np.ndarray:
     return a
 
 
-def capture_channels(path: str | Path) -> int | None:
-    """The channel count :func:`read_capture` would return for *path*, from the file's header and
-    its sidecar only (no pixels read); None where the header does not say (then read the capture)."""
-    path = Path(path)
-    try:
-        meta = read_sidecar(path)
-        suffix = path.suffix.lower()
-        if suffix == ".npy":
-            shape = np.load(path, mmap_mode="r", allow_pickle=False).shape
-        elif suffix in (".tif", ".tiff"):
-            import tifffile
-
-            with tifffile.TiffFile(path) as tf:
-                shape = tf.series[0].shape
-        else:
-            return None
-    except Exception:  # noqa: BLE001 - an unreadable file is read (and refused) with its capture
-        return None
-    if len(shape) == 3 and shape[-1] == 1:
-        shape = shape[:2]
-    if len(shape) == 2:
-        return 3 if meta.get("cfa") else 1
-    if len(shape) == 3:
-        n = shape[-1] if shape[-1] in (3, 4) else shape[0] if shape[0] in (3, 4) else None
-        return None if n is None else 3 if n == 4 else n
-    return None
-
-
 def read_capture(path: str | Path) -> tuple[np.ndarray, dict]:
     """A capture and its metadata: any image focalsweep or a camera wrote, with its JSON sidecar.
 
@@ -307,6 +279,10 @@ def _levels(meta: dict, dtype, path: Path) -> tuple[float, float]:
         return float(checked(str(sidecar(path)), key, meta.get(key, default)))
 
     top = float(np.iinfo(dtype).max)
+    if np.dtype(dtype).itemsize > 2 and "white_level" not in meta and "bit_depth" not in meta:
+        raise ConfigError(f"{path}: {np.dtype(dtype)} counts without a white level (scaled by the type's maximum, "
+                          f"{top:.0f}, every value would vanish); give white_level or bit_depth in {sidecar(path).name}, "
+                          "or store 16-bit counts or floats in [0, 1].")
     if "white_level" not in meta and "bit_depth" in meta:
         bits = number("bit_depth", None)
         if int(bits) != bits or not 1 <= bits <= np.iinfo(dtype).bits:
@@ -414,7 +390,15 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
 
     role = role_of(meta)
     path = check_capture_target(path, preview=preview, role=role)
-    img = np.asarray(img)
+    try:
+        img = np.asarray(img)
+    except ValueError:  # a ragged nested list
+        raise ConfigError(f"refusing to write {path}: the image is a ragged nested list (rows of different lengths); "
+                          "pass an array of one shape (nothing was written).") from None
+    if img.dtype.kind in "ui" and img.dtype.itemsize > 2 and "white_level" not in meta and "bit_depth" not in meta:
+        raise ConfigError(f"refusing to write {path}: {img.dtype} counts need white_level or bit_depth in the metadata "
+                          "(read back they would be scaled by the type's maximum); or pass uint16 counts or floats in "
+                          "[0, 1] (nothing was written).")
     if img.dtype.kind not in "uif" or img.ndim not in (2, 3) or 0 in img.shape or (img.ndim == 3 and img.shape[-1] > 4):
         raise ConfigError(f"refusing to write {path}: a capture is an H x W or H x W x C (C <= 4) array of numbers, got "
                           f"{img.dtype} of shape {img.shape} (nothing was written).")
@@ -448,7 +432,12 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
         with atomic_write(png, "wb") as fh:
             fh.write(png_bytes)
         written.append(png)
-    with atomic_write(sidecar(path), "w") as fh:
-        fh.write(meta_text)
+    try:
+        with atomic_write(sidecar(path), "w") as fh:
+            fh.write(meta_text)
+    except BaseException:  # a full disk between the two: no image left without its sidecar (it would read as valid)
+        for f in written:
+            f.unlink(missing_ok=True)
+        raise
     written.append(sidecar(path))
     return written

@@ -197,6 +197,9 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     >>> bool((table.energy("energy_outside") < 0.2).all())
     True
     """
+    from .renames import SENSOR_RANGE, SWEEP_LENGTH, refuse_renamed
+
+    refuse_renamed("psf_table", kw, {"sweep_mm": f"{SENSOR_RANGE} (the sweep's travel is {SWEEP_LENGTH}, of plan_sweep)"})
     auto, w = window_request(window_px, max_window_px)
     b = table_builder(design, sensor_range_mm, window_px=w, **kw)
     table, report = build_table(b, depths_m, energy_target=energy_target if auto else None, progress=progress,
@@ -287,11 +290,9 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None, return
         A table whose entries are reused where the scene's channels and depths match.
     device : Device or str, optional
         For the 2D PSF path and the stages that run on OpenCL.
-    info : dict, optional
-        For code written before ``return_report``: filled with :meth:`SimulationReport.as_dict`.
-    return_report : bool
-        Also return a :class:`~focalsweep.scene.simulate.SimulationReport`: the ``plan`` (the
-        stages run), ``propagated`` (PSF entries computed) and ``random_draws``.
+    info, return_report
+        ``return_report``: also return a :class:`~focalsweep.scene.simulate.SimulationReport` (the
+        ``plan``, ``propagated`` PSF entries, ``random_draws``); ``info`` (older code) gets its dict.
 
     Returns
     -------
@@ -299,9 +300,7 @@ def simulate(scene, *, table=None, device=None, info: dict | None = None, return
         ``H x W x C`` float64 in [0, saturation] (``H x W`` for a mono scene; a ``H x W`` mosaic when
         the scene's sensor has a CFA; uint16 counts when it asks for quantization).
     meta : dict
-        What a capture's JSON sidecar holds (lens, sensor, sweep, noise, warnings).
-    report : SimulationReport
-        With ``return_report`` only.
+        What a capture's JSON sidecar holds (lens, sensor, sweep, noise, warnings); then the report.
 
     Examples
     --------

@@ -70,18 +70,58 @@ def check_before_solving(psf, psf_path, p, tile) -> None:
                               f"steps an overlap of twice the PSF support, {support} px, past the last; nothing was written).")
 
 
+def capture_channels(path: str | Path) -> int | None:
+    """The channel count :func:`read_capture` would return for *path*, from the file's header and
+    its sidecar only (no pixels read); None where the header does not say (then read the capture)."""
+    path = Path(path)
+    try:
+        from ..io import read_sidecar
+
+        meta = read_sidecar(path)
+        suffix = path.suffix.lower()
+        if suffix == ".npy":
+            a = np.load(path, mmap_mode="r", allow_pickle=False)
+            shape, kind = a.shape, a.dtype.kind
+        elif suffix in (".tif", ".tiff"):
+            import tifffile
+
+            with tifffile.TiffFile(path) as tf:
+                shape, kind = tf.series[0].shape, tf.series[0].dtype.kind
+        else:
+            return None
+    except Exception:  # noqa: BLE001 - an unreadable file is read (and refused) with its capture
+        return None
+    if kind not in "uif":  # not an image of numbers: refused with its own reason when it is read
+        return None
+    if len(shape) == 3 and shape[-1] == 1:
+        shape = shape[:2]
+    if len(shape) == 2:
+        return 3 if meta.get("cfa") else 1
+    if len(shape) == 3:
+        n = shape[-1] if shape[-1] in (3, 4) else shape[0] if shape[0] in (3, 4) else None
+        return None if n is None else 3 if n == 4 else n
+    return None
+
+
 def check_channels(files, psf, psf_path, halo=None) -> None:
     """Per-channel PSFs (or a halo) that no capture of the batch has the channels for: refused
     before any solve (exit 2, nothing written), from the files' headers. A batch where some
     captures match fails only the others, each in its log record (exit 3)."""
-    from ..io import capture_channels
-
     n = halo.energy.size if halo is not None else (np.shape(psf)[0] if np.ndim(psf) == 3 else None)
     if n is None or not files:
         return
     counts = [capture_channels(f) for f in files]
     if None in counts or n in counts:
         return  # a header that does not say, or a capture that matches: decided per capture
+    from ..errors import FocalSweepError
+    from ..io import read_capture
+
+    try:  # the first capture read whole: a file that fails for its own reason is that capture's failure
+        first, _ = read_capture(files[0])
+        if not np.isfinite(first).all():
+            return
+    except (FocalSweepError, OSError, ValueError):
+        return
     have = ", ".join(f"{c} channel(s)" for c in sorted({c for c in counts if c is not None}))
     raise ConfigError(f"the PSF {psf_path} has {n} channel(s) but every capture has {have}; pass the PSF table made "
                       "for these captures (e.g. focalsweep psf --channels mono for mono captures; nothing was written).")

@@ -71,6 +71,9 @@ def client_for(scheduler: str):
         raise ConfigError(f"no dask scheduler answered at {scheduler} ({exc}); start one with `dask scheduler`.") from None
     except ValueError as exc:  # an address dask cannot parse (no port, no host)
         raise ConfigError(f"--scheduler {scheduler!r}: {exc}; give the scheduler's address as tcp://HOST:PORT.") from None
+    except (MemoryError, EOFError) as exc:  # something else answers there (a web server: its bytes read as a length)
+        raise ConfigError(f"--scheduler {scheduler}: what answers there is not a dask scheduler ({type(exc).__name__}); "
+                          "give the address `dask scheduler` prints (nothing was written).") from None
 
 
 def device_workers(client) -> dict[str, float]:

@@ -305,8 +305,9 @@ def stage_read(plan: BatchPlan, i: int, resume: bool = False) -> dict:
         n = img.shape[2] if img.ndim == 3 else 1
         if n != plan.halo.energy.size:
             return plan.record(i, "failed", input_sha256=sha, seconds=time.perf_counter() - t0,
-                               error=f"{path} has {n} channel(s) but the table's halo {plan.halo.energy.size}; "
-                                     "use the matching table, or --no-halo")
+                               error=f"{path} has {n} channel(s) but the table {plan.halo.energy.size}; "
+                                     f"reconstruct it with a table of {n} channel(s) (focalsweep psf --channels "
+                                     f"{'mono' if n == 1 else 'rgb'})")
         img = plan.halo.data(img)
     return {"image": img, "meta": meta, "sha": sha, "read_s": time.perf_counter() - t0}
 

@@ -72,6 +72,10 @@ class SimulatedCamera(Camera):
         from ..psf.spectrum import channel_spectra
 
         self.spectra = channel_spectra("rgb" if cfa else "g", "narrowband", self.engine.settings.wavelength_samples)
+        from ..psf.builder import check_sensor_images
+
+        check_sensor_images(self.optic, self.spectra, (self.d0,), [self.depth_m], option="--sensor-mm",
+                            what="the point's depth" if isinstance(scene, str) else "the scene's depth")
         self._psf_cache: dict = {}
         self.exposure_ms: float | None = None
         self.mode: str | None = None

@@ -30,7 +30,8 @@ def _which_setting(filename) -> str:
     from ..paths import cache_dir
 
     try:
-        inside = Path(filename).resolve().is_relative_to(cache_dir().resolve())
+        f, c = Path(filename).resolve(), cache_dir().resolve()
+        inside = f.is_relative_to(c) or c.is_relative_to(f)  # in the cache, or a folder on the way to it (~/.cache)
     except (OSError, ValueError):
         inside = False
     return "the cache folder: set FOCALSWEEP_CACHE_DIR to a writable folder" if inside else "--out"

@@ -68,6 +68,11 @@ def simulate(
         summary.update(out=str(paths[0]), files=[str(p) for p in paths], shape=list(img.shape), dtype=str(stored),
                        seconds=wall, propagated=report.propagated, random_draws=report.random_draws,
                        stages=[list(x) for x in report.plan.stages], warnings=meta.get("warnings", []))
+SHARPNESS_OPT = typer.Option(None, "--reference-sharpness", help="Data weight of the Eq. 4 pass that makes the "
+                             "cross-channel references, in units of --mu (1: the paper's scheme; default: the table's "
+                             "tuned setting for its lens, else 1).")
+
+
 # --------------------------------------------------------------------------------------------
 @app.command()
 def reconstruct(
@@ -83,6 +88,7 @@ def reconstruct(
     mu: float = typer.Option(8000.0, "--mu", help="Data weight (mu = alpha)."),
     gamma: Optional[float] = typer.Option(None, "--gamma", help="Cross-channel weight (default: the table's tuned "
                                           "setting for its lens, else 0.75)."),
+    reference_sharpness: Optional[float] = SHARPNESS_OPT,
     tol: Optional[float] = typer.Option(None, "--tol", help="Stop when the relative change is below this."),
     boundary: Boundary = typer.Option("unknown", "--boundary", help="unknown (default) or mirror."),
     tile: Optional[int] = typer.Option(None, "--tile", help="Tile size in pixels (default: only when memory needs it)."),
@@ -134,7 +140,8 @@ def reconstruct(
                 captures, psf_path=psf, out=out, depth_m=depth_m,
                 params=dict(
                     cross=not no_cross, reference=reference, iterations_tv=iterations_tv,
-                    iterations_cross=iterations_cross, mu=mu, gamma=gamma, tol=tol, boundary=boundary,
+                    iterations_cross=iterations_cross, mu=mu, gamma=gamma, reference_sharpness=reference_sharpness,
+                    tol=tol, boundary=boundary,
                 ),
                 tile=tile, device_pattern=device, precision=precision, fft=fft, console=console,
                 accept_mismatch=accept_mismatch, resume=resume, log_path=log, halo=halo,

@@ -100,6 +100,11 @@ def sweep(
 
     Exit code 0: every frame valid; 2: bad input (nothing moved); 3: some frames invalid (kept and
     marked so in their manifests, with the reasons)."""
+    if frames < 1:
+        raise ConfigError(f"--sweeps {frames}: capture at least 1 sweep (nothing moved).")
+    if not (math.isfinite(jitter_ms) and jitter_ms > 0):
+        raise ConfigError(f"--jitter-bound-ms {jitter_ms}: the largest accepted trigger jitter is a time > 0 ms "
+                          "(e.g. 5; nothing moved).")
     check_new_run_folder(out, "--out")
     from ..summary import json_summary
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Optional
 
 import typer
 import typer.core
 
+from ..errors import ConfigError
 from .common import app
 
 # --------------------------------------------------------------------------------------------
@@ -28,6 +30,8 @@ def stage_simulate(
     from ..capture.servers import PtyServer
     from ..capture.simulator import StageModel, ZaberSimulator
 
+    if seconds is not None and not (math.isfinite(seconds) and seconds > 0):
+        raise ConfigError(f"--seconds {seconds}: serve for a time > 0 s, or leave it out to serve until Ctrl-C.")
     srv = PtyServer(ZaberSimulator(StageModel(homed=homed), checksums=checksums))
     print(srv.path, flush=True)
     t0 = time.monotonic()

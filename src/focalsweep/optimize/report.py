@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..paths import write_text_atomic
+from .runlog import write_output
 
 
 def _tables(lenses: dict, ctx: dict, accuracy: str, device):
@@ -98,8 +98,8 @@ def write_report(result, *, device, tri, novem, evaluate: bool = True, rows: int
         "verified": result.verified, "verify": run.get("verify"),
         "history_designs": {str(v["i"]): result.history[v["i"]]["design"] for v in result.verified},
     }
-    write_text_atomic(out / "report.json", json.dumps(rep, indent=2, default=str) + "\n")
-    write_text_atomic(out / "report.md", _markdown(rep, ctx))
+    write_output(out, "report.json", json.dumps(rep, indent=2, default=str) + "\n")
+    write_output(out, "report.md", _markdown(rep, ctx))
     return rep
 
 

@@ -46,6 +46,43 @@ def run_settings_of(space, ctx, seed, budget, sigma0, popsize, start_hash) -> di
             "budget": budget, "sigma0": sigma0, "popsize": popsize, "start": start_hash}
 
 
+OUTPUTS = "outputs.json"  # the SHA-256 of each text output the run wrote: what it may replace
+RUN_TEXTS = ("best.toml", "verify.json", "report.md", "report.json")
+
+
+def write_output(out: Path, name: str, text: str) -> None:
+    """Write one of the run's text outputs (atomically) and record its hash in outputs.json."""
+    from ..paths import file_sha256
+
+    write_text_atomic(out / name, text)
+    rec = _outputs(out) or {}
+    rec[name] = file_sha256(out / name)
+    write_text_atomic(out / OUTPUTS, json.dumps(rec, indent=2, sort_keys=True) + "\n")
+
+
+def _outputs(out: Path) -> dict | None:
+    try:
+        rec = json.loads((out / OUTPUTS).read_text())
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) else None
+
+
+def check_run_outputs(out: Path) -> None:
+    """Before a resumed search: each text output in the folder is the one this run wrote (its hash in
+    outputs.json), else refused — a user's best.toml or notes in report.md are never replaced. A run
+    folder written before outputs.json existed is taken as it is."""
+    from ..paths import file_sha256
+
+    rec = _outputs(out)
+    if rec is None:
+        return
+    changed = [n for n in RUN_TEXTS if (out / n).is_file() and rec.get(n) != file_sha256(out / n)]
+    if changed:
+        raise ConfigError(f"{', '.join(str(out / n) for n in changed)}: changed since this search wrote it (or not its "
+                          "own); the search would replace it: move it away, or pass a new --out (nothing was written).")
+
+
 def open_run(out: Path, settings: dict, resume: bool) -> list[dict]:
     """The records a resumed run takes from its log (checked against *settings* and their
     checksums; the log rewritten without torn or edited lines); [] for a new run, whose old files
@@ -61,6 +98,7 @@ def open_run(out: Path, settings: dict, resume: bool) -> list[dict]:
         return []
     if not (run_file.exists() or log_file.exists()):
         return []
+    check_run_outputs(out)
     if not run_file.exists():
         raise ConfigError(f"{out} holds an evaluations.jsonl but no run.json: not a search this can resume; pass a new "
                           "--out (or --no-resume to replace it).")
@@ -159,6 +197,5 @@ class RunLog:
             self.history.append(rec)
             if rec["feasible"] and (self.best is None or rec["score"] > self.best["score"]):
                 self.best = rec
-                write_text_atomic(self.out / "best.toml",
-                                  design_to_toml(design_from_dict({**rec["design"], "name": "optimized"})))
+                write_output(self.out, "best.toml", design_to_toml(design_from_dict({**rec["design"], "name": "optimized"})))
         return self.history[first_i:]

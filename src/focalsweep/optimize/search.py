@@ -42,7 +42,7 @@ import numpy as np
 
 from ..errors import ConfigError, FabricationError
 from ..paths import write_text_atomic
-from .runlog import RunLog, open_run, run_settings_of
+from .runlog import RunLog, open_run, run_settings_of, write_output
 from .space import SearchSpace
 
 INFEASIBLE = -1000.0  # the score of a lens the fabrication cannot make (merits are tens of dB)
@@ -356,7 +356,7 @@ def _result(self: RunLog, first: dict, vsettings: dict, ctx: dict, verify_k: int
     pick = best
     if verified:
         pick = self.history[max(verified, key=lambda v: v["verified_db"])["i"]]
-        write_text_atomic(self.out / "best.toml", design_to_toml(design_from_dict({**pick["design"], "name": "optimized"})))
+        write_output(self.out, "best.toml", design_to_toml(design_from_dict({**pick["design"], "name": "optimized"})))
     return SearchResult(best=design_from_dict({**pick["design"], "name": "optimized"}), best_score=pick["score"],
                         start_score=first["score"], history=self.history, wall_s=time.perf_counter() - self.t_start,
                         evaluated=self.evaluated, reused=self.reused, out=self.out, merit_best=merit_best,
@@ -384,5 +384,5 @@ def _verify(history, out: Path, vsettings: dict, ctx: dict, device) -> list[dict
                   accuracy=ctx["accuracy"])
     verified = [{"i": h["i"], "content_hash": h["content_hash"], "score": h["score"], "verified_db": float(p)}
                 for h, p in zip(top, psnr)]
-    write_text_atomic(vfile, json.dumps({**key, "verified": verified}, indent=2) + "\n")
+    write_output(out, "verify.json", json.dumps({**key, "verified": verified}, indent=2) + "\n")
     return verified

@@ -82,10 +82,11 @@ def in_focus_range_mm(optic, spectra, depths_m) -> tuple[float, float]:
 FOCUS_MARGIN = 0.10  # sensor positions this share of the focal length beyond focus are defocus studies, not mistakes
 
 
-def check_sensor_images(optic, spectra, sensor_range_mm, depths_m) -> None:
+def check_sensor_images(optic, spectra, sensor_range_mm, depths_m, *, option: str = "--sensor-range-mm",
+                        what: str = "the table's depths") -> None:
     """Refuse sensor positions from which no depth of the table is within FOCUS_MARGIN x f of
     focus (e.g. 0.5 mm behind a 50 mm lens: a travel length passed as a position), saying which
-    sensor range would image them."""
+    sensor range would image them (*option*: the setting to change)."""
     lo, hi = in_focus_range_mm(optic, spectra, depths_m)
     d = np.asarray(SensorRange.of(sensor_range_mm))
     f_min = min(min(optic.focal_lengths_mm(lam)) for s in spectra for lam in s.wavelengths_nm)
@@ -93,9 +94,9 @@ def check_sensor_images(optic, spectra, sensor_range_mm, depths_m) -> None:
     if d.max() < lo - margin or d.min() > hi + margin:
         given = f"{d[0]:g}" if d[0] == d[-1] else f"{d[0]:g}:{d[-1]:g}"
         raise ConfigError(
-            f"a sensor at {given} mm behind {optic.name} images none of the table's depths "
+            f"a sensor at {given} mm behind {optic.name} images none of {what} "
             f"({', '.join('inf' if math.isinf(x) else f'{x:g}' for x in depths_m)} m): they come to focus at "
-            f"{lo:.2f}-{hi:.2f} mm. Give sensor distances in that range (e.g. --sensor-range-mm {lo:.2f}:{hi:.2f}, or "
+            f"{lo:.2f}-{hi:.2f} mm. Give sensor distances in that range (e.g. {option} {lo:.2f}:{hi:.2f}, or "
             "the 'sensor sweep' that `focalsweep plan` prints); a sweep's travel length is not a position. "
             "Nothing was computed.")
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 DATA = Path(__file__).with_name("solver_defaults.json")
 FORMAT = "focalsweep solver defaults"
-KEYS = ("reference", "gamma")  # the settings a lens's defaults may set
+KEYS = ("reference", "gamma", "reference_sharpness")  # the settings a lens's defaults may set
 
 
 @lru_cache(maxsize=1)
@@ -30,8 +30,9 @@ def _all() -> dict:
 
 
 def tuned_for(optic_hash: str | None) -> dict | None:
-    """The tuned settings of the optic with this content hash (``reference``, ``gamma``, and
-    ``tuned_on``: how they were chosen), or None for a lens nobody tuned."""
+    """The tuned settings of the optic with this content hash (``reference``, ``gamma``,
+    ``reference_sharpness``, and ``tuned_on``: how they were chosen), or None for a lens nobody
+    tuned."""
     if not optic_hash:
         return None
     entry = _all().get(str(optic_hash))

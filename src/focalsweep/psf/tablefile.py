@@ -221,6 +221,26 @@ def _decoded(v):
     return v
 
 
+def _check_attrs(path: Path, attrs: dict) -> None:
+    """An edited table's attributes the readers would trip over later: refused here, naming them."""
+    pitch = attrs.get("pitch_um")
+    try:
+        ok = pitch is None or (not isinstance(pitch, (bool, str)) and 0 < float(np.asarray(pitch).reshape(-1)[0]) < np.inf
+                               and np.asarray(pitch).size == 1)
+    except (TypeError, ValueError, IndexError):
+        ok = False
+    if not ok:
+        raise ConfigError(f"{path}: its pitch_um attribute {pitch!r} is not a pixel pitch (finite, > 0, in um); "
+                          "the file was edited or damaged: recompute the table, or set pitch_um to the sensor's pitch.")
+    sd = attrs.get("solver_defaults")
+    if isinstance(sd, str):
+        try:
+            json.loads(sd)
+        except ValueError:
+            raise ConfigError(f"{path}: its solver_defaults attribute is not JSON (edited or damaged): recompute the "
+                              "table, or delete the attribute to use the solver's general settings.") from None
+
+
 def read_table(path: str | Path) -> PSFTable:
     """A table written by :func:`write_table` (format 2, or format 1 without the dimension scales).
 
@@ -274,6 +294,7 @@ def read_table(path: str | Path) -> PSFTable:
                           + ("a newer focalsweep wrote it: upgrade, or recompute the table." if newer else
                              "the file's attribute is damaged or was written by another program: recompute the table."))
     channels = str(attrs.pop("channels", "rgb"[: psf.shape[0]]))
+    _check_attrs(path, attrs)
     psf = psf.astype(np.float64)
     if _bad_values(psf):
         raise ConfigError(f"{path}: the PSFs hold non-finite or negative values, or an entry with no light; recompute the table.")

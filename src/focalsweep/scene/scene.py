@@ -7,13 +7,11 @@ channels = "rgb"                  # rgb | mono
 lens = "tri-focal"                # built-in design, "ideal", or a design TOML
 spectrum = "narrowband"           # narrowband | broadband
 accuracy = "fast"                 # PSF preset
-window_px = 64                    # the accurate core of the render's kernels; what a user deconvolves
-                                  # with is a separate table (focalsweep psf)
+window_px = 64                    # the render kernels' accurate core (deconvolve with a `psf` table)
 halo = "sensor"                   # sensor: the light beyond window_px too (radial lenses: coarse, out to
                                   # the sensor's diagonal; 2D lenses: a 256 px window); none: window_px
                                   # only (faster; the capture says how much light that drops)
-# halo_window_px = 512            # optional: the halo in a wide window at the sensor pitch instead
-                                  # (2D lenses: computed at the fast preset, FFT path)
+# halo_window_px = 512            # optional: the halo in a wide window at the sensor pitch (2D: fast preset)
 flat_field = true                 # each channel's gain from a white target (1 / the light its kernels
                                   # hold), after the noise: the light the optics loses costs SNR
 depth_m = 3.0                     # one distance ...
@@ -238,7 +236,10 @@ class Scene:
 
     def __post_init__(self):
         w = "scene"
-        given = sum(x is not None and x != () for x in (self.depth_m, self.depth_map, self.layers or None))
+        if self.depth_map is not None and not isinstance(self.depth_map, str):  # a path, not the array
+            raise ConfigError(f"scene: depth_map is the path of a .npy file of depths in metres (relative to base_dir), got "
+                              f"{type(self.depth_map).__name__}; save the array with np.save and name the file.")
+        given = sum(x is not None for x in (self.depth_m, self.depth_map, self.layers or None))
         if given != 1:
             raise ConfigError("a scene needs exactly one of depth_m, depth_map or [[layers]].")
         text(w, "image", self.image)

@@ -212,6 +212,11 @@ class Simulator:
         img = load_image(sc.layers[0].image if sc.layers else sc.image, sc.base_dir, sc.rows, mono=mono)  # layers: theirs
         dmap = self._depth_map(img.shape[:2])
         self.plan = make_plan(sc, dmap, cached=lambda c, d: self._from_table(c, d) is not None)
+        from ..psf.builder import check_sensor_images
+
+        b = self._builder_for()  # a sweep that images none of the scene's depths: refused before any render
+        check_sensor_images(b.optic, b.spectra, b.sensor_range_mm, self.plan.depths_m,
+                            option="[sweep] start_mm / end_mm =", what="the scene's depths")
         out = self._light(img[..., None] if mono else img, dmap)
         out, gain = self._exposed(out)
         meta = self._meta(gain)

@@ -131,6 +131,9 @@ def _set(x: float | None) -> float:
 
 
 def _resolve(params: SolverParams | None, overrides: dict) -> SolverParams:
+    if params is not None and not isinstance(params, SolverParams):
+        raise ConfigError(f"params is a SolverParams (e.g. fs.SolverParams(mu=4000.0)), got {type(params).__name__}; "
+                          "or pass the settings as keywords (deconvolve(..., mu=4000.0)).")
     p = params or SolverParams()
     if overrides:
         unknown = set(overrides) - set(SolverParams.__dataclass_fields__)
@@ -217,6 +220,9 @@ class Solver:
         if min(C, H, W) == 0:
             raise InputError(f"the image is empty (shape {self.shape}); pass an image with at least one pixel.")
         stack = _stack_psfs(_psfs(psf, C))
+        if isinstance(device, (str, int)):  # a name or an index, not a device
+            raise ConfigError(f"device is a Device: pass fs.select_device({device!r}) (which picks it by name and says "
+                              "why), or leave it out for the default device.")
         self.device = dev = device or default_device()
         self.grid = grid_for((H, W), stack, taper=p.taper, unknown=p.boundary == "unknown")
         # the backend is timed on the solve's own grid (the same grid for every backend)
@@ -241,13 +247,19 @@ class Solver:
         return p.iterations_tv + (p.iterations_cross if self.use_cross else 0)
 
     def __call__(self, image, *, callback: Callable[[int, dict, float], None] | None = None,
-                 progress: Callable[[int], None] | None = None, info: dict | None = None, return_report: bool = False):
+                 progress: Callable[[int], None] | None = None, info: dict | None = None, return_report: bool = False,
+                 references=None):
         """Reconstruct one image of this solver's shape (see :func:`deconvolve` for the arguments;
         ``progress(k)`` is told the iterations done so far, both phases counted); with
-        ``return_report`` (out, :class:`SolveReport`). ``last_report`` keeps the latest."""
+        ``return_report`` (out, :class:`SolveReport`). ``last_report`` keeps the latest.
+        ``references``: images of the input's shape that Eq. 5 uses as its references instead of
+        the Eq. 4 results (a guide from another camera; in studies, the ground truth as an upper
+        bound of what the cross-channel term can give)."""
         if np.shape(image) != self.shape:
             raise InputError(f"this solver was built for images of shape {self.shape}, got {np.shape(image)}; "
                              "build one Solver per image shape.")
+        if references is not None and np.shape(references) != self.shape:
+            raise InputError(f"references must have the image's shape {self.shape}, got {np.shape(references)}.")
         p, eng, otf = self.params, self.engine, self.grid.otf
         chans, out_dtype, restore = _as_channels(image, self.channel_axis)
         eng.load(self.grid.mirror(chans, self.device.real_dtype))  # tapered on the device
@@ -261,12 +273,18 @@ class Solver:
                     user_callback(k, res, elapsed)
         done_tv = 0
         t0 = time.perf_counter()
-        eng.configure(otf, alpha=p.mu, rho=_set(p.rho_tv), use_refs=False, rho_v=p.rho_v)
-        eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=_set(p.rho_tv), tol=p.tol, check_every=p.check_every,
+        f = p.reference_sharpness if self.use_cross else 1.0  # the reference pass's weight (params.py)
+        eng.configure(otf, alpha=p.mu * f, rho=_set(p.rho_tv) * f, use_refs=False, rho_v=p.rho_v)
+        eng.run(p.iterations_tv, beta=1.0, gamma=0.0, rho=_set(p.rho_tv) * f, tol=p.tol, check_every=p.check_every,
                 callback=callback, phase="tv", t0=t0, progress=progress)
         if self.use_cross:
-            eng.snapshot_reference()
-            eng.configure(otf, alpha=_set(p.alpha), rho=_set(p.rho), use_refs=True, refresh=self._refresh, rho_v=p.rho_v)
+            given = None
+            if references is None:
+                eng.snapshot_reference()
+            else:
+                given = self.grid.mirror(_as_channels(references, self.channel_axis)[0], self.device.real_dtype)
+            eng.configure(otf, alpha=_set(p.alpha), rho=_set(p.rho), use_refs=True, refresh=self._refresh, rho_v=p.rho_v,
+                          ref_images=given)
             done = done_tv = eng.iterations_done
             eng.run(p.iterations_cross, beta=p.beta, gamma=p.gamma, rho=_set(p.rho), tol=p.tol,
                     check_every=p.check_every, callback=callback, phase="cross", t0=t0,
@@ -305,6 +323,7 @@ def deconvolve(
     info: dict | None = None,
     progress: Callable[[int], None] | None = None,
     return_report: bool = False,
+    references=None,
     **overrides,
 ):
     """Reconstruct an image blurred by *psf* (one 2D PSF, or one per channel).
@@ -325,20 +344,18 @@ def deconvolve(
     params : SolverParams, optional
         All solver settings; keyword ``**overrides`` (``mu``, ``gamma``, ``reference``,
         ``iterations_tv``, ``iterations_cross``, ``boundary``, ``tol``...) replace single fields.
-    device : Device, optional
-        Default: :func:`select_device`.
-    fft : str, optional
-        Force an FFT backend (host, vkfft, reikna); default measured per device and shape.
+    device, fft : optional
+        Default :func:`select_device`; force an FFT backend (host, vkfft, reikna), else measured.
     callback : callable, optional
         ``callback(iteration, residuals, elapsed_s)`` every ``check_every`` iterations (the relative
         change costs two reductions, so it is computed only with a callback or ``tol``).
-    info : dict, optional
-        Filled with :meth:`SolveReport.as_dict` (for code written before ``return_report``).
-    progress : callable, optional
-        ``progress(k)`` every iteration, for free.
+    info, progress : optional
+        A dict filled with :meth:`SolveReport.as_dict` (older code); ``progress(k)`` every iteration.
     return_report : bool
         Also return a :class:`SolveReport`: device, FFT backend, padded size, iterations, timings,
         and with ``tol`` or a callback the ``convergence`` history.
+    references : array, optional
+        Eq. 5's references instead of the Eq. 4 results (the image's shape: a guide image).
 
     Returns
     -------
@@ -372,7 +389,7 @@ def deconvolve(
     p = _resolve(params, overrides)
     chans, _, _ = _as_channels(image, channel_axis)  # checks the image before any device work
     return Solver(psf, np.shape(image), channel_axis=channel_axis, params=p, device=device, fft=fft)(
-        image, callback=callback, progress=progress, info=info, return_report=return_report)
+        image, callback=callback, progress=progress, info=info, return_report=return_report, references=references)
 
 
 def deconvolve_tiled(

@@ -77,10 +77,18 @@ def check_positive(name: str, value: float, *, allow_zero: bool = False, hint: s
 def to_float(image) -> tuple[np.ndarray, np.dtype]:
     """(float array, output dtype): floats keep their type (float16 computes in float32);
     integers are scaled by their maximum into [0, 1] and come back as float32."""
-    a = np.asarray(image)
+    try:
+        a = np.asarray(image)
+    except ValueError:  # a ragged nested list
+        raise InputError("the image is a ragged nested list (rows of different lengths); pass an array of one shape, "
+                         "H x W or H x W x C.") from None
     if a.dtype.kind == "f":
         out = a.dtype if a.dtype.itemsize >= 4 else np.dtype(np.float32)
         return a, out
+    if a.dtype.kind in "ui" and a.dtype.itemsize > 2:
+        raise InputError(f"an image of {a.dtype} has no white level (scaled by its type's maximum, {np.iinfo(a.dtype).max}, "
+                         "its values would vanish): pass floats in [0, 1] (counts divided by the white level) or "
+                         "8 / 16-bit integers.")
     if a.dtype.kind in "ui":
         return a.astype(np.float64) / np.iinfo(a.dtype).max, np.dtype(np.float32)
     if a.dtype.kind == "b":

@@ -37,6 +37,12 @@ class SolverParams:
         Isotropic (True) or anisotropic TV.
     reference : str or int
         Cross-channel references: ``"all"``, ``"g"`` (or r / b / an index), ``"refresh"``, ``"none"``.
+    reference_sharpness : float
+        When Eq. 5 follows, the Eq. 4 pass that makes its references (and its starting estimate)
+        runs at data weight ``mu * reference_sharpness`` (``rho_tv`` scaled alike): 1 is the
+        paper's scheme; larger gives sharper, noisier references that keep the texture TV smooths
+        away (psf/solver_defaults.py records a value per lens, chosen on dead leaves). Eq. 5's
+        weights and an Eq. 4-only solve are unchanged.
     cross : bool
         Run Eq. 5 after Eq. 4.
     boundary : str
@@ -75,6 +81,7 @@ class SolverParams:
     check_every: int = 10
     isotropic: bool = True
     reference: str | int = "all"  # "all", "none", "refresh", or a channel ("g", 1, ...)
+    reference_sharpness: float = 1.0  # the reference pass's data weight, in units of mu (only before Eq. 5)
     cross: bool = True
     boundary: str = "unknown"  # "unknown" (Almeida-Figueiredo) or "mirror" (periodic on mirror pad)
     rho_v: float | None = None  # unknown-boundary slack penalty; default alpha / 30
@@ -88,6 +95,8 @@ class SolverParams:
         rho = check_positive("rho", self.rho if self.rho is not None else alpha / 30)
         beta = check_positive("beta", self.beta, allow_zero=True)
         gamma = check_positive("gamma", self.gamma, allow_zero=True)
+        sharp = check_positive("reference_sharpness", self.reference_sharpness,
+                               hint="1 is the paper's scheme; larger values sharpen the cross-channel references")
         from ..validate import number
 
         its = {name: number("solver", name, getattr(self, name), lo=0, hi=10**6, integer=True)
@@ -105,7 +114,8 @@ class SolverParams:
         ref = self.reference
         if isinstance(ref, bool) or not isinstance(ref, (str, int, np.integer, type(None))):
             raise ConfigError(f"reference must be all, none, refresh or a channel (r, g, b or an index), got {ref!r}.")
-        return replace(self, mu=mu, rho_tv=rho_tv, alpha=alpha, rho=rho, beta=beta, gamma=gamma, check_every=check_every, **its)
+        return replace(self, mu=mu, rho_tv=rho_tv, alpha=alpha, rho=rho, beta=beta, gamma=gamma, reference_sharpness=sharp,
+                       check_every=check_every, **its)
 
 
 SolverParams.__init__ = renamed(lam="rho_tv (the Eq. 4 splitting weight)")(SolverParams.__init__)  # type: ignore[method-assign]

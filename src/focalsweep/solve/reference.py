@@ -106,10 +106,12 @@ def solve(pp, params, *, reference: str = "all", iterations=(50, 50), dtype=np.f
 
     C = pp.b.shape[0]
     kw = dict(mask=pp.mask, observed=pp.observed, rho_v=params.rho_v) if pp.mask is not None else {}
-    r4 = admm(pp.b, pp.otf, np.full((C, 1), -1), alpha=params.mu, beta=1.0, gamma=0.0, rho=params.rho_tv,
+    cross = C > 1 and reference != "none" and iterations[1] > 0
+    f = params.reference_sharpness if cross else 1.0
+    r4 = admm(pp.b, pp.otf, np.full((C, 1), -1), alpha=params.mu * f, beta=1.0, gamma=0.0, rho=params.rho_tv * f,
               iterations=iterations[0], dtype=dtype, workers=workers, **kw)
     out = r4
-    if C > 1 and reference != "none" and iterations[1] > 0:
+    if cross:
         refs, refresh = reference_table(C, reference)
         out = admm(pp.b, pp.otf, refs, alpha=params.alpha, beta=params.beta, gamma=params.gamma, rho=params.rho,
                    iterations=iterations[1], ref_images=r4, init=r4, refresh=refresh, dtype=dtype, workers=workers, **kw)
