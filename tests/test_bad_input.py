@@ -1473,3 +1473,51 @@ def test_r8_the_fifth_pass_silent_results_are_refused_or_said(tmp_path, monkeypa
     monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "home" / ".cache" / "focalsweep"))
     assert "FOCALSWEEP_CACHE_DIR" in _which_setting(str(tmp_path / "home" / ".cache"))
     assert _which_setting(str(tmp_path / "out" / "t.h5")) == "--out"
+
+
+def test_r8_a_sidecar_is_strict_json_and_a_simulated_frame_names_its_lens_hash(tmp_path):
+    """write_capture wrote a bare NaN into the sidecar (strict JSON readers refuse the file); the
+    simulated camera's frames recorded the lens name but not its hash, so reconstruct's lens check
+    could not run on a capture run of another lens."""
+    import focalsweep as fs
+    from focalsweep.capture.sim_camera import SimulatedCamera
+    from focalsweep.psf.optic import resolve_optic
+
+    fs.write_capture(tmp_path / "h.tif", np.zeros((4, 4)), {"x": float("nan"), "y": np.float32(2.5), "z": np.arange(2)})
+    meta = json.loads((tmp_path / "h.json").read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
+    assert meta["x"] is None and meta["y"] == 2.5 and meta["z"] == [0, 1]
+    cam = SimulatedCamera("point", optic=resolve_optic("novem-focal"), depth_m=2.0, sensor_mm_at_start=50.75,
+                          stage_mm_at_start=10.0)
+    assert cam.describe()["lens_hash"] == resolve_optic("novem-focal").content_hash
+
+
+def test_r8_a_bad_halo_group_is_named_as_the_halo(tmp_path):
+    """A halo/psf of the wrong channel count was refused as the table's channels."""
+    import h5py
+
+    t = PSFTable(np.ones((3, 1, 8, 8)) / 64, [2.0], "rgb", {"pitch_um": 6.45},
+                 PSFTable(np.ones((3, 1, 16, 16)) / 256, [2.0], "rgb", {"pitch_um": 6.45}))
+    write_table(tmp_path / "t.h5", t)
+    with h5py.File(tmp_path / "t.h5", "a") as f:
+        del f["halo/psf"]
+        f["halo/psf"] = np.ones((2, 1, 5, 5))
+    with pytest.raises(ConfigError, match="halo group"):
+        read_table(tmp_path / "t.h5")
+
+
+def test_r8_measured_vs_simulated_names_the_depths_it_compares():
+    """The figure was titled 'at 2 m' when the simulated table held only 1.5 and 3 m."""
+    import focalsweep as fs
+
+    m = PSFTable(np.ones((3, 1, 8, 8)) / 64, [2.0], "rgb", {"pitch_um": 6.45})
+    s = PSFTable(np.ones((3, 2, 8, 8)) / 64, [1.5, 3.0], "rgb", {"pitch_um": 6.45})
+    title = fs.plots.measured_vs_simulated(m, s)._suptitle.get_text()
+    assert "simulated at 1.5 m" in title and "nearest to 2 m" in title, title
+    assert fs.plots.measured_vs_simulated(m, m)._suptitle.get_text() == "measured vs simulated PSF at 2 m"
+
+
+def test_r8_a_simulated_stage_axis_tilted_to_a_side_view_is_refused(tmp_path, cli):
+    """--tilt-deg 89 ended in numpy's 'lam value too large' for every frame (exit 3)."""
+    res = cli(["capture", "sweep", "--stage", "sim", "--camera", "sim", "--home", "--tilt-deg", "89", "--exposure-ms", "100",
+               "--out", tmp_path / "x"])
+    assert res.clear_error and "--tilt-deg" in res.flat and not (tmp_path / "x").exists(), res.flat

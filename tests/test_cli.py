@@ -186,8 +186,8 @@ def test_json_summaries_on_the_commands_that_do_work(tmp_path, cli):
                "--accuracy", "fast", "--window", "9", "--out", tmp_path / "t.h5", "--json"])
     assert d["out"] == str(tmp_path / "t.h5") and d["shape"] == [1, 2, 9, 9] and d["depths_m"] == [2.0, "inf"]
     assert d["method"] == "radial" and d["device"] is None and len(d["content_sha256"]) == 64
-    d, _ = js(["capture", "sweep", "--stage", "sim", "--camera", "sim:point@Mono12", "--out", tmp_path / "cap",
-               "--exposure-ms", "200", "--json"])
+    d, _ = js(["capture", "sweep", "--stage", "sim", "--camera", "sim:point@Mono12", "--lens", "ideal",  # the table's lens
+               "--out", tmp_path / "cap", "--exposure-ms", "200", "--json"])
     # the summary, not the sweep's quality (a real-time simulated sweep: on a loaded 2-core machine its
     # speed bounds can fail, which test_capture checks on its own): consistent with its frames
     assert d["invalid"] == sum(not f["valid"] for f in d["frames"]) and len(d["frames"]) == 1

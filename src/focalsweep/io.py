@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError
+from .jsonvalues import json_safe
 from .outputs import IMAGE_FILE, IMAGE_HASH, check_capture_target, role_of, sidecar, software_tag  # noqa: F401
 from .paths import atomic_write, file_sha256, png_with_text  # noqa: F401  (file_sha256: io.file_sha256 as before)
 
@@ -414,8 +415,8 @@ def write_image(path: str | Path, img: np.ndarray, meta: dict, *, preview: bool 
 
     # the sidecar names its image by content: a crash between the two writes, or an image changed
     # afterwards, leaves a pair that read_capture and --resume refuse to trust
-    meta_text = json.dumps({**meta, IMAGE_HASH: hashlib.sha256(buf.getvalue()).hexdigest(), IMAGE_FILE: path.name},
-                           indent=2, default=str)  # before any file is replaced
+    meta_text = json.dumps(json_safe({**meta, IMAGE_HASH: hashlib.sha256(buf.getvalue()).hexdigest(), IMAGE_FILE: path.name}),
+                           indent=2, allow_nan=False)  # before any file is replaced
     png_bytes = None
     if preview:
         import imageio.v3 as iio

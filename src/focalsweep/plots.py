@@ -47,6 +47,13 @@ def _table(table):
     return read_table(Path(table))
 
 
+def _compared_at(d: float, da: float, db: float) -> str:
+    """measured_vs_simulated's title: the depth asked for, or the two depths the tables hold nearest it."""
+    if da == db == d:
+        return f"measured vs simulated PSF at {_depth_label(d)}"
+    return f"measured at {_depth_label(da)} vs simulated at {_depth_label(db)} (nearest to {_depth_label(d)})"
+
+
 def _depth_label(d: float) -> str:
     return "∞" if math.isinf(d) else f"{d:.3g} m"  # 2.57 m, not 2.57143 m
 
@@ -256,8 +263,10 @@ def measured_vs_simulated(measured, simulated, *, depth_m: float | None = None):
         raise ConfigError(f"the tables are sampled at {float(qa):g} and {float(qb):g} um pixels: a pixel-by-pixel comparison "
                           "needs one pitch; compute the simulated table for the measuring camera's sensor (focalsweep psf "
                           "--sensor).")
-    pa, pb = a.entry(d), b.entry(d)
+    ea, eb = a.pick(d), b.pick(d)
+    pa, pb = ea.psf, eb.psf
     w = min(pa.shape[-1], pb.shape[-1])
+    title = _compared_at(d, float(ea.depth_m), float(eb.depth_m))
 
     def crop(p):
         o = p.shape[-1] // 2 - w // 2
@@ -283,7 +292,7 @@ def measured_vs_simulated(measured, simulated, *, depth_m: float | None = None):
         ax.set_title(f"centre row; relative L2 difference {err:.3f}", fontsize=8)
         ax.set_xlabel("x [um]" if pitch else "x [px]")
         ax.legend(fontsize=7)
-    fig.suptitle(f"measured vs simulated PSF at {_depth_label(d)}", fontsize=9)
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return fig
 

@@ -16,10 +16,13 @@ import time
 
 import numpy as np
 
+from ..errors import ConfigError
 from ..optics.sensor import mosaic
 from ..scene.render import CoarseHaloKernels, absolute_kernels, blur, select_channels
 from ..scene.sensor_noise import shot_and_read_noise, to_counts
 from .camera import Camera, CameraError, Frame
+
+MAX_TILT_DEG = 20.0  # beyond it the image walks off the frame during a sweep: a typo, not a misalignment
 
 
 class SimulatedCamera(Camera):
@@ -45,6 +48,9 @@ class SimulatedCamera(Camera):
         self.scene = scene
         self.depth_m = float(depth_m)
         self.d0, self.x0, self.direction = float(sensor_mm_at_start), float(stage_mm_at_start), int(direction)
+        if not (math.isfinite(tilt_deg) and abs(tilt_deg) <= MAX_TILT_DEG):
+            raise ConfigError(f"--tilt-deg {tilt_deg}: the simulated camera models a stage axis misaligned by at most "
+                              f"{MAX_TILT_DEG:g} degrees from the optical axis (a misalignment, not a side view).")
         self.tilt = math.radians(tilt_deg)
         from .pfnc import pixel_format as pfnc_format
 
@@ -94,7 +100,8 @@ class SimulatedCamera(Camera):
                 "cfa": self.cfa, "trigger": self.mode, "exposure_ms": self.exposure_ms, "bits": self.bits,
                 "black_level": self.black, "pixel_pitch_um": self.pitch_um,
                 "width": self.shape[1], "height": self.shape[0], "tilt_deg": math.degrees(self.tilt),
-                "lens": self.optic.name, "depth_m": self.depth_m, "light": self.light}
+                "lens": self.optic.name, "lens_hash": getattr(self.optic, "content_hash", None),  # reconstruct checks it
+                "depth_m": self.depth_m, "light": self.light}
 
     def trigger(self) -> float:
         self._trig = time.monotonic()

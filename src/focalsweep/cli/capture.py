@@ -175,7 +175,7 @@ def psf(
         depth_m = [check_depth(z, "--depth-m") for z in depth_m]
         if len(set(depth_m)) != len(depth_m):
             raise ConfigError(f"--depth-m lists a distance twice ({depth_m}); give one distance per --from folder.")
-        dirs = list(from_dirs)
+        dirs, user_dark = list(from_dirs), dark
         if not (isinstance(window_px, int) and window_px >= 4):
             raise ConfigError(f"--window {window_px}: the PSF window is a whole number of pixels, at least 4.")
         if pitch_um is not None and not (math.isfinite(pitch_um) and pitch_um > 0):
@@ -199,20 +199,28 @@ def psf(
         if len(depth_m) != len(dirs):
             raise ConfigError(f"{len(dirs)} capture folder(s) but {len(depth_m)} --depth-m value(s); give one depth per folder.")
         try:
-            table, infos = _measured_table(dirs, depth_m, dark, window_px, pitch_um)
+            labels = ("the point-source frames just captured in", "the dark frames just captured in") if stage and \
+                user_dark is None else ("the point-source frames just captured in", "--dark") if stage else ("--from", "--dark")
+            table, infos = _measured_table(dirs, depth_m, dark, window_px, pitch_um, labels)
         except ConfigError as exc:
             if not stage:
                 raise
-            again = f"focalsweep capture psf --from {dirs[0]} --depth-m {depth_m[0]:g} --out {out}"
-            if dark is not None:
-                again += f" --dark {dark}"
-            raise ConfigError(f"{exc} The frames just captured are kept in {dirs[0]}; once the cause is fixed, calibrate "
-                              f"them without capturing again: {again} (with the corrected options), or capture anew "
-                              "into another --captures folder.") from None
+            raise _refused_after_capture(exc, dirs[0], depth_m[0], out, dark) from None
         write_table(out, table)
         console.print(f"wrote {out}: psf{list(table.psf.shape)} (measured)")
         summary.update(out=str(out), shape=list(table.psf.shape), channels=table.channels, depths_m=list(table.depth_m),
                        pitch_um=table.attrs.get("pitch_um"), sources=[str(d) for d in dirs], calibration=infos)
+
+
+def _refused_after_capture(exc: ConfigError, cap: Path, depth_m: float, out: Path, dark) -> ConfigError:
+    """The refusal of frames just captured, saying what became of them and what to run next."""
+    if "lists no valid frames" in str(exc):  # nothing to calibrate again: the run's manifest says why
+        return ConfigError(f"{exc} No valid frame was captured (the reasons are in {cap / 'manifest.json'}); fix the "
+                           "cause and capture again into another --captures folder.")
+    again = f"focalsweep capture psf --from {cap} --depth-m {depth_m:g} --out {out}" + (f" --dark {dark}" if dark else "")
+    return ConfigError(f"{exc} The frames just captured are kept in {cap}; once the cause is fixed, calibrate them "
+                       f"without capturing again: {again} (with the corrected options), or capture anew into another "
+                       "--captures folder.")
 
 
 def check_new_run_folder(folder: Path, what: str) -> None:
@@ -252,15 +260,16 @@ def _capture_point_source(rig, cap: Path, depth_m: float, frames: int, dark, dar
     return dark
 
 
-def _measured_table(dirs, depth_m, dark, window_px: int, pitch_um):
-    """The table of the point-source folders (one per depth) and each folder's calibration record."""
+def _measured_table(dirs, depth_m, dark, window_px: int, pitch_um, labels=("--from", "--dark")):
+    """The table of the point-source folders (one per depth) and each folder's calibration record
+    (*labels*: how a refusal names the point-source and the dark folders)."""
     from ..capture.calibrate import measure_psf, table_from_measurements
     from ..capture.store import read_run
 
-    darks = capture_frames(dark, "--dark") if dark else None
+    darks = capture_frames(dark, labels[1]) if dark else None
     psfs, infos, channels, pitches = [], [], None, set()
     for d, z in zip(dirs, depth_m):
-        fr = capture_frames(d, "--from")
+        fr = capture_frames(d, labels[0])
         pitches |= {float(m["pixel_pitch_um"]) for _, m in fr if m.get("pixel_pitch_um")}
         p, info = measure_psf(fr, darks, window_px=window_px)
         ch = "rgb" if info["cfa"] else "g"

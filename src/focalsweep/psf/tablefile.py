@@ -304,7 +304,11 @@ def read_table(path: str | Path) -> PSFTable:
         if halo is not None:
             if not np.isfinite(halo[0]).all() or (halo[0] < 0).any():
                 raise ConfigError("its halo holds non-finite or negative values; recompute the table")
-            halo_table = PSFTable(halo[0], np.asarray(halo[1], dtype=np.float64).reshape(-1), channels, halo[2])
+            try:
+                halo_table = PSFTable(halo[0], np.asarray(halo[1], dtype=np.float64).reshape(-1), channels, halo[2])
+            except (ConfigError, ValueError, TypeError) as exc:
+                raise ConfigError(f"its halo group does not fit the table (halo/psf of shape {np.shape(halo[0])}: "
+                                  f"{str(exc).rstrip('.')}); recompute the table") from None
         table = PSFTable(psf, depth, channels, attrs, halo_table)
     except (ConfigError, ValueError, TypeError) as exc:
         raise ConfigError(f"{path}: {exc}") from None
