@@ -1470,6 +1470,8 @@ def test_r8_the_fifth_pass_silent_results_are_refused_or_said(tmp_path, monkeypa
     assert res.clear_error and "--seconds" in res.flat
     with pytest.raises(ConfigError, match="sensor_range_mm"):
         fs.psf_table("tri-focal", [3.0], (50.75, 51.25), accuracy="fast", window_px=16, sweep_mm=0.5)
+    with pytest.raises(ConfigError, match="sensor_range_mm"):  # the builder psf_table goes through
+        fs.table_builder("tri-focal", (50.75, 51.25), accuracy="fast", sweep_mm=0.5)
     monkeypatch.setenv("FOCALSWEEP_CACHE_DIR", str(tmp_path / "home" / ".cache" / "focalsweep"))
     assert "FOCALSWEEP_CACHE_DIR" in _which_setting(str(tmp_path / "home" / ".cache"))
     assert _which_setting(str(tmp_path / "out" / "t.h5")) == "--out"

@@ -110,7 +110,7 @@ def _import_graph() -> dict[str, set[str]]:
 # layer or below. docs/layout.md has the same list in words.
 LAYERS = [
     ("base", {"errors", "config", "validate", "paths", "jsonl", "renames", "timing", "threads", "figures", "summary",
-              "choices", "sensor_range", "jsonvalues"}),
+              "choices", "sensor_range"}),
     ("runtime", {"runtime"}),
     ("optics", {"optics"}),
     ("files", {"io", "outputs"}),

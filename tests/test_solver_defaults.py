@@ -144,6 +144,7 @@ def test_given_references_replace_the_eq4_results(device):
     def err(x):
         return float(np.sqrt(np.mean((x - gt) ** 2)))
 
-    assert err(fs.deconvolve(cap, psf, references=gt, **kw)) < 0.8 * err(fs.deconvolve(cap, psf, **kw))
+    given, report = fs.deconvolve(cap, psf, references=gt, return_report=True, **kw)
+    assert err(given) < 0.8 * err(fs.deconvolve(cap, psf, **kw)) and report.reference == "given"
     with pytest.raises(InputError, match="references must have"):
         fs.deconvolve(cap, psf, references=gt[:10], **kw)

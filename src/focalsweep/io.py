@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError
-from .jsonvalues import json_safe
+from .jsonl import json_safe
 from .outputs import IMAGE_FILE, IMAGE_HASH, check_capture_target, role_of, sidecar, software_tag  # noqa: F401
 from .paths import atomic_write, file_sha256, png_with_text  # noqa: F401  (file_sha256: io.file_sha256 as before)
 

@@ -24,6 +24,22 @@ def json_default(o):
     return str(o)
 
 
+def json_safe(v):
+    """*v* as strict JSON holds it: non-finite floats as null (a bare NaN is not JSON: strict
+    readers refuse the file), numpy values and anything else as :func:`json_default` gives them."""
+    import math
+
+    if isinstance(v, dict):
+        return {str(k): json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [json_safe(x) for x in v]
+    if not isinstance(v, (str, int, float, bool, type(None))):
+        v = json_default(v)  # numpy scalars and arrays as Python values, anything else as its text
+        if isinstance(v, list):
+            return json_safe(v)
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
 def append_record(path: str | Path, record: dict) -> None:
     """Append one record as a line (flushed and fsynced before returning). A torn last line (a
     crash mid-append) is first moved to ``NAME.torn`` and cut off, so the new record starts a line

@@ -98,8 +98,11 @@ def table_builder(design, sensor_range_mm, *, sensor: str = "gs3", channels: str
     from .psf.builder import TableBuilder
     from .psf.settings import preset
     from .psf.spectrum import channel_spectra
+    from .renames import SENSOR_RANGE, SWEEP_LENGTH, refuse_renamed
     from .runtime.device import Device, select_device
 
+    refuse_renamed("table_builder", settings,  # before the settings are read as PSFSettings fields
+                   {"sweep_mm": f"{SENSOR_RANGE} (the sweep's travel is {SWEEP_LENGTH}, of plan_sweep)"})
     sensor, channels, spectrum, accuracy = str(sensor), str(channels), str(spectrum), str(accuracy)  # enums as plain str
     if sensor not in SENSORS:
         raise ConfigError(f"unknown sensor {sensor!r}; use {', '.join(SENSORS)}.")
@@ -197,9 +200,6 @@ def psf_table(design, depths_m, sensor_range_mm, *, window_px: int | str = 64, m
     >>> bool((table.energy("energy_outside") < 0.2).all())
     True
     """
-    from .renames import SENSOR_RANGE, SWEEP_LENGTH, refuse_renamed
-
-    refuse_renamed("psf_table", kw, {"sweep_mm": f"{SENSOR_RANGE} (the sweep's travel is {SWEEP_LENGTH}, of plan_sweep)"})
     auto, w = window_request(window_px, max_window_px)
     b = table_builder(design, sensor_range_mm, window_px=w, **kw)
     table, report = build_table(b, depths_m, energy_target=energy_target if auto else None, progress=progress,

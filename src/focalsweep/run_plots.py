@@ -135,10 +135,10 @@ def convergence(history):
                               "stopping tolerance; reconstruct with --tol (e.g. --tol 1e-4).")
     if hasattr(history, "convergence") and not isinstance(history, (list, tuple)):  # a SolveReport
         history = list(history.convergence)
-    if not isinstance(history, (list, tuple)) or (history and not all(isinstance(h, dict) for h in history)):
+    if not isinstance(history, (list, tuple)) or not all(isinstance(h, dict) for h in history):
         raise ConfigError(f"convergence takes a solve's history (report.convergence: a list of dicts with iteration, "
                           f"phase, rel_change) or a reconstruction's JSON sidecar, got {type(history).__name__}.")
-    if not history or not all(isinstance(h, dict) for h in history):
+    if not history:
         raise ConfigError("the convergence history holds no records (a list of dicts with iteration, phase, rel_change): "
                           "the relative change is measured only with a stopping tolerance; deconvolve with tol= (or "
                           "reconstruct with --tol 1e-4).")

@@ -199,8 +199,8 @@ def psf(
         if len(depth_m) != len(dirs):
             raise ConfigError(f"{len(dirs)} capture folder(s) but {len(depth_m)} --depth-m value(s); give one depth per folder.")
         try:
-            labels = ("the point-source frames just captured in", "the dark frames just captured in") if stage and \
-                user_dark is None else ("the point-source frames just captured in", "--dark") if stage else ("--from", "--dark")
+            labels = ("the point-source frames just captured in" if stage else "--from",
+                      "the dark frames just captured in" if stage and user_dark is None else "--dark")
             table, infos = _measured_table(dirs, depth_m, dark, window_px, pitch_um, labels)
         except ConfigError as exc:
             if not stage:
@@ -214,7 +214,13 @@ def psf(
 
 def _refused_after_capture(exc: ConfigError, cap: Path, depth_m: float, out: Path, dark) -> ConfigError:
     """The refusal of frames just captured, saying what became of them and what to run next."""
-    if "lists no valid frames" in str(exc):  # nothing to calibrate again: the run's manifest says why
+    from ..capture.store import read_run
+
+    try:
+        valid = any(e.get("valid") for e in read_run(cap).get("frames", []))
+    except ConfigError:
+        valid = False
+    if not valid:  # nothing to calibrate again: the run's manifest says why
         return ConfigError(f"{exc} No valid frame was captured (the reasons are in {cap / 'manifest.json'}); fix the "
                            "cause and capture again into another --captures folder.")
     again = f"focalsweep capture psf --from {cap} --depth-m {depth_m:g} --out {out}" + (f" --dark {dark}" if dark else "")

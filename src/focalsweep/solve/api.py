@@ -295,7 +295,8 @@ class Solver:
         self.last_report = report = SolveReport(
             device=self.device.describe(), precision=self.device.precision, fft=self.choice.describe(),
             fft_backend=self.choice.name, padded_shape=tuple(self.grid.plan.padded), channels=chans.shape[0],
-            boundary=p.boundary, reference=p.reference if self.use_cross else "none", iterations=eng.iterations_done,
+            boundary=p.boundary, reference=("given" if references is not None else p.reference) if self.use_cross else "none",
+            iterations=eng.iterations_done,
             solve_s=t_solve, params=dict(p.__dict__), convergence=tuple(history),
             admm_shrink=None if eng.tuning is None else f"{eng.tuning['applied']} ({eng.tuning['source']})")
         if info is not None:  # the dict form, for code written before SolveReport

@@ -22,7 +22,8 @@ class SolveReport:
     boundary : str
         ``"unknown"`` or ``"mirror"``.
     reference : str or int
-        The cross-channel references used (``"none"`` when Eq. 5 did not run).
+        The cross-channel references used (``"none"`` when Eq. 5 did not run, ``"given"`` when the
+        caller passed them, ``references=``).
     iterations : int
         Iterations run, both phases counted (fewer than asked when ``tol`` stopped them).
     solve_s : float
