@@ -133,10 +133,12 @@ def main(argv=None):
           "| optic | setting | seconds | error |", "|---|---|---|---|"]
     rows = []
     for optic, knobs in ((tri, {"radial_annuli": (500, 1000, 2000), "subsamples": (1, 2, 4),
-                                "wavelength_samples": (1, 3, 5, 9), "fold_spectrum": (False,), "sweep_factor": (0.5, 1.0, 2.0)}),
+                                "wavelength_samples": (1, 3, 5, 9), "fold_spectrum": (False,), "sweep_factor": (0.5, 1.0, 2.0),
+                                "psi_step": (0.0, 0.4, 1.0, 1.5, 2.0)}),
                          (novem, {"pupil_n": (256, 512, 1024), "subsamples": (1, 2, 4), "wavelength_samples": (1, 3, 5),
                                   "fold_spectrum": (False,),
-                                  "oversample": (2, 3, 4, 6), "tolerance": (3e-2, 3e-3, 3e-4)})):
+                                  "oversample": (2, 3, 4, 6), "tolerance": (3e-2, 3e-3, 3e-4),
+                                  "psi_step": (0.0, 0.4, 1.0, 1.5, 2.0)})):
         hi = replace(PRESETS["high"], pupil_n=1024 if args.quick else PRESETS["high"].pupil_n)
         if optic is novem and args.quick:
             hi = replace(hi, wavelength_samples=5, sweep_factor=2.0)
@@ -177,32 +179,48 @@ def full_table(dev) -> list[str]:
     out = []
     from focalsweep.psf.sampling import pixel_nodes
 
-    # the default preset (pixel nodes per wavelength for its tolerance, the transform it allows); the
-    # fixed 2 and 3 nodes per pixel timed before miss that tolerance at the short wavelengths (the
-    # sampling check refuses them now)
-    for os_, how in ((0, "auto"),):
-        st = PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=os_, sweep_samples=21, transform=how)
-        b = TableBuilder(DOEOptic(novem_focal()), spectra=sp, sensor_range_mm=SWEEP, pitch_um=6.45, window_px=256, settings=st,
+    # the default preset (pixel nodes per wavelength for its tolerance, the transform it allows), and
+    # the same with psi_step = 0 (the psi nodes every sweep sample, the grid before 2026-12-25) in the
+    # same run: its time is the reference, its table the one the default's error is measured against
+    novem = DOEOptic(novem_focal())
+    tables = {}
+    for step in (0.0, PSFSettings().psi_step):
+        st = PSFSettings(method="2d", pupil_n=1024, subsamples=4, oversample=0, sweep_samples=21, transform="auto",
+                         psi_step=step)
+        b = TableBuilder(novem, spectra=sp, sensor_range_mm=SWEEP, pitch_um=6.45, window_px=256, settings=st,
                          device=dev, cache=False)
-        _, t = timed(lambda: b.table(depths))
+        tab, t = timed(lambda: b.table(depths))
+        tables[step] = (tab, t)
         s = b.last_stats
-        # numpy float64 reference of the same physics: per (wavelength, depth, sensor position), shared
-        # wavelengths across channels counted once (what a careful numpy user would do), at the
-        # engine's pixel nodes for that wavelength
-        novem = DOEOptic(novem_focal())
-        samples = [(sp[0].wavelengths_nm[i], depths[k], d) for i, k, d in ((3, 0, 50.8), (15, 5, 51.0), (27, 10, 51.2))]
-        t_ref = float(np.mean([timed(lambda a=a: numpy_psf(novem, a[0], a[1] * 1e3, a[2], 1024, 4, 256,
-                                                        pixel_nodes(st, novem.aperture_radius_mm, a[0], a[2], 6.45), 6.45))[1]
-                               for a in samples]))
-        n_ref = 31 * 21 * len(depths)
         used = sorted(set(b.engine.transforms_used.values()))
-        out += [f"| full novem-focal, default preset (pixel nodes {os_ or 'automatic'}), transform {how} → {'/'.join(used)} | "
-                f"{t:.0f} s ({s['propagations']} propagations, {t / s['propagations'] * 1e3:.0f} ms each) | {t_ref:.2f} s × {n_ref} "
-                f"= {t_ref * n_ref / 60:.0f} min (extrapolated, mean of 3 samples) | {t_ref * n_ref / t:.0f}× |"]
+        err = ""
+        if step:
+            ref = tables[0.0][0]
+            a, r = (x.psf * (1 - np.asarray(x.energy("energy_outside")))[..., None, None] for x in (tab, ref))
+            e = np.sqrt(((a - r) ** 2).sum(axis=(-2, -1)) / (r**2).sum(axis=(-2, -1)))
+            err = (f"{e.max() * 100:.4f} % (worst entry; r / g / b {' / '.join(f'{v * 100:.4f}' for v in e.max(axis=1))} %), "
+                   f"{tables[0.0][1] / t:.2f}× faster")
+        out += [f"| psi_step {step:g}{' (the grid before 2026-12-25)' if not step else ' (default)'}, transform auto → "
+                f"{'/'.join(used)} | {t:.0f} s ({s['propagations']} propagations, {t / s['propagations'] * 1e3:.0f} ms per "
+                f"propagation, all included) | {err or 'reference'} |"]
         print(out[-1], flush=True)
+    # numpy float64 reference of the same physics: per (wavelength, depth, sensor position), shared
+    # wavelengths across channels counted once (what a careful numpy user would do), at the engine's
+    # pixel nodes for that wavelength
+    samples = [(sp[0].wavelengths_nm[i], depths[k], d) for i, k, d in ((3, 0, 50.8), (15, 5, 51.0), (27, 10, 51.2))]
+    t_ref = float(np.mean([timed(lambda a=a: numpy_psf(novem, a[0], a[1] * 1e3, a[2], 1024, 4, 256,
+                                                    pixel_nodes(st, novem.aperture_radius_mm, a[0], a[2], 6.45), 6.45))[1]
+                           for a in samples]))
+    n_ref = 31 * 21 * len(depths)
+    t = tables[PSFSettings().psi_step][1]
+    out += ["", f"numpy float64 reference: {t_ref:.2f} s × {n_ref} = {t_ref * n_ref / 60:.0f} min (extrapolated, mean of 3 "
+            f"samples): {t_ref * n_ref / t:.0f}× the default's time."]
+    print(out[-1], flush=True)
     return ["", "## The full novem-focal table (3 ch, broadband 31 λ, 21 sweep samples, 11 depths, 256² at 6.45 µm, "
-            "pupil 1024² × 4²)", "", "Target on this CPU: ≤ 5 min.", "",
-            "| table | ours | numpy float64 reference | ratio |", "|---|---|---|---|"] + out
+            "pupil 1024² × 4²)", "", "Target on this CPU: ≤ 45 s (issue 31). Error: relative L2 per entry (each entry times the "
+            "light inside its window) against the psi_step 0 table of the same run; the default preset's stated accuracy "
+            "is 0.84 % (docs/accuracy.md).", "",
+            "| table | time | error against psi_step 0 |", "|---|---|---|"] + out
 
 
 PEER_WORKLOADS = (  # (label, wavelengths nm, pupil N, window px, sweep positions)

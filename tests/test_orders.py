@@ -115,3 +115,28 @@ def test_the_propagated_core_holds_what_the_orders_put_there(device):
         wave = 1 - t.energy()[c, 0]
         assert abs(wave - ray) < 0.01, (sp["channel"], wave, ray)
     assert (1 - t.energy()[[0, 2], 0] < 0.25).all()
+
+
+def test_the_prefix_sum_binning_is_the_pairwise_binning():
+    """_edge_bins (sorted terms and prefix sums per pupil bin) against binning every (term, edge)
+    pair in turn, the way the model did until 2026-12-25: the same sums to rounding, for terms
+    inside, across and beyond the pupil's edge, and the centre edge."""
+    from focalsweep.optics.orders import N_PUPIL, _edge_bins
+
+    rng = np.random.default_rng(7)
+    c = np.concatenate([10 ** rng.uniform(-3, 3, 400), [0.0, 1e18, 2.5]])  # pupil bins per mm^2
+    w = [rng.uniform(0, 1, c.size), rng.uniform(0, 1, c.size)]
+    e2 = (np.arange(41) * 0.05) ** 2
+    ref = []
+    for wt in w:
+        S = np.zeros((len(e2), N_PUPIL + 1))
+        for ct, wc in zip(c, wt):
+            x = np.minimum(e2 * ct, N_PUPIL)
+            i = np.minimum(x.astype(np.int64), N_PUPIL - 1)
+            f = x - i
+            np.add.at(S, (np.arange(len(e2)), i), wc * (1 - f))
+            np.add.at(S, (np.arange(len(e2)), i + 1), wc * f)
+        ref.append(S)
+    for got, want in zip(_edge_bins(c, w, e2), ref):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-10)  # prefix-sum differences: rounding near 1e-12
+        np.testing.assert_allclose(got.sum(axis=1), w[0].sum() if want is ref[0] else w[1].sum(), rtol=1e-12)

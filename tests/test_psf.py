@@ -311,16 +311,60 @@ def test_shared_batch_counts_fewer_propagations(device):
     assert psf.shape == (3, 5, 16, 16) and np.all((outside >= 0) & (outside < 1))
 
 
+def test_the_intensity_is_band_limited_in_psi():
+    """The claim node_spacing rests on, against a direct sum: at a window point the intensity of a
+    pupil of radius a, as a function of psi = 1/u + 1/d, holds no frequency above a^2 / (2 lambda)
+    (cycles per 1/mm), whatever the pupil's phase; so samples every lambda / a^2 hold it."""
+    rng = np.random.default_rng(5)
+    a, lam = 4.0, 550e-6  # mm
+    r = np.sqrt(rng.uniform(0, a * a, 4000))  # pupil points, their phases random (any lens)
+    amp = np.exp(2j * np.pi * rng.uniform(size=r.size))
+    x = 0.01  # mm, a point off the axis: exp(-2 pi i x xi / (lambda d)) folded into amp
+    amp *= np.exp(-2j * np.pi * x * r * np.cos(rng.uniform(0, 2 * np.pi, r.size)) / (lam * 51.0))
+    n, dpsi = 4096, lam / (a * a) / 8  # 8 samples per Nyquist spacing
+    psi = np.arange(n) * dpsi
+    U = np.exp(1j * np.pi * np.outer(psi, r * r) / lam) @ amp
+    spec = np.abs(np.fft.rfft(np.abs(U) ** 2 * np.hanning(n))) ** 2
+    nu = np.fft.rfftfreq(n, dpsi)
+    band = a * a / (2 * lam)
+    assert spec[nu > 1.1 * band].sum() < 1e-9 * spec.sum()  # the window's leakage only
+    assert spec[(nu > 0.5 * band) & (nu < band)].sum() > 1e-4 * spec.sum()  # and it does reach the band
+
+
+def test_node_spacing_follows_the_band_and_keeps_the_table(device):
+    """The shared grid's psi nodes: one per sweep sample, but no closer than psi_step x lambda / a^2;
+    a radial tri-focal table on that grid matches the grid of every sweep sample (psi_step 0)."""
+    from focalsweep.psf.quadrature import node_spacing
+
+    R, rng_ = 4.0, (50.75, 51.25)
+    w = 1 / 50.75 - 1 / 51.25
+    assert node_spacing(rng_, 21, 550.0, PSFSettings(psi_step=0.0), R) == pytest.approx(w / 21)
+    assert node_spacing(rng_, 21, 550.0, PSFSettings(psi_step=0.8), R) == pytest.approx(0.8 * 550e-6 / 16)
+    assert node_spacing(rng_, 3, 550.0, PSFSettings(psi_step=0.8), R) == pytest.approx(w / 3)  # few samples: theirs
+    optic = DOEOptic(tri_focal())
+    sp = channel_spectra("rgb", "broadband", 5)
+    out = {}
+    for step in (0.0, 0.8):
+        st = PSFSettings(method="radial", radial_annuli=1000, sweep_samples=21, psi_step=step)
+        psf, outside, stats = PSFEngine(optic, settings=st, device=device).entries(
+            sp, [1.5, 3.0, 9.0], rng_, pitch_um=6.45, window_px=32)
+        out[step] = (psf * (1 - outside)[..., None, None], stats["propagations"])
+    assert out[0.8][1] < out[0.0][1] / 2
+    a, b = out[0.8][0], out[0.0][0]
+    rel = np.sqrt(((a - b) ** 2).sum(axis=(-2, -1)) / (b**2).sum(axis=(-2, -1)))
+    assert rel.max() < 1e-3, rel
+
+
 def test_sweep_nodes_quadrature():
-    """Hat weights times the constant-velocity density d^2: they sum to 1 and the time-averaged
+    """Cubic taps times the constant-velocity density d^2: they sum to 1 and the time-averaged
     sensor position is the middle of the sweep; the grid does not depend on the depth."""
     for u in (math.inf, 1500.0, 9000.0):
         j, w, d = sweep_nodes(u, (50.75, 51.25), 10)
         assert w.sum() == pytest.approx(1.0)
         assert np.dot(w, d) == pytest.approx(51.0, abs=2e-4)
-        assert np.all(np.diff(j) == 1) and np.all(w > 0)
+        assert np.all(np.diff(j) == 1) and np.all(w > -0.05 * w.max())  # the cubic taps: small lobes past the ends
     j, w, d = sweep_nodes(math.inf, (50.75, 51.25), 10)
-    assert list(j) == list(range(11)) and d[0] == pytest.approx(51.25) and d[-1] == pytest.approx(50.75)
+    assert list(j) == list(range(-1, 12)) and d[1] == pytest.approx(51.25) and d[-2] == pytest.approx(50.75)
 
 
 # -- kernels against numpy float64 (the shared path) -------------------------------------------

@@ -59,6 +59,22 @@ def order_efficiencies(alpha, levels: int, orders) -> np.ndarray:
     return np.sinc(m / levels) ** 2 * np.abs(s) ** 2
 
 
+_EFFICIENCIES: dict = {}  # (phase depths, levels, orders) -> order_efficiencies: a table's depths and channels repeat them
+
+
+def _efficiencies(alpha, levels: int, orders) -> np.ndarray:
+    """order_efficiencies, kept for the last few (phase depths, levels, orders) asked for (read only)."""
+    a, m = np.ascontiguousarray(alpha, dtype=np.float64), np.ascontiguousarray(orders)
+    key = (a.tobytes(), int(levels), m.tobytes(), m.dtype.str)
+    if key not in _EFFICIENCIES:
+        while len(_EFFICIENCIES) >= 64:
+            _EFFICIENCIES.pop(next(iter(_EFFICIENCIES)))
+        e = order_efficiencies(a, levels, m)
+        e.setflags(write=False)
+        _EFFICIENCIES[key] = e
+    return _EFFICIENCIES[key]
+
+
 def kept_orders(design, max_order: int | None = None) -> np.ndarray:
     """The orders the model follows: |m| <= 4 L + p by default (the rest, under 1 % of the light,
     land tens of centimetres off the axis: they miss every sensor)."""
@@ -182,7 +198,42 @@ def order_light(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm
                             efficiency_sets=[efficiency_nm], min_efficiency=min_efficiency)[0]
 
 
-_CHUNK = 1 << 19  # (term, edge) elements per pass: bounds the temporaries to a few MB
+def _edge_bins(c: np.ndarray, weights, e2: np.ndarray) -> list[np.ndarray]:
+    """Per weight set: (edges, N_PUPIL + 1) the light of the terms (one per c) inside each output
+    radius edge, as weights on the pupil's cumulative bins. A term maps edge e to the fractional
+    pupil bin x = min(e^2 c, N_PUPIL), shared linearly between bins floor(x) and floor(x) + 1.
+
+    Summed in closed form per bin: the terms whose x falls in [b, b + 1) are those with
+    c in [b / e^2, (b + 1) / e^2), so with the terms sorted by c and prefix sums of w and w c, each
+    (edge, bin) cell costs two look-ups (W = sum w, C = sum w c there: (1 + b) W - e^2 C to bin b,
+    e^2 C - b W to bin b + 1), whatever the number of terms; the terms beyond the pupil's edge
+    (x clipped to N_PUPIL) go whole to the last bin. The same sums as binning every (term, edge)
+    pair (tests/test_orders.py compares), for edges x (N_PUPIL + 1) look-ups instead of
+    terms x edges."""
+    N = N_PUPIL
+    order = np.argsort(c, kind="stable")
+    cs = c[order]
+    pos = e2 > 0
+    ep = e2[pos][:, None]
+    b = np.arange(N)[None, :]
+    # idx[e, b]: the terms with c < b / e^2 (b = 0..N)
+    idx = np.searchsorted(cs, np.arange(N + 1)[None, :] / ep, side="left")
+    out = []
+    for w in weights:
+        ws = np.asarray(w, dtype=np.float64)[order]
+        pw = np.concatenate([[0.0], np.cumsum(ws)])
+        pc = np.concatenate([[0.0], np.cumsum(ws * cs)])
+        W = pw[idx[:, 1:]] - pw[idx[:, :-1]]
+        C = pc[idx[:, 1:]] - pc[idx[:, :-1]]
+        cells = np.zeros((int(pos.sum()), N + 1))
+        cells[:, :N] += (1 + b) * W - ep * C
+        cells[:, 1:] += ep * C - b * W
+        cells[:, N] += pw[-1] - pw[idx[:, N]]
+        S = np.zeros((len(e2), N + 1))
+        S[pos] = cells
+        S[~pos, 0] = pw[-1]  # the centre: every term at the pupil's centre
+        out.append(S)
+    return out
 
 
 def order_light_sets(design, wavelengths_nm, weights, depth_m: float, sensor_range_mm, *, radius_mm: float,
@@ -211,14 +262,13 @@ def order_light_sets(design, wavelengths_nm, weights, depth_m: float, sensor_ran
     half = N_THETA // 2
     outs = [np.zeros((n_out + 1, N_THETA)) for _ in sets]
     totals = [0.0 for _ in sets]
-    cols = N_PUPIL + 1
-    row0 = np.arange(n_out + 1)[None, :] * cols
+    e2 = edges**2
     for r in range(design.fusion.n_regions):
         fc = design.foci[amap[r]]
         # (wavelengths, orders) weights per set, the orders under min_efficiency left out of each
         wts = []
         for le in sets:
-            eff = order_efficiencies(phase_depth(design, fc, le), design.levels, m)
+            eff = _efficiencies(phase_depth(design, fc, le), design.levels, m)
             wts.append(np.where(eff > min_efficiency, w[:, None] * eff, 0.0))
         keep = np.any(np.stack(wts) > 0, axis=0)  # (W, M)
         wi, mi = np.nonzero(keep)
@@ -227,32 +277,11 @@ def order_light_sets(design, wavelengths_nm, weights, depth_m: float, sensor_ran
         tw = [np.repeat(wt[wi, mi] / len(s), len(s)) for wt in wts]
         for j, wt in enumerate(tw):
             totals[j] += float(wt.sum() * cum[r, -1].sum())
-        size = (n_out + 1) * cols
-        S = [np.zeros(2 * size) for _ in sets]  # per set: the converging terms' bins, then the diverging ones'
         c = N_PUPIL / R2 / np.maximum(k * k, 1e-18)  # x = edge^2 c: the pupil bin (fractional) an edge maps to
-        far = edges[-1] ** 2 * c < 1.0  # every edge inside the first pupil bin: linear in edge^2, summed in closed form
-        e2 = edges**2
-        for j, wt in enumerate(tw):
-            for half_, sel in ((0, far & (k >= 0)), (size, far & (k < 0))):
-                sw, swc = float(wt[sel].sum()), float((wt[sel] * c[sel]).sum())
-                if sw:
-                    S[j][half_:half_ + size:cols] += sw - e2 * swc  # bin 0 of every edge's row
-                    S[j][half_ + 1:half_ + size:cols] += e2 * swc  # bin 1
-        near = np.flatnonzero(~far)
-        step = max(1, _CHUNK // (n_out + 1))
-        for a in range(0, near.size, step):
-            sel = near[a:a + step]
-            x = np.minimum(e2[None, :] * c[sel, None], N_PUPIL)
-            i = np.minimum(x.astype(np.int64), N_PUPIL - 1)  # (terms, edges): the pupil bin each edge maps to
-            f = x - i
-            i += row0 + np.where(k[sel] < 0, size, 0)[:, None]
-            idx = np.concatenate([i.ravel(), i.ravel() + 1])
-            for j, wt in enumerate(tw):
-                ws = wt[sel][:, None]
-                S[j] += np.bincount(idx, np.concatenate([(ws * (1 - f)).ravel(), (ws * f).ravel()]), minlength=2 * size)
-        for j in range(len(sets)):
-            conv, div = S[j][:size].reshape(n_out + 1, cols), S[j][size:].reshape(n_out + 1, cols)
-            outs[j] += conv @ cum[r] + np.roll(div @ cum[r], half, axis=1)
+        conv, div = k >= 0, k < 0  # the diverging terms' light is turned by pi
+        for j, (sc, sd) in enumerate(zip(_edge_bins(c[conv], [wt[conv] for wt in tw], e2),
+                                         _edge_bins(c[div], [wt[div] for wt in tw], e2))):
+            outs[j] += sc @ cum[r] + np.roll(sd @ cum[r], half, axis=1)
     return [PolarLight(edges, np.diff(o, axis=0), tot) for o, tot in zip(outs, totals)]
 
 

@@ -108,7 +108,7 @@ def cross_sections_figure(panels, pitch_um: float):
     ...     panels.append((name, t.depth_m, t.psf[0]))
     >>> fig = fs.plots.psf_cross_sections(panels, pitch_um=6.45)
     >>> [ax.get_title().splitlines() for ax in fig.axes]
-    [['fresnel', 'depth variation 0.399'], ['tri-focal', 'depth variation 0.315']]
+    [['fresnel', 'depth variation 0.401'], ['tri-focal', 'depth variation 0.315']]
     >>> len(fig.axes[0].lines)  # a centre row per depth
     3
     >>> with tempfile.TemporaryDirectory() as tmp:

@@ -5,8 +5,9 @@ Two grids, one walk (psf/engine.py):
 
 ``shared_grid``
     the sweep integral of every depth on one global psi grid (spacing = the sweep in 1/d over the
-    number of sweep samples, anchored at 1/d_end, so an entry does not depend on which other depths
-    its table holds), hat-function weights times the constant-velocity time density d^2. A node is
+    number of sweep samples, but no finer than the intensity's band needs: ``node_spacing``;
+    anchored at 1/d_end, so an entry does not depend on which other depths its table holds),
+    weights of Keys' cubic interpolation between nodes times the constant-velocity time density d^2. A node is
     propagated once at d_ref (the sweep's middle) and read by every pair that uses it, at its
     magnification d / d_ref.
 
@@ -54,28 +55,70 @@ def default_sweep_samples(sensor_range_mm, aperture_radius_mm: float, wavelength
     return max(3, int(math.ceil(factor * dP * aperture_radius_mm**2 / lam)) + 1)
 
 
-def sweep_nodes(u_mm: float, sensor_range_mm, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def node_spacing(sensor_range_mm, n: int, lam_nm: float, settings, aperture_radius_mm: float) -> float:
+    """The shared grid's psi spacing at a propagated wavelength: the sweep in 1/d over its n samples,
+    but no finer than ``settings.psi_step`` x lambda / a^2 (0: no bound).
+
+    The intensity at a window point is band-limited in psi: |U|^2 is a sum of
+    exp(i pi psi (|xi1|^2 - |xi2|^2) / lambda) over pupil pairs within the aperture, so its
+    frequencies stay below a^2 / (2 lambda) and samples every lambda / a^2 hold it whole (Nyquist).
+    Nodes finer than that repeat what their neighbours know; the weights (module notes) stay exact
+    integrals of the sweep at 64 sub-samples per node. Measured with the hat weights (novem-focal,
+    2D, broadband, 64 px): the error against a 63-sample grid grew from 9e-6 to 1.8e-4 up to
+    1.1 x Nyquist, then 1e-2 at 1.9 x; the cubic taps (_cubic_taps) and docs/accuracy.md have the
+    rest."""
+    h = SensorRange.of(sensor_range_mm).psi_width / n
+    step = float(getattr(settings, "psi_step", 0.0) or 0.0)
+    return max(h, step * lam_nm * 1e-6 / aperture_radius_mm**2)
+
+
+KEYS_A = -0.5  # Keys' cubic convolution: third-order accurate, interpolating (1 at its node, 0 at the others)
+
+
+def _keys(x):
+    x = np.abs(x)
+    a = KEYS_A
+    return np.where(x < 1, ((a + 2) * x - (a + 3)) * x * x + 1,
+                    np.where(x < 2, ((a * x - 5 * a) * x + 8 * a) * x - 4 * a, 0.0))
+
+
+def _cubic_taps(pos: np.ndarray):
+    """The psi integral's interpolation between nodes: floor(pos) and the four (offset, weight) taps
+    of Keys' cubic at the fractional positions ``pos`` (in node spacings): the weights integrate
+    the intensity interpolated to third order between nodes, where the hat functions used until
+    2026-12-25 interpolated it linearly. Measured against a 96-sample sweep (tri-focal, radial, 32 px,
+    1.5 / 2 / 9 m): at the old default grid (13 samples) 1.6-3.0e-5 where the hats were 1.9-3.0e-4
+    (narrowband) and 2e-6 where they were 3.3-4.7e-5 (broadband); at psi_step 0.8, 7.5-8.6e-5 and
+    1-2e-5 (hats 6.8e-4-1.1e-3 and 1.1-1.2e-4); a single line over 12 sweep samples 0.14 % at 0.8
+    (hats 0.49 %)."""
+    j0 = np.floor(pos).astype(np.int64)
+    f = pos - j0
+    return j0, [(-1, _keys(1 + f)), (0, _keys(f)), (1, _keys(1 - f)), (2, _keys(2 - f))]
+
+
+def sweep_nodes(u_mm: float, sensor_range_mm, n: int, h: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The sweep integral of one depth on the global psi = 1/u + 1/d grid (see the module notes).
 
-    Returns node indices j (psi_j = 1/d_end + j h, h = (1/d_start - 1/d_end) / n), their weights
-    (hat functions times the constant-velocity time density d^2, summing to 1) and the sensor
+    Returns node indices j (psi_j = 1/d_end + j h, by default h = (1/d_start - 1/d_end) / n), their
+    weights (the cubic taps times the constant-velocity time density d^2 at 64 n sub-samples,
+    summing to 1; the nodes beyond the sweep's ends may weigh a little below 0) and the sensor
     distance d_j = 1 / (psi_j - 1/u) at which each node is seen from this depth.
     """
     d1, d2 = SensorRange.of(sensor_range_mm)
     inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
-    h = (1.0 / d1 - 1.0 / d2) / n
+    h = (1.0 / d1 - 1.0 / d2) / n if h is None else h
     a, b = inv_u + 1.0 / d2, inv_u + 1.0 / d1
     K = 64 * n
     psi = a + (np.arange(K) + 0.5) * (b - a) / K
     rho = 1.0 / (psi - inv_u) ** 2
-    pos = (psi - 1.0 / d2) / h
-    j0 = np.floor(pos).astype(np.int64)
-    f = pos - j0
-    lo = int(j0.min())
-    w = np.bincount(j0 - lo, rho * (1 - f), minlength=int(j0.max()) - lo + 2)
-    w[1:] += np.bincount(j0 - lo, rho * f, minlength=len(w) - 1)[: len(w) - 1]
-    j = np.arange(lo, lo + len(w))
-    keep = w > 0
+    j0, taps = _cubic_taps((psi - 1.0 / d2) / h)
+    lo = int(j0.min()) - 1
+    n_j = int(j0.max()) - lo + 3
+    w = np.zeros(n_j)
+    for o, t in taps:
+        w += np.bincount(j0 + o - lo, rho * t, minlength=n_j)
+    j = np.arange(lo, lo + n_j)
+    keep = w != 0
     j, w = j[keep], w[keep] / w[keep].sum()
     d = 1.0 / (1.0 / d2 + j * h - inv_u)
     return j, w, d
@@ -174,33 +217,34 @@ def fine_weights(spectra, lams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _fold(optic, u_mm, sensor_range_mm, n_d, lam_i, fl, wf, psi0, h):
     """One depth's reads of one propagated wavelength: every fine sample (weights wf (F, C)) and
-    sweep sub-sample mapped to its equivalent psi at lam_i and spread on the psi grid by hat
-    functions. Returns node indices j and per node: weights (C,), weights / (lambda d)^2 and the
+    sweep sub-sample mapped to its equivalent psi at lam_i and spread on the psi grid by the cubic
+    taps (_cubic_taps). Returns node indices j and per node: weights (C,), weights / (lambda d)^2 and the
     mean lambda d (weighted by the channels' summed weights)."""
     d1, d2 = SensorRange.of(sensor_range_mm)
     inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
-    K = 64 * n_d
+    # 64 sweep sub-samples per node spacing (the taps' midpoint rule), whatever spacing node_spacing
+    # chose
+    K = 64 * max(3, min(n_d, int(math.ceil((1.0 / d1 - 1.0 / d2) / h))))
     psi = inv_u + 1.0 / d2 + (np.arange(K) + 0.5) * (1.0 / d1 - 1.0 / d2) / K
     d = 1.0 / (psi - inv_u)
     rho = d * d / (d * d).sum()  # constant sensor velocity: time density d^2 in psi
     psi_eq = optic.equivalent_psi(psi[None, :], fl[:, None], lam_i)  # (F, K)
-    pos = (psi_eq - psi0) / h
-    j0 = np.floor(pos).astype(np.int64)
-    f = pos - j0
-    lo = int(j0.min())
-    n = int(j0.max()) - lo + 2
-    idx = np.concatenate([(j0 - lo).ravel(), (j0 - lo + 1).ravel()])
-    hat = np.concatenate([(1 - f).ravel(), f.ravel()])
-    base = np.tile((rho[None, :] * np.ones((len(fl), 1))).ravel(), 2) * hat
-    lamd = np.tile((fl[:, None] * 1e-6 * d[None, :]).ravel(), 2)
+    j0, taps = _cubic_taps((psi_eq - psi0) / h)
+    lo = int(j0.min()) - 1
+    n = int(j0.max()) - lo + 3
+    nt = len(taps)
+    idx = np.concatenate([(j0 + o - lo).ravel() for o, _ in taps])
+    hat = np.concatenate([t.ravel() for _, t in taps])
+    base = np.tile((rho[None, :] * np.ones((len(fl), 1))).ravel(), nt) * hat
+    lamd = np.tile((fl[:, None] * 1e-6 * d[None, :]).ravel(), nt)
     C = wf.shape[1]
     A = np.zeros((n, C))
     B = np.zeros((n, C))
     for c in range(C):
-        wc = base * np.tile(np.repeat(wf[:, c], K), 2)
+        wc = base * np.tile(np.repeat(wf[:, c], K), nt)
         A[:, c] = np.bincount(idx, wc, minlength=n)
         B[:, c] = np.bincount(idx, wc / lamd**2, minlength=n)
-    tot = base * np.tile(np.repeat(wf.sum(axis=1), K), 2)
+    tot = np.abs(base) * np.tile(np.repeat(wf.sum(axis=1), K), nt)  # the scale's average: by the taps' size
     T = np.bincount(idx, tot, minlength=n)
     keep = T > 0
     S = np.bincount(idx, tot * lamd, minlength=n)[keep] / T[keep]
@@ -227,7 +271,6 @@ def shared_grid(spectra, depths_m, sensor_range_mm, settings, optic) -> Quadratu
     check_pairs(spectra, len(depths_m), n_d)
     u = object_distances_mm(depths_m, sensor_range_mm[1])
     lams, W = wavelength_weights(spectra)
-    h = sensor_range_mm.psi_width / n_d
     psi0 = 1.0 / sensor_range_mm.end_mm
     d_ref = sensor_range_mm.mid_mm
     folded = folds(spectra, settings, optic)
@@ -236,6 +279,7 @@ def shared_grid(spectra, depths_m, sensor_range_mm, settings, optic) -> Quadratu
     per_lambda = []
     for li, lam in enumerate(lams):
         reads: dict[int, list[Read]] = {}
+        h = node_spacing(sensor_range_mm, n_d, lam, settings, R)
         for k, u_mm in enumerate(u):
             if folded:
                 sel = owner == li
@@ -244,7 +288,7 @@ def shared_grid(spectra, depths_m, sensor_range_mm, settings, optic) -> Quadratu
                 for j, a, b, sc in zip(*_fold(optic, u_mm, sensor_range_mm, n_d, lam, fl[sel], Wf[sel], psi0, h)):
                     reads.setdefault(int(j), []).append(Read(k, a, b, float(sc)))
             else:
-                for j, w, d in zip(*sweep_nodes(u_mm, sensor_range_mm, n_d)):
+                for j, w, d in zip(*sweep_nodes(u_mm, sensor_range_mm, n_d, h)):
                     reads.setdefault(int(j), []).append(_read(k, W[li] * w, lam, float(d)))
         per_lambda.append(tuple(Node(psi0 + j * h, d_ref, tuple(reads[j])) for j in sorted(reads)))
     n_nodes = sum(len(n) for n in per_lambda)

@@ -24,6 +24,9 @@ class PSFSettings:
     fold_efficiency: bool = True
     sweep_factor: float = 2.0  # sweep samples = factor x (sweep in 1/d) / (lambda / a^2), >= 3
     sweep_samples: int | None = None  # explicit count overrides the factor
+    # the shared grid's psi nodes no closer than psi_step x lambda / a^2 (the intensity's Nyquist
+    # spacing in psi: psf/quadrature.py node_spacing); 0: the sweep samples alone set them
+    psi_step: float = 0.8
     oversample: int = 0  # pixel-integration nodes per pixel side (Gauss-Legendre); 0 = the fewest that meet `tolerance`
     precision: str = "float32"
     method: str = "auto"  # auto | radial | 2d
@@ -42,8 +45,8 @@ class PSFSettings:
             if v is None and name in ("broadband_samples", "sweep_samples"):
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi \
-                    or (name not in ("sweep_factor", "tolerance") and int(v) != v):
-                kind = "a number" if name in ("sweep_factor", "tolerance") else "a whole number"
+                    or (name not in FLOAT_SETTINGS and int(v) != v):
+                kind = "a number" if name in FLOAT_SETTINGS else "a whole number"
                 raise ConfigError(f"PSF setting {name}={v!r}: give {kind} in {lo:g}-{hi:g} "
                                   f"(--{name.replace('_', '-')} where the CLI has it); beyond that the table would not fit "
                                   "in memory or time, or means nothing.")
@@ -61,14 +64,15 @@ class PSFSettings:
 # what each count may be: past these a table exhausts memory or time (a 1e8-sample sweep is a 51 GB array)
 BOUNDS = {"pupil_n": (8, 16384), "subsamples": (1, 64), "radial_annuli": (8, 200000), "wavelength_samples": (1, 401),
           "broadband_samples": (1, 401), "sweep_samples": (1, 512), "oversample": (0, 64), "sweep_factor": (1e-3, 64.0),
-          "tolerance": (1e-9, 1.0)}
+          "tolerance": (1e-9, 1.0), "psi_step": (0.0, 4.0)}
+FLOAT_SETTINGS = ("sweep_factor", "tolerance", "psi_step")
 
 PRESETS = {
     "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=1, broadband_samples=3, sweep_factor=1.0,
-                        tolerance=3e-2),
+                        psi_step=1.0, tolerance=3e-2),
     "default": PSFSettings(),
     "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=5, broadband_samples=13, sweep_factor=4.0,
-                        tolerance=3e-4),
+                        psi_step=0.4, tolerance=3e-4),
 }
 
 
