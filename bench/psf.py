@@ -200,7 +200,8 @@ def full_table(dev) -> list[str]:
             e = np.sqrt(((a - r) ** 2).sum(axis=(-2, -1)) / (r**2).sum(axis=(-2, -1)))
             err = (f"{e.max() * 100:.4f} % (worst entry; r / g / b {' / '.join(f'{v * 100:.4f}' for v in e.max(axis=1))} %), "
                    f"{tables[0.0][1] / t:.2f}× faster")
-        out += [f"| psi_step {step:g}{' (the grid before 2026-12-25)' if not step else ' (default)'}, transform auto → "
+        label = ": a node every sweep sample (the spacing before 2026-12-25, with this version's taps)" if not step else " (default)"
+        out += [f"| psi_step {step:g}{label}, transform auto → "
                 f"{'/'.join(used)} | {t:.0f} s ({s['propagations']} propagations, {t / s['propagations'] * 1e3:.0f} ms per "
                 f"propagation, all included) | {err or 'reference'} |"]
         print(out[-1], flush=True)

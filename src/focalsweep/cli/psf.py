@@ -32,6 +32,10 @@ WAVELENGTH_SAMPLES_OPT = typer.Option(None, "--wavelength-samples", min=1,
 SWEEP_SAMPLES_OPT = typer.Option(None, "--sweep-samples", min=1,
                                  help="Sensor positions integrated over the sweep (default: from the "
                                  "preset's sweep factor and the defocus the sweep spans).")
+PSI_STEP_OPT = typer.Option(None, "--psi-step", min=0.0, max=4.0,
+                            help="Shared grid: the 1/u + 1/d nodes no closer than this many lambda / a^2 (the "
+                            "intensity's Nyquist spacing there; preset: fast 1.0, default 0.8, high 0.4; 0 = a node "
+                            "every sweep sample).")
 PUPIL_N_OPT = typer.Option(None, "--pupil-n", min=16,
                            help="2D path: pupil samples per side (preset: fast 512, default 1024, high 2048).")
 OVERSAMPLE_OPT = typer.Option(None, "--oversample", min=0,
@@ -71,6 +75,7 @@ def psf(
     energy_target: float = typer.Option(0.995, "--energy-target", help="With --window auto: the share of the light to hold."),
     wavelength_samples: Optional[int] = WAVELENGTH_SAMPLES_OPT,
     sweep_samples: Optional[int] = SWEEP_SAMPLES_OPT,
+    psi_step: Optional[float] = PSI_STEP_OPT,
     pupil_n: Optional[int] = PUPIL_N_OPT,
     oversample: Optional[int] = OVERSAMPLE_OPT,
     method: Optional[PSFMethod] = typer.Option(None, "--method", help="auto, radial or 2d."),
@@ -111,7 +116,8 @@ def psf(
             measure_default(device)  # the 2D path runs on a device
         builder = table_builder(optic, sweep, sensor=sensor, channels=channels, spectrum=spectrum, accuracy=accuracy,
                                 window_px=window_px, device=device, wavelength_samples=wavelength_samples,
-                                sweep_samples=sweep_samples, pupil_n=pupil_n, oversample=oversample, method=method,
+                                sweep_samples=sweep_samples, psi_step=psi_step, pupil_n=pupil_n, oversample=oversample,
+                                method=method,
                                 precision=precision, share=share, transform=transform, fold_spectrum=fold_spectrum)
         _say_start(optic, builder, depths, sweep)  # the sampling checks ran in the engine (refusals, warnings logged)
         t0 = time.perf_counter()
