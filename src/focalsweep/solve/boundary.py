@@ -82,7 +82,9 @@ def psf_to_otf(psf, padded_shape, dtype=np.complex128):
     big = np.zeros(psf.shape[:-2] + (H, W))
     big[..., :ph, :pw] = psf
     big = np.roll(big, (-(ph // 2), -(pw // 2)), axis=(-2, -1))
-    return sfft.rfft2(big).astype(dtype)
+    from ..threads import cpu_workers
+
+    return sfft.rfft2(big, workers=cpu_workers()).astype(dtype)  # every core: part of a first image's start
 
 
 def _ramp(n_total, start, length):

@@ -210,6 +210,16 @@ class ADMMEngine:
         self._otf_host = otf
         uploaded(self.otf, otf)
 
+    def _otf_parts(self):
+        """(|K|^2 (C, H, W // 2 + 1), the Laplacian's spectrum (H, W // 2 + 1)) of the current OTF in
+        the device's real precision (configure's denominators; not kept: 16 bytes per RGB pixel)."""
+        C, H, W = self.shape
+        rdt = self.device.real_dtype
+        k = np.asarray(self._otf_host)
+        k2 = np.empty(k.shape, rdt)
+        np.add(np.square(k.real, dtype=rdt), np.square(k.imag, dtype=rdt), out=k2)
+        return k2, laplacian_spectrum((H, W), rdt)
+
     def _constant(self, key, make):
         """A device buffer computed once per OTF (``make()`` on the host, float64) and kept."""
         buf = self._const.get(key)
@@ -234,8 +244,13 @@ class ADMMEngine:
         mc_key = tuple(int(m) for m in mc)
 
         def den(weight):
-            lap = laplacian_spectrum((H, W))
-            return weight * np.abs(otf) ** 2 + rho * (1 + mc[:, None, None]) * lap[None]
+            # in the device's precision (the first image's two weight sets took 81 ms at 1036 x 1384
+            # in float64; float32 rounding of the sum is 6e-8 relative, the OTF itself is float32)
+            k2, lap = self._otf_parts()
+            out = np.multiply(k2, np.float32(weight) if k2.dtype == np.float32 else weight)
+            for c in range(C):
+                out[c] += lap * (rho * (1 + int(mc[c])))
+            return out
 
         self._alpha = float(alpha)
         if self.unknown:
