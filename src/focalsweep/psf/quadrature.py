@@ -63,7 +63,7 @@ def node_spacing(sensor_range_mm, n: int, lam_nm: float, settings, aperture_radi
     exp(i pi psi (|xi1|^2 - |xi2|^2) / lambda) over pupil pairs within the aperture, so its
     frequencies stay below a^2 / (2 lambda) and samples every lambda / a^2 hold it whole (Nyquist).
     Nodes finer than that repeat what their neighbours know; the weights (module notes) stay exact
-    integrals of the sweep at 64 sub-samples per node. Measured with the hat weights (novem-focal,
+    integrals of the sweep at 32 sub-samples per node (FOLD_SUBSAMPLES). Measured with the hat weights (novem-focal,
     2D, broadband, 64 px): the error against a 63-sample grid grew from 9e-6 to 1.8e-4 up to
     1.1 x Nyquist, then 1e-2 at 1.9 x; the cubic taps (_cubic_taps) and docs/accuracy.md have the
     rest."""
@@ -215,6 +215,12 @@ def fine_weights(spectra, lams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return fl, Wf, owner
 
 
+# sweep sub-samples per node spacing in a fold: 32 moved the read weights by 3e-6 (L1) from 64 and
+# cut the full novem-focal grid from 4.2 to 0.8 s (16: 1.5e-5, 0.4 s; each fine wavelength's own
+# shift fills the sweep in between)
+FOLD_SUBSAMPLES = 32
+
+
 def _fold(optic, u_mm, sensor_range_mm, n_d, lam_i, fl, wf, psi0, h):
     """One depth's reads of one propagated wavelength: every fine sample (weights wf (F, C)) and
     sweep sub-sample mapped to its equivalent psi at lam_i and spread on the psi grid by the cubic
@@ -222,9 +228,9 @@ def _fold(optic, u_mm, sensor_range_mm, n_d, lam_i, fl, wf, psi0, h):
     mean lambda d (weighted by the channels' summed weights)."""
     d1, d2 = SensorRange.of(sensor_range_mm)
     inv_u = 0.0 if not math.isfinite(u_mm) else 1.0 / u_mm
-    # 64 sweep sub-samples per node spacing (the taps' midpoint rule), whatever spacing node_spacing
-    # chose
-    K = 64 * max(3, min(n_d, int(math.ceil((1.0 / d1 - 1.0 / d2) / h))))
+    # FOLD_SUBSAMPLES sweep sub-samples per node spacing (the taps' midpoint rule), whatever spacing
+    # node_spacing chose
+    K = FOLD_SUBSAMPLES * max(3, min(n_d, int(math.ceil((1.0 / d1 - 1.0 / d2) / h))))
     psi = inv_u + 1.0 / d2 + (np.arange(K) + 0.5) * (1.0 / d1 - 1.0 / d2) / K
     d = 1.0 / (psi - inv_u)
     rho = d * d / (d * d).sum()  # constant sensor velocity: time density d^2 in psi
@@ -232,22 +238,23 @@ def _fold(optic, u_mm, sensor_range_mm, n_d, lam_i, fl, wf, psi0, h):
     j0, taps = _cubic_taps((psi_eq - psi0) / h)
     lo = int(j0.min()) - 1
     n = int(j0.max()) - lo + 3
-    nt = len(taps)
-    idx = np.concatenate([(j0 + o - lo).ravel() for o, _ in taps])
-    hat = np.concatenate([t.ravel() for _, t in taps])
-    base = np.tile((rho[None, :] * np.ones((len(fl), 1))).ravel(), nt) * hat
-    lamd = np.tile((fl[:, None] * 1e-6 * d[None, :]).ravel(), nt)
-    C = wf.shape[1]
-    A = np.zeros((n, C))
-    B = np.zeros((n, C))
-    for c in range(C):
-        wc = base * np.tile(np.repeat(wf[:, c], K), nt)
-        A[:, c] = np.bincount(idx, wc, minlength=n)
-        B[:, c] = np.bincount(idx, wc / lamd**2, minlength=n)
-    tot = np.abs(base) * np.tile(np.repeat(wf.sum(axis=1), K), nt)  # the scale's average: by the taps' size
-    T = np.bincount(idx, tot, minlength=n)
+    F = len(fl)
+    # one (node, fine sample) cell per element, summed by bincount; the channels' weights depend on
+    # the fine sample only, so they come after, as one (n, F) @ (F, C) product per quantity
+    key = np.concatenate([((j0 + o - lo) * F + np.arange(F)[:, None]).ravel() for o, _ in taps])
+    base = np.concatenate([(t * rho[None, :]).ravel() for _, t in taps])
+    lamd = np.tile((fl[:, None] * 1e-6 * d[None, :]).ravel(), len(taps))
+
+    def cells(v):
+        return np.bincount(key, v, minlength=n * F).reshape(n, F)
+
+    A = cells(base) @ wf
+    B = cells(base / lamd**2) @ wf
+    size = np.abs(base)  # the scale's average: by the taps' size, over the channels' summed weights
+    wsum = wf.sum(axis=1)
+    T = cells(size) @ wsum
     keep = T > 0
-    S = np.bincount(idx, tot * lamd, minlength=n)[keep] / T[keep]
+    S = (cells(size * lamd) @ wsum)[keep] / T[keep]
     return np.arange(lo, lo + n)[keep], A[keep], B[keep], S
 
 
