@@ -34,7 +34,7 @@ SWEEP_SAMPLES_OPT = typer.Option(None, "--sweep-samples", min=1,
                                  "preset's sweep factor and the defocus the sweep spans).")
 PSI_STEP_OPT = typer.Option(None, "--psi-step", min=0.0, max=4.0,
                             help="Shared grid: the 1/u + 1/d nodes no closer than this many lambda / a^2 (the "
-                            "intensity's Nyquist spacing there; preset: fast 1.0, default 0.8, high 0.4; 0 = a node "
+                            "intensity's Nyquist spacing there; preset: fast 1.5, default 0.8, high 0.4; 0 = a node "
                             "every sweep sample).")
 PUPIL_N_OPT = typer.Option(None, "--pupil-n", min=16,
                            help="2D path: pupil samples per side (preset: fast 512, default 1024, high 2048).")

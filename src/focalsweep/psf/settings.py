@@ -25,7 +25,9 @@ class PSFSettings:
     sweep_factor: float = 2.0  # sweep samples = factor x (sweep in 1/d) / (lambda / a^2), >= 3
     sweep_samples: int | None = None  # explicit count overrides the factor
     # the shared grid's psi nodes no closer than psi_step x lambda / a^2 (the intensity's Nyquist
-    # spacing in psi: psf/quadrature.py node_spacing); 0: the sweep samples alone set them
+    # spacing in psi: psf/quadrature.py node_spacing); 0: the sweep samples alone set them. The fast
+    # preset's 1.5 aliases a little of the band: 4.6e-4 / 2.0e-3 (novem / tri, narrowband, 96 px)
+    # from a 48-sample sweep against 1.8e-4 / 9.2e-4 at 1.0, for a third fewer propagations
     psi_step: float = 0.8
     oversample: int = 0  # pixel-integration nodes per pixel side (Gauss-Legendre); 0 = the fewest that meet `tolerance`
     precision: str = "float32"
@@ -69,7 +71,7 @@ FLOAT_SETTINGS = ("sweep_factor", "tolerance", "psi_step")
 
 PRESETS = {
     "fast": PSFSettings(pupil_n=512, subsamples=2, radial_annuli=1000, wavelength_samples=1, broadband_samples=3, sweep_factor=1.0,
-                        psi_step=1.0, tolerance=3e-2),
+                        psi_step=1.5, tolerance=3e-2),
     "default": PSFSettings(),
     "high": PSFSettings(pupil_n=2048, subsamples=6, radial_annuli=4000, wavelength_samples=5, broadband_samples=13, sweep_factor=4.0,
                         psi_step=0.4, tolerance=3e-4),
