@@ -137,6 +137,6 @@ def test_the_prefix_sum_binning_is_the_pairwise_binning():
             np.add.at(S, (np.arange(len(e2)), i), wc * (1 - f))
             np.add.at(S, (np.arange(len(e2)), i + 1), wc * f)
         ref.append(S)
-    for got, want in zip(_edge_bins(c, w, e2), ref):
+    for got, want, wt in zip(_edge_bins(c, w, e2), ref, w):
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-10)  # prefix-sum differences: rounding near 1e-12
-        np.testing.assert_allclose(got.sum(axis=1), w[0].sum() if want is ref[0] else w[1].sum(), rtol=1e-12)
+        np.testing.assert_allclose(got.sum(axis=1), wt.sum(), rtol=1e-12)  # every edge holds every term's light

@@ -62,14 +62,13 @@ def node_spacing(sensor_range_mm, n: int, lam_nm: float, settings, aperture_radi
     The intensity at a window point is band-limited in psi: |U|^2 is a sum of
     exp(i pi psi (|xi1|^2 - |xi2|^2) / lambda) over pupil pairs within the aperture, so its
     frequencies stay below a^2 / (2 lambda) and samples every lambda / a^2 hold it whole (Nyquist).
-    Nodes finer than that repeat what their neighbours know; the weights (module notes) stay exact
-    integrals of the sweep at 32 sub-samples per node (FOLD_SUBSAMPLES). Measured with the hat weights (novem-focal,
-    2D, broadband, 64 px): the error against a 63-sample grid grew from 9e-6 to 1.8e-4 up to
-    1.1 x Nyquist, then 1e-2 at 1.9 x; the cubic taps (_cubic_taps) and docs/accuracy.md have the
-    rest."""
+    Nodes finer than that repeat what their neighbours know; the weights (module notes) stay
+    integrals of the sweep over its sub-samples (64 n unfolded, FOLD_SUBSAMPLES per node folded).
+    Measured with the hat weights (novem-focal, 2D, broadband, 64 px): the error against a
+    63-sample grid grew from 9e-6 to 1.8e-4 up to 1.1 x Nyquist, then 1e-2 at 1.9 x; the cubic taps
+    (_cubic_taps) and docs/accuracy.md have the rest."""
     h = SensorRange.of(sensor_range_mm).psi_width / n
-    step = float(getattr(settings, "psi_step", 0.0) or 0.0)
-    return max(h, step * lam_nm * 1e-6 / aperture_radius_mm**2)
+    return max(h, settings.psi_step * lam_nm * 1e-6 / aperture_radius_mm**2)
 
 
 KEYS_A = -0.5  # Keys' cubic convolution: third-order accurate, interpolating (1 at its node, 0 at the others)
@@ -130,7 +129,10 @@ class Read:
     per channel), the same over (lambda d)^2 (1/mm^4, the intensity's scale) and the sensor scale
     lambda d (mm^2: the window's x reads the field at x / (lambda d)).
     A folded read stands for many (wavelength, sensor position) pairs: their weights summed, their
-    scale averaged (it varies by d / u times the bin's relative width, below 2e-4)."""
+    scale averaged by the taps' size. It varies by d / u times the bin's relative width (below 2e-4)
+    and by d times the taps' span in psi (four node spacings: up to 0.6 % at psi_step 0.8, most of
+    the weight within one spacing); measured on the full novem-focal table at 256 px, every entry is
+    within 0.0065 % of the same table on a grid 3x finer."""
     k: int
     w: np.ndarray
     wi: np.ndarray

@@ -20,6 +20,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from ..runtime.fft_sizes import next_smooth
+from ..threads import cpu_workers
 
 
 @dataclass(frozen=True)
@@ -82,8 +83,6 @@ def psf_to_otf(psf, padded_shape, dtype=np.complex128):
     big = np.zeros(psf.shape[:-2] + (H, W))
     big[..., :ph, :pw] = psf
     big = np.roll(big, (-(ph // 2), -(pw // 2)), axis=(-2, -1))
-    from ..threads import cpu_workers
-
     return sfft.rfft2(big, workers=cpu_workers()).astype(dtype)  # every core: part of a first image's start
 
 

@@ -213,7 +213,7 @@ class ADMMEngine:
     def _otf_parts(self):
         """(|K|^2 (C, H, W // 2 + 1), the Laplacian's spectrum (H, W // 2 + 1)) of the current OTF in
         the device's real precision (configure's denominators; not kept: 16 bytes per RGB pixel)."""
-        C, H, W = self.shape
+        _, H, W = self.shape
         rdt = self.device.real_dtype
         k = np.asarray(self._otf_host)
         k2 = np.empty(k.shape, rdt)
@@ -221,7 +221,7 @@ class ADMMEngine:
         return k2, laplacian_spectrum((H, W), rdt)
 
     def _constant(self, key, make):
-        """A device buffer computed once per OTF (``make()`` on the host, float64) and kept."""
+        """A device buffer computed once per OTF (``make()`` on the host) and kept."""
         buf = self._const.get(key)
         if buf is None:
             host = make()
@@ -247,10 +247,10 @@ class ADMMEngine:
             # in the device's precision (the first image's two weight sets took 81 ms at 1036 x 1384
             # in float64; float32 rounding of the sum is 6e-8 relative, the OTF itself is float32)
             k2, lap = self._otf_parts()
-            out = np.multiply(k2, np.float32(weight) if k2.dtype == np.float32 else weight)
+            k2 *= k2.dtype.type(weight)
             for c in range(C):
-                out[c] += lap * (rho * (1 + int(mc[c])))
-            return out
+                k2[c] += lap * k2.dtype.type(rho * (1 + int(mc[c])))
+            return k2
 
         self._alpha = float(alpha)
         if self.unknown:
